@@ -1,0 +1,1 @@
+"""The ``cnmnet`` command line."""

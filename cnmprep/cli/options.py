@@ -1,0 +1,50 @@
+"""Options shared by several commands, defined once."""
+
+from __future__ import annotations
+
+import re
+
+import click
+
+DATASETS = ("auto", "scannet", "7scenes", "sun3d")
+
+
+def parse_size(value: str) -> tuple[int, int] | None:
+    """``"WxH"`` -> (W, H); ``"native"`` -> None. Raises click.BadParameter otherwise."""
+    if value == "native":
+        return None
+    m = re.fullmatch(r"(\d+)x(\d+)", value)
+    if not m or int(m.group(1)) <= 0 or int(m.group(2)) <= 0:
+        raise click.BadParameter(f"expected WxH (e.g. 320x256) or 'native', got {value!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+def _size_callback(ctx, param, value):
+    return parse_size(value)
+
+
+output_dir = click.option("-o", "--output", "output", required=True, type=click.Path(file_okay=False),
+                          help="Output folder (created if missing).")
+dataset = click.option("--dataset", type=click.Choice(DATASETS), default="auto", show_default=True,
+                       help="Dataset layout of the sources; auto detects it.")
+size = click.option("--size", default="native", show_default=True, callback=_size_callback,
+                    help="Frame size WxH of the shards, or 'native' (the depth camera's size).")
+every = click.option("--every", type=click.IntRange(min=1), default=1, show_default=True,
+                     help="Keep every K-th frame of each source sequence.")
+split = click.option("--split", "split_file", type=click.Path(exists=True, dir_okay=False), default=None,
+                     help="File of scan names (one per line) to restrict dataset roots to.")
+overwrite = click.option("--overwrite", is_flag=True, help="Recompute outputs that are already complete.")
+workers = click.option("--workers", type=click.IntRange(min=1), default=None,
+                       help="Local worker processes (default: one per core); 1 runs in-process.")
+scheduler = click.option("--scheduler", default=None, metavar="ADDRESS",
+                         help="Use an existing dask cluster, e.g. tcp://host:8786, instead of a local one.")
+
+
+def pipeline_options(f):
+    """--workers and --scheduler, for the commands whose per-scan work runs through dask."""
+    return workers(scheduler(f))
+
+
+def source_options(f):
+    """--dataset, --size, --every, --split: how raw sources are read and resized."""
+    return dataset(size(every(split(f))))

@@ -1,0 +1,556 @@
+"""The shard format: one self-describing HDF5 file per scan, and the manifest of a shard folder.
+
+This module is the only place that knows the layout; ``docs/format.md`` documents it for users of other
+tools. Summary (format ``cnmprep-shard``, version 1)::
+
+    /                      attrs: format, format_version, scan, dataset, source, height, width,
+                                  num_frames, color_encoding, depth_scale, depth_units, pose_convention,
+                                  config (JSON of the settings that produced it), cnm_config (JSON, or ""),
+                                  complete (True once the last frame is written), created_by
+    /frame_id              (N,) int64       frame index in the source sequence
+    /timestamp             (N,) float64     seconds, NaN if unknown
+    /K                     (N, 3, 3) float64 intrinsics at (width, height), pixel centres at integers
+    /cam_to_world          (N, 4, 4) float64 camera-to-world, all NaN when invalid
+    /pose_valid            (N,) bool
+    /color                 (N,) vlen uint8  JPEG bytes (color_encoding "jpeg")
+                           or (N, H, W, 3) uint8 RGB (color_encoding "raw")
+    /depth                 (N, H, W) uint16 depth / depth_scale (metres = value * depth_scale), 0 = invalid
+    /normal, /cnm          (N, H, W, 3) float16 unit normals (camera frame, facing the camera), 0 = undefined
+    /plane                 (N, H, W) int32 plane instance id per pixel, 0 = not planar
+    /plane_params          (N,) vlen float32, P*4 values (n_x, n_y, n_z, d) per plane id 1..P, n . X = d
+    /stats/<name>          (N,) float64 per-frame statistics (planar_coverage, num_planes, ...)
+
+One frame per chunk; gzip + shuffle (built into every HDF5 build) on the arrays. Files are written to a
+temporary name in the same folder, fsync'ed, then renamed, so a final name always holds a complete shard.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import h5py
+import numpy as np
+
+from cnmprep import __version__
+from cnmprep.errors import InputError, ShardError, check_array
+
+FORMAT_NAME = "cnmprep-shard"
+FORMAT_VERSION = 1
+MANIFEST_NAME = "manifest.json"
+DEPTH_SCALE = 0.001  # metres per stored unit: lossless for millimetre sensors (all supported datasets)
+CNM_FIELDS = ("normal", "plane", "cnm")
+POSE_CONVENTION = "cam_to_world 4x4; camera frame x right, y down, z forward (OpenCV); NaN = invalid"
+_COMPRESSION = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
+
+
+def temporary_path(final: Path) -> Path:
+    """The temporary name a file is written under before it is renamed to ``final``."""
+    return final.with_name(f".{final.name}.{os.getpid()}.tmp")
+
+
+def atomic_replace(tmp: Path, final: Path) -> None:
+    """fsync ``tmp``, rename it to ``final`` and fsync the folder, so ``final`` is whole or absent."""
+    with open(tmp, "rb+") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, final)
+    dir_fd = os.open(final.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically (temporary file, fsync, rename)."""
+    path = Path(path)
+    tmp = temporary_path(path)
+    tmp.write_text(text)
+    atomic_replace(tmp, path)
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = 95) -> bytes:
+    """JPEG bytes of an (H, W, 3) uint8 RGB image."""
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise InputError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def decode_jpeg(data: bytes | np.ndarray, source: str = "<bytes>") -> np.ndarray:
+    """(H, W, 3) uint8 RGB from JPEG bytes; raises :class:`ShardError` naming ``source`` if corrupt."""
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ShardError(source, "colour image does not decode as JPEG")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+class ShardWriter:
+    """Writes one shard, frame by frame, under a temporary name; :meth:`commit` makes it final.
+
+    Use as a context manager: leaving the block normally commits, an exception removes the temporary
+    file, so nothing partial ever carries the final name.
+
+    Args:
+        path: final path ``<out_dir>/<scan>.h5``.
+        scan, dataset, source: identification stored as attributes.
+        width, height: frame size in pixels; every frame must have it.
+        config: JSON-serialisable settings that produced the shard (stored as ``config``).
+        color_encoding: ``"jpeg"`` (default) or ``"raw"``.
+        with_cnm: also store ``normal``, ``plane``, ``cnm``, ``plane_params`` (every frame must give them).
+        cnm_config: JSON-serialisable CNM settings (stored as ``cnm_config``).
+    """
+
+    def __init__(self, path: str | Path, *, scan: str, dataset: str, width: int, height: int,
+                 source: str = "", config: dict | None = None, color_encoding: str = "jpeg",
+                 jpeg_quality: int = 95, with_cnm: bool = False, cnm_config: dict | None = None) -> None:
+        if color_encoding not in ("jpeg", "raw"):
+            raise InputError(f"color_encoding must be 'jpeg' or 'raw', got {color_encoding!r}")
+        if width <= 0 or height <= 0:
+            raise InputError(f"shard frame size must be positive, got {width}x{height}")
+        self.path = Path(path)
+        self.tmp_path = temporary_path(self.path)
+        self.width, self.height = int(width), int(height)
+        self.color_encoding = color_encoding
+        self.jpeg_quality = jpeg_quality
+        self.with_cnm = with_cnm
+        self.num_frames = 0
+        self._stats: dict[str, list[float]] = {}
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._h5 = h5py.File(self.tmp_path, "w")
+        a = self._h5.attrs
+        a["format"] = FORMAT_NAME
+        a["format_version"] = FORMAT_VERSION
+        a["scan"], a["dataset"], a["source"] = scan, dataset, str(source)
+        a["height"], a["width"] = self.height, self.width
+        a["color_encoding"] = color_encoding
+        a["depth_scale"] = DEPTH_SCALE
+        a["depth_units"] = "m"
+        a["pose_convention"] = POSE_CONVENTION
+        a["normal_convention"] = "unit normals in the camera frame facing the camera; 0 = undefined"
+        a["config"] = json.dumps(config or {}, sort_keys=True, default=str)
+        a["cnm_config"] = json.dumps(cnm_config, sort_keys=True, default=str) if with_cnm else ""
+        a["created_by"] = f"cnmprep {__version__}"
+        a["complete"] = False
+        h, w = self.height, self.width
+        f = self._h5
+        f.create_dataset("frame_id", (0,), dtype=np.int64, maxshape=(None,), chunks=(1024,))
+        f.create_dataset("timestamp", (0,), dtype=np.float64, maxshape=(None,), chunks=(1024,))
+        f.create_dataset("K", (0, 3, 3), dtype=np.float64, maxshape=(None, 3, 3), chunks=(256, 3, 3))
+        f.create_dataset("cam_to_world", (0, 4, 4), dtype=np.float64, maxshape=(None, 4, 4),
+                         chunks=(256, 4, 4))
+        f.create_dataset("pose_valid", (0,), dtype=bool, maxshape=(None,), chunks=(1024,))
+        if color_encoding == "jpeg":
+            f.create_dataset("color", (0,), dtype=h5py.vlen_dtype(np.uint8), maxshape=(None,), chunks=(16,))
+        else:
+            f.create_dataset("color", (0, h, w, 3), dtype=np.uint8, maxshape=(None, h, w, 3),
+                             chunks=(1, h, w, 3), **_COMPRESSION)
+        f.create_dataset("depth", (0, h, w), dtype=np.uint16, maxshape=(None, h, w), chunks=(1, h, w),
+                         **_COMPRESSION)
+        f["depth"].attrs["units"] = "m"
+        f["depth"].attrs["scale"] = DEPTH_SCALE
+        if with_cnm:
+            for name in ("normal", "cnm"):
+                f.create_dataset(name, (0, h, w, 3), dtype=np.float16, maxshape=(None, h, w, 3),
+                                 chunks=(1, h, w, 3), **_COMPRESSION)
+            f.create_dataset("plane", (0, h, w), dtype=np.int32, maxshape=(None, h, w), chunks=(1, h, w),
+                             **_COMPRESSION)
+            f.create_dataset("plane_params", (0,), dtype=h5py.vlen_dtype(np.float32), maxshape=(None,),
+                             chunks=(64,))
+
+    def add_frame(self, *, frame_id: int, depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray,
+                  color: np.ndarray | None = None, color_jpeg: bytes | None = None,
+                  timestamp: float = float("nan"), normal: np.ndarray | None = None,
+                  plane: np.ndarray | None = None, cnm: np.ndarray | None = None,
+                  plane_params: np.ndarray | None = None, stats: dict[str, float] | None = None) -> None:
+        """Append one frame.
+
+        Args:
+            frame_id: source frame index.
+            depth: (H, W) float metres, 0 = invalid.
+            K: (3, 3) intrinsics at the shard size.
+            cam_to_world: (4, 4) pose, all NaN if invalid.
+            color: (H, W, 3) uint8 RGB, or ``color_jpeg``: already-encoded JPEG bytes of that size.
+            normal, cnm: (H, W, 3) float unit normals; plane: (H, W) int ids; plane_params: (P, 4) float
+                (required when the writer was made ``with_cnm``).
+            stats: per-frame scalar statistics; every frame must give the same keys.
+        """
+        h, w = self.height, self.width
+        check_array("depth", depth, shape=(h, w), dtype_kind="fiu")
+        check_array("K", K, shape=(3, 3), dtype_kind="fiu")
+        check_array("cam_to_world", cam_to_world, shape=(4, 4), dtype_kind="fiu")
+        if (color is None) == (color_jpeg is None):
+            raise InputError("give exactly one of color (array) and color_jpeg (bytes)")
+        if color is not None:
+            check_array("color", color, shape=(h, w, 3), dtype_kind="u")
+        i = self.num_frames
+        f = self._h5
+        for name in ("frame_id", "timestamp", "K", "cam_to_world", "pose_valid", "color", "depth"):
+            f[name].resize(i + 1, axis=0)
+        pose = np.asarray(cam_to_world, dtype=np.float64)
+        valid = bool(np.all(np.isfinite(pose)))
+        f["frame_id"][i] = int(frame_id)
+        f["timestamp"][i] = float(timestamp)
+        f["K"][i] = np.asarray(K, dtype=np.float64)
+        f["cam_to_world"][i] = pose if valid else np.full((4, 4), np.nan)
+        f["pose_valid"][i] = valid
+        if self.color_encoding == "jpeg":
+            data = color_jpeg if color_jpeg is not None else encode_jpeg(color, self.jpeg_quality)
+            f["color"][i] = np.frombuffer(data, dtype=np.uint8)
+        else:
+            f["color"][i] = color if color is not None else decode_jpeg(color_jpeg)
+        f["depth"][i] = quantize_depth(depth)
+        if self.with_cnm:
+            if normal is None or plane is None or cnm is None or plane_params is None:
+                raise InputError("a CNM shard needs normal, plane, cnm and plane_params for every frame")
+            check_array("normal", normal, shape=(h, w, 3), dtype_kind="f")
+            check_array("cnm", cnm, shape=(h, w, 3), dtype_kind="f")
+            check_array("plane", plane, shape=(h, w), dtype_kind="iu")
+            params = np.asarray(plane_params, dtype=np.float32).reshape(-1, 4)
+            for name in ("normal", "cnm", "plane", "plane_params"):
+                f[name].resize(i + 1, axis=0)
+            f["normal"][i] = normal.astype(np.float16)
+            f["cnm"][i] = cnm.astype(np.float16)
+            f["plane"][i] = plane.astype(np.int32)
+            f["plane_params"][i] = params.ravel()
+        stats = stats or {}
+        if i == 0:
+            self._stats = {k: [] for k in sorted(stats)}
+        elif sorted(stats) != list(self._stats):
+            raise InputError(f"frame {frame_id}: stats keys {sorted(stats)} differ from {list(self._stats)}")
+        for k in self._stats:
+            self._stats[k].append(float(stats[k]))
+        self.num_frames += 1
+
+    def commit(self) -> Path:
+        """Finish the file and rename it to its final name. Returns the final path."""
+        if self.num_frames == 0:
+            self.abort()
+            raise ShardError(self.path, "no frames to write (empty sequence)")
+        grp = self._h5.create_group("stats")
+        for k, v in self._stats.items():
+            grp.create_dataset(k, data=np.asarray(v, dtype=np.float64))
+        self._h5.attrs["num_frames"] = self.num_frames
+        self._h5.attrs["complete"] = True
+        self._h5.close()
+        atomic_replace(self.tmp_path, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        """Close and delete the temporary file; the final name is left untouched."""
+        try:
+            if self._h5.id.valid:
+                self._h5.close()
+        finally:
+            self.tmp_path.unlink(missing_ok=True)
+
+    def __enter__(self) -> ShardWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.commit()
+        else:
+            self.abort()
+
+
+def quantize_depth(depth: np.ndarray) -> np.ndarray:
+    """(H, W) float metres -> uint16 units of :data:`DEPTH_SCALE`; non-finite, <= 0 or too far -> 0."""
+    d = np.asarray(depth, dtype=np.float64) / DEPTH_SCALE
+    d = np.where(np.isfinite(d) & (d > 0) & (d < 65535.5), np.round(d), 0)
+    return d.astype(np.uint16)
+
+
+class Shard:
+    """Read access to one shard. Metadata is read at construction; frame data lazily.
+
+    The HDF5 file is opened on first frame access and re-opened after a fork or in a spawned process,
+    so one ``Shard`` can be handed to PyTorch DataLoader workers (it pickles without its file handle).
+
+    Attributes:
+        path, scan, dataset, source, height, width, color_encoding.
+        frame_ids: (N,) int64. timestamps: (N,) float64 seconds.
+        K: (N, 3, 3) float64. cam_to_world: (N, 4, 4) float64 (NaN rows when invalid). pose_valid: (N,) bool.
+        config: dict of the settings that produced the shard. cnm_config: dict, or None without CNM.
+        stats: dict name -> (N,) float64.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._h5: h5py.File | None = None
+        self._pid: int | None = None
+        if not self.path.is_file():
+            raise ShardError(self.path, "shard file not found")
+        try:
+            with h5py.File(self.path, "r") as f:
+                a = f.attrs
+                if a.get("format") != FORMAT_NAME:
+                    raise ShardError(self.path, f"not a {FORMAT_NAME} file (format={a.get('format')!r})")
+                version = int(a.get("format_version", -1))
+                if version != FORMAT_VERSION:
+                    raise ShardError(self.path, f"format_version {version}, this cnmprep reads {FORMAT_VERSION}")
+                if not bool(a.get("complete", False)):
+                    raise ShardError(self.path, "shard is incomplete (its writer did not finish)")
+                self.scan = str(a["scan"])
+                self.dataset = str(a["dataset"])
+                self.source = str(a["source"])
+                self.height, self.width = int(a["height"]), int(a["width"])
+                self.color_encoding = str(a["color_encoding"])
+                self.depth_scale = float(a["depth_scale"])
+                self.config = json.loads(a["config"])
+                self.cnm_config = json.loads(a["cnm_config"]) if a["cnm_config"] else None
+                self.frame_ids = f["frame_id"][:]
+                self.timestamps = f["timestamp"][:]
+                self.K = f["K"][:]
+                self.cam_to_world = f["cam_to_world"][:]
+                self.pose_valid = f["pose_valid"][:]
+                self.stats = {k: f["stats"][k][:] for k in f["stats"]} if "stats" in f else {}
+        except ShardError:
+            raise
+        except (OSError, KeyError, ValueError) as exc:
+            raise ShardError(self.path, f"cannot read shard: {exc}") from exc
+        self.has_cnm = self.cnm_config is not None
+        self._index = {int(fid): i for i, fid in enumerate(self.frame_ids)}
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    def _file(self) -> h5py.File:
+        if self._h5 is None or self._pid != os.getpid():
+            self._h5 = h5py.File(self.path, "r")
+            self._pid = os.getpid()
+        return self._h5
+
+    def index_of(self, frame_id: int) -> int:
+        """Position of a source frame id; raises KeyError if the shard does not hold it."""
+        return self._index[int(frame_id)]
+
+    def color_jpeg(self, i: int) -> bytes:
+        """The stored JPEG bytes of frame ``i`` (colour encoding "jpeg" only)."""
+        if self.color_encoding != "jpeg":
+            raise ShardError(self.path, "colour is stored raw, not as JPEG")
+        return self._file()["color"][i].tobytes()
+
+    def read(self, i: int, fields: Sequence[str] | None = None) -> dict[str, Any]:
+        """Frame ``i`` (position, not frame id) as a dict.
+
+        Keys: ``frame_id`` int, ``color`` (H, W, 3) uint8 RGB, ``depth`` (H, W) float32 metres (0 = invalid),
+        ``K`` (3, 3) float64, ``pose`` (4, 4) float64 camera-to-world (all NaN if invalid), ``pose_valid``,
+        ``timestamp``; with CNM also ``normal`` and ``cnm`` (H, W, 3) float32, ``plane`` (H, W) int32,
+        ``plane_params`` (P, 4) float32 and ``stats`` dict. ``fields`` restricts the array fields read.
+        """
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"{self.path}: frame position {i} out of range for {n} frames")
+        i = i % n
+        f = self._file()
+        out: dict[str, Any] = {
+            "frame_id": int(self.frame_ids[i]),
+            "K": self.K[i].copy(),
+            "pose": self.cam_to_world[i].copy(),
+            "pose_valid": bool(self.pose_valid[i]),
+            "timestamp": float(self.timestamps[i]),
+        }
+        wanted = set(fields) if fields is not None else {"color", "depth", *(CNM_FIELDS if self.has_cnm else ())}
+        if "color" in wanted:
+            if self.color_encoding == "jpeg":
+                out["color"] = decode_jpeg(f["color"][i], f"{self.path}[{i}]")
+            else:
+                out["color"] = f["color"][i]
+        if "depth" in wanted:
+            out["depth"] = f["depth"][i].astype(np.float32) * np.float32(self.depth_scale)
+        if self.has_cnm:
+            if "normal" in wanted:
+                out["normal"] = f["normal"][i].astype(np.float32)
+            if "cnm" in wanted:
+                out["cnm"] = f["cnm"][i].astype(np.float32)
+            if "plane" in wanted:
+                out["plane"] = f["plane"][i]
+                out["plane_params"] = f["plane_params"][i].reshape(-1, 4)
+            out["stats"] = {k: float(v[i]) for k, v in self.stats.items()}
+        elif wanted & set(CNM_FIELDS):
+            raise ShardError(self.path, "shard has no CNM fields (run `cnmprep build-cnm` on it)")
+        return out
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return self.read(i)
+
+    def __iter__(self):
+        for i in range(len(self)):
+            yield self.read(i)
+
+    def close(self) -> None:
+        if self._h5 is not None and self._pid == os.getpid():
+            self._h5.close()
+        self._h5 = None
+
+    def __enter__(self) -> Shard:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_h5"] = None
+        state["_pid"] = None
+        return state
+
+    def __repr__(self) -> str:
+        return f"Shard({str(self.path)!r}, scan={self.scan!r}, frames={len(self)}, cnm={self.has_cnm})"
+
+
+def open_shard(path: str | Path) -> Shard:
+    """Open a shard for reading (see :class:`Shard`). Raises :class:`ShardError` if it is not a complete shard."""
+    return Shard(path)
+
+
+def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
+    """Hex sha256 of a file, read in chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def verify_shard(path: str | Path, expected_sha256: str | None = None, deep: bool = True) -> list[str]:
+    """Problems found in a shard ([] if none): format, completeness, consistent lengths and shapes,
+    checksum against ``expected_sha256``, and (``deep``) that every colour image decodes and every
+    normal is unit or zero."""
+    path = Path(path)
+    try:
+        shard = open_shard(path)
+    except ShardError as exc:
+        return [str(exc)]
+    problems: list[str] = []
+    n, h, w = len(shard), shard.height, shard.width
+    with h5py.File(path, "r") as f:
+        if int(f.attrs.get("num_frames", -1)) != n:
+            problems.append(f"{path}: num_frames attribute {f.attrs.get('num_frames')} != {n} frames")
+        expect = {"depth": (n, h, w), "K": (n, 3, 3), "cam_to_world": (n, 4, 4), "pose_valid": (n,),
+                  "timestamp": (n,), "color": (n,) if shard.color_encoding == "jpeg" else (n, h, w, 3)}
+        if shard.has_cnm:
+            expect |= {"normal": (n, h, w, 3), "cnm": (n, h, w, 3), "plane": (n, h, w), "plane_params": (n,)}
+        for name, shape in expect.items():
+            if name not in f:
+                problems.append(f"{path}: dataset /{name} missing")
+            elif f[name].shape != shape:
+                problems.append(f"{path}: /{name} has shape {f[name].shape}, expected {shape}")
+        for k, v in shard.stats.items():
+            if v.shape != (n,):
+                problems.append(f"{path}: /stats/{k} has shape {v.shape}, expected ({n},)")
+        if len(np.unique(shard.frame_ids)) != n:
+            problems.append(f"{path}: frame ids are not unique")
+        bad_valid = shard.pose_valid != np.all(np.isfinite(shard.cam_to_world), axis=(1, 2))
+        if bad_valid.any():
+            problems.append(f"{path}: pose_valid disagrees with the poses at {int(bad_valid.sum())} frames")
+    if deep and not problems:
+        for i in range(n):
+            try:
+                fr = shard.read(i)
+            except Exception as exc:  # noqa: BLE001 - any failure to read is a verification problem
+                problems.append(f"{path}: frame {i} unreadable: {exc}")
+                break
+            if fr["color"].shape != (h, w, 3):
+                problems.append(f"{path}: frame {i} colour decodes to {fr['color'].shape}, expected {(h, w, 3)}")
+                break
+            if shard.has_cnm:
+                for name in ("normal", "cnm"):
+                    norm = np.linalg.norm(fr[name], axis=-1)
+                    if np.any((norm > 1e-3) & (np.abs(norm - 1) > 1e-2)):
+                        problems.append(f"{path}: frame {i} /{name} has non-unit normals")
+                        break
+    shard.close()
+    if expected_sha256 is not None and not problems:
+        actual = file_sha256(path)
+        if actual != expected_sha256:
+            problems.append(f"{path}: sha256 {actual[:12]}... does not match the manifest's {expected_sha256[:12]}...")
+    return problems
+
+
+def load_manifest(out_dir: str | Path) -> dict[str, Any]:
+    """The manifest of a shard folder: ``{"format": ..., "shards": {scan: entry}}``; empty if absent."""
+    path = Path(out_dir) / MANIFEST_NAME
+    if not path.exists():
+        return {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "shards": {}}
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ShardError(path, f"manifest is not valid JSON: {exc}") from exc
+    if "shards" not in data:
+        raise ShardError(path, "manifest has no 'shards' table")
+    return data
+
+
+def manifest_entry(shard_path: str | Path, source: str, settings: dict) -> dict[str, Any]:
+    """The manifest entry of a finished shard: file name, frames, bytes, sha256, source, settings."""
+    shard_path = Path(shard_path)
+    shard = open_shard(shard_path)
+    entry = {
+        "file": shard_path.name,
+        "scan": shard.scan,
+        "dataset": shard.dataset,
+        "frames": len(shard),
+        "invalid_poses": int((~shard.pose_valid).sum()),
+        "bytes": shard_path.stat().st_size,
+        "sha256": file_sha256(shard_path),
+        "source": source,
+        "settings": settings,
+        "has_cnm": shard.has_cnm,
+        "written": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    shard.close()
+    return entry
+
+
+def write_manifest(out_dir: str | Path, entries: dict[str, dict], failures: dict[str, str] | None = None) -> Path:
+    """Merge ``entries`` (scan -> entry) into the folder's manifest and write it atomically.
+
+    Only the driver of a run calls this (never a worker task), so no two processes write it at once.
+    ``failures`` (scan -> error line) of the latest run are recorded too; a later success clears them.
+    """
+    out_dir = Path(out_dir)
+    data = load_manifest(out_dir)
+    data["shards"].update(entries)
+    fails = data.get("failures", {})
+    for scan in entries:
+        fails.pop(scan, None)
+    fails.update(failures or {})
+    data["failures"] = fails
+    data["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    path = out_dir / MANIFEST_NAME
+    atomic_write_text(path, json.dumps(data, indent=2, sort_keys=True))
+    return path
+
+
+def shard_is_done(out_dir: str | Path, scan: str, manifest: dict | None = None) -> bool:
+    """True if ``<out_dir>/<scan>.h5`` is complete and its checksum matches the manifest's entry."""
+    out_dir = Path(out_dir)
+    manifest = manifest if manifest is not None else load_manifest(out_dir)
+    entry = manifest["shards"].get(scan)
+    path = out_dir / f"{scan}.h5"
+    if entry is None or not path.exists():
+        return False
+    if path.stat().st_size != entry.get("bytes"):
+        return False
+    return not verify_shard(path, expected_sha256=entry.get("sha256"), deep=False)
+
+
+def list_shards(paths: Iterable[str | Path]) -> list[Path]:
+    """Shard files named by ``paths``: ``.h5`` files as given, folders expanded to their ``*.h5`` (sorted)."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            out.extend(sorted(q for q in p.glob("*.h5") if not q.name.startswith(".")))
+        elif p.suffix == ".h5":
+            out.append(p)
+        else:
+            raise ShardError(p, "not a shard (.h5) file or a folder of shards")
+    return out
