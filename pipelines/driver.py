@@ -1,0 +1,90 @@
+"""The driver side of a shard-producing run: skip finished shards, run the rest, record the manifest.
+
+Used by ``cnmprep convert`` and ``cnmprep build-cnm``. Tasks are any picklable objects with attributes
+``scan`` (shard name), ``out_dir`` and ``source`` and a method-free job function ``fn(task) -> record``.
+The driver alone writes ``manifest.json``; it does so after every finished scan so that a killed run
+resumes from what is complete and verified.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cnmprep.shards import load_manifest, manifest_entry, shard_is_done, write_manifest
+from pipelines.runner import run_scan_tasks
+
+
+@dataclass
+class RunSummary:
+    """Counts and records of one run. ``ok`` is True when no scan failed."""
+
+    records: list[dict] = field(default_factory=list)
+
+    def count(self, status: str) -> int:
+        return sum(r["status"] == status for r in self.records)
+
+    @property
+    def ok(self) -> bool:
+        return self.count("failed") == 0
+
+    @property
+    def frames(self) -> int:
+        return sum(int(r.get("frames", 0)) for r in self.records if r["status"] == "ok")
+
+    def lines(self) -> list[str]:
+        """Human-readable summary: one line per failure, then the totals."""
+        out = [f"FAILED {r['scan']}: {r.get('error', 'unknown error')}" for r in self.records
+               if r["status"] == "failed"]
+        invalid = sum(int(r.get("invalid_poses", 0)) for r in self.records if r["status"] == "ok")
+        out.append(f"summary: {self.count('ok')} written, {self.count('skipped')} already complete, "
+                   f"{self.count('failed')} failed; {self.frames} frames written, {invalid} with invalid poses")
+        return out
+
+
+def run_shard_jobs(fn: Callable[[Any], dict], tasks: Sequence[Any], out_dir: str | Path, *,
+                   overwrite: bool = False, workers: int | None = 1, scheduler: str | None = None,
+                   settings: dict | None = None, desc: str = "scans",
+                   echo: Callable[[str], None] | None = None) -> RunSummary:
+    """Run the tasks whose shard is not already complete and verified (all of them with ``overwrite``).
+
+    Args:
+        fn: job function writing ``<out_dir>/<task.scan>.h5`` atomically and returning a record.
+        tasks: one per scan.
+        out_dir: folder of the shards and the manifest.
+        settings: JSON-serialisable settings recorded in each manifest entry.
+        echo: receives one line per finished scan (e.g. ``click.echo``).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    manifest = load_manifest(out_dir)
+    summary = RunSummary()
+    todo = []
+    for task in tasks:
+        if not overwrite and shard_is_done(out_dir, task.scan, manifest):
+            summary.records.append({"scan": task.scan, "status": "skipped",
+                                    "frames": manifest["shards"][task.scan]["frames"]})
+            if echo:
+                echo(f"skip {task.scan}: complete and verified")
+        else:
+            todo.append(task)
+    sources = {t.scan: str(t.source) for t in todo}
+
+    def record_result(record: dict) -> None:
+        scan = record["scan"]
+        if record["status"] == "ok":
+            entry = manifest_entry(out_dir / f"{scan}.h5", sources.get(scan, ""), settings or {})
+            write_manifest(out_dir, {scan: entry})
+        elif record["status"] == "failed":
+            write_manifest(out_dir, {}, failures={scan: record.get("error", "")})
+        if echo:
+            if record["status"] == "failed":
+                echo(f"error {scan}: {record.get('error')}")
+            else:
+                echo(f"{record['status']} {scan}: {record.get('frames', 0)} frames in {record['seconds']:.1f} s")
+
+    summary.records.extend(run_scan_tasks(fn, todo, workers=workers, scheduler=scheduler, desc=desc,
+                                          on_result=record_result))
+    return summary
