@@ -1,0 +1,1 @@
+"""Benchmarks: each ``bench_*.py`` module measures a real code path against its baseline in the same run."""
