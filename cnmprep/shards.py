@@ -26,9 +26,11 @@ temporary name in the same folder, fsync'ed, then renamed, so a final name alway
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import json
 import os
+import socket
 import time
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -51,8 +53,42 @@ _COMPRESSION = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
 
 
 def temporary_path(final: Path) -> Path:
-    """The temporary name a file is written under before it is renamed to ``final``."""
-    return final.with_name(f".{final.name}.{os.getpid()}.tmp")
+    """The temporary name a file is written under before it is renamed to ``final``:
+    ``.<name>.<host>.<pid>.tmp`` in the same folder (hidden, and never matched by ``*.h5``)."""
+    final = Path(final)
+    return final.with_name(f".{final.name}.{socket.gethostname()}.{os.getpid()}.tmp")
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
+
+
+def stale_temporaries(final: str | Path) -> list[Path]:
+    """Temporary files of ``final`` left by writers on this host that are no longer running (killed runs)."""
+    final = Path(final)
+    host = socket.gethostname()
+    stale = []
+    for tmp in final.parent.glob(f".{glob.escape(final.name)}.*.tmp"):
+        parts = tmp.name[len(final.name) + 2:-len(".tmp")].rsplit(".", 1)
+        if len(parts) == 2 and parts[0] == host and parts[1].isdigit():
+            pid = int(parts[1])
+            if pid != os.getpid() and not _process_alive(pid):
+                stale.append(tmp)
+    return sorted(stale)
+
+
+def remove_stale_temporaries(final: str | Path) -> list[Path]:
+    """Delete :func:`stale_temporaries` of ``final``; returns what was deleted."""
+    removed = stale_temporaries(final)
+    for tmp in removed:
+        tmp.unlink(missing_ok=True)
+    return removed
 
 
 def atomic_replace(tmp: Path, final: Path) -> None:
@@ -89,6 +125,36 @@ def decode_jpeg(data: bytes | np.ndarray, source: str = "<bytes>") -> np.ndarray
     if img is None:
         raise ShardError(source, "colour image does not decode as JPEG")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+def jpeg_size(data: bytes | np.ndarray) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's frame header without decoding it; None if no header is found."""
+    buf = bytes(data) if not isinstance(data, bytes) else data
+    if buf[:2] != b"\xff\xd8":
+        return None
+    pos = 2
+    while pos + 4 <= len(buf):
+        if buf[pos] != 0xFF:
+            return None
+        marker = buf[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            pos += 2
+            continue
+        length = int.from_bytes(buf[pos + 2:pos + 4], "big")
+        if marker in _SOF_MARKERS:
+            if pos + 9 > len(buf):
+                return None
+            height = int.from_bytes(buf[pos + 5:pos + 7], "big")
+            width = int.from_bytes(buf[pos + 7:pos + 9], "big")
+            return width, height
+        pos += 2 + length
+    return None
 
 
 class ShardWriter:
@@ -189,6 +255,32 @@ class ShardWriter:
             raise InputError("give exactly one of color (array) and color_jpeg (bytes)")
         if color is not None:
             check_array("color", color, shape=(h, w, 3), dtype_kind="u")
+            if color.dtype != np.uint8:
+                raise InputError(f"color: expected dtype uint8, got {color.dtype}")
+        if self.with_cnm:
+            if normal is None or plane is None or cnm is None or plane_params is None:
+                raise InputError("a CNM shard needs normal, plane, cnm and plane_params for every frame")
+            check_array("normal", normal, shape=(h, w, 3), dtype_kind="f")
+            check_array("cnm", cnm, shape=(h, w, 3), dtype_kind="f")
+            check_array("plane", plane, shape=(h, w), dtype_kind="iu")
+            params = np.asarray(plane_params, dtype=np.float32)
+            if params.size % 4:
+                raise InputError(f"plane_params: expected (P, 4) values, got shape {params.shape}")
+            params = params.reshape(-1, 4)
+        stats = stats or {}
+        if self.num_frames > 0 and sorted(stats) != list(self._stats):
+            raise InputError(f"frame {frame_id}: stats keys {sorted(stats)} differ from {list(self._stats)}")
+        if self.color_encoding == "jpeg":
+            if color_jpeg is not None:
+                size = jpeg_size(color_jpeg)
+                if size != (w, h):
+                    raise InputError(f"color_jpeg: expected a {w}x{h} JPEG, got "
+                                     + ("no JPEG header" if size is None else f"{size[0]}x{size[1]}"))
+            data = color_jpeg if color_jpeg is not None else encode_jpeg(color, self.jpeg_quality)
+        else:
+            data = color if color is not None else decode_jpeg(color_jpeg)
+            if data.shape != (h, w, 3):
+                raise InputError(f"color_jpeg: decodes to shape {data.shape}, expected {(h, w, 3)}")
         i = self.num_frames
         f = self._h5
         for name in ("frame_id", "timestamp", "K", "cam_to_world", "pose_valid", "color", "depth"):
@@ -200,30 +292,17 @@ class ShardWriter:
         f["K"][i] = np.asarray(K, dtype=np.float64)
         f["cam_to_world"][i] = pose if valid else np.full((4, 4), np.nan)
         f["pose_valid"][i] = valid
-        if self.color_encoding == "jpeg":
-            data = color_jpeg if color_jpeg is not None else encode_jpeg(color, self.jpeg_quality)
-            f["color"][i] = np.frombuffer(data, dtype=np.uint8)
-        else:
-            f["color"][i] = color if color is not None else decode_jpeg(color_jpeg)
+        f["color"][i] = np.frombuffer(data, dtype=np.uint8) if self.color_encoding == "jpeg" else data
         f["depth"][i] = quantize_depth(depth)
         if self.with_cnm:
-            if normal is None or plane is None or cnm is None or plane_params is None:
-                raise InputError("a CNM shard needs normal, plane, cnm and plane_params for every frame")
-            check_array("normal", normal, shape=(h, w, 3), dtype_kind="f")
-            check_array("cnm", cnm, shape=(h, w, 3), dtype_kind="f")
-            check_array("plane", plane, shape=(h, w), dtype_kind="iu")
-            params = np.asarray(plane_params, dtype=np.float32).reshape(-1, 4)
             for name in ("normal", "cnm", "plane", "plane_params"):
                 f[name].resize(i + 1, axis=0)
             f["normal"][i] = normal.astype(np.float16)
             f["cnm"][i] = cnm.astype(np.float16)
             f["plane"][i] = plane.astype(np.int32)
             f["plane_params"][i] = params.ravel()
-        stats = stats or {}
         if i == 0:
             self._stats = {k: [] for k in sorted(stats)}
-        elif sorted(stats) != list(self._stats):
-            raise InputError(f"frame {frame_id}: stats keys {sorted(stats)} differ from {list(self._stats)}")
         for k in self._stats:
             self._stats[k].append(float(stats[k]))
         self.num_frames += 1
@@ -265,6 +344,19 @@ def quantize_depth(depth: np.ndarray) -> np.ndarray:
     d = np.asarray(depth, dtype=np.float64) / DEPTH_SCALE
     d = np.where(np.isfinite(d) & (d > 0) & (d < 65535.5), np.round(d), 0)
     return d.astype(np.uint16)
+
+
+def depth_to_metres(stored: np.ndarray, depth_scale: float = DEPTH_SCALE) -> np.ndarray:
+    """Stored uint16 depth -> float32 metres, 0 = invalid.
+
+    Computed as ``float32(v) / float32(1 / depth_scale)`` (a division by 1000 for millimetres), which is
+    the float32 nearest to the exact value ``v * depth_scale``: a depth map in whole millimetres read
+    by the dataset readers the same way comes back bit-exact.
+    """
+    units_per_metre = 1.0 / depth_scale
+    if abs(units_per_metre - round(units_per_metre)) < 1e-9:
+        units_per_metre = float(round(units_per_metre))
+    return np.asarray(stored).astype(np.float32) / np.float32(units_per_metre)
 
 
 class Shard:
@@ -364,7 +456,7 @@ class Shard:
             else:
                 out["color"] = f["color"][i]
         if "depth" in wanted:
-            out["depth"] = f["depth"][i].astype(np.float32) * np.float32(self.depth_scale)
+            out["depth"] = depth_to_metres(f["depth"][i], self.depth_scale)
         if self.has_cnm:
             if "normal" in wanted:
                 out["normal"] = f["normal"][i].astype(np.float32)

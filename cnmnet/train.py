@@ -1,0 +1,517 @@
+"""Training of CNMNet from shards and windows, in the paper's three stages.
+
+Read top to bottom:
+
+1. ``train(config)`` sets up the device (CUDA with autocast and channels-last when available, or CPU;
+   DistributedDataParallel when launched by ``torchrun``), the run folder (``config.yaml``, ``log.jsonl``,
+   checkpoints) and the data.
+2. It runs the stages of ``config.train.stage`` in order: "depthnet" (DepthNet alone, loss l_d + lambda l_n),
+   "refinenet" (DepthNet frozen, occlusion-aware RefineNet loss), "joint" (both networks, the sum of both
+   losses). Each stage has its own Adam optimiser (lr 1e-4, betas (0.9, 0.999), weight decay 1e-5 by default).
+3. Within a stage, ``_run_stage`` loops over epochs and batches: forward, losses, backward, step, a log line
+   every ``log_every`` steps, validation every ``val_every`` steps and at the end of the stage, and a
+   checkpoint every ``checkpoint_every`` steps and at the end of the stage.
+
+Checkpoints (``last.pt`` to resume, ``<stage>.pt`` when a stage ends) use the layout of
+:func:`cnmnet.official.save_checkpoint` plus the run state: ``run_config``, ``optimizer``, ``stage``,
+``epoch``, ``batch_in_epoch``, ``stage_step``, ``global_step``, ``rng`` (torch, CUDA, numpy, python) and
+``train_depth_median``. Resuming restores all of it and the data order (a pure function of seed, epoch and
+position), so a resumed run reproduces the loss curve of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import random
+import time
+from contextlib import nullcontext
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from cnmnet.config import RunConfig, save_config
+from cnmnet.data import WindowDataset, batches_per_epoch, make_loader
+from cnmnet.losses import LossConfig, depthnet_loss, refinenet_loss
+from cnmnet.metrics import depth_metrics
+from cnmnet.model import CNMNet, CNMNetOutput
+from cnmnet.official import load_checkpoint, save_checkpoint
+from cnmprep.errors import InputError
+
+LAST_CHECKPOINT = "last.pt"
+LOG_NAME = "log.jsonl"
+CONFIG_NAME = "config.yaml"
+
+
+class TrainingInterrupted(Exception):
+    """Raised by :func:`train` when ``stop_after_steps`` is reached (a checkpoint was written first)."""
+
+
+# --------------------------------------------------------------------------------------------- device setup
+@dataclasses.dataclass
+class Runtime:
+    """Where and how this process trains."""
+
+    device: torch.device
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    amp_dtype: torch.dtype | None = None
+    channels_last: bool = False
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+
+def setup_runtime(config: RunConfig) -> Runtime:
+    """Pick the device; join the process group when launched by ``torchrun`` (WORLD_SIZE > 1)."""
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    want = config.train.device
+    if want == "auto":
+        want = "cuda" if torch.cuda.is_available() else "cpu"
+    if want.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError(f"train.device is {config.train.device!r} but CUDA is not available")
+    if want == "cuda":
+        want = f"cuda:{local_rank}"
+    device = torch.device(want)
+    if world_size > 1 and not dist.is_initialized():
+        if device.type == "cuda":
+            torch.cuda.set_device(device)
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    amp_dtype = None
+    if device.type == "cuda" and config.train.amp:
+        amp_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    return Runtime(device=device, rank=rank, world_size=world_size, local_rank=local_rank, amp_dtype=amp_dtype,
+                   channels_last=device.type == "cuda" and config.train.channels_last)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % (2 ** 32))
+    torch.manual_seed(seed)
+
+
+def rng_state() -> dict[str, Any]:
+    """Every RNG state, in types a weights-only ``torch.load`` accepts."""
+    np_state = np.random.get_state()
+    state: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), int(np_state[2]), int(np_state[3]),
+                  float(np_state[4])],
+        "python": list(random.getstate()[1]),
+        "python_version": int(random.getstate()[0]),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    name, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
+    random.setstate((state["python_version"], tuple(state["python"]), None))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# ------------------------------------------------------------------------------------------------- data
+def build_datasets(config: RunConfig) -> tuple[WindowDataset, WindowDataset | None]:
+    """Training and (optional) validation datasets of ``config.data``."""
+    d = config.data
+    if not d.train_windows:
+        raise InputError("data.train_windows is empty: give the windows file to train on")
+    size = (d.width, d.height)
+    depth_range = tuple(d.depth_range) if d.depth_range else None
+    load_cnm = config.train.normal_supervision != "none"
+    train_set = WindowDataset(d.train_windows, size=size, num_sources=d.num_sources, preprocessing=d.preprocessing,
+                              depth_range=depth_range, load_cnm=load_cnm, augment=d.augment,
+                              jitter_brightness=d.jitter_brightness, jitter_contrast=d.jitter_contrast,
+                              seed=config.train.seed, split=d.train_split or None)
+    val_set = None
+    if d.val_windows:
+        val_set = WindowDataset(d.val_windows, size=size, num_sources=d.num_sources, preprocessing=d.preprocessing,
+                                depth_range=depth_range, load_cnm=load_cnm, augment="none",
+                                split=d.val_split or None)
+    if len(train_set) == 0:
+        raise InputError(f"{d.train_windows}: no training windows (split {d.train_split!r})")
+    return train_set, val_set
+
+
+def to_device(batch: dict[str, Any], runtime: Runtime) -> dict[str, Any]:
+    out = {}
+    for k, v in batch.items():
+        if isinstance(v, torch.Tensor):
+            v = v.to(runtime.device, non_blocking=True)
+            if v.dtype == torch.float32 and runtime.channels_last and v.ndim == 4 and k == "ref_image":
+                v = v.contiguous(memory_format=torch.channels_last)
+        out[k] = v
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ model
+def stage_loss_config(config: RunConfig) -> LossConfig:
+    """The loss settings that run: ``config.loss`` with the normal weights zeroed for depth-only supervision."""
+    if config.train.normal_supervision == "none":
+        return dataclasses.replace(config.loss, normal_weight=0.0, refine_normal_weight=0.0)
+    return config.loss
+
+
+def normal_targets(batch: dict[str, Any], config: RunConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, 3, H, W) GT normals and (B, H, W) validity for the normal terms (all invalid when unsupervised)."""
+    target = config.train.normal_supervision
+    if target == "none":
+        b, h, w = batch["depth"].shape
+        return (torch.zeros(b, 3, h, w, device=batch["depth"].device),
+                torch.zeros(b, h, w, dtype=torch.bool, device=batch["depth"].device))
+    return batch[target], batch[f"{target}_valid"]
+
+
+def set_trainable(model: CNMNet, stage: str) -> list[nn.Parameter]:
+    """Freeze / unfreeze the sub-networks for ``stage``; returns the parameters to optimise."""
+    train_depth = stage in ("depthnet", "joint")
+    train_refine = stage in ("refinenet", "joint")
+    for p in model.depth_net.parameters():
+        p.requires_grad_(train_depth)
+    for p in model.refine_net.parameters():
+        p.requires_grad_(train_refine)
+    return [p for p in model.parameters() if p.requires_grad]
+
+
+def set_modes(model: CNMNet, stage: str) -> None:
+    """Train mode for the trained sub-networks; a frozen DepthNet stays in eval mode (BatchNorm statistics fixed)."""
+    model.train()
+    if stage == "refinenet":
+        model.depth_net.eval()
+
+
+def forward(model: nn.Module, batch: dict[str, Any], refine: bool, runtime: Runtime) -> CNMNetOutput:
+    amp = torch.autocast(runtime.device.type, dtype=runtime.amp_dtype) if runtime.amp_dtype else nullcontext()
+    with amp:
+        return model(batch["ref_image"], batch["src_images"], batch["K"], batch["ref_cam_to_world"],
+                     batch["src_cam_to_world"], refine=refine)
+
+
+def _as_float(out: CNMNetOutput) -> CNMNetOutput:
+    """Outputs in float32 (losses and normals always run in full precision)."""
+    f = lambda t: None if t is None else t.float()  # noqa: E731
+    return CNMNetOutput([tuple(f(t) for t in s) for s in out.initial_idepths], [f(t) for t in out.features],
+                        [f(t) for t in out.pair_idepths], [f(t) for t in out.pair_occlusions], f(out.idepth),
+                        f(out.depth), f(out.occlusion))
+
+
+def stage_losses(stage: str, out: CNMNetOutput, batch: dict[str, Any], config: RunConfig) -> dict[str, torch.Tensor]:
+    """Named loss terms of ``stage``; the optimised one is ``"total"``."""
+    out = _as_float(out)
+    loss_config = stage_loss_config(config)
+    normals, normals_valid = normal_targets(batch, config)
+    args = (batch["depth"], normals, normals_valid, batch["K"], loss_config)
+    terms: dict[str, torch.Tensor] = {}
+    if stage in ("depthnet", "joint"):
+        terms.update({f"depthnet_{k}": v for k, v in depthnet_loss(out, *args).items()})
+    if stage in ("refinenet", "joint"):
+        terms.update({f"refinenet_{k}": v for k, v in refinenet_loss(out, *args).items()})
+    terms["total"] = sum(v for k, v in terms.items() if k.endswith("_total"))
+    return terms
+
+
+# -------------------------------------------------------------------------------------------- logging
+class RunLog:
+    """JSON-lines log of the run (main process only) and a TensorBoard log when tensorboard is importable."""
+
+    def __init__(self, run_dir: Path, enabled: bool, resume_step: int | None) -> None:
+        self.path = run_dir / LOG_NAME
+        self.enabled = enabled
+        self.tensorboard = None
+        if not enabled:
+            return
+        if resume_step is not None and self.path.exists():
+            # drop records written after the checkpoint we resume from: they will be recomputed
+            kept = [line for line in self.path.read_text().splitlines()
+                    if line.strip() and json.loads(line).get("step", 0) <= resume_step]
+            self.path.write_text("".join(line + "\n" for line in kept))
+        elif resume_step is None:
+            self.path.write_text("")
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:  # tensorboard is optional
+            SummaryWriter = None
+        if SummaryWriter is not None:
+            self.tensorboard = SummaryWriter(str(run_dir / "tensorboard"))
+
+    def write(self, record: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
+        with open(self.path, "a") as fh:
+            fh.write(json.dumps(record) + "\n")
+        if self.tensorboard is not None:
+            for k, v in record.items():
+                if isinstance(v, float) and k not in ("time",):
+                    self.tensorboard.add_scalar(f"{record['kind']}/{record['stage']}/{k}", v, record["step"])
+
+    def close(self) -> None:
+        if self.tensorboard is not None:
+            self.tensorboard.close()
+
+
+def read_log(run_dir: str | Path, kind: str = "train") -> list[dict[str, Any]]:
+    """The records of one kind ("train" or "val") from a run's ``log.jsonl``."""
+    path = Path(run_dir) / LOG_NAME
+    if not path.exists():
+        raise InputError(f"{path}: no training log")
+    return [r for r in map(json.loads, filter(str.strip, path.read_text().splitlines())) if r.get("kind") == kind]
+
+
+# ----------------------------------------------------------------------------------------- checkpoints
+def write_checkpoint(path: Path, model: CNMNet, config: RunConfig, optimizer: torch.optim.Optimizer | None,
+                     state: dict[str, Any]) -> Path:
+    extra = {"run_config": config.to_dict(), "loss_config": stage_loss_config(config).to_dict(), **state,
+             "rng": rng_state()}
+    if optimizer is not None:
+        extra["optimizer"] = optimizer.state_dict()
+    return save_checkpoint(path, model, model.config, **extra)
+
+
+def _raw(model: nn.Module) -> CNMNet:
+    return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
+
+
+@torch.no_grad()
+def validate(model: CNMNet, val_set: WindowDataset, config: RunConfig, runtime: Runtime, stage: str
+             ) -> dict[str, float]:
+    """Mean losses and depth metrics (network size, range of the evaluation protocol) over the validation set."""
+    model.eval()
+    loader = make_loader(val_set, batch_size=config.train.batch_size, shuffle=False, drop_last=False,
+                         num_workers=0)
+    sums: dict[str, float] = {}
+    metric_sums: dict[str, float] = {}
+    count = frames = 0
+    for b, batch in enumerate(loader):
+        if config.train.val_batches and b >= config.train.val_batches:
+            break
+        batch = to_device(batch, runtime)
+        out = forward(model, batch, refine=stage != "depthnet", runtime=runtime)
+        for k, v in stage_losses(stage, out, batch, config).items():
+            sums[k] = sums.get(k, 0.0) + float(v)
+        count += 1
+        for pred, gt in zip(out.depth.float().cpu(), batch["depth"].cpu()):
+            m = depth_metrics(pred, gt)
+            if math.isfinite(m["abs_rel"]):
+                frames += 1
+                for k in ("abs_rel", "rmse", "delta1"):
+                    metric_sums[k] = metric_sums.get(k, 0.0) + m[k]
+    result = {f"loss_{k}": v / max(count, 1) for k, v in sums.items()}
+    result.update({k: v / max(frames, 1) for k, v in metric_sums.items()})
+    return result
+
+
+# ---------------------------------------------------------------------------------------------- stages
+def _run_stage(stage: str, model: CNMNet, config: RunConfig, runtime: Runtime, train_set: WindowDataset,
+               val_set: WindowDataset | None, log: RunLog, run_dir: Path, resume: dict[str, Any] | None,
+               global_step: int, stop_after_steps: int | None, median: float) -> int:
+    """Train one stage; returns the global step at its end."""
+    t = config.train
+    params = set_trainable(model, stage)
+    optimizer = torch.optim.Adam(params, lr=config.optim.lr, betas=tuple(config.optim.betas),
+                                 weight_decay=config.optim.weight_decay)
+    epoch = batch_in_epoch = stage_step = 0
+    if resume is not None:
+        optimizer.load_state_dict(resume["optimizer"])
+        epoch, batch_in_epoch, stage_step = resume["epoch"], resume["batch_in_epoch"], resume["stage_step"]
+        set_rng_state(resume["rng"])
+    net: nn.Module = model
+    if runtime.distributed:
+        net = nn.parallel.DistributedDataParallel(
+            model, device_ids=[runtime.device.index] if runtime.device.type == "cuda" else None)
+    scaler = torch.amp.GradScaler("cuda") if runtime.amp_dtype == torch.float16 else None
+    per_epoch = batches_per_epoch(len(train_set), t.batch_size, runtime.world_size)
+    if per_epoch == 0:
+        raise InputError(f"{len(train_set)} training windows are fewer than one batch of {t.batch_size} per process")
+    total_steps = per_epoch * config.epochs(stage)
+    if t.max_steps:
+        total_steps = min(total_steps, t.max_steps)
+    refine = stage != "depthnet"
+
+    def state(done: bool) -> dict[str, Any]:
+        return {"stage": stage, "stage_done": done, "epoch": epoch, "batch_in_epoch": batch_in_epoch,
+                "stage_step": stage_step, "global_step": global_step, "train_depth_median": median}
+
+    progress = None
+    if t.progress and runtime.is_main:
+        from tqdm import tqdm
+        progress = tqdm(total=total_steps, initial=stage_step, desc=stage, unit="step", dynamic_ncols=True)
+    started = time.perf_counter()
+    while stage_step < total_steps:
+        loader = make_loader(train_set, batch_size=t.batch_size, seed=t.seed, epoch=epoch,
+                             start_batch=batch_in_epoch, num_workers=config.data.num_workers,
+                             multiprocessing_context=config.data.multiprocessing_context or None,
+                             rank=runtime.rank, world_size=runtime.world_size,
+                             pin_memory=runtime.device.type == "cuda")
+        for batch in loader:
+            set_modes(model, stage)
+            batch = to_device(batch, runtime)
+            out = forward(net, batch, refine, runtime)
+            terms = stage_losses(stage, out, batch, config)
+            optimizer.zero_grad(set_to_none=True)
+            if scaler is not None:
+                scaler.scale(terms["total"]).backward()
+                scaler.unscale_(optimizer)
+            else:
+                terms["total"].backward()
+            if config.optim.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(params, config.optim.grad_clip)
+            if scaler is not None:
+                scaler.step(optimizer)
+                scaler.update()
+            else:
+                optimizer.step()
+            stage_step += 1
+            global_step += 1
+            batch_in_epoch += 1
+            if batch_in_epoch == per_epoch:
+                epoch, batch_in_epoch = epoch + 1, 0
+            if progress is not None:
+                progress.update(1)
+                progress.set_postfix(loss=f"{float(terms['total'].detach()):.4f}")
+            if stage_step % t.log_every == 0 or stage_step == total_steps:
+                log.write({"kind": "train", "stage": stage, "step": global_step, "stage_step": stage_step,
+                           "epoch": epoch, "time": time.perf_counter() - started,
+                           **{k: float(v.detach()) for k, v in terms.items()}})
+            if val_set is not None and t.val_every and stage_step % t.val_every == 0 and stage_step < total_steps:
+                log.write({"kind": "val", "stage": stage, "step": global_step,
+                           **validate(model, val_set, config, runtime, stage)})
+            done = stage_step == total_steps
+            if runtime.is_main and (stage_step % t.checkpoint_every == 0 or done):
+                write_checkpoint(run_dir / LAST_CHECKPOINT, model, config, optimizer, state(done))
+            if runtime.distributed:
+                dist.barrier()
+            if stop_after_steps is not None and global_step >= stop_after_steps and not done:
+                if runtime.is_main and stage_step % t.checkpoint_every:
+                    write_checkpoint(run_dir / LAST_CHECKPOINT, model, config, optimizer, state(False))
+                if progress is not None:
+                    progress.close()
+                raise TrainingInterrupted(f"stopped after {global_step} steps as asked; resume with --resume")
+            if done:
+                break
+    if progress is not None:
+        progress.close()
+    if val_set is not None:
+        log.write({"kind": "val", "stage": stage, "step": global_step,
+                   **validate(model, val_set, config, runtime, stage)})
+    if runtime.is_main:
+        write_checkpoint(run_dir / f"{stage}.pt", model, config, None, state(True))
+    return global_step
+
+
+# ------------------------------------------------------------------------------------------------ main
+def prepare_run_dir(config: RunConfig, resume: bool, overwrite: bool) -> Path:
+    """Create the run folder; refuse to clobber a finished or started run unless ``resume``/``overwrite``."""
+    run_dir = Path(config.train.run_dir)
+    has_run = (run_dir / CONFIG_NAME).exists() or (run_dir / LAST_CHECKPOINT).exists()
+    if has_run and not resume and not overwrite:
+        raise InputError(f"{run_dir}: already holds a run; use --resume to continue it or --overwrite to restart")
+    if overwrite and not resume:
+        for name in (LAST_CHECKPOINT, LOG_NAME, CONFIG_NAME, *(f"{s}.pt" for s in ("depthnet", "refinenet", "joint"))):
+            (run_dir / name).unlink(missing_ok=True)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return run_dir
+
+
+def train(config: RunConfig, *, resume: bool = False, overwrite: bool = False,
+          stop_after_steps: int | None = None) -> Path:
+    """Train CNMNet as ``config`` says; returns the run folder.
+
+    Args:
+        config: every setting (:class:`cnmnet.config.RunConfig`); saved as ``<run_dir>/config.yaml`` and inside
+            every checkpoint.
+        resume: continue from ``<run_dir>/last.pt`` (optimiser, RNG, data position restored); a run whose
+            stages are all done returns at once.
+        overwrite: start again in a run folder that already holds a run.
+        stop_after_steps: stop (raising :class:`TrainingInterrupted`) after this many optimiser steps in total,
+            with a checkpoint written: a controlled interruption, for tests and time-sliced jobs.
+    Returns:
+        The run folder, holding ``config.yaml``, ``log.jsonl``, ``last.pt`` and ``<stage>.pt`` per stage done.
+    """
+    config.validate()
+    runtime = setup_runtime(config)
+    run_dir = prepare_run_dir(config, resume, overwrite) if runtime.is_main else Path(config.train.run_dir)
+    if runtime.distributed:
+        dist.barrier()
+    checkpoint = None
+    if resume and (run_dir / LAST_CHECKPOINT).exists():
+        model, checkpoint = load_checkpoint(run_dir / LAST_CHECKPOINT, map_location="cpu")
+        if model.config != config.model:
+            raise InputError(f"{run_dir / LAST_CHECKPOINT}: model {model.config} differs from the config's "
+                             f"{config.model}")
+    else:
+        seed_everything(config.train.seed)
+        model = CNMNet(config.model)
+        if config.train.init_checkpoint:
+            init, _ = load_checkpoint(config.train.init_checkpoint, map_location="cpu")
+            if init.config != config.model:
+                raise InputError(f"{config.train.init_checkpoint}: model {init.config} differs from {config.model}")
+            model.load_state_dict(init.state_dict())
+    model.to(runtime.device)
+    if runtime.channels_last:
+        model.to(memory_format=torch.channels_last)
+    if runtime.is_main:
+        save_config(config, run_dir / CONFIG_NAME)
+    train_set, val_set = build_datasets(config)
+    median = float(checkpoint["train_depth_median"]) if checkpoint else train_set.depth_median()
+    log = RunLog(run_dir, runtime.is_main, None if checkpoint is None else int(checkpoint["global_step"]))
+    global_step = int(checkpoint["global_step"]) if checkpoint else 0
+    stages = config.stages()
+    if checkpoint is not None and checkpoint["stage"] not in stages:
+        raise InputError(f"{run_dir / LAST_CHECKPOINT}: checkpoint of stage {checkpoint['stage']!r}, this run trains "
+                         f"{stages}")
+    try:
+        for stage in stages:
+            stage_resume = None
+            if checkpoint is not None:
+                done_index = stages.index(checkpoint["stage"])
+                if stages.index(stage) < done_index or (stage == checkpoint["stage"] and checkpoint["stage_done"]):
+                    continue
+                if stage == checkpoint["stage"]:
+                    stage_resume = checkpoint
+            global_step = _run_stage(stage, model, config, runtime, train_set, val_set, log, run_dir, stage_resume,
+                                     global_step, stop_after_steps, median)
+    finally:
+        log.close()
+    return run_dir
+
+
+def main_torchrun() -> None:
+    """Entry point for ``torchrun -m cnmnet.train CONFIG [section.field=value ...]`` (multi-GPU)."""
+    import sys
+
+    from cnmnet.config import apply_overrides, load_config
+
+    args = sys.argv[1:]
+    if not args:
+        raise SystemExit("usage: torchrun --nproc_per_node=N -m cnmnet.train CONFIG.yaml [section.field=value ...]"
+                         " [--resume]")
+    resume = "--resume" in args
+    args = [a for a in args if a != "--resume"]
+    config = apply_overrides(load_config(args[0]), args[1:])
+    try:
+        train(config, resume=resume or Path(config.train.run_dir, LAST_CHECKPOINT).exists())
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main_torchrun()

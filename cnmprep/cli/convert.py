@@ -1,0 +1,84 @@
+"""``cnmprep convert``: raw scans -> one HDF5 shard per scan plus ``manifest.json``."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import click
+
+from cnmprep.cli.options import output_dir, overwrite, pipeline_options, source_options
+from cnmprep.convert import ConvertConfig, convert_scan, plan_sources
+from cnmprep.errors import CnmprepError
+from cnmprep.shards import load_manifest, shard_is_done, write_manifest
+from pipelines.driver import run_shard_jobs
+
+
+def default_workers() -> int | None:
+    """One worker per core once the dask runner is installed, else in-process."""
+    return None if importlib.util.find_spec("pipelines.cluster") is not None else 1
+
+
+def settings_conflicts(tasks, out_dir: Path, settings: dict) -> dict[str, str]:
+    """``scan -> error`` for finished shards in ``out_dir`` that were made with other settings."""
+    manifest = load_manifest(out_dir)
+    conflicts = {}
+    for task in tasks:
+        entry = manifest["shards"].get(task.scan)
+        if entry is None or entry.get("settings") == settings:
+            continue
+        if shard_is_done(out_dir, task.scan, manifest):
+            conflicts[task.scan] = (f"{out_dir / entry['file']}: already converted with settings "
+                                    f"{entry.get('settings')}, not {settings}; use --overwrite to recompute "
+                                    f"or another -o folder")
+    return conflicts
+
+
+@click.command("convert")
+@click.argument("sources", nargs=-1, required=True, type=click.Path(exists=True))
+@output_dir
+@source_options
+@click.option("--color", "color_encoding", type=click.Choice(["jpeg", "raw"]), default="jpeg", show_default=True,
+              help="Store colour as JPEG bytes or as raw uint8 arrays.")
+@click.option("--jpeg-quality", type=click.IntRange(1, 100), default=95, show_default=True,
+              help="JPEG quality of the stored colour.")
+@click.option("--depth-resize", type=click.Choice(["nearest", "edge_aware"]), default="nearest",
+              show_default=True, help="Depth resampling when --size differs from the depth camera's size.")
+@overwrite
+@pipeline_options
+def command(sources, output, dataset, size, every, split_file, color_encoding, jpeg_quality, depth_resize,
+            overwrite, workers, scheduler) -> None:
+    """Convert raw scans into HDF5 shards OUTPUT/<scan>.h5 and OUTPUT/manifest.json.
+
+    Each SOURCE is a dataset root (every scan under it, restricted by --split), one scan or sequence
+    folder, or one ScanNet .sens file. A re-run into the same OUTPUT keeps shards that are complete and
+    verified and redoes the rest. A scan that fails is reported and the others are still converted;
+    the exit status is then 1.
+    """
+    out_dir = Path(output)
+    try:
+        config = ConvertConfig(size=size, every=every, color_encoding=color_encoding, jpeg_quality=jpeg_quality,
+                               depth_resize=depth_resize)
+        tasks, plan_failures = plan_sources(list(sources), dataset, split_file, out_dir, config)
+    except CnmprepError as exc:
+        raise click.ClickException(str(exc).splitlines()[0]) from exc
+    for src, error in plan_failures.items():
+        click.echo(f"error {src}: {error}")
+    settings = config.to_dict()
+    conflicts = {} if overwrite else settings_conflicts(tasks, out_dir, settings)
+    for scan, error in conflicts.items():
+        click.echo(f"error {scan}: {error}")
+    tasks = [t for t in tasks if t.scan not in conflicts]
+    summary = run_shard_jobs(convert_scan, tasks, out_dir, overwrite=overwrite,
+                             workers=default_workers() if workers is None else workers, scheduler=scheduler,
+                             settings=settings, desc="convert", echo=click.echo)
+    if plan_failures:
+        write_manifest(out_dir, {}, failures=plan_failures)
+    early = {**plan_failures, **conflicts}
+    if early:
+        summary.records[:0] = [{"scan": name, "status": "failed", "error": error} for name, error in early.items()]
+    for line in summary.lines():
+        click.echo(line)
+    click.echo(f"shards in {out_dir}")
+    if not summary.ok:
+        raise SystemExit(1)

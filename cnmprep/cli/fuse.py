@@ -1,0 +1,63 @@
+"""``cnmprep fuse``: TSDF fusion of a shard's ground-truth depth into a mesh, for checking poses."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from cnmprep.cli.options import every, overwrite
+from cnmprep.errors import CnmprepError
+from cnmprep.fusion import BACKENDS, FusionConfig, fuse_shard, mesh_is_done, write_mesh
+
+
+def fusion_options(f):
+    """--voxel, --trunc, --depth-max, --backend: the TSDF settings shared by both fuse commands."""
+    f = click.option("--backend", type=click.Choice(BACKENDS), default="torch", show_default=True,
+                     help="Own torch integrator (per-pixel weights) or Open3D's (masks only).")(f)
+    f = click.option("--depth-max", type=click.FloatRange(min=0, min_open=True), default=5.0, show_default=True,
+                     help="Ignore depth beyond this many metres.")(f)
+    f = click.option("--trunc", type=click.FloatRange(min=0, min_open=True), default=None,
+                     help="Truncation distance in metres [default: 4 voxels].")(f)
+    f = click.option("--voxel", type=click.FloatRange(min=0, min_open=True), default=0.01, show_default=True,
+                     help="Voxel size in metres.")(f)
+    return f
+
+
+def make_config(voxel: float, trunc: float | None, depth_max: float, backend: str) -> FusionConfig:
+    """The FusionConfig of the shared options; a bad combination is a usage error (exit 2)."""
+    try:
+        return FusionConfig(voxel_size=voxel, trunc=trunc, depth_max=depth_max, backend=backend)
+    except CnmprepError as exc:
+        raise click.UsageError(str(exc)) from exc
+
+
+@click.command("fuse")
+@click.argument("shard", type=click.Path(dir_okay=False))
+@click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False),
+              help="Mesh to write (.ply); a .ply.json summary is written beside it.")
+@fusion_options
+@every
+@overwrite
+def command(shard: str, output: str, voxel: float, trunc: float | None, depth_max: float, backend: str,
+            every: int, overwrite: bool) -> None:
+    """Fuse the ground-truth depth of SHARD into a mesh (TSDF), to check poses and depth by eye."""
+    config = make_config(voxel, trunc, depth_max, backend)
+    out = Path(output)
+    if out.suffix.lower() != ".ply":
+        raise click.UsageError(f"-o must name a .ply file, got {output}")
+    settings = {"source": str(shard), "every": every, "config": config}
+    if not overwrite and mesh_is_done(out, settings):
+        click.echo(f"{out} exists with the same settings; skipping (use --overwrite to recompute)")
+        return
+    if not overwrite and out.exists():
+        raise click.ClickException(f"{out} exists with other settings; use --overwrite to replace it")
+    try:
+        result = fuse_shard(shard, config, every=every)
+        result.extra["every"] = every
+        write_mesh(result, out, settings)
+    except CnmprepError as exc:
+        raise click.ClickException(str(exc)) from exc
+    s = result.summary()
+    click.echo(f"{out}: {s['vertices']} vertices, {s['triangles']} triangles from {s['frames_fused']} frames "
+               f"({s['frames_invalid_pose']} skipped for invalid poses) in {s['seconds']:.1f} s")

@@ -1,0 +1,151 @@
+"""Decoding helpers shared by the readers: images, depth encodings, text matrices, colour resampling.
+
+Every reader function raises :class:`~cnmprep.errors.DatasetError` naming the file when it cannot decode it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from cnmprep.errors import DatasetError, InputError, check_array
+
+
+def decode_color_bytes(data: bytes | np.ndarray, source: str | Path) -> np.ndarray:
+    """(H, W, 3) uint8 RGB from encoded JPEG/PNG bytes; DatasetError naming ``source`` if they do not decode."""
+    buf = np.frombuffer(data, dtype=np.uint8)
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+    if img is None:
+        raise DatasetError(source, "colour image does not decode (corrupt or not a JPEG/PNG)")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_color(path: str | Path) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of a JPEG/PNG file."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise DatasetError(path, "colour image is missing") from None
+    return decode_color_bytes(data, path)
+
+
+def read_u16_png(path: str | Path) -> np.ndarray:
+    """(H, W) uint16 raw values of a single-channel 16-bit PNG (a depth image)."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise DatasetError(path, "depth image is missing") from None
+    buf = np.frombuffer(data, dtype=np.uint8)
+    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
+    if img is None:
+        raise DatasetError(path, "depth image does not decode (corrupt or not a PNG)")
+    if img.dtype != np.uint16 or img.ndim != 2:
+        raise DatasetError(path, f"depth image must be single-channel uint16, got {img.dtype} with shape {img.shape}")
+    return img
+
+
+def write_u16_png(path: str | Path, values: np.ndarray) -> None:
+    """Write an (H, W) uint16 array as a 16-bit PNG."""
+    check_array("values", values, ndim=2)
+    if values.dtype != np.uint16:
+        raise InputError(f"values: expected dtype uint16, got {values.dtype}")
+    if not cv2.imwrite(str(path), values):
+        raise InputError(f"could not write PNG {path}")
+
+
+def write_color(path: str | Path, rgb: np.ndarray, jpeg_quality: int = 95) -> None:
+    """Write an (H, W, 3) uint8 RGB image; the suffix of ``path`` picks JPEG or PNG."""
+    check_array("rgb", rgb, shape=(None, None, 3))
+    if rgb.dtype != np.uint8:
+        raise InputError(f"rgb: expected dtype uint8, got {rgb.dtype}")
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]):
+        raise InputError(f"could not write image {path}")
+
+
+def depth_from_mm(raw: np.ndarray, invalid_values: tuple[int, ...] = (0,)) -> np.ndarray:
+    """(H, W) float32 metres from uint16 millimetres; ``invalid_values`` map to 0."""
+    depth = raw.astype(np.float32) * np.float32(0.001)
+    for code in invalid_values:
+        depth[raw == code] = 0.0
+    return depth
+
+
+def depth_to_mm(depth: np.ndarray) -> np.ndarray:
+    """(H, W) uint16 millimetres (rounded) from float metres; 0 stays 0, values above 65.534 m saturate to 0."""
+    check_array("depth", depth, ndim=2, dtype_kind="f")
+    mm = np.rint(np.asarray(depth, np.float64) * 1000.0)
+    mm[(mm < 0) | (mm > 65534) | ~np.isfinite(mm)] = 0
+    return mm.astype(np.uint16)
+
+
+def sun3d_depth_decode(raw: np.ndarray) -> np.ndarray:
+    """(H, W) float32 metres from SUN3D's bit-rotated uint16 depth: ``((v >> 3) | (v << 13)) & 0xFFFF / 1000``."""
+    check_array("raw", raw, ndim=2)
+    if raw.dtype != np.uint16:
+        raise InputError(f"raw: expected dtype uint16, got {raw.dtype}")
+    mm = (raw >> np.uint16(3)) | (raw << np.uint16(13))
+    return mm.astype(np.float32) * np.float32(0.001)
+
+
+def sun3d_depth_encode(mm: np.ndarray) -> np.ndarray:
+    """(H, W) uint16 SUN3D bit-rotated encoding of uint16 millimetres (inverse of :func:`sun3d_depth_decode`)."""
+    check_array("mm", mm, ndim=2)
+    if mm.dtype != np.uint16:
+        raise InputError(f"mm: expected dtype uint16, got {mm.dtype}")
+    return (mm << np.uint16(3)) | (mm >> np.uint16(13))
+
+
+def read_matrix_txt(path: str | Path, rows: int | None = None, cols: int | None = None) -> np.ndarray:
+    """(rows, cols) float64 matrix of a whitespace-separated text file (tabs, CRLF and ``-inf``/``nan`` accepted).
+
+    ``rows``/``cols`` None accept any count; a shape mismatch or a non-number raises DatasetError.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise DatasetError(path, "file is missing") from None
+    except UnicodeDecodeError:
+        raise DatasetError(path, "is not a text file") from None
+    lines = [line.split() for line in text.splitlines() if line.strip()]
+    try:
+        values = [[float(x) for x in line] for line in lines]
+    except ValueError as exc:
+        raise DatasetError(path, f"contains a value that is not a number ({exc})") from None
+    widths = {len(line) for line in values}
+    if not values or len(widths) != 1:
+        raise DatasetError(path, f"expected a matrix of numbers, got rows of lengths {sorted(widths) or [0]}")
+    matrix = np.array(values, dtype=np.float64)
+    if (rows is not None and matrix.shape[0] != rows) or (cols is not None and matrix.shape[1] != cols):
+        want = f"{rows if rows is not None else '*'}x{cols if cols is not None else '*'}"
+        raise DatasetError(path, f"expected a {want} matrix, got {matrix.shape[0]}x{matrix.shape[1]}")
+    return matrix
+
+
+def resample_color_to_depth(color: np.ndarray, K_color: np.ndarray, K_depth: np.ndarray,
+                            depth_size: tuple[int, int]) -> np.ndarray:
+    """Resample a colour image into the depth camera (identity extrinsics between the two cameras).
+
+    Depth pixel ``p_d`` takes the colour at ``p_c = K_color K_depth^-1 p_d`` (bilinear; the homography
+    ``K_depth K_color^-1`` maps colour to depth pixels). Pixels that fall outside the colour image are 0.
+
+    Args:
+        color: (Hc, Wc, 3) uint8 RGB.
+        K_color, K_depth: (3, 3) intrinsics, pixel centres at integers.
+        depth_size: (width, height) of the output.
+    Returns:
+        (height, width, 3) uint8 RGB in the depth camera.
+    """
+    check_array("color", color, shape=(None, None, 3))
+    check_array("K_color", K_color, shape=(3, 3), dtype_kind="fiu")
+    check_array("K_depth", K_depth, shape=(3, 3), dtype_kind="fiu")
+    width, height = depth_size
+    if width <= 0 or height <= 0:
+        raise InputError(f"depth_size must be positive (width, height), got {depth_size}")
+    depth_to_color = np.asarray(K_color, np.float64) @ np.linalg.inv(np.asarray(K_depth, np.float64))
+    return cv2.warpPerspective(color, depth_to_color, (int(width), int(height)),
+                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT)

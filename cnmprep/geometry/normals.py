@@ -1,0 +1,474 @@
+"""Surface normals from a depth map: masked least-squares plane fits over image windows, in torch.
+
+One implementation serves the ground truth (no gradients, adaptive window) and the training loss (with
+gradients, fixed window). The window sums of the 10 validity-weighted moments (1, x, y, z, xx, xy, xz,
+yy, yz, zz) come from integral images (cumulative sums), so the cost per pixel does not depend on the
+window size and one integral image serves every window size and offset. The plane of a window is the
+smallest-eigenvalue eigenvector of the centred covariance ``E[X X^T] - mu mu^T`` (float64 moments),
+found in closed form by inverse iteration with the adjugate matrix (no batched LAPACK call, smooth
+gradients). Normals are oriented to face the camera (``n . X < 0`` for the pixel's own point).
+
+Conventions (:mod:`cnmprep.geometry.camera`): camera x right, y down, z forward; pixel centres at integer
+coordinates; depth in metres with 0 = invalid; undefined normals are (0, 0, 0) with ``valid = False``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from cnmprep.errors import InputError
+
+KINECT_SIGMA0 = 1.425e-3
+"""Kinect v1 axial depth noise: ``sigma(z) = KINECT_SIGMA0 * z**2`` metres (z in metres)."""
+
+ADAPTIVE_WINDOWS = (5, 9, 15, 21, 31, 45)
+"""Window sizes (pixels, odd) the adaptive estimator chooses from."""
+
+_SHIFTED_WINDOWS = (9, 15, 21)  # sizes also tried shifted off-centre (for pixels next to edges and creases)
+_FIT_MODES = ("ray", "pca", "release")
+_QUANTISATION_VAR = 1e-3 ** 2 / 12  # variance (m^2) of millimetre depth quantisation, the noise floor
+
+
+# ----------------------------------------------------------------------------------------------- checks
+def _check_inputs(depth: Tensor, K: Tensor, window: int) -> tuple[Tensor, Tensor, bool]:
+    """Validate and bring ``depth`` to (B, H, W), ``K`` to (B, 3, 3); returns (depth, K, was_batched)."""
+    if not isinstance(depth, Tensor):
+        raise InputError(f"depth: expected a torch.Tensor, got {type(depth).__name__}")
+    if not isinstance(K, Tensor):
+        raise InputError(f"K: expected a torch.Tensor, got {type(K).__name__}")
+    if depth.ndim not in (2, 3):
+        raise InputError(f"depth: expected shape (H, W) or (B, H, W), got {tuple(depth.shape)}")
+    if not depth.dtype.is_floating_point:
+        raise InputError(f"depth: expected a floating-point tensor (metres), got {depth.dtype}")
+    batched = depth.ndim == 3
+    if not batched:
+        depth = depth[None]
+    b, h, w = depth.shape
+    if h == 0 or w == 0 or b == 0:
+        raise InputError(f"depth: expected a non-empty frame, got shape {tuple(depth.shape)}")
+    if K.ndim == 2:
+        K = K[None].expand(b, 3, 3)
+    if tuple(K.shape) != (b, 3, 3):
+        raise InputError(f"K: expected shape (3, 3) or ({b}, 3, 3), got {tuple(K.shape)}")
+    if not K.dtype.is_floating_point:
+        K = K.to(torch.float64)
+    if not bool(torch.isfinite(K).all()):
+        raise InputError("K: expected finite intrinsics, got NaN or infinite values")
+    if bool((K[:, 0, 0] <= 0).any()) or bool((K[:, 1, 1] <= 0).any()):
+        raise InputError(f"K: expected positive focal lengths, got fx={K[:, 0, 0].tolist()}, fy={K[:, 1, 1].tolist()}")
+    if not isinstance(window, int) or window < 3 or window % 2 == 0:
+        raise InputError(f"window: expected an odd integer >= 3, got {window!r}")
+    return depth, K, batched
+
+
+# ------------------------------------------------------------------------------------------ primitives
+def _rays(K: Tensor, h: int, w: int, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor]:
+    """Per-pixel ray components ``((u - cx) / fx, (v - cy) / fy)``, each (B, H, W) (z component is 1)."""
+    K = K.to(device=device, dtype=dtype)
+    u = torch.arange(w, device=device, dtype=dtype)
+    v = torch.arange(h, device=device, dtype=dtype)
+    ru = (u[None, None, :] - K[:, 0, 2, None, None]) / K[:, 0, 0, None, None]
+    rv = (v[None, :, None] - K[:, 1, 2, None, None]) / K[:, 1, 1, None, None]
+    return ru.expand(-1, h, w), rv.expand(-1, h, w)
+
+
+def _moments(z: Tensor, ru: Tensor, rv: Tensor, weight: Tensor) -> Tensor:
+    """(B, 10, H, W) weighted moments [1, x, y, z, xx, xy, xz, yy, yz, zz] of the back-projected points."""
+    x, y = z * ru, z * rv
+    wx, wy, wz = weight * x, weight * y, weight * z
+    return torch.stack([weight, wx, wy, wz, wx * x, wx * y, wx * z, wy * y, wy * z, wz * z], dim=1)
+
+
+def _integral(moments: Tensor, pad: int) -> Tensor:
+    """Integral image (B, C, H + 2 pad + 1, W + 2 pad + 1) of the moments zero-padded by ``pad``."""
+    padded = F.pad(moments, (pad + 1, pad, pad + 1, pad))
+    return padded.cumsum(dim=-1).cumsum(dim=-2)
+
+
+def _box(integral: Tensor, pad: int, h: int, w: int, size: int, oy: int = 0, ox: int = 0) -> Tensor:
+    """(B, C, H, W) sums over the ``size`` x ``size`` window centred at (v + oy, u + ox) of every pixel."""
+    r = size // 2
+    y0, x0 = pad + oy - r, pad + ox - r
+    y1, x1 = y0 + size, x0 + size
+    return (integral[..., y1:y1 + h, x1:x1 + w] - integral[..., y0:y0 + h, x1:x1 + w]
+            - integral[..., y1:y1 + h, x0:x0 + w] + integral[..., y0:y0 + h, x0:x0 + w])
+
+
+def _covariance(sums: Tensor, min_points: int) -> tuple[Tensor, Tensor, tuple[Tensor, ...], Tensor]:
+    """Count, mean (B, 3, H, W) and centred covariance entries (c00, c01, c02, c11, c12, c22) of window sums.
+
+    Windows with fewer than ``min_points`` valid points get count 0 (and a harmless covariance)."""
+    count = sums[:, 0]
+    enough = count >= min_points
+    safe = torch.where(enough, count, torch.ones_like(count))
+    mean = sums[:, 1:4] / safe[:, None]
+    second = sums[:, 4:10] / safe[:, None]
+    mx, my, mz = mean[:, 0], mean[:, 1], mean[:, 2]
+    cov = (second[:, 0] - mx * mx, second[:, 1] - mx * my, second[:, 2] - mx * mz,
+           second[:, 3] - my * my, second[:, 4] - my * mz, second[:, 5] - mz * mz)
+    return torch.where(enough, count, torch.zeros_like(count)), mean, cov, enough
+
+
+def _adjugate(c: tuple[Tensor, ...]) -> tuple[Tensor, ...]:
+    """Adjugate (a00, a01, a02, a11, a12, a22) of symmetric 3x3 matrices given by their 6 entries."""
+    c00, c01, c02, c11, c12, c22 = c
+    return (c11 * c22 - c12 * c12, c02 * c12 - c01 * c22, c01 * c12 - c02 * c11,
+            c00 * c22 - c02 * c02, c01 * c02 - c00 * c12, c00 * c11 - c01 * c01)
+
+
+def _matvec(a: tuple[Tensor, ...], v: tuple[Tensor, Tensor, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+    a00, a01, a02, a11, a12, a22 = a
+    return (a00 * v[0] + a01 * v[1] + a02 * v[2],
+            a01 * v[0] + a11 * v[1] + a12 * v[2],
+            a02 * v[0] + a12 * v[1] + a22 * v[2])
+
+
+def _normalise(v: tuple[Tensor, Tensor, Tensor], eps: float) -> tuple[tuple[Tensor, Tensor, Tensor], Tensor]:
+    norm_sq = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    ok = norm_sq > eps
+    inv = torch.rsqrt(torch.where(ok, norm_sq, torch.ones_like(norm_sq)))
+    return (v[0] * inv, v[1] * inv, v[2] * inv), ok
+
+
+def _smallest_eigvec(c: tuple[Tensor, ...], iterations: int = 3) -> tuple[Tensor, Tensor]:
+    """Unit eigenvector (B, 3, H, W) of the smallest eigenvalue of symmetric PSD 3x3 matrices, and a mask
+    of the well-defined ones.
+
+    Inverse iteration with the adjugate ``adj(C) = det(C) C^-1`` (exact for rank-2 C, i.e. points on a
+    plane): start from its column with the largest diagonal entry, then multiply ``iterations`` times. The
+    error shrinks by ``lambda_min / lambda_mid`` per step. The covariance is scaled by its trace first so
+    that the products stay well inside the float range.
+    """
+    trace = c[0] + c[3] + c[5]
+    scale = 1.0 / torch.where(trace > 0, trace, torch.ones_like(trace))
+    cs = tuple(e * scale for e in c)
+    a = _adjugate(cs)
+    d0, d1, d2 = a[0], a[3], a[5]
+    use0 = (d0 >= d1) & (d0 >= d2)
+    use1 = ~use0 & (d1 >= d2)
+    col0, col1, col2 = (a[0], a[1], a[2]), (a[1], a[3], a[4]), (a[2], a[4], a[5])
+    v = tuple(torch.where(use0, c0, torch.where(use1, c1, c2)) for c0, c1, c2 in zip(col0, col1, col2))
+    # Degenerate (collinear or single-point) windows have adj(C) ~ 0: their plane is undefined.
+    well_defined = (d0 + d1 + d2) > 1e-10
+    eps = 1e-30
+    v, _ = _normalise(v, eps)
+    for _ in range(iterations):
+        v, _ = _normalise(_matvec(a, v), eps)
+    return torch.stack(v, dim=1), well_defined & (trace > 0)
+
+
+def _release_direction(count: Tensor, mean: Tensor, c: tuple[Tensor, ...]) -> Tensor:
+    """Direction of the release's solution ``n = (A^T A)^-1 A^T 1`` from centred statistics, (B, 3, H, W).
+
+    ``A^T A = N (C + mu mu^T)`` and ``A^T 1 = N mu``, so by Sherman-Morrison ``n`` is parallel to
+    ``adj(C) mu`` (positive factor), computed stably from the centred covariance. Where the release's
+    ``det(A^T A) = N^3 (det C + mu^T adj(C) mu)`` is below 1e-5 it substitutes the identity for
+    ``(A^T A)^-1``, giving ``n`` parallel to ``mu``; this reproduces that too.
+    """
+    a = _adjugate(c)
+    mu = (mean[:, 0], mean[:, 1], mean[:, 2])
+    adj_mu = _matvec(a, mu)
+    det_c = c[0] * a[0] + c[1] * a[1] + c[2] * a[2]
+    det_ata = count ** 3 * (det_c + mu[0] * adj_mu[0] + mu[1] * adj_mu[1] + mu[2] * adj_mu[2])
+    singular = (det_ata < 1e-5)[:, None]
+    return torch.where(singular, mean, torch.stack(adj_mu, dim=1))
+
+
+def _ray_direction(mean: Tensor, c: tuple[Tensor, ...]) -> tuple[Tensor, Tensor]:
+    """Unit plane normal (B, 3, H, W) minimising the residuals along the viewing ray, and a well-defined mask.
+
+    When depth noise acts along the ray ``d`` (as for every depth sensor), the maximum-likelihood plane
+    minimises ``n^T C n / (n . d)^2``, whose solution is ``n ~ C^-1 d``; with ``d ~ mu`` this is
+    ``adj(C) mu`` (the direction of the release's algebraic fit), exact for noise-free planes. Total least
+    squares (``fit="pca"``) instead assumes isotropic noise and is markedly worse on sensor depth.
+    """
+    trace = c[0] + c[3] + c[5]
+    scale = 1.0 / torch.where(trace > 0, trace, torch.ones_like(trace))
+    a = _adjugate(tuple(e * scale for e in c))
+    mu = (mean[:, 0], mean[:, 1], mean[:, 2])
+    mu_norm = torch.sqrt(mu[0] * mu[0] + mu[1] * mu[1] + mu[2] * mu[2]).clamp_min(1e-30)
+    v, ok = _normalise(_matvec(a, tuple(m / mu_norm for m in mu)), 1e-20)
+    return torch.stack(v, dim=1), ok & (trace > 0)
+
+
+def _face_camera(normal: Tensor, ru: Tensor, rv: Tensor) -> Tensor:
+    """Flip normals (B, 3, H, W) so that ``n . ray < 0`` (facing the camera along the pixel's own ray)."""
+    facing = normal[:, 0] * ru + normal[:, 1] * rv + normal[:, 2]
+    return torch.where((facing > 0)[:, None], -normal, normal)
+
+
+def _valid_depth(depth: Tensor, min_depth: float, max_depth: float) -> Tensor:
+    return torch.isfinite(depth) & (depth > min_depth) & (depth < max_depth)
+
+
+# ------------------------------------------------------------------------------------ depth-edge gate
+def _gate_threshold(z_centre: Tensor, offset_px: Tensor | float, edge_threshold: float, noise_sigma0: float) -> Tensor:
+    """Largest |z_nb - z_centre| (metres) that still counts a neighbour ``offset_px`` pixels away (Chebyshev)."""
+    return edge_threshold * offset_px * z_centre + 3.0 * math.sqrt(2.0) * noise_sigma0 * z_centre * z_centre
+
+
+def _gated_sums(z: Tensor, ru: Tensor, rv: Tensor, valid: Tensor, size: int, pixels: Tensor,
+                edge_threshold: float, noise_sigma0: float, chunk: int = 4096) -> Tensor:
+    """Exact gated window sums (N, 10) for the listed pixels (N, 3 = [b, v, u]), neighbour by neighbour.
+
+    A neighbour counts if its depth is valid and within :func:`_gate_threshold` of the centre's depth."""
+    b, h, w = z.shape
+    r = size // 2
+    zp = F.pad(z, (r, r, r, r))
+    vp = F.pad(valid.to(z.dtype), (r, r, r, r))
+    rup = F.pad(ru, (r, r, r, r))
+    rvp = F.pad(rv, (r, r, r, r))
+    hp, wp = h + 2 * r, w + 2 * r
+    dy, dx = torch.meshgrid(torch.arange(-r, r + 1, device=z.device), torch.arange(-r, r + 1, device=z.device),
+                            indexing="ij")
+    offsets = (dy * wp + dx).reshape(-1)
+    distance = torch.maximum(dy.abs(), dx.abs()).reshape(-1).to(z.dtype)
+    flat = (zp.reshape(-1), vp.reshape(-1), rup.reshape(-1), rvp.reshape(-1))
+    out = []
+    for start in range(0, pixels.shape[0], chunk):
+        px = pixels[start:start + chunk]
+        centre = px[:, 0] * hp * wp + (px[:, 1] + r) * wp + (px[:, 2] + r)
+        idx = centre[:, None] + offsets[None, :]
+        z_nb, v_nb, ru_nb, rv_nb = (t[idx] for t in flat)
+        z_c = flat[0][centre][:, None]
+        gate = (z_nb - z_c).abs() <= _gate_threshold(z_c, distance[None, :], edge_threshold, noise_sigma0)
+        wgt = v_nb * gate.to(z.dtype)
+        mom = _moments(z_nb[None], ru_nb[None], rv_nb[None], wgt[None])[0]  # (10, n, k*k)
+        out.append(mom.sum(dim=-1).transpose(0, 1))
+    return torch.cat(out, dim=0) if out else z.new_zeros((0, 10))
+
+
+def _needs_gate(z: Tensor, valid: Tensor, size: int, edge_threshold: float, noise_sigma0: float) -> Tensor:
+    """(B, H, W) bool: valid pixels whose window holds a valid neighbour that could fail the gate."""
+    r = size // 2
+    big = torch.finfo(z.dtype).max
+    zmax = torch.where(valid, z, torch.full_like(z, -big))[:, None]
+    zmin = torch.where(valid, -z, torch.full_like(z, -big))[:, None]
+    zmax = F.max_pool2d(F.max_pool2d(zmax, (size, 1), 1, (r, 0)), (1, size), 1, (0, r))[:, 0]
+    zmin = -F.max_pool2d(F.max_pool2d(zmin, (size, 1), 1, (r, 0)), (1, size), 1, (0, r))[:, 0]
+    tau = _gate_threshold(z, 1.0, edge_threshold, noise_sigma0)
+    return valid & ((zmax - z > tau) | (z - zmin > tau))
+
+
+# ------------------------------------------------------------------------------------------ public API
+def normals_from_depth(depth: Tensor, K: Tensor, window: int = 9, *, adaptive: bool = False,
+                       min_depth: float = 0.0, max_depth: float = 10.0, edge_threshold: float | None = None,
+                       noise_sigma0: float = KINECT_SIGMA0, fit: str = "ray", min_points: int = 6,
+                       windows: Sequence[int] = ADAPTIVE_WINDOWS, residual_factor: float = 2.0,
+                       ) -> tuple[Tensor, Tensor]:
+    """Unit surface normals of a depth map by least-squares plane fits over windows.
+
+    Args:
+        depth: (B, H, W) or (H, W) floating-point depth in metres (z along the optical axis); values
+            outside (``min_depth``, ``max_depth``) or non-finite are invalid and ignored.
+        K: (B, 3, 3) or (3, 3) intrinsics in pixels (pixel centres at integer coordinates).
+        window: odd window size in pixels of the fixed-window fit (ignored when ``adaptive``).
+        adaptive: choose the window per pixel for sensor depth (no gradients needed; slower): among
+            centred windows of the sizes in ``windows`` and off-centre ones of sizes 9-21, the one with the
+            smallest normal uncertainty under the noise model ``sigma(z) = noise_sigma0 z^2`` whose fit
+            residual is consistent with that noise (it does not straddle an edge or crease) and whose plane
+            passes through the pixel's own point; pixels where no window qualifies use the smallest window
+            with the depth-edge gate.
+        edge_threshold: depth-discontinuity gate of the fixed-window fit, as relative depth change per pixel
+            of offset: a neighbour ``d`` pixels away (Chebyshev) counts only if
+            ``|z_nb - z| <= edge_threshold * d * z + 3 sqrt(2) sigma(z)``. None = no gate (the release's fit,
+            fastest; the training loss uses it). The adaptive fallback uses 0.01 when None.
+        noise_sigma0: depth noise coefficient (metres per metre squared).
+        fit: ``"ray"`` (default: the maximum-likelihood plane under depth noise along the viewing ray,
+            ``n ~ C^-1 mu`` with C the centred covariance and mu the mean point), ``"pca"`` (total least
+            squares: smallest-eigenvalue eigenvector of C; assumes isotropic noise, about twice the error
+            on sensor depth), or ``"release"`` (the release's algebraic fit ``n . X = 1`` including its
+            identity substitution where ``det(A^T A) < 1e-5``: the values of
+            :func:`normals_unfold_reference` at a fraction of the cost).
+        min_points: fewest valid points a window needs.
+        windows: odd window sizes of the adaptive estimator.
+        residual_factor: how many times the expected noise variance a window's residual may reach.
+
+    Returns:
+        normals: (B, 3, H, W) (or (3, H, W)) unit normals in the camera frame facing the camera
+            (``n . X < 0``), dtype of ``depth`` (float32 for float32 input); (0, 0, 0) where undefined.
+        valid: (B, H, W) (or (H, W)) bool: the pixel's depth is valid and its fit well defined.
+
+    Differentiable with respect to ``depth`` where valid (fixed window). Works on CPU and CUDA; moments
+    are accumulated in float64.
+    """
+    depth, K, batched = _check_inputs(depth, K, window)
+    if fit not in _FIT_MODES:
+        raise InputError(f"fit: expected one of {_FIT_MODES}, got {fit!r}")
+    if adaptive:
+        sizes = sorted(set(int(s) for s in windows))
+        if not sizes or any(s < 3 or s % 2 == 0 for s in sizes):
+            raise InputError(f"windows: expected odd sizes >= 3, got {list(windows)}")
+        if fit == "release":
+            raise InputError("fit: the adaptive estimator supports 'ray' and 'pca', got 'release'")
+        with torch.no_grad():
+            normals, valid = _adaptive_normals(depth, K, sizes, min_depth, max_depth, noise_sigma0, min_points,
+                                               residual_factor, 0.01 if edge_threshold is None else edge_threshold,
+                                               fit)
+    else:
+        normals, valid = _fixed_normals(depth, K, window, min_depth, max_depth, edge_threshold, noise_sigma0,
+                                        fit, min_points)
+    normals = normals.to(depth.dtype)
+    if not batched:
+        return normals[0], valid[0]
+    return normals, valid
+
+
+def _fixed_normals(depth: Tensor, K: Tensor, window: int, min_depth: float, max_depth: float,
+                   edge_threshold: float | None, noise_sigma0: float, fit: str, min_points: int,
+                   ) -> tuple[Tensor, Tensor]:
+    b, h, w = depth.shape
+    z = depth.to(torch.float64)
+    valid_depth = _valid_depth(z, min_depth, max_depth)
+    z = torch.where(valid_depth, z, torch.zeros_like(z))
+    ru, rv = _rays(K, h, w, torch.float64, z.device)
+    pad = window // 2
+    integral = _integral(_moments(z, ru, rv, valid_depth.to(z.dtype)), pad)
+    sums = _box(integral, pad, h, w, window)
+    if edge_threshold is not None:
+        gated = _needs_gate(z, valid_depth, window, edge_threshold, noise_sigma0)
+        pixels = gated.nonzero()
+        if pixels.shape[0]:
+            new = _gated_sums(z, ru, rv, valid_depth, window, pixels, edge_threshold, noise_sigma0)
+            sums = sums.permute(0, 2, 3, 1).index_put((pixels[:, 0], pixels[:, 1], pixels[:, 2]), new)
+            sums = sums.permute(0, 3, 1, 2)
+    count, mean, cov, enough = _covariance(sums, min_points)
+    normal, ok = _solve(fit, count, mean, cov)
+    valid = valid_depth & enough & ok
+    normal = _face_camera(normal, ru, rv)
+    normal = torch.where(valid[:, None], normal, torch.zeros_like(normal))
+    return normal, valid
+
+
+def _solve(fit: str, count: Tensor, mean: Tensor, cov: tuple[Tensor, ...]) -> tuple[Tensor, Tensor]:
+    """Unit normal (B, 3, H, W) (orientation arbitrary) and well-defined mask for one fit mode."""
+    if fit == "release":
+        direction = _release_direction(count, mean, cov)
+        v, ok = _normalise(tuple(direction.unbind(1)), 1e-300)
+        return torch.stack(v, dim=1), ok
+    if fit == "pca":
+        return _smallest_eigvec(cov)
+    return _ray_direction(mean, cov)
+
+
+def _adaptive_normals(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float, max_depth: float,
+                      noise_sigma0: float, min_points: int, residual_factor: float, edge_threshold: float,
+                      fit: str) -> tuple[Tensor, Tensor]:
+    """Per-pixel choice among candidate windows (see :func:`normals_from_depth`)."""
+    b, h, w = depth.shape
+    z = depth.to(torch.float64)
+    valid_depth = _valid_depth(z, min_depth, max_depth)
+    z = torch.where(valid_depth, z, torch.zeros_like(z))
+    ru, rv = _rays(K, h, w, torch.float64, z.device)
+    candidates = [(s, 0, 0) for s in sizes]
+    for s in _SHIFTED_WINDOWS:
+        if s in sizes:
+            r = s // 2
+            candidates += [(s, oy, ox) for oy in (-r, 0, r) for ox in (-r, 0, r) if (oy, ox) != (0, 0)]
+    pad = max(s // 2 + max(abs(oy), abs(ox)) for s, oy, ox in candidates)
+    integral = _integral(_moments(z, ru, rv, valid_depth.to(z.dtype)), pad)
+    ray_norm = torch.sqrt(ru * ru + rv * rv + 1.0)
+    point = torch.stack([z * ru, z * rv, z], dim=1)
+    sigma_centre = noise_sigma0 * z * z
+
+    best_normal = torch.zeros((b, 3, h, w), dtype=torch.float64, device=z.device)
+    best_score = torch.full((b, h, w), math.inf, dtype=torch.float64, device=z.device)
+    for size, oy, ox in candidates:
+        count, mean, cov, enough = _covariance(_box(integral, pad, h, w, size, oy, ox), min_points)
+        normal, ok = _solve(fit, count, mean, cov)
+        n0, n1, n2 = normal[:, 0], normal[:, 1], normal[:, 2]
+        lam_min = (cov[0] * n0 * n0 + cov[3] * n1 * n1 + cov[5] * n2 * n2
+                   + 2 * (cov[1] * n0 * n1 + cov[2] * n0 * n2 + cov[4] * n1 * n2)).clamp_min(0)
+        trace = cov[0] + cov[3] + cov[5]
+        adj_trace = sum(_adjugate(cov)[i] for i in (0, 3, 5))
+        # The two in-plane eigenvalues from their sum and product.
+        s_in = (trace - lam_min).clamp_min(0)
+        p_in = (adj_trace - lam_min * s_in).clamp_min(0)
+        lam_mid = 0.5 * (s_in - torch.sqrt((s_in * s_in - 4 * p_in).clamp_min(0)))
+        lam_max = s_in - lam_mid
+        # Noise along the normal: axial depth noise at the window's mean depth projected on the normal.
+        cos_ray = (n0 * ru + n1 * rv + n2).abs() / ray_norm
+        sigma_n = noise_sigma0 * mean[:, 2] ** 2 * cos_ray
+        noise_var = sigma_n * sigma_n + _QUANTISATION_VAR
+        safe_count = count.clamp_min(1)
+        planar = lam_min <= noise_var * (residual_factor + 3 * torch.sqrt(2 / safe_count))
+        offset_sq = ((point - mean) * normal).sum(dim=1) ** 2
+        through_centre = offset_sq <= 9 * ((sigma_centre * cos_ray) ** 2 + noise_var)
+        # Predicted angular variance of the fitted normal (radians squared).
+        score = noise_var / safe_count * (1 / lam_mid.clamp_min(1e-30) + 1 / lam_max.clamp_min(1e-30))
+        take = enough & ok & planar & through_centre & (score < best_score)
+        best_score = torch.where(take, score, best_score)
+        best_normal = torch.where(take[:, None], normal, best_normal)
+
+    # Pixels where no window is planar at the noise level (curved surfaces, thin structures): the smallest
+    # window with the depth-edge gate.
+    fallback = valid_depth & ~torch.isfinite(best_score)
+    fixed, fixed_valid = _fixed_normals(depth, K, sizes[0], min_depth, max_depth, edge_threshold, noise_sigma0,
+                                        fit, min_points)
+    best_normal = torch.where(fallback[:, None], fixed.to(torch.float64), best_normal)
+    valid = valid_depth & (torch.isfinite(best_score) | fixed_valid)
+    best_normal = _face_camera(best_normal, ru, rv)
+    best_normal = torch.where(valid[:, None], best_normal, torch.zeros_like(best_normal))
+    return best_normal, valid
+
+
+def estimate_normals(depth: np.ndarray, K: np.ndarray, **kwargs) -> tuple[np.ndarray, np.ndarray]:
+    """numpy convenience for the data pipeline: :func:`normals_from_depth` without gradients.
+
+    Args:
+        depth: (H, W) float depth in metres, 0 = invalid.
+        K: (3, 3) intrinsics in pixels.
+        kwargs: as :func:`normals_from_depth` (e.g. ``window=9`` or ``adaptive=True``).
+    Returns:
+        normals (H, W, 3) float32 unit, camera frame, facing the camera, 0 where undefined; valid (H, W) bool.
+    """
+    if not isinstance(depth, np.ndarray) or depth.ndim != 2:
+        raise InputError(f"depth: expected an (H, W) numpy array, got {getattr(depth, 'shape', type(depth).__name__)}")
+    if depth.dtype.kind not in "fiu":
+        raise InputError(f"depth: expected a numeric array, got dtype {depth.dtype}")
+    K = np.asarray(K)
+    if K.shape != (3, 3):
+        raise InputError(f"K: expected shape (3, 3), got {K.shape}")
+    with torch.no_grad():
+        normals, valid = normals_from_depth(torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32)),
+                                            torch.from_numpy(K.astype(np.float64)), **kwargs)
+    return normals.permute(1, 2, 0).contiguous().numpy().astype(np.float32), valid.numpy()
+
+
+def normals_unfold_reference(depth: Tensor, K: Tensor, window: int = 9) -> Tensor:
+    """The release's unfold formulation, kept as the benchmark baseline and for equality tests.
+
+    For every pixel the k x k neighbours are unfolded into A (k*k, 3) of back-projected points (rows of
+    neighbours with depth outside (0, 10) m zeroed), ``n = (A^T A)^-1 A^T 1`` with the identity substituted
+    for ``(A^T A)^-1`` where ``det(A^T A) < 1e-5``, then normalised. The release's ``n`` points away from
+    the camera (``n . X = 1 > 0``); it is negated here to follow this project's convention (facing the
+    camera), and is computed at every pixel, valid or not, as the release does.
+
+    Args:
+        depth: (B, H, W) float metres; K: (B, 3, 3) or (3, 3).
+    Returns:
+        (B, 3, H, W) float32 unit normals facing the camera (zero where every neighbour is invalid).
+    """
+    depth, K, _ = _check_inputs(depth, K, window)
+    b, h, w = depth.shape
+    z = depth.to(torch.float32)
+    ru, rv = _rays(K, h, w, torch.float32, z.device)
+    valid = ((z > 0) & (z < 10)).to(torch.float32)
+    points = torch.stack([ru * z, rv * z, z], dim=1) * valid[:, None]
+    pad = window // 2
+    cols = F.unfold(points, window, padding=pad)  # (B, 3*k*k, H*W)
+    a = cols.view(b, 3, window * window, h * w).permute(0, 3, 2, 1)  # (B, HW, kk, 3)
+    ata = a.transpose(-1, -2) @ a
+    atb = a.sum(dim=-2, keepdim=True).transpose(-1, -2)  # A^T 1 over the (zeroed) rows
+    det = torch.linalg.det(ata)
+    eye = torch.eye(3, dtype=ata.dtype, device=ata.device).expand_as(ata)
+    ata_safe = torch.where((det < 1e-5)[..., None, None], eye, ata)
+    n = torch.linalg.solve(ata_safe, atb)[..., 0]
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return -n.permute(0, 2, 1).reshape(b, 3, h, w)

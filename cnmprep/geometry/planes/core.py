@@ -1,0 +1,354 @@
+"""Shared machinery of the plane segmenters: configuration, result type, input checks, noise model,
+plane fits, per-pixel assignment and connected components.
+
+Frames and units: everything is in the camera frame of :mod:`cnmprep.geometry.camera` (x right, y down,
+z forward), metres. A plane is a row ``(nx, ny, nz, d)`` with ``n . X = d``, ``n`` unit and facing the
+camera (``d < 0``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from cnmprep.errors import InputError, check_array
+
+REFERENCE_PIXELS = 640 * 480
+MAX_MERGE_ANGLE_DEG = 60.0  # PlaneRCNN's guard: segments more than 60 deg apart never merge
+
+
+@dataclass(frozen=True)
+class PlaneConfig:
+    """Settings of :func:`cnmprep.geometry.planes.segment_planes` (saved with the outputs they produce).
+
+    Sizes in pixels are given at 640x480 and scaled with the image: areas by ``H*W / (640*480)``, lengths
+    by its square root.
+    """
+
+    noise_coeff: float = 1.425e-3
+    """Axial depth noise model ``sigma(z) = noise_coeff * z**2`` (metres, z in metres; Kinect v1)."""
+    inlier_sigmas: float = 3.0
+    """A pixel is a plane inlier when its point-to-plane distance is below ``inlier_sigmas * sigma(z)
+    + inlier_floor_m``."""
+    inlier_floor_m: float = 0.005
+    """Constant part of the inlier distance threshold (metres): discretisation and model error."""
+    normal_angle_deg: float = 30.0
+    """A pixel is a plane inlier only if its local normal is within this angle of the plane normal."""
+    max_planes: int = 30
+    """At most this many planes are returned (the largest ones)."""
+    merge_angle_deg: float = 10.0
+    """Adjacent pieces merge only when their normals are within this angle (must be < 60 deg)."""
+    merge_rms_sigmas: float = 2.0
+    """...and the merged fit's RMS distance, in units of sigma(z), stays below this (or below 1.25x the
+    worse of the two separate fits, whichever is larger)."""
+    max_curvature: float = 0.5
+    """A region whose fitted quadric has a principal curvature above this (1/m, i.e. a radius under
+    2 m) and significantly so (see ``curvature_wald``) is curved, not planar."""
+    curvature_wald: float = 30.0
+    """Wald statistic (chi-square, 3 dof) above which the quadratic terms of a region are significant."""
+    min_area_px: float = 500.0
+    """PlaneRCNN cleaning: planes with fewer pixels (at 640x480) are dropped."""
+    min_valid_fraction: float = 0.5
+    """PlaneRCNN cleaning: planes whose mask has fewer valid-depth pixels than this fraction are dropped."""
+    min_width_px: float = 10.0
+    """PlaneRCNN cleaning: planes with area / bounding-box diagonal below this (pixels at 640x480)."""
+    fill_holes_px: float = 3.0
+    """Unlabelled pixels (holes, outliers) within this distance inside a plane's mask join it (pixels at
+    640x480, morphological closing); 0 disables."""
+    ransac_grid_step: float = 4.0
+    """``ransac``: hypotheses are found on every k-th pixel in both directions (k at 640x480)."""
+    ransac_hypotheses: int = 96
+    """``ransac``: hypotheses (point + its local normal) scored per extracted plane."""
+    ransac_score_points: int = 1500
+    """``ransac``: size of the random subsample the hypotheses are scored on."""
+    ransac_max_failures: int = 10
+    """``ransac``: stop after this many hypotheses that give no acceptable plane."""
+    grow_cell_px: float = 10.0
+    """``grow``: cell size in pixels at 640x480."""
+    grow_min_fill: float = 0.6
+    """``grow``: a cell is fitted only if this fraction of its pixels has valid depth and normal."""
+    grow_cell_sigmas: float = 2.0
+    """``grow``: a cell is planar when its plane-fit RMS is below ``grow_cell_sigmas * sigma(z)``
+    (plus the floor)."""
+    grow_angle_deg: float = 20.0
+    """``grow``: a cell joins a region when its normal is within this angle of the region's plane."""
+
+    def __post_init__(self) -> None:
+        positive = ("noise_coeff", "inlier_sigmas", "merge_rms_sigmas", "max_curvature", "curvature_wald",
+                    "ransac_grid_step", "grow_cell_px", "grow_cell_sigmas")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise InputError(f"PlaneConfig.{name}: expected > 0, got {getattr(self, name)}")
+        for name in ("inlier_floor_m", "min_area_px", "min_width_px", "fill_holes_px"):
+            if not getattr(self, name) >= 0:
+                raise InputError(f"PlaneConfig.{name}: expected >= 0, got {getattr(self, name)}")
+        for name in ("normal_angle_deg", "grow_angle_deg"):
+            if not 0 < getattr(self, name) < 90:
+                raise InputError(f"PlaneConfig.{name}: expected in (0, 90) degrees, got {getattr(self, name)}")
+        if not 0 < self.merge_angle_deg < MAX_MERGE_ANGLE_DEG:
+            raise InputError(f"PlaneConfig.merge_angle_deg: expected in (0, {MAX_MERGE_ANGLE_DEG}) degrees, "
+                             f"got {self.merge_angle_deg}")
+        for name in ("min_valid_fraction", "grow_min_fill"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise InputError(f"PlaneConfig.{name}: expected in [0, 1], got {getattr(self, name)}")
+        for name in ("max_planes", "ransac_hypotheses", "ransac_score_points", "ransac_max_failures"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise InputError(f"PlaneConfig.{name}: expected an integer >= 1, got {value!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-JSON form of the settings."""
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class PlaneSegmentation:
+    """Planes of one depth frame.
+
+    Attributes:
+        labels: (H, W) int32, 0 = not planar, planes 1..P numbered by decreasing area.
+        params: (P, 4) float64 rows ``(nx, ny, nz, d)``, ``n . X = d`` in the camera frame (metres),
+            ``n`` unit and facing the camera (``d < 0``); row i is plane i + 1.
+        residuals: (P,) float64 mean absolute point-to-plane distance (metres) over the plane's pixels
+            with valid depth.
+        stats: per-frame statistics: ``num_planes``, ``planar_coverage`` (fraction of valid-depth pixels
+            labelled planar), ``ms`` (wall time), and method-specific counters.
+        method: ``"ransac"`` or ``"grow"``.
+        config: the :class:`PlaneConfig` that produced it.
+    """
+
+    labels: np.ndarray
+    params: np.ndarray
+    residuals: np.ndarray
+    stats: dict[str, Any] = field(default_factory=dict)
+    method: str = "ransac"
+    config: PlaneConfig = field(default_factory=PlaneConfig)
+
+    @property
+    def num_planes(self) -> int:
+        return int(self.params.shape[0])
+
+
+@dataclass
+class Frame:
+    """Prepared inputs shared by the methods (internal).
+
+    ``points`` (H, W, 3) float32 camera-frame metres; ``normals`` (H, W, 3) float32; ``usable`` (H, W) bool
+    (valid depth and defined normal); ``depth_valid`` (H, W) bool; ``thresh`` (H, W) float32 inlier distance
+    in metres (0 where depth is invalid); ``area_scale`` = H*W / (640*480).
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    usable: np.ndarray
+    depth_valid: np.ndarray
+    thresh: np.ndarray
+    sigma: np.ndarray
+    area_scale: float
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.usable.shape
+
+    @property
+    def length_scale(self) -> float:
+        return float(np.sqrt(self.area_scale))
+
+
+def check_inputs(depth: np.ndarray, K: np.ndarray, normals: np.ndarray, valid: np.ndarray) -> None:
+    """Raise :class:`InputError` unless the inputs of ``segment_planes`` have the documented shapes."""
+    check_array("depth", depth, ndim=2, dtype_kind="fiu")
+    h, w = depth.shape
+    if h < 2 or w < 2:
+        raise InputError(f"depth: expected an image of at least 2x2 pixels, got shape {depth.shape}")
+    check_array("K", K, shape=(3, 3), dtype_kind="fiu")
+    k = np.asarray(K, dtype=np.float64)
+    if not np.all(np.isfinite(k)) or k[0, 0] <= 0 or k[1, 1] <= 0:
+        raise InputError(f"K: expected finite intrinsics with positive focal lengths, got {k.tolist()}")
+    check_array("normals", normals, shape=(h, w, 3), dtype_kind="f")
+    check_array("valid", valid, shape=(h, w), dtype_kind="b")
+
+
+def prepare_frame(depth: np.ndarray, K: np.ndarray, normals: np.ndarray, valid: np.ndarray,
+                  config: PlaneConfig) -> Frame:
+    """Back-project the depth and compute the per-pixel noise model (inputs already checked)."""
+    h, w = depth.shape
+    z = np.asarray(depth, dtype=np.float32)
+    depth_valid = np.isfinite(z) & (z > 0)
+    z = np.where(depth_valid, z, np.float32(0))
+    k = np.asarray(K, dtype=np.float64)
+    u = ((np.arange(w, dtype=np.float64) - k[0, 2]) / k[0, 0]).astype(np.float32)
+    v = ((np.arange(h, dtype=np.float64) - k[1, 2]) / k[1, 1]).astype(np.float32)
+    points = np.empty((h, w, 3), dtype=np.float32)
+    np.multiply(z, u[None, :], out=points[..., 0])
+    np.multiply(z, v[:, None], out=points[..., 1])
+    points[..., 2] = z
+    nrm = np.asarray(normals, dtype=np.float32)
+    finite_normals = np.isfinite(nrm).all(axis=-1)
+    usable = depth_valid & np.asarray(valid, dtype=bool) & finite_normals
+    nrm = np.where(usable[..., None], nrm, np.float32(0))
+    sigma = np.float32(config.noise_coeff) * z * z
+    thresh = np.float32(config.inlier_sigmas) * sigma + np.float32(config.inlier_floor_m)
+    thresh[~depth_valid] = 0
+    return Frame(points=points, normals=nrm, usable=usable, depth_valid=depth_valid, thresh=thresh,
+                 sigma=sigma, area_scale=h * w / REFERENCE_PIXELS)
+
+
+def orient_plane(normal: np.ndarray, d: float) -> tuple[np.ndarray, float]:
+    """Flip ``(n, d)`` so that the normal faces the camera (``d < 0``: the origin is on the side ``n``
+    points to)."""
+    if d > 0:
+        return -normal, -d
+    return normal, d
+
+
+def fit_plane(points: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
+    """Total least squares plane through ``points`` (N, 3) metres, optionally weighted (N,).
+
+    Returns ``(n (3,) float64 unit facing the camera, d, weighted mean squared distance)``.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if weights is None:
+        weights = np.ones(len(pts))
+    wsum = float(weights.sum())
+    centroid = weights @ pts / wsum
+    centred = pts - centroid
+    cov = (centred * weights[:, None]).T @ centred / wsum
+    return plane_from_moments(wsum, centroid * wsum, cov * wsum + np.outer(centroid, centroid) * wsum)
+
+
+def plane_from_moments(wsum: float, first: np.ndarray, second: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Plane from weighted moment sums: ``wsum = sum w``, ``first`` (3,) ``= sum w X``, ``second`` (3, 3)
+    ``= sum w X X^T`` (float64). Returns ``(n, d, weighted mean squared distance)``, n facing the camera."""
+    mean = first / wsum
+    cov = second / wsum - np.outer(mean, mean)
+    evals, evecs = np.linalg.eigh(cov)
+    n = evecs[:, 0]
+    n, d = orient_plane(n, float(n @ mean))
+    return n, d, max(float(evals[0]), 0.0)
+
+
+def planes_from_moments(wsum: np.ndarray, first: np.ndarray, second: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vectorised :func:`plane_from_moments`: (G,), (G, 3), (G, 3, 3) -> normals (G, 3), d (G,), mse (G,).
+
+    Groups with ``wsum <= 0`` give a zero normal, d = 0 and mse = inf.
+    """
+    ok = wsum > 0
+    safe = np.where(ok, wsum, 1.0)
+    mean = first / safe[:, None]
+    cov = second / safe[:, None, None] - mean[:, :, None] * mean[:, None, :]
+    cov[~ok] = np.eye(3)
+    evals, evecs = np.linalg.eigh(cov)
+    n = evecs[:, :, 0]
+    d = np.einsum("gi,gi->g", n, mean)
+    flip = d > 0
+    n[flip] *= -1
+    d[flip] *= -1
+    mse = np.maximum(evals[:, 0], 0.0)
+    n[~ok] = 0
+    d[~ok] = 0
+    mse[~ok] = np.inf
+    return n, d, mse
+
+
+def assign_pixels(points: np.ndarray, normals: np.ndarray, thresh: np.ndarray, planes: np.ndarray,
+                  cos_max_angle: float) -> np.ndarray:
+    """Label each point with the plane it is an inlier of (nearest in units of its threshold).
+
+    Args:
+        points: (N, 3) float32 metres; normals: (N, 3) float32 unit; thresh: (N,) float32 metres.
+        planes: (P, 4) plane rows; cos_max_angle: cosine of the normal-consistency angle.
+    Returns:
+        (N,) int32: 0 = inlier of no plane, else 1 + index into ``planes``.
+    """
+    if len(planes) == 0 or len(points) == 0:
+        return np.zeros(len(points), dtype=np.int32)
+    n = planes[:, :3].astype(np.float32)
+    d = planes[:, 3].astype(np.float32)
+    labels = np.zeros(len(points), dtype=np.int32)
+    chunk = 65536
+    for start in range(0, len(points), chunk):
+        stop = start + chunk
+        dist = points[start:stop] @ n.T
+        dist -= d
+        np.abs(dist, out=dist)
+        dist /= thresh[start:stop, None]
+        agree = normals[start:stop] @ n.T
+        dist[agree < cos_max_angle] = np.inf
+        best = np.argmin(dist, axis=1)
+        best_dist = np.take_along_axis(dist, best[:, None], axis=1)[:, 0]
+        labels[start:stop] = np.where(best_dist <= 1.0, best + 1, 0)
+    return labels
+
+
+def label_bounding_boxes(labels: np.ndarray, num_labels: int) -> np.ndarray:
+    """(num_labels + 1, 4) int64 rows ``(row0, row1, col0, col1)`` (half open) of each label of an
+    (H, W) int label image; labels absent give an empty box (0, 0, 0, 0)."""
+    h, w = labels.shape
+    rows = np.bincount((labels * h + np.arange(h)[:, None]).ravel(), minlength=(num_labels + 1) * h)
+    cols = np.bincount((labels * w + np.arange(w)[None, :]).ravel(), minlength=(num_labels + 1) * w)
+    rows = rows.reshape(num_labels + 1, h) > 0
+    cols = cols.reshape(num_labels + 1, w) > 0
+    boxes = np.zeros((num_labels + 1, 4), dtype=np.int64)
+    present = rows.any(axis=1)
+    boxes[present, 0] = np.argmax(rows[present], axis=1)
+    boxes[present, 1] = h - np.argmax(rows[present, ::-1], axis=1)
+    boxes[present, 2] = np.argmax(cols[present], axis=1)
+    boxes[present, 3] = w - np.argmax(cols[present, ::-1], axis=1)
+    return boxes
+
+
+def split_components(labels: np.ndarray, num_labels: int, min_pixels: int) -> tuple[np.ndarray, np.ndarray]:
+    """Split every label of an (H, W) int32 image into its 8-connected components.
+
+    Components under ``min_pixels`` become 0. Returns ``(new labels (H, W) int32 numbered 1..M,
+    parent (M,) int64 = the input label each component came from)``.
+    """
+    out = np.zeros_like(labels, dtype=np.int32)
+    parents: list[int] = []
+    boxes = label_bounding_boxes(labels, num_labels)
+    next_id = 1
+    for label in range(1, num_labels + 1):
+        r0, r1, c0, c1 = boxes[label]
+        if r1 <= r0:
+            continue
+        crop = labels[r0:r1, c0:c1] == label
+        count, comp, stats, _ = cv2.connectedComponentsWithStats(crop.view(np.uint8), connectivity=8)
+        keep = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= min_pixels) + 1
+        if len(keep) == 0:
+            continue
+        remap = np.zeros(count, dtype=np.int32)
+        remap[keep] = np.arange(next_id, next_id + len(keep), dtype=np.int32)
+        out_crop = out[r0:r1, c0:c1]
+        np.copyto(out_crop, remap[comp], where=crop)
+        parents.extend([label] * len(keep))
+        next_id += len(keep)
+    return out, np.asarray(parents, dtype=np.int64)
+
+
+def label_moments(labels: np.ndarray, points: np.ndarray, weights: np.ndarray, num_labels: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted moment sums of the points of each label.
+
+    Args:
+        labels: (N,) int in 0..num_labels (0 ignored); points: (N, 3) metres; weights: (N,).
+    Returns:
+        ``count (L,), wsum (L,), first (L, 3), second (L, 3, 3)`` float64 for labels 1..L.
+    """
+    size = num_labels + 1
+    count = np.bincount(labels, minlength=size)[1:].astype(np.float64)
+    wsum = np.bincount(labels, weights=weights, minlength=size)[1:]
+    first = np.empty((num_labels, 3))
+    second = np.empty((num_labels, 3, 3))
+    pts = points.astype(np.float64)
+    for i in range(3):
+        wi = weights * pts[:, i]
+        first[:, i] = np.bincount(labels, weights=wi, minlength=size)[1:]
+        for j in range(i, 3):
+            second[:, i, j] = second[:, j, i] = np.bincount(labels, weights=wi * pts[:, j], minlength=size)[1:]
+    return count, wsum, first, second

@@ -1,0 +1,83 @@
+"""``ransac``: sequential RANSAC on a pixel grid with point + normal hypotheses scored in one batch.
+
+Each round samples hypotheses (a remaining grid point and its local normal), scores all of them at once
+on a random subsample of the remaining points (inlier: distance below the depth-dependent threshold AND
+normal within ``normal_angle_deg``), refines the best one by least squares on all its remaining inliers,
+splits the inliers into connected components on the grid and keeps each large, non-curved component as a
+candidate plane. The candidates then go through :func:`cnmprep.geometry.planes.cleaning.finalize`.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from cnmprep.geometry.planes.cleaning import is_curved
+from cnmprep.geometry.planes.core import Frame, PlaneConfig, fit_plane
+
+REFINE_ITERATIONS = 2
+
+
+def grid_step(frame: Frame, config: PlaneConfig) -> int:
+    """Grid step in pixels at this resolution (``ransac_grid_step`` is given at 640x480)."""
+    return max(1, round(config.ransac_grid_step * frame.length_scale))
+
+
+def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator, stats: dict) -> np.ndarray:
+    """Candidate planes of a frame by sequential RANSAC.
+
+    Returns:
+        (C, 4) float64 plane rows ``(nx, ny, nz, d)``, camera frame, metres, ``d < 0``, in extraction order.
+    """
+    step = grid_step(frame, config)
+    points = frame.points[::step, ::step]
+    gh, gw = points.shape[:2]
+    points = points.reshape(-1, 3)
+    normals = frame.normals[::step, ::step].reshape(-1, 3)
+    thresh = frame.thresh[::step, ::step].ravel()
+    weights = (config.inlier_sigmas / np.maximum(thresh.astype(np.float64), 1e-6)) ** 2
+    remaining = frame.usable[::step, ::step].ravel().copy()
+    min_support = max(3, int(config.min_area_px * frame.area_scale / (step * step)))
+    cos_normal = np.float32(np.cos(np.deg2rad(config.normal_angle_deg)))
+    candidates: list[np.ndarray] = []
+    failures = rounds = 0
+    while len(candidates) < 2 * config.max_planes and failures < config.ransac_max_failures:
+        index = np.flatnonzero(remaining)
+        if len(index) < min_support:
+            break
+        rounds += 1
+        seeds = rng.choice(index, size=min(len(index), config.ransac_hypotheses), replace=False)
+        sample = rng.choice(index, size=min(len(index), config.ransac_score_points), replace=False)
+        hyp_n = normals[seeds]
+        hyp_d = np.einsum("hi,hi->h", hyp_n, points[seeds])
+        dist = points[sample] @ hyp_n.T
+        dist -= hyp_d
+        inlier = (np.abs(dist) <= thresh[sample, None]) & (normals[sample] @ hyp_n.T >= cos_normal)
+        best = int(np.argmax(inlier.sum(axis=0)))
+        n, d = hyp_n[best].astype(np.float64), float(hyp_d[best])
+        pts, nrm, thr = points[index], normals[index], thresh[index]
+        for _ in range(REFINE_ITERATIONS + 1):
+            members = (np.abs(pts @ n - d) <= thr) & (nrm @ n >= cos_normal)
+            if members.sum() < 3:
+                break
+            n, d, _ = fit_plane(pts[members], weights[index[members]])
+        member_index = index[members]
+        remaining[member_index] = False
+        if len(member_index) < min_support:
+            failures += 1
+            continue
+        mask = np.zeros(gh * gw, dtype=np.uint8)
+        mask[member_index] = 1
+        count, comp, comp_stats, _ = cv2.connectedComponentsWithStats(mask.reshape(gh, gw), connectivity=8)
+        comp = comp.ravel()
+        found = False
+        for c in np.flatnonzero(comp_stats[1:, cv2.CC_STAT_AREA] >= min_support) + 1:
+            part = member_index[comp[member_index] == c]
+            cn, cd, _ = fit_plane(points[part], weights[part])
+            if is_curved(points[part], weights[part], cn, config):
+                continue
+            candidates.append(np.array([*cn, cd]))
+            found = True
+        failures += not found
+    stats["ransac_rounds"] = rounds
+    return np.array(candidates, dtype=np.float64).reshape(-1, 4)

@@ -1,0 +1,260 @@
+"""Synthetic RGB-D sequences: a room, a handheld-like trajectory, Kinect-like depth and exact ground truth."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import cv2
+import numpy as np
+
+from cnmprep.errors import InputError
+from cnmprep.geometry.camera import intrinsics_matrix, invalid_pose, scale_intrinsics
+from cnmprep.synth.scene import GTPlane, RenderResult, Room
+
+SEVENSCENES_K = intrinsics_matrix(585.0, 585.0, 320.0, 240.0)  # at 640 x 480
+SCANNET_K_COLOR = intrinsics_matrix(1170.187988, 1170.187988, 647.75, 483.75)  # at 1296 x 968
+FPS = 30.0
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """Settings of one synthetic sequence (every field is saved with what it produces).
+
+    Attributes:
+        seed: room layout, texture, trajectory and noise all derive from it.
+        num_frames: number of frames (>= 1).
+        width, height: depth-camera image size in pixels (also the size of ``color`` in a frame).
+        noise: Kinect-like depth noise and holes, and colour sensor noise; False gives exact depth.
+        fx, fy, cx, cy: depth-camera intrinsics in pixels; None = the 7-Scenes default camera
+            (585, 585, 320, 240 at 640 x 480) scaled exactly to ``width`` x ``height``.
+        color_width, color_height: size of the separate colour camera of the ScanNet layouts.
+        max_range: metres; depth (and ground-truth depth) beyond it is 0, like a sensor's range limit.
+        depth_noise_coeff: axial noise sigma = coeff * z^2 (metres), Kinect v1's 1.425e-3.
+        hole_fraction: fraction of pixels dropped in random blobs (before grazing-angle dropouts).
+        grazing_cos: pixels whose |cos(incidence)| is below this get no depth.
+        invalid_pose_frames: frame ids whose pose is lost (all NaN in the sequence and in written layouts).
+        step_scale: multiplies the camera speed (1.0: about 0.2 m between frames 10 apart).
+    """
+
+    seed: int = 0
+    num_frames: int = 30
+    width: int = 640
+    height: int = 480
+    noise: bool = True
+    fx: float | None = None
+    fy: float | None = None
+    cx: float | None = None
+    cy: float | None = None
+    color_width: int = 1296
+    color_height: int = 968
+    max_range: float = 4.5
+    depth_noise_coeff: float = 1.425e-3
+    hole_fraction: float = 0.03
+    grazing_cos: float = 0.08
+    invalid_pose_frames: tuple[int, ...] = ()
+    step_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.num_frames < 1:
+            raise InputError(f"num_frames must be >= 1, got {self.num_frames}")
+        if min(self.width, self.height, self.color_width, self.color_height) < 8:
+            raise InputError(f"image sizes must be at least 8 px, got depth {self.width}x{self.height}, "
+                             f"colour {self.color_width}x{self.color_height}")
+        if self.max_range <= 0 or self.depth_noise_coeff < 0 or not 0 <= self.hole_fraction < 1:
+            raise InputError(f"expected max_range > 0, depth_noise_coeff >= 0, 0 <= hole_fraction < 1, got "
+                             f"{self.max_range}, {self.depth_noise_coeff}, {self.hole_fraction}")
+        intrinsics = (self.fx, self.fy, self.cx, self.cy)
+        if any(v is None for v in intrinsics) and not all(v is None for v in intrinsics):
+            raise InputError(f"give all of fx, fy, cx, cy or none, got {intrinsics}")
+        object.__setattr__(self, "invalid_pose_frames", tuple(int(i) for i in self.invalid_pose_frames))
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) float64 depth-camera intrinsics at ``width`` x ``height``."""
+        if self.fx is None:
+            return scale_intrinsics(SEVENSCENES_K, (640, 480), (self.width, self.height))
+        return intrinsics_matrix(self.fx, self.fy, self.cx, self.cy)
+
+    @property
+    def K_color(self) -> np.ndarray:
+        """(3, 3) float64 intrinsics of the ScanNet-like colour camera at ``color_width`` x ``color_height``."""
+        return scale_intrinsics(SCANNET_K_COLOR, (1296, 968), (self.color_width, self.color_height))
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out["invalid_pose_frames"] = list(self.invalid_pose_frames)
+        return out
+
+
+@dataclass
+class SynthFrame:
+    """One synthetic frame. Sizes (H, W) = (config.height, config.width).
+
+    Attributes:
+        frame_id: index in the sequence.
+        color: (H, W, 3) uint8 RGB seen by the depth camera (procedural texture, shading, sensor noise).
+        depth: (H, W) float32 metres, Kinect-like (noise, holes, range limit), 0 = invalid.
+        depth_gt: (H, W) float32 exact z depth in metres, 0 where no hit or beyond ``max_range``.
+        normal_gt: (H, W, 3) float32 exact unit normals in the camera frame facing the camera, 0 where no hit.
+        plane_id: (H, W) int32 plane instance id (global per scene), 0 = curved surface or no hit.
+        curved_mask: (H, W) bool, pixels on spheres and cylinders.
+        cam_to_world: (4, 4) float64 pose as a dataset would record it: all NaN for an invalid-pose frame.
+        true_cam_to_world: (4, 4) float64 pose the frame was rendered from (always finite).
+        timestamp: seconds (frame_id / 30).
+    """
+
+    frame_id: int
+    color: np.ndarray
+    depth: np.ndarray
+    depth_gt: np.ndarray
+    normal_gt: np.ndarray
+    plane_id: np.ndarray
+    curved_mask: np.ndarray
+    cam_to_world: np.ndarray
+    true_cam_to_world: np.ndarray
+    timestamp: float
+
+    @property
+    def pose_valid(self) -> bool:
+        return bool(np.all(np.isfinite(self.cam_to_world)))
+
+
+@dataclass
+class SynthSequence:
+    """A generated sequence with its scene, so more views (e.g. the colour camera) can be rendered.
+
+    Attributes:
+        config: the settings that produced it.
+        K: (3, 3) float64 depth-camera intrinsics.
+        frames: the frames in order.
+        planes: ground-truth planes of the scene (ids as in ``SynthFrame.plane_id``).
+        room: the scene; ``room.render(pose, K, w, h)`` renders any view.
+    """
+
+    config: SynthConfig
+    K: np.ndarray
+    frames: list[SynthFrame]
+    planes: list[GTPlane]
+    room: Room = field(repr=False)
+
+    @property
+    def K_color(self) -> np.ndarray:
+        return self.config.K_color
+
+    def plane(self, plane_id: int) -> GTPlane:
+        """The ground-truth plane with the given id."""
+        for p in self.planes:
+            if p.id == plane_id:
+                return p
+        raise InputError(f"plane id {plane_id} not in 1..{len(self.planes)}")
+
+    def render_color_camera(self, index: int) -> np.ndarray:
+        """(color_height, color_width, 3) uint8 RGB of frame ``index`` seen by the separate colour camera
+        (same pose, intrinsics ``K_color``); noise-free."""
+        if not 0 <= index < len(self.frames):
+            raise InputError(f"frame index must be in 0..{len(self.frames) - 1}, got {index}")
+        cfg = self.config
+        view = self.room.render(self.frames[index].true_cam_to_world, cfg.K_color, cfg.color_width,
+                                cfg.color_height)
+        return view.color
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarray:
+    """(4, 4) float64 camera-to-world of an OpenCV camera at ``eye`` looking at ``target`` (world z up).
+
+    Args:
+        eye, target: (3,) world points in metres (not vertically aligned).
+        roll: rotation about the viewing axis in radians.
+    """
+    forward = np.asarray(target, np.float64) - np.asarray(eye, np.float64)
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, np.array([0.0, 0.0, 1.0]))
+    if np.linalg.norm(right) < 1e-9:
+        raise InputError("look_at: the viewing direction is vertical; no unique camera frame")
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    c, s = np.cos(roll), np.sin(roll)
+    right, down = c * right + s * down, -s * right + c * down
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, forward, eye
+    return pose
+
+
+def trajectory(room_size: np.ndarray, num_frames: int, seed: int, step_scale: float = 1.0) -> np.ndarray:
+    """(N, 4, 4) float64 smooth handheld-like camera-to-world poses inside the room, looking outwards.
+
+    The camera wanders in the central part of the floor plan at 1.25-1.6 m height while panning slowly
+    (about 1 degree per frame) with a slight downward pitch and a small roll; 10 frames apart it moves
+    typically 0.1-0.3 m, like ScanNet's handheld captures.
+    """
+    rng = np.random.default_rng([int(seed), 91])
+    lx, ly, _ = room_size
+    centre = np.array([lx / 2, ly / 2])
+    amp = np.array([lx / 2 - 1.5, ly / 2 - 1.5]) * rng.uniform(0.7, 1.0, 2)
+    phase = rng.uniform(0, 2 * np.pi, 6)
+    frames = np.arange(num_frames, dtype=np.float64) * step_scale
+    w_pos = 0.035
+    x = centre[0] + amp[0] * np.sin(w_pos * frames + phase[0])
+    y = centre[1] + amp[1] * np.sin(0.8 * w_pos * frames + phase[1])
+    z = 1.42 + 0.12 * np.sin(0.6 * w_pos * frames + phase[2])
+    yaw = rng.uniform(0, 2 * np.pi) + 0.016 * frames + 0.25 * np.sin(0.02 * frames + phase[3])
+    pitch = -0.28 + 0.12 * np.sin(0.03 * frames + phase[4])
+    roll = 0.04 * np.sin(0.05 * frames + phase[5])
+    poses = np.empty((num_frames, 4, 4))
+    for i in range(num_frames):
+        eye = np.array([x[i], y[i], z[i]])
+        direction = np.array([np.cos(yaw[i]) * np.cos(pitch[i]), np.sin(yaw[i]) * np.cos(pitch[i]),
+                              np.sin(pitch[i])])
+        poses[i] = look_at(eye, eye + direction, roll[i])
+    return poses
+
+
+def kinect_depth(depth_gt: np.ndarray, cos_incidence: np.ndarray, config: SynthConfig,
+                 rng: np.random.Generator) -> np.ndarray:
+    """(H, W) float32 noisy sensor depth from exact depth: Gaussian axial noise of sigma
+    ``coeff * z^2``, blob holes covering ``hole_fraction`` of the image, grazing-angle dropouts, 0 = invalid.
+    """
+    h, w = depth_gt.shape
+    sigma = np.float32(config.depth_noise_coeff) * depth_gt * depth_gt
+    depth = depth_gt + rng.standard_normal((h, w), dtype=np.float32) * sigma
+    blobs = cv2.resize(rng.random((max(2, h // 24), max(2, w // 24))).astype(np.float32), (w, h),
+                       interpolation=cv2.INTER_CUBIC)
+    holes = blobs < np.quantile(blobs, config.hole_fraction) if config.hole_fraction > 0 else np.zeros((h, w), bool)
+    holes |= cos_incidence < config.grazing_cos
+    depth[holes | (depth_gt <= 0)] = 0.0
+    return np.clip(depth, 0.0, None).astype(np.float32)
+
+
+def _render_frame(room: Room, config: SynthConfig, K: np.ndarray, frame_id: int,
+                  pose: np.ndarray) -> SynthFrame:
+    view: RenderResult = room.render(pose, K, config.width, config.height)
+    beyond = view.depth > config.max_range
+    depth_gt = np.where(beyond, 0.0, view.depth).astype(np.float32)
+    color = view.color
+    depth = depth_gt.copy()
+    if config.noise:
+        rng = np.random.default_rng([int(config.seed), int(frame_id), 5])
+        depth = kinect_depth(depth_gt, view.cos_incidence, config, rng)
+        noisy = color + np.rint(rng.standard_normal(color.shape, dtype=np.float32) * np.float32(2.0))
+        color = np.clip(noisy, 0, 255).astype(np.uint8)
+    recorded = invalid_pose() if frame_id in config.invalid_pose_frames else pose.copy()
+    return SynthFrame(frame_id=frame_id, color=color, depth=depth, depth_gt=depth_gt, normal_gt=view.normal,
+                      plane_id=view.plane_id, curved_mask=view.curved_mask, cam_to_world=recorded,
+                      true_cam_to_world=pose.copy(), timestamp=frame_id / FPS)
+
+
+def generate_sequence(config: SynthConfig) -> SynthSequence:
+    """Render a whole synthetic sequence in memory (deterministic under ``config.seed``).
+
+    Args:
+        config: :class:`SynthConfig`.
+    Returns:
+        :class:`SynthSequence` with ``num_frames`` frames at ``width`` x ``height``.
+    """
+    if not isinstance(config, SynthConfig):
+        raise InputError(f"config: expected SynthConfig, got {type(config).__name__}")
+    room = Room(config.seed)
+    K = config.K
+    poses = trajectory(room.size, config.num_frames, config.seed, config.step_scale)
+    frames = [_render_frame(room, config, K, i, poses[i]) for i in range(config.num_frames)]
+    return SynthSequence(config=config, K=K, frames=frames, planes=list(room.planes), room=room)

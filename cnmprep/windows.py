@@ -1,0 +1,502 @@
+"""Frame windows: a reference frame and its source frames, filtered, written as JSON Lines.
+
+A window is a reference frame id and the ids of its sources. With a middle reference the sources are, in
+this order, ``[ref + interval, ref - interval, ref + 2 interval, ref - 2 interval, ...]`` (the release's
+2-view evaluation: source 1 is the frame ``interval`` after the reference, source 2 the one before); with a
+last reference they are ``[ref - interval, ref - 2 interval, ...]``. Ids are the shard's ``frame_id`` values
+(or list positions for splits with ``units="position"``, see :mod:`cnmprep.splits`).
+
+Every candidate window that is dropped is counted under exactly one reason, the first that applies, in
+the order of :data:`FILTERS`: a frame missing from the shard, a frame with an invalid pose, a reference
+depth valid fraction below ``min_valid_depth``, a source closer than ``min_motion`` or farther than
+``max_motion`` from the reference (DeepVideoMVS pose distance, :func:`cnmprep.geometry.camera.pose_distance`).
+
+Output (``docs/windows.md``): one JSON object per line, ``{"scan", "shard", "ref", "sources", "split",
+"ref_valid_depth", "motion"}``, sorted by scan name then reference id; the settings and counters go to the
+side file ``<output stem>.settings.json``, written last, which marks the output complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cnmprep import __version__
+from cnmprep.errors import InputError, ShardError, check_array
+from cnmprep.shards import atomic_replace, file_sha256, open_shard, temporary_path
+from cnmprep.splits import Split, all_scans
+
+WINDOWS_FORMAT = "cnmprep-windows"
+WINDOWS_FORMAT_VERSION = 1
+#: Reasons a candidate window is dropped, in the order they are tested (each window counts under one).
+FILTERS = ("missing_frames", "invalid_pose", "low_valid_depth", "too_little_motion", "too_much_motion")
+REFERENCES = ("middle", "last")
+
+
+@dataclass(frozen=True)
+class WindowConfig:
+    """How windows are formed and filtered.
+
+    Attributes:
+        interval: frames (ids, or positions) between consecutive views; paper: 10.
+        views: frames per window including the reference; 3, 5 or 7 for a middle reference (odd), any >= 2
+            for a last reference. Paper: 3.
+        reference: ``"middle"`` (paper) or ``"last"``.
+        stride: reference candidates are the frame ids (positions) divisible by ``stride``; None takes the
+            split's ``ref_step`` (3 for the 7-Scenes protocol) or 1. Not applied to explicit frame lists.
+        min_valid_depth: minimum fraction (0..1) of reference depth pixels that are valid (non-zero).
+        min_motion: minimum pose distance (metres-like, DeepVideoMVS) between the reference and every source.
+        max_motion: maximum pose distance between the reference and every source; None = no limit.
+    """
+
+    interval: int = 10
+    views: int = 3
+    reference: str = "middle"
+    stride: int | None = None
+    min_valid_depth: float = 0.0
+    min_motion: float = 0.0
+    max_motion: float | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.interval, int) or self.interval < 1:
+            raise InputError(f"interval: expected an integer >= 1, got {self.interval!r}")
+        if self.reference not in REFERENCES:
+            raise InputError(f"reference: expected one of {REFERENCES}, got {self.reference!r}")
+        if not isinstance(self.views, int) or self.views < 2:
+            raise InputError(f"views: expected an integer >= 2, got {self.views!r}")
+        if self.reference == "middle" and self.views % 2 == 0:
+            raise InputError(f"views: a middle reference needs an odd number of views (3, 5, 7), got {self.views}")
+        if self.stride is not None and (not isinstance(self.stride, int) or self.stride < 1):
+            raise InputError(f"stride: expected an integer >= 1 or None, got {self.stride!r}")
+        if not 0.0 <= self.min_valid_depth <= 1.0:
+            raise InputError(f"min_valid_depth: expected a fraction in [0, 1], got {self.min_valid_depth}")
+        if not self.min_motion >= 0.0:
+            raise InputError(f"min_motion: expected >= 0, got {self.min_motion}")
+        if self.max_motion is not None and not self.max_motion >= self.min_motion:
+            raise InputError(f"max_motion: expected >= min_motion ({self.min_motion}), got {self.max_motion}")
+
+    def source_offsets(self) -> tuple[int, ...]:
+        """Offsets of the sources from the reference, in source order (see the module docstring)."""
+        if self.reference == "middle":
+            out: list[int] = []
+            for k in range(1, (self.views - 1) // 2 + 1):
+                out += [k * self.interval, -k * self.interval]
+            return tuple(out)
+        return tuple(-k * self.interval for k in range(1, self.views))
+
+
+@dataclass
+class FrameTable:
+    """Per-frame metadata of one shard, all that window generation needs.
+
+    Attributes:
+        scan: scan name. shard: path of the shard file.
+        frame_ids: (N,) int64 unique source frame ids; the table is kept sorted by them.
+        cam_to_world: (N, 4, 4) float64 camera-to-world poses, all NaN where invalid.
+        pose_valid: (N,) bool.
+        valid_depth: (N,) float64 fraction of depth pixels that are valid (non-zero), in [0, 1].
+    """
+
+    scan: str
+    shard: str
+    frame_ids: np.ndarray
+    cam_to_world: np.ndarray
+    pose_valid: np.ndarray
+    valid_depth: np.ndarray
+
+    def __post_init__(self) -> None:
+        check_array("frame_ids", self.frame_ids, ndim=1, dtype_kind="iu")
+        n = len(self.frame_ids)
+        check_array("cam_to_world", self.cam_to_world, shape=(n, 4, 4), dtype_kind="f")
+        check_array("pose_valid", self.pose_valid, shape=(n,), dtype_kind="b")
+        check_array("valid_depth", self.valid_depth, shape=(n,), dtype_kind="f")
+        order = np.argsort(self.frame_ids, kind="stable")
+        self.frame_ids = np.asarray(self.frame_ids, dtype=np.int64)[order]
+        if n > 1 and np.any(np.diff(self.frame_ids) == 0):
+            raise InputError(f"{self.shard}: frame ids are not unique")
+        self.cam_to_world = np.asarray(self.cam_to_world, dtype=np.float64)[order]
+        # A pose flagged valid must also be finite: never trust the flag alone.
+        self.pose_valid = np.asarray(self.pose_valid, dtype=bool)[order] & np.all(
+            np.isfinite(self.cam_to_world), axis=(1, 2))
+        self.valid_depth = np.asarray(self.valid_depth, dtype=np.float64)[order]
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+
+@dataclass
+class ScanWindows:
+    """The kept windows of one scan and the counters of its candidates.
+
+    Attributes:
+        scan, shard: as in the :class:`FrameTable`.
+        refs: (M,) int64 reference frame ids, ascending.
+        sources: (M, S) int64 source frame ids in source order.
+        motion: (M, S) float64 pose distance from the reference to each source.
+        ref_valid_depth: (M,) float64 valid depth fraction of the reference.
+        counters: ``candidates``, one entry per :data:`FILTERS` reason, ``kept``.
+    """
+
+    scan: str
+    shard: str
+    refs: np.ndarray
+    sources: np.ndarray
+    motion: np.ndarray
+    ref_valid_depth: np.ndarray
+    counters: dict[str, int] = field(default_factory=dict)
+
+
+def empty_counters() -> dict[str, int]:
+    """A counter dict with every key at zero: ``candidates``, each reason of :data:`FILTERS`, ``kept``."""
+    return {"candidates": 0, **{k: 0 for k in FILTERS}, "kept": 0}
+
+
+def frame_valid_depth_fraction(depth: np.ndarray) -> float:
+    """Fraction of pixels of an (H, W) depth map (metres, 0 = invalid) that are valid (finite and > 0)."""
+    check_array("depth", depth, ndim=2, dtype_kind="fiu")
+    if depth.size == 0:
+        raise InputError("depth: expected a non-empty image, got shape (0, ...)")
+    valid = np.isfinite(depth) & (depth > 0) if depth.dtype.kind == "f" else depth > 0
+    return float(np.count_nonzero(valid)) / depth.size
+
+
+def read_frame_table(shard_path: str | Path, progress=None) -> FrameTable:
+    """Read one shard's frame ids, poses and per-frame valid depth fraction (depth is decoded frame by frame).
+
+    Args:
+        shard_path: a complete shard file.
+        progress: optional callable receiving the number of frames just read (for progress bars).
+    Raises:
+        ShardError: the file is not a complete, readable shard.
+    """
+    shard = open_shard(shard_path)
+    try:
+        valid = np.empty(len(shard), dtype=np.float64)
+        for i in range(len(shard)):
+            valid[i] = frame_valid_depth_fraction(shard.read(i, fields=("depth",))["depth"])
+            if progress is not None:
+                progress(1)
+        return FrameTable(scan=shard.scan, shard=str(shard.path), frame_ids=shard.frame_ids,
+                          cam_to_world=shard.cam_to_world, pose_valid=shard.pose_valid, valid_depth=valid)
+    except (OSError, KeyError, ValueError) as exc:
+        raise ShardError(shard_path, f"cannot read frames: {exc}") from exc
+    finally:
+        shard.close()
+
+
+@dataclass(frozen=True)
+class FrameTableTask:
+    """The per-scan work of ``make-windows``: read one shard's :class:`FrameTable`."""
+
+    scan: str
+    source: str
+
+
+def frame_table_job(task: FrameTableTask) -> dict:
+    """Job function for :func:`pipelines.runner.run_scan_tasks`: ``{"scan", "status", "frames", "table"}``."""
+    from pipelines.runner import report_frames  # progress hook of the pipeline; a no-op outside a run
+
+    start = time.perf_counter()
+    table = read_frame_table(task.source, progress=report_frames)
+    return {"scan": task.scan, "status": "ok", "frames": len(table), "table": table,
+            "invalid_poses": int((~table.pose_valid).sum()), "seconds": time.perf_counter() - start}
+
+
+def _lookup(frame_ids: np.ndarray, wanted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions of ``wanted`` ids in sorted ``frame_ids`` and whether each is present."""
+    if len(frame_ids) == 0:
+        return np.zeros(wanted.shape, dtype=np.int64), np.zeros(wanted.shape, dtype=bool)
+    pos = np.clip(np.searchsorted(frame_ids, wanted), 0, len(frame_ids) - 1)
+    return pos, frame_ids[pos] == wanted
+
+
+def pose_distances(cam_to_world: np.ndarray, ref_pos: np.ndarray, src_pos: np.ndarray) -> np.ndarray:
+    """Vectorised :func:`~cnmprep.geometry.camera.pose_distance` between reference and source frames.
+
+    Args:
+        cam_to_world: (N, 4, 4) float64 valid poses.
+        ref_pos: (M,) positions of the references; src_pos: (M, S) positions of their sources.
+    Returns:
+        (M, S) float64 ``sqrt(|t|^2 + r^2)`` of ``inv(src) @ ref`` with ``r = sqrt(2 (1 - tr(R) / 3))``.
+    """
+    check_array("cam_to_world", cam_to_world, shape=(None, 4, 4), dtype_kind="f")
+    if len(ref_pos) == 0:
+        return np.zeros((0, src_pos.shape[1] if src_pos.ndim == 2 else 0))
+    rel = np.linalg.inv(cam_to_world[src_pos]) @ cam_to_world[ref_pos][:, None]
+    t = rel[..., :3, 3]
+    trace = np.trace(rel[..., :3, :3], axis1=-2, axis2=-1)
+    r2 = np.maximum(0.0, 2.0 * (1.0 - trace / 3.0))
+    return np.sqrt(np.einsum("...i,...i->...", t, t) + r2)
+
+
+def windows_for_table(table: FrameTable, config: WindowConfig, split: Split | None = None) -> ScanWindows:
+    """Candidate windows of one scan, filtered, with counters.
+
+    Candidates: the explicit reference frames of a frame-list split, else every frame id (or list position
+    for ``split.units == "position"``) divisible by the stride. Sources at ``ref + offset`` for the offsets
+    of :meth:`WindowConfig.source_offsets`.
+    """
+    split = split or all_scans()
+    if not isinstance(table, FrameTable):
+        raise InputError(f"table: expected a FrameTable, got {type(table).__name__}")
+    ids = table.frame_ids
+    n = len(ids)
+    offsets = np.asarray(config.source_offsets(), dtype=np.int64)
+    step = config.stride or split.ref_step or 1
+    counters = empty_counters()
+    num_sources = len(offsets)
+    if n == 0:
+        candidates = len(split.frames.get(table.scan, ())) if split.frames is not None else 0
+        counters["candidates"] = counters["missing_frames"] = candidates
+        empty = np.zeros((0, num_sources))
+        return ScanWindows(scan=table.scan, shard=table.shard, refs=np.zeros(0, np.int64),
+                           sources=empty.astype(np.int64), motion=empty, ref_valid_depth=np.zeros(0),
+                           counters=counters)
+    if split.units == "position":
+        ref_pos = np.arange(0, n, step, dtype=np.int64)
+        ref_ids = ids[ref_pos]
+        src_pos = ref_pos[:, None] + offsets[None, :]
+        present = np.all((src_pos >= 0) & (src_pos < n), axis=1)
+        src_pos = np.clip(src_pos, 0, n - 1)
+    else:
+        if split.frames is not None:
+            ref_ids = np.asarray(split.frames.get(table.scan, ()), dtype=np.int64)
+        else:
+            ref_ids = ids[ids % step == 0]
+        ref_pos, ref_present = _lookup(ids, ref_ids)
+        src_pos, src_present = _lookup(ids, ref_ids[:, None] + offsets[None, :])
+        present = ref_present & np.all(src_present, axis=1)
+    counters["candidates"] = len(ref_ids)
+    keep = present
+    counters["missing_frames"] = int(np.count_nonzero(~keep))
+
+    poses_ok = table.pose_valid[ref_pos] & np.all(table.pose_valid[src_pos], axis=1)
+    counters["invalid_pose"] = int(np.count_nonzero(keep & ~poses_ok))
+    keep = keep & poses_ok
+
+    depth_ok = table.valid_depth[ref_pos] >= config.min_valid_depth
+    counters["low_valid_depth"] = int(np.count_nonzero(keep & ~depth_ok))
+    keep = keep & depth_ok
+
+    ref_pos, src_pos, ref_ids = ref_pos[keep], src_pos[keep], ref_ids[keep]
+    motion = pose_distances(table.cam_to_world, ref_pos, src_pos).reshape(len(ref_pos), num_sources)
+    enough = np.all(motion >= config.min_motion, axis=1)
+    counters["too_little_motion"] = int(np.count_nonzero(~enough))
+    not_too_much = np.ones(len(ref_pos), dtype=bool) if config.max_motion is None else np.all(
+        motion <= config.max_motion, axis=1)
+    counters["too_much_motion"] = int(np.count_nonzero(enough & ~not_too_much))
+    keep = enough & not_too_much
+    counters["kept"] = int(np.count_nonzero(keep))
+    return ScanWindows(scan=table.scan, shard=table.shard, refs=ref_ids[keep], sources=ids[src_pos[keep]],
+                       motion=motion[keep], ref_valid_depth=table.valid_depth[ref_pos[keep]], counters=counters)
+
+
+def window_records(windows: ScanWindows, shard_field: str, split_name: str) -> Iterator[dict]:
+    """The JSON Lines objects of one scan's windows (``shard_field``: the shard path to write)."""
+    for ref, sources, motion, valid in zip(windows.refs.tolist(), windows.sources.tolist(),
+                                           np.round(windows.motion, 4).tolist(),
+                                           np.round(windows.ref_valid_depth, 4).tolist()):
+        yield {"scan": windows.scan, "shard": shard_field, "ref": ref, "sources": sources, "split": split_name,
+               "ref_valid_depth": valid, "motion": motion}
+
+
+@dataclass
+class WindowsSummary:
+    """Totals of a ``make-windows`` run.
+
+    Attributes:
+        counters: summed window counters (``candidates``, each reason, ``kept``).
+        per_scan: scan -> its counters.
+        scans: shards whose windows were generated. scans_not_in_split: shards skipped by the split.
+        split_scans_without_shard: scans the split lists that have no shard. failed: scan -> error line.
+    """
+
+    counters: dict[str, int] = field(default_factory=empty_counters)
+    per_scan: dict[str, dict[str, int]] = field(default_factory=dict)
+    scans: int = 0
+    scans_not_in_split: int = 0
+    split_scans_without_shard: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+
+    def add(self, windows: ScanWindows) -> None:
+        self.per_scan[windows.scan] = dict(windows.counters)
+        for k, v in windows.counters.items():
+            self.counters[k] += v
+        self.scans += 1
+
+    def lines(self) -> list[str]:
+        """Human-readable summary: failures, then the window counters, then the scan counters."""
+        out = [f"FAILED {scan}: {err}" for scan, err in sorted(self.failed.items())]
+        c = self.counters
+        out.append(f"windows: {c['kept']} kept of {c['candidates']} candidates; dropped: "
+                   + ", ".join(f"{c[k]} {k.replace('_', ' ')}" for k in FILTERS))
+        out.append(f"scans: {self.scans} used, {self.scans_not_in_split} not in the split, "
+                   f"{len(self.split_scans_without_shard)} in the split without a shard, {len(self.failed)} failed")
+        return out
+
+
+def generate_windows(tables: Iterable[FrameTable], config: WindowConfig, split: Split | None = None,
+                     shard_scans: Iterable[str] = ()) -> tuple[list[ScanWindows], WindowsSummary]:
+    """Windows of every table the split includes, sorted by scan name, with the run's summary.
+
+    ``shard_scans``: further scans known to have a shard (e.g. ones that failed to read), so that they are
+    not reported as split scans without a shard.
+    """
+    split = split or all_scans()
+    summary = WindowsSummary()
+    out = []
+    seen = set()
+    for table in sorted(tables, key=lambda t: t.scan):
+        if table.scan in seen:
+            raise InputError(f"scan {table.scan!r} appears twice ({table.shard})")
+        seen.add(table.scan)
+        if not split.includes(table.scan):
+            summary.scans_not_in_split += 1
+            continue
+        windows = windows_for_table(table, config, split)
+        summary.add(windows)
+        out.append(windows)
+    if split.scans is not None:
+        seen.update(shard_scans)
+        summary.split_scans_without_shard = [s for s in split.scans if s not in seen]
+    return out, summary
+
+
+def settings_path(output: str | Path) -> Path:
+    """The side file of a windows output: ``<output stem>.settings.json`` in the same folder."""
+    output = Path(output)
+    return output.with_name(f"{output.stem}.settings.json")
+
+
+def run_settings(config: WindowConfig, split: Split, shard_dir: str | Path) -> dict:
+    """The settings recorded in the side file; a re-run with equal settings resumes (skips)."""
+    return {"window": asdict(config), "split": split.describe(), "shard_dir": str(Path(shard_dir).resolve()),
+            "source_offsets": list(config.source_offsets())}
+
+
+def write_windows(output: str | Path, windows: list[ScanWindows], summary: WindowsSummary, settings: dict,
+                  split_name: str) -> Path:
+    """Write the JSON Lines file and then its settings side file, each atomically.
+
+    ``shard`` fields are written relative to the output's folder (POSIX separators). The side file holds
+    ``format``, ``format_version``, ``settings``, ``counters``, ``per_scan``, the scan counts, ``failed``,
+    ``windows`` (line count), ``sha256`` of the JSON Lines file and ``complete`` (True when no scan failed).
+    Returns the side file's path.
+    """
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temporary_path(output)
+    base = output.parent.resolve()
+    count = 0
+    with open(tmp, "w") as fh:
+        for scan_windows in windows:
+            rel = Path(os.path.relpath(Path(scan_windows.shard).resolve(), base)).as_posix()
+            for record in window_records(scan_windows, rel, split_name):
+                fh.write(json.dumps(record, separators=(",", ":")) + "\n")
+                count += 1
+    atomic_replace(tmp, output)
+    side = {
+        "format": WINDOWS_FORMAT, "format_version": WINDOWS_FORMAT_VERSION, "output": output.name,
+        "settings": settings, "counters": summary.counters, "scans": summary.scans,
+        "scans_not_in_split": summary.scans_not_in_split,
+        "split_scans_without_shard": summary.split_scans_without_shard, "failed": summary.failed,
+        "per_scan": summary.per_scan, "windows": count, "sha256": file_sha256(output),
+        "complete": not summary.failed, "created_by": f"cnmprep {__version__}",
+        "written": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    path = settings_path(output)
+    tmp_side = temporary_path(path)
+    tmp_side.write_text(json.dumps(side, indent=2, sort_keys=True))
+    atomic_replace(tmp_side, path)
+    return path
+
+
+def windows_output_state(output: str | Path, settings: dict) -> str:
+    """What is already at ``output``.
+
+    Returns:
+        ``"absent"``; ``"done"`` (complete, same settings, checksum matches: a re-run skips it);
+        ``"different"`` (complete but made with other settings: only ``--overwrite`` replaces it);
+        ``"incomplete"`` (a run that had failed scans, a file without its side file, a checksum mismatch,
+        or an unreadable side file: a re-run recomputes it).
+    """
+    output = Path(output)
+    side = settings_path(output)
+    if not output.exists() and not side.exists():
+        return "absent"
+    try:
+        data = json.loads(side.read_text())
+    except (OSError, json.JSONDecodeError):
+        return "incomplete"
+    if (data.get("format") != WINDOWS_FORMAT or not data.get("complete") or not output.exists()
+            or file_sha256(output) != data.get("sha256")):
+        return "incomplete"
+    return "done" if data.get("settings") == settings else "different"
+
+
+def make_windows(shard_dir: str | Path, output: str | Path, config: WindowConfig, split: Split | None = None, *,
+                 workers: int | None = 1, scheduler: str | None = None, overwrite: bool = False,
+                 echo=None) -> WindowsSummary | None:
+    """Read every shard of ``shard_dir`` the split includes (one task per shard, through the pipeline
+    runner), generate and filter windows and write ``output`` and its settings side file.
+
+    Returns the summary, or None when ``output`` is already complete with the same settings (and not
+    ``overwrite``). Raises :class:`InputError` when ``output`` holds a complete result of other settings and
+    ``overwrite`` is False, or when ``shard_dir`` holds no shard.
+    """
+    from cnmprep.shards import list_shards
+    from pipelines.runner import run_scan_tasks
+
+    split = split or all_scans()
+    output = Path(output)
+    settings = run_settings(config, split, shard_dir)
+    state = windows_output_state(output, settings)
+    if state == "done" and not overwrite:
+        if echo:
+            echo(f"skip {output}: complete with the same settings")
+        return None
+    if state == "different" and not overwrite:
+        raise InputError(f"{output}: already holds windows made with other settings (see "
+                         f"{settings_path(output).name}); pass --overwrite to replace them")
+    shards = list_shards([shard_dir])
+    if not shards:
+        raise InputError(f"{shard_dir}: expected a folder of shards (*.h5), found none")
+    tasks = [FrameTableTask(scan=p.stem, source=str(p)) for p in shards if split.includes(p.stem)]
+    records = run_scan_tasks(frame_table_job, tasks, workers=workers, scheduler=scheduler, desc="shards")
+    tables = [r["table"] for r in records if r["status"] == "ok"]
+    failed = {r["scan"]: r.get("error", "unknown error") for r in records if r["status"] != "ok"}
+    windows, summary = generate_windows(tables, config, split, shard_scans=failed)
+    summary.scans_not_in_split = len(shards) - len(tasks)
+    summary.failed = failed
+    write_windows(output, windows, summary, settings, split.name)
+    return summary
+
+
+def read_windows(path: str | Path) -> list[dict]:
+    """Read a windows JSON Lines file; raises :class:`~cnmprep.errors.DatasetError` naming file and line."""
+    from cnmprep.errors import DatasetError
+
+    path = Path(path)
+    out = []
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as exc:
+        raise DatasetError(path, f"cannot read windows file: {exc}") from exc
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise DatasetError(path, f"line {number}: not JSON ({exc.msg})") from None
+        missing = {"scan", "shard", "ref", "sources", "split"} - set(record)
+        if missing:
+            raise DatasetError(path, f"line {number}: missing keys {sorted(missing)}")
+        out.append(record)
+    return out

@@ -1,0 +1,135 @@
+"""Run per-scan tasks on dask: a LocalCluster sized to the machine, or an existing cluster by address.
+
+One task is one scan. Results stream back to the driver with ``as_completed``; the driver's ``on_result``
+sees each record as soon as its scan finishes (so the manifest is current when the driver is killed).
+A worker that dies mid-scan has its task rescheduled by the scheduler (``retries`` more times on errors
+that escape the job); job functions write a temporary name and rename, so a rerun of a scan is safe.
+A task that still cannot finish becomes a ``failed`` record and the other scans complete.
+
+The same code drives a SLURM (dask-jobqueue) or Kubernetes cluster: start the scheduler and workers
+there and pass its address (``--scheduler tcp://host:8786``); see ``docs/cluster.md``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import uuid
+from collections.abc import Callable, Sequence
+from importlib.util import find_spec
+from typing import Any
+
+from cnmprep.errors import InputError
+from pipelines.runner import FRAMES_TOPIC, _progress_bar
+
+DEFAULT_RETRIES = 2
+
+
+def default_workers() -> int:
+    """Worker processes of a default LocalCluster: one per usable core."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def make_local_cluster(workers: int | None = None, *, dashboard: bool = True, quiet: bool = True):
+    """A LocalCluster of ``workers`` processes (default one per core), one thread each, on loopback.
+
+    The dashboard is served on a free port when bokeh is installed (``dashboard=True``).
+    """
+    from distributed import LocalCluster
+
+    if workers is not None and workers < 1:
+        raise InputError(f"workers: expected >= 1 or None, got {workers}")
+    dashboard_address = ":0" if dashboard and find_spec("bokeh") is not None else None
+    return LocalCluster(n_workers=workers or default_workers(), threads_per_worker=1, processes=True,
+                        host="127.0.0.1", dashboard_address=dashboard_address,
+                        silence_logs=logging.ERROR if quiet else logging.WARNING)
+
+
+def _task_name(task: Any, index: int) -> str:
+    return str(getattr(task, "scan", None) or getattr(task, "name", None) or f"task-{index}")
+
+
+def run_on_dask(safe_call: Callable[[Callable[[Any], dict], Any], dict], fn: Callable[[Any], dict],
+                tasks: Sequence[Any], *, workers: int | None = None, scheduler: str | None = None,
+                desc: str = "scans", on_result: Callable[[dict], None] | None = None,
+                retries: int = DEFAULT_RETRIES, echo: Callable[[str], None] | None = print) -> list[dict]:
+    """Run ``safe_call(fn, task)`` for every task on dask and return the records in task order.
+
+    Args:
+        safe_call: wrapper turning exceptions of ``fn`` into ``failed`` records (``pipelines.runner``).
+        fn, tasks: picklable job function and task descriptions (tasks need a ``scan`` attribute).
+        workers: processes of the LocalCluster started here (None = one per core); ignored with ``scheduler``.
+        scheduler: address of an existing scheduler, e.g. ``tcp://host:8786``; nothing is started then.
+        desc: label of the progress bar over scans.
+        on_result: called in the driver with each record as its task completes.
+        retries: extra attempts of a task whose run raised outside the job (e.g. a lost worker).
+        echo: receives the dashboard line (None = silent).
+    """
+    from distributed import Client, as_completed
+
+    if retries < 0:
+        raise InputError(f"retries: expected >= 0, got {retries}")
+    tasks = list(tasks)
+    if not tasks:
+        return []
+    cluster = None
+    if scheduler is None:
+        cluster = make_local_cluster(workers)
+        client = Client(cluster)
+    else:
+        client = Client(scheduler)
+    records: list[dict | None] = [None] * len(tasks)
+    try:
+        if echo is not None:
+            where = scheduler or "a LocalCluster of " + str(len(client.scheduler_info().get("workers", {})))
+            served = cluster is None or find_spec("bokeh") is not None
+            link = client.dashboard_link if served else None
+            echo(f"dask: {where} workers on {client.scheduler.address}; "
+                 + (f"dashboard {link}" if link else "dashboard not served (install bokeh to get one)"))
+        scans_bar = _progress_bar(len(tasks), desc, "scan")
+        frames_bar = _progress_bar(None, "frames", "frame", position=1)
+        reported: dict[str, int] = {}
+        finished: set[str] = set()
+
+        def on_frames(event: tuple) -> None:
+            msg = event[1] if isinstance(event, tuple) and len(event) == 2 else event
+            key = msg.get("key") if isinstance(msg, dict) else None
+            if key is None or key in finished:
+                return
+            reported[key] = reported.get(key, 0) + int(msg.get("frames", 0))
+            frames_bar.update(int(msg.get("frames", 0)))
+
+        client.subscribe_topic(FRAMES_TOPIC, on_frames)
+        run_id = uuid.uuid4().hex[:8]
+        futures = {}
+        for i, task in enumerate(tasks):
+            key = f"{desc}-{run_id}-{i}-{_task_name(task, i)}"
+            futures[client.submit(safe_call, fn, task, key=key, retries=retries, pure=False)] = i
+        try:
+            for future in as_completed(futures):
+                i = futures[future]
+                try:
+                    record = future.result()
+                except Exception as exc:  # noqa: BLE001 - a lost task is a failed scan, never a lost run
+                    record = {"scan": _task_name(tasks[i], i), "status": "failed",
+                              "error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+                                       .rstrip(": "), "seconds": 0.0}
+                finished.add(future.key)
+                frames_bar.update(max(0, int(record.get("frames", 0) or 0) - reported.get(future.key, 0)))
+                scans_bar.update(1)
+                records[i] = record
+                future.release()
+                if on_result is not None:
+                    on_result(record)
+        finally:
+            client.unsubscribe_topic(FRAMES_TOPIC)
+            frames_bar.close()
+            scans_bar.close()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    return [r for r in records if r is not None]

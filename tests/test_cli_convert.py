@@ -1,0 +1,331 @@
+"""`cnmprep convert`, `verify` and `info` through the CLI: summaries, exit codes, resume and --overwrite.
+
+The scans here come from a small in-test reader (frames made from numbers); the dataset readers'
+own layouts are exercised in tests/test_convert_faults.py."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+import cnmprep.convert as convert_module
+from cnmprep.cli.main import cli
+from cnmprep.datasets.base import Frame, ScanReader
+from cnmprep.errors import DatasetError
+from cnmprep.geometry.camera import intrinsics_matrix
+from cnmprep.shards import ShardWriter, file_sha256, load_manifest, open_shard
+
+TESTS = Path(__file__).resolve().parent
+
+
+class NumberedReader(ScanReader):
+    """``frames`` frames of 32x24 made from numbers; ``fail_at`` raises a DatasetError at that frame;
+    ``delay`` seconds per frame (to be killed mid-way)."""
+
+    dataset = "fake"
+
+    def __init__(self, path, frames=4, fail_at=None, delay=0.0, invalid=()):
+        super().__init__(path)
+        self.count, self.fail_at, self.delay, self.invalid = frames, fail_at, delay, set(invalid)
+
+    @classmethod
+    def detect(cls, path):
+        return True
+
+    @classmethod
+    def discover(cls, root):
+        return [root]
+
+    @property
+    def name(self):
+        return self.path.name
+
+    def __len__(self):
+        return self.count
+
+    def frames(self, every=1):
+        K = intrinsics_matrix(29.0, 29.0, 15.5, 11.5)
+        yy, xx = np.mgrid[0:24, 0:32]
+        for i in range(0, self.count, every):
+            if i == self.fail_at:
+                raise DatasetError(self.path / f"frame-{i:06d}.depth.png", "PNG does not decode")
+            time.sleep(self.delay)
+            pose = np.full((4, 4), np.nan) if i in self.invalid else np.eye(4)
+            yield Frame(frame_id=i, color=np.full((24, 32, 3), 10 * i % 256, np.uint8),
+                        depth=((1000 + xx + 40 * yy + i) / 1000).astype(np.float32), K_color=K, K_depth=K,
+                        cam_to_world=pose, timestamp=float(i), source=str(self.path / f"frame-{i:06d}"))
+
+
+def install_fake_scans(readers: dict[str, ScanReader], setattr_fn=None) -> None:
+    """Make convert's scan discovery return ``readers[src]`` (a source not listed matches no layout)."""
+
+    def find(src, dataset, split_names):
+        if str(src) in readers:
+            return [readers[str(src)]]
+        raise DatasetError(src, "matches no dataset layout")
+
+    if setattr_fn is None:
+        convert_module._find_scans = find
+    else:
+        setattr_fn(convert_module, "_find_scans", find)
+
+
+@pytest.fixture
+def sources(tmp_path, monkeypatch):
+    """Two scan folders a (4 frames, one invalid pose) and b (3 frames), with their fake readers."""
+    paths = {name: tmp_path / "src" / name for name in ("a", "b")}
+    for p in paths.values():
+        p.mkdir(parents=True)
+    readers = {str(paths["a"]): NumberedReader(paths["a"], 4, invalid=(2,)), str(paths["b"]): NumberedReader(paths["b"], 3)}
+    install_fake_scans(readers, monkeypatch.setattr)
+    return paths, readers
+
+
+def run(*args):
+    return CliRunner().invoke(cli, [str(a) for a in args])
+
+
+def _mtimes(out: Path) -> dict[str, int]:
+    return {p.name: p.stat().st_mtime_ns for p in out.glob("*.h5")}
+
+
+def test_convert_writes_shards_manifest_and_summary(tmp_path, sources):
+    paths, _ = sources
+    out = tmp_path / "out"
+    result = run("convert", paths["a"], paths["b"], "-o", out, "--size", "16x12", "--workers", "1")
+    assert result.exit_code == 0, result.output
+    assert "ok a: 4 frames in" in result.output and "ok b: 3 frames in" in result.output
+    assert "summary: 2 written, 0 already complete, 0 failed; 7 frames written, 1 with invalid poses" in result.output
+    manifest = load_manifest(out)
+    assert set(manifest["shards"]) == {"a", "b"} and manifest["failures"] == {}
+    entry = manifest["shards"]["a"]
+    assert entry["frames"] == 4 and entry["invalid_poses"] == 1 and entry["source"] == str(paths["a"])
+    assert entry["sha256"] == file_sha256(out / "a.h5") and entry["bytes"] == (out / "a.h5").stat().st_size
+    assert entry["settings"] == {"size": [16, 12], "every": 1, "color_encoding": "jpeg", "jpeg_quality": 95,
+                                 "depth_resize": "nearest"}
+    with open_shard(out / "a.h5") as shard:
+        assert (shard.width, shard.height) == (16, 12)
+        np.testing.assert_array_equal(shard.K[0], [[14.5, 0, 7.5], [0, 14.5, 5.5], [0, 0, 1]])
+    assert sorted(p.name for p in out.iterdir()) == ["a.h5", "b.h5", "manifest.json"]
+
+
+def test_rerun_skips_complete_shards_and_overwrite_recomputes(tmp_path, sources):
+    paths, _ = sources
+    out = tmp_path / "out"
+    assert run("convert", paths["a"], paths["b"], "-o", out, "--workers", "1").exit_code == 0
+    before = _mtimes(out)
+    result = run("convert", paths["a"], paths["b"], "-o", out, "--workers", "1")
+    assert result.exit_code == 0, result.output
+    assert "skip a: complete and verified" in result.output
+    assert "summary: 0 written, 2 already complete, 0 failed" in result.output
+    assert _mtimes(out) == before
+    result = run("convert", paths["a"], paths["b"], "-o", out, "--workers", "1", "--overwrite")
+    assert result.exit_code == 0 and "summary: 2 written" in result.output
+    after = _mtimes(out)
+    assert all(after[k] > before[k] for k in before)
+
+
+def test_a_failing_scan_does_not_stop_the_others(tmp_path, sources):
+    paths, readers = sources
+    readers[str(paths["a"])].fail_at = 2
+    out = tmp_path / "out"
+    result = run("convert", paths["a"], paths["b"], "-o", out, "--workers", "1")
+    assert result.exit_code == 1
+    line = f"error a: {paths['a']}/frame-000002.depth.png: PNG does not decode"
+    assert line in result.output.splitlines()
+    assert "summary: 1 written, 0 already complete, 1 failed" in result.output
+    assert sorted(p.name for p in out.iterdir()) == ["b.h5", "manifest.json"]
+    manifest = load_manifest(out)
+    assert set(manifest["shards"]) == {"b"} and "PNG does not decode" in manifest["failures"]["a"]
+    readers[str(paths["a"])].fail_at = None  # fixed: the re-run converts a and clears the failure
+    result = run("convert", paths["a"], paths["b"], "-o", out, "--workers", "1")
+    assert result.exit_code == 0 and "summary: 1 written, 1 already complete, 0 failed" in result.output
+    assert load_manifest(out)["failures"] == {}
+
+
+def test_an_unrecognised_source_is_reported_and_the_others_converted(tmp_path, sources):
+    paths, _ = sources
+    other = tmp_path / "src" / "unknown"
+    other.mkdir()
+    out = tmp_path / "out"
+    result = run("convert", other, paths["b"], "-o", out, "--workers", "1")
+    assert result.exit_code == 1
+    assert f"error {other}: {other}: matches no dataset layout" in result.output.splitlines()
+    assert "summary: 1 written, 0 already complete, 1 failed" in result.output
+    assert load_manifest(out)["failures"] == {str(other): f"{other}: matches no dataset layout"}
+
+
+def test_other_settings_never_clobber_finished_shards(tmp_path, sources):
+    paths, _ = sources
+    out = tmp_path / "out"
+    assert run("convert", paths["a"], "-o", out, "--workers", "1").exit_code == 0
+    before = _mtimes(out)
+    result = run("convert", paths["a"], "-o", out, "--workers", "1", "--size", "16x12")
+    assert result.exit_code == 1
+    assert "already converted with settings" in result.output and "use --overwrite" in result.output
+    assert _mtimes(out) == before
+    assert run("convert", paths["a"], "-o", out, "--workers", "1", "--size", "16x12", "--overwrite").exit_code == 0
+    assert open_shard(out / "a.h5").width == 16
+
+
+def test_resume_after_a_simulated_kill(tmp_path, sources):
+    """A kill leaves a writer's temporary file and, at worst, a shard that never got into the manifest or
+    is incomplete: the re-run keeps what is complete and verified and redoes the rest."""
+    paths, readers = sources
+    c = tmp_path / "src" / "c"
+    c.mkdir()
+    readers[str(c)] = NumberedReader(c, 2)
+    out = tmp_path / "out"
+    assert run("convert", paths["a"], paths["b"], c, "-o", out, "--workers", "1").exit_code == 0
+    manifest = load_manifest(out)
+    del manifest["shards"]["b"]  # b was renamed into place but the driver died before recording it
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    writer = ShardWriter(out / "c.tmp-src.h5", scan="c", dataset="fake", width=32, height=24)
+    for f in readers[str(c)].frames():
+        writer.add_frame(frame_id=f.frame_id, depth=f.depth, K=f.K_depth, cam_to_world=f.cam_to_world,
+                         color=f.color)
+    writer._h5.flush()
+    os.replace(writer.tmp_path, out / "c.h5")  # an incomplete shard under the final name
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    leftover = out / f".b.h5.{os.uname().nodename}.{int(dead.stdout)}.tmp"
+    leftover.write_bytes(b"\x89HDF half written")
+    before = _mtimes(out)
+    result = run("convert", paths["a"], paths["b"], c, "-o", out, "--workers", "1")
+    assert result.exit_code == 0, result.output
+    assert "skip a: complete and verified" in result.output
+    assert "summary: 2 written, 1 already complete, 0 failed" in result.output
+    after = _mtimes(out)
+    assert after["a.h5"] == before["a.h5"] and after["b.h5"] > before["b.h5"] and after["c.h5"] > before["c.h5"]
+    assert not leftover.exists()
+    assert run("verify", out).exit_code == 0
+
+
+_KILLED_RUN = """
+import sys
+sys.path.insert(0, {tests!r})
+from test_cli_convert import NumberedReader, install_fake_scans
+install_fake_scans({{{a!r}: NumberedReader({a!r}, 3), {b!r}: NumberedReader({b!r}, 400, delay=0.01)}})
+from cnmprep.cli.main import cli
+cli(["convert", {a!r}, {b!r}, "-o", {out!r}, "--workers", "1"])
+"""
+
+
+def test_resume_after_a_real_kill_mid_shard(tmp_path, sources):
+    paths, _ = sources
+    out = tmp_path / "out"
+    code = _KILLED_RUN.format(tests=str(TESTS), a=str(paths["a"]), b=str(paths["b"]), out=str(out))
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            cwd=TESTS.parent)
+    deadline = time.monotonic() + 60
+    try:
+        while time.monotonic() < deadline:
+            if "a" in load_manifest(out)["shards"] and list(out.glob(".b.h5.*.tmp")):
+                break
+            assert proc.poll() is None, proc.stderr.read().decode()
+            time.sleep(0.05)
+        else:
+            pytest.fail("the run never got to writing the second shard")
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert not (out / "b.h5").exists() and len(list(out.glob(".b.h5.*.tmp"))) == 1
+    a_mtime = (out / "a.h5").stat().st_mtime_ns
+    result = run("convert", paths["a"], paths["b"], "-o", out, "--workers", "1")  # b has 3 fast frames here
+    assert result.exit_code == 0, result.output
+    assert "skip a: complete and verified" in result.output and "ok b: 3 frames" in result.output
+    assert (out / "a.h5").stat().st_mtime_ns == a_mtime
+    assert sorted(p.name for p in out.iterdir()) == ["a.h5", "b.h5", "manifest.json"]
+
+
+def test_usage_errors_exit_2(tmp_path, sources):
+    paths, _ = sources
+    assert run("convert", paths["a"], "-o", tmp_path / "o", "--size", "320by256").exit_code == 2
+    assert run("convert", paths["a"], "-o", tmp_path / "o", "--dataset", "kitti").exit_code == 2
+    assert run("convert", tmp_path / "nowhere", "-o", tmp_path / "o").exit_code == 2
+    assert run("convert", "-o", tmp_path / "o").exit_code == 2
+    assert not (tmp_path / "o").exists()
+
+
+# --- verify and info --------------------------------------------------------------------------------------
+
+@pytest.fixture
+def converted(tmp_path, sources):
+    paths, _ = sources
+    out = tmp_path / "out"
+    assert run("convert", paths["a"], paths["b"], "-o", out, "--workers", "1").exit_code == 0
+    return out
+
+
+def test_verify_passes_on_a_fresh_folder(converted):
+    result = run("verify", converted)
+    assert result.exit_code == 0, result.output
+    assert result.output.splitlines()[-1] == f"verified {converted}: 2 shards ok, 0 problems, 0 warnings"
+    assert run("verify", converted / "a.h5").exit_code == 0
+
+
+def test_verify_reports_every_problem(converted):
+    data = bytearray((converted / "a.h5").read_bytes())
+    data[-100] ^= 0xFF  # a flipped byte: same size, other checksum
+    (converted / "a.h5").write_bytes(bytes(data))
+    (converted / "b.h5").rename(converted / "c.h5")
+    (converted / ".a.h5.host.1.tmp").write_bytes(b"")
+    result = run("verify", converted)
+    assert result.exit_code == 1
+    lines = result.output.splitlines()
+    assert any(l.startswith(f"problem: {converted / 'a.h5'}: sha256") and "does not match the manifest" in l
+               for l in lines)
+    assert f"problem: {converted / 'b.h5'}: listed in the manifest but missing" in lines
+    assert f"problem: {converted / 'c.h5'}: shard file not listed in the manifest" in lines
+    assert any(l.startswith("warning:") and ".a.h5.host.1.tmp" in l for l in lines)
+    assert lines[-1] == f"verified {converted}: 0 shards ok, 3 problems, 1 warnings"
+
+
+def test_verify_without_manifest_and_with_a_broken_one(tmp_path, converted):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    result = run("verify", empty)
+    assert result.exit_code == 1 and "manifest not found" in result.output
+    (converted / "manifest.json").write_text("{")
+    result = run("verify", converted)
+    assert result.exit_code == 1 and "manifest is not valid JSON" in result.output
+
+
+def test_info_prints_the_summary(converted):
+    result = run("info", converted / "a.h5")
+    assert result.exit_code == 0, result.output
+    out = result.output
+    for expected in ["scan           a", "dataset        fake", "frames         4 (frame ids 0..3)",
+                     "size           32x24 (native 32x24)", "colour         jpeg", "invalid poses  1 of 4",
+                     "intrinsics     fx 29.000 fy 29.000 cx 15.500 cy 11.500 (first frame)", "CNM            none (run `cnmprep build-cnm` to add it)"]:
+        assert expected in out.splitlines(), out
+    assert '"every": 1' in out and '"size": null' in out
+    folder = run("info", converted)
+    assert folder.exit_code == 0 and folder.output.count("shard          ") == 2
+
+
+def test_info_of_a_cnm_shard_and_of_garbage(tmp_path):
+    path = tmp_path / "s.h5"
+    z = np.zeros((4, 6, 3), np.float32)
+    with ShardWriter(path, scan="s", dataset="synth", width=6, height=4, with_cnm=True,
+                     cnm_config={"method": "grow"}) as writer:
+        for i in range(2):
+            writer.add_frame(frame_id=i, depth=np.ones((4, 6)), K=np.eye(3), cam_to_world=np.eye(4),
+                             color=np.zeros((4, 6, 3), np.uint8), normal=z, cnm=z, plane=np.zeros((4, 6), int),
+                             plane_params=np.zeros((0, 4)), stats={"planar_coverage": 0.5 + 0.25 * i})
+    result = run("info", path)
+    assert result.exit_code == 0
+    assert 'CNM settings   {"method": "grow"}' in result.output
+    assert "stat planar_coverage    mean 0.625  min 0.5  max 0.75" in result.output
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(b"nope")
+    result = run("info", bad)
+    assert result.exit_code == 1 and f"{bad}: cannot read shard" in result.output

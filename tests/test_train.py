@@ -1,0 +1,139 @@
+"""Run configs and training: stages, frozen DepthNet, run folder rules, exact resume after an interruption."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from cnmnet.config import RunConfig, apply_overrides, config_from_dict, load_config, save_config
+from cnmnet.official import load_checkpoint
+from cnmnet.train import TrainingInterrupted, read_log, train
+from cnmprep.errors import InputError
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_data import write_toy_dataset  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory) -> Path:
+    return write_toy_dataset(tmp_path_factory.mktemp("toy"), scans=2, frames=6)
+
+
+def small_config(windows: Path, run_dir: Path, *extra: str) -> RunConfig:
+    return apply_overrides(RunConfig(), [
+        f"data.train_windows={windows}", "data.train_split=train", f"data.val_windows={windows}",
+        "data.val_split=val", "data.width=64", "data.height=32", "data.num_workers=0", "model.width=0.125",
+        "model.num_planes=8", "train.batch_size=2", f"train.run_dir={run_dir}", "train.log_every=1",
+        "train.progress=false", "train.checkpoint_every=2", "optim.lr=1e-3", *extra])
+
+
+def test_defaults_are_the_papers():
+    c = RunConfig()
+    assert (c.optim.lr, c.optim.betas, c.optim.weight_decay) == (1e-4, [0.9, 0.999], 1e-5)
+    assert [c.epochs(s) for s in c.stages()] == [6, 6, 6] and c.stages() == ["depthnet", "refinenet", "joint"]
+    assert (c.loss.form, c.loss.normal_weight, c.loss.occlusion_weight, c.loss.refine_normal_weight) == \
+        ("paper", 1.0, 0.2, 1.0)
+    assert (c.data.width, c.data.height, c.data.num_sources, c.model.num_planes) == (256, 192, 2, 64)
+    c.validate()
+
+
+def test_yaml_and_toml_load_with_overrides(tmp_path):
+    y = tmp_path / "run.yaml"
+    y.write_text("train:\n  stage: depthnet\n  max_steps: 7\nmodel:\n  width: 0.25\n")
+    c = load_config(y)
+    assert (c.train.stage, c.train.max_steps, c.model.width) == ("depthnet", 7, 0.25)
+    assert c.model.pixel_convention == "centred" and c.train.batch_size == 4  # defaults kept
+    t = tmp_path / "run.toml"
+    t.write_text('[data]\nwidth = 320\ndepth_range = [0.1, 5.0]\n[optim]\nlr = 2e-4\n')
+    c = apply_overrides(load_config(t), ["optim.lr=3e-4", "train.amp=false", "data.preprocessing=release"])
+    assert (c.data.width, c.data.depth_range, c.optim.lr, c.train.amp, c.data.preprocessing) == \
+        (320, [0.1, 5.0], 3e-4, False, "release")
+    saved = save_config(c, tmp_path / "out" / "config.yaml")
+    assert load_config(saved) == c
+    assert config_from_dict(yaml.safe_load(saved.read_text())) == c
+
+
+@pytest.mark.parametrize("text, problem", [
+    ("train:\n  stages: all\n", "unknown setting.*train.stages"),
+    ("trainer: {}\n", "unknown section"),
+    ("train:\n  max_steps: many\n", "train.max_steps: expected an integer"),
+    ("model:\n  width: -1\n", "width"),
+    ("train: [1, 2\n", "cannot parse"),
+])
+def test_bad_config_files_name_the_file_and_setting(tmp_path, text, problem):
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    with pytest.raises(InputError, match=problem) as info:
+        load_config(path)
+    assert str(path) in str(info.value)
+
+
+def test_bad_overrides_and_values():
+    with pytest.raises(InputError, match="section.field=value"):
+        apply_overrides(RunConfig(), ["max_steps=3"])
+    with pytest.raises(InputError, match="multiples of 32"):
+        apply_overrides(RunConfig(), ["data.width=100"]).validate()
+    with pytest.raises(InputError, match="train.stage"):
+        apply_overrides(RunConfig(), ["train.stage=everything"]).validate()
+    with pytest.raises(InputError, match="num_sources"):
+        apply_overrides(RunConfig(), ["data.num_sources=3"]).validate()
+
+
+def test_stages_freeze_depthnet_and_save_everything(toy, tmp_path):
+    config = small_config(toy, tmp_path / "run", "train.max_steps=2", "train.val_every=1")
+    run_dir = train(config)
+    assert load_config(run_dir / "config.yaml") == config
+    records = read_log(run_dir)
+    assert [r["stage"] for r in records] == ["depthnet"] * 2 + ["refinenet"] * 2 + ["joint"] * 2
+    assert [r["step"] for r in records] == [1, 2, 3, 4, 5, 6]
+    assert set(records[0]) >= {"depthnet_depth", "depthnet_normal", "depthnet_total", "total"}
+    assert set(records[2]) >= {"refinenet_depth", "refinenet_normal", "refinenet_occlusion", "total"}
+    vals = read_log(run_dir, "val")
+    assert [v["step"] for v in vals] == [1, 2, 3, 4, 5, 6] and all(v["abs_rel"] > 0 for v in vals)
+    m1, c1 = load_checkpoint(run_dir / "depthnet.pt")
+    m2, c2 = load_checkpoint(run_dir / "refinenet.pt")
+    m3, _ = load_checkpoint(run_dir / "joint.pt")
+    for (k, a), b in zip(m1.depth_net.state_dict().items(), m2.depth_net.state_dict().values()):
+        assert torch.equal(a, b), f"DepthNet changed in the refinenet stage: {k}"
+    assert any(not torch.equal(a, b) for a, b in zip(m1.refine_net.parameters(), m2.refine_net.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(m2.depth_net.parameters(), m3.depth_net.parameters()))
+    assert c2["run_config"] == config.to_dict() and c2["stage"] == "refinenet" and c2["global_step"] == 4
+    assert c1["loss_config"]["form"] == "paper" and c1["train_depth_median"] > 0
+    last = torch.load(run_dir / "last.pt", weights_only=True)
+    assert last["stage_done"] and last["stage"] == "joint" and "optimizer" in last and "rng" in last
+    with pytest.raises(InputError, match="already holds a run"):
+        train(config)
+
+
+def test_resume_reproduces_the_uninterrupted_loss_curve(toy, tmp_path):
+    # 3 steps per stage, batch 2 over 5 training windows: epochs roll over inside stages
+    straight = train(small_config(toy, tmp_path / "straight", "train.max_steps=3"))
+    interrupted = small_config(toy, tmp_path / "resumed", "train.max_steps=3", "data.augment=color_jitter")
+    interrupted = apply_overrides(interrupted, ["data.augment=color_jitter"])
+    straight_jitter = train(small_config(toy, tmp_path / "straight_jitter", "train.max_steps=3",
+                                         "data.augment=color_jitter"))
+    with pytest.raises(TrainingInterrupted):
+        train(interrupted, stop_after_steps=4)  # mid refinenet stage, off the checkpoint period
+    assert len(read_log(interrupted.train.run_dir)) == 4
+    train(interrupted, resume=True)
+    resumed_losses = [r["total"] for r in read_log(interrupted.train.run_dir)]
+    expected = [r["total"] for r in read_log(straight_jitter)]
+    assert len(resumed_losses) == 9
+    assert resumed_losses == pytest.approx(expected, rel=1e-5, abs=1e-6)
+    assert [r["total"] for r in read_log(straight)] != pytest.approx(expected, rel=1e-3)  # jitter matters
+    # a finished run resumes to nothing
+    train(interrupted, resume=True)
+    assert len(read_log(interrupted.train.run_dir)) == 9
+
+
+def test_depth_only_supervision_needs_no_cnm(tmp_path):
+    windows = write_toy_dataset(tmp_path / "data", scans=1, frames=6, with_cnm=False, val_scans=0)
+    config = small_config(windows, tmp_path / "run", "train.max_steps=1", "train.stage=depthnet",
+                          "train.normal_supervision=none", "data.val_windows=''")
+    train(config)
+    (record,) = read_log(config.train.run_dir)
+    assert record["depthnet_total"] == pytest.approx(record["depthnet_depth"])
