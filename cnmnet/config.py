@@ -305,3 +305,26 @@ def save_config(config: RunConfig, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, config.to_yaml())
     return path
+
+
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    # the paper's settings (ScanNet, 256 x 192, 2 sources, three stages of 6 epochs, Adam 1e-4)
+    "paper": {},
+    # what the public code trained with: its intrinsics scaling and plane-sweep pixel convention, its loss,
+    # depth zeroed outside (0.1, 5.0) m
+    "release": {"data": {"preprocessing": "release", "depth_range": [0.1, 5.0]},
+                "model": {"pixel_convention": "release"}, "loss": {"form": "release"}},
+    # a small model that trains in minutes on a CPU (the demo): 1/8 width, 32 planes, 128 x 96
+    "demo": {"data": {"width": 128, "height": 96, "num_workers": 0},
+             "model": {"width": 0.125, "num_planes": 32},
+             "optim": {"lr": 1e-3},
+             "train": {"batch_size": 4, "max_steps": 100, "log_every": 10, "checkpoint_every": 50,
+                       "epochs_depthnet": 100, "epochs_refinenet": 100, "epochs_joint": 100}},
+}
+
+
+def preset(name: str) -> RunConfig:
+    """A named starting point (:data:`PRESETS`): "paper", "release" or "demo"."""
+    if name not in PRESETS:
+        raise InputError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})")
+    return config_from_dict(PRESETS[name], f"preset {name}")

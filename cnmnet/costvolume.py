@@ -110,6 +110,8 @@ def sampling_grid(K_ref: torch.Tensor, K_src: torch.Tensor, src_from_ref: torch.
     Returns:
         (B, S, D, H, W, 2) float grid, last axis (x, y) in grid_sample's [-1, 1] coordinates; dtype of ``depths``.
     """
+    if pixel_convention not in PIXEL_CONVENTIONS:
+        raise InputError(f"pixel_convention: expected one of {PIXEL_CONVENTIONS}, got {pixel_convention!r}")
     dtype = depths.dtype
     device = depths.device
     v, u = torch.meshgrid(torch.arange(height, device=device, dtype=dtype),
@@ -123,19 +125,22 @@ def sampling_grid(K_ref: torch.Tensor, K_src: torch.Tensor, src_from_ref: torch.
     rays = torch.linalg.inv(K_ref) @ pixels  # (B, 3, HW): K_r^-1 [u v 1]^T
     directions = K_src @ rotation @ rays[:, None]  # (B, S, 3, HW)
     offsets = K_src @ translation  # (B, S, 3, 1)
-    points = directions[:, :, None] * depths[None, None, :, None, None] + offsets[:, :, None]  # (B, S, D, 3, HW)
-    x = points[..., 0, :] / (points[..., 2, :] + PROJECTION_EPS)
-    y = points[..., 1, :] / (points[..., 2, :] + PROJECTION_EPS)
-    if pixel_convention == "release":
-        gx = (x - width / 2) / (width / 2)
-        gy = (y - height / 2) / (height / 2)
-    elif pixel_convention == "centred":
-        gx = (2 * x + 1) / width - 1
-        gy = (2 * y + 1) / height - 1
-    else:
-        raise InputError(f"pixel_convention: expected one of {PIXEL_CONVENTIONS}, got {pixel_convention!r}")
-    b, s, d = points.shape[:3]
-    return torch.stack([gx, gy], dim=-1).reshape(b, s, d, height, width, 2)
+    b, s = directions.shape[:2]
+    d = depths.shape[0]
+    # p_c = directions_c z + offsets_c for each plane, written straight into the grid with in-place ops so that
+    # one (B, S, D, HW) temporary exists besides it (this is memory-bound on CPU).
+    z = depths[None, None, :, None]
+    component = lambda c: (directions[:, :, None, c], offsets[:, :, None, c])  # noqa: E731
+    a, o = component(2)
+    inverse_z = torch.addcmul(o + PROJECTION_EPS, a, z).reciprocal_()  # 1 / (p_z + eps)
+    grid = torch.empty(b, s, d, height * width, 2, device=device, dtype=dtype)
+    for c, size in ((0, width), (1, height)):
+        a, o = component(c)
+        coordinate = grid[..., c]
+        # x (or y) in pixels, then normalised; the offset is folded in before the perspective division
+        shift = -1.0 if pixel_convention == "release" else 1.0 / size - 1.0  # (x - W/2)/(W/2) or (2x + 1)/W - 1
+        torch.addcmul(o, a, z, out=coordinate).mul_(inverse_z).mul_(2.0 / size).add_(shift)
+    return grid.reshape(b, s, d, height, width, 2)
 
 
 def build_cost_volume(ref_image: torch.Tensor, src_images: torch.Tensor, K_ref: torch.Tensor,
@@ -162,7 +167,9 @@ def build_cost_volume(ref_image: torch.Tensor, src_images: torch.Tensor, K_ref: 
     warped = F.grid_sample(src_images.reshape(b * s, c, h, w), grid.reshape(b * s, d * h, w, 2),
                            mode="bilinear", padding_mode="zeros", align_corners=False)
     warped = warped.reshape(b, s, c, d, h, w)
-    return (warped - ref_image[:, None, :, None]).abs().sum(dim=2)
+    if torch.is_grad_enabled() and (src_images.requires_grad or ref_image.requires_grad):
+        return (warped - ref_image[:, None, :, None]).abs().sum(dim=2)
+    return warped.sub_(ref_image[:, None, :, None]).abs_().sum(dim=2)  # in place: no gradient is needed
 
 
 def build_cost_volume_loop(ref_image: torch.Tensor, src_images: torch.Tensor, K_ref: torch.Tensor,

@@ -99,14 +99,16 @@ def compare_state_dict(component: str, given: dict, expected: dict[str, tuple[in
     return problems
 
 
-def _torch_load(path: Path) -> object:
+def _torch_load(path: Path, trust_pickle: bool = False) -> object:
     if not path.is_file():
         raise CheckpointError(path, "no such checkpoint file")
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(path, map_location="cpu", weights_only=not trust_pickle)
     except Exception as exc:  # torch raises many kinds (pickle, zip, unsupported globals)
+        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        hint = "" if trust_pickle else "; if it holds other pickled objects and you trust it, use --trust-pickle"
         raise CheckpointError(path, f"cannot be read as a torch checkpoint ({type(exc).__name__}: "
-                                    f"{str(exc).splitlines()[0] if str(exc) else ''})") from exc
+                                    f"{first_line[:200]}){hint}") from exc
 
 
 def _is_state_dict(value: object) -> bool:
@@ -114,15 +116,17 @@ def _is_state_dict(value: object) -> bool:
         isinstance(v, torch.Tensor) for v in value.values())
 
 
-def read_official_checkpoint(path: str | Path) -> dict[str, dict[str, torch.Tensor]]:
+def read_official_checkpoint(path: str | Path, trust_pickle: bool = False) -> dict[str, dict[str, torch.Tensor]]:
     """Read a checkpoint of the release into {component: state_dict} (``module.`` prefixes stripped).
 
     Layouts accepted: a dict with ``depth_network_state_dict`` and/or ``depth_refine_network_state_dict``;
     a dict with a single ``state_dict`` (DepthNet alone); a plain state_dict (DepthNet, or RefineNet when
-    it holds RefineNet's heads). Raises CheckpointError naming the file when none applies.
+    it holds RefineNet's heads). Raises CheckpointError naming the file when none applies. The file is read
+    with ``torch.load(weights_only=True)`` unless ``trust_pickle`` (arbitrary pickled objects: trusted files
+    only).
     """
     path = Path(path)
-    loaded = _torch_load(path)
+    loaded = _torch_load(path, trust_pickle)
     if not isinstance(loaded, dict):
         raise CheckpointError(path, f"expected a dict, got {type(loaded).__name__}")
     found = {c: loaded[k] for c, k in OFFICIAL_KEYS.items() if k in loaded}
@@ -165,19 +169,20 @@ class ImportReport:
         return not self.problems
 
 
-def import_official_checkpoint(source: str | Path, output: str | Path) -> ImportReport:
+def import_official_checkpoint(source: str | Path, output: str | Path, trust_pickle: bool = False) -> ImportReport:
     """Check a release checkpoint against the model (every key and shape) and write our checkpoint.
 
     Args:
         source: the release's checkpoint file (see :func:`read_official_checkpoint`).
         output: path of the checkpoint to write (atomically); not written when any problem is found.
+        trust_pickle: read the source with full unpickling (see :func:`read_official_checkpoint`).
     Returns:
         :class:`ImportReport`; ``report.problems`` lists every mismatch, one line each.
     Raises:
         CheckpointError: the source cannot be read or has no known layout.
     """
     source, output = Path(source), Path(output)
-    found = read_official_checkpoint(source)
+    found = read_official_checkpoint(source, trust_pickle)
     config = ModelConfig()
     expected = expected_shapes(config)
     report = ImportReport(source=source, output=None, components=[c for c in COMPONENTS if c in found])
@@ -185,9 +190,10 @@ def import_official_checkpoint(source: str | Path, output: str | Path) -> Import
         report.problems.extend(compare_state_dict(component, found[component], expected[component]))
     if report.problems:
         return report
-    model = CNMNet(config)
+    with torch.device("meta"):  # no initialisation: every stored tensor is replaced by the checkpoint's
+        model = CNMNet(config)
     for component in report.components:
-        getattr(model, component).load_state_dict(found[component], strict=True)
+        getattr(model, component).load_state_dict(found[component], strict=True, assign=True)
     save_checkpoint(output, model, config, components=tuple(report.components),
                     source=f"official release checkpoint {source.name}")
     report.output = output
@@ -277,7 +283,6 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     state = ckpt.get("model")
     if not isinstance(state, dict):
         raise CheckpointError(path, "model: expected a state_dict")
-    model = CNMNet(config)
     expected = expected_shapes(config)
     problems = []
     for component in components:
@@ -289,10 +294,16 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if problems:
         raise CheckpointError(path, f"weights do not match model_config ({len(problems)} problems; first: "
                                     f"{problems[0]})")
+    complete = set(components) == set(COMPONENTS)
+    if complete:  # skip the random initialisation that the stored weights replace anyway
+        with torch.device("meta"):
+            model = CNMNet(config)
+    else:
+        model = CNMNet(config)
     for component in components:
         prefix = f"{component}."
         getattr(model, component).load_state_dict({k[len(prefix):]: v for k, v in state.items()
-                                                   if k.startswith(prefix)}, strict=True)
+                                                   if k.startswith(prefix)}, strict=True, assign=complete)
     model.to(map_location)
     model.eval()
     return model, ckpt

@@ -143,8 +143,9 @@ def plan_sources(sources: Sequence[str | Path], dataset: str, split_file: str | 
                 if name in seen:
                     raise DatasetError(reader.path, f"scan name {name!r} is also the name of {seen[name]}; "
                                                     "two scans cannot write one shard")
-                found.append(ScanTask(source=str(reader.path), dataset=reader.dataset or dataset, scan=name,
-                                      out_dir=str(out_dir), config=config))
+                # absolute paths: the task may run in a worker process with another working directory
+                found.append(ScanTask(source=str(Path(reader.path).resolve()), dataset=reader.dataset or dataset,
+                                      scan=name, out_dir=str(Path(out_dir).resolve()), config=config))
         except DatasetError as exc:
             failures[str(src)] = str(exc).splitlines()[0]
             continue

@@ -49,9 +49,9 @@ class FusionConfig:
 
     Attributes:
         voxel_size: voxel edge in metres.
-        trunc: truncation distance in metres; ``None`` = 4 voxels.
+        trunc: truncation distance in metres, at most ``block_resolution`` voxels; ``None`` = 4 voxels.
         depth_min, depth_max: depth outside [depth_min, depth_max] metres is ignored.
-        weight_threshold: minimum accumulated weight of a voxel for marching cubes to use it.
+        weight_threshold: marching cubes uses voxels whose accumulated weight is strictly above this.
         backend: ``"torch"`` (own integrator, per-pixel weights) or ``"open3d"`` (masks only).
         device: ``"auto"`` (CUDA when torch and Open3D both have it, else CPU), ``"cpu"`` or ``"cuda"``.
         with_color: also fuse colour into the mesh's vertex colours.
@@ -62,7 +62,7 @@ class FusionConfig:
     trunc: float | None = None
     depth_min: float = 0.1
     depth_max: float = 5.0
-    weight_threshold: float = 1.0
+    weight_threshold: float = 0.5
     backend: str = "torch"
     device: str = "auto"
     with_color: bool = True
@@ -79,6 +79,14 @@ class FusionConfig:
             raise InputError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise InputError(f"device must be 'auto', 'cpu' or 'cuda', got {self.device!r}")
+        if self.trunc is not None and self.trunc > self.block_resolution * self.voxel_size + 1e-9:
+            # Open3D's block-grid marching cubes loses the surface when the band spans more than about one
+            # block (measured: 8^3 blocks, 1 cm voxels: complete up to 10 cm, empty from 15 cm).
+            raise InputError(f"trunc must be at most block_resolution voxels "
+                             f"({self.block_resolution * self.voxel_size:g} m), got {self.trunc}; "
+                             f"raise block_resolution for a wider band")
+        if self.block_resolution not in (4, 8, 16, 32):
+            raise InputError(f"block_resolution must be 4, 8, 16 or 32, got {self.block_resolution}")
         if self.weight_threshold < 0:
             raise InputError(f"weight_threshold must be >= 0, got {self.weight_threshold}")
 
@@ -251,13 +259,13 @@ class TsdfVolume:
         if cfg.with_color:
             col = self._attr("color").view(-1, 3)
             rgb = (torch.zeros(len(idx), 3, device=dev) if color is None
-                   else torch.as_tensor(color, device=dev)[v, u].float() / 255.0)
+                   else torch.as_tensor(color, device=dev)[v, u].float())  # 0..255, as Open3D stores it
             col[idx] = (col[idx] * old_w[:, None] + rgb * obs_w[:, None]) / new_w[:, None]
         return int(idx.numel())
 
     def extract_mesh(self) -> o3d.geometry.TriangleMesh:
         """Marching-cubes mesh of the zero level set (world frame, metres; vertex colours if fused)."""
-        if self.num_blocks == 0:
+        if self.num_blocks == 0 or float(self._attr("weight").max()) <= self.config.weight_threshold:
             return o3d.geometry.TriangleMesh()
         mesh = self.grid.extract_triangle_mesh(weight_threshold=self.config.weight_threshold).to_legacy()
         mesh.compute_vertex_normals()
@@ -314,12 +322,14 @@ def _decode_names(values: np.ndarray) -> list[str]:
     return [v.decode() if isinstance(v, bytes) else str(v) for v in values]
 
 
-def read_predictions(pred_path: str | Path) -> dict[str, np.ndarray | list[str]]:
-    """Read a ``cnmnet infer`` prediction file.
+def read_predictions(pred_path: str | Path) -> dict[str, np.ndarray | list[str] | None]:
+    """Read a ``cnmnet infer`` prediction file (format ``cnmnet-predictions``).
 
     Returns a dict with ``depth`` (N, H, W) float32 metres, ``prob`` (N, H, W) float32 occlusion
-    probability (or None when absent), ``ref`` (N,) int64 reference frame ids, ``scan`` list of N names.
-    Raises :class:`DatasetError` naming the file when a dataset is missing or inconsistent.
+    probability read from ``/occlusion`` (or ``/prob``; None when absent or all NaN, i.e. not refined),
+    ``ref`` (N,) int64 reference frame ids, ``scan`` list of N names and ``K`` (N, 3, 3) float64 intrinsics
+    of the maps (None when absent). Raises :class:`DatasetError` naming the file when a dataset is missing
+    or inconsistent.
     """
     pred_path = Path(pred_path)
     if not pred_path.is_file():
@@ -330,25 +340,31 @@ def read_predictions(pred_path: str | Path) -> dict[str, np.ndarray | list[str]]
                 if name not in f:
                     raise DatasetError(pred_path, f"dataset /{name} missing (expected a `cnmnet infer` file)")
             depth = f["depth"][:].astype(np.float32)
-            prob = f["prob"][:].astype(np.float32) if "prob" in f else None
+            prob_name = "occlusion" if "occlusion" in f else "prob" if "prob" in f else None
+            prob = f[prob_name][:].astype(np.float32) if prob_name else None
             ref = f["ref"][:].astype(np.int64)
             scan = _decode_names(f["scan"][:])
+            K = f["K"][:].astype(np.float64) if "K" in f else None
     except OSError as exc:
         raise DatasetError(pred_path, f"cannot read HDF5: {exc}") from exc
     n = len(ref)
     if depth.ndim != 3 or depth.shape[0] != n or len(scan) != n:
         raise DatasetError(pred_path, f"/depth {depth.shape}, /ref ({n},), /scan ({len(scan)},) disagree")
-    if prob is not None and prob.shape[0] != n:
-        raise DatasetError(pred_path, f"/prob has {prob.shape[0]} maps for {n} predictions")
-    return {"depth": depth, "prob": prob, "ref": ref, "scan": scan}
+    if prob is not None and prob.shape != depth.shape:
+        raise DatasetError(pred_path, f"/{prob_name} has shape {prob.shape}, /depth {depth.shape}")
+    if prob is not None and np.all(np.isnan(prob)):
+        prob = None
+    if K is not None and K.shape != (n, 3, 3):
+        raise DatasetError(pred_path, f"/K has shape {K.shape}, expected ({n}, 3, 3)")
+    return {"depth": depth, "prob": prob, "ref": ref, "scan": scan, "K": K}
 
 
 def fuse_predictions(pred_path: str | Path, shard_dir: str | Path, config: FusionConfig | None = None,
                      weights: str = "prob", prob_threshold: float = 0.5, scan: str | None = None) -> FusionResult:
     """Fuse predicted depth maps of one scan into a mesh, weighted by the occlusion map.
 
-    Poses, intrinsics and colour come from ``<shard_dir>/<scan>.h5``; the shard's intrinsics are scaled to
-    the prediction size. ``weights``: ``"prob"`` (1 - P), ``"mask"`` (P <= ``prob_threshold``) or
+    Poses and colour come from ``<shard_dir>/<scan>.h5``; intrinsics from the prediction file, or else the
+    shard's scaled to the prediction size. ``weights``: ``"prob"`` (1 - P), ``"mask"`` (P <= ``prob_threshold``) or
     ``"none"``. ``scan`` may be omitted when the file holds a single scan.
     """
     preds = read_predictions(pred_path)
@@ -360,7 +376,8 @@ def fuse_predictions(pred_path: str | Path, shard_dir: str | Path, config: Fusio
     elif scan not in scans:
         raise InputError(f"scan {scan!r} not in {pred_path} (it holds {scans[:5]})")
     if weights != "none" and preds["prob"] is None:
-        raise DatasetError(pred_path, f"weights {weights!r} need /prob, which the file lacks")
+        raise DatasetError(pred_path, f"weights {weights!r} need an occlusion map, which the file lacks "
+                                      "(model not refined?): use weights 'none'")
     config = config or FusionConfig()
     start = time.perf_counter()
     volume = TsdfVolume(config)
@@ -378,14 +395,13 @@ def fuse_predictions(pred_path: str | Path, shard_dir: str | Path, config: Fusio
                 skipped += 1
                 continue
             frame = shard.read(pos, fields=("color",))
-            K = scale_intrinsics(frame["K"], (shard.width, shard.height), (w, h))
+            K = (preds["K"][i] if preds["K"] is not None
+                 else scale_intrinsics(frame["K"], (shard.width, shard.height), (w, h)))
             color = cv2.resize(frame["color"], (w, h), interpolation=cv2.INTER_AREA)
             weight = None
             if weights != "none":
                 prob = preds["prob"][i]
-                if prob.shape != depth.shape:
-                    prob = cv2.resize(prob, (w, h), interpolation=cv2.INTER_LINEAR)
-                weight = occlusion_weights(np.clip(prob, 0.0, 1.0), weights, prob_threshold)
+                weight = occlusion_weights(np.clip(np.nan_to_num(prob, nan=1.0), 0.0, 1.0), weights, prob_threshold)
             volume.integrate(depth, K, frame["pose"], color=color, weight=weight)
             fused += 1
     return FusionResult(volume.extract_mesh(), fused, skipped, time.perf_counter() - start, config,

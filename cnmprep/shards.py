@@ -20,8 +20,10 @@ tools. Summary (format ``cnmprep-shard``, version 1)::
     /plane_params          (N,) vlen float32, P*4 values (n_x, n_y, n_z, d) per plane id 1..P, n . X = d
     /stats/<name>          (N,) float64 per-frame statistics (planar_coverage, num_planes, ...)
 
-One frame per chunk; gzip + shuffle (built into every HDF5 build) on the arrays. Files are written to a
-temporary name in the same folder, fsync'ed, then renamed, so a final name always holds a complete shard.
+Image arrays: one frame per chunk, gzip level 1 + shuffle (built into every HDF5 build); the small per-frame
+arrays (frame_id, timestamp, K, cam_to_world, pose_valid) are contiguous and written when the shard is
+committed. Files are written to a temporary name in the same folder (``.<name>.<host>.<pid>.tmp``),
+fsync'ed, then renamed, so a final name always holds a complete shard.
 """
 
 from __future__ import annotations
@@ -49,7 +51,8 @@ MANIFEST_NAME = "manifest.json"
 DEPTH_SCALE = 0.001  # metres per stored unit: lossless for millimetre sensors (all supported datasets)
 CNM_FIELDS = ("normal", "plane", "cnm")
 POSE_CONVENTION = "cam_to_world 4x4; camera frame x right, y down, z forward (OpenCV); NaN = invalid"
-_COMPRESSION = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
+# gzip level 1: about 12 % larger than level 4 on real depth, a quarter faster to write
+_COMPRESSION = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
 
 
 def temporary_path(final: Path) -> Path:
@@ -206,12 +209,7 @@ class ShardWriter:
         a["complete"] = False
         h, w = self.height, self.width
         f = self._h5
-        f.create_dataset("frame_id", (0,), dtype=np.int64, maxshape=(None,), chunks=(1024,))
-        f.create_dataset("timestamp", (0,), dtype=np.float64, maxshape=(None,), chunks=(1024,))
-        f.create_dataset("K", (0, 3, 3), dtype=np.float64, maxshape=(None, 3, 3), chunks=(256, 3, 3))
-        f.create_dataset("cam_to_world", (0, 4, 4), dtype=np.float64, maxshape=(None, 4, 4),
-                         chunks=(256, 4, 4))
-        f.create_dataset("pose_valid", (0,), dtype=bool, maxshape=(None,), chunks=(1024,))
+        self._meta: dict[str, list] = {k: [] for k in ("frame_id", "timestamp", "K", "cam_to_world", "pose_valid")}
         if color_encoding == "jpeg":
             f.create_dataset("color", (0,), dtype=h5py.vlen_dtype(np.uint8), maxshape=(None,), chunks=(16,))
         else:
@@ -229,6 +227,8 @@ class ShardWriter:
                              **_COMPRESSION)
             f.create_dataset("plane_params", (0,), dtype=h5py.vlen_dtype(np.float32), maxshape=(None,),
                              chunks=(64,))
+        names = ("color", "depth", *(("normal", "cnm", "plane", "plane_params") if with_cnm else ()))
+        self._frame_datasets = {name: f[name] for name in names}
 
     def add_frame(self, *, frame_id: int, depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray,
                   color: np.ndarray | None = None, color_jpeg: bytes | None = None,
@@ -282,25 +282,25 @@ class ShardWriter:
             if data.shape != (h, w, 3):
                 raise InputError(f"color_jpeg: decodes to shape {data.shape}, expected {(h, w, 3)}")
         i = self.num_frames
-        f = self._h5
-        for name in ("frame_id", "timestamp", "K", "cam_to_world", "pose_valid", "color", "depth"):
-            f[name].resize(i + 1, axis=0)
+        stored_depth = quantize_depth(depth)
         pose = np.asarray(cam_to_world, dtype=np.float64)
         valid = bool(np.all(np.isfinite(pose)))
-        f["frame_id"][i] = int(frame_id)
-        f["timestamp"][i] = float(timestamp)
-        f["K"][i] = np.asarray(K, dtype=np.float64)
-        f["cam_to_world"][i] = pose if valid else np.full((4, 4), np.nan)
-        f["pose_valid"][i] = valid
-        f["color"][i] = np.frombuffer(data, dtype=np.uint8) if self.color_encoding == "jpeg" else data
-        f["depth"][i] = quantize_depth(depth)
+        # the small per-frame arrays are kept in memory and written by commit(); images go out now
+        self._meta["frame_id"].append(int(frame_id))
+        self._meta["timestamp"].append(float(timestamp))
+        self._meta["K"].append(np.asarray(K, dtype=np.float64))
+        self._meta["cam_to_world"].append(pose if valid else np.full((4, 4), np.nan))
+        self._meta["pose_valid"].append(valid)
+        ds = self._frame_datasets
+        for dataset in ds.values():
+            dataset.resize(i + 1, axis=0)
+        ds["color"][i] = np.frombuffer(data, dtype=np.uint8) if self.color_encoding == "jpeg" else data
+        ds["depth"][i] = stored_depth
         if self.with_cnm:
-            for name in ("normal", "cnm", "plane", "plane_params"):
-                f[name].resize(i + 1, axis=0)
-            f["normal"][i] = normal.astype(np.float16)
-            f["cnm"][i] = cnm.astype(np.float16)
-            f["plane"][i] = plane.astype(np.int32)
-            f["plane_params"][i] = params.ravel()
+            ds["normal"][i] = normal.astype(np.float16)
+            ds["cnm"][i] = cnm.astype(np.float16)
+            ds["plane"][i] = plane.astype(np.int32)
+            ds["plane_params"][i] = params.ravel()
         if i == 0:
             self._stats = {k: [] for k in sorted(stats)}
         for k in self._stats:
@@ -312,6 +312,13 @@ class ShardWriter:
         if self.num_frames == 0:
             self.abort()
             raise ShardError(self.path, "no frames to write (empty sequence)")
+        f = self._h5
+        meta = self._meta
+        f.create_dataset("frame_id", data=np.asarray(meta["frame_id"], dtype=np.int64))
+        f.create_dataset("timestamp", data=np.asarray(meta["timestamp"], dtype=np.float64))
+        f.create_dataset("K", data=np.stack(meta["K"]))
+        f.create_dataset("cam_to_world", data=np.stack(meta["cam_to_world"]))
+        f.create_dataset("pose_valid", data=np.asarray(meta["pose_valid"], dtype=bool))
         grp = self._h5.create_group("stats")
         for k, v in self._stats.items():
             grp.create_dataset(k, data=np.asarray(v, dtype=np.float64))
@@ -340,18 +347,21 @@ class ShardWriter:
 
 
 def quantize_depth(depth: np.ndarray) -> np.ndarray:
-    """(H, W) float metres -> uint16 units of :data:`DEPTH_SCALE`; non-finite, <= 0 or too far -> 0."""
-    d = np.asarray(depth, dtype=np.float64) / DEPTH_SCALE
-    d = np.where(np.isfinite(d) & (d > 0) & (d < 65535.5), np.round(d), 0)
-    return d.astype(np.uint16)
+    """(H, W) float metres -> uint16 units of :data:`DEPTH_SCALE` (rounded); non-finite, < half a unit or
+    too far -> 0."""
+    scaled = np.asarray(depth, dtype=np.float32) * np.float32(1.0 / DEPTH_SCALE)
+    scaled += np.float32(0.5)  # round half up by truncation below (all kept values are positive)
+    scaled[~((scaled >= 1.0) & (scaled < 65536.0))] = 0  # NaN fails every comparison
+    return scaled.astype(np.uint16)
 
 
 def depth_to_metres(stored: np.ndarray, depth_scale: float = DEPTH_SCALE) -> np.ndarray:
     """Stored uint16 depth -> float32 metres, 0 = invalid.
 
-    Computed as ``float32(v) / float32(1 / depth_scale)`` (a division by 1000 for millimetres), which is
-    the float32 nearest to the exact value ``v * depth_scale``: a depth map in whole millimetres read
-    by the dataset readers the same way comes back bit-exact.
+    Computed as ``float32(v) / float32(1 / depth_scale)`` (a division by 1000 for millimetres): the float32
+    nearest to the exact value, and the formula of the dataset readers
+    (``cnmprep.datasets.imageio.depth_from_mm``), so millimetre depth read from a raw dataset comes back
+    from a shard bit-exact.
     """
     units_per_metre = 1.0 / depth_scale
     if abs(units_per_metre - round(units_per_metre)) < 1e-9:

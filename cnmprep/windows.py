@@ -99,7 +99,7 @@ class FrameTable:
         scan: scan name. shard: path of the shard file.
         frame_ids: (N,) int64 unique source frame ids; the table is kept sorted by them.
         cam_to_world: (N, 4, 4) float64 camera-to-world poses, all NaN where invalid.
-        pose_valid: (N,) bool.
+        pose_valid: (N,) bool; set False here too for any pose that is not finite or not invertible.
         valid_depth: (N,) float64 fraction of depth pixels that are valid (non-zero), in [0, 1].
     """
 
@@ -121,9 +121,10 @@ class FrameTable:
         if n > 1 and np.any(np.diff(self.frame_ids) == 0):
             raise InputError(f"{self.shard}: frame ids are not unique")
         self.cam_to_world = np.asarray(self.cam_to_world, dtype=np.float64)[order]
-        # A pose flagged valid must also be finite: never trust the flag alone.
-        self.pose_valid = np.asarray(self.pose_valid, dtype=bool)[order] & np.all(
-            np.isfinite(self.cam_to_world), axis=(1, 2))
+        # A pose flagged valid must also be finite and invertible: never trust the flag alone.
+        finite = np.all(np.isfinite(self.cam_to_world), axis=(1, 2))
+        det = np.linalg.det(np.where(finite[:, None, None], self.cam_to_world, np.eye(4)))
+        self.pose_valid = np.asarray(self.pose_valid, dtype=bool)[order] & finite & (np.abs(det) > 1e-12)
         self.valid_depth = np.asarray(self.valid_depth, dtype=np.float64)[order]
 
     def __len__(self) -> int:
@@ -297,6 +298,18 @@ def windows_for_table(table: FrameTable, config: WindowConfig, split: Split | No
                        motion=motion[keep], ref_valid_depth=table.valid_depth[ref_pos[keep]], counters=counters)
 
 
+def window_lines(windows: ScanWindows, shard_field: str, split_name: str) -> Iterator[str]:
+    """The JSON Lines text of one scan's windows (no newline): ``json.dumps(record, separators=(",", ":"))``
+    of each :func:`window_records` object, formatted directly (several times faster on millions of lines)."""
+    head = (f'{{"scan":{json.dumps(windows.scan)},"shard":{json.dumps(shard_field)},"ref":')
+    tail_split = f',"split":{json.dumps(split_name)},"ref_valid_depth":'
+    for ref, sources, motion, valid in zip(windows.refs.tolist(), windows.sources.tolist(),
+                                           np.round(windows.motion, 4).tolist(),
+                                           np.round(windows.ref_valid_depth, 4).tolist()):
+        yield (f'{head}{ref},"sources":[{",".join(map(str, sources))}]{tail_split}{valid!r},'
+               f'"motion":[{",".join(map(repr, motion))}]}}')
+
+
 def window_records(windows: ScanWindows, shard_field: str, split_name: str) -> Iterator[dict]:
     """The JSON Lines objects of one scan's windows (``shard_field``: the shard path to write)."""
     for ref, sources, motion, valid in zip(windows.refs.tolist(), windows.sources.tolist(),
@@ -397,8 +410,9 @@ def write_windows(output: str | Path, windows: list[ScanWindows], summary: Windo
     with open(tmp, "w") as fh:
         for scan_windows in windows:
             rel = Path(os.path.relpath(Path(scan_windows.shard).resolve(), base)).as_posix()
-            for record in window_records(scan_windows, rel, split_name):
-                fh.write(json.dumps(record, separators=(",", ":")) + "\n")
+            for line in window_lines(scan_windows, rel, split_name):
+                fh.write(line)
+                fh.write("\n")
                 count += 1
     atomic_replace(tmp, output)
     side = {

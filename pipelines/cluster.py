@@ -55,7 +55,8 @@ def _task_name(task: Any, index: int) -> str:
 def run_on_dask(safe_call: Callable[[Callable[[Any], dict], Any], dict], fn: Callable[[Any], dict],
                 tasks: Sequence[Any], *, workers: int | None = None, scheduler: str | None = None,
                 desc: str = "scans", on_result: Callable[[dict], None] | None = None,
-                retries: int = DEFAULT_RETRIES, echo: Callable[[str], None] | None = print) -> list[dict]:
+                retries: int = DEFAULT_RETRIES, echo: Callable[[str], None] | None = print,
+                connect_timeout: float = 30.0) -> list[dict]:
     """Run ``safe_call(fn, task)`` for every task on dask and return the records in task order.
 
     Args:
@@ -67,6 +68,7 @@ def run_on_dask(safe_call: Callable[[Callable[[Any], dict], Any], dict], fn: Cal
         on_result: called in the driver with each record as its task completes.
         retries: extra attempts of a task whose run raised outside the job (e.g. a lost worker).
         echo: receives the dashboard line (None = silent).
+        connect_timeout: seconds to wait for ``scheduler`` before raising :class:`InputError`.
     """
     from distributed import Client, as_completed
 
@@ -80,7 +82,11 @@ def run_on_dask(safe_call: Callable[[Callable[[Any], dict], Any], dict], fn: Cal
         cluster = make_local_cluster(workers)
         client = Client(cluster)
     else:
-        client = Client(scheduler)
+        try:
+            client = Client(scheduler, timeout=connect_timeout)
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise InputError(f"scheduler {scheduler}: cannot connect ({type(exc).__name__}: "
+                             f"{str(exc).splitlines()[0] if str(exc) else 'no answer'})") from None
     records: list[dict | None] = [None] * len(tasks)
     try:
         if echo is not None:

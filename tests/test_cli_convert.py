@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -22,7 +23,7 @@ from cnmprep.cli.main import cli
 from cnmprep.datasets.base import Frame, ScanReader
 from cnmprep.errors import DatasetError
 from cnmprep.geometry.camera import intrinsics_matrix
-from cnmprep.shards import ShardWriter, file_sha256, load_manifest, open_shard
+from cnmprep.shards import ShardWriter, decode_jpeg, encode_jpeg, file_sha256, load_manifest, open_shard
 
 TESTS = Path(__file__).resolve().parent
 
@@ -61,7 +62,7 @@ class NumberedReader(ScanReader):
             time.sleep(self.delay)
             pose = np.full((4, 4), np.nan) if i in self.invalid else np.eye(4)
             yield Frame(frame_id=i, color=np.full((24, 32, 3), 10 * i % 256, np.uint8),
-                        depth=((1000 + xx + 40 * yy + i) / 1000).astype(np.float32), K_color=K, K_depth=K,
+                        depth=(1000 + xx + 40 * yy + i).astype(np.float32) / np.float32(1000), K_color=K, K_depth=K,
                         cam_to_world=pose, timestamp=float(i), source=str(self.path / f"frame-{i:06d}"))
 
 
@@ -85,7 +86,8 @@ def sources(tmp_path, monkeypatch):
     paths = {name: tmp_path / "src" / name for name in ("a", "b")}
     for p in paths.values():
         p.mkdir(parents=True)
-    readers = {str(paths["a"]): NumberedReader(paths["a"], 4, invalid=(2,)), str(paths["b"]): NumberedReader(paths["b"], 3)}
+    readers = {str(paths["a"]): NumberedReader(paths["a"], 4, invalid=(2,)),
+               str(paths["b"]): NumberedReader(paths["b"], 3)}
     install_fake_scans(readers, monkeypatch.setattr)
     return paths, readers
 
@@ -274,7 +276,9 @@ def test_verify_passes_on_a_fresh_folder(converted):
 
 def test_verify_reports_every_problem(converted):
     data = bytearray((converted / "a.h5").read_bytes())
-    data[-100] ^= 0xFF  # a flipped byte: same size, other checksum
+    at = data.find(b"/src/a", 0) + len("/src/")
+    assert at > len("/src/")
+    data[at] = ord("x")  # one changed byte in the source attribute: still readable, other checksum
     (converted / "a.h5").write_bytes(bytes(data))
     (converted / "b.h5").rename(converted / "c.h5")
     (converted / ".a.h5.host.1.tmp").write_bytes(b"")
@@ -305,7 +309,8 @@ def test_info_prints_the_summary(converted):
     out = result.output
     for expected in ["scan           a", "dataset        fake", "frames         4 (frame ids 0..3)",
                      "size           32x24 (native 32x24)", "colour         jpeg", "invalid poses  1 of 4",
-                     "intrinsics     fx 29.000 fy 29.000 cx 15.500 cy 11.500 (first frame)", "CNM            none (run `cnmprep build-cnm` to add it)"]:
+                     "intrinsics     fx 29.000 fy 29.000 cx 15.500 cy 11.500 (first frame)",
+                     "CNM            none (run `cnmprep build-cnm` to add it)"]:
         assert expected in out.splitlines(), out
     assert '"every": 1' in out and '"size": null' in out
     folder = run("info", converted)
@@ -329,3 +334,67 @@ def test_info_of_a_cnm_shard_and_of_garbage(tmp_path):
     bad.write_bytes(b"nope")
     result = run("info", bad)
     assert result.exit_code == 1 and f"{bad}: cannot read shard" in result.output
+
+
+# --- every raw layout of the synthetic scenes, end to end ---------------------------------------------------
+
+@pytest.fixture(scope="module")
+def synthetic_layouts(tmp_path_factory):
+    """One 6-frame synthetic sequence (80x60 depth, 162x121 ScanNet colour, frame 2 with a lost pose)
+    written in every raw layout; returns (sequence, {layout: scan path})."""
+    from cnmprep.synth import LAYOUTS, SynthConfig, generate_sequence, write_layout
+
+    seq = generate_sequence(SynthConfig(seed=3, num_frames=6, width=80, height=60, color_width=162,
+                                        color_height=121, invalid_pose_frames=(2,)))
+    root = tmp_path_factory.mktemp("layouts")
+    names = {"scannet-sens": "scene0000_00", "scannet": "scene0001_00", "7scenes": "synthroom_seq-01",
+             "sun3d": "synthroom_sun3d"}
+    paths = {layout: write_layout(seq, root / layout, layout=layout, scan_name=names[layout]) for layout in LAYOUTS}
+    return seq, paths
+
+
+def _gray(rgb: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float64)[4:-4, 4:-4]
+
+
+def depth_camera_view(seq, i: int) -> np.ndarray:
+    """Noise-free colour of frame ``i`` seen by the depth camera, rendered at 4x and area-averaged (the
+    band-limited image that resampling the colour camera should give; the frames' own colour is
+    point-sampled and aliased on the fine texture)."""
+    from cnmprep.geometry.camera import scale_intrinsics
+
+    w, h = seq.config.width, seq.config.height
+    big = seq.room.render(seq.frames[i].true_cam_to_world, scale_intrinsics(seq.K, (w, h), (4 * w, 4 * h)),
+                          4 * w, 4 * h).color
+    return cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
+
+
+def test_every_layout_converts_exactly(tmp_path, synthetic_layouts):
+    from cnmprep.datasets import find_scans
+
+    seq, paths = synthetic_layouts
+    out = tmp_path / "out"
+    result = run("convert", *paths.values(), "-o", out, "--workers", "1")
+    assert result.exit_code == 0, result.output
+    assert "summary: 4 written, 0 already complete, 0 failed; 24 frames written, 4 with invalid poses" in result.output
+    for layout, path in paths.items():
+        (reader,) = find_scans(path)
+        with open_shard(out / f"{reader.name}.h5") as shard:
+            assert len(shard) == 6 and (shard.width, shard.height) == (80, 60), layout
+            assert shard.pose_valid.tolist() == [True, True, False, True, True, True], layout
+            np.testing.assert_allclose(shard.K, np.broadcast_to(seq.K, (6, 3, 3)), rtol=0, atol=1e-6)
+            for i, frame in enumerate(reader.frames()):
+                got = shard[i]
+                assert got["frame_id"] == frame.frame_id
+                np.testing.assert_array_equal(got["depth"], frame.depth)  # lossless millimetres
+                np.testing.assert_array_equal(got["pose"], frame.cam_to_world)  # NaN where lost
+                if frame.pose_valid:
+                    np.testing.assert_allclose(got["pose"], seq.frames[i].cam_to_world, atol=1e-6)
+                if layout.startswith("scannet"):  # resampled from the 162x121 colour camera
+                    view = depth_camera_view(seq, i)
+                    assert np.abs(got["color"].astype(int) - view)[2:-2, 2:-2].mean() < 8, layout
+                    (dx, dy), _ = cv2.phaseCorrelate(_gray(view), _gray(got["color"]))
+                    assert abs(dx) < 0.2 and abs(dy) < 0.2, (layout, i, dx, dy)  # half a pixel off reads ~0.55
+                else:  # the depth camera's own images, re-encoded as they are (JPEG q95)
+                    np.testing.assert_array_equal(got["color"], decode_jpeg(encode_jpeg(frame.color, 95)))
+    assert run("verify", out).exit_code == 0

@@ -61,7 +61,7 @@ K_D = intrinsics_matrix(58.5, 58.5, 32.0, 24.0)  # 7-Scenes intrinsics at a tent
 
 def _frame(i, w=64, h=48, K=K_D, source=None, pose=None):
     yy, xx = np.mgrid[0:h, 0:w]
-    depth = ((1000 + 10 * xx + yy + i) / 1000).astype(np.float32)
+    depth = (1000 + 10 * xx + yy + i).astype(np.float32) / np.float32(1000)  # whole millimetres, as readers give
     color = np.stack([xx * 3, yy * 5, np.full_like(xx, 7 * i)], -1).astype(np.uint8)
     if pose is None:
         pose = np.eye(4)
@@ -360,3 +360,40 @@ def test_convert_scan_removes_stale_temporary_files(tmp_path, fake_scans):
 def test_convert_scan_checks_its_task():
     with pytest.raises(InputError, match="task: expected a ScanTask, got dict"):
         convert_scan({"scan": "a"})
+
+
+# --- real 7-Scenes frames ---------------------------------------------------------------------------------
+
+@pytest.mark.real_data
+def test_real_sevenscenes_frames_convert_exactly(sevenscenes_seq, tmp_path):
+    import cv2
+
+    (task,) = plan_convert_tasks([sevenscenes_seq], "auto", None, tmp_path, ConvertConfig(every=7))
+    assert (task.scan, task.dataset) == ("redkitchen_seq-01", "7scenes")
+    record = convert_scan(task)
+    assert record["frames"] == 8 and record["invalid_poses"] == 0  # frames 150, 157, ..., 199
+    with open_shard(tmp_path / "redkitchen_seq-01.h5") as shard:
+        assert shard.frame_ids.tolist() == list(range(150, 200, 7))
+        assert (shard.width, shard.height) == (640, 480)
+        np.testing.assert_array_equal(shard.K[0], [[585, 0, 320], [0, 585, 240], [0, 0, 1]])
+        for i in (0, 5):
+            fid = int(shard.frame_ids[i])
+            raw = cv2.imread(str(sevenscenes_seq / f"frame-{fid:06d}.depth.png"), cv2.IMREAD_UNCHANGED)
+            mm = np.where(raw == 65535, 0, raw)
+            frame = shard[i]
+            np.testing.assert_array_equal(frame["depth"], mm.astype(np.float32) / np.float32(1000))
+            pose = np.loadtxt(sevenscenes_seq / f"frame-{fid:06d}.pose.txt")
+            np.testing.assert_array_equal(frame["pose"], pose)
+            rgb = cv2.cvtColor(cv2.imread(str(sevenscenes_seq / f"frame-{fid:06d}.color.png")), cv2.COLOR_BGR2RGB)
+            assert np.abs(frame["color"].astype(int) - rgb).mean() < 3  # JPEG q95
+    (task,) = plan_convert_tasks([sevenscenes_seq], "7scenes", None, tmp_path / "small",
+                                 ConvertConfig(size=(320, 256), every=25))
+    convert_scan(task)
+    with open_shard(tmp_path / "small" / "redkitchen_seq-01.h5") as shard:
+        # sx = 0.5, sy = 256 / 480: fx = 292.5, cx = 0.5 * 320.5 - 0.5, cy = 240.5 * 256 / 480 - 0.5
+        np.testing.assert_allclose(shard.K[0], [[292.5, 0, 159.75], [0, 312.0, 127.7666666666667], [0, 0, 1]],
+                                   rtol=0, atol=1e-12)
+        depth = shard[1]["depth"]
+        raw = cv2.imread(str(sevenscenes_seq / "frame-000175.depth.png"), cv2.IMREAD_UNCHANGED)
+        values = set(np.unique(np.where(raw == 65535, 0, raw)).tolist())
+        assert set(np.unique(np.rint(depth * 1000)).astype(int).tolist()) <= values  # only measured values

@@ -7,8 +7,14 @@ import math
 import pytest
 import torch
 
-from cnmnet.costvolume import (PlaneSweepConfig, build_cost_volume, build_cost_volume_loop, plane_depths,
-                               relative_poses, sampling_grid)
+from cnmnet.costvolume import (
+    PlaneSweepConfig,
+    build_cost_volume,
+    build_cost_volume_loop,
+    plane_depths,
+    relative_poses,
+    sampling_grid,
+)
 from cnmprep.errors import InputError
 
 W, H, F_PX = 64, 48, 60.0

@@ -198,18 +198,22 @@ def test_occlusion_weights_suppress_corrupted_region(room):
 
 
 def test_fractional_weights_move_the_surface_to_the_weighted_mean():
-    # Two fronto-parallel walls seen from the same pose: depth 1.0 with weight 1, depth 1.1 with weight 0.5.
-    # With a truncation wider than both, the zero crossing of the weighted TSDF average is at
-    # (1 * 1.0 + 0.5 * 1.1) / 1.5 = 1.03333 m.
+    # Two fronto-parallel walls seen from the same pose: depth 1.0 with weight 1, depth 1.06 with weight 0.5.
+    # Inside the truncation band of both, the zero crossing of the weighted TSDF average is at
+    # (1 * 1.0 + 0.5 * 1.06) / 1.5 = 1.02 m.
     K = intrinsics_matrix(60, 60, 31.5, 23.5)
-    cfg = FusionConfig(voxel_size=0.01, trunc=0.3, with_color=False, weight_threshold=0.5)
+    cfg = FusionConfig(voxel_size=0.01, trunc=0.08, with_color=False)
     volume = TsdfVolume(cfg)
     volume.integrate(np.full((48, 64), 1.0, np.float32), K, np.eye(4), weight=np.ones((48, 64), np.float32))
-    volume.integrate(np.full((48, 64), 1.1, np.float32), K, np.eye(4), weight=np.full((48, 64), 0.5, np.float32))
+    volume.integrate(np.full((48, 64), 1.06, np.float32), K, np.eye(4), weight=np.full((48, 64), 0.5, np.float32))
     verts = np.asarray(volume.extract_mesh().vertices)
     central = verts[(np.abs(verts[:, 0]) < 0.2) & (np.abs(verts[:, 1]) < 0.15)]
     assert len(central) > 100
-    assert np.allclose(central[:, 2], 1.0 + 0.05 / 1.5, atol=2e-4)
+    assert np.allclose(central[:, 2], 1.02, atol=2e-4)
+    # One frame of weight 0.4 stays below the default meshing threshold of 0.5: nothing is extracted.
+    faint = TsdfVolume(cfg)
+    faint.integrate(np.full((48, 64), 1.0, np.float32), K, np.eye(4), weight=np.full((48, 64), 0.4, np.float32))
+    assert len(faint.extract_mesh().triangles) == 0
 
 
 def test_occlusion_weights_modes():
@@ -238,11 +242,14 @@ def test_integrate_rejects_bad_input():
         FusionConfig(voxel_size=0)
     with pytest.raises(InputError, match="backend"):
         FusionConfig(backend="cuda-magic")
+    with pytest.raises(InputError, match="at most block_resolution voxels"):
+        FusionConfig(voxel_size=0.01, trunc=0.2)
 
 
-def test_fuse_shard_skips_invalid_poses_and_colours_the_mesh(tmp_path):
+@pytest.mark.parametrize("backend", ["torch", "open3d"])
+def test_fuse_shard_skips_invalid_poses_and_colours_the_mesh(tmp_path, backend):
     frames = write_room_shard(tmp_path / "room.h5", num_frames=8, invalid_pose_at=(3,))
-    result = fuse_shard(tmp_path / "room.h5", FusionConfig(voxel_size=0.03))
+    result = fuse_shard(tmp_path / "room.h5", FusionConfig(voxel_size=0.03, backend=backend))
     assert (result.frames_fused, result.frames_invalid_pose) == (7, 1)
     assert result.mesh.has_vertex_colors()
     assert 0.05 < np.asarray(result.mesh.vertex_colors).mean() < 0.95
@@ -253,7 +260,7 @@ def test_fuse_shard_skips_invalid_poses_and_colours_the_mesh(tmp_path):
 def write_predictions(path, frames, scan, probs, depth_scale=1.0):
     with h5py.File(path, "w") as f:
         f["depth"] = np.stack([fr["depth"] * depth_scale for fr in frames]).astype(np.float32)
-        f["prob"] = np.stack(probs).astype(np.float32)
+        f["occlusion"] = np.stack(probs).astype(np.float32)
         f["ref"] = np.arange(len(frames), dtype=np.int64) * 10
         f["scan"] = np.array([scan] * len(frames), dtype=h5py.string_dtype())
 

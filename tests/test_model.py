@@ -6,8 +6,16 @@ import pytest
 import torch
 
 from cnmnet.costvolume import build_cost_volume, relative_poses
-from cnmnet.model import (IMAGENET_MEAN, IMAGENET_STD, CNMNet, DepthNet, ModelConfig, RefineNet, fuse_pairs,
-                          normalize_images)
+from cnmnet.model import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    CNMNet,
+    DepthNet,
+    ModelConfig,
+    RefineNet,
+    fuse_pairs,
+    normalize_images,
+)
 from cnmprep.errors import InputError
 
 SMALL = ModelConfig(width=0.125, num_planes=16)

@@ -8,8 +8,15 @@ from click.testing import CliRunner
 
 from cnmnet.cli.import_official import command as import_command
 from cnmnet.model import CNMNet, ModelConfig
-from cnmnet.official import (CheckpointError, expected_shapes, import_official_checkpoint, load_checkpoint,
-                             official_parameter_table, read_official_checkpoint, save_checkpoint)
+from cnmnet.official import (
+    CheckpointError,
+    expected_shapes,
+    import_official_checkpoint,
+    load_checkpoint,
+    official_parameter_table,
+    read_official_checkpoint,
+    save_checkpoint,
+)
 from cnmprep.errors import InputError
 
 SMALL = ModelConfig(width=0.125, num_planes=16)
@@ -149,7 +156,7 @@ def test_save_and_load_our_checkpoint(tmp_path):
     assert all(torch.equal(v, original[k]) for k, v in loaded.state_dict().items())
     assert list(tmp_path.joinpath("ckpt").iterdir()) == [path]  # no temp file left behind
     with pytest.raises(InputError, match="reserved"):
-        save_checkpoint(tmp_path / "bad.pt", model, SMALL, model={})
+        save_checkpoint(tmp_path / "bad.pt", model, SMALL, format="other")
     with pytest.raises(InputError, match="differs from the model"):
         save_checkpoint(tmp_path / "bad.pt", model, ModelConfig())
     ckpt["model_config"] = ModelConfig(width=0.25, num_planes=16).to_dict()
@@ -163,3 +170,16 @@ def test_save_and_load_our_checkpoint(tmp_path):
     torch.save(ckpt, tmp_path / "future.pt")
     with pytest.raises(CheckpointError, match="version 7"):
         load_checkpoint(tmp_path / "future.pt")
+
+
+def test_pickled_extras_need_trust_pickle(tmp_path, release_refine_state):
+    from pathlib import PurePosixPath
+
+    torch.save({"depth_refine_network_state_dict": release_refine_state, "args": PurePosixPath("/data")},
+               tmp_path / "pickled.pth")
+    runner = CliRunner()
+    refused = runner.invoke(import_command, [str(tmp_path / "pickled.pth"), "-o", str(tmp_path / "a.pt")])
+    assert refused.exit_code == 1 and "--trust-pickle" in refused.output
+    trusted = runner.invoke(import_command, [str(tmp_path / "pickled.pth"), "-o", str(tmp_path / "a.pt"),
+                                             "--trust-pickle"])
+    assert trusted.exit_code == 0, trusted.output

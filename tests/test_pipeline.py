@@ -13,10 +13,12 @@ import pytest
 
 import pipelines.cluster
 import pipelines.runner
+from cnmprep.errors import InputError
 from cnmprep.shards import ShardWriter, load_manifest, open_shard, verify_shard
 from cnmprep.windows import WindowConfig, make_windows, read_windows
 from pipelines.driver import run_shard_jobs
-from pipelines.runner import report_frames, run_scan_tasks
+from pipelines.cluster import run_on_dask
+from pipelines.runner import _safe_call, report_frames, run_scan_tasks
 
 TESTS_DIR = Path(__file__).resolve().parent
 H, W = 12, 16
@@ -126,16 +128,24 @@ def test_in_process_failed_scan_and_frame_progress(tmp_path, recording_bars):
     assert sum(frames_bar.updates) == 3 + 1 + 4  # live reports, including the failed scan's one frame
 
 
+def test_unreachable_scheduler_is_a_clear_error():
+    with pytest.raises(InputError, match="scheduler tcp://127.0.0.1:9: cannot connect"):
+        run_on_dask(_safe_call, write_synthetic_shard, [SynthShardTask("a", "/nonexistent")],
+                    scheduler="tcp://127.0.0.1:9", connect_timeout=1.0, echo=None)
+
+
 def test_report_frames_outside_a_run_is_a_no_op():
     report_frames(5)  # neither a callback nor a dask worker: nothing happens, nothing raises
 
 
-def test_two_workers_give_the_same_shards_and_windows_as_one(tmp_path, worker_import_path, recording_bars):
+def test_two_workers_give_the_same_shards_and_windows_as_one(tmp_path, worker_import_path, recording_bars,
+                                                             capsys):
     scans = [f"scan{i}" for i in range(4)]
     outs = {}
     for workers in (1, 2):
         out = tmp_path / f"w{workers}"
-        tasks = [SynthShardTask(s, str(out), frames=5 + i) for i, s in enumerate(scans)]
+        tasks = [SynthShardTask(s, str(out), frames=5 + i, frame_delay=0.05 * (workers == 2))
+                 for i, s in enumerate(scans)]
         summary = run_shard_jobs(write_synthetic_shard, tasks, out, workers=workers)
         assert summary.ok and summary.count("ok") == 4 and summary.frames == 5 + 6 + 7 + 8
         assert sorted(load_manifest(out)["shards"]) == scans
@@ -147,6 +157,8 @@ def test_two_workers_give_the_same_shards_and_windows_as_one(tmp_path, worker_im
             np.testing.assert_array_equal(one[name], two[name], err_msg=f"{scan}/{name}")
     dask_frames_bar = recording_bars[-1]
     assert dask_frames_bar.unit == "frame" and sum(dask_frames_bar.updates) == 26
+    assert dask_frames_bar.updates.count(1) >= 13, "frames reported by the workers did not reach the driver"
+    assert "dask: a LocalCluster of 2 workers on tcp://127.0.0.1:" in capsys.readouterr().out
 
     config = WindowConfig(interval=2)
     windows = {}

@@ -314,10 +314,12 @@ def test_list_shards_and_pickle(tmp_path):
 
 def test_millimetre_depth_is_bit_exact():
     mm = np.arange(0, 65536, dtype=np.uint16)
-    metres = mm.astype(np.float32) / np.float32(1000)
+    metres = mm.astype(np.float32) / np.float32(1000)  # as the dataset readers compute it
     np.testing.assert_array_equal(quantize_depth(metres), mm)
     np.testing.assert_array_equal(depth_to_metres(quantize_depth(metres)), metres)
-    np.testing.assert_array_equal(depth_to_metres(mm), (mm / 1000.0).astype(np.float32))
+    np.testing.assert_array_equal(depth_to_metres(mm), (mm / 1000.0).astype(np.float32))  # nearest float32
+    multiplied = mm.astype(np.float32) * np.float32(0.001)  # the other common formula also round-trips
+    np.testing.assert_array_equal(quantize_depth(multiplied), mm)
 
 
 def test_quantize_depth():

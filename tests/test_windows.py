@@ -25,6 +25,8 @@ from cnmprep.windows import (
     read_frame_table,
     read_windows,
     settings_path,
+    window_lines,
+    window_records,
     windows_for_table,
     write_windows,
 )
@@ -114,6 +116,10 @@ def test_non_finite_pose_flagged_valid_is_still_invalid():
     table = FrameTable(table.scan, table.shard, table.frame_ids, table.cam_to_world, np.ones(50, bool),
                        table.valid_depth)
     assert windows_for_table(table, WindowConfig()).counters["invalid_pose"] == 3
+    table.cam_to_world[25] = 0.0  # finite but singular: unusable, counted, never a crash
+    table = FrameTable(table.scan, table.shard, table.frame_ids, table.cam_to_world, np.ones(50, bool),
+                       table.valid_depth)
+    assert windows_for_table(table, WindowConfig()).counters["invalid_pose"] == 3
 
 
 def test_frame_missing_from_the_shard():
@@ -196,6 +202,15 @@ def test_generate_windows_orders_scans_and_applies_split():
 
 
 # --- output files ------------------------------------------------------------------------------------------
+
+def test_fast_lines_equal_json_dumps_of_the_records():
+    table = make_table(range(40), scan='scan "quoted" \u00e9', xs=np.linspace(0, 1.234567, 40))
+    windows = windows_for_table(table, WindowConfig(views=5, interval=3))
+    lines = list(window_lines(windows, "../a b/s.h5", "train"))
+    records = list(window_records(windows, "../a b/s.h5", "train"))
+    assert len(lines) == len(records) == 28
+    assert lines == [json.dumps(r, separators=(",", ":")) for r in records]
+
 
 def test_write_windows_jsonl_and_settings(tmp_path):
     shard_dir = tmp_path / "shards"

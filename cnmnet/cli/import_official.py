@@ -15,7 +15,9 @@ from cnmprep.cli.options import overwrite
 @click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False),
               help="Checkpoint file to write (our layout, see cnmnet/official.py).")
 @overwrite
-def command(checkpoint: str, output: str, overwrite: bool) -> None:
+@click.option("--trust-pickle", is_flag=True,
+              help="Unpickle arbitrary objects in CHECKPOINT (only for files you trust; default reads tensors only).")
+def command(checkpoint: str, output: str, overwrite: bool, trust_pickle: bool) -> None:
     """Check every key and shape of the release's CHECKPOINT against the model and write OUTPUT.
 
     Accepts the release's dict (depth_network_state_dict / depth_refine_network_state_dict), a dict with a
@@ -31,7 +33,7 @@ def command(checkpoint: str, output: str, overwrite: bool) -> None:
         click.echo(f"{out}: already imported ({', '.join(ckpt['components'])}); use --overwrite to redo it")
         return
     try:
-        report = import_official_checkpoint(checkpoint, out)
+        report = import_official_checkpoint(checkpoint, out, trust_pickle=trust_pickle)
     except CheckpointError as exc:
         raise click.ClickException(str(exc)) from exc
     if not report.components:

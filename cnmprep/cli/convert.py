@@ -6,6 +6,7 @@ import importlib.util
 from pathlib import Path
 
 import click
+import cv2
 
 from cnmprep.cli.options import output_dir, overwrite, pipeline_options, source_options
 from cnmprep.convert import ConvertConfig, convert_scan, plan_sources
@@ -56,6 +57,8 @@ def command(sources, output, dataset, size, every, split_file, color_encoding, j
     the exit status is then 1.
     """
     out_dir = Path(output)
+    # the readers report undecodable images themselves, in one line naming the file
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     try:
         config = ConvertConfig(size=size, every=every, color_encoding=color_encoding, jpeg_quality=jpeg_quality,
                                depth_resize=depth_resize)

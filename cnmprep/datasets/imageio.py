@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from cnmprep.errors import DatasetError, InputError, check_array
+from cnmprep.geometry.camera import invalid_pose, pose_is_valid
 
 
 def decode_color_bytes(data: bytes | np.ndarray, source: str | Path) -> np.ndarray:
@@ -62,13 +63,15 @@ def write_color(path: str | Path, rgb: np.ndarray, jpeg_quality: int = 95) -> No
     check_array("rgb", rgb, shape=(None, None, 3))
     if rgb.dtype != np.uint8:
         raise InputError(f"rgb: expected dtype uint8, got {rgb.dtype}")
-    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]):
+    params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if str(path).lower().endswith((".jpg", ".jpeg")) else []
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params):
         raise InputError(f"could not write image {path}")
 
 
 def depth_from_mm(raw: np.ndarray, invalid_values: tuple[int, ...] = (0,)) -> np.ndarray:
-    """(H, W) float32 metres from uint16 millimetres; ``invalid_values`` map to 0."""
-    depth = raw.astype(np.float32) * np.float32(0.001)
+    """(H, W) float32 metres (``mm / 1000`` correctly rounded to float32) from uint16 millimetres;
+    ``invalid_values`` map to 0."""
+    depth = raw.astype(np.float32) / np.float32(1000.0)
     for code in invalid_values:
         depth[raw == code] = 0.0
     return depth
@@ -88,7 +91,7 @@ def sun3d_depth_decode(raw: np.ndarray) -> np.ndarray:
     if raw.dtype != np.uint16:
         raise InputError(f"raw: expected dtype uint16, got {raw.dtype}")
     mm = (raw >> np.uint16(3)) | (raw << np.uint16(13))
-    return mm.astype(np.float32) * np.float32(0.001)
+    return mm.astype(np.float32) / np.float32(1000.0)
 
 
 def sun3d_depth_encode(mm: np.ndarray) -> np.ndarray:
@@ -149,3 +152,38 @@ def resample_color_to_depth(color: np.ndarray, K_color: np.ndarray, K_depth: np.
     depth_to_color = np.asarray(K_color, np.float64) @ np.linalg.inv(np.asarray(K_depth, np.float64))
     return cv2.warpPerspective(color, depth_to_color, (int(width), int(height)),
                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT)
+
+
+def pose_or_invalid(matrix: np.ndarray, source: str | Path, allow_3x4: bool = False) -> np.ndarray:
+    """(4, 4) float64 camera-to-world from a parsed pose; with ``allow_3x4`` a (3, 4) ``[R|t]`` gets the row
+    (0, 0, 0, 1). A non-finite (-inf/NaN) or non-rigid matrix becomes the all-NaN invalid pose. Any other
+    shape raises DatasetError naming ``source``."""
+    matrix = np.asarray(matrix, dtype=np.float64)
+    if allow_3x4 and matrix.shape == (3, 4):
+        matrix = np.vstack([matrix, [0.0, 0.0, 0.0, 1.0]])
+    if matrix.shape != (4, 4):
+        raise DatasetError(source, f"pose must be a 4x4 matrix, got shape {matrix.shape[0]}x{matrix.shape[1]}"
+                           if matrix.ndim == 2 else f"pose must be a 4x4 matrix, got shape {matrix.shape}")
+    if not pose_is_valid(matrix):
+        return invalid_pose()
+    return matrix
+
+
+class FrameSizeGuard:
+    """Checks that every frame of a scan has the colour and depth sizes of its first frame."""
+
+    def __init__(self) -> None:
+        self.color_shape: tuple[int, ...] | None = None
+        self.depth_shape: tuple[int, ...] | None = None
+
+    def check(self, color: np.ndarray, depth: np.ndarray, color_source: str | Path, depth_source: str | Path) -> None:
+        """Raise DatasetError naming the offending file if a size differs from the first frame's."""
+        if self.color_shape is None:
+            self.color_shape, self.depth_shape = color.shape, depth.shape
+            return
+        if color.shape != self.color_shape:
+            raise DatasetError(color_source, f"colour image is {color.shape[1]}x{color.shape[0]}, but the scan's first "
+                               f"frame is {self.color_shape[1]}x{self.color_shape[0]}")
+        if depth.shape != self.depth_shape:
+            raise DatasetError(depth_source, f"depth image is {depth.shape[1]}x{depth.shape[0]}, but the scan's first "
+                               f"frame is {self.depth_shape[1]}x{self.depth_shape[0]}")

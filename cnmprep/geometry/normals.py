@@ -30,7 +30,7 @@ KINECT_SIGMA0 = 1.425e-3
 ADAPTIVE_WINDOWS = (5, 9, 15, 21, 31, 45)
 """Window sizes (pixels, odd) the adaptive estimator chooses from."""
 
-_SHIFTED_WINDOWS = (9, 15, 21)  # sizes also tried shifted off-centre (for pixels next to edges and creases)
+_SHIFTED_WINDOWS = (9, 15)  # sizes also tried shifted off-centre (for pixels next to edges and creases)
 _FIT_MODES = ("ray", "pca", "release")
 _QUANTISATION_VAR = 1e-3 ** 2 / 12  # variance (m^2) of millimetre depth quantisation, the noise floor
 
@@ -52,7 +52,7 @@ def _check_inputs(depth: Tensor, K: Tensor, window: int) -> tuple[Tensor, Tensor
     b, h, w = depth.shape
     if h == 0 or w == 0 or b == 0:
         raise InputError(f"depth: expected a non-empty frame, got shape {tuple(depth.shape)}")
-    if K.ndim == 2:
+    if K.ndim == 2 and tuple(K.shape) == (3, 3):
         K = K[None].expand(b, 3, 3)
     if tuple(K.shape) != (b, 3, 3):
         raise InputError(f"K: expected shape (3, 3) or ({b}, 3, 3), got {tuple(K.shape)}")
@@ -261,7 +261,7 @@ def normals_from_depth(depth: Tensor, K: Tensor, window: int = 9, *, adaptive: b
                        min_depth: float = 0.0, max_depth: float = 10.0, edge_threshold: float | None = None,
                        noise_sigma0: float = KINECT_SIGMA0, fit: str = "ray", min_points: int = 6,
                        windows: Sequence[int] = ADAPTIVE_WINDOWS, residual_factor: float = 2.0,
-                       ) -> tuple[Tensor, Tensor]:
+                       target_deg: float = 0.5) -> tuple[Tensor, Tensor]:
     """Unit surface normals of a depth map by least-squares plane fits over windows.
 
     Args:
@@ -269,12 +269,13 @@ def normals_from_depth(depth: Tensor, K: Tensor, window: int = 9, *, adaptive: b
             outside (``min_depth``, ``max_depth``) or non-finite are invalid and ignored.
         K: (B, 3, 3) or (3, 3) intrinsics in pixels (pixel centres at integer coordinates).
         window: odd window size in pixels of the fixed-window fit (ignored when ``adaptive``).
-        adaptive: choose the window per pixel for sensor depth (no gradients needed; slower): among
-            centred windows of the sizes in ``windows`` and off-centre ones of sizes 9-21, the one with the
-            smallest normal uncertainty under the noise model ``sigma(z) = noise_sigma0 z^2`` whose fit
-            residual is consistent with that noise (it does not straddle an edge or crease) and whose plane
-            passes through the pixel's own point; pixels where no window qualifies use the smallest window
-            with the depth-edge gate.
+        adaptive: choose the window per pixel for sensor depth (no gradients; slower): each pixel starts
+            at the smallest size in ``windows`` whose predicted normal uncertainty under the noise model
+            ``sigma(z) = noise_sigma0 z^2`` reaches ``target_deg`` and steps down to smaller windows while
+            the fit residual says the window straddles an edge or crease (residual variance above
+            ``residual_factor`` times the expected noise variance) or its plane misses the pixel's own
+            point; pixels where no centred window qualifies try windows of 9 and 15 pixels shifted so the
+            pixel sits at a corner; the rest use the smallest window with the depth-edge gate.
         edge_threshold: depth-discontinuity gate of the fixed-window fit, as relative depth change per pixel
             of offset: a neighbour ``d`` pixels away (Chebyshev) counts only if
             ``|z_nb - z| <= edge_threshold * d * z + 3 sqrt(2) sigma(z)``. None = no gate (the release's fit,
@@ -289,6 +290,7 @@ def normals_from_depth(depth: Tensor, K: Tensor, window: int = 9, *, adaptive: b
         min_points: fewest valid points a window needs.
         windows: odd window sizes of the adaptive estimator.
         residual_factor: how many times the expected noise variance a window's residual may reach.
+        target_deg: adaptive estimator's target normal uncertainty (degrees, one sigma).
 
     Returns:
         normals: (B, 3, H, W) (or (3, H, W)) unit normals in the camera frame facing the camera
@@ -310,7 +312,7 @@ def normals_from_depth(depth: Tensor, K: Tensor, window: int = 9, *, adaptive: b
         with torch.no_grad():
             normals, valid = _adaptive_normals(depth, K, sizes, min_depth, max_depth, noise_sigma0, min_points,
                                                residual_factor, 0.01 if edge_threshold is None else edge_threshold,
-                                               fit)
+                                               fit, target_deg)
     else:
         normals, valid = _fixed_normals(depth, K, window, min_depth, max_depth, edge_threshold, noise_sigma0,
                                         fit, min_points)
@@ -357,65 +359,132 @@ def _solve(fit: str, count: Tensor, mean: Tensor, cov: tuple[Tensor, ...]) -> tu
     return _ray_direction(mean, cov)
 
 
+def _window_statistics(sums: Tensor, fit: str, min_points: int, point: Tensor, ray: Tensor, noise_sigma0: float,
+                       residual_factor: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Normal (N, 3), admissibility (N,) and predicted angular variance (N,) (rad^2) of windows' sums (N, 10).
+
+    A window is admissible when its fit is defined, its residual variance along the normal is consistent
+    with the noise model (it does not straddle an edge or crease) and its plane passes within 3 sigma of
+    the pixel's own ``point`` (N, 3). ``ray`` (N, 3) is the pixel's unit viewing ray.
+    """
+    count, mean, cov, enough = _covariance(sums, min_points)
+    normal, ok = _solve(fit, count, mean, cov)
+    n0, n1, n2 = normal[:, 0], normal[:, 1], normal[:, 2]
+    lam_min = (cov[0] * n0 * n0 + cov[3] * n1 * n1 + cov[5] * n2 * n2
+               + 2 * (cov[1] * n0 * n1 + cov[2] * n0 * n2 + cov[4] * n1 * n2)).clamp_min(0)
+    trace = cov[0] + cov[3] + cov[5]
+    a = _adjugate(cov)
+    # The two in-plane eigenvalues from their sum and product.
+    s_in = (trace - lam_min).clamp_min(0)
+    p_in = (a[0] + a[3] + a[5] - lam_min * s_in).clamp_min(0)
+    lam_mid = 0.5 * (s_in - torch.sqrt((s_in * s_in - 4 * p_in).clamp_min(0)))
+    lam_max = s_in - lam_mid
+    # Noise along the normal: axial depth noise (along the ray) projected on the normal.
+    cos_ray = (normal * ray).sum(dim=1).abs()
+    sigma_n = noise_sigma0 * mean[:, 2] ** 2 * cos_ray
+    noise_var = sigma_n * sigma_n + _QUANTISATION_VAR
+    safe_count = count.clamp_min(1)
+    planar = lam_min <= noise_var * (residual_factor + 3 * torch.sqrt(2 / safe_count))
+    sigma_centre = noise_sigma0 * point[:, 2] ** 2 * cos_ray
+    offset_sq = ((point - mean) * normal).sum(dim=1) ** 2
+    through_centre = offset_sq <= 9 * (sigma_centre * sigma_centre + noise_var)
+    variance = noise_var / safe_count * (1 / lam_mid.clamp_min(1e-30) + 1 / lam_max.clamp_min(1e-30))
+    return normal, enough & ok & planar & through_centre, variance
+
+
 def _adaptive_normals(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float, max_depth: float,
                       noise_sigma0: float, min_points: int, residual_factor: float, edge_threshold: float,
-                      fit: str) -> tuple[Tensor, Tensor]:
-    """Per-pixel choice among candidate windows (see :func:`normals_from_depth`)."""
+                      fit: str, target_deg: float) -> tuple[Tensor, Tensor]:
+    """Per-pixel window choice (see :func:`normals_from_depth`), evaluated on lists of undecided pixels.
+
+    1. Each pixel starts at the smallest size whose predicted normal uncertainty on a fronto-parallel,
+       fully valid window reaches ``target_deg`` (from ``sigma(z)``, the focal length and the size) and
+       steps down through smaller sizes until a centred window is admissible.
+    2. Pixels with no admissible centred window (next to edges and creases) try windows shifted
+       diagonally so that the pixel sits at their corner, largest size first, taking the admissible one
+       of lowest predicted variance.
+    3. The rest (curved or tiny structures) use the smallest window with the depth-edge gate.
+    """
     b, h, w = depth.shape
     z = depth.to(torch.float64)
     valid_depth = _valid_depth(z, min_depth, max_depth)
     z = torch.where(valid_depth, z, torch.zeros_like(z))
     ru, rv = _rays(K, h, w, torch.float64, z.device)
-    candidates = [(s, 0, 0) for s in sizes]
-    for s in _SHIFTED_WINDOWS:
-        if s in sizes:
-            r = s // 2
-            candidates += [(s, oy, ox) for oy in (-r, 0, r) for ox in (-r, 0, r) if (oy, ox) != (0, 0)]
-    pad = max(s // 2 + max(abs(oy), abs(ox)) for s, oy, ox in candidates)
+    shifted = [s for s in _SHIFTED_WINDOWS if s in sizes]
+    pad = max([sizes[-1] // 2] + [2 * (s // 2) for s in shifted])
     integral = _integral(_moments(z, ru, rv, valid_depth.to(z.dtype)), pad)
-    ray_norm = torch.sqrt(ru * ru + rv * rv + 1.0)
-    point = torch.stack([z * ru, z * rv, z], dim=1)
-    sigma_centre = noise_sigma0 * z * z
+    row = integral.shape[-1]
+    plane_size = integral.shape[-2] * row
+    table = integral.permute(0, 2, 3, 1).reshape(-1, 10)
 
-    best_normal = torch.zeros((b, 3, h, w), dtype=torch.float64, device=z.device)
-    best_score = torch.full((b, h, w), math.inf, dtype=torch.float64, device=z.device)
-    for size, oy, ox in candidates:
-        count, mean, cov, enough = _covariance(_box(integral, pad, h, w, size, oy, ox), min_points)
+    pixels = valid_depth.nonzero()  # (N, 3) [b, v, u]
+    num = pixels.shape[0]
+    flat = (pixels[:, 0] * h + pixels[:, 1]) * w + pixels[:, 2]
+    base = pixels[:, 0] * plane_size + (pixels[:, 1] + pad) * row + (pixels[:, 2] + pad)
+    zp = z.reshape(-1)[flat]
+    rup, rvp = ru.reshape(-1)[flat], rv.reshape(-1)[flat]
+    point = torch.stack([zp * rup, zp * rvp, zp], dim=1)
+    ray = torch.stack([rup, rvp, torch.ones_like(rup)], dim=1)
+    ray = ray / ray.norm(dim=1, keepdim=True)
+
+    def window_sums(index: Tensor, size: int, oy: int, ox: int) -> Tensor:
+        r = size // 2
+        corner = base[index] + (oy - r) * row + (ox - r)
+        return (table[corner + size * row + size] - table[corner + size]
+                - table[corner + size * row] + table[corner])
+
+    out = torch.zeros((num, 3), dtype=torch.float64, device=z.device)
+    decided = torch.zeros(num, dtype=torch.bool, device=z.device)
+    # 1. centred windows, from the predicted size down.
+    fx = K[pixels[:, 0], 0, 0].to(torch.float64)
+    sigma = torch.sqrt((noise_sigma0 * zp * zp) ** 2 + _QUANTISATION_VAR)
+    needed = torch.sqrt(sigma / zp.clamp_min(1e-6) * fx * math.sqrt(24.0) / math.radians(target_deg))
+    size_t = torch.tensor(sizes, dtype=torch.float64, device=z.device)
+    level = torch.searchsorted(size_t, needed).clamp_max(len(sizes) - 1)
+    for i in range(len(sizes) - 1, -1, -1):
+        index = ((level >= i) & ~decided).nonzero()[:, 0]
+        if index.numel() == 0:
+            continue
+        normal, admissible, _ = _window_statistics(window_sums(index, sizes[i], 0, 0), fit, min_points,
+                                                   point[index], ray[index], noise_sigma0, residual_factor)
+        take = index[admissible]
+        out[take] = normal[admissible]
+        decided[take] = True
+    # 2. shifted windows for the pixels next to edges and creases.
+    for size in sorted(shifted, reverse=True):
+        index = (~decided).nonzero()[:, 0]
+        if index.numel() == 0:
+            break
+        r = size // 2
+        best = torch.full((index.numel(),), math.inf, dtype=torch.float64, device=z.device)
+        best_normal = torch.zeros((index.numel(), 3), dtype=torch.float64, device=z.device)
+        for oy, ox in ((-r, -r), (-r, r), (r, -r), (r, r)):
+            normal, admissible, variance = _window_statistics(window_sums(index, size, oy, ox), fit, min_points,
+                                                              point[index], ray[index], noise_sigma0,
+                                                              residual_factor)
+            better = admissible & (variance < best)
+            best = torch.where(better, variance, best)
+            best_normal = torch.where(better[:, None], normal, best_normal)
+        found = torch.isfinite(best)
+        out[index[found]] = best_normal[found]
+        decided[index[found]] = True
+    # 3. the smallest window with the depth-edge gate.
+    index = (~decided).nonzero()[:, 0]
+    if index.numel():
+        sums = _gated_sums(z, ru, rv, valid_depth, sizes[0], pixels[index], edge_threshold, noise_sigma0)
+        count, mean, cov, enough = _covariance(sums, min_points)
         normal, ok = _solve(fit, count, mean, cov)
-        n0, n1, n2 = normal[:, 0], normal[:, 1], normal[:, 2]
-        lam_min = (cov[0] * n0 * n0 + cov[3] * n1 * n1 + cov[5] * n2 * n2
-                   + 2 * (cov[1] * n0 * n1 + cov[2] * n0 * n2 + cov[4] * n1 * n2)).clamp_min(0)
-        trace = cov[0] + cov[3] + cov[5]
-        adj_trace = sum(_adjugate(cov)[i] for i in (0, 3, 5))
-        # The two in-plane eigenvalues from their sum and product.
-        s_in = (trace - lam_min).clamp_min(0)
-        p_in = (adj_trace - lam_min * s_in).clamp_min(0)
-        lam_mid = 0.5 * (s_in - torch.sqrt((s_in * s_in - 4 * p_in).clamp_min(0)))
-        lam_max = s_in - lam_mid
-        # Noise along the normal: axial depth noise at the window's mean depth projected on the normal.
-        cos_ray = (n0 * ru + n1 * rv + n2).abs() / ray_norm
-        sigma_n = noise_sigma0 * mean[:, 2] ** 2 * cos_ray
-        noise_var = sigma_n * sigma_n + _QUANTISATION_VAR
-        safe_count = count.clamp_min(1)
-        planar = lam_min <= noise_var * (residual_factor + 3 * torch.sqrt(2 / safe_count))
-        offset_sq = ((point - mean) * normal).sum(dim=1) ** 2
-        through_centre = offset_sq <= 9 * ((sigma_centre * cos_ray) ** 2 + noise_var)
-        # Predicted angular variance of the fitted normal (radians squared).
-        score = noise_var / safe_count * (1 / lam_mid.clamp_min(1e-30) + 1 / lam_max.clamp_min(1e-30))
-        take = enough & ok & planar & through_centre & (score < best_score)
-        best_score = torch.where(take, score, best_score)
-        best_normal = torch.where(take[:, None], normal, best_normal)
-
-    # Pixels where no window is planar at the noise level (curved surfaces, thin structures): the smallest
-    # window with the depth-edge gate.
-    fallback = valid_depth & ~torch.isfinite(best_score)
-    fixed, fixed_valid = _fixed_normals(depth, K, sizes[0], min_depth, max_depth, edge_threshold, noise_sigma0,
-                                        fit, min_points)
-    best_normal = torch.where(fallback[:, None], fixed.to(torch.float64), best_normal)
-    valid = valid_depth & (torch.isfinite(best_score) | fixed_valid)
-    best_normal = _face_camera(best_normal, ru, rv)
-    best_normal = torch.where(valid[:, None], best_normal, torch.zeros_like(best_normal))
-    return best_normal, valid
+        good = enough & ok
+        out[index[good]] = normal[good]
+        decided[index[good]] = True
+    normals = torch.zeros((b * h * w, 3), dtype=torch.float64, device=z.device)
+    normals[flat[decided]] = out[decided]
+    normals = normals.view(b, h, w, 3).permute(0, 3, 1, 2)
+    valid = torch.zeros(b * h * w, dtype=torch.bool, device=z.device)
+    valid[flat[decided]] = True
+    valid = valid.view(b, h, w)
+    normals = _face_camera(normals, ru, rv)
+    return torch.where(valid[:, None], normals, torch.zeros_like(normals)), valid
 
 
 def estimate_normals(depth: np.ndarray, K: np.ndarray, **kwargs) -> tuple[np.ndarray, np.ndarray]:

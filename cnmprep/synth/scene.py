@@ -19,6 +19,7 @@ from cnmprep.errors import InputError, check_array
 
 PLANE_KINDS = ("wall", "floor", "ceiling", "box", "panel")
 TEXTURE_TEXELS = 1024
+TEXTURE_LEVELS = 7  # mip levels, so distant or low-resolution views are not aliased
 TEXEL_SIZE_M = 0.004  # the texture tile spans 4.1 m before it repeats
 
 
@@ -90,8 +91,9 @@ class RenderResult:
     cos_incidence: np.ndarray
 
 
-def _tileable_noise(rng: np.random.Generator, size: int) -> np.ndarray:
-    """(size, size) float32 tileable 1/f noise in [0, 1], band-limited to wavelengths >= 4 texels."""
+def _tileable_noise_pyramid(rng: np.random.Generator, size: int, levels: int) -> list[np.ndarray]:
+    """Mip levels of a tileable 1/f noise texture: level l is (size / 2^l)^2 float32, the exact band-limited
+    downsampling of level 0 (its spectrum cropped), all on one intensity scale, clipped to [0, 1]."""
     white = rng.standard_normal((size, size))
     freq = np.fft.fftfreq(size)
     radial = np.sqrt(freq[:, None] ** 2 + freq[None, :] ** 2)
@@ -99,9 +101,19 @@ def _tileable_noise(rng: np.random.Generator, size: int) -> np.ndarray:
     amplitude = radial ** -0.9
     amplitude[radial > 0.25] = 0.0
     amplitude[0, 0] = 0.0
-    tex = np.real(np.fft.ifft2(np.fft.fft2(white) * amplitude))
-    lo, hi = np.percentile(tex, [1, 99])
-    return np.clip((tex - lo) / (hi - lo), 0.0, 1.0).astype(np.float32)
+    spectrum = np.fft.fft2(white) * amplitude
+    pyramid = []
+    for level in range(levels):
+        n = size >> level
+        keep = np.fft.fftfreq(size) * size
+        rows = np.abs(keep) < n / 4  # band limit of this level: wavelengths >= 4 of its texels
+        sub = np.zeros((n, n), dtype=complex)
+        idx = np.nonzero(rows)[0]
+        target = np.where(keep[idx] < 0, keep[idx] + n, keep[idx]).astype(int)
+        sub[np.ix_(target, target)] = spectrum[np.ix_(idx, idx)]
+        pyramid.append(np.real(np.fft.ifft2(sub)) * (n * n) / (size * size))
+    lo, hi = np.percentile(pyramid[0], [1, 99])
+    return [np.clip((p - lo) / (hi - lo), 0.0, 1.0).astype(np.float32) for p in pyramid]
 
 
 def _plane_axes(normal: np.ndarray) -> np.ndarray:
@@ -129,7 +141,7 @@ class Room:
         self._face_surface: list[np.ndarray] = []
         self._vertex_count = 0
         self._grid_cache: dict = {}
-        self.texture = _tileable_noise(rng, TEXTURE_TEXELS)
+        self.texture_levels = _tileable_noise_pyramid(rng, TEXTURE_TEXELS, TEXTURE_LEVELS)
         self.light = np.array([self.size[0] * 0.45, self.size[1] * 0.55, self.size[2] - 0.2])
         self._build(rng)
         self.vertices = np.concatenate(self._vertices).astype(np.float32)
@@ -256,13 +268,15 @@ class Room:
                            rng.uniform(0.12, 0.18), rng)
 
     # ---------------------------------------------------------------------------------------- rendering
-    def _normalised_grid(self, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-        """(H, W) float64 normalised image coordinates ``x/z``, ``y/z`` of every pixel (cached per camera)."""
+    def _normalised_grid(self, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(H, W) float32 normalised image coordinates ``x/z``, ``y/z`` of every pixel and ``1/|(x/z, y/z, 1)|``
+        (cached per camera)."""
         key = (tuple(np.asarray(K, np.float64).ravel()), width, height)
         if key not in self._grid_cache:
             xn = ((np.arange(width, dtype=np.float64) - K[0, 2]) / K[0, 0])[None, :].repeat(height, 0)
             yn = ((np.arange(height, dtype=np.float64) - K[1, 2]) / K[1, 1])[:, None].repeat(width, 1)
-            self._grid_cache = {key: (xn, yn)}
+            inv_len = 1.0 / np.sqrt(xn * xn + yn * yn + 1.0)
+            self._grid_cache = {key: (xn.astype(np.float32), yn.astype(np.float32), inv_len.astype(np.float32))}
         return self._grid_cache[key]
 
     def render(self, cam_to_world: np.ndarray, K: np.ndarray, width: int, height: int,
@@ -275,7 +289,8 @@ class Room:
             width, height: image size in pixels.
             with_color: also shade the procedural texture (noise-free).
         Returns:
-            :class:`RenderResult` with exact z depth, camera-frame normals facing the camera, plane ids.
+            :class:`RenderResult` with exact z depth (float32 arithmetic on the ideal surfaces), camera-frame
+            normals facing the camera, plane ids.
         """
         check_array("cam_to_world", cam_to_world, shape=(4, 4), dtype_kind="f")
         check_array("K", K, shape=(3, 3), dtype_kind="fiu")
@@ -284,40 +299,42 @@ class Room:
         if width <= 0 or height <= 0:
             raise InputError(f"image size must be positive, got {width}x{height}")
         rot, origin = np.asarray(cam_to_world[:3, :3], np.float64), np.asarray(cam_to_world[:3, 3], np.float64)
-        xn, yn = self._normalised_grid(K, width, height)
+        xn, yn, inv_len = self._normalised_grid(K, width, height)
         # Camera-frame ray directions are (xn, yn, 1): the ray parameter t is the z depth.
+        rot32 = rot.astype(np.float32)
         rays = np.empty((height, width, 6), dtype=np.float32)
         rays[..., :3] = origin
-        rays[..., 3] = rot[0, 0] * xn + rot[0, 1] * yn + rot[0, 2]
-        rays[..., 4] = rot[1, 0] * xn + rot[1, 1] * yn + rot[1, 2]
-        rays[..., 5] = rot[2, 0] * xn + rot[2, 1] * yn + rot[2, 2]
+        for k in range(3):
+            rays[..., 3 + k] = rot32[k, 0] * xn + rot32[k, 1] * yn + rot32[k, 2]
         hit = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=1)
         prim = hit["primitive_ids"].numpy()
         valid = prim != o3d.t.geometry.RaycastingScene.INVALID_ID
+        all_hit = bool(valid.all())
         num_surfaces = len(self.surfaces)
-        # Index num_surfaces is a dummy surface for misses, so every per-surface table can be gathered.
-        surf = np.full((height, width), num_surfaces, dtype=np.int32)
-        surf[valid] = self.face_surface[prim[valid]]
+        if all_hit:
+            surf = self.face_surface[prim]
+        else:  # index num_surfaces is a dummy surface for misses, so every per-surface table can be gathered
+            surf = np.full((height, width), num_surfaces, dtype=np.int32)
+            surf[valid] = self.face_surface[prim[valid]]
 
-        # Per-surface constants in the camera frame; planes: n_c . X_c = d - n . origin.
-        plane_n_cam = np.zeros((num_surfaces + 1, 3))
-        plane_n_cam[:-1] = self._plane_eq[:, :3] @ rot
-        plane_rhs = np.zeros(num_surfaces + 1)
-        plane_rhs[:-1] = self._plane_eq[:, 3] - self._plane_eq[:, :3] @ origin
-        nx, ny, nz = plane_n_cam[surf, 0], plane_n_cam[surf, 1], plane_n_cam[surf, 2]
-        denom = nx * xn + ny * yn + nz
+        # Planes in the camera frame: n_c . X_c = d - n . origin, with X_c = t (xn, yn, 1). Curved surfaces and
+        # misses get n = (0, 0, 1), rhs 0 (depth 0) and are overwritten below.
         planar_table = np.append(self._plane_ids > 0, False)
+        normal_table = np.tile(np.array([0.0, 0.0, 1.0]), (num_surfaces + 1, 1))
+        rhs_table = np.zeros(num_surfaces + 1)
+        normal_table[:-1][planar_table[:-1]] = (self._plane_eq[:, :3] @ rot)[planar_table[:-1]]
+        rhs_table[:-1][planar_table[:-1]] = (self._plane_eq[:, 3] - self._plane_eq[:, :3] @ origin)[planar_table[:-1]]
+        normal = normal_table.astype(np.float32)[surf]
+        denom = normal[..., 0] * xn + normal[..., 1] * yn + normal[..., 2]
+        depth = rhs_table.astype(np.float32)[surf] / denom
+        normal *= np.where(denom > 0, np.float32(-1.0), np.float32(1.0))[..., None]
         planar = planar_table[surf]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            depth64 = np.where(planar, plane_rhs[surf] / denom, 0.0)
-        flip = np.where(denom > 0, -1.0, 1.0)
-        nx, ny, nz = nx * flip, ny * flip, nz * flip
 
         curved_mask = valid & ~planar
         if np.any(curved_mask):
             rows, cols = np.nonzero(curved_mask)
             sc = surf[rows, cols]
-            d = np.stack([xn[rows, cols], yn[rows, cols], np.ones(len(rows))], axis=1)
+            d = np.stack([xn[rows, cols], yn[rows, cols], np.ones(len(rows))], axis=1).astype(np.float64)
             centre = (self._centres[sc] - origin) @ rot
             axis = rot[2]  # world z in the camera frame (the cylinders' axis)
             is_cyl = self._is_cylinder[sc][:, None]
@@ -330,25 +347,46 @@ class Room:
             normal_c = t[:, None] * d - centre
             normal_c = np.where(is_cyl, normal_c - (normal_c @ axis)[:, None] * axis, normal_c)
             normal_c /= np.linalg.norm(normal_c, axis=1, keepdims=True)
-            depth64[rows, cols] = t
-            nx[rows, cols], ny[rows, cols], nz[rows, cols] = normal_c[:, 0], normal_c[:, 1], normal_c[:, 2]
+            depth[rows, cols] = t
+            normal[rows, cols] = normal_c
             denom[rows, cols] = np.einsum("ij,ij->i", normal_c, d)
-        cos_inc = (np.abs(denom) / np.sqrt(xn * xn + yn * yn + 1.0)).astype(np.float32)
-
-        depth = depth64.astype(np.float32)
-        normal = np.stack([nx, ny, nz], axis=-1).astype(np.float32)
-        normal[~valid] = 0.0
-        cos_inc[~valid] = 0.0
+        cos_inc = np.abs(denom) * inv_len
         plane_id = np.append(self._plane_ids, 0).astype(np.int32)[surf]
+        if not all_hit:
+            normal[~valid] = 0.0
+            cos_inc[~valid] = 0.0
         color = None
         if with_color:
-            color = self._shade(rot, origin, surf, depth64, xn, yn, normal, valid)
+            # pixel footprint on the surface, in level-0 texels (stretched by 1/cos at grazing incidence)
+            footprint = depth / (np.float32(K[0, 0] * TEXEL_SIZE_M) * np.maximum(cos_inc, np.float32(0.25)))
+            color = self._shade(rot, origin, surf, depth, xn, yn, normal, valid, footprint)
         surf[~valid] = -1
         return RenderResult(depth=depth, normal=normal, plane_id=plane_id, curved_mask=curved_mask,
                             surface_index=surf, color=color, cos_incidence=cos_inc)
 
+    def _sample_texture(self, map_x: np.ndarray, map_y: np.ndarray, footprint: np.ndarray) -> np.ndarray:
+        """Trilinear mip-mapped lookup: level ``log2(footprint)`` (pixel footprint in level-0 texels)."""
+        lod = np.clip(np.log2(np.maximum(footprint, 1e-6)), 0, TEXTURE_LEVELS - 1).astype(np.float32)
+        lower = np.floor(lod).astype(np.int32)
+        frac = lod - lower
+        out = np.zeros(map_x.shape, dtype=np.float32)
+        sampled: dict[int, np.ndarray] = {}
+
+        def level_image(level: int) -> np.ndarray:
+            if level not in sampled:
+                scale = np.float32(0.5 ** level)
+                sampled[level] = cv2.remap(self.texture_levels[level], map_x * scale, map_y * scale, cv2.INTER_LINEAR,
+                                           borderMode=cv2.BORDER_WRAP)
+            return sampled[level]
+
+        for level in np.unique(lower):
+            sel = lower == level
+            here, there = level_image(int(level)), level_image(min(int(level) + 1, TEXTURE_LEVELS - 1))
+            out[sel] = here[sel] + (there[sel] - here[sel]) * frac[sel]
+        return out
+
     def _shade(self, rot: np.ndarray, origin: np.ndarray, surf: np.ndarray, depth: np.ndarray, xn: np.ndarray,
-               yn: np.ndarray, normal: np.ndarray, valid: np.ndarray) -> np.ndarray:
+               yn: np.ndarray, normal: np.ndarray, valid: np.ndarray, footprint: np.ndarray) -> np.ndarray:
         """Procedural texture (a function of the surface point only) times Lambertian shading of a point light,
         computed in the camera frame."""
         num_surfaces = len(self.surfaces)
@@ -377,7 +415,7 @@ class Room:
         # BORDER_WRAP tiles the texture for coordinates outside the tile (any multiple of its size).
         map_x = (tex_u * np.float32(1.0 / TEXEL_SIZE_M)).astype(np.float32)
         map_y = (tex_v * np.float32(1.0 / TEXEL_SIZE_M)).astype(np.float32)
-        tex = cv2.remap(self.texture, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        tex = self._sample_texture(map_x, map_y, footprint)
         light = ((self.light - origin) @ rot).astype(np.float32)
         lx, ly, lz = light[0] - x_c, light[1] - y_c, light[2] - z_c
         dist = np.sqrt(lx * lx + ly * ly + lz * lz)

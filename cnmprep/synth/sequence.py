@@ -95,9 +95,10 @@ class SynthFrame:
         color: (H, W, 3) uint8 RGB seen by the depth camera (procedural texture, shading, sensor noise).
         depth: (H, W) float32 metres, Kinect-like (noise, holes, range limit), 0 = invalid.
         depth_gt: (H, W) float32 exact z depth in metres, 0 where no hit or beyond ``max_range``.
-        normal_gt: (H, W, 3) float32 exact unit normals in the camera frame facing the camera, 0 where no hit.
-        plane_id: (H, W) int32 plane instance id (global per scene), 0 = curved surface or no hit.
-        curved_mask: (H, W) bool, pixels on spheres and cylinders.
+        normal_gt: (H, W, 3) float32 exact unit normals in the camera frame facing the camera, 0 where
+            ``depth_gt`` is 0.
+        plane_id: (H, W) int32 plane instance id (global per scene), 0 = curved surface or ``depth_gt`` 0.
+        curved_mask: (H, W) bool, pixels on spheres and cylinders (False where ``depth_gt`` is 0).
         cam_to_world: (4, 4) float64 pose as a dataset would record it: all NaN for an invalid-pose frame.
         true_cam_to_world: (4, 4) float64 pose the frame was rendered from (always finite).
         timestamp: seconds (frame_id / 30).
@@ -228,8 +229,11 @@ def kinect_depth(depth_gt: np.ndarray, cos_incidence: np.ndarray, config: SynthC
 def _render_frame(room: Room, config: SynthConfig, K: np.ndarray, frame_id: int,
                   pose: np.ndarray) -> SynthFrame:
     view: RenderResult = room.render(pose, K, config.width, config.height)
-    beyond = view.depth > config.max_range
-    depth_gt = np.where(beyond, 0.0, view.depth).astype(np.float32)
+    beyond = view.depth > config.max_range  # out of the sensor's range: no ground truth there either
+    depth_gt = np.where(beyond, np.float32(0.0), view.depth)
+    view.normal[beyond] = 0.0
+    view.plane_id[beyond] = 0
+    view.curved_mask[beyond] = False
     color = view.color
     depth = depth_gt.copy()
     if config.noise:

@@ -21,7 +21,7 @@ import numpy as np
 
 from cnmprep.errors import InputError
 from cnmprep.geometry.planes import grow, ransac
-from cnmprep.geometry.planes.cleaning import finalize
+from cnmprep.geometry.planes.cleaning import clean_labels, finalize
 from cnmprep.geometry.planes.core import PlaneConfig, PlaneSegmentation, check_inputs, prepare_frame
 from cnmprep.geometry.planes.metrics import (
     PlaneIouScores,
@@ -72,12 +72,10 @@ def segment_planes(depth: np.ndarray, K: np.ndarray, normals: np.ndarray, valid:
     rng = np.random.default_rng(int(seed))
     frame = prepare_frame(depth, K, normals, valid, config)
     stats: dict = {}
-    if method == "ransac":
-        candidates = ransac.find_candidates(frame, config, rng, stats)
-    else:
-        candidates = grow.find_candidates(frame, config, rng, stats)
+    finder = ransac.find_candidates if method == "ransac" else grow.find_candidates
+    candidates, coarse, step = finder(frame, config, rng, stats)
     stats["ms_candidates"] = (time.perf_counter() - start) * 1e3
-    labels, params, residuals = finalize(frame, candidates, config, rng, stats)
+    labels, params, residuals = finalize(frame, candidates, coarse, step, config, rng, stats)
     num_valid = int(frame.depth_valid.sum())
     stats["num_planes"] = int(len(params))
     stats["planar_coverage"] = float((labels[frame.depth_valid] > 0).sum() / num_valid) if num_valid else 0.0
@@ -91,6 +89,7 @@ __all__ = [
     "PlaneConfig",
     "PlaneIouScores",
     "PlaneSegmentation",
+    "clean_labels",
     "curved_as_planar",
     "plane_iou_scores",
     "rand_index",

@@ -7,14 +7,17 @@ All in the camera frame, metres; plane rows ``(nx, ny, nz, d)`` with ``n . X = d
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
+from cnmprep.errors import check_array
 from cnmprep.geometry.planes.core import (
     MAX_MERGE_ANGLE_DEG,
+    REFERENCE_PIXELS,
     Frame,
     PlaneConfig,
-    assign_pixels,
     label_bounding_boxes,
     label_moments,
     plane_from_moments,
@@ -22,13 +25,10 @@ from cnmprep.geometry.planes.core import (
     split_components,
 )
 
+DEBUG_CURVATURE = False
 CURVATURE_SAMPLE = 3000  # points per region used by the quadric test (plenty for its significance)
-
-
-def noise_weights(frame: Frame, flat_index: np.ndarray, config: PlaneConfig) -> np.ndarray:
-    """(N,) float64 weights ``1 / sigma_eff**2`` with ``sigma_eff = threshold / inlier_sigmas`` (1/m^2)."""
-    sigma_eff = frame.thresh.ravel()[flat_index].astype(np.float64) / config.inlier_sigmas
-    return 1.0 / np.maximum(sigma_eff, 1e-6) ** 2
+FIT_STEP = 2  # plane fits, merging and residuals use every 2nd pixel in each direction
+MIXED_CHUNK = 65536
 
 
 class UnionFind:
@@ -60,64 +60,6 @@ def adjacent_pairs(labels: np.ndarray, num_labels: int, reach: int) -> np.ndarra
         return np.zeros((0, 2), dtype=np.int64)
     unique = np.unique(np.concatenate(codes))
     return np.stack([unique // base, unique % base], axis=1)
-
-
-def merge_coplanar(labels: np.ndarray, frame: Frame, config: PlaneConfig) -> tuple[np.ndarray, int]:
-    """Merge adjacent labels of one plane (greedy, best merged fit first).
-
-    Two groups merge when their normals are within ``merge_angle_deg`` (never 60 deg or more) and the
-    fit of their union, in units of the noise model, stays within ``merge_rms_sigmas`` (or 1.25x the
-    worse separate fit).
-
-    Args:
-        labels: (H, W) int32 pieces 1..M (0 = none).
-    Returns:
-        (relabelled image with consecutive ids, number of merges).
-    """
-    num = int(labels.max())
-    if num < 2:
-        return labels, 0
-    pairs = adjacent_pairs(labels, num, reach=max(1, round(3 * frame.length_scale)))
-    if len(pairs) == 0:
-        return labels, 0
-    flat = labels.ravel()
-    index = np.flatnonzero(flat)
-    count, wsum, first, second = label_moments(flat[index], frame.points.reshape(-1, 3)[index],
-                                               noise_weights(frame, index, config), num)
-    cos_merge = np.cos(np.deg2rad(min(config.merge_angle_deg, MAX_MERGE_ANGLE_DEG)))
-    normals, _, mse = planes_from_moments(wsum, first, second)
-    rms = np.sqrt(mse * wsum / np.maximum(count, 1))
-    # order the candidate pairs by the normalised RMS of their merged fit
-    _, _, merged_mse = planes_from_moments(wsum[pairs[:, 0] - 1] + wsum[pairs[:, 1] - 1],
-                                           first[pairs[:, 0] - 1] + first[pairs[:, 1] - 1],
-                                           second[pairs[:, 0] - 1] + second[pairs[:, 1] - 1])
-    order = np.argsort(merged_mse)
-    groups = UnionFind(num)
-    g_count, g_wsum, g_first, g_second = count.copy(), wsum.copy(), first.copy(), second.copy()
-    g_normal, g_rms = normals.copy(), rms.copy()
-    merges = 0
-    for a, b in pairs[order] - 1:
-        ga, gb = groups.find(a), groups.find(b)
-        if ga == gb or g_normal[ga] @ g_normal[gb] < cos_merge:
-            continue
-        w = g_wsum[ga] + g_wsum[gb]
-        f = g_first[ga] + g_first[gb]
-        s = g_second[ga] + g_second[gb]
-        c = g_count[ga] + g_count[gb]
-        n, _, m = plane_from_moments(w, f, s)
-        merged_rms = np.sqrt(m * w / c)
-        if merged_rms > max(config.merge_rms_sigmas, 1.25 * max(g_rms[ga], g_rms[gb])):
-            continue
-        groups.parent[gb] = ga
-        g_count[ga], g_wsum[ga], g_first[ga], g_second[ga] = c, w, f, s
-        g_normal[ga], g_rms[ga] = n, merged_rms
-        merges += 1
-    if merges == 0:
-        return labels, 0
-    roots = np.array([groups.find(i) for i in range(num)])
-    _, new_ids = np.unique(roots, return_inverse=True)
-    lut = np.concatenate([[0], new_ids + 1]).astype(np.int32)
-    return lut[labels], merges
 
 
 def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, config: PlaneConfig) -> bool:
@@ -158,91 +100,289 @@ def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, confi
         return False
     hessian = np.array([[2 * quad[0], quad[1]], [quad[1], 2 * quad[2]]])
     curvature = float(np.max(np.abs(np.linalg.eigvalsh(hessian))))
+    if DEBUG_CURVATURE:
+        print(f"curv N={len(pts)} kappa={curvature:.3f} wald={wald:.1f}")
     return curvature > config.max_curvature and wald > config.curvature_wald
 
 
-def fill_holes(labels: np.ndarray, radius: int) -> np.ndarray:
-    """Give unlabelled pixels enclosed by a plane's mask (morphological closing of the given radius in
-    pixels, per plane, within its bounding box) that plane's label; labelled pixels never change."""
-    if radius <= 0:
-        return labels
-    num = int(labels.max())
-    if num == 0:
-        return labels
-    out = labels.copy()
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
-    boxes = label_bounding_boxes(labels, num)
-    h, w = labels.shape
-    for label in range(1, num + 1):
-        r0, r1, c0, c1 = boxes[label]
-        if r1 <= r0:
-            continue
-        r0, c0 = max(r0 - radius, 0), max(c0 - radius, 0)
-        r1, c1 = min(r1 + radius, h), min(c1 + radius, w)
-        crop = out[r0:r1, c0:c1]
-        closed = cv2.morphologyEx((labels[r0:r1, c0:c1] == label).view(np.uint8), cv2.MORPH_CLOSE, kernel,
-                                  borderType=cv2.BORDER_CONSTANT, borderValue=0)
-        np.copyto(crop, np.int32(label), where=(closed > 0) & (crop == 0))
-    return out
-
-
-def finalize(frame: Frame, candidates: np.ndarray, config: PlaneConfig, rng: np.random.Generator,
-             stats: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Turn candidate planes into the final labels, parameters and residuals.
+def nearest_plane(points: np.ndarray, normals: np.ndarray, thresh: np.ndarray, planes: np.ndarray,
+                  cos_max_angle: float) -> np.ndarray:
+    """Label each point with the plane it is an inlier of, the nearest in units of its threshold.
 
     Args:
-        frame: prepared inputs; candidates: (C, 4) plane rows; rng: for the subsamples of the quadric test.
-        stats: updated in place with counters (``num_candidates``, ``num_merged``, ``num_curved``,
-            ``num_cleaned``).
+        points: (3, N) float32 metres; normals: (3, N) float32; thresh: (N,) float32 metres (0 = never).
+        planes: (P, 4) plane rows; cos_max_angle: cosine of the largest normal angle of an inlier.
     Returns:
-        ``labels (H, W) int32 1..P by decreasing area, params (P, 4) float64, residuals (P,) float64``.
+        (N,) int32, 0 = inlier of no plane, else 1 + index into ``planes``.
+    """
+    n = planes[:, :3].astype(np.float32)
+    d = planes[:, 3].astype(np.float32)
+    chosen = np.zeros(points.shape[1], dtype=np.int32)
+    for start in range(0, points.shape[1], MIXED_CHUNK):
+        stop = start + MIXED_CHUNK
+        dist = n @ points[:, start:stop]
+        dist -= d[:, None]
+        np.abs(dist, out=dist)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dist /= thresh[start:stop]
+        np.putmask(dist, (n @ normals[:, start:stop]) < cos_max_angle, np.inf)
+        best = dist.min(axis=0)
+        part = chosen[start:stop]
+        for plane in range(len(planes) - 1, -1, -1):
+            np.putmask(part, dist[plane] == best, plane + 1)
+        part[~(best <= 1.0)] = 0
+    return chosen
+
+
+def assign_pixels(frame: Frame, planes: np.ndarray, coarse: np.ndarray, step: int, cos_max_angle: float
+                  ) -> np.ndarray:
+    """Per-pixel labels from candidate planes, guided by a coarse labelling.
+
+    A pixel is an inlier of a plane when its point-to-plane distance is within its threshold and its
+    normal within the angle; it takes the inlier plane nearest in units of its threshold. Pixels whose
+    3 x 3 coarse neighbourhood holds a single plane are tested against that plane only, pixels whose
+    neighbourhood holds no plane stay 0, the others (region boundaries, unknown) against all planes.
+
+    Args:
+        frame: prepared inputs; planes: (C, 4) plane rows.
+        coarse: (Hc, Wc) int32 coarse labels, cell (i, j) covering pixels [i*step, (i+1)*step) x
+            [j*step, (j+1)*step): 1..C = that candidate, 0 = no plane, -1 = unknown.
+        step: coarse cell size in pixels; cos_max_angle: cosine of the normal-consistency angle.
+    Returns:
+        (H, W) int32 labels, 0 = no plane, else 1 + index into ``planes``.
     """
     h, w = frame.shape
-    cos_normal = np.float32(np.cos(np.deg2rad(config.normal_angle_deg)))
-    flat_usable = np.flatnonzero(frame.usable.ravel())
-    points = frame.points.reshape(-1, 3)
     labels = np.zeros(h * w, dtype=np.int32)
-    labels[flat_usable] = assign_pixels(points[flat_usable], frame.normals.reshape(-1, 3)[flat_usable],
-                                        frame.thresh.ravel()[flat_usable], candidates, cos_normal)
+    if len(planes) == 0:
+        return labels.reshape(h, w)
+    gh, gw = -(-h // step), -(-w // step)
+    padded = np.full((gh, gw), -1, dtype=np.int32)
+    padded[: coarse.shape[0], : coarse.shape[1]] = coarse[:gh, :gw]
+    kernel = np.ones((3, 3), np.uint8)
+    as_float = padded.astype(np.float32)
+    lo = cv2.erode(as_float, kernel, borderType=cv2.BORDER_REPLICATE)
+    hi = cv2.dilate(as_float, kernel, borderType=cv2.BORDER_REPLICATE)
+    uniform = np.where(lo == hi, padded, -1)
+    fine = np.repeat(np.repeat(uniform, step, axis=0), step, axis=1)[:h, :w].ravel()
+    usable = frame.usable.ravel()
+    xyz = frame.xyz.reshape(3, -1)
+    nrm = frame.nrm.reshape(3, -1)
+    thresh = frame.thresh.ravel()
+    n = planes[:, :3].astype(np.float32)
+    d = planes[:, 3].astype(np.float32)
+    single = np.flatnonzero((fine > 0) & usable)
+    if len(single):
+        which = fine[single] - 1
+        dist = xyz[0, single] * n[which, 0]
+        dist += xyz[1, single] * n[which, 1]
+        dist += xyz[2, single] * n[which, 2]
+        dist -= d[which]
+        agree = nrm[0, single] * n[which, 0]
+        agree += nrm[1, single] * n[which, 1]
+        agree += nrm[2, single] * n[which, 2]
+        inlier = (np.abs(dist) <= thresh[single]) & (agree >= cos_max_angle)
+        labels[single[inlier]] = which[inlier] + 1
+    mixed = np.flatnonzero((fine < 0) & usable)
+    if len(mixed):
+        labels[mixed] = nearest_plane(xyz[:, mixed], nrm[:, mixed], thresh[mixed], planes, cos_max_angle)
+    return labels.reshape(h, w)
+
+
+@dataclass
+class FitSample:
+    """Every FIT_STEP-th pixel of the frame (internal): points (N, 3) float64, weights (N,) float64
+    (1 / sigma_eff^2, sigma_eff = threshold / inlier_sigmas), usable (N,) bool; ``shape`` of the grid."""
+
+    points: np.ndarray
+    weights: np.ndarray
+    usable: np.ndarray
+    shape: tuple[int, int]
+
+    @classmethod
+    def of(cls, frame: Frame, config: PlaneConfig) -> FitSample:
+        xyz = frame.xyz[:, ::FIT_STEP, ::FIT_STEP]
+        thresh = frame.thresh[::FIT_STEP, ::FIT_STEP].astype(np.float64).ravel()
+        sigma_eff = np.maximum(thresh / config.inlier_sigmas, 1e-6)
+        return cls(points=xyz.reshape(3, -1).T.astype(np.float64), weights=1.0 / sigma_eff ** 2,
+                   usable=frame.usable[::FIT_STEP, ::FIT_STEP].ravel(), shape=xyz.shape[1:])
+
+
+@dataclass
+class Pieces:
+    """Labelled pieces with their fit statistics (internal): ``labels`` (H, W) int32 1..M, and per piece
+    ``count``, ``wsum`` (M,), ``first`` (M, 3), ``second`` (M, 3, 3) weighted moment sums over the fit
+    sample, ``boxes`` (M, 4) (row0, row1, col0, col1)."""
+
+    labels: np.ndarray
+    count: np.ndarray
+    wsum: np.ndarray
+    first: np.ndarray
+    second: np.ndarray
+    boxes: np.ndarray
+
+    @property
+    def num(self) -> int:
+        return len(self.count)
+
+    @classmethod
+    def of(cls, labels: np.ndarray, boxes: np.ndarray, sample: FitSample) -> Pieces:
+        sub = labels[::FIT_STEP, ::FIT_STEP].ravel()
+        index = np.flatnonzero(sub)
+        count, wsum, first, second = label_moments(sub[index], sample.points[index], sample.weights[index],
+                                                   len(boxes))
+        return cls(labels=labels, count=count, wsum=wsum, first=first, second=second, boxes=boxes)
+
+
+def merge_coplanar(pieces: Pieces, frame: Frame, config: PlaneConfig) -> tuple[Pieces, int]:
+    """Merge adjacent pieces of one plane (greedy, best merged fit first).
+
+    Two groups merge when their normals are within ``merge_angle_deg`` (never 60 deg or more) and the
+    RMS distance of their union to its fitted plane, in units of the noise model, stays within
+    ``merge_rms_sigmas`` (or 1.25x the worse separate fit). Returns the merged pieces and the number of
+    merges.
+    """
+    num = pieces.num
+    if num < 2:
+        return pieces, 0
+    pairs = adjacent_pairs(pieces.labels, num, reach=max(1, round(3 * frame.length_scale)))
+    if len(pairs) == 0:
+        return pieces, 0
+    count, wsum, first, second = pieces.count, pieces.wsum, pieces.first, pieces.second
+    normals, _, mse = planes_from_moments(wsum, first, second)
+    rms = np.where(count > 0, np.sqrt(np.where(count > 0, mse, 0) * wsum / np.maximum(count, 1)), np.inf)
+    a, b = pairs[:, 0] - 1, pairs[:, 1] - 1
+    _, _, merged_mse = planes_from_moments(wsum[a] + wsum[b], first[a] + first[b], second[a] + second[b])
+    order = np.argsort(merged_mse * (wsum[a] + wsum[b]) / np.maximum(count[a] + count[b], 1), kind="stable")
+    cos_merge = np.cos(np.deg2rad(min(config.merge_angle_deg, MAX_MERGE_ANGLE_DEG)))
+    groups = UnionFind(num)
+    g_count, g_wsum, g_first, g_second = count.copy(), wsum.copy(), first.copy(), second.copy()
+    g_normal, g_rms, g_boxes = normals.copy(), rms.copy(), pieces.boxes.copy()
+    merges = 0
+    for ia, ib in pairs[order] - 1:
+        ga, gb = groups.find(ia), groups.find(ib)
+        if ga == gb or g_count[ga] < 3 or g_count[gb] < 3 or g_normal[ga] @ g_normal[gb] < cos_merge:
+            continue
+        w = g_wsum[ga] + g_wsum[gb]
+        f = g_first[ga] + g_first[gb]
+        s = g_second[ga] + g_second[gb]
+        c = g_count[ga] + g_count[gb]
+        n, _, m = plane_from_moments(w, f, s)
+        merged_rms = np.sqrt(m * w / c)
+        if merged_rms > max(config.merge_rms_sigmas, 1.25 * max(g_rms[ga], g_rms[gb])):
+            continue
+        groups.parent[gb] = ga
+        g_count[ga], g_wsum[ga], g_first[ga], g_second[ga] = c, w, f, s
+        g_normal[ga], g_rms[ga] = n, merged_rms
+        g_boxes[ga] = [min(g_boxes[ga, 0], g_boxes[gb, 0]), max(g_boxes[ga, 1], g_boxes[gb, 1]),
+                       min(g_boxes[ga, 2], g_boxes[gb, 2]), max(g_boxes[ga, 3], g_boxes[gb, 3])]
+        merges += 1
+    if merges == 0:
+        return pieces, 0
+    roots = np.array([groups.find(i) for i in range(num)])
+    kept, new_ids = np.unique(roots, return_inverse=True)
+    lut = np.concatenate([[0], new_ids + 1]).astype(np.int32)
+    merged = Pieces(labels=lut[pieces.labels], count=g_count[kept], wsum=g_wsum[kept], first=g_first[kept],
+                    second=g_second[kept], boxes=g_boxes[kept])
+    return merged, merges
+
+
+def fill_enclosed(labels: np.ndarray, depth_valid: np.ndarray, small: int) -> np.ndarray:
+    """Give each 4-connected region of unlabelled pixels that one plane alone encloses (every labelled
+    4-neighbour of the region has that plane's label, and the region does not touch the image border)
+    that plane's label, when the region is small (at most ``small`` pixels) or mostly invalid depth
+    (sensor holes). Labelled pixels never change.
+
+    Args:
+        labels: (H, W) int32, 0 = unlabelled; depth_valid: (H, W) bool.
+    Returns:
+        (H, W) int32 labels.
+    """
+    unlabelled = labels == 0
+    count, comp, comp_stats, _ = cv2.connectedComponentsWithStats(unlabelled.view(np.uint8), connectivity=4)
+    if count <= 1:
+        return labels
+    h, w = labels.shape
+    base = int(labels.max()) + 1
+    codes = []
+    for a_comp, b_lab in ((comp[:, :-1], labels[:, 1:]), (comp[:, 1:], labels[:, :-1]),
+                          (comp[:-1, :], labels[1:, :]), (comp[1:, :], labels[:-1, :])):
+        touch = (a_comp > 0) & (b_lab > 0)
+        codes.append(a_comp[touch].astype(np.int64) * base + b_lab[touch])
+    pairs = np.unique(np.concatenate(codes))
+    pair_comp, pair_label = pairs // base, pairs % base
+    neighbours = np.bincount(pair_comp, minlength=count)
+    enclosing = np.zeros(count, dtype=np.int32)
+    enclosing[pair_comp] = pair_label
+    left, top = comp_stats[:, cv2.CC_STAT_LEFT], comp_stats[:, cv2.CC_STAT_TOP]
+    right, bottom = left + comp_stats[:, cv2.CC_STAT_WIDTH], top + comp_stats[:, cv2.CC_STAT_HEIGHT]
+    inside = (left > 0) & (top > 0) & (right < w) & (bottom < h)
+    area = comp_stats[:, cv2.CC_STAT_AREA]
+    invalid = np.bincount(comp[~depth_valid], minlength=count)
+    fill = (neighbours == 1) & inside & ((area <= small) | (2 * invalid >= area))
+    fill[0] = False
+    if not fill.any():
+        return labels
+    lut = np.where(fill, enclosing, 0).astype(np.int32)
+    return np.where(unlabelled, lut[comp], labels)
+
+
+def finalize(frame: Frame, candidates: np.ndarray, coarse: np.ndarray, step: int, config: PlaneConfig,
+             rng: np.random.Generator, stats: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Turn candidate planes into the final labels, parameters and residuals.
+
+    Steps: per-pixel assignment (:func:`assign_pixels`), 8-connected components, merging of adjacent
+    coplanar pieces, hole filling, PlaneRCNN's cleaning, rejection of curved regions, the ``max_planes``
+    largest numbered by decreasing area, and a weighted least-squares fit per plane.
+
+    Args:
+        frame: prepared inputs; candidates: (C, 4) plane rows; coarse, step: see :func:`assign_pixels`.
+        rng: for the subsamples of the quadric test.
+        stats: updated in place (``num_candidates``, ``num_merged``, ``num_cleaned``, ``num_curved``).
+    Returns:
+        ``labels (H, W) int32 1..P by decreasing area, params (P, 4) float64, residuals (P,) float64``
+        (mean absolute distance over the plane's inliers on the every-2nd-pixel fit grid, metres).
+    """
+    cos_normal = np.float32(np.cos(np.deg2rad(config.assign_angle_deg)))
+    labels = assign_pixels(frame, candidates, coarse, step, cos_normal)
     stats["num_candidates"] = len(candidates)
-    labels = labels.reshape(h, w)
     min_area = config.min_area_px * frame.area_scale
-    labels, _ = split_components(labels, len(candidates), min_pixels=max(8, int(0.05 * min_area)))
-    labels, stats["num_merged"] = merge_coplanar(labels, frame, config)
-    inliers = labels > 0
-    labels = fill_holes(labels, round(config.fill_holes_px * frame.length_scale))
-    return clean_and_fit(labels, inliers, frame, config, rng, stats)
+    labels, _, boxes = split_components(labels, len(candidates), min_pixels=max(8, int(0.05 * min_area)))
+    sample = FitSample.of(frame, config)
+    pieces, stats["num_merged"] = merge_coplanar(Pieces.of(labels, boxes, sample), frame, config)
+    inlier_sub = pieces.labels[::FIT_STEP, ::FIT_STEP].ravel()
+    filled = pieces.labels
+    if config.fill_holes_px > 0:
+        side = 2 * config.fill_holes_px * frame.length_scale + 1
+        filled = fill_enclosed(pieces.labels, frame.depth_valid, small=int(side * side))
+    return clean_and_fit(filled, inlier_sub, pieces, sample, frame, config, rng, stats)
 
 
-def clean_and_fit(labels: np.ndarray, inliers: np.ndarray, frame: Frame, config: PlaneConfig,
-                  rng: np.random.Generator, stats: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Drop curved regions and those failing PlaneRCNN's cleaning, keep the ``max_planes`` largest,
-    renumber by decreasing area and fit each plane on its inlier pixels (``inliers`` (H, W) bool: pixels
-    assigned by the distance and normal tests, as opposed to filled holes)."""
-    num = int(labels.max())
-    flat = labels.ravel()
-    area = np.bincount(flat, minlength=num + 1)[1:]
-    valid_area = np.bincount(flat[frame.depth_valid.ravel()], minlength=num + 1)[1:]
-    valid_index = np.flatnonzero((flat > 0) & inliers.ravel())
-    boxes = label_bounding_boxes(labels, num)[1:]
+def clean_and_fit(labels: np.ndarray, inlier_sub: np.ndarray, pieces: Pieces, sample: FitSample, frame: Frame,
+                  config: PlaneConfig, rng: np.random.Generator, stats: dict
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Drop regions failing PlaneRCNN's cleaning and curved ones, keep the ``max_planes`` largest,
+    renumber by decreasing area, and return the plane of each fitted on its inliers (``inlier_sub``: the
+    pre-filling labels on the fit grid)."""
+    num = pieces.num
+    area = np.bincount(labels.ravel(), minlength=num + 1)[1:]
+    valid_area = np.bincount(labels[frame.depth_valid], minlength=num + 1)[1:]
+    boxes = pieces.boxes
     diagonal = np.hypot(boxes[:, 1] - boxes[:, 0], boxes[:, 3] - boxes[:, 2])
     keep = ((area >= config.min_area_px * frame.area_scale)
             & (valid_area >= config.min_valid_fraction * np.maximum(area, 1))
-            & (area >= config.min_width_px * frame.length_scale * np.maximum(diagonal, 1e-9)))
-    points = frame.points.reshape(-1, 3)
-    weights = noise_weights(frame, valid_index, config)
-    count, wsum, first, second = label_moments(flat[valid_index], points[valid_index], weights, num)
-    normals, offsets, _ = planes_from_moments(wsum, first, second)
-    keep &= count >= 3
+            & (area >= config.min_width_px * frame.length_scale * np.maximum(diagonal, 1e-9))
+            & (pieces.count >= 3))
+    normals, offsets, _ = planes_from_moments(pieces.wsum, pieces.first, pieces.second)
     stats["num_cleaned"] = int(num - keep.sum())
+    on_plane = np.flatnonzero(inlier_sub)
+    order = on_plane[np.argsort(inlier_sub[on_plane], kind="stable")]
+    starts = np.searchsorted(inlier_sub[order], np.arange(1, num + 2))
     curved = 0
-    order_in_valid = np.argsort(flat[valid_index], kind="stable")
-    starts = np.searchsorted(flat[valid_index][order_in_valid], np.arange(1, num + 2))
     for label in np.flatnonzero(keep) + 1:
-        members = order_in_valid[starts[label - 1]:starts[label]]
+        members = order[starts[label - 1]:starts[label]]
         if len(members) > CURVATURE_SAMPLE:
-            members = rng.choice(members, size=CURVATURE_SAMPLE, replace=False)
-        if is_curved(points[valid_index[members]], weights[members], normals[label - 1], config):
+            members = np.sort(rng.choice(members, size=CURVATURE_SAMPLE, replace=False, shuffle=False))
+        if is_curved(sample.points[members], sample.weights[members], normals[label - 1], config):
             keep[label - 1] = False
             curved += 1
     stats["num_curved"] = curved
@@ -250,15 +390,44 @@ def clean_and_fit(labels: np.ndarray, inliers: np.ndarray, frame: Frame, config:
     kept = kept[np.argsort(-area[kept], kind="stable")][: config.max_planes]
     lut = np.zeros(num + 1, dtype=np.int32)
     lut[kept + 1] = np.arange(1, len(kept) + 1, dtype=np.int32)
-    final = lut[labels]
-    params = np.concatenate([normals[kept], offsets[kept, None]], axis=1).astype(np.float64)
-    residuals = np.zeros(len(kept))
-    if len(kept):
-        final_flat = final.ravel()[valid_index]
-        on_plane = final_flat > 0
-        rows = params[final_flat[on_plane] - 1]
-        dist = np.abs(np.einsum("ni,ni->n", points[valid_index[on_plane]].astype(np.float64), rows[:, :3])
-                      - rows[:, 3])
-        residuals = (np.bincount(final_flat[on_plane], weights=dist, minlength=len(kept) + 1)[1:]
-                     / np.maximum(np.bincount(final_flat[on_plane], minlength=len(kept) + 1)[1:], 1))
-    return final, params.reshape(-1, 4), residuals
+    params = np.concatenate([normals[kept], offsets[kept, None]], axis=1).reshape(-1, 4).astype(np.float64)
+    final_sub = lut[inlier_sub]
+    index = np.flatnonzero(final_sub)
+    rows = params[final_sub[index] - 1]
+    dist = np.abs(np.einsum("ni,ni->n", sample.points[index], rows[:, :3]) - rows[:, 3])
+    sums = np.bincount(final_sub[index], weights=dist, minlength=len(kept) + 1)[1:]
+    residuals = sums / np.maximum(np.bincount(final_sub[index], minlength=len(kept) + 1)[1:], 1)
+    return lut[labels], params, residuals
+
+
+def clean_labels(labels: np.ndarray, depth_valid: np.ndarray, config: PlaneConfig | None = None) -> np.ndarray:
+    """PlaneRCNN's per-frame cleaning applied to any label image (e.g. ground truth, to evaluate on the
+    planes a segmenter is allowed to return): labels with fewer than ``min_area_px`` pixels, under
+    ``min_valid_fraction`` valid depth, or area / bounding-box diagonal under ``min_width_px`` (all
+    scaled from 640x480) become 0; the others keep their ids.
+
+    Args:
+        labels: (H, W) int label image, 0 = not planar; depth_valid: (H, W) bool.
+    Returns:
+        (H, W) int32 labels.
+    """
+    check_array("labels", labels, ndim=2, dtype_kind="iu")
+    check_array("depth_valid", depth_valid, shape=tuple(labels.shape), dtype_kind="b")
+    config = config or PlaneConfig()
+    h, w = labels.shape
+    area_scale = h * w / REFERENCE_PIXELS
+    ids, inverse = np.unique(np.asarray(labels), return_inverse=True)
+    inverse = inverse.reshape(h, w).astype(np.int32)
+    num = len(ids) - 1 if ids[0] == 0 else len(ids)
+    if ids[0] != 0:
+        inverse += 1
+    area = np.bincount(inverse.ravel(), minlength=num + 1)[1:]
+    valid_area = np.bincount(inverse[depth_valid], minlength=num + 1)[1:]
+    boxes = label_bounding_boxes(inverse, num)[1:]
+    diagonal = np.hypot(boxes[:, 1] - boxes[:, 0], boxes[:, 3] - boxes[:, 2])
+    keep = ((area >= config.min_area_px * area_scale)
+            & (valid_area >= config.min_valid_fraction * np.maximum(area, 1))
+            & (area >= config.min_width_px * np.sqrt(area_scale) * np.maximum(diagonal, 1e-9)))
+    kept_ids = ids[ids != 0] if ids[0] == 0 else ids
+    lut = np.concatenate([[0], np.where(keep, kept_ids, 0)]).astype(np.int32)
+    return lut[inverse]

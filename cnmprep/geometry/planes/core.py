@@ -36,8 +36,12 @@ class PlaneConfig:
     + inlier_floor_m``."""
     inlier_floor_m: float = 0.005
     """Constant part of the inlier distance threshold (metres): discretisation and model error."""
-    normal_angle_deg: float = 30.0
-    """A pixel is a plane inlier only if its local normal is within this angle of the plane normal."""
+    normal_angle_deg: float = 20.0
+    """While planes are searched, a point supports a plane only if its local normal is within this angle
+    of the plane normal."""
+    assign_angle_deg: float = 40.0
+    """In the final per-pixel labelling a pixel may join a plane only if its local normal is within this
+    angle (looser: local normals smear near edges, where the nearest plane by distance decides)."""
     max_planes: int = 30
     """At most this many planes are returned (the largest ones)."""
     merge_angle_deg: float = 10.0
@@ -45,10 +49,10 @@ class PlaneConfig:
     merge_rms_sigmas: float = 2.0
     """...and the merged fit's RMS distance, in units of sigma(z), stays below this (or below 1.25x the
     worse of the two separate fits, whichever is larger)."""
-    max_curvature: float = 0.5
+    max_curvature: float = 1.5
     """A region whose fitted quadric has a principal curvature above this (1/m, i.e. a radius under
-    2 m) and significantly so (see ``curvature_wald``) is curved, not planar."""
-    curvature_wald: float = 30.0
+    0.67 m) and significantly so (see ``curvature_wald``) is curved, not planar."""
+    curvature_wald: float = 16.0
     """Wald statistic (chi-square, 3 dof) above which the quadratic terms of a region are significant."""
     min_area_px: float = 500.0
     """PlaneRCNN cleaning: planes with fewer pixels (at 640x480) are dropped."""
@@ -57,8 +61,9 @@ class PlaneConfig:
     min_width_px: float = 10.0
     """PlaneRCNN cleaning: planes with area / bounding-box diagonal below this (pixels at 640x480)."""
     fill_holes_px: float = 3.0
-    """Unlabelled pixels (holes, outliers) within this distance inside a plane's mask join it (pixels at
-    640x480, morphological closing); 0 disables."""
+    """A region of unlabelled pixels enclosed by one plane joins it when it is mostly invalid depth
+    (sensor holes) or fits in a square of side ``2 * fill_holes_px + 1`` pixels at 640x480 (outliers);
+    0 disables."""
     ransac_grid_step: float = 4.0
     """``ransac``: hypotheses are found on every k-th pixel in both directions (k at 640x480)."""
     ransac_hypotheses: int = 96
@@ -86,7 +91,7 @@ class PlaneConfig:
         for name in ("inlier_floor_m", "min_area_px", "min_width_px", "fill_holes_px"):
             if not getattr(self, name) >= 0:
                 raise InputError(f"PlaneConfig.{name}: expected >= 0, got {getattr(self, name)}")
-        for name in ("normal_angle_deg", "grow_angle_deg"):
+        for name in ("normal_angle_deg", "assign_angle_deg", "grow_angle_deg"):
             if not 0 < getattr(self, name) < 90:
                 raise InputError(f"PlaneConfig.{name}: expected in (0, 90) degrees, got {getattr(self, name)}")
         if not 0 < self.merge_angle_deg < MAX_MERGE_ANGLE_DEG:
@@ -137,17 +142,17 @@ class PlaneSegmentation:
 class Frame:
     """Prepared inputs shared by the methods (internal).
 
-    ``points`` (H, W, 3) float32 camera-frame metres; ``normals`` (H, W, 3) float32; ``usable`` (H, W) bool
-    (valid depth and defined normal); ``depth_valid`` (H, W) bool; ``thresh`` (H, W) float32 inlier distance
-    in metres (0 where depth is invalid); ``area_scale`` = H*W / (640*480).
+    ``xyz`` (3, H, W) float32 camera-frame point coordinates in metres (planar layout, so per-pixel
+    arithmetic is elementwise); ``nrm`` (3, H, W) float32 normals (0 where not usable); ``usable`` (H, W)
+    bool (valid depth and defined normal); ``depth_valid`` (H, W) bool; ``thresh`` (H, W) float32 inlier
+    distance in metres (0 where depth is invalid); ``area_scale`` = H*W / (640*480).
     """
 
-    points: np.ndarray
-    normals: np.ndarray
+    xyz: np.ndarray
+    nrm: np.ndarray
     usable: np.ndarray
     depth_valid: np.ndarray
     thresh: np.ndarray
-    sigma: np.ndarray
     area_scale: float
 
     @property
@@ -157,6 +162,14 @@ class Frame:
     @property
     def length_scale(self) -> float:
         return float(np.sqrt(self.area_scale))
+
+    def grid(self, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every ``step``-th pixel in both directions: points (N, 3), normals (N, 3), thresholds (N,) and
+        usable (N,), N = ceil(H / step) * ceil(W / step), row-major (copies: free to modify)."""
+        points = np.stack([c[::step, ::step].ravel() for c in self.xyz], axis=1)
+        normals = np.stack([c[::step, ::step].ravel() for c in self.nrm], axis=1)
+        return (points, normals, self.thresh[::step, ::step].ravel().copy(),
+                self.usable[::step, ::step].ravel().copy())
 
 
 def check_inputs(depth: np.ndarray, K: np.ndarray, normals: np.ndarray, valid: np.ndarray) -> None:
@@ -175,7 +188,7 @@ def check_inputs(depth: np.ndarray, K: np.ndarray, normals: np.ndarray, valid: n
 
 def prepare_frame(depth: np.ndarray, K: np.ndarray, normals: np.ndarray, valid: np.ndarray,
                   config: PlaneConfig) -> Frame:
-    """Back-project the depth and compute the per-pixel noise model (inputs already checked)."""
+    """Back-project the depth and compute the per-pixel noise threshold (inputs already checked)."""
     h, w = depth.shape
     z = np.asarray(depth, dtype=np.float32)
     depth_valid = np.isfinite(z) & (z > 0)
@@ -183,19 +196,19 @@ def prepare_frame(depth: np.ndarray, K: np.ndarray, normals: np.ndarray, valid: 
     k = np.asarray(K, dtype=np.float64)
     u = ((np.arange(w, dtype=np.float64) - k[0, 2]) / k[0, 0]).astype(np.float32)
     v = ((np.arange(h, dtype=np.float64) - k[1, 2]) / k[1, 1]).astype(np.float32)
-    points = np.empty((h, w, 3), dtype=np.float32)
-    np.multiply(z, u[None, :], out=points[..., 0])
-    np.multiply(z, v[:, None], out=points[..., 1])
-    points[..., 2] = z
-    nrm = np.asarray(normals, dtype=np.float32)
-    finite_normals = np.isfinite(nrm).all(axis=-1)
+    xyz = np.empty((3, h, w), dtype=np.float32)
+    np.multiply(z, u[None, :], out=xyz[0])
+    np.multiply(z, v[:, None], out=xyz[1])
+    xyz[2] = z
+    nrm = np.moveaxis(np.asarray(normals, dtype=np.float32), -1, 0)
+    finite_normals = np.isfinite(nrm).all(axis=0)
     usable = depth_valid & np.asarray(valid, dtype=bool) & finite_normals
-    nrm = np.where(usable[..., None], nrm, np.float32(0))
-    sigma = np.float32(config.noise_coeff) * z * z
-    thresh = np.float32(config.inlier_sigmas) * sigma + np.float32(config.inlier_floor_m)
+    nrm = np.where(usable, nrm, np.float32(0))
+    thresh = np.float32(config.inlier_sigmas * config.noise_coeff) * z * z
+    thresh += np.float32(config.inlier_floor_m)
     thresh[~depth_valid] = 0
-    return Frame(points=points, normals=nrm, usable=usable, depth_valid=depth_valid, thresh=thresh,
-                 sigma=sigma, area_scale=h * w / REFERENCE_PIXELS)
+    return Frame(xyz=xyz, nrm=nrm, usable=usable, depth_valid=depth_valid, thresh=thresh,
+                 area_scale=h * w / REFERENCE_PIXELS)
 
 
 def orient_plane(normal: np.ndarray, d: float) -> tuple[np.ndarray, float]:
@@ -256,36 +269,6 @@ def planes_from_moments(wsum: np.ndarray, first: np.ndarray, second: np.ndarray
     return n, d, mse
 
 
-def assign_pixels(points: np.ndarray, normals: np.ndarray, thresh: np.ndarray, planes: np.ndarray,
-                  cos_max_angle: float) -> np.ndarray:
-    """Label each point with the plane it is an inlier of (nearest in units of its threshold).
-
-    Args:
-        points: (N, 3) float32 metres; normals: (N, 3) float32 unit; thresh: (N,) float32 metres.
-        planes: (P, 4) plane rows; cos_max_angle: cosine of the normal-consistency angle.
-    Returns:
-        (N,) int32: 0 = inlier of no plane, else 1 + index into ``planes``.
-    """
-    if len(planes) == 0 or len(points) == 0:
-        return np.zeros(len(points), dtype=np.int32)
-    n = planes[:, :3].astype(np.float32)
-    d = planes[:, 3].astype(np.float32)
-    labels = np.zeros(len(points), dtype=np.int32)
-    chunk = 65536
-    for start in range(0, len(points), chunk):
-        stop = start + chunk
-        dist = points[start:stop] @ n.T
-        dist -= d
-        np.abs(dist, out=dist)
-        dist /= thresh[start:stop, None]
-        agree = normals[start:stop] @ n.T
-        dist[agree < cos_max_angle] = np.inf
-        best = np.argmin(dist, axis=1)
-        best_dist = np.take_along_axis(dist, best[:, None], axis=1)[:, 0]
-        labels[start:stop] = np.where(best_dist <= 1.0, best + 1, 0)
-    return labels
-
-
 def label_bounding_boxes(labels: np.ndarray, num_labels: int) -> np.ndarray:
     """(num_labels + 1, 4) int64 rows ``(row0, row1, col0, col1)`` (half open) of each label of an
     (H, W) int label image; labels absent give an empty box (0, 0, 0, 0)."""
@@ -303,14 +286,17 @@ def label_bounding_boxes(labels: np.ndarray, num_labels: int) -> np.ndarray:
     return boxes
 
 
-def split_components(labels: np.ndarray, num_labels: int, min_pixels: int) -> tuple[np.ndarray, np.ndarray]:
+def split_components(labels: np.ndarray, num_labels: int, min_pixels: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Split every label of an (H, W) int32 image into its 8-connected components.
 
     Components under ``min_pixels`` become 0. Returns ``(new labels (H, W) int32 numbered 1..M,
-    parent (M,) int64 = the input label each component came from)``.
+    parent (M,) int64 = the input label each component came from, boxes (M, 4) int64 rows
+    (row0, row1, col0, col1), half open)``.
     """
     out = np.zeros_like(labels, dtype=np.int32)
     parents: list[int] = []
+    comp_boxes: list[np.ndarray] = []
     boxes = label_bounding_boxes(labels, num_labels)
     next_id = 1
     for label in range(1, num_labels + 1):
@@ -324,11 +310,15 @@ def split_components(labels: np.ndarray, num_labels: int, min_pixels: int) -> tu
             continue
         remap = np.zeros(count, dtype=np.int32)
         remap[keep] = np.arange(next_id, next_id + len(keep), dtype=np.int32)
-        out_crop = out[r0:r1, c0:c1]
-        np.copyto(out_crop, remap[comp], where=crop)
+        np.copyto(out[r0:r1, c0:c1], remap[comp], where=crop)
         parents.extend([label] * len(keep))
+        st = stats[keep]
+        top, left = st[:, cv2.CC_STAT_TOP] + r0, st[:, cv2.CC_STAT_LEFT] + c0
+        comp_boxes.append(np.stack([top, top + st[:, cv2.CC_STAT_HEIGHT], left, left + st[:, cv2.CC_STAT_WIDTH]],
+                                   axis=1))
         next_id += len(keep)
-    return out, np.asarray(parents, dtype=np.int64)
+    boxes_out = np.concatenate(comp_boxes).astype(np.int64) if comp_boxes else np.zeros((0, 4), np.int64)
+    return out, np.asarray(parents, dtype=np.int64), boxes_out
 
 
 def label_moments(labels: np.ndarray, points: np.ndarray, weights: np.ndarray, num_labels: int

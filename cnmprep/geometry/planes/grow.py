@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from cnmprep.geometry.planes.cleaning import is_curved
-from cnmprep.geometry.planes.core import Frame, PlaneConfig, plane_from_moments, planes_from_moments
+from cnmprep.geometry.planes.core import Frame, PlaneConfig, plane_from_moments
 
 GROW_ITERATIONS = 3
 
@@ -26,46 +26,54 @@ def cell_size(frame: Frame, config: PlaneConfig) -> int:
     return max(3, round(config.grow_cell_px * frame.length_scale))
 
 
-def cell_moments(frame: Frame, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-cell count (Hc, Wc), mean (Hc, Wc, 3) and covariance (Hc, Wc, 3, 3) float64 of the usable
-    points of each ``size`` x ``size`` cell (the last partial row / column of cells is left out).
+def cell_moments(frame: Frame, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-cell count (Hc, Wc), mean (Hc, Wc, 3), covariance (Hc, Wc, 3, 3) float64 of the usable points
+    of each ``size`` x ``size`` cell (the last partial row / column of cells is left out), and the
+    normalised mean (Hc, Wc, 3) of their local normals (0 for empty cells).
 
     The covariance is accumulated on points centred on their cell mean, so float32 sums stay accurate.
     """
     h, w = frame.shape
     hc, wc = h // size, w // size
     usable = frame.usable[: hc * size, : wc * size].reshape(hc, size, wc, size)
-    points = frame.points[: hc * size, : wc * size].reshape(hc, size, wc, size, 3)
+    xyz = frame.xyz[:, : hc * size, : wc * size].reshape(3, hc, size, wc, size)
     count = usable.sum(axis=(1, 3), dtype=np.float32)
-    masked = np.where(usable[..., None], points, np.float32(0))
-    mean = masked.sum(axis=(1, 3)) / np.maximum(count, 1)[..., None]
-    centred = masked - mean[:, None, :, None, :]
-    centred *= usable[..., None]
+    masked = np.where(usable, xyz, np.float32(0))
+    mean = masked.sum(axis=(2, 4)) / np.maximum(count, 1)
+    centred = masked - mean[:, :, None, :, None]
+    centred *= usable
     cov = np.empty((hc, wc, 3, 3), dtype=np.float64)
     for i in range(3):
         for j in range(i, 3):
-            cov[:, :, i, j] = cov[:, :, j, i] = (centred[..., i] * centred[..., j]).sum(axis=(1, 3))
+            cov[:, :, i, j] = cov[:, :, j, i] = (centred[i] * centred[j]).sum(axis=(1, 3))
     cov /= np.maximum(count, 1)[..., None, None]
-    return count.astype(np.float64), mean.astype(np.float64), cov
+    nrm = frame.nrm[:, : hc * size, : wc * size].reshape(3, hc, size, wc, size).sum(axis=(2, 4))
+    nrm = np.moveaxis(nrm, 0, -1).astype(np.float64)
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
+    return count.astype(np.float64), np.moveaxis(mean, 0, -1).astype(np.float64), cov, nrm
 
 
-def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator, stats: dict) -> np.ndarray:
+def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator, stats: dict
+                    ) -> tuple[np.ndarray, np.ndarray, int]:
     """Candidate planes of a frame by cell-based region growing (``rng`` is unused: the method is
     deterministic).
 
     Returns:
-        (C, 4) float64 plane rows ``(nx, ny, nz, d)``, camera frame, metres, ``d < 0``, largest first.
+        ``(candidates (C, 4) float64 plane rows (nx, ny, nz, d), camera frame, metres, d < 0, largest
+        first; coarse (Hc, Wc) int32 cell labels (1..C the candidate whose region holds the cell, 0 none);
+        the cell size in pixels)``.
     """
     size = cell_size(frame, config)
-    count, mean, cov = cell_moments(frame, size)
+    count, mean, cov, normal = cell_moments(frame, size)
     hc, wc = count.shape
     num_cells = hc * wc
-    count, mean, cov = count.ravel(), mean.reshape(-1, 3), cov.reshape(-1, 3, 3)
+    count, mean, cov, normal = count.ravel(), mean.reshape(-1, 3), cov.reshape(-1, 3, 3), normal.reshape(-1, 3)
     fitted = count >= max(3.0, config.grow_min_fill * size * size)
     sigma_eff = (config.noise_coeff * mean[:, 2] ** 2 + config.inlier_floor_m / config.inlier_sigmas)
-    # per-cell plane: moments of a single cell give its own normal and the variance along it
-    normal, offset, variance = planes_from_moments(np.where(fitted, 1.0, 0.0), mean, cov + mean[:, :, None] *
-                                                   mean[:, None, :])
+    # a cell's plane: its mean local normal through its centroid; planar when the points' spread along
+    # that normal is within the noise (cells across edges fail on both counts)
+    offset = np.einsum("ci,ci->c", normal, mean)
+    variance = np.einsum("ci,cij,cj->c", normal, cov, normal)
     planar = fitted & (variance <= (config.grow_cell_sigmas * sigma_eff) ** 2)
     cell_thresh = config.inlier_sigmas * sigma_eff
     cos_grow = np.cos(np.deg2rad(config.grow_angle_deg))
@@ -79,7 +87,7 @@ def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator,
     order = order[planar[order] & (smooth[order] >= 2)]
     free = planar.copy()
     min_cells = max(2, int(config.min_area_px * frame.area_scale / (size * size) * 0.5))
-    candidates: list[tuple[float, np.ndarray]] = []
+    candidates: list[tuple[float, np.ndarray, np.ndarray]] = []
     curved = tried = 0
     for seed in order:
         if not free[seed]:
@@ -106,14 +114,18 @@ def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator,
         if is_curved(mean[cells], weight[cells], n, config):
             curved += 1
             continue
-        candidates.append((float(count[cells].sum()), np.array([*n, d])))
+        candidates.append((float(count[cells].sum()), np.array([*n, d]), cells))
         if len(candidates) >= 2 * config.max_planes:
             break
     stats["grow_cells_planar"] = int(planar.sum())
     stats["grow_seeds_tried"] = tried
     stats["grow_regions_curved"] = curved
     candidates.sort(key=lambda item: -item[0])
-    return np.array([plane for _, plane in candidates], dtype=np.float64).reshape(-1, 4)
+    coarse = np.zeros(num_cells, dtype=np.int32)
+    for rank, (_, _, cells) in enumerate(candidates, start=1):
+        coarse[cells] = rank
+    planes = np.array([plane for _, plane, _ in candidates], dtype=np.float64).reshape(-1, 4)
+    return planes, coarse.reshape(hc, wc), size
 
 
 def smoothness(normal: np.ndarray, mean: np.ndarray, planar: np.ndarray, thresh: np.ndarray,

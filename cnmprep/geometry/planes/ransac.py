@@ -23,20 +23,20 @@ def grid_step(frame: Frame, config: PlaneConfig) -> int:
     return max(1, round(config.ransac_grid_step * frame.length_scale))
 
 
-def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator, stats: dict) -> np.ndarray:
+def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator, stats: dict
+                    ) -> tuple[np.ndarray, np.ndarray, int]:
     """Candidate planes of a frame by sequential RANSAC.
 
     Returns:
-        (C, 4) float64 plane rows ``(nx, ny, nz, d)``, camera frame, metres, ``d < 0``, in extraction order.
+        ``(candidates (C, 4) float64 plane rows (nx, ny, nz, d), camera frame, metres, d < 0, in
+        extraction order; coarse (Hg, Wg) int32 grid labels (1..C the candidate whose inlier component a
+        grid point is in, 0 none); the grid step in pixels)``.
     """
     step = grid_step(frame, config)
-    points = frame.points[::step, ::step]
-    gh, gw = points.shape[:2]
-    points = points.reshape(-1, 3)
-    normals = frame.normals[::step, ::step].reshape(-1, 3)
-    thresh = frame.thresh[::step, ::step].ravel()
+    points, normals, thresh, remaining = frame.grid(step)
+    gh, gw = frame.usable[::step, ::step].shape
     weights = (config.inlier_sigmas / np.maximum(thresh.astype(np.float64), 1e-6)) ** 2
-    remaining = frame.usable[::step, ::step].ravel().copy()
+    coarse = np.zeros(gh * gw, dtype=np.int32)
     min_support = max(3, int(config.min_area_px * frame.area_scale / (step * step)))
     cos_normal = np.float32(np.cos(np.deg2rad(config.normal_angle_deg)))
     candidates: list[np.ndarray] = []
@@ -77,7 +77,9 @@ def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator,
             if is_curved(points[part], weights[part], cn, config):
                 continue
             candidates.append(np.array([*cn, cd]))
+            coarse[part] = len(candidates)
             found = True
         failures += not found
     stats["ransac_rounds"] = rounds
-    return np.array(candidates, dtype=np.float64).reshape(-1, 4)
+    planes = np.array(candidates, dtype=np.float64).reshape(-1, 4)
+    return planes, coarse.reshape(gh, gw), step

@@ -1,0 +1,68 @@
+"""``cnmnet evaluate --checkpoint CKPT --windows W.jsonl [-o OUT_DIR]``: the release's evaluation protocol."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from cnmnet.evaluate import BASELINES, METRICS_NAME, evaluate, format_table, load_results
+from cnmprep.cli.options import overwrite, parse_size
+from cnmprep.errors import CnmprepError
+
+
+@click.command("evaluate")
+@click.option("--checkpoint", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Model checkpoint (cnmnet train or import-official).")
+@click.option("--windows", required=True, type=click.Path(exists=True, dir_okay=False), help="Test windows file.")
+@click.option("-o", "--output", "output", type=click.Path(file_okay=False), default=None,
+              help="Folder for metrics.json and per_frame.csv.")
+@click.option("--split", default=None, help="Only windows of this split.")
+@click.option("--baseline", type=click.Choice(BASELINES), default=None,
+              help="Evaluate a trivial baseline instead of the model.")
+@click.option("--with-baseline", is_flag=True,
+              help="Also evaluate the constant-median baseline and print it side by side.")
+@click.option("--median", type=float, default=None,
+              help="Depth (m) of the constant-median baseline (default: the checkpoint's training median).")
+@click.option("--size", default=None, help="Network input WxH (default: the checkpoint's).")
+@click.option("--min-depth", type=float, default=0.3, show_default=True)
+@click.option("--max-depth", type=float, default=8.0, show_default=True)
+@click.option("--max-windows", type=click.IntRange(min=0), default=0, help="Evaluate at most N windows (0 = all).")
+@click.option("--no-normals", is_flag=True, help="Skip the normal metrics.")
+@click.option("--device", default="auto", show_default=True)
+@click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True)
+@overwrite
+def command(checkpoint: str | None, windows: str, output: str | None, split: str | None, baseline: str | None,
+            with_baseline: bool, median: float | None, size: str | None, min_depth: float, max_depth: float,
+            max_windows: int, no_normals: bool, device: str, workers: int, overwrite: bool) -> None:
+    """Depth metrics (abs.rel, sq.rel, rmse, rmse log, scale.inv, delta, l1) and normal metrics per frame,
+    averaged over frames; writes OUT_DIR/metrics.json and OUT_DIR/per_frame.csv. An OUT_DIR that already
+    holds metrics.json is shown, not recomputed, unless --overwrite."""
+    if checkpoint is None and baseline is None:
+        raise click.UsageError("give --checkpoint, or --baseline constant-median with --median")
+    parsed = None
+    if size is not None:
+        parsed = parse_size(size)
+        if parsed is None:
+            raise click.BadParameter("expected WxH", param_hint="--size")
+    name = baseline or "model"
+    try:
+        if output is not None and (Path(output) / METRICS_NAME).exists() and not overwrite:
+            results = {name: load_results(output)}
+            if with_baseline and (Path(output) / "baseline" / METRICS_NAME).exists():
+                results["constant median"] = load_results(Path(output) / "baseline")
+            click.echo(f"{output}: already evaluated (use --overwrite to recompute)")
+            click.echo(format_table(results))
+            return
+        kwargs = {"split": split, "size": parsed, "device": device, "min_depth": min_depth, "max_depth": max_depth,
+                  "normals": not no_normals, "max_windows": max_windows, "num_workers": workers, "median": median}
+        results = {name: evaluate(checkpoint, windows, output, baseline=baseline, progress=True, **kwargs)}
+        if with_baseline and baseline is None:
+            results["constant median"] = evaluate(
+                checkpoint, windows, None if output is None else Path(output) / "baseline",
+                baseline="constant-median", **kwargs)
+    except CnmprepError as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(format_table(results))
+    if output is not None:
+        click.echo(f"wrote {Path(output) / METRICS_NAME} and per_frame.csv")

@@ -1,0 +1,206 @@
+"""Inference: refined depth and occlusion probability for every window of a windows file, in one HDF5 file.
+
+Output layout (format ``cnmnet-predictions``, version 1), N windows in file order, maps at the network size::
+
+    /                attrs: format, format_version, checkpoint, windows, width, height, preprocessing,
+                            refined (False when the checkpoint has no trained RefineNet), depth_units "m"
+    /depth           (N, H, W) float32  refined depth in metres (the DepthNet mean when not refined)
+    /occlusion       (N, H, W) float32  occlusion probability P in [0, 1] (high = occluded); NaN if not refined
+    /ref             (N,) int64         reference frame ids
+    /scan            (N,) str           scan names
+    /K               (N, 3, 3) float32  intrinsics of the network-size maps (pixel centres at integers)
+    /cam_to_world    (N, 4, 4) float64  reference camera-to-world poses
+
+The file is written under a temporary name and renamed when complete. With a checkpoint written by
+``cnmnet import-official`` (no training config inside), the release's preprocessing is used: 256 x 192,
+RGB resized bilinearly, /255 and ImageNet mean/std, intrinsics scaled by sx, sy (GUIDE 1b).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import cv2
+import h5py
+import numpy as np
+import torch
+
+from cnmnet.config import config_from_dict
+from cnmnet.data import WindowDataset, denormalize_image, make_loader
+from cnmnet.official import load_checkpoint
+from cnmprep.errors import InputError
+from cnmprep.shards import atomic_replace, temporary_path
+
+PREDICTIONS_FORMAT = "cnmnet-predictions"
+PREDICTIONS_VERSION = 1
+RELEASE_SIZE = (256, 192)
+
+
+def resolve_device(device: str) -> torch.device:
+    """"auto" -> CUDA when available, else CPU; other strings as given (checked)."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError(f"device {device!r} asked for but CUDA is not available")
+    return torch.device(device)
+
+
+class Predictor:
+    """A trained (or imported) model with the preprocessing its weights expect.
+
+    Args:
+        checkpoint: a checkpoint of ``cnmnet train`` or ``cnmnet import-official``.
+        device: "auto", "cpu", "cuda", "cuda:N".
+        size: network (width, height) to run at (multiples of 32); default: the training size, or 256 x 192
+            for an imported release checkpoint.
+    Attributes:
+        model, size, preprocessing ("exact" or "release"), num_sources, refined (RefineNet trained),
+        train_depth_median (metres, or None), checkpoint (the loaded dict).
+    """
+
+    def __init__(self, checkpoint: str | Path, device: str = "auto", size: tuple[int, int] | None = None) -> None:
+        self.device = resolve_device(device)
+        self.model, self.checkpoint = load_checkpoint(checkpoint, map_location=self.device)
+        self.path = Path(checkpoint)
+        run_config = self.checkpoint.get("run_config")
+        if run_config is not None:
+            config = config_from_dict(run_config, str(checkpoint))
+            default_size = (config.data.width, config.data.height)
+            self.preprocessing = config.data.preprocessing
+            self.num_sources = config.data.num_sources
+        else:
+            default_size, self.preprocessing, self.num_sources = RELEASE_SIZE, "release", 2
+        self.size = tuple(size) if size is not None else default_size
+        if len(self.size) != 2 or any(s <= 0 or s % 32 for s in self.size):
+            raise InputError(f"size must be (width, height) multiples of 32, got {self.size}")
+        components = self.checkpoint.get("components", [])
+        self.refined = "refine_net" in components and self.checkpoint.get("stage", "joint") != "depthnet"
+        median = self.checkpoint.get("train_depth_median")
+        self.train_depth_median = None if median is None else float(median)
+        self.model.eval()
+
+    def dataset(self, windows: str | Path, *, split: str | None = None, full_res: bool = False,
+                load_cnm: bool | str = False) -> WindowDataset:
+        """The windows as samples with this model's size, preprocessing and number of sources."""
+        return WindowDataset(windows, size=self.size, num_sources=self.num_sources, preprocessing=self.preprocessing,
+                             load_cnm=load_cnm, full_res=full_res, split=split)
+
+    @torch.no_grad()
+    def predict(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Depth (B, H, W) float32 metres and occlusion P (B, H, W) float32 (None when not refined), on CPU."""
+        d = self.device
+        out = self.model(batch["ref_image"].to(d), batch["src_images"].to(d), batch["K"].to(d),
+                         batch["ref_cam_to_world"].to(d), batch["src_cam_to_world"].to(d), refine=self.refined)
+        occlusion = None if out.occlusion is None else out.occlusion.float().cpu()
+        return out.depth.float().cpu(), occlusion
+
+
+def colorize(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """(H, W) float -> (H, W, 3) uint8 RGB with the turbo colour map over [lo, hi] (non-finite -> black)."""
+    finite = np.isfinite(values)
+    scaled = np.clip((np.where(finite, values, lo) - lo) / max(hi - lo, 1e-9), 0, 1)
+    bgr = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    bgr[~finite] = 0
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def write_preview(path: Path, image: np.ndarray, depth: np.ndarray, occlusion: np.ndarray | None,
+                  max_depth: float = 8.0) -> None:
+    """PNG of [reference image | depth (turbo, 0..max_depth m) | P (turbo, 0..1)] side by side."""
+    panels = [image, colorize(depth, 0.0, max_depth)]
+    if occlusion is not None:
+        panels.append(colorize(occlusion, 0.0, 1.0))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(panels, axis=1), cv2.COLOR_RGB2BGR)):
+        raise InputError(f"{path}: cannot write the preview PNG")
+
+
+def infer(checkpoint: str | Path, windows: str | Path, output: str | Path, *, size: tuple[int, int] | None = None,
+          previews: str | Path | None = None, split: str | None = None, device: str = "auto", num_workers: int = 0,
+          overwrite: bool = False, progress: bool = False) -> Path:
+    """Predict every window of ``windows`` (file order) and write the predictions file (module docstring).
+
+    Args:
+        checkpoint: model checkpoint; windows: windows file; output: the ``.h5`` to write.
+        size: network (width, height); default the checkpoint's.
+        previews: folder for PNG previews (one per window, ``<scan>_<ref>.png``), or None.
+        split: only windows of this split.
+        overwrite: replace an existing output (otherwise an existing complete output is kept and returned).
+    Returns:
+        The output path.
+    """
+    output = Path(output)
+    if output.suffix != ".h5":
+        raise InputError(f"{output}: the predictions file must end in .h5")
+    if output.exists() and not overwrite and _is_complete(output):
+        return output
+    predictor = Predictor(checkpoint, device=device, size=size)
+    dataset = predictor.dataset(windows, split=split)
+    n, (w, h) = len(dataset), predictor.size
+    if n == 0:
+        raise InputError(f"{windows}: no windows to predict (split {split!r})")
+    loader = make_loader(dataset, batch_size=1, shuffle=False, drop_last=False, num_workers=num_workers)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temporary_path(output)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=n, desc="infer", unit="window")
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs.update({"format": PREDICTIONS_FORMAT, "format_version": PREDICTIONS_VERSION,
+                            "checkpoint": str(checkpoint), "windows": str(windows), "width": w, "height": h,
+                            "preprocessing": predictor.preprocessing, "refined": predictor.refined,
+                            "depth_units": "m", "complete": False})
+            chunk = {"chunks": (1, h, w), "compression": "gzip", "compression_opts": 4, "shuffle": True}
+            depth_ds = f.create_dataset("depth", (n, h, w), dtype=np.float32, **chunk)
+            occ_ds = f.create_dataset("occlusion", (n, h, w), dtype=np.float32, **chunk)
+            refs, scans = np.zeros(n, dtype=np.int64), []
+            Ks, poses = np.zeros((n, 3, 3), np.float32), np.zeros((n, 4, 4), np.float64)
+            for i, batch in enumerate(loader):
+                depth, occlusion = predictor.predict(batch)
+                depth_ds[i] = depth[0].numpy()
+                occ_ds[i] = np.full((h, w), np.nan, np.float32) if occlusion is None else occlusion[0].numpy()
+                refs[i], Ks[i], poses[i] = int(batch["ref_id"][0]), batch["K"][0].numpy(), \
+                    batch["ref_cam_to_world"][0].numpy()
+                scans.append(batch["scan"][0])
+                if previews is not None:
+                    write_preview(Path(previews) / f"{scans[-1]}_{refs[i]:06d}.png",
+                                  denormalize_image(batch["ref_image"][0]), depth[0].numpy(),
+                                  None if occlusion is None else occlusion[0].numpy())
+                if bar is not None:
+                    bar.update(1)
+            f.create_dataset("ref", data=refs)
+            f.create_dataset("scan", data=np.array(scans, dtype=object), dtype=h5py.string_dtype())
+            f.create_dataset("K", data=Ks)
+            f.create_dataset("cam_to_world", data=poses)
+            f.attrs["complete"] = True
+        atomic_replace(tmp, output)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    return output
+
+
+def _is_complete(path: Path) -> bool:
+    try:
+        with h5py.File(path, "r") as f:
+            return f.attrs.get("format") == PREDICTIONS_FORMAT and bool(f.attrs.get("complete", False))
+    except OSError:
+        return False
+
+
+def read_predictions(path: str | Path) -> dict[str, Any]:
+    """A predictions file as numpy arrays: ``depth``, ``occlusion``, ``ref``, ``scan`` (list of str), ``K``,
+    ``cam_to_world`` and ``attrs``; raises :class:`InputError` naming the file if it is not one."""
+    path = Path(path)
+    if not _is_complete(path):
+        raise InputError(f"{path}: not a complete {PREDICTIONS_FORMAT} file")
+    with h5py.File(path, "r") as f:
+        return {"depth": f["depth"][:], "occlusion": f["occlusion"][:], "ref": f["ref"][:],
+                "scan": [s.decode() if isinstance(s, bytes) else str(s) for s in f["scan"][:]],
+                "K": f["K"][:], "cam_to_world": f["cam_to_world"][:], "attrs": dict(f.attrs)}

@@ -1,0 +1,139 @@
+"""``cnmprep build-cnm``: local normals, planes and the Combined Normal Map for every frame of shards or scans."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from cnmprep.cli.convert import default_workers, settings_conflicts
+from cnmprep.cli.options import output_dir, overwrite, pipeline_options, source_options
+from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
+from cnmprep.convert import ConvertConfig, plan_sources
+from cnmprep.errors import CnmprepError
+from cnmprep.geometry.planes import METHODS as PLANE_METHODS
+from cnmprep.shards import list_shards, open_shard, write_manifest
+from pipelines.driver import RunSummary, run_shard_jobs
+
+
+def parse_normal_window(value: str) -> int | None:
+    """``"adaptive"`` -> None; an odd integer >= 3 -> int. Raises click.BadParameter otherwise."""
+    if value == "adaptive":
+        return None
+    if value.isdigit() and int(value) >= 3 and int(value) % 2 == 1:
+        return int(value)
+    raise click.BadParameter(f"expected an odd window size >= 3 (e.g. 9) or 'adaptive', got {value!r}")
+
+
+def _is_shard_input(path: Path) -> bool:
+    return (path.is_file() and path.suffix == ".h5") or (path.is_dir() and any(
+        not p.name.startswith(".") for p in path.glob("*.h5")))
+
+
+def plan_cnm_tasks(inputs: list[str], out_dir: Path, config: CnmConfig, convert_config: ConvertConfig,
+                   dataset: str, split_file: str | None) -> tuple[list[CnmTask], dict[str, str]]:
+    """Tasks for shard inputs (files or folders of ``.h5``) and raw scans, and ``input -> error`` failures."""
+    tasks: list[CnmTask] = []
+    failures: dict[str, str] = {}
+    raw: list[str] = []
+    seen: dict[str, str] = {}
+    for item in inputs:
+        path = Path(item)
+        if not _is_shard_input(path):
+            raw.append(item)
+            continue
+        try:
+            for shard_path in list_shards([path]):
+                if shard_path.resolve().parent == out_dir.resolve():
+                    raise click.UsageError(f"{shard_path}: the output folder {out_dir} holds this input shard; "
+                                           "choose another -o folder")
+                shard = open_shard(shard_path)
+                if shard.scan in seen:
+                    failures[str(shard_path)] = (f"{shard_path}: scan {shard.scan!r} is also given by "
+                                                 f"{seen[shard.scan]}")
+                    continue
+                seen[shard.scan] = str(shard_path)
+                tasks.append(CnmTask(source=str(shard_path), scan=shard.scan, out_dir=str(out_dir), config=config,
+                                     convert_config=None, dataset=shard.dataset))
+        except CnmprepError as exc:
+            failures[item] = str(exc).splitlines()[0]
+    if raw:
+        scan_tasks, raw_failures = plan_sources(raw, dataset, split_file, out_dir, convert_config)
+        failures.update(raw_failures)
+        for t in scan_tasks:
+            if t.scan in seen:
+                failures[t.source] = f"{t.source}: scan {t.scan!r} is also given by {seen[t.scan]}"
+                continue
+            seen[t.scan] = t.source
+            tasks.append(CnmTask(source=t.source, scan=t.scan, out_dir=str(out_dir), config=config,
+                                 convert_config=convert_config, dataset=t.dataset))
+    return tasks, failures
+
+
+@click.command("build-cnm")
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True))
+@output_dir
+@source_options
+@click.option("--planes", type=click.Choice(PLANE_METHODS), default="ransac", show_default=True,
+              help="Plane segmentation method.")
+@click.option("--normal-window", default="adaptive", show_default=True,
+              help="Local normal window: an odd size in pixels (the release's is 9) or 'adaptive' (chosen per "
+                   "pixel from the depth noise model).")
+@click.option("--cnm-mode", type=click.Choice(["mean", "fit"]), default="mean", show_default=True,
+              help="Planar pixels get the plane's mean local normal or its fitted normal.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Frame i's planes use seed + frame id.")
+@overwrite
+@pipeline_options
+def command(inputs, output, dataset, size, every, split_file, planes, normal_window, cnm_mode, seed, overwrite,
+            workers, scheduler) -> None:
+    """Add local normals, plane ids and the Combined Normal Map to every frame: OUTPUT/<scan>.h5.
+
+    Each INPUT is a shard (.h5), a folder of shards, or a raw scan / dataset root (converted on the way
+    with --dataset, --size, --every, --split, as `cnmprep convert`). OUTPUT must not be the folder of the
+    input shards. A re-run into the same OUTPUT keeps shards that are complete and verified; a scan that
+    fails is reported, the others still run, and the exit status is then 1.
+    """
+    out_dir = Path(output)
+    try:
+        window = parse_normal_window(normal_window)
+    except click.BadParameter as exc:
+        exc.param_hint = "'--normal-window'"
+        raise
+    try:
+        config = CnmConfig(normal_window=window, planes=planes, cnm_mode=cnm_mode, seed=seed)
+        convert_config = ConvertConfig(size=size, every=every)
+        tasks, plan_failures = plan_cnm_tasks(list(inputs), out_dir, config, convert_config, dataset, split_file)
+    except CnmprepError as exc:
+        raise click.ClickException(str(exc).splitlines()[0]) from exc
+    if any(t.convert_config is None for t in tasks) and (size is not None or every != 1):
+        raise click.UsageError("--size and --every apply to raw scans; shard inputs keep their frames")
+    for src, error in plan_failures.items():
+        click.echo(f"error {src}: {error}")
+    settings_of = {t.scan: {"cnm": config.to_dict(),
+                            "convert": None if t.convert_config is None else t.convert_config.to_dict()}
+                   for t in tasks}
+    conflicts: dict[str, str] = {}
+    if not overwrite:
+        for task in tasks:
+            conflicts.update(settings_conflicts([task], out_dir, settings_of[task.scan]))
+    for scan, error in conflicts.items():
+        click.echo(f"error {scan}: {error}")
+    tasks = [t for t in tasks if t.scan not in conflicts]
+    summary = RunSummary()
+    for kind in (True, False):  # shard inputs, then raw scans: each group has one settings record
+        group = [t for t in tasks if (t.convert_config is None) == kind]
+        if not group:
+            continue
+        part = run_shard_jobs(build_cnm_shard, group, out_dir, overwrite=overwrite,
+                              workers=default_workers() if workers is None else workers, scheduler=scheduler,
+                              settings=settings_of[group[0].scan], desc="build-cnm", echo=click.echo)
+        summary.records.extend(part.records)
+    if plan_failures:
+        write_manifest(out_dir, {}, failures=plan_failures)
+    early = {**plan_failures, **conflicts}
+    summary.records[:0] = [{"scan": name, "status": "failed", "error": error} for name, error in early.items()]
+    for line in summary.lines():
+        click.echo(line)
+    click.echo(f"shards in {out_dir}")
+    if not summary.ok:
+        raise SystemExit(1)

@@ -1,0 +1,226 @@
+"""Building the CNM ground truth of a scan: one job per scan, writing ``<out_dir>/<scan>.h5`` atomically.
+
+The input is an existing shard (its frames, colour bytes and poses are copied untouched) or a raw scan
+(converted on the way, as ``cnmprep convert`` does). Every frame gets local normals
+(:func:`~cnmprep.geometry.normals.normals_from_depth`), planes
+(:func:`~cnmprep.geometry.planes.segment_planes`, seeded with ``config.seed + frame_id``) and the CNM
+(:func:`~cnmprep.geometry.cnm.combine_normals`). Normals are computed from the depth exactly as the
+shard stores it (millimetre steps), so a raw scan and its converted shard give identical outputs.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cnmprep.convert import ConvertConfig, ScanTask, open_reader, prepare_frames
+from cnmprep.errors import InputError
+from cnmprep.geometry.cnm import CNM_MODES, cnm_statistics, combine_normals
+from cnmprep.geometry.normals import KINECT_SIGMA0, estimate_normals
+from cnmprep.geometry.planes import METHODS as PLANE_METHODS
+from cnmprep.geometry.planes import PlaneConfig, segment_planes
+from cnmprep.shards import DEPTH_SCALE, ShardWriter, open_shard, quantize_depth, remove_stale_temporaries
+
+STAT_KEYS = ("planar_coverage", "num_planes", "plane_residual_m", "cnm_local_angle_deg", "normal_valid_fraction")
+
+
+@dataclass
+class CnmConfig:
+    """Settings of the CNM ground truth; saved in each shard's ``cnm_config`` attribute and the manifest.
+
+    Attributes:
+        normal_window: odd window size (pixels) of a fixed-window local normal fit, or None for the
+            adaptive window chosen per pixel from the noise model (the default; for sensor depth).
+        edge_threshold: depth-discontinuity gate of the local normals (relative depth change per pixel of
+            offset, see :func:`~cnmprep.geometry.normals.normals_from_depth`); None = its default.
+        noise_sigma0: depth noise model ``sigma(z) = noise_sigma0 * z**2`` (metres) used by the normals.
+        max_depth: depths at or beyond it (metres) are ignored by the normals.
+        planes: plane segmentation method, ``"ransac"`` or ``"grow"``.
+        plane_config: settings of the plane segmentation.
+        cnm_mode: ``"mean"`` (each plane's renormalised mean local normal) or ``"fit"`` (the fitted plane
+            normal).
+        seed: frame ``i`` is segmented with seed ``seed + frame_id``.
+    """
+
+    normal_window: int | None = None
+    edge_threshold: float | None = None
+    noise_sigma0: float = KINECT_SIGMA0
+    max_depth: float = 10.0
+    planes: str = "ransac"
+    plane_config: PlaneConfig = field(default_factory=PlaneConfig)
+    cnm_mode: str = "mean"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        w = self.normal_window
+        if w is not None and (isinstance(w, bool) or not isinstance(w, int | np.integer) or w < 3 or w % 2 == 0):
+            raise InputError(f"normal_window: expected None (adaptive) or an odd integer >= 3, got {w!r}")
+        if self.edge_threshold is not None and not self.edge_threshold > 0:
+            raise InputError(f"edge_threshold: expected None or > 0, got {self.edge_threshold!r}")
+        if not self.noise_sigma0 > 0:
+            raise InputError(f"noise_sigma0: expected > 0, got {self.noise_sigma0!r}")
+        if not self.max_depth > 0:
+            raise InputError(f"max_depth: expected > 0 metres, got {self.max_depth!r}")
+        if self.planes not in PLANE_METHODS:
+            raise InputError(f"planes: expected one of {PLANE_METHODS}, got {self.planes!r}")
+        if isinstance(self.plane_config, dict):
+            self.plane_config = PlaneConfig(**self.plane_config)
+        if not isinstance(self.plane_config, PlaneConfig):
+            raise InputError(f"plane_config: expected a PlaneConfig, got {type(self.plane_config).__name__}")
+        if self.cnm_mode not in CNM_MODES:
+            raise InputError(f"cnm_mode: expected one of {CNM_MODES}, got {self.cnm_mode!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer):
+            raise InputError(f"seed: expected an integer, got {self.seed!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable form (the plane settings nested under ``plane_config``)."""
+        return asdict(self)
+
+    def normal_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of :func:`~cnmprep.geometry.normals.estimate_normals` for these settings."""
+        kwargs: dict[str, Any] = {"noise_sigma0": self.noise_sigma0, "max_depth": self.max_depth,
+                                  "edge_threshold": self.edge_threshold}
+        if self.normal_window is None:
+            kwargs["adaptive"] = True
+        else:
+            kwargs["window"] = int(self.normal_window)
+        return kwargs
+
+
+@dataclass
+class CnmTask:
+    """One scan to build the CNM of (picklable).
+
+    Attributes:
+        source: an existing shard file (``convert_config`` None) or a raw scan path (folder or ``.sens``).
+        scan: scan name, also the output shard's file stem.
+        out_dir: folder of the output shards; must not hold the input shard itself.
+        config: the CNM settings.
+        convert_config: how a raw scan is converted (None for a shard input).
+        dataset: the raw scan's dataset name (``scannet``, ``7scenes``, ``sun3d``), or the shard's.
+    """
+
+    source: str
+    scan: str
+    out_dir: str
+    config: CnmConfig = field(default_factory=CnmConfig)
+    convert_config: ConvertConfig | None = None
+    dataset: str = ""
+
+    @property
+    def shard_path(self) -> Path:
+        return Path(self.out_dir) / f"{self.scan}.h5"
+
+
+def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame_seed: int) -> dict[str, Any]:
+    """Local normals, planes and CNM of one frame.
+
+    Args:
+        depth: (H, W) float depth in metres, 0 = invalid.
+        K: (3, 3) intrinsics in pixels at the frame's size.
+        config: the CNM settings.
+        frame_seed: seed of the plane segmentation (``config.seed + frame_id`` in a scan).
+    Returns:
+        ``normal`` (H, W, 3) float32 local normals (camera frame, facing the camera, 0 = undefined),
+        ``valid`` (H, W) bool, ``plane`` (H, W) int32 (0 = not planar), ``plane_params`` (P, 4) float64
+        ``(n, d)`` with ``n . X = d``, ``cnm`` (H, W, 3) float32, ``stats`` dict of :data:`STAT_KEYS`.
+        A frame without valid depth gives zero normals, no planes and zero coverage.
+    """
+    if not isinstance(config, CnmConfig):
+        raise InputError(f"config: expected a CnmConfig, got {type(config).__name__}")
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise InputError(f"depth: expected shape (H, W), got {depth.shape}")
+    depth = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
+    h, w = depth.shape
+    normal, valid = estimate_normals(depth, np.asarray(K, dtype=np.float64), **config.normal_kwargs())
+    if valid.any():
+        seg = segment_planes(depth, np.asarray(K, dtype=np.float64), normal, valid, method=config.planes,
+                             config=config.plane_config, seed=int(frame_seed))
+        labels, params = seg.labels.astype(np.int32), np.asarray(seg.params, dtype=np.float64).reshape(-1, 4)
+    else:
+        labels, params = np.zeros((h, w), dtype=np.int32), np.zeros((0, 4), dtype=np.float64)
+    cnm = combine_normals(normal, valid, labels, params, mode=config.cnm_mode)
+    stats = cnm_statistics(normal, valid, labels, cnm, depth=depth, K=K, params=params)
+    stats["normal_valid_fraction"] = float(valid.sum() / max(int((depth > 0).sum()), 1))
+    return {"normal": normal, "valid": valid, "plane": labels, "plane_params": params, "cnm": cnm,
+            "stats": {k: stats[k] for k in STAT_KEYS}}
+
+
+def _frames_of(task: CnmTask):
+    """(writer settings, iterator of ShardWriter.add_frame kwargs without the CNM fields)."""
+    if task.convert_config is None:
+        shard = open_shard(task.source)
+        header = {"dataset": shard.dataset, "config": shard.config, "color_encoding": shard.color_encoding,
+                  "width": shard.width, "height": shard.height}
+
+        def frames():
+            try:
+                for i in range(len(shard)):
+                    fr = shard.read(i, fields=["depth"] if shard.color_encoding == "jpeg" else ["depth", "color"])
+                    colour = ({"color_jpeg": shard.color_jpeg(i)} if shard.color_encoding == "jpeg"
+                              else {"color": fr["color"]})
+                    yield {"frame_id": fr["frame_id"], "depth": fr["depth"], "K": fr["K"],
+                           "cam_to_world": fr["pose"], "timestamp": fr["timestamp"], **colour}
+            finally:
+                shard.close()
+
+        return header, frames()
+    reader = open_reader(ScanTask(source=task.source, dataset=task.dataset, scan=task.scan, out_dir=task.out_dir,
+                                  config=task.convert_config))
+    header = {"dataset": task.dataset or reader.dataset, "config": task.convert_config.to_dict(),
+              "color_encoding": task.convert_config.color_encoding}
+    return header, prepare_frames(reader, task.convert_config)
+
+
+def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
+    """Write ``<task.out_dir>/<task.scan>.h5``: the input's frames plus normal, plane, cnm and statistics.
+
+    Returns:
+        ``{"scan", "status": "ok", "frames", "invalid_poses", "seconds", "file", "planar_coverage"}``.
+    Raises:
+        InputError: the output would replace the input shard.
+        ShardError / DatasetError: the input cannot be read; nothing is left under the final name (a
+            previous complete shard there is kept).
+    """
+    if not isinstance(task, CnmTask):
+        raise InputError(f"task: expected a CnmTask, got {type(task).__name__}")
+    start = time.perf_counter()
+    out_path = task.shard_path
+    if task.convert_config is None and Path(task.source).resolve() == out_path.resolve():
+        raise InputError(f"{out_path}: the output shard would replace its input; choose another -o folder")
+    header, frames = _frames_of(task)
+    first = next(frames, None)
+    if first is None:
+        raise InputError(f"{task.source}: no frames to process (empty sequence)")
+    height, width = first["depth"].shape
+    remove_stale_temporaries(out_path)
+    from pipelines.runner import report_frames  # progress of the running pipeline; a no-op outside one
+
+    writer = ShardWriter(out_path, scan=task.scan, dataset=header["dataset"], source=str(task.source), width=width,
+                         height=height, config=header["config"], color_encoding=header["color_encoding"],
+                         jpeg_quality=task.convert_config.jpeg_quality if task.convert_config else 95,
+                         with_cnm=True, cnm_config=task.config.to_dict())
+    invalid = 0
+    coverage = []
+    with writer:
+        for kwargs in _chain(first, frames):
+            stored_depth = quantize_depth(kwargs["depth"]).astype(np.float32) * np.float32(DEPTH_SCALE)
+            out = compute_frame_cnm(stored_depth, kwargs["K"], task.config, task.config.seed + int(kwargs["frame_id"]))
+            writer.add_frame(**kwargs, normal=out["normal"], plane=out["plane"], cnm=out["cnm"],
+                             plane_params=out["plane_params"], stats=out["stats"])
+            coverage.append(out["stats"]["planar_coverage"])
+            invalid += int(not np.all(np.isfinite(kwargs["cam_to_world"])))
+            report_frames(1)
+    return {"scan": task.scan, "status": "ok", "frames": writer.num_frames, "invalid_poses": invalid,
+            "seconds": time.perf_counter() - start, "file": str(out_path),
+            "planar_coverage": float(np.mean(coverage))}
+
+
+def _chain(first, rest):
+    yield first
+    yield from rest

@@ -1,0 +1,138 @@
+"""Microsoft 7-Scenes: ``<scene>/seq-XX/frame-XXXXXX.{color.png,depth.png,pose.txt}``.
+
+Depth is uint16 millimetres with 0 and 65535 invalid; poses are 4x4 camera-to-world text (tab separated,
+exponent notation, CRLF line ends). There is no intrinsics file: the dataset's default depth camera
+(585, 585, 320, 240 at 640 x 480) is used for both images, scaled exactly to the image size if it differs.
+``<scene>/TrainSplit.txt`` and ``TestSplit.txt`` list sequences as ``sequence1`` (= ``seq-01``).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from collections.abc import Iterator
+from pathlib import Path
+
+from cnmprep.datasets.base import Frame, ScanReader
+from cnmprep.datasets.imageio import (
+    FrameSizeGuard,
+    depth_from_mm,
+    pose_or_invalid,
+    read_color,
+    read_matrix_txt,
+    read_u16_png,
+)
+from cnmprep.errors import DatasetError, InputError
+from cnmprep.geometry.camera import intrinsics_matrix, scale_intrinsics
+
+DEFAULT_K = intrinsics_matrix(585.0, 585.0, 320.0, 240.0)
+DEFAULT_SIZE = (640, 480)
+INVALID_DEPTH = (0, 65535)
+_SEQ_RE = re.compile(r"seq-(\d+)")
+_FRAME_RE = re.compile(r"frame-(\d+)\.color\.png")
+_SPLIT_RE = re.compile(r"sequence(\d+)")
+
+
+def _frame_ids(folder: Path) -> list[int]:
+    ids = []
+    for path in folder.glob("frame-*.color.png"):
+        m = _FRAME_RE.fullmatch(path.name)
+        if m:
+            ids.append(int(m.group(1)))
+    return sorted(ids)
+
+
+def _has_frames(folder: Path) -> bool:
+    return next(folder.glob("frame-*.color.png"), None) is not None
+
+
+def sevenscenes_split(scene_dir: str | Path) -> dict[str, list[str]]:
+    """Scan names of a scene's TrainSplit.txt / TestSplit.txt.
+
+    Args:
+        scene_dir: a scene folder, e.g. ``.../redkitchen`` holding ``TrainSplit.txt`` and ``TestSplit.txt``.
+    Returns:
+        ``{"train": [...], "test": [...]}`` of scan names ``<scene>_seq-XX`` (``sequence1`` -> ``redkitchen_seq-01``),
+        in file order. A missing split file raises DatasetError.
+    """
+    scene_dir = Path(scene_dir)
+    out: dict[str, list[str]] = {}
+    for key, filename in (("train", "TrainSplit.txt"), ("test", "TestSplit.txt")):
+        path = scene_dir / filename
+        try:
+            text = path.read_text()
+        except FileNotFoundError:
+            raise DatasetError(path, "7-Scenes split file is missing") from None
+        names = []
+        for number, line in enumerate(text.splitlines(), start=1):
+            entry = line.strip()
+            if not entry:
+                continue
+            m = _SPLIT_RE.fullmatch(entry)
+            if not m:
+                raise DatasetError(path, f"line {number}: expected 'sequenceN', got {entry!r}")
+            names.append(f"{scene_dir.name}_seq-{int(m.group(1)):02d}")
+        out[key] = names
+    return out
+
+
+class SevenScenesReader(ScanReader):
+    """One 7-Scenes sequence folder ``<scene>/seq-XX``; scan name ``<scene>_seq-XX``."""
+
+    dataset = "7scenes"
+
+    def __init__(self, path: str | Path) -> None:
+        super().__init__(path)
+        self._ids: list[int] | None = None
+
+    @classmethod
+    def detect(cls, path: Path) -> bool:
+        path = Path(path)
+        return path.is_dir() and (_SEQ_RE.fullmatch(path.name) is not None or _has_frames(path))
+
+    @classmethod
+    def discover(cls, root: Path) -> list[Path]:
+        found = []
+        for folder, dirs, _ in os.walk(root):
+            sequences = [d for d in dirs if _SEQ_RE.fullmatch(d)]
+            found.extend(Path(folder) / d for d in sequences)
+            dirs[:] = sorted(d for d in dirs if d not in sequences)  # never descend into a sequence's frames
+        return sorted(found)
+
+    @property
+    def name(self) -> str:
+        return f"{self.path.parent.name}_{self.path.name}"
+
+    def _frame_ids(self) -> list[int]:
+        if self._ids is None:
+            self._ids = _frame_ids(self.path)
+        return self._ids
+
+    def __len__(self) -> int:
+        return len(self._frame_ids())
+
+    def frames(self, every: int = 1) -> Iterator[Frame]:
+        if every < 1:
+            raise InputError(f"every must be >= 1, got {every}")
+        ids = self._frame_ids()
+        if not ids:
+            raise DatasetError(self.path, "empty sequence: no frame-XXXXXX.color.png files")
+        guard = FrameSizeGuard()
+        K = None
+        for position, frame_id in enumerate(ids):
+            if position % every:
+                continue
+            stem = self.path / f"frame-{frame_id:06d}"
+            color_path = Path(f"{stem}.color.png")
+            depth_path = Path(f"{stem}.depth.png")
+            pose_path = Path(f"{stem}.pose.txt")
+            if not pose_path.is_file():
+                raise DatasetError(pose_path, f"pose file is missing for frame {frame_id}")
+            pose = pose_or_invalid(read_matrix_txt(pose_path), pose_path)
+            color = read_color(color_path)
+            depth = depth_from_mm(read_u16_png(depth_path), INVALID_DEPTH)
+            guard.check(color, depth, color_path, depth_path)
+            if K is None:
+                K = scale_intrinsics(DEFAULT_K, DEFAULT_SIZE, (depth.shape[1], depth.shape[0]))
+            yield Frame(frame_id=frame_id, color=color, depth=depth, K_color=K.copy(), K_depth=K.copy(),
+                        cam_to_world=pose, source=str(color_path))

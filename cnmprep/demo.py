@@ -1,0 +1,83 @@
+"""``make demo``: the whole job end to end on the embedded default, a synthetic scene the package generates.
+
+synth (two raw ScanNet ``.sens`` scans) -> convert -> build-cnm -> make-windows -> a short training ->
+evaluation on the held-out scan (with the constant-median baseline) -> QA report -> fused mesh.
+Each step runs the same command a user would type, so the demo is also a tour of the CLI:
+``python -m cnmprep.demo -o demo_out``. Re-running resumes (finished steps' outputs are kept).
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import click
+
+from cnmnet.cli.main import cli as cnmnet_cli
+from cnmprep.cli.main import cli as cnmprep_cli
+
+TRAIN_SCAN, TEST_SCAN = "scene9000_00", "scene9001_00"
+
+
+def _run(group: click.Group, prog: str, args: list[str]) -> None:
+    click.secho(f"\n$ {prog} {shlex.join(args)}", bold=True)
+    start = time.perf_counter()
+    try:
+        group.main(args, prog_name=prog, standalone_mode=False)
+    except click.ClickException as exc:
+        exc.show()
+        raise SystemExit(exc.exit_code) from exc
+    click.echo(f"  ({time.perf_counter() - start:.1f} s)")
+
+
+def steps(out: Path, frames: int, train_steps: int) -> list[tuple[click.Group, str, list[str]]]:
+    raw, shards, cnm = out / "raw", out / "shards", out / "cnm"
+    train_w, test_w = out / "windows" / "train.jsonl", out / "windows" / "test.jsonl"
+    run_dir = out / "run"
+    ckpt = run_dir / "checkpoints" / "last.pt"
+    return [
+        (cnmprep_cli, "cnmprep", ["synth", "-o", str(raw), "--layout", "scannet-sens", "--frames", str(frames),
+                                  "--seed", "1", "--scan-name", TRAIN_SCAN]),
+        (cnmprep_cli, "cnmprep", ["synth", "-o", str(raw), "--layout", "scannet-sens", "--frames", str(frames),
+                                  "--seed", "2", "--scan-name", TEST_SCAN]),
+        (cnmprep_cli, "cnmprep", ["convert", str(raw), "-o", str(shards), "--size", "256x192", "--workers", "1"]),
+        (cnmprep_cli, "cnmprep", ["build-cnm", str(shards), "-o", str(cnm), "--planes", "ransac",
+                                  "--workers", "1"]),
+        (cnmprep_cli, "cnmprep", ["info", str(cnm / f"{TRAIN_SCAN}.h5")]),
+        (cnmprep_cli, "cnmprep", ["verify", str(cnm)]),
+        (cnmprep_cli, "cnmprep", ["make-windows", str(cnm), "-o", str(train_w), "--scans", TRAIN_SCAN,
+                                  "--workers", "1"]),
+        (cnmprep_cli, "cnmprep", ["make-windows", str(cnm), "-o", str(test_w), "--scans", TEST_SCAN,
+                                  "--workers", "1"]),
+        (cnmnet_cli, "cnmnet", ["train", "--windows", str(train_w), "-o", str(run_dir), "--preset", "demo",
+                                "--steps", str(train_steps)]),
+        (cnmnet_cli, "cnmnet", ["evaluate", "--checkpoint", str(ckpt), "--windows", str(test_w),
+                                "-o", str(out / "eval"), "--compare-baseline", str(train_w)]),
+        (cnmprep_cli, "cnmprep", ["qa", str(cnm), "-o", str(out / "qa"), "--max-frames", "8"]),
+        (cnmprep_cli, "cnmprep", ["fuse", str(cnm / f"{TRAIN_SCAN}.h5"), "-o", str(out / "mesh" / "gt_fused.ply"),
+                                  "--voxel", "0.02"]),
+    ]
+
+
+@click.command()
+@click.option("-o", "--output", default="demo_out", show_default=True, type=click.Path(file_okay=False))
+@click.option("--frames", default=120, show_default=True, help="Frames per synthetic scan.")
+@click.option("--train-steps", default=400, show_default=True, help="Training steps of the small model.")
+def main(output: str, frames: int, train_steps: int) -> None:
+    """Run the demo pipeline into OUTPUT and print where its outputs are."""
+    out = Path(output)
+    start = time.perf_counter()
+    for group, prog, args in steps(out, frames, train_steps):
+        _run(group, prog, args)
+    click.secho(f"\ndemo finished in {time.perf_counter() - start:.0f} s; outputs:", bold=True)
+    for label, path in [("raw synthetic scans", out / "raw"), ("shards", out / "shards"),
+                        ("CNM shards", out / "cnm"), ("windows", out / "windows"),
+                        ("training run", out / "run"), ("evaluation", out / "eval"),
+                        ("QA report", out / "qa" / "index.html"), ("fused mesh", out / "mesh" / "gt_fused.ply")]:
+        click.echo(f"  {label:20s} {path}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

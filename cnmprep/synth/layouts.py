@@ -1,0 +1,243 @@
+"""Writers of a synthetic sequence in every raw dataset layout the readers support, and of its ground truth.
+
+Each writer produces exactly the real format (see ``cnmprep/datasets/*``), so every reader can be tested on
+data with known answers:
+
+* ``scannet-sens``: ``<out>/<scan>/<scan>.sens`` (v4, JPEG colour from a separate colour camera, zlib depth
+  in mm, float32 poses, lost poses as -inf).
+* ``scannet``: the SensReader export ``<out>/<scan>/{color/N.jpg, depth/N.png, pose/N.txt, intrinsic/*.txt}``
+  (text with ``%f``, lost poses as ``-inf``).
+* ``7scenes``: ``<out>/<scene>/seq-XX/frame-XXXXXX.{color.png,depth.png,pose.txt}`` plus the scene's
+  ``TrainSplit.txt`` / ``TestSplit.txt``; invalid depth written as 65535 on even rows and 0 on odd rows.
+* ``sun3d``: ``<out>/<scan>/{image,depth,extrinsics,intrinsics.txt}`` with bit-rotated depth, an older and a
+  newer extrinsics file (the newer one is correct), one depth frame missing (the middle frame's image then
+  matches the previous depth by timestamp) and one extra depth frame before the first image.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from cnmprep.datasets.imageio import depth_to_mm, sun3d_depth_encode, write_color, write_u16_png
+from cnmprep.datasets.scannet import write_sens
+from cnmprep.errors import InputError
+from cnmprep.geometry.camera import scale_intrinsics
+from cnmprep.shards import encode_jpeg
+from cnmprep.synth.sequence import SEVENSCENES_K, SynthSequence
+
+LAYOUTS = ("scannet-sens", "scannet", "7scenes", "sun3d")
+DEFAULT_SCAN_NAMES = {"scannet-sens": "scene0000_00", "scannet": "scene0000_00", "7scenes": "synthroom_seq-01",
+                      "sun3d": "synthroom_sun3d"}
+SUN3D_IMAGE_TIME0_US = 1_000_000
+SUN3D_DEPTH_DELAY_US = 2_000
+SUN3D_OLD_EXTRINSICS = "20140101000000.txt"
+SUN3D_NEW_EXTRINSICS = "20150101000000.txt"
+
+
+def _text_f(matrix: np.ndarray) -> str:
+    """Rows of ``%f`` values separated by spaces (ScanNet's export text); non-finite values as -inf."""
+    rows = np.where(np.isfinite(matrix), matrix, -np.inf)
+    return "".join(" ".join(f"{v:f}" for v in row) + "\n" for row in rows)
+
+
+def sevenscenes_number(value: float) -> str:
+    """A value as 7-Scenes writes it: 8 significant digits with a three-digit exponent (``7.0352107e-001``)."""
+    if not np.isfinite(value):
+        return "nan"
+    mantissa, exponent = f"{value:.7e}".split("e")
+    return f"{mantissa}e{int(exponent):+04d}"
+
+
+def _pose_7scenes(pose: np.ndarray) -> str:
+    return "".join("".join(f"{sevenscenes_number(v):>16}\t" for v in row) + "\r\n" for row in pose)
+
+
+def _seven_scenes_parts(scan_name: str) -> tuple[str, str]:
+    m = re.fullmatch(r"(.+)_(seq-\d+)", scan_name)
+    return (m.group(1), m.group(2)) if m else (scan_name, "seq-01")
+
+
+def _update_split(path: Path, sequence: str) -> None:
+    entry = f"sequence{int(sequence.split('-')[1])}"
+    lines = [x.strip() for x in path.read_text().splitlines() if x.strip()] if path.exists() else []
+    if entry not in lines:
+        lines.append(entry)
+    path.write_text("".join(f"{x}\r\n" for x in sorted(lines, key=lambda s: int(s[len("sequence"):]))))
+
+
+def scan_path(out_dir: str | Path, layout: str, scan_name: str | None = None) -> Path:
+    """Where :func:`write_layout` puts a scan: the ``.sens`` file, or the scan / sequence folder."""
+    if layout not in LAYOUTS:
+        raise InputError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    name = scan_name or DEFAULT_SCAN_NAMES[layout]
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
+        raise InputError(f"scan_name must be letters, digits, '_', '.', '-', got {name!r}")
+    out_dir = Path(out_dir)
+    if layout == "scannet-sens":
+        return out_dir / name / f"{name}.sens"
+    if layout == "7scenes":
+        scene, sequence = _seven_scenes_parts(name)
+        return out_dir / scene / sequence
+    return out_dir / name
+
+
+def write_layout(seq: SynthSequence, out_dir: str | Path, layout: str = "scannet-sens", scan_name: str | None = None,
+                 *, split: str = "train", jpeg_quality: int = 95) -> Path:
+    """Write ``seq`` in a raw dataset layout under ``out_dir``.
+
+    Args:
+        seq: a generated sequence.
+        out_dir: folder the layout is written under (created).
+        layout: one of :data:`LAYOUTS`.
+        scan_name: scan name (``<scene>_seq-XX`` for 7-Scenes); default per layout in :data:`DEFAULT_SCAN_NAMES`.
+        split: 7-Scenes only: ``"train"`` or ``"test"``, the split file the sequence is listed in.
+        jpeg_quality: quality of the JPEG colour images (ScanNet, SUN3D).
+    Returns:
+        Path of the scan a reader opens: the ``.sens`` file, or the scan / sequence folder.
+    """
+    if not isinstance(seq, SynthSequence):
+        raise InputError(f"seq: expected SynthSequence, got {type(seq).__name__}")
+    if split not in ("train", "test"):
+        raise InputError(f"split must be 'train' or 'test', got {split!r}")
+    scan_path(out_dir, layout, scan_name)  # validates layout and name
+    name = scan_name or DEFAULT_SCAN_NAMES[layout]
+    out_dir = Path(out_dir)
+    if layout == "scannet-sens":
+        return _write_scannet_sens(seq, out_dir / name, name, jpeg_quality)
+    if layout == "scannet":
+        return _write_scannet_export(seq, out_dir / name, jpeg_quality)
+    if layout == "7scenes":
+        return _write_7scenes(seq, out_dir, name, split)
+    return _write_sun3d(seq, out_dir / name, jpeg_quality)
+
+
+def _write_scannet_sens(seq: SynthSequence, folder: Path, name: str, jpeg_quality: int) -> Path:
+    cfg = seq.config
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{name}.sens"
+
+    def records():
+        for i, frame in enumerate(seq.frames):
+            jpeg = encode_jpeg(seq.render_color_camera(i), jpeg_quality)
+            stamp = int(round(frame.timestamp * 1e6))
+            yield frame.cam_to_world, jpeg, depth_to_mm(frame.depth), stamp, stamp
+
+    write_sens(path, records(), K_color=seq.K_color, K_depth=seq.K, color_size=(cfg.color_width, cfg.color_height),
+               depth_size=(cfg.width, cfg.height))
+    return path
+
+
+def _write_scannet_export(seq: SynthSequence, folder: Path, jpeg_quality: int) -> Path:
+    for sub in ("color", "depth", "pose", "intrinsic"):
+        (folder / sub).mkdir(parents=True, exist_ok=True)
+    for fname, K in (("intrinsic_color.txt", seq.K_color), ("intrinsic_depth.txt", seq.K)):
+        m = np.eye(4)
+        m[:3, :3] = K
+        (folder / "intrinsic" / fname).write_text(_text_f(m))
+    for fname in ("extrinsic_color.txt", "extrinsic_depth.txt"):
+        (folder / "intrinsic" / fname).write_text(_text_f(np.eye(4)))
+    for i, frame in enumerate(seq.frames):
+        n = frame.frame_id
+        write_color(folder / "color" / f"{n}.jpg", seq.render_color_camera(i), jpeg_quality)
+        write_u16_png(folder / "depth" / f"{n}.png", depth_to_mm(frame.depth))
+        (folder / "pose" / f"{n}.txt").write_text(_text_f(frame.cam_to_world))
+    return folder
+
+
+def _write_7scenes(seq: SynthSequence, out_dir: Path, scan_name: str, split: str) -> Path:
+    cfg = seq.config
+    expected_K = scale_intrinsics(SEVENSCENES_K, (640, 480), (cfg.width, cfg.height))
+    if not np.allclose(seq.K, expected_K, rtol=0, atol=1e-9):
+        raise InputError("7-Scenes has no intrinsics file (its readers assume 585, 585, 320, 240 at 640x480): "
+                         f"generate with the default intrinsics, got K {seq.K.tolist()}")
+    scene, sequence = _seven_scenes_parts(scan_name)
+    scene_dir = out_dir / scene
+    folder = scene_dir / sequence
+    folder.mkdir(parents=True, exist_ok=True)
+    rows = np.arange(cfg.height)[:, None]
+    for frame in seq.frames:
+        stem = folder / f"frame-{frame.frame_id:06d}"
+        write_color(f"{stem}.color.png", frame.color)
+        mm = depth_to_mm(frame.depth)
+        mm[(mm == 0) & (rows % 2 == 0)] = 65535  # both invalid codes of the dataset
+        write_u16_png(f"{stem}.depth.png", mm)
+        Path(f"{stem}.pose.txt").write_text(_pose_7scenes(frame.cam_to_world), newline="")
+    for key, fname in (("train", "TrainSplit.txt"), ("test", "TestSplit.txt")):
+        path = scene_dir / fname
+        if key == split:
+            _update_split(path, sequence)
+        elif not path.exists():
+            path.write_text("")
+    return folder
+
+
+def sun3d_timestamps(seq: SynthSequence) -> tuple[list[int], list[tuple[int, int | None]]]:
+    """Image timestamps (microseconds) and ``(depth timestamp, frame index it shows or None)`` as written by
+    the ``sun3d`` layout (see the module docstring)."""
+    n = len(seq.frames)
+    images = [SUN3D_IMAGE_TIME0_US + int(round(f.timestamp * 1e6)) for f in seq.frames]
+    dropped = n // 2 if n >= 3 else None
+    depths: list[tuple[int, int | None]] = [(images[0] - 20_000, None)]
+    depths += [(images[i] + SUN3D_DEPTH_DELAY_US, i) for i in range(n) if i != dropped]
+    return images, depths
+
+
+def _write_sun3d(seq: SynthSequence, folder: Path, jpeg_quality: int) -> Path:
+    cfg = seq.config
+    for sub in ("image", "depth", "extrinsics"):
+        (folder / sub).mkdir(parents=True, exist_ok=True)
+    (folder / "intrinsics.txt").write_text("".join(" ".join(f"{v:.17g}" for v in row) + "\n" for row in seq.K))
+    images, depths = sun3d_timestamps(seq)
+    for frame, stamp in zip(seq.frames, images):
+        write_color(folder / "image" / f"{frame.frame_id:07d}-{stamp:012d}.jpg", frame.color, jpeg_quality)
+    for j, (stamp, index) in enumerate(depths):
+        mm = np.zeros((cfg.height, cfg.width), np.uint16) if index is None else depth_to_mm(seq.frames[index].depth)
+        write_u16_png(folder / "depth" / f"{j:07d}-{stamp:012d}.png", sun3d_depth_encode(mm))
+    current, stale = [], []
+    for frame in seq.frames:
+        block = frame.cam_to_world[:3, :4]
+        current.append(block)
+        older = block.copy()
+        older[:, 3] += 0.5  # a superseded reconstruction: must not be used
+        stale.append(older)
+    for fname, blocks in ((SUN3D_OLD_EXTRINSICS, stale), (SUN3D_NEW_EXTRINSICS, current)):
+        text = "".join(" ".join(f"{v:.17g}" for v in row) + "\n" for block in blocks for row in block)
+        (folder / "extrinsics" / fname).write_text(text)
+    return folder
+
+
+def write_ground_truth(seq: SynthSequence, path: str | Path) -> Path:
+    """Write the sequence's exact ground truth to an HDF5 file (gzip, one frame per chunk).
+
+    Datasets: ``frame_id`` (N,), ``depth_gt`` (N, H, W) float32 m, ``normal_gt`` (N, H, W, 3) float32 camera
+    frame facing the camera, ``plane_id`` (N, H, W) int32, ``curved_mask`` (N, H, W) bool, ``cam_to_world``
+    (N, 4, 4) as recorded (NaN = invalid), ``true_cam_to_world`` (N, 4, 4), ``K`` (3, 3), ``K_color`` (3, 3),
+    ``planes/{id, normal, offset, kind}`` (world frame, ``normal . X = offset``); attribute ``config`` (JSON).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    n, h, w = len(seq.frames), seq.config.height, seq.config.width
+    comp = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
+    with h5py.File(path, "w") as f:
+        f.attrs["config"] = json.dumps(seq.config.to_dict(), sort_keys=True)
+        f.attrs["frame_convention"] = "camera x right, y down, z forward; world z up; depth metres, 0 = none"
+        f["frame_id"] = np.array([fr.frame_id for fr in seq.frames], dtype=np.int64)
+        f["K"], f["K_color"] = seq.K, seq.K_color
+        f["cam_to_world"] = np.stack([fr.cam_to_world for fr in seq.frames])
+        f["true_cam_to_world"] = np.stack([fr.true_cam_to_world for fr in seq.frames])
+        for key, shape, dtype in (("depth_gt", (h, w), np.float32), ("normal_gt", (h, w, 3), np.float32),
+                                  ("plane_id", (h, w), np.int32), ("curved_mask", (h, w), bool)):
+            ds = f.create_dataset(key, (n, *shape), dtype=dtype, chunks=(1, *shape), **comp)
+            for i, fr in enumerate(seq.frames):
+                ds[i] = getattr(fr, key)
+        planes = f.create_group("planes")
+        planes["id"] = np.array([p.id for p in seq.planes], dtype=np.int32)
+        planes["normal"] = np.stack([p.normal for p in seq.planes])
+        planes["offset"] = np.array([p.offset for p in seq.planes])
+        planes["kind"] = np.array([p.kind for p in seq.planes], dtype=h5py.string_dtype())
+    return path

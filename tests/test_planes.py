@@ -1,0 +1,257 @@
+"""Plane segmentation on analytic scenes: exact separation and parameters, curved surfaces, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cnmprep.errors import InputError
+from cnmprep.geometry.camera import intrinsics_matrix
+from cnmprep.geometry.planes import (
+    PlaneConfig,
+    PlaneSegmentation,
+    clean_labels,
+    curved_as_planar,
+    plane_iou_scores,
+    segment_planes,
+)
+
+W, H = 160, 120
+K = intrinsics_matrix(146.25, 146.25, 79.5, 59.5)  # the 7-Scenes camera at 160x120
+METHODS = ("ransac", "grow")
+
+
+def rays(k: np.ndarray = K, w: int = W, h: int = H) -> np.ndarray:
+    """(H, W, 3) ray directions with z = 1."""
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    return np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)], axis=-1)
+
+
+def render(planes: list[tuple[np.ndarray, float]], spheres: list[tuple[np.ndarray, float]] = ()
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Ray-cast planes ``n . X = d`` (n facing the camera) and spheres (centre, radius).
+
+    Returns depth (H, W) float32, normals (H, W, 3) float32 facing the camera, valid (H, W) bool and the
+    id of the surface hit (1..len(planes) for planes, then the spheres; 0 = nothing).
+    """
+    r = rays()
+    best = np.full((H, W), np.inf)
+    normal = np.zeros((H, W, 3))
+    surface = np.zeros((H, W), dtype=np.int32)
+    for i, (n, d) in enumerate(planes, start=1):
+        denom = r @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(denom < -1e-9, d / denom, np.inf)
+        hit = (t > 0) & (t < best)
+        best[hit] = t[hit]
+        normal[hit] = n
+        surface[hit] = i
+    for j, (centre, radius) in enumerate(spheres, start=len(planes) + 1):
+        # |t r - c|^2 = radius^2 with r = (x, y, 1): a t^2 - 2 b t + (c.c - radius^2) = 0
+        a = (r * r).sum(-1)
+        b = r @ centre
+        disc = b * b - a * (centre @ centre - radius ** 2)
+        t = np.where(disc >= 0, (b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
+        hit = (t > 0) & (t < best)
+        best[hit] = t[hit]
+        points = t[hit][:, None] * r[hit]
+        normal[hit] = (points - centre) / radius
+        surface[hit] = j
+    depth = np.where(np.isfinite(best), best, 0.0).astype(np.float32)  # z = t because r_z = 1
+    valid = depth > 0
+    return depth, normal.astype(np.float32), valid, surface
+
+
+FLOOR = (np.array([0.0, -1.0, 0.0]), -1.0)   # y = 1 m below the camera
+BACK = (np.array([0.0, 0.0, -1.0]), -3.0)    # z = 3 m ahead
+LEFT = (np.array([1.0, 0.0, 0.0]), -1.0)     # x = -1 m to the left
+
+
+def best_iou(seg: PlaneSegmentation, surface: np.ndarray, sid: int) -> float:
+    scores = plane_iou_scores(seg.labels, np.where(surface == sid, 1, 0))
+    return scores.mean_iou
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_two_perpendicular_planes_are_separated_with_exact_parameters(method):
+    depth, normals, valid, surface = render([FLOOR, BACK])
+    seg = segment_planes(depth, K, normals, valid, method=method)
+    assert seg.num_planes == 2
+    assert seg.labels.dtype == np.int32 and seg.labels.shape == (H, W)
+    assert seg.params.shape == (2, 4) and seg.params.dtype == np.float64
+    expected = {1: np.array([*FLOOR[0], FLOOR[1]]), 2: np.array([*BACK[0], BACK[1]])}
+    for sid, row in expected.items():
+        match = plane_iou_scores(seg.labels, (surface == sid).astype(np.int32)).best_match[0]
+        np.testing.assert_allclose(seg.params[match - 1], row, atol=1e-4)
+        assert best_iou(seg, surface, sid) > 0.995
+    np.testing.assert_allclose(seg.residuals, 0.0, atol=1e-4)
+    # the wall is the larger plane here, so it is plane 1 (numbered by decreasing area)
+    areas = [int((seg.labels == i).sum()) for i in (1, 2)]
+    assert areas[0] >= areas[1]
+    assert seg.stats["num_planes"] == 2
+    assert seg.stats["planar_coverage"] > 0.99
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_box_corner_gives_three_planes(method):
+    depth, normals, valid, surface = render([FLOOR, BACK, LEFT])
+    seg = segment_planes(depth, K, normals, valid, method=method)
+    assert seg.num_planes == 3
+    for sid, (n, d) in enumerate([FLOOR, BACK, LEFT], start=1):
+        scores = plane_iou_scores(seg.labels, (surface == sid).astype(np.int32))
+        assert scores.mean_iou > 0.99
+        np.testing.assert_allclose(seg.params[scores.best_match[0] - 1], [*n, d], atol=1e-4)
+    # unit normals facing the camera: d < 0
+    np.testing.assert_allclose(np.linalg.norm(seg.params[:, :3], axis=1), 1.0, atol=1e-9)
+    assert np.all(seg.params[:, 3] < 0)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_sphere_is_not_planar(method):
+    depth, normals, valid, surface = render([BACK], spheres=[(np.array([0.0, 0.0, 1.6]), 0.45)])
+    seg = segment_planes(depth, K, normals, valid, method=method)
+    sphere = surface == 2
+    assert sphere.sum() > 3000
+    assert curved_as_planar(seg.labels, sphere) < 0.05
+    assert seg.num_planes == 1
+    np.testing.assert_allclose(seg.params[0], [*BACK[0], BACK[1]], atol=1e-4)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_sphere_alone_gives_no_plane(method):
+    depth, normals, valid, _ = render([], spheres=[(np.array([0.0, 0.0, 1.2]), 0.6)])
+    seg = segment_planes(depth, K, normals, valid, method=method)
+    assert seg.num_planes == 0
+    assert not seg.labels.any()
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_noisy_planes_with_kinect_noise(method):
+    depth, normals, valid, surface = render([FLOOR, BACK, LEFT])
+    rng = np.random.default_rng(1)
+    noisy = depth + rng.normal(size=depth.shape).astype(np.float32) * 1.425e-3 * depth ** 2
+    angle_noise = rng.normal(scale=0.05, size=normals.shape).astype(np.float32)
+    noisy_normals = normals + angle_noise
+    noisy_normals /= np.linalg.norm(noisy_normals, axis=-1, keepdims=True)
+    seg = segment_planes(noisy.astype(np.float32), K, noisy_normals, valid, method=method)
+    assert seg.num_planes == 3
+    for sid, (n, d) in enumerate([FLOOR, BACK, LEFT], start=1):
+        scores = plane_iou_scores(seg.labels, (surface == sid).astype(np.int32))
+        assert scores.mean_iou > 0.93
+        row = seg.params[scores.best_match[0] - 1]
+        assert np.degrees(np.arccos(min(1.0, row[:3] @ n))) < 1.0
+        assert abs(row[3] - d) < 0.02
+    # residuals are of the order of the noise (sigma at 3 m is 1.3 cm)
+    assert np.all(seg.residuals < 0.015) and np.all(seg.residuals > 0)
+
+
+def test_disjoint_coplanar_patches_are_separate_planes():
+    depth, normals, valid, _ = render([BACK])
+    gap = slice(70, 90)
+    depth[:, gap] = 0
+    valid[:, gap] = False
+    normals[:, gap] = 0
+    for method in METHODS:
+        seg = segment_planes(depth, K, normals, valid, method=method)
+        assert seg.num_planes == 2, method
+        np.testing.assert_allclose(seg.params[0], seg.params[1], atol=1e-4)
+        assert not seg.labels[:, gap].any()
+        assert set(np.unique(seg.labels[:, :70])) == {1} or set(np.unique(seg.labels[:, :70])) == {2}
+
+
+def test_holes_inside_a_plane_are_filled():
+    depth, normals, valid, _ = render([BACK])
+    hole = (slice(50, 60), slice(70, 85))
+    depth[hole] = 0
+    valid[hole] = False
+    seg = segment_planes(depth, K, normals, valid)
+    assert seg.num_planes == 1
+    assert (seg.labels[hole] == 1).all()
+    off = segment_planes(depth, K, normals, valid, config=PlaneConfig(fill_holes_px=0))
+    assert not off.labels[hole].any()
+
+
+def test_small_planes_are_cleaned_with_the_resolution_scaled_minimum():
+    # a 5 x 5 px patch in front of the wall: 25 px < 500 * (160 * 120) / (640 * 480) = 31.25 px
+    depth, normals, valid, _ = render([BACK])
+    depth[20:25, 20:25] = 1.0
+    seg = segment_planes(depth, K, normals, valid)
+    assert seg.num_planes == 1
+    assert not seg.labels[20:25, 20:25].any()
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_all_invalid_depth_gives_no_planes(method):
+    depth = np.zeros((H, W), np.float32)
+    seg = segment_planes(depth, K, np.zeros((H, W, 3), np.float32), np.zeros((H, W), bool), method=method)
+    assert seg.num_planes == 0
+    assert seg.params.shape == (0, 4) and seg.residuals.shape == (0,)
+    assert not seg.labels.any() and seg.labels.dtype == np.int32
+    assert seg.stats["num_planes"] == 0 and seg.stats["planar_coverage"] == 0.0
+
+
+def test_same_seed_gives_identical_output():
+    depth, normals, valid, _ = render([FLOOR, BACK, LEFT])
+    rng = np.random.default_rng(5)
+    depth = (depth + rng.normal(size=depth.shape) * 1.425e-3 * depth ** 2).astype(np.float32)
+    a = segment_planes(depth, K, normals, valid, seed=3)
+    b = segment_planes(depth, K, normals, valid, seed=3)
+    np.testing.assert_array_equal(a.labels, b.labels)
+    np.testing.assert_array_equal(a.params, b.params)
+    np.testing.assert_array_equal(a.residuals, b.residuals)
+
+
+def test_wall_and_floor_never_merge_even_with_a_loose_distance_test():
+    depth, normals, valid, surface = render([FLOOR, BACK])
+    config = PlaneConfig(merge_rms_sigmas=1e6, inlier_sigmas=50.0, inlier_floor_m=0.2)
+    for method in METHODS:
+        seg = segment_planes(depth, K, normals, valid, method=method, config=config)
+        for label in range(1, seg.num_planes + 1):
+            mask = seg.labels == label
+            covered = [(mask & (surface == sid)).sum() / (surface == sid).sum() for sid in (1, 2)]
+            assert min(covered) < 0.2, (method, covered)
+
+
+def test_bad_inputs_raise_input_error():
+    depth, normals, valid, _ = render([BACK])
+    with pytest.raises(InputError, match="depth"):
+        segment_planes(depth[None], K, normals, valid)
+    with pytest.raises(InputError, match="K"):
+        segment_planes(depth, K[:2], normals, valid)
+    with pytest.raises(InputError, match="K"):
+        segment_planes(depth, np.full((3, 3), np.nan), normals, valid)
+    with pytest.raises(InputError, match="normals"):
+        segment_planes(depth, K, normals[:, :-1], valid)
+    with pytest.raises(InputError, match="valid"):
+        segment_planes(depth, K, normals, valid.astype(np.uint8))
+    with pytest.raises(InputError, match="method"):
+        segment_planes(depth, K, normals, valid, method="hough")
+    with pytest.raises(InputError, match="config"):
+        segment_planes(depth, K, normals, valid, config={"max_planes": 3})
+    with pytest.raises(InputError, match="seed"):
+        segment_planes(depth, K, normals, valid, seed=1.5)
+    with pytest.raises(InputError, match="2x2"):
+        segment_planes(np.zeros((1, 5), np.float32), K, np.zeros((1, 5, 3), np.float32), np.zeros((1, 5), bool))
+
+
+def test_config_rejects_out_of_range_values():
+    with pytest.raises(InputError, match="merge_angle_deg"):
+        PlaneConfig(merge_angle_deg=60.0)
+    with pytest.raises(InputError, match="max_planes"):
+        PlaneConfig(max_planes=0)
+    with pytest.raises(InputError, match="noise_coeff"):
+        PlaneConfig(noise_coeff=-1.0)
+    assert PlaneConfig().to_dict()["noise_coeff"] == 1.425e-3
+
+
+def test_clean_labels_applies_plane_rcnn_rules():
+    labels = np.zeros((H, W), np.int32)
+    labels[0:40, 0:40] = 7        # 1600 px: kept
+    labels[50:55, 50:55] = 3      # 25 px < 31.25: dropped
+    labels[100, 0:150] = 9        # 150 px, 1 px wide: area / diagonal = 1 < 10 / 4: dropped
+    labels[60:100, 100:140] = 4   # 1600 px but only 25 % valid: dropped
+    depth_valid = np.ones((H, W), bool)
+    depth_valid[60:90, 100:140] = False
+    cleaned = clean_labels(labels, depth_valid)
+    assert set(np.unique(cleaned)) == {0, 7}
+    assert (cleaned[0:40, 0:40] == 7).all()
