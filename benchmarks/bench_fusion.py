@@ -58,14 +58,18 @@ def run(quick: bool = False) -> str:
     lines = [f"### TSDF fusion, 640x480, {what} (torch threads {torch.get_num_threads()}, CPU, shared machine)",
              "", "| voxel | integrator | frames/s | extract s | vertices | speed vs Open3D |",
              "| --- | --- | ---: | ---: | ---: | ---: |"]
+    threads = torch.get_num_threads()
     for voxel in (0.01, 0.02):
         results = {}
-        for backend in ("open3d", "torch"):
-            runs = [fuse_timed(frames, FusionConfig(voxel_size=voxel, backend=backend)) for _ in range(repeats)]
-            results[backend] = min(runs)
+        for backend, torch_threads in (("open3d", threads), ("torch", threads), ("torch1", 1)):
+            torch.set_num_threads(torch_threads)
+            config = FusionConfig(voxel_size=voxel, backend=backend.removesuffix("1"))
+            results[backend] = min(fuse_timed(frames, config) for _ in range(repeats))
+        torch.set_num_threads(threads)
         base_fps = len(frames) / results["open3d"][0]
         for backend, label in (("open3d", "Open3D integrate (baseline, masks only)"),
-                               ("torch", "own torch (per-pixel weights)")):
+                               ("torch", f"own torch, {threads} threads (per-pixel weights)"),
+                               ("torch1", "own torch, 1 thread (per-pixel weights)")):
             integ, extract, verts = results[backend]
             fps = len(frames) / integ
             lines.append(f"| {voxel * 100:g} cm | {label} | {fps:.1f} | {extract:.2f} | {verts} "

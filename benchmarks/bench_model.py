@@ -8,15 +8,18 @@
   same network fed by the per-plane-loop sweep.
 
 Runs on CUDA when available (timings synchronised, peak memory from the CUDA allocator), else on CPU (peak
-memory = growth of the resident set, each measurement in a fresh process).
+memory = growth of the peak resident set, each normals measurement in a fresh interpreter).
 """
 
 from __future__ import annotations
 
+import json
 import math
-import multiprocessing as mp
 import resource
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import torch
 
@@ -105,11 +108,17 @@ def _rss_mib() -> float:
         return int(f.read().split()[1]) * resource.getpagesize() / 2**20
 
 
-def _in_fresh_process(fn, *args):
+def _normals_in_fresh_process(kind: str, repeats: int) -> tuple[float, float]:
+    """:func:`_measure_normals` in a new interpreter on CPU (peak RSS is per process); in-process on CUDA."""
     if _device().type == "cuda":
-        return fn(*args)
-    with mp.get_context("spawn").Pool(1) as pool:
-        return pool.apply(fn, args)
+        return _measure_normals(kind, repeats)
+    root = Path(__file__).resolve().parents[1]
+    code = ("import json, sys; sys.path.insert(0, sys.argv[1]); from benchmarks.bench_model import _measure_normals; "
+            "print(json.dumps(_measure_normals(sys.argv[2], int(sys.argv[3]))))")
+    done = subprocess.run([sys.executable, "-c", code, str(root), kind, str(repeats)], capture_output=True,
+                          text=True, check=True)
+    ms, mib = json.loads(done.stdout.strip().splitlines()[-1])
+    return ms, mib
 
 
 def _release_style_forward(model: CNMNet, ref, src, K, ref_pose, src_pose) -> torch.Tensor:
@@ -147,7 +156,7 @@ def run(quick: bool = False) -> str:
     _, valid = normals_from_depth(depth, Kn, window=9)
     release_diff = (ours - reference).abs().amax(dim=1)[valid].max().item()
     repeats = 2 if quick else 5
-    results = {kind: _in_fresh_process(_measure_normals, kind, repeats) for kind in ("ray", "release", "unfold")}
+    results = {kind: _normals_in_fresh_process(kind, repeats) for kind in ("ray", "release", "unfold")}
     for kind in ("release", "ray"):
         ms, mib = results[kind]
         note = (f"max abs diff vs unfold {release_diff:.1e} (valid pixels)" if kind == "release"

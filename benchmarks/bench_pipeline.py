@@ -1,7 +1,7 @@
 """Pipeline scaling, scheduler overhead and worker memory, on synthetic 640 x 480 scans.
 
 - frames/s of ``convert`` and of ``build-cnm`` (shard inputs) through :func:`pipelines.driver.run_shard_jobs`
-  with 1 worker (in-process) and 2 dask worker processes, end to end (the LocalCluster start included);
+  in-process (1 worker) and on a started 2-worker LocalCluster (its start-up time reported apart);
 - the scheduler's overhead per task: empty tasks through dask vs in-process;
 - peak RSS of one worker process converting a short and a long scan (streamed: should not grow).
 """
@@ -9,7 +9,6 @@
 from __future__ import annotations
 
 import dataclasses
-import resource
 import tempfile
 import time
 from pathlib import Path
@@ -48,29 +47,50 @@ def _write_scans(seq, raw: Path, count: int, frames: int, prefix: str) -> list[t
     return out
 
 
-def _timed(fn, tasks, out: Path, workers: int) -> tuple[float, int]:
-    """(seconds, frames) of one end-to-end run of ``tasks`` writing into ``out``."""
+def _timed(fn, tasks, out: Path, workers: int, scheduler: str | None = None) -> tuple[float, int]:
+    """(seconds, frames) of one run of ``tasks`` writing into ``out`` through the driver."""
     tasks = [dataclasses.replace(t, out_dir=str(out)) for t in tasks]
     start = time.perf_counter()
-    summary = run_shard_jobs(fn, tasks, out, workers=workers, overwrite=True)
+    summary = run_shard_jobs(fn, tasks, out, workers=workers, scheduler=scheduler, overwrite=True)
     seconds = time.perf_counter() - start
     if not summary.ok:
         raise RuntimeError("; ".join(summary.lines()))
     return seconds, summary.frames
 
 
-def _worker_peak_rss(task) -> tuple[float, float]:
-    """(idle, peak) resident MB of a fresh single worker process that runs ``convert_scan(task)``."""
-    from distributed import Client
+def convert_with_peak_rss(task: ScanTask) -> dict:
+    """``convert_scan`` while a thread samples this process's resident memory every 5 ms.
 
-    with make_local_cluster(1, dashboard=False) as cluster, Client(cluster) as client:
-        client.run(lambda: __import__("cnmprep.convert"))
-        idle = next(iter(client.run(lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss).values()))
-        records = run_on_dask(_safe_call, convert_scan, [task], scheduler=cluster.scheduler_address, echo=None)
-        if records[0]["status"] != "ok":
-            raise RuntimeError(records[0].get("error"))
-        peak = next(iter(client.run(lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss).values()))
-    return idle / 1024, peak / 1024
+    Adds ``start_rss_mb`` and ``peak_rss_mb`` to the record (current RSS, not ``ru_maxrss``, which a
+    spawned worker inherits from its parent).
+    """
+    import threading
+
+    import psutil
+
+    proc = psutil.Process()
+    start_rss = proc.memory_info().rss
+    peak = [start_rss]
+    stop = threading.Event()
+
+    def sample() -> None:
+        while not stop.is_set():
+            peak[0] = max(peak[0], proc.memory_info().rss)
+            stop.wait(0.005)
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    try:
+        record = convert_scan(task)
+    finally:
+        stop.set()
+        sampler.join()
+    return record | {"start_rss_mb": start_rss / 1e6, "peak_rss_mb": peak[0] / 1e6}
+
+
+def _warm(client) -> None:
+    """Import the job modules in every worker, as a long run would have done after its first task."""
+    client.run(lambda: __import__("cnmprep.cnm") and __import__("cnmprep.convert") and None)
 
 
 def run(quick: bool = False) -> str:
@@ -92,67 +112,79 @@ def run(quick: bool = False) -> str:
 
 
 def _run(quick: bool) -> str:
+    from distributed import Client
+
     repeats = 1 if quick else 2
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         seq = generate_sequence(SynthConfig(seed=7, num_frames=LONG_FRAMES, width=640, height=480))
-        convert_tasks = [ScanTask(source=str(p), dataset="7scenes", scan=n, out_dir=str(tmp / "shards"))
+        convert_tasks = [ScanTask(source=str(p), dataset="7scenes", scan=n, out_dir="")
                          for n, p in _write_scans(seq, tmp / "raw", CONVERT_SCANS, CONVERT_FRAMES, "office")]
-        rows = []
-        for label, fn, tasks in (("convert", convert_scan, convert_tasks),):
-            rates = {}
-            for workers in (1, 2):
-                best = min(_timed(fn, tasks, tmp / f"out{workers}", workers) for _ in range(repeats))
-                rates[workers] = best
-            rows.append((label, len(tasks), rates))
-
         cnm_inputs = [ScanTask(source=str(p), dataset="7scenes", scan=n, out_dir=str(tmp / "cnm-in"))
                       for n, p in _write_scans(seq, tmp / "raw-cnm", CNM_SCANS, CNM_FRAMES, "chess")]
         run_shard_jobs(convert_scan, cnm_inputs, tmp / "cnm-in", workers=1)
-        cnm_tasks = [CnmTask(source=str(tmp / "cnm-in" / f"{t.scan}.h5"), scan=t.scan, out_dir="", dataset="7scenes")
-                     for t in cnm_inputs]
-        rates = {}
-        for workers in (1, 2):
-            rates[workers] = _timed(build_cnm_shard, cnm_tasks, tmp / f"cnm{workers}", workers)  # ~10 s per frame
-        rows.append(("build-cnm", len(cnm_tasks), rates))
+        cnm_tasks = [CnmTask(source=str(tmp / "cnm-in" / f"{t.scan}.h5"), scan=t.scan, out_dir="",
+                             dataset="7scenes") for t in cnm_inputs]
 
-        empty = [EmptyTask(f"t{i}") for i in range(EMPTY_TASKS)]
         start = time.perf_counter()
-        run_scan_tasks(empty_job, empty, workers=1)
-        in_process = (time.perf_counter() - start) / EMPTY_TASKS
-        with make_local_cluster(2, dashboard=False) as cluster:
-            overheads = []
+        cluster = make_local_cluster(2, dashboard=False)
+        client = Client(cluster)
+        _warm(client)
+        cold_start = time.perf_counter() - start
+        empty = [EmptyTask(f"t{i}") for i in range(EMPTY_TASKS)]
+        try:
+            rows = []
+            for label, fn, tasks, reps in (("convert", convert_scan, convert_tasks, repeats),
+                                           ("build-cnm", build_cnm_shard, cnm_tasks, 1)):  # ~10 s per frame
+                one = min(_timed(fn, tasks, tmp / f"{label}-1", 1) for _ in range(reps))
+                two = min(_timed(fn, tasks, tmp / f"{label}-2", 2, cluster.scheduler_address) for _ in range(reps))
+                rows.append((label, len(tasks), one, two))
+
+            start = time.perf_counter()
+            run_scan_tasks(empty_job, empty, workers=1)
+            in_process = (time.perf_counter() - start) / EMPTY_TASKS
+            run_on_dask(_safe_call, empty_job, empty[:10], scheduler=cluster.scheduler_address, echo=None)
+            per_task = []
             for _ in range(repeats):
                 start = time.perf_counter()
-                run_on_dask(_safe_call, empty_job, empty[:20], scheduler=cluster.scheduler_address, echo=None)
-                small = time.perf_counter() - start
-                start = time.perf_counter()
                 run_on_dask(_safe_call, empty_job, empty, scheduler=cluster.scheduler_address, echo=None)
-                overheads.append((time.perf_counter() - start - small) / (EMPTY_TASKS - 20))
-        per_task = min(overheads)
+                per_task.append((time.perf_counter() - start) / EMPTY_TASKS)
+        finally:
+            client.close()
+            cluster.close()
 
-        (_, short_path), = _write_scans(seq, tmp / "raw-short", 1, SHORT_FRAMES, "stairs")
-        (_, long_path), = _write_scans(seq, tmp / "raw-long", 1, LONG_FRAMES, "pumpkin")
-        short = ScanTask(source=str(short_path), dataset="7scenes", scan="short", out_dir=str(tmp / "mem"))
-        long = ScanTask(source=str(long_path), dataset="7scenes", scan="long", out_dir=str(tmp / "mem"))
-        idle_s, peak_s = _worker_peak_rss(short)
-        idle_l, peak_l = _worker_peak_rss(long)
+        memory = {}
+        with make_local_cluster(1, dashboard=False) as mem_cluster, Client(mem_cluster) as mem_client:
+            _warm(mem_client)
+            for frames in (SHORT_FRAMES, LONG_FRAMES):
+                (name, path), = _write_scans(seq, tmp / f"raw-mem{frames}", 1, frames, "pumpkin")
+                task = ScanTask(source=str(path), dataset="7scenes", scan=f"mem{frames}", out_dir=str(tmp / "mem"))
+                record, = run_on_dask(_safe_call, convert_with_peak_rss, [task],
+                                      scheduler=mem_cluster.scheduler_address, echo=None)
+                if record["status"] != "ok":
+                    raise RuntimeError(record.get("error"))
+                memory[frames] = (record["start_rss_mb"], record["peak_rss_mb"])
 
     lines = [f"### Pipeline on synthetic 640x480 scans (2 CPU cores shared with other jobs; best of {repeats})", "",
-             "| job | scans x frames | 1 worker s | 1 worker frames/s | 2 workers s | 2 workers frames/s | ratio |",
+             "| job | scans x frames | 1 worker (in-process) s | frames/s | 2 dask workers s | frames/s | ratio |",
              "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
-    for label, n, rates in rows:
-        (s1, f1), (s2, f2) = rates[1], rates[2]
+    for label, n, (s1, f1), (s2, f2) in rows:
         lines.append(f"| {label} | {n} x {f1 // n} | {s1:.1f} | {f1 / s1:.2f} | {s2:.1f} | {f2 / s2:.2f} | "
                      f"{(f2 / s2) / (f1 / s1):.2f}x |")
-    lines += ["", "| scheduler overhead per task (empty tasks) | ms |", "| --- | ---: |",
+    lines += ["", f"Two-worker runs on a started LocalCluster whose workers had imported the job modules; "
+                  f"starting it and importing them took {cold_start:.1f} s (paid once per run).",
+              "", "| scheduler overhead per task (empty tasks) | ms |", "| --- | ---: |",
               f"| in-process runner | {in_process * 1e3:.3f} |",
-              f"| dask LocalCluster, 2 workers (marginal, {EMPTY_TASKS} tasks) | {per_task * 1e3:.2f} |",
-              f"| ratio | {per_task / in_process:.0f}x |",
-              "", "| worker peak RSS, convert | frames | idle MB | peak MB |", "| --- | ---: | ---: | ---: |",
-              f"| short scan | {SHORT_FRAMES} | {idle_s:.0f} | {peak_s:.0f} |",
-              f"| long scan | {LONG_FRAMES} | {idle_l:.0f} | {peak_l:.0f} |",
-              f"| long / short peak | {LONG_FRAMES // SHORT_FRAMES}x frames | | {peak_l / peak_s:.2f}x |"]
+              f"| dask LocalCluster, 2 workers ({EMPTY_TASKS} tasks per run, client connection included) | "
+              f"{min(per_task) * 1e3:.2f} |",
+              f"| ratio | {min(per_task) / in_process:.0f}x |",
+              "", "| convert in one worker process | frames | RSS at start MB | peak RSS MB | growth MB |",
+              "| --- | ---: | ---: | ---: | ---: |"]
+    for frames, (start_mb, peak_mb) in memory.items():
+        lines.append(f"| {'short' if frames == SHORT_FRAMES else 'long'} scan | {frames} | {start_mb:.0f} | "
+                     f"{peak_mb:.0f} | {peak_mb - start_mb:.0f} |")
+    short_peak, long_peak = memory[SHORT_FRAMES][1], memory[LONG_FRAMES][1]
+    lines.append(f"| long / short peak | {LONG_FRAMES // SHORT_FRAMES}x frames | | {long_peak / short_peak:.2f}x | |")
     return "\n".join(lines)
 
 

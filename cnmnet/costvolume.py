@@ -136,10 +136,9 @@ def sampling_grid(K_ref: torch.Tensor, K_src: torch.Tensor, src_from_ref: torch.
     grid = torch.empty(b, s, d, height * width, 2, device=device, dtype=dtype)
     for c, size in ((0, width), (1, height)):
         a, o = component(c)
-        coordinate = grid[..., c]
-        # x (or y) in pixels, then normalised; the offset is folded in before the perspective division
         shift = -1.0 if pixel_convention == "release" else 1.0 / size - 1.0  # (x - W/2)/(W/2) or (2x + 1)/W - 1
-        torch.addcmul(o, a, z, out=coordinate).mul_(inverse_z).mul_(2.0 / size).add_(shift)
+        # x = p_x / (p_z + eps) in pixels (y likewise), then normalised as x 2/W + shift
+        torch.addcmul(o, a, z, out=grid[..., c]).mul_(inverse_z).mul_(2.0 / size).add_(shift)
     return grid.reshape(b, s, d, height, width, 2)
 
 
@@ -169,7 +168,8 @@ def build_cost_volume(ref_image: torch.Tensor, src_images: torch.Tensor, K_ref: 
     warped = warped.reshape(b, s, c, d, h, w)
     if torch.is_grad_enabled() and (src_images.requires_grad or ref_image.requires_grad):
         return (warped - ref_image[:, None, :, None]).abs().sum(dim=2)
-    return warped.sub_(ref_image[:, None, :, None]).abs_().sum(dim=2)  # in place: no gradient is needed
+    # in place (no gradient is needed); the 1-norm over channels is |.| summed in one pass
+    return torch.linalg.vector_norm(warped.sub_(ref_image[:, None, :, None]), ord=1, dim=2)
 
 
 def build_cost_volume_loop(ref_image: torch.Tensor, src_images: torch.Tensor, K_ref: torch.Tensor,

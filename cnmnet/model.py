@@ -327,11 +327,16 @@ class CNMNet(nn.Module):
         src_from_ref = relative_poses(ref_cam_to_world, src_cam_to_world)
         costs = build_cost_volume(ref_image, src_images, K, K if src_K is None else src_K, src_from_ref,
                                   self.config.sweep)  # (B, S, D, H, W)
-        initial, features = [], []
-        for s in range(num_sources):
-            idepths, feature = self.depth_net(torch.cat([ref_image, costs[:, s]], dim=1))
-            initial.append(tuple(d[:, 0] for d in idepths))
-            features.append(feature)
+        b = ref_image.shape[0]
+        pairs_in = torch.cat([ref_image[:, None].expand(-1, num_sources, -1, -1, -1), costs], dim=2)
+        if self.training:  # one call per source: batch-norm statistics of the release's per-pair calls
+            per_source = [self.depth_net(pairs_in[:, s]) for s in range(num_sources)]
+        else:  # eval: batch norm is per-sample, so all sources go through DepthNet in one batch
+            idepths, feature = self.depth_net(pairs_in.flatten(0, 1))
+            per_source = [(tuple(d.unflatten(0, (b, num_sources))[:, s] for d in idepths),
+                           feature.unflatten(0, (b, num_sources))[:, s]) for s in range(num_sources)]
+        initial = [tuple(d[:, 0] for d in idepths) for idepths, _ in per_source]
+        features = [feature for _, feature in per_source]
         if not refine:
             idepth = torch.stack([scales[0] for scales in initial]).mean(dim=0)
             return CNMNetOutput(initial, features, [], [], idepth, 1.0 / idepth, None)

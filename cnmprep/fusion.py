@@ -230,37 +230,42 @@ class TsdfVolume:
         flat = torch_dlpack.from_dlpack(flat_o3d.to_dlpack())  # (M,) int64
         rot = torch.as_tensor(world_to_cam[:3, :3], dtype=torch.float32, device=dev)
         trans = torch.as_tensor(world_to_cam[:3, 3], dtype=torch.float32, device=dev)
-        cam = coords @ rot.T + trans
-        z = cam[:, 2]
-        safe_z = torch.where(z > 1e-6, z, torch.ones_like(z))
-        u = torch.round(cam[:, 0] / safe_z * K[0, 0] + K[0, 2]).long()
-        v = torch.round(cam[:, 1] / safe_z * K[1, 1] + K[1, 2]).long()
         h, w = depth.shape
-        inside = (z > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        idx, u, v, z = flat[inside], u[inside], v[inside], z[inside]
-        depth_t = torch.as_tensor(depth, device=dev)
-        obs_depth = depth_t[v, u]
-        sdf = obs_depth - z
-        keep = (obs_depth > 0) & (sdf >= -cfg.trunc_m)
+        # One pass over every voxel of the frustum blocks with masks, then a single compaction: boolean
+        # indexing per step costs more than the arithmetic on a CPU.
+        cam = torch.addmm(trans, coords, rot.T)
+        z = cam[:, 2]
+        inv_z = torch.where(z > 1e-6, 1.0 / z, torch.zeros_like(z))
+        u = (cam[:, 0] * inv_z).mul_(float(K[0, 0])).add_(float(K[0, 2]) + 0.5).floor_()
+        v = (cam[:, 1] * inv_z).mul_(float(K[1, 1])).add_(float(K[1, 2]) + 0.5).floor_()
+        valid = (z > 1e-6) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+        pix = v.clamp_(0, h - 1).mul_(w).add_(u.clamp_(0, w - 1)).long()
+        depth_flat = torch.as_tensor(depth, device=dev).view(-1)  # 0 where invalid or weight 0
+        obs_depth = depth_flat.index_select(0, pix)
+        valid &= obs_depth > 0
+        sdf = obs_depth.sub_(z)
+        valid &= sdf >= -cfg.trunc_m
+        sel = valid.nonzero().squeeze(1)
+        # index_select / index_copy_: several times faster than advanced indexing on CPU tensors.
+        idx, pix = flat.index_select(0, sel), pix.index_select(0, sel)
+        obs_tsdf = sdf.index_select(0, sel).div_(cfg.trunc_m).clamp_(max=1.0)
         if weight is not None:
-            pix_w = torch.as_tensor(np.asarray(weight, dtype=np.float32), device=dev)[v, u]
-            keep &= pix_w > 0
+            obs_w = torch.as_tensor(np.asarray(weight, dtype=np.float32), device=dev).view(-1).index_select(0, pix)
         else:
-            pix_w = None
-        idx, u, v = idx[keep], u[keep], v[keep]
-        obs_tsdf = torch.clamp(sdf[keep] / cfg.trunc_m, max=1.0)
-        obs_w = pix_w[keep] if pix_w is not None else torch.ones_like(obs_tsdf)
+            obs_w = torch.ones_like(obs_tsdf)
         tsdf = self._attr("tsdf").view(-1)
         wsum = self._attr("weight").view(-1)
-        old_w = wsum[idx]
+        old_w = wsum.index_select(0, idx)
         new_w = old_w + obs_w
-        tsdf[idx] = (tsdf[idx] * old_w + obs_tsdf * obs_w) / new_w
-        wsum[idx] = new_w
+        tsdf.index_copy_(0, idx, (tsdf.index_select(0, idx) * old_w + obs_tsdf * obs_w) / new_w)
+        wsum.index_copy_(0, idx, new_w)
         if cfg.with_color:
             col = self._attr("color").view(-1, 3)
-            rgb = (torch.zeros(len(idx), 3, device=dev) if color is None
-                   else torch.as_tensor(color, device=dev)[v, u].float())  # 0..255, as Open3D stores it
-            col[idx] = (col[idx] * old_w[:, None] + rgb * obs_w[:, None]) / new_w[:, None]
+            rgb = (torch.zeros(len(idx), 3, device=dev) if color is None  # 0..255, as Open3D stores it
+                   else torch.as_tensor(np.ascontiguousarray(color), device=dev).view(-1, 3)
+                   .index_select(0, pix).float())
+            mixed = (col.index_select(0, idx) * old_w[:, None] + rgb * obs_w[:, None]) / new_w[:, None]
+            col.index_copy_(0, idx, mixed)
         return int(idx.numel())
 
     def extract_mesh(self) -> o3d.geometry.TriangleMesh:

@@ -398,3 +398,55 @@ def test_every_layout_converts_exactly(tmp_path, synthetic_layouts):
                 else:  # the depth camera's own images, re-encoded as they are (JPEG q95)
                     np.testing.assert_array_equal(got["color"], decode_jpeg(encode_jpeg(frame.color, 95)))
     assert run("verify", out).exit_code == 0
+
+
+@pytest.mark.slow
+def test_convert_on_a_local_dask_cluster(tmp_path):
+    """The same run through dask worker processes (two workers): results, failure line and summary."""
+    from test_convert_faults import write_sens_file, write_sevenscenes
+
+    write_sevenscenes(tmp_path / "7scenes" / "chess" / "seq-01")
+    bad = write_sevenscenes(tmp_path / "7scenes" / "fire" / "seq-01")
+    (bad / "frame-000001.pose.txt").unlink()
+    sens = write_sens_file(tmp_path / "scannet" / "scene0001_00.sens")
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "cnmprep.cli.main", "convert", str(tmp_path / "7scenes"), str(sens),
+                           "-o", str(out), "--workers", "2"], capture_output=True, text=True, timeout=300,
+                          cwd=TESTS.parent)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    lines = proc.stdout.splitlines()
+    assert f"error fire_seq-01: {bad / 'frame-000001.pose.txt'}: pose file is missing for frame 1" in lines
+    assert "summary: 2 written, 0 already complete, 1 failed; 6 frames written, 0 with invalid poses" in lines
+    assert sorted(p.name for p in out.iterdir()) == ["chess_seq-01.h5", "manifest.json", "scene0001_00.h5"]
+    assert run("verify", out).exit_code == 0
+
+
+def test_dataset_root_with_split_file_and_every(tmp_path):
+    from test_convert_faults import write_sevenscenes
+
+    root = tmp_path / "7scenes"
+    for scene in ("chess", "fire", "heads"):
+        write_sevenscenes(root / scene / "seq-01", n=5)
+    split = tmp_path / "split.txt"
+    split.write_text("# two of the three\nfire_seq-01\nheads_seq-01\n")
+    out = tmp_path / "out"
+    result = run("convert", root, "-o", out, "--split", split, "--every", "2", "--workers", "1")
+    assert result.exit_code == 0, result.output
+    assert "summary: 2 written, 0 already complete, 0 failed; 6 frames written, 0 with invalid poses" in result.output
+    assert sorted(load_manifest(out)["shards"]) == ["fire_seq-01", "heads_seq-01"]
+    with open_shard(out / "fire_seq-01.h5") as shard:
+        assert shard.frame_ids.tolist() == [0, 2, 4] and shard.config["every"] == 2
+    split.write_text("office_seq-01\n")
+    result = run("convert", root, "-o", tmp_path / "none", "--split", split, "--workers", "1")
+    assert result.exit_code == 1 and "none of its 3 scans is in the split" in result.output
+
+
+def test_an_unreadable_manifest_stops_the_run_untouched(tmp_path, sources):
+    paths, _ = sources
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "manifest.json").write_text("{broken")
+    result = run("convert", paths["a"], "-o", out, "--workers", "1")
+    assert result.exit_code == 1
+    assert f"Error: {out / 'manifest.json'}: manifest is not valid JSON" in result.output
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json"]

@@ -65,8 +65,10 @@ def test_two_source_forward_is_the_release_composition(small_model):
         (d1, *_), f1 = small_model.depth_net(torch.cat([ref, costs[:, 0]], 1))
         (d2, *_), f2 = small_model.depth_net(torch.cat([ref, costs[:, 1]], 1))
         idepth, prob = small_model.refine_net(torch.cat([d1, d2, (d1 - d2).abs(), f1 + f2], 1))
-    assert torch.equal(out.idepth, idepth[:, 0]) and torch.equal(out.occlusion, prob[:, 0])
-    assert torch.equal(out.initial_idepths[0][0], d1[:, 0])
+    assert torch.allclose(out.idepth, idepth[:, 0], atol=1e-6)
+    assert torch.allclose(out.occlusion, prob[:, 0], atol=1e-6)
+    assert torch.allclose(out.initial_idepths[0][0], d1[:, 0], atol=1e-6)
+    assert torch.allclose(out.features[1], f2, atol=1e-6)
     with torch.no_grad():
         swapped = small_model(ref, src.flip(1), K, ref_pose, src_pose.flip(1))
     assert (swapped.idepth - out.idepth).abs().max() > 1e-6  # RefineNet is not symmetric in its sources
@@ -104,11 +106,34 @@ def test_fusion_weights_by_one_minus_p():
     assert single_idepth is idepths[0] and single_occlusion is occlusions[0]
 
 
+def test_per_source_intrinsics(small_model):
+    ref, src, K, ref_pose, src_pose = _window(1, 2, 32, 64, seed=5)
+    with torch.no_grad():
+        shared = small_model(ref, src, K, ref_pose, src_pose)
+        explicit = small_model(ref, src, K, ref_pose, src_pose, src_K=K[:, None].expand(-1, 2, -1, -1))
+        zoomed_K = K.clone()[:, None].repeat(1, 2, 1, 1)
+        zoomed_K[:, 1, :2] *= 1.5
+        zoomed = small_model(ref, src, K, ref_pose, src_pose, src_K=zoomed_K)
+    assert torch.allclose(shared.idepth, explicit.idepth, atol=1e-6)
+    assert not torch.equal(shared.initial_idepths[1][0], zoomed.initial_idepths[1][0])
+    assert torch.allclose(shared.initial_idepths[0][0], zoomed.initial_idepths[0][0], atol=1e-6)
+
+
 def test_depthnet_only_forward(small_model):
     with torch.no_grad():
         out = small_model(*_window(1, 2, 64, 64), refine=False)
     assert out.pair_idepths == [] and out.occlusion is None
     assert torch.allclose(out.idepth, (out.initial_idepths[0][0] + out.initial_idepths[1][0]) / 2)
+
+
+def test_train_mode_calls_depthnet_per_source_like_the_release():
+    model = CNMNet(SMALL).train()
+    ref, src, K, ref_pose, src_pose = _window(2, 2, 32, 32, seed=4)
+    torch.manual_seed(0)
+    out = model(ref, src, K, ref_pose, src_pose)
+    costs = build_cost_volume(ref, src, K, K, relative_poses(ref_pose, src_pose), SMALL.sweep)
+    (d2, *_), _ = model.depth_net(torch.cat([ref, costs[:, 1]], 1))  # batch statistics of source 2 alone
+    assert torch.allclose(out.initial_idepths[1][0], d2[:, 0], atol=1e-6)
 
 
 def test_gradients_reach_both_networks():

@@ -32,8 +32,8 @@ def angles_deg(normals_chw: torch.Tensor, expected_hw3: np.ndarray) -> np.ndarra
     return np.degrees(np.arccos(np.clip((n * expected_hw3).sum(-1), -1, 1)))
 
 
-FITS = [dict(window=9), dict(window=9, fit="pca"), dict(window=9, fit="release"), dict(window=5),
-        dict(adaptive=True)]
+FITS = [dict(window=9), dict(window=9, fit="ray"), dict(window=9, fit="pca"), dict(window=9, fit="release"),
+        dict(window=5), dict(window=9, edge_threshold=0.01), dict(adaptive=True)]
 
 
 @pytest.mark.parametrize("kwargs", FITS)
@@ -71,6 +71,7 @@ def sphere_depth(centre=(0.0, 0.0, 3.0), radius=1.0) -> tuple[np.ndarray, np.nda
 
 
 @pytest.mark.parametrize("kwargs, max_median", [(dict(window=5), 0.5), (dict(window=5, fit="pca"), 0.5),
+                                                (dict(window=5, fit="ray"), 0.5),
                                                 (dict(adaptive=True, noise_sigma0=1e-6), 0.5)])
 def test_sphere_gives_radial_normals_towards_the_camera(kwargs, max_median):
     depth, outward, disc = sphere_depth()
@@ -97,7 +98,8 @@ def step_scene() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return depth, expected, right_n
 
 
-@pytest.mark.parametrize("kwargs", [dict(window=9, edge_threshold=0.01), dict(adaptive=True)])
+@pytest.mark.parametrize("kwargs", [dict(window=9, edge_threshold=0.01), dict(window=9, fit="ray", edge_threshold=0.01),
+                                    dict(adaptive=True)])
 def test_step_edge_does_not_smear(kwargs):
     depth, expected, _ = step_scene()
     normals, valid = normals_from_depth(torch.tensor(depth, dtype=torch.float32), K, **kwargs)
@@ -169,6 +171,10 @@ def test_release_fit_equals_unfold_reference():
     diff = angles_deg(ours, reference.permute(1, 2, 0).double().numpy())[valid.numpy()]
     assert np.median(diff) < 0.01
     assert np.percentile(diff, 99) < 0.5
+    # The default inverse-depth fit weights the same equations differently (1 instead of z^2): close.
+    default, valid = normals_from_depth(depth_t[0], K)
+    diff = angles_deg(default, reference.permute(1, 2, 0).double().numpy())[valid.numpy()]
+    assert np.median(diff) < 0.5
 
 
 def test_gradients_match_unfold_reference():
@@ -190,7 +196,7 @@ def test_gradients_match_unfold_reference():
 def test_fixed_window_is_differentiable_gradcheck():
     torch.manual_seed(0)
     depth = (2.0 + 0.05 * torch.rand(1, 6, 7, dtype=torch.float64)).requires_grad_(True)
-    for fit in ("ray", "pca", "release"):
+    for fit in ("inverse_depth", "ray", "pca", "release"):
         assert torch.autograd.gradcheck(lambda d, fit=fit: normals_from_depth(d, K, window=3, fit=fit)[0],
                                         (depth,), eps=1e-6, atol=1e-4, rtol=1e-3)
 

@@ -16,8 +16,8 @@ import pipelines.runner
 from cnmprep.errors import InputError
 from cnmprep.shards import ShardWriter, load_manifest, open_shard, verify_shard
 from cnmprep.windows import WindowConfig, make_windows, read_windows
-from pipelines.driver import run_shard_jobs
 from pipelines.cluster import run_on_dask
+from pipelines.driver import run_shard_jobs
 from pipelines.runner import _safe_call, report_frames, run_scan_tasks
 
 TESTS_DIR = Path(__file__).resolve().parent

@@ -10,6 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from cnmprep.cli.synth import command as synth_command
+from cnmprep.datasets.imageio import resample_color_to_depth
 from cnmprep.errors import InputError
 from cnmprep.geometry.camera import backproject
 from cnmprep.synth import LAYOUTS, SynthConfig, generate_sequence, scan_path, write_layout
@@ -64,6 +65,17 @@ def test_deterministic_under_the_seed(seq):
         np.testing.assert_array_equal(a.cam_to_world, b.cam_to_world)
     other = generate_sequence(SynthConfig(seed=4, num_frames=2, **SMALL))
     assert not np.array_equal(other.frames[0].depth_gt, seq.frames[0].depth_gt)
+
+
+def test_lazy_frames_render_the_same_frames(seq):
+    lazy = generate_sequence(SynthConfig(seed=3, num_frames=12, invalid_pose_frames=(3, 7), **SMALL), lazy=True)
+    assert len(lazy.frames) == 12
+    for index in (11, 0, 7):
+        for key in ("color", "depth", "depth_gt", "normal_gt", "plane_id", "cam_to_world"):
+            np.testing.assert_array_equal(getattr(lazy.frames[index], key), getattr(seq.frames[index], key))
+    assert lazy.frames[-1].frame_id == 11 and [f.frame_id for f in lazy.frames[2:4]] == [2, 3]
+    with pytest.raises(IndexError):
+        lazy.frames[12]
 
 
 def test_depth_gt_lies_on_the_gt_planes_in_every_frame(exact_seq):
@@ -194,6 +206,8 @@ def test_config_rejects_bad_values():
         SynthConfig(fx=500.0)
     with pytest.raises(InputError, match="at least 8"):
         SynthConfig(width=4)
+    with pytest.raises(InputError, match=r"invalid_pose_frames must be frame ids in 0..4, got \[5\]"):
+        SynthConfig(num_frames=5, invalid_pose_frames=(2, 5))
 
 
 def test_write_layout_rejects_bad_arguments(exact_seq, tmp_path):
@@ -263,3 +277,12 @@ def test_cli_usage_errors_exit_2(tmp_path):
     assert runner.invoke(synth_command, ["-o", str(tmp_path), "--layout", "tum"]).exit_code == 2
     assert runner.invoke(synth_command, ["-o", str(tmp_path), "--scan-name", "a b", *ARGS]).exit_code == 2
     assert runner.invoke(synth_command, ["--frames", "2"]).exit_code == 2
+
+
+def test_colour_camera_sees_the_same_scene_as_the_depth_camera(exact_seq):
+    """Resampling the colour camera's image into the depth camera reproduces the depth camera's colour."""
+    color_cam = exact_seq.render_color_camera(5)
+    assert color_cam.shape == (242, 324, 3)
+    warped = resample_color_to_depth(color_cam, exact_seq.K_color, exact_seq.K, (160, 120))
+    diff = np.abs(warped.astype(int) - exact_seq.frames[5].color.astype(int))
+    assert np.median(diff) <= 4 and np.mean(diff) < 8

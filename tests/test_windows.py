@@ -347,3 +347,22 @@ def test_real_seven_scenes_windows_are_refs_160_to_189(sevenscenes_seq, tmp_path
     assert 0.8 < table.valid_depth.min() and table.valid_depth.max() < 1.0  # about 10 % holes
     protocol = windows_for_table(table, WindowConfig(), seven_scenes_test_split())
     assert protocol.refs.tolist() == list(range(162, 190, 3))  # positions 12..39 step 3
+
+
+def test_cli_seven_scenes_protocol_and_scan_list(tmp_path):
+    shards = tmp_path / "shards"
+    write_tiny_shard(shards / "chess_seq-03.h5", "chess_seq-03", range(40))
+    write_tiny_shard(shards / "chess_seq-01.h5", "chess_seq-01", range(40))  # a training sequence
+    out = tmp_path / "test.jsonl"
+    res = CliRunner().invoke(command, [str(shards), "-o", str(out), "--workers", "1", "--split", "7scenes-test"])
+    assert res.exit_code == 0, res.output
+    assert [(w["scan"], w["ref"], w["sources"], w["split"]) for w in read_windows(out)] == [
+        ("chess_seq-03", i, [i + 10, i - 10], "7scenes-test") for i in range(12, 30, 3)]
+    assert "1 not in the split, 17 in the split without a shard" in res.output
+    scans = tmp_path / "train_scans.txt"
+    scans.write_text("chess_seq-01\n")
+    res = CliRunner().invoke(command, [str(shards), "-o", str(tmp_path / "train.jsonl"), "--workers", "1",
+                                       "--split", str(scans), "--stride", "5"])
+    assert res.exit_code == 0, res.output
+    assert [(w["scan"], w["ref"], w["split"]) for w in read_windows(tmp_path / "train.jsonl")] == [
+        ("chess_seq-01", r, "train_scans") for r in (10, 15, 20, 25)]

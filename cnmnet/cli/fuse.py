@@ -14,7 +14,7 @@ from cnmprep.fusion import WEIGHT_MODES, fuse_predictions, mesh_is_done, write_m
 
 @click.command("fuse")
 @click.option("--pred", "pred", required=True, type=click.Path(dir_okay=False),
-              help="Prediction file of `cnmnet infer` (depth, prob, ref, scan).")
+              help="Prediction file of `cnmnet infer` (depth, occlusion, ref, scan, K).")
 @click.option("--shards", "shards", required=True, type=click.Path(file_okay=False),
               help="Folder of the scan's shard (poses, intrinsics, colour).")
 @click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False),

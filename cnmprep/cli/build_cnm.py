@@ -79,7 +79,7 @@ def plan_cnm_tasks(inputs: list[str], out_dir: Path, config: CnmConfig, convert_
 @click.option("--normal-window", default="adaptive", show_default=True,
               help="Local normal window: an odd size in pixels (the release's is 9) or 'adaptive' (chosen per "
                    "pixel from the depth noise model).")
-@click.option("--cnm-mode", type=click.Choice(["mean", "fit"]), default="mean", show_default=True,
+@click.option("--cnm-mode", type=click.Choice(["mean", "fit"]), default="fit", show_default=True,
               help="Planar pixels get the plane's mean local normal or its fitted normal.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Frame i's planes use seed + frame id.")
 @overwrite

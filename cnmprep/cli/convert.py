@@ -68,15 +68,18 @@ def command(sources, output, dataset, size, every, split_file, color_encoding, j
     for src, error in plan_failures.items():
         click.echo(f"error {src}: {error}")
     settings = config.to_dict()
-    conflicts = {} if overwrite else settings_conflicts(tasks, out_dir, settings)
-    for scan, error in conflicts.items():
-        click.echo(f"error {scan}: {error}")
-    tasks = [t for t in tasks if t.scan not in conflicts]
-    summary = run_shard_jobs(convert_scan, tasks, out_dir, overwrite=overwrite,
-                             workers=default_workers() if workers is None else workers, scheduler=scheduler,
-                             settings=settings, desc="convert", echo=click.echo)
-    if plan_failures:
-        write_manifest(out_dir, {}, failures=plan_failures)
+    try:  # an unreadable manifest stops the run before any work
+        conflicts = {} if overwrite else settings_conflicts(tasks, out_dir, settings)
+        for scan, error in conflicts.items():
+            click.echo(f"error {scan}: {error}")
+        tasks = [t for t in tasks if t.scan not in conflicts]
+        summary = run_shard_jobs(convert_scan, tasks, out_dir, overwrite=overwrite,
+                                 workers=default_workers() if workers is None else workers, scheduler=scheduler,
+                                 settings=settings, desc="convert", echo=click.echo)
+        if plan_failures:
+            write_manifest(out_dir, {}, failures=plan_failures)
+    except CnmprepError as exc:
+        raise click.ClickException(str(exc).splitlines()[0]) from exc
     early = {**plan_failures, **conflicts}
     if early:
         summary.records[:0] = [{"scan": name, "status": "failed", "error": error} for name, error in early.items()]

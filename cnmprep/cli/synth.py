@@ -79,14 +79,14 @@ def command(output: str, layout: str, num_frames: int, size: tuple[int, int], co
             shutil.rmtree(target)
         elif target.exists():
             target.unlink()
-        seq = generate_sequence(config)
+        seq = generate_sequence(config, lazy=True)  # memory flat in the number of frames
         path = write_layout(seq, out_dir, layout, name)
         gt_path = out_dir / f"{name}.ground_truth.h5"
         gt_tmp = temporary_path(gt_path)
         write_ground_truth(seq, gt_tmp)
         atomic_replace(gt_tmp, gt_path)
         record = {"settings": settings, "scan": str(path), "ground_truth": str(gt_path), "frames": num_frames,
-                  "invalid_poses": sum(not f.pose_valid for f in seq.frames)}
+                  "invalid_poses": len(config.invalid_pose_frames)}
         atomic_write_text(marker, json.dumps(record, indent=2, sort_keys=True) + "\n")
     except (CnmprepError, OSError) as exc:
         raise click.ClickException(f"{name}: {exc}") from None

@@ -12,6 +12,7 @@ import numpy as np
 
 from cnmprep.errors import DatasetError, InputError, check_array
 from cnmprep.geometry.camera import invalid_pose, pose_is_valid
+from cnmprep.resize import resample_color_to_depth as resample_into_camera
 
 
 def decode_color_bytes(data: bytes | np.ndarray, source: str | Path) -> np.ndarray:
@@ -133,8 +134,10 @@ def resample_color_to_depth(color: np.ndarray, K_color: np.ndarray, K_depth: np.
                             depth_size: tuple[int, int]) -> np.ndarray:
     """Resample a colour image into the depth camera (identity extrinsics between the two cameras).
 
-    Depth pixel ``p_d`` takes the colour at ``p_c = K_color K_depth^-1 p_d`` (bilinear; the homography
-    ``K_depth K_color^-1`` maps colour to depth pixels). Pixels that fall outside the colour image are 0.
+    Depth pixel ``p_d`` takes the colour at ``p_c = K_color K_depth^-1 p_d`` (bilinear, after an area
+    pre-shrink when the colour camera is much finer; the homography ``K_depth K_color^-1`` maps colour to
+    depth pixels). Pixels that fall outside the colour image are 0. The implementation is the one the
+    convert step uses, :func:`cnmprep.resize.resample_color_to_depth`.
 
     Args:
         color: (Hc, Wc, 3) uint8 RGB.
@@ -144,14 +147,10 @@ def resample_color_to_depth(color: np.ndarray, K_color: np.ndarray, K_depth: np.
         (height, width, 3) uint8 RGB in the depth camera.
     """
     check_array("color", color, shape=(None, None, 3))
-    check_array("K_color", K_color, shape=(3, 3), dtype_kind="fiu")
-    check_array("K_depth", K_depth, shape=(3, 3), dtype_kind="fiu")
     width, height = depth_size
     if width <= 0 or height <= 0:
         raise InputError(f"depth_size must be positive (width, height), got {depth_size}")
-    depth_to_color = np.asarray(K_color, np.float64) @ np.linalg.inv(np.asarray(K_depth, np.float64))
-    return cv2.warpPerspective(color, depth_to_color, (int(width), int(height)),
-                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT)
+    return resample_into_camera(color, K_color, K_depth, (int(width), int(height)))
 
 
 def pose_or_invalid(matrix: np.ndarray, source: str | Path, allow_3x4: bool = False) -> np.ndarray:

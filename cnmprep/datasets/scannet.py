@@ -39,6 +39,7 @@ from cnmprep.datasets.imageio import (
     read_u16_png,
 )
 from cnmprep.errors import DatasetError, InputError, check_array
+from cnmprep.geometry.camera import pose_is_valid
 
 SENS_VERSION = 4
 COLOR_COMPRESSION = {-1: "unknown", 0: "raw", 1: "png", 2: "jpeg"}
@@ -136,6 +137,14 @@ def _decode_sens_color(data: bytes, header: SensHeader, path: Path, index: int) 
     return color
 
 
+def _color_to_depth(extrinsic_color: np.ndarray, extrinsic_depth: np.ndarray) -> np.ndarray:
+    """Colour-to-depth camera transform ``inv(E_depth) E_color`` of the calibration's extrinsics (both map
+    their camera into a common rig frame); identity when they are degenerate (zeros or non-finite)."""
+    if not (pose_is_valid(extrinsic_color) and pose_is_valid(extrinsic_depth)):
+        return np.eye(4)
+    return np.linalg.inv(extrinsic_depth) @ extrinsic_color
+
+
 def iter_sens(path: str | Path, every: int = 1) -> Iterator[tuple[SensHeader, Frame]]:
     """Stream ``(header, frame)`` for every ``every``-th frame of a ``.sens`` file, one frame in memory at a time.
 
@@ -154,9 +163,7 @@ def iter_sens(path: str | Path, every: int = 1) -> Iterator[tuple[SensHeader, Fr
         header = read_sens_header(fh, path)
         K_color = header.intrinsic_color[:3, :3].copy()
         K_depth = header.intrinsic_depth[:3, :3].copy()
-        color_to_depth = np.linalg.inv(header.extrinsic_depth) @ header.extrinsic_color
-        if not np.all(np.isfinite(color_to_depth)):
-            color_to_depth = np.eye(4)
+        color_to_depth = _color_to_depth(header.extrinsic_color, header.extrinsic_depth)
         for index in range(header.num_frames):
             record = _read_exact(fh, _FRAME_HEADER.size, path, f"frame {index} header")
             values = _FRAME_HEADER.unpack(record)
@@ -330,7 +337,7 @@ class ScanNetReader(ScanReader):
         color_to_depth = np.eye(4)
         ext_c, ext_d = intrinsic / "extrinsic_color.txt", intrinsic / "extrinsic_depth.txt"
         if ext_c.is_file() and ext_d.is_file():
-            color_to_depth = np.linalg.inv(read_matrix_txt(ext_d, 4, 4)) @ read_matrix_txt(ext_c, 4, 4)
+            color_to_depth = _color_to_depth(read_matrix_txt(ext_c, 4, 4), read_matrix_txt(ext_d, 4, 4))
         guard = FrameSizeGuard()
         for position, frame_id in enumerate(ids):
             if position % every:

@@ -31,7 +31,7 @@ ADAPTIVE_WINDOWS = (5, 9, 15, 21, 31, 45)
 """Window sizes (pixels, odd) the adaptive estimator chooses from."""
 
 _SHIFTED_WINDOWS = (9, 15)  # sizes also tried shifted off-centre (for pixels next to edges and creases)
-_FIT_MODES = ("ray", "pca", "release")
+_FIT_MODES = ("inverse_depth", "ray", "pca", "release")
 _QUANTISATION_VAR = 1e-3 ** 2 / 12  # variance (m^2) of millimetre depth quantisation, the noise floor
 
 
@@ -256,10 +256,122 @@ def _needs_gate(z: Tensor, valid: Tensor, size: int, edge_threshold: float, nois
     return valid & ((zmax - z > tau) | (z - zmin > tau))
 
 
+# --------------------------------------------------------------------- inverse-depth plane regression
+def _regression_normals(alpha: Tensor, beta: Tensor, gamma: Tensor, fx: Tensor, fy: Tensor, cx: Tensor, cy: Tensor,
+                        u_c: Tensor, v_c: Tensor) -> Tensor:
+    """Unit normals (..., 3) facing the camera of ``1/z = alpha (u - u_c) + beta (v - v_c) + gamma``.
+
+    On a plane ``n . X = d`` the inverse depth is affine in the pixel coordinates:
+    ``1/z = (n_x (u - cx)/fx + n_y (v - cy)/fy + n_z) / d``, so ``n / d = (alpha fx, beta fy,
+    gamma + alpha (cx - u_c) + beta (cy - v_c))``; a plane in front of the camera facing it has ``d < 0``.
+    """
+    vx, vy = alpha * fx, beta * fy
+    vz = gamma + alpha * (cx - u_c) + beta * (cy - v_c)
+    norm_sq = vx * vx + vy * vy + vz * vz
+    inv = torch.rsqrt(torch.where(norm_sq > 0, norm_sq, torch.ones_like(norm_sq)))
+    return torch.stack([-vx * inv, -vy * inv, -vz * inv], dim=-1)
+
+
+def _neighbourhood_regression(rho: Tensor, z: Tensor, valid: Tensor, size: int, pixels: Tensor,
+                              edge_threshold: float | None, noise_sigma0: float, min_points: int,
+                              chunk: int = 16384) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Masked (and optionally gated) inverse-depth regression over the window of each listed pixel.
+
+    Args:
+        rho, z, valid: (B, H, W) inverse depth (0 where invalid), depth, validity.
+        pixels: (N, 3) int64 [b, v, u] of the pixels to fit.
+    Returns:
+        alpha, beta, gamma (N,) with coordinates relative to the pixel itself, and ok (N,) bool (at least
+        ``min_points`` neighbours, not all on one line).
+    """
+    b, h, w = rho.shape
+    r = size // 2
+    hp, wp = h + 2 * r, w + 2 * r
+    flat_rho = F.pad(rho, (r, r, r, r)).reshape(-1)
+    flat_z = F.pad(z, (r, r, r, r)).reshape(-1)
+    flat_valid = F.pad(valid.to(rho.dtype), (r, r, r, r)).reshape(-1)
+    dy, dx = torch.meshgrid(torch.arange(-r, r + 1, device=rho.device), torch.arange(-r, r + 1, device=rho.device),
+                            indexing="ij")
+    offsets = (dy * wp + dx).reshape(-1)
+    du, dv = dx.reshape(-1).to(rho.dtype), dy.reshape(-1).to(rho.dtype)
+    distance = torch.maximum(dy.abs(), dx.abs()).reshape(-1).to(rho.dtype)
+    results = []
+    for start in range(0, pixels.shape[0], chunk):
+        px = pixels[start:start + chunk]
+        centre = px[:, 0] * hp * wp + (px[:, 1] + r) * wp + (px[:, 2] + r)
+        index = centre[:, None] + offsets[None, :]
+        weight = flat_valid[index]
+        if edge_threshold is not None:
+            z_c = flat_z[centre][:, None]
+            gate = (flat_z[index] - z_c).abs() <= _gate_threshold(z_c, distance[None, :], edge_threshold, noise_sigma0)
+            weight = weight * gate.to(rho.dtype)
+        wr = weight * flat_rho[index]
+        s0, su, sv = weight.sum(1), weight @ du, weight @ dv
+        suu, suv, svv = weight @ (du * du), weight @ (du * dv), weight @ (dv * dv)
+        sr, sur, svr = wr.sum(1), wr @ du, wr @ dv
+        # Normal equations [[s0, su, sv], [su, suu, suv], [sv, suv, svv]] (gamma, alpha, beta) = (sr, sur, svr).
+        a = _adjugate((s0, su, sv, suu, suv, svv))
+        det = s0 * a[0] + su * a[1] + sv * a[2]
+        scale = (s0 * suu * svv).clamp_min(1e-30)
+        ok = (s0 >= min_points) & (det > 1e-6 * scale)
+        inv_det = 1.0 / torch.where(ok, det, torch.ones_like(det))
+        gamma, alpha, beta = (t * inv_det for t in _matvec(a, (sr, sur, svr)))
+        results.append((alpha, beta, gamma, ok))
+    if not results:
+        empty = rho.new_zeros(0)
+        return empty, empty, empty, empty.bool()
+    return tuple(torch.cat(parts) for parts in zip(*results))
+
+
+def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: float, max_depth: float,
+                           edge_threshold: float | None, noise_sigma0: float, min_points: int,
+                           ) -> tuple[Tensor, Tensor]:
+    """Fixed-window normals by least squares on inverse depth (see :func:`normals_from_depth`).
+
+    Windows whose pixels are all valid (and, with the gate, all pass it) have constant pixel-coordinate
+    moments, so only three box sums (of 1/z, u/z, v/z) are needed, from float64 integral images; the
+    others are fitted neighbour by neighbour with their mask.
+    """
+    b, h, w = depth.shape
+    z = depth.to(torch.float64)
+    valid = _valid_depth(z, min_depth, max_depth)
+    z = torch.where(valid, z, torch.zeros_like(z))
+    rho = torch.where(valid, 1.0 / torch.where(valid, z, torch.ones_like(z)), torch.zeros_like(z))
+    r = window // 2
+    u = torch.arange(w, dtype=torch.float64, device=z.device)
+    v = torch.arange(h, dtype=torch.float64, device=z.device)
+    u0, v0 = float(w // 2), float(h // 2)
+    moments = torch.stack([valid.to(z.dtype), rho, rho * (u - u0), rho * (v - v0)[:, None]], dim=1)
+    sums = _box(_integral(moments, r), r, h, w, window)
+    full = valid & (sums[:, 0] > window * window - 0.5)
+    if edge_threshold is not None:
+        full = full & ~_needs_gate(z, valid, window, edge_threshold, noise_sigma0)
+    second = window * r * (r + 1) * (2 * r + 1) / 3.0  # sum of du^2 over a full window
+    fx, fy = (K[:, i, i].to(z)[:, None, None] for i in (0, 1))
+    cx, cy = K[:, 0, 2].to(z)[:, None, None], K[:, 1, 2].to(z)[:, None, None]
+    alpha = (sums[:, 2] - (u - u0) * sums[:, 1]) / second
+    beta = (sums[:, 3] - (v - v0)[:, None] * sums[:, 1]) / second
+    gamma = sums[:, 1] / (window * window)
+    normals = _regression_normals(alpha, beta, gamma, fx, fy, cx, cy, u, v[:, None])  # (B, H, W, 3)
+    ok = full
+    partial = (valid & ~full).nonzero()
+    if partial.shape[0]:
+        pa, pb, pg, pok = _neighbourhood_regression(rho, z, valid, window, partial, edge_threshold, noise_sigma0,
+                                                    min_points)
+        bi, vi, ui = partial.unbind(1)
+        kp = K.to(z)[bi]
+        fitted = _regression_normals(pa, pb, pg, kp[:, 0, 0], kp[:, 1, 1], kp[:, 0, 2], kp[:, 1, 2],
+                                     ui.to(z.dtype), vi.to(z.dtype))
+        normals = normals.index_put((bi, vi, ui), fitted)
+        ok = ok.index_put((bi, vi, ui), pok)
+    normals = torch.where(ok[..., None], normals, torch.zeros_like(normals))
+    return normals.permute(0, 3, 1, 2), ok
+
+
 # ------------------------------------------------------------------------------------------ public API
 def normals_from_depth(depth: Tensor, K: Tensor, window: int = 9, *, adaptive: bool = False,
                        min_depth: float = 0.0, max_depth: float = 10.0, edge_threshold: float | None = None,
-                       noise_sigma0: float = KINECT_SIGMA0, fit: str = "ray", min_points: int = 6,
+                       noise_sigma0: float = KINECT_SIGMA0, fit: str = "inverse_depth", min_points: int = 6,
                        windows: Sequence[int] = ADAPTIVE_WINDOWS, residual_factor: float = 2.0,
                        target_deg: float = 0.5) -> tuple[Tensor, Tensor]:
     """Unit surface normals of a depth map by least-squares plane fits over windows.
@@ -308,11 +420,15 @@ def normals_from_depth(depth: Tensor, K: Tensor, window: int = 9, *, adaptive: b
         if not sizes or any(s < 3 or s % 2 == 0 for s in sizes):
             raise InputError(f"windows: expected odd sizes >= 3, got {list(windows)}")
         if fit == "release":
-            raise InputError("fit: the adaptive estimator supports 'ray' and 'pca', got 'release'")
+            raise InputError("fit: the adaptive estimator supports 'inverse_depth', 'ray' and 'pca', got 'release'")
+        fit = "ray" if fit == "inverse_depth" else fit  # the adaptive windows are fitted in camera space
         with torch.no_grad():
             normals, valid = _adaptive_normals(depth, K, sizes, min_depth, max_depth, noise_sigma0, min_points,
                                                residual_factor, 0.01 if edge_threshold is None else edge_threshold,
                                                fit, target_deg)
+    elif fit == "inverse_depth":
+        normals, valid = _inverse_depth_normals(depth, K, window, min_depth, max_depth, edge_threshold, noise_sigma0,
+                                                min_points)
     else:
         normals, valid = _fixed_normals(depth, K, window, min_depth, max_depth, edge_threshold, noise_sigma0,
                                         fit, min_points)

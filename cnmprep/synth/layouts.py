@@ -28,7 +28,7 @@ from cnmprep.datasets.scannet import write_sens
 from cnmprep.errors import InputError
 from cnmprep.geometry.camera import scale_intrinsics
 from cnmprep.shards import encode_jpeg
-from cnmprep.synth.sequence import SEVENSCENES_K, SynthSequence
+from cnmprep.synth.sequence import FPS, SEVENSCENES_K, SynthSequence
 
 LAYOUTS = ("scannet-sens", "scannet", "7scenes", "sun3d")
 DEFAULT_SCAN_NAMES = {"scannet-sens": "scene0000_00", "scannet": "scene0000_00", "7scenes": "synthroom_seq-01",
@@ -180,7 +180,7 @@ def sun3d_timestamps(seq: SynthSequence) -> tuple[list[int], list[tuple[int, int
     """Image timestamps (microseconds) and ``(depth timestamp, frame index it shows or None)`` as written by
     the ``sun3d`` layout (see the module docstring)."""
     n = len(seq.frames)
-    images = [SUN3D_IMAGE_TIME0_US + int(round(f.timestamp * 1e6)) for f in seq.frames]
+    images = [SUN3D_IMAGE_TIME0_US + int(round(i / FPS * 1e6)) for i in range(n)]
     dropped = n // 2 if n >= 3 else None
     depths: list[tuple[int, int | None]] = [(images[0] - 20_000, None)]
     depths += [(images[i] + SUN3D_DEPTH_DELAY_US, i) for i in range(n) if i != dropped]
@@ -193,13 +193,13 @@ def _write_sun3d(seq: SynthSequence, folder: Path, jpeg_quality: int) -> Path:
         (folder / sub).mkdir(parents=True, exist_ok=True)
     (folder / "intrinsics.txt").write_text("".join(" ".join(f"{v:.17g}" for v in row) + "\n" for row in seq.K))
     images, depths = sun3d_timestamps(seq)
-    for frame, stamp in zip(seq.frames, images):
-        write_color(folder / "image" / f"{frame.frame_id:07d}-{stamp:012d}.jpg", frame.color, jpeg_quality)
-    for j, (stamp, index) in enumerate(depths):
-        mm = np.zeros((cfg.height, cfg.width), np.uint16) if index is None else depth_to_mm(seq.frames[index].depth)
-        write_u16_png(folder / "depth" / f"{j:07d}-{stamp:012d}.png", sun3d_depth_encode(mm))
+    depth_names = {index: f"{j:07d}-{stamp:012d}.png" for j, (stamp, index) in enumerate(depths)}
+    write_u16_png(folder / "depth" / depth_names[None], np.zeros((cfg.height, cfg.width), np.uint16))
     current, stale = [], []
-    for frame in seq.frames:
+    for i, frame in enumerate(seq.frames):  # one pass: each frame is rendered once even when lazy
+        write_color(folder / "image" / f"{frame.frame_id:07d}-{images[i]:012d}.jpg", frame.color, jpeg_quality)
+        if i in depth_names:
+            write_u16_png(folder / "depth" / depth_names[i], sun3d_depth_encode(depth_to_mm(frame.depth)))
         block = frame.cam_to_world[:3, :4]
         current.append(block)
         older = block.copy()
@@ -226,15 +226,20 @@ def write_ground_truth(seq: SynthSequence, path: str | Path) -> Path:
     with h5py.File(path, "w") as f:
         f.attrs["config"] = json.dumps(seq.config.to_dict(), sort_keys=True)
         f.attrs["frame_convention"] = "camera x right, y down, z forward; world z up; depth metres, 0 = none"
-        f["frame_id"] = np.array([fr.frame_id for fr in seq.frames], dtype=np.int64)
         f["K"], f["K_color"] = seq.K, seq.K_color
-        f["cam_to_world"] = np.stack([fr.cam_to_world for fr in seq.frames])
-        f["true_cam_to_world"] = np.stack([fr.true_cam_to_world for fr in seq.frames])
-        for key, shape, dtype in (("depth_gt", (h, w), np.float32), ("normal_gt", (h, w, 3), np.float32),
-                                  ("plane_id", (h, w), np.int32), ("curved_mask", (h, w), bool)):
-            ds = f.create_dataset(key, (n, *shape), dtype=dtype, chunks=(1, *shape), **comp)
-            for i, fr in enumerate(seq.frames):
+        fields = {key: f.create_dataset(key, (n, *shape), dtype=dtype, chunks=(1, *shape), **comp)
+                  for key, shape, dtype in (("depth_gt", (h, w), np.float32), ("normal_gt", (h, w, 3), np.float32),
+                                            ("plane_id", (h, w), np.int32), ("curved_mask", (h, w), bool))}
+        frame_ids, poses, true_poses = [], [], []
+        for i, fr in enumerate(seq.frames):  # one pass: each frame is rendered once even when lazy
+            for key, ds in fields.items():
                 ds[i] = getattr(fr, key)
+            frame_ids.append(fr.frame_id)
+            poses.append(fr.cam_to_world)
+            true_poses.append(fr.true_cam_to_world)
+        f["frame_id"] = np.array(frame_ids, dtype=np.int64)
+        f["cam_to_world"] = np.stack(poses)
+        f["true_cam_to_world"] = np.stack(true_poses)
         planes = f.create_group("planes")
         planes["id"] = np.array([p.id for p in seq.planes], dtype=np.int32)
         planes["normal"] = np.stack([p.normal for p in seq.planes])

@@ -2,9 +2,9 @@
 
 World frame: metres, z up, the floor at z = 0, the room spanning ``[0, Lx] x [0, Ly] x [0, Hz]``.
 Visibility comes from open3d's ``RaycastingScene`` on a triangle mesh of the room; the depth and normal
-of every hit are then recomputed analytically in float64 from the surface the hit triangle belongs to
-(plane, sphere or vertical cylinder), so ground truth is exact for the ideal surfaces, not for their
-tessellation.
+of every hit are then recomputed analytically from the surface the hit triangle belongs to (ray-plane in
+float32, ray-sphere / ray-cylinder in float64), so ground truth is exact (to float32) for the ideal
+surfaces, not for their tessellation.
 """
 
 from __future__ import annotations
@@ -42,7 +42,8 @@ class GTPlane:
 
     def in_camera(self, cam_to_world: np.ndarray) -> np.ndarray:
         """(4,) float64 ``(n, d)`` of this plane in the camera frame with ``n . X = d`` and ``d < 0``
-        (``n`` facing the camera centre); undefined (NaN) for an invalid pose."""
+        (``n`` facing the camera centre); NaN for an invalid (NaN) pose."""
+        check_array("cam_to_world", cam_to_world, shape=(4, 4), dtype_kind="f")
         rot, t = cam_to_world[:3, :3], cam_to_world[:3, 3]
         n_cam = rot.T @ self.normal
         d_cam = self.offset - self.normal @ t
@@ -141,6 +142,7 @@ class Room:
         self._face_surface: list[np.ndarray] = []
         self._vertex_count = 0
         self._grid_cache: dict = {}
+        self.boxes: list[tuple[np.ndarray, np.ndarray]] = []
         self.texture_levels = _tileable_noise_pyramid(rng, TEXTURE_TEXELS, TEXTURE_LEVELS)
         self.light = np.array([self.size[0] * 0.45, self.size[1] * 0.55, self.size[2] - 0.2])
         self._build(rng)
@@ -190,6 +192,7 @@ class Room:
         ``against`` names the sides that touch a wall (``-x``, ``+x``, ``-y``, ``+y``); they are not built.
         """
         (x0, y0, z0), (x1, y1, z1) = lo, hi
+        self.boxes.append((np.asarray(lo, np.float64), np.asarray(hi, np.float64)))
         albedo = rng.uniform(0.3, 0.9, 3)
         faces = {
             "top": ([[x0, y0, z1], [x1, y0, z1], [x1, y1, z1], [x0, y1, z1]], [0, 0, 1], 1.05),
@@ -266,6 +269,11 @@ class Room:
         self._add_sphere(np.array([lx * rng.uniform(0.15, 0.25), ly - 0.35 - r, r]), r, rng)
         self._add_cylinder(np.array([lx - rng.uniform(0.6, 0.8), ly - rng.uniform(0.9, 1.0)]),
                            rng.uniform(0.12, 0.18), rng)
+        # A ball on each of the two other boxes, so most viewing directions see a curved surface.
+        for lo, hi in (self.boxes[0], self.boxes[2]):
+            r = rng.uniform(0.12, 0.18)
+            centre = (lo + hi) / 2
+            self._add_sphere(np.array([centre[0], centre[1], hi[2] + r]), r, rng)
 
     # ---------------------------------------------------------------------------------------- rendering
     def _normalised_grid(self, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -276,7 +284,9 @@ class Room:
             xn = ((np.arange(width, dtype=np.float64) - K[0, 2]) / K[0, 0])[None, :].repeat(height, 0)
             yn = ((np.arange(height, dtype=np.float64) - K[1, 2]) / K[1, 1])[:, None].repeat(width, 1)
             inv_len = 1.0 / np.sqrt(xn * xn + yn * yn + 1.0)
-            self._grid_cache = {key: (xn.astype(np.float32), yn.astype(np.float32), inv_len.astype(np.float32))}
+            if len(self._grid_cache) >= 4:
+                self._grid_cache.clear()
+            self._grid_cache[key] = (xn.astype(np.float32), yn.astype(np.float32), inv_len.astype(np.float32))
         return self._grid_cache[key]
 
     def render(self, cam_to_world: np.ndarray, K: np.ndarray, width: int, height: int,

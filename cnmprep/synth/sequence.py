@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
 import cv2
@@ -67,6 +68,9 @@ class SynthConfig:
         if any(v is None for v in intrinsics) and not all(v is None for v in intrinsics):
             raise InputError(f"give all of fx, fy, cx, cy or none, got {intrinsics}")
         object.__setattr__(self, "invalid_pose_frames", tuple(int(i) for i in self.invalid_pose_frames))
+        outside = [i for i in self.invalid_pose_frames if not 0 <= i < self.num_frames]
+        if outside:
+            raise InputError(f"invalid_pose_frames must be frame ids in 0..{self.num_frames - 1}, got {outside}")
 
     @property
     def K(self) -> np.ndarray:
@@ -127,14 +131,14 @@ class SynthSequence:
     Attributes:
         config: the settings that produced it.
         K: (3, 3) float64 depth-camera intrinsics.
-        frames: the frames in order.
+        frames: the frames in order (a list, or :class:`LazyFrames` that renders each frame when indexed).
         planes: ground-truth planes of the scene (ids as in ``SynthFrame.plane_id``).
         room: the scene; ``room.render(pose, K, w, h)`` renders any view.
     """
 
     config: SynthConfig
     K: np.ndarray
-    frames: list[SynthFrame]
+    frames: Sequence[SynthFrame]
     planes: list[GTPlane]
     room: Room = field(repr=False)
 
@@ -151,13 +155,16 @@ class SynthSequence:
 
     def render_color_camera(self, index: int) -> np.ndarray:
         """(color_height, color_width, 3) uint8 RGB of frame ``index`` seen by the separate colour camera
-        (same pose, intrinsics ``K_color``); noise-free."""
+        (same pose, intrinsics ``K_color``), with the same sensor noise model as ``frames[i].color``
+        (deterministic under the seed) unless ``config.noise`` is False."""
         if not 0 <= index < len(self.frames):
             raise InputError(f"frame index must be in 0..{len(self.frames) - 1}, got {index}")
         cfg = self.config
-        view = self.room.render(self.frames[index].true_cam_to_world, cfg.K_color, cfg.color_width,
-                                cfg.color_height)
-        return view.color
+        frame = self.frames[index]
+        color = self.room.render(frame.true_cam_to_world, cfg.K_color, cfg.color_width, cfg.color_height).color
+        if cfg.noise:
+            color = add_color_noise(color, np.random.default_rng([int(cfg.seed), int(frame.frame_id), 9]))
+        return color
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarray:
@@ -226,6 +233,12 @@ def kinect_depth(depth_gt: np.ndarray, cos_incidence: np.ndarray, config: SynthC
     return np.clip(depth, 0.0, None).astype(np.float32)
 
 
+def add_color_noise(color: np.ndarray, rng: np.random.Generator, sigma: float = 2.0) -> np.ndarray:
+    """(H, W, 3) uint8 colour with Gaussian sensor noise of ``sigma`` grey levels, rounded and clipped."""
+    noisy = color + np.rint(rng.standard_normal(color.shape, dtype=np.float32) * np.float32(sigma))
+    return np.clip(noisy, 0, 255).astype(np.uint8)
+
+
 def _render_frame(room: Room, config: SynthConfig, K: np.ndarray, frame_id: int,
                   pose: np.ndarray) -> SynthFrame:
     view: RenderResult = room.render(pose, K, config.width, config.height)
@@ -239,19 +252,43 @@ def _render_frame(room: Room, config: SynthConfig, K: np.ndarray, frame_id: int,
     if config.noise:
         rng = np.random.default_rng([int(config.seed), int(frame_id), 5])
         depth = kinect_depth(depth_gt, view.cos_incidence, config, rng)
-        noisy = color + np.rint(rng.standard_normal(color.shape, dtype=np.float32) * np.float32(2.0))
-        color = np.clip(noisy, 0, 255).astype(np.uint8)
+        color = add_color_noise(color, rng)
     recorded = invalid_pose() if frame_id in config.invalid_pose_frames else pose.copy()
     return SynthFrame(frame_id=frame_id, color=color, depth=depth, depth_gt=depth_gt, normal_gt=view.normal,
                       plane_id=view.plane_id, curved_mask=view.curved_mask, cam_to_world=recorded,
                       true_cam_to_world=pose.copy(), timestamp=frame_id / FPS)
 
 
-def generate_sequence(config: SynthConfig) -> SynthSequence:
-    """Render a whole synthetic sequence in memory (deterministic under ``config.seed``).
+class LazyFrames(Sequence):
+    """Frames of a sequence rendered when indexed, keeping only the most recent one in memory, so long
+    sequences can be written frame by frame (rendering is deterministic: a frame rendered twice is identical).
+    """
+
+    def __init__(self, room: Room, config: SynthConfig, K: np.ndarray, poses: np.ndarray) -> None:
+        self._room, self._config, self._K, self._poses = room, config, K, poses
+        self._cached: tuple[int, SynthFrame] | None = None
+
+    def __len__(self) -> int:
+        return len(self._poses)
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return [self[i] for i in range(*index.indices(len(self)))]
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"frame index {index} out of range for {len(self)} frames")
+        index %= len(self)
+        if self._cached is None or self._cached[0] != index:
+            self._cached = (index, _render_frame(self._room, self._config, self._K, index, self._poses[index]))
+        return self._cached[1]
+
+
+def generate_sequence(config: SynthConfig, lazy: bool = False) -> SynthSequence:
+    """Render a whole synthetic sequence (deterministic under ``config.seed``).
 
     Args:
         config: :class:`SynthConfig`.
+        lazy: if True, ``frames`` renders each frame when it is indexed and keeps only the last one (memory
+            flat in ``num_frames``; for writing long sequences); otherwise every frame is rendered now.
     Returns:
         :class:`SynthSequence` with ``num_frames`` frames at ``width`` x ``height``.
     """
@@ -260,5 +297,7 @@ def generate_sequence(config: SynthConfig) -> SynthSequence:
     room = Room(config.seed)
     K = config.K
     poses = trajectory(room.size, config.num_frames, config.seed, config.step_scale)
-    frames = [_render_frame(room, config, K, i, poses[i]) for i in range(config.num_frames)]
+    frames = LazyFrames(room, config, K, poses)
+    if not lazy:
+        frames = [frames[i] for i in range(config.num_frames)]
     return SynthSequence(config=config, K=K, frames=frames, planes=list(room.planes), room=room)

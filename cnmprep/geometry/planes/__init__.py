@@ -75,7 +75,7 @@ def segment_planes(depth: np.ndarray, K: np.ndarray, normals: np.ndarray, valid:
     finder = ransac.find_candidates if method == "ransac" else grow.find_candidates
     candidates, coarse, step = finder(frame, config, rng, stats)
     stats["ms_candidates"] = (time.perf_counter() - start) * 1e3
-    labels, params, residuals = finalize(frame, candidates, coarse, step, config, rng, stats)
+    labels, params, residuals = finalize(frame, candidates, coarse, step, config, stats)
     num_valid = int(frame.depth_valid.sum())
     stats["num_planes"] = int(len(params))
     stats["planar_coverage"] = float((labels[frame.depth_valid] > 0).sum() / num_valid) if num_valid else 0.0

@@ -26,7 +26,7 @@ from cnmprep.geometry.planes.core import (
 )
 
 DEBUG_CURVATURE = False
-CURVATURE_SAMPLE = 3000  # points per region used by the quadric test (plenty for its significance)
+CURVATURE_SAMPLE = 2000  # points per region used by the quadric test (plenty for its significance)
 FIT_STEP = 2  # plane fits, merging and residuals use every 2nd pixel in each direction
 MIXED_CHUNK = 65536
 
@@ -75,6 +75,9 @@ def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, confi
     """
     if len(points) < 12:
         return False
+    if len(points) > CURVATURE_SAMPLE:
+        stride = -(-len(points) // CURVATURE_SAMPLE)
+        points, weights = points[::stride], weights[::stride]
     pts = np.asarray(points, dtype=np.float64)
     centred = pts - pts.mean(axis=0)
     helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
@@ -152,9 +155,8 @@ def assign_pixels(frame: Frame, planes: np.ndarray, coarse: np.ndarray, step: in
         (H, W) int32 labels, 0 = no plane, else 1 + index into ``planes``.
     """
     h, w = frame.shape
-    labels = np.zeros(h * w, dtype=np.int32)
     if len(planes) == 0:
-        return labels.reshape(h, w)
+        return np.zeros((h, w), dtype=np.int32)
     gh, gw = -(-h // step), -(-w // step)
     padded = np.full((gh, gw), -1, dtype=np.int32)
     padded[: coarse.shape[0], : coarse.shape[1]] = coarse[:gh, :gw]
@@ -168,20 +170,19 @@ def assign_pixels(frame: Frame, planes: np.ndarray, coarse: np.ndarray, step: in
     xyz = frame.xyz.reshape(3, -1)
     nrm = frame.nrm.reshape(3, -1)
     thresh = frame.thresh.ravel()
-    n = planes[:, :3].astype(np.float32)
-    d = planes[:, 3].astype(np.float32)
-    single = np.flatnonzero((fine > 0) & usable)
-    if len(single):
-        which = fine[single] - 1
-        dist = xyz[0, single] * n[which, 0]
-        dist += xyz[1, single] * n[which, 1]
-        dist += xyz[2, single] * n[which, 2]
-        dist -= d[which]
-        agree = nrm[0, single] * n[which, 0]
-        agree += nrm[1, single] * n[which, 1]
-        agree += nrm[2, single] * n[which, 2]
-        inlier = (np.abs(dist) <= thresh[single]) & (agree >= cos_max_angle)
-        labels[single[inlier]] = which[inlier] + 1
+    # pixels with a single candidate: elementwise over the image with that plane's parameters
+    table = np.concatenate([np.zeros((1, 4), np.float32), planes.astype(np.float32)]).T.copy()
+    which = np.maximum(fine, 0)
+    nx, ny, nz, offset = (column[which] for column in table)
+    dist = xyz[0] * nx
+    dist += xyz[1] * ny
+    dist += xyz[2] * nz
+    dist -= offset
+    agree = nrm[0] * nx
+    agree += nrm[1] * ny
+    agree += nrm[2] * nz
+    inlier = (np.abs(dist) <= thresh) & (agree >= cos_max_angle) & (fine > 0) & usable
+    labels = np.where(inlier, which, 0).astype(np.int32)
     mixed = np.flatnonzero((fine < 0) & usable)
     if len(mixed):
         labels[mixed] = nearest_plane(xyz[:, mixed], nrm[:, mixed], thresh[mixed], planes, cos_max_angle)
@@ -327,7 +328,7 @@ def fill_enclosed(labels: np.ndarray, depth_valid: np.ndarray, small: int) -> np
 
 
 def finalize(frame: Frame, candidates: np.ndarray, coarse: np.ndarray, step: int, config: PlaneConfig,
-             rng: np.random.Generator, stats: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+             stats: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Turn candidate planes into the final labels, parameters and residuals.
 
     Steps: per-pixel assignment (:func:`assign_pixels`), 8-connected components, merging of adjacent
@@ -336,7 +337,6 @@ def finalize(frame: Frame, candidates: np.ndarray, coarse: np.ndarray, step: int
 
     Args:
         frame: prepared inputs; candidates: (C, 4) plane rows; coarse, step: see :func:`assign_pixels`.
-        rng: for the subsamples of the quadric test.
         stats: updated in place (``num_candidates``, ``num_merged``, ``num_cleaned``, ``num_curved``).
     Returns:
         ``labels (H, W) int32 1..P by decreasing area, params (P, 4) float64, residuals (P,) float64``
@@ -354,18 +354,19 @@ def finalize(frame: Frame, candidates: np.ndarray, coarse: np.ndarray, step: int
     if config.fill_holes_px > 0:
         side = 2 * config.fill_holes_px * frame.length_scale + 1
         filled = fill_enclosed(pieces.labels, frame.depth_valid, small=int(side * side))
-    return clean_and_fit(filled, inlier_sub, pieces, sample, frame, config, rng, stats)
+    return clean_and_fit(filled, inlier_sub, pieces, sample, frame, config, stats)
 
 
 def clean_and_fit(labels: np.ndarray, inlier_sub: np.ndarray, pieces: Pieces, sample: FitSample, frame: Frame,
-                  config: PlaneConfig, rng: np.random.Generator, stats: dict
+                  config: PlaneConfig, stats: dict
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Drop regions failing PlaneRCNN's cleaning and curved ones, keep the ``max_planes`` largest,
     renumber by decreasing area, and return the plane of each fitted on its inliers (``inlier_sub``: the
     pre-filling labels on the fit grid)."""
     num = pieces.num
-    area = np.bincount(labels.ravel(), minlength=num + 1)[1:]
-    valid_area = np.bincount(labels[frame.depth_valid], minlength=num + 1)[1:]
+    by_validity = np.bincount((labels * 2 + frame.depth_valid).ravel(), minlength=2 * num + 2).reshape(-1, 2)
+    area = by_validity[1:].sum(axis=1)
+    valid_area = by_validity[1:, 1]
     boxes = pieces.boxes
     diagonal = np.hypot(boxes[:, 1] - boxes[:, 0], boxes[:, 3] - boxes[:, 2])
     keep = ((area >= config.min_area_px * frame.area_scale)
@@ -374,14 +375,9 @@ def clean_and_fit(labels: np.ndarray, inlier_sub: np.ndarray, pieces: Pieces, sa
             & (pieces.count >= 3))
     normals, offsets, _ = planes_from_moments(pieces.wsum, pieces.first, pieces.second)
     stats["num_cleaned"] = int(num - keep.sum())
-    on_plane = np.flatnonzero(inlier_sub)
-    order = on_plane[np.argsort(inlier_sub[on_plane], kind="stable")]
-    starts = np.searchsorted(inlier_sub[order], np.arange(1, num + 2))
     curved = 0
     for label in np.flatnonzero(keep) + 1:
-        members = order[starts[label - 1]:starts[label]]
-        if len(members) > CURVATURE_SAMPLE:
-            members = np.sort(rng.choice(members, size=CURVATURE_SAMPLE, replace=False, shuffle=False))
+        members = np.flatnonzero(inlier_sub == label)
         if is_curved(sample.points[members], sample.weights[members], normals[label - 1], config):
             keep[label - 1] = False
             curved += 1

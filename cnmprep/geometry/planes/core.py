@@ -52,7 +52,7 @@ class PlaneConfig:
     max_curvature: float = 1.5
     """A region whose fitted quadric has a principal curvature above this (1/m, i.e. a radius under
     0.67 m) and significantly so (see ``curvature_wald``) is curved, not planar."""
-    curvature_wald: float = 16.0
+    curvature_wald: float = 9.0
     """Wald statistic (chi-square, 3 dof) above which the quadratic terms of a region are significant."""
     min_area_px: float = 500.0
     """PlaneRCNN cleaning: planes with fewer pixels (at 640x480) are dropped."""
@@ -70,12 +70,12 @@ class PlaneConfig:
     """``ransac``: hypotheses (point + its local normal) scored per extracted plane."""
     ransac_score_points: int = 1500
     """``ransac``: size of the random subsample the hypotheses are scored on."""
-    ransac_max_failures: int = 10
+    ransac_max_failures: int = 5
     """``ransac``: stop after this many hypotheses that give no acceptable plane."""
     grow_cell_px: float = 10.0
     """``grow``: cell size in pixels at 640x480."""
     grow_min_fill: float = 0.6
-    """``grow``: a cell is fitted only if this fraction of its pixels has valid depth and normal."""
+    """``grow``: a cell is fitted only if this fraction of its pixels has valid depth."""
     grow_cell_sigmas: float = 2.0
     """``grow``: a cell is planar when its plane-fit RMS is below ``grow_cell_sigmas * sigma(z)``
     (plus the floor)."""
@@ -200,10 +200,11 @@ def prepare_frame(depth: np.ndarray, K: np.ndarray, normals: np.ndarray, valid: 
     np.multiply(z, u[None, :], out=xyz[0])
     np.multiply(z, v[:, None], out=xyz[1])
     xyz[2] = z
-    nrm = np.moveaxis(np.asarray(normals, dtype=np.float32), -1, 0)
-    finite_normals = np.isfinite(nrm).all(axis=0)
-    usable = depth_valid & np.asarray(valid, dtype=bool) & finite_normals
-    nrm = np.where(usable, nrm, np.float32(0))
+    nrm = np.ascontiguousarray(np.asarray(normals, dtype=np.float32).transpose(2, 0, 1))
+    usable = depth_valid & np.asarray(valid, dtype=bool)
+    for channel in nrm:
+        usable &= np.isfinite(channel)
+    nrm *= usable
     thresh = np.float32(config.inlier_sigmas * config.noise_coeff) * z * z
     thresh += np.float32(config.inlier_floor_m)
     thresh[~depth_valid] = 0
@@ -290,14 +291,22 @@ def split_components(labels: np.ndarray, num_labels: int, min_pixels: int
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Split every label of an (H, W) int32 image into its 8-connected components.
 
-    Components under ``min_pixels`` become 0. Returns ``(new labels (H, W) int32 numbered 1..M,
-    parent (M,) int64 = the input label each component came from, boxes (M, 4) int64 rows
+    Components under ``min_pixels`` become 0. Components are searched inside each label's bounding box
+    on the every-2nd-pixel grid grown by 2 pixels (a 4x cheaper box; only pixels of a label farther than
+    that from its grid pixels, i.e. tiny specks, can be left out). Returns ``(new labels (H, W) int32
+    numbered 1..M, parent (M,) int64 = the input label each component came from, boxes (M, 4) int64 rows
     (row0, row1, col0, col1), half open)``.
     """
+    h, w = labels.shape
     out = np.zeros_like(labels, dtype=np.int32)
     parents: list[int] = []
     comp_boxes: list[np.ndarray] = []
-    boxes = label_bounding_boxes(labels, num_labels)
+    boxes = label_bounding_boxes(labels[::2, ::2], num_labels) * 2
+    present = boxes[:, 1] > boxes[:, 0]
+    boxes[:, [0, 2]] = np.maximum(boxes[:, [0, 2]] - 2, 0)
+    boxes[:, 1] = np.minimum(boxes[:, 1] + 2, h)
+    boxes[:, 3] = np.minimum(boxes[:, 3] + 2, w)
+    boxes[~present] = 0
     next_id = 1
     for label in range(1, num_labels + 1):
         r0, r1, c0, c1 = boxes[label]
@@ -335,7 +344,7 @@ def label_moments(labels: np.ndarray, points: np.ndarray, weights: np.ndarray, n
     wsum = np.bincount(labels, weights=weights, minlength=size)[1:]
     first = np.empty((num_labels, 3))
     second = np.empty((num_labels, 3, 3))
-    pts = points.astype(np.float64)
+    pts = np.asarray(points, dtype=np.float64)
     for i in range(3):
         wi = weights * pts[:, i]
         first[:, i] = np.bincount(labels, weights=wi, minlength=size)[1:]

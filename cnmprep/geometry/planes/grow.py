@@ -26,31 +26,33 @@ def cell_size(frame: Frame, config: PlaneConfig) -> int:
     return max(3, round(config.grow_cell_px * frame.length_scale))
 
 
-def cell_moments(frame: Frame, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per-cell count (Hc, Wc), mean (Hc, Wc, 3), covariance (Hc, Wc, 3, 3) float64 of the usable points
-    of each ``size`` x ``size`` cell (the last partial row / column of cells is left out), and the
-    normalised mean (Hc, Wc, 3) of their local normals (0 for empty cells).
+def cell_sums(image: np.ndarray, size: int, hc: int, wc: int) -> np.ndarray:
+    """(hc, wc) sums of ``image`` over ``size`` x ``size`` cells (rows first: contiguous reductions)."""
+    rows = image[: hc * size, : wc * size].reshape(hc, size, wc * size).sum(axis=1)
+    return rows.reshape(hc, wc, size).sum(axis=2)
 
-    The covariance is accumulated on points centred on their cell mean, so float32 sums stay accurate.
+
+def cell_moments(frame: Frame, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-cell count (Hc, Wc), mean (Hc, Wc, 3), covariance (Hc, Wc, 3, 3) float64 of the valid-depth
+    points of each ``size`` x ``size`` cell (the last partial row / column of cells is left out), and the
+    normalised mean (Hc, Wc, 3) of their defined local normals (0 for cells without any).
+
+    Sums are taken in float64, so the second moments about the cell mean, ``E[ab] - E[a] E[b]``, keep
+    their precision (invalid pixels are the origin in ``frame.xyz`` and add nothing).
     """
     h, w = frame.shape
     hc, wc = h // size, w // size
-    usable = frame.usable[: hc * size, : wc * size].reshape(hc, size, wc, size)
-    xyz = frame.xyz[:, : hc * size, : wc * size].reshape(3, hc, size, wc, size)
-    count = usable.sum(axis=(1, 3), dtype=np.float32)
-    masked = np.where(usable, xyz, np.float32(0))
-    mean = masked.sum(axis=(2, 4)) / np.maximum(count, 1)
-    centred = masked - mean[:, :, None, :, None]
-    centred *= usable
+    count = cell_sums(frame.depth_valid.astype(np.float32), size, hc, wc).astype(np.float64)
+    safe = np.maximum(count, 1)
+    xyz = frame.xyz[:, : hc * size, : wc * size].astype(np.float64)
+    mean = np.stack([cell_sums(c, size, hc, wc) for c in xyz]) / safe
     cov = np.empty((hc, wc, 3, 3), dtype=np.float64)
     for i in range(3):
         for j in range(i, 3):
-            cov[:, :, i, j] = cov[:, :, j, i] = (centred[i] * centred[j]).sum(axis=(1, 3))
-    cov /= np.maximum(count, 1)[..., None, None]
-    nrm = frame.nrm[:, : hc * size, : wc * size].reshape(3, hc, size, wc, size).sum(axis=(2, 4))
-    nrm = np.moveaxis(nrm, 0, -1).astype(np.float64)
+            cov[:, :, i, j] = cov[:, :, j, i] = cell_sums(xyz[i] * xyz[j], size, hc, wc) / safe - mean[i] * mean[j]
+    nrm = np.stack([cell_sums(c, size, hc, wc) for c in frame.nrm], axis=-1).astype(np.float64)
     nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
-    return count.astype(np.float64), np.moveaxis(mean, 0, -1).astype(np.float64), cov, nrm
+    return count, np.moveaxis(mean, 0, -1), cov, nrm
 
 
 def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator, stats: dict
@@ -68,7 +70,7 @@ def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator,
     hc, wc = count.shape
     num_cells = hc * wc
     count, mean, cov, normal = count.ravel(), mean.reshape(-1, 3), cov.reshape(-1, 3, 3), normal.reshape(-1, 3)
-    fitted = count >= max(3.0, config.grow_min_fill * size * size)
+    fitted = (count >= max(3.0, config.grow_min_fill * size * size)) & np.any(normal != 0, axis=1)
     sigma_eff = (config.noise_coeff * mean[:, 2] ** 2 + config.inlier_floor_m / config.inlier_sigmas)
     # a cell's plane: its mean local normal through its centroid; planar when the points' spread along
     # that normal is within the noise (cells across edges fail on both counts)

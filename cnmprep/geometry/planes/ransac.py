@@ -2,9 +2,10 @@
 
 Each round samples hypotheses (a remaining grid point and its local normal), scores all of them at once
 on a random subsample of the remaining points (inlier: distance below the depth-dependent threshold AND
-normal within ``normal_angle_deg``), refines the best one by least squares on all its remaining inliers,
-splits the inliers into connected components on the grid and keeps each large, non-curved component as a
-candidate plane. The candidates then go through :func:`cnmprep.geometry.planes.cleaning.finalize`.
+normal within ``normal_angle_deg``), refines the best one by least squares on its inliers in the sample,
+takes its inliers among all remaining points, splits them into connected components on the grid and
+keeps each large, non-curved component as a candidate plane. The candidates then go through
+:func:`cnmprep.geometry.planes.cleaning.finalize`.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import numpy as np
 from cnmprep.geometry.planes.cleaning import is_curved
 from cnmprep.geometry.planes.core import Frame, PlaneConfig, fit_plane
 
-REFINE_ITERATIONS = 2
+REFINE_ITERATIONS = 2  # least-squares refits of the best hypothesis on the scoring sample
 
 
 def grid_step(frame: Frame, config: PlaneConfig) -> int:
@@ -46,22 +47,29 @@ def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator,
         if len(index) < min_support:
             break
         rounds += 1
-        seeds = rng.choice(index, size=min(len(index), config.ransac_hypotheses), replace=False)
-        sample = rng.choice(index, size=min(len(index), config.ransac_score_points), replace=False)
+        seeds = index[rng.integers(0, len(index), size=config.ransac_hypotheses)]
+        sample = index[rng.integers(0, len(index), size=config.ransac_score_points)]
         hyp_n = normals[seeds]
         hyp_d = np.einsum("hi,hi->h", hyp_n, points[seeds])
         dist = points[sample] @ hyp_n.T
         dist -= hyp_d
         inlier = (np.abs(dist) <= thresh[sample, None]) & (normals[sample] @ hyp_n.T >= cos_normal)
-        best = int(np.argmax(inlier.sum(axis=0)))
-        n, d = hyp_n[best].astype(np.float64), float(hyp_d[best])
-        pts, nrm, thr = points[index], normals[index], thresh[index]
-        for _ in range(REFINE_ITERATIONS + 1):
-            members = (np.abs(pts @ n - d) <= thr) & (nrm @ n >= cos_normal)
-            if members.sum() < 3:
+        support = inlier.sum(axis=0)
+        best = int(np.argmax(support))
+        if support[best] * len(index) < min_support * len(sample):
+            failures += 1  # even the best hypothesis cannot reach the minimum size
+            continue
+        n, d = hyp_n[best], float(hyp_d[best])
+        # refine on the scoring sample, then take the members among all remaining points
+        s_pts, s_nrm, s_thr = points[sample], normals[sample], thresh[sample]
+        for _ in range(REFINE_ITERATIONS):
+            fit = (np.abs(s_pts @ n - d) <= s_thr) & (s_nrm @ n >= cos_normal)
+            if fit.sum() < 3:
                 break
-            n, d, _ = fit_plane(pts[members], weights[index[members]])
-        member_index = index[members]
+            n, d, _ = fit_plane(s_pts[fit], weights[sample[fit]])
+            n = n.astype(np.float32)
+        members = remaining & (np.abs(points @ n - np.float32(d)) <= thresh) & (normals @ n >= cos_normal)
+        member_index = np.flatnonzero(members)
         remaining[member_index] = False
         if len(member_index) < min_support:
             failures += 1

@@ -1,0 +1,190 @@
+"""Local normals from depth: the box-sum implementation against the release's unfold formulation.
+
+Measures, on one core (``torch.set_num_threads(1)``) and a noisy synthetic 640x480 frame: ms per frame of
+the fixed 9x9 window (default inverse-depth fit and the release-equivalent fit) against
+:func:`~cnmprep.geometry.normals.normals_unfold_reference`, their median angle difference, the peak memory
+of each (resident-set growth measured in a fresh subprocess: tracemalloc does not see torch), the
+adaptive window, the closed-form 3x3 eigen solver against batched ``torch.linalg.eigh``, and
+forward + backward at 256x192, batch 4 (the training loss's case).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from cnmprep.geometry import normals as normals_module
+from cnmprep.geometry.normals import normals_from_depth, normals_unfold_reference
+
+
+def synthetic_frame(width: int = 640, height: int = 480, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """(H, W) float32 noisy depth and (3, 3) float64 intrinsics of a synthetic room (Kinect noise, holes)."""
+    from cnmprep.geometry.camera import scale_intrinsics
+    from cnmprep.synth import SynthConfig, generate_sequence
+
+    seq = generate_sequence(SynthConfig(seed=seed, num_frames=1))
+    depth, K = seq.frames[0].depth, seq.K
+    if (width, height) != (depth.shape[1], depth.shape[0]):
+        import cv2
+
+        depth = cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST)
+        K = scale_intrinsics(K, (seq.frames[0].depth.shape[1], seq.frames[0].depth.shape[0]), (width, height))
+    return torch.from_numpy(np.ascontiguousarray(depth)), torch.from_numpy(K)
+
+
+def median_ms(fn: Callable[[], object], reps: int, warmup: int = 1) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(reps):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times) * 1e3)
+
+
+def angle_difference_deg(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> np.ndarray:
+    cos = (a.double() * b.double()).sum(dim=-3).clamp(-1, 1)
+    return np.degrees(torch.arccos(cos)[mask].numpy())
+
+
+def _peak_child(method: str) -> None:
+    """Subprocess body: print the resident-set growth (MB) of one call of ``method``."""
+    import resource
+
+    torch.set_num_threads(1)
+    depth, K = synthetic_frame()
+    calls = {"fixed": lambda: normals_from_depth(depth, K, window=9),
+             "release": lambda: normals_from_depth(depth, K, window=9, fit="release"),
+             "adaptive": lambda: normals_from_depth(depth, K, adaptive=True),
+             "unfold": lambda: normals_unfold_reference(depth[None], K, window=9)}
+    with open("/proc/self/statm") as fh:
+        before = int(fh.read().split()[1]) * resource.getpagesize() / 2 ** 20
+    with torch.no_grad():
+        calls[method]()
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
+    print(json.dumps({"peak_mb": max(peak - before, 0.0)}))
+
+
+def peak_mb(method: str) -> float:
+    """Peak resident-set growth (MB) of one call, measured in a fresh interpreter."""
+    out = subprocess.run([sys.executable, "-m", "benchmarks.bench_normals", "--peak", method], capture_output=True,
+                         text=True, check=True)
+    return float(json.loads(out.stdout.strip().splitlines()[-1])["peak_mb"])
+
+
+def forward_backward_timing(batch: int = 4, height: int = 192, width: int = 256, reps: int = 3,
+                            fit: str = "inverse_depth") -> dict[str, float]:
+    """ms of forward + backward of a normal loss through ours and through the unfold formulation.
+
+    Returns ``{"ours_ms", "unfold_ms", "ratio", "median_diff_deg", "release_max_diff"}``: the last is the
+    largest absolute difference between ``fit="release"`` normals and the unfold's on valid pixels.
+    """
+    depth, K = synthetic_frame(width, height)
+    depth = depth[None].repeat(batch, 1, 1) * torch.linspace(0.9, 1.1, batch)[:, None, None]
+    noise = torch.randn(batch, 3, height, width, generator=torch.Generator().manual_seed(0))
+    target = torch.nn.functional.normalize(noise, dim=1)
+
+    def step(fn):
+        d = depth.clone().requires_grad_(True)
+        loss = -(fn(d) * target).sum(dim=1).mean()
+        loss.backward()
+        return d.grad
+
+    ours = lambda d: normals_from_depth(d, K, window=9, fit=fit)[0]  # noqa: E731
+    unfold = lambda d: normals_unfold_reference(d, K, window=9)  # noqa: E731
+    ours_ms = median_ms(lambda: step(ours), reps)
+    unfold_ms = median_ms(lambda: step(unfold), max(1, reps // 2))
+    with torch.no_grad():
+        n_ours, valid = normals_from_depth(depth, K, window=9, fit=fit)
+        n_release, _ = normals_from_depth(depth, K, window=9, fit="release")
+        n_unfold = normals_unfold_reference(depth, K, window=9)
+    mask = valid
+    return {"ours_ms": ours_ms, "unfold_ms": unfold_ms, "ratio": unfold_ms / ours_ms,
+            "median_diff_deg": float(np.median(angle_difference_deg(n_ours, n_unfold, mask))),
+            "release_max_diff": float((n_release - n_unfold).abs().amax(dim=1)[mask].max())}
+
+
+def eigen_solver_timing(depth: torch.Tensor, K: torch.Tensor, reps: int) -> tuple[float, float, float]:
+    """ms of the closed-form smallest-eigenvector solver and of torch.linalg.eigh on the same 640x480
+    covariances, and their largest angle difference (deg)."""
+    z = depth.double()[None]
+    valid = z > 0
+    ru, rv = normals_module._rays(K[None], z.shape[1], z.shape[2], torch.float64, z.device)
+    integral = normals_module._integral(normals_module._moments(z, ru, rv, valid.double()), 4)
+    _, _, cov, enough = normals_module._covariance(normals_module._box(integral, 4, z.shape[1], z.shape[2], 9), 6)
+    c00, c01, c02, c11, c12, c22 = cov
+    matrices = torch.stack([torch.stack([c00, c01, c02], -1), torch.stack([c01, c11, c12], -1),
+                            torch.stack([c02, c12, c22], -1)], -1)[0][enough[0]]
+    closed_ms = median_ms(lambda: normals_module._smallest_eigvec(cov), reps)
+    eigh_ms = median_ms(lambda: torch.linalg.eigh(matrices), max(1, reps // 2))
+    closed, ok = normals_module._smallest_eigvec(cov)
+    ref = torch.linalg.eigh(matrices)[1][..., 0]
+    ours = closed[0].permute(1, 2, 0)[enough[0]]
+    cos = (ours * ref).sum(-1).abs().clamp(max=1)
+    good = ok[0][enough[0]]
+    return closed_ms, eigh_ms, float(np.degrees(torch.arccos(cos[good]).max().item()))
+
+
+def run(quick: bool = False) -> str:
+    torch.set_num_threads(1)
+    reps = 3 if quick else 10
+    depth, K = synthetic_frame()
+    with torch.no_grad():
+        fixed_ms = median_ms(lambda: normals_from_depth(depth, K, window=9), reps)
+        release_ms = median_ms(lambda: normals_from_depth(depth, K, window=9, fit="release"), reps)
+        gated_ms = median_ms(lambda: normals_from_depth(depth, K, window=9, edge_threshold=0.01), reps)
+        adaptive_ms = median_ms(lambda: normals_from_depth(depth, K, adaptive=True), max(1, reps // 3))
+        unfold_ms = median_ms(lambda: normals_unfold_reference(depth[None], K, window=9), 1 if quick else 3)
+        ours, valid = normals_from_depth(depth, K, window=9)
+        release, _ = normals_from_depth(depth, K, window=9, fit="release")
+        unfold = normals_unfold_reference(depth[None], K, window=9)[0]
+    diff_default = np.median(angle_difference_deg(ours, unfold, valid))
+    diff_release = np.median(angle_difference_deg(release, unfold, valid))
+    peaks = {m: peak_mb(m) for m in ("fixed", "release", "adaptive", "unfold")}
+    closed_ms, eigh_ms, eig_diff = eigen_solver_timing(depth, K, reps)
+    fb = forward_backward_timing(reps=2 if quick else 5)
+    rows = [
+        "## Local normals from depth (640x480 noisy synthetic frame, 1 core)",
+        "",
+        "Measured on the shared 2-core machine while other jobs ran (timings are noisy; ratios are same-run).",
+        "",
+        "| method | ms / frame | vs unfold | median diff vs unfold (deg) | peak MB |",
+        "| --- | --- | --- | --- | --- |",
+        f"| unfold baseline (release formulation, k=9) | {unfold_ms:.0f} | 1.0x | 0 | {peaks['unfold']:.0f} |",
+        f"| box sums, k=9, inverse-depth fit (default) | {fixed_ms:.1f} | {unfold_ms / fixed_ms:.0f}x | "
+        f"{diff_default:.3f} | {peaks['fixed']:.0f} |",
+        f"| box sums, k=9, release fit (same equations) | {release_ms:.1f} | {unfold_ms / release_ms:.0f}x | "
+        f"{diff_release:.4f} | {peaks['release']:.0f} |",
+        f"| box sums, k=9, with depth-edge gate | {gated_ms:.1f} | {unfold_ms / gated_ms:.0f}x | - | - |",
+        f"| adaptive window (ground truth) | {adaptive_ms:.0f} | {unfold_ms / adaptive_ms:.1f}x | - | "
+        f"{peaks['adaptive']:.0f} |",
+        "",
+        "| 3x3 smallest eigenvector, 640x480 windows | ms | ratio |",
+        "| --- | --- | --- |",
+        f"| torch.linalg.eigh (batched LAPACK) | {eigh_ms:.0f} | 1.0x |",
+        f"| closed-form adjugate inverse iteration | {closed_ms:.1f} | {eigh_ms / closed_ms:.0f}x "
+        f"(max diff {eig_diff:.2f} deg) |",
+        "",
+        "| forward + backward, 256x192, batch 4 | ms | ratio | median diff (deg) |",
+        "| --- | --- | --- | --- |",
+        f"| unfold baseline | {fb['unfold_ms']:.0f} | 1.0x | 0 |",
+        f"| box sums (default fit) | {fb['ours_ms']:.0f} | {fb['ratio']:.0f}x | {fb['median_diff_deg']:.3f} |",
+        "",
+        f"release fit vs unfold, largest normal component difference on valid pixels: "
+        f"{fb['release_max_diff']:.2e}",
+    ]
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "--peak":
+        _peak_child(sys.argv[2])
+    else:
+        print(run(quick="--quick" in sys.argv))
