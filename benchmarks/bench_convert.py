@@ -64,7 +64,8 @@ def decode_sens(path: Path) -> int:
 
 def encode_frame(color: np.ndarray, depth: np.ndarray) -> int:
     """What any lossless shard writer must do to a native-size frame, without HDF5: JPEG q95 of the
-    colour, and the shard's depth filter (byte shuffle + deflate level 1) of the uint16 millimetres."""
+    colour (at the depth size), and the shard's depth filter (byte shuffle + deflate level 1) of the
+    uint16 millimetres."""
     jpeg = encode_jpeg(color, 95)
     stored = quantize_depth(depth)
     shuffled = np.ascontiguousarray(stored.view(np.uint8).reshape(-1, 2).T)
@@ -92,7 +93,9 @@ def _measure(label: str, scan: Path, dataset: str, tmp: Path, repeats: int) -> t
     frames = len(reader)
     floor = _best_time(lambda: decode_sens(scan) if scan.is_file() else decode_folder_images(scan), repeats)
     read = _best_time(lambda: sum(1 for _ in reader.frames()), repeats)
-    decoded = [(f.color, f.depth) for f in reader.frames()]
+    # the colour a shard stores is at the depth camera's size (ScanNet's 1296x968 is resampled first)
+    decoded = [(cv2.resize(f.color, f.depth.shape[::-1], interpolation=cv2.INTER_AREA), f.depth)
+               for f in reader.frames()]
     encode = _best_time(lambda: [encode_frame(c, d) for c, d in decoded], repeats)
     results = {}
     for size_label, size in (("native", None), ("320x256", (320, 256))):

@@ -13,8 +13,11 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tempfile
+import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -54,28 +57,48 @@ def angle_difference_deg(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -
     return np.degrees(torch.arccos(cos)[mask].numpy())
 
 
-def _peak_child(method: str) -> None:
-    """Subprocess body: print the resident-set growth (MB) of one call of ``method``."""
+def _peak_child(method: str, frame_file: str) -> None:
+    """Subprocess body: print the peak resident-set growth (MB) of one call of ``method`` on the saved frame."""
     import resource
 
     torch.set_num_threads(1)
-    depth, K = synthetic_frame()
+    data = np.load(frame_file)
+    depth, K = torch.from_numpy(data["depth"]), torch.from_numpy(data["K"])
     calls = {"fixed": lambda: normals_from_depth(depth, K, window=9),
              "release": lambda: normals_from_depth(depth, K, window=9, fit="release"),
              "adaptive": lambda: normals_from_depth(depth, K, adaptive=True),
              "unfold": lambda: normals_unfold_reference(depth[None], K, window=9)}
-    with open("/proc/self/statm") as fh:
-        before = int(fh.read().split()[1]) * resource.getpagesize() / 2 ** 20
+    page_mb = resource.getpagesize() / 2 ** 20
+
+    def resident_mb() -> float:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * page_mb
+
+    before = resident_mb()
+    peak = [before]
+    done = threading.Event()
+
+    def sample() -> None:  # the resident set is polled: ru_maxrss would include the import-time peak
+        while not done.is_set():
+            peak[0] = max(peak[0], resident_mb())
+            time.sleep(0.0005)
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
     with torch.no_grad():
         calls[method]()
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
-    print(json.dumps({"peak_mb": max(peak - before, 0.0)}))
+    done.set()
+    sampler.join()
+    print(json.dumps({"peak_mb": max(peak[0] - before, 0.0)}))
 
 
-def peak_mb(method: str) -> float:
-    """Peak resident-set growth (MB) of one call, measured in a fresh interpreter."""
-    out = subprocess.run([sys.executable, "-m", "benchmarks.bench_normals", "--peak", method], capture_output=True,
-                         text=True, check=True)
+def peak_mb(method: str, depth: torch.Tensor, K: torch.Tensor) -> float:
+    """Peak resident-set growth (MB) of one call on (depth, K), measured in a fresh interpreter."""
+    with tempfile.TemporaryDirectory() as tmp:
+        frame_file = str(Path(tmp) / "frame.npz")
+        np.savez(frame_file, depth=depth.numpy(), K=K.numpy())
+        out = subprocess.run([sys.executable, "-m", "benchmarks.bench_normals", "--peak", method, frame_file],
+                             capture_output=True, text=True, check=True)
     return float(json.loads(out.stdout.strip().splitlines()[-1])["peak_mb"])
 
 
@@ -113,7 +136,7 @@ def forward_backward_timing(batch: int = 4, height: int = 192, width: int = 256,
 
 def eigen_solver_timing(depth: torch.Tensor, K: torch.Tensor, reps: int) -> tuple[float, float, float]:
     """ms of the closed-form smallest-eigenvector solver and of torch.linalg.eigh on the same 640x480
-    covariances, and their largest angle difference (deg)."""
+    covariances, and the 99th percentile of their angle difference (deg) over well-defined windows."""
     z = depth.double()[None]
     valid = z > 0
     ru, rv = normals_module._rays(K[None], z.shape[1], z.shape[2], torch.float64, z.device)
@@ -129,7 +152,7 @@ def eigen_solver_timing(depth: torch.Tensor, K: torch.Tensor, reps: int) -> tupl
     ours = closed[0].permute(1, 2, 0)[enough[0]]
     cos = (ours * ref).sum(-1).abs().clamp(max=1)
     good = ok[0][enough[0]]
-    return closed_ms, eigh_ms, float(np.degrees(torch.arccos(cos[good]).max().item()))
+    return closed_ms, eigh_ms, float(np.percentile(np.degrees(torch.arccos(cos[good]).numpy()), 99))
 
 
 def run(quick: bool = False) -> str:
@@ -147,7 +170,7 @@ def run(quick: bool = False) -> str:
         unfold = normals_unfold_reference(depth[None], K, window=9)[0]
     diff_default = np.median(angle_difference_deg(ours, unfold, valid))
     diff_release = np.median(angle_difference_deg(release, unfold, valid))
-    peaks = {m: peak_mb(m) for m in ("fixed", "release", "adaptive", "unfold")}
+    peaks = {m: peak_mb(m, depth, K) for m in ("fixed", "release", "adaptive", "unfold")}
     closed_ms, eigh_ms, eig_diff = eigen_solver_timing(depth, K, reps)
     fb = forward_backward_timing(reps=2 if quick else 5)
     rows = [
@@ -170,7 +193,7 @@ def run(quick: bool = False) -> str:
         "| --- | --- | --- |",
         f"| torch.linalg.eigh (batched LAPACK) | {eigh_ms:.0f} | 1.0x |",
         f"| closed-form adjugate inverse iteration | {closed_ms:.1f} | {eigh_ms / closed_ms:.0f}x "
-        f"(max diff {eig_diff:.2f} deg) |",
+        f"(99th percentile diff {eig_diff:.3f} deg) |",
         "",
         "| forward + backward, 256x192, batch 4 | ms | ratio | median diff (deg) |",
         "| --- | --- | --- | --- |",
@@ -184,7 +207,7 @@ def run(quick: bool = False) -> str:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 3 and sys.argv[1] == "--peak":
-        _peak_child(sys.argv[2])
+    if len(sys.argv) == 4 and sys.argv[1] == "--peak":
+        _peak_child(sys.argv[2], sys.argv[3])
     else:
         print(run(quick="--quick" in sys.argv))

@@ -88,6 +88,32 @@ def convert_with_peak_rss(task: ScanTask) -> dict:
     return record | {"start_rss_mb": start_rss / 1e6, "peak_rss_mb": peak[0] / 1e6}
 
 
+def cpu_burn(iterations: int) -> float:
+    """A pure-Python CPU-bound loop; returns its CPU seconds."""
+    start = time.process_time()
+    total = 0
+    for i in range(iterations):
+        total += i * i
+    return time.process_time() - start
+
+
+def cpu_ceiling(iterations: int = 10_000_000) -> float:
+    """How much faster two processes run two equal CPU-bound loops than one process runs both, right now:
+    the most any 2-worker run can gain on this machine at this moment (2.0 on two idle cores)."""
+    import multiprocessing
+
+    start = time.perf_counter()
+    cpu_burn(iterations)
+    cpu_burn(iterations)
+    serial = time.perf_counter() - start
+    with multiprocessing.get_context("spawn").Pool(2) as pool:
+        pool.map(cpu_burn, [1000, 1000])  # start both processes before timing
+        start = time.perf_counter()
+        pool.map(cpu_burn, [iterations, iterations], chunksize=1)
+        parallel = time.perf_counter() - start
+    return serial / parallel
+
+
 def _warm(client) -> None:
     """Import the job modules in every worker, as a long run would have done after its first task."""
     client.run(lambda: __import__("cnmprep.cnm") and __import__("cnmprep.convert") and None)
@@ -126,6 +152,7 @@ def _run(quick: bool) -> str:
         cnm_tasks = [CnmTask(source=str(tmp / "cnm-in" / f"{t.scan}.h5"), scan=t.scan, out_dir="",
                              dataset="7scenes") for t in cnm_inputs]
 
+        ceiling_before = cpu_ceiling()
         start = time.perf_counter()
         cluster = make_local_cluster(2, dashboard=False)
         client = Client(cluster)
@@ -153,6 +180,7 @@ def _run(quick: bool) -> str:
             client.close()
             cluster.close()
 
+        ceiling_after = cpu_ceiling()
         memory = {}
         with make_local_cluster(1, dashboard=False) as mem_cluster, Client(mem_cluster) as mem_client:
             _warm(mem_client)
@@ -171,8 +199,12 @@ def _run(quick: bool) -> str:
     for label, n, (s1, f1), (s2, f2) in rows:
         lines.append(f"| {label} | {n} x {f1 // n} | {s1:.1f} | {f1 / s1:.2f} | {s2:.1f} | {f2 / s2:.2f} | "
                      f"{(f2 / s2) / (f1 / s1):.2f}x |")
+    lines.append(f"| CPU ceiling: pure-Python loop, 2 processes vs 1 (before / after the runs) | | | | | | "
+                 f"{ceiling_before:.2f}x / {ceiling_after:.2f}x |")
     lines += ["", f"Two-worker runs on a started LocalCluster whose workers had imported the job modules; "
-                  f"starting it and importing them took {cold_start:.1f} s (paid once per run).",
+                  f"starting it and importing them took {cold_start:.1f} s (paid once per run). The CPU ceiling "
+                  f"row is the best any 2-worker ratio can be on this machine at that moment (2.0 on two idle "
+                  f"cores).",
               "", "| scheduler overhead per task (empty tasks) | ms |", "| --- | ---: |",
               f"| in-process runner | {in_process * 1e3:.3f} |",
               f"| dask LocalCluster, 2 workers ({EMPTY_TASKS} tasks per run, client connection included) | "

@@ -78,18 +78,21 @@ def open3d_planes(depth: np.ndarray, K: np.ndarray, seed: int) -> np.ndarray:
 
 def evaluate(frames: list[dict], segment, repeats: int) -> dict:
     """Run ``segment(frame, seed) -> labels`` on every frame; quality and the median time per frame."""
-    times, ious, curved, scores = [], [], [], []
+    times, cpu_times, ious, curved, scores = [], [], [], [], []
     for index, frame in enumerate(frames):
-        runs = []
+        runs, cpu_runs = [], []
         for _ in range(repeats):
-            start = time.perf_counter()
+            start, cpu_start = time.perf_counter(), time.process_time()
             labels = segment(frame, index)
             runs.append(time.perf_counter() - start)
+            cpu_runs.append(time.process_time() - cpu_start)
         times.append(float(np.median(runs)))
+        cpu_times.append(float(np.median(cpu_runs)))
         ious.extend(plane_iou_scores(labels, frame["gt"]).best_iou.tolist())
         curved.append(curved_as_planar(labels, frame["curved"], frame["depth_valid"]))
         scores.append(segmentation_scores(labels, frame["gt"]))
     return {"iou": float(np.mean(ious)), "curved": float(np.mean(curved)), "ms": 1e3 * float(np.mean(times)),
+            "cpu_ms": 1e3 * float(np.mean(cpu_times)),
             "ri": float(np.mean([s["ri"] for s in scores])), "voi": float(np.mean([s["voi"] for s in scores])),
             "sc": float(np.mean([s["sc"] for s in scores]))}
 
@@ -120,14 +123,17 @@ def run(quick: bool = False) -> str:
     gt_planes = sum(len(plane_iou_scores(f["gt"], f["gt"]).gt_ids) for f in frames)
     lines = [f"### Plane segmentation, 640x480, {len(frames)} noisy synthetic frames, {gt_planes} GT planes "
              f"(CPU, 1 thread for ours, shared 2-core machine)", "",
-             "| method | mean IoU | curved as planar | RI | VOI | SC | ms / frame | speed vs Open3D |",
-             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+             "| method | mean IoU | curved as planar | RI | VOI | SC | ms / frame (wall) | CPU ms / frame "
+             "| speed vs Open3D (wall) |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     base_ms = results["open3d"]["ms"]
     names = {"open3d": "Open3D segment_plane loop (baseline)", "ransac": "ransac (default)", "grow": "grow"}
     for key in ("open3d", "ransac", "grow"):
         r = results[key]
         lines.append(f"| {names[key]} | {r['iou']:.3f} | {100 * r['curved']:.1f} % | {r['ri']:.3f} | "
-                     f"{r['voi']:.3f} | {r['sc']:.3f} | {r['ms']:.1f} | {base_ms / r['ms']:.1f}x |")
+                     f"{r['voi']:.3f} | {r['sc']:.3f} | {r['ms']:.1f} | {r['cpu_ms']:.1f} | {base_ms / r['ms']:.1f}x |")
+    lines += ["", "CPU ms: process CPU time (all threads of the process), less sensitive than wall time to the other "
+              "jobs sharing the machine; Open3D's is the sum over its OpenMP threads."]
     return "\n".join(lines)
 
 

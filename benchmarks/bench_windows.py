@@ -1,6 +1,6 @@
 """make-windows on 1,000 shards' worth of frame tables (synthetic metadata), in memory.
 
-Times the window generation and filtering code path (:func:`cnmprep.windows.generate_windows`) and the
+Times (wall and CPU) the window generation and filtering code path (:func:`cnmprep.windows.generate_windows`) and the
 JSON Lines writing, against a per-window loop over :func:`cnmprep.geometry.camera.pose_distance` (the
 straightforward implementation) measured in the same run on the first tables, and checks both agree.
 """
@@ -74,48 +74,49 @@ def loop_windows(table: FrameTable, config: WindowConfig) -> list[tuple[int, tup
     return out
 
 
+def _timed(fn):
+    """(result, wall seconds, CPU seconds of this process) of ``fn()``."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    out = fn()
+    return out, time.perf_counter() - wall, time.process_time() - cpu
+
+
 def run(quick: bool = False) -> str:
     repeats = 1 if quick else 3
     tables = synthetic_tables()
     frames = sum(len(t) for t in tables)
-    gen = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        windows, summary = generate_windows(tables, CONFIG)
-        gen.append(time.perf_counter() - start)
+    runs = [_timed(lambda: generate_windows(tables, CONFIG)) for _ in range(repeats)]
+    (windows, summary), vec_s, vec_cpu = min(runs, key=lambda r: r[1])
     with tempfile.TemporaryDirectory() as tmp:
-        start = time.perf_counter()
-        write_windows(Path(tmp) / "windows.jsonl", windows, summary, {"bench": True}, "all")
-        write_s = time.perf_counter() - start
-        size_mb = (Path(tmp) / "windows.jsonl").stat().st_size / 1e6
+        out = Path(tmp) / "windows.jsonl"
+        _, write_s, write_cpu = _timed(lambda: write_windows(out, windows, summary, {"bench": True}, "all"))
+        size_mb = out.stat().st_size / 1e6
     base_tables = tables[:BASELINE_TABLES]
-    start = time.perf_counter()
-    loop = [loop_windows(t, CONFIG) for t in base_tables]
-    loop_s = time.perf_counter() - start
+    loop, loop_s, loop_cpu = _timed(lambda: [loop_windows(t, CONFIG) for t in base_tables])
     for table_windows, expected in zip(windows[:BASELINE_TABLES], loop):
         got = list(zip(table_windows.refs.tolist(), map(tuple, table_windows.sources.tolist())))
         if got != expected:
             raise RuntimeError(f"{table_windows.scan}: vectorised windows differ from the per-window loop")
-    vec_s = min(gen)
     base_frames = BASELINE_TABLES * FRAMES_PER_SCAN
-    vec_rate, loop_rate = frames / vec_s, base_frames / loop_s
+    vec_rate, loop_rate = frames / vec_cpu, base_frames / loop_cpu
     kept = summary.counters["kept"]
     c = summary.counters
     lines = [
         f"### make-windows on {NUM_TABLES} shards' frame tables ({frames:,} frames, in memory; "
-        f"2 shared CPU cores, best of {repeats})",
+        f"2 CPU cores shared with other jobs, best of {repeats})",
         "",
-        "| code path | tables | frames | seconds | frames/s |",
-        "| --- | ---: | ---: | ---: | ---: |",
-        f"| generate_windows (vectorised, all filters) | {NUM_TABLES} | {frames:,} | {vec_s:.2f} | {vec_rate:,.0f} |",
+        "| code path | tables | frames | wall s | CPU s | frames per CPU s |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
+        f"| generate_windows (vectorised, all filters) | {NUM_TABLES} | {frames:,} | {vec_s:.2f} | {vec_cpu:.2f} "
+        f"| {vec_rate:,.0f} |",
         f"| per-window loop with pose_distance (baseline) | {BASELINE_TABLES} | {base_frames:,} | {loop_s:.2f} "
-        f"| {loop_rate:,.0f} |",
+        f"| {loop_cpu:.2f} | {loop_rate:,.0f} |",
         f"| write_windows (JSON Lines, {kept:,} windows, {size_mb:.0f} MB) | {NUM_TABLES} | {frames:,} | "
-        f"{write_s:.2f} | {frames / write_s:,.0f} |",
+        f"{write_s:.2f} | {write_cpu:.2f} | {frames / write_cpu:,.0f} |",
         "",
-        f"Speed-up of the vectorised path over the loop: {vec_rate / loop_rate:.0f}x (frames/s ratio; both give "
-        f"identical windows on the first {BASELINE_TABLES} tables). Loop extrapolated to {NUM_TABLES} tables: "
-        f"{loop_s * NUM_TABLES / BASELINE_TABLES:.0f} s.",
+        f"Vectorised vs loop: {vec_rate / loop_rate:.0f}x (frames per CPU second; identical windows on the first "
+        f"{BASELINE_TABLES} tables). The loop extrapolated to {NUM_TABLES} tables: "
+        f"{loop_cpu * NUM_TABLES / BASELINE_TABLES:.0f} CPU s.",
         f"Counters: {c['candidates']:,} candidates, {c['missing_frames']:,} missing frames, "
         f"{c['invalid_pose']:,} invalid pose, {c['low_valid_depth']:,} low valid depth, "
         f"{c['too_little_motion']:,} too little motion, {c['too_much_motion']:,} too much motion, {kept:,} kept.",

@@ -27,6 +27,8 @@ Shards are opened lazily in each process (h5py handles are never shared across f
 from __future__ import annotations
 
 import json
+import multiprocessing
+import multiprocessing.context
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -361,7 +363,24 @@ class EpochSampler(Sampler):
 
 def _worker_init(worker_id: int) -> None:
     torch.set_num_threads(1)
-    cv2.setNumThreads(1)
+
+
+def worker_context(name: str | None = None) -> multiprocessing.context.BaseContext:
+    """Start method of DataLoader workers: ``name`` ("fork", "spawn", "forkserver"), or by default
+    "forkserver" where available (else "spawn").
+
+    Plain fork copies whatever threads hold at that instant: a process that has run thread pools
+    (OpenMP, OpenCV, open3d, a dask client) can fork workers that hang on a lock held by a thread that does not
+    exist in the child. The fork server is a clean single-threaded process (with torch and this module
+    preloaded), so workers forked from it start fast and safely.
+    """
+    if name:
+        return multiprocessing.get_context(name)
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(["torch", "cnmnet.data"])
+        return ctx
+    return multiprocessing.get_context("spawn")
 
 
 def make_loader(dataset: WindowDataset, *, batch_size: int, seed: int = 0, epoch: int = 0, shuffle: bool = True,
@@ -374,7 +393,7 @@ def make_loader(dataset: WindowDataset, *, batch_size: int, seed: int = 0, epoch
         seed, epoch, shuffle: the order (same for any ``num_workers``).
         start_batch: batches of this epoch already consumed (resume).
         num_workers, multiprocessing_context: worker processes and their start method ("fork", "spawn",
-            or None for the platform default).
+            "forkserver", or None for :func:`worker_context`'s safe default).
         rank, world_size: this process's share under DistributedDataParallel.
     """
     if batch_size < 1:
@@ -386,8 +405,7 @@ def make_loader(dataset: WindowDataset, *, batch_size: int, seed: int = 0, epoch
     kwargs: dict[str, Any] = {}
     if num_workers > 0:
         kwargs["worker_init_fn"] = _worker_init
-        if multiprocessing_context:
-            kwargs["multiprocessing_context"] = multiprocessing_context
+        kwargs["multiprocessing_context"] = worker_context(multiprocessing_context)
     return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=num_workers,
                       drop_last=drop_last, pin_memory=pin_memory, **kwargs)
 

@@ -36,7 +36,7 @@ import torch
 import torch.utils.dlpack as torch_dlpack
 
 from cnmprep.errors import DatasetError, InputError, check_array
-from cnmprep.geometry.camera import scale_intrinsics
+from cnmprep.geometry.camera import pose_is_valid, scale_intrinsics
 from cnmprep.shards import atomic_replace, atomic_write_text, open_shard
 
 BACKENDS = ("torch", "open3d")
@@ -56,6 +56,9 @@ class FusionConfig:
         device: ``"auto"`` (CUDA when torch and Open3D both have it, else CPU), ``"cpu"`` or ``"cuda"``.
         with_color: also fuse colour into the mesh's vertex colours.
         block_resolution: voxels per block edge of the sparse grid.
+        torch_threads: CPU threads of the torch integrator while it runs (restored afterwards); None keeps
+            torch's setting. On a machine shared with other jobs 1 is much faster than 2 (measured, see
+            ``docs/qa.md``): a descheduled thread stalls every fine-grained parallel operation.
     """
 
     voxel_size: float = 0.01
@@ -67,6 +70,7 @@ class FusionConfig:
     device: str = "auto"
     with_color: bool = True
     block_resolution: int = 8
+    torch_threads: int | None = None
 
     def __post_init__(self) -> None:
         if not self.voxel_size > 0:
@@ -87,6 +91,8 @@ class FusionConfig:
                              f"raise block_resolution for a wider band")
         if self.block_resolution not in (4, 8, 16, 32):
             raise InputError(f"block_resolution must be 4, 8, 16 or 32, got {self.block_resolution}")
+        if self.torch_threads is not None and self.torch_threads < 1:
+            raise InputError(f"torch_threads must be >= 1 or None, got {self.torch_threads}")
         if self.weight_threshold < 0:
             raise InputError(f"weight_threshold must be >= 0, got {self.weight_threshold}")
 
@@ -172,7 +178,7 @@ class TsdfVolume:
             weight: (H, W) float per-pixel weight in [0, 1] (None = 1 everywhere). The ``"open3d"``
                 backend accepts only 0/1 weights.
         Returns:
-            Number of voxels updated.
+            Number of voxels updated (``"open3d"`` backend: voxels of the blocks it visited).
         """
         check_array("depth", depth, ndim=2, dtype_kind="fiu")
         h, w = depth.shape
@@ -180,6 +186,9 @@ class TsdfVolume:
         check_array("cam_to_world", cam_to_world, shape=(4, 4), dtype_kind="f")
         if not np.all(np.isfinite(cam_to_world)):
             raise InputError("cam_to_world is not finite (invalid pose): skip the frame instead of fusing it")
+        if not pose_is_valid(cam_to_world):
+            raise InputError("cam_to_world is not a rigid transform (rotation not orthonormal with det +1, "
+                             f"or last row not (0, 0, 0, 1)): {np.round(cam_to_world, 4).tolist()}")
         if color is not None:
             check_array("color", color, shape=(h, w, 3), dtype_kind="u")
         if weight is not None:
@@ -187,6 +196,8 @@ class TsdfVolume:
             if not np.all(np.isfinite(weight)) or weight.min() < 0 or weight.max() > 1:
                 raise InputError(f"weight must be finite and in [0, 1], got [{weight.min()}, {weight.max()}]")
         cfg = self.config
+        if cfg.backend == "open3d" and weight is not None and np.any((weight > 0) & (weight < 1)):
+            raise InputError("the open3d backend takes only 0/1 masks as weights; use backend 'torch'")
         d = np.asarray(depth, dtype=np.float32).copy()
         d[~((d >= cfg.depth_min) & (d <= cfg.depth_max))] = 0.0
         if weight is not None:
@@ -202,8 +213,6 @@ class TsdfVolume:
         if blocks.shape[0] == 0:
             return 0
         if cfg.backend == "open3d":
-            if weight is not None and np.any((weight > 0) & (weight < 1)):
-                raise InputError("the open3d backend takes only 0/1 masks as weights; use backend 'torch'")
             # Open3D's integration kernel truncates projected coordinates to pixel indices (pixel centres at
             # +0.5); shifting the principal point by half a pixel gives it this project's convention. Without
             # it the fused surface is biased by ~4 mm on the test room (measured).
@@ -217,7 +226,13 @@ class TsdfVolume:
             else:
                 self.grid.integrate(blocks, depth_img, K_t, E_t, 1.0, cfg.depth_max, trunc_multiplier)
             return int(blocks.shape[0]) * cfg.block_resolution ** 3
-        return self._integrate_torch(d, K64, world_to_cam, blocks, color, weight)
+        threads = torch.get_num_threads()
+        if cfg.torch_threads is not None and self.torch_device.type == "cpu":
+            torch.set_num_threads(cfg.torch_threads)
+        try:
+            return self._integrate_torch(d, K64, world_to_cam, blocks, color, weight)
+        finally:
+            torch.set_num_threads(threads)
 
     def _integrate_torch(self, depth: np.ndarray, K: np.ndarray, world_to_cam: np.ndarray, blocks: o3c.Tensor,
                          color: np.ndarray | None, weight: np.ndarray | None) -> int:
@@ -416,7 +431,9 @@ def fuse_predictions(pred_path: str | Path, shard_dir: str | Path, config: Fusio
 
 def _settings_json(settings: dict) -> str:
     def plain(v):
-        return asdict(v) if isinstance(v, FusionConfig) else v
+        if isinstance(v, FusionConfig):  # thread count changes the speed, not the mesh
+            return {k: x for k, x in asdict(v).items() if k != "torch_threads"}
+        return v
     return json.dumps({k: plain(v) for k, v in settings.items()}, sort_keys=True, default=str)
 
 

@@ -602,6 +602,7 @@ def manifest_entry(shard_path: str | Path, source: str, settings: dict) -> dict[
         "frames": len(shard),
         "invalid_poses": int((~shard.pose_valid).sum()),
         "bytes": shard_path.stat().st_size,
+        "mtime_ns": shard_path.stat().st_mtime_ns,
         "sha256": file_sha256(shard_path),
         "source": source,
         "settings": settings,
@@ -632,17 +633,28 @@ def write_manifest(out_dir: str | Path, entries: dict[str, dict], failures: dict
     return path
 
 
-def shard_is_done(out_dir: str | Path, scan: str, manifest: dict | None = None) -> bool:
-    """True if ``<out_dir>/<scan>.h5`` is complete and its checksum matches the manifest's entry."""
+def shard_is_done(out_dir: str | Path, scan: str, manifest: dict | None = None, *,
+                  checksum: bool | None = None) -> bool:
+    """True if ``<out_dir>/<scan>.h5`` is a complete shard that matches the manifest's entry.
+
+    Always checked: the entry exists, the file has its size, and the file opens as a complete shard of
+    consistent shape (``verify_shard(deep=False)``). The sha256 is recomputed when ``checksum`` is True,
+    or (``checksum=None``, the default) only when the file's modification time differs from the one the
+    manifest recorded, so re-running over thousands of unchanged shards does not re-read them all
+    (``cnmprep verify`` always recomputes it).
+    """
     out_dir = Path(out_dir)
     manifest = manifest if manifest is not None else load_manifest(out_dir)
     entry = manifest["shards"].get(scan)
-    path = out_dir / f"{scan}.h5"
-    if entry is None or not path.exists():
+    path = out_dir / entry.get("file", f"{scan}.h5") if entry is not None else out_dir / f"{scan}.h5"
+    if entry is None or not path.is_file():
         return False
-    if path.stat().st_size != entry.get("bytes"):
+    stat = path.stat()
+    if stat.st_size != entry.get("bytes"):
         return False
-    return not verify_shard(path, expected_sha256=entry.get("sha256"), deep=False)
+    if checksum is None:
+        checksum = stat.st_mtime_ns != entry.get("mtime_ns")
+    return not verify_shard(path, expected_sha256=entry.get("sha256") if checksum else None, deep=False)
 
 
 def list_shards(paths: Iterable[str | Path]) -> list[Path]:

@@ -86,6 +86,20 @@ def seven_scenes_test_split() -> Split:
     return Split(name=SEVEN_SCENES_PROTOCOL, scans=SEVEN_SCENES_TEST_SEQUENCES, units="position", ref_step=3)
 
 
+def restrict_split(split: Split, scans: list[str] | tuple[str, ...]) -> Split:
+    """``split`` limited to the scans named in ``scans`` (in ``scans``' order).
+
+    The label stays the split's, except for the every-scan split, which becomes ``"scans"``.
+    """
+    if not scans:
+        raise InputError("scans: expected at least one scan name, got none")
+    wanted = [s for s in dict.fromkeys(scans) if split.includes(s)]
+    frames = None if split.frames is None else {s: split.frames[s] for s in wanted if s in split.frames}
+    name = "scans" if split.scans is None and split.name == ALL_SCANS else split.name
+    return Split(name=name, scans=tuple(wanted), frames=frames, units=split.units, ref_step=split.ref_step,
+                 source=split.source)
+
+
 NAMED_SPLITS = {SEVEN_SCENES_PROTOCOL: seven_scenes_test_split, ALL_SCANS: all_scans}
 
 

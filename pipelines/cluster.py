@@ -90,11 +90,13 @@ def run_on_dask(safe_call: Callable[[Callable[[Any], dict], Any], dict], fn: Cal
     records: list[dict | None] = [None] * len(tasks)
     try:
         if echo is not None:
-            where = scheduler or "a LocalCluster of " + str(len(client.scheduler_info().get("workers", {})))
-            served = cluster is None or find_spec("bokeh") is not None
-            link = client.dashboard_link if served else None
-            echo(f"dask: {where} workers on {client.scheduler.address}; "
-                 + (f"dashboard {link}" if link else "dashboard not served (install bokeh to get one)"))
+            info = client.scheduler_info()
+            count = len(info.get("workers", {}))
+            where = (f"a LocalCluster of {count} workers on {client.scheduler.address}" if cluster is not None
+                     else f"the cluster at {scheduler} ({count} workers now)")
+            served = "dashboard" in info.get("services", {}) and (cluster is None or find_spec("bokeh") is not None)
+            echo(f"dask: {where}; " + (f"dashboard {client.dashboard_link}" if served
+                                       else "dashboard not served (install bokeh to get one)"))
         scans_bar = _progress_bar(len(tasks), desc, "scan")
         frames_bar = _progress_bar(None, "frames", "frame", position=1)
         reported: dict[str, int] = {}

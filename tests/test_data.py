@@ -289,3 +289,11 @@ def test_depth_median_of_toy_scene(toy):
     ds = WindowDataset(toy, size=(64, 32), load_cnm=False)
     median = ds.depth_median()
     assert 1.0 < median < 4.5
+
+
+def test_default_worker_start_method_is_safe(toy):
+    from cnmnet.data import worker_context
+
+    assert worker_context().get_start_method() in ("forkserver", "spawn")
+    assert worker_context("fork").get_start_method() == "fork"
+    assert _loader_keys(toy, 2, None) == _loader_keys(toy, 0, None)

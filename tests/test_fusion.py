@@ -129,13 +129,14 @@ def world_points(frames, stride: int = 3) -> np.ndarray:
     pts = []
     for fr in frames:
         cam = backproject(fr["depth"], fr["K"])[::stride, ::stride].reshape(-1, 3)
+        cam = cam[cam[:, 2] > 0]
         pts.append(cam @ fr["pose"][:3, :3].T + fr["pose"][:3, 3])
     return np.concatenate(pts)
 
 
 @pytest.fixture(scope="module")
 def room():
-    return room_frames(16, 240, 180)
+    return room_frames(12, 200, 150)
 
 
 def fuse(frames, config, weights=None, depths=None):
@@ -158,8 +159,9 @@ def test_renderer_is_exact():
 
 
 def test_fused_ground_truth_within_millimetres_of_true_surfaces(room):
-    mesh = fuse(room, FusionConfig(voxel_size=0.01, with_color=False))
-    result = chamfer_distance(mesh, room_reference_mesh(), world_points(room), num_samples=100_000)
+    # 2 cm voxels keep this test fast; the synthetic-sequence test below checks 1 cm voxels.
+    mesh = fuse(room, FusionConfig(voxel_size=0.02, with_color=False))
+    result = chamfer_distance(mesh, room_reference_mesh(), world_points(room), num_samples=50_000)
     assert result["accuracy"] < 0.003
     assert result["completeness"] < 0.005
     assert result["chamfer"] < 0.004
@@ -191,9 +193,9 @@ def test_occlusion_weights_suppress_corrupted_region(room):
     weights = [occlusion_weights(p, "prob") for p in probs]
     weighted = chamfer_distance(fuse(room, cfg, weights=weights, depths=depths), reference, truth_points,
                                 num_samples=50_000)
-    # Measured: 4.0 mm without weights (most of the phantom is carved by other views), 1.0 mm with them.
-    assert plain["accuracy"] > 0.003
-    assert weighted["accuracy"] < 0.0015
+    # Measured: 61 mm without weights, 1.3 mm with them (12 views, 2 cm voxels).
+    assert plain["accuracy"] > 0.01
+    assert weighted["accuracy"] < 0.002
     assert weighted["accuracy"] < plain["accuracy"] / 3
 
 
@@ -233,6 +235,8 @@ def test_integrate_rejects_bad_input():
     depth = np.ones((48, 64), np.float32)
     with pytest.raises(InputError, match="not finite"):
         volume.integrate(depth, K, np.full((4, 4), np.nan))
+    with pytest.raises(InputError, match="not a rigid transform"):
+        volume.integrate(depth, K, np.diag([2.0, 1.0, 1.0, 1.0]))
     with pytest.raises(InputError, match=r"expected shape \(48, 64\)"):
         volume.integrate(depth, K, np.eye(4), weight=np.ones((4, 4), np.float32))
     with pytest.raises(InputError, match="0/1 masks"):
@@ -278,8 +282,10 @@ def test_cli_fuse_ground_truth_writes_ply_and_resumes(tmp_path):
     summary = json.loads((tmp_path / "mesh.ply.json").read_text())
     assert summary["frames_fused"] == 6 and summary["config"]["voxel_size"] == 0.04
     stamp = out.stat().st_mtime_ns
-    res = runner.invoke(command, [str(tmp_path / "room.h5"), "-o", str(out), "--voxel", "0.04"])
+    res = runner.invoke(command, [str(tmp_path / "room.h5"), "-o", str(out), "--voxel", "0.04", "--threads", "1"])
     assert res.exit_code == 0 and "exists" in res.output and out.stat().st_mtime_ns == stamp
+    res = runner.invoke(command, [str(tmp_path / "room.h5"), "-o", str(out), "--voxel", "0.05"])
+    assert res.exit_code == 1 and "other settings" in res.output and out.stat().st_mtime_ns == stamp
     res = runner.invoke(command, [str(tmp_path / "room.h5"), "-o", str(out), "--voxel", "0.04", "--overwrite"])
     assert res.exit_code == 0 and out.stat().st_mtime_ns != stamp
     res = runner.invoke(command, [str(tmp_path / "missing.h5"), "-o", str(tmp_path / "m.ply")])
@@ -311,6 +317,12 @@ def test_fuse_predictions_and_cnmnet_cli(tmp_path):
     assert res.exit_code == 0, res.output
     assert len(o3d.io.read_triangle_mesh(str(out)).triangles) > 500
     assert json.loads((tmp_path / "pred_mesh.ply.json").read_text())["weights"] == "mask"
+    # A checkpoint without a trained RefineNet writes an all-NaN occlusion map: only weights "none" fuse.
+    write_predictions(tmp_path / "unrefined.h5", half, "room", [np.full((60, 80), np.nan, np.float32)] * 6)
+    with pytest.raises(DatasetError, match="lacks"):
+        fuse_predictions(tmp_path / "unrefined.h5", shard_dir, FusionConfig(voxel_size=0.04), weights="prob")
+    assert fuse_predictions(tmp_path / "unrefined.h5", shard_dir, FusionConfig(voxel_size=0.04),
+                            weights="none").frames_fused == 6
     with h5py.File(tmp_path / "bad.h5", "w") as f:
         f["depth"] = np.zeros((1, 4, 4), np.float32)
     with pytest.raises(DatasetError, match="/ref missing"):
@@ -318,3 +330,20 @@ def test_fuse_predictions_and_cnmnet_cli(tmp_path):
     res = CliRunner().invoke(command, ["--pred", str(tmp_path / "bad.h5"), "--shards", str(shard_dir),
                                        "-o", str(tmp_path / "x.ply")])
     assert res.exit_code == 1 and "bad.h5" in res.output
+
+
+def test_fused_synthetic_sequence_lies_on_the_scene_mesh():
+    from cnmprep.synth import SynthConfig, generate_sequence
+
+    seq = generate_sequence(SynthConfig(seed=1, num_frames=12, width=240, height=180, noise=False))
+    volume = TsdfVolume(FusionConfig(voxel_size=0.01, with_color=False))
+    truth = []
+    for fr in seq.frames:
+        volume.integrate(fr.depth_gt, seq.K, fr.true_cam_to_world)
+        truth.append(world_points([{"depth": fr.depth_gt, "K": seq.K, "pose": fr.true_cam_to_world}]))
+    truth_points = np.concatenate(truth)
+    scene = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(seq.room.vertices.astype(np.float64)),
+                                      o3d.utility.Vector3iVector(seq.room.faces.astype(np.int32)))
+    result = chamfer_distance(volume.extract_mesh(), scene, truth_points, num_samples=100_000)
+    # Measured: 0.3 mm and 0.1 mm (exact depth, mostly planar scene).
+    assert result["accuracy"] < 0.002 and result["completeness"] < 0.003

@@ -239,3 +239,5 @@ def test_bad_options_raise_input_error():
         normals_from_depth(torch.ones(4, 5), K, adaptive=True, windows=(4, 9))
     with pytest.raises(InputError, match="depth: expected an"):
         estimate_normals(np.zeros((2, 3, 4)), K.numpy())
+    with pytest.raises(InputError, match="depth: expected a floating-point array in metres, got dtype uint16"):
+        estimate_normals(np.zeros((4, 5), np.uint16), K.numpy())

@@ -267,6 +267,7 @@ def test_manifest_merge_and_shard_is_done(tmp_path):
     entry = manifest_entry(path, "/data/a", {"every": 1})
     assert entry["frames"] == 3 and entry["invalid_poses"] == 1 and entry["bytes"] == path.stat().st_size
     assert entry["sha256"] == file_sha256(path) and entry["has_cnm"] is False
+    assert entry["mtime_ns"] == path.stat().st_mtime_ns
     write_manifest(tmp_path, {}, failures={"scan_b": "b: broken"})
     write_manifest(tmp_path, {"scan_a": entry})
     m = load_manifest(tmp_path)
@@ -274,6 +275,15 @@ def test_manifest_merge_and_shard_is_done(tmp_path):
     assert shard_is_done(tmp_path, "scan_a") and not shard_is_done(tmp_path, "scan_b")
     write_manifest(tmp_path, {"scan_b": entry | {"file": "scan_b.h5"}})
     assert load_manifest(tmp_path)["failures"] == {}
+    stat = path.stat()
+    data = bytearray(path.read_bytes())
+    at = data.find(b"/data/a") + 6
+    data[at] = ord("z")  # same size, still a readable shard, other checksum
+    path.write_bytes(bytes(data))
+    assert not shard_is_done(tmp_path, "scan_a")  # modified: the checksum is recomputed and differs
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    assert shard_is_done(tmp_path, "scan_a")  # same size and time as recorded: not re-read
+    assert not shard_is_done(tmp_path, "scan_a", checksum=True)
     with open(path, "ab") as fh:
         fh.write(b"x")
     assert not shard_is_done(tmp_path, "scan_a")

@@ -11,6 +11,7 @@ from cnmprep.splits import (
     Split,
     load_split,
     read_split_file,
+    restrict_split,
     seven_scenes_test_split,
 )
 from cnmprep.windows import FrameTable, WindowConfig, generate_windows
@@ -114,3 +115,14 @@ def test_cnmnet_training_list_reproduced_as_windows(reference_dir):
     assert got <= {(s, f) for s in first for f in split.frames[s]}
     for w in windows:
         np.testing.assert_array_equal(w.sources, np.stack([w.refs + 10, w.refs - 10], axis=1))
+
+
+def test_restrict_split():
+    every = restrict_split(load_split(None), ["b", "a", "b"])
+    assert every.name == "scans" and every.scans == ("b", "a")
+    seven = restrict_split(seven_scenes_test_split(), ["heads_seq-01", "heads_seq-02"])
+    assert seven.name == "7scenes-test" and seven.scans == ("heads_seq-01",) and seven.units == "position"
+    frames = restrict_split(Split(name="f", scans=("x", "y"), frames={"x": (10,), "y": (20,)}), ["y"])
+    assert frames.frames == {"y": (20,)}
+    with pytest.raises(InputError, match="at least one"):
+        restrict_split(every, [])

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+import cnmprep.synth.scene as scene_module
 from cnmprep.cli.synth import command as synth_command
 from cnmprep.datasets.imageio import resample_color_to_depth
 from cnmprep.errors import InputError
@@ -286,3 +287,12 @@ def test_colour_camera_sees_the_same_scene_as_the_depth_camera(exact_seq):
     warped = resample_color_to_depth(color_cam, exact_seq.K_color, exact_seq.K, (160, 120))
     diff = np.abs(warped.astype(int) - exact_seq.frames[5].color.astype(int))
     assert np.median(diff) <= 4 and np.mean(diff) < 8
+
+
+def test_rendering_in_bands_of_rows_gives_identical_images(exact_seq, monkeypatch):
+    pose = exact_seq.frames[2].true_cam_to_world
+    whole = exact_seq.room.render(pose, exact_seq.K, 160, 120)
+    monkeypatch.setattr(scene_module, "MAX_RAYS_PER_CAST", 160 * 7)  # 18 bands, the last one 1 row short
+    banded = exact_seq.room.render(pose, exact_seq.K, 160, 120)
+    for name in ("depth", "normal", "plane_id", "curved_mask", "surface_index", "color", "cos_incidence"):
+        np.testing.assert_array_equal(getattr(banded, name), getattr(whole, name))

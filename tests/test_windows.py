@@ -366,3 +366,8 @@ def test_cli_seven_scenes_protocol_and_scan_list(tmp_path):
     assert res.exit_code == 0, res.output
     assert [(w["scan"], w["ref"], w["split"]) for w in read_windows(tmp_path / "train.jsonl")] == [
         ("chess_seq-01", r, "train_scans") for r in (10, 15, 20, 25)]
+    res = CliRunner().invoke(command, [str(shards), "-o", str(tmp_path / "one.jsonl"), "--workers", "1",
+                                       "--scans", "chess_seq-03", "--stride", "10"])
+    assert res.exit_code == 0, res.output
+    assert [(w["scan"], w["ref"], w["split"]) for w in read_windows(tmp_path / "one.jsonl")] == [
+        ("chess_seq-03", r, "scans") for r in (10, 20)]

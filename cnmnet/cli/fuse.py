@@ -27,9 +27,10 @@ from cnmprep.fusion import WEIGHT_MODES, fuse_predictions, mesh_is_done, write_m
 @fusion_options
 @overwrite
 def command(pred: str, shards: str, output: str, scan: str | None, weights: str, prob_threshold: float,
-            voxel: float, trunc: float | None, depth_max: float, backend: str, overwrite: bool) -> None:
+            voxel: float, trunc: float | None, depth_max: float, backend: str, threads: int | None,
+            overwrite: bool) -> None:
     """Fuse predicted depth maps into a mesh, down-weighting pixels the model marks as occluded."""
-    config = make_config(voxel, trunc, depth_max, backend)
+    config = make_config(voxel, trunc, depth_max, backend, threads)
     if backend == "open3d" and weights == "prob":
         raise click.UsageError("--backend open3d takes only masks: use --weights mask or none, or --backend torch")
     out = Path(output)

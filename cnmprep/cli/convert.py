@@ -16,7 +16,8 @@ from pipelines.driver import run_shard_jobs
 
 
 def default_workers() -> int | None:
-    """One worker per core once the dask runner is installed, else in-process."""
+    """Default ``--workers`` of the shard-producing commands: None (one dask worker per core) once the dask
+    runner ``pipelines.cluster`` is installed, else 1 (in-process)."""
     return None if importlib.util.find_spec("pipelines.cluster") is not None else 1
 
 

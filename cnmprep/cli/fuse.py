@@ -12,7 +12,10 @@ from cnmprep.fusion import BACKENDS, FusionConfig, fuse_shard, mesh_is_done, wri
 
 
 def fusion_options(f):
-    """--voxel, --trunc, --depth-max, --backend: the TSDF settings shared by both fuse commands."""
+    """--voxel, --trunc, --depth-max, --backend, --threads: the TSDF settings shared by both fuse commands."""
+    f = click.option("--threads", type=click.IntRange(min=1), default=None,
+                     help="CPU threads of the torch integrator [default: torch's setting]; 1 is fastest on a "
+                          "busy machine.")(f)
     f = click.option("--backend", type=click.Choice(BACKENDS), default="torch", show_default=True,
                      help="Own torch integrator (per-pixel weights) or Open3D's (masks only).")(f)
     f = click.option("--depth-max", type=click.FloatRange(min=0, min_open=True), default=5.0, show_default=True,
@@ -24,10 +27,12 @@ def fusion_options(f):
     return f
 
 
-def make_config(voxel: float, trunc: float | None, depth_max: float, backend: str) -> FusionConfig:
+def make_config(voxel: float, trunc: float | None, depth_max: float, backend: str,
+                threads: int | None = None) -> FusionConfig:
     """The FusionConfig of the shared options; a bad combination is a usage error (exit 2)."""
     try:
-        return FusionConfig(voxel_size=voxel, trunc=trunc, depth_max=depth_max, backend=backend)
+        return FusionConfig(voxel_size=voxel, trunc=trunc, depth_max=depth_max, backend=backend,
+                            torch_threads=threads)
     except CnmprepError as exc:
         raise click.UsageError(str(exc)) from exc
 
@@ -40,9 +45,9 @@ def make_config(voxel: float, trunc: float | None, depth_max: float, backend: st
 @every
 @overwrite
 def command(shard: str, output: str, voxel: float, trunc: float | None, depth_max: float, backend: str,
-            every: int, overwrite: bool) -> None:
+            threads: int | None, every: int, overwrite: bool) -> None:
     """Fuse the ground-truth depth of SHARD into a mesh (TSDF), to check poses and depth by eye."""
-    config = make_config(voxel, trunc, depth_max, backend)
+    config = make_config(voxel, trunc, depth_max, backend, threads)
     out = Path(output)
     if out.suffix.lower() != ".ply":
         raise click.UsageError(f"-o must name a .ply file, got {output}")

@@ -20,6 +20,8 @@ from cnmprep.errors import DatasetError, InputError
               help="Reference in the middle (sources after and before it) or last (sources before it).")
 @click.option("--split", "split_spec", default=None, metavar="FILE|NAME",
               help="Scan list or 'scan frame' list file, or '7scenes-test' (the release's test protocol).")
+@click.option("--scans", "scan_names", multiple=True, metavar="NAME[,NAME...]",
+              help="Only these scans (repeatable or comma-separated); combines with --split.")
 @click.option("--stride", type=click.IntRange(min=1), default=None,
               help="Reference candidates: frame ids divisible by S [default: 1; 3 for 7scenes-test].")
 @click.option("--min-valid-depth", type=click.FloatRange(0.0, 1.0), default=0.0, show_default=True,
@@ -30,10 +32,10 @@ from cnmprep.errors import DatasetError, InputError
               help="Drop windows with a source farther than this pose distance from the reference.")
 @options.overwrite
 @options.pipeline_options
-def command(shard_dir, output, interval, views, reference, split_spec, stride, min_valid_depth, min_motion,
-            max_motion, overwrite, workers, scheduler) -> None:
+def command(shard_dir, output, interval, views, reference, split_spec, scan_names, stride, min_valid_depth,
+            min_motion, max_motion, overwrite, workers, scheduler) -> None:
     """Write the frame windows of the shards in SHARD_DIR (one JSON object per line)."""
-    from cnmprep.splits import load_split
+    from cnmprep.splits import load_split, restrict_split
     from cnmprep.windows import WindowConfig, make_windows
 
     try:
@@ -42,6 +44,12 @@ def command(shard_dir, output, interval, views, reference, split_spec, stride, m
         raise click.BadParameter(str(exc), param_hint="--split") from None
     except DatasetError as exc:
         raise click.ClickException(str(exc)) from None
+    if scan_names:
+        names = [n for item in scan_names for n in item.split(",") if n]
+        try:
+            split = restrict_split(split, names)
+        except InputError as exc:
+            raise click.BadParameter(str(exc), param_hint="--scans") from None
     try:
         config = WindowConfig(interval=interval, views=int(views), reference=reference, stride=stride,
                               min_valid_depth=min_valid_depth, min_motion=min_motion, max_motion=max_motion)

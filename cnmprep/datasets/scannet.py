@@ -254,18 +254,15 @@ class ScanNetReader(ScanReader):
     """One ScanNet scan: a ``.sens`` file (or a folder holding ``<scan>.sens``), or an export folder with
     ``color/N.jpg``, ``depth/N.png`` (uint16 mm), ``pose/N.txt`` and ``intrinsic/``.
 
-    Frames keep the colour camera's size and ``K_color``; ``K_depth`` is the depth camera's.
+    A folder holding both reads its ``.sens``. Frames keep the colour camera's size and ``K_color``;
+    ``K_depth`` is the depth camera's; frame ids are the frame's index in the ``.sens`` (the export's N).
     """
 
     dataset = "scannet"
 
     def __init__(self, path: str | Path) -> None:
         super().__init__(path)
-        if self.path.is_dir():
-            sens = _sens_in_folder(self.path)
-            self.sens_path = sens
-        else:
-            self.sens_path = self.path
+        self.sens_path = _sens_in_folder(self.path) if self.path.is_dir() else self.path
         self._export_ids: list[int] | None = None
         self._num_frames: int | None = None
 

@@ -1,12 +1,22 @@
 """Surface normals from a depth map: masked least-squares plane fits over image windows, in torch.
 
 One implementation serves the ground truth (no gradients, adaptive window) and the training loss (with
-gradients, fixed window). The window sums of the 10 validity-weighted moments (1, x, y, z, xx, xy, xz,
-yy, yz, zz) come from integral images (cumulative sums), so the cost per pixel does not depend on the
-window size and one integral image serves every window size and offset. The plane of a window is the
-smallest-eigenvalue eigenvector of the centred covariance ``E[X X^T] - mu mu^T`` (float64 moments),
-found in closed form by inverse iteration with the adjugate matrix (no batched LAPACK call, smooth
-gradients). Normals are oriented to face the camera (``n . X < 0`` for the pixel's own point).
+gradients, fixed window). Window sums come from float64 integral images (cumulative sums) or, for
+windows with invalid or gated neighbours, from the neighbours themselves; never from an unfolded copy.
+
+* Fixed window, default ``fit="inverse_depth"``: on a plane the inverse depth ``1/z`` is affine in the
+  pixel coordinates, so the plane is a 3-parameter linear regression of ``1/z`` on ``(u, v)``. Under the
+  Kinect noise model (``sigma_z = sigma0 z^2``) the noise of ``1/z`` is the constant ``sigma0``: this is
+  the maximum-likelihood fit. A window whose pixels are all valid needs only the box sums of ``1/z``,
+  ``u/z`` and ``v/z``.
+* ``fit="release"``: the release's ``n . X = 1`` least squares (identical values to
+  :func:`normals_unfold_reference`); ``fit="ray"``: ``n ~ C^-1 mu`` from the centred covariance C of the
+  points (ML for noise along the ray); ``fit="pca"``: total least squares, the smallest-eigenvalue
+  eigenvector of C by closed-form inverse iteration with the adjugate (no batched LAPACK call).
+* Adaptive window: per pixel among several sizes and offsets, from the 10 point moments
+  (1, x, y, z, xx, xy, xz, yy, yz, zz), using the noise model and the fit residual.
+
+Normals are oriented to face the camera (``n . X < 0`` for the pixel's own point).
 
 Conventions (:mod:`cnmprep.geometry.camera`): camera x right, y down, z forward; pixel centres at integer
 coordinates; depth in metres with 0 = invalid; undefined normals are (0, 0, 0) with ``valid = False``.
@@ -56,8 +66,7 @@ def _check_inputs(depth: Tensor, K: Tensor, window: int) -> tuple[Tensor, Tensor
         K = K[None].expand(b, 3, 3)
     if tuple(K.shape) != (b, 3, 3):
         raise InputError(f"K: expected shape (3, 3) or ({b}, 3, 3), got {tuple(K.shape)}")
-    if not K.dtype.is_floating_point:
-        K = K.to(torch.float64)
+    K = K.to(device=depth.device, dtype=K.dtype if K.dtype.is_floating_point else torch.float64)
     if not bool(torch.isfinite(K).all()):
         raise InputError("K: expected finite intrinsics, got NaN or infinite values")
     if bool((K[:, 0, 0] <= 0).any()) or bool((K[:, 1, 1] <= 0).any()):
@@ -207,6 +216,11 @@ def _valid_depth(depth: Tensor, min_depth: float, max_depth: float) -> Tensor:
     return torch.isfinite(depth) & (depth > min_depth) & (depth < max_depth)
 
 
+def _take(flat: Tensor, index: Tensor) -> Tensor:
+    """``flat[index]`` for a 1-D tensor (index_select is several times faster than advanced indexing)."""
+    return flat.index_select(0, index.reshape(-1)).view(index.shape)
+
+
 # ------------------------------------------------------------------------------------ depth-edge gate
 def _gate_threshold(z_centre: Tensor, offset_px: Tensor | float, edge_threshold: float, noise_sigma0: float) -> Tensor:
     """Largest |z_nb - z_centre| (metres) that still counts a neighbour ``offset_px`` pixels away (Chebyshev)."""
@@ -235,7 +249,7 @@ def _gated_sums(z: Tensor, ru: Tensor, rv: Tensor, valid: Tensor, size: int, pix
         px = pixels[start:start + chunk]
         centre = px[:, 0] * hp * wp + (px[:, 1] + r) * wp + (px[:, 2] + r)
         idx = centre[:, None] + offsets[None, :]
-        z_nb, v_nb, ru_nb, rv_nb = (t[idx] for t in flat)
+        z_nb, v_nb, ru_nb, rv_nb = (_take(t, idx) for t in flat)
         z_c = flat[0][centre][:, None]
         gate = (z_nb - z_c).abs() <= _gate_threshold(z_c, distance[None, :], edge_threshold, noise_sigma0)
         wgt = v_nb * gate.to(z.dtype)
@@ -258,8 +272,8 @@ def _needs_gate(z: Tensor, valid: Tensor, size: int, edge_threshold: float, nois
 
 # --------------------------------------------------------------------- inverse-depth plane regression
 def _regression_normals(alpha: Tensor, beta: Tensor, gamma: Tensor, fx: Tensor, fy: Tensor, cx: Tensor, cy: Tensor,
-                        u_c: Tensor, v_c: Tensor) -> Tensor:
-    """Unit normals (..., 3) facing the camera of ``1/z = alpha (u - u_c) + beta (v - v_c) + gamma``.
+                        u_c: Tensor, v_c: Tensor, dim: int) -> Tensor:
+    """Unit normals facing the camera of ``1/z = alpha (u - u_c) + beta (v - v_c) + gamma``, stacked on ``dim``.
 
     On a plane ``n . X = d`` the inverse depth is affine in the pixel coordinates:
     ``1/z = (n_x (u - cx)/fx + n_y (v - cy)/fy + n_z) / d``, so ``n / d = (alpha fx, beta fy,
@@ -269,12 +283,12 @@ def _regression_normals(alpha: Tensor, beta: Tensor, gamma: Tensor, fx: Tensor, 
     vz = gamma + alpha * (cx - u_c) + beta * (cy - v_c)
     norm_sq = vx * vx + vy * vy + vz * vz
     inv = torch.rsqrt(torch.where(norm_sq > 0, norm_sq, torch.ones_like(norm_sq)))
-    return torch.stack([-vx * inv, -vy * inv, -vz * inv], dim=-1)
+    return torch.stack([-vx * inv, -vy * inv, -vz * inv], dim=dim)
 
 
 def _neighbourhood_regression(rho: Tensor, z: Tensor, valid: Tensor, size: int, pixels: Tensor,
                               edge_threshold: float | None, noise_sigma0: float, min_points: int,
-                              chunk: int = 16384) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+                              chunk: int = 8192) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Masked (and optionally gated) inverse-depth regression over the window of each listed pixel.
 
     Args:
@@ -300,12 +314,13 @@ def _neighbourhood_regression(rho: Tensor, z: Tensor, valid: Tensor, size: int, 
         px = pixels[start:start + chunk]
         centre = px[:, 0] * hp * wp + (px[:, 1] + r) * wp + (px[:, 2] + r)
         index = centre[:, None] + offsets[None, :]
-        weight = flat_valid[index]
+        weight = _take(flat_valid, index)
         if edge_threshold is not None:
             z_c = flat_z[centre][:, None]
-            gate = (flat_z[index] - z_c).abs() <= _gate_threshold(z_c, distance[None, :], edge_threshold, noise_sigma0)
+            tau = _gate_threshold(z_c, distance[None, :], edge_threshold, noise_sigma0)
+            gate = (_take(flat_z, index) - z_c).abs() <= tau
             weight = weight * gate.to(rho.dtype)
-        wr = weight * flat_rho[index]
+        wr = weight * _take(flat_rho, index)
         s0, su, sv = weight.sum(1), weight @ du, weight @ dv
         suu, suv, svv = weight @ (du * du), weight @ (du * dv), weight @ (dv * dv)
         sr, sur, svr = wr.sum(1), wr @ du, wr @ dv
@@ -352,7 +367,7 @@ def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: flo
     alpha = (sums[:, 2] - (u - u0) * sums[:, 1]) / second
     beta = (sums[:, 3] - (v - v0)[:, None] * sums[:, 1]) / second
     gamma = sums[:, 1] / (window * window)
-    normals = _regression_normals(alpha, beta, gamma, fx, fy, cx, cy, u, v[:, None])  # (B, H, W, 3)
+    normals = _regression_normals(alpha, beta, gamma, fx, fy, cx, cy, u, v[:, None], dim=1)  # (B, 3, H, W)
     ok = full
     partial = (valid & ~full).nonzero()
     if partial.shape[0]:
@@ -361,11 +376,11 @@ def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: flo
         bi, vi, ui = partial.unbind(1)
         kp = K.to(z)[bi]
         fitted = _regression_normals(pa, pb, pg, kp[:, 0, 0], kp[:, 1, 1], kp[:, 0, 2], kp[:, 1, 2],
-                                     ui.to(z.dtype), vi.to(z.dtype))
-        normals = normals.index_put((bi, vi, ui), fitted)
+                                     ui.to(z.dtype), vi.to(z.dtype), dim=1)
+        channel = torch.arange(3, device=z.device)
+        normals = normals.index_put((bi[:, None], channel[None, :], vi[:, None], ui[:, None]), fitted)
         ok = ok.index_put((bi, vi, ui), pok)
-    normals = torch.where(ok[..., None], normals, torch.zeros_like(normals))
-    return normals.permute(0, 3, 1, 2), ok
+    return normals * ok[:, None].to(normals.dtype), ok
 
 
 # ------------------------------------------------------------------------------------------ public API
@@ -393,12 +408,14 @@ def normals_from_depth(depth: Tensor, K: Tensor, window: int = 9, *, adaptive: b
             ``|z_nb - z| <= edge_threshold * d * z + 3 sqrt(2) sigma(z)``. None = no gate (the release's fit,
             fastest; the training loss uses it). The adaptive fallback uses 0.01 when None.
         noise_sigma0: depth noise coefficient (metres per metre squared).
-        fit: ``"ray"`` (default: the maximum-likelihood plane under depth noise along the viewing ray,
-            ``n ~ C^-1 mu`` with C the centred covariance and mu the mean point), ``"pca"`` (total least
-            squares: smallest-eigenvalue eigenvector of C; assumes isotropic noise, about twice the error
-            on sensor depth), or ``"release"`` (the release's algebraic fit ``n . X = 1`` including its
-            identity substitution where ``det(A^T A) < 1e-5``: the values of
-            :func:`normals_unfold_reference` at a fraction of the cost).
+        fit: ``"inverse_depth"`` (default: least squares on ``1/z`` as an affine function of the pixel
+            coordinates, maximum likelihood under ``sigma_z ~ z^2`` noise), ``"ray"`` (``n ~ C^-1 mu`` with
+            C the centred covariance and mu the mean point: maximum likelihood for noise along the ray),
+            ``"pca"`` (total least squares, the smallest-eigenvalue eigenvector of C: it assumes isotropic
+            noise and has about twice the error on sensor depth), or ``"release"`` (the release's
+            algebraic fit ``n . X = 1`` including its identity substitution where ``det(A^T A) < 1e-5``:
+            the values of :func:`normals_unfold_reference` at a fraction of the cost). The adaptive
+            estimator fits in camera space: ``"inverse_depth"`` means ``"ray"`` there.
         min_points: fewest valid points a window needs.
         windows: odd window sizes of the adaptive estimator.
         residual_factor: how many times the expected noise variance a window's residual may reach.
@@ -546,8 +563,8 @@ def _adaptive_normals(depth: Tensor, K: Tensor, sizes: list[int], min_depth: flo
     def window_sums(index: Tensor, size: int, oy: int, ox: int) -> Tensor:
         r = size // 2
         corner = base[index] + (oy - r) * row + (ox - r)
-        return (table[corner + size * row + size] - table[corner + size]
-                - table[corner + size * row] + table[corner])
+        return (table.index_select(0, corner + size * row + size) - table.index_select(0, corner + size)
+                - table.index_select(0, corner + size * row) + table.index_select(0, corner))
 
     out = torch.zeros((num, 3), dtype=torch.float64, device=z.device)
     decided = torch.zeros(num, dtype=torch.bool, device=z.device)
@@ -615,8 +632,8 @@ def estimate_normals(depth: np.ndarray, K: np.ndarray, **kwargs) -> tuple[np.nda
     """
     if not isinstance(depth, np.ndarray) or depth.ndim != 2:
         raise InputError(f"depth: expected an (H, W) numpy array, got {getattr(depth, 'shape', type(depth).__name__)}")
-    if depth.dtype.kind not in "fiu":
-        raise InputError(f"depth: expected a numeric array, got dtype {depth.dtype}")
+    if depth.dtype.kind != "f":
+        raise InputError(f"depth: expected a floating-point array in metres, got dtype {depth.dtype}")
     K = np.asarray(K)
     if K.shape != (3, 3):
         raise InputError(f"K: expected shape (3, 3), got {K.shape}")

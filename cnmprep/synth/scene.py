@@ -21,6 +21,7 @@ PLANE_KINDS = ("wall", "floor", "ceiling", "box", "panel")
 TEXTURE_TEXELS = 1024
 TEXTURE_LEVELS = 7  # mip levels, so distant or low-resolution views are not aliased
 TEXEL_SIZE_M = 0.004  # the texture tile spans 4.1 m before it repeats
+MAX_RAYS_PER_CAST = 320 * 1024  # larger images are rendered in bands of rows (640 x 480 is one band)
 
 
 @dataclass(frozen=True)
@@ -308,6 +309,16 @@ class Room:
             raise InputError("cam_to_world: expected a finite pose to render, got non-finite values")
         if width <= 0 or height <= 0:
             raise InputError(f"image size must be positive, got {width}x{height}")
+        rows_per_chunk = max(1, MAX_RAYS_PER_CAST // width)
+        if height > rows_per_chunk:  # bound the working memory: render bands of rows (identical results)
+            parts = []
+            for top in range(0, height, rows_per_chunk):
+                K_band = np.array(K, dtype=np.float64)
+                K_band[1, 2] -= top
+                parts.append(self.render(cam_to_world, K_band, width, min(rows_per_chunk, height - top), with_color))
+            return RenderResult(**{name: None if getattr(parts[0], name) is None else
+                                   np.concatenate([getattr(p, name) for p in parts])
+                                   for name in RenderResult.__dataclass_fields__})
         rot, origin = np.asarray(cam_to_world[:3, :3], np.float64), np.asarray(cam_to_world[:3, 3], np.float64)
         xn, yn, inv_len = self._normalised_grid(K, width, height)
         # Camera-frame ray directions are (xn, yn, 1): the ray parameter t is the z depth.
@@ -389,7 +400,7 @@ class Room:
                                            borderMode=cv2.BORDER_WRAP)
             return sampled[level]
 
-        for level in np.unique(lower):
+        for level in np.flatnonzero(np.bincount(lower.ravel(), minlength=TEXTURE_LEVELS)):
             sel = lower == level
             here, there = level_image(int(level)), level_image(min(int(level) + 1, TEXTURE_LEVELS - 1))
             out[sel] = here[sel] + (there[sel] - here[sel]) * frac[sel]

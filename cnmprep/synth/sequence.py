@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, field
 import cv2
 import numpy as np
 
-from cnmprep.errors import InputError
+from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.camera import intrinsics_matrix, invalid_pose, scale_intrinsics
 from cnmprep.synth.scene import GTPlane, RenderResult, Room
 
@@ -191,10 +191,13 @@ def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarra
 def trajectory(room_size: np.ndarray, num_frames: int, seed: int, step_scale: float = 1.0) -> np.ndarray:
     """(N, 4, 4) float64 smooth handheld-like camera-to-world poses inside the room, looking outwards.
 
-    The camera wanders in the central part of the floor plan at 1.25-1.6 m height while panning slowly
+    The camera wanders in the central part of the floor plan at 1.3-1.55 m height while panning slowly
     (about 1 degree per frame) with a slight downward pitch and a small roll; 10 frames apart it moves
     typically 0.1-0.3 m, like ScanNet's handheld captures.
     """
+    check_array("room_size", np.asarray(room_size), shape=(3,), dtype_kind="fiu")
+    if num_frames < 1:
+        raise InputError(f"num_frames must be >= 1, got {num_frames}")
     rng = np.random.default_rng([int(seed), 91])
     lx, ly, _ = room_size
     centre = np.array([lx / 2, ly / 2])
@@ -222,6 +225,8 @@ def kinect_depth(depth_gt: np.ndarray, cos_incidence: np.ndarray, config: SynthC
     """(H, W) float32 noisy sensor depth from exact depth: Gaussian axial noise of sigma
     ``coeff * z^2``, blob holes covering ``hole_fraction`` of the image, grazing-angle dropouts, 0 = invalid.
     """
+    check_array("depth_gt", depth_gt, ndim=2, dtype_kind="f")
+    check_array("cos_incidence", cos_incidence, shape=depth_gt.shape, dtype_kind="f")
     h, w = depth_gt.shape
     sigma = np.float32(config.depth_noise_coeff) * depth_gt * depth_gt
     depth = depth_gt + rng.standard_normal((h, w), dtype=np.float32) * sigma

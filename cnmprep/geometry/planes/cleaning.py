@@ -27,7 +27,8 @@ from cnmprep.geometry.planes.core import (
 
 DEBUG_CURVATURE = False
 CURVATURE_SAMPLE = 2000  # points per region used by the quadric test (plenty for its significance)
-FIT_STEP = 2  # plane fits, merging and residuals use every 2nd pixel in each direction
+LABEL_STEP = 2  # labelling runs on every 2nd pixel; full-resolution pixels are decided at region boundaries
+FIT_STEP = 1  # plane fits, merging and residuals use every pixel of that grid
 MIXED_CHUNK = 65536
 
 
@@ -62,13 +63,16 @@ def adjacent_pairs(labels: np.ndarray, num_labels: int, reach: int) -> np.ndarra
     return np.stack([unique // base, unique % base], axis=1)
 
 
-def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, config: PlaneConfig) -> bool:
+def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, config: PlaneConfig,
+              local_normals: np.ndarray | None = None) -> bool:
     """True when a quadric explains the region's residuals significantly better than its plane.
 
     Fits ``r = a u^2 + b uv + c v^2 + e u + f v + g`` by weighted least squares to the signed
     point-to-plane distances ``r`` over in-plane coordinates ``(u, v)`` (metres). Curved when the
-    largest principal curvature ``max |eig([[2a, b], [b, 2c]])|`` exceeds ``max_curvature`` (1/m) and
-    the Wald statistic of ``(a, b, c)`` exceeds ``curvature_wald``.
+    largest principal curvature ``max |eig([[2a, b], [b, 2c]])|`` exceeds ``max_curvature`` (1/m), the
+    Wald statistic of ``(a, b, c)`` exceeds ``curvature_wald`` and the bending they describe, RMS over
+    the region in units of the noise ``sigma_eff`` (less its expected value on pure noise), exceeds
+    ``curvature_min_bending``.
 
     Args:
         points: (N, 3) float camera-frame metres; weights: (N,) inverse noise variances; normal: (3,) unit.
@@ -78,6 +82,7 @@ def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, confi
     if len(points) > CURVATURE_SAMPLE:
         stride = -(-len(points) // CURVATURE_SAMPLE)
         points, weights = points[::stride], weights[::stride]
+        local_normals = None if local_normals is None else local_normals[::stride]
     pts = np.asarray(points, dtype=np.float64)
     centred = pts - pts.mean(axis=0)
     helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
@@ -103,9 +108,35 @@ def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, confi
         return False
     hessian = np.array([[2 * quad[0], quad[1]], [quad[1], 2 * quad[2]]])
     curvature = float(np.max(np.abs(np.linalg.eigvalsh(hessian))))
+    # the bending the quadric explains, RMS in units of the noise (design rows carry 1 / sigma_eff),
+    # less what fitting 3 terms to pure noise explains on average (3 s^2 / N)
+    bending = design[:, :3] @ quad
+    explained = float(np.mean((bending - bending.mean()) ** 2)) - 3 * s2 / len(pts)
+    bending_rms = float(np.sqrt(max(explained, 0.0)))
+    normal_turn, normal_curvature = 0.0, 0.0
+    if local_normals is not None:
+        normal_curvature, normal_turn = normal_gradient(u, v, local_normals @ e1, local_normals @ e2)
     if DEBUG_CURVATURE:
-        print(f"curv N={len(pts)} kappa={curvature:.3f} wald={wald:.1f}")
-    return curvature > config.max_curvature and wald > config.curvature_wald
+        print(f"curv N={len(pts)} kappa={curvature:.3f} wald={wald:.1f} bending={bending_rms:.3f} "
+              f"normal kappa={normal_curvature:.2f} turn={np.degrees(normal_turn):.1f}")
+    if normal_curvature > config.max_curvature and normal_turn > np.deg2rad(config.curvature_min_turn_deg):
+        return True
+    return (curvature > config.max_curvature and wald > config.curvature_wald
+            and bending_rms > config.curvature_min_bending)
+
+
+def normal_gradient(u: np.ndarray, v: np.ndarray, nu: np.ndarray, nv: np.ndarray) -> tuple[float, float]:
+    """How the local normals turn across a region: least-squares fit of their in-plane components
+    ``(nu, nv) = A (u, v) + c`` over in-plane coordinates (metres). Returns ``(largest |eigenvalue| of
+    the symmetric part of A (1/m, the curvature the normals imply), RMS of the fitted turn A (u, v) over
+    the region (radians))``."""
+    design = np.stack([u, v, np.ones_like(u)], axis=1)
+    coef, *_ = np.linalg.lstsq(design, np.stack([nu, nv], axis=1), rcond=None)
+    a = coef[:2].T
+    curvature = float(np.max(np.abs(np.linalg.eigvalsh(0.5 * (a + a.T)))))
+    turn = design[:, :2] @ coef[:2]
+    turn -= turn.mean(axis=0)
+    return curvature, float(np.sqrt(np.mean((turn ** 2).sum(axis=1))))
 
 
 def nearest_plane(points: np.ndarray, normals: np.ndarray, thresh: np.ndarray, planes: np.ndarray,
@@ -137,8 +168,8 @@ def nearest_plane(points: np.ndarray, normals: np.ndarray, thresh: np.ndarray, p
     return chosen
 
 
-def assign_pixels(frame: Frame, planes: np.ndarray, coarse: np.ndarray, step: int, cos_max_angle: float
-                  ) -> np.ndarray:
+def assign_pixels(frame: Frame, planes: np.ndarray, coarse: np.ndarray, step: int, cos_max_angle: float,
+                  spacing: int = 1) -> np.ndarray:
     """Per-pixel labels from candidate planes, guided by a coarse labelling.
 
     A pixel is an inlier of a plane when its point-to-plane distance is within its threshold and its
@@ -150,14 +181,15 @@ def assign_pixels(frame: Frame, planes: np.ndarray, coarse: np.ndarray, step: in
         frame: prepared inputs; planes: (C, 4) plane rows.
         coarse: (Hc, Wc) int32 coarse labels, cell (i, j) covering pixels [i*step, (i+1)*step) x
             [j*step, (j+1)*step): 1..C = that candidate, 0 = no plane, -1 = unknown.
-        step: coarse cell size in pixels; cos_max_angle: cosine of the normal-consistency angle.
+        step: coarse cell size in full-resolution pixels; cos_max_angle: cosine of the normal angle.
+        spacing: pixel (r, c) of ``frame`` is full-resolution pixel (r * spacing, c * spacing).
     Returns:
         (H, W) int32 labels, 0 = no plane, else 1 + index into ``planes``.
     """
     h, w = frame.shape
     if len(planes) == 0:
         return np.zeros((h, w), dtype=np.int32)
-    gh, gw = -(-h // step), -(-w // step)
+    gh, gw = -(-h * spacing // step), -(-w * spacing // step)
     padded = np.full((gh, gw), -1, dtype=np.int32)
     padded[: coarse.shape[0], : coarse.shape[1]] = coarse[:gh, :gw]
     kernel = np.ones((3, 3), np.uint8)
@@ -165,7 +197,9 @@ def assign_pixels(frame: Frame, planes: np.ndarray, coarse: np.ndarray, step: in
     lo = cv2.erode(as_float, kernel, borderType=cv2.BORDER_REPLICATE)
     hi = cv2.dilate(as_float, kernel, borderType=cv2.BORDER_REPLICATE)
     uniform = np.where(lo == hi, padded, -1)
-    fine = np.repeat(np.repeat(uniform, step, axis=0), step, axis=1)[:h, :w].ravel()
+    rows = np.minimum(np.arange(h) * spacing // step, gh - 1)
+    cols = np.minimum(np.arange(w) * spacing // step, gw - 1)
+    fine = uniform[rows[:, None], cols[None, :]].ravel()
     usable = frame.usable.ravel()
     xyz = frame.xyz.reshape(3, -1)
     nrm = frame.nrm.reshape(3, -1)
@@ -191,10 +225,12 @@ def assign_pixels(frame: Frame, planes: np.ndarray, coarse: np.ndarray, step: in
 
 @dataclass
 class FitSample:
-    """Every FIT_STEP-th pixel of the frame (internal): points (N, 3) float64, weights (N,) float64
+    """Every FIT_STEP-th pixel of the frame (internal): points (N, 3) float64, local normals (N, 3)
+    float64 (0 where undefined), weights (N,) float64
     (1 / sigma_eff^2, sigma_eff = threshold / inlier_sigmas), usable (N,) bool; ``shape`` of the grid."""
 
     points: np.ndarray
+    normals: np.ndarray
     weights: np.ndarray
     usable: np.ndarray
     shape: tuple[int, int]
@@ -204,8 +240,10 @@ class FitSample:
         xyz = frame.xyz[:, ::FIT_STEP, ::FIT_STEP]
         thresh = frame.thresh[::FIT_STEP, ::FIT_STEP].astype(np.float64).ravel()
         sigma_eff = np.maximum(thresh / config.inlier_sigmas, 1e-6)
-        return cls(points=xyz.reshape(3, -1).T.astype(np.float64), weights=1.0 / sigma_eff ** 2,
-                   usable=frame.usable[::FIT_STEP, ::FIT_STEP].ravel(), shape=xyz.shape[1:])
+        return cls(points=xyz.reshape(3, -1).T.astype(np.float64),
+                   normals=frame.nrm[:, ::FIT_STEP, ::FIT_STEP].reshape(3, -1).T.astype(np.float64),
+                   weights=1.0 / sigma_eff ** 2, usable=frame.usable[::FIT_STEP, ::FIT_STEP].ravel(),
+                   shape=xyz.shape[1:])
 
 
 @dataclass
@@ -245,7 +283,9 @@ def merge_coplanar(pieces: Pieces, frame: Frame, config: PlaneConfig) -> tuple[P
     num = pieces.num
     if num < 2:
         return pieces, 0
-    pairs = adjacent_pairs(pieces.labels, num, reach=max(1, round(3 * frame.length_scale)))
+    # adjacency on the fit grid (every 2nd pixel): pieces closer than ~3 px at 640x480 touch
+    pairs = adjacent_pairs(pieces.labels[::FIT_STEP, ::FIT_STEP], num,
+                           reach=max(1, round(3 * frame.length_scale / FIT_STEP)))
     if len(pairs) == 0:
         return pieces, 0
     count, wsum, first, second = pieces.count, pieces.wsum, pieces.first, pieces.second
@@ -309,11 +349,9 @@ def fill_enclosed(labels: np.ndarray, depth_valid: np.ndarray, small: int) -> np
                           (comp[:-1, :], labels[1:, :]), (comp[1:, :], labels[:-1, :])):
         touch = (a_comp > 0) & (b_lab > 0)
         codes.append(a_comp[touch].astype(np.int64) * base + b_lab[touch])
-    pairs = np.unique(np.concatenate(codes))
-    pair_comp, pair_label = pairs // base, pairs % base
-    neighbours = np.bincount(pair_comp, minlength=count)
-    enclosing = np.zeros(count, dtype=np.int32)
-    enclosing[pair_comp] = pair_label
+    touching = np.bincount(np.concatenate(codes), minlength=count * base).reshape(count, base) > 0
+    neighbours = touching.sum(axis=1)
+    enclosing = np.argmax(touching, axis=1).astype(np.int32)
     left, top = comp_stats[:, cv2.CC_STAT_LEFT], comp_stats[:, cv2.CC_STAT_TOP]
     right, bottom = left + comp_stats[:, cv2.CC_STAT_WIDTH], top + comp_stats[:, cv2.CC_STAT_HEIGHT]
     inside = (left > 0) & (top > 0) & (right < w) & (bottom < h)
@@ -331,30 +369,87 @@ def finalize(frame: Frame, candidates: np.ndarray, coarse: np.ndarray, step: int
              stats: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Turn candidate planes into the final labels, parameters and residuals.
 
-    Steps: per-pixel assignment (:func:`assign_pixels`), 8-connected components, merging of adjacent
-    coplanar pieces, hole filling, PlaneRCNN's cleaning, rejection of curved regions, the ``max_planes``
-    largest numbered by decreasing area, and a weighted least-squares fit per plane.
+    On every ``LABEL_STEP``-th pixel: per-pixel assignment (:func:`assign_pixels`), 8-connected
+    components, merging of adjacent coplanar pieces, hole filling, PlaneRCNN's cleaning, rejection of
+    curved regions, the ``max_planes`` largest and a weighted least-squares fit per plane. Then at full
+    resolution: pixels inside a region take its label, pixels at region boundaries are decided by
+    :func:`refine_boundaries`; planes are numbered by decreasing full-resolution area.
 
     Args:
         frame: prepared inputs; candidates: (C, 4) plane rows; coarse, step: see :func:`assign_pixels`.
         stats: updated in place (``num_candidates``, ``num_merged``, ``num_cleaned``, ``num_curved``).
     Returns:
         ``labels (H, W) int32 1..P by decreasing area, params (P, 4) float64, residuals (P,) float64``
-        (mean absolute distance over the plane's inliers on the every-2nd-pixel fit grid, metres).
+        (mean absolute distance over the plane's inliers on the every-2nd-pixel grid, metres).
     """
+    low = frame.subsampled(LABEL_STEP)
     cos_normal = np.float32(np.cos(np.deg2rad(config.assign_angle_deg)))
-    labels = assign_pixels(frame, candidates, coarse, step, cos_normal)
+    labels = assign_pixels(low, candidates, coarse, step, cos_normal, spacing=LABEL_STEP)
     stats["num_candidates"] = len(candidates)
-    min_area = config.min_area_px * frame.area_scale
-    labels, _, boxes = split_components(labels, len(candidates), min_pixels=max(8, int(0.05 * min_area)))
-    sample = FitSample.of(frame, config)
-    pieces, stats["num_merged"] = merge_coplanar(Pieces.of(labels, boxes, sample), frame, config)
+    min_area = config.min_area_px * low.area_scale
+    labels, _, boxes = split_components(labels, len(candidates), min_pixels=max(4, int(0.05 * min_area)))
+    sample = FitSample.of(low, config)
+    pieces, stats["num_merged"] = merge_coplanar(Pieces.of(labels, boxes, sample), low, config)
     inlier_sub = pieces.labels[::FIT_STEP, ::FIT_STEP].ravel()
     filled = pieces.labels
     if config.fill_holes_px > 0:
-        side = 2 * config.fill_holes_px * frame.length_scale + 1
-        filled = fill_enclosed(pieces.labels, frame.depth_valid, small=int(side * side))
-    return clean_and_fit(filled, inlier_sub, pieces, sample, frame, config, stats)
+        side = 2 * config.fill_holes_px * low.length_scale + 1
+        filled = fill_enclosed(pieces.labels, low.depth_valid, small=int(side * side))
+    low_labels, params, residuals = clean_and_fit(filled, inlier_sub, pieces, sample, low, config, stats)
+    full = refine_boundaries(frame, low_labels, params, cos_normal)
+    area = np.bincount(full.ravel(), minlength=len(params) + 1)[1:]
+    order = np.argsort(-area, kind="stable")
+    lut = np.zeros(len(params) + 1, dtype=np.int32)
+    lut[order + 1] = np.arange(1, len(params) + 1, dtype=np.int32)
+    return lut[full], params[order], residuals[order]
+
+
+def refine_boundaries(frame: Frame, low_labels: np.ndarray, params: np.ndarray, cos_max_angle: float
+                      ) -> np.ndarray:
+    """Full-resolution labels from labels on every ``LABEL_STEP``-th pixel.
+
+    A pixel whose 3 x 3 neighbourhood on the coarse grid holds one label takes it. Any other pixel with
+    valid depth and normal takes the nearer (in units of its threshold) of the two plane labels of that
+    neighbourhood (smallest and largest) it is an inlier of (distance and ``cos_max_angle``), else 0;
+    unusable boundary pixels keep the coarse label.
+
+    Args:
+        frame: full-resolution inputs; low_labels: (ceil(H/2), ceil(W/2)) int32; params: (P, 4) plane rows.
+    Returns:
+        (H, W) int32 labels.
+    """
+    h, w = frame.shape
+    as_float = low_labels.astype(np.float32)
+    kernel = np.ones((3, 3), np.uint8)
+    hi = cv2.dilate(as_float, kernel, borderType=cv2.BORDER_REPLICATE)
+    lo_nonzero = cv2.erode(np.where(low_labels > 0, as_float, np.float32(len(params) + 1)), kernel,
+                           borderType=cv2.BORDER_REPLICATE)
+    lo_any = cv2.erode(as_float, kernel, borderType=cv2.BORDER_REPLICATE)
+
+    def up(image: np.ndarray) -> np.ndarray:
+        return np.repeat(np.repeat(image, LABEL_STEP, axis=0), LABEL_STEP, axis=1)[:h, :w]
+
+    labels = up(low_labels).astype(np.int32)
+    boundary = np.flatnonzero((up(lo_any) != up(hi)).ravel() & frame.usable.ravel())
+    if len(boundary) == 0 or len(params) == 0:
+        return labels
+    xyz = frame.xyz.reshape(3, -1)[:, boundary]
+    nrm = frame.nrm.reshape(3, -1)[:, boundary]
+    thresh = frame.thresh.ravel()[boundary]
+    table = np.concatenate([np.zeros((1, 4), np.float32), params.astype(np.float32)]).T.copy()
+    best_cost = np.full(len(boundary), np.inf, dtype=np.float32)
+    best = np.zeros(len(boundary), dtype=np.int32)
+    for option in (up(hi).ravel()[boundary], up(lo_nonzero).ravel()[boundary]):
+        option = np.where(option <= len(params), option, 0).astype(np.int32)
+        nx, ny, nz, offset = (column[option] for column in table)
+        cost = np.abs(xyz[0] * nx + xyz[1] * ny + xyz[2] * nz - offset) / thresh
+        agree = nrm[0] * nx + nrm[1] * ny + nrm[2] * nz
+        ok = (option > 0) & (agree >= cos_max_angle) & (cost <= 1.0) & (cost < best_cost)
+        best_cost = np.where(ok, cost, best_cost)
+        best = np.where(ok, option, best)
+    flat = labels.ravel()
+    flat[boundary] = best
+    return labels
 
 
 def clean_and_fit(labels: np.ndarray, inlier_sub: np.ndarray, pieces: Pieces, sample: FitSample, frame: Frame,
@@ -378,7 +473,8 @@ def clean_and_fit(labels: np.ndarray, inlier_sub: np.ndarray, pieces: Pieces, sa
     curved = 0
     for label in np.flatnonzero(keep) + 1:
         members = np.flatnonzero(inlier_sub == label)
-        if is_curved(sample.points[members], sample.weights[members], normals[label - 1], config):
+        if is_curved(sample.points[members], sample.weights[members], normals[label - 1], config,
+                     sample.normals[members]):
             keep[label - 1] = False
             curved += 1
     stats["num_curved"] = curved

@@ -54,6 +54,12 @@ class PlaneConfig:
     0.67 m) and significantly so (see ``curvature_wald``) is curved, not planar."""
     curvature_wald: float = 9.0
     """Wald statistic (chi-square, 3 dof) above which the quadratic terms of a region are significant."""
+    curvature_min_turn_deg: float = 2.5
+    """A region is also curved when its local normals turn with position like a surface of curvature
+    above ``max_curvature`` and by an RMS of more than this angle over the region (degrees)."""
+    curvature_min_bending: float = 0.3
+    """...and the bending they describe must have an RMS of at least this many noise sigmas (so that a
+    significant but negligible curvature, e.g. of a wall seen at a grazing angle, stays planar)."""
     min_area_px: float = 500.0
     """PlaneRCNN cleaning: planes with fewer pixels (at 640x480) are dropped."""
     min_valid_fraction: float = 0.5
@@ -70,7 +76,7 @@ class PlaneConfig:
     """``ransac``: hypotheses (point + its local normal) scored per extracted plane."""
     ransac_score_points: int = 1500
     """``ransac``: size of the random subsample the hypotheses are scored on."""
-    ransac_max_failures: int = 5
+    ransac_max_failures: int = 10
     """``ransac``: stop after this many hypotheses that give no acceptable plane."""
     grow_cell_px: float = 10.0
     """``grow``: cell size in pixels at 640x480."""
@@ -84,6 +90,7 @@ class PlaneConfig:
 
     def __post_init__(self) -> None:
         positive = ("noise_coeff", "inlier_sigmas", "merge_rms_sigmas", "max_curvature", "curvature_wald",
+                    "curvature_min_bending", "curvature_min_turn_deg",
                     "ransac_grid_step", "grow_cell_px", "grow_cell_sigmas")
         for name in positive:
             if not getattr(self, name) > 0:
@@ -162,6 +169,16 @@ class Frame:
     @property
     def length_scale(self) -> float:
         return float(np.sqrt(self.area_scale))
+
+    def subsampled(self, step: int) -> Frame:
+        """The frame on every ``step``-th pixel in both directions (contiguous copies; sizes in pixels
+        that derive from ``area_scale`` scale with it)."""
+        usable = np.ascontiguousarray(self.usable[::step, ::step])
+        return Frame(xyz=np.ascontiguousarray(self.xyz[:, ::step, ::step]),
+                     nrm=np.ascontiguousarray(self.nrm[:, ::step, ::step]), usable=usable,
+                     depth_valid=np.ascontiguousarray(self.depth_valid[::step, ::step]),
+                     thresh=np.ascontiguousarray(self.thresh[::step, ::step]),
+                     area_scale=usable.size / REFERENCE_PIXELS)
 
     def grid(self, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every ``step``-th pixel in both directions: points (N, 3), normals (N, 3), thresholds (N,) and

@@ -113,7 +113,7 @@ def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator,
         if region.sum() < min_cells:
             continue
         cells = np.flatnonzero(region)
-        if is_curved(mean[cells], weight[cells], n, config):
+        if is_curved(mean[cells], weight[cells], n, config, normal[cells]):
             curved += 1
             continue
         candidates.append((float(count[cells].sum()), np.array([*n, d]), cells))

@@ -82,7 +82,7 @@ def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator,
         for c in np.flatnonzero(comp_stats[1:, cv2.CC_STAT_AREA] >= min_support) + 1:
             part = member_index[comp[member_index] == c]
             cn, cd, _ = fit_plane(points[part], weights[part])
-            if is_curved(points[part], weights[part], cn, config):
+            if is_curved(points[part], weights[part], cn, config, normals[part].astype(np.float64)):
                 continue
             candidates.append(np.array([*cn, cd]))
             coarse[part] = len(candidates)

@@ -1,0 +1,84 @@
+"""Whole ``build-cnm`` job throughput, frames/s per core, on a converted synthetic 640x480 scan.
+
+The job (:func:`cnmprep.cnm.build_cnm_shard`) reads a shard, computes local normals, planes and the CNM
+per frame and writes a new shard. Measured in-process on one core (``torch.set_num_threads(1)``) for the
+default settings (adaptive normals + ``ransac``), the ``grow`` planes and the fixed 9x9 window; the
+baseline is the same job with the local normals computed by the release's unfold formulation
+(:func:`~cnmprep.geometry.normals.normals_unfold_reference`), the rest unchanged.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+from unittest import mock
+
+import numpy as np
+import torch
+
+import cnmprep.cnm as cnm_module
+from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
+from cnmprep.geometry.normals import normals_unfold_reference
+from cnmprep.shards import ShardWriter, encode_jpeg
+
+
+def write_synthetic_shard(path: Path, num_frames: int, seed: int = 0) -> Path:
+    """A converted-scan shard of ``num_frames`` noisy 640x480 synthetic frames."""
+    from cnmprep.synth import SynthConfig, generate_sequence
+
+    seq = generate_sequence(SynthConfig(seed=seed, num_frames=num_frames, step_scale=3.0))
+    with ShardWriter(path, scan=path.stem, dataset="synthetic", width=640, height=480,
+                     config={"synthetic_seed": seed}) as writer:
+        for f in seq.frames:
+            writer.add_frame(frame_id=f.frame_id, depth=f.depth, K=seq.K, cam_to_world=f.cam_to_world,
+                             color_jpeg=encode_jpeg(f.color), timestamp=f.timestamp)
+    return path
+
+
+def _unfold_estimate_normals(depth: np.ndarray, K: np.ndarray, **_: object) -> tuple[np.ndarray, np.ndarray]:
+    with torch.no_grad():
+        normals = normals_unfold_reference(torch.from_numpy(depth)[None], torch.from_numpy(K), window=9)[0]
+    valid = (depth > 0) & (depth < 10)
+    out = normals.permute(1, 2, 0).numpy().astype(np.float32)
+    return np.where(valid[..., None], out, 0).astype(np.float32), valid
+
+
+def frames_per_second(shard: Path, out_dir: Path, config: CnmConfig) -> tuple[float, float]:
+    """(frames/s, mean planar coverage) of one build-cnm job over ``shard``."""
+    start = time.perf_counter()
+    record = build_cnm_shard(CnmTask(source=str(shard), scan=shard.stem, out_dir=str(out_dir), config=config))
+    return record["frames"] / (time.perf_counter() - start), record["planar_coverage"]
+
+
+def run(quick: bool = False) -> str:
+    torch.set_num_threads(1)
+    frames = 3 if quick else 8
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        shard = write_synthetic_shard(tmp / "in" / "synthetic_room.h5", frames)
+        results = {}
+        for name, config in (("default: adaptive normals + ransac", CnmConfig()),
+                             ("adaptive normals + grow", CnmConfig(planes="grow")),
+                             ("fixed 9x9 normals + ransac", CnmConfig(normal_window=9))):
+            results[name] = frames_per_second(shard, tmp / name.split(":")[0].replace(" ", "_"), config)
+        with mock.patch.object(cnm_module, "estimate_normals", _unfold_estimate_normals):
+            baseline = frames_per_second(shard, tmp / "baseline", CnmConfig(normal_window=9))
+    rows = [
+        f"## build-cnm throughput ({frames} frames, 640x480 synthetic, 1 core, in-process)",
+        "",
+        "Measured on the shared 2-core machine while other jobs ran; frames/s per core.",
+        "",
+        "| configuration | frames/s | vs baseline | planar coverage |",
+        "| --- | --- | --- | --- |",
+        f"| baseline: unfold normals (release, k=9) + ransac | {baseline[0]:.2f} | 1.0x | {baseline[1]:.3f} |",
+    ]
+    for name, (fps, coverage) in results.items():
+        rows.append(f"| {name} | {fps:.2f} | {fps / baseline[0]:.1f}x | {coverage:.3f} |")
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":
+    import sys
+
+    print(run(quick="--quick" in sys.argv))
