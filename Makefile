@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo_out
 
-.PHONY: venv demo test test-fast bench lint clean
+.PHONY: venv demo test test-fast bench ablation lint clean
 
 venv: $(STAMP)
 
@@ -28,6 +28,9 @@ test-fast: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.run_all
+
+ablation: $(STAMP)
+	$(PY) -m benchmarks.ablation
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -6,7 +6,7 @@ Setup (not timed): a synthetic 640 x 480 scan in the 7-Scenes raw layout (``cnmp
 
 Timed:
 - *shards*: ``cnmnet.data.WindowDataset`` + ``make_loader`` at 256 x 192 (batch 1, colour jitter on), from
-  the loader's creation to the last sample, with 0, 1 and 2 worker processes (fork).
+  the loader's creation to the last sample, with 0, 1 and 2 worker processes (the default forkserver start method).
 - *raw*: the same windows from the raw files: the 7-Scenes reader's per-file functions decode colour PNG,
   depth PNG and pose of the 3 frames, resize to 256 x 192, and ``cnmprep.cnm.compute_frame_cnm`` computes the
   reference's normals, planes and CNM at 256 x 192 (what a loader without prepared shards must do).
@@ -50,16 +50,18 @@ def _prepare(root: Path) -> tuple[Path, Path, list[tuple[int, list[int]]]]:
     return path, scan_dir, windows
 
 
-def _time_loader(windows_path: Path, repeats: int, workers: int) -> tuple[float, int]:
+def _time_loader(windows_path: Path, repeats: int, workers: int) -> tuple[float, float, int]:
+    """(seconds to the first sample, seconds for the remaining ones, number of remaining samples)."""
     from cnmnet.data import WindowDataset, make_loader, read_windows
 
     windows = read_windows(windows_path) * repeats
     dataset = WindowDataset(windows, size=SIZE, augment="color_jitter", load_cnm=True)
     start = time.perf_counter()
-    loader = make_loader(dataset, batch_size=1, seed=0, num_workers=workers,
-                         multiprocessing_context="fork" if workers else None)
-    count = sum(1 for _ in loader)
-    return time.perf_counter() - start, count
+    iterator = iter(make_loader(dataset, batch_size=1, seed=0, num_workers=workers))
+    next(iterator)
+    first = time.perf_counter()
+    count = sum(1 for _ in iterator)
+    return first - start, time.perf_counter() - first, count
 
 
 def _load_raw_window(scan_dir: Path, ref: int, sources: list[int]) -> dict:
@@ -99,17 +101,19 @@ def run(quick: bool = False) -> str:
         raw_rate = raw_windows / (time.perf_counter() - start)
         rows = []
         for workers in (0, 1, 2):
-            seconds, count = _time_loader(windows_path, repeats, workers)
-            rows.append((workers, count, count / seconds))
-    lines = [f"### Sample loading at {SIZE[0]}x{SIZE[1]} (windows of 3 views; 2 shared CPU cores)", "",
-             "| loader | windows | windows/s | vs raw + CNM |", "| --- | ---: | ---: | ---: |",
-             f"| raw 7-Scenes files + on-the-fly CNM (baseline) | {raw_windows} | {raw_rate:.2f} | 1.0x |"]
-    for workers, count, rate in rows:
+            startup, seconds, count = _time_loader(windows_path, repeats, workers)
+            rows.append((workers, count, count / seconds, startup))
+    lines = [f"### Sample loading at {SIZE[0]}x{SIZE[1]} (windows of 3 views; 2 heavily shared CPU cores)", "",
+             "| loader | windows timed | windows/s | vs raw + CNM | first sample (s) |",
+             "| --- | ---: | ---: | ---: | ---: |",
+             f"| raw 7-Scenes files + on-the-fly CNM (baseline) | {raw_windows} | {raw_rate:.2f} | 1.0x | - |"]
+    for workers, count, rate, startup in rows:
         lines.append(f"| shards, {workers} worker{'s' if workers != 1 else ''} | {count} | {rate:.1f} | "
-                     f"{rate / raw_rate:.0f}x |")
+                     f"{rate / raw_rate:.0f}x | {startup:.2f} |")
     lines.append("")
-    lines.append("Shard loader times include creating the DataLoader and its worker processes; raw loading "
-                 "decodes the PNGs at 640x480, resizes, and builds the reference's CNM (normals, RANSAC planes).")
+    lines.append("windows/s is the steady rate after the first sample; the first-sample column is the start-up "
+                 "(DataLoader and worker processes). Raw loading decodes the PNGs at 640x480, resizes, and builds "
+                 "the reference's CNM (normals, RANSAC planes) at 256x192.")
     return "\n".join(lines)
 
 

@@ -36,25 +36,26 @@ def steps(out: Path, frames: int, train_steps: int) -> list[tuple[click.Group, s
     raw, shards, cnm = out / "raw", out / "shards", out / "cnm"
     train_w, test_w = out / "windows" / "train.jsonl", out / "windows" / "test.jsonl"
     run_dir = out / "run"
-    ckpt = run_dir / "checkpoints" / "last.pt"
+    ckpt = run_dir / "last.pt"
+    splits = out / "splits"
     return [
         (cnmprep_cli, "cnmprep", ["synth", "-o", str(raw), "--layout", "scannet-sens", "--frames", str(frames),
-                                  "--seed", "1", "--scan-name", TRAIN_SCAN]),
+                                  "--color-size", "648x484", "--seed", "1", "--scan-name", TRAIN_SCAN]),
         (cnmprep_cli, "cnmprep", ["synth", "-o", str(raw), "--layout", "scannet-sens", "--frames", str(frames),
-                                  "--seed", "2", "--scan-name", TEST_SCAN]),
+                                  "--color-size", "648x484", "--seed", "2", "--scan-name", TEST_SCAN]),
         (cnmprep_cli, "cnmprep", ["convert", str(raw), "-o", str(shards), "--size", "256x192", "--workers", "1"]),
         (cnmprep_cli, "cnmprep", ["build-cnm", str(shards), "-o", str(cnm), "--planes", "ransac",
                                   "--workers", "1"]),
         (cnmprep_cli, "cnmprep", ["info", str(cnm / f"{TRAIN_SCAN}.h5")]),
         (cnmprep_cli, "cnmprep", ["verify", str(cnm)]),
-        (cnmprep_cli, "cnmprep", ["make-windows", str(cnm), "-o", str(train_w), "--scans", TRAIN_SCAN,
+        (cnmprep_cli, "cnmprep", ["make-windows", str(cnm), "-o", str(train_w), "--split", str(splits / "train.txt"),
                                   "--workers", "1"]),
-        (cnmprep_cli, "cnmprep", ["make-windows", str(cnm), "-o", str(test_w), "--scans", TEST_SCAN,
+        (cnmprep_cli, "cnmprep", ["make-windows", str(cnm), "-o", str(test_w), "--split", str(splits / "test.txt"),
                                   "--workers", "1"]),
-        (cnmnet_cli, "cnmnet", ["train", "--windows", str(train_w), "-o", str(run_dir), "--preset", "demo",
-                                "--steps", str(train_steps)]),
+        (cnmnet_cli, "cnmnet", ["train", "--preset", "demo", "--train-windows", str(train_w), "-o", str(run_dir),
+                                "--max-steps", str(train_steps)]),
         (cnmnet_cli, "cnmnet", ["evaluate", "--checkpoint", str(ckpt), "--windows", str(test_w),
-                                "-o", str(out / "eval"), "--compare-baseline", str(train_w)]),
+                                "-o", str(out / "eval"), "--with-baseline"]),
         (cnmprep_cli, "cnmprep", ["qa", str(cnm), "-o", str(out / "qa"), "--max-frames", "8"]),
         (cnmprep_cli, "cnmprep", ["fuse", str(cnm / f"{TRAIN_SCAN}.h5"), "-o", str(out / "mesh" / "gt_fused.ply"),
                                   "--voxel", "0.02"]),
@@ -69,6 +70,9 @@ def main(output: str, frames: int, train_steps: int) -> None:
     """Run the demo pipeline into OUTPUT and print where its outputs are."""
     out = Path(output)
     start = time.perf_counter()
+    (out / "splits").mkdir(parents=True, exist_ok=True)
+    (out / "splits" / "train.txt").write_text(TRAIN_SCAN + "\n")
+    (out / "splits" / "test.txt").write_text(TEST_SCAN + "\n")
     for group, prog, args in steps(out, frames, train_steps):
         _run(group, prog, args)
     click.secho(f"\ndemo finished in {time.perf_counter() - start:.0f} s; outputs:", bold=True)

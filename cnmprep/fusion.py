@@ -240,19 +240,29 @@ class TsdfVolume:
         hashmap = self.grid.hashmap()
         hashmap.activate(blocks)
         buf_indices, _ = hashmap.find(blocks)
-        coords_o3d, flat_o3d = self.grid.voxel_coordinates_and_flattened_indices(buf_indices)
-        coords = torch_dlpack.from_dlpack(coords_o3d.to_dlpack())  # (M, 3) float32 world metres
-        flat = torch_dlpack.from_dlpack(flat_o3d.to_dlpack())  # (M,) int64
-        rot = torch.as_tensor(world_to_cam[:3, :3], dtype=torch.float32, device=dev)
-        trans = torch.as_tensor(world_to_cam[:3, 3], dtype=torch.float32, device=dev)
+        res = cfg.block_resolution
+        # Voxel (x, y, z) of the block with key k sits at (k res + (x, y, z)) voxel_size in the world, and its
+        # values at buffer row buf res^3 + x + res (y + res z) (Open3D's layout, checked by the tests). The
+        # projection K [R | t] is affine, so its per-voxel value is a per-block term plus a per-offset term:
+        # two small products and broadcast additions instead of a (M, 3) x (3, 3) product.
+        proj = torch.as_tensor(K @ world_to_cam[:3], dtype=torch.float64, device=dev)  # (3, 4)
+        keys = torch_dlpack.from_dlpack(blocks.to_dlpack()).to(torch.float64) * (res * cfg.voxel_size)
+        block_term = (keys @ proj[:, :3].T + proj[:, 3]).to(torch.float32)  # (B, 3)
+        grid = torch.arange(res, device=dev, dtype=torch.float64) * cfg.voxel_size
+        gz, gy, gx = torch.meshgrid(grid, grid, grid, indexing="ij")
+        offsets = torch.stack([gx.reshape(-1), gy.reshape(-1), gz.reshape(-1)], dim=1)  # (res^3, 3)
+        offset_term = (offsets @ proj[:, :3].T).to(torch.float32)
+        px = (block_term[:, 0:1] + offset_term[:, 0]).view(-1)
+        py = (block_term[:, 1:2] + offset_term[:, 1]).view(-1)
+        z = (block_term[:, 2:3] + offset_term[:, 2]).view(-1)
+        buf = torch_dlpack.from_dlpack(buf_indices.to_dlpack()).to(torch.int64)
+        flat = (buf[:, None] * res**3 + torch.arange(res**3, device=dev)).view(-1)
         h, w = depth.shape
         # One pass over every voxel of the frustum blocks with masks, then a single compaction: boolean
         # indexing per step costs more than the arithmetic on a CPU.
-        cam = torch.addmm(trans, coords, rot.T)
-        z = cam[:, 2]
-        inv_z = torch.where(z > 1e-6, 1.0 / z, torch.zeros_like(z))
-        u = (cam[:, 0] * inv_z).mul_(float(K[0, 0])).add_(float(K[0, 2]) + 0.5).floor_()
-        v = (cam[:, 1] * inv_z).mul_(float(K[1, 1])).add_(float(K[1, 2]) + 0.5).floor_()
+        inv_z = z.clamp(min=1e-6).reciprocal_()
+        u = px.mul_(inv_z).add_(0.5).floor_()
+        v = py.mul_(inv_z).add_(0.5).floor_()
         valid = (z > 1e-6) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
         pix = v.clamp_(0, h - 1).mul_(w).add_(u.clamp_(0, w - 1)).long()
         depth_flat = torch.as_tensor(depth, device=dev).view(-1)  # 0 where invalid or weight 0
@@ -288,6 +298,8 @@ class TsdfVolume:
         if self.num_blocks == 0 or float(self._attr("weight").max()) <= self.config.weight_threshold:
             return o3d.geometry.TriangleMesh()
         mesh = self.grid.extract_triangle_mesh(weight_threshold=self.config.weight_threshold).to_legacy()
+        if mesh.has_vertex_colors():  # float rounding of the running average can exceed 1 by an ulp
+            mesh.vertex_colors = o3d.utility.Vector3dVector(np.clip(np.asarray(mesh.vertex_colors), 0.0, 1.0))
         mesh.compute_vertex_normals()
         return mesh
 

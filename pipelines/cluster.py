@@ -19,6 +19,8 @@ from collections.abc import Callable, Sequence
 from importlib.util import find_spec
 from typing import Any
 
+from distributed.diagnostics.plugin import WorkerPlugin
+
 from cnmprep.errors import InputError
 from pipelines.runner import FRAMES_TOPIC, _progress_bar
 
@@ -33,19 +35,37 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def single_threaded_libraries() -> None:
+    """Limit OpenCV to one thread in this process. dask's nanny already sets OMP_NUM_THREADS=1 (numpy's BLAS,
+    torch) for its workers, but OpenCV keeps its own thread pool; one worker process = one core."""
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
+class SingleThreadedWorkers(WorkerPlugin):
+    """Runs :func:`single_threaded_libraries` on every worker, including ones restarted by their nanny."""
+
+    name = "cnmprep-single-threaded"
+
+    def setup(self, worker) -> None:
+        single_threaded_libraries()
+
+
 def make_local_cluster(workers: int | None = None, *, dashboard: bool = True, quiet: bool = True):
     """A LocalCluster of ``workers`` processes (default one per core), one thread each, on loopback.
 
-    The dashboard is served on a free port when bokeh is installed (``dashboard=True``).
+    The dashboard is served on a free port when bokeh is installed and ``dashboard`` is True.
     """
     from distributed import LocalCluster
 
     if workers is not None and workers < 1:
         raise InputError(f"workers: expected >= 1 or None, got {workers}")
-    dashboard_address = ":0" if dashboard and find_spec("bokeh") is not None else None
+    serve = dashboard and find_spec("bokeh") is not None
+    # ":0": a free port, so that several clusters on one machine never fight over 8787
     return LocalCluster(n_workers=workers or default_workers(), threads_per_worker=1, processes=True,
-                        host="127.0.0.1", dashboard_address=dashboard_address,
-                        silence_logs=logging.ERROR if quiet else logging.WARNING)
+                        host="127.0.0.1", dashboard_address=":0", scheduler_kwargs={"dashboard": serve},
+                        worker_dashboard_address=None, silence_logs=logging.ERROR if quiet else logging.WARNING)
 
 
 def _task_name(task: Any, index: int) -> str:
@@ -81,6 +101,7 @@ def run_on_dask(safe_call: Callable[[Callable[[Any], dict], Any], dict], fn: Cal
     if scheduler is None:
         cluster = make_local_cluster(workers)
         client = Client(cluster)
+        client.register_plugin(SingleThreadedWorkers())
     else:
         try:
             client = Client(scheduler, timeout=connect_timeout)
@@ -95,6 +116,7 @@ def run_on_dask(safe_call: Callable[[Callable[[Any], dict], Any], dict], fn: Cal
             where = (f"a LocalCluster of {count} workers on {client.scheduler.address}" if cluster is not None
                      else f"the cluster at {scheduler} ({count} workers now)")
             served = "dashboard" in info.get("services", {}) and (cluster is None or find_spec("bokeh") is not None)
+            # (for an existing cluster the link is printed as its scheduler reports it)
             echo(f"dask: {where}; " + (f"dashboard {client.dashboard_link}" if served
                                        else "dashboard not served (install bokeh to get one)"))
         scans_bar = _progress_bar(len(tasks), desc, "scan")

@@ -450,3 +450,18 @@ def test_an_unreadable_manifest_stops_the_run_untouched(tmp_path, sources):
     assert result.exit_code == 1
     assert f"Error: {out / 'manifest.json'}: manifest is not valid JSON" in result.output
     assert sorted(p.name for p in out.iterdir()) == ["manifest.json"]
+
+
+def test_raw_colour_and_edge_aware_depth_options(tmp_path, sources):
+    paths, readers = sources
+    out = tmp_path / "out"
+    result = run("convert", paths["b"], "-o", out, "--workers", "1", "--color", "raw", "--size", "16x12",
+                 "--depth-resize", "edge_aware", "--jpeg-quality", "80")
+    assert result.exit_code == 0, result.output
+    with open_shard(out / "b.h5") as shard:
+        assert shard.color_encoding == "raw" and shard.config["depth_resize"] == "edge_aware"
+        assert shard.config["jpeg_quality"] == 80
+        np.testing.assert_array_equal(shard[2]["color"], np.full((12, 16, 3), 20, np.uint8))  # exact, raw
+        # depth 1 + (x + 40 y) mm is a smooth ramp: edge-aware resizing interpolates (x, y) -> (2x+0.5, 2y+0.5)
+        expected = 1000 + (2 * np.arange(16) + 0.5)[None, :] + 40 * (2 * np.arange(12) + 0.5)[:, None] + 2
+        np.testing.assert_allclose(shard[2]["depth"] * 1000, expected, atol=0.501)  # then stored in whole mm

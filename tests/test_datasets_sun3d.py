@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cnmprep.datasets import Sun3dReader
-from cnmprep.datasets.imageio import depth_to_mm, read_u16_png, sun3d_depth_decode, sun3d_depth_encode
+from cnmprep.datasets.imageio import depth_to_mm, read_u16_png, sun3d_depth_decode, sun3d_depth_encode, write_u16_png
 from cnmprep.datasets.sun3d import newest_extrinsics
 from cnmprep.errors import DatasetError
 from cnmprep.synth import SynthConfig, generate_sequence, write_layout
@@ -115,4 +115,12 @@ def test_empty_sequence(seq_dir):
     for f in (seq_dir / "image").glob("*.jpg"):
         f.unlink()
     with pytest.raises(DatasetError, match=r"image: empty sequence"):
+        list(Sun3dReader(seq_dir).frames())
+
+
+def test_mismatched_frame_size(seq_dir):
+    victim = sorted((seq_dir / "depth").glob("*.png"))[3]
+    write_u16_png(victim, np.zeros((60, 80), np.uint16))
+    with pytest.raises(DatasetError, match=rf"{victim.name}: depth image is 80x60, but the scan's first frame is "
+                                           r"160x120"):
         list(Sun3dReader(seq_dir).frames())

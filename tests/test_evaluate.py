@@ -106,6 +106,9 @@ def test_evaluate_cli(checkpoint, toy, tmp_path):
     assert failed.exit_code == 1 and "line 1: not valid JSON" in failed.output
     usage = runner.invoke(evaluate_command, ["--windows", str(toy)])
     assert usage.exit_code == 2
+    compare = runner.invoke(evaluate_command, ["--checkpoint", str(checkpoint), "--windows", str(toy), "--split", "val",
+                                               "--compare-baseline", str(toy), "--no-normals", "--max-windows", "1"])
+    assert compare.exit_code == 0 and "constant median" in compare.output and "baseline depth" in compare.output
 
 
 def test_train_cli_resumes_and_refuses_bad_settings(toy, tmp_path):

@@ -347,3 +347,21 @@ def test_fused_synthetic_sequence_lies_on_the_scene_mesh():
     result = chamfer_distance(volume.extract_mesh(), scene, truth_points, num_samples=100_000)
     # Measured: 0.3 mm and 0.1 mm (exact depth, mostly planar scene).
     assert result["accuracy"] < 0.002 and result["completeness"] < 0.003
+
+
+def test_open3d_voxel_layout_assumed_by_the_integrator():
+    # The torch integrator computes voxel positions and buffer rows itself; Open3D's own answer must agree.
+    import open3d.core as o3c
+
+    volume = TsdfVolume(FusionConfig(voxel_size=0.05, with_color=False))
+    keys = o3c.Tensor(np.array([[0, 0, 0], [-2, 1, 3], [5, -4, 0]], np.int32))
+    volume.grid.hashmap().activate(keys)
+    buf, _ = volume.grid.hashmap().find(keys)
+    coords, flat = volume.grid.voxel_coordinates_and_flattened_indices(buf)
+    res = 8
+    z, y, x = np.meshgrid(np.arange(res), np.arange(res), np.arange(res), indexing="ij")
+    offsets = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    expect_coords = ((keys.numpy()[:, None, :] * res + offsets[None]) * 0.05).reshape(-1, 3)
+    expect_flat = (buf.numpy().astype(np.int64)[:, None] * res**3 + np.arange(res**3)).ravel()
+    assert np.allclose(coords.numpy(), expect_coords, atol=1e-5)
+    assert np.array_equal(flat.numpy(), expect_flat)

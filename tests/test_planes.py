@@ -27,12 +27,14 @@ def rays(k: np.ndarray = K, w: int = W, h: int = H) -> np.ndarray:
     return np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)], axis=-1)
 
 
-def render(planes: list[tuple[np.ndarray, float]], spheres: list[tuple[np.ndarray, float]] = ()
+def render(planes: list[tuple[np.ndarray, float]], spheres: list[tuple[np.ndarray, float]] = (),
+           cylinders: list[tuple[float, float, float]] = ()
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Ray-cast planes ``n . X = d`` (n facing the camera) and spheres (centre, radius).
+    """Ray-cast planes ``n . X = d`` (n facing the camera), spheres (centre, radius) and vertical
+    cylinders (axis along y through x = cx, z = cz; (cx, cz, radius)).
 
     Returns depth (H, W) float32, normals (H, W, 3) float32 facing the camera, valid (H, W) bool and the
-    id of the surface hit (1..len(planes) for planes, then the spheres; 0 = nothing).
+    id of the surface hit (1..len(planes) for planes, then the spheres, then the cylinders; 0 = nothing).
     """
     r = rays()
     best = np.full((H, W), np.inf)
@@ -57,6 +59,18 @@ def render(planes: list[tuple[np.ndarray, float]], spheres: list[tuple[np.ndarra
         points = t[hit][:, None] * r[hit]
         normal[hit] = (points - centre) / radius
         surface[hit] = j
+    for k, (cx, cz, radius) in enumerate(cylinders, start=len(planes) + len(spheres) + 1):
+        # (t x - cx)^2 + (t - cz)^2 = radius^2
+        x = r[..., 0]
+        a = x * x + 1
+        b = x * cx + cz
+        disc = b * b - a * (cx * cx + cz * cz - radius ** 2)
+        t = np.where(disc >= 0, (b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
+        hit = (t > 0) & (t < best)
+        best[hit] = t[hit]
+        radial = np.stack([t[hit] * x[hit] - cx, np.zeros(hit.sum()), t[hit] - cz], axis=1) / radius
+        normal[hit] = radial
+        surface[hit] = k
     depth = np.where(np.isfinite(best), best, 0.0).astype(np.float32)  # z = t because r_z = 1
     valid = depth > 0
     return depth, normal.astype(np.float32), valid, surface
@@ -114,6 +128,17 @@ def test_sphere_is_not_planar(method):
     assert sphere.sum() > 3000
     assert curved_as_planar(seg.labels, sphere) < 0.05
     assert seg.num_planes == 1
+    np.testing.assert_allclose(seg.params[0], [*BACK[0], BACK[1]], atol=1e-4)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_cylinder_is_not_planar(method):
+    depth, normals, valid, surface = render([BACK], cylinders=[(0.2, 1.8, 0.25)])
+    cylinder = surface == 2
+    assert cylinder.sum() > 3000
+    seg = segment_planes(depth, K, normals, valid, method=method)
+    assert curved_as_planar(seg.labels, cylinder) < 0.05
+    assert seg.num_planes >= 1
     np.testing.assert_allclose(seg.params[0], [*BACK[0], BACK[1]], atol=1e-4)
 
 
@@ -188,6 +213,18 @@ def test_all_invalid_depth_gives_no_planes(method):
     assert seg.params.shape == (0, 4) and seg.residuals.shape == (0,)
     assert not seg.labels.any() and seg.labels.dtype == np.int32
     assert seg.stats["num_planes"] == 0 and seg.stats["planar_coverage"] == 0.0
+
+
+def test_non_finite_depth_and_normals_are_invalid_pixels():
+    depth, normals, valid, surface = render([FLOOR, BACK])
+    depth[10:20, 10:20] = np.nan
+    depth[30:40, 100:110] = np.inf
+    normals[50:60, 50:60] = np.nan
+    seg = segment_planes(depth, K, normals, valid)
+    assert seg.num_planes == 2
+    assert np.all(np.isfinite(seg.params)) and np.all(np.isfinite(seg.residuals))
+    for sid in (1, 2):
+        assert best_iou(seg, surface, sid) > 0.98
 
 
 def test_same_seed_gives_identical_output():

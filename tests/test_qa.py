@@ -167,6 +167,10 @@ def test_point_cloud_in_world_frame_coloured_by_plane():
     assert pts[:, 0].mean() == pytest.approx(1.0, abs=0.05)
     colours = np.unique(np.round(np.asarray(pcd.colors) * 255).astype(int), axis=0).tolist()
     assert sorted(colours) == sorted([[160, 160, 160], plane_palette(1)[1].tolist()])
+    by_cnm = frame_point_cloud(fr, "cnm")
+    expected = normals_to_rgb(fr["cnm"])[fr["depth"] > 0]
+    assert np.array_equal(np.round(np.asarray(by_cnm.colors) * 255).astype(np.uint8), expected)
+    assert np.allclose(np.asarray(by_cnm.normals), fr["cnm"][fr["depth"] > 0])
 
 
 def test_report_of_a_synthetic_scan_resumes_and_writes_ply(tmp_path):
@@ -189,6 +193,9 @@ def test_report_of_a_synthetic_scan_resumes_and_writes_ply(tmp_path):
     assert stats["config"]["max_frames"] == 5
     panel = cv2.imread(str(out / "room" / "frame_000020.png"))
     assert panel.shape[1] == 6 * 96 + 2 * 64 + 14
+    assert (out / "room" / "histograms_all.png").is_file()
+    assert "histograms_all.png" in (out / "room" / "index.html").read_text()
+    assert not (out / "plain" / "histograms_all.png").exists()
     pcd = o3d.io.read_point_cloud(str(out / "room" / "points_000030.ply"))
     assert len(pcd.points) == 96 * 72 and pcd.has_colors()
     page = (out / "room" / "index.html").read_text()

@@ -64,7 +64,7 @@ def assert_page_renders(page: Path, tmp: Path, expect_all_images: bool) -> None:
 
 def assert_screenshot_not_blank(page: Path, tmp: Path) -> None:
     shot = tmp / f"{page.parent.name}_{page.stem}.png"
-    res = chromium(page.as_uri(), tmp, "--window-size=1280,900", f"--screenshot={shot}")
+    res = chromium(page.as_uri(), tmp, "--window-size=1280,2000", f"--screenshot={shot}")
     assert res.returncode == 0 and shot.is_file(), res.stderr[-2000:]
     img = cv2.imread(str(shot))
     non_white = np.any(img < 235, axis=-1).mean()

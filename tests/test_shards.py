@@ -336,3 +336,16 @@ def test_quantize_depth():
     got = quantize_depth(np.array([[0.0, 1.0004, 1.0006, -1.0], [np.nan, np.inf, 65.535, 70.0]]))
     np.testing.assert_array_equal(got, [[0, 1000, 1001, 0], [0, 0, 65535, 0]])
     assert got.dtype == np.uint16
+
+
+def test_verify_finds_non_unit_normals(tmp_path):
+    path = tmp_path / "n.h5"
+    normal = np.zeros((H, W, 3), np.float32)
+    normal[..., 2] = -1.0
+    cnm = normal.copy()
+    cnm[3, 4] = [0.0, 0.0, -0.5]  # neither unit nor undefined
+    with ShardWriter(path, scan="n", dataset="d", width=W, height=H, with_cnm=True, cnm_config={}) as writer:
+        writer.add_frame(**_frame(0), normal=normal, cnm=cnm, plane=np.zeros((H, W), np.int32),
+                         plane_params=np.zeros((0, 4)))
+    assert verify_shard(path) == [f"{path}: frame 0 /cnm has non-unit normals"]
+    assert verify_shard(path, deep=False) == []

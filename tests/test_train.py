@@ -151,3 +151,23 @@ def test_release_preset_uses_the_release_conventions():
         ("release", "release", "release", [0.1, 5.0])
     with pytest.raises(InputError, match="unknown preset"):
         preset("fast")
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_on_cpu(toy, tmp_path):
+    """The documented multi-GPU command, with 2 CPU processes (gloo): DistributedDataParallel end to end."""
+    import os
+    import subprocess
+
+    config = small_config(toy, tmp_path / "ddp", "train.max_steps=2", "train.stage=depthnet", "train.device=cpu",
+                          "train.batch_size=1")
+    path = save_config(config, tmp_path / "ddp.yaml")
+    torchrun = Path(sys.executable).with_name("torchrun")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([str(torchrun), "--standalone", "--nproc_per_node=2", "-m", "cnmnet.train", str(path)],
+                          capture_output=True, text=True, timeout=300, env=env, cwd=Path(__file__).parents[1])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    records = read_log(config.train.run_dir)
+    assert [r["step"] for r in records] == [1, 2]  # rank 0 alone writes the log
+    ckpt = torch.load(Path(config.train.run_dir) / "depthnet.pt", weights_only=True)
+    assert ckpt["global_step"] == 2 and not any(k.startswith("module.") for k in ckpt["model"])

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from cnmnet.data import WindowDataset
 from cnmnet.evaluate import BASELINES, METRICS_NAME, evaluate, format_table, load_results
 from cnmprep.cli.options import overwrite, parse_size
 from cnmprep.errors import CnmprepError
@@ -22,6 +23,8 @@ from cnmprep.errors import CnmprepError
               help="Evaluate a trivial baseline instead of the model.")
 @click.option("--with-baseline", is_flag=True,
               help="Also evaluate the constant-median baseline and print it side by side.")
+@click.option("--compare-baseline", "baseline_windows", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Like --with-baseline, with the median depth of these (training) windows.")
 @click.option("--median", type=float, default=None,
               help="Depth (m) of the constant-median baseline (default: the checkpoint's training median).")
 @click.option("--size", default=None, help="Network input WxH (default: the checkpoint's).")
@@ -33,7 +36,7 @@ from cnmprep.errors import CnmprepError
 @click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True)
 @overwrite
 def command(checkpoint: str | None, windows: str, output: str | None, split: str | None, baseline: str | None,
-            with_baseline: bool, median: float | None, size: str | None, min_depth: float, max_depth: float,
+            with_baseline: bool, baseline_windows: str | None, median: float | None, size: str | None, min_depth: float, max_depth: float,
             max_windows: int, no_normals: bool, device: str, workers: int, overwrite: bool) -> None:
     """Depth metrics (abs.rel, sq.rel, rmse, rmse log, scale.inv, delta, l1) and normal metrics per frame,
     averaged over frames; writes OUT_DIR/metrics.json and OUT_DIR/per_frame.csv. An OUT_DIR that already
@@ -46,7 +49,10 @@ def command(checkpoint: str | None, windows: str, output: str | None, split: str
         if parsed is None:
             raise click.BadParameter("expected WxH", param_hint="--size")
     name = baseline or "model"
+    with_baseline = with_baseline or baseline_windows is not None
     try:
+        if baseline_windows is not None and median is None:
+            median = WindowDataset(baseline_windows, load_cnm=False).depth_median()
         if output is not None and (Path(output) / METRICS_NAME).exists() and not overwrite:
             results = {name: load_results(output)}
             if with_baseline and (Path(output) / "baseline" / METRICS_NAME).exists():
@@ -57,6 +63,8 @@ def command(checkpoint: str | None, windows: str, output: str | None, split: str
         kwargs = {"split": split, "size": parsed, "device": device, "min_depth": min_depth, "max_depth": max_depth,
                   "normals": not no_normals, "max_windows": max_windows, "num_workers": workers, "median": median}
         results = {name: evaluate(checkpoint, windows, output, baseline=baseline, progress=True, **kwargs)}
+        if median is not None and baseline is None:
+            click.echo(f"constant-median baseline depth: {median:.3f} m")
         if with_baseline and baseline is None:
             results["constant median"] = evaluate(
                 checkpoint, windows, None if output is None else Path(output) / "baseline",

@@ -18,6 +18,7 @@ th { background: #eee; cursor: pointer; user-select: none; }
 td.name, th.name { text-align: left; }
 tr.flagged td { background: #fde8e8; }
 img.thumb { height: 120px; }
+figure img, h2 + img { max-width: 100%; height: auto; }
 .flag { color: #b00; }
 figure { margin: 0.8em 0; }
 figcaption { font-size: 12px; color: #444; }
@@ -134,7 +135,9 @@ def scan_html(stats: dict[str, Any], summary: dict[str, Any]) -> str:
             f"{stats['depth_range_m'][1]:g} m.</p>"
             f"<h2>Flagged frames ({len(flagged)})</h2><ul>{flag_items or '<li>none</li>'}</ul>\n"
             f"<h2>Statistics over sampled frames</h2><img loading=\"lazy\" src=\"histograms.png\" alt=\"histograms\">\n"
-            f"<h2>Contact sheet</h2><img loading=\"lazy\" src=\"contact_sheet.jpg\" alt=\"contact sheet\">\n"
+            + ("<h2>Shard statistics over all frames</h2><img loading=\"lazy\" src=\"histograms_all.png\" "
+               "alt=\"histograms over all frames\">\n" if stats.get("histograms_all") else "")
+            + "<h2>Contact sheet</h2><img loading=\"lazy\" src=\"contact_sheet.jpg\" alt=\"contact sheet\">\n"
             + (f"<h2>Point clouds</h2><ul>{plys}</ul>" if plys else "")
             + "<h2>Panels (flagged first)</h2><p>colour | depth | local normals | planes | CNM | angle</p>\n"
             + "\n".join(figures))

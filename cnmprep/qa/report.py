@@ -7,7 +7,8 @@ Layout under the report folder::
     <scan>/index.html          flagged frames first, statistics, histograms, contact sheet, panels
     <scan>/stats.json          per-frame metrics, flags, the QaConfig and the shard's size and mtime
     <scan>/frame_<id>.png      one panel per sampled frame
-    <scan>/contact_sheet.jpg, <scan>/histograms.png, <scan>/points_<id>.ply (``ply_frames``)
+    <scan>/contact_sheet.jpg, <scan>/histograms.png (sampled frames), <scan>/histograms_all.png (the
+    shard's own per-frame statistics over all frames, when it has any), <scan>/points_<id>.ply (``ply_frames``)
 
 A scan whose ``stats.json`` records the same config and the same shard file (size, mtime) is skipped on a
 re-run; ``overwrite=True`` recomputes it.
@@ -201,10 +202,15 @@ def build_scan_report(shard_path: str | Path, out_dir: str | Path, config: QaCon
     metric_names = ["valid_depth_fraction", "planar_coverage", "num_planes", "plane_residual_m", "cnm_local_angle_deg"]
     series = {k: [f["metrics"].get(k, np.nan) for f in frames] for k in metric_names if k in frames[0]["metrics"]}
     write_histograms(series, scan_dir / "histograms.png", title=f"{shard.scan}: {len(frames)} sampled frames")
+    all_frames = {k: v for k, v in shard.stats.items() if np.isfinite(v).any()}
+    if all_frames:  # the CNM builder's per-frame statistics cover every frame, not only the sampled ones
+        write_histograms(all_frames, scan_dir / "histograms_all.png",
+                         title=f"{shard.scan}: shard statistics over all {len(shard)} frames")
     stats = {"scan": shard.scan, "dataset": shard.dataset, "num_frames": len(shard),
              "invalid_poses": int((~shard.pose_valid).sum()), "has_cnm": shard.has_cnm, "depth_range_m": depth_range,
              "frames": frames, "config": asdict(config), "shard": identity,
              "ply": [f"points_{fid:06d}.ply" for fid in ply_positions.values()],
+             "histograms_all": bool(all_frames),
              "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     summary = _summary_of(shard.scan, stats)
     (scan_dir / "index.html").write_text(scan_html(stats, summary))

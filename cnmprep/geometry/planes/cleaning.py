@@ -1,6 +1,7 @@
 """From candidate planes to the final segmentation: per-pixel assignment, connected components, merging
 of adjacent coplanar pieces under an angle guard, rejection of curved regions, hole filling, PlaneRCNN's
-per-frame cleaning, numbering by decreasing area and the final least-squares fit.
+per-frame cleaning and the final least-squares fit, all on every 2nd pixel; then full-resolution labels
+decided pixel by pixel at region boundaries, numbered by decreasing area.
 
 All in the camera frame, metres; plane rows ``(nx, ny, nz, d)`` with ``n . X = d`` and ``d < 0``.
 """
@@ -25,8 +26,7 @@ from cnmprep.geometry.planes.core import (
     split_components,
 )
 
-DEBUG_CURVATURE = False
-CURVATURE_SAMPLE = 2000  # points per region used by the quadric test (plenty for its significance)
+CURVATURE_SAMPLE = 1000  # points per region used by the quadric test (plenty for its significance)
 LABEL_STEP = 2  # labelling runs on every 2nd pixel; full-resolution pixels are decided at region boundaries
 FIT_STEP = 1  # plane fits, merging and residuals use every pixel of that grid
 MIXED_CHUNK = 65536
@@ -65,9 +65,13 @@ def adjacent_pairs(labels: np.ndarray, num_labels: int, reach: int) -> np.ndarra
 
 def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, config: PlaneConfig,
               local_normals: np.ndarray | None = None) -> bool:
-    """True when a quadric explains the region's residuals significantly better than its plane.
+    """True when the region is a curved surface rather than a plane, by either of two tests.
 
-    Fits ``r = a u^2 + b uv + c v^2 + e u + f v + g`` by weighted least squares to the signed
+    Normals: when ``local_normals`` are given, their in-plane components are regressed on the in-plane
+    position (:func:`normal_gradient`); curved when the curvature they imply exceeds
+    ``normal_max_curvature`` and they turn by an RMS of more than ``curvature_min_turn_deg`` over the region.
+
+    Points: fits ``r = a u^2 + b uv + c v^2 + e u + f v + g`` by weighted least squares to the signed
     point-to-plane distances ``r`` over in-plane coordinates ``(u, v)`` (metres). Curved when the
     largest principal curvature ``max |eig([[2a, b], [b, 2c]])|`` exceeds ``max_curvature`` (1/m), the
     Wald statistic of ``(a, b, c)`` exceeds ``curvature_wald`` and the bending they describe, RMS over
@@ -75,7 +79,8 @@ def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, confi
     ``curvature_min_bending``.
 
     Args:
-        points: (N, 3) float camera-frame metres; weights: (N,) inverse noise variances; normal: (3,) unit.
+        points: (N, 3) float camera-frame metres; weights: (N,) inverse noise variances; normal: (3,) unit
+            plane normal; local_normals: optional (N, 3) unit local normals of the points.
     """
     if len(points) < 12:
         return False
@@ -116,10 +121,7 @@ def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, confi
     normal_turn, normal_curvature = 0.0, 0.0
     if local_normals is not None:
         normal_curvature, normal_turn = normal_gradient(u, v, local_normals @ e1, local_normals @ e2)
-    if DEBUG_CURVATURE:
-        print(f"curv N={len(pts)} kappa={curvature:.3f} wald={wald:.1f} bending={bending_rms:.3f} "
-              f"normal kappa={normal_curvature:.2f} turn={np.degrees(normal_turn):.1f}")
-    if normal_curvature > config.max_curvature and normal_turn > np.deg2rad(config.curvature_min_turn_deg):
+    if normal_curvature > config.normal_max_curvature and normal_turn > np.deg2rad(config.curvature_min_turn_deg):
         return True
     return (curvature > config.max_curvature and wald > config.curvature_wald
             and bending_rms > config.curvature_min_bending)
@@ -131,7 +133,10 @@ def normal_gradient(u: np.ndarray, v: np.ndarray, nu: np.ndarray, nv: np.ndarray
     the symmetric part of A (1/m, the curvature the normals imply), RMS of the fitted turn A (u, v) over
     the region (radians))``."""
     design = np.stack([u, v, np.ones_like(u)], axis=1)
-    coef, *_ = np.linalg.lstsq(design, np.stack([nu, nv], axis=1), rcond=None)
+    try:
+        coef = np.linalg.solve(design.T @ design, design.T @ np.stack([nu, nv], axis=1))
+    except np.linalg.LinAlgError:
+        return 0.0, 0.0
     a = coef[:2].T
     curvature = float(np.max(np.abs(np.linalg.eigvalsh(0.5 * (a + a.T)))))
     turn = design[:, :2] @ coef[:2]
@@ -225,7 +230,7 @@ def assign_pixels(frame: Frame, planes: np.ndarray, coarse: np.ndarray, step: in
 
 @dataclass
 class FitSample:
-    """Every FIT_STEP-th pixel of the frame (internal): points (N, 3) float64, local normals (N, 3)
+    """Every FIT_STEP-th pixel of the frame (internal): points (3, N) float64, local normals (3, N)
     float64 (0 where undefined), weights (N,) float64
     (1 / sigma_eff^2, sigma_eff = threshold / inlier_sigmas), usable (N,) bool; ``shape`` of the grid."""
 
@@ -240,8 +245,8 @@ class FitSample:
         xyz = frame.xyz[:, ::FIT_STEP, ::FIT_STEP]
         thresh = frame.thresh[::FIT_STEP, ::FIT_STEP].astype(np.float64).ravel()
         sigma_eff = np.maximum(thresh / config.inlier_sigmas, 1e-6)
-        return cls(points=xyz.reshape(3, -1).T.astype(np.float64),
-                   normals=frame.nrm[:, ::FIT_STEP, ::FIT_STEP].reshape(3, -1).T.astype(np.float64),
+        return cls(points=xyz.reshape(3, -1).astype(np.float64),
+                   normals=frame.nrm[:, ::FIT_STEP, ::FIT_STEP].reshape(3, -1).astype(np.float64),
                    weights=1.0 / sigma_eff ** 2, usable=frame.usable[::FIT_STEP, ::FIT_STEP].ravel(),
                    shape=xyz.shape[1:])
 
@@ -267,7 +272,7 @@ class Pieces:
     def of(cls, labels: np.ndarray, boxes: np.ndarray, sample: FitSample) -> Pieces:
         sub = labels[::FIT_STEP, ::FIT_STEP].ravel()
         index = np.flatnonzero(sub)
-        count, wsum, first, second = label_moments(sub[index], sample.points[index], sample.weights[index],
+        count, wsum, first, second = label_moments(sub[index], sample.points[:, index], sample.weights[index],
                                                    len(boxes))
         return cls(labels=labels, count=count, wsum=wsum, first=first, second=second, boxes=boxes)
 
@@ -419,27 +424,29 @@ def refine_boundaries(frame: Frame, low_labels: np.ndarray, params: np.ndarray, 
         (H, W) int32 labels.
     """
     h, w = frame.shape
+    wl = low_labels.shape[1]
     as_float = low_labels.astype(np.float32)
     kernel = np.ones((3, 3), np.uint8)
     hi = cv2.dilate(as_float, kernel, borderType=cv2.BORDER_REPLICATE)
     lo_nonzero = cv2.erode(np.where(low_labels > 0, as_float, np.float32(len(params) + 1)), kernel,
                            borderType=cv2.BORDER_REPLICATE)
-    lo_any = cv2.erode(as_float, kernel, borderType=cv2.BORDER_REPLICATE)
+    mixed = cv2.erode(as_float, kernel, borderType=cv2.BORDER_REPLICATE) != hi
 
     def up(image: np.ndarray) -> np.ndarray:
         return np.repeat(np.repeat(image, LABEL_STEP, axis=0), LABEL_STEP, axis=1)[:h, :w]
 
     labels = up(low_labels).astype(np.int32)
-    boundary = np.flatnonzero((up(lo_any) != up(hi)).ravel() & frame.usable.ravel())
+    boundary = np.flatnonzero(up(mixed).ravel() & frame.usable.ravel())
     if len(boundary) == 0 or len(params) == 0:
         return labels
+    low_index = (boundary // w) // LABEL_STEP * wl + (boundary % w) // LABEL_STEP
     xyz = frame.xyz.reshape(3, -1)[:, boundary]
     nrm = frame.nrm.reshape(3, -1)[:, boundary]
     thresh = frame.thresh.ravel()[boundary]
     table = np.concatenate([np.zeros((1, 4), np.float32), params.astype(np.float32)]).T.copy()
     best_cost = np.full(len(boundary), np.inf, dtype=np.float32)
     best = np.zeros(len(boundary), dtype=np.int32)
-    for option in (up(hi).ravel()[boundary], up(lo_nonzero).ravel()[boundary]):
+    for option in (hi.ravel()[low_index], lo_nonzero.ravel()[low_index]):
         option = np.where(option <= len(params), option, 0).astype(np.int32)
         nx, ny, nz, offset = (column[option] for column in table)
         cost = np.abs(xyz[0] * nx + xyz[1] * ny + xyz[2] * nz - offset) / thresh
@@ -473,8 +480,9 @@ def clean_and_fit(labels: np.ndarray, inlier_sub: np.ndarray, pieces: Pieces, sa
     curved = 0
     for label in np.flatnonzero(keep) + 1:
         members = np.flatnonzero(inlier_sub == label)
-        if is_curved(sample.points[members], sample.weights[members], normals[label - 1], config,
-                     sample.normals[members]):
+        members = members[:: max(1, -(-len(members) // CURVATURE_SAMPLE))]
+        if is_curved(sample.points[:, members].T, sample.weights[members], normals[label - 1], config,
+                     sample.normals[:, members].T):
             keep[label - 1] = False
             curved += 1
     stats["num_curved"] = curved
@@ -484,11 +492,12 @@ def clean_and_fit(labels: np.ndarray, inlier_sub: np.ndarray, pieces: Pieces, sa
     lut[kept + 1] = np.arange(1, len(kept) + 1, dtype=np.int32)
     params = np.concatenate([normals[kept], offsets[kept, None]], axis=1).reshape(-1, 4).astype(np.float64)
     final_sub = lut[inlier_sub]
-    index = np.flatnonzero(final_sub)
-    rows = params[final_sub[index] - 1]
-    dist = np.abs(np.einsum("ni,ni->n", sample.points[index], rows[:, :3]) - rows[:, 3])
-    sums = np.bincount(final_sub[index], weights=dist, minlength=len(kept) + 1)[1:]
-    residuals = sums / np.maximum(np.bincount(final_sub[index], minlength=len(kept) + 1)[1:], 1)
+    table = np.concatenate([np.zeros((1, 4)), params]).T.copy()
+    nx, ny, nz, offset = (column[final_sub] for column in table)
+    x, y, z = (c.ravel() for c in frame.xyz[:, ::FIT_STEP, ::FIT_STEP])
+    dist = np.abs(x * nx + y * ny + z * nz - offset)
+    sums = np.bincount(final_sub, weights=dist, minlength=len(kept) + 1)[1:]
+    residuals = sums / np.maximum(np.bincount(final_sub, minlength=len(kept) + 1)[1:], 1)
     return lut[labels], params, residuals
 
 

@@ -50,16 +50,20 @@ class PlaneConfig:
     """...and the merged fit's RMS distance, in units of sigma(z), stays below this (or below 1.25x the
     worse of the two separate fits, whichever is larger)."""
     max_curvature: float = 1.5
-    """A region whose fitted quadric has a principal curvature above this (1/m, i.e. a radius under
-    0.67 m) and significantly so (see ``curvature_wald``) is curved, not planar."""
+    """Quadric test: a region whose fitted quadric has a principal curvature above this (1/m, i.e. a
+    radius under 0.67 m), significantly (``curvature_wald``) and noticeably (``curvature_min_bending``)
+    is curved, not planar."""
     curvature_wald: float = 9.0
     """Wald statistic (chi-square, 3 dof) above which the quadratic terms of a region are significant."""
-    curvature_min_turn_deg: float = 2.5
-    """A region is also curved when its local normals turn with position like a surface of curvature
-    above ``max_curvature`` and by an RMS of more than this angle over the region (degrees)."""
     curvature_min_bending: float = 0.3
-    """...and the bending they describe must have an RMS of at least this many noise sigmas (so that a
+    """RMS of the bending the quadratic terms describe, in noise sigmas, above which it counts (so that a
     significant but negligible curvature, e.g. of a wall seen at a grazing angle, stays planar)."""
+    normal_max_curvature: float = 3.0
+    """Normal test: a region is also curved when its local normals turn with position like a surface of
+    curvature above this (1/m, a radius under 0.33 m; higher than ``max_curvature`` because local normals
+    bend near the edges of thin planar strips) and by more than ``curvature_min_turn_deg``."""
+    curvature_min_turn_deg: float = 2.5
+    """RMS turn of the local normals over the region (degrees) above which the normal test counts."""
     min_area_px: float = 500.0
     """PlaneRCNN cleaning: planes with fewer pixels (at 640x480) are dropped."""
     min_valid_fraction: float = 0.5
@@ -76,7 +80,7 @@ class PlaneConfig:
     """``ransac``: hypotheses (point + its local normal) scored per extracted plane."""
     ransac_score_points: int = 1500
     """``ransac``: size of the random subsample the hypotheses are scored on."""
-    ransac_max_failures: int = 10
+    ransac_max_failures: int = 6
     """``ransac``: stop after this many hypotheses that give no acceptable plane."""
     grow_cell_px: float = 10.0
     """``grow``: cell size in pixels at 640x480."""
@@ -90,7 +94,7 @@ class PlaneConfig:
 
     def __post_init__(self) -> None:
         positive = ("noise_coeff", "inlier_sigmas", "merge_rms_sigmas", "max_curvature", "curvature_wald",
-                    "curvature_min_bending", "curvature_min_turn_deg",
+                    "curvature_min_bending", "curvature_min_turn_deg", "normal_max_curvature",
                     "ransac_grid_step", "grow_cell_px", "grow_cell_sigmas")
         for name in positive:
             if not getattr(self, name) > 0:
@@ -125,8 +129,8 @@ class PlaneSegmentation:
         labels: (H, W) int32, 0 = not planar, planes 1..P numbered by decreasing area.
         params: (P, 4) float64 rows ``(nx, ny, nz, d)``, ``n . X = d`` in the camera frame (metres),
             ``n`` unit and facing the camera (``d < 0``); row i is plane i + 1.
-        residuals: (P,) float64 mean absolute point-to-plane distance (metres) over the plane's pixels
-            with valid depth.
+        residuals: (P,) float64 mean absolute point-to-plane distance (metres) over the plane's inlier
+            pixels on the every-2nd-pixel grid the planes are fitted on.
         stats: per-frame statistics: ``num_planes``, ``planar_coverage`` (fraction of valid-depth pixels
             labelled planar), ``ms`` (wall time), and method-specific counters.
         method: ``"ransac"`` or ``"grow"``.
@@ -352,7 +356,7 @@ def label_moments(labels: np.ndarray, points: np.ndarray, weights: np.ndarray, n
     """Weighted moment sums of the points of each label.
 
     Args:
-        labels: (N,) int in 0..num_labels (0 ignored); points: (N, 3) metres; weights: (N,).
+        labels: (N,) int in 0..num_labels (0 ignored); points: (3, N) metres; weights: (N,).
     Returns:
         ``count (L,), wsum (L,), first (L, 3), second (L, 3, 3)`` float64 for labels 1..L.
     """
@@ -363,8 +367,8 @@ def label_moments(labels: np.ndarray, points: np.ndarray, weights: np.ndarray, n
     second = np.empty((num_labels, 3, 3))
     pts = np.asarray(points, dtype=np.float64)
     for i in range(3):
-        wi = weights * pts[:, i]
+        wi = weights * pts[i]
         first[:, i] = np.bincount(labels, weights=wi, minlength=size)[1:]
         for j in range(i, 3):
-            second[:, i, j] = second[:, j, i] = np.bincount(labels, weights=wi * pts[:, j], minlength=size)[1:]
+            second[:, i, j] = second[:, j, i] = np.bincount(labels, weights=wi * pts[j], minlength=size)[1:]
     return count, wsum, first, second

@@ -1,12 +1,13 @@
 """``grow``: cell-based region growing in the spirit of PEAC / CAPE.
 
-The image is cut into square cells (``grow_cell_px`` at 640x480). Every cell gets a plane fit from its
-moment sums (all cells at once); a cell is planar when it is mostly valid and its fit RMS is below the
-depth-dependent noise threshold. Regions grow from the smoothest planar cells: the region is the
-connected set of free planar cells compatible with the region's plane (normal within
-``grow_angle_deg``, centroid within the inlier distance), refitted from the summed moments and grown
-again. Each region large enough and not curved gives a candidate plane; the pixel-level decisions
-(region boundaries, cells not planar as a whole) are made by
+The image is cut into square cells (``grow_cell_px`` at 640x480). Moment sums of every cell are taken at
+once (vectorised); a cell's plane is its mean local normal through its centroid, and the cell is planar
+when it is mostly valid and its points spread along that normal within the depth-dependent noise.
+Regions grow from the smoothest planar cells (most coplanar neighbours): the region is the connected set
+of free planar cells compatible with the region's plane (normal within ``grow_angle_deg``, centroid
+within the inlier distance), refitted from the summed moments and grown again. Each region large enough
+and not curved gives a candidate plane; the pixel-level decisions (region boundaries, cells not planar
+as a whole), the merging of adjacent coplanar regions and the cleaning are made by
 :func:`cnmprep.geometry.planes.cleaning.finalize`.
 """
 
