@@ -44,11 +44,12 @@ def _unfold_estimate_normals(depth: np.ndarray, K: np.ndarray, **_: object) -> t
     return np.where(valid[..., None], out, 0).astype(np.float32), valid
 
 
-def frames_per_second(shard: Path, out_dir: Path, config: CnmConfig) -> tuple[float, float]:
-    """(frames/s, mean planar coverage) of one build-cnm job over ``shard``."""
-    start = time.perf_counter()
+def frames_per_second(shard: Path, out_dir: Path, config: CnmConfig) -> tuple[float, float, float]:
+    """(frames per wall second, frames per CPU second, mean planar coverage) of one build-cnm job."""
+    start, start_cpu = time.perf_counter(), time.process_time()
     record = build_cnm_shard(CnmTask(source=str(shard), scan=shard.stem, out_dir=str(out_dir), config=config))
-    return record["frames"] / (time.perf_counter() - start), record["planar_coverage"]
+    wall, cpu = time.perf_counter() - start, time.process_time() - start_cpu
+    return record["frames"] / wall, record["frames"] / cpu, record["planar_coverage"]
 
 
 def run(quick: bool = False) -> str:
@@ -67,14 +68,16 @@ def run(quick: bool = False) -> str:
     rows = [
         f"## build-cnm throughput ({frames} frames, 640x480 synthetic, 1 core, in-process)",
         "",
-        "Measured on the shared 2-core machine while other jobs ran; frames/s per core.",
+        "Measured on the shared 2-core machine while other jobs ran: frames per wall second are lowered by",
+        "waiting for the CPU; frames per CPU second (one thread) is the per-core throughput.",
         "",
-        "| configuration | frames/s | vs baseline | planar coverage |",
-        "| --- | --- | --- | --- |",
-        f"| baseline: unfold normals (release, k=9) + ransac | {baseline[0]:.2f} | 1.0x | {baseline[1]:.3f} |",
+        "| configuration | frames/s (wall) | frames/s (CPU) | vs baseline (CPU) | planar coverage |",
+        "| --- | --- | --- | --- | --- |",
+        f"| baseline: unfold normals (release, k=9) + ransac | {baseline[0]:.2f} | {baseline[1]:.2f} | 1.0x "
+        f"| {baseline[2]:.3f} |",
     ]
-    for name, (fps, coverage) in results.items():
-        rows.append(f"| {name} | {fps:.2f} | {fps / baseline[0]:.1f}x | {coverage:.3f} |")
+    for name, (fps, fps_cpu, coverage) in results.items():
+        rows.append(f"| {name} | {fps:.2f} | {fps_cpu:.2f} | {fps_cpu / baseline[1]:.1f}x | {coverage:.3f} |")
     return "\n".join(rows)
 
 

@@ -2,7 +2,8 @@
 
 Input: the 50 real 7-Scenes RedKitchen frames (../shared/data) when present, else 30 synthetic frames of
 ``cnmprep.synth`` (noisy Kinect-like depth), both 640 x 480. Frames are decoded before timing; the time is
-integration of every frame (block allocation included) and, separately, mesh extraction.
+integration of every frame (block allocation included) and, separately, mesh extraction. The own
+integrator runs with 1 torch thread (its default) and with torch's full thread count.
 """
 
 from __future__ import annotations
@@ -61,15 +62,13 @@ def run(quick: bool = False) -> str:
     threads = torch.get_num_threads()
     for voxel in (0.01, 0.02):
         results = {}
-        for backend, torch_threads in (("open3d", threads), ("torch", threads), ("torch1", 1)):
-            torch.set_num_threads(torch_threads)
-            config = FusionConfig(voxel_size=voxel, backend=backend.removesuffix("1"))
+        for backend, torch_threads in (("open3d", None), ("torch", threads), ("torch1", 1)):
+            config = FusionConfig(voxel_size=voxel, backend=backend.removesuffix("1"), torch_threads=torch_threads)
             results[backend] = min(fuse_timed(frames, config) for _ in range(repeats))
-        torch.set_num_threads(threads)
         base_fps = len(frames) / results["open3d"][0]
         for backend, label in (("open3d", "Open3D integrate (baseline, masks only)"),
                                ("torch", f"own torch, {threads} threads (per-pixel weights)"),
-                               ("torch1", "own torch, 1 thread (per-pixel weights)")):
+                               ("torch1", "own torch, 1 thread, the default (per-pixel weights)")):
             integ, extract, verts = results[backend]
             fps = len(frames) / integ
             lines.append(f"| {voxel * 100:g} cm | {label} | {fps:.1f} | {extract:.2f} | {verts} "

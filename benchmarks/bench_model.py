@@ -8,14 +8,13 @@
   same network fed by the per-plane-loop sweep.
 
 Runs on CUDA when available (timings synchronised, peak memory from the CUDA allocator), else on CPU (peak
-memory = growth of the peak resident set, each normals measurement in a fresh interpreter).
+memory = growth of the peak resident set VmHWM, each normals measurement in a fresh interpreter). Times are
+the best of interleaved repetitions (the machine may be shared).
 """
 
 from __future__ import annotations
 
-import json
 import math
-import resource
 import subprocess
 import sys
 import time
@@ -39,16 +38,22 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def _time_ms(fn, repeats: int, device: torch.device) -> float:
-    fn()  # warm-up
+def _time_ms(fns: dict, repeats: int, device: torch.device) -> dict[str, float]:
+    """Best-of-``repeats`` wall time in ms of each callable, the candidates interleaved run by run.
+
+    Interleaving and the minimum keep the comparison fair on a machine shared with other jobs.
+    """
+    for fn in fns.values():
+        fn()  # warm-up
     _sync(device)
-    times = []
+    best = {name: float("inf") for name in fns}
     for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        _sync(device)
-        times.append(time.perf_counter() - start)
-    return 1000 * sorted(times)[len(times) // 2]
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            _sync(device)
+            best[name] = min(best[name], 1000 * (time.perf_counter() - start))
+    return best
 
 
 def _intrinsics(batch: int, device: torch.device) -> torch.Tensor:
@@ -89,36 +94,40 @@ def _normals_step(kind: str, depth: torch.Tensor, K: torch.Tensor) -> torch.Tens
     return normals.detach()
 
 
-def _measure_normals(kind: str, repeats: int) -> tuple[float, float]:
-    """(median ms, peak MiB) of one forward + backward; run in a fresh process on CPU for the memory."""
+def _normals_peak_mib(kind: str) -> float:
+    """Peak memory growth (MiB) of one forward + backward of the normals (run in a fresh process on CPU)."""
     device = _device()
     depth, K = _scene_depth(4, device), _intrinsics(4, device)
     if device.type == "cuda":
+        torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
         base = torch.cuda.memory_allocated()
-        ms = _time_ms(lambda: _normals_step(kind, depth, K), repeats, device)
-        return ms, (torch.cuda.max_memory_allocated() - base) / 2**20
-    before = _rss_mib()
-    ms = _time_ms(lambda: _normals_step(kind, depth, K), repeats, device)
-    return ms, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - before
+        _normals_step(kind, depth, K)
+        return (torch.cuda.max_memory_allocated() - base) / 2**20
+    with open("/proc/self/clear_refs", "w") as f:  # reset this process's peak resident set (VmHWM)
+        f.write("5")
+    before = _proc_status_mib("VmRSS")
+    _normals_step(kind, depth, K)
+    return _proc_status_mib("VmHWM") - before
 
 
-def _rss_mib() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+def _proc_status_mib(field: str) -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    raise RuntimeError(f"/proc/self/status has no {field}")
 
 
-def _normals_in_fresh_process(kind: str, repeats: int) -> tuple[float, float]:
-    """:func:`_measure_normals` in a new interpreter on CPU (peak RSS is per process); in-process on CUDA."""
+def _normals_peak_in_fresh_process(kind: str) -> float:
+    """:func:`_normals_peak_mib` in a new interpreter on CPU (a clean peak); in-process on CUDA."""
     if _device().type == "cuda":
-        return _measure_normals(kind, repeats)
+        return _normals_peak_mib(kind)
     root = Path(__file__).resolve().parents[1]
-    code = ("import json, sys; sys.path.insert(0, sys.argv[1]); from benchmarks.bench_model import _measure_normals; "
-            "print(json.dumps(_measure_normals(sys.argv[2], int(sys.argv[3]))))")
-    done = subprocess.run([sys.executable, "-c", code, str(root), kind, str(repeats)], capture_output=True,
-                          text=True, check=True)
-    ms, mib = json.loads(done.stdout.strip().splitlines()[-1])
-    return ms, mib
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); from benchmarks.bench_model import _normals_peak_mib; "
+            "print(_normals_peak_mib(sys.argv[2]))")
+    done = subprocess.run([sys.executable, "-c", code, str(root), kind], capture_output=True, text=True, check=True)
+    return float(done.stdout.strip().splitlines()[-1])
 
 
 def _release_style_forward(model: CNMNet, ref, src, K, ref_pose, src_pose) -> torch.Tensor:
@@ -136,60 +145,65 @@ def run(quick: bool = False) -> str:
     threads = torch.get_num_threads()
     rows = []
 
-    ref, src, K, ref_pose, src_pose = _window(4, device)
-    rel = relative_poses(ref_pose, src_pose)
-    config = PlaneSweepConfig()
-    with torch.no_grad():
-        batched = build_cost_volume(ref, src, K, K, rel, config)
-        looped = build_cost_volume_loop(ref, src, K, K, rel, config)
-        max_diff = (batched - looped).abs().max().item()
-        repeats = 2 if quick else 5
-        t_batched = _time_ms(lambda: build_cost_volume(ref, src, K, K, rel, config), repeats, device)
-        t_loop = _time_ms(lambda: build_cost_volume_loop(ref, src, K, K, rel, config), repeats, device)
-    rows.append(("cost volume 256x192, D=64, batch 4, 2 sources", f"{t_batched:.1f} ms", f"{t_loop:.1f} ms",
-                 f"{t_loop / t_batched:.2f}x", f"max abs diff {max_diff:.1e}"))
-    del batched, looped, ref, src
-
+    peaks = {kind: _normals_peak_in_fresh_process(kind) for kind in ("release", "ray", "unfold")}
     depth, Kn = _scene_depth(4, device), _intrinsics(4, device)
     ours = _normals_step("release", depth, Kn)
     reference = _normals_step("unfold", depth, Kn)
     _, valid = normals_from_depth(depth, Kn, window=9)
-    release_diff = (ours - reference).abs().amax(dim=1)[valid].max().item()
-    repeats = 2 if quick else 5
-    results = {kind: _normals_in_fresh_process(kind, repeats) for kind in ("ray", "release", "unfold")}
+    difference = (ours - reference).abs().amax(dim=1)[valid]
+    kinds = ("release", "ray", "unfold")
+    times = _time_ms({kind: (lambda kind=kind: _normals_step(kind, depth, Kn)) for kind in kinds},
+                     2 if quick else 5, device)
     for kind in ("release", "ray"):
-        ms, mib = results[kind]
-        note = (f"max abs diff vs unfold {release_diff:.1e} (valid pixels)" if kind == "release"
-                else "ML fit along rays (differs from the release's algebraic fit by design)")
-        rows.append((f"normals fwd+bwd 256x192, batch 4, fit={kind} / unfold", f"{ms:.1f} ms, {mib:.0f} MiB",
-                     f"{results['unfold'][0]:.1f} ms, {results['unfold'][1]:.0f} MiB",
-                     f"{results['unfold'][0] / ms:.1f}x time, {results['unfold'][1] / max(mib, 1.0):.1f}x memory",
+        note = (f"vs unfold on valid pixels: max abs diff {difference.max().item():.1e}, 99th pct "
+                f"{difference.quantile(0.99).item():.1e}" if kind == "release"
+                else "ML fit along rays, differs from the release's algebraic fit by design")
+        rows.append((f"normals fwd+bwd 256x192, batch 4, fit={kind} / release's unfold",
+                     f"{times[kind]:.1f} ms, {peaks[kind]:.0f} MiB",
+                     f"{times['unfold']:.1f} ms, {peaks['unfold']:.0f} MiB",
+                     f"{times['unfold'] / times[kind]:.1f}x time, "
+                     f"{peaks['unfold'] / max(peaks[kind], 1.0):.1f}x memory",
                      note))
+    del ours, reference
+
+    ref, src, K, ref_pose, src_pose = _window(4, device)
+    rel = relative_poses(ref_pose, src_pose)
+    config = PlaneSweepConfig()
+    with torch.no_grad():
+        max_diff = (build_cost_volume(ref, src, K, K, rel, config)
+                    - build_cost_volume_loop(ref, src, K, K, rel, config)).abs().max().item()
+        times = _time_ms({"batched": lambda: build_cost_volume(ref, src, K, K, rel, config),
+                          "loop": lambda: build_cost_volume_loop(ref, src, K, K, rel, config)},
+                         2 if quick else 5, device)
+    rows.insert(0, ("cost volume 256x192, D=64, batch 4, 2 sources: one grid_sample / per-plane loop",
+                    f"{times['batched']:.1f} ms", f"{times['loop']:.1f} ms",
+                    f"{times['loop'] / times['batched']:.2f}x", f"max abs diff {max_diff:.1e}"))
+    del ref, src
 
     torch.manual_seed(0)
     model = CNMNet(ModelConfig()).to(device)
     ref, src, K, ref_pose, src_pose = _window(1, device, seed=1)
-    repeats = 1 if quick else 3
     model.eval()
     with torch.no_grad():
-        t_forward = _time_ms(lambda: model(ref, src, K, ref_pose, src_pose), repeats, device)
-        t_forward_loop = _time_ms(lambda: _release_style_forward(model, ref, src, K, ref_pose, src_pose), repeats,
-                                  device)
-    rows.append(("CNMNet full width forward, 256x192, 2 sources, batch 1", f"{t_forward:.0f} ms",
-                 f"{t_forward_loop:.0f} ms", f"{t_forward_loop / t_forward:.2f}x", "baseline: per-plane-loop sweep"))
+        times = _time_ms({"ours": lambda: model(ref, src, K, ref_pose, src_pose),
+                          "loop": lambda: _release_style_forward(model, ref, src, K, ref_pose, src_pose)},
+                         1 if quick else 3, device)
+    rows.append(("CNMNet full width forward (eval), 256x192, 2 sources, batch 1", f"{times['ours']:.0f} ms",
+                 f"{times['loop']:.0f} ms", f"{times['loop'] / times['ours']:.2f}x",
+                 "baseline: same network, per-plane-loop sweep, sources one by one"))
     model.train()
 
     def step(forward):
         model.zero_grad(set_to_none=True)
         out = forward()
-        idepth = out.idepth if hasattr(out, "idepth") else out
-        idepth.mean().backward()
+        (out.idepth if hasattr(out, "idepth") else out).mean().backward()
 
-    t_train = _time_ms(lambda: step(lambda: model(ref, src, K, ref_pose, src_pose)), repeats, device)
-    t_train_loop = _time_ms(lambda: step(lambda: _release_style_forward(model, ref, src, K, ref_pose, src_pose)),
-                            repeats, device)
-    rows.append(("CNMNet full width forward+backward, 256x192, 2 sources, batch 1", f"{t_train:.0f} ms",
-                 f"{t_train_loop:.0f} ms", f"{t_train_loop / t_train:.2f}x", "train mode, loss = mean idepth"))
+    times = _time_ms({"ours": lambda: step(lambda: model(ref, src, K, ref_pose, src_pose)),
+                      "loop": lambda: step(lambda: _release_style_forward(model, ref, src, K, ref_pose, src_pose))},
+                     1 if quick else 2, device)
+    rows.append(("CNMNet full width forward+backward (train), 256x192, 2 sources, batch 1",
+                 f"{times['ours']:.0f} ms", f"{times['loop']:.0f} ms", f"{times['loop'] / times['ours']:.2f}x",
+                 "loss = mean refined idepth; same baseline"))
 
     where = torch.cuda.get_device_name() if device.type == "cuda" else f"CPU, {threads} torch threads"
     lines = [f"## Model: cost volume, normals in the loss, CNMNet forward ({where})", "",

@@ -41,15 +41,18 @@ def synthetic_frame(width: int = 640, height: int = 480, seed: int = 0) -> tuple
     return torch.from_numpy(np.ascontiguousarray(depth)), torch.from_numpy(K)
 
 
-def median_ms(fn: Callable[[], object], reps: int, warmup: int = 1) -> float:
+def median_ms(fn: Callable[[], object], reps: int, warmup: int = 1) -> tuple[float, float]:
+    """Median (wall ms, CPU ms of this thread) of ``reps`` calls. On a shared machine the CPU time is the
+    steadier measure of the work done (torch runs single-threaded here, on the calling thread)."""
     for _ in range(warmup):
         fn()
-    times = []
+    wall, cpu = [], []
     for _ in range(reps):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.thread_time()
         fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times) * 1e3)
+        cpu.append(time.thread_time() - start_cpu)
+        wall.append(time.perf_counter() - start)
+    return float(np.median(wall) * 1e3), float(np.median(cpu) * 1e3)
 
 
 def angle_difference_deg(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> np.ndarray:
@@ -106,8 +109,8 @@ def forward_backward_timing(batch: int = 4, height: int = 192, width: int = 256,
                             fit: str = "inverse_depth") -> dict[str, float]:
     """ms of forward + backward of a normal loss through ours and through the unfold formulation.
 
-    Returns ``{"ours_ms", "unfold_ms", "ratio", "median_diff_deg", "release_max_diff"}``: the last is the
-    largest absolute difference between ``fit="release"`` normals and the unfold's on valid pixels.
+    Returns ``{"ours_ms", "unfold_ms", "ratio", "median_diff_deg", "release_max_diff"}`` (CPU ms); the last
+    is the largest absolute difference between ``fit="release"`` normals and the unfold's on valid pixels.
     """
     depth, K = synthetic_frame(width, height)
     depth = depth[None].repeat(batch, 1, 1) * torch.linspace(0.9, 1.1, batch)[:, None, None]
@@ -122,8 +125,8 @@ def forward_backward_timing(batch: int = 4, height: int = 192, width: int = 256,
 
     ours = lambda d: normals_from_depth(d, K, window=9, fit=fit)[0]  # noqa: E731
     unfold = lambda d: normals_unfold_reference(d, K, window=9)  # noqa: E731
-    ours_ms = median_ms(lambda: step(ours), reps)
-    unfold_ms = median_ms(lambda: step(unfold), max(1, reps // 2))
+    ours_ms = median_ms(lambda: step(ours), reps)[1]
+    unfold_ms = median_ms(lambda: step(unfold), max(1, reps // 2))[1]
     with torch.no_grad():
         n_ours, valid = normals_from_depth(depth, K, window=9, fit=fit)
         n_release, _ = normals_from_depth(depth, K, window=9, fit="release")
@@ -145,8 +148,8 @@ def eigen_solver_timing(depth: torch.Tensor, K: torch.Tensor, reps: int) -> tupl
     c00, c01, c02, c11, c12, c22 = cov
     matrices = torch.stack([torch.stack([c00, c01, c02], -1), torch.stack([c01, c11, c12], -1),
                             torch.stack([c02, c12, c22], -1)], -1)[0][enough[0]]
-    closed_ms = median_ms(lambda: normals_module._smallest_eigvec(cov), reps)
-    eigh_ms = median_ms(lambda: torch.linalg.eigh(matrices), max(1, reps // 2))
+    closed_ms = median_ms(lambda: normals_module._smallest_eigvec(cov), reps)[1]
+    eigh_ms = median_ms(lambda: torch.linalg.eigh(matrices), max(1, reps // 2))[1]
     closed, ok = normals_module._smallest_eigvec(cov)
     ref = torch.linalg.eigh(matrices)[1][..., 0]
     ours = closed[0].permute(1, 2, 0)[enough[0]]
@@ -173,32 +176,38 @@ def run(quick: bool = False) -> str:
     peaks = {m: peak_mb(m, depth, K) for m in ("fixed", "release", "adaptive", "unfold")}
     closed_ms, eigh_ms, eig_diff = eigen_solver_timing(depth, K, reps)
     fb = forward_backward_timing(reps=2 if quick else 5)
+    unfold_cpu = unfold_ms[1]
+
+    def row(name: str, ms: tuple[float, float], diff: str, peak: str) -> str:
+        return f"| {name} | {ms[0]:.1f} | {ms[1]:.1f} | {unfold_cpu / ms[1]:.0f}x | {diff} | {peak} |"
+
     rows = [
         "## Local normals from depth (640x480 noisy synthetic frame, 1 core)",
         "",
-        "Measured on the shared 2-core machine while other jobs ran (timings are noisy; ratios are same-run).",
+        "Measured on the shared 2-core machine while other jobs ran: wall times are inflated by waiting for",
+        "the CPU; the ratio uses CPU time of the computing thread, both methods in the same run.",
         "",
-        "| method | ms / frame | vs unfold | median diff vs unfold (deg) | peak MB |",
-        "| --- | --- | --- | --- | --- |",
-        f"| unfold baseline (release formulation, k=9) | {unfold_ms:.0f} | 1.0x | 0 | {peaks['unfold']:.0f} |",
-        f"| box sums, k=9, inverse-depth fit (default) | {fixed_ms:.1f} | {unfold_ms / fixed_ms:.0f}x | "
-        f"{diff_default:.3f} | {peaks['fixed']:.0f} |",
-        f"| box sums, k=9, release fit (same equations) | {release_ms:.1f} | {unfold_ms / release_ms:.0f}x | "
-        f"{diff_release:.4f} | {peaks['release']:.0f} |",
-        f"| box sums, k=9, with depth-edge gate | {gated_ms:.1f} | {unfold_ms / gated_ms:.0f}x | - | - |",
-        f"| adaptive window (ground truth) | {adaptive_ms:.0f} | {unfold_ms / adaptive_ms:.1f}x | - | "
-        f"{peaks['adaptive']:.0f} |",
+        "| method | wall ms | CPU ms | vs unfold (CPU) | median diff vs unfold (deg) | peak MB |",
+        "| --- | --- | --- | --- | --- | --- |",
+        row("unfold baseline (release formulation, k=9)", unfold_ms, "0", f"{peaks['unfold']:.0f}"),
+        row("separable window sums, k=9, inverse-depth fit (default)", fixed_ms, f"{diff_default:.3f}",
+            f"{peaks['fixed']:.0f}"),
+        row("integral images, k=9, release fit (same equations)", release_ms, f"{diff_release:.4f}",
+            f"{peaks['release']:.0f}"),
+        row("separable window sums, k=9, with depth-edge gate", gated_ms, "-", "-"),
+        row("adaptive window (ground truth)", adaptive_ms, "-", f"{peaks['adaptive']:.0f}"),
         "",
-        "| 3x3 smallest eigenvector, 640x480 windows | ms | ratio |",
+        "| 3x3 smallest eigenvector, 640x480 windows | CPU ms | ratio |",
         "| --- | --- | --- |",
         f"| torch.linalg.eigh (batched LAPACK) | {eigh_ms:.0f} | 1.0x |",
         f"| closed-form adjugate inverse iteration | {closed_ms:.1f} | {eigh_ms / closed_ms:.0f}x "
         f"(99th percentile diff {eig_diff:.3f} deg) |",
         "",
-        "| forward + backward, 256x192, batch 4 | ms | ratio | median diff (deg) |",
+        "| forward + backward, 256x192, batch 4 | CPU ms | ratio | median diff (deg) |",
         "| --- | --- | --- | --- |",
         f"| unfold baseline | {fb['unfold_ms']:.0f} | 1.0x | 0 |",
-        f"| box sums (default fit) | {fb['ours_ms']:.0f} | {fb['ratio']:.0f}x | {fb['median_diff_deg']:.3f} |",
+        f"| separable window sums (default fit) | {fb['ours_ms']:.0f} | {fb['ratio']:.0f}x "
+        f"| {fb['median_diff_deg']:.3f} |",
         "",
         f"release fit vs unfold, largest normal component difference on valid pixels: "
         f"{fb['release_max_diff']:.2e}",

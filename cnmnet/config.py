@@ -91,6 +91,10 @@ class TrainConfig:
         checkpoint_every: steps between checkpoints (a checkpoint is also written at the end of each stage).
         progress: show a progress bar.
         init_checkpoint: weights to start from (e.g. an imported release checkpoint); "" = random init.
+        init_depth_bias: "none" (the release's initialisation) or "median": start every inverse-depth head
+            (DepthNet's four, RefineNet's) at the inverse of the median training depth by setting its output
+            bias, so training starts from the constant-median prediction (short runs converge much faster;
+            ignored when resuming or with ``init_checkpoint``).
         normal_supervision: the normal target of the normal loss terms: "cnm" (Combined Normal Map, the
             paper), "normal" (the shard's local normals of the GT depth) or "none" (depth-only supervision:
             the normal weights are set to 0; the ablation's baseline).
@@ -113,6 +117,7 @@ class TrainConfig:
     checkpoint_every: int = 500
     progress: bool = True
     init_checkpoint: str = ""
+    init_depth_bias: str = "none"
     normal_supervision: str = "cnm"
 
 
@@ -148,6 +153,7 @@ class RunConfig:
         _choice("data.preprocessing", d.preprocessing, PREPROCESSING)
         _choice("data.augment", d.augment, AUGMENTATIONS)
         _choice("train.normal_supervision", t.normal_supervision, NORMAL_SUPERVISION)
+        _choice("train.init_depth_bias", t.init_depth_bias, ("none", "median"))
         if d.width <= 0 or d.height <= 0 or d.width % 32 or d.height % 32:
             raise InputError(f"data.width/height must be positive multiples of 32, got {d.width}x{d.height}")
         if d.num_sources not in (2, 4, 6):
@@ -318,7 +324,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "demo": {"data": {"width": 128, "height": 96, "num_workers": 0},
              "model": {"width": 0.125, "num_planes": 32},
              "optim": {"lr": 1e-3},
-             "train": {"batch_size": 4, "max_steps": 100, "log_every": 10, "checkpoint_every": 50,
+             "train": {"batch_size": 4, "max_steps": 100, "init_depth_bias": "median", "log_every": 10, "checkpoint_every": 50,
                        "epochs_depthnet": 100, "epochs_refinenet": 100, "epochs_joint": 100}},
 }
 

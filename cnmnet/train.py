@@ -180,6 +180,20 @@ def normal_targets(batch: dict[str, Any], config: RunConfig) -> tuple[torch.Tens
     return batch[target], batch[f"{target}_valid"]
 
 
+def init_depth_heads(model: CNMNet, depth: float) -> None:
+    """Set the output bias of every inverse-depth head so that, for zero input features, it predicts ``depth``
+    metres: ``idepth_scale * sigmoid(b) = 1 / depth``."""
+    target = 1.0 / (depth * model.config.idepth_scale)
+    if not 0 < target < 1:
+        raise InputError(f"init_depth_bias: depth {depth} m is outside the model's range "
+                         f"(> {1 / model.config.idepth_scale:.3f} m)")
+    bias = math.log(target / (1.0 - target))
+    heads = [getattr(model.depth_net, f"disp{i}") for i in range(1, 5)] + [model.refine_net.disp_refine]
+    with torch.no_grad():
+        for head in heads:
+            head[0].bias.fill_(bias)
+
+
 def set_trainable(model: CNMNet, stage: str) -> list[nn.Parameter]:
     """Freeze / unfreeze the sub-networks for ``stage``; returns the parameters to optimise."""
     train_depth = stage in ("depthnet", "joint")
@@ -471,6 +485,8 @@ def train(config: RunConfig, *, resume: bool = False, overwrite: bool = False,
         save_config(config, run_dir / CONFIG_NAME)
     train_set, val_set = build_datasets(config)
     median = float(checkpoint["train_depth_median"]) if checkpoint else train_set.depth_median()
+    if checkpoint is None and not config.train.init_checkpoint and config.train.init_depth_bias == "median":
+        init_depth_heads(model, median)
     log = RunLog(run_dir, runtime.is_main, None if checkpoint is None else int(checkpoint["global_step"]))
     global_step = int(checkpoint["global_step"]) if checkpoint else 0
     stages = config.stages()

@@ -56,9 +56,10 @@ class FusionConfig:
         device: ``"auto"`` (CUDA when torch and Open3D both have it, else CPU), ``"cpu"`` or ``"cuda"``.
         with_color: also fuse colour into the mesh's vertex colours.
         block_resolution: voxels per block edge of the sparse grid.
-        torch_threads: CPU threads of the torch integrator while it runs (restored afterwards); None keeps
-            torch's setting. On a machine shared with other jobs 1 is much faster than 2 (measured, see
-            ``docs/qa.md``): a descheduled thread stalls every fine-grained parallel operation.
+        torch_threads: CPU threads of the torch integrator while it runs (torch's setting is restored
+            afterwards); None keeps torch's setting. Default 1: Open3D's OpenMP threads spin-wait after each
+            of its calls and starve torch's own; measured at 1 cm on 640 x 480 frames on a 2-core machine,
+            1 thread fused 12.3 frames/s, 2 threads 1.8 (9.4 with OMP_WAIT_POLICY=PASSIVE).
     """
 
     voxel_size: float = 0.01
@@ -70,7 +71,7 @@ class FusionConfig:
     device: str = "auto"
     with_color: bool = True
     block_resolution: int = 8
-    torch_threads: int | None = None
+    torch_threads: int | None = 1
 
     def __post_init__(self) -> None:
         if not self.voxel_size > 0:

@@ -21,7 +21,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -167,7 +167,7 @@ def frame_valid_depth_fraction(depth: np.ndarray) -> float:
     return float(np.count_nonzero(valid)) / depth.size
 
 
-def read_frame_table(shard_path: str | Path, progress=None) -> FrameTable:
+def read_frame_table(shard_path: str | Path, progress: Callable[[int], None] | None = None) -> FrameTable:
     """Read one shard's frame ids, poses and per-frame valid depth fraction (depth is decoded frame by frame).
 
     Args:
@@ -456,7 +456,7 @@ def windows_output_state(output: str | Path, settings: dict) -> str:
 
 def make_windows(shard_dir: str | Path, output: str | Path, config: WindowConfig, split: Split | None = None, *,
                  workers: int | None = 1, scheduler: str | None = None, overwrite: bool = False,
-                 echo=None) -> WindowsSummary | None:
+                 echo: Callable[[str], None] | None = None) -> WindowsSummary | None:
     """Read every shard of ``shard_dir`` the split includes (one task per shard, through the pipeline
     runner), generate and filter windows and write ``output`` and its settings side file.
 

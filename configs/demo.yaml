@@ -1,4 +1,5 @@
-# A small model for a CPU: 1/8 width, 32 planes, 128 x 96, 100 steps per stage (lr 1e-3).
+# A small model for a CPU: 1/8 width, 32 planes, 128 x 96, 100 steps per stage (lr 1e-3), depth heads
+# initialised at the median training depth.
 #   cnmnet train configs/demo.yaml --train-windows demo_out/windows/train.jsonl -o demo_out/run
 data:
   train_windows: ''
@@ -55,4 +56,5 @@ train:
   checkpoint_every: 50
   progress: true
   init_checkpoint: ''
+  init_depth_bias: median
   normal_supervision: cnm

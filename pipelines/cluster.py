@@ -19,6 +19,7 @@ from collections.abc import Callable, Sequence
 from importlib.util import find_spec
 from typing import Any
 
+from distributed import LocalCluster
 from distributed.diagnostics.plugin import WorkerPlugin
 
 from cnmprep.errors import InputError
@@ -52,13 +53,11 @@ class SingleThreadedWorkers(WorkerPlugin):
         single_threaded_libraries()
 
 
-def make_local_cluster(workers: int | None = None, *, dashboard: bool = True, quiet: bool = True):
+def make_local_cluster(workers: int | None = None, *, dashboard: bool = True, quiet: bool = True) -> LocalCluster:
     """A LocalCluster of ``workers`` processes (default one per core), one thread each, on loopback.
 
     The dashboard is served on a free port when bokeh is installed and ``dashboard`` is True.
     """
-    from distributed import LocalCluster
-
     if workers is not None and workers < 1:
         raise InputError(f"workers: expected >= 1 or None, got {workers}")
     serve = dashboard and find_spec("bokeh") is not None

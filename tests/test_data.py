@@ -297,3 +297,33 @@ def test_default_worker_start_method_is_safe(toy):
     assert worker_context().get_start_method() in ("forkserver", "spawn")
     assert worker_context("fork").get_start_method() == "fork"
     assert _loader_keys(toy, 2, None) == _loader_keys(toy, 0, None)
+
+
+@pytest.mark.real_data
+def test_real_sevenscenes_windows(sevenscenes_seq, tmp_path):
+    """Real 7-Scenes frames -> shard (cnmprep.convert) -> windows 160..189 -> samples at 256 x 192."""
+    from cnmnet.evaluate import evaluate
+    from cnmprep.convert import ConvertConfig, ScanTask, convert_scan
+    from cnmprep.datasets.imageio import read_matrix_txt
+
+    result = convert_scan(ScanTask(source=str(sevenscenes_seq), dataset="7scenes", scan="redkitchen_seq-01",
+                                   out_dir=str(tmp_path / "shards"), config=ConvertConfig()))
+    assert result["status"] == "ok"
+    windows = tmp_path / "windows.jsonl"
+    windows.write_text("".join(json.dumps({"scan": "redkitchen_seq-01", "shard": "shards/redkitchen_seq-01.h5",
+                                           "ref": r, "sources": [r + 10, r - 10], "split": "test"}) + "\n"
+                               for r in range(160, 190)))
+    ds = WindowDataset(windows, size=(256, 192), full_res=True)
+    assert len(ds) == 30 and not ds.load_cnm
+    s = ds[5]
+    K = scale_intrinsics(np.array([[585.0, 0, 320], [0, 585, 240], [0, 0, 1]]), (640, 480), (256, 192))
+    np.testing.assert_allclose(s["K"].numpy(), K, rtol=1e-6)
+    ref_pose = read_matrix_txt(sevenscenes_seq / "frame-000165.pose.txt")
+    src_pose = read_matrix_txt(sevenscenes_seq / "frame-000175.pose.txt")
+    np.testing.assert_allclose(s["src_from_ref"][0].numpy(), np.linalg.inv(src_pose) @ ref_pose, atol=1e-5)
+    assert s["depth_full"].shape == (480, 640)
+    valid = s["depth_full"][s["depth_full"] > 0]
+    assert 0.8 < valid.float().mean().item() < 0.95 * 8 and valid.numel() > 0.8 * 480 * 640
+    # the release's protocol on real ground truth: a constant 2 m prediction, 30 frames averaged
+    result = evaluate(None, windows, baseline="constant-median", median=2.0, normals=False)
+    assert result["frames"] == 30 and 0.05 < result["depth"]["abs_rel"] < 1.0

@@ -227,6 +227,19 @@ def test_non_finite_depth_and_normals_are_invalid_pixels():
         assert best_iou(seg, surface, sid) > 0.98
 
 
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("shape", [(2, 2), (5, 7)])
+def test_tiny_images_give_valid_outputs(method, shape):
+    h, w = shape
+    k = intrinsics_matrix(w, w, (w - 1) / 2, (h - 1) / 2)
+    normals = np.zeros((h, w, 3), np.float32)
+    normals[..., 2] = -1
+    seg = segment_planes(np.full(shape, 2.0, np.float32), k, normals, np.ones(shape, bool), method=method)
+    assert seg.labels.shape == shape and seg.labels.dtype == np.int32
+    assert seg.params.shape == (seg.num_planes, 4) and seg.residuals.shape == (seg.num_planes,)
+    assert seg.labels.max() == seg.num_planes
+
+
 def test_same_seed_gives_identical_output():
     depth, normals, valid, _ = render([FLOOR, BACK, LEFT])
     rng = np.random.default_rng(5)

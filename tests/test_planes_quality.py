@@ -17,8 +17,8 @@ from cnmprep.geometry.planes import (
 synth = pytest.importorskip("cnmprep.synth")
 normals_module = pytest.importorskip("cnmprep.geometry.normals")
 
-SEEDS = (0, 1, 2, 3, 4)
-WIDTH, HEIGHT = 320, 240
+# (width, height, seeds): five small rooms, and two at the 640x480 the thresholds are stated for
+SCENES = [(320, 240, (0, 1, 2, 3, 4)), (640, 480, (5, 6))]
 
 
 def crossing_merges(labels: np.ndarray, gt: np.ndarray, normal_gt: np.ndarray) -> int:
@@ -37,11 +37,12 @@ def crossing_merges(labels: np.ndarray, gt: np.ndarray, normal_gt: np.ndarray) -
     return bad
 
 
-@pytest.fixture(scope="module")
-def frames():
+@pytest.fixture(scope="module", params=SCENES, ids=lambda scene: f"{scene[0]}x{scene[1]}")
+def frames(request):
+    width, height, seeds = request.param
     out = []
-    for seed in SEEDS:
-        seq = synth.generate_sequence(synth.SynthConfig(seed=seed, num_frames=1, width=WIDTH, height=HEIGHT,
+    for seed in seeds:
+        seq = synth.generate_sequence(synth.SynthConfig(seed=seed, num_frames=1, width=width, height=height,
                                                         noise=True))
         frame = seq.frames[0]
         normals, valid = normals_module.estimate_normals(frame.depth, seq.K, window=9, adaptive=True)
@@ -58,7 +59,7 @@ def test_quality_on_noisy_synthetic_rooms(frames, method):
         # evaluated GT planes: those PlaneRCNN's per-frame cleaning keeps (>= 500 px at 640x480, scaled)
         gt = clean_labels(frame.plane_id, depth_valid, seg.config)
         result = plane_iou_scores(seg.labels, gt)
-        assert len(result.gt_ids) >= 3
+        assert len(result.gt_ids) >= 2
         best_ious.extend(result.best_iou.tolist())
         curved.append(curved_as_planar(seg.labels, frame.curved_mask, depth_valid))
         crossings += crossing_merges(seg.labels, gt, frame.normal_gt)

@@ -171,3 +171,15 @@ def test_torchrun_two_processes_on_cpu(toy, tmp_path):
     assert [r["step"] for r in records] == [1, 2]  # rank 0 alone writes the log
     ckpt = torch.load(Path(config.train.run_dir) / "depthnet.pt", weights_only=True)
     assert ckpt["global_step"] == 2 and not any(k.startswith("module.") for k in ckpt["model"])
+
+
+def test_depth_heads_start_at_the_median():
+    from cnmnet.model import CNMNet, ModelConfig
+    from cnmnet.train import init_depth_heads
+
+    model = CNMNet(ModelConfig(width=0.125, num_planes=8))
+    init_depth_heads(model, 2.0)
+    for head in [model.depth_net.disp1, model.depth_net.disp4, model.refine_net.disp_refine]:
+        assert 3.0 * torch.sigmoid(head[0].bias).item() == pytest.approx(0.5)
+    with pytest.raises(InputError, match="outside the model's range"):
+        init_depth_heads(model, 0.2)

@@ -36,7 +36,8 @@ from cnmprep.errors import CnmprepError
 @click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True)
 @overwrite
 def command(checkpoint: str | None, windows: str, output: str | None, split: str | None, baseline: str | None,
-            with_baseline: bool, baseline_windows: str | None, median: float | None, size: str | None, min_depth: float, max_depth: float,
+            with_baseline: bool, baseline_windows: str | None, median: float | None, size: str | None,
+            min_depth: float, max_depth: float,
             max_windows: int, no_normals: bool, device: str, workers: int, overwrite: bool) -> None:
     """Depth metrics (abs.rel, sq.rel, rmse, rmse log, scale.inv, delta, l1) and normal metrics per frame,
     averaged over frames; writes OUT_DIR/metrics.json and OUT_DIR/per_frame.csv. An OUT_DIR that already

@@ -31,7 +31,8 @@ FLAG_SETTINGS = {
 @click.option("--val-windows", type=click.Path(exists=True, dir_okay=False), help="Windows file to validate on.")
 @click.option("--stage", type=click.Choice([*STAGES, "all"]), help="Stage(s) to train (default all).")
 @click.option("--epochs", type=click.IntRange(min=0), help="Epochs of every stage (paper 6).")
-@click.option("--max-steps", "--steps", "max_steps", type=click.IntRange(min=0), help="At most this many steps per stage (0 = no cap).")
+@click.option("--max-steps", "--steps", "max_steps", type=click.IntRange(min=0),
+              help="At most this many steps per stage (0 = no cap).")
 @click.option("--batch-size", type=click.IntRange(min=1))
 @click.option("--width", type=float, help="Model channel multiplier (1.0 = the release).")
 @click.option("--size", "size", default=None, help="Network input WxH (multiples of 32), e.g. 256x192.")

@@ -13,9 +13,8 @@ from cnmprep.fusion import BACKENDS, FusionConfig, fuse_shard, mesh_is_done, wri
 
 def fusion_options(f):
     """--voxel, --trunc, --depth-max, --backend, --threads: the TSDF settings shared by both fuse commands."""
-    f = click.option("--threads", type=click.IntRange(min=1), default=None,
-                     help="CPU threads of the torch integrator [default: torch's setting]; 1 is fastest on a "
-                          "busy machine.")(f)
+    f = click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+                     help="CPU threads of the torch integrator (more threads contend with Open3D's).")(f)
     f = click.option("--backend", type=click.Choice(BACKENDS), default="torch", show_default=True,
                      help="Own torch integrator (per-pixel weights) or Open3D's (masks only).")(f)
     f = click.option("--depth-max", type=click.FloatRange(min=0, min_open=True), default=5.0, show_default=True,
@@ -28,7 +27,7 @@ def fusion_options(f):
 
 
 def make_config(voxel: float, trunc: float | None, depth_max: float, backend: str,
-                threads: int | None = None) -> FusionConfig:
+                threads: int | None = 1) -> FusionConfig:
     """The FusionConfig of the shared options; a bad combination is a usage error (exit 2)."""
     try:
         return FusionConfig(voxel_size=voxel, trunc=trunc, depth_max=depth_max, backend=backend,

@@ -1,20 +1,21 @@
 """Surface normals from a depth map: masked least-squares plane fits over image windows, in torch.
 
 One implementation serves the ground truth (no gradients, adaptive window) and the training loss (with
-gradients, fixed window). Window sums come from float64 integral images (cumulative sums) or, for
-windows with invalid or gated neighbours, from the neighbours themselves; never from an unfolded copy.
+gradients, fixed window). Window sums are never taken from an unfolded copy of the neighbourhoods:
 
 * Fixed window, default ``fit="inverse_depth"``: on a plane the inverse depth ``1/z`` is affine in the
-  pixel coordinates, so the plane is a 3-parameter linear regression of ``1/z`` on ``(u, v)``. Under the
-  Kinect noise model (``sigma_z = sigma0 z^2``) the noise of ``1/z`` is the constant ``sigma0``: this is
-  the maximum-likelihood fit. A window whose pixels are all valid needs only the box sums of ``1/z``,
-  ``u/z`` and ``v/z``.
+  pixel coordinates, so the plane is a 3-parameter linear regression of ``1/z`` on the pixel offsets from
+  the window's centre. Under the Kinect noise model (``sigma_z = sigma0 z^2``) the noise of ``1/z`` is the
+  constant ``sigma0``, so this is the maximum-likelihood fit. Its nine masked window sums are separable
+  filters (kernels 1, d, d^2) computed as direct sums of shifted slices in the input's dtype: offsets are
+  relative to each centre, so float32 loses nothing to cancellation.
 * ``fit="release"``: the release's ``n . X = 1`` least squares (identical values to
   :func:`normals_unfold_reference`); ``fit="ray"``: ``n ~ C^-1 mu`` from the centred covariance C of the
   points (ML for noise along the ray); ``fit="pca"``: total least squares, the smallest-eigenvalue
   eigenvector of C by closed-form inverse iteration with the adjugate (no batched LAPACK call).
-* Adaptive window: per pixel among several sizes and offsets, from the 10 point moments
-  (1, x, y, z, xx, xy, xz, yy, yz, zz), using the noise model and the fit residual.
+* The camera-space fits and the adaptive window use float64 integral images (cumulative sums) of the 10
+  point moments (1, x, y, z, xx, xy, xz, yy, yz, zz): one integral image serves every window size and
+  offset; the adaptive window is chosen per pixel from the noise model and the fit residual.
 
 Normals are oriented to face the camera (``n . X < 0`` for the pixel's own point).
 
@@ -338,49 +339,75 @@ def _neighbourhood_regression(rho: Tensor, z: Tensor, valid: Tensor, size: int, 
     return tuple(torch.cat(parts) for parts in zip(*results))
 
 
+def _offset_sums(x: Tensor, r: int, dim: int, power: int) -> Tensor:
+    """``sum_{d=-r..r} d**power * x[i + d]`` along ``dim`` of ``x`` zero-padded by ``r`` on both sides there.
+
+    Direct sums of 2r + 1 shifted slices (no running sums), so float32 keeps full relative precision.
+    """
+    n = x.shape[dim] - 2 * r
+    centre = x.narrow(dim, r, n)
+    out = centre.clone() if power == 0 else None
+    for d in range(1, r + 1):
+        after, before = x.narrow(dim, r + d, n), x.narrow(dim, r - d, n)
+        pair = after - before if power % 2 else after + before
+        out = pair * float(d ** power) if out is None else torch.add(out, pair, alpha=float(d ** power))
+    return out
+
+
 def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: float, max_depth: float,
                            edge_threshold: float | None, noise_sigma0: float, min_points: int,
                            ) -> tuple[Tensor, Tensor]:
     """Fixed-window normals by least squares on inverse depth (see :func:`normals_from_depth`).
 
-    Windows whose pixels are all valid (and, with the gate, all pass it) have constant pixel-coordinate
-    moments, so only three box sums (of 1/z, u/z, v/z) are needed, from float64 integral images; the
-    others are fitted neighbour by neighbour with their mask.
+    The masked normal equations of ``1/z = alpha du + beta dv + gamma`` (du, dv: pixel offsets from the
+    window's centre) need nine window sums: ``sum w du^i dv^j`` (i + j <= 2) of the validity ``w`` and
+    ``sum rho du^i dv^j`` (i + j <= 1) of ``rho = w / z``. All are separable filters with the kernels
+    1, d and d^2, computed by direct sums of shifted slices in the dtype of ``depth``: the offsets are
+    relative to each window's centre, so there is no cancellation and float32 is exact for the integer
+    validity moments. Pixels whose window needs the depth-edge gate are refitted neighbour by neighbour.
     """
     b, h, w = depth.shape
-    z = depth.to(torch.float64)
-    valid = _valid_depth(z, min_depth, max_depth)
-    z = torch.where(valid, z, torch.zeros_like(z))
-    rho = torch.where(valid, 1.0 / torch.where(valid, z, torch.ones_like(z)), torch.zeros_like(z))
+    dtype = depth.dtype
+    valid = _valid_depth(depth, min_depth, max_depth)
+    z = torch.where(valid, depth, torch.zeros_like(depth))
+    rho = torch.where(valid, 1.0 / torch.where(valid, depth, torch.ones_like(depth)), torch.zeros_like(depth))
+    weight = valid.to(dtype)
     r = window // 2
-    u = torch.arange(w, dtype=torch.float64, device=z.device)
-    v = torch.arange(h, dtype=torch.float64, device=z.device)
-    u0, v0 = float(w // 2), float(h // 2)
-    moments = torch.stack([valid.to(z.dtype), rho, rho * (u - u0), rho * (v - v0)[:, None]], dim=1)
-    sums = _box(_integral(moments, r), r, h, w, window)
-    full = valid & (sums[:, 0] > window * window - 0.5)
+    padded = F.pad(torch.stack([weight, rho], dim=1), (r, r, r, r))
+    row_box = _offset_sums(padded, r, -1, 0)        # (B, 2, H + 2r, W)
+    row_ramp = _offset_sums(padded, r, -1, 1)
+    row_ramp2 = _offset_sums(padded[:, :1], r, -1, 2)
+    s0, sr = _offset_sums(row_box, r, -2, 0).unbind(1)
+    su, sur = _offset_sums(row_ramp, r, -2, 0).unbind(1)
+    sv, svr = _offset_sums(row_box, r, -2, 1).unbind(1)
+    suu = _offset_sums(row_ramp2, r, -2, 0)[:, 0]
+    suv = _offset_sums(row_ramp[:, :1], r, -2, 1)[:, 0]
+    svv = _offset_sums(row_box[:, :1], r, -2, 2)[:, 0]
+    # Normal equations [[s0, su, sv], [su, suu, suv], [sv, suv, svv]] (gamma, alpha, beta) = (sr, sur, svr).
+    a = _adjugate((s0, su, sv, suu, suv, svv))
+    det = s0 * a[0] + su * a[1] + sv * a[2]
+    ok = valid & (s0 >= min_points) & (det > 1e-6 * (s0 * suu * svv).clamp_min(1e-30))
+    inv_det = 1.0 / torch.where(ok, det, torch.ones_like(det))
+    gamma, alpha, beta = (t * inv_det for t in _matvec(a, (sr, sur, svr)))
+    u = torch.arange(w, dtype=dtype, device=depth.device)
+    v = torch.arange(h, dtype=dtype, device=depth.device)[:, None]
+    Kd = K.to(dtype)
+    fx, fy = Kd[:, 0, 0, None, None], Kd[:, 1, 1, None, None]
+    cx, cy = Kd[:, 0, 2, None, None], Kd[:, 1, 2, None, None]
+    normals = _regression_normals(alpha, beta, gamma, fx, fy, cx, cy, u, v, dim=1)  # (B, 3, H, W)
     if edge_threshold is not None:
-        full = full & ~_needs_gate(z, valid, window, edge_threshold, noise_sigma0)
-    second = window * r * (r + 1) * (2 * r + 1) / 3.0  # sum of du^2 over a full window
-    fx, fy = (K[:, i, i].to(z)[:, None, None] for i in (0, 1))
-    cx, cy = K[:, 0, 2].to(z)[:, None, None], K[:, 1, 2].to(z)[:, None, None]
-    alpha = (sums[:, 2] - (u - u0) * sums[:, 1]) / second
-    beta = (sums[:, 3] - (v - v0)[:, None] * sums[:, 1]) / second
-    gamma = sums[:, 1] / (window * window)
-    normals = _regression_normals(alpha, beta, gamma, fx, fy, cx, cy, u, v[:, None], dim=1)  # (B, 3, H, W)
-    ok = full
-    partial = (valid & ~full).nonzero()
-    if partial.shape[0]:
-        pa, pb, pg, pok = _neighbourhood_regression(rho, z, valid, window, partial, edge_threshold, noise_sigma0,
-                                                    min_points)
-        bi, vi, ui = partial.unbind(1)
-        kp = K.to(z)[bi]
-        fitted = _regression_normals(pa, pb, pg, kp[:, 0, 0], kp[:, 1, 1], kp[:, 0, 2], kp[:, 1, 2],
-                                     ui.to(z.dtype), vi.to(z.dtype), dim=1)
-        channel = torch.arange(3, device=z.device)
-        normals = normals.index_put((bi[:, None], channel[None, :], vi[:, None], ui[:, None]), fitted)
-        ok = ok.index_put((bi, vi, ui), pok)
-    return normals * ok[:, None].to(normals.dtype), ok
+        gated = _needs_gate(z, valid, window, edge_threshold, noise_sigma0).nonzero()
+        if gated.shape[0]:
+            pa, pb, pg, pok = _neighbourhood_regression(rho, z, valid, window, gated, edge_threshold,
+                                                        noise_sigma0, min_points)
+            bi, vi, ui = gated.unbind(1)
+            kp = Kd[bi]
+            fitted = _regression_normals(pa, pb, pg, kp[:, 0, 0], kp[:, 1, 1], kp[:, 0, 2], kp[:, 1, 2],
+                                         ui.to(dtype), vi.to(dtype), dim=1)
+            channel = torch.arange(3, device=depth.device)
+            normals = normals.index_put((bi[:, None], channel[None, :], vi[:, None], ui[:, None]), fitted)
+            ok = ok.index_put((bi, vi, ui), pok)
+    return normals * ok[:, None].to(dtype), ok
 
 
 # ------------------------------------------------------------------------------------------ public API
@@ -426,8 +453,8 @@ def normals_from_depth(depth: Tensor, K: Tensor, window: int = 9, *, adaptive: b
             (``n . X < 0``), dtype of ``depth`` (float32 for float32 input); (0, 0, 0) where undefined.
         valid: (B, H, W) (or (H, W)) bool: the pixel's depth is valid and its fit well defined.
 
-    Differentiable with respect to ``depth`` where valid (fixed window). Works on CPU and CUDA; moments
-    are accumulated in float64.
+    Differentiable with respect to ``depth`` where valid (fixed window). Works on CPU and CUDA. The
+    inverse-depth fit computes in the dtype of ``depth``; the camera-space fits accumulate in float64.
     """
     depth, K, batched = _check_inputs(depth, K, window)
     if fit not in _FIT_MODES:

@@ -67,6 +67,8 @@ def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator,
         the cell size in pixels)``.
     """
     size = cell_size(frame, config)
+    if frame.shape[0] < size or frame.shape[1] < size:
+        return np.zeros((0, 4)), np.zeros((0, 0), dtype=np.int32), size
     count, mean, cov, normal = cell_moments(frame, size)
     hc, wc = count.shape
     num_cells = hc * wc
