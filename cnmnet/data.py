@@ -248,8 +248,7 @@ class WindowDataset(Dataset):
             rgb = cv2.resize(rgb, self.size, interpolation=cv2.INTER_LINEAR)
         if jitter is not None:
             b, c = jitter
-            f = rgb.astype(np.float32)
-            f = (f - f.mean()) * c + f.mean() * b
+            f = (rgb.astype(np.float32) * b - 127.5) * c + 127.5  # the same affine map on every view
             rgb = np.clip(np.round(f), 0, 255).astype(np.uint8)
         return normalize_image(rgb)
 

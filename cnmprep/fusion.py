@@ -392,6 +392,15 @@ def read_predictions(pred_path: str | Path) -> dict[str, np.ndarray | list[str] 
     return {"depth": depth, "prob": prob, "ref": ref, "scan": scan, "K": K}
 
 
+def prediction_scans(pred_path: str | Path) -> list[str]:
+    """Sorted scan names of a ``cnmnet infer`` file ([] when it cannot be read: the fusion reports why)."""
+    try:
+        with h5py.File(pred_path, "r") as f:
+            return sorted(set(_decode_names(f["scan"][:]))) if "scan" in f else []
+    except OSError:
+        return []
+
+
 def fuse_predictions(pred_path: str | Path, shard_dir: str | Path, config: FusionConfig | None = None,
                      weights: str = "prob", prob_threshold: float = 0.5, scan: str | None = None) -> FusionResult:
     """Fuse predicted depth maps of one scan into a mesh, weighted by the occlusion map.

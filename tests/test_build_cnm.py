@@ -168,3 +168,16 @@ def test_config_and_task_checks(tmp_path):
     shard = tmp_path / "room.h5"
     with pytest.raises(InputError, match="would replace its input"):
         build_cnm_shard(CnmTask(source=str(shard), scan="room", out_dir=str(tmp_path)))
+
+
+@pytest.mark.real_data
+def test_real_7scenes_scan_end_to_end(tmp_path, sevenscenes_seq):
+    result = run(sevenscenes_seq, "-o", tmp_path / "out", "--every", "25")
+    assert result.exit_code == 0, result.output
+    (shard_path,) = (tmp_path / "out").glob("*.h5")
+    assert verify_shard(shard_path) == []
+    with open_shard(shard_path) as shard:
+        assert len(shard) == 2 and shard.has_cnm
+        frame = shard.read(0)
+        assert frame["stats"]["planar_coverage"] > 0.5
+        assert frame["stats"]["normal_valid_fraction"] > 0.99

@@ -150,9 +150,9 @@ def fuse(frames, config, weights=None, depths=None):
 def test_renderer_is_exact():
     K = intrinsics_matrix(100, 100, 49.5, 39.5)
     depth, normal, plane = render_room(K, np.eye(4), 100, 80)
-    # Centre pixel looks along +z at the wall z = 2.5 (plane id 1 + 2*2 + 1 = 6), its normal faces the camera.
-    assert depth[40, 50] == pytest.approx(2.5, abs=1e-6) or depth[40, 50] < 2.5
-    assert plane[0, 50] in (3, 6)
+    # Pixel (40, 50) looks along (0.005, 0.005, 1) at the wall z = 2.5 (plane id 1 + 2 * 2 + 1 = 6).
+    assert depth[40, 50] == pytest.approx(2.5, abs=1e-6)
+    assert plane[40, 50] == 6 and normal[40, 50].tolist() == [0.0, 0.0, -1.0]
     cam_pts = backproject(depth, K)
     assert np.all(np.sum(cam_pts * normal, axis=-1) < 0)
     assert np.allclose(np.linalg.norm(normal, axis=-1), 1, atol=1e-5)
@@ -323,6 +323,13 @@ def test_fuse_predictions_and_cnmnet_cli(tmp_path):
         fuse_predictions(tmp_path / "unrefined.h5", shard_dir, FusionConfig(voxel_size=0.04), weights="prob")
     assert fuse_predictions(tmp_path / "unrefined.h5", shard_dir, FusionConfig(voxel_size=0.04),
                             weights="none").frames_fused == 6
+    with h5py.File(tmp_path / "two.h5", "w") as f:
+        f["depth"] = np.zeros((2, 4, 4), np.float32)
+        f["ref"] = np.array([0, 10])
+        f["scan"] = np.array(["room", "other"], dtype=h5py.string_dtype())
+    res = CliRunner().invoke(command, ["--pred", str(tmp_path / "two.h5"), "--shards", str(shard_dir),
+                                       "-o", str(tmp_path / "two.ply")])
+    assert res.exit_code == 2 and "--scan (other, room)" in res.output
     with h5py.File(tmp_path / "bad.h5", "w") as f:
         f["depth"] = np.zeros((1, 4, 4), np.float32)
     with pytest.raises(DatasetError, match="/ref missing"):
@@ -365,3 +372,27 @@ def test_open3d_voxel_layout_assumed_by_the_integrator():
     expect_flat = (buf.numpy().astype(np.int64)[:, None] * res**3 + np.arange(res**3)).ravel()
     assert np.allclose(coords.numpy(), expect_coords, atol=1e-5)
     assert np.array_equal(flat.numpy(), expect_flat)
+
+
+@pytest.mark.real_data
+def test_real_sevenscenes_fusion_checks_poses(sevenscenes_seq, tmp_path):
+    from cnmprep.convert import ConvertConfig, ScanTask, convert_scan
+    from cnmprep.shards import open_shard
+
+    convert_scan(ScanTask(source=str(sevenscenes_seq), dataset="7scenes", scan="rk", out_dir=str(tmp_path),
+                          config=ConvertConfig(size=(320, 240), every=5)))
+    with open_shard(tmp_path / "rk.h5") as shard:
+        frames = [shard.read(i, fields=("depth",)) for i in range(len(shard))]
+    assert len(frames) == 10
+    volume = TsdfVolume(FusionConfig(voxel_size=0.02, with_color=False))
+    for fr in frames[:-1]:
+        volume.integrate(fr["depth"], fr["K"], fr["pose"])
+    mesh = volume.extract_mesh()
+    last = frames[-1]
+    on_mesh = point_to_mesh_distance(world_points([last]), mesh)
+    shifted = dict(last, pose=last["pose"] @ np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.05], [0, 0, 0, 1.0]]))
+    off_mesh = point_to_mesh_distance(world_points([shifted]), mesh)
+    # The held-out frame's depth lands on the surface fused from the others; a 5 cm error along its view
+    # axis shows. Measured medians: 9.9 mm (sensor noise at 2-3 m, 2 cm voxels) and 38 mm.
+    assert np.median(on_mesh) < 0.015
+    assert np.median(off_mesh) > 0.03 and np.median(off_mesh) > 3 * np.median(on_mesh)

@@ -117,6 +117,20 @@ def test_step_edge_smears_without_the_gate():
     assert angles_deg(normals, expected)[:, W // 2 - 2: W // 2 + 2].max() > 10
 
 
+def test_adaptive_window_keeps_a_crease_sharp():
+    # Floor (y = 0.5 m, normal (0, -1, 0)) meeting a back wall (z = 3 m, normal (0, 0, -1)): depth is
+    # continuous across the crease, so only the residual test and the shifted windows keep it sharp.
+    floor_z = np.where(rays()[..., 1] > 0, 0.5 / np.maximum(rays()[..., 1], 1e-9), np.inf)
+    depth = np.minimum(3.0, floor_z)
+    expected = np.where((floor_z < 3.0)[..., None], np.array([0.0, -1.0, 0.0]), np.array([0.0, 0.0, -1.0]))
+    depth_t = torch.tensor(depth, dtype=torch.float32)
+    normals, valid = normals_from_depth(depth_t, K, adaptive=True)
+    assert bool(valid.all())
+    assert angles_deg(normals, expected).max() < 0.05
+    fixed, _ = normals_from_depth(depth_t, K, window=9)
+    assert angles_deg(fixed, expected)[30:38].max() > 30  # a fixed window rounds the crease off
+
+
 def test_adaptive_window_beats_fixed_on_kinect_noise():
     tilt = math.radians(30)
     n = np.array([0.0, math.sin(tilt), -math.cos(tilt)])
@@ -199,6 +213,13 @@ def test_fixed_window_is_differentiable_gradcheck():
     for fit in ("inverse_depth", "ray", "pca", "release"):
         assert torch.autograd.gradcheck(lambda d, fit=fit: normals_from_depth(d, K, window=3, fit=fit)[0],
                                         (depth,), eps=1e-6, atol=1e-4, rtol=1e-3)
+
+
+def test_half_precision_input_is_computed_in_float32():
+    depth = torch.tensor(plane_depth([0.0, 0.5, -0.8660254], -1.7), dtype=torch.float16)
+    normals, valid = normals_from_depth(depth, K)
+    assert normals.dtype == torch.float16 and bool(valid.all())
+    torch.testing.assert_close(normals[:, 24, 32].float(), torch.tensor([0.0, 0.5, -0.8660254]), atol=2e-3, rtol=0)
 
 
 def test_estimate_normals_numpy_layout():

@@ -9,7 +9,7 @@ import click
 from cnmprep.cli.fuse import fusion_options, make_config
 from cnmprep.cli.options import overwrite
 from cnmprep.errors import CnmprepError
-from cnmprep.fusion import WEIGHT_MODES, fuse_predictions, mesh_is_done, write_mesh
+from cnmprep.fusion import WEIGHT_MODES, fuse_predictions, mesh_is_done, prediction_scans, write_mesh
 
 
 @click.command("fuse")
@@ -43,6 +43,10 @@ def command(pred: str, shards: str, output: str, scan: str | None, weights: str,
         return
     if not overwrite and out.exists():
         raise click.ClickException(f"{out} exists with other settings; use --overwrite to replace it")
+    if scan is None:
+        names = prediction_scans(pred)
+        if len(names) > 1:
+            raise click.UsageError(f"{pred} holds {len(names)} scans; choose one with --scan ({', '.join(names[:8])})")
     try:
         result = fuse_predictions(pred, shards, config, weights=weights, prob_threshold=prob_threshold, scan=scan)
         write_mesh(result, out, settings)

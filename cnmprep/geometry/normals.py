@@ -367,6 +367,8 @@ def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: flo
     validity moments. Pixels whose window needs the depth-edge gate are refitted neighbour by neighbour.
     """
     b, h, w = depth.shape
+    if depth.dtype not in (torch.float32, torch.float64):
+        depth = depth.float()  # half precision cannot hold the window sums
     dtype = depth.dtype
     valid = _valid_depth(depth, min_depth, max_depth)
     z = torch.where(valid, depth, torch.zeros_like(depth))
@@ -384,11 +386,22 @@ def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: flo
     suv = _offset_sums(row_ramp[:, :1], r, -2, 1)[:, 0]
     svv = _offset_sums(row_box[:, :1], r, -2, 2)[:, 0]
     # Normal equations [[s0, su, sv], [su, suu, suv], [sv, suv, svv]] (gamma, alpha, beta) = (sr, sur, svr).
-    a = _adjugate((s0, su, sv, suu, suv, svv))
-    det = s0 * a[0] + su * a[1] + sv * a[2]
-    ok = valid & (s0 >= min_points) & (det > 1e-6 * (s0 * suu * svv).clamp_min(1e-30))
-    inv_det = 1.0 / torch.where(ok, det, torch.ones_like(det))
-    gamma, alpha, beta = (t * inv_det for t in _matvec(a, (sr, sur, svr)))
+    # A full window has su = sv = suv = 0 and known s0, suu = svv: the system is diagonal. The others
+    # (holes, image borders) are solved in full.
+    count, second = float(window * window), float(window * r * (r + 1) * (2 * r + 1) / 3)
+    full = valid & (s0 == count)
+    gamma, alpha, beta = sr / count, sur / second, svr / second
+    ok = full
+    partial = (valid & ~full).nonzero(as_tuple=True)
+    if partial[0].numel():
+        sums = [t[partial] for t in (s0, su, sv, suu, suv, svv, sr, sur, svr)]
+        a = _adjugate(tuple(sums[:6]))
+        det = sums[0] * a[0] + sums[1] * a[1] + sums[2] * a[2]
+        part_ok = (sums[0] >= min_points) & (det > 1e-6 * (sums[0] * sums[3] * sums[5]).clamp_min(1e-30))
+        inv_det = 1.0 / torch.where(part_ok, det, torch.ones_like(det))
+        pg, pa, pb = (t * inv_det for t in _matvec(a, tuple(sums[6:])))
+        gamma, alpha, beta = (t.index_put(partial, p) for t, p in ((gamma, pg), (alpha, pa), (beta, pb)))
+        ok = ok.index_put(partial, part_ok)
     u = torch.arange(w, dtype=dtype, device=depth.device)
     v = torch.arange(h, dtype=dtype, device=depth.device)[:, None]
     Kd = K.to(dtype)
@@ -587,8 +600,16 @@ def _adaptive_normals(depth: Tensor, K: Tensor, sizes: list[int], min_depth: flo
     ray = torch.stack([rup, rvp, torch.ones_like(rup)], dim=1)
     ray = ray / ray.norm(dim=1, keepdim=True)
 
+    grid = table.view(b, -1, row, 10)  # the integral image, channels last
+
     def window_sums(index: Tensor, size: int, oy: int, ox: int) -> Tensor:
         r = size // 2
+        if index.numel() > num // 4:  # most pixels: one dense box over the image, then one gather
+            y0, x0 = pad + oy - r, pad + ox - r
+            y1, x1 = y0 + size, x0 + size
+            box = (grid[:, y1:y1 + h, x1:x1 + w] - grid[:, y0:y0 + h, x1:x1 + w]
+                   - grid[:, y1:y1 + h, x0:x0 + w] + grid[:, y0:y0 + h, x0:x0 + w])
+            return box.reshape(-1, 10).index_select(0, flat[index])
         corner = base[index] + (oy - r) * row + (ox - r)
         return (table.index_select(0, corner + size * row + size) - table.index_select(0, corner + size)
                 - table.index_select(0, corner + size * row) + table.index_select(0, corner))
@@ -606,7 +627,8 @@ def _adaptive_normals(depth: Tensor, K: Tensor, sizes: list[int], min_depth: flo
         if index.numel() == 0:
             continue
         normal, admissible, _ = _window_statistics(window_sums(index, sizes[i], 0, 0), fit, min_points,
-                                                   point[index], ray[index], noise_sigma0, residual_factor)
+                                                   point.index_select(0, index), ray.index_select(0, index),
+                                                   noise_sigma0, residual_factor)
         take = index[admissible]
         out[take] = normal[admissible]
         decided[take] = True
@@ -616,12 +638,12 @@ def _adaptive_normals(depth: Tensor, K: Tensor, sizes: list[int], min_depth: flo
         if index.numel() == 0:
             break
         r = size // 2
+        centre_point, centre_ray = point.index_select(0, index), ray.index_select(0, index)
         best = torch.full((index.numel(),), math.inf, dtype=torch.float64, device=z.device)
         best_normal = torch.zeros((index.numel(), 3), dtype=torch.float64, device=z.device)
         for oy, ox in ((-r, -r), (-r, r), (r, -r), (r, r)):
             normal, admissible, variance = _window_statistics(window_sums(index, size, oy, ox), fit, min_points,
-                                                              point[index], ray[index], noise_sigma0,
-                                                              residual_factor)
+                                                              centre_point, centre_ray, noise_sigma0, residual_factor)
             better = admissible & (variance < best)
             best = torch.where(better, variance, best)
             best_normal = torch.where(better[:, None], normal, best_normal)
