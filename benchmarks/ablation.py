@@ -2,13 +2,14 @@
 
 Synthetic rooms (``cnmprep.synth``) are converted to shards and given their CNM by the pipeline's own jobs
 (``cnmprep.convert``, ``cnmprep.cnm``); windows are 3 views with interval 10, middle reference. The small
-model (``--width``, ``--size``) is trained through all three stages twice, with ``train.normal_supervision``
-``none`` and ``cnm``, everything else equal (seed, data order, steps), then both are evaluated on a held-out
-room with the release's protocol (depth metrics, normals of the predicted depth against the normals of the GT
-depth and against the CNM). Whichever way the numbers go, they are reported as measured.
+model of the demo preset is trained twice (the DepthNet stage by default, ``--stage all`` for the three),
+with ``train.normal_supervision`` ``none`` and ``cnm``, everything else equal (seed, data order, steps).
+Both are evaluated on a held-out room with the release's protocol: depth metrics, and the normals of the
+predicted depth against the normals of the GT depth and against the CNM. Whichever way the numbers go,
+they are reported as measured.
 
-    python -m benchmarks.ablation            # ~15 min on 2 CPU cores
-    python -m benchmarks.ablation --quick    # smoke run, ~2 min
+    python -m benchmarks.ablation            # ~15-20 min on 2 shared CPU cores
+    python -m benchmarks.ablation --quick    # smoke run, a few minutes
 """
 
 from __future__ import annotations
@@ -53,8 +54,8 @@ def prepare_synthetic(root: Path, *, frames: int, size: tuple[int, int], interva
     return files["train"], files["test"]
 
 
-def run(quick: bool = False, *, steps: int | None = None, width: float = 0.125,
-        size: tuple[int, int] = (128, 96), workdir: str | Path | None = None) -> str:
+def run(quick: bool = False, *, steps: int | None = None, width: float = 0.125, size: tuple[int, int] = (96, 64),
+        stage: str = "depthnet", workdir: str | Path | None = None) -> str:
     """Train both variants and return the markdown table (title line first)."""
     import torch
 
@@ -63,23 +64,24 @@ def run(quick: bool = False, *, steps: int | None = None, width: float = 0.125,
     from cnmnet.train import train
 
     torch.set_num_threads(2)
-    steps = steps if steps is not None else (15 if quick else 150)
-    frames = 40 if quick else 70
+    steps = steps if steps is not None else (10 if quick else 120)
+    frames = 30 if quick else 60
     started = time.perf_counter()
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
         root = Path(tmp)
-        train_windows, test_windows = prepare_synthetic(root, frames=frames, size=size)
+        train_windows, test_windows = prepare_synthetic(root, frames=frames, size=(2 * size[0], 2 * size[1]))
         prepared = time.perf_counter() - started
         results, seconds = {}, {}
         for label, supervision in (("depth only", "none"), ("depth + CNM normals", "cnm")):
             config = apply_overrides(preset("demo"), [
                 f"data.train_windows={train_windows}", f"data.width={size[0]}", f"data.height={size[1]}",
                 f"model.width={width}", f"train.max_steps={steps}", f"train.run_dir={root / supervision}",
+                f"train.stage={stage}",
                 f"train.normal_supervision={supervision}", "train.progress=false", "train.seed=0"])
             t0 = time.perf_counter()
             run_dir = train(config)
             seconds[label] = time.perf_counter() - t0
-            results[label] = evaluate(run_dir / "joint.pt", test_windows)
+            results[label] = evaluate(run_dir / f"{config.stages()[-1]}.pt", test_windows)
         windows_train = sum(1 for _ in open(train_windows))
         windows_test = results[label]["frames"]
     total = time.perf_counter() - started
@@ -88,8 +90,9 @@ def run(quick: bool = False, *, steps: int | None = None, width: float = 0.125,
         "",
         format_table(results),
         "",
-        f"Budget (same for both, seed 0): {steps} steps per stage x 3 stages, batch 4, {size[0]}x{size[1]}, model "
-        f"width {width}, 32 planes, Adam lr 1e-3; {windows_train} training windows from {len(TRAIN_SEEDS)} rooms, "
+        f"Budget (same for both, seed 0): {steps} steps per stage, stage(s) {stage}, batch 4, {size[0]}x{size[1]}, "
+        f"model width {width}, 16 planes, Adam lr 1e-3, depth heads started at the training median; "
+        f"{windows_train} training windows from {len(TRAIN_SEEDS)} rooms, "
         f"{windows_test} test windows from a held-out room. Training time: "
         + ", ".join(f"{k} {v:.0f} s" for k, v in seconds.items())
         + f"; data preparation {prepared:.0f} s; total {total:.0f} s.",
@@ -98,11 +101,13 @@ def run(quick: bool = False, *, steps: int | None = None, width: float = 0.125,
 
 
 @click.command()
-@click.option("--quick", is_flag=True, help="Smoke run: 15 steps per stage, short scans.")
-@click.option("--steps", type=int, default=None, help="Steps per stage (default 150, quick 15).")
+@click.option("--quick", is_flag=True, help="Smoke run: 10 steps, short scans.")
+@click.option("--steps", type=int, default=None, help="Steps per stage (default 120, quick 10).")
 @click.option("--width", type=float, default=0.125, show_default=True)
-def main(quick: bool, steps: int | None, width: float) -> None:
-    print(run(quick, steps=steps, width=width))
+@click.option("--stage", type=click.Choice(["depthnet", "all"]), default="depthnet", show_default=True,
+              help="DepthNet alone (where l_d + lambda l_n applies) or the three stages.")
+def main(quick: bool, steps: int | None, width: float, stage: str) -> None:
+    print(run(quick, steps=steps, width=width, stage=stage))
 
 
 if __name__ == "__main__":

@@ -127,18 +127,19 @@ def sampling_grid(K_ref: torch.Tensor, K_src: torch.Tensor, src_from_ref: torch.
     offsets = K_src @ translation  # (B, S, 3, 1)
     b, s = directions.shape[:2]
     d = depths.shape[0]
-    # p_c = directions_c z + offsets_c for each plane, written straight into the grid with in-place ops so that
-    # one (B, S, D, HW) temporary exists besides it (this is memory-bound on CPU).
+    # Normalised coordinate g = x 2/W + shift with x = p_x / (p_z + eps) and p_c = a_c z + o_c, so
+    # g = ((2/W a_x + shift a_z) z + (2/W o_x + shift (o_z + eps))) / (p_z + eps): the affine parts are folded
+    # into the small per-pixel factors, and each grid coordinate costs one write and one in-place division
+    # (the (B, S, D, HW) arrays are memory-bound on CPU).
     z = depths[None, None, :, None]
-    component = lambda c: (directions[:, :, None, c], offsets[:, :, None, c])  # noqa: E731
-    a, o = component(2)
-    inverse_z = torch.addcmul(o + PROJECTION_EPS, a, z).reciprocal_()  # 1 / (p_z + eps)
+    a_z, o_z = directions[:, :, None, 2], offsets[:, :, None, 2] + PROJECTION_EPS
+    denominator = torch.addcmul(o_z, a_z, z)  # p_z + eps, (B, S, D, HW)
     grid = torch.empty(b, s, d, height * width, 2, device=device, dtype=dtype)
     for c, size in ((0, width), (1, height)):
-        a, o = component(c)
         shift = -1.0 if pixel_convention == "release" else 1.0 / size - 1.0  # (x - W/2)/(W/2) or (2x + 1)/W - 1
-        # x = p_x / (p_z + eps) in pixels (y likewise), then normalised as x 2/W + shift
-        torch.addcmul(o, a, z, out=grid[..., c]).mul_(inverse_z).mul_(2.0 / size).add_(shift)
+        a = directions[:, :, None, c] * (2.0 / size) + shift * a_z
+        o = offsets[:, :, None, c] * (2.0 / size) + shift * o_z
+        torch.addcmul(o, a, z, out=grid[..., c]).div_(denominator)
     return grid.reshape(b, s, d, height, width, 2)
 
 
@@ -168,8 +169,7 @@ def build_cost_volume(ref_image: torch.Tensor, src_images: torch.Tensor, K_ref: 
     warped = warped.reshape(b, s, c, d, h, w)
     if torch.is_grad_enabled() and (src_images.requires_grad or ref_image.requires_grad):
         return (warped - ref_image[:, None, :, None]).abs().sum(dim=2)
-    # in place (no gradient is needed); the 1-norm over channels is |.| summed in one pass
-    return torch.linalg.vector_norm(warped.sub_(ref_image[:, None, :, None]), ord=1, dim=2)
+    return warped.sub_(ref_image[:, None, :, None]).abs_().sum(dim=2)  # in place: no gradient is needed
 
 
 def build_cost_volume_loop(ref_image: torch.Tensor, src_images: torch.Tensor, K_ref: torch.Tensor,

@@ -132,7 +132,7 @@ def evaluate(checkpoint: str | Path | None, windows: str | Path, output_dir: str
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=len(picks), desc="evaluate", unit="window")
+        bar = tqdm(total=len(picks), desc="evaluate", unit="window", disable=None, mininterval=2.0)
     per_frame: list[dict[str, Any]] = []
     for batch in loader:
         gt = batch["depth_full"][0]

@@ -146,7 +146,7 @@ def infer(checkpoint: str | Path, windows: str | Path, output: str | Path, *, si
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=n, desc="infer", unit="window")
+        bar = tqdm(total=n, desc="infer", unit="window", disable=None, mininterval=2.0)
     try:
         with h5py.File(tmp, "w") as f:
             f.attrs.update({"format": PREDICTIONS_FORMAT, "format_version": PREDICTIONS_VERSION,

@@ -366,7 +366,8 @@ def _run_stage(stage: str, model: CNMNet, config: RunConfig, runtime: Runtime, t
     progress = None
     if t.progress and runtime.is_main:
         from tqdm import tqdm
-        progress = tqdm(total=total_steps, initial=stage_step, desc=stage, unit="step", dynamic_ncols=True)
+        progress = tqdm(total=total_steps, initial=stage_step, desc=stage, unit="step", dynamic_ncols=True,
+                        disable=None, mininterval=2.0)
     started = time.perf_counter()
     while stage_step < total_steps:
         loader = make_loader(train_set, batch_size=t.batch_size, seed=t.seed, epoch=epoch,
@@ -404,6 +405,9 @@ def _run_stage(stage: str, model: CNMNet, config: RunConfig, runtime: Runtime, t
                 log.write({"kind": "train", "stage": stage, "step": global_step, "stage_step": stage_step,
                            "epoch": epoch, "time": time.perf_counter() - started,
                            **{k: float(v.detach()) for k, v in terms.items()}})
+                if t.progress and runtime.is_main and (progress is None or progress.disable):
+                    print(f"{stage} step {stage_step}/{total_steps} loss {float(terms['total'].detach()):.4f} "
+                          f"({time.perf_counter() - started:.0f} s)", flush=True)
             if val_set is not None and t.val_every and stage_step % t.val_every == 0 and stage_step < total_steps:
                 log.write({"kind": "val", "stage": stage, "step": global_step,
                            **validate(model, val_set, config, runtime, stage)})

@@ -1,13 +1,13 @@
-# A small model for a CPU: 1/8 width, 32 planes, 128 x 96, 100 steps per stage (lr 1e-3), depth heads
-# initialised at the median training depth.
+# A small model for a CPU: 1/8 width, 16 planes, 96 x 64, the DepthNet stage for 150 steps (lr 1e-3),
+# depth heads initialised at the median training depth. --stage all trains the three stages.
 #   cnmnet train configs/demo.yaml --train-windows demo_out/windows/train.jsonl -o demo_out/run
 data:
   train_windows: ''
   val_windows: ''
   train_split: ''
   val_split: ''
-  width: 128
-  height: 96
+  width: 96
+  height: 64
   num_sources: 2
   preprocessing: exact
   depth_range: []
@@ -18,7 +18,7 @@ data:
   multiprocessing_context: ''
 model:
   width: 0.125
-  num_planes: 32
+  num_planes: 16
   min_inverse_depth: 0.1
   max_inverse_depth: 3.0
   idepth_scale: 3.0
@@ -40,11 +40,11 @@ optim:
   grad_clip: 0.0
 train:
   run_dir: runs/cnmnet
-  stage: all
+  stage: depthnet
   epochs_depthnet: 100
   epochs_refinenet: 100
   epochs_joint: 100
-  max_steps: 100
+  max_steps: 150
   batch_size: 4
   seed: 0
   device: auto

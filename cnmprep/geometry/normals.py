@@ -214,7 +214,8 @@ def _face_camera(normal: Tensor, ru: Tensor, rv: Tensor) -> Tensor:
 
 
 def _valid_depth(depth: Tensor, min_depth: float, max_depth: float) -> Tensor:
-    return torch.isfinite(depth) & (depth > min_depth) & (depth < max_depth)
+    """(depth > min_depth) & (depth < max_depth): false for NaN and infinite values too."""
+    return (depth > min_depth) & (depth < max_depth)
 
 
 def _take(flat: Tensor, index: Tensor) -> Tensor:
@@ -281,10 +282,10 @@ def _regression_normals(alpha: Tensor, beta: Tensor, gamma: Tensor, fx: Tensor, 
     gamma + alpha (cx - u_c) + beta (cy - v_c))``; a plane in front of the camera facing it has ``d < 0``.
     """
     vx, vy = alpha * fx, beta * fy
-    vz = gamma + alpha * (cx - u_c) + beta * (cy - v_c)
-    norm_sq = vx * vx + vy * vy + vz * vz
-    inv = torch.rsqrt(torch.where(norm_sq > 0, norm_sq, torch.ones_like(norm_sq)))
-    return torch.stack([-vx * inv, -vy * inv, -vz * inv], dim=dim)
+    vz = torch.addcmul(torch.addcmul(gamma, alpha, cx - u_c), beta, cy - v_c)
+    norm_sq = torch.addcmul(torch.addcmul(vx * vx, vy, vy), vz, vz)
+    neg_inv = -torch.rsqrt(torch.where(norm_sq > 0, norm_sq, 1.0))
+    return torch.stack([vx, vy, vz], dim=dim) * neg_inv.unsqueeze(dim)
 
 
 def _neighbourhood_regression(rho: Tensor, z: Tensor, valid: Tensor, size: int, pixels: Tensor,
@@ -345,12 +346,12 @@ def _offset_sums(x: Tensor, r: int, dim: int, power: int) -> Tensor:
     Direct sums of 2r + 1 shifted slices (no running sums), so float32 keeps full relative precision.
     """
     n = x.shape[dim] - 2 * r
-    centre = x.narrow(dim, r, n)
-    out = centre.clone() if power == 0 else None
+    out = x.narrow(dim, r, n).clone() if power == 0 else None
     for d in range(1, r + 1):
         after, before = x.narrow(dim, r + d, n), x.narrow(dim, r - d, n)
-        pair = after - before if power % 2 else after + before
-        out = pair * float(d ** power) if out is None else torch.add(out, pair, alpha=float(d ** power))
+        weight = float(d ** power)
+        out = after * weight if out is None else out.add_(after, alpha=weight)  # in place: no temporaries
+        out.add_(before, alpha=-weight if power % 2 else weight)
     return out
 
 
@@ -371,9 +372,8 @@ def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: flo
         depth = depth.float()  # half precision cannot hold the window sums
     dtype = depth.dtype
     valid = _valid_depth(depth, min_depth, max_depth)
-    z = torch.where(valid, depth, torch.zeros_like(depth))
-    rho = torch.where(valid, 1.0 / torch.where(valid, depth, torch.ones_like(depth)), torch.zeros_like(depth))
     weight = valid.to(dtype)
+    rho = torch.where(valid, depth, 1.0).reciprocal() * weight  # 1/z, 0 where invalid (finite gradients)
     r = window // 2
     padded = F.pad(torch.stack([weight, rho], dim=1), (r, r, r, r))
     row_box = _offset_sums(padded, r, -1, 0)        # (B, 2, H + 2r, W)
@@ -392,16 +392,17 @@ def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: flo
     full = valid & (s0 == count)
     gamma, alpha, beta = sr / count, sur / second, svr / second
     ok = full
-    partial = (valid & ~full).nonzero(as_tuple=True)
-    if partial[0].numel():
-        sums = [t[partial] for t in (s0, su, sv, suu, suv, svv, sr, sur, svr)]
+    partial = (valid & ~full).reshape(-1).nonzero()[:, 0]
+    if partial.numel():
+        sums = [t.reshape(-1).index_select(0, partial) for t in (s0, su, sv, suu, suv, svv, sr, sur, svr)]
         a = _adjugate(tuple(sums[:6]))
         det = sums[0] * a[0] + sums[1] * a[1] + sums[2] * a[2]
         part_ok = (sums[0] >= min_points) & (det > 1e-6 * (sums[0] * sums[3] * sums[5]).clamp_min(1e-30))
         inv_det = 1.0 / torch.where(part_ok, det, torch.ones_like(det))
         pg, pa, pb = (t * inv_det for t in _matvec(a, tuple(sums[6:])))
-        gamma, alpha, beta = (t.index_put(partial, p) for t, p in ((gamma, pg), (alpha, pa), (beta, pb)))
-        ok = ok.index_put(partial, part_ok)
+        gamma, alpha, beta = (t.reshape(-1).index_put((partial,), p).view(b, h, w)
+                              for t, p in ((gamma, pg), (alpha, pa), (beta, pb)))
+        ok = ok.reshape(-1).index_put((partial,), part_ok).view(b, h, w)
     u = torch.arange(w, dtype=dtype, device=depth.device)
     v = torch.arange(h, dtype=dtype, device=depth.device)[:, None]
     Kd = K.to(dtype)
@@ -409,6 +410,7 @@ def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: flo
     cx, cy = Kd[:, 0, 2, None, None], Kd[:, 1, 2, None, None]
     normals = _regression_normals(alpha, beta, gamma, fx, fy, cx, cy, u, v, dim=1)  # (B, 3, H, W)
     if edge_threshold is not None:
+        z = torch.where(valid, depth, 0.0)
         gated = _needs_gate(z, valid, window, edge_threshold, noise_sigma0).nonzero()
         if gated.shape[0]:
             pa, pb, pg, pok = _neighbourhood_regression(rho, z, valid, window, gated, edge_threshold,
