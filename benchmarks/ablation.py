@@ -82,8 +82,10 @@ def run(quick: bool = False, *, steps: int | None = None, width: float = 0.125, 
             run_dir = train(config)
             seconds[label] = time.perf_counter() - t0
             results[label] = evaluate(run_dir / f"{config.stages()[-1]}.pt", test_windows)
+        results["constant median (baseline)"] = evaluate(run_dir / f"{config.stages()[-1]}.pt", test_windows,
+                                                         baseline="constant-median")
         windows_train = sum(1 for _ in open(train_windows))
-        windows_test = results[label]["frames"]
+        windows_test = results["depth only"]["frames"]
     total = time.perf_counter() - started
     lines = [
         "### Ablation in miniature: depth-only vs CNM-constrained training (synthetic rooms, 2 shared CPU cores)",

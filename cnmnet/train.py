@@ -506,6 +506,9 @@ def train(config: RunConfig, *, resume: bool = False, overwrite: bool = False,
                     continue
                 if stage == checkpoint["stage"]:
                     stage_resume = checkpoint
+            if stop_after_steps is not None and global_step >= stop_after_steps:
+                raise TrainingInterrupted(f"stopped after {global_step} steps as asked, before stage {stage}; "
+                                          "resume with --resume")
             global_step = _run_stage(stage, model, config, runtime, train_set, val_set, log, run_dir, stage_resume,
                                      global_step, stop_after_steps, median)
     finally:

@@ -121,6 +121,11 @@ def test_resume_reproduces_the_uninterrupted_loss_curve(toy, tmp_path):
     expected = [r["total"] for r in read_log(straight)]
     assert len(resumed_losses) == 9
     assert resumed_losses == pytest.approx(expected, rel=1e-5, abs=1e-6)
+    # an interruption exactly at a stage boundary resumes into the next stage
+    boundary = small_config(toy, tmp_path / "boundary", "train.max_steps=3", "train.stage=all")
+    with pytest.raises(TrainingInterrupted, match="before stage refinenet"):
+        train(boundary, stop_after_steps=3)
+    assert len(read_log(boundary.train.run_dir)) == 3
     # a finished run resumes to nothing
     train(interrupted, resume=True)
     assert len(read_log(interrupted.train.run_dir)) == 9
