@@ -2,13 +2,13 @@
 
 Synthetic rooms (``cnmprep.synth``) are converted to shards and given their CNM by the pipeline's own jobs
 (``cnmprep.convert``, ``cnmprep.cnm``); windows are 3 views with interval 10, middle reference. The small
-model of the demo preset is trained twice (the DepthNet stage by default, ``--stage all`` for the three),
+model of the demo preset is trained twice through the three stages (``--stage depthnet``: DepthNet alone),
 with ``train.normal_supervision`` ``none`` and ``cnm``, everything else equal (seed, data order, steps).
 Both are evaluated on a held-out room with the release's protocol: depth metrics, and the normals of the
 predicted depth against the normals of the GT depth and against the CNM. Whichever way the numbers go,
 they are reported as measured.
 
-    python -m benchmarks.ablation            # ~15-20 min on 2 shared CPU cores
+    python -m benchmarks.ablation            # ~5 min on 2 idle CPU cores, < 20 min when they are shared
     python -m benchmarks.ablation --quick    # smoke run, a few minutes
 """
 
@@ -55,7 +55,7 @@ def prepare_synthetic(root: Path, *, frames: int, size: tuple[int, int], interva
 
 
 def run(quick: bool = False, *, steps: int | None = None, width: float = 0.125, size: tuple[int, int] = (96, 64),
-        stage: str = "depthnet", workdir: str | Path | None = None) -> str:
+        stage: str = "all", workdir: str | Path | None = None) -> str:
     """Train both variants and return the markdown table (title line first)."""
     import torch
 
@@ -64,7 +64,7 @@ def run(quick: bool = False, *, steps: int | None = None, width: float = 0.125, 
     from cnmnet.train import train
 
     torch.set_num_threads(2)
-    steps = steps if steps is not None else (10 if quick else 120)
+    steps = steps if steps is not None else (10 if quick else 150)
     frames = 30 if quick else 60
     started = time.perf_counter()
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
@@ -104,9 +104,9 @@ def run(quick: bool = False, *, steps: int | None = None, width: float = 0.125, 
 
 @click.command()
 @click.option("--quick", is_flag=True, help="Smoke run: 10 steps, short scans.")
-@click.option("--steps", type=int, default=None, help="Steps per stage (default 120, quick 10).")
+@click.option("--steps", type=int, default=None, help="Steps per stage (default 150, quick 10).")
 @click.option("--width", type=float, default=0.125, show_default=True)
-@click.option("--stage", type=click.Choice(["depthnet", "all"]), default="depthnet", show_default=True,
+@click.option("--stage", type=click.Choice(["depthnet", "all"]), default="all", show_default=True,
               help="DepthNet alone (where l_d + lambda l_n applies) or the three stages.")
 def main(quick: bool, steps: int | None, width: float, stage: str) -> None:
     print(run(quick, steps=steps, width=width, stage=stage))

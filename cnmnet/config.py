@@ -320,12 +320,12 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # depth zeroed outside (0.1, 5.0) m
     "release": {"data": {"preprocessing": "release", "depth_range": [0.1, 5.0]},
                 "model": {"pixel_convention": "release"}, "loss": {"form": "release"}},
-    # a small model that trains in minutes on a CPU (the demo): 1/8 width, 16 planes, 96 x 64, DepthNet stage
-    # only (add --stage all for the three stages), heads started at the median training depth
+    # a small model that trains in minutes on a CPU (the demo): 1/8 width, 16 planes, 96 x 64, 150 steps per
+    # stage, heads started at the median training depth
     "demo": {"data": {"width": 96, "height": 64, "num_workers": 0},
              "model": {"width": 0.125, "num_planes": 16},
              "optim": {"lr": 1e-3},
-             "train": {"stage": "depthnet", "batch_size": 4, "max_steps": 150, "init_depth_bias": "median",
+             "train": {"batch_size": 4, "max_steps": 150, "init_depth_bias": "median",
                        "log_every": 10, "checkpoint_every": 50,
                        "epochs_depthnet": 100, "epochs_refinenet": 100, "epochs_joint": 100}},
 }

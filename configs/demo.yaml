@@ -1,5 +1,5 @@
-# A small model for a CPU: 1/8 width, 16 planes, 96 x 64, the DepthNet stage for 150 steps (lr 1e-3),
-# depth heads initialised at the median training depth. --stage all trains the three stages.
+# A small model for a CPU: 1/8 width, 16 planes, 96 x 64, 150 steps per stage (lr 1e-3), depth heads
+# initialised at the median training depth (about 100 s on 2 idle cores).
 #   cnmnet train configs/demo.yaml --train-windows demo_out/windows/train.jsonl -o demo_out/run
 data:
   train_windows: ''
@@ -40,7 +40,7 @@ optim:
   grad_clip: 0.0
 train:
   run_dir: runs/cnmnet
-  stage: depthnet
+  stage: all
   epochs_depthnet: 100
   epochs_refinenet: 100
   epochs_joint: 100
