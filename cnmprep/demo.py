@@ -65,7 +65,7 @@ def steps(out: Path, frames: int, train_steps: int) -> list[tuple[click.Group, s
 @click.command()
 @click.option("-o", "--output", default="demo_out", show_default=True, type=click.Path(file_okay=False))
 @click.option("--frames", default=120, show_default=True, help="Frames per synthetic scan.")
-@click.option("--train-steps", default=400, show_default=True, help="Training steps of the small model.")
+@click.option("--train-steps", default=150, show_default=True, help="Training steps of the small model.")
 def main(output: str, frames: int, train_steps: int) -> None:
     """Run the demo pipeline into OUTPUT and print where its outputs are."""
     out = Path(output)

@@ -10,14 +10,15 @@ import click
 from cnmnet.cli.main import cli as cnmnet_cli
 from cnmprep.cli.main import cli as cnmprep_cli
 
+_SETTINGS = {"terminal_width": 100, "max_content_width": 100, "help_option_names": ["-h", "--help"]}
+
 
 def _help(group: click.Group, prog: str, name: str | None) -> str:
-    with click.Context(group, info_name=prog, terminal_width=100, max_content_width=100) as ctx:
+    with click.Context(group, info_name=prog, **_SETTINGS) as ctx:
         if name is None:
             return group.get_help(ctx)
         command = group.get_command(ctx, name)
-        with click.Context(command, info_name=name, parent=ctx, terminal_width=100,
-                           max_content_width=100) as sub:
+        with click.Context(command, info_name=name, parent=ctx, **_SETTINGS) as sub:
             return command.get_help(sub)
 
 
