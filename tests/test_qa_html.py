@@ -120,3 +120,24 @@ def test_real_sevenscenes_report_renders(sevenscenes_seq, tmp_path):
     assert_page_renders(tmp_path / "qa" / "redkitchen_seq-01" / "index.html", tmp_path, expect_all_images=True)
     assert_screenshot_not_blank(tmp_path / "qa" / "redkitchen_seq-01" / "index.html", tmp_path)
     shutil.rmtree(tmp_path / "cnm")
+
+
+def test_report_of_the_demos_synthetic_scan_renders(tmp_path):
+    """The demo's scan (same generator, layout and commands as `make demo`, fewer and smaller frames)."""
+    from click.testing import CliRunner
+
+    from cnmprep.cli.main import cli
+
+    if not CHROMIUM.exists():
+        pytest.skip(f"headless Chromium not found at {CHROMIUM} (apt-get install chromium)")
+    runner = CliRunner()
+    raw, cnm = tmp_path / "raw", tmp_path / "cnm"
+    synth = runner.invoke(cli, ["synth", "-o", str(raw), "--layout", "scannet-sens", "--frames", "4", "--size",
+                                "160x120", "--color-size", "324x242", "--seed", "1", "--scan-name", "scene9000_00"])
+    assert synth.exit_code == 0, synth.output
+    built = runner.invoke(cli, ["build-cnm", str(raw), "-o", str(cnm), "--workers", "1"])
+    assert built.exit_code == 0, built.output
+    build_report([cnm], tmp_path / "report", QaConfig(tile_width=160))
+    assert_page_renders(tmp_path / "report" / "index.html", tmp_path, expect_all_images=False)
+    assert_page_renders(tmp_path / "report" / "scene9000_00" / "index.html", tmp_path, expect_all_images=True)
+    assert_screenshot_not_blank(tmp_path / "report" / "scene9000_00" / "index.html", tmp_path)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
+import h5py
 
 from cnmprep.cli.convert import default_workers, settings_conflicts
 from cnmprep.cli.options import output_dir, overwrite, pipeline_options, source_options
@@ -12,7 +13,7 @@ from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
 from cnmprep.convert import ConvertConfig, plan_sources
 from cnmprep.errors import CnmprepError
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
-from cnmprep.shards import list_shards, open_shard, write_manifest
+from cnmprep.shards import FORMAT_NAME, MANIFEST_NAME, list_shards, open_shard, write_manifest
 from pipelines.driver import RunSummary, run_shard_jobs
 
 
@@ -25,9 +26,21 @@ def parse_normal_window(value: str) -> int | None:
     raise click.BadParameter(f"expected an odd window size >= 3 (e.g. 9) or 'adaptive', got {value!r}")
 
 
+def _is_cnmprep_shard(path: Path) -> bool:
+    try:
+        with h5py.File(path, "r") as f:
+            return f.attrs.get("format") == FORMAT_NAME
+    except OSError:
+        return False
+
+
 def _is_shard_input(path: Path) -> bool:
-    return (path.is_file() and path.suffix == ".h5") or (path.is_dir() and any(
-        not p.name.startswith(".") for p in path.glob("*.h5")))
+    """A ``.h5`` file, or a folder holding a manifest or cnmprep shards (other ``.h5`` files, such as the
+    ground truth that ``cnmprep synth`` writes beside a raw scan, do not make a folder a shard folder)."""
+    if path.is_file():
+        return path.suffix == ".h5"
+    return path.is_dir() and ((path / MANIFEST_NAME).is_file() or any(
+        not p.name.startswith(".") and _is_cnmprep_shard(p) for p in path.glob("*.h5")))
 
 
 def plan_cnm_tasks(inputs: list[str], out_dir: Path, config: CnmConfig, convert_config: ConvertConfig,
