@@ -13,15 +13,17 @@ import tempfile
 import time
 from pathlib import Path
 
+import torch
+
 from cnmprep.cnm import CnmTask, build_cnm_shard
 from cnmprep.convert import ScanTask, convert_scan
 from cnmprep.synth import SynthConfig, generate_sequence, write_layout
-from pipelines.cluster import make_local_cluster, run_on_dask
+from pipelines.cluster import make_local_cluster, run_on_dask, single_threaded_libraries
 from pipelines.driver import run_shard_jobs
 from pipelines.runner import _safe_call, run_scan_tasks
 
 CONVERT_SCANS, CONVERT_FRAMES = 6, 40
-CNM_SCANS, CNM_FRAMES = 4, 2
+CNM_SCANS, CNM_FRAMES = 4, 6
 SHORT_FRAMES, LONG_FRAMES = 10, 80
 EMPTY_TASKS = 400
 
@@ -152,6 +154,10 @@ def _run(quick: bool) -> str:
         cnm_tasks = [CnmTask(source=str(tmp / "cnm-in" / f"{t.scan}.h5"), scan=t.scan, out_dir="",
                              dataset="7scenes") for t in cnm_inputs]
 
+        # "1 worker" means one core: the in-process run gets the same single-threaded libraries as a worker
+        torch_threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        single_threaded_libraries()
         ceiling_before = cpu_ceiling()
         start = time.perf_counter()
         cluster = make_local_cluster(2, dashboard=False)
@@ -181,6 +187,7 @@ def _run(quick: bool) -> str:
             cluster.close()
 
         ceiling_after = cpu_ceiling()
+        torch.set_num_threads(torch_threads)
         memory = {}
         with make_local_cluster(1, dashboard=False) as mem_cluster, Client(mem_cluster) as mem_client:
             _warm(mem_client)

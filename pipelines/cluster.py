@@ -36,6 +36,30 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+# dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 in the environment of the workers it spawns, which also
+# switches off glibc's dynamic mmap threshold: every large temporary array is then mmap'ed, page-faulted and
+# unmapped anew. Measured here on build-cnm's normals: twice the CPU time per frame. The variables are read when
+# the process starts, so the workers restore large thresholds with mallopt instead.
+MALLOC_THRESHOLD_BYTES = 256 << 20
+
+
+def restore_malloc_thresholds() -> None:
+    """Set glibc's trim and mmap thresholds to :data:`MALLOC_THRESHOLD_BYTES` in this process (no-op elsewhere)."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return
+    try:
+        libc = ctypes.CDLL(name)
+        m_trim_threshold, m_mmap_threshold = -1, -3
+        libc.mallopt(m_trim_threshold, MALLOC_THRESHOLD_BYTES)
+        libc.mallopt(m_mmap_threshold, MALLOC_THRESHOLD_BYTES)
+    except (OSError, AttributeError):
+        return
+
+
 def single_threaded_libraries() -> None:
     """Limit OpenCV to one thread in this process. dask's nanny already sets OMP_NUM_THREADS=1 (numpy's BLAS,
     torch) for its workers, but OpenCV keeps its own thread pool; one worker process = one core."""
@@ -45,12 +69,14 @@ def single_threaded_libraries() -> None:
 
 
 class SingleThreadedWorkers(WorkerPlugin):
-    """Runs :func:`single_threaded_libraries` on every worker, including ones restarted by their nanny."""
+    """Runs :func:`single_threaded_libraries` and :func:`restore_malloc_thresholds` on every worker, including
+    ones restarted by their nanny."""
 
     name = "cnmprep-single-threaded"
 
     def setup(self, worker) -> None:
         single_threaded_libraries()
+        restore_malloc_thresholds()
 
 
 def make_local_cluster(workers: int | None = None, *, dashboard: bool = True, quiet: bool = True) -> LocalCluster:
@@ -100,7 +126,6 @@ def run_on_dask(safe_call: Callable[[Callable[[Any], dict], Any], dict], fn: Cal
     if scheduler is None:
         cluster = make_local_cluster(workers)
         client = Client(cluster)
-        client.register_plugin(SingleThreadedWorkers())
     else:
         try:
             client = Client(scheduler, timeout=connect_timeout)
@@ -109,6 +134,7 @@ def run_on_dask(safe_call: Callable[[Callable[[Any], dict], Any], dict], fn: Cal
                              f"{str(exc).splitlines()[0] if str(exc) else 'no answer'})") from None
     records: list[dict | None] = [None] * len(tasks)
     try:
+        client.register_plugin(SingleThreadedWorkers())  # also on an existing cluster's workers
         if echo is not None:
             info = client.scheduler_info()
             count = len(info.get("workers", {}))
