@@ -26,7 +26,6 @@ Shards are opened lazily in each process (h5py handles are never shared across f
 
 from __future__ import annotations
 
-import json
 import multiprocessing
 import multiprocessing.context
 from collections.abc import Iterator, Sequence
@@ -42,10 +41,10 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from cnmprep.errors import DatasetError, InputError, ShardError
 from cnmprep.geometry.camera import scale_intrinsics
 from cnmprep.shards import Shard, open_shard
+from cnmprep.windows import iter_window_records
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
-WINDOW_KEYS = ("scan", "shard", "ref", "sources")
 
 
 @dataclass(frozen=True)
@@ -73,37 +72,13 @@ def read_windows(path: str | Path, split: str | None = None) -> list[Window]:
         DatasetError naming the file and line on a malformed line.
     """
     path = Path(path)
-    if not path.is_file():
-        raise DatasetError(path, "windows file not found")
     out: list[Window] = []
-    seen_data = False
-    with open(path) as fh:
-        for lineno, text in enumerate(fh, start=1):
-            if not text.strip():
-                continue
-            try:
-                obj = json.loads(text)
-            except json.JSONDecodeError as exc:
-                raise DatasetError(path, f"line {lineno}: not valid JSON ({exc.msg})") from exc
-            if not isinstance(obj, dict):
-                raise DatasetError(path, f"line {lineno}: expected a JSON object, got {type(obj).__name__}")
-            if not seen_data and "ref" not in obj:
-                continue  # header line with the settings
-            seen_data = True
-            missing = [k for k in WINDOW_KEYS if k not in obj]
-            if missing:
-                raise DatasetError(path, f"line {lineno}: missing key(s) {', '.join(missing)}")
-            sources = obj["sources"]
-            if not isinstance(sources, list) or not all(isinstance(s, int) for s in sources):
-                raise DatasetError(path, f"line {lineno}: 'sources' must be a list of frame ids, got {sources!r}")
-            if not isinstance(obj["ref"], int):
-                raise DatasetError(path, f"line {lineno}: 'ref' must be a frame id, got {obj['ref']!r}")
-            win_split = str(obj.get("split", ""))
-            if split and win_split != split:
-                continue
-            out.append(Window(scan=str(obj["scan"]), shard=(path.parent / obj["shard"]).resolve(),
-                              ref=int(obj["ref"]), sources=tuple(int(s) for s in sources), split=win_split,
-                              line=lineno))
+    for lineno, obj in iter_window_records(path):
+        win_split = str(obj.get("split", ""))
+        if split and win_split != split:
+            continue
+        out.append(Window(scan=str(obj["scan"]), shard=(path.parent / obj["shard"]).resolve(), ref=obj["ref"],
+                          sources=tuple(obj["sources"]), split=win_split, line=lineno))
     return out
 
 

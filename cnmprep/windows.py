@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from cnmprep import __version__
-from cnmprep.errors import InputError, ShardError, check_array
+from cnmprep.errors import DatasetError, InputError, ShardError, check_array
 from cnmprep.shards import atomic_replace, file_sha256, open_shard, temporary_path
 from cnmprep.splits import Split, all_scans
 
@@ -492,25 +492,48 @@ def make_windows(shard_dir: str | Path, output: str | Path, config: WindowConfig
     return summary
 
 
-def read_windows(path: str | Path) -> list[dict]:
-    """Read a windows JSON Lines file; raises :class:`~cnmprep.errors.DatasetError` naming file and line."""
-    from cnmprep.errors import DatasetError
+WINDOW_KEYS = ("scan", "shard", "ref", "sources")  # the keys every reader of a windows file needs
 
+
+def iter_window_records(path: str | Path, required: Iterable[str] = WINDOW_KEYS) -> Iterator[tuple[int, dict]]:
+    """(line number, record) of every window of a windows JSON Lines file, in file order.
+
+    Blank lines and a leading header object without ``ref`` (settings) are skipped. Every other line must be
+    a JSON object with the ``required`` keys, an int ``ref`` and a list of int ``sources``. Raises
+    :class:`~cnmprep.errors.DatasetError` naming the file and line otherwise.
+    """
     path = Path(path)
-    out = []
+    if not path.is_file():
+        raise DatasetError(path, "windows file not found")
     try:
         lines = path.read_text().splitlines()
     except OSError as exc:
         raise DatasetError(path, f"cannot read windows file: {exc}") from exc
-    for number, line in enumerate(lines, start=1):
-        if not line.strip():
+    required = tuple(required)
+    seen_data = False
+    for number, text in enumerate(lines, start=1):
+        if not text.strip():
             continue
         try:
-            record = json.loads(line)
+            record = json.loads(text)
         except json.JSONDecodeError as exc:
-            raise DatasetError(path, f"line {number}: not JSON ({exc.msg})") from None
-        missing = {"scan", "shard", "ref", "sources", "split"} - set(record)
+            raise DatasetError(path, f"line {number}: not valid JSON ({exc.msg})") from None
+        if not isinstance(record, dict):
+            raise DatasetError(path, f"line {number}: expected a JSON object, got {type(record).__name__}")
+        if not seen_data and "ref" not in record:
+            continue  # header line with the settings
+        seen_data = True
+        missing = [k for k in required if k not in record]
         if missing:
-            raise DatasetError(path, f"line {number}: missing keys {sorted(missing)}")
-        out.append(record)
-    return out
+            raise DatasetError(path, f"line {number}: missing key(s) {', '.join(missing)}")
+        sources = record["sources"]
+        if not isinstance(sources, list) or not all(isinstance(s, int) for s in sources):
+            raise DatasetError(path, f"line {number}: 'sources' must be a list of frame ids, got {sources!r}")
+        if not isinstance(record["ref"], int):
+            raise DatasetError(path, f"line {number}: 'ref' must be a frame id, got {record['ref']!r}")
+        yield number, record
+
+
+def read_windows(path: str | Path) -> list[dict]:
+    """The records of a windows file written by :func:`write_windows` (every key, ``split`` included)."""
+    return [record for _, record in iter_window_records(path, required=(*WINDOW_KEYS, "split"))]
