@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 import h5py
 
-from cnmprep.cli.convert import default_workers, settings_conflicts
+from cnmprep.cli.convert import default_workers, report_run, settings_conflicts
 from cnmprep.cli.options import output_dir, overwrite, pipeline_options, source_options
 from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
 from cnmprep.convert import ConvertConfig, plan_sources
@@ -143,10 +143,4 @@ def command(inputs, output, dataset, size, every, split_file, planes, normal_win
         summary.records.extend(part.records)
     if plan_failures:
         write_manifest(out_dir, {}, failures=plan_failures)
-    early = {**plan_failures, **conflicts}
-    summary.records[:0] = [{"scan": name, "status": "failed", "error": error} for name, error in early.items()]
-    for line in summary.lines():
-        click.echo(line)
-    click.echo(f"shards in {out_dir}")
-    if not summary.ok:
-        raise SystemExit(1)
+    report_run(summary, {**plan_failures, **conflicts}, out_dir)

@@ -12,13 +12,25 @@ from cnmprep.cli.options import output_dir, overwrite, pipeline_options, source_
 from cnmprep.convert import ConvertConfig, convert_scan, plan_sources
 from cnmprep.errors import CnmprepError
 from cnmprep.shards import load_manifest, shard_is_done, write_manifest
-from pipelines.driver import run_shard_jobs
+from pipelines.driver import RunSummary, run_shard_jobs
 
 
 def default_workers() -> int | None:
     """Default ``--workers`` of the shard-producing commands: None (one dask worker per core) once the dask
     runner ``pipelines.cluster`` is installed, else 1 (in-process)."""
     return None if importlib.util.find_spec("pipelines.cluster") is not None else 1
+
+
+def report_run(summary: RunSummary, early_failures: dict[str, str], out_dir: Path) -> None:
+    """Print the run's summary, scans that failed before running (planning, settings conflicts) first;
+    exit 1 if any scan failed."""
+    summary.records[:0] = [{"scan": name, "status": "failed", "error": error}
+                           for name, error in early_failures.items()]
+    for line in summary.lines():
+        click.echo(line)
+    click.echo(f"shards in {out_dir}")
+    if not summary.ok:
+        raise SystemExit(1)
 
 
 def settings_conflicts(tasks, out_dir: Path, settings: dict) -> dict[str, str]:
@@ -81,11 +93,4 @@ def command(sources, output, dataset, size, every, split_file, color_encoding, j
             write_manifest(out_dir, {}, failures=plan_failures)
     except CnmprepError as exc:
         raise click.ClickException(str(exc).splitlines()[0]) from exc
-    early = {**plan_failures, **conflicts}
-    if early:
-        summary.records[:0] = [{"scan": name, "status": "failed", "error": error} for name, error in early.items()]
-    for line in summary.lines():
-        click.echo(line)
-    click.echo(f"shards in {out_dir}")
-    if not summary.ok:
-        raise SystemExit(1)
+    report_run(summary, {**plan_failures, **conflicts}, out_dir)
