@@ -17,6 +17,8 @@ from pathlib import Path
 
 import torch
 
+from cnmprep.runtime import tune_allocator
+
 HERE = Path(__file__).resolve().parent
 
 
@@ -30,6 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="fewer repetitions (same input sizes)")
     parser.add_argument("--out", default="bench_out/results.md")
     args = parser.parse_args(argv)
+    tune_allocator()  # as the command-line tools do (cnmprep.runtime)
     names = args.names or available()
     unknown = sorted(set(names) - set(available()))
     if unknown:

@@ -23,6 +23,7 @@ from distributed import LocalCluster
 from distributed.diagnostics.plugin import WorkerPlugin
 
 from cnmprep.errors import InputError
+from cnmprep.runtime import tune_allocator
 from pipelines.runner import FRAMES_TOPIC, _progress_bar
 
 DEFAULT_RETRIES = 2
@@ -36,28 +37,12 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-# dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 in the environment of the workers it spawns, which also
-# switches off glibc's dynamic mmap threshold: every large temporary array is then mmap'ed, page-faulted and
-# unmapped anew. Measured here on build-cnm's normals: twice the CPU time per frame. The variables are read when
-# the process starts, so the workers restore large thresholds with mallopt instead.
-MALLOC_THRESHOLD_BYTES = 256 << 20
-
-
 def restore_malloc_thresholds() -> None:
-    """Set glibc's trim and mmap thresholds to :data:`MALLOC_THRESHOLD_BYTES` in this process (no-op elsewhere)."""
-    import ctypes
-    import ctypes.util
-
-    name = ctypes.util.find_library("c")
-    if name is None:
-        return
-    try:
-        libc = ctypes.CDLL(name)
-        m_trim_threshold, m_mmap_threshold = -1, -3
-        libc.mallopt(m_trim_threshold, MALLOC_THRESHOLD_BYTES)
-        libc.mallopt(m_mmap_threshold, MALLOC_THRESHOLD_BYTES)
-    except (OSError, AttributeError):
-        return
+    """Undo dask's nanny setting ``MALLOC_TRIM_THRESHOLD_=65536`` in its workers' environment (it also
+    switches off glibc's dynamic mmap threshold; measured here: twice build-cnm's CPU time per frame). The
+    variables are read when the process starts, so the workers set the thresholds with mallopt
+    (:func:`cnmprep.runtime.tune_allocator`)."""
+    tune_allocator()
 
 
 def single_threaded_libraries() -> None:

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from cnmprep.errors import InputError
+from cnmprep.geometry import normals as normals_module
 from cnmprep.geometry.normals import estimate_normals, normals_from_depth, normals_unfold_reference
 
 H, W, F = 48, 64, 60.0
@@ -262,3 +263,34 @@ def test_bad_options_raise_input_error():
         estimate_normals(np.zeros((2, 3, 4)), K.numpy())
     with pytest.raises(InputError, match="depth: expected a floating-point array in metres, got dtype uint16"):
         estimate_normals(np.zeros((4, 5), np.uint16), K.numpy())
+
+
+@pytest.mark.parametrize("radius", [1, 4, 7])
+def test_opencv_and_torch_window_sums_agree(radius):
+    """The two kernels of the regression's window sums (OpenCV on CPU without gradients, shifted slices
+    in torch otherwise) compute the same direct sums, zeros outside the image."""
+    rng = np.random.default_rng(radius)
+    depth = torch.from_numpy(rng.uniform(0.5, 4.0, (2, H, W)).astype(np.float32))
+    depth[:, 10:20, 30:40] = 0
+    depth[0, :, :3] = 0
+    weight = (depth > 0).float()
+    rho = torch.where(depth > 0, depth, 1.0).reciprocal() * weight
+    fast = normals_module._regression_sums_opencv(weight, rho, radius)
+    with torch.enable_grad():
+        slices = normals_module._regression_sums(weight.requires_grad_(True), rho, radius)
+    assert len(fast) == len(slices) == 9
+    for a, b in zip(fast, slices):
+        assert a.shape == b.shape == (2, H, W) and a.dtype == torch.float32
+        torch.testing.assert_close(a, b.detach(), rtol=1e-6, atol=1e-4)
+    # one literal value: the plain box sum of the validity at an interior, fully valid pixel
+    assert float(fast[0][1, 24, 10]) == (2 * radius + 1) ** 2
+
+
+def test_cpu_fast_path_gives_the_same_normals_as_the_differentiable_path():
+    depth = torch.from_numpy(plane_depth([0.3, -0.2, -0.93], -2.0).astype(np.float32))
+    depth[5:9, 5:12] = 0
+    with torch.no_grad():
+        fast, fast_valid = normals_from_depth(depth, K, window=9)
+    slow, slow_valid = normals_from_depth(depth.clone().requires_grad_(True), K, window=9)
+    assert torch.equal(fast_valid, slow_valid)
+    torch.testing.assert_close(fast, slow.detach(), rtol=0, atol=1e-4)  # float32 summation order

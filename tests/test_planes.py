@@ -305,3 +305,72 @@ def test_clean_labels_applies_plane_rcnn_rules():
     cleaned = clean_labels(labels, depth_valid)
     assert set(np.unique(cleaned)) == {0, 7}
     assert (cleaned[0:40, 0:40] == 7).all()
+
+
+def test_smallest_eigenpair_matches_eigh_and_handles_degenerate_matrices():
+    from cnmprep.geometry.planes.core import smallest_eigenpair
+
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        rotation, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        spectrum = np.array([rng.uniform(1e-9, 1e-4), rng.uniform(1e-3, 3), rng.uniform(1e-3, 3)])
+        matrix = (rotation * spectrum) @ rotation.T
+        vector, value = smallest_eigenpair(matrix)
+        assert abs(np.linalg.norm(vector) - 1) < 1e-12
+        assert abs(abs(vector @ rotation[:, 0]) - 1) < 1e-9
+        assert abs(value - spectrum[0]) < 1e-12 * spectrum.max() + 1e-15
+    # literal cases: a plane z = const (covariance without z spread), points on a line, all equal
+    vector, value = smallest_eigenpair(np.diag([2.0, 1.0, 0.0]))
+    np.testing.assert_allclose(np.abs(vector), [0, 0, 1], atol=1e-12)
+    assert abs(value) < 1e-12
+    for degenerate in (np.diag([1.0, 0.0, 0.0]), np.zeros((3, 3)), np.eye(3)):
+        vector, value = smallest_eigenpair(degenerate)
+        assert abs(np.linalg.norm(vector) - 1) < 1e-12
+        assert abs(value - np.linalg.eigvalsh(degenerate)[0]) < 1e-8
+        assert np.linalg.norm(degenerate @ vector - value * vector) < 1e-8
+
+
+def test_preemptive_scoring_finds_the_hypothesis_of_the_dominant_plane():
+    from cnmprep.geometry.planes.ransac import preemptive_best
+
+    rng = np.random.default_rng(0)
+    # 70 % of the sample on z = 2 (normal facing the camera), the rest on x = 1
+    count = 1500
+    on_floor = rng.random(count) < 0.7
+    points = np.where(on_floor[:, None], np.stack([rng.uniform(-1, 1, count), rng.uniform(-1, 1, count),
+                                                   np.full(count, 2.0)], 1),
+                      np.stack([np.ones(count), rng.uniform(-1, 1, count), rng.uniform(1, 3, count)], 1))
+    normals = np.where(on_floor[:, None], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0])
+    hyp_n = np.array([[-1.0, 0, 0]] * 40 + [[0, 0, -1.0]] + [[0, -1.0, 0]] * 40, dtype=np.float32)
+    hyp_d = np.array([-1.0] * 40 + [-2.0] + [0.5] * 40, dtype=np.float32)
+    best, support = preemptive_best(hyp_n, hyp_d, points.astype(np.float32), normals.astype(np.float32),
+                                    np.full(count, 0.01, np.float32), np.float32(np.cos(np.radians(20))))
+    assert best == 40
+    assert support == int(on_floor.sum())
+
+
+def test_cell_moments_match_float64_statistics():
+    from cnmprep.geometry.planes.core import prepare_frame
+    from cnmprep.geometry.planes.grow import cell_moments
+
+    depth, normals, valid, _ = render([FLOOR, BACK, LEFT])
+    rng = np.random.default_rng(3)
+    depth = (depth + rng.normal(size=depth.shape) * 1.425e-3 * depth ** 2).astype(np.float32)
+    depth[20:37, 40:53] = 0
+    frame = prepare_frame(depth, K, normals, valid, PlaneConfig())
+    count, mean, cov, _ = cell_moments(frame, 10)
+    for i, j in ((0, 0), (5, 7), (2, 4), (3, 4)):
+        cell = (slice(10 * i, 10 * i + 10), slice(10 * j, 10 * j + 10))
+        ok = frame.depth_valid[cell]
+        pts = frame.xyz[(slice(None), *cell)].reshape(3, -1)[:, ok.ravel()].astype(np.float64)
+        assert count[i, j] == ok.sum()
+        if ok.sum() < 2:
+            continue
+        np.testing.assert_allclose(mean[i, j], pts.mean(axis=1), atol=1e-6)
+        np.testing.assert_allclose(cov[i, j], np.cov(pts, bias=True), atol=1e-9, rtol=1e-4)
+
+
+def test_max_planes_is_limited_to_the_uint8_label_range():
+    assert PlaneConfig(max_planes=254).max_planes == 254
+    with pytest.raises(InputError, match="max_planes"):
+        PlaneConfig(max_planes=255)

@@ -6,6 +6,7 @@ import click
 
 from cnmnet import __version__
 from cnmprep.cli.lazy import LazyGroup
+from cnmprep.runtime import tune_allocator
 
 COMMANDS = {
     "import-official": "cnmnet.cli.import_official:command",
@@ -20,6 +21,7 @@ COMMANDS = {
 @click.version_option(__version__, prog_name="cnmnet")
 def cli() -> None:
     """Train, evaluate and run CNMNet from cnmprep shards and windows."""
+    tune_allocator()  # before any subcommand: see cnmprep.runtime
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ import click
 
 from cnmprep import __version__
 from cnmprep.cli.lazy import LazyGroup
+from cnmprep.runtime import tune_allocator
 
 COMMANDS = {
     "synth": "cnmprep.cli.synth:command",
@@ -24,6 +25,7 @@ COMMANDS = {
 def cli() -> None:
     """Prepare CNMNet training data: synthetic scenes, dataset conversion to HDF5 shards, Combined Normal
     Map ground truth, frame windows and visual QA."""
+    tune_allocator()  # before any subcommand: see cnmprep.runtime
 
 
 if __name__ == "__main__":

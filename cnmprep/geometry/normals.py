@@ -355,6 +355,48 @@ def _offset_sums(x: Tensor, r: int, dim: int, power: int) -> Tensor:
     return out
 
 
+_MOMENT_KERNELS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))  # (power of du, power of dv) of the sums
+
+
+def _regression_sums(weight: Tensor, rho: Tensor, r: int) -> tuple[Tensor, ...]:
+    """The nine window sums of the inverse-depth regression, each (B, H, W) in the dtype of the inputs.
+
+    ``sum w du^i dv^j`` for (i, j) in :data:`_MOMENT_KERNELS` and ``sum rho du^i dv^j`` for i + j <= 1,
+    over the (2r + 1)^2 window around each pixel (zero outside the image), du/dv the offsets from the
+    centre. Two kernels compute the same direct sums: shifted slices in torch (differentiable, any
+    device) and, on CPU when no gradient is needed, OpenCV's SIMD separable correlation (several times
+    faster); ``tests/test_normals.py`` pins them equal.
+    """
+    if weight.device.type == "cpu" and not (torch.is_grad_enabled() and (weight.requires_grad or rho.requires_grad)):
+        return _regression_sums_opencv(weight, rho, r)
+    padded = F.pad(torch.stack([weight, rho], dim=1), (r, r, r, r))
+    row_box = _offset_sums(padded, r, -1, 0)        # (B, 2, H + 2r, W)
+    row_ramp = _offset_sums(padded, r, -1, 1)
+    row_ramp2 = _offset_sums(padded[:, :1], r, -1, 2)
+    s0, sr = _offset_sums(row_box, r, -2, 0).unbind(1)
+    su, sur = _offset_sums(row_ramp, r, -2, 0).unbind(1)
+    sv, svr = _offset_sums(row_box, r, -2, 1).unbind(1)
+    suu = _offset_sums(row_ramp2, r, -2, 0)[:, 0]
+    suv = _offset_sums(row_ramp[:, :1], r, -2, 1)[:, 0]
+    svv = _offset_sums(row_box[:, :1], r, -2, 2)[:, 0]
+    return s0, su, sv, suu, suv, svv, sr, sur, svr
+
+
+def _regression_sums_opencv(weight: Tensor, rho: Tensor, r: int) -> tuple[Tensor, ...]:
+    """:func:`_regression_sums` by ``cv2.sepFilter2D`` (CPU tensors, no gradient)."""
+    import cv2
+
+    w_np, rho_np = weight.detach().contiguous().numpy(), rho.detach().contiguous().numpy()
+    powers = [np.arange(-r, r + 1, dtype=w_np.dtype) ** p for p in range(3)]
+    jobs = [(w_np, i, j) for i, j in _MOMENT_KERNELS] + [(rho_np, 0, 0), (rho_np, 1, 0), (rho_np, 0, 1)]
+    out = np.empty((len(jobs),) + w_np.shape, dtype=w_np.dtype)
+    for k, (image, i, j) in enumerate(jobs):
+        for b in range(image.shape[0]):
+            # correlation: dst(v, u) = sum kx[dx + r] ky[dy + r] src(v + dy, u + dx), zeros outside
+            cv2.sepFilter2D(image[b], -1, powers[i], powers[j], dst=out[k, b], borderType=cv2.BORDER_CONSTANT)
+    return tuple(torch.from_numpy(out).unbind(0))
+
+
 def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: float, max_depth: float,
                            edge_threshold: float | None, noise_sigma0: float, min_points: int,
                            ) -> tuple[Tensor, Tensor]:
@@ -375,16 +417,7 @@ def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: flo
     weight = valid.to(dtype)
     rho = torch.where(valid, depth, 1.0).reciprocal() * weight  # 1/z, 0 where invalid (finite gradients)
     r = window // 2
-    padded = F.pad(torch.stack([weight, rho], dim=1), (r, r, r, r))
-    row_box = _offset_sums(padded, r, -1, 0)        # (B, 2, H + 2r, W)
-    row_ramp = _offset_sums(padded, r, -1, 1)
-    row_ramp2 = _offset_sums(padded[:, :1], r, -1, 2)
-    s0, sr = _offset_sums(row_box, r, -2, 0).unbind(1)
-    su, sur = _offset_sums(row_ramp, r, -2, 0).unbind(1)
-    sv, svr = _offset_sums(row_box, r, -2, 1).unbind(1)
-    suu = _offset_sums(row_ramp2, r, -2, 0)[:, 0]
-    suv = _offset_sums(row_ramp[:, :1], r, -2, 1)[:, 0]
-    svv = _offset_sums(row_box[:, :1], r, -2, 2)[:, 0]
+    s0, su, sv, suu, suv, svv, sr, sur, svr = _regression_sums(weight, rho, r)
     # Normal equations [[s0, su, sv], [su, suu, suv], [sv, suv, svv]] (gamma, alpha, beta) = (sr, sur, svr).
     # A full window has su = sv = suv = 0 and known s0, suu = svv: the system is diagonal. The others
     # (holes, image borders) are solved in full.

@@ -1,7 +1,7 @@
 """From candidate planes to the final segmentation: per-pixel assignment, connected components, merging
 of adjacent coplanar pieces under an angle guard, rejection of curved regions, hole filling, PlaneRCNN's
-per-frame cleaning and the final least-squares fit, all on every 2nd pixel; then full-resolution labels
-decided pixel by pixel at region boundaries, numbered by decreasing area.
+per-frame cleaning and the final least-squares fit, on every 2nd pixel (the fits on a sub-grid of it); then
+full-resolution labels decided pixel by pixel at region boundaries, numbered by decreasing area.
 
 All in the camera frame, metres; plane rows ``(nx, ny, nz, d)`` with ``n . X = d`` and ``d < 0``.
 """
@@ -28,7 +28,7 @@ from cnmprep.geometry.planes.core import (
 
 CURVATURE_SAMPLE = 1000  # points per region used by the quadric test (plenty for its significance)
 LABEL_STEP = 2  # labelling runs on every 2nd pixel; full-resolution pixels are decided at region boundaries
-FIT_STEP = 1  # plane fits, merging and residuals use every pixel of that grid
+FIT_POINTS = 19200  # plane fits, merging and residuals use a sub-grid of the labelling grid of about this size
 MIXED_CHUNK = 65536
 
 
@@ -89,15 +89,19 @@ def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, confi
         points, weights = points[::stride], weights[::stride]
         local_normals = None if local_normals is None else local_normals[::stride]
     pts = np.asarray(points, dtype=np.float64)
-    centred = pts - pts.mean(axis=0)
-    helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
-    e1 = np.cross(normal, helper)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(normal, e1)
-    u, v, r = centred @ e1, centred @ e2, centred @ normal
+    num = len(pts)
+    e1, e2 = plane_basis(normal)
+    uvr = (pts - pts.mean(axis=0)) @ np.stack([e1, e2, np.asarray(normal, dtype=np.float64)], axis=1)
+    u, v = uvr[:, 0], uvr[:, 1]
     sqrt_w = np.sqrt(weights)
-    design = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=1) * sqrt_w[:, None]
-    target = r * sqrt_w
+    design = np.empty((num, 6))
+    np.multiply(u, u, out=design[:, 0])
+    np.multiply(u, v, out=design[:, 1])
+    np.multiply(v, v, out=design[:, 2])
+    design[:, 3:5] = uvr[:, :2]
+    design[:, 5] = 1.0
+    design *= sqrt_w[:, None]
+    target = uvr[:, 2] * sqrt_w
     normal_matrix = design.T @ design
     try:
         inverse = np.linalg.inv(normal_matrix)
@@ -105,43 +109,70 @@ def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, confi
         return False
     beta = inverse @ (design.T @ target)
     resid = target - design @ beta
-    s2 = float(resid @ resid) / max(len(pts) - 6, 1)
+    s2 = float(resid @ resid) / max(num - 6, 1)
     quad = beta[:3]
     try:
         wald = float(quad @ np.linalg.solve(s2 * inverse[:3, :3], quad))
     except np.linalg.LinAlgError:
         return False
-    hessian = np.array([[2 * quad[0], quad[1]], [quad[1], 2 * quad[2]]])
-    curvature = float(np.max(np.abs(np.linalg.eigvalsh(hessian))))
+    curvature = largest_abs_eigenvalue_2x2(2 * quad[0], quad[1], 2 * quad[2])
     # the bending the quadric explains, RMS in units of the noise (design rows carry 1 / sigma_eff),
     # less what fitting 3 terms to pure noise explains on average (3 s^2 / N)
     bending = design[:, :3] @ quad
-    explained = float(np.mean((bending - bending.mean()) ** 2)) - 3 * s2 / len(pts)
+    explained = float(bending.var()) - 3 * s2 / num
     bending_rms = float(np.sqrt(max(explained, 0.0)))
     normal_turn, normal_curvature = 0.0, 0.0
     if local_normals is not None:
-        normal_curvature, normal_turn = normal_gradient(u, v, local_normals @ e1, local_normals @ e2)
+        in_plane = np.asarray(local_normals, dtype=np.float64) @ np.stack([e1, e2], axis=1)
+        normal_curvature, normal_turn = normal_gradient(u, v, in_plane[:, 0], in_plane[:, 1])
     if normal_curvature > config.normal_max_curvature and normal_turn > np.deg2rad(config.curvature_min_turn_deg):
         return True
     return (curvature > config.max_curvature and wald > config.curvature_wald
             and bending_rms > config.curvature_min_bending)
 
 
+def largest_abs_eigenvalue_2x2(a: float, b: float, c: float) -> float:
+    """``max |eig([[a, b], [b, c]])|`` of a symmetric 2 x 2 matrix (closed form)."""
+    mid = 0.5 * (a + c)
+    radius = float(np.hypot(0.5 * (a - c), b))
+    return abs(float(mid)) + radius
+
+
+def plane_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors (3,) float64 completing the unit ``normal`` (3,) to a right-handed orthonormal
+    basis ``(e1, e2, normal)`` (written out: ``np.cross`` costs more than the rest of a small fit)."""
+    nx, ny, nz = (float(c) for c in normal)
+    ax, ay, az = abs(nx), abs(ny), abs(nz)
+    if ax <= ay and ax <= az:  # e1 = normal x (the axis the normal is least aligned with)
+        e1 = np.array([0.0, nz, -ny])
+    elif ay <= az:
+        e1 = np.array([-nz, 0.0, nx])
+    else:
+        e1 = np.array([ny, -nx, 0.0])
+    e1 /= np.sqrt(e1 @ e1)
+    e2 = np.array([ny * e1[2] - nz * e1[1], nz * e1[0] - nx * e1[2], nx * e1[1] - ny * e1[0]])
+    return e1, e2
+
+
 def normal_gradient(u: np.ndarray, v: np.ndarray, nu: np.ndarray, nv: np.ndarray) -> tuple[float, float]:
     """How the local normals turn across a region: least-squares fit of their in-plane components
-    ``(nu, nv) = A (u, v) + c`` over in-plane coordinates (metres). Returns ``(largest |eigenvalue| of
-    the symmetric part of A (1/m, the curvature the normals imply), RMS of the fitted turn A (u, v) over
-    the region (radians))``."""
-    design = np.stack([u, v, np.ones_like(u)], axis=1)
+    ``(nu, nv) = A (u, v) + c`` over in-plane coordinates (metres), all (N,) float64. Returns ``(largest
+    |eigenvalue| of the symmetric part of A (1/m, the curvature the normals imply), RMS of the fitted turn
+    A (u, v) over the region (radians))``.
+
+    Solved on the centred coordinates (the intercept decouples): with ``X = [u - mean, v - mean]``,
+    ``A^T = (X^T X)^-1 X^T [nu, nv]`` and the RMS turn is ``sqrt(trace(A X^T X A^T) / N)``.
+    """
+    coords = np.stack([u - u.mean(), v - v.mean()], axis=1)
+    gram = coords.T @ coords
+    cross = coords.T @ np.stack([nu, nv], axis=1)
     try:
-        coef = np.linalg.solve(design.T @ design, design.T @ np.stack([nu, nv], axis=1))
+        coef = np.linalg.solve(gram, cross)  # (2, 2) = A^T
     except np.linalg.LinAlgError:
         return 0.0, 0.0
-    a = coef[:2].T
-    curvature = float(np.max(np.abs(np.linalg.eigvalsh(0.5 * (a + a.T)))))
-    turn = design[:, :2] @ coef[:2]
-    turn -= turn.mean(axis=0)
-    return curvature, float(np.sqrt(np.mean((turn ** 2).sum(axis=1))))
+    curvature = largest_abs_eigenvalue_2x2(coef[0, 0], 0.5 * (coef[0, 1] + coef[1, 0]), coef[1, 1])
+    turn_sq = float(np.trace(coef.T @ gram @ coef)) / len(u)
+    return curvature, float(np.sqrt(max(turn_sq, 0.0)))
 
 
 def nearest_plane(points: np.ndarray, normals: np.ndarray, thresh: np.ndarray, planes: np.ndarray,
@@ -228,27 +259,35 @@ def assign_pixels(frame: Frame, planes: np.ndarray, coarse: np.ndarray, step: in
     return labels.reshape(h, w)
 
 
+def fit_step(frame: Frame) -> int:
+    """Step of the fit grid on the labelling grid: every pixel up to about 2 x :data:`FIT_POINTS` pixels,
+    else the largest step that keeps at least :data:`FIT_POINTS` (2 for the labelling grid of 640x480)."""
+    return max(1, int(np.sqrt(frame.usable.size / FIT_POINTS)))
+
+
 @dataclass
 class FitSample:
-    """Every FIT_STEP-th pixel of the frame (internal): points (3, N) float64, local normals (3, N)
-    float64 (0 where undefined), weights (N,) float64
-    (1 / sigma_eff^2, sigma_eff = threshold / inlier_sigmas), usable (N,) bool; ``shape`` of the grid."""
+    """Every ``step``-th pixel of the frame (internal; :func:`fit_step`): points (3, N) float64, local
+    normals (3, N) float64 (0 where undefined), weights (N,) float64 (1 / sigma_eff^2, sigma_eff =
+    threshold / inlier_sigmas), usable (N,) bool; ``shape`` of the grid."""
 
     points: np.ndarray
     normals: np.ndarray
     weights: np.ndarray
     usable: np.ndarray
     shape: tuple[int, int]
+    step: int
 
     @classmethod
     def of(cls, frame: Frame, config: PlaneConfig) -> FitSample:
-        xyz = frame.xyz[:, ::FIT_STEP, ::FIT_STEP]
-        thresh = frame.thresh[::FIT_STEP, ::FIT_STEP].astype(np.float64).ravel()
+        step = fit_step(frame)
+        xyz = frame.xyz[:, ::step, ::step]
+        thresh = frame.thresh[::step, ::step].astype(np.float64).ravel()
         sigma_eff = np.maximum(thresh / config.inlier_sigmas, 1e-6)
         return cls(points=xyz.reshape(3, -1).astype(np.float64),
-                   normals=frame.nrm[:, ::FIT_STEP, ::FIT_STEP].reshape(3, -1).astype(np.float64),
-                   weights=1.0 / sigma_eff ** 2, usable=frame.usable[::FIT_STEP, ::FIT_STEP].ravel(),
-                   shape=xyz.shape[1:])
+                   normals=frame.nrm[:, ::step, ::step].reshape(3, -1).astype(np.float64),
+                   weights=1.0 / sigma_eff ** 2, usable=frame.usable[::step, ::step].ravel(),
+                   shape=xyz.shape[1:], step=step)
 
 
 @dataclass
@@ -270,27 +309,26 @@ class Pieces:
 
     @classmethod
     def of(cls, labels: np.ndarray, boxes: np.ndarray, sample: FitSample) -> Pieces:
-        sub = labels[::FIT_STEP, ::FIT_STEP].ravel()
+        sub = labels[::sample.step, ::sample.step].ravel()
         index = np.flatnonzero(sub)
         count, wsum, first, second = label_moments(sub[index], sample.points[:, index], sample.weights[index],
                                                    len(boxes))
         return cls(labels=labels, count=count, wsum=wsum, first=first, second=second, boxes=boxes)
 
 
-def merge_coplanar(pieces: Pieces, frame: Frame, config: PlaneConfig) -> tuple[Pieces, int]:
+def merge_coplanar(pieces: Pieces, frame: Frame, config: PlaneConfig, step: int) -> tuple[Pieces, int]:
     """Merge adjacent pieces of one plane (greedy, best merged fit first).
 
     Two groups merge when their normals are within ``merge_angle_deg`` (never 60 deg or more) and the
     RMS distance of their union to its fitted plane, in units of the noise model, stays within
-    ``merge_rms_sigmas`` (or 1.25x the worse separate fit). Returns the merged pieces and the number of
-    merges.
+    ``merge_rms_sigmas`` (or 1.25x the worse separate fit). Adjacency is found on every ``step``-th
+    pixel (the fit grid). Returns the merged pieces and the number of merges.
     """
     num = pieces.num
     if num < 2:
         return pieces, 0
-    # adjacency on the fit grid (every 2nd pixel): pieces closer than ~3 px at 640x480 touch
-    pairs = adjacent_pairs(pieces.labels[::FIT_STEP, ::FIT_STEP], num,
-                           reach=max(1, round(3 * frame.length_scale / FIT_STEP)))
+    # adjacency on the fit grid: pieces closer than ~3 px at 640x480 touch
+    pairs = adjacent_pairs(pieces.labels[::step, ::step], num, reach=max(1, round(3 * frame.length_scale / step)))
     if len(pairs) == 0:
         return pieces, 0
     count, wsum, first, second = pieces.count, pieces.wsum, pieces.first, pieces.second
@@ -385,7 +423,7 @@ def finalize(frame: Frame, candidates: np.ndarray, coarse: np.ndarray, step: int
         stats: updated in place (``num_candidates``, ``num_merged``, ``num_cleaned``, ``num_curved``).
     Returns:
         ``labels (H, W) int32 1..P by decreasing area, params (P, 4) float64, residuals (P,) float64``
-        (mean absolute distance over the plane's inliers on the every-2nd-pixel grid, metres).
+        (mean absolute distance over the plane's inliers on the fit grid, metres).
     """
     low = frame.subsampled(LABEL_STEP)
     cos_normal = np.float32(np.cos(np.deg2rad(config.assign_angle_deg)))
@@ -394,19 +432,20 @@ def finalize(frame: Frame, candidates: np.ndarray, coarse: np.ndarray, step: int
     min_area = config.min_area_px * low.area_scale
     labels, _, boxes = split_components(labels, len(candidates), min_pixels=max(4, int(0.05 * min_area)))
     sample = FitSample.of(low, config)
-    pieces, stats["num_merged"] = merge_coplanar(Pieces.of(labels, boxes, sample), low, config)
-    inlier_sub = pieces.labels[::FIT_STEP, ::FIT_STEP].ravel()
+    pieces, stats["num_merged"] = merge_coplanar(Pieces.of(labels, boxes, sample), low, config,
+                                                 sample.step)
+    inlier_sub = pieces.labels[::sample.step, ::sample.step].ravel()
     filled = pieces.labels
     if config.fill_holes_px > 0:
         side = 2 * config.fill_holes_px * low.length_scale + 1
         filled = fill_enclosed(pieces.labels, low.depth_valid, small=int(side * side))
     low_labels, params, residuals = clean_and_fit(filled, inlier_sub, pieces, sample, low, config, stats)
     full = refine_boundaries(frame, low_labels, params, cos_normal)
-    area = np.bincount(full.ravel(), minlength=len(params) + 1)[1:]
+    area = cv2.calcHist([full], [0], None, [256], [0, 256]).ravel()[1:len(params) + 1]
     order = np.argsort(-area, kind="stable")
-    lut = np.zeros(len(params) + 1, dtype=np.int32)
-    lut[order + 1] = np.arange(1, len(params) + 1, dtype=np.int32)
-    return lut[full], params[order], residuals[order]
+    lut = np.zeros(256, dtype=np.uint8)
+    lut[order + 1] = np.arange(1, len(params) + 1)
+    return cv2.LUT(full, lut).astype(np.int32), params[order], residuals[order]
 
 
 def refine_boundaries(frame: Frame, low_labels: np.ndarray, params: np.ndarray, cos_max_angle: float
@@ -419,24 +458,24 @@ def refine_boundaries(frame: Frame, low_labels: np.ndarray, params: np.ndarray, 
     unusable boundary pixels keep the coarse label.
 
     Args:
-        frame: full-resolution inputs; low_labels: (ceil(H/2), ceil(W/2)) int32; params: (P, 4) plane rows.
+        frame: full-resolution inputs; low_labels: (ceil(H/2), ceil(W/2)) int labels 0..P;
+        params: (P, 4) plane rows, P <= ``MAX_PLANES_LIMIT``.
     Returns:
-        (H, W) int32 labels.
+        (H, W) uint8 labels.
     """
     h, w = frame.shape
-    wl = low_labels.shape[1]
-    as_float = low_labels.astype(np.float32)
+    hl, wl = low_labels.shape
+    low = low_labels.astype(np.uint8)
     kernel = np.ones((3, 3), np.uint8)
-    hi = cv2.dilate(as_float, kernel, borderType=cv2.BORDER_REPLICATE)
-    lo_nonzero = cv2.erode(np.where(low_labels > 0, as_float, np.float32(len(params) + 1)), kernel,
-                           borderType=cv2.BORDER_REPLICATE)
-    mixed = cv2.erode(as_float, kernel, borderType=cv2.BORDER_REPLICATE) != hi
+    hi = cv2.dilate(low, kernel, borderType=cv2.BORDER_REPLICATE)
+    lo_nonzero = cv2.erode(np.where(low > 0, low, np.uint8(255)), kernel, borderType=cv2.BORDER_REPLICATE)
+    mixed = (cv2.erode(low, kernel, borderType=cv2.BORDER_REPLICATE) != hi).view(np.uint8)
 
-    def up(image: np.ndarray) -> np.ndarray:
-        return np.repeat(np.repeat(image, LABEL_STEP, axis=0), LABEL_STEP, axis=1)[:h, :w]
+    def up(image: np.ndarray) -> np.ndarray:  # nearest-neighbour x LABEL_STEP (OpenCV: floor(x / step))
+        return cv2.resize(image, (wl * LABEL_STEP, hl * LABEL_STEP), interpolation=cv2.INTER_NEAREST)[:h, :w]
 
-    labels = up(low_labels).astype(np.int32)
-    boundary = np.flatnonzero(up(mixed).ravel() & frame.usable.ravel())
+    labels = np.ascontiguousarray(up(low))
+    boundary = np.flatnonzero(up(mixed).view(bool).ravel() & frame.usable.ravel())
     if len(boundary) == 0 or len(params) == 0:
         return labels
     low_index = (boundary // w) // LABEL_STEP * wl + (boundary % w) // LABEL_STEP
@@ -445,17 +484,16 @@ def refine_boundaries(frame: Frame, low_labels: np.ndarray, params: np.ndarray, 
     thresh = frame.thresh.ravel()[boundary]
     table = np.concatenate([np.zeros((1, 4), np.float32), params.astype(np.float32)]).T.copy()
     best_cost = np.full(len(boundary), np.inf, dtype=np.float32)
-    best = np.zeros(len(boundary), dtype=np.int32)
+    best = np.zeros(len(boundary), dtype=np.uint8)
     for option in (hi.ravel()[low_index], lo_nonzero.ravel()[low_index]):
-        option = np.where(option <= len(params), option, 0).astype(np.int32)
+        option = np.where(option <= len(params), option, 0).astype(np.intp)
         nx, ny, nz, offset = (column[option] for column in table)
         cost = np.abs(xyz[0] * nx + xyz[1] * ny + xyz[2] * nz - offset) / thresh
         agree = nrm[0] * nx + nrm[1] * ny + nrm[2] * nz
         ok = (option > 0) & (agree >= cos_max_angle) & (cost <= 1.0) & (cost < best_cost)
         best_cost = np.where(ok, cost, best_cost)
-        best = np.where(ok, option, best)
-    flat = labels.ravel()
-    flat[boundary] = best
+        best = np.where(ok, option, best).astype(np.uint8)
+    labels.ravel()[boundary] = best
     return labels
 
 
@@ -478,11 +516,16 @@ def clean_and_fit(labels: np.ndarray, inlier_sub: np.ndarray, pieces: Pieces, sa
     normals, offsets, _ = planes_from_moments(pieces.wsum, pieces.first, pieces.second)
     stats["num_cleaned"] = int(num - keep.sum())
     curved = 0
+    # the curvature test samples the inliers on the labelling grid, denser than the fit grid: small
+    # pieces of a curved surface keep enough points for its significance test
+    inlier_labels = pieces.labels.ravel()
     for label in np.flatnonzero(keep) + 1:
-        members = np.flatnonzero(inlier_sub == label)
+        members = np.flatnonzero(inlier_labels == label)
         members = members[:: max(1, -(-len(members) // CURVATURE_SAMPLE))]
-        if is_curved(sample.points[:, members].T, sample.weights[members], normals[label - 1], config,
-                     sample.normals[:, members].T):
+        points = frame.xyz.reshape(3, -1)[:, members].T.astype(np.float64)
+        sigma_eff = np.maximum(frame.thresh.ravel()[members].astype(np.float64) / config.inlier_sigmas, 1e-6)
+        if is_curved(points, 1.0 / sigma_eff ** 2, normals[label - 1], config,
+                     frame.nrm.reshape(3, -1)[:, members].T.astype(np.float64)):
             keep[label - 1] = False
             curved += 1
     stats["num_curved"] = curved
@@ -494,7 +537,7 @@ def clean_and_fit(labels: np.ndarray, inlier_sub: np.ndarray, pieces: Pieces, sa
     final_sub = lut[inlier_sub]
     table = np.concatenate([np.zeros((1, 4)), params]).T.copy()
     nx, ny, nz, offset = (column[final_sub] for column in table)
-    x, y, z = (c.ravel() for c in frame.xyz[:, ::FIT_STEP, ::FIT_STEP])
+    x, y, z = (c.ravel() for c in frame.xyz[:, ::sample.step, ::sample.step])
     dist = np.abs(x * nx + y * ny + z * nz - offset)
     sums = np.bincount(final_sub, weights=dist, minlength=len(kept) + 1)[1:]
     residuals = sums / np.maximum(np.bincount(final_sub, minlength=len(kept) + 1)[1:], 1)

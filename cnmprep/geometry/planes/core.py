@@ -9,6 +9,7 @@ camera (``d < 0``).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -19,6 +20,7 @@ from cnmprep.errors import InputError, check_array
 
 REFERENCE_PIXELS = 640 * 480
 MAX_MERGE_ANGLE_DEG = 60.0  # PlaneRCNN's guard: segments more than 60 deg apart never merge
+MAX_PLANES_LIMIT = 254  # full-resolution labels are processed as uint8 (0 = none, 255 a sentinel)
 
 
 @dataclass(frozen=True)
@@ -43,7 +45,7 @@ class PlaneConfig:
     """In the final per-pixel labelling a pixel may join a plane only if its local normal is within this
     angle (looser: local normals smear near edges, where the nearest plane by distance decides)."""
     max_planes: int = 30
-    """At most this many planes are returned (the largest ones)."""
+    """At most this many planes are returned (the largest ones; at most :data:`MAX_PLANES_LIMIT`)."""
     merge_angle_deg: float = 10.0
     """Adjacent pieces merge only when their normals are within this angle (must be < 60 deg)."""
     merge_rms_sigmas: float = 2.0
@@ -115,6 +117,8 @@ class PlaneConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise InputError(f"PlaneConfig.{name}: expected an integer >= 1, got {value!r}")
+        if self.max_planes > MAX_PLANES_LIMIT:
+            raise InputError(f"PlaneConfig.max_planes: expected at most {MAX_PLANES_LIMIT}, got {self.max_planes}")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-JSON form of the settings."""
@@ -130,7 +134,8 @@ class PlaneSegmentation:
         params: (P, 4) float64 rows ``(nx, ny, nz, d)``, ``n . X = d`` in the camera frame (metres),
             ``n`` unit and facing the camera (``d < 0``); row i is plane i + 1.
         residuals: (P,) float64 mean absolute point-to-plane distance (metres) over the plane's inlier
-            pixels on the every-2nd-pixel grid the planes are fitted on.
+            pixels on the grid the planes are fitted on (every 4th pixel in both directions at 640x480,
+            see ``cleaning.fit_step``).
         stats: per-frame statistics: ``num_planes``, ``planar_coverage`` (fraction of valid-depth pixels
             labelled planar), ``ms`` (wall time), and method-specific counters.
         method: ``"ransac"`` or ``"grow"``.
@@ -221,11 +226,13 @@ def prepare_frame(depth: np.ndarray, K: np.ndarray, normals: np.ndarray, valid: 
     np.multiply(z, u[None, :], out=xyz[0])
     np.multiply(z, v[:, None], out=xyz[1])
     xyz[2] = z
-    nrm = np.ascontiguousarray(np.asarray(normals, dtype=np.float32).transpose(2, 0, 1))
+    nrm = np.empty((3, h, w), dtype=np.float32)
+    cv2.split(np.ascontiguousarray(normals, dtype=np.float32), list(nrm))  # (H, W, 3) -> planar, fast
     usable = depth_valid & np.asarray(valid, dtype=bool)
+    usable &= np.isfinite(nrm[0] + nrm[1] + nrm[2])  # NaN or inf in any channel
+    unusable = ~usable
     for channel in nrm:
-        usable &= np.isfinite(channel)
-    nrm *= usable
+        np.copyto(channel, 0, where=unusable)
     thresh = np.float32(config.inlier_sigmas * config.noise_coeff) * z * z
     thresh += np.float32(config.inlier_floor_m)
     thresh[~depth_valid] = 0
@@ -261,10 +268,43 @@ def plane_from_moments(wsum: float, first: np.ndarray, second: np.ndarray) -> tu
     ``= sum w X X^T`` (float64). Returns ``(n, d, weighted mean squared distance)``, n facing the camera."""
     mean = first / wsum
     cov = second / wsum - np.outer(mean, mean)
-    evals, evecs = np.linalg.eigh(cov)
-    n = evecs[:, 0]
+    n, smallest = smallest_eigenpair(cov)
     n, d = orient_plane(n, float(n @ mean))
-    return n, d, max(float(evals[0]), 0.0)
+    return n, d, max(smallest, 0.0)
+
+
+def smallest_eigenpair(matrix: np.ndarray) -> tuple[np.ndarray, float]:
+    """Unit eigenvector (3,) float64 (sign arbitrary) and eigenvalue of the smallest eigenvalue of a
+    symmetric (3, 3) matrix.
+
+    Closed form (a single small matrix is dominated by the call overhead of ``np.linalg.eigh``): the
+    eigenvalue by the trigonometric solution of the characteristic cubic, the eigenvector as the largest
+    cross product of two rows of ``matrix - lambda I``. Falls back to ``eigh`` when those rows do not span
+    a plane (the smallest eigenvalue is not simple: points on a line, or all the same).
+    """
+    (a00, a01, a02), (_, a11, a12), (_, _, a22) = matrix.tolist()
+    q = (a00 + a11 + a22) / 3.0
+    off = a01 * a01 + a02 * a02 + a12 * a12
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p = math.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * off) / 6.0)
+    if p > 0.0:
+        det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02))
+        r = min(1.0, max(-1.0, det / (2.0 * p * p * p)))
+        smallest = q + 2.0 * p * math.cos(math.acos(r) / 3.0 + 2.0 * math.pi / 3.0)
+        r0 = (a00 - smallest, a01, a02)
+        r1 = (a01, a11 - smallest, a12)
+        r2 = (a02, a12, a22 - smallest)
+        best, best_norm = None, 0.0
+        for x, y in ((r0, r1), (r0, r2), (r1, r2)):
+            c = (x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0])
+            norm = c[0] * c[0] + c[1] * c[1] + c[2] * c[2]
+            if norm > best_norm:
+                best, best_norm = c, norm
+        if best is not None and best_norm > 1e-20 * (p * p) ** 2:
+            scale = 1.0 / math.sqrt(best_norm)
+            return np.array([best[0] * scale, best[1] * scale, best[2] * scale]), smallest
+    evals, evecs = np.linalg.eigh(matrix)
+    return evecs[:, 0].copy(), float(evals[0])
 
 
 def planes_from_moments(wsum: np.ndarray, first: np.ndarray, second: np.ndarray

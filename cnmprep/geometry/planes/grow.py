@@ -27,10 +27,11 @@ def cell_size(frame: Frame, config: PlaneConfig) -> int:
     return max(3, round(config.grow_cell_px * frame.length_scale))
 
 
-def cell_sums(image: np.ndarray, size: int, hc: int, wc: int) -> np.ndarray:
-    """(hc, wc) sums of ``image`` over ``size`` x ``size`` cells (rows first: contiguous reductions)."""
-    rows = image[: hc * size, : wc * size].reshape(hc, size, wc * size).sum(axis=1)
-    return rows.reshape(hc, wc, size).sum(axis=2)
+def cell_means(image: np.ndarray, size: int, hc: int, wc: int) -> np.ndarray:
+    """(hc, wc) float32 means of a float32 image over ``size`` x ``size`` cells (the image cropped to
+    ``hc * size`` x ``wc * size``; OpenCV's area resampling is the exact block mean at an integer factor)."""
+    crop = np.ascontiguousarray(image[: hc * size, : wc * size])
+    return cv2.resize(crop, (wc, hc), interpolation=cv2.INTER_AREA)
 
 
 def cell_moments(frame: Frame, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -38,22 +39,28 @@ def cell_moments(frame: Frame, size: int) -> tuple[np.ndarray, np.ndarray, np.nd
     points of each ``size`` x ``size`` cell (the last partial row / column of cells is left out), and the
     normalised mean (Hc, Wc, 3) of their defined local normals (0 for cells without any).
 
-    Sums are taken in float64, so the second moments about the cell mean, ``E[ab] - E[a] E[b]``, keep
-    their precision (invalid pixels are the origin in ``frame.xyz`` and add nothing).
+    The covariance is the mean of products of the points centred on their cell's mean (two passes), so
+    float32 keeps its precision (``E[ab] - E[a] E[b]`` would cancel; invalid pixels are the origin in
+    ``frame.xyz`` and are masked out of the centred points).
     """
     h, w = frame.shape
     hc, wc = h // size, w // size
-    count = cell_sums(frame.depth_valid.astype(np.float32), size, hc, wc).astype(np.float64)
-    safe = np.maximum(count, 1)
-    xyz = frame.xyz[:, : hc * size, : wc * size].astype(np.float64)
-    mean = np.stack([cell_sums(c, size, hc, wc) for c in xyz]) / safe
+    hh, ww = hc * size, wc * size
+    valid = frame.depth_valid[:hh, :ww]
+    fill = cell_means(valid.astype(np.float32), size, hc, wc)
+    count = np.rint(fill.astype(np.float64) * (size * size))
+    safe = np.maximum(fill, np.float32(0.5 / (size * size)))
+    mean = np.stack([cell_means(c, size, hc, wc) / safe for c in frame.xyz])
+    centred = frame.xyz[:, :hh, :ww].reshape(3, hc, size, wc, size) - mean[:, :, None, :, None]
+    centred *= valid.reshape(hc, size, wc, size)
+    centred = centred.reshape(3, hh, ww)
     cov = np.empty((hc, wc, 3, 3), dtype=np.float64)
     for i in range(3):
         for j in range(i, 3):
-            cov[:, :, i, j] = cov[:, :, j, i] = cell_sums(xyz[i] * xyz[j], size, hc, wc) / safe - mean[i] * mean[j]
-    nrm = np.stack([cell_sums(c, size, hc, wc) for c in frame.nrm], axis=-1).astype(np.float64)
+            cov[:, :, i, j] = cov[:, :, j, i] = cell_means(centred[i] * centred[j], size, hc, wc) / safe
+    nrm = np.stack([cell_means(c, size, hc, wc) for c in frame.nrm], axis=-1).astype(np.float64)
     nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
-    return count, np.moveaxis(mean, 0, -1), cov, nrm
+    return count, np.moveaxis(mean, 0, -1).astype(np.float64), cov, nrm
 
 
 def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator, stats: dict
@@ -89,9 +96,16 @@ def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator,
     smooth = smoothness(normal.reshape(hc, wc, 3), mean.reshape(hc, wc, 3), planar.reshape(hc, wc),
                         cell_thresh.reshape(hc, wc), cos_grow).ravel()
     order = np.lexsort((variance / np.maximum(sigma_eff, 1e-6) ** 2, -smooth))
-    order = order[planar[order] & (smooth[order] >= 2)]
-    free = planar.copy()
     min_cells = max(2, int(config.min_area_px * frame.area_scale / (size * size) * 0.5))
+    # a region is a connected set of planar cells, so it never outgrows the seed's 4-connected component
+    # of planar cells: seeds in components under min_cells cannot give a candidate (skipping them changes
+    # nothing else: no region can reach their cells either)
+    _, planar_comp, comp_stats, _ = cv2.connectedComponentsWithStats(planar.reshape(hc, wc).view(np.uint8),
+                                                                     connectivity=4)
+    large = comp_stats[planar_comp.ravel(), cv2.CC_STAT_AREA] >= min_cells
+    order = order[planar[order] & (smooth[order] >= 2) & large[order]]
+    free = planar.copy()
+    moments = np.concatenate([weight[:, None], first, second.reshape(-1, 9)], axis=1)  # (cells, 13)
     candidates: list[tuple[float, np.ndarray, np.ndarray]] = []
     curved = tried = 0
     for seed in order:
@@ -110,8 +124,8 @@ def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator,
             if np.array_equal(grown, region):
                 break
             region = grown
-            n, d, _ = plane_from_moments(weight[region].sum(), first[region].sum(axis=0),
-                                         second[region].sum(axis=0))
+            total = region.astype(np.float64) @ moments
+            n, d, _ = plane_from_moments(total[0], total[1:4], total[4:].reshape(3, 3))
         free[region] = False
         if region.sum() < min_cells:
             continue

@@ -17,11 +17,47 @@ from cnmprep.geometry.planes.cleaning import is_curved
 from cnmprep.geometry.planes.core import Frame, PlaneConfig, fit_plane
 
 REFINE_ITERATIONS = 2  # least-squares refits of the best hypothesis on the scoring sample
+PREEMPTIVE_BLOCKS = 6  # the scoring sample is split into this many blocks; half the hypotheses survive each
 
 
 def grid_step(frame: Frame, config: PlaneConfig) -> int:
     """Grid step in pixels at this resolution (``ransac_grid_step`` is given at 640x480)."""
     return max(1, round(config.ransac_grid_step * frame.length_scale))
+
+
+def preemptive_best(hyp_n: np.ndarray, hyp_d: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                    thresh: np.ndarray, cos_normal: np.float32) -> tuple[int, int]:
+    """Best plane hypothesis by preemptive scoring (Nister 2003) on a random sample.
+
+    The sample is scored block by block (:data:`PREEMPTIVE_BLOCKS` blocks); after each block but the
+    last, the better half of the surviving hypotheses (by inliers so far, ties to the lower index) go on.
+    About a third of the point tests of scoring every hypothesis on the whole sample; the survivors are
+    the hypotheses with the most support on the part of the sample they saw, the winner saw all of it.
+
+    Args:
+        hyp_n: (H, 3) float32 unit normals and hyp_d: (H,) float32 offsets of the hypotheses ``n . X = d``.
+        points, normals: (S, 3) float32 sample points (metres) and their local normals; thresh: (S,)
+            float32 inlier distances (metres). An inlier is within its distance and its normal within the
+            angle of ``cos_normal``.
+    Returns:
+        ``(index of the best hypothesis, its inlier count on the whole sample)``.
+    """
+    alive = np.arange(len(hyp_n))
+    score = np.zeros(len(hyp_n), dtype=np.int64)
+    blocks = np.array_split(np.arange(len(points)), PREEMPTIVE_BLOCKS)
+    for number, block in enumerate(blocks):
+        lo, hi = block[0], block[-1] + 1
+        dist = points[lo:hi] @ hyp_n[alive].T
+        dist -= hyp_d[alive]
+        np.abs(dist, out=dist)
+        inlier = dist <= thresh[lo:hi, None]
+        inlier &= normals[lo:hi] @ hyp_n[alive].T >= cos_normal
+        score[alive] += np.count_nonzero(inlier, axis=0)
+        if number < len(blocks) - 1 and len(alive) > 1:
+            keep = np.argsort(-score[alive], kind="stable")[: max(1, len(alive) // 2)]
+            alive = np.sort(alive[keep])
+    best = int(alive[np.argmax(score[alive])])
+    return best, int(score[best])
 
 
 def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator, stats: dict
@@ -51,12 +87,8 @@ def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator,
         sample = index[rng.integers(0, len(index), size=config.ransac_score_points)]
         hyp_n = normals[seeds]
         hyp_d = np.einsum("hi,hi->h", hyp_n, points[seeds])
-        dist = points[sample] @ hyp_n.T
-        dist -= hyp_d
-        inlier = (np.abs(dist) <= thresh[sample, None]) & (normals[sample] @ hyp_n.T >= cos_normal)
-        support = inlier.sum(axis=0)
-        best = int(np.argmax(support))
-        if support[best] * len(index) < min_support * len(sample):
+        best, support = preemptive_best(hyp_n, hyp_d, points[sample], normals[sample], thresh[sample], cos_normal)
+        if support * len(index) < min_support * len(sample):
             failures += 1  # even the best hypothesis cannot reach the minimum size
             continue
         n, d = hyp_n[best], float(hyp_d[best])
