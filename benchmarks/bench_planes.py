@@ -7,14 +7,23 @@ the GT planes that PlaneRCNN's cleaning keeps (pooled over frames), curved-surfa
 planar, and the PlaneRCNN segmentation metrics (RI, VOI in nats, SC) on the GT plane pixels.
 
 Baseline: Open3D's single-plane RANSAC looped on the valid points, removing the inliers each time, up to
-10 planes or until fewer than 500 inliers (distance 3 cm, 3-point samples, 1000 iterations).
-Ours run single-threaded (numpy/BLAS, OpenCV, torch limited to one thread); Open3D uses its own
-OpenMP threads (set OMP_NUM_THREADS=1 before starting Python to pin it to one core).
+10 planes or until fewer than 500 inliers (distance 3 cm, 3-point samples, 1000 iterations). It runs in
+child processes, after ours (its worker threads keep spinning for a while after each call and would
+steal the CPU from the timing of ours): once pinned to one core (``os.sched_setaffinity``; Open3D's
+threads ignore OMP_NUM_THREADS) for the like-for-like comparison, once on all cores.
+Ours run single-threaded (numpy/BLAS, OpenCV, torch limited to one thread), median of 5 runs per frame,
+with the allocator setting of the command-line tools (:func:`cnmprep.runtime.tune_allocator`).
 """
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -77,27 +86,71 @@ def open3d_planes(depth: np.ndarray, K: np.ndarray, seed: int) -> np.ndarray:
 
 
 def evaluate(frames: list[dict], segment, repeats: int) -> dict:
-    """Run ``segment(frame, seed) -> labels`` on every frame; quality and the median time per frame."""
-    times, cpu_times, ious, curved, scores = [], [], [], [], []
+    """Run ``segment(frame, seed) -> labels`` on every frame (one warm-up run first); quality and the mean
+    over the frames of the median time per frame."""
+    times, cpu_times, labels = [], [], []
     for index, frame in enumerate(frames):
+        labels.append(segment(frame, index))
         runs, cpu_runs = [], []
         for _ in range(repeats):
             start, cpu_start = time.perf_counter(), time.process_time()
-            labels = segment(frame, index)
+            segment(frame, index)
             runs.append(time.perf_counter() - start)
             cpu_runs.append(time.process_time() - cpu_start)
         times.append(float(np.median(runs)))
         cpu_times.append(float(np.median(cpu_runs)))
-        ious.extend(plane_iou_scores(labels, frame["gt"]).best_iou.tolist())
-        curved.append(curved_as_planar(labels, frame["curved"], frame["depth_valid"]))
-        scores.append(segmentation_scores(labels, frame["gt"]))
-    return {"iou": float(np.mean(ious)), "curved": float(np.mean(curved)), "ms": 1e3 * float(np.mean(times)),
-            "cpu_ms": 1e3 * float(np.mean(cpu_times)),
+    result = quality(frames, labels)
+    result.update(ms=1e3 * float(np.mean(times)), cpu_ms=1e3 * float(np.mean(cpu_times)))
+    return result
+
+
+def _open3d_child(frames_file: str, out_file: str, one_core: bool) -> None:
+    """Child process body: the Open3D loop on every saved frame; labels and per-frame times to ``out_file``."""
+    if one_core:
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    data = np.load(frames_file)
+    labels, wall, cpu = [], [], []
+    for index in range(int(data["count"])):
+        start, cpu_start = time.perf_counter(), time.process_time()
+        labels.append(open3d_planes(data[f"depth{index}"], data[f"K{index}"], index))
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - cpu_start)
+    np.savez(out_file, labels=np.stack(labels), wall=np.array(wall), cpu=np.array(cpu))
+
+
+def open3d_results(frames: list[dict], one_core: bool) -> dict:
+    """Quality and mean ms per frame of the Open3D loop, run in a child process."""
+    with tempfile.TemporaryDirectory() as tmp:
+        frames_file, out_file = str(Path(tmp) / "frames.npz"), str(Path(tmp) / "out.npz")
+        arrays = {"count": len(frames)}
+        for index, frame in enumerate(frames):
+            arrays[f"depth{index}"], arrays[f"K{index}"] = frame["depth"], frame["K"]
+        np.savez(frames_file, **arrays)
+        subprocess.run([sys.executable, "-m", "benchmarks.bench_planes", "--open3d-child", frames_file, out_file,
+                        json.dumps(one_core)], check=True)
+        out = np.load(out_file)
+        labels, wall, cpu = out["labels"], out["wall"], out["cpu"]
+    result = quality(frames, list(labels))
+    result.update(ms=1e3 * float(np.mean(wall)), cpu_ms=1e3 * float(np.mean(cpu)))
+    return result
+
+
+def quality(frames: list[dict], labels: list[np.ndarray]) -> dict:
+    """Mean best IoU (pooled over GT planes), curved-as-planar and the segmentation scores (frame means)."""
+    ious, curved, scores = [], [], []
+    for frame, lab in zip(frames, labels):
+        ious.extend(plane_iou_scores(lab, frame["gt"]).best_iou.tolist())
+        curved.append(curved_as_planar(lab, frame["curved"], frame["depth_valid"]))
+        scores.append(segmentation_scores(lab, frame["gt"]))
+    return {"iou": float(np.mean(ious)), "curved": float(np.mean(curved)),
             "ri": float(np.mean([s["ri"] for s in scores])), "voi": float(np.mean([s["voi"] for s in scores])),
             "sc": float(np.mean([s["sc"] for s in scores]))}
 
 
 def run(quick: bool = False) -> str:
+    from cnmprep.runtime import tune_allocator
+
+    tune_allocator()
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     try:
@@ -105,14 +158,13 @@ def run(quick: bool = False) -> str:
     except ImportError:  # pragma: no cover - scikit-learn brings it
         threadpool_limits = None
     frames = load_frames()
-    repeats = 1 if quick else 5
+    repeats = 3 if quick else 5
 
     def ours(method: str):
         return lambda frame, seed: segment_planes(frame["depth"], frame["K"], frame["normals"], frame["valid"],
                                                   method=method, seed=seed).labels
 
     results = {}
-    results["open3d"] = evaluate(frames, lambda frame, seed: open3d_planes(frame["depth"], frame["K"], seed), 1)
     limit = threadpool_limits(1) if threadpool_limits else None
     try:
         for method in ("ransac", "grow"):
@@ -120,22 +172,30 @@ def run(quick: bool = False) -> str:
     finally:
         if limit is not None:
             limit.unregister()
+    results["open3d_1"] = open3d_results(frames, one_core=True)
+    results["open3d_all"] = open3d_results(frames, one_core=False)
     gt_planes = sum(len(plane_iou_scores(f["gt"], f["gt"]).gt_ids) for f in frames)
+    cores = len(os.sched_getaffinity(0))
     lines = [f"### Plane segmentation, 640x480, {len(frames)} noisy synthetic frames, {gt_planes} GT planes "
-             f"(CPU, 1 thread for ours, shared 2-core machine)", "",
+             f"(ours on 1 thread; this machine has {cores} cores)", "",
              "| method | mean IoU | curved as planar | RI | VOI | SC | ms / frame (wall) | CPU ms / frame "
-             "| speed vs Open3D (wall) |",
-             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
-    base_ms = results["open3d"]["ms"]
-    names = {"open3d": "Open3D segment_plane loop (baseline)", "ransac": "ransac (default)", "grow": "grow"}
-    for key in ("open3d", "ransac", "grow"):
+             "| speed vs Open3D on 1 core | vs Open3D on all cores |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    one_core_ms, all_cores_ms = results["open3d_1"]["ms"], results["open3d_all"]["ms"]
+    names = {"open3d_1": "Open3D segment_plane loop, 1 core (baseline)",
+             "open3d_all": f"Open3D segment_plane loop, {cores} cores", "ransac": "ransac (default)", "grow": "grow"}
+    for key in ("open3d_1", "open3d_all", "ransac", "grow"):
         r = results[key]
         lines.append(f"| {names[key]} | {r['iou']:.3f} | {100 * r['curved']:.1f} % | {r['ri']:.3f} | "
-                     f"{r['voi']:.3f} | {r['sc']:.3f} | {r['ms']:.1f} | {r['cpu_ms']:.1f} | {base_ms / r['ms']:.1f}x |")
-    lines += ["", "CPU ms: process CPU time (all threads of the process), less sensitive than wall time to the other "
-              "jobs sharing the machine; Open3D's is the sum over its OpenMP threads."]
+                     f"{r['voi']:.3f} | {r['sc']:.3f} | {r['ms']:.1f} | {r['cpu_ms']:.1f} | "
+                     f"{one_core_ms / r['ms']:.1f}x | {all_cores_ms / r['ms']:.1f}x |")
+    lines += ["", "ms: mean over the frames of the median of the runs per frame (Open3D: one run); CPU ms: process "
+              "CPU time (Open3D's sums its threads)."]
     return "\n".join(lines)
 
 
 if __name__ == "__main__":
-    print(run())
+    if len(sys.argv) == 5 and sys.argv[1] == "--open3d-child":
+        _open3d_child(sys.argv[2], sys.argv[3], json.loads(sys.argv[4]))
+    else:
+        print(run(quick="--quick" in sys.argv))

@@ -358,16 +358,19 @@ def test_cell_moments_match_float64_statistics():
     depth = (depth + rng.normal(size=depth.shape) * 1.425e-3 * depth ** 2).astype(np.float32)
     depth[20:37, 40:53] = 0
     frame = prepare_frame(depth, K, normals, valid, PlaneConfig())
-    count, mean, cov, _ = cell_moments(frame, 10)
-    for i, j in ((0, 0), (5, 7), (2, 4), (3, 4)):
-        cell = (slice(10 * i, 10 * i + 10), slice(10 * j, 10 * j + 10))
-        ok = frame.depth_valid[cell]
-        pts = frame.xyz[(slice(None), *cell)].reshape(3, -1)[:, ok.ravel()].astype(np.float64)
-        assert count[i, j] == ok.sum()
-        if ok.sum() < 2:
-            continue
-        np.testing.assert_allclose(mean[i, j], pts.mean(axis=1), atol=1e-6)
-        np.testing.assert_allclose(cov[i, j], np.cov(pts, bias=True), atol=1e-9, rtol=1e-4)
+    # odd cells use every pixel, even cells of 6+ pixels every 2nd pixel (counts scaled back to pixels)
+    for size, stride in ((9, 1), (10, 2)):
+        count, mean, cov, _ = cell_moments(frame, size)
+        assert count.shape == (H // size, W // size)
+        for i, j in ((0, 0), (5, 7), (2, 4), (3, 4)):
+            cell = (slice(size * i, size * i + size, stride), slice(size * j, size * j + size, stride))
+            ok = frame.depth_valid[cell]
+            pts = frame.xyz[(slice(None), *cell)].reshape(3, -1)[:, ok.ravel()].astype(np.float64)
+            assert count[i, j] == ok.sum() * stride ** 2
+            if ok.sum() < 2:
+                continue
+            np.testing.assert_allclose(mean[i, j], pts.mean(axis=1), atol=1e-6)
+            np.testing.assert_allclose(cov[i, j], np.cov(pts, bias=True), atol=1e-9, rtol=1e-4)
 
 
 def test_max_planes_is_limited_to_the_uint8_label_range():

@@ -27,7 +27,9 @@ from cnmprep.geometry.planes.core import (
 )
 
 CURVATURE_SAMPLE = 1000  # points per region used by the quadric test (plenty for its significance)
-LABEL_STEP = 2  # labelling runs on every 2nd pixel; full-resolution pixels are decided at region boundaries
+LABEL_PIXELS = 19200  # labelling runs on a sub-grid of about this many pixels (every 4th pixel at 640x480);
+# full-resolution pixels are decided at region boundaries, and the curvature test samples a plane's inliers on
+# a grid twice as dense as the labels (see label_step)
 FIT_POINTS = 19200  # plane fits, merging and residuals use a sub-grid of the labelling grid of about this size
 MIXED_CHUNK = 65536
 
@@ -259,6 +261,14 @@ def assign_pixels(frame: Frame, planes: np.ndarray, coarse: np.ndarray, step: in
     return labels.reshape(h, w)
 
 
+def label_step(frame: Frame) -> tuple[int, int]:
+    """``(labelling step, curvature-sample step)`` in full-resolution pixels for this frame: the largest
+    step keeping at least :data:`LABEL_PIXELS` labelling pixels (4 at 640x480, 2 at 320x240, 1 at
+    160x120), and half of it (at least 1)."""
+    step = max(1, int(np.sqrt(frame.usable.size / LABEL_PIXELS)))
+    return step, max(1, step // 2)
+
+
 def fit_step(frame: Frame) -> int:
     """Step of the fit grid on the labelling grid: every pixel up to about 2 x :data:`FIT_POINTS` pixels,
     else the largest step that keeps at least :data:`FIT_POINTS` (2 for the labelling grid of 640x480)."""
@@ -412,7 +422,7 @@ def finalize(frame: Frame, candidates: np.ndarray, coarse: np.ndarray, step: int
              stats: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Turn candidate planes into the final labels, parameters and residuals.
 
-    On every ``LABEL_STEP``-th pixel: per-pixel assignment (:func:`assign_pixels`), 8-connected
+    On every :func:`label_step`-th pixel: per-pixel assignment (:func:`assign_pixels`), 8-connected
     components, merging of adjacent coplanar pieces, hole filling, PlaneRCNN's cleaning, rejection of
     curved regions, the ``max_planes`` largest and a weighted least-squares fit per plane. Then at full
     resolution: pixels inside a region take its label, pixels at region boundaries are decided by
@@ -425,9 +435,10 @@ def finalize(frame: Frame, candidates: np.ndarray, coarse: np.ndarray, step: int
         ``labels (H, W) int32 1..P by decreasing area, params (P, 4) float64, residuals (P,) float64``
         (mean absolute distance over the plane's inliers on the fit grid, metres).
     """
-    low = frame.subsampled(LABEL_STEP)
+    step_labels, step_curvature = label_step(frame)
+    low = frame.subsampled(step_labels)
     cos_normal = np.float32(np.cos(np.deg2rad(config.assign_angle_deg)))
-    labels = assign_pixels(low, candidates, coarse, step, cos_normal, spacing=LABEL_STEP)
+    labels = assign_pixels(low, candidates, coarse, step, cos_normal, spacing=step_labels)
     stats["num_candidates"] = len(candidates)
     min_area = config.min_area_px * low.area_scale
     labels, _, boxes = split_components(labels, len(candidates), min_pixels=max(4, int(0.05 * min_area)))
@@ -439,8 +450,10 @@ def finalize(frame: Frame, candidates: np.ndarray, coarse: np.ndarray, step: int
     if config.fill_holes_px > 0:
         side = 2 * config.fill_holes_px * low.length_scale + 1
         filled = fill_enclosed(pieces.labels, low.depth_valid, small=int(side * side))
-    low_labels, params, residuals = clean_and_fit(filled, inlier_sub, pieces, sample, low, config, stats)
-    full = refine_boundaries(frame, low_labels, params, cos_normal)
+    low_labels, params, residuals = clean_and_fit(filled, inlier_sub, pieces, sample, low,
+                                                  frame.subsampled(step_curvature), step_labels // step_curvature,
+                                                  config, stats)
+    full = refine_boundaries(frame, low_labels, params, cos_normal, step_labels)
     area = cv2.calcHist([full], [0], None, [256], [0, 256]).ravel()[1:len(params) + 1]
     order = np.argsort(-area, kind="stable")
     lut = np.zeros(256, dtype=np.uint8)
@@ -448,9 +461,9 @@ def finalize(frame: Frame, candidates: np.ndarray, coarse: np.ndarray, step: int
     return cv2.LUT(full, lut).astype(np.int32), params[order], residuals[order]
 
 
-def refine_boundaries(frame: Frame, low_labels: np.ndarray, params: np.ndarray, cos_max_angle: float
-                      ) -> np.ndarray:
-    """Full-resolution labels from labels on every ``LABEL_STEP``-th pixel.
+def refine_boundaries(frame: Frame, low_labels: np.ndarray, params: np.ndarray, cos_max_angle: float,
+                      step: int) -> np.ndarray:
+    """Full-resolution labels from labels on every ``step``-th pixel.
 
     A pixel whose 3 x 3 neighbourhood on the coarse grid holds one label takes it. Any other pixel with
     valid depth and normal takes the nearer (in units of its threshold) of the two plane labels of that
@@ -458,7 +471,7 @@ def refine_boundaries(frame: Frame, low_labels: np.ndarray, params: np.ndarray, 
     unusable boundary pixels keep the coarse label.
 
     Args:
-        frame: full-resolution inputs; low_labels: (ceil(H/2), ceil(W/2)) int labels 0..P;
+        frame: full-resolution inputs; low_labels: (ceil(H/step), ceil(W/step)) int labels 0..P;
         params: (P, 4) plane rows, P <= ``MAX_PLANES_LIMIT``.
     Returns:
         (H, W) uint8 labels.
@@ -471,14 +484,14 @@ def refine_boundaries(frame: Frame, low_labels: np.ndarray, params: np.ndarray, 
     lo_nonzero = cv2.erode(np.where(low > 0, low, np.uint8(255)), kernel, borderType=cv2.BORDER_REPLICATE)
     mixed = (cv2.erode(low, kernel, borderType=cv2.BORDER_REPLICATE) != hi).view(np.uint8)
 
-    def up(image: np.ndarray) -> np.ndarray:  # nearest-neighbour x LABEL_STEP (OpenCV: floor(x / step))
-        return cv2.resize(image, (wl * LABEL_STEP, hl * LABEL_STEP), interpolation=cv2.INTER_NEAREST)[:h, :w]
+    def up(image: np.ndarray) -> np.ndarray:  # nearest-neighbour x step (OpenCV: floor(x / step))
+        return cv2.resize(image, (wl * step, hl * step), interpolation=cv2.INTER_NEAREST)[:h, :w]
 
     labels = np.ascontiguousarray(up(low))
     boundary = np.flatnonzero(up(mixed).view(bool).ravel() & frame.usable.ravel())
     if len(boundary) == 0 or len(params) == 0:
         return labels
-    low_index = (boundary // w) // LABEL_STEP * wl + (boundary % w) // LABEL_STEP
+    low_index = (boundary // w) // step * wl + (boundary % w) // step
     xyz = frame.xyz.reshape(3, -1)[:, boundary]
     nrm = frame.nrm.reshape(3, -1)[:, boundary]
     thresh = frame.thresh.ravel()[boundary]
@@ -498,11 +511,12 @@ def refine_boundaries(frame: Frame, low_labels: np.ndarray, params: np.ndarray, 
 
 
 def clean_and_fit(labels: np.ndarray, inlier_sub: np.ndarray, pieces: Pieces, sample: FitSample, frame: Frame,
-                  config: PlaneConfig, stats: dict
+                  dense: Frame, factor: int, config: PlaneConfig, stats: dict
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Drop regions failing PlaneRCNN's cleaning and curved ones, keep the ``max_planes`` largest,
     renumber by decreasing area, and return the plane of each fitted on its inliers (``inlier_sub``: the
-    pre-filling labels on the fit grid)."""
+    pre-filling labels on the fit grid). ``frame`` is the labelling grid, ``dense`` the ``factor`` times
+    denser grid the curvature test samples."""
     num = pieces.num
     by_validity = np.bincount((labels * 2 + frame.depth_valid).ravel(), minlength=2 * num + 2).reshape(-1, 2)
     area = by_validity[1:].sum(axis=1)
@@ -516,16 +530,10 @@ def clean_and_fit(labels: np.ndarray, inlier_sub: np.ndarray, pieces: Pieces, sa
     normals, offsets, _ = planes_from_moments(pieces.wsum, pieces.first, pieces.second)
     stats["num_cleaned"] = int(num - keep.sum())
     curved = 0
-    # the curvature test samples the inliers on the labelling grid, denser than the fit grid: small
-    # pieces of a curved surface keep enough points for its significance test
-    inlier_labels = pieces.labels.ravel()
     for label in np.flatnonzero(keep) + 1:
-        members = np.flatnonzero(inlier_labels == label)
-        members = members[:: max(1, -(-len(members) // CURVATURE_SAMPLE))]
-        points = frame.xyz.reshape(3, -1)[:, members].T.astype(np.float64)
-        sigma_eff = np.maximum(frame.thresh.ravel()[members].astype(np.float64) / config.inlier_sigmas, 1e-6)
-        if is_curved(points, 1.0 / sigma_eff ** 2, normals[label - 1], config,
-                     frame.nrm.reshape(3, -1)[:, members].T.astype(np.float64)):
+        points, weights, local_normals = curvature_sample(dense, factor, pieces.labels, label, boxes[label - 1],
+                                                          normals[label - 1], offsets[label - 1], config)
+        if is_curved(points, weights, normals[label - 1], config, local_normals):
             keep[label - 1] = False
             curved += 1
     stats["num_curved"] = curved
@@ -542,6 +550,37 @@ def clean_and_fit(labels: np.ndarray, inlier_sub: np.ndarray, pieces: Pieces, sa
     sums = np.bincount(final_sub, weights=dist, minlength=len(kept) + 1)[1:]
     residuals = sums / np.maximum(np.bincount(final_sub, minlength=len(kept) + 1)[1:], 1)
     return lut[labels], params, residuals
+
+
+def curvature_sample(dense: Frame, factor: int, labels: np.ndarray, label: int, box: np.ndarray,
+                     normal: np.ndarray, offset: float, config: PlaneConfig
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points for :func:`is_curved` of one piece: the pixels of the ``dense`` grid (``factor`` times
+    denser than the labelling grid) under the piece's labelling-grid pixels that are inliers of its plane,
+    at most about ``CURVATURE_SAMPLE`` of them (evenly strided). Denser than the labelling grid, so that
+    the small pieces of a curved surface keep the points the test's significance needs.
+
+    Args:
+        dense: the dense grid; labels: (Hl, Wl) int labels on the labelling grid; box: the piece's
+            (row0, row1, col0, col1) on that grid; normal (3,), offset: its plane.
+    Returns:
+        ``points (N, 3) float64 metres, weights (N,) float64 inverse noise variances, local normals
+        (N, 3) float64``.
+    """
+    r0, r1, c0, c1 = (int(b) for b in box)
+    crop = (labels[r0:r1, c0:c1] == label).view(np.uint8)
+    mask = cv2.resize(crop, ((c1 - c0) * factor, (r1 - r0) * factor), interpolation=cv2.INTER_NEAREST)
+    hd, wd = dense.shape
+    rows, cols = np.nonzero(mask[: max(0, hd - r0 * factor), : max(0, wd - c0 * factor)])
+    index = (rows + r0 * factor) * wd + (cols + c0 * factor)
+    xyz = dense.xyz.reshape(3, -1)[:, index]
+    thresh = dense.thresh.ravel()[index]
+    inlier = np.abs(normal.astype(np.float32) @ xyz - np.float32(offset)) <= thresh
+    index = index[inlier]
+    index = index[:: max(1, -(-len(index) // CURVATURE_SAMPLE))]
+    sigma_eff = np.maximum(dense.thresh.ravel()[index].astype(np.float64) / config.inlier_sigmas, 1e-6)
+    return (dense.xyz.reshape(3, -1)[:, index].T.astype(np.float64), 1.0 / sigma_eff ** 2,
+            dense.nrm.reshape(3, -1)[:, index].T.astype(np.float64))
 
 
 def clean_labels(labels: np.ndarray, depth_valid: np.ndarray, config: PlaneConfig | None = None) -> np.ndarray:

@@ -170,6 +170,7 @@ class Frame:
     depth_valid: np.ndarray
     thresh: np.ndarray
     area_scale: float
+    _subsampled: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -180,14 +181,16 @@ class Frame:
         return float(np.sqrt(self.area_scale))
 
     def subsampled(self, step: int) -> Frame:
-        """The frame on every ``step``-th pixel in both directions (contiguous copies; sizes in pixels
-        that derive from ``area_scale`` scale with it)."""
-        usable = np.ascontiguousarray(self.usable[::step, ::step])
-        return Frame(xyz=np.ascontiguousarray(self.xyz[:, ::step, ::step]),
-                     nrm=np.ascontiguousarray(self.nrm[:, ::step, ::step]), usable=usable,
-                     depth_valid=np.ascontiguousarray(self.depth_valid[::step, ::step]),
-                     thresh=np.ascontiguousarray(self.thresh[::step, ::step]),
-                     area_scale=usable.size / REFERENCE_PIXELS)
+        """The frame on every ``step``-th pixel in both directions (contiguous copies, made once per step
+        and shared: treat as read-only; sizes in pixels that derive from ``area_scale`` scale with it)."""
+        if step not in self._subsampled:
+            usable = np.ascontiguousarray(self.usable[::step, ::step])
+            self._subsampled[step] = Frame(xyz=np.ascontiguousarray(self.xyz[:, ::step, ::step]),
+                                           nrm=np.ascontiguousarray(self.nrm[:, ::step, ::step]), usable=usable,
+                                           depth_valid=np.ascontiguousarray(self.depth_valid[::step, ::step]),
+                                           thresh=np.ascontiguousarray(self.thresh[::step, ::step]),
+                                           area_scale=usable.size / REFERENCE_PIXELS)
+        return self._subsampled[step]
 
     def grid(self, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every ``step``-th pixel in both directions: points (N, 3), normals (N, 3), thresholds (N,) and

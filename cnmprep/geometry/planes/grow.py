@@ -39,12 +39,23 @@ def cell_moments(frame: Frame, size: int) -> tuple[np.ndarray, np.ndarray, np.nd
     points of each ``size`` x ``size`` cell (the last partial row / column of cells is left out), and the
     normalised mean (Hc, Wc, 3) of their defined local normals (0 for cells without any).
 
-    The covariance is the mean of products of the points centred on their cell's mean (two passes), so
+    Cells of an even size of at least 6 pixels are sampled on every 2nd pixel (a quarter of the work; 9+
+    points per cell still estimate its plane and spread), their counts scaled back to pixels. The
+    covariance is the mean of products of the points centred on their cell's mean (two passes), so
     float32 keeps its precision (``E[ab] - E[a] E[b]`` would cancel; invalid pixels are the origin in
     ``frame.xyz`` and are masked out of the centred points).
     """
     h, w = frame.shape
     hc, wc = h // size, w // size
+    if size % 2 == 0 and size >= 6:
+        count, mean, cov, nrm = _cell_moments(frame.subsampled(2), size // 2, hc, wc)
+        return count * 4, mean, cov, nrm
+    return _cell_moments(frame, size, hc, wc)
+
+
+def _cell_moments(frame: Frame, size: int, hc: int, wc: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`cell_moments` of ``hc`` x ``wc`` cells of ``size`` pixels of ``frame`` (counts in its pixels)."""
     hh, ww = hc * size, wc * size
     valid = frame.depth_valid[:hh, :ww]
     fill = cell_means(valid.astype(np.float32), size, hc, wc)
