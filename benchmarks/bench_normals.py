@@ -1,7 +1,7 @@
 """Local normals from depth: the box-sum implementation against the release's unfold formulation.
 
-Measures, on one core (``torch.set_num_threads(1)``) and a noisy synthetic 640x480 frame: ms per frame of
-the fixed 9x9 window (default inverse-depth fit and the release-equivalent fit) against
+Measures, on one core (``torch.set_num_threads(1)``, ``cv2.setNumThreads(1)``) and a noisy synthetic
+640x480 frame: ms per frame of the fixed 9x9 window (default inverse-depth fit and the release-equivalent fit) against
 :func:`~cnmprep.geometry.normals.normals_unfold_reference`, their median angle difference, the peak memory
 of each (resident-set growth measured in a fresh subprocess: tracemalloc does not see torch), the
 adaptive window, the closed-form 3x3 eigen solver against batched ``torch.linalg.eigh``, and
@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -34,8 +35,6 @@ def synthetic_frame(width: int = 640, height: int = 480, seed: int = 0) -> tuple
     seq = generate_sequence(SynthConfig(seed=seed, num_frames=1))
     depth, K = seq.frames[0].depth, seq.K
     if (width, height) != (depth.shape[1], depth.shape[0]):
-        import cv2
-
         depth = cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST)
         K = scale_intrinsics(K, (seq.frames[0].depth.shape[1], seq.frames[0].depth.shape[0]), (width, height))
     return torch.from_numpy(np.ascontiguousarray(depth)), torch.from_numpy(K)
@@ -65,6 +64,7 @@ def _peak_child(method: str, frame_file: str) -> None:
     import resource
 
     torch.set_num_threads(1)
+    cv2.setNumThreads(1)
     data = np.load(frame_file)
     depth, K = torch.from_numpy(data["depth"]), torch.from_numpy(data["K"])
     calls = {"fixed": lambda: normals_from_depth(depth, K, window=9),
@@ -160,6 +160,7 @@ def eigen_solver_timing(depth: torch.Tensor, K: torch.Tensor, reps: int) -> tupl
 
 def run(quick: bool = False) -> str:
     torch.set_num_threads(1)
+    cv2.setNumThreads(1)  # the CPU kernel of the window sums is OpenCV's: one core means its pool too
     reps = 3 if quick else 10
     depth, K = synthetic_frame()
     with torch.no_grad():

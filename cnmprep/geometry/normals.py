@@ -7,8 +7,9 @@ gradients, fixed window). Window sums are never taken from an unfolded copy of t
   pixel coordinates, so the plane is a 3-parameter linear regression of ``1/z`` on the pixel offsets from
   the window's centre. Under the Kinect noise model (``sigma_z = sigma0 z^2``) the noise of ``1/z`` is the
   constant ``sigma0``, so this is the maximum-likelihood fit. Its nine masked window sums are separable
-  filters (kernels 1, d, d^2) computed as direct sums of shifted slices in the input's dtype: offsets are
-  relative to each centre, so float32 loses nothing to cancellation.
+  filters (kernels 1, d, d^2) computed as direct sums in the input's dtype (offsets are relative to each
+  centre, so float32 loses nothing to cancellation): by shifted slices in torch where a gradient is needed
+  or off the CPU, by OpenCV's separable correlation on CPU without gradients (the same sums, faster).
 * ``fit="release"``: the release's ``n . X = 1`` least squares (identical values to
   :func:`normals_unfold_reference`); ``fit="ray"``: ``n ~ C^-1 mu`` from the centred covariance C of the
   points (ML for noise along the ray); ``fit="pca"``: total least squares, the smallest-eigenvalue
@@ -405,9 +406,9 @@ def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: flo
     The masked normal equations of ``1/z = alpha du + beta dv + gamma`` (du, dv: pixel offsets from the
     window's centre) need nine window sums: ``sum w du^i dv^j`` (i + j <= 2) of the validity ``w`` and
     ``sum rho du^i dv^j`` (i + j <= 1) of ``rho = w / z``. All are separable filters with the kernels
-    1, d and d^2, computed by direct sums of shifted slices in the dtype of ``depth``: the offsets are
-    relative to each window's centre, so there is no cancellation and float32 is exact for the integer
-    validity moments. Pixels whose window needs the depth-edge gate are refitted neighbour by neighbour.
+    1, d and d^2, computed as direct sums in the dtype of ``depth`` (:func:`_regression_sums`): the
+    offsets are relative to each window's centre, so there is no cancellation and float32 is exact for
+    the integer validity moments. Pixels whose window needs the depth-edge gate are refitted neighbour by neighbour.
     """
     b, h, w = depth.shape
     if depth.dtype not in (torch.float32, torch.float64):
