@@ -1,8 +1,8 @@
 """Run every benchmark module and print their tables (``make bench``).
 
 Each ``benchmarks/bench_*.py`` exposes ``run(quick: bool = False) -> str`` returning a markdown table with
-the baseline measured side by side and the ratio. The tables are also written to ``bench_out/results.md``.
-Usage: ``python -m benchmarks.run_all [--quick] [NAME ...]`` (names without the ``bench_`` prefix).
+the baseline measured side by side and the ratio; each runs in a fresh interpreter. The tables are also
+written to ``bench_out/results.md``. Usage: ``python -m benchmarks.run_all [--quick] [NAME ...]`` (names without the ``bench_`` prefix).
 """
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import platform
+import subprocess
 import sys
 import time
-import traceback
 from pathlib import Path
 
 import torch
@@ -31,8 +31,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("names", nargs="*", help=f"benchmarks to run (default all: {', '.join(available())})")
     parser.add_argument("--quick", action="store_true", help="fewer repetitions (same input sizes)")
     parser.add_argument("--out", default="bench_out/results.md")
+    parser.add_argument("--one", metavar="NAME", help=argparse.SUPPRESS)  # internal: run one in this process
     args = parser.parse_args(argv)
-    tune_allocator()  # as the command-line tools do (cnmprep.runtime)
+    if args.one:
+        tune_allocator()  # as the command-line tools do (cnmprep.runtime)
+        print(importlib.import_module(f"benchmarks.bench_{args.one}").run(quick=args.quick))
+        return 0
     names = args.names or available()
     unknown = sorted(set(names) - set(available()))
     if unknown:
@@ -44,11 +48,15 @@ def main(argv: list[str] | None = None) -> int:
     print(header, flush=True)
     for name in names:
         start = time.perf_counter()
-        try:
-            table = importlib.import_module(f"benchmarks.bench_{name}").run(quick=args.quick)
-        except Exception:  # noqa: BLE001 - one broken benchmark must not hide the others
+        # each benchmark in a fresh interpreter: the memory a previous one left behind (heap size and
+        # fragmentation, hundreds of MB for the unfold baseline) measurably slows the next one's timings
+        proc = subprocess.run([sys.executable, "-m", "benchmarks.run_all", "--one", name]
+                              + (["--quick"] if args.quick else []), capture_output=True, text=True)
+        if proc.returncode == 0:
+            table = proc.stdout
+        else:
             failed.append(name)
-            table = f"## {name}: FAILED\n\n```\n{traceback.format_exc()}```\n"
+            table = f"## {name}: FAILED\n\n```\n{proc.stdout[-4000:]}{proc.stderr[-8000:]}```\n"
         text = f"{table.rstrip()}\n\n({name}: {time.perf_counter() - start:.0f} s)\n"
         print(text, flush=True)
         sections.append(text)

@@ -275,8 +275,9 @@ def _needs_gate(z: Tensor, valid: Tensor, size: int, edge_threshold: float, nois
 
 # --------------------------------------------------------------------- inverse-depth plane regression
 def _regression_normals(alpha: Tensor, beta: Tensor, gamma: Tensor, fx: Tensor, fy: Tensor, cx: Tensor, cy: Tensor,
-                        u_c: Tensor, v_c: Tensor, dim: int) -> Tensor:
-    """Unit normals facing the camera of ``1/z = alpha (u - u_c) + beta (v - v_c) + gamma``, stacked on ``dim``.
+                        u_c: Tensor, v_c: Tensor, dim: int, ok: Tensor) -> Tensor:
+    """Unit normals facing the camera of ``1/z = alpha (u - u_c) + beta (v - v_c) + gamma``, stacked on ``dim``,
+    (0, 0, 0) where ``ok`` (bool, the shape of ``alpha``) is False.
 
     On a plane ``n . X = d`` the inverse depth is affine in the pixel coordinates:
     ``1/z = (n_x (u - cx)/fx + n_y (v - cy)/fy + n_z) / d``, so ``n / d = (alpha fx, beta fy,
@@ -285,7 +286,8 @@ def _regression_normals(alpha: Tensor, beta: Tensor, gamma: Tensor, fx: Tensor, 
     vx, vy = alpha * fx, beta * fy
     vz = torch.addcmul(torch.addcmul(gamma, alpha, cx - u_c), beta, cy - v_c)
     norm_sq = torch.addcmul(torch.addcmul(vx * vx, vy, vy), vz, vz)
-    neg_inv = -torch.rsqrt(torch.where(norm_sq > 0, norm_sq, 1.0))
+    # the mask is applied to the finite -1/|v| (never 0 * inf in a gradient)
+    neg_inv = torch.where(ok, torch.rsqrt(torch.where(norm_sq > 0, norm_sq, 1.0)), 0.0).neg_()
     return torch.stack([vx, vy, vz], dim=dim) * neg_inv.unsqueeze(dim)
 
 
@@ -359,8 +361,8 @@ def _offset_sums(x: Tensor, r: int, dim: int, power: int) -> Tensor:
 _MOMENT_KERNELS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))  # (power of du, power of dv) of the sums
 
 
-def _regression_sums(weight: Tensor, rho: Tensor, r: int) -> tuple[Tensor, ...]:
-    """The nine window sums of the inverse-depth regression, each (B, H, W) in the dtype of the inputs.
+def _regression_sums(weight: Tensor, rho: Tensor, r: int) -> Tensor:
+    """The nine window sums of the inverse-depth regression, (9, B, H, W) in the dtype of the inputs.
 
     ``sum w du^i dv^j`` for (i, j) in :data:`_MOMENT_KERNELS` and ``sum rho du^i dv^j`` for i + j <= 1,
     over the (2r + 1)^2 window around each pixel (zero outside the image), du/dv the offsets from the
@@ -380,22 +382,38 @@ def _regression_sums(weight: Tensor, rho: Tensor, r: int) -> tuple[Tensor, ...]:
     suu = _offset_sums(row_ramp2, r, -2, 0)[:, 0]
     suv = _offset_sums(row_ramp[:, :1], r, -2, 1)[:, 0]
     svv = _offset_sums(row_box[:, :1], r, -2, 2)[:, 0]
-    return s0, su, sv, suu, suv, svv, sr, sur, svr
+    return torch.stack([s0, su, sv, suu, suv, svv, sr, sur, svr])
 
 
-def _regression_sums_opencv(weight: Tensor, rho: Tensor, r: int) -> tuple[Tensor, ...]:
-    """:func:`_regression_sums` by ``cv2.sepFilter2D`` (CPU tensors, no gradient)."""
+def _regression_sums_opencv(weight: Tensor, rho: Tensor, r: int) -> Tensor:
+    """:func:`_regression_sums` by OpenCV's correlation (CPU tensors, no gradient): five row passes (kernels
+    1, d, d^2 on the validity, 1, d on rho) shared by the nine column passes."""
     import cv2
 
     w_np, rho_np = weight.detach().contiguous().numpy(), rho.detach().contiguous().numpy()
     powers = [np.arange(-r, r + 1, dtype=w_np.dtype) ** p for p in range(3)]
-    jobs = [(w_np, i, j) for i, j in _MOMENT_KERNELS] + [(rho_np, 0, 0), (rho_np, 1, 0), (rho_np, 0, 1)]
-    out = np.empty((len(jobs),) + w_np.shape, dtype=w_np.dtype)
-    for k, (image, i, j) in enumerate(jobs):
-        for b in range(image.shape[0]):
-            # correlation: dst(v, u) = sum kx[dx + r] ky[dy + r] src(v + dy, u + dx), zeros outside
-            cv2.sepFilter2D(image[b], -1, powers[i], powers[j], dst=out[k, b], borderType=cv2.BORDER_CONSTANT)
-    return tuple(torch.from_numpy(out).unbind(0))
+    one = np.ones(1, dtype=w_np.dtype)
+
+    def correlate(image: np.ndarray, kernel: np.ndarray, along_rows: bool, dst: np.ndarray | None = None
+                  ) -> np.ndarray:
+        # dst(v, u) = sum_d kernel[d + r] * src(v, u + d) (along rows) or src(v + d, u), zeros outside.
+        # filter2D is direct below 50 taps (OpenCV switches to a DFT for large kernels, not exact);
+        # sepFilter2D with a unit kernel in the other direction always is.
+        if len(kernel) < 50:
+            shaped = kernel[None, :] if along_rows else kernel[:, None]
+            return cv2.filter2D(image, -1, shaped, dst=dst, borderType=cv2.BORDER_CONSTANT)
+        kx, ky = (kernel, one) if along_rows else (one, kernel)
+        return cv2.sepFilter2D(image, -1, kx, ky, dst=dst, borderType=cv2.BORDER_CONSTANT)
+
+    # (source image, row-kernel power) of the row passes, then (row pass, column-kernel power) per output
+    row_jobs = [(w_np, 0), (w_np, 1), (w_np, 2), (rho_np, 0), (rho_np, 1)]
+    column_jobs = [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2), (3, 0), (4, 0), (3, 1)]
+    out = np.empty((len(column_jobs),) + w_np.shape, dtype=w_np.dtype)
+    for b in range(w_np.shape[0]):
+        rows = [correlate(image[b], powers[p], along_rows=True) for image, p in row_jobs]
+        for k, (row, p) in enumerate(column_jobs):
+            correlate(rows[row], powers[p], along_rows=False, dst=out[k, b])
+    return torch.from_numpy(out)
 
 
 def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: float, max_depth: float,
@@ -418,31 +436,31 @@ def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: flo
     weight = valid.to(dtype)
     rho = torch.where(valid, depth, 1.0).reciprocal() * weight  # 1/z, 0 where invalid (finite gradients)
     r = window // 2
-    s0, su, sv, suu, suv, svv, sr, sur, svr = _regression_sums(weight, rho, r)
+    sums = _regression_sums(weight, rho, r)  # (9, B, H, W): s0, su, sv, suu, suv, svv, sr, sur, svr
     # Normal equations [[s0, su, sv], [su, suu, suv], [sv, suv, svv]] (gamma, alpha, beta) = (sr, sur, svr).
     # A full window has su = sv = suv = 0 and known s0, suu = svv: the system is diagonal. The others
     # (holes, image borders) are solved in full.
     count, second = float(window * window), float(window * r * (r + 1) * (2 * r + 1) / 3)
-    full = valid & (s0 == count)
-    gamma, alpha, beta = sr / count, sur / second, svr / second
+    full = valid & (sums[0] == count)
+    gamma, alpha, beta = sums[6] / count, sums[7] / second, sums[8] / second
     ok = full
     partial = (valid & ~full).reshape(-1).nonzero()[:, 0]
     if partial.numel():
-        sums = [t.reshape(-1).index_select(0, partial) for t in (s0, su, sv, suu, suv, svv, sr, sur, svr)]
-        a = _adjugate(tuple(sums[:6]))
-        det = sums[0] * a[0] + sums[1] * a[1] + sums[2] * a[2]
-        part_ok = (sums[0] >= min_points) & (det > 1e-6 * (sums[0] * sums[3] * sums[5]).clamp_min(1e-30))
+        part = sums.reshape(9, -1).index_select(1, partial).unbind(0)
+        a = _adjugate(part[:6])
+        det = part[0] * a[0] + part[1] * a[1] + part[2] * a[2]
+        part_ok = (part[0] >= min_points) & (det > 1e-6 * (part[0] * part[3] * part[5]).clamp_min(1e-30))
         inv_det = 1.0 / torch.where(part_ok, det, torch.ones_like(det))
-        pg, pa, pb = (t * inv_det for t in _matvec(a, tuple(sums[6:])))
-        gamma, alpha, beta = (t.reshape(-1).index_put((partial,), p).view(b, h, w)
-                              for t, p in ((gamma, pg), (alpha, pa), (beta, pb)))
-        ok = ok.reshape(-1).index_put((partial,), part_ok).view(b, h, w)
+        pg, pa, pb = (t * inv_det for t in _matvec(a, part[6:]))
+        for t, p in ((gamma, pg), (alpha, pa), (beta, pb)):  # in place: the quotients are fresh tensors
+            t.view(-1).index_put_((partial,), p)
+        ok.view(-1).index_put_((partial,), part_ok)
     u = torch.arange(w, dtype=dtype, device=depth.device)
     v = torch.arange(h, dtype=dtype, device=depth.device)[:, None]
     Kd = K.to(dtype)
     fx, fy = Kd[:, 0, 0, None, None], Kd[:, 1, 1, None, None]
     cx, cy = Kd[:, 0, 2, None, None], Kd[:, 1, 2, None, None]
-    normals = _regression_normals(alpha, beta, gamma, fx, fy, cx, cy, u, v, dim=1)  # (B, 3, H, W)
+    normals = _regression_normals(alpha, beta, gamma, fx, fy, cx, cy, u, v, dim=1, ok=ok)  # (B, 3, H, W)
     if edge_threshold is not None:
         z = torch.where(valid, depth, 0.0)
         gated = _needs_gate(z, valid, window, edge_threshold, noise_sigma0).nonzero()
@@ -452,11 +470,11 @@ def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: flo
             bi, vi, ui = gated.unbind(1)
             kp = Kd[bi]
             fitted = _regression_normals(pa, pb, pg, kp[:, 0, 0], kp[:, 1, 1], kp[:, 0, 2], kp[:, 1, 2],
-                                         ui.to(dtype), vi.to(dtype), dim=1)
+                                         ui.to(dtype), vi.to(dtype), dim=1, ok=pok)
             channel = torch.arange(3, device=depth.device)
             normals = normals.index_put((bi[:, None], channel[None, :], vi[:, None], ui[:, None]), fitted)
             ok = ok.index_put((bi, vi, ui), pok)
-    return normals * ok[:, None].to(dtype), ok
+    return normals, ok
 
 
 # ------------------------------------------------------------------------------------------ public API
