@@ -2,7 +2,8 @@
 
 Each ``benchmarks/bench_*.py`` exposes ``run(quick: bool = False) -> str`` returning a markdown table with
 the baseline measured side by side and the ratio; each runs in a fresh interpreter. The tables are also
-written to ``bench_out/results.md``. Usage: ``python -m benchmarks.run_all [--quick] [NAME ...]`` (names without the ``bench_`` prefix).
+written to ``bench_out/results.md``. Usage: ``python -m benchmarks.run_all [--quick] [NAME ...]`` (names
+without the ``bench_`` prefix).
 """
 
 from __future__ import annotations
