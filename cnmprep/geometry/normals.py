@@ -147,7 +147,7 @@ def _normalise(v: tuple[Tensor, Tensor, Tensor], eps: float) -> tuple[tuple[Tens
     return (v[0] * inv, v[1] * inv, v[2] * inv), ok
 
 
-def _smallest_eigvec(c: tuple[Tensor, ...], iterations: int = 3) -> tuple[Tensor, Tensor]:
+def _smallest_eigvec(c: tuple[Tensor, ...], iterations: int = 12) -> tuple[Tensor, Tensor]:
     """Unit eigenvector (B, 3, H, W) of the smallest eigenvalue of symmetric PSD 3x3 matrices, and a mask
     of the well-defined ones.
 
