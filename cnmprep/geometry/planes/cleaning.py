@@ -556,8 +556,8 @@ def curvature_sample(dense: Frame, factor: int, labels: np.ndarray, label: int, 
                      normal: np.ndarray, offset: float, config: PlaneConfig
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points for :func:`is_curved` of one piece: the pixels of the ``dense`` grid (``factor`` times
-    denser than the labelling grid) under the piece's labelling-grid pixels that are inliers of its plane,
-    at most about ``CURVATURE_SAMPLE`` of them (evenly strided). Denser than the labelling grid, so that
+    denser than the labelling grid) under the piece's labelling-grid pixels, evenly strided to at most
+    ``CURVATURE_SAMPLE``, that are inliers of its plane. Denser than the labelling grid, so that
     the small pieces of a curved surface keep the points the test's significance needs.
 
     Args:
@@ -573,11 +573,10 @@ def curvature_sample(dense: Frame, factor: int, labels: np.ndarray, label: int, 
     hd, wd = dense.shape
     rows, cols = np.nonzero(mask[: max(0, hd - r0 * factor), : max(0, wd - c0 * factor)])
     index = (rows + r0 * factor) * wd + (cols + c0 * factor)
+    index = index[:: max(1, -(-len(index) // CURVATURE_SAMPLE))]  # evenly strided, then the inliers
     xyz = dense.xyz.reshape(3, -1)[:, index]
-    thresh = dense.thresh.ravel()[index]
-    inlier = np.abs(normal.astype(np.float32) @ xyz - np.float32(offset)) <= thresh
+    inlier = np.abs(normal.astype(np.float32) @ xyz - np.float32(offset)) <= dense.thresh.ravel()[index]
     index = index[inlier]
-    index = index[:: max(1, -(-len(index) // CURVATURE_SAMPLE))]
     sigma_eff = np.maximum(dense.thresh.ravel()[index].astype(np.float64) / config.inlier_sigmas, 1e-6)
     return (dense.xyz.reshape(3, -1)[:, index].T.astype(np.float64), 1.0 / sigma_eff ** 2,
             dense.nrm.reshape(3, -1)[:, index].T.astype(np.float64))

@@ -270,9 +270,12 @@ def plane_from_moments(wsum: float, first: np.ndarray, second: np.ndarray) -> tu
     """Plane from weighted moment sums: ``wsum = sum w``, ``first`` (3,) ``= sum w X``, ``second`` (3, 3)
     ``= sum w X X^T`` (float64). Returns ``(n, d, weighted mean squared distance)``, n facing the camera."""
     mean = first / wsum
-    cov = second / wsum - np.outer(mean, mean)
+    cov = second / wsum
+    cov -= mean[:, None] * mean[None, :]
     n, smallest = smallest_eigenpair(cov)
-    n, d = orient_plane(n, float(n @ mean))
+    d = float(n @ mean)
+    if d > 0:  # face the camera (orient_plane, inlined: this runs thousands of times per frame)
+        n, d = -n, -d
     return n, d, max(smallest, 0.0)
 
 
