@@ -361,8 +361,9 @@ def _offset_sums(x: Tensor, r: int, dim: int, power: int) -> Tensor:
 _MOMENT_KERNELS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))  # (power of du, power of dv) of the sums
 
 
-def _regression_sums(weight: Tensor, rho: Tensor, r: int) -> Tensor:
-    """The nine window sums of the inverse-depth regression, (9, B, H, W) in the dtype of the inputs.
+def _regression_sums(weight: Tensor, rho: Tensor, r: int) -> Tensor | tuple[Tensor, ...]:
+    """The nine window sums of the inverse-depth regression, (B, H, W) each in the dtype of the inputs, as
+    one (9, B, H, W) tensor (OpenCV kernel) or a tuple of nine (torch kernel).
 
     ``sum w du^i dv^j`` for (i, j) in :data:`_MOMENT_KERNELS` and ``sum rho du^i dv^j`` for i + j <= 1,
     over the (2r + 1)^2 window around each pixel (zero outside the image), du/dv the offsets from the
@@ -382,7 +383,7 @@ def _regression_sums(weight: Tensor, rho: Tensor, r: int) -> Tensor:
     suu = _offset_sums(row_ramp2, r, -2, 0)[:, 0]
     suv = _offset_sums(row_ramp[:, :1], r, -2, 1)[:, 0]
     svv = _offset_sums(row_box[:, :1], r, -2, 2)[:, 0]
-    return torch.stack([s0, su, sv, suu, suv, svv, sr, sur, svr])
+    return s0, su, sv, suu, suv, svv, sr, sur, svr  # not stacked: a copy, and one more in the backward
 
 
 def _regression_sums_opencv(weight: Tensor, rho: Tensor, r: int) -> Tensor:
@@ -436,7 +437,7 @@ def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: flo
     weight = valid.to(dtype)
     rho = torch.where(valid, depth, 1.0).reciprocal() * weight  # 1/z, 0 where invalid (finite gradients)
     r = window // 2
-    sums = _regression_sums(weight, rho, r)  # (9, B, H, W): s0, su, sv, suu, suv, svv, sr, sur, svr
+    sums = _regression_sums(weight, rho, r)  # s0, su, sv, suu, suv, svv, sr, sur, svr
     # Normal equations [[s0, su, sv], [su, suu, suv], [sv, suv, svv]] (gamma, alpha, beta) = (sr, sur, svr).
     # A full window has su = sv = suv = 0 and known s0, suu = svv: the system is diagonal. The others
     # (holes, image borders) are solved in full.
@@ -446,7 +447,10 @@ def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: flo
     ok = full
     partial = (valid & ~full).reshape(-1).nonzero()[:, 0]
     if partial.numel():
-        part = sums.reshape(9, -1).index_select(1, partial).unbind(0)
+        if isinstance(sums, Tensor):
+            part = sums.reshape(9, -1).index_select(1, partial).unbind(0)
+        else:
+            part = tuple(t.reshape(-1).index_select(0, partial) for t in sums)
         a = _adjugate(part[:6])
         det = part[0] * a[0] + part[1] * a[1] + part[2] * a[2]
         part_ok = (part[0] >= min_points) & (det > 1e-6 * (part[0] * part[3] * part[5]).clamp_min(1e-30))
