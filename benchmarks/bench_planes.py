@@ -107,6 +107,8 @@ def evaluate(frames: list[dict], segment, repeats: int) -> dict:
 def _open3d_child(frames_file: str, out_file: str, one_core: bool) -> None:
     """Child process body: the Open3D loop on every saved frame; labels and per-frame times to ``out_file``."""
     if one_core:
+        if not hasattr(os, "sched_setaffinity"):
+            raise SystemExit("pinning to one core needs os.sched_setaffinity (Linux)")
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     data = np.load(frames_file)
     labels, wall, cpu = [], [], []
@@ -175,7 +177,7 @@ def run(quick: bool = False) -> str:
     results["open3d_1"] = open3d_results(frames, one_core=True)
     results["open3d_all"] = open3d_results(frames, one_core=False)
     gt_planes = sum(len(plane_iou_scores(f["gt"], f["gt"]).gt_ids) for f in frames)
-    cores = len(os.sched_getaffinity(0))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     lines = [f"### Plane segmentation, 640x480, {len(frames)} noisy synthetic frames, {gt_planes} GT planes "
              f"(ours on 1 thread; this machine has {cores} cores)", "",
              "| method | mean IoU | curved as planar | RI | VOI | SC | ms / frame (wall) | CPU ms / frame "
