@@ -54,7 +54,7 @@ def segment_planes(depth: np.ndarray, K: np.ndarray, normals: np.ndarray, valid:
         :class:`PlaneSegmentation`: ``labels`` (H, W) int32 (0 = not planar, planes 1..P by decreasing
         area), ``params`` (P, 4) float64 ``(nx, ny, nz, d)`` with ``n . X = d`` (camera frame, metres, n
         unit facing the camera, d < 0), ``residuals`` (P,) float64 mean absolute point-to-plane distance
-        (metres) over each plane's inlier pixels on the fit grid (every 4th pixel in both directions at
+        (metres) over each plane's inlier pixels on the labelling grid (every 4th pixel in both directions at
         640x480, every 2nd at 320x240), ``stats`` (``num_planes``, ``planar_coverage`` = planar fraction
         of the valid-depth pixels, ``ms``, and counters of the stages).
     Raises:

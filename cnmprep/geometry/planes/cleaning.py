@@ -1,7 +1,8 @@
 """From candidate planes to the final segmentation: per-pixel assignment, connected components, merging
 of adjacent coplanar pieces under an angle guard, rejection of curved regions, hole filling, PlaneRCNN's
-per-frame cleaning and the final least-squares fit, on every 2nd pixel (the fits on a sub-grid of it); then
-full-resolution labels decided pixel by pixel at region boundaries, numbered by decreasing area.
+per-frame cleaning and the final least-squares fit, on a labelling grid of about ``LABEL_PIXELS`` pixels (every
+4th pixel at 640x480); then full-resolution labels decided pixel by pixel at region boundaries, numbered by
+decreasing area.
 
 All in the camera frame, metres; plane rows ``(nx, ny, nz, d)`` with ``n . X = d`` and ``d < 0``.
 """
@@ -29,8 +30,7 @@ from cnmprep.geometry.planes.core import (
 CURVATURE_SAMPLE = 1000  # points per region used by the quadric test (plenty for its significance)
 LABEL_PIXELS = 19200  # labelling runs on a sub-grid of about this many pixels (every 4th pixel at 640x480);
 # full-resolution pixels are decided at region boundaries, and the curvature test samples a plane's inliers on
-# a grid twice as dense as the labels (see label_step)
-FIT_POINTS = 19200  # plane fits, merging and residuals use a sub-grid of the labelling grid of about this size
+# a grid twice as dense as the labels (see label_step); plane fits, merging and residuals use every pixel of it
 MIXED_CHUNK = 65536
 
 
@@ -269,35 +269,18 @@ def label_step(frame: Frame) -> tuple[int, int]:
     return step, max(1, step // 2)
 
 
-def fit_step(frame: Frame) -> int:
-    """Step of the fit grid on the labelling grid: every pixel up to about 2 x :data:`FIT_POINTS` pixels,
-    else the largest step that keeps at least :data:`FIT_POINTS` (2 for the labelling grid of 640x480)."""
-    return max(1, int(np.sqrt(frame.usable.size / FIT_POINTS)))
-
-
 @dataclass
 class FitSample:
-    """Every ``step``-th pixel of the frame (internal; :func:`fit_step`): points (3, N) float64, local
-    normals (3, N) float64 (0 where undefined), weights (N,) float64 (1 / sigma_eff^2, sigma_eff =
-    threshold / inlier_sigmas), usable (N,) bool; ``shape`` of the grid."""
+    """Every pixel of the labelling grid (internal): points (3, N) float64 and weights (N,) float64
+    (1 / sigma_eff^2, sigma_eff = threshold / inlier_sigmas)."""
 
     points: np.ndarray
-    normals: np.ndarray
     weights: np.ndarray
-    usable: np.ndarray
-    shape: tuple[int, int]
-    step: int
 
     @classmethod
     def of(cls, frame: Frame, config: PlaneConfig) -> FitSample:
-        step = fit_step(frame)
-        xyz = frame.xyz[:, ::step, ::step]
-        thresh = frame.thresh[::step, ::step].astype(np.float64).ravel()
-        sigma_eff = np.maximum(thresh / config.inlier_sigmas, 1e-6)
-        return cls(points=xyz.reshape(3, -1).astype(np.float64),
-                   normals=frame.nrm[:, ::step, ::step].reshape(3, -1).astype(np.float64),
-                   weights=1.0 / sigma_eff ** 2, usable=frame.usable[::step, ::step].ravel(),
-                   shape=xyz.shape[1:], step=step)
+        sigma_eff = np.maximum(frame.thresh.astype(np.float64).ravel() / config.inlier_sigmas, 1e-6)
+        return cls(points=frame.xyz.reshape(3, -1).astype(np.float64), weights=1.0 / sigma_eff ** 2)
 
 
 @dataclass
@@ -319,26 +302,26 @@ class Pieces:
 
     @classmethod
     def of(cls, labels: np.ndarray, boxes: np.ndarray, sample: FitSample) -> Pieces:
-        sub = labels[::sample.step, ::sample.step].ravel()
+        sub = labels.ravel()
         index = np.flatnonzero(sub)
         count, wsum, first, second = label_moments(sub[index], sample.points[:, index], sample.weights[index],
                                                    len(boxes))
         return cls(labels=labels, count=count, wsum=wsum, first=first, second=second, boxes=boxes)
 
 
-def merge_coplanar(pieces: Pieces, frame: Frame, config: PlaneConfig, step: int) -> tuple[Pieces, int]:
+def merge_coplanar(pieces: Pieces, frame: Frame, config: PlaneConfig) -> tuple[Pieces, int]:
     """Merge adjacent pieces of one plane (greedy, best merged fit first).
 
     Two groups merge when their normals are within ``merge_angle_deg`` (never 60 deg or more) and the
     RMS distance of their union to its fitted plane, in units of the noise model, stays within
-    ``merge_rms_sigmas`` (or 1.25x the worse separate fit). Adjacency is found on every ``step``-th
-    pixel (the fit grid). Returns the merged pieces and the number of merges.
+    ``merge_rms_sigmas`` (or 1.25x the worse separate fit). Returns the merged pieces and the number of
+    merges.
     """
     num = pieces.num
     if num < 2:
         return pieces, 0
-    # adjacency on the fit grid: pieces closer than ~3 px at 640x480 touch
-    pairs = adjacent_pairs(pieces.labels[::step, ::step], num, reach=max(1, round(3 * frame.length_scale / step)))
+    # adjacency on the labelling grid: pieces closer than ~3 px at 640x480 touch
+    pairs = adjacent_pairs(pieces.labels, num, reach=max(1, round(3 * frame.length_scale)))
     if len(pairs) == 0:
         return pieces, 0
     count, wsum, first, second = pieces.count, pieces.wsum, pieces.first, pieces.second
@@ -433,7 +416,7 @@ def finalize(frame: Frame, candidates: np.ndarray, coarse: np.ndarray, step: int
         stats: updated in place (``num_candidates``, ``num_merged``, ``num_cleaned``, ``num_curved``).
     Returns:
         ``labels (H, W) int32 1..P by decreasing area, params (P, 4) float64, residuals (P,) float64``
-        (mean absolute distance over the plane's inliers on the fit grid, metres).
+        (mean absolute distance over the plane's inliers on the labelling grid, metres).
     """
     step_labels, step_curvature = label_step(frame)
     low = frame.subsampled(step_labels)
@@ -443,16 +426,13 @@ def finalize(frame: Frame, candidates: np.ndarray, coarse: np.ndarray, step: int
     min_area = config.min_area_px * low.area_scale
     labels, _, boxes = split_components(labels, len(candidates), min_pixels=max(4, int(0.05 * min_area)))
     sample = FitSample.of(low, config)
-    pieces, stats["num_merged"] = merge_coplanar(Pieces.of(labels, boxes, sample), low, config,
-                                                 sample.step)
-    inlier_sub = pieces.labels[::sample.step, ::sample.step].ravel()
+    pieces, stats["num_merged"] = merge_coplanar(Pieces.of(labels, boxes, sample), low, config)
     filled = pieces.labels
     if config.fill_holes_px > 0:
         side = 2 * config.fill_holes_px * low.length_scale + 1
         filled = fill_enclosed(pieces.labels, low.depth_valid, small=int(side * side))
-    low_labels, params, residuals = clean_and_fit(filled, inlier_sub, pieces, sample, low,
-                                                  frame.subsampled(step_curvature), step_labels // step_curvature,
-                                                  config, stats)
+    low_labels, params, residuals = clean_and_fit(filled, pieces, low, frame.subsampled(step_curvature),
+                                                  step_labels // step_curvature, config, stats)
     full = refine_boundaries(frame, low_labels, params, cos_normal, step_labels)
     area = cv2.calcHist([full], [0], None, [256], [0, 256]).ravel()[1:len(params) + 1]
     order = np.argsort(-area, kind="stable")
@@ -510,12 +490,12 @@ def refine_boundaries(frame: Frame, low_labels: np.ndarray, params: np.ndarray, 
     return labels
 
 
-def clean_and_fit(labels: np.ndarray, inlier_sub: np.ndarray, pieces: Pieces, sample: FitSample, frame: Frame,
-                  dense: Frame, factor: int, config: PlaneConfig, stats: dict
+def clean_and_fit(labels: np.ndarray, pieces: Pieces, frame: Frame, dense: Frame, factor: int, config: PlaneConfig,
+                  stats: dict
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Drop regions failing PlaneRCNN's cleaning and curved ones, keep the ``max_planes`` largest,
-    renumber by decreasing area, and return the plane of each fitted on its inliers (``inlier_sub``: the
-    pre-filling labels on the fit grid). ``frame`` is the labelling grid, ``dense`` the ``factor`` times
+    renumber by decreasing area, and return the plane of each fitted on its inliers (``pieces.labels``,
+    before hole filling). ``frame`` is the labelling grid, ``dense`` the ``factor`` times
     denser grid the curvature test samples."""
     num = pieces.num
     by_validity = np.bincount((labels * 2 + frame.depth_valid).ravel(), minlength=2 * num + 2).reshape(-1, 2)
@@ -542,10 +522,10 @@ def clean_and_fit(labels: np.ndarray, inlier_sub: np.ndarray, pieces: Pieces, sa
     lut = np.zeros(num + 1, dtype=np.int32)
     lut[kept + 1] = np.arange(1, len(kept) + 1, dtype=np.int32)
     params = np.concatenate([normals[kept], offsets[kept, None]], axis=1).reshape(-1, 4).astype(np.float64)
-    final_sub = lut[inlier_sub]
+    final_sub = lut[pieces.labels.ravel()]
     table = np.concatenate([np.zeros((1, 4)), params]).T.copy()
     nx, ny, nz, offset = (column[final_sub] for column in table)
-    x, y, z = (c.ravel() for c in frame.xyz[:, ::sample.step, ::sample.step])
+    x, y, z = (c.ravel() for c in frame.xyz)
     dist = np.abs(x * nx + y * ny + z * nz - offset)
     sums = np.bincount(final_sub, weights=dist, minlength=len(kept) + 1)[1:]
     residuals = sums / np.maximum(np.bincount(final_sub, minlength=len(kept) + 1)[1:], 1)
@@ -574,12 +554,11 @@ def curvature_sample(dense: Frame, factor: int, labels: np.ndarray, label: int, 
     rows, cols = np.nonzero(mask[: max(0, hd - r0 * factor), : max(0, wd - c0 * factor)])
     index = (rows + r0 * factor) * wd + (cols + c0 * factor)
     index = index[:: max(1, -(-len(index) // CURVATURE_SAMPLE))]  # evenly strided, then the inliers
-    xyz = dense.xyz.reshape(3, -1)[:, index]
-    inlier = np.abs(normal.astype(np.float32) @ xyz - np.float32(offset)) <= dense.thresh.ravel()[index]
-    index = index[inlier]
-    sigma_eff = np.maximum(dense.thresh.ravel()[index].astype(np.float64) / config.inlier_sigmas, 1e-6)
-    return (dense.xyz.reshape(3, -1)[:, index].T.astype(np.float64), 1.0 / sigma_eff ** 2,
-            dense.nrm.reshape(3, -1)[:, index].T.astype(np.float64))
+    xyz, thresh = dense.xyz.reshape(3, -1)[:, index], dense.thresh.ravel()[index]
+    inlier = np.abs(normal.astype(np.float32) @ xyz - np.float32(offset)) <= thresh
+    sigma_eff = np.maximum(thresh[inlier].astype(np.float64) / config.inlier_sigmas, 1e-6)
+    return (xyz[:, inlier].T.astype(np.float64), 1.0 / sigma_eff ** 2,
+            dense.nrm.reshape(3, -1)[:, index[inlier]].T.astype(np.float64))
 
 
 def clean_labels(labels: np.ndarray, depth_valid: np.ndarray, config: PlaneConfig | None = None) -> np.ndarray:

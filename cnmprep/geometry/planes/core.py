@@ -135,7 +135,7 @@ class PlaneSegmentation:
             ``n`` unit and facing the camera (``d < 0``); row i is plane i + 1.
         residuals: (P,) float64 mean absolute point-to-plane distance (metres) over the plane's inlier
             pixels on the grid the planes are fitted on (every 4th pixel in both directions at 640x480,
-            see ``cleaning.fit_step``).
+            see ``cleaning.label_step``).
         stats: per-frame statistics: ``num_planes``, ``planar_coverage`` (fraction of valid-depth pixels
             labelled planar), ``ms`` (wall time), and method-specific counters.
         method: ``"ransac"`` or ``"grow"``.
@@ -273,9 +273,7 @@ def plane_from_moments(wsum: float, first: np.ndarray, second: np.ndarray) -> tu
     cov = second / wsum
     cov -= mean[:, None] * mean[None, :]
     n, smallest = smallest_eigenpair(cov)
-    d = float(n @ mean)
-    if d > 0:  # face the camera (orient_plane, inlined: this runs thousands of times per frame)
-        n, d = -n, -d
+    n, d = orient_plane(n, float(n @ mean))
     return n, d, max(smallest, 0.0)
 
 
