@@ -358,18 +358,14 @@ def _offset_sums(x: Tensor, r: int, dim: int, power: int) -> Tensor:
     return out
 
 
-_MOMENT_KERNELS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))  # (power of du, power of dv) of the sums
+def _regression_sums(weight: Tensor, rho: Tensor, r: int) -> tuple[Tensor, ...]:
+    """The nine window sums of the inverse-depth regression, (B, H, W) each in the dtype of the inputs.
 
-
-def _regression_sums(weight: Tensor, rho: Tensor, r: int) -> Tensor | tuple[Tensor, ...]:
-    """The nine window sums of the inverse-depth regression, (B, H, W) each in the dtype of the inputs, as
-    one (9, B, H, W) tensor (OpenCV kernel) or a tuple of nine (torch kernel).
-
-    ``sum w du^i dv^j`` for (i, j) in :data:`_MOMENT_KERNELS` and ``sum rho du^i dv^j`` for i + j <= 1,
-    over the (2r + 1)^2 window around each pixel (zero outside the image), du/dv the offsets from the
-    centre. Two kernels compute the same direct sums: shifted slices in torch (differentiable, any
-    device) and, on CPU when no gradient is needed, OpenCV's SIMD separable correlation (several times
-    faster); ``tests/test_normals.py`` pins them equal.
+    ``sum w du^i dv^j`` for (i, j) = (0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2) and ``sum rho du^i dv^j``
+    for (0, 0), (1, 0), (0, 1), in that order, over the (2r + 1)^2 window around each pixel (zero outside
+    the image), du/dv the offsets from the centre. Two kernels compute the same direct sums: shifted
+    slices in torch (differentiable, any device) and, on CPU when no gradient is needed, OpenCV's SIMD
+    separable correlation (several times faster); ``tests/test_normals.py`` pins them equal.
     """
     if weight.device.type == "cpu" and not (torch.is_grad_enabled() and (weight.requires_grad or rho.requires_grad)):
         return _regression_sums_opencv(weight, rho, r)
@@ -386,7 +382,7 @@ def _regression_sums(weight: Tensor, rho: Tensor, r: int) -> Tensor | tuple[Tens
     return s0, su, sv, suu, suv, svv, sr, sur, svr  # not stacked: a copy, and one more in the backward
 
 
-def _regression_sums_opencv(weight: Tensor, rho: Tensor, r: int) -> Tensor:
+def _regression_sums_opencv(weight: Tensor, rho: Tensor, r: int) -> tuple[Tensor, ...]:
     """:func:`_regression_sums` by OpenCV's correlation (CPU tensors, no gradient): five row passes (kernels
     1, d, d^2 on the validity, 1, d on rho) shared by the nine column passes."""
     import cv2
@@ -414,7 +410,7 @@ def _regression_sums_opencv(weight: Tensor, rho: Tensor, r: int) -> Tensor:
         rows = [correlate(image[b], powers[p], along_rows=True) for image, p in row_jobs]
         for k, (row, p) in enumerate(column_jobs):
             correlate(rows[row], powers[p], along_rows=False, dst=out[k, b])
-    return torch.from_numpy(out)
+    return torch.from_numpy(out).unbind(0)
 
 
 def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: float, max_depth: float,
@@ -447,10 +443,7 @@ def _inverse_depth_normals(depth: Tensor, K: Tensor, window: int, min_depth: flo
     ok = full
     partial = (valid & ~full).reshape(-1).nonzero()[:, 0]
     if partial.numel():
-        if isinstance(sums, Tensor):
-            part = sums.reshape(9, -1).index_select(1, partial).unbind(0)
-        else:
-            part = tuple(t.reshape(-1).index_select(0, partial) for t in sums)
+        part = tuple(t.reshape(-1).index_select(0, partial) for t in sums)
         a = _adjugate(part[:6])
         det = part[0] * a[0] + part[1] * a[1] + part[2] * a[2]
         part_ok = (part[0] >= min_points) & (det > 1e-6 * (part[0] * part[3] * part[5]).clamp_min(1e-30))
