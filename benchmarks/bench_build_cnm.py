@@ -2,9 +2,9 @@
 
 The job (:func:`cnmprep.cnm.build_cnm_shard`) reads a shard, computes local normals, planes and the CNM
 per frame and writes a new shard. Measured in-process on one core (``torch.set_num_threads(1)``,
-``cv2.setNumThreads(1)``, BLAS limited to one thread) with the allocator setting of the CLI, for the
-default settings (adaptive normals + ``ransac``), the ``grow`` planes and the fixed 9x9 window; the
-baseline is the same job with the local normals computed by the release's unfold formulation
+``cv2.setNumThreads(1)``, BLAS limited to one thread) with the allocator setting of the CLI (applied by
+``benchmarks.run_all``), for the default settings (adaptive normals + ``ransac``), the ``grow`` planes and
+the fixed 9x9 window; the baseline is the same job with the local normals computed by the release's unfold formulation
 (:func:`~cnmprep.geometry.normals.normals_unfold_reference`), the rest unchanged.
 """
 
@@ -57,9 +57,6 @@ def frames_per_second(shard: Path, out_dir: Path, config: CnmConfig) -> tuple[fl
 def run(quick: bool = False) -> str:
     from threadpoolctl import threadpool_limits
 
-    from cnmprep.runtime import tune_allocator
-
-    tune_allocator()
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     with threadpool_limits(1):

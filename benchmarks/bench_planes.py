@@ -12,7 +12,8 @@ child processes, after ours (its worker threads keep spinning for a while after 
 steal the CPU from the timing of ours): once pinned to one core (``os.sched_setaffinity``; Open3D's
 threads ignore OMP_NUM_THREADS) for the like-for-like comparison, once on all cores.
 Ours run single-threaded (numpy/BLAS, OpenCV, torch limited to one thread), median of 5 runs per frame,
-with the allocator setting of the command-line tools (:func:`cnmprep.runtime.tune_allocator`).
+with the allocator setting of the command-line tools (:func:`cnmprep.runtime.tune_allocator`, applied by
+``benchmarks.run_all``).
 """
 
 from __future__ import annotations
@@ -150,9 +151,6 @@ def quality(frames: list[dict], labels: list[np.ndarray]) -> dict:
 
 
 def run(quick: bool = False) -> str:
-    from cnmprep.runtime import tune_allocator
-
-    tune_allocator()
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     try:

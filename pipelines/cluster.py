@@ -37,14 +37,6 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def restore_malloc_thresholds() -> None:
-    """Undo dask's nanny setting ``MALLOC_TRIM_THRESHOLD_=65536`` in its workers' environment (it also
-    switches off glibc's dynamic mmap threshold; measured here: twice build-cnm's CPU time per frame). The
-    variables are read when the process starts, so the workers set the thresholds with mallopt
-    (:func:`cnmprep.runtime.tune_allocator`)."""
-    tune_allocator()
-
-
 def single_threaded_libraries() -> None:
     """Limit OpenCV to one thread in this process. dask's nanny already sets OMP_NUM_THREADS=1 (numpy's BLAS,
     torch) for its workers, but OpenCV keeps its own thread pool; one worker process = one core."""
@@ -54,14 +46,17 @@ def single_threaded_libraries() -> None:
 
 
 class SingleThreadedWorkers(WorkerPlugin):
-    """Runs :func:`single_threaded_libraries` and :func:`restore_malloc_thresholds` on every worker, including
-    ones restarted by their nanny."""
+    """Runs :func:`single_threaded_libraries` and :func:`cnmprep.runtime.tune_allocator` on every worker,
+    including ones restarted by their nanny. The allocator setting also undoes dask's nanny setting
+    ``MALLOC_TRIM_THRESHOLD_=65536`` in its workers' environment (which switches off glibc's dynamic mmap
+    threshold; measured here: twice build-cnm's CPU time per frame): the variable is read when the process
+    starts, so the workers set the thresholds with mallopt."""
 
     name = "cnmprep-single-threaded"
 
     def setup(self, worker) -> None:
         single_threaded_libraries()
-        restore_malloc_thresholds()
+        tune_allocator()
 
 
 def make_local_cluster(workers: int | None = None, *, dashboard: bool = True, quiet: bool = True) -> LocalCluster:
