@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import click
 
-from cnmprep.cli.fuse import fusion_options, make_config
+from cnmprep.cli.fuse import fusion_options, make_config, mesh_output
 from cnmprep.cli.options import overwrite
 from cnmprep.errors import CnmprepError
-from cnmprep.fusion import WEIGHT_MODES, fuse_predictions, mesh_is_done, prediction_scans, write_mesh
+from cnmprep.fusion import WEIGHT_MODES, fuse_predictions, prediction_scans, write_mesh
 
 
 @click.command("fuse")
@@ -33,16 +31,11 @@ def command(pred: str, shards: str, output: str, scan: str | None, weights: str,
     config = make_config(voxel, trunc, depth_max, backend, threads)
     if backend == "open3d" and weights == "prob":
         raise click.UsageError("--backend open3d takes only masks: use --weights mask or none, or --backend torch")
-    out = Path(output)
-    if out.suffix.lower() != ".ply":
-        raise click.UsageError(f"-o must name a .ply file, got {output}")
     settings = {"source": str(pred), "scan": scan, "weights": weights, "prob_threshold": prob_threshold,
                 "config": config}
-    if not overwrite and mesh_is_done(out, settings):
-        click.echo(f"{out} exists with the same settings; skipping (use --overwrite to recompute)")
+    out = mesh_output(output, settings, overwrite)
+    if out is None:
         return
-    if not overwrite and out.exists():
-        raise click.ClickException(f"{out} exists with other settings; use --overwrite to replace it")
     if scan is None:
         names = prediction_scans(pred)
         if len(names) > 1:

@@ -36,6 +36,21 @@ def make_config(voxel: float, trunc: float | None, depth_max: float, backend: st
         raise click.UsageError(str(exc)) from exc
 
 
+def mesh_output(output: str, settings: dict, overwrite: bool) -> Path | None:
+    """The mesh path of ``-o``, or None when it already holds a mesh of these ``settings`` (a resumed run:
+    says so and skips). A name other than .ply is a usage error; a mesh of other settings is a failure
+    unless ``--overwrite``."""
+    out = Path(output)
+    if out.suffix.lower() != ".ply":
+        raise click.UsageError(f"-o must name a .ply file, got {output}")
+    if not overwrite and mesh_is_done(out, settings):
+        click.echo(f"{out} exists with the same settings; skipping (use --overwrite to recompute)")
+        return None
+    if not overwrite and out.exists():
+        raise click.ClickException(f"{out} exists with other settings; use --overwrite to replace it")
+    return out
+
+
 @click.command("fuse")
 @click.argument("shard", type=click.Path(dir_okay=False))
 @click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False),
@@ -47,15 +62,10 @@ def command(shard: str, output: str, voxel: float, trunc: float | None, depth_ma
             threads: int | None, every: int, overwrite: bool) -> None:
     """Fuse the ground-truth depth of SHARD into a mesh (TSDF), to check poses and depth by eye."""
     config = make_config(voxel, trunc, depth_max, backend, threads)
-    out = Path(output)
-    if out.suffix.lower() != ".ply":
-        raise click.UsageError(f"-o must name a .ply file, got {output}")
     settings = {"source": str(shard), "every": every, "config": config}
-    if not overwrite and mesh_is_done(out, settings):
-        click.echo(f"{out} exists with the same settings; skipping (use --overwrite to recompute)")
+    out = mesh_output(output, settings, overwrite)
+    if out is None:
         return
-    if not overwrite and out.exists():
-        raise click.ClickException(f"{out} exists with other settings; use --overwrite to replace it")
     try:
         result = fuse_shard(shard, config, every=every)
         result.extra["every"] = every
