@@ -8,11 +8,11 @@ import click
 
 from cnmnet.data import WindowDataset
 from cnmnet.evaluate import BASELINES, METRICS_NAME, evaluate, format_table, load_results
-from cnmprep.cli.options import overwrite, parse_size
+from cnmprep.cli.options import CONTEXT_SETTINGS, overwrite, parse_size
 from cnmprep.errors import CnmprepError
 
 
-@click.command("evaluate")
+@click.command("evaluate", context_settings=CONTEXT_SETTINGS)
 @click.option("--checkpoint", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Model checkpoint (cnmnet train or import-official).")
 @click.option("--windows", required=True, type=click.Path(exists=True, dir_okay=False), help="Test windows file.")

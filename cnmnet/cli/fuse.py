@@ -5,12 +5,12 @@ from __future__ import annotations
 import click
 
 from cnmprep.cli.fuse import fusion_options, make_config, mesh_output
-from cnmprep.cli.options import overwrite
+from cnmprep.cli.options import CONTEXT_SETTINGS, overwrite
 from cnmprep.errors import CnmprepError
 from cnmprep.fusion import WEIGHT_MODES, fuse_predictions, prediction_scans, write_mesh
 
 
-@click.command("fuse")
+@click.command("fuse", context_settings=CONTEXT_SETTINGS)
 @click.option("--pred", "pred", required=True, type=click.Path(dir_okay=False),
               help="Prediction file of `cnmnet infer` (depth, occlusion, ref, scan, K).")
 @click.option("--shards", "shards", required=True, type=click.Path(file_okay=False),

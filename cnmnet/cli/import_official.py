@@ -7,10 +7,10 @@ from pathlib import Path
 import click
 
 from cnmnet.official import CheckpointError, import_official_checkpoint, load_checkpoint
-from cnmprep.cli.options import overwrite
+from cnmprep.cli.options import CONTEXT_SETTINGS, overwrite
 
 
-@click.command("import-official")
+@click.command("import-official", context_settings=CONTEXT_SETTINGS)
 @click.argument("checkpoint", type=click.Path(exists=True, dir_okay=False))
 @click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False),
               help="Checkpoint file to write (our layout, see cnmnet/official.py).")

@@ -7,11 +7,11 @@ from pathlib import Path
 import click
 
 from cnmnet.infer import infer
-from cnmprep.cli.options import overwrite, parse_size
+from cnmprep.cli.options import CONTEXT_SETTINGS, overwrite, parse_size
 from cnmprep.errors import CnmprepError
 
 
-@click.command("infer")
+@click.command("infer", context_settings=CONTEXT_SETTINGS)
 @click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False))
 @click.option("--windows", required=True, type=click.Path(exists=True, dir_okay=False))
 @click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False),

@@ -6,6 +6,7 @@ import click
 
 from cnmnet import __version__
 from cnmprep.cli.lazy import LazyGroup
+from cnmprep.cli.options import CONTEXT_SETTINGS
 from cnmprep.runtime import tune_allocator
 
 COMMANDS = {
@@ -17,7 +18,7 @@ COMMANDS = {
 }
 
 
-@click.group(cls=LazyGroup, lazy_commands=COMMANDS, context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=LazyGroup, lazy_commands=COMMANDS, context_settings=CONTEXT_SETTINGS)
 @click.version_option(__version__, prog_name="cnmnet")
 def cli() -> None:
     """Train, evaluate and run CNMNet from cnmprep shards and windows."""

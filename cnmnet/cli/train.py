@@ -8,7 +8,7 @@ import click
 
 from cnmnet.config import PRESETS, STAGES, apply_overrides, load_config, preset
 from cnmnet.train import CONFIG_NAME, LAST_CHECKPOINT, TrainingInterrupted, train
-from cnmprep.cli.options import overwrite, parse_size
+from cnmprep.cli.options import CONTEXT_SETTINGS, overwrite, parse_size
 from cnmprep.errors import CnmprepError
 
 # convenience flags -> the setting they override
@@ -20,7 +20,7 @@ FLAG_SETTINGS = {
 }
 
 
-@click.command("train")
+@click.command("train", context_settings=CONTEXT_SETTINGS)
 @click.argument("config_file", required=False, type=click.Path(exists=True, dir_okay=False))
 @click.option("-o", "--output", "output", type=click.Path(file_okay=False), default=None,
               help="Run folder (train.run_dir): config.yaml, log.jsonl, last.pt, <stage>.pt.")

@@ -8,7 +8,7 @@ import click
 import h5py
 
 from cnmprep.cli.convert import default_workers, report_run, settings_conflicts
-from cnmprep.cli.options import output_dir, overwrite, pipeline_options, source_options
+from cnmprep.cli.options import CONTEXT_SETTINGS, output_dir, overwrite, pipeline_options, source_options
 from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
 from cnmprep.convert import ConvertConfig, plan_sources
 from cnmprep.errors import CnmprepError
@@ -83,7 +83,7 @@ def plan_cnm_tasks(inputs: list[str], out_dir: Path, config: CnmConfig, convert_
     return tasks, failures
 
 
-@click.command("build-cnm")
+@click.command("build-cnm", context_settings=CONTEXT_SETTINGS)
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True))
 @output_dir
 @source_options

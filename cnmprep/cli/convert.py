@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 import cv2
 
-from cnmprep.cli.options import output_dir, overwrite, pipeline_options, source_options
+from cnmprep.cli.options import CONTEXT_SETTINGS, output_dir, overwrite, pipeline_options, source_options
 from cnmprep.convert import ConvertConfig, convert_scan, plan_sources
 from cnmprep.errors import CnmprepError
 from cnmprep.shards import load_manifest, shard_is_done, write_manifest
@@ -48,7 +48,7 @@ def settings_conflicts(tasks, out_dir: Path, settings: dict) -> dict[str, str]:
     return conflicts
 
 
-@click.command("convert")
+@click.command("convert", context_settings=CONTEXT_SETTINGS)
 @click.argument("sources", nargs=-1, required=True, type=click.Path(exists=True))
 @output_dir
 @source_options

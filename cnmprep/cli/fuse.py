@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from cnmprep.cli.options import every, overwrite
+from cnmprep.cli.options import CONTEXT_SETTINGS, every, overwrite
 from cnmprep.errors import CnmprepError
 from cnmprep.fusion import BACKENDS, FusionConfig, fuse_shard, mesh_is_done, write_mesh
 
@@ -51,7 +51,7 @@ def mesh_output(output: str, settings: dict, overwrite: bool) -> Path | None:
     return out
 
 
-@click.command("fuse")
+@click.command("fuse", context_settings=CONTEXT_SETTINGS)
 @click.argument("shard", type=click.Path(dir_okay=False))
 @click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False),
               help="Mesh to write (.ply); a .ply.json summary is written beside it.")

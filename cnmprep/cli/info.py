@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 import numpy as np
 
+from cnmprep.cli.options import CONTEXT_SETTINGS
 from cnmprep.errors import ShardError
 from cnmprep.shards import Shard, list_shards, open_shard
 
@@ -55,7 +56,7 @@ def describe_shard(shard: Shard) -> list[str]:
     return lines
 
 
-@click.command("info")
+@click.command("info", context_settings=CONTEXT_SETTINGS)
 @click.argument("shards", nargs=-1, required=True, type=click.Path(exists=True))
 def command(shards) -> None:
     """Print a summary of each SHARD (.h5 file, or every shard of a folder)."""

@@ -6,6 +6,7 @@ import click
 
 from cnmprep import __version__
 from cnmprep.cli.lazy import LazyGroup
+from cnmprep.cli.options import CONTEXT_SETTINGS
 from cnmprep.runtime import tune_allocator
 
 COMMANDS = {
@@ -20,7 +21,7 @@ COMMANDS = {
 }
 
 
-@click.group(cls=LazyGroup, lazy_commands=COMMANDS, context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=LazyGroup, lazy_commands=COMMANDS, context_settings=CONTEXT_SETTINGS)
 @click.version_option(__version__, prog_name="cnmprep")
 def cli() -> None:
     """Prepare CNMNet training data: synthetic scenes, dataset conversion to HDF5 shards, Combined Normal

@@ -8,7 +8,7 @@ from cnmprep.cli import options
 from cnmprep.errors import DatasetError, InputError
 
 
-@click.command("make-windows")
+@click.command("make-windows", context_settings=options.CONTEXT_SETTINGS)
 @click.argument("shard_dir", type=click.Path(exists=True, file_okay=False))
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
               help="Windows file (JSON Lines); settings and counters go to <stem>.settings.json beside it.")

@@ -7,6 +7,10 @@ import re
 import click
 
 DATASETS = ("auto", "scannet", "7scenes", "sun3d")
+CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"]}
+"""Context settings of every group and command. Declared on each command too, not only on the groups: click
+builds a command's help option once, from the first context it sees, so a command invoked on its own (as the
+tests do) would otherwise keep ``--help`` without ``-h`` for every later use in the process."""
 
 
 def parse_size(value: str) -> tuple[int, int] | None:

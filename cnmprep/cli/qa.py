@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from cnmprep.cli.options import every, overwrite
+from cnmprep.cli.options import CONTEXT_SETTINGS, every, overwrite
 from cnmprep.errors import CnmprepError
 from cnmprep.qa.report import QaConfig, build_report
 
@@ -18,7 +18,7 @@ def _frame_ids(ctx, param, value: str | None) -> tuple[int, ...]:
         raise click.BadParameter(f"expected comma-separated frame ids, e.g. 0,150, got {value!r}") from None
 
 
-@click.command("qa")
+@click.command("qa", context_settings=CONTEXT_SETTINGS)
 @click.argument("sources", nargs=-1, required=True, type=click.Path(exists=True))
 @click.option("-o", "--output", "output", required=True, type=click.Path(file_okay=False),
               help="Report folder (index.html, one folder per scan).")

@@ -9,8 +9,9 @@ import click
 
 from cnmnet.cli.main import cli as cnmnet_cli
 from cnmprep.cli.main import cli as cnmprep_cli
+from cnmprep.cli.options import CONTEXT_SETTINGS
 
-_SETTINGS = {"terminal_width": 100, "max_content_width": 100, "help_option_names": ["-h", "--help"]}
+_SETTINGS = {"terminal_width": 100, "max_content_width": 100, **CONTEXT_SETTINGS}
 
 
 def _help(group: click.Group, prog: str, name: str | None) -> str:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from cnmprep.cli.options import output_dir, overwrite, parse_size
+from cnmprep.cli.options import CONTEXT_SETTINGS, output_dir, overwrite, parse_size
 from cnmprep.errors import CnmprepError
 from cnmprep.shards import atomic_replace, atomic_write_text, temporary_path
 from cnmprep.synth import (
@@ -35,7 +35,7 @@ def marker_path(out_dir: Path, scan_name: str) -> Path:
     return out_dir / f"{scan_name}.synth.json"
 
 
-@click.command("synth")
+@click.command("synth", context_settings=CONTEXT_SETTINGS)
 @output_dir
 @click.option("--layout", type=click.Choice(LAYOUTS), default="scannet-sens", show_default=True,
               help="Raw dataset layout to write.")

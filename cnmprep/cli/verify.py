@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from cnmprep.cli.options import CONTEXT_SETTINGS
 from cnmprep.errors import ShardError
 from cnmprep.shards import MANIFEST_NAME, list_shards, load_manifest, open_shard, verify_shard
 
@@ -58,7 +59,7 @@ def verify_folder(out_dir: Path, deep: bool = True) -> tuple[list[str], list[str
     return problems, warnings, passed
 
 
-@click.command("verify")
+@click.command("verify", context_settings=CONTEXT_SETTINGS)
 @click.argument("target", type=click.Path(exists=True))
 @click.option("--quick", is_flag=True, help="Skip decoding every frame (schema and checksums only).")
 def command(target, quick) -> None:
