@@ -24,24 +24,24 @@ def decode_color_bytes(data: bytes | np.ndarray, source: str | Path) -> np.ndarr
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
+def _read_bytes(path: Path, what: str) -> bytes:
+    """The bytes of ``path``; DatasetError "<what> is missing" naming it if it does not exist."""
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise DatasetError(path, f"{what} is missing") from None
+
+
 def read_color(path: str | Path) -> np.ndarray:
     """(H, W, 3) uint8 RGB of a JPEG/PNG file."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise DatasetError(path, "colour image is missing") from None
-    return decode_color_bytes(data, path)
+    return decode_color_bytes(_read_bytes(path, "colour image"), path)
 
 
 def read_u16_png(path: str | Path) -> np.ndarray:
     """(H, W) uint16 raw values of a single-channel 16-bit PNG (a depth image)."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise DatasetError(path, "depth image is missing") from None
-    buf = np.frombuffer(data, dtype=np.uint8)
+    buf = np.frombuffer(_read_bytes(path, "depth image"), dtype=np.uint8)
     img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
     if img is None:
         raise DatasetError(path, "depth image does not decode (corrupt or not a PNG)")
