@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from cnmprep.convert import ConvertConfig, ScanTask, open_reader, prepare_frames
+from cnmprep.names import check_scan_name, path_under
 from cnmprep.errors import InputError
 from cnmprep.geometry.cnm import CNM_MODES, cnm_statistics, combine_normals
 from cnmprep.geometry.normals import KINECT_SIGMA0, estimate_normals
@@ -114,7 +115,7 @@ class CnmTask:
 
     @property
     def shard_path(self) -> Path:
-        return Path(self.out_dir) / f"{self.scan}.h5"
+        return path_under(self.out_dir, f"{check_scan_name(self.scan, self.source)}.h5")
 
 
 def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame_seed: int) -> dict[str, Any]:

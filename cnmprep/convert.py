@@ -17,13 +17,18 @@ from typing import Any
 
 import numpy as np
 
-from cnmprep.datasets.base import Frame, ScanReader
+from cnmprep.datasets.base import Frame, FrameChecks, FrameValidator, ScanReader
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import scale_intrinsics
+from cnmprep.names import check_scan_name, path_under
 from cnmprep.resize import DEPTH_METHODS, resample_color_to_depth, resize_color, resize_depth
 from cnmprep.shards import ShardWriter, remove_stale_temporaries
 
 COLOR_ENCODINGS = ("jpeg", "raw")
+MAX_SIZE_SIDE = 8192
+"""Largest ``size`` width or height accepted (pixels)."""
+MAX_SIZE_PIXELS = 8192 * 8192 // 2
+"""Largest ``size`` width x height accepted (33.5 M pixels: 0.5 GB of colour, depth and normals per frame)."""
 DATASET_CHOICES = ("auto", "scannet", "7scenes", "sun3d")
 
 
@@ -38,6 +43,10 @@ class ConvertConfig:
         jpeg_quality: JPEG quality 1-100 when ``color_encoding == "jpeg"``.
         depth_resize: ``"nearest"`` (every stored value is a measured one) or ``"edge_aware"``
             (bilinear inside smooth regions, nearest at discontinuities and holes).
+        allow_missing: a frame missing its colour, depth or pose file is kept, flagged, with an invalid pose
+            (black colour, no depth), instead of failing the scan.
+        max_translation: a pose farther than this from the world origin (metres) is flagged invalid.
+        small_color: ``"error"`` refuses colour smaller than depth; ``"resample"`` upsamples it.
     """
 
     size: tuple[int, int] | None = None
@@ -45,6 +54,9 @@ class ConvertConfig:
     color_encoding: str = "jpeg"
     jpeg_quality: int = 95
     depth_resize: str = "nearest"
+    allow_missing: bool = False
+    max_translation: float = 1000.0
+    small_color: str = "error"
 
     def __post_init__(self) -> None:
         if self.size is not None:
@@ -60,6 +72,14 @@ class ConvertConfig:
             raise InputError(f"jpeg_quality: expected an int in 1..100, got {self.jpeg_quality!r}")
         if self.depth_resize not in DEPTH_METHODS:
             raise InputError(f"depth_resize: expected one of {DEPTH_METHODS}, got {self.depth_resize!r}")
+        if self.size is not None and (max(self.size) > MAX_SIZE_SIDE or self.size[0] * self.size[1] > MAX_SIZE_PIXELS):
+            raise InputError(f"size: {self.size[0]}x{self.size[1]} is above the limit of {MAX_SIZE_SIDE} pixels per "
+                             f"side and {MAX_SIZE_PIXELS} pixels in all")
+        self.checks()  # validates max_translation and small_color
+
+    def checks(self) -> FrameChecks:
+        """The frame checks these settings ask for."""
+        return FrameChecks(max_translation=float(self.max_translation), small_color=self.small_color)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable form (``size`` as a [width, height] list or None)."""
@@ -88,7 +108,7 @@ class ScanTask:
 
     @property
     def shard_path(self) -> Path:
-        return Path(self.out_dir) / f"{self.scan}.h5"
+        return path_under(self.out_dir, f"{check_scan_name(self.scan, self.source)}.h5")
 
 
 def read_split_file(path: str | Path) -> list[str]:
@@ -139,7 +159,7 @@ def plan_sources(sources: Sequence[str | Path], dataset: str, split_file: str | 
                                            else ""))
             found = []
             for reader in readers:
-                name = reader.name
+                name = check_scan_name(reader.name, reader.path)
                 if name in seen:
                     raise DatasetError(reader.path, f"scan name {name!r} is also the name of {seen[name]}; "
                                                     "two scans cannot write one shard")
@@ -178,10 +198,14 @@ def plan_convert_tasks(sources: Sequence[str | Path], dataset: str, split_file: 
 def open_reader(task: ScanTask) -> ScanReader:
     """The reader of ``task.source`` (re-detected in the worker process)."""
     readers = _find_scans(task.source, task.dataset, None)
+    allow_missing = bool(getattr(task.config, "allow_missing", False))
+    for reader in readers:
+        reader.allow_missing = allow_missing
     for reader in readers:
         if reader.name == task.scan:
             return reader
     if len(readers) == 1:
+        check_scan_name(readers[0].name, readers[0].path)
         return readers[0]
     raise DatasetError(task.source, f"scan {task.scan!r} not found (found {[r.name for r in readers]})")
 
@@ -194,7 +218,8 @@ def _size_text(size: tuple[int, int]) -> str:
     return f"{size[0]}x{size[1]}"
 
 
-def prepare_frames(reader: ScanReader, config: ConvertConfig) -> Iterator[dict[str, Any]]:
+def prepare_frames(reader: ScanReader, config: ConvertConfig,
+                   validator: FrameValidator | None = None) -> Iterator[dict[str, Any]]:
     """The frames of a scan at the shard size, as keyword arguments of :meth:`ShardWriter.add_frame`.
 
     Each dict has ``frame_id`` (int), ``color`` (H, W, 3) uint8 RGB in the depth camera, ``depth`` (H, W)
@@ -202,20 +227,25 @@ def prepare_frames(reader: ScanReader, config: ConvertConfig) -> Iterator[dict[s
     ``cam_to_world`` (4, 4) float64 (all NaN when the source pose is missing or non-finite) and
     ``timestamp`` (float seconds, NaN if unknown). (W, H) is ``config.size`` or the native depth size.
 
+    Every frame passes ``validator`` (a :class:`~cnmprep.datasets.base.FrameValidator` of ``config.checks()``
+    when None): its counters say which poses were flagged invalid and why.
+
     Raises:
         DatasetError: naming the frame's file, when a frame's depth or colour size differs from the scan's
-            first frame, or a frame has a malformed image or pose.
+            first frame, or a frame has a malformed image or pose, impossible intrinsics or a duplicate id.
     """
     if not isinstance(config, ConvertConfig):
         raise InputError(f"config: expected a ConvertConfig, got {type(config).__name__}")
-    for kwargs, _native_size in _prepare(reader, config):
+    for kwargs, _native_size in _prepare(reader, config, validator):
         yield kwargs
 
 
-def _prepare(reader: ScanReader, config: ConvertConfig) -> Iterator[tuple[dict[str, Any], tuple[int, int]]]:
+def _prepare(reader: ScanReader, config: ConvertConfig,
+             validator: FrameValidator | None = None) -> Iterator[tuple[dict[str, Any], tuple[int, int]]]:
     """:func:`prepare_frames` with each frame's native depth size (width, height)."""
     depth_size = color_size = None
-    for frame in reader.frames(every=config.every):
+    validator = validator or FrameValidator(config.checks())
+    for frame in reader.checked_frames(every=config.every, validator=validator):
         where = _frame_file(frame, reader)
         depth, color = np.asarray(frame.depth), np.asarray(frame.color)
         if depth.ndim != 2:
@@ -269,7 +299,8 @@ def convert_scan(task: ScanTask) -> dict[str, Any]:
     start = time.perf_counter()
     reader = open_reader(task)
     config = task.config
-    frames = _prepare(reader, config)
+    validator = FrameValidator(config.checks())
+    frames = _prepare(reader, config, validator)
     first = next(frames, None)
     if first is None:
         raise DatasetError(task.source, "no frames to convert (empty sequence)")
@@ -288,4 +319,4 @@ def convert_scan(task: ScanTask) -> dict[str, Any]:
             report_frames(1)
             invalid += int(not np.all(np.isfinite(kwargs["cam_to_world"])))
     return {"scan": task.scan, "status": "ok", "frames": writer.num_frames, "invalid_poses": invalid,
-            "seconds": time.perf_counter() - start, "file": str(task.shard_path)}
+            "seconds": time.perf_counter() - start, "file": str(task.shard_path), "warning": validator.summary()}

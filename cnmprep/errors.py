@@ -49,3 +49,7 @@ def check_array(name: str, value, *, ndim: int | None = None, shape: tuple | Non
             kind = "f" if getattr(dtype, "is_floating_point", False) else "i"
         if kind not in dtype_kind:
             raise InputError(f"{name}: expected dtype kind in {dtype_kind!r}, got {dtype}")
+
+
+class LockError(CnmprepError):
+    """An output folder or file is being written by another process (see :mod:`cnmprep.locking`)."""

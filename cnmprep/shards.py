@@ -44,12 +44,17 @@ import numpy as np
 
 from cnmprep import __version__
 from cnmprep.errors import InputError, ShardError, check_array
+from cnmprep.names import check_scan_name, path_under, scan_name_problem
 
 FORMAT_NAME = "cnmprep-shard"
 FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 DEPTH_SCALE = 0.001  # metres per stored unit: lossless for millimetre sensors (all supported datasets)
 CNM_FIELDS = ("normal", "plane", "cnm")
+FIELDS = ("color", "depth", "normal", "cnm", "plane", "plane_params")
+"""Names :meth:`Shard.read` accepts in ``fields`` (``plane`` also returns ``plane_params``)."""
+MAX_TRANSLATION = 1000.0
+"""Largest distance (metres) from the world origin of a pose flagged valid in a shard (the convert default)."""
 POSE_CONVENTION = "cam_to_world 4x4; camera frame x right, y down, z forward (OpenCV); NaN = invalid"
 # gzip level 1: about 12 % larger than level 4 on real depth, a quarter faster to write
 _COMPRESSION = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
@@ -107,11 +112,18 @@ def atomic_replace(tmp: Path, final: Path) -> None:
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically (temporary file, fsync, rename)."""
+    """Write ``text`` to ``path`` atomically (temporary file, fsync, rename). Stale temporaries of ``path``
+    left by killed writers are removed first; the temporary file is removed when the write fails (a full
+    disk), so only the previous version (or nothing) is left under ``path``."""
     path = Path(path)
+    remove_stale_temporaries(path)
     tmp = temporary_path(path)
-    tmp.write_text(text)
-    atomic_replace(tmp, path)
+    try:
+        tmp.write_text(text)
+        atomic_replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int = 95) -> bytes:
@@ -183,6 +195,7 @@ class ShardWriter:
             raise InputError(f"color_encoding must be 'jpeg' or 'raw', got {color_encoding!r}")
         if width <= 0 or height <= 0:
             raise InputError(f"shard frame size must be positive, got {width}x{height}")
+        check_scan_name(scan, path)
         self.path = Path(path)
         self.tmp_path = temporary_path(self.path)
         self.width, self.height = int(width), int(height)
@@ -312,6 +325,14 @@ class ShardWriter:
         if self.num_frames == 0:
             self.abort()
             raise ShardError(self.path, "no frames to write (empty sequence)")
+        try:
+            self._finish()
+        except BaseException:
+            self.abort()
+            raise
+        return self.path
+
+    def _finish(self) -> None:
         f = self._h5
         meta = self._meta
         f.create_dataset("frame_id", data=np.asarray(meta["frame_id"], dtype=np.int64))
@@ -326,13 +347,15 @@ class ShardWriter:
         self._h5.attrs["complete"] = True
         self._h5.close()
         atomic_replace(self.tmp_path, self.path)
-        return self.path
 
     def abort(self) -> None:
-        """Close and delete the temporary file; the final name is left untouched."""
+        """Close and delete the temporary file; the final name is left untouched (also when closing fails,
+        e.g. on a full disk)."""
         try:
             if self._h5.id.valid:
                 self._h5.close()
+        except Exception:  # noqa: BLE001 - the file is being discarded; the caller reports the first error
+            pass
         finally:
             self.tmp_path.unlink(missing_ok=True)
 
@@ -383,7 +406,7 @@ class Shard:
         stats: dict name -> (N,) float64.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, check_values: bool = True) -> None:
         self.path = Path(path)
         self._h5: h5py.File | None = None
         self._pid: int | None = None
@@ -399,6 +422,7 @@ class Shard:
                     raise ShardError(self.path, f"format_version {version}, this cnmprep reads {FORMAT_VERSION}")
                 if not bool(a.get("complete", False)):
                     raise ShardError(self.path, "shard is incomplete (its writer did not finish)")
+                _check_attributes(self.path, a)
                 self.scan = str(a["scan"])
                 self.dataset = str(a["dataset"])
                 self.source = str(a["source"])
@@ -407,6 +431,8 @@ class Shard:
                 self.depth_scale = float(a["depth_scale"])
                 self.config = json.loads(a["config"])
                 self.cnm_config = json.loads(a["cnm_config"]) if a["cnm_config"] else None
+                _check_datasets(self.path, f, self.height, self.width, self.color_encoding,
+                                self.cnm_config is not None)
                 self.frame_ids = f["frame_id"][:]
                 self.timestamps = f["timestamp"][:]
                 self.K = f["K"][:]
@@ -415,10 +441,15 @@ class Shard:
                 self.stats = {k: f["stats"][k][:] for k in f["stats"]} if "stats" in f else {}
         except ShardError:
             raise
-        except (OSError, KeyError, ValueError) as exc:
-            raise ShardError(self.path, f"cannot read shard: {exc}") from exc
+        except (OSError, KeyError, ValueError, TypeError) as exc:
+            raise ShardError(self.path, f"cannot read shard: {str(exc).splitlines()[0]}") from exc
         self.has_cnm = self.cnm_config is not None
         self._index = {int(fid): i for i, fid in enumerate(self.frame_ids)}
+        if check_values:
+            problems = shard_value_problems(self)
+            if problems:
+                raise ShardError(self.path, problems[0] + (f" (and {len(problems) - 1} more problems; see "
+                                                           "`cnmprep verify`)" if len(problems) > 1 else ""))
 
     def __len__(self) -> int:
         return len(self.frame_ids)
@@ -448,9 +479,25 @@ class Shard:
         ``plane_params`` (P, 4) float32 and ``stats`` dict. ``fields`` restricts the array fields read.
         """
         n = len(self)
+        if isinstance(i, bool) or not isinstance(i, int | np.integer):
+            raise InputError(f"{self.path}: frame position must be an int, got {type(i).__name__}")
         if not -n <= i < n:
             raise IndexError(f"{self.path}: frame position {i} out of range for {n} frames")
-        i = i % n
+        i = int(i) % n
+        if fields is not None:
+            if isinstance(fields, str):
+                raise InputError(f"fields: expected a list of field names, got the string {fields!r}")
+            unknown = [name for name in fields if name not in FIELDS]
+            if unknown:
+                raise InputError(f"{self.path}: unknown field(s) {unknown}; expected some of {list(FIELDS)}")
+        try:
+            return self._read(i, fields)
+        except (ShardError, InputError):
+            raise
+        except (OSError, KeyError, ValueError, TypeError) as exc:
+            raise ShardError(self.path, f"frame {i}: cannot read: {str(exc).splitlines()[0]}") from exc
+
+    def _read(self, i: int, fields: Sequence[str] | None) -> dict[str, Any]:
         f = self._file()
         out: dict[str, Any] = {
             "frame_id": int(self.frame_ids[i]),
@@ -460,6 +507,8 @@ class Shard:
             "timestamp": float(self.timestamps[i]),
         }
         wanted = set(fields) if fields is not None else {"color", "depth", *(CNM_FIELDS if self.has_cnm else ())}
+        if "plane_params" in wanted:
+            wanted.add("plane")
         if "color" in wanted:
             if self.color_encoding == "jpeg":
                 out["color"] = decode_jpeg(f["color"][i], f"{self.path}[{i}]")
@@ -480,7 +529,10 @@ class Shard:
             raise ShardError(self.path, "shard has no CNM fields (run `cnmprep build-cnm` on it)")
         return out
 
-    def __getitem__(self, i: int) -> dict[str, Any]:
+    def __getitem__(self, i: int | slice) -> dict[str, Any] | list[dict[str, Any]]:
+        """``shard[i]``: :meth:`read` of position ``i``; ``shard[a:b:c]``: the list of those frames."""
+        if isinstance(i, slice):
+            return [self.read(j) for j in range(*i.indices(len(self)))]
         return self.read(i)
 
     def __iter__(self):
@@ -508,9 +560,123 @@ class Shard:
         return f"Shard({str(self.path)!r}, scan={self.scan!r}, frames={len(self)}, cnm={self.has_cnm})"
 
 
-def open_shard(path: str | Path) -> Shard:
-    """Open a shard for reading (see :class:`Shard`). Raises :class:`ShardError` if it is not a complete shard."""
-    return Shard(path)
+def open_shard(path: str | Path, check_values: bool = True) -> Shard:
+    """Open a shard for reading (see :class:`Shard`). Raises :class:`ShardError` if it is not a complete shard,
+    lacks a dataset, has one of the wrong shape or dtype, or (``check_values``) has impossible intrinsics or
+    poses (:func:`shard_value_problems`)."""
+    return Shard(path, check_values=check_values)
+
+
+def _check_attributes(path: Path, a) -> None:
+    """ShardError naming the attribute when a root attribute is missing, of the wrong kind or absurd."""
+    for name in ("scan", "dataset", "source", "height", "width", "color_encoding", "depth_scale", "config",
+                 "cnm_config"):
+        if name not in a:
+            raise ShardError(path, f"attribute {name!r} is missing")
+    problem = scan_name_problem(a["scan"] if isinstance(a["scan"], str) else str(a["scan"]))
+    if problem is not None:
+        raise ShardError(path, f"attribute 'scan': {problem}")
+    for name in ("height", "width"):
+        value = a[name]
+        if not isinstance(value, int | np.integer) or not 0 < int(value) <= 16384:
+            raise ShardError(path, f"attribute {name!r} is {value!r}, expected an int in 1..16384")
+    scale = a["depth_scale"]
+    if not isinstance(scale, float | int | np.floating | np.integer) or not (np.isfinite(scale) and 0 < scale <= 1):
+        raise ShardError(path, f"attribute 'depth_scale' is {scale!r}, expected a finite number in (0, 1] metres")
+    if a["color_encoding"] not in ("jpeg", "raw"):
+        raise ShardError(path, f"attribute 'color_encoding' is {a['color_encoding']!r}, expected 'jpeg' or 'raw'")
+    for name in ("config", "cnm_config"):
+        try:
+            value = json.loads(a[name]) if a[name] else None
+        except (TypeError, ValueError) as exc:
+            raise ShardError(path, f"attribute {name!r} is not valid JSON ({exc})") from None
+        if value is not None and not isinstance(value, dict):
+            raise ShardError(path, f"attribute {name!r} is not a JSON object")
+
+
+def _check_datasets(path: Path, f: h5py.File, h: int, w: int, color_encoding: str, with_cnm: bool) -> None:
+    """ShardError naming the dataset when a required one is missing or has the wrong shape or dtype."""
+    if "frame_id" not in f:
+        raise ShardError(path, "dataset /frame_id is missing")
+    n = f["frame_id"].shape[0] if f["frame_id"].ndim == 1 else -1
+    expect: dict[str, tuple[tuple, str]] = {
+        "frame_id": ((n,), "iu"), "timestamp": ((n,), "f"), "K": ((n, 3, 3), "f"), "cam_to_world": ((n, 4, 4), "f"),
+        "pose_valid": ((n,), "b"), "depth": ((n, h, w), "u"),
+        "color": (((n,), "O") if color_encoding == "jpeg" else ((n, h, w, 3), "u")),
+    }
+    if with_cnm:  # dtypes of the CNM arrays are the storage's business (float16 or quantised)
+        expect |= {"normal": ((n, h, w, 3), ""), "cnm": ((n, h, w, 3), ""), "plane": ((n, h, w), "iu"),
+                   "plane_params": ((n,), "O")}
+    for name, (shape, kinds) in expect.items():
+        if name not in f:
+            raise ShardError(path, f"dataset /{name} is missing")
+        ds = f[name]
+        if not isinstance(ds, h5py.Dataset):
+            raise ShardError(path, f"/{name} is not a dataset")
+        if ds.shape != shape:
+            raise ShardError(path, f"dataset /{name} has shape {ds.shape}, expected {shape}")
+        if kinds and ds.dtype.kind not in kinds:
+            raise ShardError(path, f"dataset /{name} has dtype {ds.dtype}, expected kind {kinds!r}")
+    if "stats" in f:
+        for k in f["stats"]:
+            if f["stats"][k].shape != (n,):
+                raise ShardError(path, f"dataset /stats/{k} has shape {f['stats'][k].shape}, expected ({n},)")
+
+
+def shard_value_problems(shard: Shard, max_translation: float = MAX_TRANSLATION) -> list[str]:
+    """Problems of an open shard's per-frame metadata ([] if none): intrinsics that are not finite, have a
+    focal length <= 0 or a principal point outside the image; poses flagged valid that are not finite, not
+    rigid or farther than ``max_translation`` metres from the origin; ``pose_valid`` disagreeing with the
+    poses; duplicate frame ids."""
+    problems = []
+    K, T, valid, n = shard.K, shard.cam_to_world, shard.pose_valid, len(shard)
+    finite_K = np.all(np.isfinite(K), axis=(1, 2))
+    fx, fy, cx, cy = K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]
+    with np.errstate(invalid="ignore"):
+        good_K = (finite_K & (fx > 0) & (fy > 0) & (cx >= -0.5) & (cx <= shard.width - 0.5) & (cy >= -0.5)
+                  & (cy <= shard.height - 0.5))
+    if not good_K.all():
+        i = int(np.flatnonzero(~good_K)[0])
+        problems.append(f"dataset /K: {int((~good_K).sum())} of {n} frames have impossible intrinsics, e.g. frame "
+                        f"{i}: fx {fx[i]:g}, fy {fy[i]:g}, cx {cx[i]:g}, cy {cy[i]:g} for {shard.width}x{shard.height}")
+    finite_T = np.all(np.isfinite(T), axis=(1, 2))
+    R = np.where(finite_T[:, None, None], T, np.eye(4))[:, :3, :3]
+    with np.errstate(invalid="ignore", over="ignore"):
+        ortho = np.abs(np.einsum("nij,nkj->nik", R, R) - np.eye(3)).max(axis=(1, 2)) if n else np.zeros(0)
+        rigid = finite_T & (ortho < 1e-2) & (np.abs(np.linalg.det(R) - 1) < 1e-2) if n else np.zeros(0, bool)
+        last_row = np.all(np.abs(np.where(finite_T[:, None], T[:, 3], 0) - [0, 0, 0, 1]) < 1e-2, axis=1)
+        near = np.linalg.norm(np.where(finite_T[:, None], T[:, :3, 3], 0), axis=1) <= max_translation
+    good_T = rigid & last_row & near
+    bad = valid.astype(bool) & ~good_T
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        why = ("not finite" if not finite_T[i] else "not rigid" if not (rigid[i] and last_row[i])
+               else f"translation {np.linalg.norm(T[i, :3, 3]):.3g} m above {max_translation:g} m")
+        problems.append(f"dataset /cam_to_world: {int(bad.sum())} poses flagged valid are unusable, e.g. frame {i}: "
+                        f"{why}")
+    if len(np.unique(shard.frame_ids)) != n:
+        problems.append("dataset /frame_id: frame ids are not unique")
+    return problems
+
+
+def manifest_sha256_problem(shard_path: str | Path) -> str | None:
+    """Compare a shard's sha256 with the entry of ``manifest.json`` in its folder; the problem, or None.
+
+    A shard whose folder has no manifest, or whose manifest does not list it, is a problem too: the
+    check was asked for and cannot be made."""
+    shard_path = Path(shard_path)
+    try:
+        manifest = load_manifest(shard_path.parent)
+    except ShardError as exc:
+        return str(exc)
+    entries = [e for e in manifest["shards"].values() if e.get("file") == shard_path.name]
+    if not (shard_path.parent / MANIFEST_NAME).is_file() or not entries:
+        return f"{shard_path}: not listed in a manifest.json beside it, so its checksum cannot be verified"
+    actual = file_sha256(shard_path)
+    if actual != entries[0].get("sha256"):
+        return (f"{shard_path}: sha256 {actual[:12]}... does not match the manifest's "
+                f"{str(entries[0].get('sha256'))[:12]}... (the file changed after it was written)")
+    return None
 
 
 def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
@@ -528,10 +694,10 @@ def verify_shard(path: str | Path, expected_sha256: str | None = None, deep: boo
     normal is unit or zero."""
     path = Path(path)
     try:
-        shard = open_shard(path)
+        shard = open_shard(path, check_values=False)
     except ShardError as exc:
         return [str(exc)]
-    problems: list[str] = []
+    problems: list[str] = [f"{path}: {p}" for p in shard_value_problems(shard)]
     n, h, w = len(shard), shard.height, shard.width
     with h5py.File(path, "r") as f:
         if int(f.attrs.get("num_frames", -1)) != n:
@@ -548,8 +714,6 @@ def verify_shard(path: str | Path, expected_sha256: str | None = None, deep: boo
         for k, v in shard.stats.items():
             if v.shape != (n,):
                 problems.append(f"{path}: /stats/{k} has shape {v.shape}, expected ({n},)")
-        if len(np.unique(shard.frame_ids)) != n:
-            problems.append(f"{path}: frame ids are not unique")
         bad_valid = shard.pose_valid != np.all(np.isfinite(shard.cam_to_world), axis=(1, 2))
         if bad_valid.any():
             problems.append(f"{path}: pose_valid disagrees with the poses at {int(bad_valid.sum())} frames")
@@ -584,10 +748,19 @@ def load_manifest(out_dir: str | Path) -> dict[str, Any]:
         return {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "shards": {}}
     try:
         data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ShardError(path, f"manifest is not valid JSON: {exc}") from exc
-    if "shards" not in data:
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
+        raise ShardError(path, f"manifest is not valid JSON: {str(exc)[:200]}") from None
+    if not isinstance(data, dict) or not isinstance(data.get("shards"), dict):
         raise ShardError(path, "manifest has no 'shards' table")
+    for scan, entry in data["shards"].items():
+        problem = scan_name_problem(scan)
+        if problem is not None:
+            raise ShardError(path, f"entry {scan!r}: {problem}")
+        if not isinstance(entry, dict) or entry.get("file", f"{scan}.h5") != f"{scan}.h5":
+            file = entry.get("file") if isinstance(entry, dict) else entry
+            raise ShardError(path, f"entry {scan!r}: file {file!r} is not the shard {scan}.h5 of this folder")
+    if not isinstance(data.get("failures", {}), dict):
+        raise ShardError(path, "manifest 'failures' is not a table")
     return data
 
 
@@ -646,7 +819,7 @@ def shard_is_done(out_dir: str | Path, scan: str, manifest: dict | None = None, 
     out_dir = Path(out_dir)
     manifest = manifest if manifest is not None else load_manifest(out_dir)
     entry = manifest["shards"].get(scan)
-    path = out_dir / entry.get("file", f"{scan}.h5") if entry is not None else out_dir / f"{scan}.h5"
+    path = path_under(out_dir, f"{check_scan_name(scan, out_dir / MANIFEST_NAME)}.h5")
     if entry is None or not path.is_file():
         return False
     stat = path.stat()

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from cnmprep.names import path_under
 from cnmprep.shards import load_manifest, manifest_entry, shard_is_done, write_manifest
 from pipelines.runner import run_scan_tasks
 
@@ -75,7 +76,7 @@ def run_shard_jobs(fn: Callable[[Any], dict], tasks: Sequence[Any], out_dir: str
     def record_result(record: dict) -> None:
         scan = record["scan"]
         if record["status"] == "ok":
-            entry = manifest_entry(out_dir / f"{scan}.h5", sources.get(scan, ""), settings or {})
+            entry = manifest_entry(path_under(out_dir, f"{scan}.h5"), sources.get(scan, ""), settings or {})
             write_manifest(out_dir, {scan: entry})
         elif record["status"] == "failed":
             write_manifest(out_dir, {}, failures={scan: record.get("error", "")})
@@ -84,6 +85,8 @@ def run_shard_jobs(fn: Callable[[Any], dict], tasks: Sequence[Any], out_dir: str
                 echo(f"error {scan}: {record.get('error')}")
             else:
                 echo(f"{record['status']} {scan}: {record.get('frames', 0)} frames in {record['seconds']:.1f} s")
+            if record.get("warning"):
+                echo(f"warning {scan}: {record['warning']}")
 
     summary.records.extend(run_scan_tasks(fn, todo, workers=workers, scheduler=scheduler, desc=desc,
                                           on_result=record_result))

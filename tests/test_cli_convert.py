@@ -113,7 +113,8 @@ def test_convert_writes_shards_manifest_and_summary(tmp_path, sources):
     assert entry["frames"] == 4 and entry["invalid_poses"] == 1 and entry["source"] == str(paths["a"])
     assert entry["sha256"] == file_sha256(out / "a.h5") and entry["bytes"] == (out / "a.h5").stat().st_size
     assert entry["settings"] == {"size": [16, 12], "every": 1, "color_encoding": "jpeg", "jpeg_quality": 95,
-                                 "depth_resize": "nearest"}
+                                 "depth_resize": "nearest", "allow_missing": False, "max_translation": 1000.0,
+                                 "small_color": "error"}
     with open_shard(out / "a.h5") as shard:
         assert (shard.width, shard.height) == (16, 12)
         np.testing.assert_array_equal(shard.K[0], [[14.5, 0, 7.5], [0, 14.5, 5.5], [0, 0, 1]])
@@ -415,7 +416,8 @@ def test_convert_on_a_local_dask_cluster(tmp_path):
                           cwd=TESTS.parent)
     assert proc.returncode == 1, proc.stdout + proc.stderr
     lines = proc.stdout.splitlines()
-    assert f"error fire_seq-01: {bad / 'frame-000001.pose.txt'}: pose file is missing for frame 1" in lines
+    assert any(line.startswith(f"error fire_seq-01: {bad / 'frame-000001.pose.txt'}: pose file is missing for frame 1")
+               for line in lines), lines
     assert "summary: 2 written, 0 already complete, 1 failed; 6 frames written, 0 with invalid poses" in lines
     assert sorted(p.name for p in out.iterdir()) == ["chess_seq-01.h5", "manifest.json", "scene0001_00.h5"]
     assert run("verify", out).exit_code == 0

@@ -89,7 +89,9 @@ def fake_scans(monkeypatch):
 
 def test_config_checks_and_dict():
     assert ConvertConfig(size=(320, 256)).to_dict() == {"size": [320, 256], "every": 1, "color_encoding": "jpeg",
-                                                       "jpeg_quality": 95, "depth_resize": "nearest"}
+                                                       "jpeg_quality": 95, "depth_resize": "nearest",
+                                                           "allow_missing": False, "max_translation": 1000.0,
+                                                           "small_color": "error"}
     with pytest.raises(InputError, match=r"size: expected None or \(width, height\) of positive ints, got \(0, 4\)"):
         ConvertConfig(size=(0, 4))
     with pytest.raises(InputError, match="every: expected an int >= 1, got 0"):
@@ -270,7 +272,7 @@ def test_frames_of_mismatched_size_name_the_file():
         next(frames)
     bad_color = _frame(1)
     bad_color.color = bad_color.color[:, :50]
-    with pytest.raises(DatasetError, match="frame-000001: colour is 50x48, the scan's first frame 64x48"):
+    with pytest.raises(DatasetError, match="frame-000001: frame 10: colour 50x48 is smaller than depth 64x48"):
         list(prepare_frames(ListReader("/scans/a", [_frame(0), bad_color]), ConvertConfig()))
 
 

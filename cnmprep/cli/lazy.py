@@ -6,9 +6,12 @@ import importlib
 
 import click
 
+from cnmprep.cli.errors import guarded_invoke
+
 
 class LazyGroup(click.Group):
-    """``commands`` maps a command name to ``"module.path:attribute"``."""
+    """``commands`` maps a command name to ``"module.path:attribute"``. Every command runs through
+    :func:`cnmprep.cli.errors.guarded_invoke` (one-line errors, never a raw traceback)."""
 
     def __init__(self, *args, lazy_commands: dict[str, str] | None = None, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -22,3 +25,6 @@ class LazyGroup(click.Group):
             module_name, attr = self.lazy_commands[name].split(":")
             return getattr(importlib.import_module(module_name), attr)
         return super().get_command(ctx, name)
+
+    def invoke(self, ctx: click.Context):
+        return guarded_invoke(super().invoke, ctx)

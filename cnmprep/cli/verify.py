@@ -8,6 +8,7 @@ import click
 
 from cnmprep.cli.options import CONTEXT_SETTINGS
 from cnmprep.errors import ShardError
+from cnmprep.names import path_under
 from cnmprep.shards import MANIFEST_NAME, list_shards, load_manifest, open_shard, verify_shard
 
 
@@ -31,7 +32,7 @@ def verify_folder(out_dir: Path, deep: bool = True) -> tuple[list[str], list[str
     passed = 0
     listed = set()
     for scan, entry in sorted(manifest["shards"].items()):
-        path = out_dir / entry.get("file", f"{scan}.h5")
+        path = path_under(out_dir, f"{scan}.h5")  # load_manifest refused any other file name
         listed.add(path.name)
         if not path.is_file():
             problems.append(f"{path}: listed in the manifest but missing")

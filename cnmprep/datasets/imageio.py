@@ -5,6 +5,9 @@ Every reader function raises :class:`~cnmprep.errors.DatasetError` naming the fi
 
 from __future__ import annotations
 
+import os
+import sys
+import tempfile
 from pathlib import Path
 
 import cv2
@@ -15,10 +18,69 @@ from cnmprep.geometry.camera import invalid_pose, pose_is_valid
 from cnmprep.resize import resample_color_to_depth as resample_into_camera
 
 
+MAX_IMAGE_PIXELS = 50_000_000
+"""Largest image (width x height) any reader decodes; checked from the file's header before decoding."""
+MAX_IMAGE_SIDE = 16384
+"""Largest width or height any reader decodes (pixels)."""
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_LIBJPEG_WARNINGS = ("Corrupt JPEG", "Premature end of JPEG", "JPEG datastream", "Invalid JPEG", "Bogus ",
+                     "Unsupported JPEG", "Warning:")
+
+
+def check_image_dimensions(width: int, height: int, source: str | Path, what: str = "image") -> None:
+    """DatasetError naming ``source`` when a (width, height) image is empty or above the decoding limits
+    (:data:`MAX_IMAGE_SIDE`, :data:`MAX_IMAGE_PIXELS`), before any memory is allocated for it."""
+    if width <= 0 or height <= 0:
+        raise DatasetError(source, f"{what} header gives an empty size {width}x{height}")
+    if width > MAX_IMAGE_SIDE or height > MAX_IMAGE_SIDE or width * height > MAX_IMAGE_PIXELS:
+        raise DatasetError(source, f"{what} is {width}x{height} pixels, above the limit ({MAX_IMAGE_SIDE} per side, "
+                                   f"{MAX_IMAGE_PIXELS} in all): refusing to decode it")
+
+
+def encoded_image_size(data: bytes | np.ndarray) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR or a JPEG's frame header, without decoding; None if neither."""
+    head = bytes(data[:32])
+    if head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR" and len(head) >= 24:
+        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    if head[:2] == b"\xff\xd8":
+        from cnmprep.shards import jpeg_size  # the one JPEG header parser
+
+        return jpeg_size(data)
+    return None
+
+
+def _imdecode_checked(buf: np.ndarray, flags: int, source: str | Path, what: str) -> np.ndarray | None:
+    """``cv2.imdecode`` after a header size check; libjpeg's warnings (printed on stderr, e.g. "Corrupt JPEG
+    data: premature end of data segment", which still yields an image) become a DatasetError naming
+    ``source``. Captures file descriptor 2 around the call (a process-wide redirection of a few microseconds)."""
+    size = encoded_image_size(buf)
+    if size is not None:
+        check_image_dimensions(size[0], size[1], source, what)
+    if bytes(buf[:2]) != b"\xff\xd8":
+        return cv2.imdecode(buf, flags)
+    sys.stderr.flush()
+    with tempfile.TemporaryFile() as capture:
+        saved = os.dup(2)
+        try:
+            os.dup2(capture.fileno(), 2)
+            img = cv2.imdecode(buf, flags)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        capture.seek(0)
+        text = capture.read().decode("utf-8", errors="replace").strip()
+    if text:
+        if any(w in text for w in _LIBJPEG_WARNINGS):
+            raise DatasetError(source, f"{what} is a corrupt JPEG (libjpeg: {text.splitlines()[0]})")
+        sys.stderr.write(text + "\n")
+    return img
+
+
 def decode_color_bytes(data: bytes | np.ndarray, source: str | Path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB from encoded JPEG/PNG bytes; DatasetError naming ``source`` if they do not decode."""
+    """(H, W, 3) uint8 RGB from encoded JPEG/PNG bytes; DatasetError naming ``source`` if they do not decode,
+    decode with a libjpeg warning, or are larger than the decoding limits."""
     buf = np.frombuffer(data, dtype=np.uint8)
-    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+    img = _imdecode_checked(buf, cv2.IMREAD_COLOR, source, "colour image") if buf.size else None
     if img is None:
         raise DatasetError(source, "colour image does not decode (corrupt or not a JPEG/PNG)")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -42,7 +104,7 @@ def read_u16_png(path: str | Path) -> np.ndarray:
     """(H, W) uint16 raw values of a single-channel 16-bit PNG (a depth image)."""
     path = Path(path)
     buf = np.frombuffer(_read_bytes(path, "depth image"), dtype=np.uint8)
-    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
+    img = _imdecode_checked(buf, cv2.IMREAD_UNCHANGED, path, "depth image") if buf.size else None
     if img is None:
         raise DatasetError(path, "depth image does not decode (corrupt or not a PNG)")
     if img.dtype != np.uint16 or img.ndim != 2:
@@ -166,6 +228,20 @@ def pose_or_invalid(matrix: np.ndarray, source: str | Path, allow_3x4: bool = Fa
     if not pose_is_valid(matrix):
         return invalid_pose()
     return matrix
+
+
+def fill_missing(color: np.ndarray | None, depth: np.ndarray | None,
+                 guard: FrameSizeGuard) -> tuple[np.ndarray, np.ndarray]:
+    """Stand-ins for the images of a flagged frame whose file is missing (``allow_missing``): black colour
+    and all-invalid depth at the scan's sizes (those of its first frame, else of the other image)."""
+    if color is None:
+        shape = guard.color_shape or ((*depth.shape, 3) if depth is not None else None)
+        if shape is None:
+            raise DatasetError(None, "a frame has neither a colour nor a depth image")
+        color = np.zeros(shape, np.uint8)
+    if depth is None:
+        depth = np.zeros(guard.depth_shape or color.shape[:2], np.float32)
+    return color, depth
 
 
 class FrameSizeGuard:

@@ -28,18 +28,20 @@ from typing import BinaryIO
 
 import numpy as np
 
-from cnmprep.datasets.base import Frame, ScanReader
+from cnmprep.datasets.base import Frame, ScanReader, collect_frame_files
 from cnmprep.datasets.imageio import (
     FrameSizeGuard,
+    check_image_dimensions,
     decode_color_bytes,
     depth_from_mm,
+    fill_missing,
     pose_or_invalid,
     read_color,
     read_matrix_txt,
     read_u16_png,
 )
 from cnmprep.errors import DatasetError, InputError, check_array
-from cnmprep.geometry.camera import pose_is_valid
+from cnmprep.geometry.camera import invalid_pose, pose_is_valid
 
 SENS_VERSION = 4
 COLOR_COMPRESSION = {-1: "unknown", 0: "raw", 1: "png", 2: "jpeg"}
@@ -100,6 +102,8 @@ def read_sens_header(fh: BinaryIO, path: str | Path) -> SensHeader:
         raise DatasetError(path, f"corrupt .sens header: compression codes colour {color_comp}, depth {depth_comp}")
     if min(cw, ch, dw, dh) == 0 or not np.isfinite(shift) or shift <= 0:
         raise DatasetError(path, f"corrupt .sens header: colour {cw}x{ch}, depth {dw}x{dh}, depth shift {shift}")
+    check_image_dimensions(cw, ch, path, "the header's colour image")
+    check_image_dimensions(dw, dh, path, "the header's depth image")
     return SensHeader(version=version, sensor_name=name, intrinsic_color=mats[0], extrinsic_color=mats[1],
                       intrinsic_depth=mats[2], extrinsic_depth=mats[3], color_compression=color_comp,
                       depth_compression=depth_comp, color_width=cw, color_height=ch, depth_width=dw,
@@ -107,15 +111,20 @@ def read_sens_header(fh: BinaryIO, path: str | Path) -> SensHeader:
 
 
 def _decode_sens_depth(data: bytes, header: SensHeader, path: Path, index: int) -> np.ndarray:
+    expected = header.depth_width * header.depth_height * 2
     if header.depth_compression == 1:
+        # streamed with a cap: a stream that inflates past the frame's size (a zlib bomb) stops there
+        inflater = zlib.decompressobj()
         try:
-            data = zlib.decompress(data)
+            data = inflater.decompress(data, expected + 1)
         except zlib.error as exc:
             raise DatasetError(path, f"frame {index}: corrupt zlib depth stream ({exc})") from None
+        if len(data) > expected or inflater.unconsumed_tail:
+            raise DatasetError(path, f"frame {index}: depth stream inflates to more than the {expected} bytes of a "
+                                     f"{header.depth_width}x{header.depth_height} uint16 image")
     elif header.depth_compression != 0:
         name = DEPTH_COMPRESSION[header.depth_compression]
         raise DatasetError(path, f"depth compression {name!r} is not supported (expected zlib_ushort or raw_ushort)")
-    expected = header.depth_width * header.depth_height * 2
     if len(data) != expected:
         raise DatasetError(path, f"frame {index}: depth has {len(data)} bytes, expected {expected} "
                            f"({header.depth_width}x{header.depth_height} uint16)")
@@ -135,6 +144,13 @@ def _decode_sens_color(data: bytes, header: SensHeader, path: Path, index: int) 
         raise DatasetError(path, f"frame {index}: colour is {color.shape[1]}x{color.shape[0]}, header says "
                            f"{header.color_width}x{header.color_height}")
     return color
+
+
+def _max_record_bytes(header: SensHeader) -> int:
+    """Largest colour or depth record a frame of this header may have: its raw size plus slack (compressed
+    data can exceed raw by a little), at least 1 MiB."""
+    raw = max(header.color_width * header.color_height * 3, header.depth_width * header.depth_height * 2)
+    return max(1 << 20, 2 * raw + 4096)
 
 
 def _color_to_depth(extrinsic_color: np.ndarray, extrinsic_depth: np.ndarray) -> np.ndarray:
@@ -170,6 +186,11 @@ def iter_sens(path: str | Path, every: int = 1) -> Iterator[tuple[SensHeader, Fr
             pose_raw = np.array(values[:16], dtype=np.float32).astype(np.float64).reshape(4, 4)
             ts_color, ts_depth, color_bytes, depth_bytes = values[16:]
             remaining = file_size - fh.tell()
+            limit = _max_record_bytes(header)
+            if color_bytes > limit or depth_bytes > limit:
+                raise DatasetError(path, f"frame {index}: image records of {color_bytes} and {depth_bytes} bytes, "
+                                         f"above the {limit} bytes a {header.color_width}x{header.color_height} frame "
+                                         "can need (corrupt frame header)")
             if color_bytes + depth_bytes > remaining:
                 raise DatasetError(path, f"truncated .sens file: frame {index} needs {color_bytes + depth_bytes} "
                                    f"image bytes, only {remaining} left")
@@ -263,7 +284,7 @@ class ScanNetReader(ScanReader):
     def __init__(self, path: str | Path) -> None:
         super().__init__(path)
         self.sens_path = _sens_in_folder(self.path) if self.path.is_dir() else self.path
-        self._export_ids: list[int] | None = None
+        self._export_files: dict[int, dict[str, Path]] | None = None
         self._num_frames: int | None = None
 
     @classmethod
@@ -299,7 +320,7 @@ class ScanNetReader(ScanReader):
                 except FileNotFoundError:
                     raise DatasetError(self.sens_path, ".sens file is missing") from None
             else:
-                self._num_frames = len(self._export_frame_ids())
+                self._num_frames = len(self._export_frame_files())
         return self._num_frames
 
     def frames(self, every: int = 1) -> Iterator[Frame]:
@@ -318,15 +339,18 @@ class ScanNetReader(ScanReader):
         yield from self._export_frames(every)
 
     # ------------------------------------------------------------------------------------------ export
-    def _export_frame_ids(self) -> list[int]:
-        if self._export_ids is None:
-            ids = [_numeric_stem(p) for p in (self.path / "color").glob("*.jpg")]
-            self._export_ids = sorted(i for i in ids if i is not None)
-        return self._export_ids
+    def _export_frame_files(self) -> dict[int, dict[str, Path]]:
+        if self._export_files is None:
+            kinds = {}
+            for kind, sub, suffix in (("color", "color", ".jpg"), ("depth", "depth", ".png"), ("pose", "pose", ".txt")):
+                folder = self.path / sub
+                kinds[kind] = [(n, p) for p in folder.glob(f"*{suffix}") if (n := _numeric_stem(p)) is not None]
+            self._export_files = collect_frame_files(kinds)
+        return self._export_files
 
     def _export_frames(self, every: int) -> Iterator[Frame]:
-        ids = self._export_frame_ids()
-        if not ids:
+        files = self._export_frame_files()
+        if not any("color" in found for found in files.values()):
             raise DatasetError(self.path / "color", "empty sequence: no color/N.jpg frames")
         intrinsic = self.path / "intrinsic"
         K_color = read_matrix_txt(intrinsic / "intrinsic_color.txt", 4, 4)[:3, :3]
@@ -336,17 +360,18 @@ class ScanNetReader(ScanReader):
         if ext_c.is_file() and ext_d.is_file():
             color_to_depth = _color_to_depth(read_matrix_txt(ext_c, 4, 4), read_matrix_txt(ext_d, 4, 4))
         guard = FrameSizeGuard()
-        for position, frame_id in enumerate(ids):
+        for position, (frame_id, found) in enumerate(files.items()):
             if position % every:
                 continue
-            color_path = self.path / "color" / f"{frame_id}.jpg"
-            depth_path = self.path / "depth" / f"{frame_id}.png"
-            pose_path = self.path / "pose" / f"{frame_id}.txt"
-            if not pose_path.is_file():
-                raise DatasetError(pose_path, f"pose file is missing for frame {frame_id}")
-            pose = pose_or_invalid(read_matrix_txt(pose_path), pose_path)
-            color = read_color(color_path)
-            depth = depth_from_mm(read_u16_png(depth_path))
+            color_path = found.get("color", self.path / "color" / f"{frame_id}.jpg")
+            depth_path = found.get("depth", self.path / "depth" / f"{frame_id}.png")
+            pose_path = found.get("pose", self.path / "pose" / f"{frame_id}.txt")
+            flags: list[str] = []
+            raw_pose = self.load_or_flag(read_matrix_txt, pose_path, frame_id, "pose file", flags)
+            pose = invalid_pose() if raw_pose is None else pose_or_invalid(raw_pose, pose_path)
+            color = self.load_or_flag(read_color, color_path, frame_id, "colour image", flags)
+            raw_depth = self.load_or_flag(read_u16_png, depth_path, frame_id, "depth image", flags)
+            color, depth = fill_missing(color, None if raw_depth is None else depth_from_mm(raw_depth), guard)
             guard.check(color, depth, color_path, depth_path)
             yield Frame(frame_id=frame_id, color=color, depth=depth, K_color=K_color.copy(), K_depth=K_depth.copy(),
-                        cam_to_world=pose, source=str(color_path), color_to_depth=color_to_depth)
+                        cam_to_world=pose, source=str(color_path), color_to_depth=color_to_depth, flags=flags)

@@ -13,33 +13,37 @@ import re
 from collections.abc import Iterator
 from pathlib import Path
 
-from cnmprep.datasets.base import Frame, ScanReader
+from cnmprep.datasets.base import Frame, ScanReader, collect_frame_files
 from cnmprep.datasets.imageio import (
     FrameSizeGuard,
     depth_from_mm,
+    fill_missing,
     pose_or_invalid,
     read_color,
     read_matrix_txt,
     read_u16_png,
 )
 from cnmprep.errors import DatasetError, InputError
-from cnmprep.geometry.camera import intrinsics_matrix, scale_intrinsics
+from cnmprep.geometry.camera import intrinsics_matrix, invalid_pose, scale_intrinsics
 
 DEFAULT_K = intrinsics_matrix(585.0, 585.0, 320.0, 240.0)
 DEFAULT_SIZE = (640, 480)
 INVALID_DEPTH = (0, 65535)
 _SEQ_RE = re.compile(r"seq-(\d+)")
 _FRAME_RE = re.compile(r"frame-(\d+)\.color\.png")
+_FILE_RE = re.compile(r"frame-(\d+)\.(color\.png|depth\.png|pose\.txt)")
+_KINDS = {"color.png": "color", "depth.png": "depth", "pose.txt": "pose"}
 _SPLIT_RE = re.compile(r"sequence(\d+)")
 
 
-def _frame_ids(folder: Path) -> list[int]:
-    ids = []
-    for path in folder.glob("frame-*.color.png"):
-        m = _FRAME_RE.fullmatch(path.name)
+def _frame_files(folder: Path) -> dict[int, dict[str, Path]]:
+    """``frame id -> {"color", "depth", "pose": path}`` of every frame any of its three files names."""
+    kinds: dict[str, list[tuple[int, Path]]] = {"color": [], "depth": [], "pose": []}
+    for entry in os.scandir(folder):
+        m = _FILE_RE.fullmatch(entry.name)
         if m:
-            ids.append(int(m.group(1)))
-    return sorted(ids)
+            kinds[_KINDS[m.group(2)]].append((int(m.group(1)), folder / entry.name))
+    return collect_frame_files(kinds)
 
 
 def _has_frames(folder: Path) -> bool:
@@ -83,7 +87,7 @@ class SevenScenesReader(ScanReader):
 
     def __init__(self, path: str | Path) -> None:
         super().__init__(path)
-        self._ids: list[int] | None = None
+        self._files: dict[int, dict[str, Path]] | None = None
 
     @classmethod
     def detect(cls, path: Path) -> bool:
@@ -103,36 +107,38 @@ class SevenScenesReader(ScanReader):
     def name(self) -> str:
         return f"{self.path.parent.name}_{self.path.name}"
 
-    def _frame_ids(self) -> list[int]:
-        if self._ids is None:
-            self._ids = _frame_ids(self.path)
-        return self._ids
+    def _frame_files(self) -> dict[int, dict[str, Path]]:
+        if self._files is None:
+            self._files = _frame_files(self.path)
+        return self._files
 
     def __len__(self) -> int:
-        return len(self._frame_ids())
+        return len(self._frame_files())
 
     def frames(self, every: int = 1) -> Iterator[Frame]:
         if every < 1:
             raise InputError(f"every must be >= 1, got {every}")
-        ids = self._frame_ids()
-        if not ids:
+        files = self._frame_files()
+        if not any("color" in found for found in files.values()):
             raise DatasetError(self.path, "empty sequence: no frame-XXXXXX.color.png files")
         guard = FrameSizeGuard()
         K = None
-        for position, frame_id in enumerate(ids):
+        for position, (frame_id, found) in enumerate(files.items()):
             if position % every:
                 continue
             stem = self.path / f"frame-{frame_id:06d}"
-            color_path = Path(f"{stem}.color.png")
-            depth_path = Path(f"{stem}.depth.png")
-            pose_path = Path(f"{stem}.pose.txt")
-            if not pose_path.is_file():
-                raise DatasetError(pose_path, f"pose file is missing for frame {frame_id}")
-            pose = pose_or_invalid(read_matrix_txt(pose_path), pose_path)
-            color = read_color(color_path)
-            depth = depth_from_mm(read_u16_png(depth_path), INVALID_DEPTH)
+            color_path = found.get("color", Path(f"{stem}.color.png"))
+            depth_path = found.get("depth", Path(f"{stem}.depth.png"))
+            pose_path = found.get("pose", Path(f"{stem}.pose.txt"))
+            flags: list[str] = []
+            raw_pose = self.load_or_flag(read_matrix_txt, pose_path, frame_id, "pose file", flags)
+            pose = pose_or_invalid(raw_pose, pose_path) if raw_pose is not None else invalid_pose()
+            color = self.load_or_flag(read_color, color_path, frame_id, "colour image", flags)
+            raw_depth = self.load_or_flag(read_u16_png, depth_path, frame_id, "depth image", flags)
+            depth = None if raw_depth is None else depth_from_mm(raw_depth, INVALID_DEPTH)
+            color, depth = fill_missing(color, depth, guard)
             guard.check(color, depth, color_path, depth_path)
             if K is None:
                 K = scale_intrinsics(DEFAULT_K, DEFAULT_SIZE, (depth.shape[1], depth.shape[0]))
             yield Frame(frame_id=frame_id, color=color, depth=depth, K_color=K.copy(), K_depth=K.copy(),
-                        cam_to_world=pose, source=str(color_path))
+                        cam_to_world=pose, source=str(color_path), flags=flags)

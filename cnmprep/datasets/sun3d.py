@@ -14,7 +14,7 @@ import re
 from collections.abc import Iterator
 from pathlib import Path
 
-from cnmprep.datasets.base import Frame, ScanReader
+from cnmprep.datasets.base import Frame, ScanReader, collect_frame_files
 from cnmprep.datasets.imageio import (
     FrameSizeGuard,
     pose_or_invalid,
@@ -83,6 +83,7 @@ class Sun3dReader(ScanReader):
         depths = _indexed(self.path / "depth", "png")
         if not images:
             raise DatasetError(self.path / "image", "empty sequence: no image/%07d-%012d.jpg files")
+        collect_frame_files({"image": [(index, p) for _, index, p in images]})  # refuses duplicate frame ids
         if not depths:
             raise DatasetError(self.path / "depth", "empty sequence: no depth/%07d-%012d.png files")
         K = read_matrix_txt(self.path / "intrinsics.txt", 3, 3)
