@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from cnmprep.cli.options import MAX_SIZE_PIXELS, MAX_SIZE_SIDE
 from cnmprep.datasets.base import Frame, FrameChecks, FrameValidator, ScanReader
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import scale_intrinsics
@@ -25,10 +26,6 @@ from cnmprep.resize import DEPTH_METHODS, resample_color_to_depth, resize_color,
 from cnmprep.shards import ShardWriter, remove_stale_temporaries
 
 COLOR_ENCODINGS = ("jpeg", "raw")
-MAX_SIZE_SIDE = 8192
-"""Largest ``size`` width or height accepted (pixels)."""
-MAX_SIZE_PIXELS = 8192 * 8192 // 2
-"""Largest ``size`` width x height accepted (33.5 M pixels: 0.5 GB of colour, depth and normals per frame)."""
 DATASET_CHOICES = ("auto", "scannet", "7scenes", "sun3d")
 
 

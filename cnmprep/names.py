@@ -79,13 +79,10 @@ def path_under(root: str | Path, *parts: str) -> Path:
 
 
 def relative_link(target: str) -> str:
-    """``target`` if it is a relative link the QA report may write (a path of plain names below the page's
-    folder, or ``../index.html``); InputError otherwise. Never a URL with a scheme, an absolute path or a
-    fragment of markup."""
-    parts = target.split("/")
-    ok = (target == "../index.html"
-          or (bool(parts) and all(is_scan_name(p) or re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]*", p or "")
-                                  and p not in (".", "..") for p in parts)))
-    if not ok or ":" in target:
+    """``target`` if it is a link the QA report may write: ``../index.html``, or a relative path of names of
+    the scan-name character set (``scan/index.html``, ``frame_000150.png``); InputError otherwise. Never a URL
+    with a scheme (``javascript:``), an absolute path, ``..`` or a fragment of markup."""
+    parts = str(target).split("/")
+    if target != "../index.html" and not all(_SCAN_NAME_RE.fullmatch(p) for p in parts):
         raise InputError(f"refusing to write the link {target!r}: not a relative path the report built")
     return target

@@ -793,6 +793,7 @@ def write_manifest(out_dir: str | Path, entries: dict[str, dict], failures: dict
     ``failures`` (scan -> error line) of the latest run are recorded too; a later success clears them.
     """
     out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
     data = load_manifest(out_dir)
     data["shards"].update(entries)
     fails = data.get("failures", {})

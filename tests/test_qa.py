@@ -201,7 +201,7 @@ def test_report_of_a_synthetic_scan_resumes_and_writes_ply(tmp_path):
     page = (out / "room" / "index.html").read_text()
     assert page.index("frame 20") < page.index('id="f0"')  # the flagged frame is listed first
     index = (out / "index.html").read_text()
-    assert 'loading="lazy"' in index and "room/index.html" in index and "http" not in index
+    assert 'loading="lazy"' in index and "room/index.html" in index and "http:" not in index and "https:" not in index
     stamp = (out / "room" / "stats.json").stat().st_mtime_ns
     res = runner.invoke(command, args)
     assert res.exit_code == 0 and "room: skipped" in res.output

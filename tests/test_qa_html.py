@@ -36,6 +36,15 @@ def body_data(dom: str) -> dict[str, str]:
     return dict(re.findall(r'data-([a-z-]+)="([^"]*)"', body.group(1)))
 
 
+def allow_script(page_html: str, js: str) -> str:
+    """``page_html`` with one more allowed script (its hash added to the page's Content-Security-Policy)."""
+    import base64
+    import hashlib
+
+    digest = "sha256-" + base64.b64encode(hashlib.sha256(js.encode()).digest()).decode()
+    return page_html.replace("script-src '", f"script-src '{digest}' '", 1)
+
+
 def console_messages(stderr: str) -> list[str]:
     return [line for line in stderr.splitlines() if ":CONSOLE" in line]
 
@@ -81,15 +90,16 @@ def test_index_and_scan_pages_render(report_dir, tmp_path):
 
 def test_summary_table_sorts_on_click(report_dir, tmp_path):
     # A copy of the index with a probe that clicks the "frames" header twice and records the row order.
-    probe = """<script>
+    js = """
       var th = document.querySelectorAll('table.sortable th')[2];
       function order() { return Array.prototype.map.call(document.querySelectorAll('tbody tr'),
                                   function (r) { return r.cells[0].textContent; }).join(','); }
       th.click(); document.body.dataset.ascending = order();
       th.click(); document.body.dataset.descending = order();
-    </script></body>"""
+    """
     page = report_dir / "sort_probe.html"
-    page.write_text((report_dir / "index.html").read_text().replace("</body>", probe))
+    page.write_text(allow_script((report_dir / "index.html").read_text(), js)
+                    .replace("</body>", f"<script>{js}</script></body>"))
     res = chromium(page.as_uri(), tmp_path, "--dump-dom")
     data = body_data(res.stdout)
     assert data["ascending"] == "room_b,room_a" and data["descending"] == "room_a,room_b"
@@ -100,7 +110,8 @@ def test_console_errors_and_broken_images_are_detected(tmp_path):
     page = tmp_path / "bad.html"
     from cnmprep.qa.html import _page
 
-    page.write_text(_page("bad", '<img src="missing.png" alt="x"><script>undefinedFunction();</script>'))
+    js = "undefinedFunction();"
+    page.write_text(allow_script(_page("bad", f'<img src="missing.png" alt="x"><script>{js}</script>'), js))
     res = chromium(page.as_uri(), tmp_path, "--dump-dom")
     assert body_data(res.stdout)["images-broken"] == "1"
     assert any("undefinedFunction" in m for m in console_messages(res.stderr))

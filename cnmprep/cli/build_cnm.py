@@ -8,10 +8,18 @@ import click
 import h5py
 
 from cnmprep.cli.convert import default_workers, report_run, settings_conflicts
-from cnmprep.cli.options import CONTEXT_SETTINGS, output_dir, overwrite, pipeline_options, source_options
+from cnmprep.cli.options import (
+    CONTEXT_SETTINGS,
+    check_options,
+    output_dir,
+    overwrite,
+    pipeline_options,
+    source_options,
+)
 from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
 from cnmprep.convert import ConvertConfig, plan_sources
 from cnmprep.errors import CnmprepError
+from cnmprep.locking import OutputLock
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
 from cnmprep.shards import FORMAT_NAME, MANIFEST_NAME, list_shards, open_shard, write_manifest
 from pipelines.driver import RunSummary, run_shard_jobs
@@ -95,10 +103,11 @@ def plan_cnm_tasks(inputs: list[str], out_dir: Path, config: CnmConfig, convert_
 @click.option("--cnm-mode", type=click.Choice(["mean", "fit"]), default="fit", show_default=True,
               help="Planar pixels get the plane's mean local normal or its fitted normal.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Frame i's planes use seed + frame id.")
+@check_options
 @overwrite
 @pipeline_options
-def command(inputs, output, dataset, size, every, split_file, planes, normal_window, cnm_mode, seed, overwrite,
-            workers, scheduler) -> None:
+def command(inputs, output, dataset, size, every, split_file, planes, normal_window, cnm_mode, seed, allow_missing,
+            max_translation, small_color, overwrite, workers, scheduler) -> None:
     """Add local normals, plane ids and the Combined Normal Map to every frame: OUTPUT/<scan>.h5.
 
     Each INPUT is a shard (.h5), a folder of shards, or a raw scan / dataset root (converted on the way
@@ -114,7 +123,8 @@ def command(inputs, output, dataset, size, every, split_file, planes, normal_win
         raise
     try:
         config = CnmConfig(normal_window=window, planes=planes, cnm_mode=cnm_mode, seed=seed)
-        convert_config = ConvertConfig(size=size, every=every)
+        convert_config = ConvertConfig(size=size, every=every, allow_missing=allow_missing,
+                                       max_translation=max_translation, small_color=small_color)
         tasks, plan_failures = plan_cnm_tasks(list(inputs), out_dir, config, convert_config, dataset, split_file)
     except CnmprepError as exc:
         raise click.ClickException(str(exc).splitlines()[0]) from exc
@@ -122,6 +132,7 @@ def command(inputs, output, dataset, size, every, split_file, planes, normal_win
         raise click.UsageError("--size and --every apply to raw scans; shard inputs keep their frames")
     for src, error in plan_failures.items():
         click.echo(f"error {src}: {error}")
+    click.get_current_context().with_resource(OutputLock(out_dir, "cnmprep build-cnm"))  # released on exit
     settings_of = {t.scan: {"cnm": config.to_dict(),
                             "convert": None if t.convert_config is None else t.convert_config.to_dict()}
                    for t in tasks}

@@ -8,9 +8,17 @@ from pathlib import Path
 import click
 import cv2
 
-from cnmprep.cli.options import CONTEXT_SETTINGS, output_dir, overwrite, pipeline_options, source_options
+from cnmprep.cli.options import (
+    CONTEXT_SETTINGS,
+    check_options,
+    output_dir,
+    overwrite,
+    pipeline_options,
+    source_options,
+)
 from cnmprep.convert import ConvertConfig, convert_scan, plan_sources
 from cnmprep.errors import CnmprepError
+from cnmprep.locking import OutputLock
 from cnmprep.shards import load_manifest, shard_is_done, write_manifest
 from pipelines.driver import RunSummary, run_shard_jobs
 
@@ -58,26 +66,30 @@ def settings_conflicts(tasks, out_dir: Path, settings: dict) -> dict[str, str]:
               help="JPEG quality of the stored colour.")
 @click.option("--depth-resize", type=click.Choice(["nearest", "edge_aware"]), default="nearest",
               show_default=True, help="Depth resampling when --size differs from the depth camera's size.")
+@check_options
 @overwrite
 @pipeline_options
 def command(sources, output, dataset, size, every, split_file, color_encoding, jpeg_quality, depth_resize,
-            overwrite, workers, scheduler) -> None:
+            allow_missing, max_translation, small_color, overwrite, workers, scheduler) -> None:
     """Convert raw scans into HDF5 shards OUTPUT/<scan>.h5 and OUTPUT/manifest.json.
 
     Each SOURCE is a dataset root (every scan under it, restricted by --split), one scan or sequence
     folder, or one ScanNet .sens file. A re-run into the same OUTPUT keeps shards that are complete and
     verified and redoes the rest. A scan that fails is reported and the others are still converted;
-    the exit status is then 1.
+    the exit status is then 1. Every frame is checked (intrinsics, poses, sizes, ids; see
+    docs/reliability.md); one writer at a time holds OUTPUT (OUTPUT/.cnmprep.lock).
     """
     out_dir = Path(output)
     # the readers report undecodable images themselves, in one line naming the file
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     try:
         config = ConvertConfig(size=size, every=every, color_encoding=color_encoding, jpeg_quality=jpeg_quality,
-                               depth_resize=depth_resize)
+                               depth_resize=depth_resize, allow_missing=allow_missing, max_translation=max_translation,
+                               small_color=small_color)
         tasks, plan_failures = plan_sources(list(sources), dataset, split_file, out_dir, config)
     except CnmprepError as exc:
         raise click.ClickException(str(exc).splitlines()[0]) from exc
+    click.get_current_context().with_resource(OutputLock(out_dir, "cnmprep convert"))  # released on exit
     for src, error in plan_failures.items():
         click.echo(f"error {src}: {error}")
     settings = config.to_dict()

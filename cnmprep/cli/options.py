@@ -13,14 +13,25 @@ builds a command's help option once, from the first context it sees, so a comman
 tests do) would otherwise keep ``--help`` without ``-h`` for every later use in the process."""
 
 
+MAX_SIZE_SIDE = 8192
+"""Largest width or height ``--size`` accepts (pixels)."""
+MAX_SIZE_PIXELS = 8192 * 8192 // 2
+"""Largest width x height ``--size`` accepts (pixels)."""
+
+
 def parse_size(value: str) -> tuple[int, int] | None:
-    """``"WxH"`` -> (W, H); ``"native"`` -> None. Raises click.BadParameter otherwise."""
+    """``"WxH"`` -> (W, H); ``"native"`` -> None. Raises click.BadParameter otherwise, and for sizes above
+    :data:`MAX_SIZE_SIDE` per side or :data:`MAX_SIZE_PIXELS` in all (checked before anything is allocated)."""
     if value == "native":
         return None
-    m = re.fullmatch(r"(\d+)x(\d+)", value)
+    m = re.fullmatch(r"(\d{1,9})x(\d{1,9})", value)
     if not m or int(m.group(1)) <= 0 or int(m.group(2)) <= 0:
         raise click.BadParameter(f"expected WxH (e.g. 320x256) or 'native', got {value!r}")
-    return int(m.group(1)), int(m.group(2))
+    w, h = int(m.group(1)), int(m.group(2))
+    if max(w, h) > MAX_SIZE_SIDE or w * h > MAX_SIZE_PIXELS:
+        raise click.BadParameter(f"{w}x{h} is above the limit of {MAX_SIZE_SIDE} pixels per side and "
+                                 f"{MAX_SIZE_PIXELS} pixels in all")
+    return w, h
 
 
 def _size_callback(ctx, param, value):
@@ -42,6 +53,22 @@ workers = click.option("--workers", type=click.IntRange(min=1), default=None,
                        help="Local worker processes (default: one per core); 1 runs in-process.")
 scheduler = click.option("--scheduler", default=None, metavar="ADDRESS",
                          help="Use an existing dask cluster, e.g. tcp://host:8786, instead of a local one.")
+
+
+allow_missing = click.option("--allow-missing", is_flag=True,
+                             help="Keep a frame that lacks its colour, depth or pose file, flagged with an invalid "
+                                  "pose (black colour, no depth), instead of failing the scan.")
+max_translation = click.option("--max-translation", type=click.FloatRange(min=0, min_open=True), default=1000.0,
+                               show_default=True, metavar="METRES",
+                               help="Flag a pose farther than this from the world origin as invalid.")
+small_color = click.option("--small-color", type=click.Choice(["error", "resample"]), default="error",
+                           show_default=True,
+                           help="Colour smaller than depth: refuse the scan, or upsample it into the depth camera.")
+
+
+def check_options(f):
+    """--allow-missing, --max-translation, --small-color: what the frame checks accept."""
+    return allow_missing(max_translation(small_color(f)))
 
 
 def pipeline_options(f):

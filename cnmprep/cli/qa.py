@@ -6,6 +6,7 @@ import click
 
 from cnmprep.cli.options import CONTEXT_SETTINGS, every, overwrite
 from cnmprep.errors import CnmprepError
+from cnmprep.locking import OutputLock
 from cnmprep.qa.report import QaConfig, build_report
 
 
@@ -48,6 +49,7 @@ def command(sources: tuple[str, ...], output: str, every: int, max_frames: int |
             click.echo(f"  {row['scan']}: {row['status']}, {row['sampled']} frames, {row['flagged']} flagged, "
                        f"{row['invalid_poses']} invalid poses")
 
+    click.get_current_context().with_resource(OutputLock(output, "cnmprep qa"))  # released on exit
     try:
         report = build_report(sources, output, config, overwrite=overwrite, on_scan=show)
     except CnmprepError as exc:

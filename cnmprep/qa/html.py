@@ -6,9 +6,13 @@ Every page's script records image loading on ``<body>``: ``data-images-total``, 
 
 from __future__ import annotations
 
+import base64
+import hashlib
 import html
 import math
 from typing import Any
+
+from cnmprep.names import relative_link
 
 STYLE = """
 body { font-family: sans-serif; margin: 1.2em; color: #222; }
@@ -62,9 +66,23 @@ SCRIPT = """
 """
 
 
+SCRIPT_HASH = "sha256-" + base64.b64encode(hashlib.sha256(SCRIPT.encode()).digest()).decode()
+CONTENT_SECURITY_POLICY = (f"default-src 'none'; img-src 'self' file: data:; style-src 'unsafe-inline'; "
+                           f"script-src '{SCRIPT_HASH}'; base-uri 'none'; form-action 'none'")
+"""Every page's policy: no network, images from the report's own folder, and no script but the page's own
+(by hash), so neither markup nor a ``javascript:`` link that reached a page could run."""
+
+
 def _page(title: str, body: str) -> str:
-    return (f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{html.escape(title)}</title>"
+    return (f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<meta http-equiv=\"Content-Security-Policy\" content=\"{CONTENT_SECURITY_POLICY}\">"
+            f"<title>{html.escape(title)}</title>"
             f"<style>{STYLE}</style></head>\n<body>\n{body}\n<script>{SCRIPT}</script>\n</body></html>\n")
+
+
+def _link(target: str) -> str:
+    """An attribute-safe relative link the report built itself (see :func:`cnmprep.names.relative_link`)."""
+    return html.escape(relative_link(target))
 
 
 def _fmt(value: Any, digits: int = 3) -> tuple[str, str]:
@@ -97,11 +115,11 @@ def index_html(rows: list[dict[str, Any]]) -> str:
         for key, _ in COLUMNS:
             text, value = _fmt(row.get(key))
             if key == "scan":
-                text = f"<a href=\"{html.escape(row['page'])}\">{text}</a>"
+                text = f"<a href=\"{_link(row['page'])}\">{text}</a>"
             cls = " class=\"name\"" if key in ("scan", "dataset") else ""
             cells.append(f"<td{cls} data-value=\"{value}\">{text}</td>")
-        cells.append(f"<td class=\"name\" data-value=\"\"><a href=\"{html.escape(row['page'])}\"><img class=\"thumb\" "
-                     f"loading=\"lazy\" src=\"{html.escape(row['thumbnail'])}\" alt=\"contact sheet of "
+        cells.append(f"<td class=\"name\" data-value=\"\"><a href=\"{_link(row['page'])}\"><img class=\"thumb\" "
+                     f"loading=\"lazy\" src=\"{_link(row['thumbnail'])}\" alt=\"contact sheet of "
                      f"{html.escape(row['scan'])}\"></a></td>")
         cls = " class=\"flagged\"" if row.get("flagged") or row.get("invalid_poses") else ""
         lines.append(f"<tr{cls}>{''.join(cells)}</tr>")
@@ -126,10 +144,10 @@ def scan_html(stats: dict[str, Any], summary: dict[str, Any]) -> str:
         m = f["metrics"]
         desc = ", ".join(f"{k} {_fmt(v)[0]}" for k, v in m.items())
         flag = f" <span class=\"flag\">[{html.escape('; '.join(f['flags']))}]</span>" if f["flags"] else ""
-        figures.append(f"<figure id=\"f{f['frame_id']}\"><img loading=\"lazy\" src=\"{html.escape(f['panel'])}\" "
+        figures.append(f"<figure id=\"f{f['frame_id']}\"><img loading=\"lazy\" src=\"{_link(f['panel'])}\" "
                        f"alt=\"panel of frame {f['frame_id']}\"><figcaption>frame {f['frame_id']}{flag}: "
                        f"{html.escape(desc)}</figcaption></figure>")
-    plys = "".join(f"<li><a href=\"{html.escape(p)}\">{html.escape(p)}</a></li>" for p in stats.get("ply", []))
+    plys = "".join(f"<li><a href=\"{_link(p)}\">{html.escape(p)}</a></li>" for p in stats.get("ply", []))
     body = (f"<p><a href=\"../index.html\">all scans</a></p><h1>{scan}</h1>\n"
             f"<table>{facts}</table>\n<p>Depth colour range {stats['depth_range_m'][0]:g} - "
             f"{stats['depth_range_m'][1]:g} m.</p>"

@@ -29,6 +29,7 @@ import numpy as np
 import open3d as o3d
 
 from cnmprep.errors import DatasetError, InputError
+from cnmprep.names import path_under
 from cnmprep.qa.colors import nice_range, normals_to_rgb
 from cnmprep.qa.html import index_html, scan_html
 from cnmprep.qa.panels import contact_sheet, frame_metrics, frame_panel, frame_point_cloud, write_histograms
@@ -150,7 +151,7 @@ def build_scan_report(shard_path: str | Path, out_dir: str | Path, config: QaCon
     start = time.perf_counter()
     shard_path = Path(shard_path)
     shard = open_shard(shard_path)
-    scan_dir = Path(out_dir) / shard.scan
+    scan_dir = path_under(out_dir, shard.scan)  # the shard checked its scan name; this checks the path
     stats_path = scan_dir / "stats.json"
     identity = _shard_identity(shard_path)
     if not overwrite and stats_path.is_file():
@@ -213,7 +214,7 @@ def build_scan_report(shard_path: str | Path, out_dir: str | Path, config: QaCon
              "histograms_all": bool(all_frames),
              "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     summary = _summary_of(shard.scan, stats)
-    (scan_dir / "index.html").write_text(scan_html(stats, summary))
+    atomic_write_text(scan_dir / "index.html", scan_html(stats, summary))
     atomic_write_text(stats_path, json.dumps(stats, indent=1, default=float))
     shard.close()
     return {**summary, "status": "ok", "seconds": round(time.perf_counter() - start, 2)}
