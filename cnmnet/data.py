@@ -40,7 +40,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from cnmprep.errors import DatasetError, InputError, ShardError
 from cnmprep.geometry.camera import scale_intrinsics
-from cnmprep.shards import Shard, open_shard
+from cnmprep.shards import Shard, has_manifest, manifest_sha256_problem, open_shard
 from cnmprep.windows import iter_window_records
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
@@ -136,6 +136,9 @@ class WindowDataset(Dataset):
         seed: seeds the augmentation; a sample's jitter depends only on (seed, epoch, index).
         full_res: also return the ground truth at the shard's size (for evaluation).
         split: with a path, keep only windows of this split.
+        verify: check every shard's sha256 against the ``manifest.json`` beside it when it is opened
+            (reads each shard file once in full); shards in a folder without a manifest are listed in
+            ``unverified``.
     Raises:
         DatasetError / ShardError naming the windows file and line when a shard is missing, a frame is not
         in its shard, a pose is invalid or a window has too few sources.
@@ -145,7 +148,7 @@ class WindowDataset(Dataset):
                  num_sources: int = 2, preprocessing: str = "exact",
                  depth_range: tuple[float, float] | None = None, load_cnm: bool | str = "auto",
                  augment: str = "none", jitter_brightness: float = 0.2, jitter_contrast: float = 0.2,
-                 seed: int = 0, full_res: bool = False, split: str | None = None) -> None:
+                 seed: int = 0, full_res: bool = False, split: str | None = None, verify: bool = False) -> None:
         if preprocessing not in ("exact", "release"):
             raise InputError(f"preprocessing must be 'exact' or 'release', got {preprocessing!r}")
         if augment not in ("none", "color_jitter"):
@@ -167,6 +170,8 @@ class WindowDataset(Dataset):
         self.jitter_contrast = float(jitter_contrast)
         self.seed = int(seed)
         self.full_res = full_res
+        self.verify = bool(verify)
+        self.unverified: list[Path] = []  # shards with no manifest to verify against (``verify``)
         self.shards: dict[Path, Shard] = {}
         self._positions: list[tuple[Path, int, tuple[int, ...]]] = []
         for w in self.windows:
@@ -187,7 +192,16 @@ class WindowDataset(Dataset):
                 self.shards[w.shard] = open_shard(w.shard)
             except ShardError as exc:
                 raise ShardError(w.shard, f"{exc.problem} (named by {where})") from exc
+            if self.verify:
+                if not has_manifest(w.shard):
+                    self.unverified.append(w.shard)
+                problem = manifest_sha256_problem(w.shard)
+                if problem is not None:
+                    raise ShardError(None, f"{problem} (named by {where}; --no-verify skips this check)")
         shard = self.shards[w.shard]
+        if w.scan != shard.scan:
+            raise DatasetError(self.source, f"line {w.line}: window of scan {w.scan!r} names the shard {w.shard} of "
+                                            f"scan {shard.scan!r}")
         if len(w.sources) < self.num_sources:
             raise DatasetError(self.source, f"line {w.line}: window has {len(w.sources)} sources, "
                                             f"{self.num_sources} requested")

@@ -85,7 +85,7 @@ def evaluate(checkpoint: str | Path | None, windows: str | Path, output_dir: str
              baseline: str | None = None, median: float | None = None, split: str | None = None,
              size: tuple[int, int] | None = None, device: str = "auto", min_depth: float = 0.3,
              max_depth: float = 8.0, normals: bool = True, max_windows: int = 0, num_workers: int = 0,
-             progress: bool = False) -> dict[str, Any]:
+             progress: bool = False, verify: bool = False) -> dict[str, Any]:
     """Evaluate a checkpoint (or the constant-median baseline) on the windows of ``windows``.
 
     Args:
@@ -99,6 +99,8 @@ def evaluate(checkpoint: str | Path | None, windows: str | Path, output_dir: str
         min_depth, max_depth: evaluation range (the release: 0.3, 8 m).
         normals: also compute normal metrics.
         max_windows: evaluate at most this many windows (0 = all), evenly spread over the file.
+        verify: check each shard's sha256 against its folder's manifest first (``cnmnet evaluate`` does by
+            default).
     Returns:
         ``{"depth": {key: mean}, "normals_vs_gt_depth": {...}, "normals_vs_cnm": {...} (CNM shards),
         "frames": scored frames, "frames_without_valid_depth": n, "per_frame": [...], "settings": {...}}``.
@@ -119,9 +121,10 @@ def evaluate(checkpoint: str | Path | None, windows: str | Path, output_dir: str
     elif predictor is None:
         raise InputError("evaluate: a checkpoint is required unless baseline='constant-median'")
     if predictor is not None:
-        dataset = predictor.dataset(windows, split=split, full_res=True, load_cnm="auto")
+        dataset = predictor.dataset(windows, split=split, full_res=True, load_cnm="auto", verify=verify)
     else:
-        dataset = WindowDataset(windows, size=size or RELEASE_SIZE, full_res=True, load_cnm="auto", split=split)
+        dataset = WindowDataset(windows, size=size or RELEASE_SIZE, full_res=True, load_cnm="auto", split=split,
+                                verify=verify)
     if len(dataset) == 0:
         raise InputError(f"{windows}: no windows to evaluate (split {split!r})")
     picks = np.arange(len(dataset))
@@ -163,6 +166,8 @@ def evaluate(checkpoint: str | Path | None, windows: str | Path, output_dir: str
         "network_size": list(predictor.size if predictor else dataset.size),
         "preprocessing": predictor.preprocessing if predictor else dataset.preprocessing,
         "refined": bool(predictor.refined) if predictor else False, "windows_evaluated": len(per_frame),
+        "checksums": ("not verified" if not verify else
+                      f"verified against manifests, {len(dataset.unverified)} shards without one"),
         "protocol": "pred resized bilinearly to GT size, clipped [min, max], valid min < gt < max, per-frame mean, "
                     "no median scaling",
     }

@@ -30,6 +30,7 @@ from cnmnet.config import config_from_dict
 from cnmnet.data import WindowDataset, denormalize_image, make_loader
 from cnmnet.official import load_checkpoint
 from cnmprep.errors import InputError
+from cnmprep.names import check_scan_name, path_under
 from cnmprep.shards import atomic_replace, temporary_path
 
 PREDICTIONS_FORMAT = "cnmnet-predictions"
@@ -81,10 +82,11 @@ class Predictor:
         self.model.eval()
 
     def dataset(self, windows: str | Path, *, split: str | None = None, full_res: bool = False,
-                load_cnm: bool | str = False) -> WindowDataset:
-        """The windows as samples with this model's size, preprocessing and number of sources."""
+                load_cnm: bool | str = False, verify: bool = False) -> WindowDataset:
+        """The windows as samples with this model's size, preprocessing and number of sources (``verify``:
+        shard checksums checked against their manifests)."""
         return WindowDataset(windows, size=self.size, num_sources=self.num_sources, preprocessing=self.preprocessing,
-                             load_cnm=load_cnm, full_res=full_res, split=split)
+                             load_cnm=load_cnm, full_res=full_res, split=split, verify=verify)
 
     @torch.no_grad()
     def predict(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -118,7 +120,7 @@ def write_preview(path: Path, image: np.ndarray, depth: np.ndarray, occlusion: n
 
 def infer(checkpoint: str | Path, windows: str | Path, output: str | Path, *, size: tuple[int, int] | None = None,
           previews: str | Path | None = None, split: str | None = None, device: str = "auto", num_workers: int = 0,
-          overwrite: bool = False, progress: bool = False) -> Path:
+          overwrite: bool = False, progress: bool = False, verify: bool = False) -> Path:
     """Predict every window of ``windows`` (file order) and write the predictions file (module docstring).
 
     Args:
@@ -127,6 +129,7 @@ def infer(checkpoint: str | Path, windows: str | Path, output: str | Path, *, si
         previews: folder for PNG previews (one per window, ``<scan>_<ref>.png``), or None.
         split: only windows of this split.
         overwrite: replace an existing output (otherwise an existing complete output is kept and returned).
+        verify: check each shard's sha256 against its folder's manifest first.
     Returns:
         The output path.
     """
@@ -136,7 +139,7 @@ def infer(checkpoint: str | Path, windows: str | Path, output: str | Path, *, si
     if output.exists() and not overwrite and _is_complete(output):
         return output
     predictor = Predictor(checkpoint, device=device, size=size)
-    dataset = predictor.dataset(windows, split=split)
+    dataset = predictor.dataset(windows, split=split, verify=verify)
     n, (w, h) = len(dataset), predictor.size
     if n == 0:
         raise InputError(f"{windows}: no windows to predict (split {split!r})")
@@ -166,7 +169,7 @@ def infer(checkpoint: str | Path, windows: str | Path, output: str | Path, *, si
                     batch["ref_cam_to_world"][0].numpy()
                 scans.append(batch["scan"][0])
                 if previews is not None:
-                    write_preview(Path(previews) / f"{scans[-1]}_{refs[i]:06d}.png",
+                    write_preview(path_under(previews, f"{check_scan_name(scans[-1], windows)}_{refs[i]:06d}.png"),
                                   denormalize_image(batch["ref_image"][0]), depth[0].numpy(),
                                   None if occlusion is None else occlusion[0].numpy())
                 if bar is not None:
@@ -178,7 +181,10 @@ def infer(checkpoint: str | Path, windows: str | Path, output: str | Path, *, si
             f.attrs["complete"] = True
         atomic_replace(tmp, output)
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        try:  # never let the clean-up hide the real error (e.g. on a read-only folder)
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
         raise
     finally:
         if bar is not None:

@@ -17,7 +17,6 @@ Our checkpoint (``torch.save`` of a dict, written atomically)::
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,6 +24,7 @@ import torch
 
 from cnmnet.model import CNMNet, ModelConfig
 from cnmprep.errors import DatasetError, InputError
+from cnmprep.shards import remove_stale_temporaries, temporary_path
 
 CHECKPOINT_FORMAT = "cnmnet-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -236,9 +236,11 @@ def save_checkpoint(path: str | Path, model: CNMNet, model_config: ModelConfig |
                "components": list(components), "model": state, "preprocessing": preprocessing, **extra}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    # ``.<name>.<host>.<pid>.tmp``: one left by a killed writer is found and removed by the next save
+    remove_stale_temporaries(path)
+    tmp = temporary_path(path)
     try:
-        with os.fdopen(fd, "wb") as f:
+        with open(tmp, "wb") as f:
             torch.save(payload, f)
         os.replace(tmp, path)
     except BaseException:

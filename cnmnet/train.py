@@ -43,6 +43,7 @@ from cnmnet.metrics import depth_metrics
 from cnmnet.model import CNMNet, CNMNetOutput
 from cnmnet.official import load_checkpoint, save_checkpoint
 from cnmprep.errors import InputError
+from cnmprep.shards import atomic_write_text
 
 LAST_CHECKPOINT = "last.pt"
 LOG_NAME = "log.jsonl"
@@ -253,10 +254,11 @@ class RunLog:
         if not enabled:
             return
         if resume_step is not None and self.path.exists():
-            # drop records written after the checkpoint we resume from: they will be recomputed
-            kept = [line for line in self.path.read_text().splitlines()
-                    if line.strip() and json.loads(line).get("step", 0) <= resume_step]
-            self.path.write_text("".join(line + "\n" for line in kept))
+            # drop records written after the checkpoint we resume from (they will be recomputed) and a line
+            # torn by a kill in the middle of a write
+            kept = [line for line, record in _log_lines(self.path)
+                    if record is not None and record.get("step", 0) <= resume_step]
+            atomic_write_text(self.path, "".join(line + "\n" for line in kept))
         elif resume_step is None:
             self.path.write_text("")
         try:
@@ -281,12 +283,32 @@ class RunLog:
             self.tensorboard.close()
 
 
+def _log_lines(path: Path) -> list[tuple[str, dict | None]]:
+    """(line, record) of every non-blank line of a log; record None for a line that is not a JSON object
+    (a line torn by a kill: only the last line can be, as each record is appended in one write)."""
+    out = []
+    for line in path.read_bytes().decode("utf-8", errors="replace").splitlines():
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except (json.JSONDecodeError, RecursionError):
+            record = None
+        out.append((line, record if isinstance(record, dict) else None))
+    return out
+
+
 def read_log(run_dir: str | Path, kind: str = "train") -> list[dict[str, Any]]:
-    """The records of one kind ("train" or "val") from a run's ``log.jsonl``."""
+    """The records of one kind ("train" or "val") from a run's ``log.jsonl`` (a torn last line is skipped;
+    a damaged line elsewhere raises InputError naming it)."""
     path = Path(run_dir) / LOG_NAME
     if not path.exists():
         raise InputError(f"{path}: no training log")
-    return [r for r in map(json.loads, filter(str.strip, path.read_text().splitlines())) if r.get("kind") == kind]
+    lines = _log_lines(path)
+    for number, (_, record) in enumerate(lines[:-1], start=1):
+        if record is None:
+            raise InputError(f"{path}: record {number} is not a JSON object (damaged log)")
+    return [r for _, r in lines if r is not None and r.get("kind") == kind]
 
 
 # ----------------------------------------------------------------------------------------- checkpoints
@@ -435,6 +457,69 @@ def _run_stage(stage: str, model: CNMNet, config: RunConfig, runtime: Runtime, t
 
 
 # ------------------------------------------------------------------------------------------------ main
+RESUMABLE_CHANGES = ("train.max_steps", "train.epochs_depthnet", "train.epochs_refinenet", "train.epochs_joint",
+                     "train.progress", "train.device", "train.run_dir", "data.num_workers",
+                     "data.multiprocessing_context", "train.val_every", "train.log_every", "train.checkpoint_every")
+"""Settings a resumed run may change; any other difference from the checkpoint's settings is refused."""
+
+
+def _flat(values: dict, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in values.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def stage_steps(config: RunConfig, stage: str, num_windows: int, world_size: int = 1) -> int:
+    """Optimiser steps of ``stage`` under ``config``: whole epochs, capped by ``train.max_steps`` (> 0)."""
+    total = batches_per_epoch(num_windows, config.train.batch_size, world_size) * config.epochs(stage)
+    return min(total, config.train.max_steps) if config.train.max_steps else total
+
+
+def reconcile_resume(path: Path, config: RunConfig, checkpoint: dict[str, Any], num_windows: int,
+                     world_size: int = 1) -> dict[str, Any]:
+    """Check that a run can resume from ``checkpoint`` under ``config``; returns the checkpoint to resume from.
+
+    Only the :data:`RESUMABLE_CHANGES` may differ from the settings the checkpoint was trained with. A new
+    step budget (``--max-steps``, epochs) continues the checkpoint's stage to its new total, also after that
+    stage had finished; it is refused (InputError) when a stage already finished would change its length
+    (it cannot be re-opened once a later stage started from it) or when the stage has already trained
+    past the new total. So ``config.yaml`` only ever describes what was trained.
+    """
+    from cnmnet.config import config_from_dict
+
+    saved = config_from_dict(checkpoint["run_config"], str(path))
+    old, new = _flat(json.loads(json.dumps(saved.to_dict()))), _flat(json.loads(json.dumps(config.to_dict())))
+    changed = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
+    refused = [k for k in changed if k not in RESUMABLE_CHANGES]
+    if refused:
+        diff = "; ".join(f"{k} {old.get(k)!r} -> {new.get(k)!r}" for k in refused[:6])
+        raise InputError(f"{path}: the run was trained with other settings ({diff}); resume with the same "
+                         "settings, or start again with --overwrite or another -o folder")
+    stages = config.stages()
+    current = checkpoint["stage"]
+    if current not in stages:
+        return checkpoint
+    for stage in stages[: stages.index(current)]:
+        before, after = stage_steps(saved, stage, num_windows, world_size), stage_steps(config, stage, num_windows,
+                                                                                        world_size)
+        if before != after:
+            raise InputError(f"{path}: stage {stage} finished after {before} steps; the new settings make it "
+                             f"{after} steps, and a finished stage cannot be re-opened once {current} started "
+                             "from it: start again with --overwrite or another -o folder")
+    total = stage_steps(config, current, num_windows, world_size)
+    done = int(checkpoint["stage_step"])
+    if total < done:
+        raise InputError(f"{path}: stage {current} has already trained {done} steps, more than the new total "
+                         f"{total}; start again with --overwrite or another -o folder")
+    if checkpoint["stage_done"] and total > done:
+        checkpoint = {**checkpoint, "stage_done": False}  # continue the stage to its new total
+    return checkpoint
+
+
 def prepare_run_dir(config: RunConfig, resume: bool, overwrite: bool) -> Path:
     """Create the run folder; refuse to clobber a finished or started run unless ``resume``/``overwrite``."""
     run_dir = Path(config.train.run_dir)
@@ -485,9 +570,12 @@ def train(config: RunConfig, *, resume: bool = False, overwrite: bool = False,
     model.to(runtime.device)
     if runtime.channels_last:
         model.to(memory_format=torch.channels_last)
+    train_set, val_set = build_datasets(config)
+    if checkpoint is not None:
+        checkpoint = reconcile_resume(run_dir / LAST_CHECKPOINT, config, checkpoint, len(train_set),
+                                      runtime.world_size)
     if runtime.is_main:
         save_config(config, run_dir / CONFIG_NAME)
-    train_set, val_set = build_datasets(config)
     median = float(checkpoint["train_depth_median"]) if checkpoint else train_set.depth_median()
     if checkpoint is None and not config.train.init_checkpoint and config.train.init_depth_bias == "median":
         init_depth_heads(model, median)

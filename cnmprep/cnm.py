@@ -18,12 +18,12 @@ from typing import Any
 import numpy as np
 
 from cnmprep.convert import ConvertConfig, ScanTask, open_reader, prepare_frames
-from cnmprep.names import check_scan_name, path_under
 from cnmprep.errors import InputError
 from cnmprep.geometry.cnm import CNM_MODES, cnm_statistics, combine_normals
 from cnmprep.geometry.normals import KINECT_SIGMA0, estimate_normals
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
 from cnmprep.geometry.planes import PlaneConfig, segment_planes
+from cnmprep.names import check_scan_name, path_under
 from cnmprep.shards import DEPTH_SCALE, ShardWriter, open_shard, quantize_depth, remove_stale_temporaries
 
 STAT_KEYS = ("planar_coverage", "num_planes", "plane_residual_m", "cnm_local_angle_deg", "normal_valid_fraction")

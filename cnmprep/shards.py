@@ -659,19 +659,26 @@ def shard_value_problems(shard: Shard, max_translation: float = MAX_TRANSLATION)
     return problems
 
 
+def has_manifest(shard_path: str | Path) -> bool:
+    """True if the folder of ``shard_path`` holds a ``manifest.json``."""
+    return (Path(shard_path).parent / MANIFEST_NAME).is_file()
+
+
 def manifest_sha256_problem(shard_path: str | Path) -> str | None:
     """Compare a shard's sha256 with the entry of ``manifest.json`` in its folder; the problem, or None.
 
-    A shard whose folder has no manifest, or whose manifest does not list it, is a problem too: the
-    check was asked for and cannot be made."""
+    A folder without a manifest gives None (nothing to compare with: see :func:`has_manifest`); a manifest
+    that does not list the shard, or cannot be read, is a problem."""
     shard_path = Path(shard_path)
+    if not has_manifest(shard_path):
+        return None
     try:
         manifest = load_manifest(shard_path.parent)
     except ShardError as exc:
         return str(exc)
     entries = [e for e in manifest["shards"].values() if e.get("file") == shard_path.name]
-    if not (shard_path.parent / MANIFEST_NAME).is_file() or not entries:
-        return f"{shard_path}: not listed in a manifest.json beside it, so its checksum cannot be verified"
+    if not entries:
+        return f"{shard_path}: not listed in the manifest.json beside it, so its checksum cannot be verified"
     actual = file_sha256(shard_path)
     if actual != entries[0].get("sha256"):
         return (f"{shard_path}: sha256 {actual[:12]}... does not match the manifest's "

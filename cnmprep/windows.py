@@ -29,6 +29,7 @@ import numpy as np
 
 from cnmprep import __version__
 from cnmprep.errors import DatasetError, InputError, ShardError, check_array
+from cnmprep.names import scan_name_problem
 from cnmprep.shards import atomic_replace, file_sha256, open_shard, temporary_path
 from cnmprep.splits import Split, all_scans
 
@@ -495,29 +496,43 @@ def make_windows(shard_dir: str | Path, output: str | Path, config: WindowConfig
 WINDOW_KEYS = ("scan", "shard", "ref", "sources")  # the keys every reader of a windows file needs
 
 
+MAX_WINDOW_LINE_BYTES = 1 << 20
+"""Longest accepted line of a windows file (bytes); a window's line is about 150."""
+
+
 def iter_window_records(path: str | Path, required: Iterable[str] = WINDOW_KEYS) -> Iterator[tuple[int, dict]]:
     """(line number, record) of every window of a windows JSON Lines file, in file order.
 
     Blank lines and a leading header object without ``ref`` (settings) are skipped. Every other line must be
-    a JSON object with the ``required`` keys, an int ``ref`` and a list of int ``sources``. Raises
-    :class:`~cnmprep.errors.DatasetError` naming the file and line otherwise.
+    a UTF-8 JSON object (at most :data:`MAX_WINDOW_LINE_BYTES`) with the ``required`` keys, a valid scan
+    name in ``scan``, an int ``ref`` and a list of int ``sources`` (not booleans), none equal to ``ref`` and
+    no two equal. Raises :class:`~cnmprep.errors.DatasetError` naming the file and line otherwise.
     """
     path = Path(path)
     if not path.is_file():
         raise DatasetError(path, "windows file not found")
     try:
-        lines = path.read_text().splitlines()
+        raw = path.read_bytes()
     except OSError as exc:
-        raise DatasetError(path, f"cannot read windows file: {exc}") from exc
+        raise DatasetError(path, f"cannot read windows file: {exc.strerror or exc}") from exc
     required = tuple(required)
     seen_data = False
-    for number, text in enumerate(lines, start=1):
+    for number, data in enumerate(raw.splitlines(), start=1):
+        if len(data) > MAX_WINDOW_LINE_BYTES:
+            raise DatasetError(path, f"line {number}: {len(data)} bytes, more than a window line can hold "
+                                     f"({MAX_WINDOW_LINE_BYTES})")
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise DatasetError(path, f"line {number}: not UTF-8 text (byte {exc.start})") from None
         if not text.strip():
             continue
         try:
             record = json.loads(text)
         except json.JSONDecodeError as exc:
             raise DatasetError(path, f"line {number}: not valid JSON ({exc.msg})") from None
+        except RecursionError:
+            raise DatasetError(path, f"line {number}: JSON nested too deeply") from None
         if not isinstance(record, dict):
             raise DatasetError(path, f"line {number}: expected a JSON object, got {type(record).__name__}")
         if not seen_data and "ref" not in record:
@@ -527,10 +542,22 @@ def iter_window_records(path: str | Path, required: Iterable[str] = WINDOW_KEYS)
         if missing:
             raise DatasetError(path, f"line {number}: missing key(s) {', '.join(missing)}")
         sources = record["sources"]
-        if not isinstance(sources, list) or not all(isinstance(s, int) for s in sources):
-            raise DatasetError(path, f"line {number}: 'sources' must be a list of frame ids, got {sources!r}")
-        if not isinstance(record["ref"], int):
-            raise DatasetError(path, f"line {number}: 'ref' must be a frame id, got {record['ref']!r}")
+        if not isinstance(sources, list) or not all(isinstance(s, int) and not isinstance(s, bool) for s in sources):
+            raise DatasetError(path, f"line {number}: 'sources' must be a list of frame ids, got {sources!r}"[:300])
+        ref = record["ref"]
+        if not isinstance(ref, int) or isinstance(ref, bool):
+            raise DatasetError(path, f"line {number}: 'ref' must be a frame id, got {ref!r}"[:300])
+        if ref in sources:
+            raise DatasetError(path, f"line {number}: source frame {ref} is the reference itself")
+        if len(set(sources)) != len(sources):
+            raise DatasetError(path, f"line {number}: 'sources' lists a frame twice: {sources}")
+        if "scan" in record:
+            problem = scan_name_problem(record["scan"])
+            if problem is not None:
+                raise DatasetError(path, f"line {number}: {problem}")
+        for key in ("shard", "split"):
+            if key in record and not isinstance(record[key], str):
+                raise DatasetError(path, f"line {number}: {key!r} must be a string, got {type(record[key]).__name__}")
         yield number, record
 
 

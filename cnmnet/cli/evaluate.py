@@ -34,11 +34,13 @@ from cnmprep.errors import CnmprepError
 @click.option("--no-normals", is_flag=True, help="Skip the normal metrics.")
 @click.option("--device", default="auto", show_default=True)
 @click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--verify/--no-verify", default=True, show_default=True,
+              help="Check each shard's sha256 against the manifest.json of its folder before using it.")
 @overwrite
 def command(checkpoint: str | None, windows: str, output: str | None, split: str | None, baseline: str | None,
             with_baseline: bool, baseline_windows: str | None, median: float | None, size: str | None,
             min_depth: float, max_depth: float,
-            max_windows: int, no_normals: bool, device: str, workers: int, overwrite: bool) -> None:
+            max_windows: int, no_normals: bool, device: str, workers: int, verify: bool, overwrite: bool) -> None:
     """Depth metrics (abs.rel, sq.rel, rmse, rmse log, scale.inv, delta, l1) and normal metrics per frame,
     averaged over frames; writes OUT_DIR/metrics.json and OUT_DIR/per_frame.csv. An OUT_DIR that already
     holds metrics.json is shown, not recomputed, unless --overwrite."""
@@ -62,7 +64,8 @@ def command(checkpoint: str | None, windows: str, output: str | None, split: str
             click.echo(format_table(results))
             return
         kwargs = {"split": split, "size": parsed, "device": device, "min_depth": min_depth, "max_depth": max_depth,
-                  "normals": not no_normals, "max_windows": max_windows, "num_workers": workers, "median": median}
+                  "normals": not no_normals, "max_windows": max_windows, "num_workers": workers, "median": median,
+                  "verify": verify}
         results = {name: evaluate(checkpoint, windows, output, baseline=baseline, progress=True, **kwargs)}
         if median is not None and baseline is None:
             click.echo(f"constant-median baseline depth: {median:.3f} m")

@@ -9,6 +9,7 @@ import click
 from cnmnet.infer import infer
 from cnmprep.cli.options import CONTEXT_SETTINGS, overwrite, parse_size
 from cnmprep.errors import CnmprepError
+from cnmprep.locking import OutputLock
 
 
 @click.command("infer", context_settings=CONTEXT_SETTINGS)
@@ -21,9 +22,11 @@ from cnmprep.errors import CnmprepError
 @click.option("--split", default=None, help="Only windows of this split.")
 @click.option("--device", default="auto", show_default=True)
 @click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--verify/--no-verify", default=False, show_default=True,
+              help="Check each shard's sha256 against the manifest.json of its folder before using it.")
 @overwrite
 def command(checkpoint: str, windows: str, output: str, size: str | None, previews: str | None, split: str | None,
-            device: str, workers: int, overwrite: bool) -> None:
+            device: str, workers: int, verify: bool, overwrite: bool) -> None:
     """Write depth (N,H,W, m), occlusion P (N,H,W), ref frame ids and scan names for every window, in file
     order, at the network size. An existing complete OUTPUT is kept unless --overwrite."""
     parsed = None
@@ -32,9 +35,10 @@ def command(checkpoint: str, windows: str, output: str, size: str | None, previe
         if parsed is None:
             raise click.BadParameter("expected WxH", param_hint="--size")
     existed = Path(output).exists()
+    click.get_current_context().with_resource(OutputLock(output, "cnmnet infer", is_folder=False))
     try:
         path = infer(checkpoint, windows, output, size=parsed, previews=previews, split=split, device=device,
-                     num_workers=workers, overwrite=overwrite, progress=True)
+                     num_workers=workers, overwrite=overwrite, progress=True, verify=verify)
     except CnmprepError as exc:
         raise click.ClickException(str(exc)) from exc
     if existed and not overwrite:

@@ -10,6 +10,7 @@ from cnmnet.config import PRESETS, STAGES, apply_overrides, load_config, preset
 from cnmnet.train import CONFIG_NAME, LAST_CHECKPOINT, TrainingInterrupted, train
 from cnmprep.cli.options import CONTEXT_SETTINGS, overwrite, parse_size
 from cnmprep.errors import CnmprepError
+from cnmprep.locking import OutputLock
 
 # convenience flags -> the setting they override
 FLAG_SETTINGS = {
@@ -80,6 +81,7 @@ def command(config_file: str | None, preset_name: str | None, output: str | None
         if resume and config_file is None and preset_name is None and (run_dir / CONFIG_NAME).exists():
             base = load_config(run_dir / CONFIG_NAME)
         config = apply_overrides(base, overrides)
+        click.get_current_context().with_resource(OutputLock(run_dir, "cnmnet train"))  # one writer per run
         if resume:
             click.echo(f"resuming {run_dir} from {LAST_CHECKPOINT}")
         run_dir = train(config, resume=resume, overwrite=overwrite and not resume)

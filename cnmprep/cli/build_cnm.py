@@ -19,8 +19,8 @@ from cnmprep.cli.options import (
 from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
 from cnmprep.convert import ConvertConfig, plan_sources
 from cnmprep.errors import CnmprepError
-from cnmprep.locking import OutputLock
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
+from cnmprep.locking import OutputLock
 from cnmprep.shards import FORMAT_NAME, MANIFEST_NAME, list_shards, open_shard, write_manifest
 from pipelines.driver import RunSummary, run_shard_jobs
 

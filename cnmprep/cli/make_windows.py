@@ -55,6 +55,9 @@ def command(shard_dir, output, interval, views, reference, split_spec, scan_name
                               min_valid_depth=min_valid_depth, min_motion=min_motion, max_motion=max_motion)
     except InputError as exc:
         raise click.UsageError(str(exc)) from None
+    from cnmprep.locking import OutputLock
+
+    click.get_current_context().with_resource(OutputLock(output, "cnmprep make-windows", is_folder=False))
     try:
         summary = make_windows(shard_dir, output, config, split, workers=workers, scheduler=scheduler,
                                overwrite=overwrite, echo=click.echo)

@@ -17,7 +17,6 @@ from cnmprep.errors import DatasetError, InputError, check_array
 from cnmprep.geometry.camera import invalid_pose, pose_is_valid
 from cnmprep.resize import resample_color_to_depth as resample_into_camera
 
-
 MAX_IMAGE_PIXELS = 50_000_000
 """Largest image (width x height) any reader decodes; checked from the file's header before decoding."""
 MAX_IMAGE_SIDE = 16384
