@@ -446,7 +446,7 @@ class Shard:
         self.has_cnm = self.cnm_config is not None
         self._index = {int(fid): i for i, fid in enumerate(self.frame_ids)}
         if check_values:
-            problems = shard_value_problems(self)
+            problems = shard_value_problems(self, shard_translation_bound(self.config))
             if problems:
                 raise ShardError(self.path, problems[0] + (f" (and {len(problems) - 1} more problems; see "
                                                            "`cnmprep verify`)" if len(problems) > 1 else ""))
@@ -623,6 +623,14 @@ def _check_datasets(path: Path, f: h5py.File, h: int, w: int, color_encoding: st
                 raise ShardError(path, f"dataset /stats/{k} has shape {f['stats'][k].shape}, expected ({n},)")
 
 
+def shard_translation_bound(config: dict) -> float:
+    """The pose bound a shard was converted with (``max_translation`` of its config), at least
+    :data:`MAX_TRANSLATION`."""
+    value = config.get("max_translation") if isinstance(config, dict) else None
+    return max(MAX_TRANSLATION, float(value)) if isinstance(value, int | float) and np.isfinite(value) else \
+        MAX_TRANSLATION
+
+
 def shard_value_problems(shard: Shard, max_translation: float = MAX_TRANSLATION) -> list[str]:
     """Problems of an open shard's per-frame metadata ([] if none): intrinsics that are not finite, have a
     focal length <= 0 or a principal point outside the image; poses flagged valid that are not finite, not
@@ -704,7 +712,7 @@ def verify_shard(path: str | Path, expected_sha256: str | None = None, deep: boo
         shard = open_shard(path, check_values=False)
     except ShardError as exc:
         return [str(exc)]
-    problems: list[str] = [f"{path}: {p}" for p in shard_value_problems(shard)]
+    problems: list[str] = [f"{path}: {p}" for p in shard_value_problems(shard, shard_translation_bound(shard.config))]
     n, h, w = len(shard), shard.height, shard.width
     with h5py.File(path, "r") as f:
         if int(f.attrs.get("num_frames", -1)) != n:
