@@ -567,6 +567,11 @@ def open_shard(path: str | Path, check_values: bool = True) -> Shard:
     return Shard(path, check_values=check_values)
 
 
+def _plain(value):
+    """A numpy scalar as the Python value (for messages)."""
+    return value.item() if isinstance(value, np.generic) else value
+
+
 def _check_attributes(path: Path, a) -> None:
     """ShardError naming the attribute when a root attribute is missing, of the wrong kind or absurd."""
     for name in ("scan", "dataset", "source", "height", "width", "color_encoding", "depth_scale", "config",
@@ -579,10 +584,11 @@ def _check_attributes(path: Path, a) -> None:
     for name in ("height", "width"):
         value = a[name]
         if not isinstance(value, int | np.integer) or not 0 < int(value) <= 16384:
-            raise ShardError(path, f"attribute {name!r} is {value!r}, expected an int in 1..16384")
+            raise ShardError(path, f"attribute {name!r} is {_plain(value)!r}, expected an int in 1..16384")
     scale = a["depth_scale"]
     if not isinstance(scale, float | int | np.floating | np.integer) or not (np.isfinite(scale) and 0 < scale <= 1):
-        raise ShardError(path, f"attribute 'depth_scale' is {scale!r}, expected a finite number in (0, 1] metres")
+        raise ShardError(path, f"attribute 'depth_scale' is {_plain(scale)!r}, expected a finite number in (0, 1] "
+                               "metres")
     if a["color_encoding"] not in ("jpeg", "raw"):
         raise ShardError(path, f"attribute 'color_encoding' is {a['color_encoding']!r}, expected 'jpeg' or 'raw'")
     for name in ("config", "cnm_config"):
