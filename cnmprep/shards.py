@@ -28,6 +28,7 @@ fsync'ed, then renamed, so a final name always holds a complete shard.
 
 from __future__ import annotations
 
+import errno
 import glob
 import hashlib
 import json
@@ -58,6 +59,23 @@ MAX_TRANSLATION = 1000.0
 POSE_CONVENTION = "cam_to_world 4x4; camera frame x right, y down, z forward (OpenCV); NaN = invalid"
 # gzip level 1: about 12 % larger than level 4 on real depth, a quarter faster to write
 _COMPRESSION = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
+FREE_SPACE_MARGIN = 1 << 20
+"""Bytes a shard writer keeps free on its disk beyond what the next frame could need (see
+:func:`ensure_free_space`)."""
+
+
+def ensure_free_space(folder: str | Path, needed: int, what: str) -> None:
+    """Raise ``OSError(ENOSPC)`` naming ``folder`` unless it has ``needed`` + :data:`FREE_SPACE_MARGIN` bytes
+    free. Checked before HDF5 writes: HDF5 that hits a full disk cannot close its file cleanly, and its
+    library crashes (a segmentation fault) when the file object is released later."""
+    try:
+        st = os.statvfs(folder)
+    except (OSError, AttributeError):  # no statvfs (Windows) or a folder that vanished: let the write report it
+        return
+    free = st.f_bavail * st.f_frsize
+    if free < needed + FREE_SPACE_MARGIN:
+        raise OSError(errno.ENOSPC, f"No space left on device ({free} bytes free, {what} may need {needed} "
+                                    f"+ {FREE_SPACE_MARGIN})", str(folder))
 
 
 def temporary_path(final: Path) -> Path:
@@ -205,6 +223,9 @@ class ShardWriter:
         self.num_frames = 0
         self._stats: dict[str, list[float]] = {}
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        # upper bound of one frame's bytes (uncompressed colour, depth, and the CNM arrays)
+        self._frame_bytes = self.height * self.width * (3 + 2 + (2 * 12 + 4 if with_cnm else 0)) + 4096
+        ensure_free_space(self.path.parent, self._frame_bytes, "a new shard")
         self._h5 = h5py.File(self.tmp_path, "w")
         a = self._h5.attrs
         a["format"] = FORMAT_NAME
@@ -295,6 +316,7 @@ class ShardWriter:
             if data.shape != (h, w, 3):
                 raise InputError(f"color_jpeg: decodes to shape {data.shape}, expected {(h, w, 3)}")
         i = self.num_frames
+        ensure_free_space(self.tmp_path.parent, self._frame_bytes, f"frame {i}")
         stored_depth = quantize_depth(depth)
         pose = np.asarray(cam_to_world, dtype=np.float64)
         valid = bool(np.all(np.isfinite(pose)))
@@ -333,6 +355,7 @@ class ShardWriter:
         return self.path
 
     def _finish(self) -> None:
+        ensure_free_space(self.tmp_path.parent, 512 * self.num_frames + 4096, "the shard's index")
         f = self._h5
         meta = self._meta
         f.create_dataset("frame_id", data=np.asarray(meta["frame_id"], dtype=np.int64))
