@@ -226,7 +226,9 @@ class ShardWriter:
         # upper bound of one frame's bytes (uncompressed colour, depth, and the CNM arrays)
         self._frame_bytes = self.height * self.width * (3 + 2 + (2 * 12 + 4 if with_cnm else 0)) + 4096
         ensure_free_space(self.path.parent, self._frame_bytes, "a new shard")
-        self._h5 = h5py.File(self.tmp_path, "w")
+        # no chunk cache: each frame's chunks (one frame per chunk) reach the disk when written, so that the
+        # free-space check before each frame sees what the file really takes
+        self._h5 = h5py.File(self.tmp_path, "w", rdcc_nbytes=0)
         a = self._h5.attrs
         a["format"] = FORMAT_NAME
         a["format_version"] = FORMAT_VERSION

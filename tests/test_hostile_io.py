@@ -4,6 +4,7 @@ unexpected failures and temporary files left by killed runs."""
 from __future__ import annotations
 
 import json
+import re
 import socket
 import subprocess
 import sys
@@ -44,19 +45,18 @@ def read_only_dir(tmp_path):
     subprocess.run(["umount", str(path)])
 
 
-@pytest.fixture(params=["160k", "1300k"])  # full at once, and full after a few frames
-def small_disk(tmp_path, request):
-    path = tmp_path / "full"
-    _mount_tmpfs(path, request.param)
-    yield path
-    subprocess.run(["umount", str(path)])
-
-
 @pytest.fixture(scope="module")
 def raw_scan(tmp_path_factory):
     seq = generate_sequence(SynthConfig(seed=5, num_frames=12, width=160, height=120, color_width=160,
                                         color_height=120))
     return write_layout(seq, tmp_path_factory.mktemp("raw"), "scannet-sens")
+
+
+@pytest.fixture(scope="module")
+def big_scan(tmp_path_factory):
+    seq = generate_sequence(SynthConfig(seed=5, num_frames=40, width=320, height=240, color_width=320,
+                                        color_height=240))
+    return write_layout(seq, tmp_path_factory.mktemp("big"), "scannet-sens")
 
 
 @pytest.fixture(scope="module")
@@ -97,18 +97,31 @@ def test_every_command_on_a_read_only_output_folder_is_one_line(read_only_dir, r
         assert "internal error" not in res.output, (name, res.output)
 
 
-def test_a_full_disk_fails_the_scan_in_one_line_and_leaves_no_temporary_file(small_disk, raw_scan):
-    out = small_disk / "shards"
-    proc = subprocess.run([sys.executable, "-m", "cnmprep.cli.main", "convert", str(raw_scan), "-o", str(out),
-                           "--workers", "1", "--color", "raw"], capture_output=True, text=True, timeout=300,
-                          cwd=ROOT)
-    text = proc.stdout + proc.stderr
-    assert proc.returncode == 1, text  # not 139 (a crash)
-    assert "no space left on device" in text.lower() or "No space left" in text, text
-    assert "Traceback" not in text
-    assert not [p.name for p in out.rglob(".*") if p.name != ".cnmprep.lock" and p.is_file()], list(out.rglob("*"))
-    assert not (out / ".cnmprep.lock").exists()
-    load_manifest(out)  # whatever the manifest says, it is whole JSON
+@pytest.mark.parametrize("room", ["none", "half a shard"])
+def test_a_full_disk_fails_the_scan_in_one_line_and_leaves_no_temporary_file(tmp_path, big_scan, room):
+    from cnmprep.shards import FREE_SPACE_MARGIN
+
+    cmd = [sys.executable, "-m", "cnmprep.cli.main", "convert", str(big_scan), "--workers", "1", "--color", "raw"]
+    subprocess.run([*cmd, "-o", str(tmp_path / "probe")], check=True, capture_output=True, cwd=ROOT)
+    shard_bytes = next((tmp_path / "probe").glob("*.h5")).stat().st_size
+    frame_bound = 320 * 240 * 5 + 4096
+    assert shard_bytes > 2 * (FREE_SPACE_MARGIN + frame_bound)  # so that half a shard does fail mid-scan
+    size = 64 << 10 if room == "none" else FREE_SPACE_MARGIN + frame_bound + shard_bytes // 2
+    disk = tmp_path / "full"
+    _mount_tmpfs(disk, str(size // 4096 * 4096))
+    try:
+        out = disk / "shards"
+        proc = subprocess.run([*cmd, "-o", str(out)], capture_output=True, text=True, timeout=300, cwd=ROOT)
+        text = proc.stdout + proc.stderr
+        assert proc.returncode == 1, text  # not 139 / -11 (HDF5 crashing on the full disk)
+        assert "No space left on device" in text and "Traceback" not in text, text
+        if room != "none":  # it failed mid-scan, after frames had been written
+            assert re.search(r"frame [1-9]\d* may need", text), text
+        assert not [p.name for p in out.rglob(".*") if p.is_file()], list(out.rglob("*"))  # no temp, no lock
+        assert not list(out.glob("*.h5"))
+        load_manifest(out)  # whatever the manifest says, it is whole JSON
+    finally:
+        subprocess.run(["umount", str(disk)])
 
 
 def test_a_second_writer_refuses_while_the_first_is_alive(tmp_path, raw_scan):
