@@ -37,6 +37,7 @@ import torch.utils.dlpack as torch_dlpack
 
 from cnmprep.errors import DatasetError, InputError, check_array
 from cnmprep.geometry.camera import pose_is_valid, scale_intrinsics
+from cnmprep.names import check_scan_name, path_under
 from cnmprep.shards import atomic_replace, atomic_write_text, open_shard
 
 BACKENDS = ("torch", "open3d")
@@ -425,7 +426,7 @@ def fuse_predictions(pred_path: str | Path, shard_dir: str | Path, config: Fusio
     volume = TsdfVolume(config)
     fused = skipped = 0
     rows = [i for i, s in enumerate(preds["scan"]) if s == scan]
-    with open_shard(Path(shard_dir) / f"{scan}.h5") as shard:
+    with open_shard(path_under(shard_dir, f"{check_scan_name(scan, pred_path)}.h5")) as shard:
         for i in rows:
             depth = preds["depth"][i]
             h, w = depth.shape

@@ -12,8 +12,8 @@ from click.testing import CliRunner
 sys.path.insert(0, str(Path(__file__).parent))
 from test_fusion import write_room_shard  # noqa: E402
 
-from cnmprep.cli.main import cli as cnmprep_cli  # noqa: E402
 from cnmnet.cli.main import cli as cnmnet_cli  # noqa: E402
+from cnmprep.cli.main import cli as cnmprep_cli  # noqa: E402
 
 HOSTILE_NAMES = ("..", "/abs/path", "a/b", "javascript:alert(1)", "../../x", "<script>x</script>", ".hidden", "")
 

@@ -130,15 +130,34 @@ def test_a_manifest_naming_a_file_outside_the_folder_is_refused(tmp_path):
 @pytest.mark.parametrize("name", ["../../escaped", "/tmp/abs", "a/b", "javascript:x"])
 def test_a_windows_scan_field_is_checked_before_any_preview_is_written(tmp_path, name):
     from cnmnet.data import read_windows
+    from cnmnet.model import CNMNet, ModelConfig
+    from cnmnet.official import save_checkpoint
 
+    good_shard(tmp_path / "room.h5", frames=3)
+    config = ModelConfig(width=0.125, num_planes=8)
+    checkpoint = save_checkpoint(tmp_path / "m.pt", CNMNet(config), config)
     windows = tmp_path / "w.jsonl"
-    windows.write_text(json.dumps({"scan": name, "shard": "x.h5", "ref": 10, "sources": [20, 0]}) + "\n")
+    windows.write_text(json.dumps({"scan": name, "shard": "room.h5", "ref": 10, "sources": [20, 0]}) + "\n")
     with pytest.raises(DatasetError, match="line 1: scan name"):
         read_windows(windows)
-    res = run(cnmnet_cli, ["infer", "--checkpoint", str(windows), "--windows", str(windows), "-o",
-                           str(tmp_path / "p.h5"), "--previews", str(tmp_path / "prev")])
-    assert res.exit_code == 1 and "Traceback" not in res.output
+    res = run(cnmnet_cli, ["infer", "--checkpoint", str(checkpoint), "--windows", str(windows), "-o",
+                           str(tmp_path / "p.h5"), "--previews", str(tmp_path / "prev"), "--size", "64x32"])
+    assert_one_line_error(res, str(windows), "line 1: scan name")
     assert not (tmp_path.parent / "escaped").exists() and not (tmp_path / "prev").exists()
+    windows.write_text(json.dumps({"scan": "room", "shard": "room.h5", "ref": 10, "sources": [20, 0]}) + "\n")
+    res = run(cnmnet_cli, ["infer", "--checkpoint", str(checkpoint), "--windows", str(windows), "-o",
+                           str(tmp_path / "p.h5"), "--previews", str(tmp_path / "prev"), "--size", "64x32"])
+    assert res.exit_code == 0, res.output
+    assert [p.name for p in (tmp_path / "prev").iterdir()] == ["room_000010.png"]
+
+
+def test_build_cnm_into_a_folder_that_does_not_exist_yet(tmp_path):
+    bad = good_shard(tmp_path / "in" / "room.h5")
+    set_attr(bad, "scan", "../x")
+    out = tmp_path / "not" / "yet"
+    res = run(cnmprep_cli, ["build-cnm", str(bad), "-o", str(out), "--workers", "1"])
+    assert_one_line_error(res, "attribute 'scan'")
+    assert (out / "manifest.json").is_file() and "Traceback" not in res.output
 
 
 CHROMIUM = Path("/usr/bin/chromium")

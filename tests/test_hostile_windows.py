@@ -57,7 +57,8 @@ def test_a_window_whose_scan_is_not_its_shards_scan_is_refused(tmp_path):
     good_shard(tmp_path / "room.h5", frames=3)
     path = tmp_path / "w.jsonl"
     path.write_bytes(_line(scan="kitchen") + b"\n")
-    with pytest.raises(DatasetError, match=r"line 1: window of scan 'kitchen' names the shard .*room.h5 of scan 'room'"):
+    with pytest.raises(DatasetError, match=r"line 1: window of scan 'kitchen' names the shard .*room.h5 of scan "
+                                           r"'room'"):
         WindowDataset(path)
     path.write_bytes(_line() + b"\n")
     assert len(WindowDataset(path)) == 1

@@ -30,7 +30,7 @@ def _frame_ids(ctx, param, value: str | None) -> tuple[int, ...]:
               help="Comma-separated frame ids whose point clouds to write (PLY).")
 @click.option("--ply-color", type=click.Choice(["plane", "cnm"]), default="plane", show_default=True,
               help="Colour the point clouds by plane id or by the CNM.")
-@click.option("--tile-width", type=click.IntRange(min=32), default=320, show_default=True,
+@click.option("--tile-width", type=click.IntRange(min=32, max=4096), default=320, show_default=True,
               help="Width in pixels of each tile of a panel.")
 @overwrite
 def command(sources: tuple[str, ...], output: str, every: int, max_frames: int | None, ply: tuple[int, ...],

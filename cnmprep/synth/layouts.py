@@ -27,6 +27,7 @@ from cnmprep.datasets.imageio import depth_to_mm, sun3d_depth_encode, write_colo
 from cnmprep.datasets.scannet import write_sens
 from cnmprep.errors import InputError
 from cnmprep.geometry.camera import scale_intrinsics
+from cnmprep.names import scan_name_problem
 from cnmprep.shards import encode_jpeg
 from cnmprep.synth.sequence import FPS, SEVENSCENES_K, SynthSequence
 
@@ -75,8 +76,9 @@ def scan_path(out_dir: str | Path, layout: str, scan_name: str | None = None) ->
     if layout not in LAYOUTS:
         raise InputError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     name = scan_name or DEFAULT_SCAN_NAMES[layout]
-    if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
-        raise InputError(f"scan_name must be letters, digits, '_', '.', '-', got {name!r}")
+    problem = scan_name_problem(name)
+    if problem is not None:
+        raise InputError(f"scan_name: {problem}")
     out_dir = Path(out_dir)
     if layout == "scannet-sens":
         return out_dir / name / f"{name}.sens"
