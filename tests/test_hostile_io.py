@@ -152,10 +152,11 @@ def test_two_concurrent_converts_into_one_folder_leave_a_consistent_manifest(tmp
     codes = sorted(p.returncode for p in procs)
     verify = run(cnmprep_cli, ["verify", str(out)])
     assert verify.exit_code == 0, (outputs, verify.output)
-    if codes == [0, 1]:  # they overlapped: one refused, naming the lock
-        assert any("another writer is using it" in o for o in outputs), outputs
-    else:  # one finished before the other started: the second refused the other settings
-        assert codes == [0, 1] or "already converted with settings" in "".join(outputs), outputs
+    # one of them wrote the shard; the other refused: the lock when they overlapped, else the settings of
+    # the first (a shard made with another --size is never silently replaced)
+    assert codes == [0, 1], outputs
+    refused = outputs[[p.returncode for p in procs].index(1)]
+    assert "another writer is using it" in refused or "already converted with settings" in refused, refused
 
 
 def test_the_lock_waits_for_a_live_holder_when_asked(tmp_path):

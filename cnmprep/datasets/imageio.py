@@ -58,21 +58,36 @@ def _imdecode_checked(buf: np.ndarray, flags: int, source: str | Path, what: str
     if bytes(buf[:2]) != b"\xff\xd8":
         return cv2.imdecode(buf, flags)
     sys.stderr.flush()
-    with tempfile.TemporaryFile() as capture:
-        saved = os.dup(2)
-        try:
-            os.dup2(capture.fileno(), 2)
-            img = cv2.imdecode(buf, flags)
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
-        capture.seek(0)
-        text = capture.read().decode("utf-8", errors="replace").strip()
+    capture = _capture_file()
+    saved = os.dup(2)
+    try:
+        os.dup2(capture.fileno(), 2)
+        img = cv2.imdecode(buf, flags)
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+    text = ""
+    if os.lseek(capture.fileno(), 0, os.SEEK_END) > 0:  # libjpeg wrote something (rare): read and reset
+        os.lseek(capture.fileno(), 0, os.SEEK_SET)
+        text = os.read(capture.fileno(), 1 << 16).decode("utf-8", errors="replace").strip()
+        os.ftruncate(capture.fileno(), 0)
+        os.lseek(capture.fileno(), 0, os.SEEK_SET)
     if text:
         if any(w in text for w in _LIBJPEG_WARNINGS):
             raise DatasetError(source, f"{what} is a corrupt JPEG (libjpeg: {text.splitlines()[0]})")
         sys.stderr.write(text + "\n")
     return img
+
+
+_CAPTURE: tuple[int, object] | None = None
+
+
+def _capture_file():
+    """This process's file that receives stderr while a JPEG decodes (made once per process)."""
+    global _CAPTURE
+    if _CAPTURE is None or _CAPTURE[0] != os.getpid():
+        _CAPTURE = (os.getpid(), tempfile.TemporaryFile())
+    return _CAPTURE[1]
 
 
 def decode_color_bytes(data: bytes | np.ndarray, source: str | Path) -> np.ndarray:
