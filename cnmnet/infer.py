@@ -31,7 +31,7 @@ from cnmnet.data import WindowDataset, denormalize_image, make_loader
 from cnmnet.official import load_checkpoint
 from cnmprep.errors import InputError
 from cnmprep.names import check_scan_name, path_under
-from cnmprep.shards import atomic_replace, temporary_path
+from cnmprep.shards import atomic_replace, remove_stale_temporaries, temporary_path
 
 PREDICTIONS_FORMAT = "cnmnet-predictions"
 PREDICTIONS_VERSION = 1
@@ -145,6 +145,7 @@ def infer(checkpoint: str | Path, windows: str | Path, output: str | Path, *, si
         raise InputError(f"{windows}: no windows to predict (split {split!r})")
     loader = make_loader(dataset, batch_size=1, shuffle=False, drop_last=False, num_workers=num_workers)
     output.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(output)  # left by a killed run
     tmp = temporary_path(output)
     bar = None
     if progress:

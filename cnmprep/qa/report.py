@@ -33,7 +33,14 @@ from cnmprep.names import path_under
 from cnmprep.qa.colors import nice_range, normals_to_rgb
 from cnmprep.qa.html import index_html, scan_html
 from cnmprep.qa.panels import contact_sheet, frame_metrics, frame_panel, frame_point_cloud, write_histograms
-from cnmprep.shards import atomic_replace, atomic_write_text, list_shards, open_shard
+from cnmprep.shards import (
+    atomic_replace,
+    atomic_write_text,
+    list_shards,
+    open_shard,
+    remove_stale_temporaries,
+    temporary_path,
+)
 
 
 @dataclass
@@ -110,9 +117,14 @@ def _write_png(path: Path, rgb: np.ndarray, ext: str = ".png") -> None:
                            [cv2.IMWRITE_JPEG_QUALITY, 88] if ext == ".jpg" else [])
     if not ok:
         raise DatasetError(path, "image encoding failed")
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(buf.tobytes())
-    atomic_replace(tmp, path)
+    remove_stale_temporaries(path)
+    tmp = temporary_path(path)
+    try:
+        tmp.write_bytes(buf.tobytes())
+        atomic_replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def _shard_identity(path: Path) -> dict[str, Any]:
