@@ -43,6 +43,7 @@ class DataConfig:
         jitter_brightness, jitter_contrast: maximum relative changes of the colour jitter.
         num_workers: DataLoader worker processes (0 = in the main process).
         multiprocessing_context: "fork", "spawn" or "" (the platform default) for the workers.
+        verify: check each shard's sha256 against the ``manifest.json`` of its folder before training.
     """
 
     train_windows: str = ""
@@ -59,6 +60,7 @@ class DataConfig:
     jitter_contrast: float = 0.2
     num_workers: int = 2
     multiprocessing_context: str = ""
+    verify: bool = False
 
 
 @dataclass

@@ -141,12 +141,12 @@ def build_datasets(config: RunConfig) -> tuple[WindowDataset, WindowDataset | No
     train_set = WindowDataset(d.train_windows, size=size, num_sources=d.num_sources, preprocessing=d.preprocessing,
                               depth_range=depth_range, load_cnm=load_cnm, augment=d.augment,
                               jitter_brightness=d.jitter_brightness, jitter_contrast=d.jitter_contrast,
-                              seed=config.train.seed, split=d.train_split or None)
+                              seed=config.train.seed, split=d.train_split or None, verify=d.verify)
     val_set = None
     if d.val_windows:
         val_set = WindowDataset(d.val_windows, size=size, num_sources=d.num_sources, preprocessing=d.preprocessing,
                                 depth_range=depth_range, load_cnm=load_cnm, augment="none",
-                                split=d.val_split or None)
+                                split=d.val_split or None, verify=d.verify)
     if len(train_set) == 0:
         raise InputError(f"{d.train_windows}: no training windows (split {d.train_split!r})")
     return train_set, val_set
@@ -459,7 +459,8 @@ def _run_stage(stage: str, model: CNMNet, config: RunConfig, runtime: Runtime, t
 # ------------------------------------------------------------------------------------------------ main
 RESUMABLE_CHANGES = ("train.max_steps", "train.epochs_depthnet", "train.epochs_refinenet", "train.epochs_joint",
                      "train.progress", "train.device", "train.run_dir", "data.num_workers",
-                     "data.multiprocessing_context", "train.val_every", "train.log_every", "train.checkpoint_every")
+                     "data.multiprocessing_context", "data.verify", "train.val_every", "train.log_every",
+                     "train.checkpoint_every")
 """Settings a resumed run may change; any other difference from the checkpoint's settings is refused."""
 
 

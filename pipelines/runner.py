@@ -56,8 +56,13 @@ def _safe_call(fn: Callable[[Any], dict], task: Any) -> dict:
         result = fn(task)
     except Exception as exc:  # noqa: BLE001 - a failing scan must never stop the other scans
         name = getattr(task, "scan", None) or getattr(task, "name", None) or str(task)
-        result = {"scan": name, "status": "failed", "error": str(exc).splitlines()[0] if str(exc) else
-                  type(exc).__name__, "traceback": traceback.format_exc()}
+        if isinstance(exc, OSError):  # a full disk, a read-only folder: the path and the cause
+            from cnmprep.cli.errors import describe_os_error
+
+            error = describe_os_error(exc)
+        else:
+            error = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        result = {"scan": name, "status": "failed", "error": error, "traceback": traceback.format_exc()}
     result.setdefault("seconds", time.perf_counter() - start)
     return result
 

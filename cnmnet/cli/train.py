@@ -17,7 +17,7 @@ FLAG_SETTINGS = {
     "train_windows": "data.train_windows", "val_windows": "data.val_windows", "stage": "train.stage",
     "max_steps": "train.max_steps", "batch_size": "train.batch_size", "width": "model.width",
     "device": "train.device", "workers": "data.num_workers", "lr": "optim.lr", "seed": "train.seed",
-    "sources": "data.num_sources",
+    "sources": "data.num_sources", "verify": "data.verify",
 }
 
 
@@ -42,6 +42,8 @@ FLAG_SETTINGS = {
 @click.option("--seed", type=int)
 @click.option("--device", help="auto, cpu, cuda or cuda:N.")
 @click.option("--workers", type=click.IntRange(min=0), help="DataLoader worker processes.")
+@click.option("--verify", is_flag=True, default=None,
+              help="Check each shard's sha256 against the manifest.json of its folder first (data.verify).")
 @click.option("--set", "settings", multiple=True, metavar="SECTION.FIELD=VALUE",
               help="Override any setting, e.g. --set loss.form=release (repeatable).")
 @click.option("--resume/--no-resume", default=None,

@@ -31,7 +31,9 @@ _CAUSES = {errno.ENOSPC: "no space left on device", errno.EROFS: "read-only file
 
 def describe_os_error(exc: OSError) -> str:
     """One line naming the path and the cause of an ``OSError`` (h5py's included)."""
-    cause = _CAUSES.get(exc.errno) or exc.strerror
+    standard = os.strerror(exc.errno) if isinstance(exc.errno, int) else None
+    # a message of our own (e.g. the free-space check's figures) is kept; the system's is put in words above
+    cause = exc.strerror if exc.strerror and exc.strerror != standard else _CAUSES.get(exc.errno) or exc.strerror
     path = exc.filename
     if path is not None and cause:
         return f"{path}: {cause}"
