@@ -127,3 +127,22 @@ def test_a_shard_that_is_not_hdf5_is_one_line(tmp_path):
     bad.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\x00" * 100)
     res = run(cnmprep_cli, ["info", str(bad)])
     assert res.exit_code == 1 and "junk.h5: cannot read shard" in res.output and "Traceback" not in res.output
+
+
+def test_verify_compares_each_shard_with_its_manifest(tmp_path):
+    src = good_shard(tmp_path / "in" / "room.h5", frames=3)
+    built = run(cnmprep_cli, ["build-cnm", str(src), "-o", str(tmp_path / "cnm"), "--workers", "1"])
+    assert built.exit_code == 0, built.output
+    shard = tmp_path / "cnm" / "room.h5"
+    windows = tmp_path / "w.jsonl"
+    windows.write_text(json.dumps({"scan": "room", "shard": "cnm/room.h5", "ref": 10, "sources": [20, 0],
+                                   "split": "test"}) + "\n")
+    args = ["evaluate", "--baseline", "constant-median", "--median", "2", "--windows", str(windows), "--no-normals"]
+    assert run(cnmnet_cli, args).exit_code == 0
+    with h5py.File(shard, "r+") as f:  # a plausible change: one depth value, nothing a value check could see
+        f["depth"][1, 5, 5] = f["depth"][1, 5, 5] + 7
+    res = run(cnmnet_cli, args)
+    assert res.exit_code == 1 and "does not match the manifest's" in res.output and "room.h5" in res.output
+    assert run(cnmnet_cli, [*args, "--no-verify"]).exit_code == 0
+    res = run(cnmprep_cli, ["verify", str(tmp_path / "cnm")])
+    assert res.exit_code == 1 and "sha256" in res.output
