@@ -21,7 +21,7 @@ from cnmprep.cli.options import MAX_SIZE_PIXELS, MAX_SIZE_SIDE
 from cnmprep.datasets.base import Frame, FrameChecks, FrameValidator, ScanReader
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import scale_intrinsics
-from cnmprep.names import check_scan_name, path_under
+from cnmprep.names import check_scan_name, path_under, scan_name_problem
 from cnmprep.resize import DEPTH_METHODS, resample_color_to_depth, resize_color, resize_depth
 from cnmprep.shards import ShardWriter, remove_stale_temporaries
 
@@ -156,7 +156,11 @@ def plan_sources(sources: Sequence[str | Path], dataset: str, split_file: str | 
                                            else ""))
             found = []
             for reader in readers:
-                name = check_scan_name(reader.name, reader.path)
+                name = reader.name
+                problem = scan_name_problem(name)
+                if problem is not None:  # this scan fails; the others of the source are still planned
+                    failures[str(reader.path)] = f"{reader.path}: {problem}"
+                    continue
                 if name in seen:
                     raise DatasetError(reader.path, f"scan name {name!r} is also the name of {seen[name]}; "
                                                     "two scans cannot write one shard")

@@ -108,6 +108,11 @@ def test_a_sens_file_named_dots_gives_no_scan_named_dotdot(tmp_path):
     assert res.exit_code == 1, res.output
     assert "scan name '..' is not allowed" in res.output and "Traceback" not in res.output
     assert not list(tmp_path.glob("o/*.h5")) and not list(out.glob("*.h5"))
+    # beside a good scan of the same root: the good one is converted, the bad one reported
+    write_layout(seq, tmp_path / "raw", "scannet-sens", scan_name="scene0001_00")
+    res = run(cnmprep_cli, ["convert", str(tmp_path / "raw"), "-o", str(out), "--workers", "1"])
+    assert res.exit_code == 1 and "scan name '..' is not allowed" in res.output, res.output
+    assert [p.name for p in out.glob("*.h5")] == ["scene0001_00.h5"]
 
 
 def test_a_manifest_naming_a_file_outside_the_folder_is_refused(tmp_path):

@@ -8,6 +8,7 @@ import click
 
 from cnmprep.cli.options import CONTEXT_SETTINGS
 from cnmprep.errors import ShardError
+from cnmprep.locking import lock_path_for
 from cnmprep.names import path_under
 from cnmprep.shards import MANIFEST_NAME, list_shards, load_manifest, open_shard, verify_shard
 
@@ -55,6 +56,9 @@ def verify_folder(out_dir: Path, deep: bool = True) -> tuple[list[str], list[str
             problems.append(f"{path}: shard file not listed in the manifest")
     for scan, error in sorted(manifest.get("failures", {}).items()):
         warnings.append(f"{scan}: the last run failed on it: {error}")
+    lock = lock_path_for(out_dir)
+    if lock.exists():
+        warnings.append(f"{lock}: a writer holds the folder (or was killed: the next run recovers a stale lock)")
     for tmp in sorted(out_dir.glob(".*.tmp")):
         warnings.append(f"{tmp}: temporary file of an unfinished write (a running or killed convert)")
     return problems, warnings, passed
