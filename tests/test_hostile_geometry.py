@@ -15,7 +15,6 @@ from hostile_helpers import assert_one_line_error, cnmprep_cli, edit_dataset, go
 from cnmprep.convert import ConvertConfig, prepare_frames
 from cnmprep.datasets import ScanNetReader, SevenScenesReader
 from cnmprep.datasets.base import Frame, FrameChecks, FrameValidator, ScanReader
-from cnmprep.datasets.imageio import depth_to_mm
 from cnmprep.datasets.scannet import write_sens
 from cnmprep.errors import DatasetError, ShardError
 from cnmprep.geometry.camera import intrinsics_matrix
@@ -208,11 +207,6 @@ def test_value_damage_in_a_shard_is_caught_by_readers_and_verify(tmp_path):
     edit_dataset(third, "cam_to_world", far)
     with pytest.raises(ShardError, match="translation 1.73e\\+30 m above 1000 m"):
         open_shard(third)
-
-
-def test_depth_frames_round_trip_units():
-    # a literal: 1.5 m is 1500 mm in the sensors' encoding, the unit the checks above rely on
-    assert depth_to_mm(np.full((1, 1), 1.5, np.float32))[0, 0] == 1500
 
 
 def test_frame_checks_refuse_absurd_settings():

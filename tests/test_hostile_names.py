@@ -173,8 +173,6 @@ def test_no_script_runs_in_a_report_of_hostile_names(tmp_path):
     tried to link to ``javascript:`` runs no script but its own (the page's CSP allows only its hash)."""
     if not CHROMIUM.exists() or shutil.which(str(CHROMIUM)) is None:
         pytest.skip(f"headless Chromium not found at {CHROMIUM} (apt-get install chromium)")
-    from cnmprep.qa.html import _page
-
     payload = "<img src=x onerror=\"document.body.dataset.pwned='img'\"><script>document.body.dataset.pwned='tag'" \
               "</script>"
     rows = [{"scan": payload, "status": "failed", "error": payload},
@@ -196,7 +194,9 @@ def test_no_script_runs_in_a_report_of_hostile_names(tmp_path):
     digest = "sha256-" + base64.b64encode(hashlib.sha256(clicker.encode()).digest()).decode()
     probe.write_text(text.replace("script-src '", f"script-src '{digest}' '", 1)
                      .replace("</body>", f"<script>{clicker}</script></body>"))
-    assert "pwned" in _page("t", payload)  # the payload is in the page, as escaped text
+    text_of_index = index_html(rows)
+    assert "&lt;script&gt;document.body.dataset.pwned" in text_of_index  # the payload is there, as text
+    assert "<script>document.body" not in text_of_index and "<img src=x" not in text_of_index
     for target in (page, smuggled, probe):
         res = subprocess.run([str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
                               f"--user-data-dir={tmp_path / ('p' + target.stem)}", "--virtual-time-budget=3000",
