@@ -17,10 +17,10 @@ from typing import Any
 
 import numpy as np
 
-from cnmprep.cli.options import MAX_SIZE_PIXELS, MAX_SIZE_SIDE
 from cnmprep.datasets.base import Frame, FrameChecks, FrameValidator, ScanReader
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import scale_intrinsics
+from cnmprep.limits import MAX_SIZE_PIXELS, MAX_SIZE_SIDE
 from cnmprep.names import check_scan_name, path_under, scan_name_problem
 from cnmprep.resize import DEPTH_METHODS, resample_color_to_depth, resize_color, resize_depth
 from cnmprep.shards import ShardWriter, remove_stale_temporaries

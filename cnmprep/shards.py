@@ -45,6 +45,7 @@ import numpy as np
 
 from cnmprep import __version__
 from cnmprep.errors import InputError, ShardError, check_array
+from cnmprep.limits import MAX_IMAGE_SIDE
 from cnmprep.names import check_scan_name, path_under, scan_name_problem
 
 FORMAT_NAME = "cnmprep-shard"
@@ -608,8 +609,8 @@ def _check_attributes(path: Path, a) -> None:
         raise ShardError(path, f"attribute 'scan': {problem}")
     for name in ("height", "width"):
         value = a[name]
-        if not isinstance(value, int | np.integer) or not 0 < int(value) <= 16384:
-            raise ShardError(path, f"attribute {name!r} is {_plain(value)!r}, expected an int in 1..16384")
+        if not isinstance(value, int | np.integer) or not 0 < int(value) <= MAX_IMAGE_SIDE:
+            raise ShardError(path, f"attribute {name!r} is {_plain(value)!r}, expected an int in 1..{MAX_IMAGE_SIDE}")
     scale = a["depth_scale"]
     if not isinstance(scale, float | int | np.floating | np.integer) or not (np.isfinite(scale) and 0 < scale <= 1):
         raise ShardError(path, f"attribute 'depth_scale' is {_plain(scale)!r}, expected a finite number in (0, 1] "

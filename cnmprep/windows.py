@@ -29,6 +29,7 @@ import numpy as np
 
 from cnmprep import __version__
 from cnmprep.errors import DatasetError, InputError, ShardError, check_array
+from cnmprep.limits import MAX_WINDOW_LINE_BYTES
 from cnmprep.names import scan_name_problem
 from cnmprep.shards import atomic_replace, file_sha256, open_shard, temporary_path
 from cnmprep.splits import Split, all_scans
@@ -494,10 +495,6 @@ def make_windows(shard_dir: str | Path, output: str | Path, config: WindowConfig
 
 
 WINDOW_KEYS = ("scan", "shard", "ref", "sources")  # the keys every reader of a windows file needs
-
-
-MAX_WINDOW_LINE_BYTES = 1 << 20
-"""Longest accepted line of a windows file (bytes); a window's line is about 150."""
 
 
 def iter_window_records(path: str | Path, required: Iterable[str] = WINDOW_KEYS) -> Iterator[tuple[int, dict]]:

@@ -6,6 +6,8 @@ import re
 
 import click
 
+from cnmprep.limits import MAX_SIZE_PIXELS, MAX_SIZE_SIDE
+
 DATASETS = ("auto", "scannet", "7scenes", "sun3d")
 CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"]}
 """Context settings of every group and command. Declared on each command too, not only on the groups: click
@@ -13,10 +15,6 @@ builds a command's help option once, from the first context it sees, so a comman
 tests do) would otherwise keep ``--help`` without ``-h`` for every later use in the process."""
 
 
-MAX_SIZE_SIDE = 8192
-"""Largest width or height ``--size`` accepts (pixels)."""
-MAX_SIZE_PIXELS = 8192 * 8192 // 2
-"""Largest width x height ``--size`` accepts (pixels)."""
 
 
 def parse_size(value: str) -> tuple[int, int] | None:

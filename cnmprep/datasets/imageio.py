@@ -15,12 +15,9 @@ import numpy as np
 
 from cnmprep.errors import DatasetError, InputError, check_array
 from cnmprep.geometry.camera import invalid_pose, pose_is_valid
+from cnmprep.limits import MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE
 from cnmprep.resize import resample_color_to_depth as resample_into_camera
 
-MAX_IMAGE_PIXELS = 50_000_000
-"""Largest image (width x height) any reader decodes; checked from the file's header before decoding."""
-MAX_IMAGE_SIDE = 16384
-"""Largest width or height any reader decodes (pixels)."""
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _LIBJPEG_WARNINGS = ("Corrupt JPEG", "Premature end of JPEG", "JPEG datastream", "Invalid JPEG", "Bogus ",
                      "Unsupported JPEG", "Warning:")
