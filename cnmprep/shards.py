@@ -73,6 +73,8 @@ def ensure_free_space(folder: str | Path, needed: int, what: str) -> None:
         st = os.statvfs(folder)
     except (OSError, AttributeError):  # no statvfs (Windows) or a folder that vanished: let the write report it
         return
+    if st.f_blocks == 0:  # a file system that reports no sizes (some FUSE mounts): nothing to go by
+        return
     free = st.f_bavail * st.f_frsize
     if free < needed + FREE_SPACE_MARGIN:
         raise OSError(errno.ENOSPC, f"No space left on device ({free} bytes free, {what} may need {needed} "
