@@ -638,17 +638,20 @@ def _check_datasets(path: Path, f: h5py.File, h: int, w: int, color_encoding: st
         "pose_valid": ((n,), "b"), "depth": ((n, h, w), "u"),
         "color": (((n,), "O") if color_encoding == "jpeg" else ((n, h, w, 3), "u")),
     }
-    if with_cnm:  # dtypes of the CNM arrays are the storage's business (float16 or quantised)
-        expect |= {"normal": ((n, h, w, 3), ""), "cnm": ((n, h, w, 3), ""), "plane": ((n, h, w), "iu"),
-                   "plane_params": ((n,), "O")}
+    if with_cnm:  # the per-pixel layout of the CNM arrays is the storage's business: only (N, H, W) is checked
+        expect |= {"normal": ((n, h, w), ""), "plane": ((n, h, w), "iu"), "plane_params": ((n,), "O")}
+        if "cnm" in f:
+            expect["cnm"] = ((n, h, w), "")
     for name, (shape, kinds) in expect.items():
         if name not in f:
             raise ShardError(path, f"dataset /{name} is missing")
         ds = f[name]
         if not isinstance(ds, h5py.Dataset):
             raise ShardError(path, f"/{name} is not a dataset")
-        if ds.shape != shape:
-            raise ShardError(path, f"dataset /{name} has shape {ds.shape}, expected {shape}")
+        prefix_only = name in ("normal", "cnm")
+        if (ds.shape[:len(shape)] != shape) if prefix_only else (ds.shape != shape):
+            want = (*shape, "...") if prefix_only else shape
+            raise ShardError(path, f"dataset /{name} has shape {ds.shape}, expected {want}")
         if kinds and ds.dtype.kind not in kinds:
             raise ShardError(path, f"dataset /{name} has dtype {ds.dtype}, expected kind {kinds!r}")
     if "stats" in f:
