@@ -60,6 +60,8 @@ MAX_TRANSLATION = 1000.0
 POSE_CONVENTION = "cam_to_world 4x4; camera frame x right, y down, z forward (OpenCV); NaN = invalid"
 # gzip level 1: about 12 % larger than level 4 on real depth, a quarter faster to write
 _COMPRESSION = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
+COLOR_ENCODINGS = ("jpeg", "raw")
+ENCODED_COLOR = ("jpeg",)  # stored as one vlen uint8 blob per frame
 FREE_SPACE_MARGIN = 1 << 20
 """Bytes a shard writer keeps free on its disk beyond what the next frame could need (see
 :func:`ensure_free_space`)."""
@@ -617,8 +619,9 @@ def _check_attributes(path: Path, a) -> None:
     if not isinstance(scale, float | int | np.floating | np.integer) or not (np.isfinite(scale) and 0 < scale <= 1):
         raise ShardError(path, f"attribute 'depth_scale' is {_plain(scale)!r}, expected a finite number in (0, 1] "
                                "metres")
-    if a["color_encoding"] not in ("jpeg", "raw"):
-        raise ShardError(path, f"attribute 'color_encoding' is {a['color_encoding']!r}, expected 'jpeg' or 'raw'")
+    if a["color_encoding"] not in COLOR_ENCODINGS:
+        raise ShardError(path, f"attribute 'color_encoding' is {_plain(a['color_encoding'])!r}, expected one of "
+                               f"{COLOR_ENCODINGS}")
     for name in ("config", "cnm_config"):
         try:
             value = json.loads(a[name]) if a[name] else None
@@ -636,7 +639,7 @@ def _check_datasets(path: Path, f: h5py.File, h: int, w: int, color_encoding: st
     expect: dict[str, tuple[tuple, str]] = {
         "frame_id": ((n,), "iu"), "timestamp": ((n,), "f"), "K": ((n, 3, 3), "f"), "cam_to_world": ((n, 4, 4), "f"),
         "pose_valid": ((n,), "b"), "depth": ((n, h, w), "u"),
-        "color": (((n,), "O") if color_encoding == "jpeg" else ((n, h, w, 3), "u")),
+        "color": (((n,), "O") if color_encoding in ENCODED_COLOR else ((n, h, w, 3), "u")),
     }
     if with_cnm:  # the per-pixel layout of the CNM arrays is the storage's business: only (N, H, W) is checked
         expect |= {"normal": ((n, h, w), ""), "plane": ((n, h, w), "iu"), "plane_params": ((n,), "O")}
