@@ -23,8 +23,9 @@ import cv2
 import numpy as np
 import torch
 
-from cnmprep.geometry import normals as normals_module
+from cnmprep.geometry.normals import camera_space as normals_module
 from cnmprep.geometry.normals import normals_from_depth, normals_unfold_reference
+from cnmprep.geometry.normals import primitives as normal_primitives
 
 
 def synthetic_frame(width: int = 640, height: int = 480, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -142,7 +143,7 @@ def eigen_solver_timing(depth: torch.Tensor, K: torch.Tensor, reps: int) -> tupl
     covariances, and the 99th percentile of their angle difference (deg) over well-defined windows."""
     z = depth.double()[None]
     valid = z > 0
-    ru, rv = normals_module._rays(K[None], z.shape[1], z.shape[2], torch.float64, z.device)
+    ru, rv = normal_primitives._rays(K[None], z.shape[1], z.shape[2], torch.float64, z.device)
     integral = normals_module._integral(normals_module._moments(z, ru, rv, valid.double()), 4)
     _, _, cov, enough = normals_module._covariance(normals_module._box(integral, 4, z.shape[1], z.shape[2], 9), 6)
     c00, c01, c02, c11, c12, c22 = cov

@@ -20,7 +20,8 @@ import numpy as np
 from cnmprep.convert import ConvertConfig, ScanTask, open_reader, prepare_frames
 from cnmprep.errors import InputError
 from cnmprep.geometry.cnm import CNM_MODES, cnm_statistics, combine_normals
-from cnmprep.geometry.normals import KINECT_SIGMA0, estimate_normals
+from cnmprep.geometry.noise import KINECT_SIGMA0
+from cnmprep.geometry.normals import NormalConfig, estimate_normals
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
 from cnmprep.geometry.planes import PlaneConfig, segment_planes
 from cnmprep.shards import DEPTH_SCALE, ShardWriter, open_shard, quantize_depth, remove_stale_temporaries
@@ -81,15 +82,13 @@ class CnmConfig:
         """JSON-serialisable form (the plane settings nested under ``plane_config``)."""
         return asdict(self)
 
-    def normal_kwargs(self) -> dict[str, Any]:
-        """Keyword arguments of :func:`~cnmprep.geometry.normals.estimate_normals` for these settings."""
-        kwargs: dict[str, Any] = {"noise_sigma0": self.noise_sigma0, "max_depth": self.max_depth,
-                                  "edge_threshold": self.edge_threshold}
+    def normal_config(self) -> NormalConfig:
+        """The :class:`~cnmprep.geometry.normals.NormalConfig` of these settings."""
         if self.normal_window is None:
-            kwargs["adaptive"] = True
-        else:
-            kwargs["window"] = int(self.normal_window)
-        return kwargs
+            return NormalConfig(adaptive=True, noise_sigma0=self.noise_sigma0, max_depth=self.max_depth,
+                                edge_threshold=self.edge_threshold)
+        return NormalConfig(window=int(self.normal_window), noise_sigma0=self.noise_sigma0,
+                            max_depth=self.max_depth, edge_threshold=self.edge_threshold)
 
 
 @dataclass
@@ -138,7 +137,7 @@ def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame
         raise InputError(f"depth: expected shape (H, W), got {depth.shape}")
     depth = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
     h, w = depth.shape
-    normal, valid = estimate_normals(depth, np.asarray(K, dtype=np.float64), **config.normal_kwargs())
+    normal, valid = estimate_normals(depth, np.asarray(K, dtype=np.float64), config=config.normal_config())
     if valid.any():
         seg = segment_planes(depth, np.asarray(K, dtype=np.float64), normal, valid, method=config.planes,
                              config=config.plane_config, seed=int(frame_seed))

@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from cnmprep.errors import InputError
-from cnmprep.geometry import normals as normals_module
 from cnmprep.geometry.normals import estimate_normals, normals_from_depth, normals_unfold_reference
+from cnmprep.geometry.normals import inverse_depth as normals_module
 
 H, W, F = 48, 64, 60.0
 CX, CY = (W - 1) / 2, (H - 1) / 2

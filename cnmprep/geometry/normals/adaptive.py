@@ -1,0 +1,341 @@
+"""The adaptive-window normals of sensor depth (the ground truth of ``build-cnm``), in inverse depth.
+
+Every window is the same regression as the fixed-window default: ``1/z = gamma + alpha du + beta dv`` over
+the valid pixels, du and dv the offsets from the window's centre, the maximum-likelihood plane under the
+noise model of :mod:`cnmprep.geometry.noise` (the noise of ``1/z`` is the constant ``sigma0`` plus the
+quantisation). A window is admissible when its fit is defined, its residual variance is at most
+``residual_factor`` (plus a 3-sigma allowance for the sample size) times the noise variance of ``1/z``
+(it does not straddle an edge or crease), and its plane passes within 3 sigma of the pixel's own ``1/z``.
+
+How the work stays small (measured in ``benchmarks/bench_normals.py``):
+
+* Windows whose size is an odd multiple of 3 (9, 15, 21, 27, 45) are centred on the centres of the 3x3
+  pixel cells: one fit per cell and size (1/9 of the pixels), from an integral image sampled at the cell
+  corners; a pixel at most one pixel away from its cell's centre is then tested against that plane at its
+  own position. Other sizes (5) are fitted per pixel, for the pixels that reach them only.
+* The ten window sums (count, the validity moments of du and dv to second order, and ``1/z``, ``du/z``,
+  ``dv/z``, ``1/z^2``) come from one float64 integral image per channel (OpenCV on CPU, cumulative sums on
+  CUDA) with coordinates centred in the image; the moments relative to each window's centre are formed in
+  float64, where they are exact, and so is the residual ``sum rho^2 - theta . X^T rho``.
+* The per-pixel bookkeeping (which pixel still looks for a window, which plane it took) runs in float32 on
+  whole images, the shifted windows reuse the cell fits of sizes 9 and 15, and only the few pixels left
+  (curved or tiny structures) get the neighbour-by-neighbour gated fit of the smallest window.
+
+The same code runs on CPU and CUDA tensors (OpenCV and numpy shortcuts on CPU only).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from cnmprep.geometry.noise import QUANTISATION_VAR
+from cnmprep.geometry.normals.config import NormalConfig
+from cnmprep.geometry.normals.inverse_depth import _neighbourhood_regression, _regression_normals
+from cnmprep.geometry.normals.primitives import _valid_depth
+
+SHIFTED_WINDOWS = (9, 15)
+"""Sizes also tried shifted off-centre (for pixels next to edges and creases)."""
+GRID_STRIDE = 3
+"""Cell size (pixels): a pixel's window is centred on its cell's centre, at most one pixel away."""
+GRID_MIN_SIZE = 9
+"""Windows of at least this size that are odd multiples of :data:`GRID_STRIDE` are centred on cells."""
+_CORNERS_Y, _CORNERS_X = (-1, -1, 1, 1), (-1, 1, -1, 1)
+
+
+def _integral_images(channels: Tensor, pad: int) -> Tensor:
+    """(C, H + 2 pad + 1, W + 2 pad + 1) float64 integral images of zero-padded channels (C, H, W)."""
+    if channels.device.type == "cpu":
+        import cv2
+        import numpy as np
+
+        c, h, w = channels.shape
+        out = np.empty((c, h + 2 * pad + 1, w + 2 * pad + 1), dtype=np.float64)  # np.zeros: a 30 MB memset
+        src = channels.numpy()
+        for k in range(c):
+            inner = out[k, pad:pad + h + 1, pad:pad + w + 1]
+            cv2.integral(src[k], inner, sdepth=cv2.CV_64F)  # written in place
+            out[k, :pad] = 0
+            out[k, pad:, :pad] = 0
+            out[k, pad + h + 1:, pad:pad + w + 1] = inner[-1]
+            out[k, :, pad + w + 1:] = out[k, :, pad + w:pad + w + 1]
+        return torch.from_numpy(out)
+    return F.pad(channels.double(), (pad + 1, pad, pad + 1, pad)).cumsum(-1).cumsum(-2)
+
+
+class _Windows:
+    """Window sums of the ten regression channels from their integral images."""
+
+    def __init__(self, channels: Tensor, pad: int) -> None:
+        self.pad = pad
+        self.table = _integral_images(channels, pad)
+        self.c, self.hp, self.wp = self.table.shape
+        self.flat = self.table.reshape(self.c, -1)
+
+    def grid(self, size: int, stride: int, h: int, w: int) -> Tensor:
+        """(C, H / stride, W / stride) sums of windows centred at (stride i + stride // 2, stride j + stride // 2)."""
+        r, p = size // 2, self.pad
+        y0, x0 = p - r + stride // 2, p - r + stride // 2
+        y1, x1 = y0 + size, x0 + size
+        t = self.table
+        return (t[:, y1:y1 + h:stride, x1:x1 + w:stride] - t[:, y0:y0 + h:stride, x1:x1 + w:stride]
+                - t[:, y1:y1 + h:stride, x0:x0 + w:stride] + t[:, y0:y0 + h:stride, x0:x0 + w:stride])
+
+    def at(self, v: Tensor, u: Tensor, size: int) -> Tensor:
+        """(C, N) sums of windows centred at (v, u) (int64 (N,); centres may lie outside the image)."""
+        r = size // 2
+        y0, x0 = v + (self.pad - r), u + (self.pad - r)
+        row, f = self.wp, self.flat
+        a = y0 * row + x0
+        b = a + size
+        c = a + size * row
+        return f.index_select(1, c + size) - f.index_select(1, b) - f.index_select(1, c) + f.index_select(1, a)
+
+
+class _CellWindows:
+    """Window sums over whole cells of ``stride`` x ``stride`` pixels: windows of an odd multiple of the
+    stride centred on cell centres, from the integral image of the cell sums (1/stride^2 of the pixels)."""
+
+    def __init__(self, windows: _Windows, stride: int, pad_cells: int, h: int, w: int) -> None:
+        # the integral image at cell corners is the pixel integral image sampled every ``stride`` pixels
+        start = windows.pad - stride * pad_cells
+        if start < 0:
+            raise ValueError("the pixel integral image is padded less than the cell windows need")
+        self.pad, self.hg, self.wg, self.stride = pad_cells, h // stride, w // stride, stride
+        self.table = windows.table[:, start::stride, start::stride][:, :self.hg + 2 * pad_cells + 1,
+                                                                     :self.wg + 2 * pad_cells + 1].contiguous()
+
+    def grid(self, size: int) -> Tensor:
+        """(C, H / stride, W / stride) sums of the windows of ``size`` (odd multiple of the stride)."""
+        m = size // self.stride
+        y0 = x0 = self.pad - m // 2
+        y1, x1, h, w, t = y0 + m, x0 + m, self.hg, self.wg, self.table
+        rows = t[:, y1:y1 + h] - t[:, y0:y0 + h]
+        return rows[:, :, x1:x1 + w] - rows[:, :, x0:x0 + w]
+
+
+def _flat_nonzero(mask: Tensor) -> Tensor:
+    """int64 indices of the True entries of ``mask`` flattened (numpy's is several times faster on CPU)."""
+    if mask.device.type == "cpu":
+        import numpy as np
+
+        return torch.from_numpy(np.flatnonzero(mask.numpy()))
+    return mask.reshape(-1).nonzero()[:, 0]
+
+
+def _fit(s: Tensor, uc: Tensor, vc: Tensor, size: int, min_points: int, noise_sigma0: float,
+         residual_factor: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Inverse-depth regression of windows from absolute-coordinate sums ``s`` (10, ...) centred at (vc, uc).
+
+    Returns gamma (1/z at the centre), alpha, beta (per pixel), window admissibility without the
+    through-centre test, the window's noise variance of 1/z and the variance factor of the normal."""
+    n, sr, sur, svr, srr, su_a, sv_a, suu_a, suv_a, svv_a = s.unbind(0)
+    # moments relative to the window's centre (exact: integer and half-integer values in float64)
+    su = su_a - uc * n
+    sv = sv_a - vc * n
+    suu = suu_a - uc * (2 * su_a - uc * n)
+    svv = svv_a - vc * (2 * sv_a - vc * n)
+    suv = suv_a - uc * sv_a - vc * su_a + uc * vc * n
+    sur = sur - uc * sr
+    svr = svr - vc * sr
+    a00, a01, a02 = suu * svv - suv * suv, sv * suv - su * svv, su * suv - sv * suu
+    a11, a12, a22 = n * svv - sv * sv, su * sv - n * suv, n * suu - su * su
+    det = n * a00 + su * a01 + sv * a02
+    ok = (n >= min_points) & (det > 1e-6 * (n * suu * svv).clamp_min(1e-30))
+    inv = 1.0 / torch.where(ok, det, torch.ones_like(det))
+    gamma = (a00 * sr + a01 * sur + a02 * svr) * inv
+    alpha = (a01 * sr + a11 * sur + a12 * svr) * inv
+    beta = (a02 * sr + a12 * sur + a22 * svr) * inv
+    rss = srr - gamma * sr - alpha * sur - beta * svr
+    var_w = noise_sigma0 ** 2 + QUANTISATION_VAR * gamma.clamp_min(0) ** 4
+    safe = n.clamp_min(1)
+    planar = rss <= safe * var_w * (residual_factor + 3 * torch.sqrt(2 / safe))
+    return gamma, alpha, beta, ok & planar & (gamma > 0), var_w, (a11 * inv, a22 * inv)
+
+
+def adaptive_normals(depth: Tensor, K: Tensor, config: NormalConfig) -> tuple[Tensor, Tensor]:
+    """Adaptive-window normals (see the module docstring and :class:`NormalConfig`), frame by frame.
+
+    Args:
+        depth: (B, H, W) float depth in metres (invalid outside (min_depth, max_depth) or non-finite).
+        K: (B, 3, 3) intrinsics in pixels, same device.
+        config: the settings (``config.adaptive`` is not consulted).
+    Returns:
+        (B, 3, H, W) float32 unit normals in the camera frame facing the camera, 0 where undefined, and
+        (B, H, W) bool: the pixel's depth is valid and a window's fit was taken.
+    """
+    edge = 0.01 if config.edge_threshold is None else config.edge_threshold
+    outs = [_adaptive_frame(depth[i], K[i], list(config.windows), config.min_depth, config.max_depth,
+                            config.noise_sigma0, config.min_points, config.residual_factor, edge, config.target_deg)
+            for i in range(depth.shape[0])]
+    return torch.stack([o[0] for o in outs]), torch.stack([o[1] for o in outs])
+
+
+def _assign(dst: Tensor, src: Tensor, mask: Tensor) -> None:
+    """``dst[mask] = src[mask]`` in place for tensors of one shape (numpy's copyto on CPU: torch.where and
+    boolean indexing are several times slower there)."""
+    if dst.device.type == "cpu":
+        np.copyto(dst.numpy(), src.numpy(), where=mask.numpy())
+    else:
+        dst.copy_(torch.where(mask, src, dst))
+
+
+def _upsample_cells(x: Tensor, stride: int) -> Tensor:
+    """(Hc, Wc) -> (Hc * stride, Wc * stride): every cell's value on its pixels."""
+    if x.device.type == "cpu":
+        import cv2
+
+        hc, wc = x.shape
+        arr = x.numpy()
+        if arr.dtype == bool:
+            arr = arr.view(np.uint8)
+            return torch.from_numpy(cv2.resize(arr, (wc * stride, hc * stride), interpolation=cv2.INTER_NEAREST)
+                                    ).view(torch.bool)
+        return torch.from_numpy(cv2.resize(arr, (wc * stride, hc * stride), interpolation=cv2.INTER_NEAREST))
+    return x.repeat_interleave(stride, 0).repeat_interleave(stride, 1)
+
+
+def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float, max_depth: float,
+                    noise_sigma0: float, min_points: int, residual_factor: float, edge_threshold: float,
+                    target_deg: float) -> tuple[Tensor, Tensor]:
+    h0, w0 = depth.shape
+    dev = depth.device
+    f64, f32 = torch.float64, torch.float32
+    st = GRID_STRIDE
+    # padded with invalid depth to a multiple of the cell size
+    depth = F.pad(depth.to(f32), (0, -w0 % st, 0, -h0 % st))
+    h, w = depth.shape
+    hg, wg = h // st, w // st
+    valid = _valid_depth(depth, min_depth, max_depth)
+    rho = torch.where(valid, depth, 1.0).reciprocal_().mul_(valid)
+    u = torch.arange(w, dtype=f32, device=dev) - (w - 1) / 2  # centred coordinates: smaller sums
+    v = torch.arange(h, dtype=f32, device=dev)[:, None] - (h - 1) / 2
+    channels = torch.empty((10, h, w), dtype=f32, device=dev)
+    ch = channels.unbind(0)
+    ch[0].copy_(valid)
+    ch[1].copy_(rho)
+    torch.mul(rho, u, out=ch[2])
+    torch.mul(rho, v, out=ch[3])
+    torch.mul(rho, rho, out=ch[4])
+    torch.mul(ch[0], u, out=ch[5])
+    torch.mul(ch[0], v, out=ch[6])
+    torch.mul(ch[5], u, out=ch[7])
+    torch.mul(ch[5], v, out=ch[8])
+    torch.mul(ch[6], v, out=ch[9])
+    on_cells = [s for s in sizes if s >= GRID_MIN_SIZE and s % (2 * st) == st]
+    shifted = [s for s in SHIFTED_WINDOWS if s in on_cells]
+    listed = [s for s in sizes if s not in on_cells]
+    pad_cells = max([s // st // 2 for s in on_cells], default=0)
+    windows = _Windows(channels, max([s // 2 + 1 for s in listed] + [st * pad_cells]))
+    cells = _CellWindows(windows, st, pad_cells, h, w)
+    u64, v64 = u.to(f64), v.to(f64)
+    cell_u = u64[st // 2::st].repeat(hg)  # centred coordinates of the cell centres, flattened
+    cell_v = v64[st // 2::st, 0].repeat_interleave(wg)
+    Kd = K.to(f64)
+    fx, fy, cx, cy = (float(x) for x in (Kd[0, 0], Kd[1, 1], Kd[0, 2], Kd[1, 2]))
+
+    rho_sq = ch[4]
+    var9 = (rho_sq * rho_sq).mul_(9 * QUANTISATION_VAR).add_(9 * noise_sigma0 ** 2)  # 9 x noise variance of 1/z
+    # predicted size for target_deg: size^2 = sigma(z) / z * fx sqrt(24) / target (fronto-parallel, full window)
+    spread = torch.sqrt(noise_sigma0 ** 2 / rho_sq.clamp_min(1e-12) + QUANTISATION_VAR * rho_sq)  # sigma(z) / z
+    bounds = torch.tensor([s * s / (fx * math.sqrt(24.0) / math.radians(target_deg)) for s in sizes[:-1]],
+                          dtype=f32, device=dev)
+    level = torch.bucketize(spread, bounds).to(torch.int8)
+    pending = valid.clone()
+    gamma = torch.zeros((h, w), dtype=f32, device=dev)
+    alpha, beta = torch.zeros_like(gamma), torch.zeros_like(gamma)
+    centre_u = torch.arange(w, dtype=f32, device=dev).expand(h, w).contiguous()
+    centre_v = torch.arange(h, dtype=f32, device=dev)[:, None].expand(h, w).contiguous()
+    off_u = (torch.arange(w, device=dev) % st - st // 2).to(f32).expand(h, w)  # pixel minus its cell centre
+    off_v = (torch.arange(h, device=dev)[:, None] % st - st // 2).to(f32).expand(h, w)
+    cell_cu, cell_cv = centre_u - off_u, centre_v - off_v
+    miss = torch.empty_like(gamma)
+    kept: dict[int, tuple[Tensor, ...]] = {}  # cell fits of the sizes also tried shifted
+    # 1. centred windows, from the predicted size down
+    for i in range(len(sizes) - 1, -1, -1):
+        size = sizes[i]
+        cand = (level >= i).logical_and_(pending)
+        if size in on_cells:
+            if not bool(cand.any()) and size not in shifted:
+                continue
+            fitted = _fit(cells.grid(size).reshape(10, -1), cell_u, cell_v, size, min_points, noise_sigma0,
+                          residual_factor)
+            if size in shifted:
+                kept[size] = fitted
+            if not bool(cand.any()):
+                continue
+            g, a, b, var9_w = (_upsample_cells(t.to(f32).view(hg, wg), st)
+                               for t in (fitted[0], fitted[1], fitted[2], 9 * fitted[4]))
+            adm = _upsample_cells(fitted[3].view(hg, wg), st)
+            torch.sub(rho, g, out=miss)
+            miss.addcmul_(a, off_u, value=-1).addcmul_(b, off_v, value=-1).square_()
+            take = torch.le(miss, var9_w.add_(var9)).logical_and_(adm).logical_and_(cand)
+            for target, vals in ((gamma, g), (alpha, a), (beta, b), (centre_u, cell_cu), (centre_v, cell_cv)):
+                _assign(target, vals, take)
+            pending &= ~take
+            continue
+        index = _flat_nonzero(cand)
+        if index.numel() == 0:
+            continue
+        pv, pu = index // w, index % w
+        g, a, b, adm, var_w, _ = _fit(windows.at(pv, pu, size), u64[pu], v64[pv, 0], size, min_points, noise_sigma0,
+                                      residual_factor)
+        adm &= (rho.view(-1)[index] - g) ** 2 <= var9.view(-1)[index] + 9 * var_w
+        sel = index[adm]
+        for target, vals in ((gamma, g), (alpha, a), (beta, b)):
+            target.view(-1).index_copy_(0, sel, vals[adm].to(f32))
+        pending.view(-1).index_fill_(0, sel, False)
+    # 2. windows shifted so that the pixel sits near a corner (the cell window centred within a pixel of
+    # the pixel plus (+-(r - 1), +-(r - 1))), for pixels next to edges and creases
+    for size in sorted(kept, reverse=True):
+        p_idx = _flat_nonzero(pending)
+        n = p_idx.numel()
+        if n == 0:
+            break
+        g_c, a_c, b_c, adm_c, var_c, (iuu_c, ivv_c) = kept[size]
+        ppv, ppu = p_idx // w, p_idx % w
+        r = size // 2
+        sy = torch.tensor(_CORNERS_Y, device=dev).repeat_interleave(n)
+        sx = torch.tensor(_CORNERS_X, device=dev).repeat_interleave(n)
+        k = len(_CORNERS_Y)
+        # the nearest cell centre (3 j + 1) at or beyond p + r (sign +1) or at or before p - r (sign -1): the
+        # window then lies wholly on that side of the pixel, which is at its corner or up to 2 pixels off it
+        row = torch.div(ppv.repeat(k) + sy * r - (st // 2) + (sy > 0) * (st - 1), st, rounding_mode="floor")
+        col = torch.div(ppu.repeat(k) + sx * r - (st // 2) + (sx > 0) * (st - 1), st, rounding_mode="floor")
+        inside = (row >= 0) & (row < h // st) & (col >= 0) & (col < wg)
+        qc = row.clamp(0, h // st - 1) * wg + col.clamp(0, wg - 1)
+        g, a, b, var_w = (t.index_select(0, qc) for t in (g_c, a_c, b_c, var_c))
+        wv, wu = (qc // wg) * st + st // 2, (qc % wg) * st + st // 2  # the window's centre
+        miss4 = rho.view(-1)[p_idx].repeat(k).to(f64) - (g + a * (ppu.repeat(k) - wu) + b * (ppv.repeat(k) - wv))
+        adm = adm_c.index_select(0, qc) & inside & (miss4 * miss4 <= var9.view(-1)[p_idx].repeat(k) + 9 * var_w)
+        vx, vy = a * fx, b * fy
+        vz = g + a * (cx - wu) + b * (cy - wv)
+        variance = var_w * (iuu_c.index_select(0, qc) * fx * fx + ivv_c.index_select(0, qc) * fy * fy)
+        variance = variance / (vx * vx + vy * vy + vz * vz).clamp_min(1e-30)
+        variance = torch.where(adm, variance, math.inf).view(k, n)
+        best, which = variance.min(dim=0)
+        found = torch.isfinite(best)
+        pick = (which * n + torch.arange(n, device=dev))[found]
+        sel = p_idx[found]
+        for target, vals in ((gamma, g), (alpha, a), (beta, b), (centre_u, wu), (centre_v, wv)):
+            target.view(-1).index_copy_(0, sel, vals.index_select(0, pick).to(f32))
+        pending.view(-1).index_fill_(0, sel, False)
+    # 3. the rest (curved or tiny structures): the smallest window with the depth-edge gate
+    p_idx = _flat_nonzero(pending)
+    if p_idx.numel():
+        px = torch.stack([torch.zeros_like(p_idx), p_idx // w, p_idx % w], dim=1)
+        z = torch.where(valid, depth, 0.0)
+        pa, pb, pg, pok = _neighbourhood_regression(rho[None], z[None], valid[None], sizes[0], px, edge_threshold,
+                                                    noise_sigma0, min_points)
+        good = pok & (pg > 0)
+        sel = p_idx[good]
+        for target, vals in ((gamma, pg), (alpha, pa), (beta, pb)):
+            target.view(-1).index_copy_(0, sel, vals[good].to(f32))
+        pending.view(-1).index_fill_(0, sel, False)
+    ok = valid & ~pending
+    normals = _regression_normals(alpha, beta, gamma, fx, fy, cx, cy, centre_u, centre_v, dim=0, ok=ok)
+    return normals[:, :h0, :w0], ok[:h0, :w0]
