@@ -1,7 +1,7 @@
 """The shard format: one self-describing HDF5 file per scan, and the manifest of a shard folder.
 
 This module is the only place that knows the layout; ``docs/format.md`` documents it for users of other
-tools. Summary (format ``cnmprep-shard``, version 1)::
+tools. Summary (format ``cnmprep-shard``, version 2; version 1 shards are still read)::
 
     /                      attrs: format, format_version, scan, dataset, source, height, width,
                                   num_frames, color_encoding, depth_scale, depth_units, pose_convention,
@@ -15,10 +15,16 @@ tools. Summary (format ``cnmprep-shard``, version 1)::
     /color                 (N,) vlen uint8  JPEG bytes (color_encoding "jpeg")
                            or (N, H, W, 3) uint8 RGB (color_encoding "raw")
     /depth                 (N, H, W) uint16 depth / depth_scale (metres = value * depth_scale), 0 = invalid
-    /normal, /cnm          (N, H, W, 3) float16 unit normals (camera frame, facing the camera), 0 = undefined
-    /plane                 (N, H, W) int32 plane instance id per pixel, 0 = not planar
+    /normal                (N, H, W, 2) uint16 octahedral codes of the local unit normals (camera frame,
+                           facing the camera), attrs encoding="octahedral", bits; (0, 0) = undefined
+    /plane                 (N, H, W) uint8 plane instance id per pixel, 0 = not planar
     /plane_params          (N,) vlen float32, P*4 values (n_x, n_y, n_z, d) per plane id 1..P, n . X = d
+    /plane_normals         (N,) vlen float32, P*3 values: the CNM normal of each plane id 1..P
+                           ((0, 0, 0): the plane's pixels keep their local normals)
     /stats/<name>          (N,) float64 per-frame statistics (planar_coverage, num_planes, ...)
+
+The CNM is not stored: :meth:`Shard.read` derives it (a plane's normal on its pixels, the local normal
+elsewhere). Version 1 stored /normal and /cnm as (N, H, W, 3) float16 and /plane as int32.
 
 Image arrays: one frame per chunk, gzip level 1 + shuffle (built into every HDF5 build); the small per-frame
 arrays (frame_id, timestamp, K, cam_to_world, pose_valid) are contiguous and written when the shard is
@@ -44,9 +50,12 @@ import numpy as np
 
 from cnmprep import __version__
 from cnmprep.errors import InputError, ShardError, check_array
+from cnmprep.geometry.octahedral import decode_normals, encode_normals
 
 FORMAT_NAME = "cnmprep-shard"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+NORMAL_BITS = 12  # octahedral bits per component of stored normals: max error 0.06 deg
 MANIFEST_NAME = "manifest.json"
 DEPTH_SCALE = 0.001  # metres per stored unit: lossless for millimetre sensors (all supported datasets)
 CNM_FIELDS = ("normal", "plane", "cnm")
@@ -174,11 +183,14 @@ class ShardWriter:
         color_encoding: ``"jpeg"`` (default) or ``"raw"``.
         with_cnm: also store ``normal``, ``plane``, ``cnm``, ``plane_params`` (every frame must give them).
         cnm_config: JSON-serialisable CNM settings (stored as ``cnm_config``).
+        normal_bits: octahedral bits per component of the stored local normals (2-16; 12: at most
+            0.06 deg error, 16: at most 0.004 deg).
     """
 
     def __init__(self, path: str | Path, *, scan: str, dataset: str, width: int, height: int,
                  source: str = "", config: dict | None = None, color_encoding: str = "jpeg",
-                 jpeg_quality: int = 95, with_cnm: bool = False, cnm_config: dict | None = None) -> None:
+                 jpeg_quality: int = 95, with_cnm: bool = False, cnm_config: dict | None = None,
+                 normal_bits: int = NORMAL_BITS) -> None:
         if color_encoding not in ("jpeg", "raw"):
             raise InputError(f"color_encoding must be 'jpeg' or 'raw', got {color_encoding!r}")
         if width <= 0 or height <= 0:
@@ -189,6 +201,9 @@ class ShardWriter:
         self.color_encoding = color_encoding
         self.jpeg_quality = jpeg_quality
         self.with_cnm = with_cnm
+        if isinstance(normal_bits, bool) or not isinstance(normal_bits, int) or not 2 <= normal_bits <= 16:
+            raise InputError(f"normal_bits: expected an integer in [2, 16], got {normal_bits!r}")
+        self.normal_bits = normal_bits
         self.num_frames = 0
         self._stats: dict[str, list[float]] = {}
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -220,14 +235,15 @@ class ShardWriter:
         f["depth"].attrs["units"] = "m"
         f["depth"].attrs["scale"] = DEPTH_SCALE
         if with_cnm:
-            for name in ("normal", "cnm"):
-                f.create_dataset(name, (0, h, w, 3), dtype=np.float16, maxshape=(None, h, w, 3),
-                                 chunks=(1, h, w, 3), **_COMPRESSION)
-            f.create_dataset("plane", (0, h, w), dtype=np.int32, maxshape=(None, h, w), chunks=(1, h, w),
+            f.create_dataset("normal", (0, h, w, 2), dtype=np.uint16, maxshape=(None, h, w, 2),
+                             chunks=(1, h, w, 2), **_COMPRESSION)
+            f["normal"].attrs["encoding"] = "octahedral"
+            f["normal"].attrs["bits"] = normal_bits
+            f.create_dataset("plane", (0, h, w), dtype=np.uint8, maxshape=(None, h, w), chunks=(1, h, w),
                              **_COMPRESSION)
-            f.create_dataset("plane_params", (0,), dtype=h5py.vlen_dtype(np.float32), maxshape=(None,),
-                             chunks=(64,))
-        names = ("color", "depth", *(("normal", "cnm", "plane", "plane_params") if with_cnm else ()))
+            for name in ("plane_params", "plane_normals"):
+                f.create_dataset(name, (0,), dtype=h5py.vlen_dtype(np.float32), maxshape=(None,), chunks=(64,))
+        names = ("color", "depth", *(("normal", "plane", "plane_params", "plane_normals") if with_cnm else ()))
         self._frame_datasets = {name: f[name] for name in names}
 
     def add_frame(self, *, frame_id: int, depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray,
@@ -243,8 +259,10 @@ class ShardWriter:
             K: (3, 3) intrinsics at the shard size.
             cam_to_world: (4, 4) pose, all NaN if invalid.
             color: (H, W, 3) uint8 RGB, or ``color_jpeg``: already-encoded JPEG bytes of that size.
-            normal, cnm: (H, W, 3) float unit normals; plane: (H, W) int ids; plane_params: (P, 4) float
-                (required when the writer was made ``with_cnm``).
+            normal, cnm: (H, W, 3) float unit normals; plane: (H, W) int ids (0-254); plane_params: (P, 4)
+                float (required when the writer was made ``with_cnm``). ``normal`` is stored octahedral
+                (``normal_bits``); ``cnm`` as each plane's normal (:func:`plane_normal_table`), so it must
+                be a CNM of ``normal`` and ``plane`` (:func:`cnmprep.geometry.cnm.combine_normals`).
             stats: per-frame scalar statistics; every frame must give the same keys.
         """
         h, w = self.height, self.width
@@ -263,6 +281,12 @@ class ShardWriter:
             check_array("normal", normal, shape=(h, w, 3), dtype_kind="f")
             check_array("cnm", cnm, shape=(h, w, 3), dtype_kind="f")
             check_array("plane", plane, shape=(h, w), dtype_kind="iu")
+            if plane.size and (int(plane.min()) < 0 or int(plane.max()) > MAX_PLANE_ID):
+                raise InputError(f"plane: expected ids in [0, {MAX_PLANE_ID}], got [{plane.min()}, {plane.max()}]")
+            rest = plane == 0
+            if not np.array_equal(np.asarray(cnm)[rest], np.asarray(normal)[rest]):
+                raise InputError("cnm: differs from the local normal at non-planar pixels; a shard stores the CNM "
+                                 "as its planes' normals over the local normals (combine_normals)")
             params = np.asarray(plane_params, dtype=np.float32)
             if params.size % 4:
                 raise InputError(f"plane_params: expected (P, 4) values, got shape {params.shape}")
@@ -297,10 +321,11 @@ class ShardWriter:
         ds["color"][i] = np.frombuffer(data, dtype=np.uint8) if self.color_encoding == "jpeg" else data
         ds["depth"][i] = stored_depth
         if self.with_cnm:
-            ds["normal"][i] = normal.astype(np.float16)
-            ds["cnm"][i] = cnm.astype(np.float16)
-            ds["plane"][i] = plane.astype(np.int32)
+            labels = plane.astype(np.uint8)
+            ds["normal"][i] = encode_normals(normal, self.normal_bits)
+            ds["plane"][i] = labels
             ds["plane_params"][i] = params.ravel()
+            ds["plane_normals"][i] = plane_normal_table(cnm, labels).ravel()
         if i == 0:
             self._stats = {k: [] for k in sorted(stats)}
         for k in self._stats:
@@ -344,6 +369,44 @@ class ShardWriter:
             self.commit()
         else:
             self.abort()
+
+
+MAX_PLANE_ID = 254  # plane ids are stored as uint8 (the segmenters return at most 254 planes)
+
+
+def plane_normal_table(cnm: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(P, 3) float32: the CNM normal shared by all pixels of each plane id 1..P (P = largest id), or
+    (0, 0, 0) for a plane whose pixels do not share one (they keep their local normals in the CNM).
+
+    Args:
+        cnm: (H, W, 3) float CNM. labels: (H, W) int plane ids, 0 = not planar.
+    """
+    num = int(labels.max()) if labels.size else 0
+    table = np.zeros((num, 3), dtype=np.float32)
+    if num == 0:
+        return table
+    flat = labels.reshape(-1).astype(np.intp)
+    values = np.asarray(cnm, dtype=np.float32).reshape(-1, 3)
+    representative = np.full(num + 1, -1, dtype=np.intp)
+    representative[flat] = np.arange(flat.size)  # some pixel of each id (any: all are checked below)
+    present = representative[1:] >= 0
+    table[present] = values[representative[1:][present]]
+    lut = np.zeros((num + 1, 3), dtype=np.float32)
+    lut[1:] = table
+    labelled = flat > 0
+    differs = np.any(values[labelled] != lut[flat[labelled]], axis=1)
+    table[np.bincount(flat[labelled][differs], minlength=num + 1)[1:] > 0] = 0
+    return table
+
+
+def cnm_from_planes(normal: np.ndarray, labels: np.ndarray, plane_normals: np.ndarray) -> np.ndarray:
+    """The CNM from local normals (H, W, 3) float32, plane ids (H, W) and each plane's CNM normal (P, 3):
+    a plane's normal on its pixels where it is non-zero, the local normal elsewhere. (H, W, 3) float32."""
+    num = plane_normals.shape[0]
+    lut = np.zeros((max(int(labels.max()) if labels.size else 0, num) + 1, 3), dtype=np.float32)
+    lut[1:num + 1] = plane_normals
+    take = np.any(lut != 0, axis=1)[labels]
+    return np.where(take[..., None], lut[labels], normal)
 
 
 def quantize_depth(depth: np.ndarray) -> np.ndarray:
@@ -395,8 +458,9 @@ class Shard:
                 if a.get("format") != FORMAT_NAME:
                     raise ShardError(self.path, f"not a {FORMAT_NAME} file (format={a.get('format')!r})")
                 version = int(a.get("format_version", -1))
-                if version != FORMAT_VERSION:
-                    raise ShardError(self.path, f"format_version {version}, this cnmprep reads {FORMAT_VERSION}")
+                if version not in READABLE_VERSIONS:
+                    raise ShardError(self.path, f"format_version {version}, this cnmprep reads {READABLE_VERSIONS}")
+                self.format_version = version
                 if not bool(a.get("complete", False)):
                     raise ShardError(self.path, "shard is incomplete (its writer did not finish)")
                 self.scan = str(a["scan"])
@@ -413,6 +477,7 @@ class Shard:
                 self.cam_to_world = f["cam_to_world"][:]
                 self.pose_valid = f["pose_valid"][:]
                 self.stats = {k: f["stats"][k][:] for k in f["stats"]} if "stats" in f else {}
+                self.normal_bits = int(f["normal"].attrs.get("bits", 0)) if "normal" in f else 0
         except ShardError:
             raise
         except (OSError, KeyError, ValueError) as exc:
@@ -468,13 +533,25 @@ class Shard:
         if "depth" in wanted:
             out["depth"] = depth_to_metres(f["depth"][i], self.depth_scale)
         if self.has_cnm:
-            if "normal" in wanted:
-                out["normal"] = f["normal"][i].astype(np.float32)
-            if "cnm" in wanted:
-                out["cnm"] = f["cnm"][i].astype(np.float32)
-            if "plane" in wanted:
-                out["plane"] = f["plane"][i]
-                out["plane_params"] = f["plane_params"][i].reshape(-1, 4)
+            if self.format_version == 1:
+                if "normal" in wanted:
+                    out["normal"] = f["normal"][i].astype(np.float32)
+                if "cnm" in wanted:
+                    out["cnm"] = f["cnm"][i].astype(np.float32)
+                if "plane" in wanted:
+                    out["plane"] = f["plane"][i]
+                    out["plane_params"] = f["plane_params"][i].reshape(-1, 4)
+            else:
+                if wanted & {"normal", "cnm"}:
+                    normal = decode_normals(f["normal"][i], self.normal_bits)
+                    if "normal" in wanted:
+                        out["normal"] = normal
+                labels = f["plane"][i] if wanted & {"plane", "cnm"} else None
+                if "cnm" in wanted:
+                    out["cnm"] = cnm_from_planes(normal, labels, f["plane_normals"][i].reshape(-1, 3))
+                if "plane" in wanted:
+                    out["plane"] = labels.astype(np.int32)
+                    out["plane_params"] = f["plane_params"][i].reshape(-1, 4)
             out["stats"] = {k: float(v[i]) for k, v in self.stats.items()}
         elif wanted & set(CNM_FIELDS):
             raise ShardError(self.path, "shard has no CNM fields (run `cnmprep build-cnm` on it)")
@@ -538,8 +615,10 @@ def verify_shard(path: str | Path, expected_sha256: str | None = None, deep: boo
             problems.append(f"{path}: num_frames attribute {f.attrs.get('num_frames')} != {n} frames")
         expect = {"depth": (n, h, w), "K": (n, 3, 3), "cam_to_world": (n, 4, 4), "pose_valid": (n,),
                   "timestamp": (n,), "color": (n,) if shard.color_encoding == "jpeg" else (n, h, w, 3)}
-        if shard.has_cnm:
+        if shard.has_cnm and shard.format_version == 1:
             expect |= {"normal": (n, h, w, 3), "cnm": (n, h, w, 3), "plane": (n, h, w), "plane_params": (n,)}
+        elif shard.has_cnm:
+            expect |= {"normal": (n, h, w, 2), "plane": (n, h, w), "plane_params": (n,), "plane_normals": (n,)}
         for name, shape in expect.items():
             if name not in f:
                 problems.append(f"{path}: dataset /{name} missing")

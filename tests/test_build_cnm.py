@@ -70,14 +70,14 @@ def test_rerun_resumes_and_overwrite_recomputes_identically(tmp_path, sequence):
     out = tmp_path / "out"
     assert run(src, "-o", out, "--normal-window", "9").exit_code == 0
     with h5py.File(out / "room.h5") as f:
-        first = {k: f[k][:] for k in ("normal", "plane", "cnm")}
+        first = {k: f[k][:] for k in ("normal", "plane")} | {"plane_normals": np.concatenate(f["plane_normals"][:])}
     again = run(src, "-o", out, "--normal-window", "9")
     assert again.exit_code == 0 and "skip room: complete and verified" in again.output
     redo = run(src, "-o", out, "--normal-window", "9", "--overwrite")
     assert redo.exit_code == 0 and "1 written" in redo.output
     with h5py.File(out / "room.h5") as f:
-        for k, v in first.items():
-            np.testing.assert_array_equal(f[k][:], v)  # deterministic: identical planes and normals
+        for k, v in first.items():  # deterministic: identical planes and normals
+            np.testing.assert_array_equal(np.concatenate(f[k][:]) if k == "plane_normals" else f[k][:], v)
     other = run(src, "-o", out, "--normal-window", "adaptive")
     assert other.exit_code == 1 and "already converted with settings" in other.output
 
@@ -91,8 +91,9 @@ def test_raw_scan_and_its_shard_give_identical_cnm(tmp_path, sequence):
     shard_in = next((tmp_path / "conv").glob("*.h5"))
     assert run(shard_in, "-o", tmp_path / "from_shard", "--planes", "grow").exit_code == 0
     with h5py.File(tmp_path / "from_raw" / shard_in.name) as a, h5py.File(tmp_path / "from_shard" / shard_in.name) as b:
-        for k in ("depth", "normal", "plane", "cnm"):
+        for k in ("depth", "normal", "plane"):
             np.testing.assert_array_equal(a[k][:], b[k][:])
+        np.testing.assert_array_equal(np.concatenate(a["plane_normals"][:]), np.concatenate(b["plane_normals"][:]))
 
 
 def test_output_folder_of_the_input_is_refused(tmp_path, sequence):

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from cnmprep.errors import InputError, ShardError
+from cnmprep.geometry.cnm import combine_normals
 from cnmprep.shards import (
     DEPTH_SCALE,
     FORMAT_NAME,
@@ -108,31 +109,59 @@ def test_round_trip_every_field(tmp_path, encoding):
 def test_round_trip_cnm_fields(tmp_path):
     path = tmp_path / "scan_c.h5"
     rng = np.random.default_rng(0)
-    n = rng.normal(size=(H, W, 3))
+    n = rng.normal(size=(H, W, 3)).astype(np.float32)
     n /= np.linalg.norm(n, axis=-1, keepdims=True)
     n[0, 0] = 0
     plane = np.zeros((H, W), np.int32)
     plane[:, : W // 2] = 1
     plane[:8, W // 2:] = 2
     params = np.array([[0, 0, -1, -2.0], [0, -1, 0, -1.25]], np.float32)
+    valid = np.linalg.norm(n, axis=-1) > 0
+    cnms = [combine_normals(n, valid, np.where(plane <= i + 1, plane, 0), params[: i + 1], mode="fit")
+            for i in range(2)]
     with ShardWriter(path, scan="scan_c", dataset="synth", width=W, height=H, with_cnm=True,
                      cnm_config={"method": "ransac"}, color_encoding="raw") as writer:
         for i in range(2):
-            writer.add_frame(**_frame(i), normal=n, cnm=-n, plane=plane, plane_params=params[: i + 1],
+            writer.add_frame(**_frame(i), normal=n, cnm=cnms[i], plane=np.where(plane <= i + 1, plane, 0),
+                             plane_params=params[: i + 1],
                              stats={"planar_coverage": 0.25 * (i + 1), "num_planes": i + 1})
     with open_shard(path) as shard:
-        assert shard.has_cnm and shard.cnm_config == {"method": "ransac"}
+        assert shard.has_cnm and shard.cnm_config == {"method": "ransac"} and shard.format_version == 2
         np.testing.assert_array_equal(shard.stats["planar_coverage"], [0.25, 0.5])
         np.testing.assert_array_equal(shard.stats["num_planes"], [1, 2])
         got = shard[1]
-        np.testing.assert_allclose(got["normal"], n, atol=1e-3)
-        np.testing.assert_allclose(got["cnm"], -n, atol=1e-3)
-        assert got["normal"].dtype == np.float32
+        # local normals come back octahedral-quantised: within 0.06 deg (12 bits), zero stays zero
+        assert got["normal"].dtype == np.float32 and got["normal"].shape == (H, W, 3)
+        cos = np.sum(got["normal"][valid].astype(np.float64) * n[valid], axis=-1)
+        assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 0.06
+        assert not got["normal"][0, 0].any()
+        # the CNM: the planes' normals exactly, the quantised local normals elsewhere
+        np.testing.assert_array_equal(got["cnm"][plane == 1], np.tile([0, 0, -1], ((plane == 1).sum(), 1)))
+        np.testing.assert_array_equal(got["cnm"][plane == 2], np.tile([0, -1, 0], ((plane == 2).sum(), 1)))
+        np.testing.assert_array_equal(got["cnm"][plane == 0], got["normal"][plane == 0])
+        assert got["cnm"].dtype == np.float32
         np.testing.assert_array_equal(got["plane"], plane)
+        assert got["plane"].dtype == np.int32
         np.testing.assert_array_equal(got["plane_params"], params)
         np.testing.assert_array_equal(shard[0]["plane_params"], params[:1])
         assert got["stats"] == {"planar_coverage": 0.5, "num_planes": 2.0}
+    with h5py.File(path) as f:
+        assert f["normal"].dtype == np.uint16 and f["normal"].shape == (2, H, W, 2)
+        assert f["normal"].attrs["encoding"] == "octahedral" and f["normal"].attrs["bits"] == 12
+        assert f["plane"].dtype == np.uint8 and "cnm" not in f
+        np.testing.assert_array_equal(f["plane_normals"][1], [0, 0, -1, 0, -1, 0])
     assert verify_shard(path) == []
+
+
+def test_cnm_that_is_not_a_cnm_of_the_normals_is_refused(tmp_path):
+    n = np.zeros((H, W, 3), np.float32)
+    n[..., 2] = -1
+    with pytest.raises(InputError, match="cnm: differs from the local normal"):
+        with ShardWriter(tmp_path / "x.h5", scan="x", dataset="synth", width=W, height=H, with_cnm=True,
+                         color_encoding="raw") as writer:
+            writer.add_frame(**_frame(0), normal=n, cnm=-n, plane=np.zeros((H, W), np.int32),
+                             plane_params=np.zeros((0, 4), np.float32))
+    assert not (tmp_path / "x.h5").exists()
 
 
 def test_cnm_writer_rejects_missing_fields_without_corrupting(tmp_path):
@@ -342,10 +371,12 @@ def test_verify_finds_non_unit_normals(tmp_path):
     path = tmp_path / "n.h5"
     normal = np.zeros((H, W, 3), np.float32)
     normal[..., 2] = -1.0
-    cnm = normal.copy()
-    cnm[3, 4] = [0.0, 0.0, -0.5]  # neither unit nor undefined
+    plane = np.zeros((H, W), np.int32)
+    plane[2:6, 3:9] = 1
     with ShardWriter(path, scan="n", dataset="d", width=W, height=H, with_cnm=True, cnm_config={}) as writer:
-        writer.add_frame(**_frame(0), normal=normal, cnm=cnm, plane=np.zeros((H, W), np.int32),
-                         plane_params=np.zeros((0, 4)))
+        writer.add_frame(**_frame(0), normal=normal, cnm=normal, plane=plane, plane_params=[[0, 0, -1, -2.0]])
+    assert verify_shard(path) == []
+    with h5py.File(path, "r+") as f:  # a plane normal neither unit nor undefined
+        f["plane_normals"][0] = np.array([0.0, 0.0, -0.5], np.float32)
     assert verify_shard(path) == [f"{path}: frame 0 /cnm has non-unit normals"]
     assert verify_shard(path, deep=False) == []

@@ -10,6 +10,7 @@ import numpy as np
 
 from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.camera import intrinsics_matrix, invalid_pose, scale_intrinsics
+from cnmprep.geometry.noise import KINECT_SIGMA0, depth_sigma
 from cnmprep.synth.scene import GTPlane, RenderResult, Room
 
 SEVENSCENES_K = intrinsics_matrix(585.0, 585.0, 320.0, 240.0)  # at 640 x 480
@@ -49,7 +50,7 @@ class SynthConfig:
     color_width: int = 1296
     color_height: int = 968
     max_range: float = 4.5
-    depth_noise_coeff: float = 1.425e-3
+    depth_noise_coeff: float = KINECT_SIGMA0
     hole_fraction: float = 0.03
     grazing_cos: float = 0.08
     invalid_pose_frames: tuple[int, ...] = ()
@@ -228,7 +229,7 @@ def kinect_depth(depth_gt: np.ndarray, cos_incidence: np.ndarray, config: SynthC
     check_array("depth_gt", depth_gt, ndim=2, dtype_kind="f")
     check_array("cos_incidence", cos_incidence, shape=depth_gt.shape, dtype_kind="f")
     h, w = depth_gt.shape
-    sigma = np.float32(config.depth_noise_coeff) * depth_gt * depth_gt
+    sigma = depth_sigma(depth_gt, np.float32(config.depth_noise_coeff))
     depth = depth_gt + rng.standard_normal((h, w), dtype=np.float32) * sigma
     blobs = cv2.resize(rng.random((max(2, h // 24), max(2, w // 24))).astype(np.float32), (w, h),
                        interpolation=cv2.INTER_CUBIC)

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from cnmprep.errors import InputError, check_array
+from cnmprep.geometry.noise import KINECT_SIGMA0, depth_sigma
 
 REFERENCE_PIXELS = 640 * 480
 MAX_MERGE_ANGLE_DEG = 60.0  # PlaneRCNN's guard: segments more than 60 deg apart never merge
@@ -31,8 +32,9 @@ class PlaneConfig:
     by its square root.
     """
 
-    noise_coeff: float = 1.425e-3
-    """Axial depth noise model ``sigma(z) = noise_coeff * z**2`` (metres, z in metres; Kinect v1)."""
+    noise_coeff: float = KINECT_SIGMA0
+    """Axial depth noise model of :mod:`cnmprep.geometry.noise`: ``sigma(z) = noise_coeff * z**2`` (metres,
+    z in metres; Kinect v1)."""
     inlier_sigmas: float = 3.0
     """A pixel is a plane inlier when its point-to-plane distance is below ``inlier_sigmas * sigma(z)
     + inlier_floor_m``."""
@@ -236,7 +238,7 @@ def prepare_frame(depth: np.ndarray, K: np.ndarray, normals: np.ndarray, valid: 
     unusable = ~usable
     for channel in nrm:
         np.copyto(channel, 0, where=unusable)
-    thresh = np.float32(config.inlier_sigmas * config.noise_coeff) * z * z
+    thresh = np.float32(config.inlier_sigmas) * depth_sigma(z, np.float32(config.noise_coeff))
     thresh += np.float32(config.inlier_floor_m)
     thresh[~depth_valid] = 0
     return Frame(xyz=xyz, nrm=nrm, usable=usable, depth_valid=depth_valid, thresh=thresh,

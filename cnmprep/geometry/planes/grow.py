@@ -16,6 +16,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from cnmprep.geometry.noise import depth_sigma
 from cnmprep.geometry.planes.cleaning import is_curved
 from cnmprep.geometry.planes.core import Frame, PlaneConfig, plane_from_moments
 
@@ -92,7 +93,7 @@ def find_candidates(frame: Frame, config: PlaneConfig, rng: np.random.Generator,
     num_cells = hc * wc
     count, mean, cov, normal = count.ravel(), mean.reshape(-1, 3), cov.reshape(-1, 3, 3), normal.reshape(-1, 3)
     fitted = (count >= max(3.0, config.grow_min_fill * size * size)) & np.any(normal != 0, axis=1)
-    sigma_eff = (config.noise_coeff * mean[:, 2] ** 2 + config.inlier_floor_m / config.inlier_sigmas)
+    sigma_eff = (depth_sigma(mean[:, 2], config.noise_coeff) + config.inlier_floor_m / config.inlier_sigmas)
     # a cell's plane: its mean local normal through its centroid; planar when the points' spread along
     # that normal is within the noise (cells across edges fail on both counts)
     offset = np.einsum("ci,ci->c", normal, mean)
