@@ -16,10 +16,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from cnmprep.convert import ConvertConfig, ScanTask, open_reader, prepare_frames
 from cnmprep.errors import InputError
-from cnmprep.geometry.cnm import CNM_MODES, cnm_statistics, combine_normals
+from cnmprep.geometry.cnm import CNM_MODES, apply_plane_normals, cnm_plane_normals, cnm_statistics
 from cnmprep.geometry.noise import KINECT_SIGMA0
 from cnmprep.geometry.normals import NormalConfig, estimate_normals
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
@@ -102,6 +103,9 @@ class CnmTask:
         config: the CNM settings.
         convert_config: how a raw scan is converted (None for a shard input).
         dataset: the raw scan's dataset name (``scannet``, ``7scenes``, ``sun3d``), or the shard's.
+        device: where the local normals are computed, ``"auto"``, ``"cpu"`` or ``"cuda"`` (resolved in
+            the process that runs the job; not a setting of the output: CPU and CUDA agree within the
+            tolerance of ``tests/test_gpu.py``).
     """
 
     source: str
@@ -110,13 +114,15 @@ class CnmTask:
     config: CnmConfig = field(default_factory=CnmConfig)
     convert_config: ConvertConfig | None = None
     dataset: str = ""
+    device: str = "cpu"
 
     @property
     def shard_path(self) -> Path:
         return Path(self.out_dir) / f"{self.scan}.h5"
 
 
-def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame_seed: int) -> dict[str, Any]:
+def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame_seed: int, *,
+                      cnm_image: bool = True, device: str | torch.device = "cpu") -> dict[str, Any]:
     """Local normals, planes and CNM of one frame.
 
     Args:
@@ -124,10 +130,15 @@ def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame
         K: (3, 3) intrinsics in pixels at the frame's size.
         config: the CNM settings.
         frame_seed: seed of the plane segmentation (``config.seed + frame_id`` in a scan).
+        cnm_image: also return the (H, W, 3) CNM (``False``: only its ``plane_normals`` table, which is
+            what a shard stores).
+        device: where the local normals are computed (``"cpu"``, ``"cuda"``, ``"auto"`` or a torch.device;
+            see :func:`~cnmprep.geometry.normals.estimate_normals`).
     Returns:
         ``normal`` (H, W, 3) float32 local normals (camera frame, facing the camera, 0 = undefined),
         ``valid`` (H, W) bool, ``plane`` (H, W) int32 (0 = not planar), ``plane_params`` (P, 4) float64
-        ``(n, d)`` with ``n . X = d``, ``cnm`` (H, W, 3) float32, ``stats`` dict of :data:`STAT_KEYS`.
+        ``(n, d)`` with ``n . X = d``, ``plane_normals`` (P, 3) float32 each plane's CNM normal,
+        ``cnm`` (H, W, 3) float32 (with ``cnm_image``), ``stats`` dict of :data:`STAT_KEYS`.
         A frame without valid depth gives zero normals, no planes and zero coverage.
     """
     if not isinstance(config, CnmConfig):
@@ -137,18 +148,22 @@ def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame
         raise InputError(f"depth: expected shape (H, W), got {depth.shape}")
     depth = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
     h, w = depth.shape
-    normal, valid = estimate_normals(depth, np.asarray(K, dtype=np.float64), config=config.normal_config())
+    normal, valid = estimate_normals(depth, np.asarray(K, dtype=np.float64), config=config.normal_config(),
+                                     device=device)
     if valid.any():
         seg = segment_planes(depth, np.asarray(K, dtype=np.float64), normal, valid, method=config.planes,
                              config=config.plane_config, seed=int(frame_seed))
         labels, params = seg.labels.astype(np.int32), np.asarray(seg.params, dtype=np.float64).reshape(-1, 4)
     else:
         labels, params = np.zeros((h, w), dtype=np.int32), np.zeros((0, 4), dtype=np.float64)
-    cnm = combine_normals(normal, valid, labels, params, mode=config.cnm_mode)
-    stats = cnm_statistics(normal, valid, labels, cnm, depth=depth, K=K, params=params)
+    table = cnm_plane_normals(normal, valid, labels, params, mode=config.cnm_mode)
+    stats = cnm_statistics(normal, valid, labels, None, depth=depth, K=K, params=params, plane_normals=table)
     stats["normal_valid_fraction"] = float(valid.sum() / max(int((depth > 0).sum()), 1))
-    return {"normal": normal, "valid": valid, "plane": labels, "plane_params": params, "cnm": cnm,
-            "stats": {k: stats[k] for k in STAT_KEYS}}
+    out = {"normal": normal, "valid": valid, "plane": labels, "plane_params": params, "plane_normals": table,
+           "stats": {k: stats[k] for k in STAT_KEYS}}
+    if cnm_image:
+        out["cnm"] = apply_plane_normals(normal, valid, labels, table)
+    return out
 
 
 def _frames_of(task: CnmTask):
@@ -210,8 +225,9 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
     with writer:
         for kwargs in _chain(first, frames):
             stored_depth = quantize_depth(kwargs["depth"]).astype(np.float32) * np.float32(DEPTH_SCALE)
-            out = compute_frame_cnm(stored_depth, kwargs["K"], task.config, task.config.seed + int(kwargs["frame_id"]))
-            writer.add_frame(**kwargs, normal=out["normal"], plane=out["plane"], cnm=out["cnm"],
+            out = compute_frame_cnm(stored_depth, kwargs["K"], task.config, task.config.seed + int(kwargs["frame_id"]),
+                                    cnm_image=False, device=task.device)
+            writer.add_frame(**kwargs, normal=out["normal"], plane=out["plane"], plane_normals=out["plane_normals"],
                              plane_params=out["plane_params"], stats=out["stats"])
             coverage.append(out["stats"]["planar_coverage"])
             invalid += int(not np.all(np.isfinite(kwargs["cam_to_world"])))

@@ -250,7 +250,8 @@ class ShardWriter:
                   color: np.ndarray | None = None, color_jpeg: bytes | None = None,
                   timestamp: float = float("nan"), normal: np.ndarray | None = None,
                   plane: np.ndarray | None = None, cnm: np.ndarray | None = None,
-                  plane_params: np.ndarray | None = None, stats: dict[str, float] | None = None) -> None:
+                  plane_params: np.ndarray | None = None, plane_normals: np.ndarray | None = None,
+                  stats: dict[str, float] | None = None) -> None:
         """Append one frame.
 
         Args:
@@ -276,17 +277,26 @@ class ShardWriter:
             if color.dtype != np.uint8:
                 raise InputError(f"color: expected dtype uint8, got {color.dtype}")
         if self.with_cnm:
-            if normal is None or plane is None or cnm is None or plane_params is None:
-                raise InputError("a CNM shard needs normal, plane, cnm and plane_params for every frame")
+            if normal is None or plane is None or plane_params is None or (cnm is None) == (plane_normals is None):
+                raise InputError("a CNM shard needs normal, plane, plane_params and one of cnm and plane_normals "
+                                 "for every frame")
             check_array("normal", normal, shape=(h, w, 3), dtype_kind="f")
-            check_array("cnm", cnm, shape=(h, w, 3), dtype_kind="f")
             check_array("plane", plane, shape=(h, w), dtype_kind="iu")
             if plane.size and (int(plane.min()) < 0 or int(plane.max()) > MAX_PLANE_ID):
                 raise InputError(f"plane: expected ids in [0, {MAX_PLANE_ID}], got [{plane.min()}, {plane.max()}]")
-            rest = plane == 0
-            if not np.array_equal(np.asarray(cnm)[rest], np.asarray(normal)[rest]):
-                raise InputError("cnm: differs from the local normal at non-planar pixels; a shard stores the CNM "
-                                 "as its planes' normals over the local normals (combine_normals)")
+            if cnm is not None:
+                check_array("cnm", cnm, shape=(h, w, 3), dtype_kind="f")
+                rest = plane == 0
+                if not np.array_equal(np.asarray(cnm)[rest], np.asarray(normal)[rest]):
+                    raise InputError("cnm: differs from the local normal at non-planar pixels; a shard stores the "
+                                     "CNM as its planes' normals over the local normals (combine_normals)")
+                plane_normals = plane_normal_table(cnm, plane)
+            table = np.asarray(plane_normals, dtype=np.float32)
+            num = int(plane.max()) if plane.size else 0
+            if table.ndim != 2 or table.shape[1] != 3 or table.shape[0] < num:
+                raise InputError(f"plane_normals: expected (P, 3) rows for plane ids 1..{num}, got shape {table.shape}")
+            if not np.all(np.isfinite(table)):
+                raise InputError("plane_normals: expected finite values, got NaN or infinite ones")
             params = np.asarray(plane_params, dtype=np.float32)
             if params.size % 4:
                 raise InputError(f"plane_params: expected (P, 4) values, got shape {params.shape}")
@@ -325,7 +335,7 @@ class ShardWriter:
             ds["normal"][i] = encode_normals(normal, self.normal_bits)
             ds["plane"][i] = labels
             ds["plane_params"][i] = params.ravel()
-            ds["plane_normals"][i] = plane_normal_table(cnm, labels).ravel()
+            ds["plane_normals"][i] = table.ravel()
         if i == 0:
             self._stats = {k: [] for k in sorted(stats)}
         for k in self._stats:

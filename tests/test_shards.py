@@ -168,14 +168,21 @@ def test_cnm_writer_rejects_missing_fields_without_corrupting(tmp_path):
     path = tmp_path / "s.h5"
     z = np.zeros((H, W, 3), np.float32)
     with ShardWriter(path, scan="s", dataset="d", width=W, height=H, with_cnm=True, cnm_config={}) as writer:
-        with pytest.raises(InputError, match="needs normal, plane, cnm and plane_params"):
+        with pytest.raises(InputError, match="needs normal, plane, plane_params and one of cnm and plane_normals"):
             writer.add_frame(**_frame(0))
         with pytest.raises(InputError, match=r"plane_params: expected \(P, 4\)"):
             writer.add_frame(**_frame(0), normal=z, cnm=z, plane=np.zeros((H, W), np.int32),
                              plane_params=np.zeros(3))
+        with pytest.raises(InputError, match=r"plane_normals: expected \(P, 3\) rows for plane ids 1..1"):
+            writer.add_frame(**_frame(0), normal=z, plane=np.ones((H, W), np.int32), plane_params=np.zeros((1, 4)),
+                             plane_normals=np.zeros((0, 3)))
         writer.add_frame(**_frame(0), normal=z, cnm=z, plane=np.zeros((H, W), np.int32), plane_params=np.zeros(0))
+        writer.add_frame(**_frame(1), normal=z, plane=np.ones((H, W), np.int32), plane_params=[[0, 0, -1, -1.0]],
+                         plane_normals=[[0, 0, -1.0]])
     assert verify_shard(path) == []
-    assert len(open_shard(path)) == 1
+    with open_shard(path) as shard:
+        assert len(shard) == 2
+        np.testing.assert_array_equal(shard[1]["cnm"], np.broadcast_to([0, 0, -1], (H, W, 3)))
 
 
 def test_add_frame_checks_shapes(tmp_path):

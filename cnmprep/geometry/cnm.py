@@ -63,6 +63,51 @@ def plane_mean_normals(normals: np.ndarray, valid: np.ndarray, labels: np.ndarra
     return sums, defined
 
 
+def cnm_plane_normals(normals: np.ndarray, valid: np.ndarray, labels: np.ndarray, params: np.ndarray | None = None,
+                      mode: str = "mean") -> np.ndarray:
+    """The CNM normal of every plane: (P, 3) float32, row i for plane i + 1 (P = largest label); a row of
+    zeros for a plane whose normal cannot be determined (its pixels keep their local normals).
+
+    Args and modes as :func:`combine_normals` (which applies this table with :func:`apply_plane_normals`).
+    """
+    _check_frame(normals, valid, labels)
+    if mode not in CNM_MODES:
+        raise InputError(f"mode: expected one of {CNM_MODES}, got {mode!r}")
+    num_planes = int(labels.max()) if labels.size else 0
+    params = _check_params(params, num_planes)
+    if mode == "fit" and params is None:
+        raise InputError("params: mode 'fit' needs the plane parameters (P, 4), got None")
+    plane_normals = np.zeros((num_planes, 3), dtype=np.float64)
+    if num_planes == 0:
+        return plane_normals.astype(np.float32)
+    if params is not None:
+        fitted = params[:num_planes, :3]
+        fitted = fitted * np.where(params[:num_planes, 3:4] > 0, -1.0, 1.0)
+        norm = np.linalg.norm(fitted, axis=1)
+        ok = norm > 1e-12
+        plane_normals[ok] = fitted[ok] / norm[ok, None]
+    if mode == "mean":
+        means, has_mean = plane_mean_normals(normals, valid, labels)
+        plane_normals[has_mean] = means[has_mean]
+    return plane_normals.astype(np.float32)
+
+
+def apply_plane_normals(normals: np.ndarray, valid: np.ndarray, labels: np.ndarray,
+                        plane_normals: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float32 CNM: the non-zero rows of ``plane_normals`` (P, 3) on their planes' pixels, the
+    local normals (H, W, 3) elsewhere where ``valid`` (H, W), 0 at the other pixels."""
+    out = np.array(normals, dtype=np.float32)
+    out[~valid] = 0
+    num = plane_normals.shape[0]
+    if num == 0:
+        return out
+    lut = np.zeros((max(num, int(labels.max())) + 1, 3), dtype=np.float32)
+    lut[1:num + 1] = plane_normals
+    take = np.take(np.any(lut != 0, axis=1), labels)
+    out[take] = np.take(lut, labels[take], axis=0)
+    return out
+
+
 def combine_normals(normals: np.ndarray, valid: np.ndarray, labels: np.ndarray, params: np.ndarray | None = None,
                     mode: str = "mean") -> np.ndarray:
     """The Combined Normal Map of one frame.
@@ -83,34 +128,8 @@ def combine_normals(normals: np.ndarray, valid: np.ndarray, labels: np.ndarray, 
         its local normal, every other pixel 0. A plane whose normal cannot be determined (mode "mean",
         no valid local normal and no params) leaves its pixels' local normals.
     """
-    _check_frame(normals, valid, labels)
-    if mode not in CNM_MODES:
-        raise InputError(f"mode: expected one of {CNM_MODES}, got {mode!r}")
-    num_planes = int(labels.max()) if labels.size else 0
-    params = _check_params(params, num_planes)
-    if mode == "fit" and params is None:
-        raise InputError("params: mode 'fit' needs the plane parameters (P, 4), got None")
-    out = np.where(valid[..., None], normals, 0).astype(np.float32)
-    if num_planes == 0:
-        return out
-    plane_normals = np.zeros((num_planes, 3), dtype=np.float64)
-    defined = np.zeros(num_planes, dtype=bool)
-    if params is not None:
-        fitted = params[:num_planes, :3]
-        fitted = fitted * np.where(params[:num_planes, 3:4] > 0, -1.0, 1.0)
-        norm = np.linalg.norm(fitted, axis=1)
-        ok = norm > 1e-12
-        plane_normals[ok] = fitted[ok] / norm[ok, None]
-        defined |= ok
-    if mode == "mean":
-        means, has_mean = plane_mean_normals(normals, valid, labels)
-        plane_normals[has_mean] = means[has_mean]
-        defined |= has_mean
-    table = np.zeros((num_planes + 1, 3), dtype=np.float32)
-    table[1:] = plane_normals
-    take = (labels > 0) & defined[np.clip(labels, 1, num_planes) - 1]
-    out[take] = table[labels[take]]
-    return out
+    table = cnm_plane_normals(normals, valid, labels, params, mode)
+    return apply_plane_normals(normals, valid, labels, table)
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -118,13 +137,14 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(cos))
 
 
-def cnm_statistics(normals: np.ndarray, valid: np.ndarray, labels: np.ndarray, cnm: np.ndarray,
+def cnm_statistics(normals: np.ndarray, valid: np.ndarray, labels: np.ndarray, cnm: np.ndarray | None,
                    depth: np.ndarray | None = None, K: np.ndarray | None = None,
-                   params: np.ndarray | None = None) -> dict[str, float]:
+                   params: np.ndarray | None = None, plane_normals: np.ndarray | None = None) -> dict[str, float]:
     """Per-frame statistics of a CNM (the keys are the same for every frame).
 
     Args:
-        normals, valid, labels: as :func:`combine_normals`; cnm: its (H, W, 3) result.
+        normals, valid, labels: as :func:`combine_normals`; cnm: its (H, W, 3) result, or None with
+            ``plane_normals``: the (P, 3) table of :func:`cnm_plane_normals` it was made of (faster).
         depth: (H, W) float metres (0 = invalid), K: (3, 3) intrinsics and params: (P, 4) plane
             parameters, for the plane-fit residual (NaN without them).
     Returns:
@@ -132,33 +152,55 @@ def cnm_statistics(normals: np.ndarray, valid: np.ndarray, labels: np.ndarray, c
         ``num_planes``: P; ``plane_residual_m``: mean over planes of the mean absolute point-to-plane
         distance (metres) of their valid-depth pixels (NaN without planes); ``cnm_local_angle_deg``: mean
         angle (degrees) between the CNM and the local normal over valid planar pixels (NaN if none).
+    Computed in float32 per pixel (sums in float64): the figures are summaries, not ground truth.
     """
     h, w = _check_frame(normals, valid, labels)
-    check_array("cnm", cnm, shape=(h, w, 3), dtype_kind="f")
+    if cnm is None and plane_normals is None:
+        raise InputError("cnm_statistics: give the CNM (H, W, 3) or its plane_normals (P, 3)")
+    if cnm is not None:
+        check_array("cnm", cnm, shape=(h, w, 3), dtype_kind="f")
     num_planes = int(labels.max()) if labels.size else 0
-    num_valid = int(valid.sum())
+    num_valid = int(np.count_nonzero(valid))
     planar = valid & (labels > 0)
+    num_planar = int(np.count_nonzero(planar))
     stats = {
-        "planar_coverage": float(planar.sum() / num_valid) if num_valid else 0.0,
+        "planar_coverage": float(num_planar / num_valid) if num_valid else 0.0,
         "num_planes": float(num_planes),
         "plane_residual_m": float("nan"),
-        "cnm_local_angle_deg": float(_angle_deg(cnm[planar], normals[planar]).mean()) if planar.any()
-        else float("nan"),
+        "cnm_local_angle_deg": float("nan"),
     }
+    if num_planar:
+        b = np.asarray(normals, dtype=np.float32)
+        if cnm is not None:
+            a = np.asarray(cnm, dtype=np.float32)[planar]
+        else:
+            lut = np.zeros((max(num_planes, plane_normals.shape[0]) + 1, 3), dtype=np.float32)
+            lut[1:plane_normals.shape[0] + 1] = plane_normals
+            defined = np.take(np.any(lut != 0, axis=1), labels)
+            a = np.where(defined[planar][:, None], np.take(lut, labels[planar], axis=0), b[planar])
+        cos = np.einsum("ij,ij->i", a, b[planar])
+        angles = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        stats["cnm_local_angle_deg"] = float(np.sum(angles, dtype=np.float64) / num_planar)
     if depth is not None and K is not None and params is not None and num_planes:
         check_array("depth", depth, shape=(h, w), dtype_kind="fiu")
         check_array("K", K, shape=(3, 3), dtype_kind="fiu")
         params = _check_params(params, num_planes)
-        from cnmprep.geometry.camera import backproject
-
-        z = np.asarray(depth, dtype=np.float64)
-        has_depth = np.isfinite(z) & (z > 0)
-        points = backproject(np.where(has_depth, z, 0.0), np.asarray(K, dtype=np.float64))
-        inside = has_depth & (labels > 0)
-        ids = labels[inside].astype(np.int64) - 1
-        distance = np.abs(np.einsum("ij,ij->i", points[inside], params[ids, :3]) - params[ids, 3])
-        totals = np.bincount(ids, weights=distance, minlength=num_planes)
-        counts = np.bincount(ids, minlength=num_planes)
+        k = np.asarray(K, dtype=np.float64)
+        z = np.asarray(depth, dtype=np.float32)
+        inside = np.isfinite(z) & (z > 0) & (labels > 0)
+        # n . X - d with X = z (ru, rv, 1): per pixel (a u + b v + c) z - d, plane coefficients folded in
+        coef = np.zeros((num_planes + 1, 4), dtype=np.float32)
+        coef[1:, 0] = params[:num_planes, 0] / k[0, 0]
+        coef[1:, 1] = params[:num_planes, 1] / k[1, 1]
+        coef[1:, 2] = (params[:num_planes, 2] - params[:num_planes, 0] * k[0, 2] / k[0, 0]
+                       - params[:num_planes, 1] * k[1, 2] / k[1, 1])
+        coef[1:, 3] = params[:num_planes, 3]
+        vv, uu = np.nonzero(inside)
+        ids = labels[inside].astype(np.intp)
+        c = coef[ids]
+        distance = np.abs((c[:, 0] * uu + c[:, 1] * vv + c[:, 2]) * z[inside] - c[:, 3])
+        totals = np.bincount(ids, weights=distance, minlength=num_planes + 1)[1:]
+        counts = np.bincount(ids, minlength=num_planes + 1)[1:]
         has = counts > 0
         if has.any():
             stats["plane_residual_m"] = float(np.mean(totals[has] / counts[has]))
