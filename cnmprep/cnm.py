@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from cnmprep.convert import ConvertConfig, ScanTask, open_reader, prepare_frames
+from cnmprep.convert import expected_frames as convert_expected_frames
 from cnmprep.errors import InputError
 from cnmprep.geometry.cnm import CNM_MODES, apply_plane_normals, cnm_plane_normals, cnm_statistics
 from cnmprep.geometry.noise import KINECT_SIGMA0
@@ -190,6 +191,16 @@ def _frames_of(task: CnmTask):
     header = {"dataset": task.dataset or reader.dataset, "config": task.convert_config.to_dict(),
               "color_encoding": task.convert_config.color_encoding}
     return header, prepare_frames(reader, task.convert_config)
+
+
+def expected_frames(task: CnmTask) -> int:
+    """Frames ``build_cnm_shard(task)`` will write (the progress total): the input shard's, or the raw scan's
+    every ``convert_config.every``-th."""
+    if task.convert_config is None:
+        with open_shard(task.source) as shard:
+            return len(shard)
+    return convert_expected_frames(ScanTask(source=task.source, dataset=task.dataset, scan=task.scan,
+                                            out_dir=task.out_dir, config=task.convert_config))
 
 
 def build_cnm_shard(task: CnmTask) -> dict[str, Any]:

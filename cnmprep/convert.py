@@ -186,6 +186,12 @@ def open_reader(task: ScanTask) -> ScanReader:
     raise DatasetError(task.source, f"scan {task.scan!r} not found (found {[r.name for r in readers]})")
 
 
+def expected_frames(task: ScanTask) -> int:
+    """Frames ``convert_scan(task)`` will write: every ``config.every``-th of the scan's (the progress total;
+    reads only the scan's index or header)."""
+    return -(-len(open_reader(task)) // task.config.every)
+
+
 def _frame_file(frame: Frame, reader: ScanReader) -> str:
     return frame.source or str(reader.path)
 

@@ -81,7 +81,7 @@ def run_on_dask(safe_call: Callable[[Callable[[Any], dict], Any], dict], fn: Cal
                 tasks: Sequence[Any], *, workers: int | None = None, scheduler: str | None = None,
                 desc: str = "scans", on_result: Callable[[dict], None] | None = None,
                 retries: int = DEFAULT_RETRIES, echo: Callable[[str], None] | None = print,
-                connect_timeout: float = 30.0) -> list[dict]:
+                connect_timeout: float = 30.0, total_frames: int | None = None, quiet: bool = False) -> list[dict]:
     """Run ``safe_call(fn, task)`` for every task on dask and return the records in task order.
 
     Args:
@@ -94,6 +94,12 @@ def run_on_dask(safe_call: Callable[[Callable[[Any], dict], Any], dict], fn: Cal
         retries: extra attempts of a task whose run raised outside the job (e.g. a lost worker).
         echo: receives the dashboard line (None = silent).
         connect_timeout: seconds to wait for ``scheduler`` before raising :class:`InputError`.
+        total_frames: frames all tasks will report (the frame bar's total, for its ETA); None = unknown.
+        quiet: no progress bars.
+
+    Frame progress: the jobs' :func:`~pipelines.runner.report_frames` calls log events on
+    :data:`~pipelines.runner.FRAMES_TOPIC` in the workers; the driver subscribes to the topic and feeds
+    the frame bar (a finished task's remaining frames are added from its record).
     """
     from distributed import Client, as_completed
 
@@ -124,8 +130,8 @@ def run_on_dask(safe_call: Callable[[Callable[[Any], dict], Any], dict], fn: Cal
             # (for an existing cluster the link is printed as its scheduler reports it)
             echo(f"dask: {where}; " + (f"dashboard {client.dashboard_link}" if served
                                        else "dashboard not served (install bokeh to get one)"))
-        scans_bar = _progress_bar(len(tasks), desc, "scan")
-        frames_bar = _progress_bar(None, "frames", "frame", position=1)
+        scans_bar = _progress_bar(len(tasks), desc, "scan", quiet=quiet)
+        frames_bar = _progress_bar(total_frames, "frames", "frame", position=1, quiet=quiet)
         reported: dict[str, int] = {}
         finished: set[str] = set()
 

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from cnmprep.shards import load_manifest, manifest_entry, shard_is_done, write_manifest
-from pipelines.runner import run_scan_tasks
+from pipelines.runner import progress_echo, run_scan_tasks
 
 
 @dataclass
@@ -47,7 +47,8 @@ class RunSummary:
 def run_shard_jobs(fn: Callable[[Any], dict], tasks: Sequence[Any], out_dir: str | Path, *,
                    overwrite: bool = False, workers: int | None = 1, scheduler: str | None = None,
                    settings: dict | None = None, desc: str = "scans",
-                   echo: Callable[[str], None] | None = None) -> RunSummary:
+                   echo: Callable[[str], None] | None = None, quiet: bool = False,
+                   frame_count: Callable[[Any], int | None] | None = None) -> RunSummary:
     """Run the tasks whose shard is not already complete and verified (all of them with ``overwrite``).
 
     Args:
@@ -55,10 +56,16 @@ def run_shard_jobs(fn: Callable[[Any], dict], tasks: Sequence[Any], out_dir: str
         tasks: one per scan.
         out_dir: folder of the shards and the manifest.
         settings: JSON-serialisable settings recorded in each manifest entry.
-        echo: receives one line per finished scan (e.g. ``click.echo``).
+        echo: receives one line per finished scan (e.g. ``click.echo``); printed above the progress bars
+            when they are drawn (on a terminal).
+        quiet: only errors reach ``echo``; no progress bars.
+        frame_count: the number of frames a task will write (None if unknown): the frame bar's total and ETA.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    if echo is not None:
+        echo = progress_echo(echo)
+    say = None if quiet else echo  # lines that are not errors
     manifest = load_manifest(out_dir)
     summary = RunSummary()
     todo = []
@@ -66,8 +73,8 @@ def run_shard_jobs(fn: Callable[[Any], dict], tasks: Sequence[Any], out_dir: str
         if not overwrite and shard_is_done(out_dir, task.scan, manifest):
             summary.records.append({"scan": task.scan, "status": "skipped",
                                     "frames": manifest["shards"][task.scan]["frames"]})
-            if echo:
-                echo(f"skip {task.scan}: complete and verified")
+            if say:
+                say(f"skip {task.scan}: complete and verified")
         else:
             todo.append(task)
     sources = {t.scan: str(t.source) for t in todo}
@@ -79,12 +86,29 @@ def run_shard_jobs(fn: Callable[[Any], dict], tasks: Sequence[Any], out_dir: str
             write_manifest(out_dir, {scan: entry})
         elif record["status"] == "failed":
             write_manifest(out_dir, {}, failures={scan: record.get("error", "")})
-        if echo:
-            if record["status"] == "failed":
+        if record["status"] == "failed":
+            if echo:
                 echo(f"error {scan}: {record.get('error')}")
-            else:
-                echo(f"{record['status']} {scan}: {record.get('frames', 0)} frames in {record['seconds']:.1f} s")
+        elif say:
+            say(f"{record['status']} {scan}: {record.get('frames', 0)} frames in {record['seconds']:.1f} s")
 
+    total = _total_frames(todo, frame_count) if frame_count is not None and todo else None
     summary.records.extend(run_scan_tasks(fn, todo, workers=workers, scheduler=scheduler, desc=desc,
-                                          on_result=record_result))
+                                          on_result=record_result, total_frames=total, quiet=quiet,
+                                          echo=None if quiet else (echo or print)))
     return summary
+
+
+def _total_frames(tasks: Sequence[Any], frame_count: Callable[[Any], int | None]) -> int | None:
+    """Sum of ``frame_count`` over the tasks; None when any is unknown (or its source cannot be read now:
+    the job itself reports that error)."""
+    total = 0
+    for task in tasks:
+        try:
+            count = frame_count(task)
+        except Exception:  # noqa: BLE001 - a count is a hint for the ETA; the job reports bad sources
+            return None
+        if count is None:
+            return None
+        total += int(count)
+    return total

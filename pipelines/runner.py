@@ -41,12 +41,31 @@ def report_frames(count: int = 1) -> None:
     worker.log_event(FRAMES_TOPIC, {"key": str(key), "frames": int(count)})
 
 
-def _progress_bar(total: int | None, desc: str, unit: str, position: int = 0):
-    """A tqdm bar on the terminal (disabled when stderr is not a terminal)."""
+def _progress_bar(total: int | None, desc: str, unit: str, position: int = 0, quiet: bool = False):
+    """A tqdm bar on the terminal: count, rate and, with a ``total``, the ETA. Disabled when stderr is not a
+    terminal (tqdm's ``disable=None``) and with ``quiet``."""
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit=unit, position=position, disable=None, leave=True,
-                dynamic_ncols=True)
+    return tqdm(total=total, desc=desc, unit=unit, position=position, disable=True if quiet else None,
+                leave=True, dynamic_ncols=True, smoothing=0.1)
+
+
+def progress_shown(quiet: bool = False) -> bool:
+    """Whether the progress bars are drawn: stderr is a terminal and not ``quiet``."""
+    return not quiet and sys.stderr.isatty()
+
+
+def progress_echo(echo: Callable[[str], None]) -> Callable[[str], None]:
+    """``echo`` for lines printed while progress bars may be drawn: above the bars (tqdm.write) when they are."""
+    if not progress_shown():
+        return echo
+
+    def write(line: str) -> None:
+        from tqdm import tqdm
+
+        tqdm.write(line)
+
+    return write
 
 
 def _safe_call(fn: Callable[[Any], dict], task: Any) -> dict:
@@ -64,7 +83,8 @@ def _safe_call(fn: Callable[[Any], dict], task: Any) -> dict:
 
 def run_scan_tasks(fn: Callable[[Any], dict], tasks: Sequence[Any], *, workers: int | None = 1,
                    scheduler: str | None = None, desc: str = "scans",
-                   on_result: Callable[[dict], None] | None = None) -> list[dict]:
+                   on_result: Callable[[dict], None] | None = None, total_frames: int | None = None,
+                   quiet: bool = False, echo: Callable[[str], None] | None = print) -> list[dict]:
     """Run ``fn(task)`` for every task and return the result records in task order.
 
     Args:
@@ -73,22 +93,30 @@ def run_scan_tasks(fn: Callable[[Any], dict], tasks: Sequence[Any], *, workers: 
         workers: local worker processes; 1 = in-process. None = one per core.
         scheduler: address of an existing dask scheduler; overrides ``workers``.
         on_result: called in the driver with each record as it completes.
+        total_frames: frames all tasks will report (the frame bar's total, for its ETA); None = unknown.
+        quiet: no progress bars and no dask line.
+        echo: receives the dask line (where the cluster and its dashboard are).
+
+    Progress: on a terminal, a bar over scans and a bar over frames (count, rate, ETA), fed by the jobs'
+    :func:`report_frames` calls, also from dask workers (events on :data:`FRAMES_TOPIC`).
     """
     if scheduler is None and workers == 1:
-        return _run_in_process(fn, tasks, desc=desc, on_result=on_result)
+        return _run_in_process(fn, tasks, desc=desc, on_result=on_result, total_frames=total_frames, quiet=quiet)
     from pipelines.cluster import run_on_dask  # dask is imported only when used
 
     return run_on_dask(_safe_call, fn, tasks, workers=workers, scheduler=scheduler, desc=desc,
-                       on_result=on_result)
+                       on_result=on_result, total_frames=total_frames, quiet=quiet,
+                       echo=None if quiet else echo)
 
 
 def _run_in_process(fn: Callable[[Any], dict], tasks: Sequence[Any], *, desc: str,
-                    on_result: Callable[[dict], None] | None) -> list[dict]:
+                    on_result: Callable[[dict], None] | None, total_frames: int | None = None,
+                    quiet: bool = False) -> list[dict]:
     """Run every task in this process, in order, with the scan and frame progress bars."""
     global _frames_callback
     results = []
-    scans_bar = _progress_bar(len(tasks), desc, "scan")
-    frames_bar = _progress_bar(None, "frames", "frame", position=1)
+    scans_bar = _progress_bar(len(tasks), desc, "scan", quiet=quiet)
+    frames_bar = _progress_bar(total_frames, "frames", "frame", position=1, quiet=quiet)
     reported = [0]
 
     def frames_done(count: int) -> None:

@@ -182,3 +182,24 @@ def test_real_7scenes_scan_end_to_end(tmp_path, sevenscenes_seq):
         frame = shard.read(0)
         assert frame["stats"]["planar_coverage"] > 0.5
         assert frame["stats"]["normal_valid_fraction"] > 0.99
+
+
+def test_quiet_prints_only_the_summary_and_device_choice(tmp_path, sequence):
+    src = write_shard(tmp_path / "in" / "room.h5", sequence)
+    loud = run(src, "-o", tmp_path / "loud", "--device", "cpu")
+    assert loud.exit_code == 0 and "ok room: 3 frames in" in loud.output  # not a terminal: one line per scan
+    quiet = run(src, "-o", tmp_path / "quiet", "--quiet", "--device", "cpu")
+    assert quiet.exit_code == 0, quiet.output
+    assert quiet.output.splitlines() == ["summary: 1 written, 0 already complete, 0 failed; 3 frames written, "
+                                         "0 with invalid poses", f"shards in {tmp_path / 'quiet'}"]
+    with h5py.File(tmp_path / "loud" / "room.h5") as a, h5py.File(tmp_path / "quiet" / "room.h5") as b:
+        np.testing.assert_array_equal(a["normal"][:], b["normal"][:])
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="checks the error without a CUDA device")
+def test_cuda_without_a_gpu_is_a_usage_error(tmp_path, sequence):
+    src = write_shard(tmp_path / "in" / "room.h5", sequence)
+    result = run(src, "-o", tmp_path / "out", "--device", "cuda")
+    assert result.exit_code == 2
+    assert "'--device'" in result.output and "torch sees no CUDA device" in result.output
+    assert not (tmp_path / "out" / "room.h5").exists()

@@ -90,8 +90,8 @@ class RecordingBar:
 
     instances: list[RecordingBar] = []
 
-    def __init__(self, total, desc, unit, position=0):
-        self.total, self.desc, self.unit, self.updates = total, desc, unit, []
+    def __init__(self, total, desc, unit, position=0, quiet=False):
+        self.total, self.desc, self.unit, self.updates, self.quiet = total, desc, unit, [], quiet
         RecordingBar.instances.append(self)
 
     def update(self, n: int) -> None:
@@ -130,6 +130,31 @@ def test_in_process_failed_scan_and_frame_progress(tmp_path, recording_bars):
     scans_bar, frames_bar = recording_bars
     assert scans_bar.total == 3 and sum(scans_bar.updates) == 3
     assert sum(frames_bar.updates) == 3 + 1 + 4  # live reports, including the failed scan's one frame
+
+
+def test_frame_totals_across_scans_through_a_local_cluster(tmp_path, worker_import_path, recording_bars, capsys):
+    """Frames reported in dask workers reach the driver's frame bar, whose total (for the ETA) covers all
+    scans; --quiet's path draws no bars and prints nothing but errors."""
+    tasks = [SynthShardTask(f"s{i}", str(tmp_path / "a"), frames=4 + i, frame_delay=0.05) for i in range(3)]
+    lines = []
+    summary = run_shard_jobs(write_synthetic_shard, tasks, tmp_path / "a", workers=2, echo=lines.append,
+                             frame_count=lambda task: task.frames)
+    assert summary.ok and summary.frames == 4 + 5 + 6
+    scans_bar, frames_bar = recording_bars[-2:]
+    assert scans_bar.total == 3 and frames_bar.total == 15 and not frames_bar.quiet
+    assert sum(frames_bar.updates) == 15
+    assert frames_bar.updates.count(1) >= 3, "frames reported by the workers did not reach the driver"
+    assert sorted(line.split(":")[0] for line in lines if not line.startswith("dask")) == ["ok s0", "ok s1", "ok s2"]
+
+    quiet_tasks = [SynthShardTask("q0", str(tmp_path / "b"), frames=3),
+                   SynthShardTask("bad", str(tmp_path / "b"), fail=True)]
+    lines = []
+    summary = run_shard_jobs(write_synthetic_shard, quiet_tasks, tmp_path / "b", workers=2, echo=lines.append,
+                             quiet=True, frame_count=lambda task: None)
+    assert summary.count("ok") == 1 and summary.count("failed") == 1
+    assert lines == ["error bad: bad: synthetic failure at frame 0"]
+    assert all(bar.quiet for bar in recording_bars[-2:]) and recording_bars[-1].total is None
+    assert "dask:" not in capsys.readouterr().out
 
 
 def test_unreachable_scheduler_is_a_clear_error():

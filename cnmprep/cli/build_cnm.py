@@ -8,10 +8,11 @@ import click
 import h5py
 
 from cnmprep.cli.convert import default_workers, report_run, settings_conflicts
-from cnmprep.cli.options import CONTEXT_SETTINGS, output_dir, overwrite, pipeline_options, source_options
-from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
+from cnmprep.cli.options import CONTEXT_SETTINGS, device, output_dir, overwrite, pipeline_options, quiet, source_options
+from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard, expected_frames
 from cnmprep.convert import ConvertConfig, plan_sources
 from cnmprep.errors import CnmprepError
+from cnmprep.geometry.normals import resolve_device
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
 from cnmprep.shards import FORMAT_NAME, MANIFEST_NAME, list_shards, open_shard, write_manifest
 from pipelines.driver import RunSummary, run_shard_jobs
@@ -95,16 +96,20 @@ def plan_cnm_tasks(inputs: list[str], out_dir: Path, config: CnmConfig, convert_
 @click.option("--cnm-mode", type=click.Choice(["mean", "fit"]), default="fit", show_default=True,
               help="Planar pixels get the plane's mean local normal or its fitted normal.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Frame i's planes use seed + frame id.")
+@device
 @overwrite
 @pipeline_options
-def command(inputs, output, dataset, size, every, split_file, planes, normal_window, cnm_mode, seed, overwrite,
-            workers, scheduler) -> None:
+@quiet
+def command(inputs, output, dataset, size, every, split_file, planes, normal_window, cnm_mode, seed, device,
+            overwrite, workers, scheduler, quiet) -> None:
     """Add local normals, plane ids and the Combined Normal Map to every frame: OUTPUT/<scan>.h5.
 
     Each INPUT is a shard (.h5), a folder of shards, or a raw scan / dataset root (converted on the way
     with --dataset, --size, --every, --split, as `cnmprep convert`). OUTPUT must not be the folder of the
     input shards. A re-run into the same OUTPUT keeps shards that are complete and verified; a scan that
-    fails is reported, the others still run, and the exit status is then 1.
+    fails is reported, the others still run, and the exit status is then 1. On a terminal, progress
+    bars show scans and frames (rate, ETA) across all scans, also from dask workers; otherwise one line
+    per finished scan. --device cuda computes the local normals on the GPU (planes stay on the CPU).
     """
     out_dir = Path(output)
     try:
@@ -118,6 +123,12 @@ def command(inputs, output, dataset, size, every, split_file, planes, normal_win
         tasks, plan_failures = plan_cnm_tasks(list(inputs), out_dir, config, convert_config, dataset, split_file)
     except CnmprepError as exc:
         raise click.ClickException(str(exc).splitlines()[0]) from exc
+    try:
+        resolve_device(device)  # "cuda" without a GPU is a usage error before any work
+    except CnmprepError as exc:
+        raise click.BadParameter(str(exc), param_hint="'--device'") from exc
+    for task in tasks:
+        task.device = device
     if any(t.convert_config is None for t in tasks) and (size is not None or every != 1):
         raise click.UsageError("--size and --every apply to raw scans; shard inputs keep their frames")
     for src, error in plan_failures.items():
@@ -139,7 +150,8 @@ def command(inputs, output, dataset, size, every, split_file, planes, normal_win
             continue
         part = run_shard_jobs(build_cnm_shard, group, out_dir, overwrite=overwrite,
                               workers=default_workers() if workers is None else workers, scheduler=scheduler,
-                              settings=settings_of[group[0].scan], desc="build-cnm", echo=click.echo)
+                              settings=settings_of[group[0].scan], desc="build-cnm", echo=click.echo,
+                              quiet=quiet, frame_count=expected_frames)
         summary.records.extend(part.records)
     if plan_failures:
         write_manifest(out_dir, {}, failures=plan_failures)

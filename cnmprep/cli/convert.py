@@ -8,8 +8,8 @@ from pathlib import Path
 import click
 import cv2
 
-from cnmprep.cli.options import CONTEXT_SETTINGS, output_dir, overwrite, pipeline_options, source_options
-from cnmprep.convert import ConvertConfig, convert_scan, plan_sources
+from cnmprep.cli.options import CONTEXT_SETTINGS, output_dir, overwrite, pipeline_options, quiet, source_options
+from cnmprep.convert import ConvertConfig, convert_scan, expected_frames, plan_sources
 from cnmprep.errors import CnmprepError
 from cnmprep.shards import load_manifest, shard_is_done, write_manifest
 from pipelines.driver import RunSummary, run_shard_jobs
@@ -60,14 +60,16 @@ def settings_conflicts(tasks, out_dir: Path, settings: dict) -> dict[str, str]:
               show_default=True, help="Depth resampling when --size differs from the depth camera's size.")
 @overwrite
 @pipeline_options
+@quiet
 def command(sources, output, dataset, size, every, split_file, color_encoding, jpeg_quality, depth_resize,
-            overwrite, workers, scheduler) -> None:
+            overwrite, workers, scheduler, quiet) -> None:
     """Convert raw scans into HDF5 shards OUTPUT/<scan>.h5 and OUTPUT/manifest.json.
 
     Each SOURCE is a dataset root (every scan under it, restricted by --split), one scan or sequence
     folder, or one ScanNet .sens file. A re-run into the same OUTPUT keeps shards that are complete and
     verified and redoes the rest. A scan that fails is reported and the others are still converted;
-    the exit status is then 1.
+    the exit status is then 1. On a terminal, progress bars show scans and frames (rate, ETA) across
+    all scans, also from dask workers; otherwise one line per finished scan.
     """
     out_dir = Path(output)
     # the readers report undecodable images themselves, in one line naming the file
@@ -88,7 +90,8 @@ def command(sources, output, dataset, size, every, split_file, color_encoding, j
         tasks = [t for t in tasks if t.scan not in conflicts]
         summary = run_shard_jobs(convert_scan, tasks, out_dir, overwrite=overwrite,
                                  workers=default_workers() if workers is None else workers, scheduler=scheduler,
-                                 settings=settings, desc="convert", echo=click.echo)
+                                 settings=settings, desc="convert", echo=click.echo, quiet=quiet,
+                                 frame_count=expected_frames)
         if plan_failures:
             write_manifest(out_dir, {}, failures=plan_failures)
     except CnmprepError as exc:

@@ -44,6 +44,13 @@ scheduler = click.option("--scheduler", default=None, metavar="ADDRESS",
                          help="Use an existing dask cluster, e.g. tcp://host:8786, instead of a local one.")
 
 
+quiet = click.option("-q", "--quiet", is_flag=True,
+                     help="Print only errors and the summary (no progress, no per-scan lines).")
+DEVICES = ("auto", "cpu", "cuda")
+device = click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True,
+                      help="Where the local normals are computed: auto = CUDA when torch sees a GPU, else CPU.")
+
+
 def pipeline_options(f):
     """--workers and --scheduler, for the commands whose per-scan work runs through dask."""
     return workers(scheduler(f))

@@ -38,6 +38,11 @@ from cnmprep.geometry.normals.config import NormalConfig
 from cnmprep.geometry.normals.inverse_depth import _neighbourhood_regression, _regression_normals
 from cnmprep.geometry.normals.primitives import _valid_depth
 
+CPU_SHORTCUTS = True
+"""Use OpenCV and numpy for the integral images, masks and upsampling of CPU tensors (several times faster
+than torch's CPU kernels); False runs the torch code of CUDA on CPU too (``tests/test_gpu.py`` compares
+the two paths on any machine)."""
+
 SHIFTED_WINDOWS = (9, 15)
 """Sizes also tried shifted off-centre (for pixels next to edges and creases)."""
 GRID_STRIDE = 3
@@ -47,9 +52,13 @@ GRID_MIN_SIZE = 9
 _CORNERS_Y, _CORNERS_X = (-1, -1, 1, 1), (-1, 1, -1, 1)
 
 
+def _cpu_shortcuts(x: Tensor) -> bool:
+    return CPU_SHORTCUTS and x.device.type == "cpu"
+
+
 def _integral_images(channels: Tensor, pad: int) -> Tensor:
     """(C, H + 2 pad + 1, W + 2 pad + 1) float64 integral images of zero-padded channels (C, H, W)."""
-    if channels.device.type == "cpu":
+    if _cpu_shortcuts(channels):
         import cv2
         import numpy as np
 
@@ -120,7 +129,7 @@ class _CellWindows:
 
 def _flat_nonzero(mask: Tensor) -> Tensor:
     """int64 indices of the True entries of ``mask`` flattened (numpy's is several times faster on CPU)."""
-    if mask.device.type == "cpu":
+    if _cpu_shortcuts(mask):
         import numpy as np
 
         return torch.from_numpy(np.flatnonzero(mask.numpy()))
@@ -178,7 +187,7 @@ def adaptive_normals(depth: Tensor, K: Tensor, config: NormalConfig) -> tuple[Te
 def _assign(dst: Tensor, src: Tensor, mask: Tensor) -> None:
     """``dst[mask] = src[mask]`` in place for tensors of one shape (numpy's copyto on CPU: torch.where and
     boolean indexing are several times slower there)."""
-    if dst.device.type == "cpu":
+    if _cpu_shortcuts(dst):
         np.copyto(dst.numpy(), src.numpy(), where=mask.numpy())
     else:
         dst.copy_(torch.where(mask, src, dst))
@@ -186,7 +195,7 @@ def _assign(dst: Tensor, src: Tensor, mask: Tensor) -> None:
 
 def _upsample_cells(x: Tensor, stride: int) -> Tensor:
     """(Hc, Wc) -> (Hc * stride, Wc * stride): every cell's value on its pixels."""
-    if x.device.type == "cpu":
+    if _cpu_shortcuts(x):
         import cv2
 
         hc, wc = x.shape
