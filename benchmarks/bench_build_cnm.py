@@ -4,8 +4,10 @@ The job (:func:`cnmprep.cnm.build_cnm_shard`) reads a shard, computes local norm
 per frame and writes a new shard. Measured in-process on one core (``torch.set_num_threads(1)``,
 ``cv2.setNumThreads(1)``, BLAS limited to one thread) with the allocator setting of the CLI (applied by
 ``benchmarks.run_all``), for the default settings (adaptive normals + ``ransac``), the ``grow`` planes and
-the fixed 9x9 window; the baseline is the same job with the local normals computed by the release's unfold formulation
-(:func:`~cnmprep.geometry.normals.normals_unfold_reference`), the rest unchanged.
+the fixed 9x9 window; the baselines are the same job with the local normals computed by the release's unfold formulation
+(:func:`~cnmprep.geometry.normals.normals_unfold_reference`), the rest unchanged, and the release's ``Depth2normal``
+(that unfold formulation, k=9) alone on the same frames: the whole default job must run at least 25x faster
+than it. Where CUDA is available, the default job is also timed with ``device="cuda"`` (normals on the GPU).
 """
 
 from __future__ import annotations
@@ -46,10 +48,12 @@ def _unfold_estimate_normals(depth: np.ndarray, K: np.ndarray, **_: object) -> t
     return np.where(valid[..., None], out, 0).astype(np.float32), valid
 
 
-def frames_per_second(shard: Path, out_dir: Path, config: CnmConfig) -> tuple[float, float, float]:
+def frames_per_second(shard: Path, out_dir: Path, config: CnmConfig, device: str = "cpu"
+                      ) -> tuple[float, float, float]:
     """(frames per wall second, frames per CPU second, mean planar coverage) of one build-cnm job."""
     start, start_cpu = time.perf_counter(), time.process_time()
-    record = build_cnm_shard(CnmTask(source=str(shard), scan=shard.stem, out_dir=str(out_dir), config=config))
+    record = build_cnm_shard(CnmTask(source=str(shard), scan=shard.stem, out_dir=str(out_dir), config=config,
+                                     device=device))
     wall, cpu = time.perf_counter() - start, time.process_time() - start_cpu
     return record["frames"] / wall, record["frames"] / cpu, record["planar_coverage"]
 
@@ -75,20 +79,50 @@ def _run(quick: bool) -> str:
             results[name] = frames_per_second(shard, tmp / name.split(":")[0].replace(" ", "_"), config)
         with mock.patch.object(cnm_module, "estimate_normals", _unfold_estimate_normals):
             baseline = frames_per_second(shard, tmp / "baseline", CnmConfig(normal_window=9))
+        unfold_alone = _unfold_alone(shard)
+        gpu = None
+        if torch.cuda.is_available():
+            frames_per_second(shard, tmp / "gpu_warm", CnmConfig(), device="cuda")
+            gpu = frames_per_second(shard, tmp / "gpu", CnmConfig(), device="cuda")
     rows = [
         f"## build-cnm throughput ({frames} frames, 640x480 synthetic, 1 core, in-process)",
         "",
         "Measured on the shared 2-core machine while other jobs ran: frames per wall second are lowered by",
         "waiting for the CPU; frames per CPU second (one thread) is the per-core throughput.",
         "",
-        "| configuration | frames/s (wall) | frames/s (CPU) | vs baseline (CPU) | planar coverage |",
-        "| --- | --- | --- | --- | --- |",
-        f"| baseline: unfold normals (release, k=9) + ransac | {baseline[0]:.2f} | {baseline[1]:.2f} | 1.0x "
-        f"| {baseline[2]:.3f} |",
+        "| configuration | frames/s (wall) | frames/s (CPU) | vs baseline job (CPU) | vs Depth2normal alone (CPU) "
+        "| planar coverage |",
+        "| --- | --- | --- | --- | --- | --- |",
+        f"| release Depth2normal alone (unfold, k=9), same frames | {unfold_alone[0]:.2f} | {unfold_alone[1]:.2f} | - "
+        f"| 1.0x | - |",
+        f"| baseline job: unfold normals (release, k=9) + ransac | {baseline[0]:.2f} | {baseline[1]:.2f} | 1.0x "
+        f"| {baseline[1] / unfold_alone[1]:.2f}x | {baseline[2]:.3f} |",
     ]
     for name, (fps, fps_cpu, coverage) in results.items():
-        rows.append(f"| {name} | {fps:.2f} | {fps_cpu:.2f} | {fps_cpu / baseline[1]:.1f}x | {coverage:.3f} |")
+        rows.append(f"| {name} | {fps:.2f} | {fps_cpu:.2f} | {fps_cpu / baseline[1]:.1f}x "
+                    f"| {fps_cpu / unfold_alone[1]:.1f}x | {coverage:.3f} |")
+    if gpu is not None:
+        rows.append(f"| default on CUDA ({torch.cuda.get_device_name()}; planes on 1 CPU core) | {gpu[0]:.2f} | - "
+                    f"| - | - | {gpu[2]:.3f} |")
+    else:
+        rows += ["", "No CUDA device here: the GPU row is measured only where torch sees one."]
     return "\n".join(rows)
+
+
+def _unfold_alone(shard: Path) -> tuple[float, float]:
+    """(frames per wall second, per CPU second) of the release's normals alone on the shard's frames."""
+    from cnmprep.shards import open_shard
+
+    with open_shard(shard) as src:
+        frames = [(torch.from_numpy(src.read(i, fields=["depth"])["depth"])[None], torch.from_numpy(src.K[i]))
+                  for i in range(len(src))]
+    with torch.no_grad():
+        normals_unfold_reference(*frames[0], window=9)  # warm-up
+        start, start_cpu = time.perf_counter(), time.process_time()
+        for depth, K in frames:
+            normals_unfold_reference(depth, K, window=9)
+    wall, cpu = time.perf_counter() - start, time.process_time() - start_cpu
+    return len(frames) / wall, len(frames) / cpu
 
 
 if __name__ == "__main__":

@@ -62,6 +62,9 @@ CNM_FIELDS = ("normal", "plane", "cnm")
 POSE_CONVENTION = "cam_to_world 4x4; camera frame x right, y down, z forward (OpenCV); NaN = invalid"
 # gzip level 1: about 12 % larger than level 4 on real depth, a quarter faster to write
 _COMPRESSION = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
+# octahedral codes: HDF5's lossless scale-offset filter packs each chunk's values into their minimum bits
+# before gzip (7 % smaller than shuffle + gzip on real 7-Scenes normals; both filters are built into HDF5)
+_NORMAL_COMPRESSION = {"compression": "gzip", "compression_opts": 1, "scaleoffset": 0}
 
 
 def temporary_path(final: Path) -> Path:
@@ -236,7 +239,7 @@ class ShardWriter:
         f["depth"].attrs["scale"] = DEPTH_SCALE
         if with_cnm:
             f.create_dataset("normal", (0, h, w, 2), dtype=np.uint16, maxshape=(None, h, w, 2),
-                             chunks=(1, h, w, 2), **_COMPRESSION)
+                             chunks=(1, h, w, 2), **_NORMAL_COMPRESSION)
             f["normal"].attrs["encoding"] = "octahedral"
             f["normal"].attrs["bits"] = normal_bits
             f.create_dataset("plane", (0, h, w), dtype=np.uint8, maxshape=(None, h, w), chunks=(1, h, w),
