@@ -159,6 +159,21 @@ def eigen_solver_timing(depth: torch.Tensor, K: torch.Tensor, reps: int) -> tupl
     return closed_ms, eigh_ms, float(np.percentile(np.degrees(torch.arccos(cos[good]).numpy()), 99))
 
 
+def _cuda_rows(depth: torch.Tensor, K: torch.Tensor, reps: int) -> list[str]:
+    """Frames/s of the adaptive and fixed-window normals on CUDA (only where torch sees a GPU)."""
+    if not torch.cuda.is_available():
+        return ["", "No CUDA device here: the GPU rows are measured only where torch sees one."]
+    d, k = depth.cuda(), K.cuda()
+    rows = ["", f"| on {torch.cuda.get_device_name()} (640x480) | ms per frame | frames/s |", "| --- | --- | --- |"]
+    for name, kwargs in (("adaptive window (ground truth)", {"adaptive": True}), ("fixed 9x9", {"window": 9})):
+        def call(kwargs=kwargs):
+            normals_from_depth(d, k, **kwargs)
+            torch.cuda.synchronize()
+        ms = median_ms(call, max(3, reps), warmup=2)[0]
+        rows.append(f"| {name} | {ms:.2f} | {1e3 / ms:.0f} |")
+    return rows
+
+
 def run(quick: bool = False) -> str:
     torch.set_num_threads(1)
     cv2.setNumThreads(1)  # the CPU kernel of the window sums is OpenCV's: one core means its pool too
@@ -173,6 +188,7 @@ def run(quick: bool = False) -> str:
         ours, valid = normals_from_depth(depth, K, window=9)
         release, _ = normals_from_depth(depth, K, window=9, fit="release")
         unfold = normals_unfold_reference(depth[None], K, window=9)[0]
+    gpu_rows = _cuda_rows(depth, K, reps)
     diff_default = np.median(angle_difference_deg(ours, unfold, valid))
     diff_release = np.median(angle_difference_deg(release, unfold, valid))
     peaks = {m: peak_mb(m, depth, K) for m in ("fixed", "release", "adaptive", "unfold")}
@@ -198,6 +214,7 @@ def run(quick: bool = False) -> str:
             f"{peaks['release']:.0f}"),
         row("separable window sums, k=9, with depth-edge gate", gated_ms, "-", "-"),
         row("adaptive window (ground truth)", adaptive_ms, "-", f"{peaks['adaptive']:.0f}"),
+        *gpu_rows,
         "",
         "| 3x3 smallest eigenvector, 640x480 windows | CPU ms | ratio |",
         "| --- | --- | --- |",

@@ -294,3 +294,28 @@ def test_cpu_fast_path_gives_the_same_normals_as_the_differentiable_path():
     slow, slow_valid = normals_from_depth(depth.clone().requires_grad_(True), K, window=9)
     assert torch.equal(fast_valid, slow_valid)
     torch.testing.assert_close(fast, slow.detach(), rtol=0, atol=1e-4)  # float32 summation order
+
+
+def test_normal_config_is_frozen_validated_and_overridable():
+    import dataclasses
+
+    from cnmprep.geometry.normals import NormalConfig
+
+    config = NormalConfig(adaptive=True, windows=(9, 5, 9))
+    assert config.windows == (5, 9) and config.to_dict()["windows"] == [5, 9]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.window = 5
+    depth = torch.from_numpy(plane_depth([0.0, 0.0, -1.0], -2.0).astype(np.float32))
+    by_config = normals_from_depth(depth, K, config=NormalConfig(window=5))
+    by_keyword = normals_from_depth(depth, K, window=5)
+    assert torch.equal(by_config[0], by_keyword[0])
+    override = normals_from_depth(depth, K, config=NormalConfig(window=5), window=7)
+    assert torch.equal(override[0], normals_from_depth(depth, K, window=7)[0])
+    with pytest.raises(InputError, match=r"unknown normal option\(s\) \['windw'\]"):
+        normals_from_depth(depth, K, windw=5)
+    with pytest.raises(InputError, match="the adaptive estimator fits inverse depth"):
+        NormalConfig(adaptive=True, fit="ray")
+    with pytest.raises(InputError, match="min_depth, max_depth"):
+        NormalConfig(min_depth=3.0, max_depth=2.0)
+    with pytest.raises(InputError, match="config: expected a NormalConfig"):
+        normals_from_depth(depth, K, config={"window": 5})
