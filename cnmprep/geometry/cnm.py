@@ -170,15 +170,17 @@ def cnm_statistics(normals: np.ndarray, valid: np.ndarray, labels: np.ndarray, c
         "cnm_local_angle_deg": float("nan"),
     }
     if num_planar:
-        b = np.asarray(normals, dtype=np.float32)
+        b = np.ascontiguousarray(normals, dtype=np.float32)
         if cnm is not None:
-            a = np.asarray(cnm, dtype=np.float32)[planar]
-        else:
+            cos = np.einsum("ij,ij->i", np.asarray(cnm, dtype=np.float32)[planar], b[planar])
+        else:  # per-pixel dot product with the plane's normal, by component (planar layout: fast)
             lut = np.zeros((max(num_planes, plane_normals.shape[0]) + 1, 3), dtype=np.float32)
             lut[1:plane_normals.shape[0] + 1] = plane_normals
-            defined = np.take(np.any(lut != 0, axis=1), labels)
-            a = np.where(defined[planar][:, None], np.take(lut, labels[planar], axis=0), b[planar])
-        cos = np.einsum("ij,ij->i", a, b[planar])
+            undefined = ~np.any(lut != 0, axis=1)
+            lut[undefined] = np.nan  # the CNM is the local normal there: angle 0
+            ids = np.where(planar, labels, 0)
+            cos = sum(np.take(lut[:, k], ids) * np.ascontiguousarray(b[..., k]) for k in range(3))
+            cos = np.nan_to_num(cos[planar], nan=1.0)
         angles = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
         stats["cnm_local_angle_deg"] = float(np.sum(angles, dtype=np.float64) / num_planar)
     if depth is not None and K is not None and params is not None and num_planes:
@@ -195,12 +197,14 @@ def cnm_statistics(normals: np.ndarray, valid: np.ndarray, labels: np.ndarray, c
         coef[1:, 2] = (params[:num_planes, 2] - params[:num_planes, 0] * k[0, 2] / k[0, 0]
                        - params[:num_planes, 1] * k[1, 2] / k[1, 1])
         coef[1:, 3] = params[:num_planes, 3]
-        vv, uu = np.nonzero(inside)
-        ids = labels[inside].astype(np.intp)
-        c = coef[ids]
-        distance = np.abs((c[:, 0] * uu + c[:, 1] * vv + c[:, 2]) * z[inside] - c[:, 3])
-        totals = np.bincount(ids, weights=distance, minlength=num_planes + 1)[1:]
-        counts = np.bincount(ids, minlength=num_planes + 1)[1:]
+        h_, w_ = labels.shape
+        u = np.arange(w_, dtype=np.float32)[None, :]
+        v = np.arange(h_, dtype=np.float32)[:, None]
+        ids = np.where(inside, labels, 0).astype(np.intp)
+        c = [np.take(coef[:, j], ids) for j in range(4)]  # per-pixel plane coefficients (0 off the planes)
+        distance = np.abs((c[0] * u + c[1] * v + c[2]) * np.where(inside, z, np.float32(0)) - c[3])
+        totals = np.bincount(ids.ravel(), weights=distance.ravel(), minlength=num_planes + 1)[1:]
+        counts = np.bincount(ids.ravel(), minlength=num_planes + 1)[1:]
         has = counts > 0
         if has.any():
             stats["plane_residual_m"] = float(np.mean(totals[has] / counts[has]))

@@ -34,21 +34,26 @@ def encode_normals(normals: np.ndarray, bits: int = 12) -> np.ndarray:
     check_array("normals", normals, dtype_kind="f")
     if normals.ndim < 1 or normals.shape[-1] != 3:
         raise InputError(f"normals: expected shape (..., 3), got {normals.shape}")
-    n = np.asarray(normals, dtype=np.float32)
-    l1 = np.abs(n).sum(axis=-1)
+    n = np.ascontiguousarray(normals, dtype=np.float32)
+    x, y, z = (np.ascontiguousarray(n[..., k]) for k in range(3))  # planar copies: fast element-wise ops
+    ax, ay = np.abs(x), np.abs(y)
+    l1 = ax + ay + np.abs(z)
     defined = np.isfinite(l1) & (l1 > 1e-6)
-    inv = np.where(defined, 1.0 / np.where(defined, l1, 1.0), 0.0).astype(np.float32)
-    x, y, z = n[..., 0] * inv, n[..., 1] * inv, n[..., 2] * inv
+    inv = np.divide(np.float32(1), l1, out=np.zeros_like(l1), where=defined)
+    x *= inv
+    y *= inv
+    ax *= inv
+    ay *= inv
     fold = z < 0
-    sx = np.where(x >= 0, np.float32(1), np.float32(-1))
-    sy = np.where(y >= 0, np.float32(1), np.float32(-1))
-    px = np.where(fold, (1 - np.abs(y)) * sx, x)
-    py = np.where(fold, (1 - np.abs(x)) * sy, y)
+    # folded lower half: ((1 - |y|) sign(x), (1 - |x|) sign(y)), sign(0) = +1
+    px = np.where(fold, np.copysign(1 - ay, np.where(x == 0, np.float32(1), x)), x)
+    py = np.where(fold, np.copysign(1 - ax, np.where(y == 0, np.float32(1), y)), y)
     out = np.empty(n.shape[:-1] + (2,), dtype=np.uint16)
     scale = np.float32(levels / 2)
     for k, p in enumerate((px, py)):
         code = np.rint((np.clip(p, -1, 1) + 1) * scale) + 1
-        out[..., k] = np.where(defined, code, 0).astype(np.uint16)
+        code[~defined] = 0
+        out[..., k] = code
     return out
 
 
