@@ -166,6 +166,30 @@ def _fit(s: Tensor, uc: Tensor, vc: Tensor, size: int, min_points: int, noise_si
     return gamma, alpha, beta, ok & planar & (gamma > 0), var_w, (a11 * inv, a22 * inv)
 
 
+def _fit_cells(s: Tensor, uc: Tensor, vc: Tensor, size: int, min_points: int, noise_sigma0: float,
+               residual_factor: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, tuple[Tensor, Tensor]]:
+    """:func:`_fit` of many windows (10, N), most of them full (every pixel valid): those in closed form
+    (their normal equations are diagonal with known entries), the partial ones by :func:`_fit`."""
+    n, sr = s[0], s[1]
+    sur, svr = s[2] - uc * sr, s[3] - vc * sr
+    r = size // 2
+    count, second = float(size * size), size * r * (r + 1) * (2 * r + 1) / 3.0
+    gamma, alpha, beta = sr / count, sur / second, svr / second
+    rss = s[4] - gamma * sr - (sur * sur + svr * svr) / second
+    var_w = (gamma * gamma).square_().mul_(QUANTISATION_VAR).add_(noise_sigma0 ** 2)
+    adm = (rss <= var_w * (count * (residual_factor + 3 * math.sqrt(2 / count)))) & (gamma > 0)
+    inv_second = torch.full_like(gamma, 1.0 / second)
+    iuu, ivv = inv_second, inv_second.clone()
+    partial = _flat_nonzero(n < count - 0.5)
+    if partial.numel():
+        pg, pa, pb, padm, pvar, (piuu, pivv) = _fit(s.index_select(1, partial), uc.index_select(0, partial),
+                                                    vc.index_select(0, partial), size, min_points, noise_sigma0,
+                                                    residual_factor)
+        for t, p in ((gamma, pg), (alpha, pa), (beta, pb), (adm, padm), (var_w, pvar), (iuu, piuu), (ivv, pivv)):
+            t.index_copy_(0, partial, p)
+    return gamma, alpha, beta, adm, var_w, (iuu, ivv)
+
+
 def adaptive_normals(depth: Tensor, K: Tensor, config: NormalConfig) -> tuple[Tensor, Tensor]:
     """Adaptive-window normals (see the module docstring and :class:`NormalConfig`), frame by frame.
 
@@ -271,8 +295,8 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
         if size in on_cells:
             if not bool(cand.any()) and size not in shifted:
                 continue
-            fitted = _fit(cells.grid(size).reshape(10, -1), cell_u, cell_v, size, min_points, noise_sigma0,
-                          residual_factor)
+            fitted = _fit_cells(cells.grid(size).reshape(10, -1), cell_u, cell_v, size, min_points, noise_sigma0,
+                                residual_factor)
             if size in shifted:
                 kept[size] = fitted
             if not bool(cand.any()):
