@@ -416,10 +416,14 @@ def cnm_from_planes(normal: np.ndarray, labels: np.ndarray, plane_normals: np.nd
     """The CNM from local normals (H, W, 3) float32, plane ids (H, W) and each plane's CNM normal (P, 3):
     a plane's normal on its pixels where it is non-zero, the local normal elsewhere. (H, W, 3) float32."""
     num = plane_normals.shape[0]
+    if num == 0:
+        return normal.copy()
     lut = np.zeros((max(int(labels.max()) if labels.size else 0, num) + 1, 3), dtype=np.float32)
     lut[1:num + 1] = plane_normals
-    take = np.any(lut != 0, axis=1)[labels]
-    return np.where(take[..., None], lut[labels], normal)
+    take = np.take(np.any(lut != 0, axis=1), labels)
+    out = normal.copy()
+    np.copyto(out, np.take(lut, labels, axis=0), where=take[..., None])
+    return out
 
 
 def quantize_depth(depth: np.ndarray) -> np.ndarray:

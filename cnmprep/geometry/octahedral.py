@@ -9,6 +9,8 @@ vector of the conventions). The angular error of 12 bits is below 0.03 deg, of 1
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from cnmprep.errors import InputError, check_array
@@ -20,6 +22,14 @@ def _levels(bits: int) -> int:
     if isinstance(bits, bool) or not isinstance(bits, int | np.integer) or not 2 <= bits <= MAX_BITS:
         raise InputError(f"bits: expected an integer in [2, {MAX_BITS}], got {bits!r}")
     return (1 << int(bits)) - 2  # codes 1 .. 2^bits - 1; 0 = undefined
+
+
+@functools.lru_cache(maxsize=4)
+def _code_values(levels: int) -> np.ndarray:
+    """Code -> square coordinate in [-1, 1] for every uint16 code (a lookup table)."""
+    values = (np.arange(1 << MAX_BITS, dtype=np.float32) - 1) * np.float32(2 / levels) - 1
+    values.setflags(write=False)
+    return values
 
 
 def encode_normals(normals: np.ndarray, bits: int = 12) -> np.ndarray:
@@ -63,17 +73,24 @@ def decode_normals(codes: np.ndarray, bits: int = 12) -> np.ndarray:
     check_array("codes", codes, dtype_kind="u")
     if codes.ndim < 1 or codes.shape[-1] != 2:
         raise InputError(f"codes: expected shape (..., 2), got {codes.shape}")
+    import cv2
+
     c = np.asarray(codes)
-    defined = c[..., 0] > 0
-    step = np.float32(2 / levels)
-    px = (c[..., 0].astype(np.float32) - 1) * step - 1
-    py = (c[..., 1].astype(np.float32) - 1) * step - 1
-    z = 1 - np.abs(px) - np.abs(py)
+    shape = c.shape[:-1]
+    c = c.reshape(-1, 2)
+    lut = _code_values(levels)
+    px, py = np.take(lut, c[:, 0]), np.take(lut, c[:, 1])
+    ax, ay = np.abs(px), np.abs(py)
+    z = 1 - ax - ay
     fold = z < 0
-    x = np.where(fold, (1 - np.abs(py)) * np.where(px >= 0, np.float32(1), np.float32(-1)), px)
-    y = np.where(fold, (1 - np.abs(px)) * np.where(py >= 0, np.float32(1), np.float32(-1)), py)
-    inv = np.float32(1) / np.sqrt(x * x + y * y + z * z)
-    inv = np.where(defined, inv, np.float32(0))
-    out = np.empty(c.shape[:-1] + (3,), dtype=np.float32)
-    out[..., 0], out[..., 1], out[..., 2] = x * inv, y * inv, z * inv
-    return out
+    x = np.where(fold, np.copysign(1 - ay, px), px)  # px is never -0: codes map to +0 at most
+    y = np.where(fold, np.copysign(1 - ax, py), py)
+    norm_sq = x * x
+    norm_sq += y * y
+    norm_sq += z * z
+    inv = np.float32(1) / np.sqrt(norm_sq)
+    inv[c[:, 0] == 0] = 0
+    x *= inv
+    y *= inv
+    z *= inv
+    return cv2.merge([x, y, z]).reshape(shape + (3,)) if len(x) else np.zeros(shape + (3,), np.float32)
