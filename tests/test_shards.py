@@ -387,3 +387,30 @@ def test_verify_finds_non_unit_normals(tmp_path):
         f["plane_normals"][0] = np.array([0.0, 0.0, -0.5], np.float32)
     assert verify_shard(path) == [f"{path}: frame 0 /cnm has non-unit normals"]
     assert verify_shard(path, deep=False) == []
+
+
+def test_version_1_cnm_shards_are_still_read(tmp_path):
+    """A shard of the previous layout (float16 /normal and /cnm, int32 /plane) reads as before."""
+    path = tmp_path / "old.h5"
+    normal = np.zeros((H, W, 3), np.float32)
+    normal[..., 2] = -1.0
+    plane = np.zeros((H, W), np.int32)
+    plane[:4] = 1
+    with ShardWriter(path, scan="old", dataset="d", width=W, height=H, with_cnm=True, cnm_config={}) as writer:
+        writer.add_frame(**_frame(0), normal=normal, cnm=normal, plane=plane, plane_params=[[0, 0, -1, -2.0]])
+    cnm = normal.copy()
+    cnm[:4] = [0.0, -1.0, 0.0]
+    with h5py.File(path, "r+") as f:  # rewrite the CNM fields in the version-1 layout
+        for name in ("normal", "plane", "plane_normals"):
+            del f[name]
+        f.create_dataset("normal", data=normal[None].astype(np.float16))
+        f.create_dataset("cnm", data=cnm[None].astype(np.float16))
+        f.create_dataset("plane", data=plane[None])
+        f.attrs["format_version"] = 1
+    with open_shard(path) as shard:
+        assert shard.format_version == 1
+        got = shard[0]
+        np.testing.assert_array_equal(got["normal"], normal)
+        np.testing.assert_array_equal(got["cnm"], cnm)
+        np.testing.assert_array_equal(got["plane"], plane)
+    assert verify_shard(path) == []
