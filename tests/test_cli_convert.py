@@ -154,6 +154,28 @@ def test_a_failing_scan_does_not_stop_the_others(tmp_path, sources):
     assert load_manifest(out)["failures"] == {}
 
 
+def test_quiet_prints_errors_and_the_summary_only(tmp_path, sources):
+    paths, readers = sources
+    readers[str(paths["a"])].fail_at = 2
+    out = tmp_path / "out"
+    result = run("convert", paths["a"], paths["b"], "-o", out, "--workers", "1", "--quiet")
+    assert result.exit_code == 1
+    assert result.output.splitlines() == [
+        f"error a: {paths['a']}/frame-000002.depth.png: PNG does not decode",
+        f"FAILED a: {paths['a']}/frame-000002.depth.png: PNG does not decode",
+        "summary: 1 written, 0 already complete, 1 failed; 3 frames written, 0 with invalid poses",
+        f"shards in {out}"]
+
+
+def test_frame_totals_of_the_progress_come_from_the_readers(sources, tmp_path):
+    from cnmprep.convert import ConvertConfig, ScanTask, expected_frames
+
+    paths, _ = sources
+    task = ScanTask(source=str(paths["a"]), dataset="auto", scan="a", out_dir=str(tmp_path),
+                    config=ConvertConfig(every=3))
+    assert expected_frames(task) == 2  # frames 0 and 3 of 4
+
+
 def test_an_unrecognised_source_is_reported_and_the_others_converted(tmp_path, sources):
     paths, _ = sources
     other = tmp_path / "src" / "unknown"
