@@ -23,8 +23,9 @@ import cv2
 import numpy as np
 import torch
 
-from cnmprep.geometry import normals as normals_module
+from cnmprep.geometry.normals import camera_space as normals_module
 from cnmprep.geometry.normals import normals_from_depth, normals_unfold_reference
+from cnmprep.geometry.normals import primitives as normal_primitives
 
 
 def synthetic_frame(width: int = 640, height: int = 480, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -142,7 +143,7 @@ def eigen_solver_timing(depth: torch.Tensor, K: torch.Tensor, reps: int) -> tupl
     covariances, and the 99th percentile of their angle difference (deg) over well-defined windows."""
     z = depth.double()[None]
     valid = z > 0
-    ru, rv = normals_module._rays(K[None], z.shape[1], z.shape[2], torch.float64, z.device)
+    ru, rv = normal_primitives._rays(K[None], z.shape[1], z.shape[2], torch.float64, z.device)
     integral = normals_module._integral(normals_module._moments(z, ru, rv, valid.double()), 4)
     _, _, cov, enough = normals_module._covariance(normals_module._box(integral, 4, z.shape[1], z.shape[2], 9), 6)
     c00, c01, c02, c11, c12, c22 = cov
@@ -156,6 +157,21 @@ def eigen_solver_timing(depth: torch.Tensor, K: torch.Tensor, reps: int) -> tupl
     cos = (ours * ref).sum(-1).abs().clamp(max=1)
     good = ok[0][enough[0]]
     return closed_ms, eigh_ms, float(np.percentile(np.degrees(torch.arccos(cos[good]).numpy()), 99))
+
+
+def _cuda_rows(depth: torch.Tensor, K: torch.Tensor, reps: int) -> list[str]:
+    """Frames/s of the adaptive and fixed-window normals on CUDA (only where torch sees a GPU)."""
+    if not torch.cuda.is_available():
+        return ["", "No CUDA device here: the GPU rows are measured only where torch sees one."]
+    d, k = depth.cuda(), K.cuda()
+    rows = ["", f"| on {torch.cuda.get_device_name()} (640x480) | ms per frame | frames/s |", "| --- | --- | --- |"]
+    for name, kwargs in (("adaptive window (ground truth)", {"adaptive": True}), ("fixed 9x9", {"window": 9})):
+        def call(kwargs=kwargs):
+            normals_from_depth(d, k, **kwargs)
+            torch.cuda.synchronize()
+        ms = median_ms(call, max(3, reps), warmup=2)[0]
+        rows.append(f"| {name} | {ms:.2f} | {1e3 / ms:.0f} |")
+    return rows
 
 
 def run(quick: bool = False) -> str:
@@ -172,6 +188,7 @@ def run(quick: bool = False) -> str:
         ours, valid = normals_from_depth(depth, K, window=9)
         release, _ = normals_from_depth(depth, K, window=9, fit="release")
         unfold = normals_unfold_reference(depth[None], K, window=9)[0]
+    gpu_rows = _cuda_rows(depth, K, reps)
     diff_default = np.median(angle_difference_deg(ours, unfold, valid))
     diff_release = np.median(angle_difference_deg(release, unfold, valid))
     peaks = {m: peak_mb(m, depth, K) for m in ("fixed", "release", "adaptive", "unfold")}
@@ -197,6 +214,7 @@ def run(quick: bool = False) -> str:
             f"{peaks['release']:.0f}"),
         row("separable window sums, k=9, with depth-edge gate", gated_ms, "-", "-"),
         row("adaptive window (ground truth)", adaptive_ms, "-", f"{peaks['adaptive']:.0f}"),
+        *gpu_rows,
         "",
         "| 3x3 smallest eigenvector, 640x480 windows | CPU ms | ratio |",
         "| --- | --- | --- |",

@@ -14,9 +14,10 @@ from cnmprep.cli.options import (
     output_dir,
     overwrite,
     pipeline_options,
+    quiet,
     source_options,
 )
-from cnmprep.convert import ConvertConfig, convert_scan, plan_sources
+from cnmprep.convert import ConvertConfig, convert_scan, expected_frames, plan_sources
 from cnmprep.errors import CnmprepError
 from cnmprep.locking import OutputLock
 from cnmprep.shards import load_manifest, shard_is_done, write_manifest
@@ -69,15 +70,18 @@ def settings_conflicts(tasks, out_dir: Path, settings: dict) -> dict[str, str]:
 @check_options
 @overwrite
 @pipeline_options
+@quiet
 def command(sources, output, dataset, size, every, split_file, color_encoding, jpeg_quality, depth_resize,
-            allow_missing, max_translation, small_color, overwrite, workers, scheduler) -> None:
+            allow_missing, max_translation, small_color, overwrite, workers, scheduler, quiet) -> None:
     """Convert raw scans into HDF5 shards OUTPUT/<scan>.h5 and OUTPUT/manifest.json.
 
     Each SOURCE is a dataset root (every scan under it, restricted by --split), one scan or sequence
     folder, or one ScanNet .sens file. A re-run into the same OUTPUT keeps shards that are complete and
     verified and redoes the rest. A scan that fails is reported and the others are still converted;
     the exit status is then 1. Every frame is checked (intrinsics, poses, sizes, ids; see
-    docs/reliability.md); one writer at a time holds OUTPUT (OUTPUT/.cnmprep.lock).
+    docs/reliability.md); one writer at a time holds OUTPUT (OUTPUT/.cnmprep.lock). On a terminal,
+    progress bars show scans and frames (rate, ETA) across all scans, also from dask workers; otherwise
+    one line per finished scan.
     """
     out_dir = Path(output)
     # the readers report undecodable images themselves, in one line naming the file
@@ -100,7 +104,8 @@ def command(sources, output, dataset, size, every, split_file, color_encoding, j
         tasks = [t for t in tasks if t.scan not in conflicts]
         summary = run_shard_jobs(convert_scan, tasks, out_dir, overwrite=overwrite,
                                  workers=default_workers() if workers is None else workers, scheduler=scheduler,
-                                 settings=settings, desc="convert", echo=click.echo)
+                                 settings=settings, desc="convert", echo=click.echo, quiet=quiet,
+                                 frame_count=expected_frames)
         if plan_failures:
             write_manifest(out_dir, {}, failures=plan_failures)
     except CnmprepError as exc:
