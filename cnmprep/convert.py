@@ -21,10 +21,10 @@ from cnmprep.datasets.base import Frame, ScanReader
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import scale_intrinsics
 from cnmprep.resize import DEPTH_METHODS, resample_color_to_depth, resize_color, resize_depth
-from cnmprep.shards import ShardWriter, remove_stale_temporaries
+from cnmprep.shards import ShardWriter, jpeg_size, remove_stale_temporaries
 
-COLOR_ENCODINGS = ("jpeg", "raw")
-DATASET_CHOICES = ("auto", "scannet", "7scenes", "sun3d")
+COLOR_ENCODINGS = ("auto", "jpeg", "png", "raw")
+DATASET_CHOICES = ("auto", "scannet", "7scenes", "sun3d", "tum", "simplerecon")
 
 
 @dataclass
@@ -34,17 +34,24 @@ class ConvertConfig:
     Attributes:
         size: (width, height) of the shard frames in pixels, or None for the depth camera's native size.
         every: keep every ``every``-th frame of each source sequence (by position), >= 1.
-        color_encoding: ``"jpeg"`` (encoded bytes, small) or ``"raw"`` ((H, W, 3) uint8 arrays, lossless).
-        jpeg_quality: JPEG quality 1-100 when ``color_encoding == "jpeg"``.
+        color_encoding: ``"auto"`` (default: a JPEG source is stored as JPEG, its own bytes untouched when the
+            frame needs no resampling; a lossless source (PNG) losslessly, as
+            :data:`cnmprep.shards.LOSSLESS_DEFAULT`), ``"jpeg"`` (encoded bytes, small; source JPEGs at the
+            shard size still pass through untouched), ``"png"`` (lossless PNG bytes) or ``"raw"`` ((H, W, 3)
+            uint8 arrays, lossless, gzip).
+        jpeg_quality: JPEG quality 1-100 of the images that are (re-)encoded as JPEG.
         depth_resize: ``"nearest"`` (every stored value is a measured one) or ``"edge_aware"``
             (bilinear inside smooth regions, nearest at discontinuities and holes).
+        intrinsics: ``(fx, fy, cx, cy)`` in pixels at the source image size, for datasets whose camera is not
+            known from the files (TUM RGB-D sequences not named ``freiburg1/2/3``); None = the dataset's own.
     """
 
     size: tuple[int, int] | None = None
     every: int = 1
-    color_encoding: str = "jpeg"
+    color_encoding: str = "auto"
     jpeg_quality: int = 95
     depth_resize: str = "nearest"
+    intrinsics: tuple[float, float, float, float] | None = None
 
     def __post_init__(self) -> None:
         if self.size is not None:
@@ -60,11 +67,19 @@ class ConvertConfig:
             raise InputError(f"jpeg_quality: expected an int in 1..100, got {self.jpeg_quality!r}")
         if self.depth_resize not in DEPTH_METHODS:
             raise InputError(f"depth_resize: expected one of {DEPTH_METHODS}, got {self.depth_resize!r}")
+        if self.intrinsics is not None:
+            values = tuple(float(v) for v in self.intrinsics) if isinstance(self.intrinsics, tuple | list) else ()
+            if (len(values) != 4 or not all(np.isfinite(values)) or values[0] <= 0 or values[1] <= 0
+                    or max(values) > 1e5 or min(values[2:]) < 0):
+                raise InputError("intrinsics: expected (fx, fy, cx, cy) finite pixels with fx, fy > 0 and "
+                                 f"cx, cy >= 0, got {self.intrinsics!r}")
+            self.intrinsics = values
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable form (``size`` as a [width, height] list or None)."""
         out = asdict(self)
         out["size"] = None if self.size is None else list(self.size)
+        out["intrinsics"] = None if self.intrinsics is None else list(self.intrinsics)
         return out
 
 
@@ -178,12 +193,16 @@ def plan_convert_tasks(sources: Sequence[str | Path], dataset: str, split_file: 
 def open_reader(task: ScanTask) -> ScanReader:
     """The reader of ``task.source`` (re-detected in the worker process)."""
     readers = _find_scans(task.source, task.dataset, None)
-    for reader in readers:
-        if reader.name == task.scan:
-            return reader
-    if len(readers) == 1:
-        return readers[0]
-    raise DatasetError(task.source, f"scan {task.scan!r} not found (found {[r.name for r in readers]})")
+    found = [r for r in readers if r.name == task.scan] or (readers if len(readers) == 1 else [])
+    if not found:
+        raise DatasetError(task.source, f"scan {task.scan!r} not found (found {[r.name for r in readers]})")
+    reader = found[0]
+    if task.config.intrinsics is not None:
+        if not hasattr(reader, "set_intrinsics"):
+            raise DatasetError(task.source, f"--intrinsics applies to TUM RGB-D sequences only, this is a "
+                                            f"{reader.dataset} scan (its intrinsics come from its files)")
+        reader.set_intrinsics(task.config.intrinsics)
+    return reader
 
 
 def _frame_file(frame: Frame, reader: ScanReader) -> str:
@@ -199,8 +218,11 @@ def prepare_frames(reader: ScanReader, config: ConvertConfig) -> Iterator[dict[s
 
     Each dict has ``frame_id`` (int), ``color`` (H, W, 3) uint8 RGB in the depth camera, ``depth`` (H, W)
     float32 metres (0 = invalid), ``K`` (3, 3) float64 depth intrinsics scaled exactly to (W, H),
-    ``cam_to_world`` (4, 4) float64 (all NaN when the source pose is missing or non-finite) and
-    ``timestamp`` (float seconds, NaN if unknown). (W, H) is ``config.size`` or the native depth size.
+    ``cam_to_world`` (4, 4) float64 (all NaN when the source pose is missing or non-finite),
+    ``timestamp`` (float seconds, NaN if unknown) and ``color_lossless`` (bool: the source colour is not
+    JPEG). (W, H) is ``config.size`` or the native depth size. When the source colour is a JPEG that needs no
+    resampling (same camera, already (W, H)) and the colour is stored as JPEG (``auto``, ``jpeg``), the dict
+    also has ``color_jpeg``: the source's bytes, which the shard stores untouched (``color`` is their decoding).
 
     Raises:
         DatasetError: naming the frame's file, when a frame's depth or colour size differs from the scan's
@@ -241,10 +263,16 @@ def _prepare(reader: ScanReader, config: ConvertConfig) -> Iterator[tuple[dict[s
         same_camera = (np.allclose(extrinsic, np.eye(4), atol=1e-9)
                        and np.allclose(scale_intrinsics(frame.K_color, color_size, depth_size), K_depth,
                                        rtol=1e-6, atol=1e-6))
-        if same_camera:
+        source_jpeg = getattr(frame, "color_jpeg", None)
+        passthrough = (source_jpeg is not None and same_camera and this_color == target
+                       and config.color_encoding in ("auto", "jpeg") and jpeg_size(source_jpeg) == target)
+        if passthrough:
+            color_out = color  # the decoding of the bytes stored: no resampling, no re-encoding
+        elif same_camera:
             color_out = resize_color(color, target)
         else:
             color_out = resample_color_to_depth(color, frame.K_color, K, target, extrinsic)
+        extra = {"color_jpeg": bytes(source_jpeg)} if passthrough else {}
         yield {
             "frame_id": int(frame.frame_id),
             "color": np.ascontiguousarray(color_out),
@@ -252,6 +280,8 @@ def _prepare(reader: ScanReader, config: ConvertConfig) -> Iterator[tuple[dict[s
             "K": K,
             "cam_to_world": pose if np.all(np.isfinite(pose)) else np.full((4, 4), np.nan),
             "timestamp": float(frame.timestamp),
+            "color_lossless": source_jpeg is None,
+            **extra,
         }, depth_size
 
 
@@ -287,5 +317,9 @@ def convert_scan(task: ScanTask) -> dict[str, Any]:
             writer.add_frame(**kwargs)
             report_frames(1)
             invalid += int(not np.all(np.isfinite(kwargs["cam_to_world"])))
-    return {"scan": task.scan, "status": "ok", "frames": writer.num_frames, "invalid_poses": invalid,
-            "seconds": time.perf_counter() - start, "file": str(task.shard_path)}
+    record = {"scan": task.scan, "status": "ok", "frames": writer.num_frames, "invalid_poses": invalid,
+              "seconds": time.perf_counter() - start, "file": str(task.shard_path)}
+    note = reader.unmatched_note() if hasattr(reader, "unmatched_note") else ""
+    if note:  # frames the dataset's association left out (TUM RGB-D), reported with the scan
+        record["note"] = note
+    return record

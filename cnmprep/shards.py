@@ -12,8 +12,8 @@ tools. Summary (format ``cnmprep-shard``, version 1)::
     /K                     (N, 3, 3) float64 intrinsics at (width, height), pixel centres at integers
     /cam_to_world          (N, 4, 4) float64 camera-to-world, all NaN when invalid
     /pose_valid            (N,) bool
-    /color                 (N,) vlen uint8  JPEG bytes (color_encoding "jpeg")
-                           or (N, H, W, 3) uint8 RGB (color_encoding "raw")
+    /color                 (N,) vlen uint8  JPEG bytes (color_encoding "jpeg"), PNG bytes ("png", lossless)
+                           or (N, H, W, 3) uint8 RGB (color_encoding "raw", lossless)
     /depth                 (N, H, W) uint16 depth / depth_scale (metres = value * depth_scale), 0 = invalid
     /normal, /cnm          (N, H, W, 3) float16 unit normals (camera frame, facing the camera), 0 = undefined
     /plane                 (N, H, W) int32 plane instance id per pixel, 0 = not planar
@@ -53,6 +53,14 @@ CNM_FIELDS = ("normal", "plane", "cnm")
 POSE_CONVENTION = "cam_to_world 4x4; camera frame x right, y down, z forward (OpenCV); NaN = invalid"
 # gzip level 1: about 12 % larger than level 4 on real depth, a quarter faster to write
 _COMPRESSION = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
+COLOR_ENCODINGS = ("jpeg", "png", "raw")
+#: ``color_encoding="auto"`` of a writer: the first frame decides. Frames whose source colour is JPEG are
+#: stored as JPEG (the source's bytes untouched when they come as ``color_jpeg``); frames of a lossless source
+#: (PNG, raw) are stored losslessly with this encoding (chosen by measurement: README, "Colour storage").
+LOSSLESS_DEFAULT = "png"
+WRITER_ENCODINGS = (*COLOR_ENCODINGS, "auto")
+ENCODED_COLOR = ("jpeg", "png")  # stored as one vlen uint8 blob per frame
+PNG_COMPRESSION = 3  # zlib level of stored PNGs (lossless at every level; 3 trades size for speed)
 
 
 def temporary_path(final: Path) -> Path:
@@ -122,6 +130,23 @@ def encode_jpeg(rgb: np.ndarray, quality: int = 95) -> bytes:
     return buf.tobytes()
 
 
+def encode_png(rgb: np.ndarray, level: int = PNG_COMPRESSION) -> bytes:
+    """Lossless PNG bytes of an (H, W, 3) uint8 RGB image (zlib ``level`` 0-9)."""
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, level])
+    if not ok:
+        raise InputError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def decode_color(data: bytes | np.ndarray, source: str = "<bytes>") -> np.ndarray:
+    """(H, W, 3) uint8 RGB from stored JPEG or PNG bytes; raises :class:`ShardError` naming ``source`` if corrupt."""
+    buf = np.frombuffer(data, dtype=np.uint8)
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+    if img is None:
+        raise ShardError(source, "colour image does not decode as JPEG or PNG")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
 def decode_jpeg(data: bytes | np.ndarray, source: str = "<bytes>") -> np.ndarray:
     """(H, W, 3) uint8 RGB from JPEG bytes; raises :class:`ShardError` naming ``source`` if corrupt."""
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
@@ -171,7 +196,10 @@ class ShardWriter:
         scan, dataset, source: identification stored as attributes.
         width, height: frame size in pixels; every frame must have it.
         config: JSON-serialisable settings that produced the shard (stored as ``config``).
-        color_encoding: ``"jpeg"`` (default) or ``"raw"``.
+        color_encoding: ``"jpeg"`` (default; lossy unless the frames come as JPEG bytes, stored untouched),
+            ``"png"`` (lossless PNG bytes), ``"raw"`` (lossless uint8 arrays, gzip) or ``"auto"`` (decided by
+            the first frame: ``"jpeg"`` for a JPEG source, :data:`LOSSLESS_DEFAULT` for a lossless one; see
+            ``color_lossless`` of :meth:`add_frame`).
         with_cnm: also store ``normal``, ``plane``, ``cnm``, ``plane_params`` (every frame must give them).
         cnm_config: JSON-serialisable CNM settings (stored as ``cnm_config``).
     """
@@ -179,8 +207,8 @@ class ShardWriter:
     def __init__(self, path: str | Path, *, scan: str, dataset: str, width: int, height: int,
                  source: str = "", config: dict | None = None, color_encoding: str = "jpeg",
                  jpeg_quality: int = 95, with_cnm: bool = False, cnm_config: dict | None = None) -> None:
-        if color_encoding not in ("jpeg", "raw"):
-            raise InputError(f"color_encoding must be 'jpeg' or 'raw', got {color_encoding!r}")
+        if color_encoding not in WRITER_ENCODINGS:
+            raise InputError(f"color_encoding must be one of {WRITER_ENCODINGS}, got {color_encoding!r}")
         if width <= 0 or height <= 0:
             raise InputError(f"shard frame size must be positive, got {width}x{height}")
         self.path = Path(path)
@@ -198,7 +226,6 @@ class ShardWriter:
         a["format_version"] = FORMAT_VERSION
         a["scan"], a["dataset"], a["source"] = scan, dataset, str(source)
         a["height"], a["width"] = self.height, self.width
-        a["color_encoding"] = color_encoding
         a["depth_scale"] = DEPTH_SCALE
         a["depth_units"] = "m"
         a["pose_convention"] = POSE_CONVENTION
@@ -210,11 +237,6 @@ class ShardWriter:
         h, w = self.height, self.width
         f = self._h5
         self._meta: dict[str, list] = {k: [] for k in ("frame_id", "timestamp", "K", "cam_to_world", "pose_valid")}
-        if color_encoding == "jpeg":
-            f.create_dataset("color", (0,), dtype=h5py.vlen_dtype(np.uint8), maxshape=(None,), chunks=(16,))
-        else:
-            f.create_dataset("color", (0, h, w, 3), dtype=np.uint8, maxshape=(None, h, w, 3),
-                             chunks=(1, h, w, 3), **_COMPRESSION)
         f.create_dataset("depth", (0, h, w), dtype=np.uint16, maxshape=(None, h, w), chunks=(1, h, w),
                          **_COMPRESSION)
         f["depth"].attrs["units"] = "m"
@@ -227,14 +249,30 @@ class ShardWriter:
                              **_COMPRESSION)
             f.create_dataset("plane_params", (0,), dtype=h5py.vlen_dtype(np.float32), maxshape=(None,),
                              chunks=(64,))
-        names = ("color", "depth", *(("normal", "cnm", "plane", "plane_params") if with_cnm else ()))
+        names = ("depth", *(("normal", "cnm", "plane", "plane_params") if with_cnm else ()))
         self._frame_datasets = {name: f[name] for name in names}
+        if color_encoding != "auto":
+            self._create_color(color_encoding)
+
+    def _create_color(self, encoding: str) -> None:
+        """Create ``/color`` for ``encoding`` and record it (at construction, or at the first frame for "auto")."""
+        h, w = self.height, self.width
+        if encoding in ENCODED_COLOR:
+            ds = self._h5.create_dataset("color", (0,), dtype=h5py.vlen_dtype(np.uint8), maxshape=(None,),
+                                         chunks=(16,))
+        else:
+            ds = self._h5.create_dataset("color", (0, h, w, 3), dtype=np.uint8, maxshape=(None, h, w, 3),
+                                         chunks=(1, h, w, 3), **_COMPRESSION)
+        self.color_encoding = encoding
+        self._h5.attrs["color_encoding"] = encoding
+        self._frame_datasets["color"] = ds
 
     def add_frame(self, *, frame_id: int, depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray,
                   color: np.ndarray | None = None, color_jpeg: bytes | None = None,
                   timestamp: float = float("nan"), normal: np.ndarray | None = None,
                   plane: np.ndarray | None = None, cnm: np.ndarray | None = None,
-                  plane_params: np.ndarray | None = None, stats: dict[str, float] | None = None) -> None:
+                  plane_params: np.ndarray | None = None, stats: dict[str, float] | None = None,
+                  color_lossless: bool | None = None) -> None:
         """Append one frame.
 
         Args:
@@ -242,17 +280,22 @@ class ShardWriter:
             depth: (H, W) float metres, 0 = invalid.
             K: (3, 3) intrinsics at the shard size.
             cam_to_world: (4, 4) pose, all NaN if invalid.
-            color: (H, W, 3) uint8 RGB, or ``color_jpeg``: already-encoded JPEG bytes of that size.
+            color: (H, W, 3) uint8 RGB, and/or ``color_jpeg``: already-encoded JPEG bytes of that size. A "jpeg"
+                shard stores ``color_jpeg`` as it is (bit-exact, no decode/encode cycle) when given; "png" and
+                "raw" shards store ``color`` (``color_jpeg`` decoded when only it is given). When both are given
+                they must be the same image (``color`` the decoding of ``color_jpeg``).
             normal, cnm: (H, W, 3) float unit normals; plane: (H, W) int ids; plane_params: (P, 4) float
                 (required when the writer was made ``with_cnm``).
             stats: per-frame scalar statistics; every frame must give the same keys.
+            color_lossless: whether the frame's source colour is lossless (PNG, raw); used by a writer made
+                with ``color_encoding="auto"`` at its first frame (None: lossless unless ``color_jpeg`` is given).
         """
         h, w = self.height, self.width
         check_array("depth", depth, shape=(h, w), dtype_kind="fiu")
         check_array("K", K, shape=(3, 3), dtype_kind="fiu")
         check_array("cam_to_world", cam_to_world, shape=(4, 4), dtype_kind="fiu")
-        if (color is None) == (color_jpeg is None):
-            raise InputError("give exactly one of color (array) and color_jpeg (bytes)")
+        if color is None and color_jpeg is None:
+            raise InputError("give color (array), color_jpeg (bytes), or both (the same image)")
         if color is not None:
             check_array("color", color, shape=(h, w, 3), dtype_kind="u")
             if color.dtype != np.uint8:
@@ -270,6 +313,9 @@ class ShardWriter:
         stats = stats or {}
         if self.num_frames > 0 and sorted(stats) != list(self._stats):
             raise InputError(f"frame {frame_id}: stats keys {sorted(stats)} differ from {list(self._stats)}")
+        if self.color_encoding == "auto":
+            lossless = color_jpeg is None if color_lossless is None else bool(color_lossless)
+            self._create_color(LOSSLESS_DEFAULT if lossless else "jpeg")
         if self.color_encoding == "jpeg":
             if color_jpeg is not None:
                 size = jpeg_size(color_jpeg)
@@ -277,6 +323,11 @@ class ShardWriter:
                     raise InputError(f"color_jpeg: expected a {w}x{h} JPEG, got "
                                      + ("no JPEG header" if size is None else f"{size[0]}x{size[1]}"))
             data = color_jpeg if color_jpeg is not None else encode_jpeg(color, self.jpeg_quality)
+        elif self.color_encoding == "png":
+            rgb = color if color is not None else decode_jpeg(color_jpeg)
+            if rgb.shape != (h, w, 3):
+                raise InputError(f"color_jpeg: decodes to shape {rgb.shape}, expected {(h, w, 3)}")
+            data = encode_png(np.ascontiguousarray(rgb))
         else:
             data = color if color is not None else decode_jpeg(color_jpeg)
             if data.shape != (h, w, 3):
@@ -294,7 +345,7 @@ class ShardWriter:
         ds = self._frame_datasets
         for dataset in ds.values():
             dataset.resize(i + 1, axis=0)
-        ds["color"][i] = np.frombuffer(data, dtype=np.uint8) if self.color_encoding == "jpeg" else data
+        ds["color"][i] = np.frombuffer(data, dtype=np.uint8) if self.color_encoding in ENCODED_COLOR else data
         ds["depth"][i] = stored_depth
         if self.with_cnm:
             ds["normal"][i] = normal.astype(np.float16)
@@ -461,8 +512,8 @@ class Shard:
         }
         wanted = set(fields) if fields is not None else {"color", "depth", *(CNM_FIELDS if self.has_cnm else ())}
         if "color" in wanted:
-            if self.color_encoding == "jpeg":
-                out["color"] = decode_jpeg(f["color"][i], f"{self.path}[{i}]")
+            if self.color_encoding in ENCODED_COLOR:
+                out["color"] = decode_color(f["color"][i], f"{self.path}[{i}]")
             else:
                 out["color"] = f["color"][i]
         if "depth" in wanted:
@@ -537,7 +588,7 @@ def verify_shard(path: str | Path, expected_sha256: str | None = None, deep: boo
         if int(f.attrs.get("num_frames", -1)) != n:
             problems.append(f"{path}: num_frames attribute {f.attrs.get('num_frames')} != {n} frames")
         expect = {"depth": (n, h, w), "K": (n, 3, 3), "cam_to_world": (n, 4, 4), "pose_valid": (n,),
-                  "timestamp": (n,), "color": (n,) if shard.color_encoding == "jpeg" else (n, h, w, 3)}
+                  "timestamp": (n,), "color": (n,) if shard.color_encoding in ENCODED_COLOR else (n, h, w, 3)}
         if shard.has_cnm:
             expect |= {"normal": (n, h, w, 3), "cnm": (n, h, w, 3), "plane": (n, h, w), "plane_params": (n,)}
         for name, shape in expect.items():

@@ -29,6 +29,7 @@ import numpy as np
 
 from cnmprep import __version__
 from cnmprep.errors import DatasetError, InputError, ShardError, check_array
+from cnmprep.geometry.camera import pose_distance
 from cnmprep.shards import atomic_replace, file_sha256, open_shard, temporary_path
 from cnmprep.splits import Split, all_scans
 
@@ -218,7 +219,7 @@ def _lookup(frame_ids: np.ndarray, wanted: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 def pose_distances(cam_to_world: np.ndarray, ref_pos: np.ndarray, src_pos: np.ndarray) -> np.ndarray:
-    """Vectorised :func:`~cnmprep.geometry.camera.pose_distance` between reference and source frames.
+    """:func:`~cnmprep.geometry.camera.pose_distance` between reference and source frames of one table.
 
     Args:
         cam_to_world: (N, 4, 4) float64 valid poses.
@@ -229,11 +230,7 @@ def pose_distances(cam_to_world: np.ndarray, ref_pos: np.ndarray, src_pos: np.nd
     check_array("cam_to_world", cam_to_world, shape=(None, 4, 4), dtype_kind="f")
     if len(ref_pos) == 0:
         return np.zeros((0, src_pos.shape[1] if src_pos.ndim == 2 else 0))
-    rel = np.linalg.inv(cam_to_world[src_pos]) @ cam_to_world[ref_pos][:, None]
-    t = rel[..., :3, 3]
-    trace = np.trace(rel[..., :3, :3], axis1=-2, axis2=-1)
-    r2 = np.maximum(0.0, 2.0 * (1.0 - trace / 3.0))
-    return np.sqrt(np.einsum("...i,...i->...", t, t) + r2)
+    return np.asarray(pose_distance(cam_to_world[src_pos], cam_to_world[ref_pos][:, None]))
 
 
 def windows_for_table(table: FrameTable, config: WindowConfig, split: Split | None = None) -> ScanWindows:

@@ -83,7 +83,8 @@ def run_shard_jobs(fn: Callable[[Any], dict], tasks: Sequence[Any], out_dir: str
             if record["status"] == "failed":
                 echo(f"error {scan}: {record.get('error')}")
             else:
-                echo(f"{record['status']} {scan}: {record.get('frames', 0)} frames in {record['seconds']:.1f} s")
+                note = f"; {record['note']}" if record.get("note") else ""
+                echo(f"{record['status']} {scan}: {record.get('frames', 0)} frames in {record['seconds']:.1f} s{note}")
 
     summary.records.extend(run_scan_tasks(fn, todo, workers=workers, scheduler=scheduler, desc=desc,
                                           on_result=record_result))

@@ -112,8 +112,8 @@ def test_convert_writes_shards_manifest_and_summary(tmp_path, sources):
     entry = manifest["shards"]["a"]
     assert entry["frames"] == 4 and entry["invalid_poses"] == 1 and entry["source"] == str(paths["a"])
     assert entry["sha256"] == file_sha256(out / "a.h5") and entry["bytes"] == (out / "a.h5").stat().st_size
-    assert entry["settings"] == {"size": [16, 12], "every": 1, "color_encoding": "jpeg", "jpeg_quality": 95,
-                                 "depth_resize": "nearest"}
+    assert entry["settings"] == {"size": [16, 12], "every": 1, "color_encoding": "auto", "jpeg_quality": 95,
+                                 "depth_resize": "nearest", "intrinsics": None}
     with open_shard(out / "a.h5") as shard:
         assert (shard.width, shard.height) == (16, 12)
         np.testing.assert_array_equal(shard.K[0], [[14.5, 0, 7.5], [0, 14.5, 5.5], [0, 0, 1]])
@@ -395,8 +395,11 @@ def test_every_layout_converts_exactly(tmp_path, synthetic_layouts):
                     assert np.abs(got["color"].astype(int) - view)[2:-2, 2:-2].mean() < 8, layout
                     (dx, dy), _ = cv2.phaseCorrelate(_gray(view), _gray(got["color"]))
                     assert abs(dx) < 0.2 and abs(dy) < 0.2, (layout, i, dx, dy)  # half a pixel off reads ~0.55
-                else:  # the depth camera's own images, re-encoded as they are (JPEG q95)
-                    np.testing.assert_array_equal(got["color"], decode_jpeg(encode_jpeg(frame.color, 95)))
+                else:  # the depth camera's own images: SUN3D's JPEG bytes untouched, 7-Scenes' PNG losslessly
+                    np.testing.assert_array_equal(got["color"], frame.color)
+                    assert shard.color_encoding == {"sun3d": "jpeg", "7scenes": "png"}[layout]
+                    if layout == "sun3d":
+                        assert shard.color_jpeg(i) == frame.color_jpeg
     assert run("verify", out).exit_code == 0
 
 

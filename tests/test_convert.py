@@ -88,14 +88,15 @@ def fake_scans(monkeypatch):
 # --- configuration and planning ---------------------------------------------------------------------------
 
 def test_config_checks_and_dict():
-    assert ConvertConfig(size=(320, 256)).to_dict() == {"size": [320, 256], "every": 1, "color_encoding": "jpeg",
-                                                       "jpeg_quality": 95, "depth_resize": "nearest"}
+    assert ConvertConfig(size=(320, 256)).to_dict() == {"size": [320, 256], "every": 1, "color_encoding": "auto",
+                                                       "jpeg_quality": 95, "depth_resize": "nearest",
+                                                       "intrinsics": None}
     with pytest.raises(InputError, match=r"size: expected None or \(width, height\) of positive ints, got \(0, 4\)"):
         ConvertConfig(size=(0, 4))
     with pytest.raises(InputError, match="every: expected an int >= 1, got 0"):
         ConvertConfig(every=0)
     with pytest.raises(InputError, match="color_encoding: expected one of"):
-        ConvertConfig(color_encoding="png")
+        ConvertConfig(color_encoding="webp")
     with pytest.raises(InputError, match="jpeg_quality"):
         ConvertConfig(jpeg_quality=101)
     with pytest.raises(InputError, match="depth_resize"):

@@ -158,7 +158,7 @@ def test_add_frame_checks_shapes(tmp_path):
             writer.add_frame(**(_frame(0) | {"cam_to_world": np.eye(3)}))
         with pytest.raises(InputError, match="color: expected dtype uint8"):
             writer.add_frame(**(_frame(0) | {"color": np.zeros((H, W, 3), np.uint16)}))
-        with pytest.raises(InputError, match="exactly one of color"):
+        with pytest.raises(InputError, match=r"give color \(array\), color_jpeg \(bytes\), or both"):
             writer.add_frame(**(_frame(0) | {"color": None}))
         writer.add_frame(**_frame(0))
         with pytest.raises(InputError, match="stats keys"):

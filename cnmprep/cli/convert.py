@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 import cv2
 
+from cnmprep.cli import options
 from cnmprep.cli.options import CONTEXT_SETTINGS, output_dir, overwrite, pipeline_options, source_options
 from cnmprep.convert import ConvertConfig, convert_scan, plan_sources
 from cnmprep.errors import CnmprepError
@@ -52,16 +53,21 @@ def settings_conflicts(tasks, out_dir: Path, settings: dict) -> dict[str, str]:
 @click.argument("sources", nargs=-1, required=True, type=click.Path(exists=True))
 @output_dir
 @source_options
-@click.option("--color", "color_encoding", type=click.Choice(["jpeg", "raw"]), default="jpeg", show_default=True,
-              help="Store colour as JPEG bytes or as raw uint8 arrays.")
+@click.option("--color", "color_encoding", type=click.Choice(["auto", "jpeg", "png", "raw"]), default="auto",
+              show_default=True,
+              help="Colour storage. auto: JPEG sources as JPEG (their own bytes, untouched, when no resampling is "
+                   "needed), lossless sources (PNG) as lossless PNG; jpeg: always JPEG; png / raw: always lossless.")
 @click.option("--jpeg-quality", type=click.IntRange(1, 100), default=95, show_default=True,
-              help="JPEG quality of the stored colour.")
+              help="JPEG quality of colour that has to be (re-)encoded as JPEG.")
+@click.option("--intrinsics", default=None, metavar="FX,FY,CX,CY", callback=options.parse_intrinsics,
+              help="Camera intrinsics in pixels at the source size, for TUM RGB-D sequences whose name does not "
+                   "tell the sensor (freiburg1/2/3).")
 @click.option("--depth-resize", type=click.Choice(["nearest", "edge_aware"]), default="nearest",
               show_default=True, help="Depth resampling when --size differs from the depth camera's size.")
 @overwrite
 @pipeline_options
-def command(sources, output, dataset, size, every, split_file, color_encoding, jpeg_quality, depth_resize,
-            overwrite, workers, scheduler) -> None:
+def command(sources, output, dataset, size, every, split_file, color_encoding, jpeg_quality, intrinsics,
+            depth_resize, overwrite, workers, scheduler) -> None:
     """Convert raw scans into HDF5 shards OUTPUT/<scan>.h5 and OUTPUT/manifest.json.
 
     Each SOURCE is a dataset root (every scan under it, restricted by --split), one scan or sequence
@@ -74,7 +80,7 @@ def command(sources, output, dataset, size, every, split_file, color_encoding, j
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     try:
         config = ConvertConfig(size=size, every=every, color_encoding=color_encoding, jpeg_quality=jpeg_quality,
-                               depth_resize=depth_resize)
+                               depth_resize=depth_resize, intrinsics=intrinsics)
         tasks, plan_failures = plan_sources(list(sources), dataset, split_file, out_dir, config)
     except CnmprepError as exc:
         raise click.ClickException(str(exc).splitlines()[0]) from exc

@@ -6,7 +6,7 @@ import re
 
 import click
 
-DATASETS = ("auto", "scannet", "7scenes", "sun3d")
+DATASETS = ("auto", "scannet", "7scenes", "sun3d", "tum", "simplerecon")
 CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"]}
 """Context settings of every group and command. Declared on each command too, not only on the groups: click
 builds a command's help option once, from the first context it sees, so a command invoked on its own (as the
@@ -21,6 +21,19 @@ def parse_size(value: str) -> tuple[int, int] | None:
     if not m or int(m.group(1)) <= 0 or int(m.group(2)) <= 0:
         raise click.BadParameter(f"expected WxH (e.g. 320x256) or 'native', got {value!r}")
     return int(m.group(1)), int(m.group(2))
+
+
+def parse_intrinsics(ctx, param, value: str | None) -> tuple[float, float, float, float] | None:
+    """``"fx,fy,cx,cy"`` -> four floats (finite, fx and fy > 0); None stays None. click.BadParameter otherwise."""
+    if value is None:
+        return None
+    try:
+        values = tuple(float(v) for v in value.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 4 or not all(v == v and abs(v) != float("inf") for v in values) or min(values[:2]) <= 0:
+        raise click.BadParameter(f"expected FX,FY,CX,CY (four finite numbers, FX and FY > 0), got {value!r}")
+    return values  # type: ignore[return-value]
 
 
 def _size_callback(ctx, param, value):

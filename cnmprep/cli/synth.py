@@ -21,6 +21,7 @@ from cnmprep.synth import (
     write_ground_truth,
     write_layout,
 )
+from cnmprep.synth.layouts import tum_config_intrinsics
 
 
 def _size(ctx, param, value):
@@ -45,7 +46,9 @@ def marker_path(out_dir: Path, scan_name: str) -> Path:
 @click.option("--color-size", default="1296x968", show_default=True, callback=_size,
               help="Colour camera size WxH of the ScanNet layouts.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Scene, trajectory and noise seed.")
-@click.option("--scan-name", default=None, help="Scan name (7-Scenes: <scene>_seq-XX). Default per layout.")
+@click.option("--scan-name", default=None,
+              help="Scan name (7-Scenes: <scene>_seq-XX; TUM: must name the sensor, e.g. rgbd_dataset_freiburg1_x). "
+                   "Default per layout.")
 @click.option("--no-noise", is_flag=True, help="Exact depth (no sensor noise, holes or colour noise).")
 @overwrite
 def command(output: str, layout: str, num_frames: int, size: tuple[int, int], color_size: tuple[int, int],
@@ -55,8 +58,10 @@ def command(output: str, layout: str, num_frames: int, size: tuple[int, int], co
     out_dir = Path(output)
     name = scan_name or DEFAULT_SCAN_NAMES[layout]
     try:
+        # TUM has no intrinsics file: the sequence is rendered with the camera of the sensor its name tells
+        camera = tum_config_intrinsics(name, size) if layout == "tum" else {}
         config = SynthConfig(seed=seed, num_frames=num_frames, width=size[0], height=size[1], noise=not no_noise,
-                             color_width=color_size[0], color_height=color_size[1])
+                             color_width=color_size[0], color_height=color_size[1], **camera)
         target = scan_path(out_dir, layout, name)
     except CnmprepError as exc:
         raise click.UsageError(str(exc)) from None

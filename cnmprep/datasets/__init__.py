@@ -12,15 +12,19 @@ from pathlib import Path
 from cnmprep.datasets.base import Frame, ScanReader
 from cnmprep.datasets.scannet import ScanNetReader
 from cnmprep.datasets.sevenscenes import SevenScenesReader, sevenscenes_split
+from cnmprep.datasets.simplerecon import SimpleReconReader
 from cnmprep.datasets.sun3d import Sun3dReader
+from cnmprep.datasets.tum import TumReader
 from cnmprep.errors import DatasetError, InputError
 
-READERS: dict[str, type[ScanReader]] = {"scannet": ScanNetReader, "7scenes": SevenScenesReader, "sun3d": Sun3dReader}
+READERS: dict[str, type[ScanReader]] = {"scannet": ScanNetReader, "7scenes": SevenScenesReader, "sun3d": Sun3dReader,
+                                        "tum": TumReader, "simplerecon": SimpleReconReader}
 LAYOUT_HINT = ("a ScanNet .sens file or export folder (color/, depth/, pose/), a 7-Scenes seq-XX folder, "
-               "a SUN3D sequence (image/, depth/, extrinsics/), or a root holding such scans")
+               "a SUN3D sequence (image/, depth/, extrinsics/), a TUM RGB-D sequence (rgb.txt, depth.txt), "
+               "a SimpleRecon-layout scan (sensor_data/, <scan>.txt), or a root holding such scans")
 
-__all__ = ["READERS", "Frame", "ScanNetReader", "ScanReader", "SevenScenesReader", "Sun3dReader", "detect_dataset",
-           "find_scans", "reader_for", "sevenscenes_split"]
+__all__ = ["READERS", "Frame", "ScanNetReader", "ScanReader", "SevenScenesReader", "SimpleReconReader", "Sun3dReader",
+           "TumReader", "detect_dataset", "find_scans", "reader_for", "sevenscenes_split"]
 
 
 def _check_dataset(dataset: str) -> None:

@@ -32,6 +32,9 @@ class Frame:
         source: path of the file(s) this frame came from, for messages.
         color_to_depth: (4, 4) float64 transform from the colour to the depth camera frame (identity
             for every supported dataset in practice).
+        color_jpeg: the source's encoded JPEG bytes of ``color`` when the dataset stores colour as JPEG
+            (``color`` is their decoding), else None. Lets the converter store them untouched when no
+            resampling is needed (no decode/encode cycle, bit-exact).
     """
 
     frame_id: int
@@ -43,6 +46,7 @@ class Frame:
     timestamp: float = float("nan")
     source: str = ""
     color_to_depth: np.ndarray = field(default_factory=lambda: np.eye(4))
+    color_jpeg: bytes | None = None
 
     @property
     def pose_valid(self) -> bool:

@@ -38,6 +38,22 @@ def read_color(path: str | Path) -> np.ndarray:
     return decode_color_bytes(_read_bytes(path, "colour image"), path)
 
 
+def is_jpeg(data: bytes) -> bool:
+    """True if ``data`` starts with the JPEG start-of-image marker (FF D8 FF)."""
+    return data[:3] == b"\xff\xd8\xff"
+
+
+def read_color_source(path: str | Path) -> tuple[np.ndarray, bytes | None]:
+    """(H, W, 3) uint8 RGB of a JPEG/PNG file and, when the file is a JPEG, its bytes (else None).
+
+    The bytes are what :attr:`cnmprep.datasets.base.Frame.color_jpeg` carries, so that a converter can store
+    the source's JPEG untouched.
+    """
+    path = Path(path)
+    data = _read_bytes(path, "colour image")
+    return decode_color_bytes(data, path), (data if is_jpeg(data) else None)
+
+
 def read_u16_png(path: str | Path) -> np.ndarray:
     """(H, W) uint16 raw values of a single-channel 16-bit PNG (a depth image)."""
     path = Path(path)

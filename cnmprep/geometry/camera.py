@@ -95,14 +95,71 @@ def relative_pose(src_cam_to_world: np.ndarray, ref_cam_to_world: np.ndarray) ->
     return np.linalg.inv(src_cam_to_world) @ ref_cam_to_world
 
 
-def pose_distance(a_cam_to_world: np.ndarray, b_cam_to_world: np.ndarray) -> float:
-    """DeepVideoMVS pose distance ``sqrt(|t|^2 + r^2)``, ``r = sqrt(2 (1 - tr(R)/3))`` of the relative pose.
+def pose_distance(a_cam_to_world: np.ndarray, b_cam_to_world: np.ndarray) -> float | np.ndarray:
+    """DeepVideoMVS pose distance ``sqrt(|t|^2 + r^2)``, ``r = sqrt(2 (1 - tr(R)/3))`` of the relative pose
+    ``inv(a) @ b`` (translation in metres; symmetric in a and b).
 
-    Translation in metres; NaN when either pose is invalid.
+    Args:
+        a_cam_to_world, b_cam_to_world: (4, 4) poses, or stacks (..., 4, 4) that broadcast against each other.
+    Returns:
+        A float for two (4, 4) poses, else an array of the broadcast shape; NaN where either pose is invalid
+        (non-finite).
     """
-    rel = relative_pose(np.asarray(a_cam_to_world, np.float64), np.asarray(b_cam_to_world, np.float64))
-    if not np.all(np.isfinite(rel)):
-        return float("nan")
-    t = rel[:3, 3]
-    r2 = max(0.0, 2.0 * (1.0 - np.trace(rel[:3, :3]) / 3.0))
-    return float(np.sqrt(t @ t + r2))
+    a = np.asarray(a_cam_to_world, np.float64)
+    b = np.asarray(b_cam_to_world, np.float64)
+    if a.shape[-2:] != (4, 4) or b.shape[-2:] != (4, 4):
+        raise InputError(f"poses: expected (..., 4, 4) arrays, got shapes {a.shape} and {b.shape}")
+    finite = np.all(np.isfinite(a), axis=(-2, -1)) & np.all(np.isfinite(b), axis=(-2, -1))
+    eye = np.eye(4)
+    a_ok = np.where(np.all(np.isfinite(a), axis=(-2, -1))[..., None, None], a, eye)
+    b_ok = np.where(np.all(np.isfinite(b), axis=(-2, -1))[..., None, None], b, eye)
+    rel = np.linalg.inv(a_ok) @ b_ok
+    t = rel[..., :3, 3]
+    r2 = np.maximum(0.0, 2.0 * (1.0 - np.trace(rel[..., :3, :3], axis1=-2, axis2=-1) / 3.0))
+    dist = np.where(finite, np.sqrt(np.einsum("...i,...i->...", t, t) + r2), np.nan)
+    return float(dist) if dist.ndim == 0 else dist
+
+
+def quaternion_to_rotation(q_xyzw: np.ndarray) -> np.ndarray:
+    """(3, 3) float64 rotation of a unit quaternion given as ``(qx, qy, qz, qw)`` (TUM RGB-D's order, Hamilton
+    convention: ``qw = cos(angle / 2)``, ``(qx, qy, qz) = sin(angle / 2) * axis``).
+
+    The quaternion is normalised first; a non-finite one, or one whose norm is not within 1e-2 of 1, raises
+    :class:`InputError` (a file's quaternion that far from unit is corrupt, not rounding).
+    """
+    q = np.asarray(q_xyzw, dtype=np.float64)
+    check_array("q_xyzw", q, shape=(4,), dtype_kind="f")
+    norm = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else float("nan")
+    if not abs(norm - 1.0) <= 1e-2:
+        raise InputError(f"q_xyzw: expected a unit quaternion (x, y, z, w), got norm {norm} for {q.tolist()}")
+    x, y, z, w = q / norm
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """(4,) float64 unit quaternion ``(qx, qy, qz, qw)`` with ``qw >= 0`` of a (3, 3) rotation matrix
+    (inverse of :func:`quaternion_to_rotation`; Shepperd's method, stable for every angle)."""
+    R = np.asarray(R, dtype=np.float64)
+    check_array("R", R, shape=(3, 3), dtype_kind="f")
+    trace = np.trace(R)
+    diag = np.diag(R)
+    k = int(np.argmax([trace, *diag]))
+    if k == 0:
+        s = 2.0 * np.sqrt(1.0 + trace)
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
+    elif k == 1:
+        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = [0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
+    elif k == 2:
+        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = [(R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
+    else:
+        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s, (R[1, 0] - R[0, 1]) / s]
+    q = np.asarray(q)
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q

@@ -12,6 +12,11 @@ data with known answers:
 * ``sun3d``: ``<out>/<scan>/{image,depth,extrinsics,intrinsics.txt}`` with bit-rotated depth, an older and a
   newer extrinsics file (the newer one is correct), one depth frame missing (the middle frame's image then
   matches the previous depth by timestamp) and one extra depth frame before the first image.
+* ``tum``: ``<out>/<scan>/{rgb/<stamp>.png, depth/<stamp>.png, rgb.txt, depth.txt, groundtruth.txt}`` with
+  depth as value / 5000 m and three clocks (see :func:`tum_timestamps`): depth 10 ms after its colour image,
+  the pose 3 ms after it, one colour image without depth (the middle one), one depth image without colour,
+  and lost poses as lines of ``nan``. The scan name must name the sensor (``freiburg1/2/3``) and the
+  sequence be generated with that sensor's intrinsics (:func:`tum_config_intrinsics`).
 """
 
 from __future__ import annotations
@@ -26,13 +31,16 @@ import numpy as np
 from cnmprep.datasets.imageio import depth_to_mm, sun3d_depth_encode, write_color, write_u16_png
 from cnmprep.datasets.scannet import write_sens
 from cnmprep.errors import InputError
-from cnmprep.geometry.camera import scale_intrinsics
+from cnmprep.geometry.camera import intrinsics_matrix, rotation_to_quaternion, scale_intrinsics
 from cnmprep.shards import encode_jpeg
 from cnmprep.synth.sequence import FPS, SEVENSCENES_K, SynthSequence
 
-LAYOUTS = ("scannet-sens", "scannet", "7scenes", "sun3d")
+LAYOUTS = ("scannet-sens", "scannet", "7scenes", "sun3d", "tum")
 DEFAULT_SCAN_NAMES = {"scannet-sens": "scene0000_00", "scannet": "scene0000_00", "7scenes": "synthroom_seq-01",
-                      "sun3d": "synthroom_sun3d"}
+                      "sun3d": "synthroom_sun3d", "tum": "rgbd_dataset_freiburg1_synthroom"}
+TUM_TIME0_S = 1305031102.0
+TUM_DEPTH_DELAY_S = 0.010
+TUM_POSE_DELAY_S = 0.003
 SUN3D_IMAGE_TIME0_US = 1_000_000
 SUN3D_DEPTH_DELAY_US = 2_000
 SUN3D_OLD_EXTRINSICS = "20140101000000.txt"
@@ -113,6 +121,8 @@ def write_layout(seq: SynthSequence, out_dir: str | Path, layout: str = "scannet
         return _write_scannet_export(seq, out_dir / name, jpeg_quality)
     if layout == "7scenes":
         return _write_7scenes(seq, out_dir, name, split)
+    if layout == "tum":
+        return _write_tum(seq, out_dir / name, name)
     return _write_sun3d(seq, out_dir / name, jpeg_quality)
 
 
@@ -208,6 +218,67 @@ def _write_sun3d(seq: SynthSequence, folder: Path, jpeg_quality: int) -> Path:
     for fname, blocks in ((SUN3D_OLD_EXTRINSICS, stale), (SUN3D_NEW_EXTRINSICS, current)):
         text = "".join(" ".join(f"{v:.17g}" for v in row) + "\n" for block in blocks for row in block)
         (folder / "extrinsics" / fname).write_text(text)
+    return folder
+
+
+def tum_config_intrinsics(scan_name: str, size: tuple[int, int]) -> dict[str, float]:
+    """``{"fx", "fy", "cx", "cy"}`` of the TUM sensor a scan name tells, scaled exactly from 640 x 480 to ``size``
+    (for :class:`~cnmprep.synth.SynthConfig`). InputError if the name tells no sensor."""
+    from cnmprep.datasets.tum import TUM_INTRINSICS, TUM_SIZE, sensor_of
+
+    sensor = sensor_of(scan_name)
+    if sensor is None:
+        raise InputError(f"a TUM scan name must tell the sensor (freiburg1/2/3), got {scan_name!r}")
+    K = scale_intrinsics(intrinsics_matrix(*TUM_INTRINSICS[sensor]), TUM_SIZE, size)
+    return {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
+
+
+def tum_timestamps(seq: SynthSequence) -> tuple[list[float], list[tuple[float, int | None]], list[float]]:
+    """Colour stamps (one per frame; the middle frame's has no depth), ``(depth stamp, frame it shows or None)``
+    and pose stamps (one per frame) of the ``tum`` layout, in seconds."""
+    n = len(seq.frames)
+    rgb = [TUM_TIME0_S + i / FPS for i in range(n)]
+    dropped = n // 2 if n >= 3 else None
+    depth: list[tuple[float, int | None]] = [(rgb[i] + TUM_DEPTH_DELAY_S, i) for i in range(n) if i != dropped]
+    depth.append((rgb[-1] + 0.5, None))  # a depth image long after the last colour image: no partner
+    return rgb, depth, [t + TUM_POSE_DELAY_S for t in rgb]
+
+
+def _write_tum(seq: SynthSequence, folder: Path, name: str) -> Path:
+    cfg = seq.config
+    expected = tum_config_intrinsics(name, (cfg.width, cfg.height))
+    K_expected = intrinsics_matrix(expected["fx"], expected["fy"], expected["cx"], expected["cy"])
+    if not np.allclose(seq.K, K_expected, rtol=0, atol=1e-9):
+        raise InputError("TUM RGB-D has no intrinsics file (its reader takes the sensor's from the name): generate "
+                         f"with tum_config_intrinsics({name!r}, size), got K {seq.K.tolist()}")
+    for sub in ("rgb", "depth"):
+        (folder / sub).mkdir(parents=True, exist_ok=True)
+    rgb_stamps, depth_stamps, pose_stamps = tum_timestamps(seq)
+    depth_of = {index: stamp for stamp, index in depth_stamps if index is not None}
+    rgb_lines, gt_lines = [], []
+    for i, frame in enumerate(seq.frames):  # one pass: each frame is rendered once even when lazy
+        rgb_name = f"rgb/{rgb_stamps[i]:.6f}.png"
+        write_color(folder / rgb_name, frame.color)
+        rgb_lines.append(f"{rgb_stamps[i]:.6f} {rgb_name}\n")
+        if i in depth_of:
+            mm5 = np.rint(np.asarray(frame.depth, np.float64) * 5000.0)
+            mm5[(mm5 < 0) | (mm5 > 65535) | ~np.isfinite(mm5)] = 0
+            write_u16_png(folder / f"depth/{depth_of[i]:.6f}.png", mm5.astype(np.uint16))
+        pose = frame.cam_to_world
+        if np.all(np.isfinite(pose)):
+            values = [*pose[:3, 3], *rotation_to_quaternion(pose[:3, :3])]
+        else:
+            values = [float("nan")] * 7
+        gt_lines.append(f"{pose_stamps[i]:.6f} " + " ".join(f"{v:.17g}" for v in values) + "\n")
+    extra = [stamp for stamp, index in depth_stamps if index is None]
+    for stamp in extra:
+        write_u16_png(folder / f"depth/{stamp:.6f}.png", np.zeros((cfg.height, cfg.width), np.uint16))
+    depth_lines = [f"{stamp:.6f} depth/{stamp:.6f}.png\n" for stamp, _ in sorted(depth_stamps)]
+    header = "# {} images\n# file: '{}.bag'\n# timestamp filename\n"
+    (folder / "rgb.txt").write_text(header.format("color", name) + "".join(rgb_lines))
+    (folder / "depth.txt").write_text(header.format("depth", name) + "".join(depth_lines))
+    (folder / "groundtruth.txt").write_text(f"# ground truth trajectory\n# file: '{name}.bag'\n"
+                                            "# timestamp tx ty tz qx qy qz qw\n" + "".join(gt_lines))
     return folder
 
 
