@@ -38,6 +38,8 @@ WINDOWS_FORMAT_VERSION = 1
 #: Reasons a candidate window is dropped, in the order they are tested (each window counts under one).
 FILTERS = ("missing_frames", "invalid_pose", "low_valid_depth", "too_little_motion", "too_much_motion")
 REFERENCES = ("middle", "last")
+SELECTIONS = ("interval", "pose")
+KEYFRAME_DISTANCE = 0.1  # DeepVideoMVS's keyframe threshold
 
 
 @dataclass(frozen=True)
@@ -54,6 +56,13 @@ class WindowConfig:
         min_valid_depth: minimum fraction (0..1) of reference depth pixels that are valid (non-zero).
         min_motion: minimum pose distance (metres-like, DeepVideoMVS) between the reference and every source.
         max_motion: maximum pose distance between the reference and every source; None = no limit.
+        select: ``"interval"`` (sources at fixed id offsets, the paper) or ``"pose"`` (DeepVideoMVS keyframes: a
+            frame becomes a keyframe when its pose distance to the previous keyframe is at least
+            ``keyframe_distance``; references are keyframes and their sources the neighbouring keyframes,
+            ordered by pose distance to the reference, as DeepVideoMVS's keyframe buffer and SimpleRecon's
+            tuples).
+        keyframe_distance: the keyframe threshold of ``select="pose"`` (pose distance, metres-like); 0.1 as
+            DeepVideoMVS.
     """
 
     interval: int = 10
@@ -63,8 +72,14 @@ class WindowConfig:
     min_valid_depth: float = 0.0
     min_motion: float = 0.0
     max_motion: float | None = None
+    select: str = "interval"
+    keyframe_distance: float = KEYFRAME_DISTANCE
 
     def __post_init__(self) -> None:
+        if self.select not in SELECTIONS:
+            raise InputError(f"select: expected one of {SELECTIONS}, got {self.select!r}")
+        if not (np.isfinite(self.keyframe_distance) and self.keyframe_distance > 0):
+            raise InputError(f"keyframe_distance: expected a finite value > 0, got {self.keyframe_distance}")
         if not isinstance(self.interval, int) or self.interval < 1:
             raise InputError(f"interval: expected an integer >= 1, got {self.interval!r}")
         if self.reference not in REFERENCES:
@@ -83,13 +98,27 @@ class WindowConfig:
             raise InputError(f"max_motion: expected >= min_motion ({self.min_motion}), got {self.max_motion}")
 
     def source_offsets(self) -> tuple[int, ...]:
-        """Offsets of the sources from the reference, in source order (see the module docstring)."""
+        """Offsets of the sources from the reference, in source order (see the module docstring); for
+        ``select="pose"`` the offsets in keyframes (neighbouring keyframes), before ordering by distance."""
         if self.reference == "middle":
             out: list[int] = []
+            step = 1 if self.select == "pose" else self.interval
             for k in range(1, (self.views - 1) // 2 + 1):
-                out += [k * self.interval, -k * self.interval]
+                out += [k * step, -k * step]
             return tuple(out)
-        return tuple(-k * self.interval for k in range(1, self.views))
+        return tuple(-k * (1 if self.select == "pose" else self.interval) for k in range(1, self.views))
+
+    def rule(self) -> dict:
+        """The selection rule, as recorded in the header line of a windows file."""
+        if self.select == "pose":
+            return {"select": "pose", "keyframe_distance": self.keyframe_distance,
+                    "distance": "sqrt(|t|^2 + r^2), r = sqrt(2 (1 - tr(R)/3)) of the relative pose (DeepVideoMVS)",
+                    "keyframe": "first valid pose; then each frame at distance >= keyframe_distance from the "
+                                "previous keyframe", "reference": self.reference, "views": self.views,
+                    "sources": "the neighbouring keyframes (before and after for a middle reference, before for a "
+                               "last one), ordered by pose distance to the reference"}
+        return {"select": "interval", "interval": self.interval, "reference": self.reference, "views": self.views,
+                "source_offsets": list(self.source_offsets())}
 
 
 @dataclass
@@ -233,16 +262,90 @@ def pose_distances(cam_to_world: np.ndarray, ref_pos: np.ndarray, src_pos: np.nd
     return np.asarray(pose_distance(cam_to_world[src_pos], cam_to_world[ref_pos][:, None]))
 
 
+def select_keyframes(cam_to_world: np.ndarray, pose_valid: np.ndarray, threshold: float) -> np.ndarray:
+    """Positions of the DeepVideoMVS keyframes of a sequence, in order.
+
+    The first frame with a valid pose is a keyframe; each later valid frame whose pose distance
+    (:func:`~cnmprep.geometry.camera.pose_distance`) to the previous keyframe is at least ``threshold`` is the
+    next one. Frames with invalid poses are never keyframes.
+
+    Args:
+        cam_to_world: (N, 4, 4) float64 poses in sequence order. pose_valid: (N,) bool.
+        threshold: pose distance > 0.
+    Returns:
+        (K,) int64 positions into the sequence, ascending.
+    """
+    check_array("cam_to_world", cam_to_world, shape=(None, 4, 4), dtype_kind="f")
+    check_array("pose_valid", pose_valid, shape=(len(cam_to_world),), dtype_kind="b")
+    if not (np.isfinite(threshold) and threshold > 0):
+        raise InputError(f"threshold: expected a finite value > 0, got {threshold}")
+    candidates = np.flatnonzero(pose_valid)
+    if len(candidates) == 0:
+        return np.zeros(0, dtype=np.int64)
+    keyframes = [int(candidates[0])]
+    i, look = 1, 64
+    while i < len(candidates):  # vectorised look-ahead: distances from the last keyframe to the next frames
+        chunk = candidates[i:i + look]
+        hits = np.flatnonzero(np.asarray(pose_distance(cam_to_world[keyframes[-1]], cam_to_world[chunk])) >= threshold)
+        if hits.size:
+            keyframes.append(int(chunk[hits[0]]))
+            i += int(hits[0]) + 1
+            look = 64
+        else:
+            i += len(chunk)
+            look *= 2
+    return np.asarray(keyframes, dtype=np.int64)
+
+
+def _pose_windows(table: FrameTable, config: WindowConfig, split: Split) -> ScanWindows:
+    """:func:`windows_for_table` for ``config.select == "pose"``."""
+    if split.frames is not None or split.units == "position":
+        raise InputError(f"--select pose chooses its own references (keyframes): it takes a scan list split, not "
+                         f"the frame list or protocol {split.name!r}")
+    offsets = np.asarray(config.source_offsets(), dtype=np.int64)
+    counters = empty_counters()
+    keys = select_keyframes(table.cam_to_world, table.pose_valid, config.keyframe_distance)
+    step = config.stride or split.ref_step or 1
+    ref_k = np.arange(0, len(keys), step, dtype=np.int64)
+    src_k = ref_k[:, None] + offsets[None, :]
+    present = np.all((src_k >= 0) & (src_k < len(keys)), axis=1) if len(offsets) else np.ones(len(ref_k), bool)
+    counters["candidates"] = len(ref_k)
+    counters["missing_frames"] = int(np.count_nonzero(~present))  # too few keyframes before / after
+    ref_k, src_k = ref_k[present], src_k[present]
+    ref_pos, src_pos = keys[ref_k], keys[src_k]
+    depth_ok = table.valid_depth[ref_pos] >= config.min_valid_depth
+    counters["low_valid_depth"] = int(np.count_nonzero(~depth_ok))
+    ref_pos, src_pos = ref_pos[depth_ok], src_pos[depth_ok]
+    motion = pose_distances(table.cam_to_world, ref_pos, src_pos).reshape(len(ref_pos), len(offsets))
+    order = np.argsort(motion, axis=1, kind="stable")  # sources by distance to the reference
+    motion = np.take_along_axis(motion, order, axis=1)
+    src_pos = np.take_along_axis(src_pos, order, axis=1)
+    enough = np.all(motion >= config.min_motion, axis=1)
+    counters["too_little_motion"] = int(np.count_nonzero(~enough))
+    not_too_much = np.ones(len(ref_pos), dtype=bool) if config.max_motion is None else np.all(
+        motion <= config.max_motion, axis=1)
+    counters["too_much_motion"] = int(np.count_nonzero(enough & ~not_too_much))
+    keep = enough & not_too_much
+    counters["kept"] = int(np.count_nonzero(keep))
+    ids = table.frame_ids
+    return ScanWindows(scan=table.scan, shard=table.shard, refs=ids[ref_pos[keep]], sources=ids[src_pos[keep]],
+                       motion=motion[keep], ref_valid_depth=table.valid_depth[ref_pos[keep]], counters=counters)
+
+
 def windows_for_table(table: FrameTable, config: WindowConfig, split: Split | None = None) -> ScanWindows:
     """Candidate windows of one scan, filtered, with counters.
 
     Candidates: the explicit reference frames of a frame-list split, else every frame id (or list position
     for ``split.units == "position"``) divisible by the stride. Sources at ``ref + offset`` for the offsets
-    of :meth:`WindowConfig.source_offsets`.
+    of :meth:`WindowConfig.source_offsets`. With ``config.select == "pose"``: every ``stride``-th keyframe of
+    :func:`select_keyframes` (frames with invalid poses are never candidates), sources the neighbouring
+    keyframes ordered by pose distance to the reference; a frame-list or position split raises InputError.
     """
     split = split or all_scans()
     if not isinstance(table, FrameTable):
         raise InputError(f"table: expected a FrameTable, got {type(table).__name__}")
+    if config.select == "pose":
+        return _pose_windows(table, config, split)
     ids = table.frame_ids
     n = len(ids)
     offsets = np.asarray(config.source_offsets(), dtype=np.int64)
@@ -387,12 +490,16 @@ def settings_path(output: str | Path) -> Path:
 def run_settings(config: WindowConfig, split: Split, shard_dir: str | Path) -> dict:
     """The settings recorded in the side file; a re-run with equal settings resumes (skips)."""
     return {"window": asdict(config), "split": split.describe(), "shard_dir": str(Path(shard_dir).resolve()),
-            "source_offsets": list(config.source_offsets())}
+            "source_offsets": list(config.source_offsets()), "selection": config.rule()}
 
 
 def write_windows(output: str | Path, windows: list[ScanWindows], summary: WindowsSummary, settings: dict,
                   split_name: str) -> Path:
     """Write the JSON Lines file and then its settings side file, each atomically.
+
+    The first line of the JSON Lines file is a header object (``format``, ``format_version``, ``split`` and
+    ``selection``: the rule that chose the sources, :meth:`WindowConfig.rule`); it has no ``ref`` key, so
+    :func:`iter_window_records` skips it. Every other line is one window.
 
     ``shard`` fields are written relative to the output's folder (POSIX separators). The side file holds
     ``format``, ``format_version``, ``settings``, ``counters``, ``per_scan``, the scan counts, ``failed``,
@@ -404,7 +511,10 @@ def write_windows(output: str | Path, windows: list[ScanWindows], summary: Windo
     tmp = temporary_path(output)
     base = output.parent.resolve()
     count = 0
+    header = {"format": WINDOWS_FORMAT, "format_version": WINDOWS_FORMAT_VERSION, "split": split_name,
+              "selection": settings.get("selection")}
     with open(tmp, "w") as fh:
+        fh.write(json.dumps(header, separators=(",", ":"), sort_keys=True) + "\n")  # no "ref": not a window
         for scan_windows in windows:
             rel = Path(os.path.relpath(Path(scan_windows.shard).resolve(), base)).as_posix()
             for line in window_lines(scan_windows, rel, split_name):

@@ -220,7 +220,8 @@ def test_write_windows_jsonl_and_settings(tmp_path):
     out = tmp_path / "out" / "win.jsonl"
     side = write_windows(out, windows, summary, {"k": 1}, "all")
     assert side == settings_path(out) == tmp_path / "out" / "win.settings.json"
-    lines = out.read_text().splitlines()
+    header, *lines = out.read_text().splitlines()
+    assert json.loads(header) == {"format": "cnmprep-windows", "format_version": 1, "split": "all", "selection": None}
     assert len(lines) == 10
     first = json.loads(lines[0])
     assert first == {"scan": "a", "shard": "../shards/a.h5", "ref": 10, "sources": [20, 0], "split": "all",
@@ -234,7 +235,7 @@ def test_write_windows_jsonl_and_settings(tmp_path):
     assert out.read_bytes() == before  # deterministic
     assert [w["ref"] for w in read_windows(out)][:5] == [10, 11, 12, 13, 14]
     if shutil.which("jq"):
-        refs = subprocess.run(["jq", "-c", "[.scan, .ref, .sources[0]]", str(out)], check=True,
+        refs = subprocess.run(["jq", "-c", "select(.ref != null) | [.scan, .ref, .sources[0]]", str(out)], check=True,
                               capture_output=True, text=True).stdout.split()
         assert refs[0] == '["a",10,20]' and len(refs) == 10
 

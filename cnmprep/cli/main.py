@@ -16,6 +16,7 @@ COMMANDS = {
     "info": "cnmprep.cli.info:command",
     "build-cnm": "cnmprep.cli.build_cnm:command",
     "make-windows": "cnmprep.cli.make_windows:command",
+    "export": "cnmprep.cli.export:command",
     "qa": "cnmprep.cli.qa:command",
     "fuse": "cnmprep.cli.fuse:command",
 }

@@ -13,7 +13,8 @@ from cnmprep.errors import DatasetError, InputError
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
               help="Windows file (JSON Lines); settings and counters go to <stem>.settings.json beside it.")
 @click.option("--interval", type=click.IntRange(min=1), default=10, show_default=True,
-              help="Frames between consecutive views (frame ids; list positions for the 7-Scenes protocol).")
+              help="Frames between consecutive views (frame ids; list positions for the 7-Scenes protocol); "
+                   "with --select pose, keyframes.")
 @click.option("--views", type=click.Choice(["3", "5", "7"]), default="3", show_default=True,
               help="Frames per window, reference included.")
 @click.option("--reference", type=click.Choice(["middle", "last"]), default="middle", show_default=True,
@@ -30,10 +31,15 @@ from cnmprep.errors import DatasetError, InputError
               help="Drop windows with a source closer than this pose distance to the reference.")
 @click.option("--max-motion", type=click.FloatRange(min=0.0), default=None,
               help="Drop windows with a source farther than this pose distance from the reference.")
+@click.option("--select", type=click.Choice(["interval", "pose"]), default="interval", show_default=True,
+              help="interval: sources at fixed id offsets (the paper); pose: DeepVideoMVS keyframes (a new keyframe "
+                   "at pose distance >= --keyframe-distance), sources = neighbouring keyframes by pose distance.")
+@click.option("--keyframe-distance", type=click.FloatRange(min=0.0, min_open=True), default=0.1, show_default=True,
+              help="Keyframe threshold of --select pose (pose distance sqrt(|t|^2 + r^2)).")
 @options.overwrite
 @options.pipeline_options
 def command(shard_dir, output, interval, views, reference, split_spec, scan_names, stride, min_valid_depth,
-            min_motion, max_motion, overwrite, workers, scheduler) -> None:
+            min_motion, max_motion, select, keyframe_distance, overwrite, workers, scheduler) -> None:
     """Write the frame windows of the shards in SHARD_DIR (one JSON object per line)."""
     from cnmprep.splits import load_split, restrict_split
     from cnmprep.windows import WindowConfig, make_windows
@@ -52,7 +58,8 @@ def command(shard_dir, output, interval, views, reference, split_spec, scan_name
             raise click.BadParameter(str(exc), param_hint="--scans") from None
     try:
         config = WindowConfig(interval=interval, views=int(views), reference=reference, stride=stride,
-                              min_valid_depth=min_valid_depth, min_motion=min_motion, max_motion=max_motion)
+                              min_valid_depth=min_valid_depth, min_motion=min_motion, max_motion=max_motion,
+                              select=select, keyframe_distance=keyframe_distance)
     except InputError as exc:
         raise click.UsageError(str(exc)) from None
     try:
