@@ -23,7 +23,7 @@ from cnmprep.cli.main import cli
 from cnmprep.datasets.base import Frame, ScanReader
 from cnmprep.errors import DatasetError
 from cnmprep.geometry.camera import intrinsics_matrix
-from cnmprep.shards import ShardWriter, decode_jpeg, encode_jpeg, file_sha256, load_manifest, open_shard
+from cnmprep.shards import ShardWriter, file_sha256, load_manifest, open_shard
 
 TESTS = Path(__file__).resolve().parent
 

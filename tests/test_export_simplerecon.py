@@ -16,7 +16,7 @@ from cnmprep.datasets.simplerecon import metadata_cameras, read_metadata, read_t
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.export import MARKER
 from cnmprep.shards import ShardWriter, decode_jpeg, encode_jpeg, open_shard
-from cnmprep.synth import SynthConfig, generate_sequence, write_layout
+from cnmprep.synth import SynthConfig, generate_sequence
 
 W, H = 64, 48
 

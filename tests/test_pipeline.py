@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import time
 import zlib
 from dataclasses import dataclass
@@ -162,7 +163,9 @@ def test_two_workers_give_the_same_shards_and_windows_as_one(tmp_path, worker_im
     dask_frames_bar = recording_bars[-1]
     assert dask_frames_bar.unit == "frame" and sum(dask_frames_bar.updates) == 26
     assert dask_frames_bar.updates.count(1) >= 4, "frames reported by the workers did not reach the driver"
-    assert "dask: a LocalCluster of 2 workers on tcp://127.0.0.1:" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "dask: a LocalCluster of 2 workers on tcp://127.0.0.1:" in printed
+    assert re.search(r"dashboard http://127\.0\.0\.1:\d+/status", printed), printed  # bokeh is a dependency
 
     config = WindowConfig(interval=2)
     windows = {}
@@ -173,3 +176,17 @@ def test_two_workers_give_the_same_shards_and_windows_as_one(tmp_path, worker_im
     assert windows[1] == windows[2]
     assert windows[1][0] == {"scan": "scan0", "shard": "w2/scan0.h5", "ref": 2, "sources": [4, 0], "split": "all",
                              "ref_valid_depth": windows[1][0]["ref_valid_depth"], "motion": [0.04, 0.04]}
+
+
+def test_local_cluster_serves_the_dashboard():
+    import urllib.request
+
+    from distributed import Client
+
+    from pipelines.cluster import make_local_cluster
+
+    with make_local_cluster(1) as cluster, Client(cluster) as client:
+        link = client.dashboard_link
+        assert link.startswith("http://127.0.0.1:") and link.endswith("/status")
+        with urllib.request.urlopen(link, timeout=30) as response:
+            assert response.status == 200 and b"<html" in response.read(2000).lower()
