@@ -95,7 +95,8 @@ def _number(value: float) -> str:
 
 
 def _pose_text(pose: np.ndarray) -> str:
-    """4x4 camera-to-world as ``%.17g`` text (exact); an invalid pose as ``-inf`` everywhere (ScanNet's lost tracking)."""
+    """4x4 camera-to-world as ``%.17g`` text (exact); an invalid pose as ``-inf`` everywhere (ScanNet's lost
+    tracking)."""
     rows = pose if np.all(np.isfinite(pose)) else np.full((4, 4), -np.inf)
     return "".join(" ".join(f"{v:.17g}" for v in row) + "\n" for row in rows)
 

@@ -43,7 +43,8 @@ def test_real_sun3d_jpeg_stored_bit_exact(sun3d_frame, tmp_path):
         assert shard.color_jpeg(0) == source
     assert run("convert", seq, "-o", tmp_path / "small", "--size", "320x240", "--workers", "1").exit_code == 0
     with open_shard(tmp_path / "small" / "real_sun3d.h5") as shard:
-        assert shard.color_encoding == "jpeg" and shard.color_jpeg(0) != source and shard[0]["color"].shape == (240, 320, 3)
+        assert shard.color_encoding == "jpeg" and shard.color_jpeg(0) != source
+        assert shard[0]["color"].shape == (240, 320, 3)
     # lossless storage on request: the decoded source, exactly
     assert run("convert", seq, "-o", tmp_path / "png", "--color", "png", "--workers", "1").exit_code == 0
     with open_shard(tmp_path / "png" / "real_sun3d.h5") as shard:

@@ -97,7 +97,8 @@ def _number(meta: dict[str, str], key: str, path: Path, *, positive: bool = True
     return value
 
 
-def metadata_cameras(meta: dict[str, str], path: Path) -> tuple[np.ndarray, tuple[int, int], np.ndarray, tuple[int, int]]:
+def metadata_cameras(meta: dict[str, str], path: Path) -> tuple[np.ndarray, tuple[int, int], np.ndarray,
+                                                                tuple[int, int]]:
     """``(K_color, (w, h) colour, K_depth, (w, h) depth)`` of a ``<scan>.txt``; a missing depth camera is the
     colour camera scaled to the depth size (ScanNet's two cameras are the same up to scale for SimpleRecon)."""
     sizes = []

@@ -48,7 +48,8 @@ LIST_FILES = ("rgb.txt", "depth.txt")
 
 
 def sensor_of(name: str) -> str | None:
-    """``"freiburg1"``/``2``/``3`` named in a sequence name (``rgbd_dataset_freiburg1_xyz``, ``fr3_office``), or None."""
+    """``"freiburg1"``/``2``/``3`` named in a sequence name (``rgbd_dataset_freiburg1_xyz``, ``fr3_office``),
+    or None."""
     m = _SENSOR_RE.search(name.lower())
     return f"freiburg{m.group(1)}" if m else None
 
