@@ -308,7 +308,7 @@ def test_info_prints_the_summary(converted):
     assert result.exit_code == 0, result.output
     out = result.output
     for expected in ["scan           a", "dataset        fake", "frames         4 (frame ids 0..3)",
-                     "size           32x24 (native 32x24)", "colour         jpeg", "invalid poses  1 of 4",
+                     "size           32x24 (native 32x24)", "colour         png", "invalid poses  1 of 4",
                      "intrinsics     fx 29.000 fy 29.000 cx 15.500 cy 11.500 (first frame)",
                      "CNM            none (run `cnmprep build-cnm` to add it)"]:
         assert expected in out.splitlines(), out
@@ -342,14 +342,14 @@ def test_info_of_a_cnm_shard_and_of_garbage(tmp_path):
 def synthetic_layouts(tmp_path_factory):
     """One 6-frame synthetic sequence (80x60 depth, 162x121 ScanNet colour, frame 2 with a lost pose)
     written in every raw layout; returns (sequence, {layout: scan path})."""
-    from cnmprep.synth import LAYOUTS, SynthConfig, generate_sequence, write_layout
+    from cnmprep.synth import SynthConfig, generate_sequence, write_layout
 
     seq = generate_sequence(SynthConfig(seed=3, num_frames=6, width=80, height=60, color_width=162,
                                         color_height=121, invalid_pose_frames=(2,)))
     root = tmp_path_factory.mktemp("layouts")
     names = {"scannet-sens": "scene0000_00", "scannet": "scene0001_00", "7scenes": "synthroom_seq-01",
              "sun3d": "synthroom_sun3d"}
-    paths = {layout: write_layout(seq, root / layout, layout=layout, scan_name=names[layout]) for layout in LAYOUTS}
+    paths = {layout: write_layout(seq, root / layout, layout=layout, scan_name=names[layout]) for layout in names}
     return seq, paths
 
 

@@ -8,7 +8,9 @@ from cnmprep.datasets import (
     READERS,
     ScanNetReader,
     SevenScenesReader,
+    SimpleReconReader,
     Sun3dReader,
+    TumReader,
     detect_dataset,
     find_scans,
     reader_for,
@@ -33,7 +35,8 @@ def root(tmp_path_factory):
 
 
 def test_readers_table():
-    assert READERS == {"scannet": ScanNetReader, "7scenes": SevenScenesReader, "sun3d": Sun3dReader}
+    assert READERS == {"scannet": ScanNetReader, "7scenes": SevenScenesReader, "sun3d": Sun3dReader,
+                       "tum": TumReader, "simplerecon": SimpleReconReader}
 
 
 def test_root_with_every_dataset(root):
@@ -79,7 +82,7 @@ def test_wrong_dataset(root):
     with pytest.raises(DatasetError, match=r"7scenes: holds no sun3d scans \(--dataset sun3d\); it holds 7scenes"):
         find_scans(root / "7scenes", dataset="sun3d")
     with pytest.raises(InputError, match="dataset must be 'auto' or one of"):
-        find_scans(root, dataset="tum")
+        find_scans(root, dataset="nyu")
 
 
 def test_path_matching_no_layout(root, tmp_path):

@@ -14,7 +14,8 @@ from cnmprep.cli.synth import command as synth_command
 from cnmprep.datasets.imageio import resample_color_to_depth
 from cnmprep.errors import InputError
 from cnmprep.geometry.camera import backproject
-from cnmprep.synth import LAYOUTS, SynthConfig, generate_sequence, scan_path, write_layout
+from cnmprep.synth import DEFAULT_SCAN_NAMES, LAYOUTS, SynthConfig, generate_sequence, scan_path, write_layout
+from cnmprep.synth.layouts import tum_config_intrinsics
 from cnmprep.synth.scene import PLANE_KINDS
 from cnmprep.synth.sequence import trajectory
 
@@ -213,6 +214,8 @@ def test_config_rejects_bad_values():
 
 def test_write_layout_rejects_bad_arguments(exact_seq, tmp_path):
     with pytest.raises(InputError, match="layout must be one of"):
+        write_layout(exact_seq, tmp_path, layout="nyu")
+    with pytest.raises(InputError, match="TUM RGB-D has no intrinsics file"):
         write_layout(exact_seq, tmp_path, layout="tum")
     with pytest.raises(InputError, match="scan_name"):
         write_layout(exact_seq, tmp_path, layout="scannet", scan_name="a/b")
@@ -224,7 +227,11 @@ def test_write_layout_rejects_bad_arguments(exact_seq, tmp_path):
 def test_scan_path_matches_what_write_layout_returns(exact_seq, tmp_path):
     one = generate_sequence(SynthConfig(seed=1, num_frames=2, **SMALL))
     for layout in LAYOUTS:
-        assert write_layout(one, tmp_path / layout, layout) == scan_path(tmp_path / layout, layout)
+        seq = one
+        if layout == "tum":  # TUM takes the camera of the sensor the scan name tells
+            seq = generate_sequence(SynthConfig(seed=1, num_frames=2, **SMALL, **tum_config_intrinsics(
+                DEFAULT_SCAN_NAMES["tum"], (SMALL["width"], SMALL["height"]))))
+        assert write_layout(seq, tmp_path / layout, layout) == scan_path(tmp_path / layout, layout)
     assert scan_path(tmp_path, "7scenes", "kitchen_seq-03") == tmp_path / "kitchen" / "seq-03"
 
 
@@ -275,7 +282,9 @@ def test_cli_redoes_a_partial_scan(tmp_path):
 def test_cli_usage_errors_exit_2(tmp_path):
     runner = CliRunner()
     assert runner.invoke(synth_command, ["-o", str(tmp_path), "--size", "64by48"]).exit_code == 2
-    assert runner.invoke(synth_command, ["-o", str(tmp_path), "--layout", "tum"]).exit_code == 2
+    assert runner.invoke(synth_command, ["-o", str(tmp_path), "--layout", "nyu"]).exit_code == 2
+    assert runner.invoke(synth_command, ["-o", str(tmp_path), "--layout", "tum", "--scan-name", "my_seq",
+                                         *ARGS]).exit_code == 2  # the name must tell the sensor
     assert runner.invoke(synth_command, ["-o", str(tmp_path), "--scan-name", "a b", *ARGS]).exit_code == 2
     assert runner.invoke(synth_command, ["--frames", "2"]).exit_code == 2
 
