@@ -14,11 +14,16 @@ with 2 sources (reference i, sources i + 10 and i - 10, i = 10, 13, ..., 37 as t
 weights from ``torch.manual_seed(0)`` with batch-norm statistics calibrated on these frames (a forward pass
 in training mode with cumulative averaging, then eval mode), because the official weights are not
 available offline. For each storage the difference of the final inverse depth (1/m) from the one computed
-on the lossless source is reported (max and mean over pixels, worst window), with the relative depth change.
+on the lossless source is reported (max and mean over pixels, worst window), with the relative depth change
+and the mean absolute colour difference of the stored images (8-bit levels).
+
+``CNMPREP_BENCH_CHECKPOINT=run/last.pt`` measures a trained checkpoint instead (e.g. the model ``make demo``
+trains: 1/8 width, 16 planes, 96 x 64), at the input size of its run config.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -37,22 +42,26 @@ MODEL_SIZE = (256, 192)
 K_NATIVE = np.array([[585.0, 0, 320.0], [0, 585.0, 240.0], [0, 0, 1]])
 
 
-def _frames(count: int) -> tuple[list[np.ndarray], list[np.ndarray], str]:
-    """(colours (480, 640, 3) uint8, poses (4, 4), label of the input)."""
+def _frames(count: int) -> tuple[list[np.ndarray], list[np.ndarray], list[bytes] | None, str]:
+    """(colours (480, 640, 3) uint8, poses (4, 4), the source PNG files' bytes or None, label of the input)."""
     if REAL.is_dir():
         ids = sorted(int(p.name[6:12]) for p in REAL.glob("frame-*.color.png"))[:count]
-        colours = [cv2.cvtColor(cv2.imread(str(REAL / f"frame-{i:06d}.color.png")), cv2.COLOR_BGR2RGB) for i in ids]
+        files = [(REAL / f"frame-{i:06d}.color.png").read_bytes() for i in ids]
+        colours = [cv2.cvtColor(cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+                   for b in files]
         poses = [np.loadtxt(REAL / f"frame-{i:06d}.pose.txt") for i in ids]
-        return colours, poses, f"real 7-Scenes RedKitchen frames {ids[0]}-{ids[-1]} (PNG colour)"
+        return colours, poses, files, f"real 7-Scenes RedKitchen frames {ids[0]}-{ids[-1]} (PNG colour)"
     from cnmprep.synth import SynthConfig, generate_sequence
 
     seq = generate_sequence(SynthConfig(seed=5, num_frames=count))
-    return ([f.color for f in seq.frames], [f.cam_to_world for f in seq.frames],
+    return ([f.color for f in seq.frames], [f.cam_to_world for f in seq.frames], None,
             "synthetic room (real frames absent)")
 
 
-def _store(colours: list[np.ndarray], encoding: str, size: tuple[int, int], path: Path) -> tuple[list, float, float]:
-    """Write the colours into a shard with ``encoding`` at ``size``; (decoded colours, bytes/frame, ms/frame)."""
+def _store(colours: list[np.ndarray], encoding: str, size: tuple[int, int], path: Path,
+           source_png: list[bytes] | None = None) -> tuple[list, float, float]:
+    """Write the colours into a shard with ``encoding`` at ``size`` (``source_png``: the source files' bytes,
+    passed through as ``convert`` does); (decoded colours, bytes/frame, ms/frame)."""
     resized = [cv2.resize(c, size, interpolation=cv2.INTER_AREA) if c.shape[1::-1] != size else c for c in colours]
     w, h = size
     start = time.perf_counter()
@@ -60,7 +69,7 @@ def _store(colours: list[np.ndarray], encoding: str, size: tuple[int, int], path
                      jpeg_quality=95) as writer:
         for i, c in enumerate(resized):
             writer.add_frame(frame_id=i, depth=np.ones((h, w), np.float32), K=np.eye(3), cam_to_world=np.eye(4),
-                             color=c)
+                             color=c, **({"color_png": source_png[i]} if source_png else {}))
     ms = 1000 * (time.perf_counter() - start) / len(colours)
     with h5py.File(path, "r") as f:
         ds = f["color"]
@@ -71,7 +80,7 @@ def _store(colours: list[np.ndarray], encoding: str, size: tuple[int, int], path
 
 
 def _model_input(color: np.ndarray) -> torch.Tensor:
-    """(1, 3, 192, 256) ImageNet-normalised tensor: bilinear resize to the model size, as the release."""
+    """(1, 3, h, w) ImageNet-normalised tensor: bilinear resize to the model size, as the release."""
     if color.shape[1::-1] != MODEL_SIZE:
         color = cv2.resize(color, MODEL_SIZE, interpolation=cv2.INTER_LINEAR)
     return normalize_images(torch.from_numpy(np.ascontiguousarray(color)).permute(2, 0, 1)[None].float())
@@ -87,7 +96,18 @@ def _forward(model: CNMNet, colours: list[np.ndarray], poses: list[np.ndarray], 
     return out.idepth[0].numpy()
 
 
-def _calibrated_model(colours: list[np.ndarray], poses: list[np.ndarray], refs: list[int]) -> CNMNet:
+def _calibrated_model(colours: list[np.ndarray], poses: list[np.ndarray], refs: list[int]) -> tuple[CNMNet, str]:
+    checkpoint = os.environ.get("CNMPREP_BENCH_CHECKPOINT")
+    if checkpoint:
+        global MODEL_SIZE
+        from cnmnet.official import load_checkpoint
+
+        model, ckpt = load_checkpoint(checkpoint)
+        data = ckpt.get("run_config", {}).get("data", {})
+        MODEL_SIZE = (int(data.get("width", 256)), int(data.get("height", 192)))
+        c = model.config
+        return model.eval(), (f"trained checkpoint {checkpoint} (width {c.width}, {c.num_planes} planes, "
+                              f"{MODEL_SIZE[0]}x{MODEL_SIZE[1]}, step {ckpt.get('step', '?')})")
     torch.manual_seed(0)
     model = CNMNet(ModelConfig())
     for m in model.modules():
@@ -97,26 +117,31 @@ def _calibrated_model(colours: list[np.ndarray], poses: list[np.ndarray], refs: 
     with torch.no_grad():
         for ref in refs[:2]:
             _forward(model, colours, poses, ref)
-    return model.eval()
+    return model.eval(), ("release-structure CNMNet (full width, 64 planes), seed 0, batch norm calibrated on "
+                          "these frames (no official weights offline), 256x192")
 
 
 def run(quick: bool = False) -> str:
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    colours, poses, label = _frames(50)
+    colours, poses, files, label = _frames(50)
     out_dir = Path("bench_out") / "color"
     out_dir.mkdir(parents=True, exist_ok=True)
-    rows = ["## Colour storage of a lossless source\n", f"input: {label}; model: release-structure CNMNet, "
-            "seed 0, batch norm calibrated on these frames (no official weights offline), 256x192, 2 sources\n",
-            "| storage | bytes / frame | write ms / frame | max abs d(idepth) 1/m | mean abs d(idepth) 1/m | "
-            "mean rel. depth change |", "| --- | --- | --- | --- | --- | --- |"]
     refs = list(range(10, 40, 3))[: 3 if quick else 10]
-    model = _calibrated_model(colours, poses, refs)
-    for size in ((640, 480), MODEL_SIZE):
+    model, model_label = _calibrated_model(colours, poses, refs)
+    rows = ["## Colour storage of a lossless source\n", f"input: {label}; model: {model_label}; 2 sources, "
+            f"{len(refs)} windows\n",
+            "| storage | bytes / frame | write ms / frame | mean abs colour diff (levels) | max abs d(idepth) 1/m | "
+            "mean abs d(idepth) 1/m | mean rel. depth change |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for size in ((640, 480), MODEL_SIZE):  # native, and the model's own input size
         lossless = [cv2.resize(c, size, interpolation=cv2.INTER_AREA) if c.shape[1::-1] != size else c
                     for c in colours]
         base = {ref: _forward(model, lossless, poses, ref) for ref in refs}
-        for encoding in ("jpeg", "png", "raw"):
-            decoded, per_frame, ms = _store(colours, encoding, size, out_dir / f"{encoding}_{size[0]}.h5")
+        variants = [("jpeg", None), ("png", None), ("raw", None)]
+        if files is not None and size == (640, 480):  # what convert stores: the source PNG files, untouched
+            variants.insert(2, ("png", files))
+        for encoding, source in variants:
+            decoded, per_frame, ms = _store(colours, encoding, size, out_dir / f"{encoding}_{size[0]}.h5", source)
+            colour_diff = np.mean([np.abs(a.astype(np.int16) - b).mean() for a, b in zip(decoded, lossless)])
             if encoding == "jpeg":
                 got = {ref: _forward(model, decoded, poses, ref) for ref in refs}
                 d = [np.abs(got[r] - base[r]) for r in refs]
@@ -125,9 +150,13 @@ def run(quick: bool = False) -> str:
             else:
                 assert all(np.array_equal(a, b) for a, b in zip(decoded, lossless)), f"{encoding} is not lossless"
                 cells = "0 (bit-identical input) | 0 | 0"
-            rows.append(f"| {encoding} {size[0]}x{size[1]} | {per_frame / 1024:.1f} KiB | {ms:.2f} | {cells} |")
+            name = f"{encoding} {size[0]}x{size[1]}" + (" (source PNG bytes passed through)" if source else
+                                                         " (encoded here)" if encoding == "png" else "")
+            rows.append(f"| {name} | {per_frame / 1024:.1f} KiB | {ms:.2f} | "
+                        f"{colour_diff:.2f} | {cells} |")
     rows.append("\nEach row is compared with the model run on the lossless colour at the same storage size (640x480 "
-                "rows: resized to 256x192 by the loader, bilinear; 256x192 rows: area-shrunk at conversion).")
+                f"rows: resized to {MODEL_SIZE[0]}x{MODEL_SIZE[1]} by the loader, bilinear; {MODEL_SIZE[0]}x"
+                f"{MODEL_SIZE[1]} rows: area-shrunk at conversion).")
     return "\n".join(rows) + "\n"
 
 

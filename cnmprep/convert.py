@@ -21,7 +21,7 @@ from cnmprep.datasets.base import Frame, ScanReader
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import scale_intrinsics
 from cnmprep.resize import DEPTH_METHODS, resample_color_to_depth, resize_color, resize_depth
-from cnmprep.shards import ShardWriter, jpeg_size, remove_stale_temporaries
+from cnmprep.shards import ShardWriter, jpeg_size, png_size, remove_stale_temporaries
 
 COLOR_ENCODINGS = ("auto", "jpeg", "png", "raw")
 DATASET_CHOICES = ("auto", "scannet", "7scenes", "sun3d", "tum", "simplerecon")
@@ -222,7 +222,8 @@ def prepare_frames(reader: ScanReader, config: ConvertConfig) -> Iterator[dict[s
     ``timestamp`` (float seconds, NaN if unknown) and ``color_lossless`` (bool: the source colour is not
     JPEG). (W, H) is ``config.size`` or the native depth size. When the source colour is a JPEG that needs no
     resampling (same camera, already (W, H)) and the colour is stored as JPEG (``auto``, ``jpeg``), the dict
-    also has ``color_jpeg``: the source's bytes, which the shard stores untouched (``color`` is their decoding).
+    also has ``color_jpeg``: the source's bytes, which the shard stores untouched (``color`` is their decoding);
+    likewise ``color_png`` for a PNG source stored as PNG (``auto``, ``png``).
 
     Raises:
         DatasetError: naming the frame's file, when a frame's depth or colour size differs from the scan's
@@ -264,15 +265,20 @@ def _prepare(reader: ScanReader, config: ConvertConfig) -> Iterator[tuple[dict[s
                        and np.allclose(scale_intrinsics(frame.K_color, color_size, depth_size), K_depth,
                                        rtol=1e-6, atol=1e-6))
         source_jpeg = getattr(frame, "color_jpeg", None)
-        passthrough = (source_jpeg is not None and same_camera and this_color == target
-                       and config.color_encoding in ("auto", "jpeg") and jpeg_size(source_jpeg) == target)
-        if passthrough:
+        source_png = getattr(frame, "color_png", None)
+        unresampled = same_camera and this_color == target
+        passthrough = (source_jpeg is not None and unresampled and config.color_encoding in ("auto", "jpeg")
+                       and jpeg_size(source_jpeg) == target)
+        png_through = (source_png is not None and unresampled and config.color_encoding in ("auto", "png")
+                       and png_size(source_png) == target)
+        if passthrough or png_through:
             color_out = color  # the decoding of the bytes stored: no resampling, no re-encoding
         elif same_camera:
             color_out = resize_color(color, target)
         else:
             color_out = resample_color_to_depth(color, frame.K_color, K, target, extrinsic)
-        extra = {"color_jpeg": bytes(source_jpeg)} if passthrough else {}
+        extra = ({"color_jpeg": bytes(source_jpeg)} if passthrough else
+                 {"color_png": bytes(source_png)} if png_through else {})
         yield {
             "frame_id": int(frame.frame_id),
             "color": np.ascontiguousarray(color_out),

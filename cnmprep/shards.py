@@ -185,6 +185,14 @@ def jpeg_size(data: bytes | np.ndarray) -> tuple[int, int] | None:
     return None
 
 
+def png_size(data: bytes | np.ndarray) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR chunk without decoding it; None if ``data`` is not a PNG."""
+    buf = bytes(data[:24]) if not isinstance(data, bytes) else data[:24]
+    if len(buf) < 24 or buf[:8] != b"\x89PNG\r\n\x1a\n" or buf[12:16] != b"IHDR":
+        return None
+    return int.from_bytes(buf[16:20], "big"), int.from_bytes(buf[20:24], "big")
+
+
 class ShardWriter:
     """Writes one shard, frame by frame, under a temporary name; :meth:`commit` makes it final.
 
@@ -272,7 +280,7 @@ class ShardWriter:
                   timestamp: float = float("nan"), normal: np.ndarray | None = None,
                   plane: np.ndarray | None = None, cnm: np.ndarray | None = None,
                   plane_params: np.ndarray | None = None, stats: dict[str, float] | None = None,
-                  color_lossless: bool | None = None) -> None:
+                  color_lossless: bool | None = None, color_png: bytes | None = None) -> None:
         """Append one frame.
 
         Args:
@@ -283,7 +291,9 @@ class ShardWriter:
             color: (H, W, 3) uint8 RGB, and/or ``color_jpeg``: already-encoded JPEG bytes of that size. A "jpeg"
                 shard stores ``color_jpeg`` as it is (bit-exact, no decode/encode cycle) when given; "png" and
                 "raw" shards store ``color`` (``color_jpeg`` decoded when only it is given). When both are given
-                they must be the same image (``color`` the decoding of ``color_jpeg``).
+                they must be the same image (``color`` the decoding of ``color_jpeg``). ``color_png``: likewise
+                the source's PNG bytes of ``color`` (which must be given too), stored as they are by a "png"
+                shard.
             normal, cnm: (H, W, 3) float unit normals; plane: (H, W) int ids; plane_params: (P, 4) float
                 (required when the writer was made ``with_cnm``).
             stats: per-frame scalar statistics; every frame must give the same keys.
@@ -296,6 +306,8 @@ class ShardWriter:
         check_array("cam_to_world", cam_to_world, shape=(4, 4), dtype_kind="fiu")
         if color is None and color_jpeg is None:
             raise InputError("give color (array), color_jpeg (bytes), or both (the same image)")
+        if color_png is not None and color is None:
+            raise InputError("color_png: give the decoded image as color too")
         if color is not None:
             check_array("color", color, shape=(h, w, 3), dtype_kind="u")
             if color.dtype != np.uint8:
@@ -323,6 +335,12 @@ class ShardWriter:
                     raise InputError(f"color_jpeg: expected a {w}x{h} JPEG, got "
                                      + ("no JPEG header" if size is None else f"{size[0]}x{size[1]}"))
             data = color_jpeg if color_jpeg is not None else encode_jpeg(color, self.jpeg_quality)
+        elif self.color_encoding == "png" and color_png is not None:
+            size = png_size(color_png)
+            if size != (w, h):
+                raise InputError(f"color_png: expected a {w}x{h} PNG, got "
+                                 + ("no PNG header" if size is None else f"{size[0]}x{size[1]}"))
+            data = color_png  # the source's PNG bytes, untouched
         elif self.color_encoding == "png":
             rgb = color if color is not None else decode_jpeg(color_jpeg)
             if rgb.shape != (h, w, 3):
@@ -488,6 +506,12 @@ class Shard:
         """The stored JPEG bytes of frame ``i`` (colour encoding "jpeg" only)."""
         if self.color_encoding != "jpeg":
             raise ShardError(self.path, "colour is stored raw, not as JPEG")
+        return self._file()["color"][i].tobytes()
+
+    def color_bytes(self, i: int) -> bytes:
+        """The stored encoded colour bytes of frame ``i`` (JPEG or PNG: colour encodings "jpeg" and "png")."""
+        if self.color_encoding not in ENCODED_COLOR:
+            raise ShardError(self.path, "colour is stored raw, not as encoded bytes")
         return self._file()["color"][i].tobytes()
 
     def read(self, i: int, fields: Sequence[str] | None = None) -> dict[str, Any]:

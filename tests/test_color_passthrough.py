@@ -59,8 +59,14 @@ def test_real_7scenes_png_stored_losslessly(sevenscenes_seq, tmp_path):
     with open_shard(out / "redkitchen_seq-01.h5") as shard:
         assert shard.color_encoding == LOSSLESS_DEFAULT == "png" and shard.config["color_encoding"] == "auto"
         for i in (0, 17, 49):
-            expected = read_color(sevenscenes_seq / f"frame-{shard.frame_ids[i]:06d}.color.png")
-            np.testing.assert_array_equal(shard[i]["color"], expected)
+            path = sevenscenes_seq / f"frame-{shard.frame_ids[i]:06d}.color.png"
+            np.testing.assert_array_equal(shard[i]["color"], read_color(path))
+            assert shard.color_bytes(i) == path.read_bytes()  # the source PNG, untouched
+    # resized: encoded losslessly (PNG of the resized image)
+    small = run("convert", sevenscenes_seq, "-o", tmp_path / "small", "--size", "320x256", "--workers", "1")
+    assert small.exit_code == 0, small.output
+    with open_shard(tmp_path / "small" / "redkitchen_seq-01.h5") as shard:
+        assert shard.color_encoding == "png" and shard[0]["color"].shape == (256, 320, 3)
     assert run("convert", sevenscenes_seq, "-o", tmp_path / "j", "--color", "jpeg", "--workers", "1").exit_code == 0
     with open_shard(tmp_path / "j" / "redkitchen_seq-01.h5") as shard:
         expected = read_color(sevenscenes_seq / f"frame-{shard.frame_ids[0]:06d}.color.png")

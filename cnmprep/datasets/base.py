@@ -35,6 +35,7 @@ class Frame:
         color_jpeg: the source's encoded JPEG bytes of ``color`` when the dataset stores colour as JPEG
             (``color`` is their decoding), else None. Lets the converter store them untouched when no
             resampling is needed (no decode/encode cycle, bit-exact).
+        color_png: likewise the source's PNG bytes when the dataset stores colour as PNG (lossless), else None.
     """
 
     frame_id: int
@@ -47,6 +48,7 @@ class Frame:
     source: str = ""
     color_to_depth: np.ndarray = field(default_factory=lambda: np.eye(4))
     color_jpeg: bytes | None = None
+    color_png: bytes | None = None
 
     @property
     def pose_valid(self) -> bool:

@@ -43,15 +43,22 @@ def is_jpeg(data: bytes) -> bool:
     return data[:3] == b"\xff\xd8\xff"
 
 
-def read_color_source(path: str | Path) -> tuple[np.ndarray, bytes | None]:
-    """(H, W, 3) uint8 RGB of a JPEG/PNG file and, when the file is a JPEG, its bytes (else None).
+def is_png(data: bytes) -> bool:
+    """True if ``data`` starts with the PNG signature."""
+    return data[:8] == b"\x89PNG\r\n\x1a\n"
 
-    The bytes are what :attr:`cnmprep.datasets.base.Frame.color_jpeg` carries, so that a converter can store
-    the source's JPEG untouched.
+
+def read_color_source(path: str | Path) -> tuple[np.ndarray, bytes | None, bytes | None]:
+    """(H, W, 3) uint8 RGB of a JPEG/PNG file, and the file's bytes: ``(rgb, jpeg, None)`` for a JPEG,
+    ``(rgb, None, png)`` for a PNG.
+
+    The bytes are what :attr:`cnmprep.datasets.base.Frame.color_jpeg` / ``color_png`` carry, so that a
+    converter can store the source's own file untouched (``rgb`` is their decoding).
     """
     path = Path(path)
     data = _read_bytes(path, "colour image")
-    return decode_color_bytes(data, path), (data if is_jpeg(data) else None)
+    rgb = decode_color_bytes(data, path)
+    return rgb, (data if is_jpeg(data) else None), (data if is_png(data) else None)
 
 
 def read_u16_png(path: str | Path) -> np.ndarray:

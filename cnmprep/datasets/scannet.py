@@ -34,6 +34,7 @@ from cnmprep.datasets.imageio import (
     decode_color_bytes,
     depth_from_mm,
     is_jpeg,
+    is_png,
     pose_or_invalid,
     read_color_source,
     read_matrix_txt,
@@ -181,10 +182,11 @@ def iter_sens(path: str | Path, every: int = 1) -> Iterator[tuple[SensHeader, Fr
             color = _decode_sens_color(color_data, header, path, index)
             depth = _decode_sens_depth(fh.read(depth_bytes), header, path, index)
             jpeg = color_data if header.color_compression == 2 and is_jpeg(color_data) else None
+            png = color_data if header.color_compression == 1 and is_png(color_data) else None
             frame = Frame(frame_id=index, color=color, depth=depth, K_color=K_color, K_depth=K_depth,
                           cam_to_world=pose_or_invalid(pose_raw, f"{path} (frame {index})"),
                           timestamp=ts_depth * 1e-6, source=f"{path}#{index}", color_to_depth=color_to_depth,
-                          color_jpeg=jpeg)
+                          color_jpeg=jpeg, color_png=png)
             yield header, frame
 
 
@@ -349,9 +351,9 @@ class ScanNetReader(ScanReader):
             if not pose_path.is_file():
                 raise DatasetError(pose_path, f"pose file is missing for frame {frame_id}")
             pose = pose_or_invalid(read_matrix_txt(pose_path), pose_path)
-            color, jpeg = read_color_source(color_path)
+            color, jpeg, png = read_color_source(color_path)
             depth = depth_from_mm(read_u16_png(depth_path))
             guard.check(color, depth, color_path, depth_path)
             yield Frame(frame_id=frame_id, color=color, depth=depth, K_color=K_color.copy(), K_depth=K_depth.copy(),
                         cam_to_world=pose, source=str(color_path), color_to_depth=color_to_depth,
-                        color_jpeg=jpeg)
+                        color_jpeg=jpeg, color_png=png)

@@ -18,7 +18,7 @@ from cnmprep.datasets.imageio import (
     FrameSizeGuard,
     depth_from_mm,
     pose_or_invalid,
-    read_color,
+    read_color_source,
     read_matrix_txt,
     read_u16_png,
 )
@@ -129,10 +129,10 @@ class SevenScenesReader(ScanReader):
             if not pose_path.is_file():
                 raise DatasetError(pose_path, f"pose file is missing for frame {frame_id}")
             pose = pose_or_invalid(read_matrix_txt(pose_path), pose_path)
-            color = read_color(color_path)
+            color, jpeg, png = read_color_source(color_path)
             depth = depth_from_mm(read_u16_png(depth_path), INVALID_DEPTH)
             guard.check(color, depth, color_path, depth_path)
             if K is None:
                 K = scale_intrinsics(DEFAULT_K, DEFAULT_SIZE, (depth.shape[1], depth.shape[0]))
             yield Frame(frame_id=frame_id, color=color, depth=depth, K_color=K.copy(), K_depth=K.copy(),
-                        cam_to_world=pose, source=str(color_path))
+                        cam_to_world=pose, source=str(color_path), color_jpeg=jpeg, color_png=png)

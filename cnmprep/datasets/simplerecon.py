@@ -231,7 +231,7 @@ class SimpleReconReader(ScanReader):
             if not pose_path.is_file():
                 raise DatasetError(pose_path, f"pose file is missing for frame {frame_id}")
             pose = pose_or_invalid(read_matrix_txt(pose_path), pose_path)
-            color, jpeg = read_color_source(color_path)
+            color, jpeg, png = read_color_source(color_path)
             depth = depth_from_mm(read_u16_png(depth_path))
             guard.check(color, depth, color_path, depth_path)
             if (color.shape[1], color.shape[0]) != color_size:
@@ -241,4 +241,4 @@ class SimpleReconReader(ScanReader):
                 raise DatasetError(depth_path, f"depth image is {depth.shape[1]}x{depth.shape[0]}, {meta_path.name} "
                                                f"says {depth_size[0]}x{depth_size[1]}")
             yield Frame(frame_id=frame_id, color=color, depth=depth, K_color=K_color.copy(), K_depth=K_depth.copy(),
-                        cam_to_world=pose, source=str(color_path), color_jpeg=jpeg)
+                        cam_to_world=pose, source=str(color_path), color_jpeg=jpeg, color_png=png)

@@ -103,10 +103,11 @@ class Sun3dReader(ScanReader):
             candidates = [j for j in (k - 1, k) if 0 <= j < len(depths)]
             nearest = min(candidates, key=lambda j: (abs(depth_times[j] - stamp), j))
             depth_path = depths[nearest][2]
-            color, jpeg = read_color_source(image_path)
+            color, jpeg, png = read_color_source(image_path)
             depth = sun3d_depth_decode(read_u16_png(depth_path))
             guard.check(color, depth, image_path, depth_path)
             pose = pose_or_invalid(poses[position], f"{extrinsics_path} (pose {position})", allow_3x4=True)
             yield Frame(frame_id=frame_id, color=color, depth=depth, K_color=K.copy(), K_depth=K.copy(),
-                        cam_to_world=pose, timestamp=stamp * 1e-6, source=str(image_path), color_jpeg=jpeg)
+                        cam_to_world=pose, timestamp=stamp * 1e-6, source=str(image_path), color_jpeg=jpeg,
+                        color_png=png)
 

@@ -249,7 +249,7 @@ class TumReader(ScanReader):
                 continue
             stamp, rgb_name = rgb[i]
             color_path, depth_path = self.path / rgb_name, self.path / depth[j][1]
-            color, jpeg = read_color_source(color_path)
+            color, jpeg, png = read_color_source(color_path)
             raw = read_u16_png(depth_path)
             depth_m = raw.astype(np.float32) / np.float32(DEPTH_FACTOR)
             guard.check(color, depth_m, color_path, depth_path)
@@ -271,7 +271,7 @@ class TumReader(ScanReader):
                 self.unmatched["pose"] += 1
             yield Frame(frame_id=i, color=color, depth=depth_m, K_color=K.copy(), K_depth=K.copy(),
                         cam_to_world=invalid_pose() if pose is None else pose, timestamp=stamp,
-                        source=str(color_path), color_jpeg=jpeg)
+                        source=str(color_path), color_jpeg=jpeg, color_png=png)
 
     def unmatched_note(self) -> str:
         """One line on what the association left out (for the convert summary), or ``""`` if nothing."""
