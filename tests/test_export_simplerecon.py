@@ -22,7 +22,8 @@ W, H = 64, 48
 
 
 def run(*args):
-    return CliRunner().invoke(cli, [str(a) for a in args])
+    extra = ["--workers", "1"] if args[0] in ("export", "convert", "make-windows") and "--workers" not in args else []
+    return CliRunner().invoke(cli, [str(a) for a in args] + extra)
 
 
 @pytest.fixture(scope="module")
@@ -196,3 +197,13 @@ def test_export_faults_named(seq, tmp_path):
     assert not (tmp_path / "evil").exists()
     result = run("export", tmp_path / "shards", "-o", out, "--tuples-name", "x")
     assert result.exit_code == 2 and "--tuples-name needs --windows" in result.output
+
+
+def test_export_on_two_dask_workers(seq, tmp_path):
+    for scan in ("scene0003_00", "scene0004_00"):
+        _shard(seq, tmp_path / "shards" / f"{scan}.h5", scan=scan)
+    result = run("export", tmp_path / "shards", "-o", tmp_path / "sr", "--workers", "2")
+    assert result.exit_code == 0, result.output
+    assert "dashboard http://127.0.0.1:" in result.output
+    for scan in ("scene0003_00", "scene0004_00"):
+        assert len(list((tmp_path / "sr" / "scans" / scan / "sensor_data").glob("*.color.jpg"))) == 4

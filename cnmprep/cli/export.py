@@ -64,8 +64,11 @@ def command(shards, output, fmt, subfolder, windows_file, tuples_name, precache,
         tasks.append(ExportTask(scan=scan, source=str(path.resolve()), out_dir=str(out_dir.resolve()), config=config))
     if tuples_name is not None and windows_file is None:
         raise click.UsageError("--tuples-name needs --windows")
+    from cnmprep.cli.convert import default_workers
+
     records = run_scan_tasks(export_job_overwrite if overwrite else export_job, tasks,
-                             workers=1 if workers is None else workers, scheduler=scheduler, desc="export")
+                             workers=default_workers() if workers is None else workers, scheduler=scheduler,
+                             desc="export")
     written = set()
     for record in records:
         scan = record["scan"]
