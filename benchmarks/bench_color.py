@@ -86,28 +86,34 @@ def _model_input(color: np.ndarray) -> torch.Tensor:
     return normalize_images(torch.from_numpy(np.ascontiguousarray(color)).permute(2, 0, 1)[None].float())
 
 
+REFINE = True  # False for a checkpoint saved before its RefineNet stage (DepthNet's mean inverse depth then)
+
+
 def _forward(model: CNMNet, colours: list[np.ndarray], poses: list[np.ndarray], ref: int) -> np.ndarray:
     K = torch.from_numpy(scale_intrinsics(K_NATIVE, (640, 480), MODEL_SIZE)).float()[None]
     src = [ref + 10, ref - 10]
     with torch.no_grad():
         out = model(_model_input(colours[ref]), torch.stack([_model_input(colours[s])[0] for s in src])[None], K,
                     torch.from_numpy(poses[ref]).float()[None],
-                    torch.stack([torch.from_numpy(poses[s]).float() for s in src])[None])
+                    torch.stack([torch.from_numpy(poses[s]).float() for s in src])[None], refine=REFINE)
     return out.idepth[0].numpy()
 
 
 def _calibrated_model(colours: list[np.ndarray], poses: list[np.ndarray], refs: list[int]) -> tuple[CNMNet, str]:
     checkpoint = os.environ.get("CNMPREP_BENCH_CHECKPOINT")
     if checkpoint:
-        global MODEL_SIZE
+        global MODEL_SIZE, REFINE
         from cnmnet.official import load_checkpoint
 
         model, ckpt = load_checkpoint(checkpoint)
         data = ckpt.get("run_config", {}).get("data", {})
         MODEL_SIZE = (int(data.get("width", 256)), int(data.get("height", 192)))
+        REFINE = ckpt.get("stage") != "depthnet"
         c = model.config
         return model.eval(), (f"trained checkpoint {checkpoint} (width {c.width}, {c.num_planes} planes, "
-                              f"{MODEL_SIZE[0]}x{MODEL_SIZE[1]}, step {ckpt.get('step', '?')})")
+                              f"{MODEL_SIZE[0]}x{MODEL_SIZE[1]}, stage {ckpt.get('stage', '?')} step "
+                              f"{ckpt.get('stage_step', '?')}" + ("" if REFINE else ": DepthNet only, its mean "
+                                                                  "inverse depth over the 2 sources") + ")")
     torch.manual_seed(0)
     model = CNMNet(ModelConfig())
     for m in model.modules():
