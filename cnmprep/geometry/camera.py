@@ -109,14 +109,17 @@ def pose_distance(a_cam_to_world: np.ndarray, b_cam_to_world: np.ndarray) -> flo
     b = np.asarray(b_cam_to_world, np.float64)
     if a.shape[-2:] != (4, 4) or b.shape[-2:] != (4, 4):
         raise InputError(f"poses: expected (..., 4, 4) arrays, got shapes {a.shape} and {b.shape}")
-    finite = np.all(np.isfinite(a), axis=(-2, -1)) & np.all(np.isfinite(b), axis=(-2, -1))
-    eye = np.eye(4)
-    a_ok = np.where(np.all(np.isfinite(a), axis=(-2, -1))[..., None, None], a, eye)
-    b_ok = np.where(np.all(np.isfinite(b), axis=(-2, -1))[..., None, None], b, eye)
-    rel = np.linalg.inv(a_ok) @ b_ok
+    finite_a, finite_b = np.isfinite(a).all(axis=(-2, -1)), np.isfinite(b).all(axis=(-2, -1))
+    finite = finite_a & finite_b
+    if not finite.all():  # invalid poses: computed on the identity, reported as NaN
+        a = np.where(finite_a[..., None, None], a, np.eye(4))
+        b = np.where(finite_b[..., None, None], b, np.eye(4))
+    rel = np.linalg.inv(a) @ b
     t = rel[..., :3, 3]
     r2 = np.maximum(0.0, 2.0 * (1.0 - np.trace(rel[..., :3, :3], axis1=-2, axis2=-1) / 3.0))
-    dist = np.where(finite, np.sqrt(np.einsum("...i,...i->...", t, t) + r2), np.nan)
+    dist = np.sqrt((t * t).sum(axis=-1) + r2)
+    if not finite.all():
+        dist = np.where(finite, dist, np.nan)
     return float(dist) if dist.ndim == 0 else dist
 
 
