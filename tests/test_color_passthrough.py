@@ -11,7 +11,15 @@ from cnmprep.datasets.imageio import read_color
 from cnmprep.datasets.scannet import write_sens
 from cnmprep.errors import InputError
 from cnmprep.geometry.camera import intrinsics_matrix
-from cnmprep.shards import LOSSLESS_DEFAULT, ShardWriter, decode_jpeg, encode_jpeg, open_shard, verify_shard
+from cnmprep.shards import (
+    LOSSLESS_DEFAULT,
+    ShardWriter,
+    decode_jpeg,
+    encode_jpeg,
+    encode_png,
+    open_shard,
+    verify_shard,
+)
 
 
 def run(*args):
@@ -106,5 +114,14 @@ def test_writer_auto_and_png(tmp_path):
     with open_shard(tmp_path / "b.h5") as shard:
         assert shard.color_encoding == "jpeg" and shard.color_jpeg(0) == data
         assert not verify_shard(shard.path)
+    png = encode_png(color, 9)
+    with ShardWriter(tmp_path / "p.h5", scan="p", dataset="x", width=8, height=6, color_encoding="png") as writer:
+        writer.add_frame(**frame, color=color, color_png=png)  # stored as given
+        with pytest.raises(InputError, match="color_png: expected a 8x6 PNG, got 7x6"):
+            writer.add_frame(**(frame | {"frame_id": 1}), color=color, color_png=encode_png(color[:, :7]))
+        with pytest.raises(InputError, match="give the decoded image as color too"):
+            writer.add_frame(**(frame | {"frame_id": 1}), color_jpeg=encode_jpeg(color), color_png=png)
+    with open_shard(tmp_path / "p.h5") as shard:
+        assert shard.color_bytes(0) == png and len(shard) == 1
     with pytest.raises(InputError, match="color_encoding must be one of"):
         ShardWriter(tmp_path / "c.h5", scan="c", dataset="x", width=8, height=6, color_encoding="webp")
