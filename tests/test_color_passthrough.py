@@ -125,3 +125,19 @@ def test_writer_auto_and_png(tmp_path):
         assert shard.color_bytes(0) == png and len(shard) == 1
     with pytest.raises(InputError, match="color_encoding must be one of"):
         ShardWriter(tmp_path / "c.h5", scan="c", dataset="x", width=8, height=6, color_encoding="webp")
+
+
+def test_png_bytes_survive_convert_and_build_cnm(tmp_path):
+    from cnmprep.synth import SynthConfig, generate_sequence, write_layout
+
+    seq_dir = write_layout(generate_sequence(SynthConfig(seed=2, num_frames=3, width=64, height=48)),
+                           tmp_path / "raw", "7scenes")
+    assert run("convert", seq_dir, "-o", tmp_path / "shards", "--workers", "1").exit_code == 0
+    result = run("build-cnm", tmp_path / "shards", "-o", tmp_path / "cnm", "--workers", "1")
+    assert result.exit_code == 0, result.output
+    with open_shard(tmp_path / "shards" / "synthroom_seq-01.h5") as a, \
+            open_shard(tmp_path / "cnm" / "synthroom_seq-01.h5") as b:
+        assert a.color_encoding == b.color_encoding == "png" and b.has_cnm
+        for i in range(3):
+            source = (seq_dir / f"frame-{a.frame_ids[i]:06d}.color.png").read_bytes()
+            assert a.color_bytes(i) == b.color_bytes(i) == source
