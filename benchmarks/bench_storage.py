@@ -47,7 +47,9 @@ def _measure(label: str, source: Path, dataset: str, size: tuple[int, int] | Non
     work = tmp / label.replace(" ", "_").replace("/", "_")
     scan = "scan"
     record = convert_scan(ScanTask(source=str(source), dataset=dataset, scan=scan, out_dir=str(work / "plain"),
-                                   config=ConvertConfig(size=size, every=every)))
+                                   # JPEG colour, as ScanNet's (resampled) colour is stored, so the
+                                   # figures compare the CNM fields; lossless colour: README, "Colour storage"
+                                   config=ConvertConfig(size=size, every=every, color_encoding="jpeg")))
     if record["status"] != "ok":
         raise RuntimeError(f"convert failed: {record}")
     plain = work / "plain" / f"{scan}.h5"
