@@ -179,7 +179,8 @@ def _frames_of(task: CnmTask):
                 for i in range(len(shard)):
                     fr = shard.read(i, fields=["depth"] if shard.color_encoding == "jpeg" else ["depth", "color"])
                     colour = ({"color_jpeg": shard.color_jpeg(i)} if shard.color_encoding == "jpeg"
-                              else {"color": fr["color"]})
+                              else {"color": fr["color"], "color_png": shard.color_bytes(i)}
+                              if shard.color_encoding == "png" else {"color": fr["color"]})  # bytes copied
                     yield {"frame_id": fr["frame_id"], "depth": fr["depth"], "K": fr["K"],
                            "cam_to_world": fr["pose"], "timestamp": fr["timestamp"], **colour}
             finally:

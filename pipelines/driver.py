@@ -90,7 +90,8 @@ def run_shard_jobs(fn: Callable[[Any], dict], tasks: Sequence[Any], out_dir: str
             if echo:
                 echo(f"error {scan}: {record.get('error')}")
         elif say:
-            say(f"{record['status']} {scan}: {record.get('frames', 0)} frames in {record['seconds']:.1f} s")
+            note = f"; {record['note']}" if record.get("note") else ""
+            say(f"{record['status']} {scan}: {record.get('frames', 0)} frames in {record['seconds']:.1f} s{note}")
 
     total = _total_frames(todo, frame_count) if frame_count is not None and todo else None
     summary.records.extend(run_scan_tasks(fn, todo, workers=workers, scheduler=scheduler, desc=desc,

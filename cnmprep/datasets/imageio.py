@@ -38,6 +38,29 @@ def read_color(path: str | Path) -> np.ndarray:
     return decode_color_bytes(_read_bytes(path, "colour image"), path)
 
 
+def is_jpeg(data: bytes) -> bool:
+    """True if ``data`` starts with the JPEG start-of-image marker (FF D8 FF)."""
+    return data[:3] == b"\xff\xd8\xff"
+
+
+def is_png(data: bytes) -> bool:
+    """True if ``data`` starts with the PNG signature."""
+    return data[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def read_color_source(path: str | Path) -> tuple[np.ndarray, bytes | None, bytes | None]:
+    """(H, W, 3) uint8 RGB of a JPEG/PNG file, and the file's bytes: ``(rgb, jpeg, None)`` for a JPEG,
+    ``(rgb, None, png)`` for a PNG.
+
+    The bytes are what :attr:`cnmprep.datasets.base.Frame.color_jpeg` / ``color_png`` carry, so that a
+    converter can store the source's own file untouched (``rgb`` is their decoding).
+    """
+    path = Path(path)
+    data = _read_bytes(path, "colour image")
+    rgb = decode_color_bytes(data, path)
+    return rgb, (data if is_jpeg(data) else None), (data if is_png(data) else None)
+
+
 def read_u16_png(path: str | Path) -> np.ndarray:
     """(H, W) uint16 raw values of a single-channel 16-bit PNG (a depth image)."""
     path = Path(path)
