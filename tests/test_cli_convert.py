@@ -23,7 +23,7 @@ from cnmprep.cli.main import cli
 from cnmprep.datasets.base import Frame, ScanReader
 from cnmprep.errors import DatasetError
 from cnmprep.geometry.camera import intrinsics_matrix
-from cnmprep.shards import ShardWriter, decode_jpeg, encode_jpeg, file_sha256, load_manifest, open_shard
+from cnmprep.shards import ShardWriter, file_sha256, load_manifest, open_shard
 
 TESTS = Path(__file__).resolve().parent
 
@@ -112,9 +112,9 @@ def test_convert_writes_shards_manifest_and_summary(tmp_path, sources):
     entry = manifest["shards"]["a"]
     assert entry["frames"] == 4 and entry["invalid_poses"] == 1 and entry["source"] == str(paths["a"])
     assert entry["sha256"] == file_sha256(out / "a.h5") and entry["bytes"] == (out / "a.h5").stat().st_size
-    assert entry["settings"] == {"size": [16, 12], "every": 1, "color_encoding": "jpeg", "jpeg_quality": 95,
-                                 "depth_resize": "nearest", "allow_missing": False, "max_translation": 1000.0,
-                                 "small_color": "error"}
+    assert entry["settings"] == {"size": [16, 12], "every": 1, "color_encoding": "auto", "jpeg_quality": 95,
+                                 "depth_resize": "nearest", "intrinsics": None, "allow_missing": False,
+                                 "max_translation": 1000.0, "small_color": "error"}
     with open_shard(out / "a.h5") as shard:
         assert (shard.width, shard.height) == (16, 12)
         np.testing.assert_array_equal(shard.K[0], [[14.5, 0, 7.5], [0, 14.5, 5.5], [0, 0, 1]])
@@ -331,7 +331,7 @@ def test_info_prints_the_summary(converted):
     assert result.exit_code == 0, result.output
     out = result.output
     for expected in ["scan           a", "dataset        fake", "frames         4 (frame ids 0..3)",
-                     "size           32x24 (native 32x24)", "colour         jpeg", "invalid poses  1 of 4",
+                     "size           32x24 (native 32x24)", "colour         png", "invalid poses  1 of 4",
                      "intrinsics     fx 29.000 fy 29.000 cx 15.500 cy 11.500 (first frame)",
                      "CNM            none (run `cnmprep build-cnm` to add it)"]:
         assert expected in out.splitlines(), out
@@ -365,14 +365,14 @@ def test_info_of_a_cnm_shard_and_of_garbage(tmp_path):
 def synthetic_layouts(tmp_path_factory):
     """One 6-frame synthetic sequence (80x60 depth, 162x121 ScanNet colour, frame 2 with a lost pose)
     written in every raw layout; returns (sequence, {layout: scan path})."""
-    from cnmprep.synth import LAYOUTS, SynthConfig, generate_sequence, write_layout
+    from cnmprep.synth import SynthConfig, generate_sequence, write_layout
 
     seq = generate_sequence(SynthConfig(seed=3, num_frames=6, width=80, height=60, color_width=162,
                                         color_height=121, invalid_pose_frames=(2,)))
     root = tmp_path_factory.mktemp("layouts")
     names = {"scannet-sens": "scene0000_00", "scannet": "scene0001_00", "7scenes": "synthroom_seq-01",
              "sun3d": "synthroom_sun3d"}
-    paths = {layout: write_layout(seq, root / layout, layout=layout, scan_name=names[layout]) for layout in LAYOUTS}
+    paths = {layout: write_layout(seq, root / layout, layout=layout, scan_name=names[layout]) for layout in names}
     return seq, paths
 
 
@@ -418,8 +418,11 @@ def test_every_layout_converts_exactly(tmp_path, synthetic_layouts):
                     assert np.abs(got["color"].astype(int) - view)[2:-2, 2:-2].mean() < 8, layout
                     (dx, dy), _ = cv2.phaseCorrelate(_gray(view), _gray(got["color"]))
                     assert abs(dx) < 0.2 and abs(dy) < 0.2, (layout, i, dx, dy)  # half a pixel off reads ~0.55
-                else:  # the depth camera's own images, re-encoded as they are (JPEG q95)
-                    np.testing.assert_array_equal(got["color"], decode_jpeg(encode_jpeg(frame.color, 95)))
+                else:  # the depth camera's own images: SUN3D's JPEG bytes untouched, 7-Scenes' PNG losslessly
+                    np.testing.assert_array_equal(got["color"], frame.color)
+                    assert shard.color_encoding == {"sun3d": "jpeg", "7scenes": "png"}[layout]
+                    if layout == "sun3d":
+                        assert shard.color_jpeg(i) == frame.color_jpeg
     assert run("verify", out).exit_code == 0
 
 

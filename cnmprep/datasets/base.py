@@ -46,6 +46,10 @@ class Frame:
         source: path of the file(s) this frame came from, for messages.
         color_to_depth: (4, 4) float64 transform from the colour to the depth camera frame (identity
             for every supported dataset in practice).
+        color_jpeg: the source's encoded JPEG bytes of ``color`` when the dataset stores colour as JPEG
+            (``color`` is their decoding), else None. Lets the converter store them untouched when no
+            resampling is needed (no decode/encode cycle, bit-exact).
+        color_png: likewise the source's PNG bytes when the dataset stores colour as PNG (lossless), else None.
         flags: reasons the frame is flagged (e.g. a missing file read with ``allow_missing``); a flagged
             frame keeps its place in the sequence with an invalid pose.
     """
@@ -59,6 +63,8 @@ class Frame:
     timestamp: float = float("nan")
     source: str = ""
     color_to_depth: np.ndarray = field(default_factory=lambda: np.eye(4))
+    color_jpeg: bytes | None = None
+    color_png: bytes | None = None
     flags: list[str] = field(default_factory=list)
 
     @property

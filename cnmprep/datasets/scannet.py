@@ -35,8 +35,10 @@ from cnmprep.datasets.imageio import (
     decode_color_bytes,
     depth_from_mm,
     fill_missing,
+    is_jpeg,
+    is_png,
     pose_or_invalid,
-    read_color,
+    read_color_source,
     read_matrix_txt,
     read_u16_png,
 )
@@ -197,11 +199,15 @@ def iter_sens(path: str | Path, every: int = 1) -> Iterator[tuple[SensHeader, Fr
             if index % every:
                 fh.seek(color_bytes + depth_bytes, os.SEEK_CUR)
                 continue
-            color = _decode_sens_color(fh.read(color_bytes), header, path, index)
+            color_data = fh.read(color_bytes)
+            color = _decode_sens_color(color_data, header, path, index)
             depth = _decode_sens_depth(fh.read(depth_bytes), header, path, index)
+            jpeg = color_data if header.color_compression == 2 and is_jpeg(color_data) else None
+            png = color_data if header.color_compression == 1 and is_png(color_data) else None
             frame = Frame(frame_id=index, color=color, depth=depth, K_color=K_color, K_depth=K_depth,
                           cam_to_world=pose_or_invalid(pose_raw, f"{path} (frame {index})"),
-                          timestamp=ts_depth * 1e-6, source=f"{path}#{index}", color_to_depth=color_to_depth)
+                          timestamp=ts_depth * 1e-6, source=f"{path}#{index}", color_to_depth=color_to_depth,
+                          color_jpeg=jpeg, color_png=png)
             yield header, frame
 
 
@@ -369,9 +375,11 @@ class ScanNetReader(ScanReader):
             flags: list[str] = []
             raw_pose = self.load_or_flag(read_matrix_txt, pose_path, frame_id, "pose file", flags)
             pose = invalid_pose() if raw_pose is None else pose_or_invalid(raw_pose, pose_path)
-            color = self.load_or_flag(read_color, color_path, frame_id, "colour image", flags)
+            color, jpeg, png = self.load_or_flag(read_color_source, color_path, frame_id, "colour image",
+                                                 flags) or (None, None, None)
             raw_depth = self.load_or_flag(read_u16_png, depth_path, frame_id, "depth image", flags)
             color, depth = fill_missing(color, None if raw_depth is None else depth_from_mm(raw_depth), guard)
             guard.check(color, depth, color_path, depth_path)
             yield Frame(frame_id=frame_id, color=color, depth=depth, K_color=K_color.copy(), K_depth=K_depth.copy(),
-                        cam_to_world=pose, source=str(color_path), color_to_depth=color_to_depth, flags=flags)
+                        cam_to_world=pose, source=str(color_path), color_to_depth=color_to_depth,
+                        color_jpeg=jpeg, color_png=png, flags=flags)

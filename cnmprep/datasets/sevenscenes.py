@@ -19,7 +19,7 @@ from cnmprep.datasets.imageio import (
     depth_from_mm,
     fill_missing,
     pose_or_invalid,
-    read_color,
+    read_color_source,
     read_matrix_txt,
     read_u16_png,
 )
@@ -133,7 +133,8 @@ class SevenScenesReader(ScanReader):
             flags: list[str] = []
             raw_pose = self.load_or_flag(read_matrix_txt, pose_path, frame_id, "pose file", flags)
             pose = pose_or_invalid(raw_pose, pose_path) if raw_pose is not None else invalid_pose()
-            color = self.load_or_flag(read_color, color_path, frame_id, "colour image", flags)
+            color, jpeg, png = self.load_or_flag(read_color_source, color_path, frame_id, "colour image",
+                                                 flags) or (None, None, None)
             raw_depth = self.load_or_flag(read_u16_png, depth_path, frame_id, "depth image", flags)
             depth = None if raw_depth is None else depth_from_mm(raw_depth, INVALID_DEPTH)
             color, depth = fill_missing(color, depth, guard)
@@ -141,4 +142,4 @@ class SevenScenesReader(ScanReader):
             if K is None:
                 K = scale_intrinsics(DEFAULT_K, DEFAULT_SIZE, (depth.shape[1], depth.shape[0]))
             yield Frame(frame_id=frame_id, color=color, depth=depth, K_color=K.copy(), K_depth=K.copy(),
-                        cam_to_world=pose, source=str(color_path), flags=flags)
+                        cam_to_world=pose, source=str(color_path), color_jpeg=jpeg, color_png=png, flags=flags)
