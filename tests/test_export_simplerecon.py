@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import cv2
+import h5py
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -191,9 +192,11 @@ def test_export_faults_named(seq, tmp_path):
     assert "error broken" in result.output and "ok scene0001_00" in result.output
     assert (out / "scans" / "scene0001_00" / "valid_frames.txt").is_file()
     weird = tmp_path / "weird"
-    _shard(seq, weird / "w.h5", scan="../evil")
+    _shard(seq, weird / "w.h5", scan="w")
+    with h5py.File(weird / "w.h5", "r+") as f:  # the writer refuses such a name: the attribute is edited
+        f.attrs["scan"] = "../evil"
     result = run("export", weird, "-o", tmp_path / "sr2")
-    assert result.exit_code == 1 and "is not a plain name" in result.output
+    assert result.exit_code == 1 and "scan name '../evil' is not allowed" in result.output
     assert not (tmp_path / "evil").exists()
     result = run("export", tmp_path / "shards", "-o", out, "--tuples-name", "x")
     assert result.exit_code == 2 and "--tuples-name needs --windows" in result.output
