@@ -26,6 +26,7 @@ from cnmprep.geometry.noise import KINECT_SIGMA0
 from cnmprep.geometry.normals import NormalConfig, estimate_normals
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
 from cnmprep.geometry.planes import PlaneConfig, segment_planes
+from cnmprep.names import check_scan_name, path_under
 from cnmprep.shards import DEPTH_SCALE, ShardWriter, open_shard, quantize_depth, remove_stale_temporaries
 
 STAT_KEYS = ("planar_coverage", "num_planes", "plane_residual_m", "cnm_local_angle_deg", "normal_valid_fraction")
@@ -119,7 +120,7 @@ class CnmTask:
 
     @property
     def shard_path(self) -> Path:
-        return Path(self.out_dir) / f"{self.scan}.h5"
+        return path_under(self.out_dir, f"{check_scan_name(self.scan, self.source)}.h5")
 
 
 def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame_seed: int, *,

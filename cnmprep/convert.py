@@ -17,9 +17,11 @@ from typing import Any
 
 import numpy as np
 
-from cnmprep.datasets.base import Frame, ScanReader
+from cnmprep.datasets.base import Frame, FrameChecks, FrameValidator, ScanReader
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import scale_intrinsics
+from cnmprep.limits import MAX_SIZE_PIXELS, MAX_SIZE_SIDE
+from cnmprep.names import check_scan_name, path_under, scan_name_problem
 from cnmprep.resize import DEPTH_METHODS, resample_color_to_depth, resize_color, resize_depth
 from cnmprep.shards import ShardWriter, jpeg_size, png_size, remove_stale_temporaries
 
@@ -44,6 +46,10 @@ class ConvertConfig:
             (bilinear inside smooth regions, nearest at discontinuities and holes).
         intrinsics: ``(fx, fy, cx, cy)`` in pixels at the source image size, for datasets whose camera is not
             known from the files (TUM RGB-D sequences not named ``freiburg1/2/3``); None = the dataset's own.
+        allow_missing: a frame missing its colour, depth or pose file is kept, flagged, with an invalid pose
+            (black colour, no depth), instead of failing the scan.
+        max_translation: a pose farther than this from the world origin (metres) is flagged invalid.
+        small_color: ``"error"`` refuses colour smaller than depth; ``"resample"`` upsamples it.
     """
 
     size: tuple[int, int] | None = None
@@ -52,6 +58,9 @@ class ConvertConfig:
     jpeg_quality: int = 95
     depth_resize: str = "nearest"
     intrinsics: tuple[float, float, float, float] | None = None
+    allow_missing: bool = False
+    max_translation: float = 1000.0
+    small_color: str = "error"
 
     def __post_init__(self) -> None:
         if self.size is not None:
@@ -74,6 +83,14 @@ class ConvertConfig:
                 raise InputError("intrinsics: expected (fx, fy, cx, cy) finite pixels with fx, fy > 0 and "
                                  f"cx, cy >= 0, got {self.intrinsics!r}")
             self.intrinsics = values
+        if self.size is not None and (max(self.size) > MAX_SIZE_SIDE or self.size[0] * self.size[1] > MAX_SIZE_PIXELS):
+            raise InputError(f"size: {self.size[0]}x{self.size[1]} is above the limit of {MAX_SIZE_SIDE} pixels per "
+                             f"side and {MAX_SIZE_PIXELS} pixels in all")
+        self.checks()  # validates max_translation and small_color
+
+    def checks(self) -> FrameChecks:
+        """The frame checks these settings ask for."""
+        return FrameChecks(max_translation=float(self.max_translation), small_color=self.small_color)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable form (``size`` as a [width, height] list or None)."""
@@ -103,7 +120,7 @@ class ScanTask:
 
     @property
     def shard_path(self) -> Path:
-        return Path(self.out_dir) / f"{self.scan}.h5"
+        return path_under(self.out_dir, f"{check_scan_name(self.scan, self.source)}.h5")
 
 
 def read_split_file(path: str | Path) -> list[str]:
@@ -155,6 +172,10 @@ def plan_sources(sources: Sequence[str | Path], dataset: str, split_file: str | 
             found = []
             for reader in readers:
                 name = reader.name
+                problem = scan_name_problem(name)
+                if problem is not None:  # this scan fails; the others of the source are still planned
+                    failures[str(reader.path)] = f"{reader.path}: {problem}"
+                    continue
                 if name in seen:
                     raise DatasetError(reader.path, f"scan name {name!r} is also the name of {seen[name]}; "
                                                     "two scans cannot write one shard")
@@ -193,7 +214,13 @@ def plan_convert_tasks(sources: Sequence[str | Path], dataset: str, split_file: 
 def open_reader(task: ScanTask) -> ScanReader:
     """The reader of ``task.source`` (re-detected in the worker process)."""
     readers = _find_scans(task.source, task.dataset, None)
-    found = [r for r in readers if r.name == task.scan] or (readers if len(readers) == 1 else [])
+    allow_missing = bool(getattr(task.config, "allow_missing", False))
+    for reader in readers:
+        reader.allow_missing = allow_missing
+    found = [r for r in readers if r.name == task.scan]
+    if not found and len(readers) == 1:
+        check_scan_name(readers[0].name, readers[0].path)
+        found = readers
     if not found:
         raise DatasetError(task.source, f"scan {task.scan!r} not found (found {[r.name for r in readers]})")
     reader = found[0]
@@ -219,7 +246,8 @@ def _size_text(size: tuple[int, int]) -> str:
     return f"{size[0]}x{size[1]}"
 
 
-def prepare_frames(reader: ScanReader, config: ConvertConfig) -> Iterator[dict[str, Any]]:
+def prepare_frames(reader: ScanReader, config: ConvertConfig,
+                   validator: FrameValidator | None = None) -> Iterator[dict[str, Any]]:
     """The frames of a scan at the shard size, as keyword arguments of :meth:`ShardWriter.add_frame`.
 
     Each dict has ``frame_id`` (int), ``color`` (H, W, 3) uint8 RGB in the depth camera, ``depth`` (H, W)
@@ -231,20 +259,25 @@ def prepare_frames(reader: ScanReader, config: ConvertConfig) -> Iterator[dict[s
     also has ``color_jpeg``: the source's bytes, which the shard stores untouched (``color`` is their decoding);
     likewise ``color_png`` for a PNG source stored as PNG (``auto``, ``png``).
 
+    Every frame passes ``validator`` (a :class:`~cnmprep.datasets.base.FrameValidator` of ``config.checks()``
+    when None): its counters say which poses were flagged invalid and why.
+
     Raises:
         DatasetError: naming the frame's file, when a frame's depth or colour size differs from the scan's
-            first frame, or a frame has a malformed image or pose.
+            first frame, or a frame has a malformed image or pose, impossible intrinsics or a duplicate id.
     """
     if not isinstance(config, ConvertConfig):
         raise InputError(f"config: expected a ConvertConfig, got {type(config).__name__}")
-    for kwargs, _native_size in _prepare(reader, config):
+    for kwargs, _native_size in _prepare(reader, config, validator):
         yield kwargs
 
 
-def _prepare(reader: ScanReader, config: ConvertConfig) -> Iterator[tuple[dict[str, Any], tuple[int, int]]]:
+def _prepare(reader: ScanReader, config: ConvertConfig,
+             validator: FrameValidator | None = None) -> Iterator[tuple[dict[str, Any], tuple[int, int]]]:
     """:func:`prepare_frames` with each frame's native depth size (width, height)."""
     depth_size = color_size = None
-    for frame in reader.frames(every=config.every):
+    validator = validator or FrameValidator(config.checks())
+    for frame in reader.checked_frames(every=config.every, validator=validator):
         where = _frame_file(frame, reader)
         depth, color = np.asarray(frame.depth), np.asarray(frame.color)
         if depth.ndim != 2:
@@ -311,7 +344,8 @@ def convert_scan(task: ScanTask) -> dict[str, Any]:
     start = time.perf_counter()
     reader = open_reader(task)
     config = task.config
-    frames = _prepare(reader, config)
+    validator = FrameValidator(config.checks())
+    frames = _prepare(reader, config, validator)
     first = next(frames, None)
     if first is None:
         raise DatasetError(task.source, "no frames to convert (empty sequence)")
@@ -329,9 +363,8 @@ def convert_scan(task: ScanTask) -> dict[str, Any]:
             writer.add_frame(**kwargs)
             report_frames(1)
             invalid += int(not np.all(np.isfinite(kwargs["cam_to_world"])))
-    record = {"scan": task.scan, "status": "ok", "frames": writer.num_frames, "invalid_poses": invalid,
-              "seconds": time.perf_counter() - start, "file": str(task.shard_path)}
+    # frames the dataset's association left out (TUM RGB-D) are reported like flagged frames
     note = reader.unmatched_note() if hasattr(reader, "unmatched_note") else ""
-    if note:  # frames the dataset's association left out (TUM RGB-D), reported with the scan
-        record["note"] = note
-    return record
+    warning = "; ".join(w for w in (validator.summary(), note) if w)
+    return {"scan": task.scan, "status": "ok", "frames": writer.num_frames, "invalid_poses": invalid,
+            "seconds": time.perf_counter() - start, "file": str(task.shard_path), "warning": warning}

@@ -41,6 +41,7 @@ from cnmprep.datasets.simplerecon import (
     tuple_line,
 )
 from cnmprep.errors import DatasetError, InputError, ShardError
+from cnmprep.names import path_under
 from cnmprep.resize import resize_color, resize_depth
 from cnmprep.shards import atomic_write_text, file_sha256, open_shard
 
@@ -87,7 +88,7 @@ class ExportTask:
 
     @property
     def scan_dir(self) -> Path:
-        return Path(self.out_dir) / self.config.subfolder / self.scan
+        return path_under(self.out_dir, self.config.subfolder, self.scan)
 
 
 def _number(value: float) -> str:
@@ -152,7 +153,7 @@ def export_simplerecon_scan(task: ExportTask, overwrite: bool = False) -> dict[s
         ``{"scan", "status": "ok" | "skipped", "frames", "invalid_poses", "seconds", "file"}``.
     Raises:
         ShardError: the shard cannot be read, or its frames do not share one camera (the layout has one
-            intrinsics per scan); DatasetError: the scan name is not a plain name.
+            intrinsics per scan); DatasetError: the scan name breaks the scan-name rule (cnmprep.names).
     """
     if not isinstance(task, ExportTask):
         raise InputError(f"task: expected an ExportTask, got {type(task).__name__}")
@@ -251,7 +252,7 @@ def write_tuples(windows: str | Path, out_dir: str | Path, name: str, exported_s
 
     check_name(name, "tuple file name")
     lines = []
-    summary = TupleSummary(path=Path(out_dir) / TUPLES_DIR / f"{name}.txt")
+    summary = TupleSummary(path=path_under(out_dir, TUPLES_DIR, f"{name}.txt"))
     for number, record in iter_window_records(windows):
         scan = record["scan"]
         if not isinstance(scan, str):

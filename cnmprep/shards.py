@@ -34,6 +34,7 @@ fsync'ed, then renamed, so a final name always holds a complete shard.
 
 from __future__ import annotations
 
+import errno
 import glob
 import hashlib
 import json
@@ -51,6 +52,8 @@ import numpy as np
 from cnmprep import __version__
 from cnmprep.errors import InputError, ShardError, check_array
 from cnmprep.geometry.octahedral import decode_normals, encode_normals
+from cnmprep.limits import MAX_IMAGE_SIDE
+from cnmprep.names import check_scan_name, path_under, scan_name_problem
 
 FORMAT_NAME = "cnmprep-shard"
 FORMAT_VERSION = 2
@@ -59,6 +62,10 @@ NORMAL_BITS = 12  # octahedral bits per component of stored normals: max error 0
 MANIFEST_NAME = "manifest.json"
 DEPTH_SCALE = 0.001  # metres per stored unit: lossless for millimetre sensors (all supported datasets)
 CNM_FIELDS = ("normal", "plane", "cnm")
+FIELDS = ("color", "depth", "normal", "cnm", "plane", "plane_params")
+"""Names :meth:`Shard.read` accepts in ``fields`` (``plane`` also returns ``plane_params``)."""
+MAX_TRANSLATION = 1000.0
+"""Largest distance (metres) from the world origin of a pose flagged valid in a shard (the convert default)."""
 POSE_CONVENTION = "cam_to_world 4x4; camera frame x right, y down, z forward (OpenCV); NaN = invalid"
 # gzip level 1: about 12 % larger than level 4 on real depth, a quarter faster to write
 _COMPRESSION = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
@@ -73,6 +80,25 @@ PNG_COMPRESSION = 3  # zlib level of stored PNGs (lossless at every level; 3 tra
 # octahedral codes: HDF5's lossless scale-offset filter packs each chunk's values into their minimum bits
 # before gzip (7 % smaller than shuffle + gzip on real 7-Scenes normals; both filters are built into HDF5)
 _NORMAL_COMPRESSION = {"compression": "gzip", "compression_opts": 1, "scaleoffset": 0}
+FREE_SPACE_MARGIN = 1 << 20
+"""Bytes a shard writer keeps free on its disk beyond what the next frame could need (see
+:func:`ensure_free_space`)."""
+
+
+def ensure_free_space(folder: str | Path, needed: int, what: str) -> None:
+    """Raise ``OSError(ENOSPC)`` naming ``folder`` unless it has ``needed`` + :data:`FREE_SPACE_MARGIN` bytes
+    free. Checked before HDF5 writes: HDF5 that hits a full disk cannot close its file cleanly, and its
+    library crashes (a segmentation fault) when the file object is released later."""
+    try:
+        st = os.statvfs(folder)
+    except (OSError, AttributeError):  # no statvfs (Windows) or a folder that vanished: let the write report it
+        return
+    if st.f_blocks == 0:  # a file system that reports no sizes (some FUSE mounts): nothing to go by
+        return
+    free = st.f_bavail * st.f_frsize
+    if free < needed + FREE_SPACE_MARGIN:
+        raise OSError(errno.ENOSPC, f"No space left on device ({free} bytes free, {what} may need {needed} "
+                                    f"+ {FREE_SPACE_MARGIN})", str(folder))
 
 
 def temporary_path(final: Path) -> Path:
@@ -127,11 +153,18 @@ def atomic_replace(tmp: Path, final: Path) -> None:
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically (temporary file, fsync, rename)."""
+    """Write ``text`` to ``path`` atomically (temporary file, fsync, rename). Stale temporaries of ``path``
+    left by killed writers are removed first; the temporary file is removed when the write fails (a full
+    disk), so only the previous version (or nothing) is left under ``path``."""
     path = Path(path)
+    remove_stale_temporaries(path)
     tmp = temporary_path(path)
-    tmp.write_text(text)
-    atomic_replace(tmp, path)
+    try:
+        tmp.write_text(text)
+        atomic_replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int = 95) -> bytes:
@@ -234,6 +267,7 @@ class ShardWriter:
             raise InputError(f"color_encoding must be one of {WRITER_ENCODINGS}, got {color_encoding!r}")
         if width <= 0 or height <= 0:
             raise InputError(f"shard frame size must be positive, got {width}x{height}")
+        check_scan_name(scan, path)
         self.path = Path(path)
         self.tmp_path = temporary_path(self.path)
         self.width, self.height = int(width), int(height)
@@ -246,7 +280,12 @@ class ShardWriter:
         self.num_frames = 0
         self._stats: dict[str, list[float]] = {}
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._h5 = h5py.File(self.tmp_path, "w")
+        # upper bound of one frame's bytes (uncompressed colour, depth, and the CNM arrays)
+        self._frame_bytes = self.height * self.width * (3 + 2 + (2 * 12 + 4 if with_cnm else 0)) + 4096
+        ensure_free_space(self.path.parent, self._frame_bytes, "a new shard")
+        # no chunk cache: each frame's chunks (one frame per chunk) reach the disk when written, so that the
+        # free-space check before each frame sees what the file really takes
+        self._h5 = h5py.File(self.tmp_path, "w", rdcc_nbytes=0)
         a = self._h5.attrs
         a["format"] = FORMAT_NAME
         a["format_version"] = FORMAT_VERSION
@@ -388,6 +427,7 @@ class ShardWriter:
             if data.shape != (h, w, 3):
                 raise InputError(f"color_jpeg: decodes to shape {data.shape}, expected {(h, w, 3)}")
         i = self.num_frames
+        ensure_free_space(self.tmp_path.parent, self._frame_bytes, f"frame {i}")
         stored_depth = quantize_depth(depth)
         pose = np.asarray(cam_to_world, dtype=np.float64)
         valid = bool(np.all(np.isfinite(pose)))
@@ -419,6 +459,15 @@ class ShardWriter:
         if self.num_frames == 0:
             self.abort()
             raise ShardError(self.path, "no frames to write (empty sequence)")
+        try:
+            self._finish()
+        except BaseException:
+            self.abort()
+            raise
+        return self.path
+
+    def _finish(self) -> None:
+        ensure_free_space(self.tmp_path.parent, 512 * self.num_frames + 4096, "the shard's index")
         f = self._h5
         meta = self._meta
         f.create_dataset("frame_id", data=np.asarray(meta["frame_id"], dtype=np.int64))
@@ -433,13 +482,15 @@ class ShardWriter:
         self._h5.attrs["complete"] = True
         self._h5.close()
         atomic_replace(self.tmp_path, self.path)
-        return self.path
 
     def abort(self) -> None:
-        """Close and delete the temporary file; the final name is left untouched."""
+        """Close and delete the temporary file; the final name is left untouched (also when closing fails,
+        e.g. on a full disk)."""
         try:
             if self._h5.id.valid:
                 self._h5.close()
+        except Exception:  # noqa: BLE001 - the file is being discarded; the caller reports the first error
+            pass
         finally:
             self.tmp_path.unlink(missing_ok=True)
 
@@ -532,7 +583,7 @@ class Shard:
         stats: dict name -> (N,) float64.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, check_values: bool = True) -> None:
         self.path = Path(path)
         self._h5: h5py.File | None = None
         self._pid: int | None = None
@@ -549,6 +600,7 @@ class Shard:
                 self.format_version = version
                 if not bool(a.get("complete", False)):
                     raise ShardError(self.path, "shard is incomplete (its writer did not finish)")
+                _check_attributes(self.path, a)
                 self.scan = str(a["scan"])
                 self.dataset = str(a["dataset"])
                 self.source = str(a["source"])
@@ -557,6 +609,8 @@ class Shard:
                 self.depth_scale = float(a["depth_scale"])
                 self.config = json.loads(a["config"])
                 self.cnm_config = json.loads(a["cnm_config"]) if a["cnm_config"] else None
+                _check_datasets(self.path, f, self.height, self.width, self.color_encoding,
+                                self.cnm_config is not None)
                 self.frame_ids = f["frame_id"][:]
                 self.timestamps = f["timestamp"][:]
                 self.K = f["K"][:]
@@ -566,10 +620,15 @@ class Shard:
                 self.normal_bits = int(f["normal"].attrs.get("bits", 0)) if "normal" in f else 0
         except ShardError:
             raise
-        except (OSError, KeyError, ValueError) as exc:
-            raise ShardError(self.path, f"cannot read shard: {exc}") from exc
+        except (OSError, KeyError, ValueError, TypeError) as exc:
+            raise ShardError(self.path, f"cannot read shard: {str(exc).splitlines()[0]}") from exc
         self.has_cnm = self.cnm_config is not None
         self._index = {int(fid): i for i, fid in enumerate(self.frame_ids)}
+        if check_values:
+            problems = shard_value_problems(self, shard_translation_bound(self.config))
+            if problems:
+                raise ShardError(self.path, problems[0] + (f" (and {len(problems) - 1} more problems; see "
+                                                           "`cnmprep verify`)" if len(problems) > 1 else ""))
 
     def __len__(self) -> int:
         return len(self.frame_ids)
@@ -605,9 +664,25 @@ class Shard:
         ``plane_params`` (P, 4) float32 and ``stats`` dict. ``fields`` restricts the array fields read.
         """
         n = len(self)
+        if isinstance(i, bool) or not isinstance(i, int | np.integer):
+            raise InputError(f"{self.path}: frame position must be an int, got {type(i).__name__}")
         if not -n <= i < n:
             raise IndexError(f"{self.path}: frame position {i} out of range for {n} frames")
-        i = i % n
+        i = int(i) % n
+        if fields is not None:
+            if isinstance(fields, str):
+                raise InputError(f"fields: expected a list of field names, got the string {fields!r}")
+            unknown = [name for name in fields if name not in FIELDS]
+            if unknown:
+                raise InputError(f"{self.path}: unknown field(s) {unknown}; expected some of {list(FIELDS)}")
+        try:
+            return self._read(i, fields)
+        except (ShardError, InputError):
+            raise
+        except (OSError, KeyError, ValueError, TypeError) as exc:
+            raise ShardError(self.path, f"frame {i}: cannot read: {str(exc).splitlines()[0]}") from exc
+
+    def _read(self, i: int, fields: Sequence[str] | None) -> dict[str, Any]:
         f = self._file()
         out: dict[str, Any] = {
             "frame_id": int(self.frame_ids[i]),
@@ -617,6 +692,8 @@ class Shard:
             "timestamp": float(self.timestamps[i]),
         }
         wanted = set(fields) if fields is not None else {"color", "depth", *(CNM_FIELDS if self.has_cnm else ())}
+        if "plane_params" in wanted:
+            wanted.add("plane")
         if "color" in wanted:
             if self.color_encoding in ENCODED_COLOR:
                 out["color"] = decode_color(f["color"][i], f"{self.path}[{i}]")
@@ -649,7 +726,10 @@ class Shard:
             raise ShardError(self.path, "shard has no CNM fields (run `cnmprep build-cnm` on it)")
         return out
 
-    def __getitem__(self, i: int) -> dict[str, Any]:
+    def __getitem__(self, i: int | slice) -> dict[str, Any] | list[dict[str, Any]]:
+        """``shard[i]``: :meth:`read` of position ``i``; ``shard[a:b:c]``: the list of those frames."""
+        if isinstance(i, slice):
+            return [self.read(j) for j in range(*i.indices(len(self)))]
         return self.read(i)
 
     def __iter__(self):
@@ -677,9 +757,150 @@ class Shard:
         return f"Shard({str(self.path)!r}, scan={self.scan!r}, frames={len(self)}, cnm={self.has_cnm})"
 
 
-def open_shard(path: str | Path) -> Shard:
-    """Open a shard for reading (see :class:`Shard`). Raises :class:`ShardError` if it is not a complete shard."""
-    return Shard(path)
+def open_shard(path: str | Path, check_values: bool = True) -> Shard:
+    """Open a shard for reading (see :class:`Shard`). Raises :class:`ShardError` if it is not a complete shard,
+    lacks a dataset, has one of the wrong shape or dtype, or (``check_values``) has impossible intrinsics or
+    poses (:func:`shard_value_problems`)."""
+    return Shard(path, check_values=check_values)
+
+
+def _plain(value):
+    """A numpy scalar as the Python value (for messages)."""
+    return value.item() if isinstance(value, np.generic) else value
+
+
+def _check_attributes(path: Path, a) -> None:
+    """ShardError naming the attribute when a root attribute is missing, of the wrong kind or absurd."""
+    for name in ("scan", "dataset", "source", "height", "width", "color_encoding", "depth_scale", "config",
+                 "cnm_config"):
+        if name not in a:
+            raise ShardError(path, f"attribute {name!r} is missing")
+    problem = scan_name_problem(a["scan"] if isinstance(a["scan"], str) else str(a["scan"]))
+    if problem is not None:
+        raise ShardError(path, f"attribute 'scan': {problem}")
+    for name in ("height", "width"):
+        value = a[name]
+        if not isinstance(value, int | np.integer) or not 0 < int(value) <= MAX_IMAGE_SIDE:
+            raise ShardError(path, f"attribute {name!r} is {_plain(value)!r}, expected an int in 1..{MAX_IMAGE_SIDE}")
+    scale = a["depth_scale"]
+    if not isinstance(scale, float | int | np.floating | np.integer) or not (np.isfinite(scale) and 0 < scale <= 1):
+        raise ShardError(path, f"attribute 'depth_scale' is {_plain(scale)!r}, expected a finite number in (0, 1] "
+                               "metres")
+    if a["color_encoding"] not in COLOR_ENCODINGS:
+        raise ShardError(path, f"attribute 'color_encoding' is {_plain(a['color_encoding'])!r}, expected one of "
+                               f"{COLOR_ENCODINGS}")
+    for name in ("config", "cnm_config"):
+        try:
+            value = json.loads(a[name]) if a[name] else None
+        except (TypeError, ValueError) as exc:
+            raise ShardError(path, f"attribute {name!r} is not valid JSON ({exc})") from None
+        if value is not None and not isinstance(value, dict):
+            raise ShardError(path, f"attribute {name!r} is not a JSON object")
+
+
+def _check_datasets(path: Path, f: h5py.File, h: int, w: int, color_encoding: str, with_cnm: bool) -> None:
+    """ShardError naming the dataset when a required one is missing or has the wrong shape or dtype."""
+    if "frame_id" not in f:
+        raise ShardError(path, "dataset /frame_id is missing")
+    n = f["frame_id"].shape[0] if f["frame_id"].ndim == 1 else -1
+    expect: dict[str, tuple[tuple, str]] = {
+        "frame_id": ((n,), "iu"), "timestamp": ((n,), "f"), "K": ((n, 3, 3), "f"), "cam_to_world": ((n, 4, 4), "f"),
+        "pose_valid": ((n,), "b"), "depth": ((n, h, w), "u"),
+        "color": (((n,), "O") if color_encoding in ENCODED_COLOR else ((n, h, w, 3), "u")),
+    }
+    if with_cnm:  # the per-pixel layout of the CNM arrays is the storage's business: only (N, H, W) is checked
+        expect |= {"normal": ((n, h, w), ""), "plane": ((n, h, w), "iu"), "plane_params": ((n,), "O")}
+        if "cnm" in f:
+            expect["cnm"] = ((n, h, w), "")
+        else:  # version 2 derives the CNM from the planes' normals
+            expect["plane_normals"] = ((n,), "O")
+    for name, (shape, kinds) in expect.items():
+        if name not in f:
+            raise ShardError(path, f"dataset /{name} is missing")
+        ds = f[name]
+        if not isinstance(ds, h5py.Dataset):
+            raise ShardError(path, f"/{name} is not a dataset")
+        prefix_only = name in ("normal", "cnm")
+        if (ds.shape[:len(shape)] != shape) if prefix_only else (ds.shape != shape):
+            want = (*shape, "...") if prefix_only else shape
+            raise ShardError(path, f"dataset /{name} has shape {ds.shape}, expected {want}")
+        if kinds and ds.dtype.kind not in kinds:
+            raise ShardError(path, f"dataset /{name} has dtype {ds.dtype}, expected kind {kinds!r}")
+    if "stats" in f:
+        for k in f["stats"]:
+            if f["stats"][k].shape != (n,):
+                raise ShardError(path, f"dataset /stats/{k} has shape {f['stats'][k].shape}, expected ({n},)")
+
+
+def shard_translation_bound(config: dict) -> float:
+    """The pose bound a shard was converted with (``max_translation`` of its config), at least
+    :data:`MAX_TRANSLATION`."""
+    value = config.get("max_translation") if isinstance(config, dict) else None
+    return max(MAX_TRANSLATION, float(value)) if isinstance(value, int | float) and np.isfinite(value) else \
+        MAX_TRANSLATION
+
+
+def shard_value_problems(shard: Shard, max_translation: float = MAX_TRANSLATION) -> list[str]:
+    """Problems of an open shard's per-frame metadata ([] if none): intrinsics that are not finite, have a
+    focal length <= 0 or a principal point outside the image; poses flagged valid that are not finite, not
+    rigid or farther than ``max_translation`` metres from the origin; ``pose_valid`` disagreeing with the
+    poses; duplicate frame ids."""
+    problems = []
+    K, T, valid, n = shard.K, shard.cam_to_world, shard.pose_valid, len(shard)
+    finite_K = np.all(np.isfinite(K), axis=(1, 2))
+    fx, fy, cx, cy = K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]
+    with np.errstate(invalid="ignore"):
+        good_K = (finite_K & (fx > 0) & (fy > 0) & (cx >= -0.5) & (cx <= shard.width - 0.5) & (cy >= -0.5)
+                  & (cy <= shard.height - 0.5))
+    if not good_K.all():
+        i = int(np.flatnonzero(~good_K)[0])
+        problems.append(f"dataset /K: {int((~good_K).sum())} of {n} frames have impossible intrinsics, e.g. frame "
+                        f"{i}: fx {fx[i]:g}, fy {fy[i]:g}, cx {cx[i]:g}, cy {cy[i]:g} for {shard.width}x{shard.height}")
+    finite_T = np.all(np.isfinite(T), axis=(1, 2))
+    R = np.where(finite_T[:, None, None], T, np.eye(4))[:, :3, :3]
+    with np.errstate(invalid="ignore", over="ignore"):
+        ortho = np.abs(np.einsum("nij,nkj->nik", R, R) - np.eye(3)).max(axis=(1, 2)) if n else np.zeros(0)
+        rigid = finite_T & (ortho < 1e-2) & (np.abs(np.linalg.det(R) - 1) < 1e-2) if n else np.zeros(0, bool)
+        last_row = np.all(np.abs(np.where(finite_T[:, None], T[:, 3], 0) - [0, 0, 0, 1]) < 1e-2, axis=1)
+        near = np.linalg.norm(np.where(finite_T[:, None], T[:, :3, 3], 0), axis=1) <= max_translation
+    good_T = rigid & last_row & near
+    bad = valid.astype(bool) & ~good_T
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        why = ("not finite" if not finite_T[i] else "not rigid" if not (rigid[i] and last_row[i])
+               else f"translation {np.linalg.norm(T[i, :3, 3]):.3g} m above {max_translation:g} m")
+        problems.append(f"dataset /cam_to_world: {int(bad.sum())} poses flagged valid are unusable, e.g. frame {i}: "
+                        f"{why}")
+    if len(np.unique(shard.frame_ids)) != n:
+        problems.append("dataset /frame_id: frame ids are not unique")
+    return problems
+
+
+def has_manifest(shard_path: str | Path) -> bool:
+    """True if the folder of ``shard_path`` holds a ``manifest.json``."""
+    return (Path(shard_path).parent / MANIFEST_NAME).is_file()
+
+
+def manifest_sha256_problem(shard_path: str | Path) -> str | None:
+    """Compare a shard's sha256 with the entry of ``manifest.json`` in its folder; the problem, or None.
+
+    A folder without a manifest gives None (nothing to compare with: see :func:`has_manifest`); a manifest
+    that does not list the shard, or cannot be read, is a problem."""
+    shard_path = Path(shard_path)
+    if not has_manifest(shard_path):
+        return None
+    try:
+        manifest = load_manifest(shard_path.parent)
+    except ShardError as exc:
+        return str(exc)
+    entries = [e for e in manifest["shards"].values() if e.get("file") == shard_path.name]
+    if not entries:
+        return f"{shard_path}: not listed in the manifest.json beside it, so its checksum cannot be verified"
+    actual = file_sha256(shard_path)
+    if actual != entries[0].get("sha256"):
+        return (f"{shard_path}: sha256 {actual[:12]}... does not match the manifest's "
+                f"{str(entries[0].get('sha256'))[:12]}... (the file changed after it was written)")
+    return None
 
 
 def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
@@ -697,10 +918,10 @@ def verify_shard(path: str | Path, expected_sha256: str | None = None, deep: boo
     normal is unit or zero."""
     path = Path(path)
     try:
-        shard = open_shard(path)
+        shard = open_shard(path, check_values=False)
     except ShardError as exc:
         return [str(exc)]
-    problems: list[str] = []
+    problems: list[str] = [f"{path}: {p}" for p in shard_value_problems(shard, shard_translation_bound(shard.config))]
     n, h, w = len(shard), shard.height, shard.width
     with h5py.File(path, "r") as f:
         if int(f.attrs.get("num_frames", -1)) != n:
@@ -719,8 +940,6 @@ def verify_shard(path: str | Path, expected_sha256: str | None = None, deep: boo
         for k, v in shard.stats.items():
             if v.shape != (n,):
                 problems.append(f"{path}: /stats/{k} has shape {v.shape}, expected ({n},)")
-        if len(np.unique(shard.frame_ids)) != n:
-            problems.append(f"{path}: frame ids are not unique")
         bad_valid = shard.pose_valid != np.all(np.isfinite(shard.cam_to_world), axis=(1, 2))
         if bad_valid.any():
             problems.append(f"{path}: pose_valid disagrees with the poses at {int(bad_valid.sum())} frames")
@@ -755,10 +974,19 @@ def load_manifest(out_dir: str | Path) -> dict[str, Any]:
         return {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "shards": {}}
     try:
         data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ShardError(path, f"manifest is not valid JSON: {exc}") from exc
-    if "shards" not in data:
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
+        raise ShardError(path, f"manifest is not valid JSON: {str(exc)[:200]}") from None
+    if not isinstance(data, dict) or not isinstance(data.get("shards"), dict):
         raise ShardError(path, "manifest has no 'shards' table")
+    for scan, entry in data["shards"].items():
+        problem = scan_name_problem(scan)
+        if problem is not None:
+            raise ShardError(path, f"entry {scan!r}: {problem}")
+        if not isinstance(entry, dict) or entry.get("file", f"{scan}.h5") != f"{scan}.h5":
+            file = entry.get("file") if isinstance(entry, dict) else entry
+            raise ShardError(path, f"entry {scan!r}: file {file!r} is not the shard {scan}.h5 of this folder")
+    if not isinstance(data.get("failures", {}), dict):
+        raise ShardError(path, "manifest 'failures' is not a table")
     return data
 
 
@@ -791,6 +1019,7 @@ def write_manifest(out_dir: str | Path, entries: dict[str, dict], failures: dict
     ``failures`` (scan -> error line) of the latest run are recorded too; a later success clears them.
     """
     out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
     data = load_manifest(out_dir)
     data["shards"].update(entries)
     fails = data.get("failures", {})
@@ -817,7 +1046,7 @@ def shard_is_done(out_dir: str | Path, scan: str, manifest: dict | None = None, 
     out_dir = Path(out_dir)
     manifest = manifest if manifest is not None else load_manifest(out_dir)
     entry = manifest["shards"].get(scan)
-    path = out_dir / entry.get("file", f"{scan}.h5") if entry is not None else out_dir / f"{scan}.h5"
+    path = path_under(out_dir, f"{check_scan_name(scan, out_dir / MANIFEST_NAME)}.h5")
     if entry is None or not path.is_file():
         return False
     stat = path.stat()

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from cnmprep.names import path_under
 from cnmprep.shards import load_manifest, manifest_entry, shard_is_done, write_manifest
 from pipelines.runner import progress_echo, run_scan_tasks
 
@@ -82,7 +83,7 @@ def run_shard_jobs(fn: Callable[[Any], dict], tasks: Sequence[Any], out_dir: str
     def record_result(record: dict) -> None:
         scan = record["scan"]
         if record["status"] == "ok":
-            entry = manifest_entry(out_dir / f"{scan}.h5", sources.get(scan, ""), settings or {})
+            entry = manifest_entry(path_under(out_dir, f"{scan}.h5"), sources.get(scan, ""), settings or {})
             write_manifest(out_dir, {scan: entry})
         elif record["status"] == "failed":
             write_manifest(out_dir, {}, failures={scan: record.get("error", "")})
@@ -90,8 +91,9 @@ def run_shard_jobs(fn: Callable[[Any], dict], tasks: Sequence[Any], out_dir: str
             if echo:
                 echo(f"error {scan}: {record.get('error')}")
         elif say:
-            note = f"; {record['note']}" if record.get("note") else ""
-            say(f"{record['status']} {scan}: {record.get('frames', 0)} frames in {record['seconds']:.1f} s{note}")
+            say(f"{record['status']} {scan}: {record.get('frames', 0)} frames in {record['seconds']:.1f} s")
+        if record.get("warning") and echo:  # flagged frames are shown like errors, also with --quiet
+            echo(f"warning {scan}: {record['warning']}")
 
     total = _total_frames(todo, frame_count) if frame_count is not None and todo else None
     summary.records.extend(run_scan_tasks(fn, todo, workers=workers, scheduler=scheduler, desc=desc,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import cv2
+import h5py
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -133,14 +134,14 @@ def test_tuples_from_windows_and_read_back(seq, tmp_path):
         assert sorted(ids[1:]) == sorted(record["sources"])
         order = sorted(range(len(record["sources"])), key=lambda k: (record["motion"][k], k))
         assert ids[1:] == [record["sources"][k] for k in order]  # by pose distance to the reference
-    with pytest.raises(InputError, match="not a plain name"):
+    with pytest.raises(InputError, match="is not allowed"):
         tuple_line("../x", [1, 2])
     bad = tmp_path / "bad.txt"
     bad.write_text("scene0001_00 000001\n")
     with pytest.raises(DatasetError, match="line 1: expected 'scan ref_id source_id...'"):
         read_tuples(bad)
     bad.write_text("../../etc 000001 000002\n")
-    with pytest.raises(DatasetError, match="is not a plain name"):
+    with pytest.raises(DatasetError, match="is not allowed"):
         read_tuples(bad)
 
 
@@ -191,9 +192,11 @@ def test_export_faults_named(seq, tmp_path):
     assert "error broken" in result.output and "ok scene0001_00" in result.output
     assert (out / "scans" / "scene0001_00" / "valid_frames.txt").is_file()
     weird = tmp_path / "weird"
-    _shard(seq, weird / "w.h5", scan="../evil")
+    _shard(seq, weird / "w.h5")
+    with h5py.File(weird / "w.h5", "r+") as f:  # a hostile name the writer would refuse
+        f.attrs["scan"] = "../evil"
     result = run("export", weird, "-o", tmp_path / "sr2")
-    assert result.exit_code == 1 and "is not a plain name" in result.output
+    assert result.exit_code == 1 and "is not allowed" in result.output
     assert not (tmp_path / "evil").exists()
     result = run("export", tmp_path / "shards", "-o", out, "--tuples-name", "x")
     assert result.exit_code == 2 and "--tuples-name needs --windows" in result.output

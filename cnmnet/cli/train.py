@@ -10,13 +10,14 @@ from cnmnet.config import PRESETS, STAGES, apply_overrides, load_config, preset
 from cnmnet.train import CONFIG_NAME, LAST_CHECKPOINT, TrainingInterrupted, train
 from cnmprep.cli.options import CONTEXT_SETTINGS, overwrite, parse_size
 from cnmprep.errors import CnmprepError
+from cnmprep.locking import OutputLock
 
 # convenience flags -> the setting they override
 FLAG_SETTINGS = {
     "train_windows": "data.train_windows", "val_windows": "data.val_windows", "stage": "train.stage",
     "max_steps": "train.max_steps", "batch_size": "train.batch_size", "width": "model.width",
     "device": "train.device", "workers": "data.num_workers", "lr": "optim.lr", "seed": "train.seed",
-    "sources": "data.num_sources",
+    "sources": "data.num_sources", "verify": "data.verify",
 }
 
 
@@ -41,6 +42,8 @@ FLAG_SETTINGS = {
 @click.option("--seed", type=int)
 @click.option("--device", help="auto, cpu, cuda or cuda:N.")
 @click.option("--workers", type=click.IntRange(min=0), help="DataLoader worker processes.")
+@click.option("--verify", is_flag=True, default=None,
+              help="Check each shard's sha256 against the manifest.json of its folder first (data.verify).")
 @click.option("--set", "settings", multiple=True, metavar="SECTION.FIELD=VALUE",
               help="Override any setting, e.g. --set loss.form=release (repeatable).")
 @click.option("--resume/--no-resume", default=None,
@@ -80,6 +83,7 @@ def command(config_file: str | None, preset_name: str | None, output: str | None
         if resume and config_file is None and preset_name is None and (run_dir / CONFIG_NAME).exists():
             base = load_config(run_dir / CONFIG_NAME)
         config = apply_overrides(base, overrides)
+        click.get_current_context().with_resource(OutputLock(run_dir, "cnmnet train"))  # one writer per run
         if resume:
             click.echo(f"resuming {run_dir} from {LAST_CHECKPOINT}")
         run_dir = train(config, resume=resume, overwrite=overwrite and not resume)

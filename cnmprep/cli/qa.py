@@ -6,6 +6,7 @@ import click
 
 from cnmprep.cli.options import CONTEXT_SETTINGS, every, overwrite
 from cnmprep.errors import CnmprepError
+from cnmprep.locking import OutputLock
 from cnmprep.qa.report import QaConfig, build_report
 
 
@@ -29,7 +30,7 @@ def _frame_ids(ctx, param, value: str | None) -> tuple[int, ...]:
               help="Comma-separated frame ids whose point clouds to write (PLY).")
 @click.option("--ply-color", type=click.Choice(["plane", "cnm"]), default="plane", show_default=True,
               help="Colour the point clouds by plane id or by the CNM.")
-@click.option("--tile-width", type=click.IntRange(min=32), default=320, show_default=True,
+@click.option("--tile-width", type=click.IntRange(min=32, max=4096), default=320, show_default=True,
               help="Width in pixels of each tile of a panel.")
 @overwrite
 def command(sources: tuple[str, ...], output: str, every: int, max_frames: int | None, ply: tuple[int, ...],
@@ -48,6 +49,7 @@ def command(sources: tuple[str, ...], output: str, every: int, max_frames: int |
             click.echo(f"  {row['scan']}: {row['status']}, {row['sampled']} frames, {row['flagged']} flagged, "
                        f"{row['invalid_poses']} invalid poses")
 
+    click.get_current_context().with_resource(OutputLock(output, "cnmprep qa"))  # released on exit
     try:
         report = build_report(sources, output, config, overwrite=overwrite, on_scan=show)
     except CnmprepError as exc:

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from cnmprep.datasets.base import Frame, ScanReader
-from cnmprep.datasets.imageio import FrameSizeGuard, read_color_source, read_u16_png
+from cnmprep.datasets.imageio import FrameSizeGuard, fill_missing, read_color_source, read_u16_png
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import intrinsics_matrix, invalid_pose, quaternion_to_rotation, scale_intrinsics
 
@@ -249,9 +249,12 @@ class TumReader(ScanReader):
                 continue
             stamp, rgb_name = rgb[i]
             color_path, depth_path = self.path / rgb_name, self.path / depth[j][1]
-            color, jpeg, png = read_color_source(color_path)
-            raw = read_u16_png(depth_path)
-            depth_m = raw.astype(np.float32) / np.float32(DEPTH_FACTOR)
+            flags: list[str] = []
+            loaded = self.load_or_flag(read_color_source, color_path, i, "colour image", flags)
+            color, jpeg, png = (None, None, None) if loaded is None else loaded
+            raw = self.load_or_flag(read_u16_png, depth_path, i, "depth image", flags)
+            color, depth_m = fill_missing(color, None if raw is None else raw.astype(np.float32)
+                                          / np.float32(DEPTH_FACTOR), guard)
             guard.check(color, depth_m, color_path, depth_path)
             if K is None:
                 K = self.camera_matrix((depth_m.shape[1], depth_m.shape[0]))
@@ -271,7 +274,7 @@ class TumReader(ScanReader):
                 self.unmatched["pose"] += 1
             yield Frame(frame_id=i, color=color, depth=depth_m, K_color=K.copy(), K_depth=K.copy(),
                         cam_to_world=invalid_pose() if pose is None else pose, timestamp=stamp,
-                        source=str(color_path), color_jpeg=jpeg, color_png=png)
+                        source=str(color_path), color_jpeg=jpeg, color_png=png, flags=flags)
 
     def unmatched_note(self) -> str:
         """One line on what the association left out (for the convert summary), or ``""`` if nothing."""
