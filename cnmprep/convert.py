@@ -214,12 +214,16 @@ def plan_convert_tasks(sources: Sequence[str | Path], dataset: str, split_file: 
 def open_reader(task: ScanTask) -> ScanReader:
     """The reader of ``task.source`` (re-detected in the worker process)."""
     readers = _find_scans(task.source, task.dataset, None)
-    found = [r for r in readers if r.name == task.scan] or (readers if len(readers) == 1 else [])
+    allow_missing = bool(getattr(task.config, "allow_missing", False))
+    for reader in readers:
+        reader.allow_missing = allow_missing
+    found = [r for r in readers if r.name == task.scan]
+    if not found and len(readers) == 1:
+        check_scan_name(readers[0].name, readers[0].path)
+        found = readers
     if not found:
         raise DatasetError(task.source, f"scan {task.scan!r} not found (found {[r.name for r in readers]})")
     reader = found[0]
-    check_scan_name(reader.name, reader.path)
-    reader.allow_missing = bool(getattr(task.config, "allow_missing", False))
     if task.config.intrinsics is not None:
         if not hasattr(reader, "set_intrinsics"):
             raise DatasetError(task.source, f"--intrinsics applies to TUM RGB-D sequences only, this is a "
@@ -359,9 +363,8 @@ def convert_scan(task: ScanTask) -> dict[str, Any]:
             writer.add_frame(**kwargs)
             report_frames(1)
             invalid += int(not np.all(np.isfinite(kwargs["cam_to_world"])))
-    record = {"scan": task.scan, "status": "ok", "frames": writer.num_frames, "invalid_poses": invalid,
-              "seconds": time.perf_counter() - start, "file": str(task.shard_path), "warning": validator.summary()}
+    # frames the dataset's association left out (TUM RGB-D) are reported like flagged frames
     note = reader.unmatched_note() if hasattr(reader, "unmatched_note") else ""
-    if note:  # frames the dataset's association left out (TUM RGB-D), reported with the scan
-        record["note"] = note
-    return record
+    warning = "; ".join(w for w in (validator.summary(), note) if w)
+    return {"scan": task.scan, "status": "ok", "frames": writer.num_frames, "invalid_poses": invalid,
+            "seconds": time.perf_counter() - start, "file": str(task.shard_path), "warning": warning}

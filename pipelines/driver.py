@@ -91,8 +91,7 @@ def run_shard_jobs(fn: Callable[[Any], dict], tasks: Sequence[Any], out_dir: str
             if echo:
                 echo(f"error {scan}: {record.get('error')}")
         elif say:
-            note = f"; {record['note']}" if record.get("note") else ""
-            say(f"{record['status']} {scan}: {record.get('frames', 0)} frames in {record['seconds']:.1f} s{note}")
+            say(f"{record['status']} {scan}: {record.get('frames', 0)} frames in {record['seconds']:.1f} s")
         if record.get("warning") and echo:  # flagged frames are shown like errors, also with --quiet
             echo(f"warning {scan}: {record['warning']}")
 

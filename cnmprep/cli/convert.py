@@ -78,7 +78,8 @@ def settings_conflicts(tasks, out_dir: Path, settings: dict) -> dict[str, str]:
 @pipeline_options
 @quiet
 def command(sources, output, dataset, size, every, split_file, color_encoding, jpeg_quality, intrinsics,
-            depth_resize, allow_missing, max_translation, small_color, overwrite, workers, scheduler, quiet) -> None:
+            depth_resize, allow_missing, max_translation, small_color, overwrite, workers, scheduler,
+            quiet) -> None:
     """Convert raw scans into HDF5 shards OUTPUT/<scan>.h5 and OUTPUT/manifest.json.
 
     Each SOURCE is a dataset root (every scan under it, restricted by --split), one scan or sequence

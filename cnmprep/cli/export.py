@@ -65,6 +65,9 @@ def command(shards, output, fmt, subfolder, windows_file, tuples_name, precache,
     if tuples_name is not None and windows_file is None:
         raise click.UsageError("--tuples-name needs --windows")
     from cnmprep.cli.convert import default_workers
+    from cnmprep.locking import OutputLock
+
+    click.get_current_context().with_resource(OutputLock(out_dir, "cnmprep export"))  # released on exit
 
     records = run_scan_tasks(export_job_overwrite if overwrite else export_job, tasks,
                              workers=default_workers() if workers is None else workers, scheduler=scheduler,

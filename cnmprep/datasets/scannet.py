@@ -375,8 +375,8 @@ class ScanNetReader(ScanReader):
             flags: list[str] = []
             raw_pose = self.load_or_flag(read_matrix_txt, pose_path, frame_id, "pose file", flags)
             pose = invalid_pose() if raw_pose is None else pose_or_invalid(raw_pose, pose_path)
-            color, jpeg, png = self.load_or_flag(read_color_source, color_path, frame_id, "colour image",
-                                                 flags) or (None, None, None)
+            loaded = self.load_or_flag(read_color_source, color_path, frame_id, "colour image", flags)
+            color, jpeg, png = (None, None, None) if loaded is None else loaded
             raw_depth = self.load_or_flag(read_u16_png, depth_path, frame_id, "depth image", flags)
             color, depth = fill_missing(color, None if raw_depth is None else depth_from_mm(raw_depth), guard)
             guard.check(color, depth, color_path, depth_path)

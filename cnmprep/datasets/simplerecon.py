@@ -28,33 +28,34 @@ from cnmprep.datasets.base import Frame, ScanReader
 from cnmprep.datasets.imageio import (
     FrameSizeGuard,
     depth_from_mm,
+    fill_missing,
     pose_or_invalid,
     read_color_source,
     read_matrix_txt,
     read_u16_png,
 )
 from cnmprep.errors import DatasetError, InputError
-from cnmprep.geometry.camera import intrinsics_matrix, scale_intrinsics
+from cnmprep.geometry.camera import intrinsics_matrix, invalid_pose, scale_intrinsics
+from cnmprep.names import scan_name_problem
 
 SUBFOLDERS = ("scans", "scans_test")
 SENSOR_DIR = "sensor_data"
 VALID_FRAMES = "valid_frames.txt"
 TUPLES_DIR = "tuples"
 _FRAME_RE = re.compile(r"frame-(\d{6,})\.color\.jpg")
-_NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
 _SIZE_KEYS = ("colorWidth", "colorHeight", "depthWidth", "depthHeight")
 _CAMERA_KEYS = ("fx", "fy", "mx", "my")
 
 
 def check_name(name: str, what: str, source: str | Path | None = None) -> str:
-    """``name`` if it is a plain file-name token (letters, digits, ``_ . -``, not starting with ``.``), else
-    DatasetError (with ``source``) or InputError: names from files are data, never paths."""
-    if not isinstance(name, str) or not _NAME_RE.fullmatch(name) or len(name) > 200:
-        message = f"{what} {name!r} is not a plain name (letters, digits, '_', '.', '-'; not starting with '.')"
-        if source is not None:
-            raise DatasetError(source, message)
-        raise InputError(message)
-    return name
+    """``name`` if it passes the scan-name rule of :func:`cnmprep.names.scan_name_problem`, else DatasetError
+    (with ``source``) or InputError naming ``what``: names from files are data, never paths."""
+    problem = scan_name_problem(name)
+    if problem is None:
+        return name
+    if source is not None:
+        raise DatasetError(source, f"{what}: {problem}")
+    raise InputError(f"{what}: {problem}")
 
 
 def frame_stem(frame_id: int) -> str:
@@ -228,11 +229,13 @@ class SimpleReconReader(ScanReader):
             stem = sensor / frame_stem(frame_id)
             color_path, depth_path, pose_path = (Path(f"{stem}.color.jpg"), Path(f"{stem}.depth.png"),
                                                  Path(f"{stem}.pose.txt"))
-            if not pose_path.is_file():
-                raise DatasetError(pose_path, f"pose file is missing for frame {frame_id}")
-            pose = pose_or_invalid(read_matrix_txt(pose_path), pose_path)
-            color, jpeg, png = read_color_source(color_path)
-            depth = depth_from_mm(read_u16_png(depth_path))
+            flags: list[str] = []
+            raw_pose = self.load_or_flag(read_matrix_txt, pose_path, frame_id, "pose file", flags)
+            pose = invalid_pose() if raw_pose is None else pose_or_invalid(raw_pose, pose_path)
+            loaded = self.load_or_flag(read_color_source, color_path, frame_id, "colour image", flags)
+            color, jpeg, png = (None, None, None) if loaded is None else loaded
+            raw_depth = self.load_or_flag(read_u16_png, depth_path, frame_id, "depth image", flags)
+            color, depth = fill_missing(color, None if raw_depth is None else depth_from_mm(raw_depth), guard)
             guard.check(color, depth, color_path, depth_path)
             if (color.shape[1], color.shape[0]) != color_size:
                 raise DatasetError(color_path, f"colour image is {color.shape[1]}x{color.shape[0]}, {meta_path.name} "
@@ -241,4 +244,4 @@ class SimpleReconReader(ScanReader):
                 raise DatasetError(depth_path, f"depth image is {depth.shape[1]}x{depth.shape[0]}, {meta_path.name} "
                                                f"says {depth_size[0]}x{depth_size[1]}")
             yield Frame(frame_id=frame_id, color=color, depth=depth, K_color=K_color.copy(), K_depth=K_depth.copy(),
-                        cam_to_world=pose, source=str(color_path), color_jpeg=jpeg, color_png=png)
+                        cam_to_world=pose, source=str(color_path), color_jpeg=jpeg, color_png=png, flags=flags)
