@@ -24,7 +24,8 @@ FOLDER_LOCK_NAME = ".cnmprep.lock"
 TORN_LOCK_SECONDS = 30.0
 
 
-def _process_alive(pid: int) -> bool:
+def process_alive(pid: int) -> bool:
+    """True if a process with this id runs on this host (also when it belongs to another user)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -76,7 +77,7 @@ class OutputLock:
                 return False  # released meanwhile; the next attempt takes it
             return age > TORN_LOCK_SECONDS
         pid = holder.get("pid")
-        return holder.get("host") == socket.gethostname() and isinstance(pid, int) and not _process_alive(pid)
+        return holder.get("host") == socket.gethostname() and isinstance(pid, int) and not process_alive(pid)
 
     def acquire(self) -> OutputLock:
         """Take the lock; LockError if another live writer holds it after ``wait`` seconds."""

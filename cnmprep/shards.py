@@ -53,6 +53,7 @@ from cnmprep import __version__
 from cnmprep.errors import InputError, ShardError, check_array
 from cnmprep.geometry.octahedral import decode_normals, encode_normals
 from cnmprep.limits import MAX_IMAGE_SIDE
+from cnmprep.locking import process_alive
 from cnmprep.names import check_scan_name, path_under, scan_name_problem
 
 FORMAT_NAME = "cnmprep-shard"
@@ -108,16 +109,6 @@ def temporary_path(final: Path) -> Path:
     return final.with_name(f".{final.name}.{socket.gethostname()}.{os.getpid()}.tmp")
 
 
-def _process_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # exists, owned by someone else
-        return True
-    return True
-
-
 def stale_temporaries(final: str | Path) -> list[Path]:
     """Temporary files of ``final`` left by writers on this host that are no longer running (killed runs)."""
     final = Path(final)
@@ -127,7 +118,7 @@ def stale_temporaries(final: str | Path) -> list[Path]:
         parts = tmp.name[len(final.name) + 2:-len(".tmp")].rsplit(".", 1)
         if len(parts) == 2 and parts[0] == host and parts[1].isdigit():
             pid = int(parts[1])
-            if pid != os.getpid() and not _process_alive(pid):
+            if pid != os.getpid() and not process_alive(pid):
                 stale.append(tmp)
     return sorted(stale)
 

@@ -299,6 +299,19 @@ def select_keyframes(cam_to_world: np.ndarray, pose_valid: np.ndarray, threshold
     return np.asarray(keyframes, dtype=np.int64)
 
 
+def _motion_filter(motion: np.ndarray, config: WindowConfig, counters: dict[str, int]) -> np.ndarray:
+    """(N,) bool: windows whose (N, S) source ``motion`` is within [min_motion, max_motion]; counts the
+    dropped ones in ``counters`` (``too_little_motion``, ``too_much_motion``) and the ``kept``."""
+    enough = np.all(motion >= config.min_motion, axis=1)
+    counters["too_little_motion"] = int(np.count_nonzero(~enough))
+    not_too_much = np.ones(len(motion), dtype=bool) if config.max_motion is None else np.all(
+        motion <= config.max_motion, axis=1)
+    counters["too_much_motion"] = int(np.count_nonzero(enough & ~not_too_much))
+    keep = enough & not_too_much
+    counters["kept"] = int(np.count_nonzero(keep))
+    return keep
+
+
 def _pose_windows(table: FrameTable, config: WindowConfig, split: Split) -> ScanWindows:
     """:func:`windows_for_table` for ``config.select == "pose"``."""
     if split.frames is not None or split.units == "position":
@@ -322,13 +335,7 @@ def _pose_windows(table: FrameTable, config: WindowConfig, split: Split) -> Scan
     order = np.argsort(motion, axis=1, kind="stable")  # sources by distance to the reference
     motion = np.take_along_axis(motion, order, axis=1)
     src_pos = np.take_along_axis(src_pos, order, axis=1)
-    enough = np.all(motion >= config.min_motion, axis=1)
-    counters["too_little_motion"] = int(np.count_nonzero(~enough))
-    not_too_much = np.ones(len(ref_pos), dtype=bool) if config.max_motion is None else np.all(
-        motion <= config.max_motion, axis=1)
-    counters["too_much_motion"] = int(np.count_nonzero(enough & ~not_too_much))
-    keep = enough & not_too_much
-    counters["kept"] = int(np.count_nonzero(keep))
+    keep = _motion_filter(motion, config, counters)
     ids = table.frame_ids
     return ScanWindows(scan=table.scan, shard=table.shard, refs=ids[ref_pos[keep]], sources=ids[src_pos[keep]],
                        motion=motion[keep], ref_valid_depth=table.valid_depth[ref_pos[keep]], counters=counters)
@@ -389,13 +396,7 @@ def windows_for_table(table: FrameTable, config: WindowConfig, split: Split | No
 
     ref_pos, src_pos, ref_ids = ref_pos[keep], src_pos[keep], ref_ids[keep]
     motion = pose_distances(table.cam_to_world, ref_pos, src_pos).reshape(len(ref_pos), num_sources)
-    enough = np.all(motion >= config.min_motion, axis=1)
-    counters["too_little_motion"] = int(np.count_nonzero(~enough))
-    not_too_much = np.ones(len(ref_pos), dtype=bool) if config.max_motion is None else np.all(
-        motion <= config.max_motion, axis=1)
-    counters["too_much_motion"] = int(np.count_nonzero(enough & ~not_too_much))
-    keep = enough & not_too_much
-    counters["kept"] = int(np.count_nonzero(keep))
+    keep = _motion_filter(motion, config, counters)
     return ScanWindows(scan=table.scan, shard=table.shard, refs=ref_ids[keep], sources=ids[src_pos[keep]],
                        motion=motion[keep], ref_valid_depth=table.valid_depth[ref_pos[keep]], counters=counters)
 

@@ -21,12 +21,15 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import ClassVar, TypeVar
+from typing import TYPE_CHECKING, ClassVar, TypeVar
 
 import numpy as np
 
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import invalid_pose, pose_is_valid
+
+if TYPE_CHECKING:
+    from cnmprep.datasets.imageio import FrameSizeGuard
 
 T = TypeVar("T")
 
@@ -70,6 +73,20 @@ class Frame:
     @property
     def pose_valid(self) -> bool:
         return bool(np.all(np.isfinite(self.cam_to_world)))
+
+
+@dataclass
+class LoadedFrameFiles:
+    """What :meth:`ScanReader.load_frame_files` read: ``color`` (H, W, 3) uint8 RGB, ``depth`` (H, W) float32
+    metres (0 = invalid), ``cam_to_world`` (4, 4) float64 (all NaN = invalid), the colour's source bytes
+    (``color_jpeg`` / ``color_png``, else None) and the frame's ``flags``."""
+
+    color: np.ndarray
+    depth: np.ndarray
+    cam_to_world: np.ndarray
+    color_jpeg: bytes | None
+    color_png: bytes | None
+    flags: list[str]
 
 
 class ScanReader(ABC):
@@ -126,6 +143,36 @@ class ScanReader(ABC):
             flags.append(f"{what} missing: {path.name}")
             return None
         return load(path)
+
+    def load_frame_files(self, frame_id: int, color_path: Path, depth_path: Path, pose_path: Path,
+                         guard: FrameSizeGuard, invalid_depth: tuple[int, ...] = (0,)) -> LoadedFrameFiles:
+        """The three files of one frame in the per-frame-file layouts (ScanNet export, 7-Scenes, SimpleRecon).
+
+        Colour is any JPEG/PNG (its source bytes kept, see :class:`Frame`), depth a uint16 PNG of millimetres
+        (``invalid_depth`` values map to 0), the pose a 4x4 camera-to-world text matrix (non-finite = invalid).
+        A missing file is a DatasetError naming it, or with ``allow_missing`` a flag and a stand-in (black
+        colour, no depth, invalid pose; :meth:`load_or_flag`). Sizes are checked against the scan's first frame.
+        """
+        from cnmprep.datasets.imageio import (  # the image codecs import nothing of this module
+            depth_from_mm,
+            fill_missing,
+            pose_or_invalid,
+            read_color_source,
+            read_matrix_txt,
+            read_u16_png,
+        )
+
+        flags: list[str] = []
+        raw_pose = self.load_or_flag(read_matrix_txt, pose_path, frame_id, "pose file", flags)
+        pose = invalid_pose() if raw_pose is None else pose_or_invalid(raw_pose, pose_path)
+        loaded = self.load_or_flag(read_color_source, color_path, frame_id, "colour image", flags)
+        color, jpeg, png = (None, None, None) if loaded is None else loaded
+        raw_depth = self.load_or_flag(read_u16_png, depth_path, frame_id, "depth image", flags)
+        depth = None if raw_depth is None else depth_from_mm(raw_depth, invalid_depth)
+        color, depth = fill_missing(color, depth, guard)
+        guard.check(color, depth, color_path, depth_path)
+        return LoadedFrameFiles(color=color, depth=depth, cam_to_world=pose, color_jpeg=jpeg, color_png=png,
+                                flags=flags)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({str(self.path)!r})"

@@ -33,17 +33,13 @@ from cnmprep.datasets.imageio import (
     FrameSizeGuard,
     check_image_dimensions,
     decode_color_bytes,
-    depth_from_mm,
-    fill_missing,
     is_jpeg,
     is_png,
     pose_or_invalid,
-    read_color_source,
     read_matrix_txt,
-    read_u16_png,
 )
 from cnmprep.errors import DatasetError, InputError, check_array
-from cnmprep.geometry.camera import invalid_pose, pose_is_valid
+from cnmprep.geometry.camera import pose_is_valid
 
 SENS_VERSION = 4
 COLOR_COMPRESSION = {-1: "unknown", 0: "raw", 1: "png", 2: "jpeg"}
@@ -372,14 +368,7 @@ class ScanNetReader(ScanReader):
             color_path = found.get("color", self.path / "color" / f"{frame_id}.jpg")
             depth_path = found.get("depth", self.path / "depth" / f"{frame_id}.png")
             pose_path = found.get("pose", self.path / "pose" / f"{frame_id}.txt")
-            flags: list[str] = []
-            raw_pose = self.load_or_flag(read_matrix_txt, pose_path, frame_id, "pose file", flags)
-            pose = invalid_pose() if raw_pose is None else pose_or_invalid(raw_pose, pose_path)
-            loaded = self.load_or_flag(read_color_source, color_path, frame_id, "colour image", flags)
-            color, jpeg, png = (None, None, None) if loaded is None else loaded
-            raw_depth = self.load_or_flag(read_u16_png, depth_path, frame_id, "depth image", flags)
-            color, depth = fill_missing(color, None if raw_depth is None else depth_from_mm(raw_depth), guard)
-            guard.check(color, depth, color_path, depth_path)
-            yield Frame(frame_id=frame_id, color=color, depth=depth, K_color=K_color.copy(), K_depth=K_depth.copy(),
-                        cam_to_world=pose, source=str(color_path), color_to_depth=color_to_depth,
-                        color_jpeg=jpeg, color_png=png, flags=flags)
+            f = self.load_frame_files(frame_id, color_path, depth_path, pose_path, guard)
+            yield Frame(frame_id=frame_id, color=f.color, depth=f.depth, K_color=K_color.copy(),
+                        K_depth=K_depth.copy(), cam_to_world=f.cam_to_world, source=str(color_path),
+                        color_to_depth=color_to_depth, color_jpeg=f.color_jpeg, color_png=f.color_png, flags=f.flags)

@@ -16,15 +16,9 @@ from pathlib import Path
 from cnmprep.datasets.base import Frame, ScanReader, collect_frame_files
 from cnmprep.datasets.imageio import (
     FrameSizeGuard,
-    depth_from_mm,
-    fill_missing,
-    pose_or_invalid,
-    read_color_source,
-    read_matrix_txt,
-    read_u16_png,
 )
 from cnmprep.errors import DatasetError, InputError
-from cnmprep.geometry.camera import intrinsics_matrix, invalid_pose, scale_intrinsics
+from cnmprep.geometry.camera import intrinsics_matrix, scale_intrinsics
 
 DEFAULT_K = intrinsics_matrix(585.0, 585.0, 320.0, 240.0)
 DEFAULT_SIZE = (640, 480)
@@ -130,16 +124,10 @@ class SevenScenesReader(ScanReader):
             color_path = found.get("color", Path(f"{stem}.color.png"))
             depth_path = found.get("depth", Path(f"{stem}.depth.png"))
             pose_path = found.get("pose", Path(f"{stem}.pose.txt"))
-            flags: list[str] = []
-            raw_pose = self.load_or_flag(read_matrix_txt, pose_path, frame_id, "pose file", flags)
-            pose = pose_or_invalid(raw_pose, pose_path) if raw_pose is not None else invalid_pose()
-            loaded = self.load_or_flag(read_color_source, color_path, frame_id, "colour image", flags)
-            color, jpeg, png = (None, None, None) if loaded is None else loaded
-            raw_depth = self.load_or_flag(read_u16_png, depth_path, frame_id, "depth image", flags)
-            depth = None if raw_depth is None else depth_from_mm(raw_depth, INVALID_DEPTH)
-            color, depth = fill_missing(color, depth, guard)
-            guard.check(color, depth, color_path, depth_path)
+            f = self.load_frame_files(frame_id, color_path, depth_path, pose_path, guard, INVALID_DEPTH)
+            color, depth = f.color, f.depth
             if K is None:
                 K = scale_intrinsics(DEFAULT_K, DEFAULT_SIZE, (depth.shape[1], depth.shape[0]))
             yield Frame(frame_id=frame_id, color=color, depth=depth, K_color=K.copy(), K_depth=K.copy(),
-                        cam_to_world=pose, source=str(color_path), color_jpeg=jpeg, color_png=png, flags=flags)
+                        cam_to_world=f.cam_to_world, source=str(color_path), color_jpeg=f.color_jpeg,
+                        color_png=f.color_png, flags=f.flags)

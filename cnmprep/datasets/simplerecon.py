@@ -27,15 +27,9 @@ import numpy as np
 from cnmprep.datasets.base import Frame, ScanReader
 from cnmprep.datasets.imageio import (
     FrameSizeGuard,
-    depth_from_mm,
-    fill_missing,
-    pose_or_invalid,
-    read_color_source,
-    read_matrix_txt,
-    read_u16_png,
 )
 from cnmprep.errors import DatasetError, InputError
-from cnmprep.geometry.camera import intrinsics_matrix, invalid_pose, scale_intrinsics
+from cnmprep.geometry.camera import intrinsics_matrix, scale_intrinsics
 from cnmprep.names import scan_name_problem
 
 SUBFOLDERS = ("scans", "scans_test")
@@ -229,14 +223,8 @@ class SimpleReconReader(ScanReader):
             stem = sensor / frame_stem(frame_id)
             color_path, depth_path, pose_path = (Path(f"{stem}.color.jpg"), Path(f"{stem}.depth.png"),
                                                  Path(f"{stem}.pose.txt"))
-            flags: list[str] = []
-            raw_pose = self.load_or_flag(read_matrix_txt, pose_path, frame_id, "pose file", flags)
-            pose = invalid_pose() if raw_pose is None else pose_or_invalid(raw_pose, pose_path)
-            loaded = self.load_or_flag(read_color_source, color_path, frame_id, "colour image", flags)
-            color, jpeg, png = (None, None, None) if loaded is None else loaded
-            raw_depth = self.load_or_flag(read_u16_png, depth_path, frame_id, "depth image", flags)
-            color, depth = fill_missing(color, None if raw_depth is None else depth_from_mm(raw_depth), guard)
-            guard.check(color, depth, color_path, depth_path)
+            f = self.load_frame_files(frame_id, color_path, depth_path, pose_path, guard)
+            color, depth = f.color, f.depth
             if (color.shape[1], color.shape[0]) != color_size:
                 raise DatasetError(color_path, f"colour image is {color.shape[1]}x{color.shape[0]}, {meta_path.name} "
                                                f"says {color_size[0]}x{color_size[1]}")
@@ -244,4 +232,5 @@ class SimpleReconReader(ScanReader):
                 raise DatasetError(depth_path, f"depth image is {depth.shape[1]}x{depth.shape[0]}, {meta_path.name} "
                                                f"says {depth_size[0]}x{depth_size[1]}")
             yield Frame(frame_id=frame_id, color=color, depth=depth, K_color=K_color.copy(), K_depth=K_depth.copy(),
-                        cam_to_world=pose, source=str(color_path), color_jpeg=jpeg, color_png=png, flags=flags)
+                        cam_to_world=f.cam_to_world, source=str(color_path), color_jpeg=f.color_jpeg,
+                        color_png=f.color_png, flags=f.flags)
