@@ -199,18 +199,28 @@ def sun3d_depth_encode(mm: np.ndarray) -> np.ndarray:
     return (mm << np.uint16(3)) | (mm >> np.uint16(13))
 
 
+def read_text_file(path: str | Path, what: str) -> str:
+    """The text of a small metadata file (a pose, list, split or metadata file of a dataset layout).
+
+    Raises DatasetError naming ``path``: ``"<what> is missing"``, or ``"cannot read <what>: <cause>"`` for an
+    unreadable or non-UTF-8 file.
+    """
+    path = Path(path)
+    try:
+        return path.read_text()
+    except FileNotFoundError:
+        raise DatasetError(path, f"{what} is missing") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DatasetError(path, f"cannot read {what}: {exc}") from None
+
+
 def read_matrix_txt(path: str | Path, rows: int | None = None, cols: int | None = None) -> np.ndarray:
     """(rows, cols) float64 matrix of a whitespace-separated text file (tabs, CRLF and ``-inf``/``nan`` accepted).
 
     ``rows``/``cols`` None accept any count; a shape mismatch or a non-number raises DatasetError.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise DatasetError(path, "file is missing") from None
-    except UnicodeDecodeError:
-        raise DatasetError(path, "is not a text file") from None
+    text = read_text_file(path, "file")
     lines = [line.split() for line in text.splitlines() if line.strip()]
     try:
         values = [[float(x) for x in line] for line in lines]

@@ -14,9 +14,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from cnmprep.datasets.base import Frame, ScanReader, collect_frame_files
-from cnmprep.datasets.imageio import (
-    FrameSizeGuard,
-)
+from cnmprep.datasets.imageio import FrameSizeGuard, read_text_file
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import intrinsics_matrix, scale_intrinsics
 
@@ -57,10 +55,7 @@ def sevenscenes_split(scene_dir: str | Path) -> dict[str, list[str]]:
     out: dict[str, list[str]] = {}
     for key, filename in (("train", "TrainSplit.txt"), ("test", "TestSplit.txt")):
         path = scene_dir / filename
-        try:
-            text = path.read_text()
-        except FileNotFoundError:
-            raise DatasetError(path, "7-Scenes split file is missing") from None
+        text = read_text_file(path, "7-Scenes split file")
         names = []
         for number, line in enumerate(text.splitlines(), start=1):
             entry = line.strip()

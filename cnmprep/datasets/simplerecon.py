@@ -25,9 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from cnmprep.datasets.base import Frame, ScanReader
-from cnmprep.datasets.imageio import (
-    FrameSizeGuard,
-)
+from cnmprep.datasets.imageio import FrameSizeGuard, read_text_file
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import intrinsics_matrix, scale_intrinsics
 from cnmprep.names import scan_name_problem
@@ -63,12 +61,7 @@ def read_metadata(path: str | Path) -> dict[str, str]:
     DatasetError naming the file for a missing file or a line without `` = ``.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise DatasetError(path, "scan metadata file is missing") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(path, f"cannot read scan metadata: {exc}") from None
+    text = read_text_file(path, "scan metadata file")
     out = {}
     for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
@@ -119,10 +112,7 @@ def metadata_cameras(meta: dict[str, str], path: Path) -> tuple[np.ndarray, tupl
 def read_valid_frames(path: str | Path) -> list[tuple[str, int, int]]:
     """``(scan, frame id, dist_to_last_valid)`` of every line of a ``valid_frames.txt``."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise DatasetError(path, "valid frames file is missing") from None
+    text = read_text_file(path, "valid frames file")
     out = []
     for number, line in enumerate(text.splitlines(), start=1):
         words = line.split()
@@ -141,10 +131,7 @@ def read_tuples(path: str | Path) -> list[tuple[str, list[int]]]:
     that is not a plain name raises DatasetError naming the file and line.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise DatasetError(path, "tuple file is missing") from None
+    text = read_text_file(path, "tuple file")
     out = []
     for number, line in enumerate(text.splitlines(), start=1):
         words = line.split(" ")

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from cnmprep.datasets.base import Frame, ScanReader
-from cnmprep.datasets.imageio import FrameSizeGuard, fill_missing, read_color_source, read_u16_png
+from cnmprep.datasets.imageio import FrameSizeGuard, fill_missing, read_color_source, read_text_file, read_u16_png
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import intrinsics_matrix, invalid_pose, quaternion_to_rotation, scale_intrinsics
 
@@ -57,12 +57,7 @@ def sensor_of(name: str) -> str | None:
 def read_stamped_list(path: Path) -> list[tuple[float, str]]:
     """``(timestamp, file name)`` of a TUM ``rgb.txt``/``depth.txt``, in file order (comments and blank lines
     skipped). DatasetError naming the file and line for a malformed line or a non-finite timestamp."""
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise DatasetError(path, "TUM list file is missing") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(path, f"cannot read TUM list file: {exc}") from None
+    text = read_text_file(path, "TUM list file")
     out = []
     for number, line in enumerate(text.splitlines(), start=1):
         words = line.split("#", 1)[0].split()
@@ -87,12 +82,7 @@ def read_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(N,) float64 timestamps and (N, 7) float64 ``tx ty tz qx qy qz qw`` of a TUM ``groundtruth.txt``, sorted
     by time. Non-finite values are kept (the frames that take them get an invalid pose); a line without
     eight numbers raises DatasetError naming the file and line."""
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise DatasetError(path, "pose file is missing (TUM groundtruth.txt)") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(path, f"cannot read TUM groundtruth file: {exc}") from None
+    text = read_text_file(path, "pose file")
     rows = []
     for number, line in enumerate(text.splitlines(), start=1):
         words = line.split("#", 1)[0].split()
