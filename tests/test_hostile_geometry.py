@@ -118,23 +118,29 @@ def test_duplicate_frame_ids_are_an_error_naming_both_files(seven, tmp_path):
     assert_one_line_error(res, "duplicate frame ids")
 
 
-def test_duplicate_ids_from_any_reader_are_caught_by_the_validator():
-    class Twice(ScanReader):
+def _reader_of(frames: list[Frame], path: str) -> ScanReader:
+    """A reader of any layout that yields exactly ``frames`` (the validator sits behind every reader)."""
+
+    class Fixed(ScanReader):
         dataset = "fake"
         detect = classmethod(lambda cls, p: False)
         discover = classmethod(lambda cls, p: [])
-        name = "twice"
+        name = "fixed"
 
         def __len__(self):
-            return 2
+            return len(frames)
 
         def frames(self, every=1):
-            for _ in range(2):
-                yield Frame(frame_id=7, color=np.zeros((H, W, 3), np.uint8), depth=np.ones((H, W), np.float32),
-                            K_color=K, K_depth=K, cam_to_world=np.eye(4), source="/x/7")
+            yield from frames
 
+    return Fixed(path)
+
+
+def test_duplicate_ids_from_any_reader_are_caught_by_the_validator():
+    frame = Frame(frame_id=7, color=np.zeros((H, W, 3), np.uint8), depth=np.ones((H, W), np.float32),
+                  K_color=K, K_depth=K, cam_to_world=np.eye(4), source="/x/7")
     with pytest.raises(DatasetError, match="frame id 7 is also the id of /x/7"):
-        list(Twice("/x").checked_frames())
+        list(_reader_of([frame, frame], "/x").checked_frames())
 
 
 def test_colour_smaller_than_depth_is_refused_or_resampled_on_request():
@@ -143,19 +149,7 @@ def test_colour_smaller_than_depth_is_refused_or_resampled_on_request():
     with pytest.raises(DatasetError, match=r"colour 32x24 is smaller than depth 64x48 \(--small-color resample"):
         FrameValidator().check(small)
 
-    class One(ScanReader):
-        dataset = "fake"
-        detect = classmethod(lambda cls, p: False)
-        discover = classmethod(lambda cls, p: [])
-        name = "one"
-
-        def __len__(self):
-            return 1
-
-        def frames(self, every=1):
-            yield small
-
-    (frame,) = prepare_frames(One("/s"), ConvertConfig(small_color="resample"))
+    (frame,) = prepare_frames(_reader_of([small], "/s"), ConvertConfig(small_color="resample"))
     assert frame["color"].shape == (H, W, 3) and (frame["color"] == 200).mean() > 0.9  # not 75 % black
 
 
