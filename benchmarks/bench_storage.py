@@ -39,7 +39,7 @@ def _storage(path: Path) -> dict[str, int]:
 
 
 def _measure(label: str, source: Path, dataset: str, size: tuple[int, int] | None, tmp: Path,
-             max_frames: int, every: int) -> dict:
+             max_frames: int, every: int, normal_gt: list[np.ndarray] | None = None) -> dict:
     from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard, compute_frame_cnm
     from cnmprep.convert import ConvertConfig, ScanTask, convert_scan
     from cnmprep.shards import DEPTH_SCALE, open_shard, quantize_depth
@@ -58,8 +58,11 @@ def _measure(label: str, source: Path, dataset: str, size: tuple[int, int] | Non
         raise RuntimeError(f"build-cnm failed: {record}")
     cnm_path = work / "cnm" / f"{scan}.h5"
     n = record["frames"]
+    with open_shard(cnm_path) as out:
+        bits = out.normal_bits
     # the version-1 layout of the same fields, and the decoded error against float32 recomputation
     errors_normal, errors_cnm = [], []
+    gt_errors: dict[str, list[np.ndarray]] = {"float32": [], "stored": []}  # against the synthetic GT normals
     v1_path = work / "v1.h5"
     with open_shard(plain) as src, open_shard(cnm_path) as out, h5py.File(v1_path, "w") as v1:
         h, w = src.height, src.width
@@ -79,6 +82,11 @@ def _measure(label: str, source: Path, dataset: str, size: tuple[int, int] | Non
                 errors_normal.append(_angle_deg(got["normal"][valid], ref["normal"][valid]))
                 defined = np.linalg.norm(ref["cnm"], axis=-1) > 0
                 errors_cnm.append(_angle_deg(got["cnm"][defined], ref["cnm"][defined]))
+                if normal_gt is not None:
+                    gt = normal_gt[i]
+                    both = valid & (np.linalg.norm(gt, axis=-1) > 0)
+                    gt_errors["float32"].append(_angle_deg(ref["normal"][both], gt[both]))
+                    gt_errors["stored"].append(_angle_deg(got["normal"][both], gt[both]))
     plain_sizes, cnm_sizes, v1_sizes = _storage(plain), _storage(cnm_path), _storage(v1_path)
     v1_fields = sum(v1_sizes[k] for k in ("normal", "cnm", "plane"))
     v1_total = cnm_sizes["file"] - sum(cnm_sizes.get(k, 0) for k in ("normal", "plane", "plane_normals")) + v1_fields
@@ -86,7 +94,10 @@ def _measure(label: str, source: Path, dataset: str, size: tuple[int, int] | Non
     return {"label": label, "frames": n, "plain": plain_sizes["file"] / n, "cnm": cnm_sizes["file"] / n,
             "v1": v1_total / n, "per_dataset": {k: v / n for k, v in cnm_sizes.items() if k != "file"},
             "v1_per_dataset": {k: v1_sizes[k] / n for k in ("normal", "cnm", "plane")},
-            "err_normal": (float(e_n.max()), float(e_n.mean())), "err_cnm": (float(e_c.max()), float(e_c.mean()))}
+            "err_normal": (float(e_n.max()), float(e_n.mean())), "err_cnm": (float(e_c.max()), float(e_c.mean())),
+            "bits": bits,
+            "gt_error": {k: (float(np.mean(np.concatenate(v))), float(np.median(np.concatenate(v))))
+                         for k, v in gt_errors.items() if v}}
 
 
 def run(quick: bool = False) -> str:
@@ -106,7 +117,9 @@ def run(quick: bool = False) -> str:
         for name, path in scans:
             for size in (None, (256, 192)):
                 label = f"{name}, {'native 640x480' if size is None else '256x192'}"
-                results.append(_measure(label, path, "7scenes", size, tmp, 3 if quick else 10, 5 if quick else 1))
+                gt = [f.normal_gt for f in seq.frames] if path == synth_dir and size is None else None
+                results.append(_measure(label, path, "7scenes", size, tmp, 3 if quick else 10, 5 if quick else 1,
+                                        normal_gt=gt))
     kib = 1024.0
     lines = ["## CNM shard storage (bytes per frame, compressed, as stored)", "",
              "| scan | frames | plain shard | CNM shard, version 1 (float16 normal + cnm, int32 plane) | "
@@ -115,7 +128,7 @@ def run(quick: bool = False) -> str:
     for r in results:
         lines.append(f"| {r['label']} | {r['frames']} | {r['plain'] / kib:.0f} KiB | {r['v1'] / kib:.0f} KiB | "
                      f"{r['cnm'] / kib:.0f} KiB | {r['cnm'] / r['plain']:.2f}x | {r['v1'] / r['plain']:.2f}x |")
-    lines += ["", "| scan | depth | colour JPEG + metadata | normal now (octahedral 2x12 bit) "
+    lines += ["", f"| scan | depth | colour JPEG + metadata | normal now (octahedral 2x{results[0]['bits']} bit) "
               "| plane now (uint8) + tables | v1 normal | v1 cnm | v1 plane "
               "| decoded normal error max / mean (deg) | decoded CNM error max / mean |",
               "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- |"]
@@ -130,6 +143,12 @@ def run(quick: bool = False) -> str:
                      f"{r['err_cnm'][0]:.3f} / {r['err_cnm'][1]:.4f} |")
     lines += ["", "The CNM is not stored: it is derived on read from the plane ids and each plane's normal. "
               "Errors are against the float32 normals recomputed from the stored depth."]
+    for r in results:
+        if r["gt_error"]:
+            f32, st = r["gt_error"]["float32"], r["gt_error"]["stored"]
+            lines += ["", f"Quantisation against the normals' own error ({r['label']}, angle to the exact "
+                      f"synthetic normals, mean / median): float32 {f32[0]:.3f} / {f32[1]:.3f} deg, "
+                      f"stored {st[0]:.3f} / {st[1]:.3f} deg."]
     return "\n".join(lines)
 
 

@@ -59,7 +59,7 @@ from cnmprep.names import check_scan_name, path_under, scan_name_problem
 FORMAT_NAME = "cnmprep-shard"
 FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)
-NORMAL_BITS = 12  # octahedral bits per component of stored normals: max error 0.06 deg
+NORMAL_BITS = 10  # octahedral bits per component of stored normals: max error 0.25 deg (mean 0.09)
 MANIFEST_NAME = "manifest.json"
 DEPTH_SCALE = 0.001  # metres per stored unit: lossless for millimetre sensors (all supported datasets)
 CNM_FIELDS = ("normal", "plane", "cnm")
@@ -78,9 +78,10 @@ LOSSLESS_DEFAULT = "png"
 WRITER_ENCODINGS = (*COLOR_ENCODINGS, "auto")
 ENCODED_COLOR = ("jpeg", "png")  # stored as one vlen uint8 blob per frame
 PNG_COMPRESSION = 3  # zlib level of stored PNGs (lossless at every level; 3 trades size for speed)
-# octahedral codes: HDF5's lossless scale-offset filter packs each chunk's values into their minimum bits
-# before gzip (7 % smaller than shuffle + gzip on real 7-Scenes normals; both filters are built into HDF5)
-_NORMAL_COMPRESSION = {"compression": "gzip", "compression_opts": 1, "scaleoffset": 0}
+# octahedral codes: shuffle + gzip level 6, measured on real 7-Scenes normals at 10 bits (KiB per 640x480
+# frame): 203 at level 1, 176 at level 6 (+9 ms a frame to write), 170 at level 9; the scale-offset filter
+# that suited 12 bits packs 10-bit codes worse (244)
+_NORMAL_COMPRESSION = {"compression": "gzip", "compression_opts": 6, "shuffle": True}
 FREE_SPACE_MARGIN = 1 << 20
 """Bytes a shard writer keeps free on its disk beyond what the next frame could need (see
 :func:`ensure_free_space`)."""
@@ -246,8 +247,8 @@ class ShardWriter:
             ``color_lossless`` of :meth:`add_frame`).
         with_cnm: also store ``normal``, ``plane``, ``cnm``, ``plane_params`` (every frame must give them).
         cnm_config: JSON-serialisable CNM settings (stored as ``cnm_config``).
-        normal_bits: octahedral bits per component of the stored local normals (2-16; 12: at most
-            0.06 deg error, 16: at most 0.004 deg).
+        normal_bits: octahedral bits per component of the stored local normals (2-16; 10: at most
+            0.25 deg error, 12: 0.06 deg, 16: 0.004 deg).
     """
 
     def __init__(self, path: str | Path, *, scan: str, dataset: str, width: int, height: int,

@@ -25,7 +25,7 @@ def unit_vectors(seed: int, n: int = 100_000) -> np.ndarray:
     return (v / np.linalg.norm(v, axis=1, keepdims=True)).astype(np.float32)
 
 
-@pytest.mark.parametrize("bits, bound_deg", [(12, 0.06), (16, 0.004)])
+@pytest.mark.parametrize("bits, bound_deg", [(10, 0.25), (12, 0.06), (16, 0.004)])
 def test_round_trip_error_bound(bits, bound_deg):
     v = unit_vectors(bits)
     codes = encode_normals(v, bits)

@@ -130,10 +130,10 @@ def test_round_trip_cnm_fields(tmp_path):
         np.testing.assert_array_equal(shard.stats["planar_coverage"], [0.25, 0.5])
         np.testing.assert_array_equal(shard.stats["num_planes"], [1, 2])
         got = shard[1]
-        # local normals come back octahedral-quantised: within 0.06 deg (12 bits), zero stays zero
+        # local normals come back octahedral-quantised: within 0.25 deg (10 bits), zero stays zero
         assert got["normal"].dtype == np.float32 and got["normal"].shape == (H, W, 3)
         cos = np.sum(got["normal"][valid].astype(np.float64) * n[valid], axis=-1)
-        assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 0.06
+        assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 0.25
         assert not got["normal"][0, 0].any()
         # the CNM: the planes' normals exactly, the quantised local normals elsewhere
         np.testing.assert_array_equal(got["cnm"][plane == 1], np.tile([0, 0, -1], ((plane == 1).sum(), 1)))
@@ -147,7 +147,7 @@ def test_round_trip_cnm_fields(tmp_path):
         assert got["stats"] == {"planar_coverage": 0.5, "num_planes": 2.0}
     with h5py.File(path) as f:
         assert f["normal"].dtype == np.uint16 and f["normal"].shape == (2, H, W, 2)
-        assert f["normal"].attrs["encoding"] == "octahedral" and f["normal"].attrs["bits"] == 12
+        assert f["normal"].attrs["encoding"] == "octahedral" and f["normal"].attrs["bits"] == 10
         assert f["plane"].dtype == np.uint8 and "cnm" not in f
         np.testing.assert_array_equal(f["plane_normals"][1], [0, 0, -1, 0, -1, 0])
     assert verify_shard(path) == []
