@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m cnmprep.demo -o $(DEMO_OUT)
+	$(PY) -m tools.demo -o $(DEMO_OUT)
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -20,7 +20,7 @@ from cnmprep.convert import ScanTask, convert_scan
 from cnmprep.synth import SynthConfig, generate_sequence, write_layout
 from pipelines.cluster import make_local_cluster, run_on_dask, single_threaded_libraries
 from pipelines.driver import run_shard_jobs
-from pipelines.runner import _safe_call, run_scan_tasks
+from pipelines.runner import run_scan_tasks
 
 CONVERT_SCANS, CONVERT_FRAMES = 6, 40
 CNM_SCANS, CNM_FRAMES = 4, 6
@@ -176,11 +176,11 @@ def _run(quick: bool) -> str:
             start = time.perf_counter()
             run_scan_tasks(empty_job, empty, workers=1)
             in_process = (time.perf_counter() - start) / EMPTY_TASKS
-            run_on_dask(_safe_call, empty_job, empty[:10], scheduler=cluster.scheduler_address, echo=None)
+            run_on_dask(empty_job, empty[:10], scheduler=cluster.scheduler_address, echo=None)
             per_task = []
             for _ in range(repeats):
                 start = time.perf_counter()
-                run_on_dask(_safe_call, empty_job, empty, scheduler=cluster.scheduler_address, echo=None)
+                run_on_dask(empty_job, empty, scheduler=cluster.scheduler_address, echo=None)
                 per_task.append((time.perf_counter() - start) / EMPTY_TASKS)
         finally:
             client.close()
@@ -194,7 +194,7 @@ def _run(quick: bool) -> str:
             for frames in (SHORT_FRAMES, LONG_FRAMES):
                 (name, path), = _write_scans(seq, tmp / f"raw-mem{frames}", 1, frames, "pumpkin")
                 task = ScanTask(source=str(path), dataset="7scenes", scan=f"mem{frames}", out_dir=str(tmp / "mem"))
-                record, = run_on_dask(_safe_call, convert_with_peak_rss, [task],
+                record, = run_on_dask(convert_with_peak_rss, [task],
                                       scheduler=mem_cluster.scheduler_address, echo=None)
                 if record["status"] != "ok":
                     raise RuntimeError(record.get("error"))

@@ -27,6 +27,7 @@ from cnmprep.geometry.normals import NormalConfig, estimate_normals
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
 from cnmprep.geometry.planes import PlaneConfig, segment_planes
 from cnmprep.names import check_scan_name, path_under
+from cnmprep.progress import report_frames
 from cnmprep.shards import DEPTH_SCALE, ShardWriter, open_shard, quantize_depth, remove_stale_temporaries
 
 STAT_KEYS = ("planar_coverage", "num_planes", "plane_residual_m", "cnm_local_angle_deg", "normal_valid_fraction")
@@ -227,7 +228,6 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
         raise InputError(f"{task.source}: no frames to process (empty sequence)")
     height, width = first["depth"].shape
     remove_stale_temporaries(out_path)
-    from pipelines.runner import report_frames  # progress of the running pipeline; a no-op outside one
 
     writer = ShardWriter(out_path, scan=task.scan, dataset=header["dataset"], source=str(task.source), width=width,
                          height=height, config=header["config"], color_encoding=header["color_encoding"],

@@ -22,6 +22,7 @@ from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import scale_intrinsics
 from cnmprep.limits import MAX_SIZE_PIXELS, MAX_SIZE_SIDE
 from cnmprep.names import check_scan_name, path_under, scan_name_problem
+from cnmprep.progress import report_frames
 from cnmprep.resize import DEPTH_METHODS, resample_color_to_depth, resize_color, resize_depth
 from cnmprep.shards import ShardWriter, jpeg_size, png_size, remove_stale_temporaries
 
@@ -356,7 +357,6 @@ def convert_scan(task: ScanTask) -> dict[str, Any]:
     writer = ShardWriter(task.shard_path, scan=task.scan, dataset=task.dataset, source=task.source,
                          width=width, height=height, config=shard_config, color_encoding=config.color_encoding,
                          jpeg_quality=config.jpeg_quality)
-    from pipelines.runner import report_frames  # progress of the running pipeline; a no-op outside one
 
     with writer:
         for kwargs, _native_size in itertools.chain([first], frames):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import errno
+import os
 from pathlib import Path
 
 
@@ -53,3 +55,24 @@ def check_array(name: str, value, *, ndim: int | None = None, shape: tuple | Non
 
 class LockError(CnmprepError):
     """An output folder or file is being written by another process (see :mod:`cnmprep.locking`)."""
+
+
+_CAUSES = {errno.ENOSPC: "no space left on device", errno.EROFS: "read-only file system",
+           errno.EACCES: "permission denied", errno.EPERM: "operation not permitted",
+           errno.ENOENT: "no such file or folder", errno.EDQUOT: "disk quota exceeded",
+           errno.EISDIR: "is a folder", errno.ENOTDIR: "not a folder", errno.EIO: "input/output error"}
+
+
+def describe_os_error(exc: OSError) -> str:
+    """One line naming the path and the cause of an ``OSError`` (h5py's included)."""
+    standard = os.strerror(exc.errno) if isinstance(exc.errno, int) else None
+    # a message of our own (e.g. the free-space check's figures) is kept; the system's is put in words above
+    cause = exc.strerror if exc.strerror and exc.strerror != standard else _CAUSES.get(exc.errno) or exc.strerror
+    path = exc.filename
+    if path is not None and cause:
+        return f"{path}: {cause}"
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    for code, name in _CAUSES.items():  # h5py puts the errno in its message text
+        if f"errno = {code}," in text:
+            return f"{text} ({name})"
+    return text

@@ -32,6 +32,7 @@ from cnmprep.errors import DatasetError, InputError, ShardError, check_array
 from cnmprep.geometry.camera import pose_distance
 from cnmprep.limits import MAX_WINDOW_LINE_BYTES
 from cnmprep.names import scan_name_problem
+from cnmprep.progress import report_frames
 from cnmprep.shards import atomic_replace, file_sha256, open_shard, temporary_path
 from cnmprep.splits import Split, all_scans
 
@@ -233,7 +234,6 @@ class FrameTableTask:
 
 def frame_table_job(task: FrameTableTask) -> dict:
     """Job function for :func:`pipelines.runner.run_scan_tasks`: ``{"scan", "status", "frames", "table"}``."""
-    from pipelines.runner import report_frames  # progress hook of the pipeline; a no-op outside a run
 
     start = time.perf_counter()
     table = read_frame_table(task.source, progress=report_frames)
@@ -562,44 +562,6 @@ def windows_output_state(output: str | Path, settings: dict) -> str:
             or file_sha256(output) != data.get("sha256")):
         return "incomplete"
     return "done" if data.get("settings") == settings else "different"
-
-
-def make_windows(shard_dir: str | Path, output: str | Path, config: WindowConfig, split: Split | None = None, *,
-                 workers: int | None = 1, scheduler: str | None = None, overwrite: bool = False,
-                 echo: Callable[[str], None] | None = None) -> WindowsSummary | None:
-    """Read every shard of ``shard_dir`` the split includes (one task per shard, through the pipeline
-    runner), generate and filter windows and write ``output`` and its settings side file.
-
-    Returns the summary, or None when ``output`` is already complete with the same settings (and not
-    ``overwrite``). Raises :class:`InputError` when ``output`` holds a complete result of other settings and
-    ``overwrite`` is False, or when ``shard_dir`` holds no shard.
-    """
-    from cnmprep.shards import list_shards
-    from pipelines.runner import run_scan_tasks
-
-    split = split or all_scans()
-    output = Path(output)
-    settings = run_settings(config, split, shard_dir)
-    state = windows_output_state(output, settings)
-    if state == "done" and not overwrite:
-        if echo:
-            echo(f"skip {output}: complete with the same settings")
-        return None
-    if state == "different" and not overwrite:
-        raise InputError(f"{output}: already holds windows made with other settings (see "
-                         f"{settings_path(output).name}); pass --overwrite to replace them")
-    shards = list_shards([shard_dir])
-    if not shards:
-        raise InputError(f"{shard_dir}: expected a folder of shards (*.h5), found none")
-    tasks = [FrameTableTask(scan=p.stem, source=str(p)) for p in shards if split.includes(p.stem)]
-    records = run_scan_tasks(frame_table_job, tasks, workers=workers, scheduler=scheduler, desc="shards")
-    tables = [r["table"] for r in records if r["status"] == "ok"]
-    failed = {r["scan"]: r.get("error", "unknown error") for r in records if r["status"] != "ok"}
-    windows, summary = generate_windows(tables, config, split, shard_scans=failed)
-    summary.scans_not_in_split = len(shards) - len(tasks)
-    summary.failed = failed
-    write_windows(output, windows, summary, settings, split.name)
-    return summary
 
 
 WINDOW_KEYS = ("scan", "shard", "ref", "sources")  # the keys every reader of a windows file needs

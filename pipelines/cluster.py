@@ -23,8 +23,10 @@ from distributed import LocalCluster
 from distributed.diagnostics.plugin import WorkerPlugin
 
 from cnmprep.errors import InputError
+from cnmprep.progress import FRAMES_TOPIC
 from cnmprep.runtime import tune_allocator
-from pipelines.runner import FRAMES_TOPIC, _progress_bar
+from pipelines.progress import progress_bar
+from pipelines.tasks import safe_call
 
 DEFAULT_RETRIES = 2
 
@@ -77,15 +79,15 @@ def _task_name(task: Any, index: int) -> str:
     return str(getattr(task, "scan", None) or getattr(task, "name", None) or f"task-{index}")
 
 
-def run_on_dask(safe_call: Callable[[Callable[[Any], dict], Any], dict], fn: Callable[[Any], dict],
-                tasks: Sequence[Any], *, workers: int | None = None, scheduler: str | None = None,
+def run_on_dask(fn: Callable[[Any], dict], tasks: Sequence[Any], *, workers: int | None = None,
+                scheduler: str | None = None,
                 desc: str = "scans", on_result: Callable[[dict], None] | None = None,
                 retries: int = DEFAULT_RETRIES, echo: Callable[[str], None] | None = print,
                 connect_timeout: float = 30.0, total_frames: int | None = None, quiet: bool = False) -> list[dict]:
-    """Run ``safe_call(fn, task)`` for every task on dask and return the records in task order.
+    """Run ``fn(task)`` for every task on dask (through :func:`pipelines.tasks.safe_call`: an exception is a
+    ``failed`` record) and return the records in task order.
 
     Args:
-        safe_call: wrapper turning exceptions of ``fn`` into ``failed`` records (``pipelines.runner``).
         fn, tasks: picklable job function and task descriptions (tasks need a ``scan`` attribute).
         workers: processes of the LocalCluster started here (None = one per core); ignored with ``scheduler``.
         scheduler: address of an existing scheduler, e.g. ``tcp://host:8786``; nothing is started then.
@@ -97,8 +99,8 @@ def run_on_dask(safe_call: Callable[[Callable[[Any], dict], Any], dict], fn: Cal
         total_frames: frames all tasks will report (the frame bar's total, for its ETA); None = unknown.
         quiet: no progress bars.
 
-    Frame progress: the jobs' :func:`~pipelines.runner.report_frames` calls log events on
-    :data:`~pipelines.runner.FRAMES_TOPIC` in the workers; the driver subscribes to the topic and feeds
+    Frame progress: the jobs' :func:`~cnmprep.progress.report_frames` calls log events on
+    :data:`~cnmprep.progress.FRAMES_TOPIC` in the workers; the driver subscribes to the topic and feeds
     the frame bar (a finished task's remaining frames are added from its record).
     """
     from distributed import Client, as_completed
@@ -130,8 +132,8 @@ def run_on_dask(safe_call: Callable[[Callable[[Any], dict], Any], dict], fn: Cal
             # (for an existing cluster the link is printed as its scheduler reports it)
             echo(f"dask: {where}; " + (f"dashboard {client.dashboard_link}" if served
                                        else "dashboard not served (install bokeh to get one)"))
-        scans_bar = _progress_bar(len(tasks), desc, "scan", quiet=quiet)
-        frames_bar = _progress_bar(total_frames, "frames", "frame", position=1, quiet=quiet)
+        scans_bar = progress_bar(len(tasks), desc, "scan", quiet=quiet)
+        frames_bar = progress_bar(total_frames, "frames", "frame", position=1, quiet=quiet)
         reported: dict[str, int] = {}
         finished: set[str] = set()
 

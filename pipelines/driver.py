@@ -15,7 +15,8 @@ from typing import Any
 
 from cnmprep.names import path_under
 from cnmprep.shards import load_manifest, manifest_entry, shard_is_done, write_manifest
-from pipelines.runner import progress_echo, run_scan_tasks
+from pipelines.progress import progress_echo
+from pipelines.runner import run_scan_tasks
 
 
 @dataclass

@@ -35,10 +35,10 @@ def test_unknown_command_is_a_usage_error():
 
 def test_cli_reference_in_sync():
     """docs/cli.md is generated from the commands' help; regenerate with
-    `python -m cnmprep.cli.reference > docs/cli.md` after changing a command."""
+    `python -m tools.cli_reference > docs/cli.md` after changing a command."""
     from pathlib import Path
 
-    from cnmprep.cli.reference import reference
+    from tools.cli_reference import reference
 
     committed = (Path(__file__).resolve().parents[1] / "docs" / "cli.md").read_text()
-    assert committed == reference(), "docs/cli.md is out of date: python -m cnmprep.cli.reference > docs/cli.md"
+    assert committed == reference(), "docs/cli.md is out of date: python -m tools.cli_reference > docs/cli.md"

@@ -15,11 +15,13 @@ import pytest
 import pipelines.cluster
 import pipelines.runner
 from cnmprep.errors import InputError
+from cnmprep.progress import report_frames
 from cnmprep.shards import ShardWriter, load_manifest, open_shard, verify_shard
-from cnmprep.windows import WindowConfig, make_windows, read_windows
+from cnmprep.windows import WindowConfig, read_windows
 from pipelines.cluster import run_on_dask
 from pipelines.driver import run_shard_jobs
-from pipelines.runner import _safe_call, report_frames, run_scan_tasks
+from pipelines.runner import run_scan_tasks
+from pipelines.windows import make_windows
 
 TESTS_DIR = Path(__file__).resolve().parent
 H, W = 12, 16
@@ -105,8 +107,8 @@ class RecordingBar:
 @pytest.fixture
 def recording_bars(monkeypatch):
     RecordingBar.instances = []
-    monkeypatch.setattr(pipelines.runner, "_progress_bar", RecordingBar)
-    monkeypatch.setattr(pipelines.cluster, "_progress_bar", RecordingBar)
+    monkeypatch.setattr(pipelines.runner, "progress_bar", RecordingBar)
+    monkeypatch.setattr(pipelines.cluster, "progress_bar", RecordingBar)
     return RecordingBar.instances
 
 
@@ -160,7 +162,7 @@ def test_frame_totals_across_scans_through_a_local_cluster(tmp_path, worker_impo
 
 def test_unreachable_scheduler_is_a_clear_error():
     with pytest.raises(InputError, match="scheduler tcp://127.0.0.1:9: cannot connect"):
-        run_on_dask(_safe_call, write_synthetic_shard, [SynthShardTask("a", "/nonexistent")],
+        run_on_dask(write_synthetic_shard, [SynthShardTask("a", "/nonexistent")],
                     scheduler="tcp://127.0.0.1:9", connect_timeout=1.0, echo=None)
 
 

@@ -17,7 +17,6 @@ from test_pipeline import TESTS_DIR, SynthShardTask, write_synthetic_shard
 from cnmprep.shards import load_manifest, verify_shard
 from pipelines.cluster import run_on_dask
 from pipelines.driver import run_shard_jobs
-from pipelines.runner import _safe_call
 
 worker_import_path = test_pipeline.worker_import_path  # the fixture, shared with test_pipeline.py
 
@@ -52,7 +51,7 @@ def test_scan_that_keeps_killing_its_worker_is_failed_and_the_rest_complete(tmp_
     tasks = [SynthShardTask("a", str(tmp_path), frames=3), SynthShardTask("deadly", str(tmp_path), kill_always=True),
              SynthShardTask("b", str(tmp_path), frames=3)]
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}):  # give up after the first lost worker
-        records = run_on_dask(_safe_call, write_synthetic_shard, tasks, workers=2, retries=0, echo=None)
+        records = run_on_dask(write_synthetic_shard, tasks, workers=2, retries=0, echo=None)
     assert [r["scan"] for r in records] == ["a", "deadly", "b"]
     assert [r["status"] for r in records] == ["ok", "failed", "ok"]
     assert records[1]["error"].startswith("KilledWorker")
@@ -65,7 +64,6 @@ sys.path.insert(0, {tests!r})
 from test_pipeline import SynthShardTask, write_synthetic_shard
 from pipelines.cluster import run_on_dask
 from pipelines.driver import run_shard_jobs
-from pipelines.runner import _safe_call
 tasks = [SynthShardTask(f"scan{{i}}", {out!r}, frames=4, frame_delay={delay}) for i in range(6)]
 run_shard_jobs(write_synthetic_shard, tasks, {out!r}, workers=2)
 """

@@ -8,7 +8,6 @@ that file's path, exit status 1. Usage errors stay click's (exit 2).
 
 from __future__ import annotations
 
-import errno
 import os
 import sys
 import tempfile
@@ -18,31 +17,10 @@ from pathlib import Path
 
 import click
 
-from cnmprep.errors import CnmprepError
+from cnmprep.errors import CnmprepError, describe_os_error
 
 TRACEBACK_DIR_ENV = "CNMPREP_TRACEBACK_DIR"
 """Environment variable naming the folder of traceback files (default: the system's temporary folder)."""
-
-_CAUSES = {errno.ENOSPC: "no space left on device", errno.EROFS: "read-only file system",
-           errno.EACCES: "permission denied", errno.EPERM: "operation not permitted",
-           errno.ENOENT: "no such file or folder", errno.EDQUOT: "disk quota exceeded",
-           errno.EISDIR: "is a folder", errno.ENOTDIR: "not a folder", errno.EIO: "input/output error"}
-
-
-def describe_os_error(exc: OSError) -> str:
-    """One line naming the path and the cause of an ``OSError`` (h5py's included)."""
-    standard = os.strerror(exc.errno) if isinstance(exc.errno, int) else None
-    # a message of our own (e.g. the free-space check's figures) is kept; the system's is put in words above
-    cause = exc.strerror if exc.strerror and exc.strerror != standard else _CAUSES.get(exc.errno) or exc.strerror
-    path = exc.filename
-    if path is not None and cause:
-        return f"{path}: {cause}"
-    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-    for code, name in _CAUSES.items():  # h5py puts the errno in its message text
-        if f"errno = {code}," in text:
-            return f"{text} ({name})"
-    return text
-
 
 def write_traceback(exc: BaseException) -> Path | None:
     """Write the traceback of ``exc`` (and the command line) to a new file; its path, or None if that fails."""

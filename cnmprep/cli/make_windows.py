@@ -42,7 +42,8 @@ def command(shard_dir, output, interval, views, reference, split_spec, scan_name
             min_motion, max_motion, select, keyframe_distance, overwrite, workers, scheduler) -> None:
     """Write the frame windows of the shards in SHARD_DIR (one JSON object per line)."""
     from cnmprep.splits import load_split, restrict_split
-    from cnmprep.windows import WindowConfig, make_windows
+    from cnmprep.windows import WindowConfig
+    from pipelines.windows import make_windows
 
     try:
         split = load_split(split_spec)

@@ -13,7 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cnmprep.errors import DatasetError, InputError, check_array
+from cnmprep.errors import DatasetError, InputError, ShardError, check_array
 from cnmprep.geometry.camera import invalid_pose, pose_is_valid
 from cnmprep.limits import MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE
 from cnmprep.resize import resample_color_to_depth as resample_into_camera
@@ -35,14 +35,7 @@ def check_image_dimensions(width: int, height: int, source: str | Path, what: st
 
 def encoded_image_size(data: bytes | np.ndarray) -> tuple[int, int] | None:
     """(width, height) from a PNG's IHDR or a JPEG's frame header, without decoding; None if neither."""
-    head = bytes(data[:32])
-    if head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR" and len(head) >= 24:
-        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
-    if head[:2] == b"\xff\xd8":
-        from cnmprep.shards import jpeg_size  # the one JPEG header parser
-
-        return jpeg_size(data)
-    return None
+    return png_size(data) or jpeg_size(data)
 
 
 def _imdecode_checked(buf: np.ndarray, flags: int, source: str | Path, what: str) -> np.ndarray | None:
@@ -306,3 +299,77 @@ class FrameSizeGuard:
         if depth.shape != self.depth_shape:
             raise DatasetError(depth_source, f"depth image is {depth.shape[1]}x{depth.shape[0]}, but the scan's first "
                                f"frame is {self.depth_shape[1]}x{self.depth_shape[0]}")
+
+
+PNG_COMPRESSION = 3  # zlib level of stored PNGs (lossless at every level; 3 trades size for speed)
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = 95) -> bytes:
+    """JPEG bytes of an (H, W, 3) uint8 RGB image."""
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise InputError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def encode_png(rgb: np.ndarray, level: int = PNG_COMPRESSION) -> bytes:
+    """Lossless PNG bytes of an (H, W, 3) uint8 RGB image (zlib ``level`` 0-9)."""
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, level])
+    if not ok:
+        raise InputError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def decode_color(data: bytes | np.ndarray, source: str = "<bytes>") -> np.ndarray:
+    """(H, W, 3) uint8 RGB from stored JPEG or PNG bytes; raises :class:`ShardError` naming ``source`` if corrupt."""
+    buf = np.frombuffer(data, dtype=np.uint8)
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+    if img is None:
+        raise ShardError(source, "colour image does not decode as JPEG or PNG")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def decode_jpeg(data: bytes | np.ndarray, source: str = "<bytes>") -> np.ndarray:
+    """(H, W, 3) uint8 RGB from JPEG bytes; raises :class:`ShardError` naming ``source`` if corrupt."""
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ShardError(source, "colour image does not decode as JPEG")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+def jpeg_size(data: bytes | np.ndarray) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's frame header without decoding it; None if no header is found."""
+    buf = bytes(data) if not isinstance(data, bytes) else data
+    if buf[:2] != b"\xff\xd8":
+        return None
+    pos = 2
+    while pos + 4 <= len(buf):
+        if buf[pos] != 0xFF:
+            return None
+        marker = buf[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            pos += 2
+            continue
+        length = int.from_bytes(buf[pos + 2:pos + 4], "big")
+        if marker in _SOF_MARKERS:
+            if pos + 9 > len(buf):
+                return None
+            height = int.from_bytes(buf[pos + 5:pos + 7], "big")
+            width = int.from_bytes(buf[pos + 7:pos + 9], "big")
+            return width, height
+        pos += 2 + length
+    return None
+
+
+def png_size(data: bytes | np.ndarray) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR chunk without decoding it; None if ``data`` is not a PNG."""
+    buf = bytes(data[:24]) if not isinstance(data, bytes) else data[:24]
+    if len(buf) < 24 or buf[:8] != _PNG_SIGNATURE or buf[12:16] != b"IHDR":
+        return None
+    return int.from_bytes(buf[16:20], "big"), int.from_bytes(buf[20:24], "big")

@@ -28,12 +28,11 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from cnmprep.datasets.imageio import depth_to_mm, sun3d_depth_encode, write_color, write_u16_png
+from cnmprep.datasets.imageio import depth_to_mm, encode_jpeg, sun3d_depth_encode, write_color, write_u16_png
 from cnmprep.datasets.scannet import write_sens
 from cnmprep.errors import InputError
 from cnmprep.geometry.camera import intrinsics_matrix, rotation_to_quaternion, scale_intrinsics
 from cnmprep.names import scan_name_problem
-from cnmprep.shards import encode_jpeg
 from cnmprep.synth.sequence import FPS, SEVENSCENES_K, SynthSequence
 
 LAYOUTS = ("scannet-sens", "scannet", "7scenes", "sun3d", "tum")

@@ -3,7 +3,7 @@
 synth (two raw ScanNet ``.sens`` scans) -> convert -> build-cnm -> make-windows -> a short training ->
 evaluation on the held-out scan (with the constant-median baseline) -> QA report -> fused mesh.
 Each step runs the same command a user would type, so the demo is also a tour of the CLI:
-``python -m cnmprep.demo -o demo_out``. Re-running resumes (finished steps' outputs are kept).
+``python -m tools.demo -o demo_out``. Re-running resumes (finished steps' outputs are kept).
 """
 
 from __future__ import annotations
