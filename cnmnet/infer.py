@@ -1,17 +1,7 @@
 """Inference: refined depth and occlusion probability for every window of a windows file, in one HDF5 file.
 
-Output layout (format ``cnmnet-predictions``, version 1), N windows in file order, maps at the network size::
-
-    /                attrs: format, format_version, checkpoint, windows, width, height, preprocessing,
-                            refined (False when the checkpoint has no trained RefineNet), depth_units "m"
-    /depth           (N, H, W) float32  refined depth in metres (the DepthNet mean when not refined)
-    /occlusion       (N, H, W) float32  occlusion probability P in [0, 1] (high = occluded); NaN if not refined
-    /ref             (N,) int64         reference frame ids
-    /scan            (N,) str           scan names
-    /K               (N, 3, 3) float32  intrinsics of the network-size maps (pixel centres at integers)
-    /cam_to_world    (N, 4, 4) float64  reference camera-to-world poses
-
-The file is written under a temporary name and renamed when complete. With a checkpoint written by
+Output: a predictions file (layout and reader: :mod:`cnmprep.predictions`), N windows in file order, maps at
+the network size. The file is written under a temporary name and renamed when complete. With a checkpoint written by
 ``cnmnet import-official`` (no training config inside), the release's preprocessing is used: 256 x 192,
 RGB resized bilinearly, /255 and ImageNet mean/std, intrinsics scaled by sx, sy (GUIDE 1b).
 """
@@ -31,10 +21,9 @@ from cnmnet.data import WindowDataset, denormalize_image, make_loader
 from cnmnet.official import load_checkpoint
 from cnmprep.errors import InputError
 from cnmprep.names import check_scan_name, path_under
+from cnmprep.predictions import PREDICTIONS_FORMAT, PREDICTIONS_VERSION, predictions_complete
 from cnmprep.shards import atomic_replace, remove_stale_temporaries, temporary_path
 
-PREDICTIONS_FORMAT = "cnmnet-predictions"
-PREDICTIONS_VERSION = 1
 RELEASE_SIZE = (256, 192)
 
 
@@ -72,9 +61,10 @@ class Predictor:
             self.num_sources = config.data.num_sources
         else:
             default_size, self.preprocessing, self.num_sources = RELEASE_SIZE, "release", 2
-        self.size = tuple(size) if size is not None else default_size
-        if len(self.size) != 2 or any(s <= 0 or s % 32 for s in self.size):
-            raise InputError(f"size must be (width, height) multiples of 32, got {self.size}")
+        wanted = tuple(size) if size is not None else default_size
+        if len(wanted) != 2 or any(s <= 0 or s % 32 for s in wanted):
+            raise InputError(f"size must be (width, height) multiples of 32, got {wanted}")
+        self.size: tuple[int, int] = (int(wanted[0]), int(wanted[1]))
         components = self.checkpoint.get("components", [])
         self.refined = "refine_net" in components and self.checkpoint.get("stage", "joint") != "depthnet"
         median = self.checkpoint.get("train_depth_median")
@@ -136,7 +126,7 @@ def infer(checkpoint: str | Path, windows: str | Path, output: str | Path, *, si
     output = Path(output)
     if output.suffix != ".h5":
         raise InputError(f"{output}: the predictions file must end in .h5")
-    if output.exists() and not overwrite and _is_complete(output):
+    if output.exists() and not overwrite and predictions_complete(output):
         return output
     predictor = Predictor(checkpoint, device=device, size=size)
     dataset = predictor.dataset(windows, split=split, verify=verify)
@@ -191,23 +181,3 @@ def infer(checkpoint: str | Path, windows: str | Path, output: str | Path, *, si
         if bar is not None:
             bar.close()
     return output
-
-
-def _is_complete(path: Path) -> bool:
-    try:
-        with h5py.File(path, "r") as f:
-            return f.attrs.get("format") == PREDICTIONS_FORMAT and bool(f.attrs.get("complete", False))
-    except OSError:
-        return False
-
-
-def read_predictions(path: str | Path) -> dict[str, Any]:
-    """A predictions file as numpy arrays: ``depth``, ``occlusion``, ``ref``, ``scan`` (list of str), ``K``,
-    ``cam_to_world`` and ``attrs``; raises :class:`InputError` naming the file if it is not one."""
-    path = Path(path)
-    if not _is_complete(path):
-        raise InputError(f"{path}: not a complete {PREDICTIONS_FORMAT} file")
-    with h5py.File(path, "r") as f:
-        return {"depth": f["depth"][:], "occlusion": f["occlusion"][:], "ref": f["ref"][:],
-                "scan": [s.decode() if isinstance(s, bytes) else str(s) for s in f["scan"][:]],
-                "K": f["K"][:], "cam_to_world": f["cam_to_world"][:], "attrs": dict(f.attrs)}

@@ -13,7 +13,7 @@ import time
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -243,8 +243,8 @@ def _frame_file(frame: Frame, reader: ScanReader) -> str:
     return frame.source or str(reader.path)
 
 
-def _size_text(size: tuple[int, int]) -> str:
-    return f"{size[0]}x{size[1]}"
+def _size_text(size: tuple[int, int] | None) -> str:
+    return "unknown" if size is None else f"{size[0]}x{size[1]}"
 
 
 def prepare_frames(reader: ScanReader, config: ConvertConfig,
@@ -317,8 +317,8 @@ def _prepare(reader: ScanReader, config: ConvertConfig,
             color_out = resize_color(color, target)
         else:
             color_out = resample_color_to_depth(color, frame.K_color, K, target, extrinsic)
-        extra = ({"color_jpeg": bytes(source_jpeg)} if passthrough else
-                 {"color_png": bytes(source_png)} if png_through else {})
+        extra = ({"color_jpeg": bytes(cast(bytes, source_jpeg))} if passthrough else
+                 {"color_png": bytes(cast(bytes, source_png))} if png_through else {})
         yield {
             "frame_id": int(frame.frame_id),
             "color": np.ascontiguousarray(color_out),

@@ -67,7 +67,8 @@ def describe_os_error(exc: OSError) -> str:
     """One line naming the path and the cause of an ``OSError`` (h5py's included)."""
     standard = os.strerror(exc.errno) if isinstance(exc.errno, int) else None
     # a message of our own (e.g. the free-space check's figures) is kept; the system's is put in words above
-    cause = exc.strerror if exc.strerror and exc.strerror != standard else _CAUSES.get(exc.errno) or exc.strerror
+    ours = exc.strerror if exc.strerror and exc.strerror != standard else None
+    cause = ours or (_CAUSES.get(exc.errno) if isinstance(exc.errno, int) else None) or exc.strerror
     path = exc.filename
     if path is not None and cause:
         return f"{path}: {cause}"

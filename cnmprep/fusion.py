@@ -26,9 +26,9 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
-import h5py
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
@@ -36,8 +36,9 @@ import torch
 import torch.utils.dlpack as torch_dlpack
 
 from cnmprep.errors import DatasetError, InputError, check_array
-from cnmprep.geometry.camera import pose_is_valid, scale_intrinsics
+from cnmprep.geometry.camera import pose_is_valid
 from cnmprep.names import check_scan_name, path_under
+from cnmprep.predictions import read_predictions
 from cnmprep.shards import atomic_replace, atomic_write_text, open_shard
 
 BACKENDS = ("torch", "open3d")
@@ -148,7 +149,8 @@ class TsdfVolume:
     def __init__(self, config: FusionConfig | None = None) -> None:
         self.config = config or FusionConfig()
         self.o3d_device, self.torch_device = _devices(self.config.device)
-        names, dtypes, channels = ["tsdf", "weight"], [o3c.float32, o3c.float32], [1, 1]
+        names, dtypes = ["tsdf", "weight"], [o3c.float32, o3c.float32]
+        channels: list[Any] = [1, 1]  # open3d's stubs type attr_channels as SizeVectors; it takes ints
         if self.config.with_color:
             names.append("color")
             dtypes.append(o3c.float32)
@@ -352,98 +354,48 @@ def fuse_shard(shard_path: str | Path, config: FusionConfig | None = None, every
                         source=str(shard_path))
 
 
-def _decode_names(values: np.ndarray) -> list[str]:
-    return [v.decode() if isinstance(v, bytes) else str(v) for v in values]
-
-
-def read_predictions(pred_path: str | Path) -> dict[str, np.ndarray | list[str] | None]:
-    """Read a ``cnmnet infer`` prediction file (format ``cnmnet-predictions``).
-
-    Returns a dict with ``depth`` (N, H, W) float32 metres, ``prob`` (N, H, W) float32 occlusion
-    probability read from ``/occlusion`` (or ``/prob``; None when absent or all NaN, i.e. not refined),
-    ``ref`` (N,) int64 reference frame ids, ``scan`` list of N names and ``K`` (N, 3, 3) float64 intrinsics
-    of the maps (None when absent). Raises :class:`DatasetError` naming the file when a dataset is missing
-    or inconsistent.
-    """
-    pred_path = Path(pred_path)
-    if not pred_path.is_file():
-        raise DatasetError(pred_path, "prediction file not found")
-    try:
-        with h5py.File(pred_path, "r") as f:
-            for name in ("depth", "ref", "scan"):
-                if name not in f:
-                    raise DatasetError(pred_path, f"dataset /{name} missing (expected a `cnmnet infer` file)")
-            depth = f["depth"][:].astype(np.float32)
-            prob_name = "occlusion" if "occlusion" in f else "prob" if "prob" in f else None
-            prob = f[prob_name][:].astype(np.float32) if prob_name else None
-            ref = f["ref"][:].astype(np.int64)
-            scan = _decode_names(f["scan"][:])
-            K = f["K"][:].astype(np.float64) if "K" in f else None
-    except OSError as exc:
-        raise DatasetError(pred_path, f"cannot read HDF5: {exc}") from exc
-    n = len(ref)
-    if depth.ndim != 3 or depth.shape[0] != n or len(scan) != n:
-        raise DatasetError(pred_path, f"/depth {depth.shape}, /ref ({n},), /scan ({len(scan)},) disagree")
-    if prob is not None and prob.shape != depth.shape:
-        raise DatasetError(pred_path, f"/{prob_name} has shape {prob.shape}, /depth {depth.shape}")
-    if prob is not None and np.all(np.isnan(prob)):
-        prob = None
-    if K is not None and K.shape != (n, 3, 3):
-        raise DatasetError(pred_path, f"/K has shape {K.shape}, expected ({n}, 3, 3)")
-    return {"depth": depth, "prob": prob, "ref": ref, "scan": scan, "K": K}
-
-
-def prediction_scans(pred_path: str | Path) -> list[str]:
-    """Sorted scan names of a ``cnmnet infer`` file ([] when it cannot be read: the fusion reports why)."""
-    try:
-        with h5py.File(pred_path, "r") as f:
-            return sorted(set(_decode_names(f["scan"][:]))) if "scan" in f else []
-    except OSError:
-        return []
-
-
 def fuse_predictions(pred_path: str | Path, shard_dir: str | Path, config: FusionConfig | None = None,
                      weights: str = "prob", prob_threshold: float = 0.5, scan: str | None = None) -> FusionResult:
     """Fuse predicted depth maps of one scan into a mesh, weighted by the occlusion map.
 
-    Poses and colour come from ``<shard_dir>/<scan>.h5``; intrinsics from the prediction file, or else the
-    shard's scaled to the prediction size. ``weights``: ``"prob"`` (1 - P), ``"mask"`` (P <= ``prob_threshold``) or
-    ``"none"``. ``scan`` may be omitted when the file holds a single scan.
+    The depth, intrinsics and occlusion come from the predictions file
+    (:func:`cnmprep.predictions.read_predictions`); the poses and colour from ``<shard_dir>/<scan>.h5``.
+    ``weights``: ``"prob"`` (1 - P), ``"mask"`` (P <= ``prob_threshold``) or ``"none"``.
+    ``scan`` may be omitted when the file holds a single scan.
     """
     preds = read_predictions(pred_path)
-    scans = sorted(set(preds["scan"]))
+    scans = sorted(set(preds.scan))
     if scan is None:
         if len(scans) != 1:
             raise InputError(f"{pred_path} holds {len(scans)} scans {scans[:5]}...; choose one with scan=")
         scan = scans[0]
     elif scan not in scans:
         raise InputError(f"scan {scan!r} not in {pred_path} (it holds {scans[:5]})")
-    if weights != "none" and preds["prob"] is None:
+    if weights != "none" and preds.occlusion is None:
         raise DatasetError(pred_path, f"weights {weights!r} need an occlusion map, which the file lacks "
                                       "(model not refined?): use weights 'none'")
     config = config or FusionConfig()
     start = time.perf_counter()
     volume = TsdfVolume(config)
     fused = skipped = 0
-    rows = [i for i, s in enumerate(preds["scan"]) if s == scan]
+    rows = [i for i, s in enumerate(preds.scan) if s == scan]
     with open_shard(path_under(shard_dir, f"{check_scan_name(scan, pred_path)}.h5")) as shard:
         for i in rows:
-            depth = preds["depth"][i]
+            depth = preds.depth[i]
             h, w = depth.shape
             try:
-                pos = shard.index_of(int(preds["ref"][i]))
+                pos = shard.index_of(int(preds.ref[i]))
             except KeyError:
-                raise DatasetError(pred_path, f"frame {preds['ref'][i]} of {scan} is not in {shard.path}") from None
+                raise DatasetError(pred_path, f"frame {preds.ref[i]} of {scan} is not in {shard.path}") from None
             if not shard.pose_valid[pos]:
                 skipped += 1
                 continue
             frame = shard.read(pos, fields=("color",))
-            K = (preds["K"][i] if preds["K"] is not None
-                 else scale_intrinsics(frame["K"], (shard.width, shard.height), (w, h)))
+            K = preds.K[i]
             color = cv2.resize(frame["color"], (w, h), interpolation=cv2.INTER_AREA)
             weight = None
-            if weights != "none":
-                prob = preds["prob"][i]
+            if preds.occlusion is not None and weights != "none":
+                prob = preds.occlusion[i]
                 weight = occlusion_weights(np.clip(np.nan_to_num(prob, nan=1.0), 0.0, 1.0), weights, prob_threshold)
             volume.integrate(depth, K, frame["pose"], color=color, weight=weight)
             fused += 1
@@ -474,7 +426,7 @@ def write_mesh(result: FusionResult, path: str | Path, settings: dict | None = N
                                  f"({result.frames_fused} frames fused): check depth range and poses")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.ply")
-    if not o3d.io.write_triangle_mesh(str(tmp), result.mesh, write_ascii=False):
+    if not o3d.io.write_triangle_mesh(tmp, result.mesh, write_ascii=False):
         tmp.unlink(missing_ok=True)
         raise DatasetError(path, "Open3D could not write the mesh")
     summary = result.summary()

@@ -43,7 +43,7 @@ import socket
 import time
 from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import h5py
 import numpy as np
@@ -331,13 +331,14 @@ class ShardWriter:
         if self.color_encoding == "auto":
             lossless = color_jpeg is None if color_lossless is None else bool(color_lossless)
             self._create_color(LOSSLESS_DEFAULT if lossless else "jpeg")
+        data: bytes | np.ndarray
         if self.color_encoding == "jpeg":
             if color_jpeg is not None:
                 size = jpeg_size(color_jpeg)
                 if size != (w, h):
                     raise InputError(f"color_jpeg: expected a {w}x{h} JPEG, got "
                                      + ("no JPEG header" if size is None else f"{size[0]}x{size[1]}"))
-            data = color_jpeg if color_jpeg is not None else encode_jpeg(color, self.jpeg_quality)
+            data = color_jpeg if color_jpeg is not None else encode_jpeg(cast(np.ndarray, color), self.jpeg_quality)
         elif self.color_encoding == "png" and color_png is not None:
             size = png_size(color_png)
             if size != (w, h):
@@ -345,14 +346,15 @@ class ShardWriter:
                                  + ("no PNG header" if size is None else f"{size[0]}x{size[1]}"))
             data = color_png  # the source's PNG bytes, untouched
         elif self.color_encoding == "png":
-            rgb = color if color is not None else decode_jpeg(color_jpeg)
+            rgb = color if color is not None else decode_jpeg(cast(bytes, color_jpeg))
             if rgb.shape != (h, w, 3):
                 raise InputError(f"color_jpeg: decodes to shape {rgb.shape}, expected {(h, w, 3)}")
             data = encode_png(np.ascontiguousarray(rgb))
         else:
-            data = color if color is not None else decode_jpeg(color_jpeg)
-            if data.shape != (h, w, 3):
-                raise InputError(f"color_jpeg: decodes to shape {data.shape}, expected {(h, w, 3)}")
+            rgb = color if color is not None else decode_jpeg(cast(bytes, color_jpeg))
+            if rgb.shape != (h, w, 3):
+                raise InputError(f"color_jpeg: decodes to shape {rgb.shape}, expected {(h, w, 3)}")
+            data = rgb
         i = self.num_frames
         ensure_free_space(self.tmp_path.parent, self._frame_bytes, f"frame {i}")
         stored_depth = quantize_depth(depth)
@@ -370,8 +372,8 @@ class ShardWriter:
         ds["color"][i] = np.frombuffer(data, dtype=np.uint8) if self.color_encoding in ENCODED_COLOR else data
         ds["depth"][i] = stored_depth
         if self.with_cnm:
-            labels = plane.astype(np.uint8)
-            ds["normal"][i] = encode_normals(normal, self.normal_bits)
+            labels = cast(np.ndarray, plane).astype(np.uint8)
+            ds["normal"][i] = encode_normals(cast(np.ndarray, normal), self.normal_bits)
             ds["plane"][i] = labels
             ds["plane_params"][i] = params.ravel()
             ds["plane_normals"][i] = table.ravel()
@@ -642,7 +644,7 @@ class Shard:
                     normal = decode_normals(f["normal"][i], self.normal_bits)
                     if "normal" in wanted:
                         out["normal"] = normal
-                labels = f["plane"][i] if wanted & {"plane", "cnm"} else None
+                labels = f["plane"][i] if wanted & {"plane", "cnm"} else np.zeros((0, 0), np.uint8)
                 if "cnm" in wanted:
                     out["cnm"] = cnm_from_planes(normal, labels, f["plane_normals"][i].reshape(-1, 3))
                 if "plane" in wanted:

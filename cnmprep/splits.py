@@ -14,7 +14,7 @@ Blank lines and lines starting with ``#`` are ignored in list files.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from cnmprep.errors import DatasetError, InputError
@@ -51,6 +51,7 @@ class Split:
     units: str = "frame_id"
     ref_step: int | None = None
     source: str = "builtin"
+    _scan_set: frozenset[str] = field(default=frozenset(), init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.units not in ("frame_id", "position"):

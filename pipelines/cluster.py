@@ -137,7 +137,7 @@ def run_on_dask(fn: Callable[[Any], dict], tasks: Sequence[Any], *, workers: int
         reported: dict[str, int] = {}
         finished: set[str] = set()
 
-        def on_frames(event: tuple) -> None:
+        def on_frames(event: Any) -> None:
             msg = event[1] if isinstance(event, tuple) and len(event) == 2 else event
             key = msg.get("key") if isinstance(msg, dict) else None
             if key is None or key in finished:

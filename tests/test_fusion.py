@@ -22,6 +22,7 @@ from cnmprep.fusion import (
     sample_mesh_points,
 )
 from cnmprep.geometry.camera import backproject, intrinsics_matrix, scale_intrinsics
+from cnmprep.predictions import PREDICTIONS_FORMAT, PREDICTIONS_VERSION
 from cnmprep.shards import ShardWriter
 
 # An analytic room: an axis-aligned box (world y points down, the floor is y = ROOM_MAX[1]) with a ball
@@ -261,12 +262,16 @@ def test_fuse_shard_skips_invalid_poses_and_colours_the_mesh(tmp_path, backend):
     assert np.median(acc) < 0.01 and len(frames) == 8
 
 
-def write_predictions(path, frames, scan, probs, depth_scale=1.0):
+def write_predictions(path, frames, scan, probs, K, cam_to_world, depth_scale=1.0):
+    """A complete predictions file (the layout of cnmprep.predictions, as ``cnmnet infer`` writes it)."""
     with h5py.File(path, "w") as f:
+        f.attrs.update({"format": PREDICTIONS_FORMAT, "format_version": PREDICTIONS_VERSION, "complete": True})
         f["depth"] = np.stack([fr["depth"] * depth_scale for fr in frames]).astype(np.float32)
         f["occlusion"] = np.stack(probs).astype(np.float32)
         f["ref"] = np.arange(len(frames), dtype=np.int64) * 10
         f["scan"] = np.array([scan] * len(frames), dtype=h5py.string_dtype())
+        f["K"] = np.stack(K).astype(np.float32)
+        f["cam_to_world"] = np.stack(cam_to_world)
 
 
 def test_cli_fuse_ground_truth_writes_ply_and_resumes(tmp_path):
@@ -305,7 +310,9 @@ def test_fuse_predictions_and_cnmnet_cli(tmp_path):
         depth, _, _ = render_room(scale_intrinsics(fr["K"], (160, 120), (80, 60)), fr["pose"], 80, 60)
         half.append({"depth": depth})
     probs = [np.zeros((60, 80), np.float32) for _ in half]
-    write_predictions(tmp_path / "pred.h5", half, "room", probs)
+    Ks = [scale_intrinsics(fr["K"], (160, 120), (80, 60)) for fr in frames]
+    poses = [fr["pose"] for fr in frames]
+    write_predictions(tmp_path / "pred.h5", half, "room", probs, Ks, poses)
     result = fuse_predictions(tmp_path / "pred.h5", shard_dir, FusionConfig(voxel_size=0.04), weights="prob")
     assert result.frames_fused == 6
     acc = point_to_mesh_distance(sample_mesh_points(result.mesh, 20_000), room_reference_mesh())
@@ -318,7 +325,7 @@ def test_fuse_predictions_and_cnmnet_cli(tmp_path):
     assert len(o3d.io.read_triangle_mesh(str(out)).triangles) > 500
     assert json.loads((tmp_path / "pred_mesh.ply.json").read_text())["weights"] == "mask"
     # A checkpoint without a trained RefineNet writes an all-NaN occlusion map: only weights "none" fuse.
-    write_predictions(tmp_path / "unrefined.h5", half, "room", [np.full((60, 80), np.nan, np.float32)] * 6)
+    write_predictions(tmp_path / "unrefined.h5", half, "room", [np.full((60, 80), np.nan, np.float32)] * 6, Ks, poses)
     with pytest.raises(DatasetError, match="lacks"):
         fuse_predictions(tmp_path / "unrefined.h5", shard_dir, FusionConfig(voxel_size=0.04), weights="prob")
     assert fuse_predictions(tmp_path / "unrefined.h5", shard_dir, FusionConfig(voxel_size=0.04),
@@ -332,7 +339,7 @@ def test_fuse_predictions_and_cnmnet_cli(tmp_path):
     assert res.exit_code == 2 and "--scan (other, room)" in res.output
     with h5py.File(tmp_path / "bad.h5", "w") as f:
         f["depth"] = np.zeros((1, 4, 4), np.float32)
-    with pytest.raises(DatasetError, match="/ref missing"):
+    with pytest.raises(DatasetError, match="not a complete cnmnet-predictions file"):
         fuse_predictions(tmp_path / "bad.h5", shard_dir)
     res = CliRunner().invoke(command, ["--pred", str(tmp_path / "bad.h5"), "--shards", str(shard_dir),
                                        "-o", str(tmp_path / "x.ply")])

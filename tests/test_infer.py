@@ -12,11 +12,12 @@ from click.testing import CliRunner
 
 from cnmnet.cli.infer import command as infer_command
 from cnmnet.data import read_windows, scale_intrinsics_release
-from cnmnet.infer import Predictor, infer, read_predictions
+from cnmnet.infer import Predictor, infer
 from cnmnet.model import CNMNet, ModelConfig
 from cnmnet.official import save_checkpoint
 from cnmnet.train import train
 from cnmprep.errors import InputError
+from cnmprep.predictions import read_predictions
 from cnmprep.shards import open_shard
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -42,14 +43,14 @@ def test_infer_cli_writes_windows_in_file_order(checkpoint, toy, tmp_path):
     assert result.exit_code == 0, result.output
     pred = read_predictions(out)
     windows = read_windows(toy)
-    assert pred["depth"].shape == (6, 32, 64) and pred["depth"].dtype == np.float32
-    assert pred["occlusion"].shape == (6, 32, 64) and pred["occlusion"].dtype == np.float32
-    assert pred["ref"].tolist() == [w.ref for w in windows]
-    assert pred["scan"] == [w.scan for w in windows]
-    assert (pred["depth"] > 0).all() and ((pred["occlusion"] >= 0) & (pred["occlusion"] <= 1)).all()
-    assert pred["attrs"]["refined"] and pred["attrs"]["preprocessing"] == "exact"
+    assert pred.depth.shape == (6, 32, 64) and pred.depth.dtype == np.float32
+    assert pred.occlusion.shape == (6, 32, 64) and pred.occlusion.dtype == np.float32
+    assert pred.ref.tolist() == [w.ref for w in windows]
+    assert pred.scan == [w.scan for w in windows]
+    assert (pred.depth > 0).all() and ((pred.occlusion >= 0) & (pred.occlusion <= 1)).all()
+    assert pred.attrs["refined"] and pred.attrs["preprocessing"] == "exact"
     shard = open_shard(windows[0].shard)
-    np.testing.assert_allclose(pred["cam_to_world"][0], shard.cam_to_world[shard.index_of(windows[0].ref)])
+    np.testing.assert_allclose(pred.cam_to_world[0], shard.cam_to_world[shard.index_of(windows[0].ref)])
     assert sorted(p.name for p in previews.glob("*.png"))[0] == "toy_0_000010.png"
     assert len(list(previews.glob("*.png"))) == 6
     mtime = out.stat().st_mtime_ns
@@ -61,7 +62,7 @@ def test_depthnet_only_checkpoint_is_not_refined(toy, tmp_path):
     run = train(small_config(toy, tmp_path / "run", "train.max_steps=1", "train.stage=depthnet"))
     out = infer(run / "depthnet.pt", toy, tmp_path / "p.h5", split="val")
     pred = read_predictions(out)
-    assert not pred["attrs"]["refined"] and np.isnan(pred["occlusion"]).all() and pred["depth"].shape[0] == 3
+    assert not pred.attrs["refined"] and pred.occlusion is None and pred.depth.shape[0] == 3
 
 
 def test_imported_checkpoint_uses_release_preprocessing(toy, tmp_path):
@@ -73,7 +74,7 @@ def test_imported_checkpoint_uses_release_preprocessing(toy, tmp_path):
     pred = read_predictions(out)
     w = read_windows(toy, split="val")[0]
     K = open_shard(w.shard).K[0]
-    np.testing.assert_allclose(pred["K"][0], scale_intrinsics_release(K, (96, 64), (64, 32)), rtol=1e-6)
+    np.testing.assert_allclose(pred.K[0], scale_intrinsics_release(K, (96, 64), (64, 32)), rtol=1e-6)
     with pytest.raises(InputError, match="multiples of 32"):
         Predictor(path, device="cpu", size=(100, 32))
     with pytest.raises(InputError, match=r"\.h5"):

@@ -19,7 +19,7 @@ LAYERS = (
     ("geometry", 1, ("cnmprep.geometry", "cnmprep.resize")),
     ("datasets", 2, ("cnmprep.datasets",)),
     ("synth", 3, ("cnmprep.synth",)),
-    ("formats", 4, ("cnmprep.shards", "cnmprep.splits")),
+    ("formats", 4, ("cnmprep.shards", "cnmprep.splits", "cnmprep.predictions")),
     ("jobs", 5, ("cnmprep.convert", "cnmprep.cnm", "cnmprep.windows", "cnmprep.export", "cnmprep.qa",
                  "cnmprep.fusion")),
     ("pipelines", 6, ("pipelines",)),

@@ -5,13 +5,15 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import click
 
 from cnmnet.cli.main import cli as cnmnet_cli
 from cnmprep.cli.main import cli as cnmprep_cli
 from cnmprep.cli.options import CONTEXT_SETTINGS
 
-_SETTINGS = {"terminal_width": 100, "max_content_width": 100, **CONTEXT_SETTINGS}
+_SETTINGS: dict[str, Any] = {"terminal_width": 100, "max_content_width": 100, **CONTEXT_SETTINGS}
 
 
 def _help(group: click.Group, prog: str, name: str | None) -> str:
@@ -19,6 +21,8 @@ def _help(group: click.Group, prog: str, name: str | None) -> str:
         if name is None:
             return group.get_help(ctx)
         command = group.get_command(ctx, name)
+        if command is None:
+            raise click.UsageError(f"{prog}: no command {name!r}")
         with click.Context(command, info_name=name, parent=ctx, **_SETTINGS) as sub:
             return command.get_help(sub)
 

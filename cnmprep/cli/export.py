@@ -49,7 +49,9 @@ def command(shards, output, fmt, subfolder, windows_file, tuples_name, precache,
         raise click.ClickException(str(exc).splitlines()[0]) from None
     if not paths:
         raise click.ClickException(f"{', '.join(shards)}: no shards (*.h5) found")
-    tasks, failures, seen = [], {}, {}
+    tasks: list = []
+    failures: dict[str, str] = {}
+    seen: dict[str, Path] = {}
     for path in paths:
         try:
             with open_shard(path) as shard:

@@ -18,7 +18,7 @@ file into an error naming it or, with ``allow_missing``, into a flagged frame.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, ClassVar, TypeVar
@@ -178,7 +178,7 @@ class ScanReader(ABC):
         return f"{type(self).__name__}({str(self.path)!r})"
 
 
-def collect_frame_files(kinds: dict[str, Iterable[tuple[int, Path]]]) -> dict[int, dict[str, Path]]:
+def collect_frame_files(kinds: Mapping[str, Iterable[tuple[int, Path]]]) -> dict[int, dict[str, Path]]:
     """``frame id -> {kind: path}`` of every frame any kind of file names, sorted by id.
 
     Args:

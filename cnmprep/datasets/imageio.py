@@ -290,7 +290,7 @@ class FrameSizeGuard:
 
     def check(self, color: np.ndarray, depth: np.ndarray, color_source: str | Path, depth_source: str | Path) -> None:
         """Raise DatasetError naming the offending file if a size differs from the first frame's."""
-        if self.color_shape is None:
+        if self.color_shape is None or self.depth_shape is None:
             self.color_shape, self.depth_shape = color.shape, depth.shape
             return
         if color.shape != self.color_shape:

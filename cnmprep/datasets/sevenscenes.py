@@ -85,7 +85,7 @@ class SevenScenesReader(ScanReader):
 
     @classmethod
     def discover(cls, root: Path) -> list[Path]:
-        found = []
+        found: list[Path] = []
         for folder, dirs, _ in os.walk(root):
             sequences = [d for d in dirs if _SEQ_RE.fullmatch(d)]
             found.extend(Path(folder) / d for d in sequences)

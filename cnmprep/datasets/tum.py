@@ -113,7 +113,7 @@ def associate(a: list[float], b: list[float], max_difference: float) -> list[tup
         raise InputError(f"max_difference: expected a finite value >= 0, got {max_difference}")
     order = sorted(range(len(b)), key=lambda j: b[j])
     b_sorted = [b[j] for j in order]
-    candidates = []
+    candidates: list[tuple[float, int, int]] = []
     for i, t in enumerate(a):
         lo = bisect.bisect_left(b_sorted, t - max_difference)
         hi = bisect.bisect_right(b_sorted, t + max_difference)

@@ -109,7 +109,8 @@ def pose_distance(a_cam_to_world: np.ndarray, b_cam_to_world: np.ndarray) -> flo
     b = np.asarray(b_cam_to_world, np.float64)
     if a.shape[-2:] != (4, 4) or b.shape[-2:] != (4, 4):
         raise InputError(f"poses: expected (..., 4, 4) arrays, got shapes {a.shape} and {b.shape}")
-    finite_a, finite_b = np.isfinite(a).all(axis=(-2, -1)), np.isfinite(b).all(axis=(-2, -1))
+    finite_a = np.asarray(np.isfinite(a).all(axis=(-2, -1)))
+    finite_b = np.asarray(np.isfinite(b).all(axis=(-2, -1)))
     finite = finite_a & finite_b
     if not finite.all():  # invalid poses: computed on the identity, reported as NaN
         a = np.where(finite_a[..., None, None], a, np.eye(4))
@@ -163,6 +164,6 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
     else:
         s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
         q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s, (R[1, 0] - R[0, 1]) / s]
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
+    quat = np.asarray(q, dtype=np.float64)
+    quat /= np.linalg.norm(quat)
+    return -quat if quat[3] < 0 else quat

@@ -23,11 +23,11 @@ ArrayT = TypeVar("ArrayT")
 
 def depth_sigma(z: ArrayT, sigma0: float = KINECT_SIGMA0) -> ArrayT:
     """Axial noise sigma (metres) of depth ``z`` (metres; numpy array, torch tensor or float): ``sigma0 z^2``."""
-    return sigma0 * z * z
+    return z * z * sigma0  # type: ignore[operator]  # any array type with arithmetic
 
 
 def inverse_depth_variance(rho: ArrayT, sigma0: float = KINECT_SIGMA0) -> ArrayT:
     """Noise variance of inverse depth ``rho = 1/z`` (1/m, any array type): ``sigma0^2`` from the axial noise
     plus the millimetre quantisation ``QUANTISATION_VAR * rho^4``."""
-    rho_sq = rho * rho
-    return sigma0 * sigma0 + QUANTISATION_VAR * rho_sq * rho_sq
+    rho_sq = rho * rho  # type: ignore[operator]  # any array type with arithmetic
+    return rho_sq * rho_sq * QUANTISATION_VAR + sigma0 * sigma0

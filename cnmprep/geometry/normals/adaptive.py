@@ -27,6 +27,7 @@ The same code runs on CPU and CUDA tensors (OpenCV and numpy shortcuts on CPU on
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import torch
@@ -137,7 +138,7 @@ def _flat_nonzero(mask: Tensor) -> Tensor:
 
 
 def _fit(s: Tensor, uc: Tensor, vc: Tensor, size: int, min_points: int, noise_sigma0: float,
-         residual_factor: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+         residual_factor: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, tuple[Tensor, Tensor]]:
     """Inverse-depth regression of windows from absolute-coordinate sums ``s`` (10, ...) centred at (vc, uc).
 
     Returns gamma (1/z at the centre), alpha, beta (per pixel), window admissibility without the
@@ -287,7 +288,7 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
     off_v = (torch.arange(h, device=dev)[:, None] % st - st // 2).to(f32).expand(h, w)
     cell_cu, cell_cv = centre_u - off_u, centre_v - off_v
     miss = torch.empty_like(gamma)
-    kept: dict[int, tuple[Tensor, ...]] = {}  # cell fits of the sizes also tried shifted
+    kept: dict[int, tuple[Any, ...]] = {}  # cell fits of the sizes also tried shifted
     # 1. centred windows, from the predicted size down
     for i in range(len(sizes) - 1, -1, -1):
         size = sizes[i]

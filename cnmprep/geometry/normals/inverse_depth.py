@@ -13,7 +13,8 @@ from cnmprep.geometry.normals.gate import _gate_threshold, _needs_gate
 from cnmprep.geometry.normals.primitives import _adjugate, _matvec, _take, _valid_depth
 
 
-def _regression_normals(alpha: Tensor, beta: Tensor, gamma: Tensor, fx: Tensor, fy: Tensor, cx: Tensor, cy: Tensor,
+def _regression_normals(alpha: Tensor, beta: Tensor, gamma: Tensor, fx: Tensor | float, fy: Tensor | float,
+                        cx: Tensor | float, cy: Tensor | float,
                         u_c: Tensor, v_c: Tensor, dim: int, ok: Tensor) -> Tensor:
     """Unit normals facing the camera of ``1/z = alpha (u - u_c) + beta (v - v_c) + gamma``, stacked on ``dim``,
     (0, 0, 0) where ``ok`` (bool, the shape of ``alpha``) is False.
@@ -79,7 +80,8 @@ def _neighbourhood_regression(rho: Tensor, z: Tensor, valid: Tensor, size: int, 
     if not results:
         empty = rho.new_zeros(0)
         return empty, empty, empty, empty.bool()
-    return tuple(torch.cat(parts) for parts in zip(*results))
+    alphas, betas, gammas, oks = zip(*results)
+    return torch.cat(alphas), torch.cat(betas), torch.cat(gammas), torch.cat(oks)
 
 
 def _offset_sums(x: Tensor, r: int, dim: int, power: int) -> Tensor:
@@ -88,12 +90,14 @@ def _offset_sums(x: Tensor, r: int, dim: int, power: int) -> Tensor:
     Direct sums of 2r + 1 shifted slices (no running sums), so float32 keeps full relative precision.
     """
     n = x.shape[dim] - 2 * r
-    out = x.narrow(dim, r, n).clone() if power == 0 else None
+    out: Tensor | None = x.narrow(dim, r, n).clone() if power == 0 else None
     for d in range(1, r + 1):
         after, before = x.narrow(dim, r + d, n), x.narrow(dim, r - d, n)
         weight = float(d ** power)
         out = after * weight if out is None else out.add_(after, alpha=weight)  # in place: no temporaries
         out.add_(before, alpha=-weight if power % 2 else weight)
+    if out is None:  # r == 0 and an odd power: the sum of nothing
+        return torch.zeros_like(x.narrow(dim, r, n))
     return out
 
 

@@ -3,6 +3,8 @@ matrix entries, orientation towards the camera, valid-depth masks, fast 1-D gath
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from torch import Tensor
 
@@ -60,14 +62,14 @@ def _adjugate(c: tuple[Tensor, ...]) -> tuple[Tensor, ...]:
             c00 * c22 - c02 * c02, c01 * c02 - c00 * c12, c00 * c11 - c01 * c01)
 
 
-def _matvec(a: tuple[Tensor, ...], v: tuple[Tensor, Tensor, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+def _matvec(a: Sequence[Tensor], v: Sequence[Tensor]) -> tuple[Tensor, Tensor, Tensor]:
     a00, a01, a02, a11, a12, a22 = a
     return (a00 * v[0] + a01 * v[1] + a02 * v[2],
             a01 * v[0] + a11 * v[1] + a12 * v[2],
             a02 * v[0] + a12 * v[1] + a22 * v[2])
 
 
-def _normalise(v: tuple[Tensor, Tensor, Tensor], eps: float) -> tuple[tuple[Tensor, Tensor, Tensor], Tensor]:
+def _normalise(v: Sequence[Tensor], eps: float) -> tuple[tuple[Tensor, Tensor, Tensor], Tensor]:
     norm_sq = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
     ok = norm_sq > eps
     inv = torch.rsqrt(torch.where(ok, norm_sq, torch.ones_like(norm_sq)))
