@@ -22,7 +22,6 @@ metres. Frames with an invalid (NaN) pose are skipped and counted, never fused.
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -39,7 +38,7 @@ from cnmprep.errors import DatasetError, InputError, check_array
 from cnmprep.geometry.camera import pose_is_valid
 from cnmprep.names import check_scan_name, path_under
 from cnmprep.predictions import read_predictions
-from cnmprep.shards import atomic_replace, atomic_write_text, open_shard
+from cnmprep.shards import atomic_replace, atomic_write_text, open_shard, remove_stale_temporaries, temporary_path
 
 BACKENDS = ("torch", "open3d")
 WEIGHT_MODES = ("none", "prob", "mask")
@@ -425,7 +424,8 @@ def write_mesh(result: FusionResult, path: str | Path, settings: dict | None = N
         raise DatasetError(path, f"fusion of {result.source} produced an empty mesh "
                                  f"({result.frames_fused} frames fused): check depth range and poses")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.ply")
+    remove_stale_temporaries(path)  # left by a killed run
+    tmp = temporary_path(path, suffix=".ply")
     if not o3d.io.write_triangle_mesh(tmp, result.mesh, write_ascii=False):
         tmp.unlink(missing_ok=True)
         raise DatasetError(path, "Open3D could not write the mesh")

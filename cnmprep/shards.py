@@ -109,11 +109,12 @@ def ensure_free_space(folder: str | Path, needed: int, what: str) -> None:
                                     f"+ {FREE_SPACE_MARGIN})", str(folder))
 
 
-def temporary_path(final: Path) -> Path:
+def temporary_path(final: Path, suffix: str = "") -> Path:
     """The temporary name a file is written under before it is renamed to ``final``:
-    ``.<name>.<host>.<pid>.tmp`` in the same folder (hidden, and never matched by ``*.h5``)."""
+    ``.<name>.<host>.<pid>.tmp`` in the same folder (hidden, and never matched by ``*.h5``), plus ``suffix``
+    for writers that choose the format by the extension (``".ply"`` for Open3D)."""
     final = Path(final)
-    return final.with_name(f".{final.name}.{socket.gethostname()}.{os.getpid()}.tmp")
+    return final.with_name(f".{final.name}.{socket.gethostname()}.{os.getpid()}.tmp{suffix}")
 
 
 def stale_temporaries(final: str | Path) -> list[Path]:
@@ -121,8 +122,11 @@ def stale_temporaries(final: str | Path) -> list[Path]:
     final = Path(final)
     host = socket.gethostname()
     stale = []
-    for tmp in final.parent.glob(f".{glob.escape(final.name)}.*.tmp"):
-        parts = tmp.name[len(final.name) + 2:-len(".tmp")].rsplit(".", 1)
+    for tmp in final.parent.glob(f".{glob.escape(final.name)}.*.tmp*"):
+        middle, tag, _suffix = tmp.name[len(final.name) + 2:].rpartition(".tmp")
+        if not tag:
+            continue
+        parts = middle.rsplit(".", 1)
         if len(parts) == 2 and parts[0] == host and parts[1].isdigit():
             pid = int(parts[1])
             if pid != os.getpid() and not process_alive(pid):

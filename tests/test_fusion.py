@@ -20,6 +20,7 @@ from cnmprep.fusion import (
     occlusion_weights,
     point_to_mesh_distance,
     sample_mesh_points,
+    write_mesh,
 )
 from cnmprep.geometry.camera import backproject, intrinsics_matrix, scale_intrinsics
 from cnmprep.predictions import PREDICTIONS_FORMAT, PREDICTIONS_VERSION
@@ -403,3 +404,18 @@ def test_real_sevenscenes_fusion_checks_poses(sevenscenes_seq, tmp_path):
     # axis shows. Measured medians: 9.9 mm (sensor noise at 2-3 m, 2 cm voxels) and 38 mm.
     assert np.median(on_mesh) < 0.015
     assert np.median(off_mesh) > 0.03 and np.median(off_mesh) > 3 * np.median(on_mesh)
+
+
+def test_write_mesh_uses_the_project_temporary_names_and_clears_stale_ones(tmp_path):
+    import socket
+
+    from cnmprep.shards import stale_temporaries
+
+    write_room_shard(tmp_path / "room.h5", num_frames=4)
+    out = tmp_path / "mesh.ply"
+    stale = out.with_name(f".{out.name}.{socket.gethostname()}.999999999.tmp.ply")  # a pid no process has
+    stale.write_bytes(b"left by a killed run")
+    assert stale_temporaries(out) == [stale]
+    write_mesh(fuse_shard(tmp_path / "room.h5", FusionConfig(voxel_size=0.05)), out)
+    assert out.is_file() and not stale.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mesh.ply", "mesh.ply.json", "room.h5"]
