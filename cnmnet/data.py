@@ -29,7 +29,6 @@ from __future__ import annotations
 import multiprocessing
 import multiprocessing.context
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -41,45 +40,10 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from cnmprep.errors import DatasetError, InputError, ShardError
 from cnmprep.geometry.camera import scale_intrinsics
 from cnmprep.shards import Shard, has_manifest, manifest_sha256_problem, open_shard
-from cnmprep.windows import iter_window_records
+from cnmprep.windows import Window, read_windows
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
-
-
-@dataclass(frozen=True)
-class Window:
-    """One window: ``shard`` is an absolute path; ``ref`` and ``sources`` are frame ids."""
-
-    scan: str
-    shard: Path
-    ref: int
-    sources: tuple[int, ...]
-    split: str
-    line: int
-
-
-def read_windows(path: str | Path, split: str | None = None) -> list[Window]:
-    """The windows of a JSON Lines windows file, in file order.
-
-    Args:
-        path: the ``.jsonl`` file. Blank lines and a leading header object without ``ref`` (settings) are
-            skipped; every other line must be an object with ``scan``, ``shard``, ``ref``, ``sources``.
-        split: keep only windows whose ``split`` equals this (None or "" keeps all).
-    Returns:
-        list of :class:`Window` with shard paths resolved against the file's folder.
-    Raises:
-        DatasetError naming the file and line on a malformed line.
-    """
-    path = Path(path)
-    out: list[Window] = []
-    for lineno, obj in iter_window_records(path):
-        win_split = str(obj.get("split", ""))
-        if split and win_split != split:
-            continue
-        out.append(Window(scan=str(obj["scan"]), shard=(path.parent / obj["shard"]).resolve(), ref=obj["ref"],
-                          sources=tuple(obj["sources"]), split=win_split, line=lineno))
-    return out
 
 
 def scale_intrinsics_release(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple[int, int]) -> np.ndarray:

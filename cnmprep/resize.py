@@ -117,7 +117,7 @@ def resample_color_to_depth(color: np.ndarray, K_color: np.ndarray, K_target: np
     Returns:
         (height, width, 3) uint8 RGB; pixels that map outside the colour image are black.
     """
-    check_array("color", color, ndim=3, dtype_kind="u")
+    check_array("color", color, shape=(None, None, 3), dtype_kind="u")
     check_array("K_color", K_color, shape=(3, 3), dtype_kind="fiu")
     check_array("K_target", K_target, shape=(3, 3), dtype_kind="fiu")
     w, h = _check_size("size", size)

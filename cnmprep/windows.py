@@ -628,6 +628,36 @@ def iter_window_records(path: str | Path, required: Iterable[str] = WINDOW_KEYS)
         yield number, record
 
 
-def read_windows(path: str | Path) -> list[dict]:
-    """The records of a windows file written by :func:`write_windows` (every key, ``split`` included)."""
-    return [record for _, record in iter_window_records(path, required=(*WINDOW_KEYS, "split"))]
+@dataclass(frozen=True)
+class Window:
+    """One window: ``shard`` is an absolute path; ``ref`` and ``sources`` are frame ids."""
+
+    scan: str
+    shard: Path
+    ref: int
+    sources: tuple[int, ...]
+    split: str
+    line: int
+
+
+def read_windows(path: str | Path, split: str | None = None) -> list[Window]:
+    """The windows of a JSON Lines windows file, in file order.
+
+    Args:
+        path: the ``.jsonl`` file. Blank lines and a leading header object without ``ref`` (settings) are
+            skipped; every other line must be an object with ``scan``, ``shard``, ``ref``, ``sources``.
+        split: keep only windows whose ``split`` equals this (None or "" keeps all).
+    Returns:
+        list of :class:`Window` with shard paths resolved against the file's folder.
+    Raises:
+        DatasetError naming the file and line on a malformed line.
+    """
+    path = Path(path)
+    out: list[Window] = []
+    for lineno, obj in iter_window_records(path):
+        win_split = str(obj.get("split", ""))
+        if split and win_split != split:
+            continue
+        out.append(Window(scan=str(obj["scan"]), shard=(path.parent / obj["shard"]).resolve(), ref=obj["ref"],
+                          sources=tuple(obj["sources"]), split=win_split, line=lineno))
+    return out

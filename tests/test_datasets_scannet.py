@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from cnmprep.datasets import ScanNetReader
-from cnmprep.datasets.imageio import depth_to_mm, resample_color_to_depth, write_u16_png
+from cnmprep.datasets.imageio import depth_to_mm, write_u16_png
 from cnmprep.datasets.scannet import read_sens_header, write_sens
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import intrinsics_matrix
+from cnmprep.resize import resample_color_to_depth
 from cnmprep.synth import SynthConfig, generate_sequence, write_layout
 
 CFG = SynthConfig(seed=2, num_frames=5, width=160, height=120, color_width=324, color_height=242,
@@ -269,5 +270,5 @@ def test_resample_color_to_depth_scaled_camera_matches_a_linear_ramp():
 def test_resample_color_to_depth_rejects_bad_input():
     with pytest.raises(InputError, match="color"):
         resample_color_to_depth(np.zeros((4, 4)), np.eye(3), np.eye(3), (4, 4))
-    with pytest.raises(InputError, match="depth_size"):
+    with pytest.raises(InputError, match="size"):
         resample_color_to_depth(np.zeros((4, 4, 3), np.uint8), np.eye(3), np.eye(3), (0, 4))

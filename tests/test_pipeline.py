@@ -17,7 +17,7 @@ import pipelines.runner
 from cnmprep.errors import InputError
 from cnmprep.progress import report_frames
 from cnmprep.shards import ShardWriter, load_manifest, open_shard, verify_shard
-from cnmprep.windows import WindowConfig, read_windows
+from cnmprep.windows import WindowConfig, iter_window_records
 from pipelines.cluster import run_on_dask
 from pipelines.driver import run_shard_jobs
 from pipelines.runner import run_scan_tasks
@@ -199,7 +199,7 @@ def test_two_workers_give_the_same_shards_and_windows_as_one(tmp_path, worker_im
     for workers in (1, 2):
         summary = make_windows(outs[2], tmp_path / f"windows{workers}.jsonl", config, workers=workers)
         assert summary.counters["kept"] == sum(n - 4 for n in (5, 6, 7, 8))
-        windows[workers] = read_windows(tmp_path / f"windows{workers}.jsonl")
+        windows[workers] = [record for _, record in iter_window_records(tmp_path / f"windows{workers}.jsonl")]
     assert windows[1] == windows[2]
     assert windows[1][0] == {"scan": "scan0", "shard": "w2/scan0.h5", "ref": 2, "sources": [4, 0], "split": "all",
                              "ref_valid_depth": windows[1][0]["ref_valid_depth"], "motion": [0.04, 0.04]}

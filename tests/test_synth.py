@@ -11,9 +11,9 @@ from click.testing import CliRunner
 
 import cnmprep.synth.scene as scene_module
 from cnmprep.cli.synth import command as synth_command
-from cnmprep.datasets.imageio import resample_color_to_depth
 from cnmprep.errors import InputError
 from cnmprep.geometry.camera import backproject
+from cnmprep.resize import resample_color_to_depth
 from cnmprep.synth import DEFAULT_SCAN_NAMES, LAYOUTS, SynthConfig, generate_sequence, scan_path, write_layout
 from cnmprep.synth.layouts import tum_config_intrinsics
 from cnmprep.synth.scene import PLANE_KINDS

@@ -233,7 +233,7 @@ def test_write_windows_jsonl_and_settings(tmp_path):
     before = out.read_bytes()
     write_windows(out, windows, summary, {"k": 1}, "all")
     assert out.read_bytes() == before  # deterministic
-    assert [w["ref"] for w in read_windows(out)][:5] == [10, 11, 12, 13, 14]
+    assert [w.ref for w in read_windows(out)][:5] == [10, 11, 12, 13, 14]
     if shutil.which("jq"):
         refs = subprocess.run(["jq", "-c", "select(.ref != null) | [.scan, .ref, .sources[0]]", str(out)], check=True,
                               capture_output=True, text=True).stdout.split()
@@ -276,9 +276,9 @@ def test_cli_make_windows_resume_overwrite_and_failures(tmp_path):
     res = runner.invoke(command, args)
     assert res.exit_code == 0, res.output
     windows = read_windows(out)
-    a = [(w["ref"], w["sources"]) for w in windows if w["scan"] == "scanA"]
+    a = [(w.ref, list(w.sources)) for w in windows if w.scan == "scanA"]
     assert a == [(r, [r + 2, r - 2]) for r in range(2, 58, 2) if r != 20]
-    b = [w["ref"] for w in windows if w["scan"] == "scanB"]
+    b = [w.ref for w in windows if w.scan == "scanB"]
     assert b == [r for r in range(2, 28) if r not in (13, 15, 17)]
     meta = json.loads(settings_path(out).read_text())
     assert meta["counters"]["low_valid_depth"] == 1 and meta["counters"]["invalid_pose"] == 3
@@ -339,8 +339,8 @@ def test_real_seven_scenes_windows_are_refs_160_to_189(sevenscenes_seq, tmp_path
                                        "--views", "3"])
     assert res.exit_code == 0, res.output
     windows = read_windows(out)
-    assert [(w["ref"], w["sources"]) for w in windows] == [(r, [r + 10, r - 10]) for r in range(160, 190)]
-    assert {w["shard"] for w in windows} == {"shards/redkitchen_seq-01.h5"}
+    assert [(w.ref, list(w.sources)) for w in windows] == [(r, [r + 10, r - 10]) for r in range(160, 190)]
+    assert {w.shard for w in windows} == {(out.parent / "shards/redkitchen_seq-01.h5").resolve()}
     meta = json.loads(settings_path(out).read_text())
     assert meta["counters"] == {"candidates": 50, "missing_frames": 20, "invalid_pose": 0, "low_valid_depth": 0,
                                 "too_little_motion": 0, "too_much_motion": 0, "kept": 30}
@@ -357,7 +357,7 @@ def test_cli_seven_scenes_protocol_and_scan_list(tmp_path):
     out = tmp_path / "test.jsonl"
     res = CliRunner().invoke(command, [str(shards), "-o", str(out), "--workers", "1", "--split", "7scenes-test"])
     assert res.exit_code == 0, res.output
-    assert [(w["scan"], w["ref"], w["sources"], w["split"]) for w in read_windows(out)] == [
+    assert [(w.scan, w.ref, list(w.sources), w.split) for w in read_windows(out)] == [
         ("chess_seq-03", i, [i + 10, i - 10], "7scenes-test") for i in range(12, 30, 3)]
     assert "1 not in the split, 17 in the split without a shard" in res.output
     scans = tmp_path / "train_scans.txt"
@@ -365,10 +365,10 @@ def test_cli_seven_scenes_protocol_and_scan_list(tmp_path):
     res = CliRunner().invoke(command, [str(shards), "-o", str(tmp_path / "train.jsonl"), "--workers", "1",
                                        "--split", str(scans), "--stride", "5"])
     assert res.exit_code == 0, res.output
-    assert [(w["scan"], w["ref"], w["split"]) for w in read_windows(tmp_path / "train.jsonl")] == [
+    assert [(w.scan, w.ref, w.split) for w in read_windows(tmp_path / "train.jsonl")] == [
         ("chess_seq-01", r, "train_scans") for r in (10, 15, 20, 25)]
     res = CliRunner().invoke(command, [str(shards), "-o", str(tmp_path / "one.jsonl"), "--workers", "1",
                                        "--scans", "chess_seq-03", "--stride", "10"])
     assert res.exit_code == 0, res.output
-    assert [(w["scan"], w["ref"], w["split"]) for w in read_windows(tmp_path / "one.jsonl")] == [
+    assert [(w.scan, w.ref, w.split) for w in read_windows(tmp_path / "one.jsonl")] == [
         ("chess_seq-03", r, "scans") for r in (10, 20)]

@@ -110,8 +110,8 @@ def test_cli_records_the_rule_in_the_header(tmp_path):
     assert header["selection"]["select"] == "pose" and header["selection"]["keyframe_distance"] == 0.1
     assert "ref" not in header
     windows = read_windows(out)
-    assert [w["ref"] for w in windows] == [2, 4, 6, 8]
-    assert [w["sources"] for w in windows] == [[4, 0], [6, 2], [8, 4], [10, 6]]  # ties keep after-then-before
+    assert [w.ref for w in windows] == [2, 4, 6, 8]
+    assert [list(w.sources) for w in windows] == [[4, 0], [6, 2], [8, 4], [10, 6]]  # ties keep after-then-before
     side = json.loads(out.with_name("pose.settings.json").read_text())
     assert side["settings"]["window"]["select"] == "pose"
     interval = tmp_path / "interval.jsonl"

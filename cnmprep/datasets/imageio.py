@@ -16,7 +16,6 @@ import numpy as np
 from cnmprep.errors import DatasetError, InputError, ShardError, check_array
 from cnmprep.geometry.camera import invalid_pose, pose_is_valid
 from cnmprep.limits import MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE
-from cnmprep.resize import resample_color_to_depth as resample_into_camera
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _LIBJPEG_WARNINGS = ("Corrupt JPEG", "Premature end of JPEG", "JPEG datastream", "Invalid JPEG", "Bogus ",
@@ -227,29 +226,6 @@ def read_matrix_txt(path: str | Path, rows: int | None = None, cols: int | None 
         want = f"{rows if rows is not None else '*'}x{cols if cols is not None else '*'}"
         raise DatasetError(path, f"expected a {want} matrix, got {matrix.shape[0]}x{matrix.shape[1]}")
     return matrix
-
-
-def resample_color_to_depth(color: np.ndarray, K_color: np.ndarray, K_depth: np.ndarray,
-                            depth_size: tuple[int, int]) -> np.ndarray:
-    """Resample a colour image into the depth camera (identity extrinsics between the two cameras).
-
-    Depth pixel ``p_d`` takes the colour at ``p_c = K_color K_depth^-1 p_d`` (bilinear, after an area
-    pre-shrink when the colour camera is much finer; the homography ``K_depth K_color^-1`` maps colour to
-    depth pixels). Pixels that fall outside the colour image are 0. The implementation is the one the
-    convert step uses, :func:`cnmprep.resize.resample_color_to_depth`.
-
-    Args:
-        color: (Hc, Wc, 3) uint8 RGB.
-        K_color, K_depth: (3, 3) intrinsics, pixel centres at integers.
-        depth_size: (width, height) of the output.
-    Returns:
-        (height, width, 3) uint8 RGB in the depth camera.
-    """
-    check_array("color", color, shape=(None, None, 3))
-    width, height = depth_size
-    if width <= 0 or height <= 0:
-        raise InputError(f"depth_size must be positive (width, height), got {depth_size}")
-    return resample_into_camera(color, K_color, K_depth, (int(width), int(height)))
 
 
 def pose_or_invalid(matrix: np.ndarray, source: str | Path, allow_3x4: bool = False) -> np.ndarray:
