@@ -1,6 +1,6 @@
 """cnmprep: data preparation for CNMNet (Combined Normal Map ground truth, HDF5 shards, frame windows).
 
-Conventions, written once and obeyed everywhere (see ``docs/conventions.md``):
+Conventions, written once and obeyed everywhere (``cnmprep.geometry.camera``; ``docs/architecture.md``, "Conventions"):
 
 * camera frame: x right, y down, z forward (OpenCV);
 * poses are camera-to-world 4x4 float64 matrices, named ``cam_to_world``; an invalid pose is all NaN;

@@ -140,7 +140,7 @@ def read_split_file(path: str | Path) -> list[str]:
 
 
 def _find_scans(src: str | Path, dataset: str, split_names: list[str] | None) -> list[ScanReader]:
-    from cnmprep.datasets import find_scans  # the readers register themselves on import
+    from cnmprep.datasets import find_scans  # the readers are listed in cnmprep.datasets.READERS
 
     return find_scans(src, dataset=dataset, split_names=split_names)
 
