@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from cnmprep.errors import InputError
+from cnmprep.errors import InputError, check_shape
 
 PIXEL_CONVENTIONS = ("release", "centred")
 PROJECTION_EPS = 1e-6  # the release's guard against division by zero in the perspective division
@@ -81,13 +81,8 @@ def relative_poses(ref_cam_to_world: torch.Tensor, src_cam_to_world: torch.Tenso
     Raises:
         InputError: on wrong shapes or non-finite (invalid) poses.
     """
-    _check_tensor("ref_cam_to_world", ref_cam_to_world, 3)
-    _check_tensor("src_cam_to_world", src_cam_to_world, 4)
-    b = ref_cam_to_world.shape[0]
-    if tuple(ref_cam_to_world.shape[1:]) != (4, 4):
-        raise InputError(f"ref_cam_to_world: expected shape (B, 4, 4), got {tuple(ref_cam_to_world.shape)}")
-    if src_cam_to_world.shape[0] != b or tuple(src_cam_to_world.shape[2:]) != (4, 4):
-        raise InputError(f"src_cam_to_world: expected shape ({b}, S, 4, 4), got {tuple(src_cam_to_world.shape)}")
+    sizes = check_shape("ref_cam_to_world", ref_cam_to_world, "B 4 4", kind="f", tensor=True)
+    check_shape("src_cam_to_world", src_cam_to_world, "B S 4 4", kind="f", tensor=True, sizes=sizes)
     if not (torch.isfinite(ref_cam_to_world).all() and torch.isfinite(src_cam_to_world).all()):
         raise InputError("poses: expected finite camera-to-world matrices, got NaN/inf (an invalid pose); "
                          "windows with invalid poses cannot be swept")
@@ -192,35 +187,16 @@ def build_cost_volume_loop(ref_image: torch.Tensor, src_images: torch.Tensor, K_
     return torch.stack(costs, dim=2)
 
 
-def _check_tensor(name: str, value, ndim: int) -> None:
-    if not isinstance(value, torch.Tensor):
-        raise InputError(f"{name}: expected a torch.Tensor, got {type(value).__name__}")
-    if value.ndim != ndim:
-        raise InputError(f"{name}: expected {ndim} dimensions, got shape {tuple(value.shape)}")
-    if not value.dtype.is_floating_point:
-        raise InputError(f"{name}: expected a floating-point tensor, got {value.dtype}")
-
-
 def _check_sweep_inputs(ref_image, src_images, K_ref, K_src, src_from_ref):
-    _check_tensor("ref_image", ref_image, 4)
-    _check_tensor("src_images", src_images, 5)
-    _check_tensor("K_ref", K_ref, 3)
-    _check_tensor("src_from_ref", src_from_ref, 4)
-    b, c, h, w = ref_image.shape
-    if src_images.shape[0] != b or tuple(src_images.shape[2:]) != (c, h, w):
-        raise InputError(f"src_images: expected shape ({b}, S, {c}, {h}, {w}), got {tuple(src_images.shape)}")
-    s = src_images.shape[1]
-    if s < 1:
+    sizes = check_shape("ref_image", ref_image, "B C H W", kind="f", tensor=True)
+    sizes = check_shape("src_images", src_images, "B S C H W", kind="f", tensor=True, sizes=sizes)
+    if sizes["S"] < 1:
         raise InputError("src_images: expected at least one source, got 0")
-    if tuple(K_ref.shape) != (b, 3, 3):
-        raise InputError(f"K_ref: expected shape ({b}, 3, 3), got {tuple(K_ref.shape)}")
+    check_shape("K_ref", K_ref, "B 3 3", kind="f", tensor=True, sizes=sizes)
     if isinstance(K_src, torch.Tensor) and K_src.ndim == 3:
-        K_src = K_src[:, None].expand(-1, s, -1, -1)
-    _check_tensor("K_src", K_src, 4)
-    if tuple(K_src.shape) != (b, s, 3, 3):
-        raise InputError(f"K_src: expected shape ({b}, {s}, 3, 3) or ({b}, 3, 3), got {tuple(K_src.shape)}")
-    if tuple(src_from_ref.shape) != (b, s, 4, 4):
-        raise InputError(f"src_from_ref: expected shape ({b}, {s}, 4, 4), got {tuple(src_from_ref.shape)}")
+        K_src = K_src[:, None].expand(-1, sizes["S"], -1, -1)
+    check_shape("K_src", K_src, "B S 3 3", kind="f", tensor=True, sizes=sizes)
+    check_shape("src_from_ref", src_from_ref, "B S 4 4", kind="f", tensor=True, sizes=sizes)
     if src_images.dtype != ref_image.dtype:
         raise InputError(f"src_images: expected dtype {ref_image.dtype} like ref_image, got {src_images.dtype}")
     return ref_image, src_images, K_src

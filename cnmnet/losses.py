@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 
 from cnmnet.model import CNMNetOutput
-from cnmprep.errors import InputError
+from cnmprep.errors import InputError, check_shape
 from cnmprep.geometry.normals import normals_from_depth
 
 LOSS_FORMS = ("paper", "release")
@@ -68,13 +68,9 @@ class LossConfig:
 
 
 def _check_map(name: str, value, shape: tuple | None = None) -> None:
-    if not isinstance(value, torch.Tensor) or not value.dtype.is_floating_point:
-        raise InputError(f"{name}: expected a floating-point torch.Tensor, got "
-                         f"{getattr(value, 'dtype', type(value).__name__)}")
-    if value.ndim != 3:
-        raise InputError(f"{name}: expected shape (B, H, W), got {tuple(value.shape)}")
-    if shape is not None and tuple(value.shape) != tuple(shape):
-        raise InputError(f"{name}: expected shape {tuple(shape)}, got {tuple(value.shape)}")
+    """A (B, H, W) float tensor, of ``shape`` when given (:func:`cnmprep.errors.check_shape`)."""
+    dims = "B H W" if shape is None else " ".join(str(int(n)) for n in shape)
+    check_shape(name, value, dims, kind="f", tensor=True)
 
 
 def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

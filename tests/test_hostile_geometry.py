@@ -210,3 +210,23 @@ def test_frame_checks_refuse_absurd_settings():
         FrameChecks(max_translation=float("nan"))
     with pytest.raises(InputError, match="small_color"):
         FrameChecks(small_color="stretch")
+
+
+def test_check_shape_binds_names_across_calls_and_names_the_argument():
+    import torch
+
+    from cnmprep.errors import InputError, check_shape
+
+    sizes = check_shape("ref_image", torch.zeros(2, 3, 8, 16), "B 3 H W", kind="f", tensor=True)
+    assert sizes == {"B": 2, "H": 8, "W": 16}
+    assert check_shape("src_images", torch.zeros(2, 4, 3, 8, 16), "B S 3 H W", sizes=sizes)["S"] == 4
+    wrong = r"src_images: expected shape \(B=2, S, 3, H=8, W=16\), got \(2, 4, 3, 8, 15\)"
+    with pytest.raises(InputError, match=wrong):
+        check_shape("src_images", torch.zeros(2, 4, 3, 8, 15), "B S 3 H W", sizes=sizes)
+    with pytest.raises(InputError, match=r"mask: expected dtype kind in 'f', got torch.bool"):
+        check_shape("mask", torch.zeros(2, 8, 16, dtype=torch.bool), "B H W", kind="f")
+    with pytest.raises(InputError, match="K: expected a torch.Tensor, got ndarray"):
+        check_shape("K", np.eye(3), "3 3", tensor=True)
+    with pytest.raises(InputError, match=r"pair: expected shape \(N, N\), got \(2, 3\)"):
+        check_shape("pair", np.zeros((2, 3)), "N N")
+    assert check_shape("u8", torch.zeros(2, dtype=torch.uint8), "*", kind="u") == {}

@@ -243,9 +243,9 @@ def test_cuda_matches_cpu():
     (torch.zeros(2, 3, 4, 5), K, 9, "expected shape (H, W) or (B, H, W), got (2, 3, 4, 5)"),
     (torch.zeros(0, 5), K, 9, "expected a non-empty frame, got shape (1, 0, 5)"),
     (torch.zeros(4, 5), torch.full((3, 3), float("nan")), 9, "expected finite intrinsics"),
-    (torch.zeros(4, 5), torch.eye(4), 9, "K: expected shape (3, 3) or (1, 3, 3), got (4, 4)"),
+    (torch.zeros(4, 5), torch.eye(4), 9, "K: expected shape (3, 3) or (B=1, 3, 3), got (4, 4)"),
     (torch.zeros(4, 5), K, 4, "window: expected an odd integer >= 3, got 4"),
-    (torch.zeros(4, 5, dtype=torch.int32), K, 9, "expected a floating-point tensor"),
+    (torch.zeros(4, 5, dtype=torch.int32), K, 9, "depth: expected dtype kind in 'f', got torch.int32"),
     (np.zeros((4, 5)), K, 9, "depth: expected a torch.Tensor, got ndarray"),
 ])
 def test_bad_inputs_raise_input_error(depth, K_in, window, message):

@@ -8,29 +8,21 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from cnmprep.errors import InputError
+from cnmprep.errors import InputError, check_shape
 
 
 def _check_inputs(depth: Tensor, K: Tensor, window: int) -> tuple[Tensor, Tensor, bool]:
     """Validate and bring ``depth`` to (B, H, W), ``K`` to (B, 3, 3); returns (depth, K, was_batched)."""
-    if not isinstance(depth, Tensor):
-        raise InputError(f"depth: expected a torch.Tensor, got {type(depth).__name__}")
-    if not isinstance(K, Tensor):
-        raise InputError(f"K: expected a torch.Tensor, got {type(K).__name__}")
-    if depth.ndim not in (2, 3):
-        raise InputError(f"depth: expected shape (H, W) or (B, H, W), got {tuple(depth.shape)}")
-    if not depth.dtype.is_floating_point:
-        raise InputError(f"depth: expected a floating-point tensor (metres), got {depth.dtype}")
+    check_shape("depth", depth, "H W | B H W", kind="f", tensor=True)
     batched = depth.ndim == 3
     if not batched:
         depth = depth[None]
     b, h, w = depth.shape
     if h == 0 or w == 0 or b == 0:
         raise InputError(f"depth: expected a non-empty frame, got shape {tuple(depth.shape)}")
-    if K.ndim == 2 and tuple(K.shape) == (3, 3):
+    check_shape("K", K, "3 3 | B 3 3", tensor=True, sizes={"B": b})
+    if K.ndim == 2:
         K = K[None].expand(b, 3, 3)
-    if tuple(K.shape) != (b, 3, 3):
-        raise InputError(f"K: expected shape (3, 3) or ({b}, 3, 3), got {tuple(K.shape)}")
     K = K.to(device=depth.device, dtype=K.dtype if K.dtype.is_floating_point else torch.float64)
     if not bool(torch.isfinite(K).all()):
         raise InputError("K: expected finite intrinsics, got NaN or infinite values")
