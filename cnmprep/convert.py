@@ -26,6 +26,9 @@ from cnmprep.progress import report_frames
 from cnmprep.resize import DEPTH_METHODS, resample_color_to_depth, resize_color, resize_depth
 from cnmprep.shards import ShardWriter, jpeg_size, png_size, remove_stale_temporaries
 
+__all__ = ["COLOR_ENCODINGS", "DATASET_CHOICES", "convert_scan", "ConvertConfig", "expected_frames", "open_reader",
+           "plan_convert_tasks", "plan_sources", "prepare_frames", "read_split_file", "ScanTask"]
+
 COLOR_ENCODINGS = ("auto", "jpeg", "png", "raw")
 DATASET_CHOICES = ("auto", "scannet", "7scenes", "sun3d", "tum", "simplerecon")
 

@@ -7,6 +7,9 @@ import os
 from pathlib import Path
 from typing import Any
 
+__all__ = ["check_array", "check_shape", "CnmprepError", "DatasetError", "describe_os_error", "InputError",
+           "LockError", "ShardError"]
+
 
 class CnmprepError(Exception):
     """Base class of every error raised on purpose by cnmprep and cnmnet."""

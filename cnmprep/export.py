@@ -45,6 +45,10 @@ from cnmprep.names import path_under
 from cnmprep.resize import resize_color, resize_depth
 from cnmprep.shards import atomic_write_text, file_sha256, open_shard
 
+__all__ = ["FORMATS", "MARKER", "PRECACHE", "export_is_done", "export_job", "export_job_overwrite",
+           "export_simplerecon_scan", "ExportConfig", "ExportTask", "metadata_text", "TupleSummary",
+           "valid_frames_text", "write_tuples"]
+
 FORMATS = ("simplerecon",)
 MARKER = ".cnmprep-export.json"
 #: Precached files SimpleRecon looks for: suffix -> (kind, (width, height)).

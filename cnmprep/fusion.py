@@ -40,6 +40,10 @@ from cnmprep.names import check_scan_name, path_under
 from cnmprep.predictions import read_predictions
 from cnmprep.shards import atomic_replace, atomic_write_text, open_shard, remove_stale_temporaries, temporary_path
 
+__all__ = ["BACKENDS", "WEIGHT_MODES", "chamfer_distance", "fuse_predictions", "fuse_shard", "FusionConfig",
+           "FusionResult", "mesh_is_done", "occlusion_weights", "point_to_mesh_distance", "sample_mesh_points",
+           "TsdfVolume", "write_mesh"]
+
 BACKENDS = ("torch", "open3d")
 WEIGHT_MODES = ("none", "prob", "mask")
 

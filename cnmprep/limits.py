@@ -6,6 +6,8 @@ parsed, a windows line from its length.
 
 from __future__ import annotations
 
+__all__ = ["MAX_IMAGE_PIXELS", "MAX_IMAGE_SIDE", "MAX_SIZE_PIXELS", "MAX_SIZE_SIDE", "MAX_WINDOW_LINE_BYTES"]
+
 MAX_IMAGE_SIDE = 16384
 """Largest width or height any reader decodes (pixels)."""
 MAX_IMAGE_PIXELS = 50_000_000

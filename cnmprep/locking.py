@@ -20,6 +20,8 @@ from pathlib import Path
 
 from cnmprep.errors import LockError
 
+__all__ = ["FOLDER_LOCK_NAME", "TORN_LOCK_SECONDS", "lock_path_for", "OutputLock", "process_alive"]
+
 FOLDER_LOCK_NAME = ".cnmprep.lock"
 TORN_LOCK_SECONDS = 30.0
 

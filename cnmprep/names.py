@@ -16,6 +16,9 @@ from pathlib import Path
 
 from cnmprep.errors import DatasetError, InputError
 
+__all__ = ["MAX_NAME_LENGTH", "SCAN_NAME_PATTERN", "check_scan_name", "is_scan_name", "path_under", "relative_link",
+           "scan_name_problem"]
+
 MAX_NAME_LENGTH = 128
 """Longest accepted scan name (characters)."""
 

@@ -19,6 +19,9 @@ import numpy as np
 from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.camera import scale_intrinsics
 
+__all__ = ["DEPTH_METHODS", "EDGE_AWARE_MAX_SPREAD", "resample_color_to_depth", "resize_color", "resize_depth",
+           "source_coordinates"]
+
 DEPTH_METHODS = ("nearest", "edge_aware")
 EDGE_AWARE_MAX_SPREAD = 0.05  # neighbours further apart than 5 % of the nearest one are a discontinuity
 

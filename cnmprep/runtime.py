@@ -15,6 +15,8 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 
+__all__ = ["MALLOC_THRESHOLD_BYTES", "tune_allocator"]
+
 MALLOC_THRESHOLD_BYTES = 256 << 20
 """glibc trim and mmap thresholds set by :func:`tune_allocator` (bytes)."""
 

@@ -19,6 +19,9 @@ from pathlib import Path
 
 from cnmprep.errors import DatasetError, InputError
 
+__all__ = ["ALL_SCANS", "NAMED_SPLITS", "SEVEN_SCENES_PROTOCOL", "SEVEN_SCENES_TEST_SEQUENCES", "all_scans",
+           "load_split", "read_split_file", "restrict_split", "seven_scenes_test_split", "Split"]
+
 #: The 18 test sequences of the release's 7-Scenes evaluation, named as the 7-Scenes reader names scans.
 SEVEN_SCENES_TEST_SEQUENCES: tuple[str, ...] = (
     "chess_seq-03", "chess_seq-05", "fire_seq-03", "fire_seq-04", "heads_seq-01",

@@ -36,6 +36,13 @@ from cnmprep.progress import report_frames
 from cnmprep.shards import atomic_replace, file_sha256, open_shard, temporary_path
 from cnmprep.splits import Split, all_scans
 
+__all__ = ["FILTERS", "KEYFRAME_DISTANCE", "REFERENCES", "SELECTIONS", "WINDOW_KEYS", "WINDOWS_FORMAT",
+           "WINDOWS_FORMAT_VERSION", "empty_counters", "frame_table_job", "frame_valid_depth_fraction", "FrameTable",
+           "FrameTableTask", "generate_windows", "iter_window_records", "pose_distances", "read_frame_table",
+           "read_windows", "run_settings", "ScanWindows", "select_keyframes", "settings_path", "Window",
+           "window_lines", "window_records", "WindowConfig", "windows_for_table", "windows_output_state",
+           "WindowsSummary", "write_windows"]
+
 WINDOWS_FORMAT = "cnmprep-windows"
 WINDOWS_FORMAT_VERSION = 1
 #: Reasons a candidate window is dropped, in the order they are tested (each window counts under one).

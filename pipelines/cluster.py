@@ -28,6 +28,9 @@ from cnmprep.runtime import tune_allocator
 from pipelines.progress import progress_bar
 from pipelines.tasks import safe_call
 
+__all__ = ["DEFAULT_RETRIES", "default_workers", "make_local_cluster", "run_on_dask", "single_threaded_libraries",
+           "SingleThreadedWorkers"]
+
 DEFAULT_RETRIES = 2
 
 

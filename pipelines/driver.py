@@ -18,6 +18,8 @@ from cnmprep.shards import load_manifest, manifest_entry, shard_is_done, write_m
 from pipelines.progress import progress_echo
 from pipelines.runner import run_scan_tasks
 
+__all__ = ["run_shard_jobs", "RunSummary"]
+
 
 @dataclass
 class RunSummary:

@@ -15,6 +15,8 @@ from cnmprep.progress import frames_callback
 from pipelines.progress import progress_bar
 from pipelines.tasks import safe_call
 
+__all__ = ["run_scan_tasks"]
+
 
 def run_scan_tasks(fn: Callable[[Any], dict], tasks: Sequence[Any], *, workers: int | None = 1,
                    scheduler: str | None = None, desc: str = "scans",

@@ -28,6 +28,9 @@ import numpy as np
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import invalid_pose, pose_is_valid
 
+__all__ = ["T", "collect_frame_files", "Frame", "FrameChecks", "FrameValidator", "intrinsics_problem",
+           "LoadedFrameFiles", "pose_problem", "ScanReader"]
+
 if TYPE_CHECKING:
     from cnmprep.datasets.imageio import FrameSizeGuard
 

@@ -17,6 +17,12 @@ from cnmprep.errors import DatasetError, InputError, ShardError, check_array
 from cnmprep.geometry.camera import invalid_pose, pose_is_valid
 from cnmprep.limits import MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE
 
+__all__ = ["PNG_COMPRESSION", "check_image_dimensions", "decode_color", "decode_color_bytes", "decode_jpeg",
+           "depth_from_mm", "depth_to_mm", "encode_jpeg", "encode_png", "encoded_image_size", "fill_missing",
+           "FrameSizeGuard", "is_jpeg", "is_png", "jpeg_size", "png_size", "pose_or_invalid", "read_color",
+           "read_color_source", "read_matrix_txt", "read_text_file", "read_u16_png", "sun3d_depth_decode",
+           "sun3d_depth_encode", "write_color", "write_u16_png"]
+
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _LIBJPEG_WARNINGS = ("Corrupt JPEG", "Premature end of JPEG", "JPEG datastream", "Invalid JPEG", "Bogus ",
                      "Unsupported JPEG", "Warning:")

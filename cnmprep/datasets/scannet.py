@@ -41,6 +41,9 @@ from cnmprep.datasets.imageio import (
 from cnmprep.errors import DatasetError, InputError, check_array
 from cnmprep.geometry.camera import pose_is_valid
 
+__all__ = ["COLOR_COMPRESSION", "DEPTH_COMPRESSION", "EXPORT_DIRS", "SENS_VERSION", "iter_sens", "read_sens_header",
+           "ScanNetReader", "SensHeader", "write_sens"]
+
 SENS_VERSION = 4
 COLOR_COMPRESSION = {-1: "unknown", 0: "raw", 1: "png", 2: "jpeg"}
 DEPTH_COMPRESSION = {-1: "unknown", 0: "raw_ushort", 1: "zlib_ushort", 2: "occi_ushort"}

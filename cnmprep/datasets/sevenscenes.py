@@ -18,6 +18,8 @@ from cnmprep.datasets.imageio import FrameSizeGuard, read_text_file
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import intrinsics_matrix, scale_intrinsics
 
+__all__ = ["DEFAULT_K", "DEFAULT_SIZE", "INVALID_DEPTH", "sevenscenes_split", "SevenScenesReader"]
+
 DEFAULT_K = intrinsics_matrix(585.0, 585.0, 320.0, 240.0)
 DEFAULT_SIZE = (640, 480)
 INVALID_DEPTH = (0, 65535)

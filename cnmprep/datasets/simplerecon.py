@@ -30,6 +30,9 @@ from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import intrinsics_matrix, scale_intrinsics
 from cnmprep.names import scan_name_problem
 
+__all__ = ["SENSOR_DIR", "SUBFOLDERS", "TUPLES_DIR", "VALID_FRAMES", "check_name", "frame_stem", "metadata_cameras",
+           "read_metadata", "read_tuples", "read_valid_frames", "SimpleReconReader", "tuple_line"]
+
 SUBFOLDERS = ("scans", "scans_test")
 SENSOR_DIR = "sensor_data"
 VALID_FRAMES = "valid_frames.txt"

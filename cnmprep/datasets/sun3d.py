@@ -25,6 +25,8 @@ from cnmprep.datasets.imageio import (
 )
 from cnmprep.errors import DatasetError, InputError
 
+__all__ = ["newest_extrinsics", "Sun3dReader"]
+
 _NAME_RE = re.compile(r"(\d+)-(\d+)\.(jpg|png)")
 
 

@@ -33,6 +33,9 @@ from cnmprep.datasets.imageio import FrameSizeGuard, fill_missing, read_color_so
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import intrinsics_matrix, invalid_pose, quaternion_to_rotation, scale_intrinsics
 
+__all__ = ["DEPTH_FACTOR", "LIST_FILES", "MAX_DIFFERENCE_S", "MAX_TRANSLATION_M", "TUM_INTRINSICS", "TUM_SIZE",
+           "associate", "read_groundtruth", "read_stamped_list", "sensor_of", "tum_pose", "TumReader"]
+
 DEPTH_FACTOR = 5000.0  # stored value per metre
 MAX_DIFFERENCE_S = 0.02  # TUM's associate.py default
 MAX_TRANSLATION_M = 1e4  # a camera farther than 10 km from the origin is a corrupt line, not a pose

@@ -17,6 +17,9 @@ import numpy as np
 
 from cnmprep.errors import InputError, check_array
 
+__all__ = ["backproject", "intrinsics_matrix", "invalid_pose", "pose_distance", "pose_is_valid",
+           "quaternion_to_rotation", "relative_pose", "rotation_to_quaternion", "scale_intrinsics"]
+
 
 def scale_intrinsics(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple[int, int]) -> np.ndarray:
     """Intrinsics of an image resized from ``src_size`` to ``dst_size`` (both (width, height)).

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from typing import TypeVar
 
+__all__ = ["KINECT_SIGMA0", "QUANTISATION_VAR", "depth_sigma", "inverse_depth_variance"]
+
 KINECT_SIGMA0 = 1.425e-3
 """Kinect v1 axial depth noise coefficient: ``sigma(z) = KINECT_SIGMA0 * z**2`` metres (z in metres)."""
 

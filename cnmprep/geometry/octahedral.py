@@ -15,6 +15,8 @@ import numpy as np
 
 from cnmprep.errors import InputError, check_array
 
+__all__ = ["MAX_BITS", "decode_normals", "encode_normals"]
+
 MAX_BITS = 16
 
 

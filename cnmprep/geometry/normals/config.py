@@ -11,6 +11,8 @@ import numpy as np
 from cnmprep.errors import InputError
 from cnmprep.geometry.noise import KINECT_SIGMA0
 
+__all__ = ["ADAPTIVE_WINDOWS", "FIT_MODES", "NormalConfig"]
+
 ADAPTIVE_WINDOWS = (5, 9, 15, 21, 27, 45)
 """Window sizes (pixels, odd) the adaptive estimator chooses from. Sizes that are odd multiples of 3 from 9
 up are evaluated on the 3x3-cell grid (:mod:`cnmprep.geometry.normals.adaptive`), the others per pixel."""
