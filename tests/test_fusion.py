@@ -419,3 +419,14 @@ def test_write_mesh_uses_the_project_temporary_names_and_clears_stale_ones(tmp_p
     write_mesh(fuse_shard(tmp_path / "room.h5", FusionConfig(voxel_size=0.05)), out)
     assert out.is_file() and not stale.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mesh.ply", "mesh.ply.json", "room.h5"]
+
+
+def test_integrators_by_name_share_the_protocol():
+    from cnmprep.fusion import BACKENDS, INTEGRATORS, Open3DIntegrator, TorchIntegrator, make_integrator
+
+    assert BACKENDS == tuple(INTEGRATORS) == ("torch", "open3d")
+    assert isinstance(make_integrator("torch"), TorchIntegrator)
+    assert isinstance(make_integrator("open3d"), Open3DIntegrator)
+    assert make_integrator("torch").fractional_weights and not make_integrator("open3d").fractional_weights
+    with pytest.raises(InputError, match="backend must be one of"):
+        make_integrator("cuda-magic")
