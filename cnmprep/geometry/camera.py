@@ -33,6 +33,11 @@ def scale_intrinsics(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple[i
         src_size, dst_size: (width, height) in pixels, positive.
     Returns:
         (3, 3) float64 intrinsics of the resized image.
+
+    Convention: pixel centres at integers; halving 640x480 moves a principal point at 319.5 to 159.5.
+
+    >>> scale_intrinsics(intrinsics_matrix(500, 500, 319.5, 239.5), (640, 480), (320, 240)).tolist()
+    [[250.0, 0.0, 159.5], [0.0, 250.0, 119.5], [0.0, 0.0, 1.0]]
     """
     check_array("K", K, shape=(3, 3), dtype_kind="fiu")
     (sw, sh), (dw, dh) = src_size, dst_size
@@ -61,6 +66,13 @@ def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
         K: (3, 3) intrinsics.
     Returns:
         (H, W, 3) float64 points (x right, y down, z forward) in metres; invalid pixels give (0, 0, 0).
+
+    Convention: camera x right, y down, z forward (OpenCV); a pixel right of and below the principal point
+    has x > 0 and y > 0.
+
+    >>> K = intrinsics_matrix(100, 100, 0.0, 0.0)
+    >>> backproject(np.full((2, 2), 2.0), K)[1, 1].tolist()  # pixel (u, v) = (1, 1) at 2 m
+    [0.02, 0.02, 2.0]
     """
     check_array("depth", depth, ndim=2, dtype_kind="fiu")
     check_array("K", K, shape=(3, 3), dtype_kind="fiu")
@@ -107,6 +119,12 @@ def pose_distance(a_cam_to_world: np.ndarray, b_cam_to_world: np.ndarray) -> flo
     Returns:
         A float for two (4, 4) poses, else an array of the broadcast shape; NaN where either pose is invalid
         (non-finite).
+
+    >>> b = np.eye(4); b[:3, 3] = [0.3, 0.0, 0.4]  # 0.5 m apart, same orientation
+    >>> pose_distance(np.eye(4), b)
+    0.5
+    >>> pose_distance(np.eye(4), invalid_pose())
+    nan
     """
     a = np.asarray(a_cam_to_world, np.float64)
     b = np.asarray(b_cam_to_world, np.float64)

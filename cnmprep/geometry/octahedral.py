@@ -41,6 +41,12 @@ def encode_normals(normals: np.ndarray, bits: int = 12) -> np.ndarray:
         normals: (..., 3) float unit vectors, or zero where undefined (need not be exactly unit: each is
             projected onto the octahedron by its L1 norm).
         bits: bits per code, 2 to 16.
+
+    >>> codes = encode_normals(np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 0.0]]), bits=10)
+    >>> codes.tolist()  # facing the camera (-z): the folded corner (+1, +1); undefined: code (0, 0)
+    [[1023, 1023], [0, 0]]
+    >>> (decode_normals(codes, bits=10) + 0.0).tolist()
+    [[0.0, 0.0, -1.0], [0.0, 0.0, 0.0]]
     """
     levels = _levels(bits)
     check_array("normals", normals, dtype_kind="f")
