@@ -42,3 +42,16 @@ def test_cli_reference_in_sync():
 
     committed = (Path(__file__).resolve().parents[1] / "docs" / "cli.md").read_text()
     assert committed == reference(), "docs/cli.md is out of date: python -m tools.cli_reference > docs/cli.md"
+
+
+def test_config_files_are_the_presets():
+    """configs/*.yaml are generated from cnmnet.config.PRESETS (`python -m tools.write_configs`), one per
+    preset, and read back as the preset."""
+    from cnmnet.config import PRESETS, load_config, preset
+    from tools.write_configs import CONFIG_DIR, config_text
+
+    assert sorted(p.stem for p in CONFIG_DIR.glob("*.yaml")) == sorted(PRESETS)
+    for name in PRESETS:
+        path = CONFIG_DIR / f"{name}.yaml"
+        assert path.read_text() == config_text(name), f"{path.name} is stale: python -m tools.write_configs"
+        assert load_config(path).to_dict() == preset(name).to_dict()
