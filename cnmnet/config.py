@@ -307,7 +307,7 @@ def apply_overrides(config: RunConfig, overrides: list[str] | tuple[str, ...]) -
 
 def save_config(config: RunConfig, path: str | Path) -> Path:
     """Write ``config`` as YAML to ``path`` atomically; returns the path."""
-    from cnmprep.shards import atomic_write_text
+    from cnmprep.files import atomic_write_text
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

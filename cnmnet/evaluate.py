@@ -27,8 +27,8 @@ from cnmnet.data import WindowDataset
 from cnmnet.infer import RELEASE_SIZE, Predictor
 from cnmnet.metrics import DEPTH_KEYS, NORMAL_KEYS, depth_metrics, mean_over_frames, normal_metrics
 from cnmprep.errors import InputError
+from cnmprep.files import atomic_write_text
 from cnmprep.geometry.normals import normals_from_depth
-from cnmprep.shards import atomic_write_text
 
 METRICS_NAME = "metrics.json"
 PER_FRAME_NAME = "per_frame.csv"

@@ -20,9 +20,9 @@ from cnmnet.config import config_from_dict
 from cnmnet.data import WindowDataset, denormalize_image, make_loader
 from cnmnet.official import load_checkpoint
 from cnmprep.errors import InputError
+from cnmprep.files import atomic_replace, remove_stale_temporaries, temporary_path
 from cnmprep.names import check_scan_name, path_under
 from cnmprep.predictions import PREDICTIONS_FORMAT, PREDICTIONS_VERSION, predictions_complete
-from cnmprep.shards import atomic_replace, remove_stale_temporaries, temporary_path
 
 RELEASE_SIZE = (256, 192)
 

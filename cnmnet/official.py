@@ -24,7 +24,7 @@ import torch
 
 from cnmnet.model import CNMNet, ModelConfig
 from cnmprep.errors import DatasetError, InputError
-from cnmprep.shards import remove_stale_temporaries, temporary_path
+from cnmprep.files import remove_stale_temporaries, temporary_path
 
 CHECKPOINT_FORMAT = "cnmnet-checkpoint"
 CHECKPOINT_VERSION = 1

@@ -43,7 +43,7 @@ from cnmnet.metrics import depth_metrics
 from cnmnet.model import CNMNet, CNMNetOutput
 from cnmnet.official import load_checkpoint, save_checkpoint
 from cnmprep.errors import InputError
-from cnmprep.shards import atomic_write_text
+from cnmprep.files import atomic_write_text
 
 LAST_CHECKPOINT = "last.pt"
 LOG_NAME = "log.jsonl"

@@ -21,6 +21,7 @@ import torch
 from cnmprep.convert import ConvertConfig, ScanTask, open_reader, prepare_frames
 from cnmprep.convert import expected_frames as convert_expected_frames
 from cnmprep.errors import InputError
+from cnmprep.files import remove_stale_temporaries
 from cnmprep.geometry.cnm import CNM_MODES, apply_plane_normals, cnm_plane_normals, cnm_statistics
 from cnmprep.geometry.noise import KINECT_SIGMA0
 from cnmprep.geometry.normals import NormalConfig, estimate_normals
@@ -28,7 +29,7 @@ from cnmprep.geometry.planes import METHODS as PLANE_METHODS
 from cnmprep.geometry.planes import PlaneConfig, segment_planes
 from cnmprep.names import check_scan_name, path_under
 from cnmprep.progress import report_frames
-from cnmprep.shards import DEPTH_SCALE, ShardWriter, open_shard, quantize_depth, remove_stale_temporaries
+from cnmprep.shards import DEPTH_SCALE, ShardWriter, open_shard, quantize_depth
 
 STAT_KEYS = ("planar_coverage", "num_planes", "plane_residual_m", "cnm_local_angle_deg", "normal_valid_fraction")
 

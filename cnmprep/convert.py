@@ -19,12 +19,13 @@ import numpy as np
 
 from cnmprep.datasets.base import Frame, FrameChecks, FrameValidator, ScanReader
 from cnmprep.errors import DatasetError, InputError
+from cnmprep.files import remove_stale_temporaries
 from cnmprep.geometry.camera import scale_intrinsics
 from cnmprep.limits import MAX_SIZE_PIXELS, MAX_SIZE_SIDE
 from cnmprep.names import check_scan_name, path_under, scan_name_problem
 from cnmprep.progress import report_frames
 from cnmprep.resize import DEPTH_METHODS, resample_color_to_depth, resize_color, resize_depth
-from cnmprep.shards import ShardWriter, jpeg_size, png_size, remove_stale_temporaries
+from cnmprep.shards import ShardWriter, jpeg_size, png_size
 
 __all__ = ["COLOR_ENCODINGS", "DATASET_CHOICES", "convert_scan", "ConvertConfig", "expected_frames", "open_reader",
            "plan_convert_tasks", "plan_sources", "prepare_frames", "read_split_file", "ScanTask"]

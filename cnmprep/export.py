@@ -41,9 +41,10 @@ from cnmprep.datasets.simplerecon import (
     tuple_line,
 )
 from cnmprep.errors import DatasetError, InputError, ShardError
+from cnmprep.files import atomic_write_text, file_sha256
 from cnmprep.names import path_under
 from cnmprep.resize import resize_color, resize_depth
-from cnmprep.shards import atomic_write_text, file_sha256, open_shard
+from cnmprep.shards import open_shard
 
 __all__ = ["FORMATS", "MARKER", "PRECACHE", "export_is_done", "export_job", "export_job_overwrite",
            "export_simplerecon_scan", "ExportConfig", "ExportTask", "metadata_text", "TupleSummary",

@@ -34,12 +34,8 @@ fsync'ed, then renamed, so a final name always holds a complete shard.
 
 from __future__ import annotations
 
-import errno
-import glob
-import hashlib
 import json
 import os
-import socket
 import time
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -58,9 +54,15 @@ from cnmprep.datasets.imageio import (
     png_size,
 )
 from cnmprep.errors import InputError, ShardError, check_array
+from cnmprep.files import (
+    atomic_replace,
+    atomic_write_text,
+    ensure_free_space,
+    file_sha256,
+    temporary_path,
+)
 from cnmprep.geometry.octahedral import decode_normals, encode_normals
 from cnmprep.limits import MAX_IMAGE_SIDE
-from cnmprep.locking import process_alive
 from cnmprep.names import check_scan_name, path_under, scan_name_problem
 
 FORMAT_NAME = "cnmprep-shard"
@@ -88,87 +90,6 @@ ENCODED_COLOR = ("jpeg", "png")  # stored as one vlen uint8 blob per frame
 # frame): 203 at level 1, 176 at level 6 (+9 ms a frame to write), 170 at level 9; the scale-offset filter
 # that suited 12 bits packs 10-bit codes worse (244)
 _NORMAL_COMPRESSION = {"compression": "gzip", "compression_opts": 6, "shuffle": True}
-FREE_SPACE_MARGIN = 1 << 20
-"""Bytes a shard writer keeps free on its disk beyond what the next frame could need (see
-:func:`ensure_free_space`)."""
-
-
-def ensure_free_space(folder: str | Path, needed: int, what: str) -> None:
-    """Raise ``OSError(ENOSPC)`` naming ``folder`` unless it has ``needed`` + :data:`FREE_SPACE_MARGIN` bytes
-    free. Checked before HDF5 writes: HDF5 that hits a full disk cannot close its file cleanly, and its
-    library crashes (a segmentation fault) when the file object is released later."""
-    try:
-        st = os.statvfs(folder)
-    except (OSError, AttributeError):  # no statvfs (Windows) or a folder that vanished: let the write report it
-        return
-    if st.f_blocks == 0:  # a file system that reports no sizes (some FUSE mounts): nothing to go by
-        return
-    free = st.f_bavail * st.f_frsize
-    if free < needed + FREE_SPACE_MARGIN:
-        raise OSError(errno.ENOSPC, f"No space left on device ({free} bytes free, {what} may need {needed} "
-                                    f"+ {FREE_SPACE_MARGIN})", str(folder))
-
-
-def temporary_path(final: Path, suffix: str = "") -> Path:
-    """The temporary name a file is written under before it is renamed to ``final``:
-    ``.<name>.<host>.<pid>.tmp`` in the same folder (hidden, and never matched by ``*.h5``), plus ``suffix``
-    for writers that choose the format by the extension (``".ply"`` for Open3D)."""
-    final = Path(final)
-    return final.with_name(f".{final.name}.{socket.gethostname()}.{os.getpid()}.tmp{suffix}")
-
-
-def stale_temporaries(final: str | Path) -> list[Path]:
-    """Temporary files of ``final`` left by writers on this host that are no longer running (killed runs)."""
-    final = Path(final)
-    host = socket.gethostname()
-    stale = []
-    for tmp in final.parent.glob(f".{glob.escape(final.name)}.*.tmp*"):
-        middle, tag, _suffix = tmp.name[len(final.name) + 2:].rpartition(".tmp")
-        if not tag:
-            continue
-        parts = middle.rsplit(".", 1)
-        if len(parts) == 2 and parts[0] == host and parts[1].isdigit():
-            pid = int(parts[1])
-            if pid != os.getpid() and not process_alive(pid):
-                stale.append(tmp)
-    return sorted(stale)
-
-
-def remove_stale_temporaries(final: str | Path) -> list[Path]:
-    """Delete :func:`stale_temporaries` of ``final``; returns what was deleted."""
-    removed = stale_temporaries(final)
-    for tmp in removed:
-        tmp.unlink(missing_ok=True)
-    return removed
-
-
-def atomic_replace(tmp: Path, final: Path) -> None:
-    """fsync ``tmp``, rename it to ``final`` and fsync the folder, so ``final`` is whole or absent."""
-    with open(tmp, "rb+") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, final)
-    dir_fd = os.open(final.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
-
-
-def atomic_write_text(path: str | Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically (temporary file, fsync, rename). Stale temporaries of ``path``
-    left by killed writers are removed first; the temporary file is removed when the write fails (a full
-    disk), so only the previous version (or nothing) is left under ``path``."""
-    path = Path(path)
-    remove_stale_temporaries(path)
-    tmp = temporary_path(path)
-    try:
-        tmp.write_text(text)
-        atomic_replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 class ShardWriter:
     """Writes one shard, frame by frame, under a temporary name; :meth:`commit` makes it final.
 
@@ -834,15 +755,6 @@ def manifest_sha256_problem(shard_path: str | Path) -> str | None:
         return (f"{shard_path}: sha256 {actual[:12]}... does not match the manifest's "
                 f"{str(entries[0].get('sha256'))[:12]}... (the file changed after it was written)")
     return None
-
-
-def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
-    """Hex sha256 of a file, read in chunks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def verify_shard(path: str | Path, expected_sha256: str | None = None, deep: bool = True) -> list[str]:

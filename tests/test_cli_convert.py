@@ -22,8 +22,9 @@ import cnmprep.convert as convert_module
 from cnmprep.cli.main import cli
 from cnmprep.datasets.base import Frame, ScanReader
 from cnmprep.errors import DatasetError
+from cnmprep.files import file_sha256
 from cnmprep.geometry.camera import intrinsics_matrix
-from cnmprep.shards import ShardWriter, file_sha256, load_manifest, open_shard
+from cnmprep.shards import ShardWriter, load_manifest, open_shard
 
 TESTS = Path(__file__).resolve().parent
 

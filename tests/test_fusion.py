@@ -409,7 +409,7 @@ def test_real_sevenscenes_fusion_checks_poses(sevenscenes_seq, tmp_path):
 def test_write_mesh_uses_the_project_temporary_names_and_clears_stale_ones(tmp_path):
     import socket
 
-    from cnmprep.shards import stale_temporaries
+    from cnmprep.files import stale_temporaries
 
     write_room_shard(tmp_path / "room.h5", num_frames=4)
     out = tmp_path / "mesh.ply"

@@ -99,7 +99,7 @@ def test_every_command_on_a_read_only_output_folder_is_one_line(read_only_dir, r
 
 @pytest.mark.parametrize("room", ["none", "half a shard"])
 def test_a_full_disk_fails_the_scan_in_one_line_and_leaves_no_temporary_file(tmp_path, big_scan, room):
-    from cnmprep.shards import FREE_SPACE_MARGIN
+    from cnmprep.files import FREE_SPACE_MARGIN
 
     cmd = [sys.executable, "-m", "cnmprep.cli.main", "convert", str(big_scan), "--workers", "1", "--color", "raw"]
     subprocess.run([*cmd, "-o", str(tmp_path / "probe")], check=True, capture_output=True, cwd=ROOT)

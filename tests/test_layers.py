@@ -15,7 +15,7 @@ PACKAGES = ("cnmprep", "cnmnet", "pipelines", "tools")
 # that module only (a package's __init__, not its submodules)
 LAYERS = (
     ("core", 0, ("=cnmprep", "cnmprep.errors", "cnmprep.names", "cnmprep.limits", "cnmprep.locking",
-                 "cnmprep.progress", "cnmprep.runtime")),
+                 "cnmprep.progress", "cnmprep.runtime", "cnmprep.files")),
     ("geometry", 1, ("cnmprep.geometry", "cnmprep.resize")),
     ("datasets", 2, ("cnmprep.datasets",)),
     ("synth", 3, ("cnmprep.synth",)),

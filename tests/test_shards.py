@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from cnmprep.errors import InputError, ShardError
+from cnmprep.files import file_sha256, stale_temporaries, temporary_path
 from cnmprep.geometry.cnm import combine_normals
 from cnmprep.shards import (
     DEPTH_SCALE,
@@ -20,15 +21,12 @@ from cnmprep.shards import (
     FORMAT_VERSION,
     ShardWriter,
     depth_to_metres,
-    file_sha256,
     list_shards,
     load_manifest,
     manifest_entry,
     open_shard,
     quantize_depth,
     shard_is_done,
-    stale_temporaries,
-    temporary_path,
     verify_shard,
     write_manifest,
 )

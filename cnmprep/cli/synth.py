@@ -11,7 +11,7 @@ import click
 
 from cnmprep.cli.options import CONTEXT_SETTINGS, output_dir, overwrite, parse_size
 from cnmprep.errors import CnmprepError
-from cnmprep.shards import atomic_replace, atomic_write_text, temporary_path
+from cnmprep.files import atomic_replace, atomic_write_text, temporary_path
 from cnmprep.synth import (
     DEFAULT_SCAN_NAMES,
     LAYOUTS,

@@ -12,11 +12,12 @@ import numpy as np
 import open3d as o3d
 
 from cnmprep.errors import DatasetError, InputError
+from cnmprep.files import atomic_replace, atomic_write_text, remove_stale_temporaries, temporary_path
 from cnmprep.fusion.config import FusionConfig, occlusion_weights
 from cnmprep.fusion.volume import TsdfVolume
 from cnmprep.names import check_scan_name, path_under
 from cnmprep.predictions import read_predictions
-from cnmprep.shards import atomic_replace, atomic_write_text, open_shard, remove_stale_temporaries, temporary_path
+from cnmprep.shards import open_shard
 
 __all__ = ["FusionResult", "fuse_predictions", "fuse_shard", "mesh_is_done", "write_mesh"]
 

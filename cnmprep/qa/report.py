@@ -29,18 +29,12 @@ import numpy as np
 import open3d as o3d
 
 from cnmprep.errors import DatasetError, InputError
+from cnmprep.files import atomic_replace, atomic_write_text, remove_stale_temporaries, temporary_path
 from cnmprep.names import path_under
 from cnmprep.qa.colors import nice_range, normals_to_rgb
 from cnmprep.qa.html import index_html, scan_html
 from cnmprep.qa.panels import contact_sheet, frame_metrics, frame_panel, frame_point_cloud, write_histograms
-from cnmprep.shards import (
-    atomic_replace,
-    atomic_write_text,
-    list_shards,
-    open_shard,
-    remove_stale_temporaries,
-    temporary_path,
-)
+from cnmprep.shards import list_shards, open_shard
 
 
 @dataclass
