@@ -57,11 +57,12 @@ class GTPlane:
 class Surface:
     """One renderable surface: a planar polygon (``plane`` set) or a curved object (sphere / cylinder)."""
 
-    kind: str  # a plane kind, or "sphere" / "cylinder"
+    kind: str  # a plane kind, or "sphere" / "cylinder" / "torus"
     albedo: np.ndarray  # (3,) float32 RGB in [0, 1]
     plane: GTPlane | None = None
-    centre: np.ndarray | None = None  # sphere centre, or a point on the cylinder axis (vertical axis)
-    radius: float = 0.0
+    centre: np.ndarray | None = None  # sphere / torus centre, or a point on the cylinder axis (vertical axis)
+    radius: float = 0.0  # sphere or cylinder radius, torus major radius (centre to tube axis)
+    minor_radius: float = 0.0  # torus tube radius (tori have a vertical axis)
     uv_axes: np.ndarray | None = None  # (2, 3) in-plane texture axes of a plane
     uv_offset: np.ndarray = field(default_factory=lambda: np.zeros(2))
 
@@ -78,7 +79,7 @@ class RenderResult:
         depth: float32 z depth in metres, 0 where the ray hits nothing.
         normal: (H, W, 3) float32 unit normals in the camera frame facing the camera; 0 where no hit.
         plane_id: int32 plane instance id, 0 for curved surfaces and misses.
-        curved_mask: bool, hit on a sphere or cylinder.
+        curved_mask: bool, hit on a sphere, cylinder or torus.
         surface_index: int32 index into ``Room.surfaces``, -1 for misses.
         color: (H, W, 3) uint8 RGB (noise-free shading of the procedural texture), or None if not asked.
         cos_incidence: float32 ``|cos|`` of the angle between the ray and the surface normal, 0 for misses.
@@ -131,9 +132,13 @@ class Room:
 
     Args:
         seed: every dimension, placement, colour and the texture derive from it.
+        clutter: also furnish the room (:func:`add_clutter`): a table on thin legs with objects on it, shelves
+            of thin boards, stacked and rotated boxes, chairs, a sphere sunk into a box top, a pillar in front
+            of a wall, tori lying on planes, flat boxes seen at grazing angles and many small boxes. The room
+            without clutter is the same as with ``clutter=False`` (clutter draws from its own random stream).
     """
 
-    def __init__(self, seed: int) -> None:
+    def __init__(self, seed: int, clutter: bool = False) -> None:
         rng = np.random.default_rng([int(seed), 7231])
         self.size = np.array([rng.uniform(4.2, 5.0), rng.uniform(3.8, 4.5), rng.uniform(2.5, 2.8)])
         self.surfaces: list[Surface] = []
@@ -147,6 +152,10 @@ class Room:
         self.texture_levels = _tileable_noise_pyramid(rng, TEXTURE_TEXELS, TEXTURE_LEVELS)
         self.light = np.array([self.size[0] * 0.45, self.size[1] * 0.55, self.size[2] - 0.2])
         self._build(rng)
+        if clutter:
+            from cnmprep.synth.clutter import add_clutter
+
+            add_clutter(self, np.random.default_rng([int(seed), 7231, 11]))
         self.vertices = np.concatenate(self._vertices).astype(np.float32)
         self.faces = np.concatenate(self._faces).astype(np.uint32)
         self.face_surface = np.concatenate(self._face_surface).astype(np.int32)
@@ -156,6 +165,8 @@ class Room:
         self._radii = np.array([s.radius for s in self.surfaces])
         self._is_sphere = np.array([s.kind == "sphere" for s in self.surfaces])
         self._is_cylinder = np.array([s.kind == "cylinder" for s in self.surfaces])
+        self._is_torus = np.array([s.kind == "torus" for s in self.surfaces])
+        self._minor_radii = np.array([s.minor_radius for s in self.surfaces])
         plane_rows = [(*s.plane.normal, s.plane.offset) if s.plane else (0, 0, 0, 0) for s in self.surfaces]
         self._plane_eq = np.array(plane_rows, dtype=np.float64)
         self._plane_ids = np.array([s.plane.id if s.plane else 0 for s in self.surfaces], dtype=np.int32)
@@ -226,6 +237,15 @@ class Room:
         surface = Surface(kind="cylinder", albedo=rng.uniform(0.3, 0.95, 3),
                           centre=np.array([centre_xy[0], centre_xy[1], 0.0]), radius=float(radius))
         self._add_mesh(np.concatenate([bottom, top]), faces, surface)
+
+    def _add_torus(self, centre: np.ndarray, radius: float, minor_radius: float, rng: np.random.Generator) -> None:
+        """A torus with a vertical axis (lying on a horizontal plane when ``centre[2]`` is that plane's height
+        plus ``minor_radius``)."""
+        mesh = o3d.geometry.TriangleMesh.create_torus(torus_radius=radius, tube_radius=minor_radius,
+                                                      radial_resolution=96, tubular_resolution=32)
+        surface = Surface(kind="torus", albedo=rng.uniform(0.3, 0.95, 3), centre=np.asarray(centre, float),
+                          radius=float(radius), minor_radius=float(minor_radius))
+        self._add_mesh(np.asarray(mesh.vertices) + centre, np.asarray(mesh.triangles), surface)
 
     def _build(self, rng: np.random.Generator) -> None:
         lx, ly, hz = self.size
@@ -329,6 +349,7 @@ class Room:
             rays[..., 3 + k] = rot32[k, 0] * xn + rot32[k, 1] * yn + rot32[k, 2]
         hit = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=1)
         prim = hit["primitive_ids"].numpy()
+        t_mesh = hit["t_hit"].numpy()
         valid = prim != o3d.t.geometry.RaycastingScene.INVALID_ID
         all_hit = bool(valid.all())
         num_surfaces = len(self.surfaces)
@@ -352,8 +373,11 @@ class Room:
         planar = planar_table[surf]
 
         curved_mask = valid & ~planar
-        if np.any(curved_mask):
-            rows, cols = np.nonzero(curved_mask)
+        torus_mask = curved_mask & np.append(self._is_torus, False)[surf]
+        if np.any(torus_mask):
+            self._torus_hits(torus_mask, surf, t_mesh, xn, yn, rot, origin, depth, normal, denom)
+        if np.any(curved_mask & ~torus_mask):
+            rows, cols = np.nonzero(curved_mask & ~torus_mask)
             sc = surf[rows, cols]
             d = np.stack([xn[rows, cols], yn[rows, cols], np.ones(len(rows))], axis=1).astype(np.float64)
             centre = (self._centres[sc] - origin) @ rot
@@ -384,6 +408,48 @@ class Room:
         surf[~valid] = -1
         return RenderResult(depth=depth, normal=normal, plane_id=plane_id, curved_mask=curved_mask,
                             surface_index=surf, color=color, cos_incidence=cos_inc)
+
+    def _torus_hits(self, mask: np.ndarray, surf: np.ndarray, t_mesh: np.ndarray, xn: np.ndarray, yn: np.ndarray,
+                    rot: np.ndarray, origin: np.ndarray, depth: np.ndarray, normal: np.ndarray,
+                    denom: np.ndarray) -> None:
+        """Exact depth and normal of the torus pixels in ``mask`` (updated in place): Newton's method on the
+        torus quartic ``(|q|^2 + R^2 - r^2)^2 - 4 R^2 (q_x^2 + q_y^2) = 0`` along each ray, started at the
+        tessellation's hit (float64). Where it does not converge (a facet chord outside the ideal surface,
+        next to the inner silhouette) the tessellation's depth and facet-free gradient normal are kept."""
+        rows, cols = np.nonzero(mask)
+        sc = surf[rows, cols]
+        d_cam = np.stack([xn[rows, cols], yn[rows, cols], np.ones(len(rows))], axis=1).astype(np.float64)
+        d_w = d_cam @ rot.T
+        q0 = origin - self._centres[sc]
+        big, small = self._radii[sc], self._minor_radii[sc]
+        t = t_mesh[rows, cols].astype(np.float64)
+        k = big * big - small * small
+        for _ in range(8):
+            q = q0 + t[:, None] * d_w
+            s2 = np.einsum("ij,ij->i", q, q) + k
+            f = s2 * s2 - 4 * big * big * (q[:, 0] ** 2 + q[:, 1] ** 2)
+            df = 4 * s2 * np.einsum("ij,ij->i", q, d_w) - 8 * big * big * (q[:, 0] * d_w[:, 0] + q[:, 1] * d_w[:, 1])
+            step = np.divide(f, df, out=np.zeros_like(f), where=np.abs(df) > 1e-12)
+            t = t - np.clip(step, -0.01, 0.01)
+        def gradient(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            q = q0 + t[:, None] * d_w
+            s2 = np.einsum("ij,ij->i", q, q) + k
+            grad = 4 * s2[:, None] * q
+            grad[:, :2] -= 8 * (big * big)[:, None] * q[:, :2]
+            return s2 * s2 - 4 * big * big * (q[:, 0] ** 2 + q[:, 1] ** 2), grad
+
+        f, grad = gradient(t)
+        distance = np.abs(f) / np.maximum(np.linalg.norm(grad, axis=1), 1e-30)  # first-order distance, metres
+        ok = (distance < 1e-6) & (np.abs(t - t_mesh[rows, cols]) < 2 * small)
+        t = np.where(ok, t, t_mesh[rows, cols])
+        _, grad = gradient(t)
+        n_c = grad @ rot
+        n_c /= np.linalg.norm(n_c, axis=1, keepdims=True)
+        facing = np.einsum("ij,ij->i", n_c, d_cam)
+        n_c[facing > 0] *= -1
+        depth[rows, cols] = t
+        normal[rows, cols] = n_c
+        denom[rows, cols] = np.einsum("ij,ij->i", n_c, d_cam)
 
     def _sample_texture(self, map_x: np.ndarray, map_y: np.ndarray, footprint: np.ndarray) -> np.ndarray:
         """Trilinear mip-mapped lookup: level ``log2(footprint)`` (pixel footprint in level-0 texels)."""

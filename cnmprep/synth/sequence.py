@@ -36,6 +36,10 @@ class SynthConfig:
         grazing_cos: pixels whose |cos(incidence)| is below this get no depth.
         invalid_pose_frames: frame ids whose pose is lost (all NaN in the sequence and in written layouts).
         step_scale: multiplies the camera speed (1.0: about 0.2 m between frames 10 apart).
+        clutter: furnish the room (:mod:`cnmprep.synth.clutter`: tables on thin legs, shelves, stacked boxes,
+            chairs, a sphere sunk into a box top, a pillar in front of a wall, tori, flat boxes, many small
+            planes); False gives the plain room (walls, floor, ceiling, three boxes, two panels, four curved
+            objects).
     """
 
     seed: int = 0
@@ -55,6 +59,7 @@ class SynthConfig:
     grazing_cos: float = 0.08
     invalid_pose_frames: tuple[int, ...] = ()
     step_scale: float = 1.0
+    clutter: bool = False
 
     def __post_init__(self) -> None:
         if self.num_frames < 1:
@@ -300,7 +305,7 @@ def generate_sequence(config: SynthConfig, lazy: bool = False) -> SynthSequence:
     """
     if not isinstance(config, SynthConfig):
         raise InputError(f"config: expected SynthConfig, got {type(config).__name__}")
-    room = Room(config.seed)
+    room = Room(config.seed, clutter=config.clutter)
     K = config.K
     poses = trajectory(room.size, config.num_frames, config.seed, config.step_scale)
     frames = LazyFrames(room, config, K, poses)
