@@ -26,9 +26,19 @@ from cnmprep.geometry.noise import KINECT_SIGMA0
 from cnmprep.geometry.normals import NormalConfig, estimate_normals
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
 from cnmprep.geometry.planes import PlaneConfig, segment_planes
+from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
 from cnmprep.names import check_scan_name, path_under
-from cnmprep.shards import DEPTH_SCALE, ShardWriter, open_shard, quantize_depth, remove_stale_temporaries
+from cnmprep.shards import (
+    DEPTH_SCALE,
+    PLANE_SCOPES,
+    ShardWriter,
+    open_shard,
+    quantize_depth,
+    remove_stale_temporaries,
+)
 
+DEFAULT_PLANE_SCOPE = "frame"
+"""The ``plane_scope`` of :class:`CnmConfig` and ``build-cnm`` by default (see the README for the measures)."""
 STAT_KEYS = ("planar_coverage", "num_planes", "plane_residual_m", "cnm_local_angle_deg", "normal_valid_fraction")
 
 
@@ -49,6 +59,11 @@ class CnmConfig:
             rooms its error on planar pixels is 0.1-0.2 deg against 0.5-0.8 deg for the mean) or ``"mean"``
             (each plane's renormalised mean local normal, the paper's CNM).
         seed: frame ``i`` is segmented with seed ``seed + frame_id``.
+        plane_scope: ``"frame"``: plane ids and normals per frame; ``"scan"``: the frames' planes are associated
+            across the scan in the world frame (:mod:`cnmprep.geometry.planes.scan`), one id per physical plane
+            in every frame (ids index the shard's plane table), and planar pixels take the scan plane's normal
+            (fitted on all views) rotated into the camera. Frames without a valid pose keep per-frame planes.
+        scan_planes: settings of the association (scan scope).
     """
 
     normal_window: int | None = None
@@ -59,8 +74,16 @@ class CnmConfig:
     plane_config: PlaneConfig = field(default_factory=PlaneConfig)
     cnm_mode: str = "fit"
     seed: int = 0
+    plane_scope: str = DEFAULT_PLANE_SCOPE
+    scan_planes: ScanPlaneConfig = field(default_factory=ScanPlaneConfig)
 
     def __post_init__(self) -> None:
+        if self.plane_scope not in PLANE_SCOPES:
+            raise InputError(f"plane_scope: expected one of {PLANE_SCOPES}, got {self.plane_scope!r}")
+        if isinstance(self.scan_planes, dict):
+            self.scan_planes = ScanPlaneConfig(**self.scan_planes)
+        if not isinstance(self.scan_planes, ScanPlaneConfig):
+            raise InputError(f"scan_planes: expected a ScanPlaneConfig, got {type(self.scan_planes).__name__}")
         w = self.normal_window
         if w is not None and (isinstance(w, bool) or not isinstance(w, int | np.integer) or w < 3 or w % 2 == 0):
             raise InputError(f"normal_window: expected None (adaptive) or an odd integer >= 3, got {w!r}")
@@ -209,7 +232,8 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
     """Write ``<task.out_dir>/<task.scan>.h5``: the input's frames plus normal, plane, cnm and statistics.
 
     Returns:
-        ``{"scan", "status": "ok", "frames", "invalid_poses", "seconds", "file", "planar_coverage"}``.
+        ``{"scan", "status": "ok", "frames", "invalid_poses", "seconds", "file", "planar_coverage"}``; in scan
+        scope also ``scan_planes`` (P) and ``plane_fallback_frames`` (frames without a pose, per-frame planes).
     Raises:
         InputError: the output would replace the input shard.
         ShardError / DatasetError: the input cannot be read; nothing is left under the final name (a
@@ -229,25 +253,82 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
     remove_stale_temporaries(out_path)
     from pipelines.runner import report_frames  # progress of the running pipeline; a no-op outside one
 
+    scan_scope = task.config.plane_scope == "scan"
     writer = ShardWriter(out_path, scan=task.scan, dataset=header["dataset"], source=str(task.source), width=width,
                          height=height, config=header["config"], color_encoding=header["color_encoding"],
                          jpeg_quality=task.convert_config.jpeg_quality if task.convert_config else 95,
-                         with_cnm=True, cnm_config=task.config.to_dict())
+                         with_cnm=True, cnm_config=task.config.to_dict(), plane_scope=task.config.plane_scope)
     invalid = 0
     coverage = []
+    associate = ScanPlanes(task.config.scan_planes) if scan_scope else None
+    provisional: list[np.ndarray | None] = []  # per frame: frame plane -> provisional scan plane (None: no pose)
     with writer:
         for kwargs in _chain(first, frames):
             stored_depth = quantize_depth(kwargs["depth"]).astype(np.float32) * np.float32(DEPTH_SCALE)
             out = compute_frame_cnm(stored_depth, kwargs["K"], task.config, task.config.seed + int(kwargs["frame_id"]),
                                     cnm_image=False, device=task.device)
+            pose_ok = bool(np.all(np.isfinite(kwargs["cam_to_world"])))
+            stats = out["stats"]
+            if associate is not None:
+                stats = {**stats, "plane_fallback": float(not pose_ok)}
+                provisional.append(associate.observe(int(kwargs["frame_id"]), out["plane"], out["plane_params"],
+                                                     stored_depth, np.asarray(kwargs["K"], np.float64),
+                                                     np.asarray(kwargs["cam_to_world"], np.float64))
+                                   if pose_ok else None)
             writer.add_frame(**kwargs, normal=out["normal"], plane=out["plane"], plane_normals=out["plane_normals"],
-                             plane_params=out["plane_params"], stats=out["stats"])
+                             plane_params=out["plane_params"], stats=stats)
             coverage.append(out["stats"]["planar_coverage"])
-            invalid += int(not np.all(np.isfinite(kwargs["cam_to_world"])))
+            invalid += int(not pose_ok)
             report_frames(1)
-    return {"scan": task.scan, "status": "ok", "frames": writer.num_frames, "invalid_poses": invalid,
-            "seconds": time.perf_counter() - start, "file": str(out_path),
+        record = {"scan": task.scan, "status": "ok", "frames": writer.num_frames, "invalid_poses": invalid}
+        if associate is not None:
+            record |= _apply_scan_planes(writer, associate, provisional, task.config)
+    return {**record, "seconds": time.perf_counter() - start, "file": str(out_path),
             "planar_coverage": float(np.mean(coverage))}
+
+
+def _apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: list[np.ndarray | None],
+                       config: CnmConfig) -> dict[str, int]:
+    """Second pass over the frames written: frame plane ids become scan plane ids, plane parameters and CNM
+    normals the scan planes' (in the camera frame), the statistics follow. Frames without a pose keep their
+    own planes, numbered after the scan planes (NaN rows of the table). Returns the record's counters."""
+    table, remap = associate.finish()
+    planes, areas, seen = list(table.planes), list(table.area_m2), list(table.frames)
+    fallback = 0
+    for i, prov in enumerate(provisional):
+        back = writer.read_back(i)
+        local, normal, depth = back["plane"], back["normal"], back["depth"]
+        valid = np.any(normal != 0, axis=-1)
+        num_local = int(local.max()) if local.size else 0
+        if prov is None:  # no pose: the frame's own planes, appended to the table without a world plane
+            fallback += 1
+            lut = np.zeros(num_local + 1, dtype=np.int64)
+            lut[1:] = np.arange(len(planes) + 1, len(planes) + num_local + 1)
+            own = back["plane_params"]
+            planes += [np.full(4, np.nan)] * num_local
+            areas += [np.nan] * num_local
+            seen += [np.array([back["frame_id"]], dtype=np.int64)] * num_local
+            labels = lut[local]
+            params = np.zeros((int(labels.max()) if labels.size else 0, 4))
+            if num_local:
+                params[lut[1:] - 1] = own[:num_local]
+        else:
+            lut = np.zeros(num_local + 1, dtype=np.int64)
+            lut[1:] = np.where(prov[1:] >= 0, remap[np.maximum(prov[1:], 0)], 0)
+            labels = lut[local]
+            top = int(labels.max()) if labels.size else 0
+            params = table.in_camera(back["cam_to_world"])[:top] if top else np.zeros((0, 4))
+        table_normals = cnm_plane_normals(normal, valid, labels, params, mode=config.cnm_mode)
+        stats = cnm_statistics(normal, valid, labels, None, depth=depth, K=back["K"], params=params,
+                               plane_normals=table_normals)
+        ids = np.unique(labels)
+        writer.rewrite_planes(i, plane=labels, plane_params=params, plane_normals=table_normals,
+                              stats={"num_planes": float(np.count_nonzero(ids)),
+                                     "plane_residual_m": stats["plane_residual_m"],
+                                     "cnm_local_angle_deg": stats["cnm_local_angle_deg"]})
+    writer.set_plane_table(np.asarray(planes, dtype=np.float64).reshape(-1, 4), np.asarray(areas, dtype=np.float64),
+                           seen)
+    return {"scan_planes": len(table), "plane_fallback_frames": fallback}
 
 
 def _chain(first, rest):

@@ -1,12 +1,13 @@
 """The shard format: one self-describing HDF5 file per scan, and the manifest of a shard folder.
 
 This module is the only place that knows the layout; ``docs/format.md`` documents it for users of other
-tools. Summary (format ``cnmprep-shard``, version 2; version 1 shards are still read)::
+tools. Summary (format ``cnmprep-shard``, version 3; versions 1 and 2 are still read)::
 
     /                      attrs: format, format_version, scan, dataset, source, height, width,
                                   num_frames, color_encoding, depth_scale, depth_units, pose_convention,
                                   config (JSON of the settings that produced it), cnm_config (JSON, or ""),
-                                  complete (True once the last frame is written), created_by
+                                  complete (True once the last frame is written), created_by,
+                                  plane_scope ("frame" or "scan"; version 3)
     /frame_id              (N,) int64       frame index in the source sequence
     /timestamp             (N,) float64     seconds, NaN if unknown
     /K                     (N, 3, 3) float64 intrinsics at (width, height), pixel centres at integers
@@ -17,14 +18,21 @@ tools. Summary (format ``cnmprep-shard``, version 2; version 1 shards are still 
     /depth                 (N, H, W) uint16 depth / depth_scale (metres = value * depth_scale), 0 = invalid
     /normal                (N, H, W, 2) uint16 octahedral codes of the local unit normals (camera frame,
                            facing the camera), attrs encoding="octahedral", bits; (0, 0) = undefined
-    /plane                 (N, H, W) uint8 plane instance id per pixel, 0 = not planar
+    /plane                 (N, H, W) uint8 plane instance id per pixel, 0 = not planar (uint16 in scan scope:
+                           ids index /planes, the same physical plane has the same id in every frame)
     /plane_params          (N,) vlen float32, P*4 values (n_x, n_y, n_z, d) per plane id 1..P, n . X = d
     /plane_normals         (N,) vlen float32, P*3 values: the CNM normal of each plane id 1..P
                            ((0, 0, 0): the plane's pixels keep their local normals)
     /stats/<name>          (N,) float64 per-frame statistics (planar_coverage, num_planes, ...)
+    /planes                (P, 4) float64 scan scope only: the scan's planes in the world frame, rows
+                           (n_x, n_y, n_z, d) with n . X + d = 0, n unit; row i is plane id i + 1 (NaN rows:
+                           per-frame planes of frames without a valid pose)
+    /plane_area            (P,) float64 square metres of each plane the scan saw (NaN for per-frame rows)
+    /plane_frames          (P,) vlen int64 ascending frame ids each plane is seen in
 
 The CNM is not stored: :meth:`Shard.read` derives it (a plane's normal on its pixels, the local normal
-elsewhere). Version 1 stored /normal and /cnm as (N, H, W, 3) float16 and /plane as int32.
+elsewhere). Version 1 stored /normal and /cnm as (N, H, W, 3) float16 and /plane as int32; version 2 had
+no plane table (plane ids were per frame).
 
 Image arrays: one frame per chunk, gzip level 1 + shuffle (built into every HDF5 build); the small per-frame
 arrays (frame_id, timestamp, K, cam_to_world, pose_valid) are contiguous and written when the shard is
@@ -57,8 +65,9 @@ from cnmprep.locking import process_alive
 from cnmprep.names import check_scan_name, path_under, scan_name_problem
 
 FORMAT_NAME = "cnmprep-shard"
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
+PLANE_SCOPES = ("frame", "scan")
 NORMAL_BITS = 12  # octahedral bits per component of stored normals: max error 0.06 deg
 MANIFEST_NAME = "manifest.json"
 DEPTH_SCALE = 0.001  # metres per stored unit: lossless for millimetre sensors (all supported datasets)
@@ -248,12 +257,19 @@ class ShardWriter:
         cnm_config: JSON-serialisable CNM settings (stored as ``cnm_config``).
         normal_bits: octahedral bits per component of the stored local normals (2-16; 12: at most
             0.06 deg error, 16: at most 0.004 deg).
+        plane_scope: ``"frame"`` (plane ids per frame, uint8) or ``"scan"`` (uint16 ids indexing the scan's
+            plane table, given by :meth:`set_plane_table` before the commit).
     """
 
     def __init__(self, path: str | Path, *, scan: str, dataset: str, width: int, height: int,
                  source: str = "", config: dict | None = None, color_encoding: str = "jpeg",
                  jpeg_quality: int = 95, with_cnm: bool = False, cnm_config: dict | None = None,
-                 normal_bits: int = NORMAL_BITS) -> None:
+                 normal_bits: int = NORMAL_BITS, plane_scope: str = "frame") -> None:
+        if plane_scope not in PLANE_SCOPES:
+            raise InputError(f"plane_scope must be one of {PLANE_SCOPES}, got {plane_scope!r}")
+        self.plane_scope = plane_scope
+        self._max_plane_id = MAX_PLANE_ID if plane_scope == "frame" else MAX_SCAN_PLANE_ID
+        self._plane_table: tuple[np.ndarray, np.ndarray, list[np.ndarray]] | None = None
         if color_encoding not in WRITER_ENCODINGS:
             raise InputError(f"color_encoding must be one of {WRITER_ENCODINGS}, got {color_encoding!r}")
         if width <= 0 or height <= 0:
@@ -290,6 +306,7 @@ class ShardWriter:
         a["cnm_config"] = json.dumps(cnm_config, sort_keys=True, default=str) if with_cnm else ""
         a["created_by"] = f"cnmprep {__version__}"
         a["complete"] = False
+        a["plane_scope"] = plane_scope
         h, w = self.height, self.width
         f = self._h5
         self._meta: dict[str, list] = {k: [] for k in ("frame_id", "timestamp", "K", "cam_to_world", "pose_valid")}
@@ -302,8 +319,8 @@ class ShardWriter:
                              chunks=(1, h, w, 2), **_NORMAL_COMPRESSION)
             f["normal"].attrs["encoding"] = "octahedral"
             f["normal"].attrs["bits"] = normal_bits
-            f.create_dataset("plane", (0, h, w), dtype=np.uint8, maxshape=(None, h, w), chunks=(1, h, w),
-                             **_COMPRESSION)
+            f.create_dataset("plane", (0, h, w), dtype=np.uint8 if plane_scope == "frame" else np.uint16,
+                             maxshape=(None, h, w), chunks=(1, h, w), **_COMPRESSION)
             for name in ("plane_params", "plane_normals"):
                 f.create_dataset(name, (0,), dtype=h5py.vlen_dtype(np.float32), maxshape=(None,), chunks=(64,))
         names = ("depth", *(("normal", "plane", "plane_params", "plane_normals") if with_cnm else ()))
@@ -370,8 +387,9 @@ class ShardWriter:
                                  "for every frame")
             check_array("normal", normal, shape=(h, w, 3), dtype_kind="f")
             check_array("plane", plane, shape=(h, w), dtype_kind="iu")
-            if plane.size and (int(plane.min()) < 0 or int(plane.max()) > MAX_PLANE_ID):
-                raise InputError(f"plane: expected ids in [0, {MAX_PLANE_ID}], got [{plane.min()}, {plane.max()}]")
+            if plane.size and (int(plane.min()) < 0 or int(plane.max()) > self._max_plane_id):
+                raise InputError(f"plane: expected ids in [0, {self._max_plane_id}], got [{plane.min()}, "
+                                 f"{plane.max()}]")
             if cnm is not None:
                 check_array("cnm", cnm, shape=(h, w, 3), dtype_kind="f")
                 rest = plane == 0
@@ -434,7 +452,7 @@ class ShardWriter:
         ds["color"][i] = np.frombuffer(data, dtype=np.uint8) if self.color_encoding in ENCODED_COLOR else data
         ds["depth"][i] = stored_depth
         if self.with_cnm:
-            labels = plane.astype(np.uint8)
+            labels = plane.astype(ds["plane"].dtype)
             ds["normal"][i] = encode_normals(normal, self.normal_bits)
             ds["plane"][i] = labels
             ds["plane_params"][i] = params.ravel()
@@ -444,6 +462,62 @@ class ShardWriter:
         for k in self._stats:
             self._stats[k].append(float(stats[k]))
         self.num_frames += 1
+
+    def read_back(self, i: int) -> dict[str, np.ndarray]:
+        """Frame ``i`` as written so far (for a second pass before the commit): ``frame_id`` int, ``K`` (3, 3),
+        ``cam_to_world`` (4, 4) float64 (NaN when invalid), ``depth`` (H, W) float32 metres, ``normal`` (H, W, 3)
+        float32 (decoded), ``plane`` (H, W) int32, ``plane_params`` (P, 4) float64."""
+        if not self.with_cnm or not 0 <= i < self.num_frames:
+            raise InputError(f"read_back: frame {i} of a CNM writer with {self.num_frames} frames")
+        ds = self._frame_datasets
+        return {"frame_id": self._meta["frame_id"][i], "K": self._meta["K"][i],
+                "cam_to_world": self._meta["cam_to_world"][i], "depth": depth_to_metres(ds["depth"][i]),
+                "normal": decode_normals(ds["normal"][i], self.normal_bits), "plane": ds["plane"][i].astype(np.int32),
+                "plane_params": ds["plane_params"][i].reshape(-1, 4).astype(np.float64)}
+
+    def rewrite_planes(self, i: int, *, plane: np.ndarray, plane_params: np.ndarray, plane_normals: np.ndarray,
+                       stats: dict[str, float]) -> None:
+        """Replace frame ``i``'s plane ids (H, W), plane_params (P, 4), plane_normals (P, 3) and the given
+        stats (keys the frames already have), e.g. with the scan's plane ids after a first pass."""
+        if not self.with_cnm or not 0 <= i < self.num_frames:
+            raise InputError(f"rewrite_planes: frame {i} of a CNM writer with {self.num_frames} frames")
+        check_array("plane", plane, shape=(self.height, self.width), dtype_kind="iu")
+        if plane.size and (int(plane.min()) < 0 or int(plane.max()) > self._max_plane_id):
+            raise InputError(f"plane: expected ids in [0, {self._max_plane_id}], got [{plane.min()}, {plane.max()}]")
+        table = np.asarray(plane_normals, dtype=np.float32).reshape(-1, 3)
+        params = np.asarray(plane_params, dtype=np.float32).reshape(-1, 4)
+        num = int(plane.max()) if plane.size else 0
+        if table.shape[0] < num or params.shape[0] < num or not np.all(np.isfinite(table)):
+            raise InputError(f"plane_normals / plane_params: expected finite (P, 3) / (P, 4) rows for plane ids "
+                             f"1..{num}, got {table.shape} / {params.shape}")
+        unknown = sorted(set(stats) - set(self._stats))
+        if unknown:
+            raise InputError(f"stats: unknown keys {unknown}, the frames have {list(self._stats)}")
+        ds = self._frame_datasets
+        ds["plane"][i] = plane.astype(ds["plane"].dtype)
+        ds["plane_params"][i] = params.ravel()
+        ds["plane_normals"][i] = table.ravel()
+        for k, v in stats.items():
+            self._stats[k][i] = float(v)
+
+    def set_plane_table(self, planes: np.ndarray, area_m2: np.ndarray, frames: Sequence[np.ndarray]) -> None:
+        """The scan's plane table, written at the commit (``plane_scope="scan"`` only): ``planes`` (P, 4) float64
+        world rows ``n . X + d = 0`` (NaN rows allowed: per-frame planes without a world frame), ``area_m2``
+        (P,) float64, ``frames``: P arrays of frame ids."""
+        if self.plane_scope != "scan":
+            raise InputError("set_plane_table: the writer was made with plane_scope='frame'")
+        check_array("planes", planes, ndim=2, dtype_kind="f")
+        num = planes.shape[0]
+        if planes.shape[1] != 4 or num > self._max_plane_id:
+            raise InputError(f"planes: expected (P, 4) with P <= {self._max_plane_id}, got {planes.shape}")
+        check_array("area_m2", area_m2, shape=(num,), dtype_kind="f")
+        if len(frames) != num:
+            raise InputError(f"frames: expected {num} arrays of frame ids, got {len(frames)}")
+        finite = np.all(np.isfinite(planes), axis=1)
+        if not np.allclose(np.linalg.norm(planes[finite, :3], axis=1), 1.0, atol=1e-6):
+            raise InputError("planes: expected unit normals in the finite rows")
+        self._plane_table = (np.asarray(planes, np.float64), np.asarray(area_m2, np.float64),
+                             [np.asarray(x, dtype=np.int64).ravel() for x in frames])
 
     def commit(self) -> Path:
         """Finish the file and rename it to its final name. Returns the final path."""
@@ -469,6 +543,18 @@ class ShardWriter:
         grp = self._h5.create_group("stats")
         for k, v in self._stats.items():
             grp.create_dataset(k, data=np.asarray(v, dtype=np.float64))
+        if self.plane_scope == "scan":
+            if self._plane_table is None:
+                raise ShardError(self.path, "a scan-scope shard needs its plane table (set_plane_table)")
+            planes, area, frames = self._plane_table
+            f.create_dataset("planes", data=planes)
+            f["planes"].attrs["convention"] = ("world frame rows (n_x, n_y, n_z, d), n . X + d = 0, n unit; "
+                                               "row i = plane id i + 1; NaN rows: per-frame planes without a pose")
+            f.create_dataset("plane_area", data=area)
+            f["plane_area"].attrs["units"] = "m^2"
+            ds = f.create_dataset("plane_frames", (len(frames),), dtype=h5py.vlen_dtype(np.int64))
+            for k, ids in enumerate(frames):
+                ds[k] = ids
         self._h5.attrs["num_frames"] = self.num_frames
         self._h5.attrs["complete"] = True
         self._h5.close()
@@ -496,6 +582,7 @@ class ShardWriter:
 
 
 MAX_PLANE_ID = 254  # plane ids are stored as uint8 (the segmenters return at most 254 planes)
+MAX_SCAN_PLANE_ID = 65535  # scan-scope plane ids are stored as uint16
 
 
 def plane_normal_table(cnm: np.ndarray, labels: np.ndarray) -> np.ndarray:
@@ -568,6 +655,9 @@ class Shard:
 
     Attributes:
         path, scan, dataset, source, height, width, color_encoding.
+        plane_scope: ``"frame"`` or ``"scan"``. planes: (P, 4) float64 world rows ``n . X + d = 0`` of the scan's
+            planes (plane id i + 1 is row i), plane_area: (P,) float64 m^2, plane_frames: P arrays of frame ids
+            (all None in frame scope).
         frame_ids: (N,) int64. timestamps: (N,) float64 seconds.
         K: (N, 3, 3) float64. cam_to_world: (N, 4, 4) float64 (NaN rows when invalid). pose_valid: (N,) bool.
         config: dict of the settings that produced the shard. cnm_config: dict, or None without CNM.
@@ -609,6 +699,16 @@ class Shard:
                 self.pose_valid = f["pose_valid"][:]
                 self.stats = {k: f["stats"][k][:] for k in f["stats"]} if "stats" in f else {}
                 self.normal_bits = int(f["normal"].attrs.get("bits", 0)) if "normal" in f else 0
+                self.plane_scope = str(a.get("plane_scope", "frame"))
+                if self.plane_scope not in PLANE_SCOPES:
+                    raise ShardError(self.path, f"attribute 'plane_scope' is {self.plane_scope!r}, expected one of "
+                                                f"{PLANE_SCOPES}")
+                self.planes = self.plane_area = self.plane_frames = None
+                if self.plane_scope == "scan":
+                    _check_plane_table(self.path, f)
+                    self.planes = f["planes"][:]
+                    self.plane_area = f["plane_area"][:]
+                    self.plane_frames = [np.asarray(x, dtype=np.int64) for x in f["plane_frames"][:]]
         except ShardError:
             raise
         except (OSError, KeyError, ValueError, TypeError) as exc:
@@ -821,6 +921,20 @@ def _check_datasets(path: Path, f: h5py.File, h: int, w: int, color_encoding: st
         for k in f["stats"]:
             if f["stats"][k].shape != (n,):
                 raise ShardError(path, f"dataset /stats/{k} has shape {f['stats'][k].shape}, expected ({n},)")
+
+
+def _check_plane_table(path: Path, f: h5py.File) -> None:
+    """ShardError naming the dataset when a scan-scope shard's plane table is missing or malformed."""
+    for name in ("planes", "plane_area", "plane_frames"):
+        if name not in f or not isinstance(f[name], h5py.Dataset):
+            raise ShardError(path, f"dataset /{name} is missing (plane_scope 'scan')")
+    num = f["planes"].shape[0] if f["planes"].ndim == 2 else -1
+    if f["planes"].shape != (num, 4) or f["planes"].dtype.kind != "f":
+        raise ShardError(path, f"dataset /planes has shape {f['planes'].shape} dtype {f['planes'].dtype}, "
+                               "expected (P, 4) float")
+    for name in ("plane_area", "plane_frames"):
+        if f[name].shape != (num,):
+            raise ShardError(path, f"dataset /{name} has shape {f[name].shape}, expected ({num},)")
 
 
 def shard_translation_bound(config: dict) -> float:

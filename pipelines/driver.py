@@ -40,8 +40,10 @@ class RunSummary:
         out = [f"FAILED {r['scan']}: {r.get('error', 'unknown error')}" for r in self.records
                if r["status"] == "failed"]
         invalid = sum(int(r.get("invalid_poses", 0)) for r in self.records if r["status"] == "ok")
+        fallback = sum(int(r.get("plane_fallback_frames", 0)) for r in self.records if r["status"] == "ok")
         out.append(f"summary: {self.count('ok')} written, {self.count('skipped')} already complete, "
-                   f"{self.count('failed')} failed; {self.frames} frames written, {invalid} with invalid poses")
+                   f"{self.count('failed')} failed; {self.frames} frames written, {invalid} with invalid poses"
+                   + (f" ({fallback} of them with per-frame planes, not the scan's)" if fallback else ""))
         return out
 
 

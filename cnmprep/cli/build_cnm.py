@@ -18,13 +18,13 @@ from cnmprep.cli.options import (
     quiet,
     source_options,
 )
-from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard, expected_frames
+from cnmprep.cnm import DEFAULT_PLANE_SCOPE, CnmConfig, CnmTask, build_cnm_shard, expected_frames
 from cnmprep.convert import ConvertConfig, plan_sources
 from cnmprep.errors import CnmprepError
 from cnmprep.geometry.normals import resolve_device
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
 from cnmprep.locking import OutputLock
-from cnmprep.shards import FORMAT_NAME, MANIFEST_NAME, list_shards, open_shard, write_manifest
+from cnmprep.shards import FORMAT_NAME, MANIFEST_NAME, PLANE_SCOPES, list_shards, open_shard, write_manifest
 from pipelines.driver import RunSummary, run_shard_jobs
 
 
@@ -106,13 +106,17 @@ def plan_cnm_tasks(inputs: list[str], out_dir: Path, config: CnmConfig, convert_
 @click.option("--cnm-mode", type=click.Choice(["mean", "fit"]), default="fit", show_default=True,
               help="Planar pixels get the plane's mean local normal or its fitted normal.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Frame i's planes use seed + frame id.")
+@click.option("--plane-scope", type=click.Choice(PLANE_SCOPES), default=DEFAULT_PLANE_SCOPE, show_default=True,
+              help="'frame': plane ids and normals per frame; 'scan': planes associated across the scan in the world "
+                   "frame, one id per physical plane in every frame (a plane table in the shard), planar pixels take "
+                   "the scan plane's normal. Frames without a valid pose keep per-frame planes (counted).")
 @check_options
 @device
 @overwrite
 @pipeline_options
 @quiet
-def command(inputs, output, dataset, size, every, split_file, planes, normal_window, cnm_mode, seed, allow_missing,
-            max_translation, small_color, device, overwrite, workers, scheduler, quiet) -> None:
+def command(inputs, output, dataset, size, every, split_file, planes, normal_window, cnm_mode, seed, plane_scope,
+            allow_missing, max_translation, small_color, device, overwrite, workers, scheduler, quiet) -> None:
     """Add local normals, plane ids and the Combined Normal Map to every frame: OUTPUT/<scan>.h5.
 
     Each INPUT is a shard (.h5), a folder of shards, or a raw scan / dataset root (converted on the way
@@ -129,7 +133,7 @@ def command(inputs, output, dataset, size, every, split_file, planes, normal_win
         exc.param_hint = "'--normal-window'"
         raise
     try:
-        config = CnmConfig(normal_window=window, planes=planes, cnm_mode=cnm_mode, seed=seed)
+        config = CnmConfig(normal_window=window, planes=planes, cnm_mode=cnm_mode, seed=seed, plane_scope=plane_scope)
         convert_config = ConvertConfig(size=size, every=every, allow_missing=allow_missing,
                                        max_translation=max_translation, small_color=small_color)
         tasks, plan_failures = plan_cnm_tasks(list(inputs), out_dir, config, convert_config, dataset, split_file)

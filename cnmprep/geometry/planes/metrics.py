@@ -163,3 +163,158 @@ def segmentation_scores(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | Non
         mask = np.asarray(gt) > 0
     return {"ri": rand_index(pred, gt, mask), "voi": variation_of_information(pred, gt, mask),
             "sc": segmentation_covering(pred, gt, mask)}
+
+
+def crossing_merges(pred: np.ndarray, gt: np.ndarray, normal_gt: np.ndarray, angle_deg: float = 60.0,
+                    share: float = 0.2) -> int:
+    """Pairs of GT planes whose normals differ by more than ``angle_deg`` that one predicted plane covers both
+    of (more than ``share`` of each GT plane's pixels), summed over the predicted planes.
+
+    Args:
+        pred, gt: (H, W) int label images, 0 = not planar. normal_gt: (H, W, 3) float GT unit normals (any frame,
+            the same for both labellings); a GT plane's normal is its renormalised mean.
+    """
+    check_array("pred", pred, ndim=2, dtype_kind="iu")
+    check_array("gt", gt, shape=tuple(pred.shape), dtype_kind="iu")
+    check_array("normal_gt", normal_gt, shape=(*pred.shape, 3), dtype_kind="f")
+    table, gt_ids, pred_ids = contingency(pred, gt)
+    rows, cols = gt_ids > 0, pred_ids > 0
+    table, gt_ids = table[np.ix_(rows, cols)], gt_ids[rows]
+    if table.size == 0:
+        return 0
+    sums = np.stack([np.bincount(gt.ravel(), weights=normal_gt[..., k].ravel().astype(np.float64),
+                                 minlength=int(gt.max()) + 1)[gt_ids] for k in range(3)], axis=1)
+    normals = sums / np.maximum(np.linalg.norm(sums, axis=1, keepdims=True), 1e-12)
+    gt_area = np.bincount(gt.ravel(), minlength=int(gt.max()) + 1)[gt_ids]
+    covers = table > share * gt_area[:, None]
+    apart = normals @ normals.T < np.cos(np.deg2rad(angle_deg))
+    bad = 0
+    for q in range(table.shape[1]):
+        idx = np.flatnonzero(covers[:, q])
+        bad += int(np.triu(apart[np.ix_(idx, idx)], 1).sum())
+    return bad
+
+
+@dataclass
+class PlaneMeasures:
+    """The plane measures of a sequence (see :class:`PlaneMeasureAccumulator`).
+
+    Attributes:
+        mean_iou: mean over frames of the per-frame mean best IoU over the evaluated GT planes (unweighted).
+        recall: share of evaluated GT plane occurrences whose best IoU is at least 0.5.
+        curved_planar_max, curved_planar_mean: share of curved pixels (valid depth) labelled planar: the worst
+            frame and the mean over frames with curved pixels.
+        crossing_merges: predicted planes covering two GT planes more than 60 deg apart (all frames).
+        id_consistency: mean over GT planes matched (IoU >= 0.5) in at least two frames of the share of their
+            matched occurrences carrying their most frequent predicted id; ``id_consistency_pooled`` weights each
+            occurrence equally.
+        cnm_deg: mean angle (degrees) of the CNM against the GT normal over valid pixels that are GT planar and
+            labelled planar (NaN when no CNM was given).
+        frames: frames measured; gt_planes: evaluated GT plane occurrences.
+        dominant_id: per GT plane id, its most frequent predicted id among its matched occurrences.
+    """
+
+    mean_iou: float
+    recall: float
+    curved_planar_max: float
+    curved_planar_mean: float
+    crossing_merges: int
+    id_consistency: float
+    id_consistency_pooled: float
+    cnm_deg: float
+    frames: int
+    gt_planes: int
+    dominant_id: dict
+
+
+class PlaneMeasureAccumulator:
+    """Accumulates the measures of issue 11 over the frames of a sequence (bounded memory: per GT plane a
+    histogram of the predicted ids it was matched with).
+
+    The evaluated GT planes of a frame are those PlaneRCNN's per-frame cleaning keeps
+    (:func:`cnmprep.geometry.planes.clean_labels`: >= 500 px at 640x480 scaled with the resolution, >= 50 %
+    valid depth, area >= 10 x bounding-box diagonal).
+    """
+
+    def __init__(self, config=None) -> None:
+        self.config = config
+        self._ious: list[float] = []
+        self._hits = 0
+        self._occurrences = 0
+        self._curved: list[float] = []
+        self._merges = 0
+        self._ids: dict[int, dict[int, int]] = {}
+        self._cnm_sum, self._cnm_count = 0.0, 0
+
+    def add(self, pred: np.ndarray, gt: np.ndarray, depth_valid: np.ndarray, curved_mask: np.ndarray,
+            normal_gt: np.ndarray, cnm: np.ndarray | None = None) -> PlaneIouScores:
+        """Add one frame: ``pred``, ``gt`` (H, W) int labels (GT ids global per scene), ``depth_valid`` and
+        ``curved_mask`` (H, W) bool, ``normal_gt`` and ``cnm`` (H, W, 3) float unit normals in one frame.
+        Returns the frame's :class:`PlaneIouScores` over the evaluated GT planes."""
+        from cnmprep.geometry.planes.cleaning import clean_labels
+
+        check_array("depth_valid", depth_valid, shape=tuple(np.shape(pred)), dtype_kind="b")
+        evaluated = clean_labels(gt, depth_valid, self.config)
+        scores = plane_iou_scores(pred, evaluated)
+        if len(scores.gt_ids):
+            self._ious.append(scores.mean_iou)
+        matched = scores.best_iou >= 0.5
+        self._hits += int(matched.sum())
+        self._occurrences += len(scores.gt_ids)
+        for g, p in zip(scores.gt_ids[matched], scores.best_match[matched], strict=True):
+            hist = self._ids.setdefault(int(g), {})
+            hist[int(p)] = hist.get(int(p), 0) + 1
+        if np.any(curved_mask & depth_valid):
+            self._curved.append(curved_as_planar(pred, curved_mask, depth_valid))
+        self._merges += crossing_merges(pred, evaluated, normal_gt)
+        if cnm is not None:
+            check_array("cnm", cnm, shape=(*np.shape(pred), 3), dtype_kind="f")
+            planar = depth_valid & (gt > 0) & (pred > 0)
+            cos = np.clip(np.sum(cnm[planar].astype(np.float64) * normal_gt[planar], axis=-1), -1.0, 1.0)
+            self._cnm_sum += float(np.degrees(np.arccos(cos)).sum())
+            self._cnm_count += int(planar.sum())
+        return scores
+
+    def result(self) -> PlaneMeasures:
+        shares, top_total, all_total = [], 0, 0
+        dominant = {}
+        for g, hist in sorted(self._ids.items()):
+            total = sum(hist.values())
+            best_id, best = max(sorted(hist.items()), key=lambda kv: kv[1])
+            dominant[g] = best_id
+            top_total += best
+            all_total += total
+            if total >= 2:
+                shares.append(best / total)
+        nan = float("nan")
+        return PlaneMeasures(
+            mean_iou=float(np.mean(self._ious)) if self._ious else nan,
+            recall=self._hits / self._occurrences if self._occurrences else nan,
+            curved_planar_max=max(self._curved) if self._curved else 0.0,
+            curved_planar_mean=float(np.mean(self._curved)) if self._curved else 0.0,
+            crossing_merges=self._merges,
+            id_consistency=float(np.mean(shares)) if shares else nan,
+            id_consistency_pooled=top_total / all_total if all_total else nan,
+            cnm_deg=self._cnm_sum / self._cnm_count if self._cnm_count else nan,
+            frames=len(self._ious), gt_planes=self._occurrences, dominant_id=dominant)
+
+
+def plane_normal_errors(planes: np.ndarray, gt_normals: dict[int, np.ndarray], dominant_id: dict[int, int]
+                        ) -> dict[int, float]:
+    """Angle (degrees) between each GT plane's world normal and the normal of the scan plane it is most often
+    matched with.
+
+    Args:
+        planes: (P, 4) float world rows of a scan plane table (id i + 1 is row i); gt_normals: GT id -> (3,) unit
+            world normal; dominant_id: GT id -> scan plane id (:attr:`PlaneMeasures.dominant_id`).
+    Returns:
+        GT id -> angle in degrees (the sign of the normals is ignored), for the GT planes with a finite scan plane.
+    """
+    check_array("planes", planes, ndim=2, dtype_kind="f")
+    out = {}
+    for g, p in dominant_id.items():
+        if g not in gt_normals or not 1 <= p <= len(planes) or not np.all(np.isfinite(planes[p - 1])):
+            continue
+        cos = abs(float(np.asarray(gt_normals[g], np.float64) @ planes[p - 1, :3]))
+        out[g] = float(np.degrees(np.arccos(min(cos, 1.0))))
+    return out

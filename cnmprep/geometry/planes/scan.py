@@ -1,0 +1,281 @@
+"""Scan-level planes: the per-frame planes of a scan associated across frames in the world frame, so that one
+physical plane carries one id in every frame, and refitted once on the inliers of all the views.
+
+Each frame's planes (from :func:`~cnmprep.geometry.planes.segment_planes`) are moved to the world with the
+frame's ``cam_to_world``. A frame plane joins a scan plane when (1) their normals agree within
+``angle_deg``, (2) the frame plane's inlier centroid lies within ``offset_floor_m`` (or
+``offset_sigmas`` standard errors of the centroid under the depth noise model) of the scan plane, and (3)
+its inlier points come within one voxel (``voxel_m``) of the points the scan plane already holds, so
+coplanar but separate surfaces (two box tops of one height) stay apart. A frame plane that matches several
+scan planes joins them into one; one matching none starts a new scan plane. Scan planes are refitted
+from the accumulated weighted moments of their inliers (weights ``1 / sigma(z)^2``), numbered by
+decreasing number of observed pixels.
+
+Memory is bounded by the scene, not by the number of frames: per scan plane its moments, the set of
+voxels it occupies and the list of frame ids it is seen in.
+
+World planes are rows ``(nx, ny, nz, d)`` with ``n . X + d = 0`` (n unit, facing the cameras that saw the
+plane); camera-frame rows follow the segmenters' ``n . X = d`` with ``d < 0``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cnmprep.errors import InputError, check_array
+from cnmprep.geometry.noise import KINECT_SIGMA0, depth_sigma
+from cnmprep.geometry.planes.core import REFERENCE_PIXELS, smallest_eigenpair
+
+_NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], dtype=np.int64)
+_BIAS = 1 << 20  # voxel indices are offset by this before packing (21 bits each)
+
+
+@dataclass(frozen=True)
+class ScanPlaneConfig:
+    """Settings of the association of frame planes into scan planes (saved with the CNM settings)."""
+
+    angle_deg: float = 5.0
+    """A frame plane joins a scan plane only if their normals are within this angle."""
+    offset_floor_m: float = 0.02
+    """...and its inlier centroid lies within this distance of the scan plane (or ``offset_sigmas`` standard
+    errors of the centroid, whichever is larger: pose error and noise)."""
+    offset_sigmas: float = 3.0
+    """See ``offset_floor_m``."""
+    voxel_m: float = 0.08
+    """Voxel size of the occupancy that decides whether two coplanar pieces touch (metres)."""
+    sample_step: int = 4
+    """Every k-th pixel (at 640x480, scaled with the image) of a plane's mask is used (moments, voxels)."""
+    noise_coeff: float = KINECT_SIGMA0
+    """Depth noise model ``sigma(z) = noise_coeff z^2`` (metres) of the moment weights and centroid errors."""
+
+    def __post_init__(self) -> None:
+        if not 0 < self.angle_deg < 60:
+            raise InputError(f"ScanPlaneConfig.angle_deg: expected in (0, 60) degrees, got {self.angle_deg}")
+        for name in ("offset_floor_m", "offset_sigmas", "voxel_m", "noise_coeff"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"ScanPlaneConfig.{name}: expected > 0, got {getattr(self, name)}")
+        if isinstance(self.sample_step, bool) or not isinstance(self.sample_step, int) or self.sample_step < 1:
+            raise InputError(f"ScanPlaneConfig.sample_step: expected an integer >= 1, got {self.sample_step!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class ScanPlaneTable:
+    """The planes of one scan.
+
+    Attributes:
+        planes: (P, 4) float64 world-frame rows ``(nx, ny, nz, d)``, ``n . X + d = 0``, n unit facing the
+            cameras that saw the plane; row i is plane id i + 1.
+        area_m2: (P,) float64 area the scan saw of each plane (its occupied ``voxel_m`` cells, square metres).
+        pixels: (P,) int64 pixels labelled with it over all frames (the numbering order).
+        frames: per plane, (k,) int64 ascending frame ids it is seen in.
+    """
+
+    planes: np.ndarray
+    area_m2: np.ndarray
+    pixels: np.ndarray
+    frames: list[np.ndarray] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return int(self.planes.shape[0])
+
+    def in_camera(self, cam_to_world: np.ndarray) -> np.ndarray:
+        """(P, 4) float64 camera-frame rows ``(n, d)``, ``n . X = d``, ``d < 0`` (n facing the camera), of
+        every plane seen from the finite pose ``cam_to_world`` (4, 4)."""
+        check_array("cam_to_world", cam_to_world, shape=(4, 4), dtype_kind="f")
+        rot, t = cam_to_world[:3, :3], cam_to_world[:3, 3]
+        n_cam = self.planes[:, :3] @ rot
+        d_cam = -self.planes[:, 3] - self.planes[:, :3] @ t
+        flip = d_cam > 0
+        n_cam[flip] *= -1
+        d_cam[flip] *= -1
+        return np.concatenate([n_cam, d_cam[:, None]], axis=1)
+
+
+def _pack(ijk: np.ndarray) -> np.ndarray:
+    ijk = ijk + _BIAS
+    return (ijk[..., 0] << 42) | (ijk[..., 1] << 21) | ijk[..., 2]
+
+
+class _Plane:
+    """One scan plane being accumulated (internal)."""
+
+    __slots__ = ("first", "frames", "normal", "offset", "pixels", "second", "sign", "voxels", "wsum")
+
+    def __init__(self, sign: np.ndarray) -> None:
+        self.wsum, self.first, self.second = 0.0, np.zeros(3), np.zeros((3, 3))
+        self.voxels = np.zeros(0, dtype=np.int64)
+        self.frames: list[int] = []
+        self.pixels = 0
+        self.sign = sign  # orientation of the first observation (normals are oriented along it)
+        self.normal, self.offset = sign.copy(), 0.0
+
+    def add(self, wsum: float, first: np.ndarray, second: np.ndarray, voxels: np.ndarray, frame_id: int,
+            pixels: int) -> None:
+        self.wsum += wsum
+        self.first += first
+        self.second += second
+        self.voxels = np.union1d(self.voxels, voxels)
+        if not self.frames or self.frames[-1] != frame_id:
+            self.frames.append(frame_id)
+        self.pixels += pixels
+        self.refit()
+
+    def absorb(self, other: _Plane) -> None:
+        self.wsum += other.wsum
+        self.first += other.first
+        self.second += other.second
+        self.voxels = np.union1d(self.voxels, other.voxels)
+        self.frames = sorted(set(self.frames) | set(other.frames))
+        self.pixels += other.pixels
+        self.refit()
+
+    def refit(self) -> None:
+        mean = self.first / self.wsum
+        cov = self.second / self.wsum - np.outer(mean, mean)
+        n, _ = smallest_eigenpair(cov)
+        if n @ self.sign < 0:
+            n = -n
+        self.normal, self.offset = n, float(n @ mean)
+
+
+class ScanPlanes:
+    """Associates the planes of a scan's frames (fed in order with :meth:`observe`) into scan planes.
+
+    Deterministic: the same frames in the same order give the same table and ids.
+
+    Args:
+        config: :class:`ScanPlaneConfig`.
+    """
+
+    def __init__(self, config: ScanPlaneConfig | None = None) -> None:
+        if config is None:
+            config = ScanPlaneConfig()
+        if not isinstance(config, ScanPlaneConfig):
+            raise InputError(f"config: expected a ScanPlaneConfig, got {type(config).__name__}")
+        self.config = config
+        self._planes: list[_Plane] = []
+        self._parent: list[int] = []
+
+    def _root(self, i: int) -> int:
+        while self._parent[i] != i:
+            self._parent[i] = self._parent[self._parent[i]]
+            i = self._parent[i]
+        return i
+
+    def observe(self, frame_id: int, labels: np.ndarray, params: np.ndarray, depth: np.ndarray, K: np.ndarray,
+                cam_to_world: np.ndarray) -> np.ndarray:
+        """Associate one frame's planes.
+
+        Args:
+            frame_id: the frame's id (recorded in the planes' frame lists).
+            labels: (H, W) int plane ids of the frame, 0 = not planar, 1..p.
+            params: (p', 4) float camera-frame rows ``n . X = d`` (p' >= p; only the label count is used).
+            depth: (H, W) float metres, 0 = invalid. K: (3, 3) intrinsics in pixels.
+            cam_to_world: (4, 4) finite pose.
+        Returns:
+            (p + 1,) int64: entry l is the provisional scan plane of frame plane l (-1: no usable pixels;
+            entry 0 is -1); turn into final ids with the ``remap`` of :meth:`finish`.
+        """
+        check_array("labels", labels, ndim=2, dtype_kind="iu")
+        check_array("depth", depth, shape=tuple(labels.shape), dtype_kind="f")
+        check_array("K", K, shape=(3, 3), dtype_kind="fiu")
+        check_array("cam_to_world", cam_to_world, shape=(4, 4), dtype_kind="f")
+        if not np.all(np.isfinite(cam_to_world)):
+            raise InputError("cam_to_world: expected a finite pose, got non-finite values")
+        cfg = self.config
+        h, w = labels.shape
+        num = int(labels.max()) if labels.size else 0
+        out = np.full(num + 1, -1, dtype=np.int64)
+        if num == 0:
+            return out
+        step = max(1, round(cfg.sample_step * np.sqrt(h * w / REFERENCE_PIXELS)))
+        lab = np.asarray(labels[::step, ::step]).ravel()
+        z = np.asarray(depth[::step, ::step], dtype=np.float64).ravel()
+        use = (lab > 0) & (z > 0) & np.isfinite(z)
+        rows, cols = np.divmod(np.flatnonzero(use), -(-w // step))
+        z, lab = z[use], lab[use].astype(np.int64)
+        k = np.asarray(K, dtype=np.float64)
+        pts_c = np.stack([(cols * step - k[0, 2]) / k[0, 0] * z, (rows * step - k[1, 2]) / k[1, 1] * z, z], axis=1)
+        rot, t = cam_to_world[:3, :3], cam_to_world[:3, 3]
+        pts = pts_c @ rot.T + t
+        sigma = depth_sigma(z, cfg.noise_coeff) + 1e-3
+        weight = 1.0 / sigma ** 2
+        order = np.argsort(lab, kind="stable")
+        bounds = np.searchsorted(lab[order], np.arange(1, num + 2))
+        cos_max = np.cos(np.deg2rad(cfg.angle_deg))
+        for label in range(1, num + 1):
+            idx = order[bounds[label - 1]:bounds[label]]
+            if len(idx) < 3:
+                continue
+            p, wt = pts[idx], weight[idx]
+            wsum = float(wt.sum())
+            first = wt @ p
+            second = (p * wt[:, None]).T @ p
+            mean = first / wsum
+            n, _ = smallest_eigenpair(second / wsum - np.outer(mean, mean))
+            if n @ (t - mean) < 0:
+                n = -n
+            # standard error of the centroid along the normal under the noise model (axial noise ~ normal)
+            centroid_err = float(np.sqrt(1.0 / wsum))
+            tol = max(cfg.offset_floor_m, cfg.offset_sigmas * centroid_err)
+            ijk = np.unique(np.floor(p / cfg.voxel_m).astype(np.int64), axis=0)
+            voxels = np.sort(_pack(ijk))
+            near = np.unique(_pack((ijk[:, None, :] + _NEIGHBOURS).reshape(-1, 3)))
+            matches: list[tuple[float, int]] = []
+            for j in range(len(self._planes)):
+                if self._parent[j] != j:
+                    continue
+                plane = self._planes[j]
+                if plane.normal @ n < cos_max:
+                    continue
+                distance = abs(float(plane.normal @ mean) - plane.offset)
+                if distance > tol:
+                    continue
+                if not np.isin(near, plane.voxels, assume_unique=True).any():
+                    continue
+                matches.append((distance, j))
+            if not matches:
+                self._planes.append(_Plane(n))
+                self._parent.append(len(self._parent))
+                target = len(self._planes) - 1
+            else:
+                matches.sort()
+                target = matches[0][1]
+                for _, j in matches[1:]:
+                    self._planes[target].absorb(self._planes[j])
+                    self._parent[j] = target
+            self._planes[target].add(wsum, first, second, voxels, int(frame_id), len(idx) * step * step)
+            out[label] = target
+        return out
+
+    def finish(self) -> tuple[ScanPlaneTable, np.ndarray]:
+        """The scan's plane table and ``remap`` (M,) int64: provisional scan plane -> final id 1..P (index with
+        the output of :meth:`observe`; use ``remap[x] if x >= 0 else 0``)."""
+        roots = sorted({self._root(i) for i in range(len(self._planes))})
+        pixels = np.array([self._planes[r].pixels for r in roots], dtype=np.int64)
+        order = np.argsort(-pixels, kind="stable")
+        final = {roots[o]: rank + 1 for rank, o in enumerate(order)}
+        remap = np.array([final[self._root(i)] for i in range(len(self._planes))], dtype=np.int64)
+        planes, areas, frames = [], [], []
+        cell = self.config.voxel_m
+        for o in order:
+            plane = self._planes[roots[o]]
+            planes.append([*plane.normal, -plane.offset])
+            codes = plane.voxels
+            ijk = np.stack([(codes >> 42) & 0x1FFFFF, (codes >> 21) & 0x1FFFFF, codes & 0x1FFFFF], axis=1) - _BIAS
+            centres = (ijk + 0.5) * cell
+            e1 = np.cross(plane.normal, [1.0, 0.0, 0.0] if abs(plane.normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+            e1 /= np.linalg.norm(e1)
+            e2 = np.cross(plane.normal, e1)
+            cells = np.unique(np.floor(np.stack([centres @ e1, centres @ e2], axis=1) / cell).astype(np.int64), axis=0)
+            areas.append(len(cells) * cell * cell)
+            frames.append(np.asarray(plane.frames, dtype=np.int64))
+        table = ScanPlaneTable(planes=np.asarray(planes, dtype=np.float64).reshape(-1, 4),
+                               area_m2=np.asarray(areas, dtype=np.float64), pixels=pixels[order], frames=frames)
+        return table, remap

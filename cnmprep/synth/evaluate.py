@@ -1,0 +1,79 @@
+"""The plane measures of ``build-cnm`` on a synthetic sequence against its exact ground truth (used by the
+scan-plane tests and ``benchmarks/bench_scan_planes.py``).
+
+A sequence is written as a converted shard (noisy depth, poses as recorded), ``build-cnm`` runs on it in the
+scope asked for, and its plane ids and CNM are compared with the renderer's plane ids, curved mask and
+normals (:class:`~cnmprep.geometry.planes.metrics.PlaneMeasureAccumulator`); in scan scope also the scan
+planes' normals against the GT planes' (:func:`~cnmprep.geometry.planes.metrics.plane_normal_errors`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cnmprep.errors import InputError
+from cnmprep.geometry.planes.metrics import PlaneMeasureAccumulator, plane_normal_errors
+from cnmprep.shards import ShardWriter, encode_jpeg, open_shard
+from cnmprep.synth.sequence import SynthConfig, SynthSequence, generate_sequence
+
+
+def write_sequence_shard(seq: SynthSequence, path: str | Path) -> Path:
+    """Write ``seq`` as a converted shard (no CNM) at ``path``; returns the path."""
+    path = Path(path)
+    cfg = seq.config
+    with ShardWriter(path, scan=path.stem, dataset="synthetic", width=cfg.width, height=cfg.height,
+                     config={"synthetic": cfg.to_dict()}) as writer:
+        for f in seq.frames:
+            writer.add_frame(frame_id=f.frame_id, depth=f.depth, K=seq.K, cam_to_world=f.cam_to_world,
+                             color_jpeg=encode_jpeg(f.color), timestamp=f.timestamp)
+    return path
+
+
+def measure_build_cnm(config: SynthConfig, cnm_config, workdir: str | Path) -> dict[str, Any]:
+    """Run ``build_cnm_shard`` with ``cnm_config`` (a :class:`~cnmprep.cnm.CnmConfig`) on the sequence of
+    ``config`` and measure its planes.
+
+    Returns:
+        ``asdict`` of :class:`~cnmprep.geometry.planes.metrics.PlaneMeasures` plus ``seconds_per_frame`` of the
+        build, ``scan_planes`` (P, scan scope), ``normal_err_mean_deg`` / ``normal_err_max_deg`` (scan plane
+        normals against the GT planes matched in at least 2 frames; NaN in frame scope) and ``record``.
+    """
+    from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
+
+    if not isinstance(config, SynthConfig) or not isinstance(cnm_config, CnmConfig):
+        raise InputError("measure_build_cnm: expected a SynthConfig and a CnmConfig")
+    workdir = Path(workdir)
+    seq = generate_sequence(config, lazy=True)
+    src = write_sequence_shard(seq, workdir / "in" / f"synth{config.seed}.h5")
+    out_dir = workdir / f"out_{cnm_config.plane_scope}"
+    start = time.perf_counter()
+    record = build_cnm_shard(CnmTask(source=str(src), scan=src.stem, out_dir=str(out_dir), config=cnm_config))
+    seconds = time.perf_counter() - start
+    acc = PlaneMeasureAccumulator(cnm_config.plane_config)
+    seen: dict[int, int] = {}
+    with open_shard(record["file"]) as shard:
+        for i in range(len(shard)):
+            fr = shard.read(i, fields=["depth", "plane", "cnm"])
+            gt = seq.frames[i]
+            acc.add(fr["plane"], gt.plane_id, fr["depth"] > 0, gt.curved_mask, gt.normal_gt, fr["cnm"])
+            ids, counts = np.unique(gt.plane_id[gt.plane_id > 0], return_counts=True)
+            for g in ids:
+                seen[int(g)] = seen.get(int(g), 0) + 1
+        planes = shard.planes
+    result = acc.result()
+    out = dataclasses.asdict(result)
+    out.pop("dominant_id")
+    out.update(seconds_per_frame=seconds / record["frames"], record=record, scan_planes=record.get("scan_planes", 0))
+    errors = {}
+    if planes is not None:
+        gt_normals = {p.id: p.normal for p in seq.planes}
+        errors = plane_normal_errors(planes, gt_normals, result.dominant_id)
+    vals = list(errors.values())
+    out["normal_err_mean_deg"] = float(np.mean(vals)) if vals else float("nan")
+    out["normal_err_max_deg"] = float(np.max(vals)) if vals else float("nan")
+    return out
