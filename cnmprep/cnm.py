@@ -25,7 +25,7 @@ from cnmprep.geometry.cnm import CNM_MODES, apply_plane_normals, cnm_plane_norma
 from cnmprep.geometry.noise import KINECT_SIGMA0
 from cnmprep.geometry.normals import NormalConfig, estimate_normals
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
-from cnmprep.geometry.planes import PlaneConfig, segment_planes
+from cnmprep.geometry.planes import PlaneConfig, clean_labels, segment_planes
 from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
 from cnmprep.names import check_scan_name, path_under
 from cnmprep.shards import (
@@ -260,7 +260,7 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
                          with_cnm=True, cnm_config=task.config.to_dict(), plane_scope=task.config.plane_scope)
     invalid = 0
     coverage = []
-    associate = ScanPlanes(task.config.scan_planes) if scan_scope else None
+    associate = ScanPlanes(task.config.scan_planes, task.config.plane_config) if scan_scope else None
     provisional: list[np.ndarray | None] = []  # per frame: frame plane -> provisional scan plane (None: no pose)
     with writer:
         for kwargs in _chain(first, frames):
@@ -273,7 +273,8 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
                 stats = {**stats, "plane_fallback": float(not pose_ok)}
                 provisional.append(associate.observe(int(kwargs["frame_id"]), out["plane"], out["plane_params"],
                                                      stored_depth, np.asarray(kwargs["K"], np.float64),
-                                                     np.asarray(kwargs["cam_to_world"], np.float64))
+                                                     np.asarray(kwargs["cam_to_world"], np.float64),
+                                                     out["normal"])
                                    if pose_ok else None)
             writer.add_frame(**kwargs, normal=out["normal"], plane=out["plane"], plane_normals=out["plane_normals"],
                              plane_params=out["plane_params"], stats=stats)
@@ -289,9 +290,11 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
 
 def _apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: list[np.ndarray | None],
                        config: CnmConfig) -> dict[str, int]:
-    """Second pass over the frames written: frame plane ids become scan plane ids, plane parameters and CNM
-    normals the scan planes' (in the camera frame), the statistics follow. Frames without a pose keep their
-    own planes, numbered after the scan planes (NaN rows of the table). Returns the record's counters."""
+    """Second pass over the frames written: the scan planes are rendered into each frame and reconciled with its
+    depth (:meth:`~cnmprep.geometry.planes.scan.ScanPlanes.label_frame`), PlaneRCNN's cleaning applies, plane
+    parameters and CNM normals are the scan planes' (in the camera frame), the statistics follow. Frames without
+    a pose keep their own planes, numbered after the scan planes (NaN rows of the table). Returns the record's
+    counters."""
     table, remap = associate.finish()
     planes, areas, seen = list(table.planes), list(table.area_m2), list(table.frames)
     fallback = 0
@@ -315,7 +318,11 @@ def _apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: 
         else:
             lut = np.zeros(num_local + 1, dtype=np.int64)
             lut[1:] = np.where(prov[1:] >= 0, remap[np.maximum(prov[1:], 0)], 0)
-            labels = lut[local]
+            # the scan planes rendered into the frame and reconciled with its depth; pixels without depth or
+            # normal that the frame's planes cover (filled sensor holes) keep them; then PlaneRCNN's cleaning
+            rendered = associate.label_frame(depth, normal, back["K"], back["cam_to_world"])
+            labels = np.where(rendered > 0, rendered, np.where(valid & (depth > 0), 0, lut[local]))
+            labels = clean_labels(labels, depth > 0, config.plane_config)
             top = int(labels.max()) if labels.size else 0
             params = table.in_camera(back["cam_to_world"])[:top] if top else np.zeros((0, 4))
         table_normals = cnm_plane_normals(normal, valid, labels, params, mode=config.cnm_mode)

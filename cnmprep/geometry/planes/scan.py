@@ -27,10 +27,11 @@ import numpy as np
 
 from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.noise import KINECT_SIGMA0, depth_sigma
-from cnmprep.geometry.planes.core import REFERENCE_PIXELS, smallest_eigenpair
+from cnmprep.geometry.planes.core import REFERENCE_PIXELS, PlaneConfig, smallest_eigenpair
 
 _NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], dtype=np.int64)
 _BIAS = 1 << 20  # voxel indices are offset by this before packing (21 bits each)
+RING_HOLE_M = 0.03  # a scan plane with no point this close to its centroid (in the plane) is tested as a ring
 
 
 @dataclass(frozen=True)
@@ -50,15 +51,24 @@ class ScanPlaneConfig:
     """Every k-th pixel (at 640x480, scaled with the image) of a plane's mask is used (moments, voxels)."""
     noise_coeff: float = KINECT_SIGMA0
     """Depth noise model ``sigma(z) = noise_coeff z^2`` (metres) of the moment weights and centroid errors."""
+    curvature_max_area_m2: float = 1.5
+    """Scan planes smaller than this (square metres) get the curvature test of the frames
+    (:func:`~cnmprep.geometry.planes.cleaning.is_curved`) on a sample of the inliers of all their views, and are
+    dropped when curved (the top of a ring seen flat in a few frames); larger ones are rooms' planes, whose
+    views' pose errors the test must not read as curvature."""
+    sample_points: int = 1024
+    """Points per scan plane kept (evenly decimated) for the curvature test."""
 
     def __post_init__(self) -> None:
         if not 0 < self.angle_deg < 60:
             raise InputError(f"ScanPlaneConfig.angle_deg: expected in (0, 60) degrees, got {self.angle_deg}")
-        for name in ("offset_floor_m", "offset_sigmas", "voxel_m", "noise_coeff"):
+        for name in ("offset_floor_m", "offset_sigmas", "voxel_m", "noise_coeff", "curvature_max_area_m2"):
             if not getattr(self, name) > 0:
                 raise InputError(f"ScanPlaneConfig.{name}: expected > 0, got {getattr(self, name)}")
-        if isinstance(self.sample_step, bool) or not isinstance(self.sample_step, int) or self.sample_step < 1:
-            raise InputError(f"ScanPlaneConfig.sample_step: expected an integer >= 1, got {self.sample_step!r}")
+        for name in ("sample_step", "sample_points"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise InputError(f"ScanPlaneConfig.{name}: expected an integer >= 1, got {value!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -102,18 +112,32 @@ def _pack(ijk: np.ndarray) -> np.ndarray:
     return (ijk[..., 0] << 42) | (ijk[..., 1] << 21) | ijk[..., 2]
 
 
+def _unpack(codes: np.ndarray) -> np.ndarray:
+    return np.stack([(codes >> 42) & 0x1FFFFF, (codes >> 21) & 0x1FFFFF, codes & 0x1FFFFF], axis=1) - _BIAS
+
+
 class _Plane:
     """One scan plane being accumulated (internal)."""
 
-    __slots__ = ("first", "frames", "normal", "offset", "pixels", "second", "sign", "voxels", "wsum")
+    __slots__ = ("decimate", "first", "frames", "normal", "offset", "pixels", "sample", "second", "sign", "voxels",
+                 "wsum")
 
     def __init__(self, sign: np.ndarray) -> None:
+        self.sample = np.zeros((0, 7))  # rows (X world, weight, local normal world)
+        self.decimate = 1
         self.wsum, self.first, self.second = 0.0, np.zeros(3), np.zeros((3, 3))
         self.voxels = np.zeros(0, dtype=np.int64)
         self.frames: list[int] = []
         self.pixels = 0
         self.sign = sign  # orientation of the first observation (normals are oriented along it)
         self.normal, self.offset = sign.copy(), 0.0
+
+    def keep(self, rows: np.ndarray, cap: int) -> None:
+        """Add sample rows, decimated evenly: every ``decimate``-th row, halving the sample when it is full."""
+        self.sample = np.concatenate([self.sample, rows[::self.decimate]])
+        while len(self.sample) > cap:
+            self.sample = self.sample[::2]
+            self.decimate *= 2
 
     def add(self, wsum: float, first: np.ndarray, second: np.ndarray, voxels: np.ndarray, frame_id: int,
             pixels: int) -> None:
@@ -133,6 +157,8 @@ class _Plane:
         self.voxels = np.union1d(self.voxels, other.voxels)
         self.frames = sorted(set(self.frames) | set(other.frames))
         self.pixels += other.pixels
+        self.sample = np.concatenate([self.sample, other.sample])
+        self.decimate = max(self.decimate, other.decimate)
         self.refit()
 
     def refit(self) -> None:
@@ -151,14 +177,23 @@ class ScanPlanes:
 
     Args:
         config: :class:`ScanPlaneConfig`.
+        plane_config: the frames' :class:`~cnmprep.geometry.planes.PlaneConfig` (noise threshold, normal angle and
+            curvature test of :meth:`label_frame` and :meth:`finish`).
     """
 
-    def __init__(self, config: ScanPlaneConfig | None = None) -> None:
+    def __init__(self, config: ScanPlaneConfig | None = None, plane_config: PlaneConfig | None = None) -> None:
         if config is None:
             config = ScanPlaneConfig()
         if not isinstance(config, ScanPlaneConfig):
             raise InputError(f"config: expected a ScanPlaneConfig, got {type(config).__name__}")
+        if plane_config is None:
+            plane_config = PlaneConfig()
+        if not isinstance(plane_config, PlaneConfig):
+            raise InputError(f"plane_config: expected a PlaneConfig, got {type(plane_config).__name__}")
         self.config = config
+        self.plane_config = plane_config
+        self.table: ScanPlaneTable | None = None
+        self._index: tuple[np.ndarray, np.ndarray, int] | None = None
         self._planes: list[_Plane] = []
         self._parent: list[int] = []
 
@@ -169,7 +204,7 @@ class ScanPlanes:
         return i
 
     def observe(self, frame_id: int, labels: np.ndarray, params: np.ndarray, depth: np.ndarray, K: np.ndarray,
-                cam_to_world: np.ndarray) -> np.ndarray:
+                cam_to_world: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
         """Associate one frame's planes.
 
         Args:
@@ -178,6 +213,7 @@ class ScanPlanes:
             params: (p', 4) float camera-frame rows ``n . X = d`` (p' >= p; only the label count is used).
             depth: (H, W) float metres, 0 = invalid. K: (3, 3) intrinsics in pixels.
             cam_to_world: (4, 4) finite pose.
+            normals: optional (H, W, 3) float camera-frame local normals (0 = undefined), for the curvature test.
         Returns:
             (p + 1,) int64: entry l is the provisional scan plane of frame plane l (-1: no usable pixels;
             entry 0 is -1); turn into final ids with the ``remap`` of :meth:`finish`.
@@ -204,6 +240,11 @@ class ScanPlanes:
         pts_c = np.stack([(cols * step - k[0, 2]) / k[0, 0] * z, (rows * step - k[1, 2]) / k[1, 1] * z, z], axis=1)
         rot, t = cam_to_world[:3, :3], cam_to_world[:3, 3]
         pts = pts_c @ rot.T + t
+        if normals is not None:
+            check_array("normals", normals, shape=(h, w, 3), dtype_kind="f")
+            nrm = np.asarray(normals[::step, ::step], dtype=np.float64).reshape(-1, 3)[use] @ rot.T
+        else:
+            nrm = np.zeros_like(pts)
         sigma = depth_sigma(z, cfg.noise_coeff) + 1e-3
         weight = 1.0 / sigma ** 2
         order = np.argsort(lab, kind="stable")
@@ -251,31 +292,169 @@ class ScanPlanes:
                     self._planes[target].absorb(self._planes[j])
                     self._parent[j] = target
             self._planes[target].add(wsum, first, second, voxels, int(frame_id), len(idx) * step * step)
+            self._planes[target].keep(np.concatenate([p, wt[:, None], nrm[idx]], axis=1), cfg.sample_points)
             out[label] = target
         return out
 
+    def _merge_touching(self) -> None:
+        """Join scan planes that grew until they touch (coplanar within the tolerances, voxels adjacent), in a
+        fixed order until none is left (frames see a plane piecewise: the pieces meet only later)."""
+        cfg = self.config
+        cos_max = np.cos(np.deg2rad(cfg.angle_deg))
+        changed = True
+        while changed:
+            changed = False
+            roots = [i for i in range(len(self._planes)) if self._parent[i] == i]
+            for a in roots:
+                if self._parent[a] != a:
+                    continue
+                pa = self._planes[a]
+                near = None
+                for b in roots:
+                    if b <= a or self._parent[b] != b:
+                        continue
+                    pb = self._planes[b]
+                    if pa.normal @ pb.normal < cos_max:
+                        continue
+                    centroid = pb.first / pb.wsum
+                    if abs(float(pa.normal @ centroid) - pa.offset) > cfg.offset_floor_m:
+                        continue
+                    if near is None:
+                        ijk = _unpack(pa.voxels)
+                        near = np.unique(_pack((ijk[:, None, :] + _NEIGHBOURS).reshape(-1, 3)))
+                    if np.isin(pb.voxels, near).any():
+                        pa.absorb(pb)
+                        self._parent[b] = a
+                        near = None
+                        changed = True
+
+    def _curved(self, plane: _Plane, e1: np.ndarray, e2: np.ndarray, is_curved) -> bool:
+        """The curvature test on the plane's sample as a whole; and, for a ring (no sample point within
+        :data:`RING_HOLE_M` of the centroid), patch by patch (squares of two voxels in the plane): curved when the
+        patches found curved hold most of the sample (a ring's top is curved across the tube, which a fit of
+        the normals over the whole annulus averages out)."""
+        sample = plane.sample
+        if len(sample) < 12:
+            return False
+        local = sample[:, 4:] if np.any(sample[:, 4:] != 0) else None
+        if is_curved(sample[:, :3], sample[:, 3], plane.normal, self.plane_config, local):
+            return True
+        uv = np.stack([sample[:, :3] @ e1, sample[:, :3] @ e2], axis=1)
+        if np.min(np.linalg.norm(uv - uv.mean(axis=0), axis=1)) < RING_HOLE_M:
+            return False  # no hole at the centre: not a ring
+        side = 2 * self.config.voxel_m
+        cells = np.floor(uv / side).astype(np.int64)
+        _, group = np.unique(cells, axis=0, return_inverse=True)
+        group = group.ravel()
+        curved = 0
+        for g in range(int(group.max()) + 1):
+            sel = group == g
+            if sel.sum() >= 30 and is_curved(sample[sel, :3], sample[sel, 3], plane.normal, self.plane_config,
+                                             None if local is None else local[sel]):
+                curved += int(sel.sum())
+        return curved > 0.5 * len(sample)
+
     def finish(self) -> tuple[ScanPlaneTable, np.ndarray]:
-        """The scan's plane table and ``remap`` (M,) int64: provisional scan plane -> final id 1..P (index with
-        the output of :meth:`observe`; use ``remap[x] if x >= 0 else 0``)."""
+        """The scan's plane table and ``remap`` (M,) int64: provisional scan plane -> final id 1..P, or 0 for a
+        plane dropped as curved (index with the output of :meth:`observe`: ``remap[x] if x >= 0 else 0``)."""
+        from cnmprep.geometry.planes.cleaning import is_curved
+
+        self._merge_touching()
+        cfg = self.config
+        cell = cfg.voxel_m
         roots = sorted({self._root(i) for i in range(len(self._planes))})
-        pixels = np.array([self._planes[r].pixels for r in roots], dtype=np.int64)
-        order = np.argsort(-pixels, kind="stable")
-        final = {roots[o]: rank + 1 for rank, o in enumerate(order)}
-        remap = np.array([final[self._root(i)] for i in range(len(self._planes))], dtype=np.int64)
-        planes, areas, frames = [], [], []
-        cell = self.config.voxel_m
-        for o in order:
-            plane = self._planes[roots[o]]
-            planes.append([*plane.normal, -plane.offset])
-            codes = plane.voxels
-            ijk = np.stack([(codes >> 42) & 0x1FFFFF, (codes >> 21) & 0x1FFFFF, codes & 0x1FFFFF], axis=1) - _BIAS
-            centres = (ijk + 0.5) * cell
+        areas, kept = {}, []
+        for r in roots:
+            plane = self._planes[r]
+            centres = (_unpack(plane.voxels) + 0.5) * cell
             e1 = np.cross(plane.normal, [1.0, 0.0, 0.0] if abs(plane.normal[0]) < 0.9 else [0.0, 1.0, 0.0])
             e1 /= np.linalg.norm(e1)
             e2 = np.cross(plane.normal, e1)
             cells = np.unique(np.floor(np.stack([centres @ e1, centres @ e2], axis=1) / cell).astype(np.int64), axis=0)
-            areas.append(len(cells) * cell * cell)
+            areas[r] = len(cells) * cell * cell
+            if areas[r] < cfg.curvature_max_area_m2 and self._curved(plane, e1, e2, is_curved):
+                continue
+            kept.append(r)
+        pixels = np.array([self._planes[r].pixels for r in kept], dtype=np.int64)
+        order = np.argsort(-pixels, kind="stable")
+        final = {kept[o]: rank + 1 for rank, o in enumerate(order)}
+        remap = np.array([final.get(self._root(i), 0) for i in range(len(self._planes))], dtype=np.int64)
+        planes, frames, codes, ids = [], [], [], []
+        for rank, o in enumerate(order):
+            plane = self._planes[kept[o]]
+            planes.append([*plane.normal, -plane.offset])
             frames.append(np.asarray(plane.frames, dtype=np.int64))
+            codes.append(plane.voxels)
+            ids.append(np.full(len(plane.voxels), rank + 1, dtype=np.int64))
         table = ScanPlaneTable(planes=np.asarray(planes, dtype=np.float64).reshape(-1, 4),
-                               area_m2=np.asarray(areas, dtype=np.float64), pixels=pixels[order], frames=frames)
+                               area_m2=np.asarray([areas[kept[o]] for o in order], dtype=np.float64),
+                               pixels=pixels[order], frames=frames)
+        codes_all = np.concatenate(codes) if codes else np.zeros(0, np.int64)
+        ids_all = np.concatenate(ids) if ids else np.zeros(0, np.int64)
+        by_code = np.lexsort((ids_all, codes_all))
+        codes_all, ids_all = codes_all[by_code], ids_all[by_code]
+        run = int(np.max(np.unique(codes_all, return_counts=True)[1])) if len(codes_all) else 0
+        self._index = (codes_all, ids_all, run)
+        self.table = table
         return table, remap
+
+    def label_frame(self, depth: np.ndarray, normals: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray
+                    ) -> np.ndarray:
+        """The scan planes rendered into one frame and reconciled with its depth (after :meth:`finish`).
+
+        A pixel with valid depth and local normal takes the scan plane, among those occupying its voxel, that
+        its point is an inlier of (distance within ``inlier_sigmas * sigma(z) + inlier_floor_m`` and local normal
+        within ``normal_angle_deg`` of the plane's, as the frames' plane search; the looser ``assign_angle_deg``
+        labels the tops of rings and spheres planar), the nearest in units of the
+        threshold; the measured point lies on the first surface its ray hits, so the plane is the one seen.
+
+        Args:
+            depth: (H, W) float metres (0 = invalid); normals: (H, W, 3) float camera-frame unit normals facing
+                the camera (0 = undefined); K: (3, 3); cam_to_world: (4, 4) finite pose.
+        Returns:
+            (H, W) int32 scan plane ids, 0 = none.
+        """
+        if self._index is None or self.table is None:
+            raise InputError("label_frame: call finish() first")
+        check_array("depth", depth, ndim=2, dtype_kind="f")
+        h, w = depth.shape
+        check_array("normals", normals, shape=(h, w, 3), dtype_kind="f")
+        check_array("cam_to_world", cam_to_world, shape=(4, 4), dtype_kind="f")
+        codes_all, ids_all, run = self._index
+        out = np.zeros((h, w), dtype=np.int32)
+        z = np.asarray(depth, dtype=np.float64).ravel()
+        nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+        use = np.flatnonzero((z > 0) & np.isfinite(z) & np.any(nrm != 0, axis=1))
+        if len(use) == 0 or run == 0:
+            return out
+        k = np.asarray(K, dtype=np.float64)
+        rows, cols = np.divmod(use, w)
+        zu = z[use]
+        pts_c = np.stack([(cols - k[0, 2]) / k[0, 0] * zu, (rows - k[1, 2]) / k[1, 1] * zu, zu], axis=1)
+        rot, t = cam_to_world[:3, :3], cam_to_world[:3, 3]
+        pts = pts_c @ rot.T + t
+        codes = _pack(np.floor(pts / self.config.voxel_m).astype(np.int64))
+        pc = self.plane_config
+        thresh = pc.inlier_sigmas * depth_sigma(zu, pc.noise_coeff) + pc.inlier_floor_m
+        cos_max = np.cos(np.deg2rad(pc.normal_angle_deg))
+        cam_planes = self.table.in_camera(cam_to_world)
+        world = self.table.planes
+        first = np.searchsorted(codes_all, codes)
+        best = np.zeros(len(use), dtype=np.int64)
+        best_cost = np.full(len(use), np.inf)
+        nrm_u = nrm[use]
+        for offset in range(run):
+            j = first + offset
+            ok = j < len(codes_all)
+            ok[ok] = codes_all[j[ok]] == codes[ok]
+            if not ok.any():
+                break
+            sel = np.flatnonzero(ok)
+            cand = ids_all[j[sel]]
+            cost = np.abs(np.einsum("ij,ij->i", pts[sel], world[cand - 1, :3]) + world[cand - 1, 3]) / thresh[sel]
+            agree = np.einsum("ij,ij->i", nrm_u[sel], cam_planes[cand - 1, :3]) >= cos_max
+            better = agree & (cost <= 1.0) & (cost < best_cost[sel])
+            best[sel[better]] = cand[better]
+            best_cost[sel[better]] = cost[better]
+        out.ravel()[use] = best
+        return out

@@ -1,0 +1,198 @@
+"""Scan-scope planes (``build-cnm --plane-scope scan``) on analytic scenes: one id per physical plane in every
+frame, the exact plane equations in the shard's plane table, determinism, frames without a pose, and the
+plane table's round trip through the shard format."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+
+from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
+from cnmprep.errors import InputError, ShardError
+from cnmprep.geometry.camera import intrinsics_matrix
+from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes, ScanPlaneTable
+from cnmprep.shards import ShardWriter, encode_jpeg, open_shard
+from cnmprep.synth.sequence import look_at
+
+W, H = 160, 120
+K = intrinsics_matrix(146.25, 146.25, 80.0, 60.0)  # 7-Scenes' camera at 160 x 120
+ROOM = np.array([4.0, 3.5, 2.6])
+# the six planes of the box room [0, 4] x [0, 3.5] x [0, 2.6] as world rows n . X + d = 0, n into the room
+ROOM_PLANES = np.array([[1, 0, 0, 0], [-1, 0, 0, 4.0], [0, 1, 0, 0], [0, -1, 0, 3.5], [0, 0, 1, 0],
+                        [0, 0, -1, 2.6]], dtype=np.float64)
+
+
+def box_room_depth(cam_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact z depth (H, W) float32 and the index 0..5 of the wall each pixel sees, inside the box room."""
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1) @ cam_to_world[:3, :3].T
+    origin = cam_to_world[:3, 3]
+    denom = rays @ ROOM_PLANES[:, :3].T  # (H, W, 6)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -(ROOM_PLANES[:, :3] @ origin + ROOM_PLANES[:, 3]) / denom
+    t[~(t > 0)] = np.inf
+    return t.min(axis=-1).astype(np.float32), t.argmin(axis=-1)
+
+
+def box_room_poses(num: int) -> np.ndarray:
+    """A camera moving through the room centre while turning (a full turn), looking down at the floor and up
+    at the ceiling in turn, so that every wall, the floor and the ceiling are seen."""
+    poses = []
+    for i in range(num):
+        a = 2 * np.pi * i / num
+        eye = np.array([2.0 + 0.4 * np.cos(a), 1.75 + 0.3 * np.sin(a), 1.3 + 0.1 * np.sin(2 * a)])
+        pitch = 0.5 * np.sin(a)  # looks up at the ceiling for half the turn, down at the floor for the other
+        target = eye + np.array([np.cos(a * 1.5), np.sin(a * 1.5), np.tan(pitch)])
+        poses.append(look_at(eye, target))
+    return np.stack(poses)
+
+
+def write_box_room(path, poses: np.ndarray, invalid: tuple[int, ...] = ()):
+    with ShardWriter(path, scan=path.stem, dataset="synthetic", width=W, height=H) as writer:
+        for i, pose in enumerate(poses):
+            depth, _ = box_room_depth(pose)
+            recorded = np.full((4, 4), np.nan) if i in invalid else pose
+            writer.add_frame(frame_id=i, depth=depth, K=K, cam_to_world=recorded,
+                             color_jpeg=encode_jpeg(np.full((H, W, 3), 128, np.uint8)), timestamp=i / 30)
+    return path
+
+
+@pytest.fixture(scope="module")
+def box_room(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("box_room")
+    poses = box_room_poses(40)
+    src = write_box_room(tmp / "in" / "boxroom.h5", poses)
+    record = build_cnm_shard(CnmTask(source=str(src), scan="boxroom", out_dir=str(tmp / "out"),
+                                     config=CnmConfig(plane_scope="scan")))
+    return poses, src, record, tmp
+
+
+def test_box_room_keeps_six_plane_ids_with_exact_equations(box_room):
+    poses, _, record, _ = box_room
+    with open_shard(record["file"]) as shard:
+        assert shard.plane_scope == "scan" and shard.format_version == 3
+        planes = shard.planes
+        assert planes.shape == (6, 4) and record["scan_planes"] == 6
+        # every scan plane is one of the room's planes, to a millimetre and a hundredth of a degree
+        match = {}
+        for pid, row in enumerate(planes, start=1):
+            k = int(np.argmax(ROOM_PLANES[:, :3] @ row[:3]))
+            assert np.degrees(np.arccos(min(1.0, ROOM_PLANES[k, :3] @ row[:3]))) < 0.01
+            assert abs(row[3] - ROOM_PLANES[k, 3]) < 1e-3
+            match[pid] = k
+        assert sorted(match.values()) == list(range(6))
+        seen_in = {pid: set() for pid in match}
+        for i in range(len(shard)):
+            fr = shard.read(i, fields=["plane"])
+            _, wall = box_room_depth(poses[i])
+            for pid in np.unique(fr["plane"]):
+                if pid == 0:
+                    continue
+                on = fr["plane"] == pid
+                # the same id is the same wall in every frame (but for pixels within the noise threshold of
+                # both planes at a corner), and covers (nearly) all of that wall's pixels
+                assert (wall[on] == match[pid]).mean() > 0.995
+                assert on.sum() >= 0.95 * (wall == match[pid]).sum()
+                seen_in[pid].add(i)
+            # plane_params are the scan planes in the camera frame (n . X = d, d < 0)
+            expected = ScanPlaneTable(planes=planes, area_m2=np.zeros(6), pixels=np.zeros(6, np.int64)).in_camera(
+                poses[i])
+            top = int(fr["plane"].max())
+            np.testing.assert_allclose(fr["plane_params"], expected[:top], atol=1e-5)
+        assert all(len(frames) >= 3 for frames in seen_in.values())
+        for pid, frames in enumerate(shard.plane_frames, start=1):
+            assert set(frames.tolist()) == seen_in[pid]
+        # areas: what the camera saw of each wall, at most the wall's area (floor 4 x 3.5 = 14 m^2)
+        assert np.all(shard.plane_area > 0.5) and np.all(shard.plane_area <= 14.0 * 1.2)
+
+
+def test_scan_scope_is_deterministic_and_cnm_uses_scan_normals(box_room):
+    poses, src, record, tmp = box_room
+    again = build_cnm_shard(CnmTask(source=str(src), scan="boxroom", out_dir=str(tmp / "again"),
+                                    config=CnmConfig(plane_scope="scan")))
+    with h5py.File(record["file"], "r") as a, h5py.File(again["file"], "r") as b:
+        for name in ("planes", "plane_area", "plane"):
+            np.testing.assert_array_equal(a[name][:], b[name][:])
+        assert a["plane"].dtype == np.uint16
+    with open_shard(record["file"]) as shard:
+        fr = shard.read(5, fields=["cnm", "plane"])
+        for pid in np.unique(fr["plane"])[1:]:
+            n_world = shard.planes[pid - 1, :3]
+            n_cam = poses[5][:3, :3].T @ n_world
+            cnm = fr["cnm"][fr["plane"] == pid]
+            assert np.all(np.abs(cnm @ n_cam) > 1 - 1e-6)
+
+
+def test_frames_without_pose_fall_back_to_their_own_planes(tmp_path):
+    poses = box_room_poses(8)
+    src = write_box_room(tmp_path / "in" / "lost.h5", poses, invalid=(3,))
+    record = build_cnm_shard(CnmTask(source=str(src), scan="lost", out_dir=str(tmp_path / "out"),
+                                     config=CnmConfig(plane_scope="scan")))
+    assert record["plane_fallback_frames"] == 1 and record["invalid_poses"] == 1
+    with open_shard(record["file"]) as shard:
+        assert shard.stats["plane_fallback"].tolist() == [0, 0, 0, 1, 0, 0, 0, 0]
+        own = shard.read(3, fields=["plane"])["plane"]
+        ids = np.unique(own)[1:]
+        assert len(ids) >= 1 and np.all(ids > record["scan_planes"])
+        assert np.all(np.isnan(shard.planes[ids - 1]))
+        assert all(shard.plane_frames[i - 1].tolist() == [3] for i in ids)
+        assert np.all(np.isfinite(shard.planes[:record["scan_planes"]]))
+
+
+def test_plane_table_round_trip_and_checks(tmp_path):
+    path = tmp_path / "t.h5"
+    table = np.array([[0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, -4.0], [np.nan] * 4])
+    plane = np.zeros((8, 8), np.uint16)
+    plane[:4] = 1
+    plane[4:, :4] = 3
+    with ShardWriter(path, scan="t", dataset="synthetic", width=8, height=8, with_cnm=True, plane_scope="scan") as w:
+        w.add_frame(frame_id=7, depth=np.ones((8, 8)), K=intrinsics_matrix(8, 8, 4, 4), cam_to_world=np.eye(4),
+                    color=np.zeros((8, 8, 3), np.uint8), normal=np.dstack([np.zeros((8, 8, 2)), -np.ones((8, 8))]),
+                    plane=plane, plane_params=np.zeros((3, 4)), plane_normals=np.zeros((3, 3)))
+        w.set_plane_table(table, np.array([2.5, 1.0, np.nan]), [np.array([7]), np.array([7]), np.array([7])])
+    with open_shard(path) as shard:
+        np.testing.assert_array_equal(shard.planes, table)
+        assert shard.plane_area[:2].tolist() == [2.5, 1.0] and [f.tolist() for f in shard.plane_frames] == [[7]] * 3
+        assert shard.read(0, fields=["plane"])["plane"].max() == 3
+    with h5py.File(path, "r") as f:  # visible to any HDF5 tool
+        assert f["planes"].shape == (3, 4) and f["planes"].dtype == np.float64 and f.attrs["plane_scope"] == "scan"
+    with pytest.raises(ShardError, match="plane table"):
+        with ShardWriter(tmp_path / "u.h5", scan="u", dataset="synthetic", width=8, height=8, with_cnm=True,
+                         plane_scope="scan") as w:
+            w.add_frame(frame_id=0, depth=np.ones((8, 8)), K=intrinsics_matrix(8, 8, 4, 4), cam_to_world=np.eye(4),
+                        color=np.zeros((8, 8, 3), np.uint8), normal=np.dstack([np.zeros((8, 8, 2)), -np.ones((8, 8))]),
+                        plane=plane, plane_params=np.zeros((3, 4)), plane_normals=np.zeros((3, 3)))
+    assert not (tmp_path / "u.h5").exists()
+    with pytest.raises(InputError, match="unit normals"):
+        ShardWriter(tmp_path / "v.h5", scan="v", dataset="s", width=8, height=8, with_cnm=True,
+                    plane_scope="scan").set_plane_table(np.array([[0.0, 0.0, 2.0, 0.0]]), np.ones(1), [np.zeros(1)])
+    with pytest.raises(InputError, match="plane_scope"):
+        ShardWriter(tmp_path / "x.h5", scan="x", dataset="s", width=8, height=8, plane_scope="world")
+    with h5py.File(path, "r+") as f:
+        del f["plane_frames"]
+    with pytest.raises(ShardError, match="plane_frames"):
+        open_shard(path)
+
+
+def test_association_keeps_coplanar_separate_surfaces_apart():
+    """Two box tops of one height, 0.4 m apart, are two scan planes; the two halves of one top are one."""
+    k = intrinsics_matrix(100.0, 100.0, 40.0, 30.0)
+    pose = look_at(np.array([0.0, 0.0, 2.0]), np.array([0.01, 0.0, 0.0]))  # looking straight down (almost)
+    depth = np.full((60, 80), 1.2, np.float32)  # tops at z = 0.8 m seen from 2 m
+    labels = np.zeros((60, 80), np.int32)
+    labels[10:50, 5:25] = 1
+    labels[10:50, 60:75] = 2
+    labels[10:30, 30:40] = 3
+    labels[30:50, 30:40] = 4  # 3 and 4 touch: one surface split in two
+    planes = ScanPlanes(ScanPlaneConfig())
+    prov = planes.observe(0, labels, np.zeros((4, 4)), depth, k, pose)
+    table, remap = planes.finish()
+    final = remap[prov[1:]]
+    assert final[0] != final[1] and final[2] == final[3] and len(table) == 3
+    assert np.all(np.abs(table.planes[:, 2]) > 0.9999)  # the image plane is tilted 0.3 deg from horizontal
+    np.testing.assert_allclose(table.planes[:, 3] * np.sign(table.planes[:, 2]), -0.8, atol=0.01)
+    with pytest.raises(InputError, match="finite pose"):
+        planes.observe(1, labels, np.zeros((4, 4)), depth, k, np.full((4, 4), np.nan))
+    with pytest.raises(InputError, match="angle_deg"):
+        ScanPlaneConfig(angle_deg=75.0)
