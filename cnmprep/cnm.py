@@ -296,7 +296,8 @@ def _apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: 
     a pose keep their own planes, numbered after the scan planes (NaN rows of the table). Returns the record's
     counters."""
     table, remap = associate.finish()
-    planes, areas, seen = list(table.planes), list(table.area_m2), list(table.frames)
+    planes, areas = list(table.planes), list(table.area_m2)
+    seen: list[list[int]] = [[] for _ in range(len(table))]  # frames each plane is labelled in, after rendering
     fallback = 0
     for i, prov in enumerate(provisional):
         back = writer.read_back(i)
@@ -310,7 +311,7 @@ def _apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: 
             own = back["plane_params"]
             planes += [np.full(4, np.nan)] * num_local
             areas += [np.nan] * num_local
-            seen += [np.array([back["frame_id"]], dtype=np.int64)] * num_local
+            seen += [[back["frame_id"]] for _ in range(num_local)]
             labels = lut[local]
             params = np.zeros((int(labels.max()) if labels.size else 0, 4))
             if num_local:
@@ -329,12 +330,15 @@ def _apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: 
         stats = cnm_statistics(normal, valid, labels, None, depth=depth, K=back["K"], params=params,
                                plane_normals=table_normals)
         ids = np.unique(labels)
+        if prov is not None:
+            for pid in ids[ids > 0]:
+                seen[pid - 1].append(back["frame_id"])
         writer.rewrite_planes(i, plane=labels, plane_params=params, plane_normals=table_normals,
                               stats={"num_planes": float(np.count_nonzero(ids)),
                                      "plane_residual_m": stats["plane_residual_m"],
                                      "cnm_local_angle_deg": stats["cnm_local_angle_deg"]})
     writer.set_plane_table(np.asarray(planes, dtype=np.float64).reshape(-1, 4), np.asarray(areas, dtype=np.float64),
-                           seen)
+                           [np.asarray(x, dtype=np.int64) for x in seen])
     return {"scan_planes": len(table), "plane_fallback_frames": fallback}
 
 

@@ -26,7 +26,8 @@ ROOM_PLANES = np.array([[1, 0, 0, 0], [-1, 0, 0, 4.0], [0, 1, 0, 0], [0, -1, 0, 
 def box_room_depth(cam_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact z depth (H, W) float32 and the index 0..5 of the wall each pixel sees, inside the box room."""
     u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1) @ cam_to_world[:3, :3].T
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
+    rays = rays @ cam_to_world[:3, :3].T
     origin = cam_to_world[:3, 3]
     denom = rays @ ROOM_PLANES[:, :3].T  # (H, W, 6)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -83,17 +84,25 @@ def test_box_room_keeps_six_plane_ids_with_exact_equations(box_room):
             match[pid] = k
         assert sorted(match.values()) == list(range(6))
         seen_in = {pid: set() for pid in match}
+        depth_of = {}
         for i in range(len(shard)):
-            fr = shard.read(i, fields=["plane"])
+            fr = shard.read(i, fields=["plane", "depth"])
+            depth_of[i] = fr["depth"]
+            assert (fr["plane"] > 0).mean() >= 0.9  # all planar but for corners (normals smeared there)
             _, wall = box_room_depth(poses[i])
             for pid in np.unique(fr["plane"]):
                 if pid == 0:
                     continue
                 on = fr["plane"] == pid
-                # the same id is the same wall in every frame (but for pixels within the noise threshold of
-                # both planes at a corner), and covers (nearly) all of that wall's pixels
-                assert (wall[on] == match[pid]).mean() > 0.995
-                assert on.sum() >= 0.95 * (wall == match[pid]).sum()
+                # the same id is the same wall in every frame, but for pixels at a corner that lie within the
+                # noise threshold of both planes
+                wrong = on & (wall != match[pid])
+                assert wrong.sum() <= 0.05 * on.sum()
+                v, u = np.nonzero(wrong)
+                z = depth_of[i][wrong].astype(np.float64)
+                world = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1) @ poses[i][:3, :3].T
+                world += poses[i][:3, 3]
+                assert np.all(np.abs(world @ planes[pid - 1, :3] + planes[pid - 1, 3]) <= 3 * 1.425e-3 * z**2 + 0.006)
                 seen_in[pid].add(i)
             # plane_params are the scan planes in the camera frame (n . X = d, d < 0)
             expected = ScanPlaneTable(planes=planes, area_m2=np.zeros(6), pixels=np.zeros(6, np.int64)).in_camera(
@@ -146,7 +155,8 @@ def test_plane_table_round_trip_and_checks(tmp_path):
     plane = np.zeros((8, 8), np.uint16)
     plane[:4] = 1
     plane[4:, :4] = 3
-    with ShardWriter(path, scan="t", dataset="synthetic", width=8, height=8, with_cnm=True, plane_scope="scan") as w:
+    with ShardWriter(path, scan="t", dataset="synthetic", width=8, height=8, with_cnm=True, cnm_config={"t": 1},
+                     plane_scope="scan") as w:
         w.add_frame(frame_id=7, depth=np.ones((8, 8)), K=intrinsics_matrix(8, 8, 4, 4), cam_to_world=np.eye(4),
                     color=np.zeros((8, 8, 3), np.uint8), normal=np.dstack([np.zeros((8, 8, 2)), -np.ones((8, 8))]),
                     plane=plane, plane_params=np.zeros((3, 4)), plane_normals=np.zeros((3, 3)))
@@ -176,15 +186,15 @@ def test_plane_table_round_trip_and_checks(tmp_path):
 
 
 def test_association_keeps_coplanar_separate_surfaces_apart():
-    """Two box tops of one height, 0.4 m apart, are two scan planes; the two halves of one top are one."""
+    """Box tops of one height 28 cm apart are separate scan planes; the two halves of one top are one."""
     k = intrinsics_matrix(100.0, 100.0, 40.0, 30.0)
     pose = look_at(np.array([0.0, 0.0, 2.0]), np.array([0.01, 0.0, 0.0]))  # looking straight down (almost)
     depth = np.full((60, 80), 1.2, np.float32)  # tops at z = 0.8 m seen from 2 m
     labels = np.zeros((60, 80), np.int32)
-    labels[10:50, 5:25] = 1
-    labels[10:50, 60:75] = 2
-    labels[10:30, 30:40] = 3
-    labels[30:50, 30:40] = 4  # 3 and 4 touch: one surface split in two
+    labels[10:50, 0:12] = 1  # 1.2 cm per pixel: 1, (3, 4) and 2 are 28 cm apart (voxels of 8 cm)
+    labels[10:50, 68:80] = 2
+    labels[10:30, 35:45] = 3
+    labels[30:50, 35:45] = 4  # 3 and 4 touch: one surface split in two
     planes = ScanPlanes(ScanPlaneConfig())
     prov = planes.observe(0, labels, np.zeros((4, 4)), depth, k, pose)
     table, remap = planes.finish()

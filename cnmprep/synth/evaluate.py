@@ -40,8 +40,9 @@ def measure_build_cnm(config: SynthConfig, cnm_config, workdir: str | Path) -> d
 
     Returns:
         ``asdict`` of :class:`~cnmprep.geometry.planes.metrics.PlaneMeasures` plus ``seconds_per_frame`` of the
-        build, ``scan_planes`` (P, scan scope), ``normal_err_mean_deg`` / ``normal_err_max_deg`` (scan plane
-        normals against the GT planes matched in at least 2 frames; NaN in frame scope) and ``record``.
+        build, ``scan_planes`` (P, scan scope), ``normal_err_mean_deg`` / ``_median_deg`` / ``_max_deg`` (scan
+        plane normals against the GT planes they are matched with most often; NaN in frame scope),
+        ``normal_err_mean_deg_5views`` (the same over GT planes matched in at least 5 frames) and ``record``.
     """
     from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
 
@@ -55,15 +56,14 @@ def measure_build_cnm(config: SynthConfig, cnm_config, workdir: str | Path) -> d
     record = build_cnm_shard(CnmTask(source=str(src), scan=src.stem, out_dir=str(out_dir), config=cnm_config))
     seconds = time.perf_counter() - start
     acc = PlaneMeasureAccumulator(cnm_config.plane_config)
-    seen: dict[int, int] = {}
+    matched_frames: dict[int, int] = {}
     with open_shard(record["file"]) as shard:
         for i in range(len(shard)):
             fr = shard.read(i, fields=["depth", "plane", "cnm"])
             gt = seq.frames[i]
-            acc.add(fr["plane"], gt.plane_id, fr["depth"] > 0, gt.curved_mask, gt.normal_gt, fr["cnm"])
-            ids, counts = np.unique(gt.plane_id[gt.plane_id > 0], return_counts=True)
-            for g in ids:
-                seen[int(g)] = seen.get(int(g), 0) + 1
+            scores = acc.add(fr["plane"], gt.plane_id, fr["depth"] > 0, gt.curved_mask, gt.normal_gt, fr["cnm"])
+            for g in scores.gt_ids[scores.best_iou >= 0.5]:
+                matched_frames[int(g)] = matched_frames.get(int(g), 0) + 1
         planes = shard.planes
     result = acc.result()
     out = dataclasses.asdict(result)
@@ -74,6 +74,11 @@ def measure_build_cnm(config: SynthConfig, cnm_config, workdir: str | Path) -> d
         gt_normals = {p.id: p.normal for p in seq.planes}
         errors = plane_normal_errors(planes, gt_normals, result.dominant_id)
     vals = list(errors.values())
-    out["normal_err_mean_deg"] = float(np.mean(vals)) if vals else float("nan")
-    out["normal_err_max_deg"] = float(np.max(vals)) if vals else float("nan")
+    nan = float("nan")
+    out["normal_err_mean_deg"] = float(np.mean(vals)) if vals else nan
+    out["normal_err_median_deg"] = float(np.median(vals)) if vals else nan
+    out["normal_err_max_deg"] = float(np.max(vals)) if vals else nan
+    # GT planes matched in at least 5 frames: fitted on many views
+    many = [e for g, e in errors.items() if matched_frames.get(g, 0) >= 5]
+    out["normal_err_mean_deg_5views"] = float(np.mean(many)) if many else nan
     return out
