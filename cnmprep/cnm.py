@@ -37,9 +37,12 @@ from cnmprep.shards import (
     remove_stale_temporaries,
 )
 
-DEFAULT_PLANE_SCOPE = "frame"
+DEFAULT_PLANE_SCOPE = "scan"
 """The ``plane_scope`` of :class:`CnmConfig` and ``build-cnm`` by default (see the README for the measures)."""
-STAT_KEYS = ("planar_coverage", "num_planes", "plane_residual_m", "cnm_local_angle_deg", "normal_valid_fraction")
+STAT_KEYS = ("planar_coverage", "num_planes", "plane_residual_m", "cnm_local_angle_deg", "normal_valid_fraction",
+             "plane_fallback")
+"""Per-frame statistics of a CNM shard. ``plane_fallback`` is 1 for a frame of a scan-scope build whose pose is
+invalid (it keeps its own planes, not the scan's), else 0."""
 
 
 @dataclass
@@ -184,6 +187,7 @@ def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame
     table = cnm_plane_normals(normal, valid, labels, params, mode=config.cnm_mode)
     stats = cnm_statistics(normal, valid, labels, None, depth=depth, K=K, params=params, plane_normals=table)
     stats["normal_valid_fraction"] = float(valid.sum() / max(int((depth > 0).sum()), 1))
+    stats["plane_fallback"] = 0.0  # one frame on its own: its planes are its own by design
     out = {"normal": normal, "valid": valid, "plane": labels, "plane_params": params, "plane_normals": table,
            "stats": {k: stats[k] for k in STAT_KEYS}}
     if cnm_image:
@@ -270,7 +274,7 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
             pose_ok = bool(np.all(np.isfinite(kwargs["cam_to_world"])))
             stats = out["stats"]
             if associate is not None:
-                stats = {**stats, "plane_fallback": float(not pose_ok)}
+                stats = {**stats, "plane_fallback": float(not pose_ok)}  # counted in the run's summary
                 provisional.append(associate.observe(int(kwargs["frame_id"]), out["plane"], out["plane_params"],
                                                      stored_depth, np.asarray(kwargs["K"], np.float64),
                                                      np.asarray(kwargs["cam_to_world"], np.float64),

@@ -126,7 +126,7 @@ def test_round_trip_cnm_fields(tmp_path):
                              plane_params=params[: i + 1],
                              stats={"planar_coverage": 0.25 * (i + 1), "num_planes": i + 1})
     with open_shard(path) as shard:
-        assert shard.has_cnm and shard.cnm_config == {"method": "ransac"} and shard.format_version == 2
+        assert shard.has_cnm and shard.cnm_config == {"method": "ransac"} and shard.format_version == 3
         np.testing.assert_array_equal(shard.stats["planar_coverage"], [0.25, 0.5])
         np.testing.assert_array_equal(shard.stats["num_planes"], [1, 2])
         got = shard[1]

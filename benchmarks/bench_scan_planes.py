@@ -1,0 +1,68 @@
+"""Plane measures and ``build-cnm`` time per frame, frame scope (the baseline) against scan scope, side by side.
+
+Inputs: cluttered synthetic rooms (``SynthConfig(clutter=True)``) at 640x480 with Kinect-like noise and holes,
+seeds 200-202 (held out: never used while tuning the scan planes, which used seeds 1-3), 24 frames each with
+the camera moving 4x the default speed. Each scan is built in both scopes, one after the other, by the real job
+(:func:`cnmprep.cnm.build_cnm_shard` on a converted shard) and measured against the renderer's ground truth
+(:func:`cnmprep.synth.evaluate.measure_build_cnm`; the measures of issue 11). ``--quick``: one seed, 12 frames.
+"""
+
+from __future__ import annotations
+
+import tempfile
+
+import numpy as np
+
+from cnmprep.cnm import CnmConfig
+from cnmprep.synth import SynthConfig
+from cnmprep.synth.evaluate import measure_build_cnm
+
+HELD_OUT_SEEDS = (200, 201, 202)
+ROWS = [  # (key, label, how seeds combine, target)
+    ("mean_iou", "per-frame mean best IoU", "mean", ">= 0.92"),
+    ("recall", "recall at IoU 0.5", "mean", ">= 0.95"),
+    ("curved_planar_max", "curved labelled planar, worst frame", "max", "<= 0.05"),
+    ("crossing_merges", "merges across 60 deg", "sum", "0"),
+    ("id_consistency", "id consistency", "mean", ">= 0.97 (scan)"),
+    ("normal_err_mean_deg", "scan plane normal error, mean (deg)", "mean", "<= 0.3"),
+    ("normal_err_median_deg", "scan plane normal error, median (deg)", "mean", ""),
+    ("normal_err_mean_deg_5views", "... planes matched in >= 5 frames (deg)", "mean", ""),
+    ("cnm_deg", "CNM on planar pixels (deg)", "mean", "<= 0.5"),
+    ("seconds_per_frame", "build-cnm seconds per frame", "mean", "scan <= frame"),
+]
+
+
+def _combine(values: list[float], how: str) -> float:
+    values = [v for v in values if np.isfinite(v)]
+    if not values:
+        return float("nan")
+    return float({"mean": np.mean, "max": np.max, "sum": np.sum}[how](values))
+
+
+def run(quick: bool = False) -> str:
+    seeds = HELD_OUT_SEEDS[:1] if quick else HELD_OUT_SEEDS
+    frames = 12 if quick else 24
+    results: dict[str, list[dict]] = {"frame": [], "scan": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in seeds:
+            config = SynthConfig(seed=seed, num_frames=frames, clutter=True, step_scale=4.0)
+            for scope in ("frame", "scan"):  # interleaved: both scopes see the same machine load
+                results[scope].append(measure_build_cnm(config, CnmConfig(plane_scope=scope), f"{tmp}/{seed}"))
+    lines = [f"## Scan planes: plane measures on cluttered rooms, held-out seeds {list(seeds)}, {frames} frames "
+             "each at 640x480", "",
+             "| measure | target | frame scope (baseline) | scan scope | scan / frame |", "|---|---|---|---|---|"]
+    for key, label, how, target in ROWS:
+        f = _combine([r[key] for r in results["frame"]], how)
+        s = _combine([r[key] for r in results["scan"]], how)
+        ratio = s / f if np.isfinite(f) and f != 0 and np.isfinite(s) else float("nan")
+        lines.append(f"| {label} | {target} | {f:.4g} | {s:.4g} | {ratio:.3g} |")
+    lines.append("")
+    lines.append("per seed (scan scope): " + "; ".join(
+        f"seed {seed}: IoU {r['mean_iou']:.3f}, recall {r['recall']:.3f}, curved max {r['curved_planar_max']:.3f}, "
+        f"ids {r['id_consistency']:.3f}, {r['scan_planes']} planes" for seed, r in zip(seeds, results["scan"],
+                                                                                      strict=True)))
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    print(run())
