@@ -30,6 +30,8 @@ from cnmprep.geometry.noise import KINECT_SIGMA0, depth_sigma
 from cnmprep.geometry.planes.core import REFERENCE_PIXELS, PlaneConfig, smallest_eigenpair
 
 _NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], dtype=np.int64)
+# the 27 neighbours as offsets of packed codes (fields are biased, so adding a signed offset moves one field)
+_NEIGHBOUR_CODES = (_NEIGHBOURS[:, 0] << 42) + (_NEIGHBOURS[:, 1] << 21) + _NEIGHBOURS[:, 2]
 _BIAS = 1 << 20  # voxel indices are offset by this before packing (21 bits each)
 RING_HOLE_M = 0.03  # a scan plane with no point this close to its centroid (in the plane) is tested as a ring
 
@@ -265,9 +267,8 @@ class ScanPlanes:
             # standard error of the centroid along the normal under the noise model (axial noise ~ normal)
             centroid_err = float(np.sqrt(1.0 / wsum))
             tol = max(cfg.offset_floor_m, cfg.offset_sigmas * centroid_err)
-            ijk = np.unique(np.floor(p / cfg.voxel_m).astype(np.int64), axis=0)
-            voxels = np.sort(_pack(ijk))
-            near = np.unique(_pack((ijk[:, None, :] + _NEIGHBOURS).reshape(-1, 3)))
+            voxels = np.unique(_pack(np.floor(p / cfg.voxel_m).astype(np.int64)))
+            near = np.unique((voxels[:, None] + _NEIGHBOUR_CODES[None, :]).ravel())
             matches: list[tuple[float, int]] = []
             for j in range(len(self._planes)):
                 if self._parent[j] != j:
@@ -320,8 +321,7 @@ class ScanPlanes:
                     if abs(float(pa.normal @ centroid) - pa.offset) > cfg.offset_floor_m:
                         continue
                     if near is None:
-                        ijk = _unpack(pa.voxels)
-                        near = np.unique(_pack((ijk[:, None, :] + _NEIGHBOURS).reshape(-1, 3)))
+                        near = np.unique((pa.voxels[:, None] + _NEIGHBOUR_CODES[None, :]).ravel())
                     if np.isin(pb.voxels, near).any():
                         pa.absorb(pb)
                         self._parent[b] = a
@@ -370,8 +370,8 @@ class ScanPlanes:
             e1 = np.cross(plane.normal, [1.0, 0.0, 0.0] if abs(plane.normal[0]) < 0.9 else [0.0, 1.0, 0.0])
             e1 /= np.linalg.norm(e1)
             e2 = np.cross(plane.normal, e1)
-            cells = np.unique(np.floor(np.stack([centres @ e1, centres @ e2], axis=1) / cell).astype(np.int64), axis=0)
-            areas[r] = len(cells) * cell * cell
+            cells = np.floor(np.stack([centres @ e1, centres @ e2], axis=1) / cell).astype(np.int64) + _BIAS
+            areas[r] = len(np.unique((cells[:, 0] << 21) | cells[:, 1])) * cell * cell
             if areas[r] < cfg.curvature_max_area_m2 and self._curved(plane, e1, e2, is_curved):
                 continue
             kept.append(r)
