@@ -1,0 +1,45 @@
+"""The plane measures of issue 11 on a cluttered synthetic room at 640x480 with Kinect-like noise and holes, in
+both plane scopes, on a held-out seed (203: never used while tuning the scan planes, which used seeds 1-3;
+the README's figures come from seeds 200-202 with ``benchmarks/bench_scan_planes.py``).
+
+Pinned here: what the scan scope reaches (no curved frame over 5 %, no merge across 60 deg, ids consistent,
+CNM within 0.5 deg) and that it beats the frame scope; the IoU and recall targets of the issue (0.92, 0.95)
+are not reached yet (see the README), so their current level is pinned instead.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from cnmprep.cnm import CnmConfig
+from cnmprep.synth import SynthConfig
+from cnmprep.synth.evaluate import measure_build_cnm
+
+SEED = 203
+
+
+@pytest.fixture(scope="module")
+def measures(tmp_path_factory):
+    config = SynthConfig(seed=SEED, num_frames=12, clutter=True, step_scale=4.0)
+    tmp = tmp_path_factory.mktemp("clutter")
+    return {scope: measure_build_cnm(config, CnmConfig(plane_scope=scope), tmp) for scope in ("frame", "scan")}
+
+
+def test_scan_scope_meets_the_curved_merge_id_and_cnm_targets(measures):
+    scan = measures["scan"]
+    assert scan["frames"] == 12 and scan["gt_planes"] >= 40
+    assert scan["curved_planar_max"] <= 0.05
+    assert scan["crossing_merges"] == 0
+    assert scan["id_consistency"] >= 0.97
+    assert scan["cnm_deg"] <= 0.5
+    assert scan["normal_err_median_deg"] <= 0.5
+
+
+def test_scan_scope_beats_frame_scope(measures):
+    frame, scan = measures["frame"], measures["scan"]
+    assert scan["id_consistency"] > frame["id_consistency"] + 0.2
+    assert scan["mean_iou"] >= frame["mean_iou"] - 0.01
+    assert scan["cnm_deg"] < frame["cnm_deg"]
+    assert frame["crossing_merges"] == 0
+    # the issue's targets are 0.92 and 0.95; this is the level reached today
+    assert scan["mean_iou"] >= 0.8 and scan["recall"] >= 0.85
