@@ -206,3 +206,23 @@ def test_association_keeps_coplanar_separate_surfaces_apart():
         planes.observe(1, labels, np.zeros((4, 4)), depth, k, np.full((4, 4), np.nan))
     with pytest.raises(InputError, match="angle_deg"):
         ScanPlaneConfig(angle_deg=75.0)
+
+
+def test_qa_writes_the_scan_planes_cloud_in_the_panels_colours(box_room):
+    import open3d as o3d
+
+    from cnmprep.qa.colors import plane_palette
+    from cnmprep.qa.report import QaConfig, build_report
+
+    _, _, record, tmp = box_room
+    build_report([record["file"]], tmp / "qa", QaConfig(ply_frames=(0,), tile_width=80, thumb_width=40))
+    cloud = o3d.io.read_point_cloud(str(tmp / "qa" / "boxroom" / "scan_planes.ply"))
+    pts, colours = np.asarray(cloud.points), np.round(np.asarray(cloud.colors) * 255).astype(int)
+    assert len(pts) > 1000
+    with open_shard(record["file"]) as shard:
+        planes = shard.planes
+    palette = plane_palette(len(planes)).astype(int)
+    for pid in range(1, len(planes) + 1):
+        mine = np.all(colours == palette[pid], axis=1)  # the id's colour, as in every panel
+        assert mine.sum() > 50
+        np.testing.assert_allclose(pts[mine] @ planes[pid - 1, :3] + planes[pid - 1, 3], 0, atol=1e-5)

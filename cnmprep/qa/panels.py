@@ -218,3 +218,42 @@ def frame_point_cloud(frame: dict[str, Any], color_by: str = "plane") -> o3d.geo
     if "cnm" in frame:
         pcd.normals = o3d.utility.Vector3dVector(frame["cnm"][valid].astype(np.float64) @ rot.T)
     return pcd
+
+
+def scan_plane_cloud(shard, max_frames: int = 50, step: int = 4) -> o3d.geometry.PointCloud:
+    """The scan planes of a scan-scope shard as one coloured point cloud in the world frame: the planar pixels
+    (every ``step``-th in both directions) of up to ``max_frames`` evenly spaced frames with a valid pose, each
+    point snapped onto its scan plane (``/planes``) and coloured with that id's palette colour (the colour the
+    panels and the contact sheet give the id); point normals are the planes'.
+
+    Args:
+        shard: an open :class:`~cnmprep.shards.Shard` with ``plane_scope == "scan"``.
+    """
+    if getattr(shard, "planes", None) is None:
+        raise InputError(f"{shard.path}: not a scan-scope shard (no plane table)")
+    if max_frames < 1 or step < 1:
+        raise InputError(f"max_frames and step must be >= 1, got {max_frames}, {step}")
+    planes = shard.planes
+    palette = plane_palette(len(planes))
+    positions = [i for i in np.flatnonzero(shard.pose_valid)]
+    positions = positions[::max(1, -(-len(positions) // max_frames))]
+    pts_all, ids_all = [], []
+    for i in positions:
+        fr = shard.read(int(i), fields=["depth", "plane"])
+        depth, labels = fr["depth"][::step, ::step], fr["plane"][::step, ::step]
+        K = fr["K"].copy()
+        K[:2] /= step
+        K[:2, 2] = (fr["K"][:2, 2] + 0.5) / step - 0.5
+        keep = (depth > 0) & (labels > 0)
+        keep &= np.all(np.isfinite(planes[np.maximum(labels, 1) - 1]), axis=-1)
+        world = backproject(depth, K)[keep] @ fr["pose"][:3, :3].T + fr["pose"][:3, 3]
+        ids = labels[keep]
+        n, d = planes[ids - 1, :3], planes[ids - 1, 3]
+        pts_all.append(world - (np.einsum("ij,ij->i", world, n) + d)[:, None] * n)
+        ids_all.append(ids)
+    pts = np.concatenate(pts_all) if pts_all else np.zeros((0, 3))
+    ids = np.concatenate(ids_all) if ids_all else np.zeros(0, np.int64)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.colors = o3d.utility.Vector3dVector(palette[ids].astype(np.float64) / 255.0)
+    pcd.normals = o3d.utility.Vector3dVector(planes[ids - 1, :3] if len(ids) else np.zeros((0, 3)))
+    return pcd

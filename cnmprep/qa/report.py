@@ -8,7 +8,8 @@ Layout under the report folder::
     <scan>/stats.json          per-frame metrics, flags, the QaConfig and the shard's size and mtime
     <scan>/frame_<id>.png      one panel per sampled frame
     <scan>/contact_sheet.jpg, <scan>/histograms.png (sampled frames), <scan>/histograms_all.png (the
-    shard's own per-frame statistics over all frames, when it has any), <scan>/points_<id>.ply (``ply_frames``)
+    shard's own per-frame statistics over all frames, when it has any), <scan>/points_<id>.ply (``ply_frames``),
+    <scan>/scan_planes.ply (with ``ply_frames``, for a scan-scope shard: its planes, coloured by id)
 
 A scan whose ``stats.json`` records the same config and the same shard file (size, mtime) is skipped on a
 re-run; ``overwrite=True`` recomputes it.
@@ -32,7 +33,14 @@ from cnmprep.errors import DatasetError, InputError
 from cnmprep.names import path_under
 from cnmprep.qa.colors import nice_range, normals_to_rgb
 from cnmprep.qa.html import index_html, scan_html
-from cnmprep.qa.panels import contact_sheet, frame_metrics, frame_panel, frame_point_cloud, write_histograms
+from cnmprep.qa.panels import (
+    contact_sheet,
+    frame_metrics,
+    frame_panel,
+    frame_point_cloud,
+    scan_plane_cloud,
+    write_histograms,
+)
 from cnmprep.shards import (
     atomic_replace,
     atomic_write_text,
@@ -209,6 +217,14 @@ def build_scan_report(shard_path: str | Path, out_dir: str | Path, config: QaCon
         if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
             raise DatasetError(ply, "Open3D could not write the point cloud")
         atomic_replace(tmp, ply)
+    scan_ply = []
+    if ply_positions and getattr(shard, "plane_scope", "frame") == "scan":  # the scan's planes in one cloud
+        ply = scan_dir / "scan_planes.ply"
+        tmp = ply.with_name(f".{ply.stem}.{os.getpid()}.tmp.ply")
+        if not o3d.io.write_point_cloud(str(tmp), scan_plane_cloud(shard), write_ascii=False):
+            raise DatasetError(ply, "Open3D could not write the point cloud")
+        atomic_replace(tmp, ply)
+        scan_ply.append(ply.name)
     _write_png(scan_dir / "contact_sheet.jpg",
                contact_sheet(thumbs, [f"frame {f['frame_id']}" for f in frames], [bool(f["flags"]) for f in frames]),
                ext=".jpg")
@@ -222,7 +238,7 @@ def build_scan_report(shard_path: str | Path, out_dir: str | Path, config: QaCon
     stats = {"scan": shard.scan, "dataset": shard.dataset, "num_frames": len(shard),
              "invalid_poses": int((~shard.pose_valid).sum()), "has_cnm": shard.has_cnm, "depth_range_m": depth_range,
              "frames": frames, "config": asdict(config), "shard": identity,
-             "ply": [f"points_{fid:06d}.ply" for fid in ply_positions.values()],
+             "ply": [f"points_{fid:06d}.ply" for fid in ply_positions.values()] + scan_ply,
              "histograms_all": bool(all_frames),
              "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     summary = _summary_of(shard.scan, stats)
