@@ -1058,6 +1058,10 @@ def verify_shard(path: str | Path, expected_sha256: str | None = None, deep: boo
             if fr["color"].shape != (h, w, 3):
                 problems.append(f"{path}: frame {i} colour decodes to {fr['color'].shape}, expected {(h, w, 3)}")
                 break
+            if shard.planes is not None and int(fr["plane"].max(initial=0)) > len(shard.planes):
+                problems.append(f"{path}: frame {i} has plane id {int(fr['plane'].max())}, the plane table has "
+                                f"{len(shard.planes)} rows")
+                break
             if shard.has_cnm:
                 for name in ("normal", "cnm"):
                     norm = np.linalg.norm(fr[name], axis=-1)

@@ -226,3 +226,41 @@ def test_qa_writes_the_scan_planes_cloud_in_the_panels_colours(box_room):
         mine = np.all(colours == palette[pid], axis=1)  # the id's colour, as in every panel
         assert mine.sum() > 50
         np.testing.assert_allclose(pts[mine] @ planes[pid - 1, :3] + planes[pid - 1, 3], 0, atol=1e-5)
+
+
+def test_cli_scopes_and_the_summary_counts_fallback_frames(tmp_path):
+    from click.testing import CliRunner
+
+    from cnmprep.cli.main import cli
+
+    src = write_box_room(tmp_path / "in" / "cli.h5", box_room_poses(6), invalid=(2,))
+    scan = CliRunner().invoke(cli, ["build-cnm", str(src), "-o", str(tmp_path / "scan"), "--workers", "1"],
+                              catch_exceptions=False)
+    assert scan.exit_code == 0, scan.output
+    assert "1 with invalid poses (1 of them with per-frame planes, not the scan's)" in scan.output
+    frame = CliRunner().invoke(cli, ["build-cnm", str(src), "-o", str(tmp_path / "frame"), "--workers", "1",
+                                     "--plane-scope", "frame"], catch_exceptions=False)
+    assert frame.exit_code == 0, frame.output
+    assert "per-frame planes" not in frame.output
+    with open_shard(tmp_path / "scan" / "cli.h5") as a, open_shard(tmp_path / "frame" / "cli.h5") as b:
+        assert a.plane_scope == "scan" and a.planes is not None and a.cnm_config["plane_scope"] == "scan"
+        assert b.plane_scope == "frame" and b.planes is None and b.cnm_config["plane_scope"] == "frame"
+    with h5py.File(tmp_path / "frame" / "cli.h5", "r") as f:
+        assert f["plane"].dtype == np.uint8 and "planes" not in f
+    again = CliRunner().invoke(cli, ["build-cnm", str(src), "-o", str(tmp_path / "scan"), "--workers", "1",
+                                     "--plane-scope", "frame"], catch_exceptions=False)
+    assert again.exit_code == 1 and "--overwrite" in again.output  # a finished shard of the other scope is kept
+
+
+def test_verify_flags_ids_beyond_the_plane_table(box_room):
+    import shutil
+
+    from cnmprep.shards import verify_shard
+
+    _, _, record, tmp = box_room
+    assert verify_shard(record["file"]) == []
+    broken = tmp / "broken.h5"
+    shutil.copy(record["file"], broken)
+    with h5py.File(broken, "r+") as f:
+        f["plane"][3, 0, 0] = 7  # the table has 6 rows
+    assert any("plane id 7, the plane table has 6 rows" in p for p in verify_shard(broken))
