@@ -1,7 +1,7 @@
 """Plane measures and ``build-cnm`` time per frame, frame scope (the baseline) against scan scope, side by side.
 
 Inputs: cluttered synthetic rooms (``SynthConfig(clutter=True)``) at 640x480 with Kinect-like noise and holes,
-seeds 200-202 (held out: never used while tuning the scan planes, which used seeds 1-3), 24 frames each with
+seeds 200-202 (held out: never used while tuning the scan planes, which used seed 1), 24 frames each with
 the camera moving 4x the default speed. Each scan is built in both scopes, one after the other, by the real job
 (:func:`cnmprep.cnm.build_cnm_shard` on a converted shard) and measured against the renderer's ground truth
 (:func:`cnmprep.synth.evaluate.measure_build_cnm`; the measures of issue 11). ``--quick``: one seed, 12 frames.

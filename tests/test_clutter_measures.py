@@ -1,5 +1,5 @@
 """The plane measures of issue 11 on a cluttered synthetic room at 640x480 with Kinect-like noise and holes, in
-both plane scopes, on a held-out seed (203: never used while tuning the scan planes, which used seeds 1-3;
+both plane scopes, on a held-out seed (203: never used while tuning the scan planes, which used seed 1;
 the README's figures come from seeds 200-202 with ``benchmarks/bench_scan_planes.py``).
 
 Pinned here: what the scan scope reaches (no curved frame over 5 %, no merge across 60 deg, ids consistent,
