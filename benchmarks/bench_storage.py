@@ -42,7 +42,7 @@ def _measure(label: str, source: Path, dataset: str, size: tuple[int, int] | Non
              max_frames: int, every: int, normal_gt: list[np.ndarray] | None = None) -> dict:
     from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard, compute_frame_cnm
     from cnmprep.convert import ConvertConfig, ScanTask, convert_scan
-    from cnmprep.shards import DEPTH_SCALE, open_shard, quantize_depth
+    from cnmprep.shards import DEPTH_SCALE, cnm_from_planes, open_shard, quantize_depth
 
     work = tmp / label.replace(" ", "_").replace("/", "_")
     scan = "scan"
@@ -77,11 +77,16 @@ def _measure(label: str, source: Path, dataset: str, size: tuple[int, int] | Non
             ds["cnm"][i] = ref["cnm"].astype(np.float16)
             ds["plane"][i] = ref["plane"]
             if i < max_frames:
-                got = out.read(i, fields=["normal", "cnm"])
+                got = out.read(i, fields=["normal", "cnm", "plane"])
                 valid = ref["valid"]
                 errors_normal.append(_angle_deg(got["normal"][valid], ref["normal"][valid]))
-                defined = np.linalg.norm(ref["cnm"], axis=-1) > 0
-                errors_cnm.append(_angle_deg(got["cnm"][defined], ref["cnm"][defined]))
+                # the CNM as stored (the plane ids and each plane's float32 normal, in either plane scope) over
+                # the float32 local normals: what the decoded CNM must equal but for the normals' quantisation
+                with h5py.File(cnm_path, "r") as raw:
+                    table = raw["plane_normals"][i].reshape(-1, 3)
+                exact = cnm_from_planes(ref["normal"], got["plane"], table)
+                defined = np.linalg.norm(exact, axis=-1) > 0
+                errors_cnm.append(_angle_deg(got["cnm"][defined], exact[defined]))
                 if normal_gt is not None:
                     gt = normal_gt[i]
                     both = valid & (np.linalg.norm(gt, axis=-1) > 0)
@@ -129,7 +134,7 @@ def run(quick: bool = False) -> str:
         lines.append(f"| {r['label']} | {r['frames']} | {r['plain'] / kib:.0f} KiB | {r['v1'] / kib:.0f} KiB | "
                      f"{r['cnm'] / kib:.0f} KiB | {r['cnm'] / r['plain']:.2f}x | {r['v1'] / r['plain']:.2f}x |")
     lines += ["", f"| scan | depth | colour JPEG + metadata | normal now (octahedral 2x{results[0]['bits']} bit) "
-              "| plane now (uint8) + tables | v1 normal | v1 cnm | v1 plane "
+              "| plane ids now (scan scope: uint16) + tables | v1 normal | v1 cnm | v1 plane "
               "| decoded normal error max / mean (deg) | decoded CNM error max / mean |",
               "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- |"]
     for r in results:
@@ -142,7 +147,8 @@ def run(quick: bool = False) -> str:
                      f"{r['err_normal'][0]:.3f} / {r['err_normal'][1]:.4f} | "
                      f"{r['err_cnm'][0]:.3f} / {r['err_cnm'][1]:.4f} |")
     lines += ["", "The CNM is not stored: it is derived on read from the plane ids and each plane's normal. "
-              "Errors are against the float32 normals recomputed from the stored depth."]
+              "Errors are against the float32 normals recomputed from the stored depth (CNM: the stored plane ids "
+              "and plane normals over those float32 normals; shards in the default plane scope, scan)."]
     for r in results:
         if r["gt_error"]:
             f32, st = r["gt_error"]["float32"], r["gt_error"]["stored"]

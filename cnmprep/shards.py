@@ -99,6 +99,9 @@ ENCODED_COLOR = ("jpeg", "png")  # stored as one vlen uint8 blob per frame
 # frame): 203 at level 1, 176 at level 6 (+9 ms a frame to write), 170 at level 9; the scale-offset filter
 # that suited 12 bits packs 10-bit codes worse (244)
 _NORMAL_COMPRESSION = {"compression": "gzip", "compression_opts": 6, "shuffle": True}
+# plane ids (piecewise constant): gzip level 6 finds the long runs level 1 misses; real 7-Scenes scan-scope ids
+# (uint16) measured 26.5 KiB a 640x480 frame at level 1, 16.1 at level 6
+_PLANE_COMPRESSION = {"compression": "gzip", "compression_opts": 6, "shuffle": True}
 class ShardWriter:
     """Writes one shard, frame by frame, under a temporary name; :meth:`commit` makes it final.
 
@@ -181,13 +184,32 @@ class ShardWriter:
             f["normal"].attrs["encoding"] = "octahedral"
             f["normal"].attrs["bits"] = normal_bits
             f.create_dataset("plane", (0, h, w), dtype=np.uint8 if plane_scope == "frame" else np.uint16,
-                             maxshape=(None, h, w), chunks=(1, h, w), **_COMPRESSION)
+                             maxshape=(None, h, w), chunks=(1, h, w), **_PLANE_COMPRESSION)
             for name in ("plane_params", "plane_normals"):
                 f.create_dataset(name, (0,), dtype=h5py.vlen_dtype(np.float32), maxshape=(None,), chunks=(64,))
         names = ("depth", *(("normal", "plane", "plane_params", "plane_normals") if with_cnm else ()))
         self._frame_datasets = {name: f[name] for name in names}
+        # scan scope: the first pass's per-frame planes go to a scratch file beside the temporary shard, so that
+        # the shard's plane datasets are written once, by rewrite_planes (HDF5 does not reclaim the space of
+        # rewritten chunks and heap objects: measured 17 KiB a 640x480 frame of dead space otherwise)
+        self._scratch: h5py.File | None = None
+        self._rewritten: set[int] = set()
+        if with_cnm and plane_scope == "scan":
+            self._scratch = h5py.File(temporary_path(self.path, suffix=".planes"), "w", rdcc_nbytes=0)
+            s = self._scratch
+            s.create_dataset("plane", (0, h, w), dtype=np.uint16, maxshape=(None, h, w), chunks=(1, h, w),
+                             compression="lzf")
+            for name in ("plane_params", "plane_normals"):
+                s.create_dataset(name, (0,), dtype=h5py.vlen_dtype(np.float32), maxshape=(None,), chunks=(64,))
         if color_encoding != "auto":
             self._create_color(color_encoding)
+
+    @property
+    def _first_pass(self) -> dict[str, h5py.Dataset]:
+        """Where add_frame writes: the shard's datasets, the planes of a scan scope in the scratch file."""
+        if self._scratch is None:
+            return self._frame_datasets
+        return {**self._frame_datasets, **{name: self._scratch[name] for name in self._scratch}}
 
     def _create_color(self, encoding: str) -> None:
         """Create ``/color`` for ``encoding`` and record it (at construction, or at the first frame for "auto")."""
@@ -309,9 +331,12 @@ class ShardWriter:
         self._meta["K"].append(np.asarray(K, dtype=np.float64))
         self._meta["cam_to_world"].append(pose if valid else np.full((4, 4), np.nan))
         self._meta["pose_valid"].append(valid)
-        ds = self._frame_datasets
-        for dataset in ds.values():
+        for dataset in self._frame_datasets.values():
             dataset.resize(i + 1, axis=0)
+        ds = self._first_pass  # the shard's datasets, or the scratch file's for the planes of a scan scope
+        if self._scratch is not None:
+            for name in ("plane", "plane_params", "plane_normals"):
+                ds[name].resize(i + 1, axis=0)
         ds["color"][i] = np.frombuffer(data, dtype=np.uint8) if self.color_encoding in ENCODED_COLOR else data
         ds["depth"][i] = stored_depth
         if self.with_cnm:
@@ -332,7 +357,7 @@ class ShardWriter:
         float32 (decoded), ``plane`` (H, W) int32, ``plane_params`` (P, 4) float64."""
         if not self.with_cnm or not 0 <= i < self.num_frames:
             raise InputError(f"read_back: frame {i} of a CNM writer with {self.num_frames} frames")
-        ds = self._frame_datasets
+        ds = self._first_pass
         return {"frame_id": self._meta["frame_id"][i], "K": self._meta["K"][i],
                 "cam_to_world": self._meta["cam_to_world"][i], "depth": depth_to_metres(ds["depth"][i]),
                 "normal": decode_normals(ds["normal"][i], self.normal_bits), "plane": ds["plane"][i].astype(np.int32),
@@ -357,6 +382,7 @@ class ShardWriter:
         if unknown:
             raise InputError(f"stats: unknown keys {unknown}, the frames have {list(self._stats)}")
         ds = self._frame_datasets
+        self._rewritten.add(i)
         ds["plane"][i] = plane.astype(ds["plane"].dtype)
         ds["plane_params"][i] = params.ravel()
         ds["plane_normals"][i] = table.ravel()
@@ -396,6 +422,12 @@ class ShardWriter:
 
     def _finish(self) -> None:
         ensure_free_space(self.tmp_path.parent, 512 * self.num_frames + 4096, "the shard's index")
+        if self._scratch is not None:  # frames the second pass did not rewrite keep what add_frame gave
+            ds = self._frame_datasets
+            for i in sorted(set(range(self.num_frames)) - self._rewritten):
+                for name in ("plane", "plane_params", "plane_normals"):
+                    value = self._scratch[name][i]
+                    ds[name][i] = value.astype(ds[name].dtype) if name == "plane" else value
         f = self._h5
         meta = self._meta
         f.create_dataset("frame_id", data=np.asarray(meta["frame_id"], dtype=np.int64))
@@ -421,7 +453,18 @@ class ShardWriter:
         self._h5.attrs["num_frames"] = self.num_frames
         self._h5.attrs["complete"] = True
         self._h5.close()
+        self._close_scratch()
         atomic_replace(self.tmp_path, self.path)
+
+    def _close_scratch(self) -> None:
+        if self._scratch is not None:
+            name = self._scratch.filename
+            try:
+                if self._scratch.id.valid:
+                    self._scratch.close()
+            finally:
+                Path(name).unlink(missing_ok=True)
+                self._scratch = None
 
     def abort(self) -> None:
         """Close and delete the temporary file; the final name is left untouched (also when closing fails,
@@ -433,6 +476,10 @@ class ShardWriter:
             pass
         finally:
             self.tmp_path.unlink(missing_ok=True)
+            try:
+                self._close_scratch()
+            except Exception:  # noqa: BLE001 - as above
+                pass
 
     def __enter__(self) -> ShardWriter:
         return self

@@ -264,3 +264,34 @@ def test_verify_flags_ids_beyond_the_plane_table(box_room):
     with h5py.File(broken, "r+") as f:
         f["plane"][3, 0, 0] = 7  # the table has 6 rows
     assert any("plane id 7, the plane table has 6 rows" in p for p in verify_shard(broken))
+
+
+def test_scan_scope_writer_leaves_no_scratch_and_writes_planes_once(tmp_path):
+    """The first pass's planes live in a scratch file beside the temporary shard: gone after the commit and
+    after an abort; the shard holds the rewritten planes (and add_frame's where no rewrite came)."""
+    table = np.array([[0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, -4.0]])
+    first, second = np.ones((8, 8), np.uint16), np.full((8, 8), 2, np.uint16)
+
+    def frame(i):
+        return dict(frame_id=i, depth=np.ones((8, 8)), K=intrinsics_matrix(8, 8, 4, 4), cam_to_world=np.eye(4),
+                    color=np.zeros((8, 8, 3), np.uint8), normal=np.dstack([np.zeros((8, 8, 2)), -np.ones((8, 8))]),
+                    plane=first, plane_params=np.zeros((1, 4)), plane_normals=np.zeros((1, 3)))
+
+    path = tmp_path / "s.h5"
+    with ShardWriter(path, scan="s", dataset="synthetic", width=8, height=8, with_cnm=True, cnm_config={"t": 1},
+                     plane_scope="scan") as w:
+        for i in range(2):
+            w.add_frame(**frame(i))
+        assert w.read_back(1)["plane"].max() == 1
+        w.rewrite_planes(1, plane=second, plane_params=np.zeros((2, 4)), plane_normals=np.tile([0, 0, -1.0], (2, 1)),
+                         stats={})
+        w.set_plane_table(table, np.array([1.0, 2.0]), [np.array([0]), np.array([1])])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.h5"]
+    with open_shard(path) as shard:
+        assert [shard.read(i, fields=["plane"])["plane"].max() for i in range(2)] == [1, 2]
+    with pytest.raises(RuntimeError):
+        with ShardWriter(tmp_path / "a.h5", scan="a", dataset="synthetic", width=8, height=8, with_cnm=True,
+                         plane_scope="scan") as w:
+            w.add_frame(**frame(0))
+            raise RuntimeError("killed mid-scan")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.h5"]
