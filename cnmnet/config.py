@@ -330,11 +330,19 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
              "train": {"batch_size": 4, "max_steps": 150, "init_depth_bias": "median",
                        "log_every": 10, "checkpoint_every": 50,
                        "epochs_depthnet": 100, "epochs_refinenet": 100, "epochs_joint": 100}},
+    # the learning run (`make learn`, benchmarks/learn.py): the demo's small model on many synthetic rooms,
+    # DepthNet only, validated every 100 steps
+    "learn": {"data": {"width": 96, "height": 64, "num_workers": 0},
+              "model": {"width": 0.125, "num_planes": 16},
+              "optim": {"lr": 1e-3},
+              "train": {"stage": "depthnet", "batch_size": 4, "max_steps": 1500, "init_depth_bias": "median",
+                        "log_every": 20, "val_every": 100, "checkpoint_every": 250,
+                        "epochs_depthnet": 1000, "epochs_refinenet": 1000, "epochs_joint": 1000}},
 }
 
 
 def preset(name: str) -> RunConfig:
-    """A named starting point (:data:`PRESETS`): "paper", "release" or "demo"."""
+    """A named starting point (:data:`PRESETS`): "paper", "release", "demo" or "learn"."""
     if name not in PRESETS:
         raise InputError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})")
     return config_from_dict(PRESETS[name], f"preset {name}")

@@ -8,7 +8,8 @@ window, at the ground truth's size) against the normals of the ground-truth dept
 against the shard's Combined Normal Map when it has one, over valid ground-truth pixels.
 
 ``baseline="constant-median"`` replaces the network by a constant depth equal to the median training depth.
-Outputs: ``metrics.json`` (means and settings), ``per_frame.csv`` and a table on the terminal.
+Outputs: ``metrics.json`` (means and settings), ``per_frame.csv``, ``abs_rel_histogram.png`` (per-frame
+abs.rel), ``worst/`` (labelled panels of the frames with the highest abs.rel) and a table on the terminal.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from cnmnet.data import WindowDataset
+from cnmnet.data import WindowDataset, denormalize_image
 from cnmnet.infer import RELEASE_SIZE, Predictor
 from cnmnet.metrics import DEPTH_KEYS, NORMAL_KEYS, depth_metrics, mean_over_frames, normal_metrics
 from cnmprep.errors import InputError
@@ -32,6 +33,8 @@ from cnmprep.shards import atomic_write_text
 
 METRICS_NAME = "metrics.json"
 PER_FRAME_NAME = "per_frame.csv"
+HISTOGRAM_NAME = "abs_rel_histogram.png"
+WORST_DIR = "worst"
 BASELINES = ("constant-median",)
 NORMAL_GROUPS = ("normals_vs_gt_depth", "normals_vs_cnm")
 
@@ -85,7 +88,7 @@ def evaluate(checkpoint: str | Path | None, windows: str | Path, output_dir: str
              baseline: str | None = None, median: float | None = None, split: str | None = None,
              size: tuple[int, int] | None = None, device: str = "auto", min_depth: float = 0.3,
              max_depth: float = 8.0, normals: bool = True, max_windows: int = 0, num_workers: int = 0,
-             progress: bool = False, verify: bool = False) -> dict[str, Any]:
+             progress: bool = False, verify: bool = False, worst_frames: int = 4) -> dict[str, Any]:
     """Evaluate a checkpoint (or the constant-median baseline) on the windows of ``windows``.
 
     Args:
@@ -101,6 +104,8 @@ def evaluate(checkpoint: str | Path | None, windows: str | Path, output_dir: str
         max_windows: evaluate at most this many windows (0 = all), evenly spread over the file.
         verify: check each shard's sha256 against its folder's manifest first (``cnmnet evaluate`` does by
             default).
+        worst_frames: with ``output_dir``, panels of this many frames with the highest abs.rel (0 = none)
+            are written under ``worst/``, beside ``abs_rel_histogram.png``.
     Returns:
         ``{"depth": {key: mean}, "normals_vs_gt_depth": {...}, "normals_vs_cnm": {...} (CNM shards),
         "frames": scored frames, "frames_without_valid_depth": n, "per_frame": [...], "settings": {...}}``.
@@ -137,16 +142,24 @@ def evaluate(checkpoint: str | Path | None, windows: str | Path, output_dir: str
         from tqdm import tqdm
         bar = tqdm(total=len(picks), desc="evaluate", unit="window", disable=None, mininterval=2.0)
     per_frame: list[dict[str, Any]] = []
+    worst: list[tuple[float, int, dict[str, Any]]] = []  # (abs.rel, position, what a panel needs)
     for batch in loader:
         gt = batch["depth_full"][0]
+        occlusion = None
         if baseline is not None:
             pred = torch.full(batch["depth"].shape[1:], float(median))
         else:
-            pred = predictor.predict(batch)[0][0]
+            depths, occlusions = predictor.predict(batch)
+            pred, occlusion = depths[0], None if occlusions is None else occlusions[0]
         cnm = batch["cnm_full"][0] if "cnm_full" in batch else None
         m = frame_metrics(pred, gt, batch["K_full"][0], cnm, min_depth=min_depth, max_depth=max_depth,
                           normals=normals)
         per_frame.append({"scan": batch["scan"][0], "ref": int(batch["ref_id"][0]), **m})
+        if output_dir is not None and worst_frames and math.isfinite(m["abs_rel"]):
+            worst.append((m["abs_rel"], len(per_frame) - 1, {
+                "image": denormalize_image(batch["ref_image"][0]), "pred": pred.numpy(),
+                "gt": batch["depth"][0].numpy(), "occlusion": None if occlusion is None else occlusion.numpy()}))
+            worst = sorted(worst, key=lambda item: -item[0])[:worst_frames]
         if bar is not None:
             bar.update(1)
     if bar is not None:
@@ -174,7 +187,33 @@ def evaluate(checkpoint: str | Path | None, windows: str | Path, output_dir: str
     result["per_frame"] = per_frame
     if output_dir is not None:
         write_results(result, output_dir)
+        write_figures(result, output_dir, worst)
     return result
+
+
+def write_figures(result: dict[str, Any], output_dir: str | Path,
+                  worst: list[tuple[float, int, dict[str, Any]]]) -> list[Path]:
+    """``abs_rel_histogram.png`` (per-frame abs.rel, mean marked) and ``worst/NN_<scan>_<ref>.png`` panels
+    (:func:`cnmnet.previews.write_panel`, network size) of the frames with the highest abs.rel; returns the
+    paths written."""
+    from cnmnet.previews import write_histogram, write_panel
+    from cnmprep.names import check_scan_name, path_under
+
+    output_dir = Path(output_dir)
+    rows = result["per_frame"]
+    values = np.array([r.get("abs_rel", np.nan) for r in rows], dtype=np.float64)
+    name = "constant median" if result["settings"]["baseline"] else "model"
+    paths = [write_histogram(output_dir / HISTOGRAM_NAME, values, marks={"mean": result["depth"]["abs_rel"]},
+                             title=f"{name}: abs.rel per frame")]
+    for rank, (abs_rel, position, data) in enumerate(worst, start=1):
+        row = rows[position]
+        scan = check_scan_name(row["scan"], result["settings"]["windows"])
+        title = f"worst {rank}: {scan} frame {row['ref']}, abs.rel {abs_rel:.3f} (GT size)"
+        if "normals_vs_gt_depth.mean" in row:
+            title += f", normal angle {row['normals_vs_gt_depth.mean']:.1f} deg"
+        paths.append(write_panel(path_under(output_dir / WORST_DIR, f"{rank:02d}_{scan}_{row['ref']:06d}.png"),
+                                 data["image"], data["pred"], data["gt"], data["occlusion"], title=title))
+    return paths
 
 
 def write_results(result: dict[str, Any], output_dir: str | Path) -> Path:

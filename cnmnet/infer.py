@@ -21,13 +21,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import cv2
 import h5py
 import numpy as np
 import torch
 
 from cnmnet.config import config_from_dict
 from cnmnet.data import WindowDataset, denormalize_image, make_loader
+from cnmnet.metrics import depth_metrics
 from cnmnet.official import load_checkpoint
 from cnmprep.errors import InputError
 from cnmprep.names import check_scan_name, path_under
@@ -98,24 +98,13 @@ class Predictor:
         return out.depth.float().cpu(), occlusion
 
 
-def colorize(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """(H, W) float -> (H, W, 3) uint8 RGB with the turbo colour map over [lo, hi] (non-finite -> black)."""
-    finite = np.isfinite(values)
-    scaled = np.clip((np.where(finite, values, lo) - lo) / max(hi - lo, 1e-9), 0, 1)
-    bgr = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
-    bgr[~finite] = 0
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
 def write_preview(path: Path, image: np.ndarray, depth: np.ndarray, occlusion: np.ndarray | None,
-                  max_depth: float = 8.0) -> None:
-    """PNG of [reference image | depth (turbo, 0..max_depth m) | P (turbo, 0..1)] side by side."""
-    panels = [image, colorize(depth, 0.0, max_depth)]
-    if occlusion is not None:
-        panels.append(colorize(occlusion, 0.0, 1.0))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(panels, axis=1), cv2.COLOR_RGB2BGR)):
-        raise InputError(f"{path}: cannot write the preview PNG")
+                  gt_depth: np.ndarray | None = None, title: str = "") -> None:
+    """Labelled PNG panel (:func:`cnmnet.previews.write_panel`): reference image, predicted depth, the GT depth
+    and the relative error map when ``gt_depth`` (H, W metres, 0 = invalid) has valid pixels, and P."""
+    from cnmnet.previews import write_panel
+
+    write_panel(path, image, depth, gt_depth, occlusion, title=title)
 
 
 def infer(checkpoint: str | Path, windows: str | Path, output: str | Path, *, size: tuple[int, int] | None = None,
@@ -170,9 +159,14 @@ def infer(checkpoint: str | Path, windows: str | Path, output: str | Path, *, si
                     batch["ref_cam_to_world"][0].numpy()
                 scans.append(batch["scan"][0])
                 if previews is not None:
-                    write_preview(path_under(previews, f"{check_scan_name(scans[-1], windows)}_{refs[i]:06d}.png"),
-                                  denormalize_image(batch["ref_image"][0]), depth[0].numpy(),
-                                  None if occlusion is None else occlusion[0].numpy())
+                    name = f"{check_scan_name(scans[-1], windows)}_{refs[i]:06d}"
+                    gt = batch["depth"][0].numpy() if "depth" in batch else None
+                    title = f"{name}: window {i}"
+                    if gt is not None:
+                        abs_rel = depth_metrics(depth[0], batch["depth"][0])["abs_rel"]
+                        title += f", abs.rel {abs_rel:.3f} (network size)" if np.isfinite(abs_rel) else ""
+                    write_preview(path_under(previews, f"{name}.png"), denormalize_image(batch["ref_image"][0]),
+                                  depth[0].numpy(), None if occlusion is None else occlusion[0].numpy(), gt, title)
                 if bar is not None:
                     bar.update(1)
             f.create_dataset("ref", data=refs)

@@ -39,7 +39,6 @@ from torch import nn
 from cnmnet.config import RunConfig, save_config
 from cnmnet.data import WindowDataset, batches_per_epoch, make_loader
 from cnmnet.losses import LossConfig, depthnet_loss, refinenet_loss
-from cnmnet.metrics import depth_metrics
 from cnmnet.model import CNMNet, CNMNetOutput
 from cnmnet.official import load_checkpoint, save_checkpoint
 from cnmprep.errors import InputError
@@ -145,7 +144,7 @@ def build_datasets(config: RunConfig) -> tuple[WindowDataset, WindowDataset | No
     val_set = None
     if d.val_windows:
         val_set = WindowDataset(d.val_windows, size=size, num_sources=d.num_sources, preprocessing=d.preprocessing,
-                                depth_range=depth_range, load_cnm=load_cnm, augment="none",
+                                depth_range=depth_range, load_cnm="auto", augment="none",
                                 split=d.val_split or None, verify=d.verify)
     if len(train_set) == 0:
         raise InputError(f"{d.train_windows}: no training windows (split {d.train_split!r})")
@@ -263,8 +262,10 @@ class RunLog:
             self.path.write_text("")
         try:
             from torch.utils.tensorboard import SummaryWriter
-        except ImportError:  # tensorboard is optional
+        except ImportError:  # a dependency; an environment without it still trains, and says so
             SummaryWriter = None
+            print(f"warning: tensorboard is not installed: no TensorBoard events in {run_dir} "
+                  "(log.jsonl and curves.png are still written)", flush=True)
         if SummaryWriter is not None:
             self.tensorboard = SummaryWriter(str(run_dir / "tensorboard"))
 
@@ -275,7 +276,7 @@ class RunLog:
             fh.write(json.dumps(record) + "\n")
         if self.tensorboard is not None:
             for k, v in record.items():
-                if isinstance(v, float) and k not in ("time",):
+                if isinstance(v, float) and k != "time" and math.isfinite(v):
                     self.tensorboard.add_scalar(f"{record['kind']}/{record['stage']}/{k}", v, record["step"])
 
     def close(self) -> None:
@@ -325,15 +326,28 @@ def _raw(model: nn.Module) -> CNMNet:
     return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
 
 
+VAL_METRICS = ("abs_rel", "rmse", "delta1", "normals_vs_gt_depth.mean", "normals_vs_gt_depth.median",
+               "normals_vs_gt_depth.pct_11_25", "normals_vs_cnm.mean")
+"""Metrics logged by each validation (``kind: "val"`` records)."""
+
+
 @torch.no_grad()
 def validate(model: CNMNet, val_set: WindowDataset, config: RunConfig, runtime: Runtime, stage: str
              ) -> dict[str, float]:
-    """Mean losses and depth metrics (network size, range of the evaluation protocol) over the validation set."""
+    """Mean losses, depth metrics and the normal angles of the predicted depth over the validation set.
+
+    Metrics are those of :func:`cnmnet.evaluate.frame_metrics` at the network size (the protocol's depth range;
+    normals of the predicted depth against the normals of the GT depth and against the CNM), averaged over
+    frames: keys ``loss_<term>``, :data:`VAL_METRICS` and ``frames``.
+    """
+    from cnmnet.evaluate import frame_metrics
+
     model.eval()
     loader = make_loader(val_set, batch_size=config.train.batch_size, shuffle=False, drop_last=False,
                          num_workers=0)
     sums: dict[str, float] = {}
     metric_sums: dict[str, float] = {}
+    metric_counts: dict[str, int] = {}
     count = frames = 0
     for b, batch in enumerate(loader):
         if config.train.val_batches and b >= config.train.val_batches:
@@ -343,14 +357,18 @@ def validate(model: CNMNet, val_set: WindowDataset, config: RunConfig, runtime: 
         for k, v in stage_losses(stage, out, batch, config).items():
             sums[k] = sums.get(k, 0.0) + float(v)
         count += 1
-        for pred, gt in zip(out.depth.float().cpu(), batch["depth"].cpu()):
-            m = depth_metrics(pred, gt)
+        cnms = batch["cnm"].cpu() if "cnm" in batch else [None] * len(batch["depth"])
+        for pred, gt, K, cnm in zip(out.depth.float().cpu(), batch["depth"].cpu(), batch["K"].cpu(), cnms):
+            m = frame_metrics(pred, gt, K, cnm, normal_window=config.loss.normal_window)
             if math.isfinite(m["abs_rel"]):
                 frames += 1
-                for k in ("abs_rel", "rmse", "delta1"):
-                    metric_sums[k] = metric_sums.get(k, 0.0) + m[k]
+                for k in VAL_METRICS:
+                    if k in m and math.isfinite(m[k]):
+                        metric_sums[k] = metric_sums.get(k, 0.0) + m[k]
+                        metric_counts[k] = metric_counts.get(k, 0) + 1
     result = {f"loss_{k}": v / max(count, 1) for k, v in sums.items()}
-    result.update({k: v / max(frames, 1) for k, v in metric_sums.items()})
+    result.update({k: v / metric_counts[k] for k, v in metric_sums.items()})
+    result["frames"] = frames
     return result
 
 
@@ -602,6 +620,10 @@ def train(config: RunConfig, *, resume: bool = False, overwrite: bool = False,
                                      global_step, stop_after_steps, median)
     finally:
         log.close()
+    if runtime.is_main:
+        from cnmnet.plots import write_run_curves
+
+        write_run_curves(run_dir)
     return run_dir
 
 

@@ -15,6 +15,7 @@ COMMANDS = {
     "evaluate": "cnmnet.cli.evaluate:command",
     "infer": "cnmnet.cli.infer:command",
     "fuse": "cnmnet.cli.fuse:command",
+    "plot": "cnmnet.cli.plot:command",
 }
 
 
