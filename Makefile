@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo_out
 
-.PHONY: venv demo test test-fast bench ablation lint clean
+.PHONY: venv demo learn test test-fast bench ablation gpu-check lint clean
 
 venv: $(STAMP)
 
@@ -30,10 +30,16 @@ bench: $(STAMP)
 	$(PY) -m benchmarks.run_all
 
 ablation: $(STAMP)
-	$(PY) -m benchmarks.ablation
+	$(PY) -m benchmarks.ablation -o ablation_out
+
+learn: $(STAMP)
+	$(PY) -m benchmarks.learn -o learn_out
+
+gpu-check: $(STAMP)
+	$(PY) -m benchmarks.gpu_check
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 clean:
-	rm -rf $(VENV) $(DEMO_OUT) bench_out .pytest_cache
+	rm -rf $(VENV) $(DEMO_OUT) bench_out learn_out ablation_out .pytest_cache

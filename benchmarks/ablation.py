@@ -1,115 +1,139 @@
-"""The paper's ablation in miniature: depth-only supervision vs the CNM normal constraint, same budget and seed.
+"""The paper's ablation in miniature: depth-only supervision vs the CNM normal constraint, over several seeds.
 
-Synthetic rooms (``cnmprep.synth``) are converted to shards and given their CNM by the pipeline's own jobs
-(``cnmprep.convert``, ``cnmprep.cnm``); windows are 3 views with interval 10, middle reference. The small
-model of the demo preset is trained twice through the three stages (``--stage depthnet``: DepthNet alone),
-with ``train.normal_supervision`` ``none`` and ``cnm``, everything else equal (seed, data order, steps).
-Both are evaluated on a held-out room with the release's protocol: depth metrics, and the normals of the
-predicted depth against the normals of the GT depth and against the CNM. Whichever way the numbers go,
-they are reported as measured.
+Data: the learning run's synthetic rooms (:mod:`benchmarks.learn`, :mod:`benchmarks.synthetic_rooms`: the
+pipeline's own jobs, cached in ``<workdir>/data``, shared with ``make learn`` when given the same folder):
+training rooms, and held-out test rooms with other seeds. For each training seed (weights, data order,
+augmentation) the ``learn`` preset's small model is trained twice with the same budget, once with
+``train.normal_supervision=none`` and once with ``cnm``, everything else equal. Both are evaluated on the test
+rooms with the release's protocol. Reported: per-seed values, and mean +- standard deviation (over seeds,
+ddof 1) of abs.rel, delta1 and the normal metrics of the predicted depth. A difference of means is called an
+effect only when it is larger than the spread: ``|mean_cnm - mean_depth| > std_cnm + std_depth``.
 
-    python -m benchmarks.ablation            # ~5 min on 2 idle CPU cores, < 20 min when they are shared
-    python -m benchmarks.ablation --quick    # smoke run, a few minutes
+    python -m benchmarks.ablation            # 3 seeds x 2 variants x 400 steps: about 14 min on 2 idle cores
+    python -m benchmarks.ablation --quick    # smoke run, about a minute
 """
 
 from __future__ import annotations
 
 import json
-import tempfile
+import statistics
 import time
 from pathlib import Path
+from typing import Any
 
 import click
 
-TRAIN_SEEDS = (11, 12)
-TEST_SEED = 13
+from benchmarks.learn import LearnConfig
+from benchmarks.synthetic_rooms import prepare_rooms
+from cnmprep.shards import atomic_write_text
+
+VARIANTS = (("depth only", "none"), ("depth + CNM normals", "cnm"))
+METRICS = (("depth", "abs_rel", "abs.rel", 1.0, "lower"), ("depth", "delta1", "d<1.25 (%)", 100.0, "higher"),
+           ("normals_vs_gt_depth", "mean", "normal angle mean (deg)", 1.0, "lower"),
+           ("normals_vs_gt_depth", "median", "normal angle median (deg)", 1.0, "lower"),
+           ("normals_vs_gt_depth", "pct_11_25", "normals < 11.25 deg (%)", 1.0, "higher"),
+           ("normals_vs_cnm", "mean", "angle to the CNM, mean (deg)", 1.0, "lower"))
+"""(result group, key, label, scale, better) of each reported metric."""
 
 
-def prepare_synthetic(root: Path, *, frames: int, size: tuple[int, int], interval: int = 10) -> tuple[Path, Path]:
-    """Synthetic rooms -> shards -> CNM shards -> windows. Returns (train windows, test windows) paths."""
-    from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
-    from cnmprep.convert import ConvertConfig, ScanTask, convert_scan
-    from cnmprep.synth import SynthConfig, generate_sequence, write_layout
+def effect(a: list[float], b: list[float]) -> tuple[float, float, bool]:
+    """(mean of b - mean of a, the spread std(a) + std(b), whether the difference is larger than the spread).
 
-    files = {}
-    for split, seeds in (("train", TRAIN_SEEDS), ("test", (TEST_SEED,))):
-        lines = []
-        for seed in seeds:
-            scan = f"room{seed}_seq-01"
-            seq = generate_sequence(SynthConfig(seed=seed, num_frames=frames, width=size[0], height=size[1]))
-            scan_dir = write_layout(seq, root / "raw", layout="7scenes", scan_name=scan)
-            for job, task in (
-                    (convert_scan, ScanTask(source=str(scan_dir), dataset="7scenes", scan=scan,
-                                            out_dir=str(root / "shards"), config=ConvertConfig())),
-                    (build_cnm_shard, CnmTask(source=str(root / "shards" / f"{scan}.h5"), scan=scan,
-                                              out_dir=str(root / "cnm"), config=CnmConfig()))):
-                result = job(task)
-                if result["status"] != "ok":
-                    raise RuntimeError(f"{job.__name__} failed on {scan}: {result}")
-            for ref in range(interval, frames - interval):
-                lines.append(json.dumps({"scan": scan, "shard": f"cnm/{scan}.h5", "ref": ref,
-                                         "sources": [ref + interval, ref - interval], "split": split}))
-        files[split] = root / f"{split}.jsonl"
-        files[split].write_text("\n".join(lines) + "\n")
-    return files["train"], files["test"]
+    Args:
+        a, b: per-seed values of one metric for two variants (>= 2 each).
+    """
+    if len(a) < 2 or len(b) < 2:
+        raise ValueError(f"effect: need at least 2 seeds per variant, got {len(a)} and {len(b)}")
+    diff = statistics.fmean(b) - statistics.fmean(a)
+    spread = statistics.stdev(a) + statistics.stdev(b)
+    return diff, spread, abs(diff) > spread
 
 
-def run(quick: bool = False, *, steps: int | None = None, width: float = 0.125, size: tuple[int, int] = (96, 64),
-        stage: str = "all", workdir: str | Path | None = None) -> str:
-    """Train both variants and return the markdown table (title line first)."""
+def run(quick: bool = False, *, seeds: tuple[int, ...] = (0, 1, 2), steps: int | None = None,
+        workdir: str | Path = "ablation_out", stage: str = "depthnet") -> str:
+    """Train every variant for every seed, evaluate on the test rooms and return the markdown report."""
     import torch
 
     from cnmnet.config import apply_overrides, preset
-    from cnmnet.evaluate import evaluate, format_table
+    from cnmnet.evaluate import evaluate
     from cnmnet.train import train
 
     torch.set_num_threads(2)
-    steps = steps if steps is not None else (10 if quick else 150)
-    frames = 30 if quick else 60
+    learn = LearnConfig()
+    if quick:
+        learn = LearnConfig(train_seeds=(100, 101), val_seeds=(), test_seeds=(300,), frames=24, interval=5)
+    steps = steps if steps is not None else (4 if quick else 400)
+    root = Path(workdir)
     started = time.perf_counter()
-    with tempfile.TemporaryDirectory(dir=workdir) as tmp:
-        root = Path(tmp)
-        train_windows, test_windows = prepare_synthetic(root, frames=frames, size=(2 * size[0], 2 * size[1]))
-        prepared = time.perf_counter() - started
-        results, seconds = {}, {}
-        for label, supervision in (("depth only", "none"), ("depth + CNM normals", "cnm")):
-            config = apply_overrides(preset("demo"), [
-                f"data.train_windows={train_windows}", f"data.width={size[0]}", f"data.height={size[1]}",
-                f"model.width={width}", f"train.max_steps={steps}", f"train.run_dir={root / supervision}",
-                f"train.stage={stage}",
-                f"train.normal_supervision={supervision}", "train.progress=false", "train.seed=0"])
+    files = prepare_rooms(root / "data", {"train": learn.train_seeds, "test": learn.test_seeds},
+                          frames=learn.frames, size=learn.shard_size, interval=learn.interval)
+    prepared = time.perf_counter() - started
+    per_seed: dict[str, list[dict[str, Any]]] = {label: [] for label, _ in VARIANTS}
+    seconds: dict[str, float] = {label: 0.0 for label, _ in VARIANTS}
+    for seed in seeds:
+        for label, supervision in VARIANTS:
+            run_dir = root / f"{supervision}_seed{seed}"
+            config = apply_overrides(preset("learn"), [
+                f"data.train_windows={files['train']}", f"train.run_dir={run_dir}", f"train.max_steps={steps}",
+                f"train.stage={stage}", f"train.normal_supervision={supervision}", f"train.seed={seed}",
+                "train.progress=false", "train.val_every=0"])
             t0 = time.perf_counter()
-            run_dir = train(config)
-            seconds[label] = time.perf_counter() - t0
-            results[label] = evaluate(run_dir / f"{config.stages()[-1]}.pt", test_windows)
-        results["constant median (baseline)"] = evaluate(run_dir / f"{config.stages()[-1]}.pt", test_windows,
-                                                         baseline="constant-median")
-        windows_train = sum(1 for _ in open(train_windows))
-        windows_test = results["depth only"]["frames"]
+            train(config, overwrite=True)
+            result = evaluate(run_dir / f"{config.stages()[-1]}.pt", files["test"], root / f"eval_{run_dir.name}",
+                              worst_frames=0)
+            seconds[label] += time.perf_counter() - t0
+            per_seed[label].append(result)
+    baseline = evaluate(run_dir / f"{config.stages()[-1]}.pt", files["test"], None, baseline="constant-median")
     total = time.perf_counter() - started
-    lines = [
-        "### Ablation in miniature: depth-only vs CNM-constrained training (synthetic rooms, 2 shared CPU cores)",
-        "",
-        format_table(results),
-        "",
-        f"Budget (same for both, seed 0): {steps} steps per stage, stage(s) {stage}, batch 4, {size[0]}x{size[1]}, "
-        f"model width {width}, 16 planes, Adam lr 1e-3, depth heads started at the training median; "
-        f"{windows_train} training windows from {len(TRAIN_SEEDS)} rooms, "
-        f"{windows_test} test windows from a held-out room. Training time: "
-        + ", ".join(f"{k} {v:.0f} s" for k, v in seconds.items())
-        + f"; data preparation {prepared:.0f} s; total {total:.0f} s.",
-    ]
-    return "\n".join(lines)
+    (a_label, _), (b_label, _) = VARIANTS
+    lines = [f"### Ablation: depth-only vs CNM-constrained, seeds {', '.join(map(str, seeds))} "
+             f"(test rooms {', '.join(map(str, learn.test_seeds))}, held out)", "",
+             f"| metric | {a_label} mean +- std | {b_label} mean +- std | difference | spread (sum of stds) | effect? "
+             f"| constant median | {a_label} per seed | {b_label} per seed |",
+             "| --- | ---: | ---: | ---: | ---: | --- | ---: | --- | --- |"]
+    summary: dict[str, Any] = {"seeds": list(seeds), "steps": steps, "stage": stage, "metrics": {}}
+    for group, key, label, scale, better in METRICS:
+        a = [scale * r[group][key] for r in per_seed[a_label]]
+        b = [scale * r[group][key] for r in per_seed[b_label]]
+        diff, spread, real = effect(a, b)
+        verdict = "no (within the spread)"
+        if real:
+            good = (diff < 0) == (better == "lower")
+            verdict = f"yes: CNM {'better' if good else 'worse'}"
+        flat = scale * baseline[group][key]
+        lines.append(f"| {label} | {statistics.fmean(a):.3f} +- {statistics.stdev(a):.3f} | "
+                     f"{statistics.fmean(b):.3f} +- {statistics.stdev(b):.3f} | {diff:+.3f} | {spread:.3f} | "
+                     f"{verdict} | {flat:.3f} | {', '.join(f'{v:.3f}' for v in a)} | "
+                     f"{', '.join(f'{v:.3f}' for v in b)} |")
+        summary["metrics"][f"{group}.{key}"] = {"depth_only": a, "cnm": b, "difference": diff, "spread": spread,
+                                                "effect": real, "constant_median": flat}
+    windows_train = sum(1 for _ in open(files["train"]))
+    lines += ["", f"Budget per model: {steps} steps of stage(s) {stage}, batch 4, 96x64, width 0.125, 16 planes, "
+              f"Adam lr 1e-3, heads started at the training median; {windows_train} training windows from "
+              f"{len(learn.train_seeds)} rooms; {per_seed[a_label][0]['frames']} test windows from "
+              f"{len(learn.test_seeds)} held-out rooms. Time: data {prepared:.0f} s (cached after the first run), "
+              + ", ".join(f"{k} {v:.0f} s in all" for k, v in seconds.items()) + f"; total {total:.0f} s."]
+    report = "\n".join(lines)
+    summary["report"] = report
+    summary["seconds"] = {"data": prepared, **seconds, "total": total}
+    atomic_write_text(root / "ablation.json", json.dumps(summary, indent=1))
+    atomic_write_text(root / "ablation.md", report + "\n")
+    return report
 
 
 @click.command()
-@click.option("--quick", is_flag=True, help="Smoke run: 10 steps, short scans.")
-@click.option("--steps", type=int, default=None, help="Steps per stage (default 150, quick 10).")
-@click.option("--width", type=float, default=0.125, show_default=True)
-@click.option("--stage", type=click.Choice(["depthnet", "all"]), default="all", show_default=True,
+@click.option("--quick", is_flag=True, help="Smoke run: 2 training rooms, 4 steps.")
+@click.option("--steps", type=int, default=None, help="Steps per model (default 400, quick 4).")
+@click.option("--seeds", default="0,1,2", show_default=True, help="Comma-separated training seeds (>= 2).")
+@click.option("--stage", type=click.Choice(["depthnet", "all"]), default="depthnet", show_default=True,
               help="DepthNet alone (where l_d + lambda l_n applies) or the three stages.")
-def main(quick: bool, steps: int | None, width: float, stage: str) -> None:
-    print(run(quick, steps=steps, width=width, stage=stage))
+@click.option("-o", "--output", default="ablation_out", show_default=True, type=click.Path(file_okay=False),
+              help="Work folder (data cache, runs, ablation.md).")
+def main(quick: bool, steps: int | None, seeds: str, stage: str, output: str) -> None:
+    parsed = tuple(int(s) for s in seeds.split(",") if s.strip())
+    if len(parsed) < 2:
+        raise click.BadParameter("give at least 2 seeds", param_hint="--seeds")
+    print(run(quick, seeds=parsed, steps=steps, workdir=output, stage=stage))
 
 
 if __name__ == "__main__":

@@ -90,8 +90,7 @@ def write_panel(path: str | Path, image: np.ndarray, pred_depth: np.ndarray, gt_
                              squeeze=False)
     for ax, (label, data, cmap, lo, hi, unit) in zip(axes[0], panels):
         if cmap:
-            colormap = plt.get_cmap(cmap).copy()
-            colormap.set_bad("black")
+            colormap = plt.get_cmap(cmap).with_extremes(bad="black")
             shown = ax.imshow(np.ma.masked_invalid(data), cmap=colormap, vmin=lo, vmax=hi, interpolation="nearest")
             bar = fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.03)
             if unit:

@@ -62,6 +62,34 @@ def steps(out: Path, frames: int, train_steps: int) -> list[tuple[click.Group, s
     ]
 
 
+def explain(eval_dir: Path) -> list[str]:
+    """One line per row of the demo's table (model, constant-median baseline) saying what it is, and a plain
+    verdict on depth and normals, from ``eval_dir/metrics.json`` and ``eval_dir/baseline/metrics.json``."""
+    from cnmnet.evaluate import load_results
+
+    model, flat = load_results(eval_dir), load_results(eval_dir / "baseline")
+    m_rel, f_rel = model["depth"]["abs_rel"], flat["depth"]["abs_rel"]
+    m_n, f_n = model["normals_vs_gt_depth"]["mean"], flat["normals_vs_gt_depth"]["mean"]
+    lines = [
+        f"model: the small CNMNet trained above on {TRAIN_SCAN} alone, scored on the held-out scan {TEST_SCAN} "
+        "(release protocol: prediction resized to the GT size, no median scaling).",
+        f"constant median: every pixel at the training scan's median depth ({flat['settings']['median']:.2f} m), a "
+        "flat wall facing the camera; its normals are all (0, 0, -1), so its normal angle measures how much of "
+        "the scene faces the camera, not learnt geometry.",
+        f"depth: abs.rel {m_rel:.3f} vs {f_rel:.3f} for the flat wall (ratio {m_rel / f_rel:.2f}; below 1 = the "
+        "model uses the views).",
+    ]
+    if m_n < f_n:
+        lines.append(f"normals: mean angle {m_n:.1f} deg vs {f_n:.1f} deg for the flat wall: the model's surfaces "
+                     "are oriented better than a wall facing the camera.")
+    else:
+        lines.append(f"normals: mean angle {m_n:.1f} deg vs {f_n:.1f} deg for the flat wall: WORSE. One training "
+                     "scan and a few hundred steps give a depth map that is right on average but bumpy at the "
+                     "scale of the 9-pixel normal window; a flat wall is the better guess of orientation in "
+                     "these box rooms. `make learn` trains on many rooms and does beat it (docs/training.md).")
+    return lines
+
+
 @click.command()
 @click.option("-o", "--output", default="demo_out", show_default=True, type=click.Path(file_okay=False))
 @click.option("--frames", default=120, show_default=True, help="Frames per synthetic scan.")
@@ -75,6 +103,10 @@ def main(output: str, frames: int, train_steps: int) -> None:
     (out / "splits" / "test.txt").write_text(TEST_SCAN + "\n")
     for group, prog, args in steps(out, frames, train_steps):
         _run(group, prog, args)
+        if prog == "cnmnet" and args[0] == "evaluate":
+            click.secho("\nwhat the rows are, and what they say:", bold=True)
+            for line in explain(out / "eval"):
+                click.echo(f"  - {line}")
     click.secho(f"\ndemo finished in {time.perf_counter() - start:.0f} s; outputs:", bold=True)
     for label, path in [("raw synthetic scans", out / "raw"), ("shards", out / "shards"),
                         ("CNM shards", out / "cnm"), ("windows", out / "windows"),
