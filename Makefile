@@ -30,7 +30,7 @@ bench: $(STAMP)
 	$(PY) -m benchmarks.run_all
 
 ablation: $(STAMP)
-	$(PY) -m benchmarks.ablation -o ablation_out
+	$(PY) -m benchmarks.ablation -o ablation_out --data learn_out/data
 
 learn: $(STAMP)
 	$(PY) -m benchmarks.learn -o learn_out

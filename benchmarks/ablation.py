@@ -50,8 +50,11 @@ def effect(a: list[float], b: list[float]) -> tuple[float, float, bool]:
 
 
 def run(quick: bool = False, *, seeds: tuple[int, ...] = (0, 1, 2), steps: int | None = None,
-        workdir: str | Path = "ablation_out", stage: str = "depthnet") -> str:
-    """Train every variant for every seed, evaluate on the test rooms and return the markdown report."""
+        workdir: str | Path = "ablation_out", data: str | Path | None = None, stage: str = "depthnet") -> str:
+    """Train every variant for every seed, evaluate on the test rooms and return the markdown report.
+
+    ``data``: the rooms' cache folder (default ``<workdir>/data``; ``make ablation`` shares ``learn_out/data``
+    with ``make learn``)."""
     import torch
 
     from cnmnet.config import apply_overrides, preset
@@ -65,7 +68,7 @@ def run(quick: bool = False, *, seeds: tuple[int, ...] = (0, 1, 2), steps: int |
     steps = steps if steps is not None else (4 if quick else 400)
     root = Path(workdir)
     started = time.perf_counter()
-    files = prepare_rooms(root / "data", {"train": learn.train_seeds, "test": learn.test_seeds},
+    files = prepare_rooms(Path(data) if data else root / "data", {"train": learn.train_seeds, "test": learn.test_seeds},
                           frames=learn.frames, size=learn.shard_size, interval=learn.interval)
     prepared = time.perf_counter() - started
     per_seed: dict[str, list[dict[str, Any]]] = {label: [] for label, _ in VARIANTS}
@@ -128,12 +131,14 @@ def run(quick: bool = False, *, seeds: tuple[int, ...] = (0, 1, 2), steps: int |
 @click.option("--stage", type=click.Choice(["depthnet", "all"]), default="depthnet", show_default=True,
               help="DepthNet alone (where l_d + lambda l_n applies) or the three stages.")
 @click.option("-o", "--output", default="ablation_out", show_default=True, type=click.Path(file_okay=False),
-              help="Work folder (data cache, runs, ablation.md).")
-def main(quick: bool, steps: int | None, seeds: str, stage: str, output: str) -> None:
+              help="Work folder (runs, evaluations, ablation.md and ablation.json).")
+@click.option("--data", default=None, type=click.Path(file_okay=False),
+              help="Cache folder of the synthetic rooms (default OUTPUT/data; make ablation uses learn_out/data).")
+def main(quick: bool, steps: int | None, seeds: str, stage: str, output: str, data: str | None) -> None:
     parsed = tuple(int(s) for s in seeds.split(",") if s.strip())
     if len(parsed) < 2:
         raise click.BadParameter("give at least 2 seeds", param_hint="--seeds")
-    print(run(quick, seeds=parsed, steps=steps, workdir=output, stage=stage))
+    print(run(quick, seeds=parsed, steps=steps, workdir=output, data=data, stage=stage))
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ STAGES = ("depthnet", "refinenet", "joint")
 PREPROCESSING = ("exact", "release")
 AUGMENTATIONS = ("none", "color_jitter")
 NORMAL_SUPERVISION = ("cnm", "normal", "none")
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass
@@ -65,12 +66,20 @@ class DataConfig:
 
 @dataclass
 class OptimConfig:
-    """Adam settings (the paper: lr 1e-4, betas (0.9, 0.999), weight decay 1e-5), one optimiser per stage."""
+    """Adam settings (the paper: lr 1e-4, betas (0.9, 0.999), weight decay 1e-5), one optimiser per stage.
+
+    Attributes:
+        lr, betas, weight_decay: Adam's.
+        grad_clip: clip the gradient norm to this (0 = no clipping).
+        lr_schedule: "constant" (the paper) or "cosine": within each stage the learning rate at stage step s of
+            S is ``lr * (1 + cos(pi s / S)) / 2`` (a pure function of the step, so resuming is exact).
+    """
 
     lr: float = 1e-4
     betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
     weight_decay: float = 1e-5
     grad_clip: float = 0.0
+    lr_schedule: str = "constant"
 
 
 @dataclass
@@ -173,6 +182,7 @@ class RunConfig:
         if t.max_steps < 0 or t.log_every < 1 or t.checkpoint_every < 1 or t.val_every < 0:
             raise InputError("train.max_steps and train.val_every must be >= 0, log_every and checkpoint_every >= 1; "
                              f"got {t.max_steps}, {t.val_every}, {t.log_every}, {t.checkpoint_every}")
+        _choice("optim.lr_schedule", self.optim.lr_schedule, LR_SCHEDULES)
         if self.optim.lr <= 0 or len(self.optim.betas) != 2:
             raise InputError(f"optim.lr must be > 0 and optim.betas two numbers, got {self.optim.lr}, "
                              f"{self.optim.betas}")
@@ -331,10 +341,10 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
                        "log_every": 10, "checkpoint_every": 50,
                        "epochs_depthnet": 100, "epochs_refinenet": 100, "epochs_joint": 100}},
     # the learning run (`make learn`, benchmarks/learn.py): the demo's small model on many synthetic rooms,
-    # DepthNet only, validated every 100 steps
+    # DepthNet only, cosine learning-rate decay, validated every 100 steps
     "learn": {"data": {"width": 96, "height": 64, "num_workers": 0},
               "model": {"width": 0.125, "num_planes": 16},
-              "optim": {"lr": 1e-3},
+              "optim": {"lr": 1e-3, "lr_schedule": "cosine"},
               "train": {"stage": "depthnet", "batch_size": 4, "max_steps": 1500, "init_depth_bias": "median",
                         "log_every": 20, "val_every": 100, "checkpoint_every": 250,
                         "epochs_depthnet": 1000, "epochs_refinenet": 1000, "epochs_joint": 1000}},

@@ -3,7 +3,8 @@
 The curves come from a run's ``log.jsonl`` (:func:`cnmnet.train.read_log`): the training loss (``total``, the
 optimised loss of the stage) against the global step, and the validation records' abs.rel and mean normal
 angle of the predicted depth (against the normals of the GT depth) against the same step. Stage boundaries
-are dotted vertical lines. matplotlib (Agg backend, no display needed) draws them.
+are dotted vertical lines. A fourth panel shows the depth L1 term alone: the total includes the
+(negative) normal term, so totals of runs with different normal weights are not comparable. matplotlib (Agg backend, no display needed) draws them.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from cnmprep.errors import InputError
 
 CURVES_NAME = "curves.png"
 PANELS = (("train", "total", "training loss (stage total)"),
+          ("train", "depth_term", "training depth L1 term (m)"),
           ("val", "abs_rel", "validation abs.rel"),
           ("val", "normals_vs_gt_depth.mean", "validation normal angle, mean (deg)"))
 """(record kind, key, title) of each panel."""
@@ -33,6 +35,10 @@ def run_curves(run_dir: str | Path) -> dict[str, Any]:
     from cnmnet.train import read_log
 
     train, val = read_log(run_dir, "train"), read_log(run_dir, "val")
+    for record in train:  # the stage's depth term (joint: DepthNet's), comparable across normal weights
+        depth = record.get(f"{record['stage']}_depth", record.get("depthnet_depth"))
+        if depth is not None:
+            record["depth_term"] = depth
     starts: list[tuple[int, str]] = []
     for record in train:
         if not starts or starts[-1][1] != record["stage"]:
@@ -43,7 +49,7 @@ def run_curves(run_dir: str | Path) -> dict[str, Any]:
 
 def plot_runs(run_dirs: list[str | Path], output: str | Path, labels: list[str] | None = None,
               title: str = "") -> Path:
-    """Overlay the learning curves of several runs in one PNG (three panels side by side).
+    """Overlay the learning curves of several runs in one PNG (four panels side by side).
 
     Args:
         run_dirs: training run folders (one or more).
@@ -65,7 +71,7 @@ def plot_runs(run_dirs: list[str | Path], output: str | Path, labels: list[str] 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(PANELS), figsize=(5.0 * len(PANELS), 3.6), dpi=100)
+    fig, axes = plt.subplots(1, len(PANELS), figsize=(4.2 * len(PANELS), 3.4), dpi=100)
     for ax, (kind, key, panel_title) in zip(axes, PANELS):
         for index, (curve, label) in enumerate(zip(curves, labels)):
             points = [(s, float(r[key])) for s, r in curve[kind] if isinstance(r.get(key), (int, float))

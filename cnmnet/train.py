@@ -373,6 +373,13 @@ def validate(model: CNMNet, val_set: WindowDataset, config: RunConfig, runtime: 
 
 
 # ---------------------------------------------------------------------------------------------- stages
+def stage_lr(config: RunConfig, stage_step: int, total_steps: int) -> float:
+    """Learning rate of the step after ``stage_step`` of ``total_steps`` (``optim.lr_schedule``)."""
+    if config.optim.lr_schedule == "cosine" and total_steps > 0:
+        return config.optim.lr * 0.5 * (1.0 + math.cos(math.pi * stage_step / total_steps))
+    return config.optim.lr
+
+
 def _run_stage(stage: str, model: CNMNet, config: RunConfig, runtime: Runtime, train_set: WindowDataset,
                val_set: WindowDataset | None, log: RunLog, run_dir: Path, resume: dict[str, Any] | None,
                global_step: int, stop_after_steps: int | None, median: float) -> int:
@@ -417,6 +424,8 @@ def _run_stage(stage: str, model: CNMNet, config: RunConfig, runtime: Runtime, t
                              pin_memory=runtime.device.type == "cuda")
         for batch in loader:
             set_modes(model, stage)
+            for group in optimizer.param_groups:
+                group["lr"] = stage_lr(config, stage_step, total_steps)
             batch = to_device(batch, runtime)
             out = forward(net, batch, refine, runtime)
             terms = stage_losses(stage, out, batch, config)
@@ -444,6 +453,7 @@ def _run_stage(stage: str, model: CNMNet, config: RunConfig, runtime: Runtime, t
             if stage_step % t.log_every == 0 or stage_step == total_steps:
                 log.write({"kind": "train", "stage": stage, "step": global_step, "stage_step": stage_step,
                            "epoch": epoch, "time": time.perf_counter() - started,
+                           "lr": float(optimizer.param_groups[0]["lr"]),
                            **{k: float(v.detach()) for k, v in terms.items()}})
                 if t.progress and runtime.is_main and (progress is None or progress.disable):
                     print(f"{stage} step {stage_step}/{total_steps} loss {float(terms['total'].detach()):.4f} "
