@@ -4,7 +4,8 @@ The curves come from a run's ``log.jsonl`` (:func:`cnmnet.train.read_log`): the 
 optimised loss of the stage) against the global step, and the validation records' abs.rel and mean normal
 angle of the predicted depth (against the normals of the GT depth) against the same step. Stage boundaries
 are dotted vertical lines. A fourth panel shows the depth L1 term alone: the total includes the
-(negative) normal term, so totals of runs with different normal weights are not comparable. matplotlib (Agg backend, no display needed) draws them.
+(negative) normal term, so totals of runs with different normal weights are not comparable. matplotlib
+(Agg backend, no display needed) draws them.
 """
 
 from __future__ import annotations
