@@ -160,3 +160,24 @@ def test_gpu_check_skips_without_cuda_and_projects_hours():
         pytest.skip("CUDA present: the check itself runs with python -m benchmarks.gpu_check")
     result = CliRunner().invoke(main, [])
     assert result.exit_code == 0 and "skipped" in result.output
+
+
+def test_flat_baseline_normal_angle_is_the_tilt_of_the_surface():
+    """The constant-depth baseline's normals are all (0, 0, -1): on a plane tilted by 30 degrees from facing the
+    camera its normal angle is 30 degrees, on a fronto-parallel wall 0 (why a flat wall scores well in box
+    rooms whose walls face the camera)."""
+    from cnmnet.evaluate import frame_metrics
+
+    h, w, f = 48, 64, 60.0
+    K = torch.tensor([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32),
+                          indexing="ij")
+    ray_y = (v - (h - 1) / 2) / f
+    theta = np.radians(30.0)
+    # plane through (0, 0, 2) with the camera-facing normal (0, -sin 30, -cos 30)
+    tilted = 2 * np.cos(theta) / (np.sin(theta) * ray_y + np.cos(theta))
+    flat = torch.full((h, w), 2.0)
+    m = frame_metrics(flat, tilted.float(), K)
+    assert m["normals_vs_gt_depth.mean"] == pytest.approx(30.0, abs=0.1)
+    m = frame_metrics(flat, torch.full((h, w), 3.0), K)
+    assert m["normals_vs_gt_depth.mean"] == pytest.approx(0.0, abs=1e-3)
