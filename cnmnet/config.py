@@ -345,7 +345,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "learn": {"data": {"width": 96, "height": 64, "num_workers": 0},
               "model": {"width": 0.125, "num_planes": 16},
               "optim": {"lr": 1e-3, "lr_schedule": "cosine"},
-              "train": {"stage": "depthnet", "batch_size": 4, "max_steps": 1500, "init_depth_bias": "median",
+              "train": {"stage": "depthnet", "batch_size": 4, "max_steps": 1000, "init_depth_bias": "median",
                         "log_every": 20, "val_every": 100, "checkpoint_every": 250,
                         "epochs_depthnet": 1000, "epochs_refinenet": 1000, "epochs_joint": 1000}},
 }

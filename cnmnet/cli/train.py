@@ -26,7 +26,7 @@ FLAG_SETTINGS = {
 @click.option("-o", "--output", "output", type=click.Path(file_okay=False), default=None,
               help="Run folder (train.run_dir): config.yaml, log.jsonl, last.pt, <stage>.pt.")
 @click.option("--preset", "preset_name", type=click.Choice(list(PRESETS)), default=None,
-              help="Start from a named preset instead of a config file (paper, release, demo).")
+              help="Start from a named preset instead of a config file (paper, release, demo, learn).")
 @click.option("--train-windows", "--windows", "train_windows", type=click.Path(exists=True, dir_okay=False),
               help="Windows file to train on.")
 @click.option("--val-windows", type=click.Path(exists=True, dir_okay=False), help="Windows file to validate on.")
