@@ -17,8 +17,7 @@ from cnmprep.errors import CnmprepError
 @click.option("--title", default="", help="Figure title.")
 def command(runs: tuple[str, ...], output: str, labels: tuple[str, ...], title: str) -> None:
     """Training loss, its depth term, validation abs.rel and validation normal angle against steps, one colour
-    per RUN (a
-    `cnmnet train` folder with log.jsonl)."""
+    per RUN (a `cnmnet train` folder with log.jsonl)."""
     if labels and len(labels) != len(runs):
         raise click.UsageError(f"{len(labels)} --label for {len(runs)} runs: give one per run or none")
     try:
