@@ -140,7 +140,7 @@ def test_depth_only_supervision_needs_no_cnm(tmp_path):
     assert record["depthnet_total"] == pytest.approx(record["depthnet_depth"])
 
 
-@pytest.mark.parametrize("name", ["paper", "release", "demo"])
+@pytest.mark.parametrize("name", ["paper", "release", "demo", "learn"])
 def test_example_configs_are_the_presets(name):
     from cnmnet.config import preset
 
