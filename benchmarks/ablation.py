@@ -16,6 +16,7 @@ effect only when it is larger than the spread: ``|mean_cnm - mean_depth| > std_c
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import time
 from pathlib import Path
@@ -61,7 +62,9 @@ def run(quick: bool = False, *, seeds: tuple[int, ...] = (0, 1, 2), steps: int |
     from cnmnet.evaluate import evaluate
     from cnmnet.train import train
 
-    torch.set_num_threads(2)
+    # one thread by default: on a shared 2-core machine, two OpenMP threads per process spin against the other
+    # jobs and a step took 6x longer (measured); set CNM_THREADS=2 on an idle machine
+    torch.set_num_threads(int(os.environ.get("CNM_THREADS", "1")))
     learn = LearnConfig()
     if quick:
         learn = LearnConfig(train_seeds=(100, 101), val_seeds=(), test_seeds=(300,), frames=24, interval=5)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,7 +76,9 @@ def run(out: str | Path, config: LearnConfig, *, overwrite: bool = False) -> dic
     from cnmnet.plots import plot_runs
     from cnmnet.train import train
 
-    torch.set_num_threads(2)
+    # one thread by default: on a shared 2-core machine, two OpenMP threads per process spin against the other
+    # jobs and a step took 6x longer (measured); set CNM_THREADS=2 on an idle machine
+    torch.set_num_threads(int(os.environ.get("CNM_THREADS", "1")))
     out = Path(out)
     started = time.perf_counter()
     files = prepare_rooms(out / "data", {"train": config.train_seeds, "val": config.val_seeds,
