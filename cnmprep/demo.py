@@ -8,6 +8,7 @@ Each step runs the same command a user would type, so the demo is also a tour of
 
 from __future__ import annotations
 
+import os
 import shlex
 import sys
 import time
@@ -97,6 +98,10 @@ def explain(eval_dir: Path) -> list[str]:
 def main(output: str, frames: int, train_steps: int) -> None:
     """Run the demo pipeline into OUTPUT and print where its outputs are."""
     out = Path(output)
+    if os.environ.get("CNM_THREADS"):  # e.g. 1 on a machine shared with other jobs (see benchmarks/learn.py)
+        import torch
+
+        torch.set_num_threads(int(os.environ["CNM_THREADS"]))
     start = time.perf_counter()
     (out / "splits").mkdir(parents=True, exist_ok=True)
     (out / "splits" / "train.txt").write_text(TRAIN_SCAN + "\n")
