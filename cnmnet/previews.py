@@ -39,7 +39,8 @@ def _save(fig, path: Path) -> Path:
 
 
 def write_panel(path: str | Path, image: np.ndarray, pred_depth: np.ndarray, gt_depth: np.ndarray | None = None,
-                occlusion: np.ndarray | None = None, *, title: str = "", max_depth: float | None = None) -> Path:
+                occlusion: np.ndarray | None = None, *, title: str = "", min_depth: float | None = None,
+                max_depth: float | None = None) -> Path:
     """Write one labelled preview panel as PNG.
 
     Args:
@@ -49,7 +50,8 @@ def write_panel(path: str | Path, image: np.ndarray, pred_depth: np.ndarray, gt_
         gt_depth: optional (H, W) float ground-truth depth, metres, 0 = invalid; adds the GT and error maps.
         occlusion: optional (H, W) float P in [0, 1] (NaN = not predicted, then left out).
         title: figure title (e.g. scan, frame and its abs.rel).
-        max_depth: top of the depth colour scale in metres (default: the 99th percentile of GT and prediction).
+        min_depth, max_depth: ends of the depth colour scale in metres (default: the 1st and 99th percentiles of
+            the GT and the prediction together; both maps share the scale).
     Returns:
         The path written.
     """
@@ -70,15 +72,17 @@ def write_panel(path: str | Path, image: np.ndarray, pred_depth: np.ndarray, gt_
             gt_depth = valid = None
     if occlusion is not None and not np.isfinite(occlusion).any():
         occlusion = None
+    values = np.concatenate([pred_depth[np.isfinite(pred_depth)]] + ([gt_depth[valid]] if valid is not None else []))
     if max_depth is None:
-        values = [pred_depth[np.isfinite(pred_depth)]] + ([gt_depth[valid]] if valid is not None else [])
-        values = np.concatenate(values)
         max_depth = float(np.percentile(values, 99)) if values.size else 1.0
+    if min_depth is None:
+        min_depth = float(np.percentile(values, 1)) if values.size else 0.0
     max_depth = max(max_depth, 1e-3)
+    min_depth = min(max(min_depth, 0.0), 0.9 * max_depth)
     panels: list[tuple[str, np.ndarray | None, str, float, float, str]] = [("reference image", image, "", 0, 0, "")]
-    panels.append(("predicted depth", pred_depth, "turbo", 0.0, max_depth, "m"))
+    panels.append(("predicted depth", pred_depth, "turbo", min_depth, max_depth, "m"))
     if gt_depth is not None:
-        panels.append(("ground-truth depth", np.where(valid, gt_depth, np.nan), "turbo", 0.0, max_depth, "m"))
+        panels.append(("ground-truth depth", np.where(valid, gt_depth, np.nan), "turbo", min_depth, max_depth, "m"))
         error = np.where(valid, np.abs(pred_depth - gt_depth) / np.where(valid, gt_depth, 1.0), np.nan)
         panels.append(("|pred - gt| / gt", error, "magma", 0.0, ERROR_MAX, ""))
     if occlusion is not None:
