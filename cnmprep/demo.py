@@ -77,8 +77,9 @@ def explain(eval_dir: Path) -> list[str]:
         f"constant median: every pixel at the training scan's median depth ({flat['settings']['median']:.2f} m), a "
         "flat wall facing the camera; its normals are all (0, 0, -1), so its normal angle measures how much of "
         "the scene faces the camera, not learnt geometry.",
-        f"depth: abs.rel {m_rel:.3f} vs {f_rel:.3f} for the flat wall (ratio {m_rel / f_rel:.2f}; below 1 = the "
-        "model uses the views).",
+        f"depth: abs.rel {m_rel:.3f} vs {f_rel:.3f} for the flat wall (ratio {m_rel / f_rel:.2f}): "
+        + ("the model uses the views." if m_rel < f_rel else
+           "NO BETTER than the flat wall: fitted to its one training scan, the model does not transfer."),
     ]
     if m_n < f_n:
         lines.append(f"normals: mean angle {m_n:.1f} deg vs {f_n:.1f} deg for the flat wall: the model's surfaces "
