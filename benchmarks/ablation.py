@@ -9,8 +9,10 @@ rooms with the release's protocol. Reported: per-seed values, and mean +- standa
 ddof 1) of abs.rel, delta1 and the normal metrics of the predicted depth. A difference of means is called an
 effect only when it is larger than the spread: ``|mean_cnm - mean_depth| > std_cnm + std_depth``.
 
-    python -m benchmarks.ablation            # 3 seeds x 2 variants x 400 steps: about 14 min on 2 idle cores
-    python -m benchmarks.ablation --quick    # smoke run, about a minute
+    python -m benchmarks.ablation -o ablation_out --data learn_out/data   # 3 seeds x 2 variants x 400 steps
+    python -m benchmarks.ablation --quick    # smoke run
+
+Measured times: docs/training.md.
 """
 
 from __future__ import annotations

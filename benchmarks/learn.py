@@ -15,8 +15,8 @@ Outputs in ``<out>``: ``cnm/`` and ``depth_only/`` runs (``log.jsonl``, ``curves
 checkpoints), ``eval_<name>/`` (``metrics.json``, ``per_frame.csv``, histogram, worst frames), ``curves.png``
 (both runs overlaid), ``summary.md`` and ``summary.json``.
 
-    python -m benchmarks.learn -o learn_out          # about 12 min on 2 idle CPU cores (data cached after)
-    python -m benchmarks.learn -o /tmp/l --quick     # smoke run, about a minute
+    python -m benchmarks.learn -o learn_out          # measured times: docs/training.md (rooms cached after)
+    python -m benchmarks.learn -o /tmp/l --quick     # smoke run: 2.5 min measured on the loaded machine
 """
 
 from __future__ import annotations
