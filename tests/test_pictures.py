@@ -181,3 +181,25 @@ def test_flat_baseline_normal_angle_is_the_tilt_of_the_surface():
     assert m["normals_vs_gt_depth.mean"] == pytest.approx(30.0, abs=0.1)
     m = frame_metrics(flat, torch.full((h, w), 3.0), K)
     assert m["normals_vs_gt_depth.mean"] == pytest.approx(0.0, abs=1e-3)
+
+
+def test_demo_explains_each_row_and_says_plainly_when_normals_lose(tmp_path):
+    import json
+
+    from cnmprep.demo import explain
+
+    def write(folder: Path, abs_rel: float, angle: float, median: float | None = None) -> None:
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "metrics.json").write_text(json.dumps({"depth": {"abs_rel": abs_rel},
+                                                         "normals_vs_gt_depth": {"mean": angle},
+                                                         "settings": {"median": median}}))
+
+    write(tmp_path, 0.16, 41.0)
+    write(tmp_path / "baseline", 0.19, 33.6, median=2.12)
+    lines = explain(tmp_path)
+    assert len(lines) == 4 and "2.12 m" in lines[1] and "(0, 0, -1)" in lines[1]
+    assert "ratio 0.84" in lines[2] and "uses the views" in lines[2]
+    assert "WORSE" in lines[3] and "41.0 deg vs 33.6 deg" in lines[3]
+    write(tmp_path, 0.20, 30.0)
+    lines = explain(tmp_path)
+    assert "NO BETTER" in lines[2] and "WORSE" not in lines[3] and "better than a wall" in lines[3]
