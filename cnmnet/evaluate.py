@@ -187,7 +187,12 @@ def evaluate(checkpoint: str | Path | None, windows: str | Path, output_dir: str
     result["per_frame"] = per_frame
     if output_dir is not None:
         write_results(result, output_dir)
-        write_figures(result, output_dir, worst)
+        from cnmnet.previews import have_matplotlib, warn_no_matplotlib
+
+        if have_matplotlib():
+            write_figures(result, output_dir, worst)
+        else:
+            warn_no_matplotlib(f"{Path(output_dir) / HISTOGRAM_NAME} and the worst frames' panels")
     return result
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import cv2
 import h5py
 import numpy as np
 import torch
@@ -102,9 +103,32 @@ def write_preview(path: Path, image: np.ndarray, depth: np.ndarray, occlusion: n
                   gt_depth: np.ndarray | None = None, title: str = "") -> None:
     """Labelled PNG panel (:func:`cnmnet.previews.write_panel`): reference image, predicted depth, the GT depth
     and the relative error map when ``gt_depth`` (H, W metres, 0 = invalid) has valid pixels, and P."""
-    from cnmnet.previews import write_panel
+    from cnmnet.previews import have_matplotlib, warn_no_matplotlib, write_panel
 
-    write_panel(path, image, depth, gt_depth, occlusion, title=title)
+    if have_matplotlib():
+        write_panel(path, image, depth, gt_depth, occlusion, title=title)
+        return
+    # without matplotlib: the unlabelled strip [image | depth (turbo, 0..8 m) | P], still a picture
+    global _warned_strip
+    if not _warned_strip:
+        warn_no_matplotlib("labelled preview panels (unlabelled strips written instead)")
+        _warned_strip = True
+    panels = [image, _turbo(depth, 0.0, 8.0)] + ([] if occlusion is None else [_turbo(occlusion, 0.0, 1.0)])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), np.concatenate(panels, axis=1)[..., ::-1]):
+        raise InputError(f"{path}: cannot write the preview PNG")
+
+
+_warned_strip = False
+
+
+def _turbo(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """(H, W) float -> (H, W, 3) uint8 RGB, turbo colour map over [lo, hi], non-finite black."""
+    finite = np.isfinite(values)
+    scaled = np.clip((np.where(finite, values, lo) - lo) / max(hi - lo, 1e-9), 0, 1)
+    bgr = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    bgr[~finite] = 0
+    return np.ascontiguousarray(bgr[..., ::-1])
 
 
 def infer(checkpoint: str | Path, windows: str | Path, output: str | Path, *, size: tuple[int, int] | None = None,

@@ -19,6 +19,22 @@ ERROR_MAX = 0.5
 """Upper end of the relative-error colour scale."""
 
 
+def have_matplotlib() -> bool:
+    """Whether matplotlib (a dependency) can be imported; callers that only add pictures skip them without it."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def warn_no_matplotlib(what: str) -> None:
+    """One line on stderr: ``what`` was not drawn because matplotlib is missing."""
+    import sys
+
+    print(f"warning: matplotlib is not installed: {what} not drawn (pip install matplotlib)", file=sys.stderr)
+
+
 def _pyplot():
     import matplotlib
 

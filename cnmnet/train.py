@@ -632,8 +632,12 @@ def train(config: RunConfig, *, resume: bool = False, overwrite: bool = False,
         log.close()
     if runtime.is_main:
         from cnmnet.plots import write_run_curves
+        from cnmnet.previews import have_matplotlib, warn_no_matplotlib
 
-        write_run_curves(run_dir)
+        if have_matplotlib():
+            write_run_curves(run_dir)
+        else:
+            warn_no_matplotlib(f"{run_dir / 'curves.png'}")
     return run_dir
 
 

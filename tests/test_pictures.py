@@ -16,9 +16,11 @@ from click.testing import CliRunner
 from cnmnet.cli.main import cli
 from cnmnet.evaluate import HISTOGRAM_NAME, WORST_DIR, evaluate
 from cnmnet.plots import CURVES_NAME, plot_runs, run_curves
-from cnmnet.previews import write_histogram, write_panel
+from cnmnet.previews import have_matplotlib, write_histogram, write_panel
 from cnmnet.train import VAL_METRICS, read_log, train
 from cnmprep.errors import InputError
+
+needs_matplotlib = pytest.mark.skipif(not have_matplotlib(), reason="matplotlib (a dependency) is not installed here")
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_data import write_toy_dataset  # noqa: E402
@@ -43,6 +45,7 @@ def _png(path: Path) -> np.ndarray:
     return image
 
 
+@needs_matplotlib
 def test_every_run_writes_tensorboard_events_and_curves(tiny_runs):
     pytest.importorskip("tensorboard", reason="tensorboard (a dependency) is not installed in this environment")
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -75,6 +78,7 @@ def test_validation_records_depth_and_normal_metrics(tiny_runs):
     assert "normals_vs_cnm.mean" in read_log(runs[1], "val")[-1]
 
 
+@needs_matplotlib
 def test_run_curves_and_overlay(tiny_runs, tmp_path):
     _, runs = tiny_runs
     curves = run_curves(runs[0])
@@ -88,6 +92,7 @@ def test_run_curves_and_overlay(tiny_runs, tmp_path):
         plot_runs([tmp_path], tmp_path / "x.png")
 
 
+@needs_matplotlib
 def test_cnmnet_plot_command(tiny_runs, tmp_path):
     _, runs = tiny_runs
     out = tmp_path / "plots" / "overlay.png"
@@ -100,6 +105,7 @@ def test_cnmnet_plot_command(tiny_runs, tmp_path):
     assert result.exit_code == 1 and "no training log" in result.output
 
 
+@needs_matplotlib
 def test_panel_has_gt_and_error_maps_at_readable_size(tmp_path):
     h, w = 32, 64
     image = np.full((h, w, 3), 128, np.uint8)
@@ -118,11 +124,13 @@ def test_panel_has_gt_and_error_maps_at_readable_size(tmp_path):
         write_panel(tmp_path / "d.png", image.astype(np.float32), pred)
 
 
+@needs_matplotlib
 def test_histogram_counts_missing_frames(tmp_path):
     out = write_histogram(tmp_path / "h.png", np.array([0.1, 0.2, np.nan, 0.15]), marks={"mean": 0.15})
     assert _png(out).shape[0] > 200
 
 
+@needs_matplotlib
 def test_infer_previews_are_labelled_panels(tiny_runs, tmp_path):
     windows, runs = tiny_runs
     previews = tmp_path / "previews"
@@ -135,6 +143,7 @@ def test_infer_previews_are_labelled_panels(tiny_runs, tmp_path):
     assert panel.shape[0] >= 200 and panel.shape[1] >= 4 * 200  # image, pred, GT, error (no P: DepthNet only)
 
 
+@needs_matplotlib
 def test_evaluate_writes_histogram_and_worst_frames(tiny_runs, tmp_path):
     windows, runs = tiny_runs
     result = evaluate(runs[0] / "depthnet.pt", windows, tmp_path / "eval", worst_frames=2)
