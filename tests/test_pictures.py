@@ -212,3 +212,18 @@ def test_demo_explains_each_row_and_says_plainly_when_normals_lose(tmp_path):
     write(tmp_path, 0.20, 30.0)
     lines = explain(tmp_path)
     assert "NO BETTER" in lines[2] and "WORSE" not in lines[3] and "better than a wall" in lines[3]
+
+
+def test_without_matplotlib_previews_fall_back_to_strips_and_figures_are_skipped(tiny_runs, tmp_path, monkeypatch,
+                                                                                 capsys):
+    import cnmnet.previews
+    from cnmnet.infer import infer
+
+    windows, runs = tiny_runs
+    monkeypatch.setattr(cnmnet.previews, "have_matplotlib", lambda: False)
+    infer(runs[0] / "depthnet.pt", windows, tmp_path / "p.h5", previews=tmp_path / "prev")
+    strip = _png(sorted((tmp_path / "prev").glob("*.png"))[0])
+    assert strip.shape[1] == 2 * strip.shape[0] * 2  # image | depth, each 64 x 32
+    evaluate(runs[0] / "depthnet.pt", windows, tmp_path / "eval")
+    assert (tmp_path / "eval" / "metrics.json").is_file() and not (tmp_path / "eval" / HISTOGRAM_NAME).exists()
+    assert "matplotlib is not installed" in capsys.readouterr().err
