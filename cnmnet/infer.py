@@ -18,6 +18,7 @@ import torch
 
 from cnmnet.config import config_from_dict
 from cnmnet.data import WindowDataset, denormalize_image, make_loader
+from cnmnet.metrics import depth_metrics
 from cnmnet.official import load_checkpoint
 from cnmprep.errors import InputError
 from cnmprep.files import atomic_replace, remove_stale_temporaries, temporary_path
@@ -88,24 +89,36 @@ class Predictor:
         return out.depth.float().cpu(), occlusion
 
 
-def colorize(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """(H, W) float -> (H, W, 3) uint8 RGB with the turbo colour map over [lo, hi] (non-finite -> black)."""
+def write_preview(path: Path, image: np.ndarray, depth: np.ndarray, occlusion: np.ndarray | None,
+                  gt_depth: np.ndarray | None = None, title: str = "") -> None:
+    """Labelled PNG panel (:func:`cnmnet.previews.write_panel`): reference image, predicted depth, the GT depth
+    and the relative error map when ``gt_depth`` (H, W metres, 0 = invalid) has valid pixels, and P."""
+    from cnmnet.previews import have_matplotlib, warn_no_matplotlib, write_panel
+
+    if have_matplotlib():
+        write_panel(path, image, depth, gt_depth, occlusion, title=title)
+        return
+    # without matplotlib: the unlabelled strip [image | depth (turbo, 0..8 m) | P], still a picture
+    global _warned_strip
+    if not _warned_strip:
+        warn_no_matplotlib("labelled preview panels (unlabelled strips written instead)")
+        _warned_strip = True
+    panels = [image, _turbo(depth, 0.0, 8.0)] + ([] if occlusion is None else [_turbo(occlusion, 0.0, 1.0)])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), np.concatenate(panels, axis=1)[..., ::-1]):
+        raise InputError(f"{path}: cannot write the preview PNG")
+
+
+_warned_strip = False
+
+
+def _turbo(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """(H, W) float -> (H, W, 3) uint8 RGB, turbo colour map over [lo, hi], non-finite black."""
     finite = np.isfinite(values)
     scaled = np.clip((np.where(finite, values, lo) - lo) / max(hi - lo, 1e-9), 0, 1)
     bgr = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
     bgr[~finite] = 0
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
-def write_preview(path: Path, image: np.ndarray, depth: np.ndarray, occlusion: np.ndarray | None,
-                  max_depth: float = 8.0) -> None:
-    """PNG of [reference image | depth (turbo, 0..max_depth m) | P (turbo, 0..1)] side by side."""
-    panels = [image, colorize(depth, 0.0, max_depth)]
-    if occlusion is not None:
-        panels.append(colorize(occlusion, 0.0, 1.0))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(panels, axis=1), cv2.COLOR_RGB2BGR)):
-        raise InputError(f"{path}: cannot write the preview PNG")
+    return np.ascontiguousarray(bgr[..., ::-1])
 
 
 def infer(checkpoint: str | Path, windows: str | Path, output: str | Path, *, size: tuple[int, int] | None = None,
@@ -160,9 +173,14 @@ def infer(checkpoint: str | Path, windows: str | Path, output: str | Path, *, si
                     batch["ref_cam_to_world"][0].numpy()
                 scans.append(batch["scan"][0])
                 if previews is not None:
-                    write_preview(path_under(previews, f"{check_scan_name(scans[-1], windows)}_{refs[i]:06d}.png"),
-                                  denormalize_image(batch["ref_image"][0]), depth[0].numpy(),
-                                  None if occlusion is None else occlusion[0].numpy())
+                    name = f"{check_scan_name(scans[-1], windows)}_{refs[i]:06d}"
+                    gt = batch["depth"][0].numpy() if "depth" in batch else None
+                    title = f"{name}: window {i}"
+                    if gt is not None:
+                        abs_rel = depth_metrics(depth[0], batch["depth"][0])["abs_rel"]
+                        title += f", abs.rel {abs_rel:.3f} (network size)" if np.isfinite(abs_rel) else ""
+                    write_preview(path_under(previews, f"{name}.png"), denormalize_image(batch["ref_image"][0]),
+                                  depth[0].numpy(), None if occlusion is None else occlusion[0].numpy(), gt, title)
                 if bar is not None:
                     bar.update(1)
             f.create_dataset("ref", data=refs)
