@@ -68,7 +68,8 @@ def timed_training(root: Path, steps: int) -> dict:
 
     from benchmarks.synthetic_rooms import prepare_rooms
     from cnmnet.config import apply_overrides, preset
-    from cnmnet.train import read_log, train
+    from cnmnet.runlog import read_log
+    from cnmnet.train import train
 
     files = prepare_rooms(root / "data", {"train": (100, 101, 102, 103)}, frames=60, size=(256, 192))
     config = apply_overrides(preset("paper"), [

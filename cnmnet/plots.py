@@ -1,6 +1,6 @@
 """Learning curves of training runs: ``curves.png`` of one run and ``cnmnet plot RUN... -o out.png`` overlays.
 
-The curves come from a run's ``log.jsonl`` (:func:`cnmnet.train.read_log`): the training loss (``total``, the
+The curves come from a run's ``log.jsonl`` (:func:`cnmnet.runlog.read_log`): the training loss (``total``, the
 optimised loss of the stage) against the global step, and the validation records' abs.rel and mean normal
 angle of the predicted depth (against the normals of the GT depth) against the same step. Stage boundaries
 are dotted vertical lines. A fourth panel shows the depth L1 term alone: the total includes the
@@ -33,7 +33,7 @@ def run_curves(run_dir: str | Path) -> dict[str, Any]:
         ``{"train": [(step, {key: value})...], "val": [...], "stage_starts": [(step, stage)...]}``; steps are
         global optimiser steps. Raises InputError when the folder has no log.
     """
-    from cnmnet.train import read_log
+    from cnmnet.runlog import read_log
 
     train, val = read_log(run_dir, "train"), read_log(run_dir, "val")
     for record in train:  # the stage's depth term (joint: DepthNet's), comparable across normal weights

@@ -42,6 +42,7 @@ optim:
   - 0.999
   weight_decay: 1.0e-05
   grad_clip: 0.0
+  lr_schedule: constant
 train:
   run_dir: runs/cnmnet
   stage: all

@@ -11,7 +11,8 @@ import yaml
 from hostile_helpers import cnmnet_cli, run
 
 from cnmnet.official import load_checkpoint
-from cnmnet.train import read_log, train
+from cnmnet.runlog import read_log
+from cnmnet.train import train
 from cnmprep.errors import InputError
 
 sys.path.insert(0, str(Path(__file__).parent))

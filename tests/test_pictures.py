@@ -17,7 +17,8 @@ from cnmnet.cli.main import cli
 from cnmnet.evaluate import HISTOGRAM_NAME, WORST_DIR, evaluate
 from cnmnet.plots import CURVES_NAME, plot_runs, run_curves
 from cnmnet.previews import have_matplotlib, write_histogram, write_panel
-from cnmnet.train import VAL_METRICS, read_log, train
+from cnmnet.runlog import read_log
+from cnmnet.train import VAL_METRICS, train
 from cnmprep.errors import InputError
 
 needs_matplotlib = pytest.mark.skipif(not have_matplotlib(), reason="matplotlib (a dependency) is not installed here")

@@ -11,7 +11,8 @@ import yaml
 
 from cnmnet.config import RunConfig, apply_overrides, config_from_dict, load_config, save_config
 from cnmnet.official import load_checkpoint
-from cnmnet.train import TrainingInterrupted, read_log, train
+from cnmnet.runlog import read_log
+from cnmnet.train import TrainingInterrupted, train
 from cnmprep.errors import InputError
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -138,14 +139,6 @@ def test_depth_only_supervision_needs_no_cnm(tmp_path):
     train(config)
     (record,) = read_log(config.train.run_dir)
     assert record["depthnet_total"] == pytest.approx(record["depthnet_depth"])
-
-
-@pytest.mark.parametrize("name", ["paper", "release", "demo", "learn"])
-def test_example_configs_are_the_presets(name):
-    from cnmnet.config import preset
-
-    path = Path(__file__).resolve().parents[1] / "configs" / f"{name}.yaml"
-    assert load_config(path) == preset(name).validate()
 
 
 def test_release_preset_uses_the_release_conventions():

@@ -24,6 +24,10 @@ pixel convention, its loss form, and training depth zeroed outside (0.1, 5.0) m.
     "demo": """A small model for a CPU: 1/8 width, 16 planes, 96 x 64, 150 steps per stage (lr 1e-3), depth
 heads initialised at the median training depth (about 100 s on 2 idle cores).
   cnmnet train configs/demo.yaml --train-windows demo_out/windows/train.jsonl -o demo_out/run""",
+    "learn": """The learning run's model (make learn, benchmarks/learn.py): the demo's 1/8-width model at 96 x 64 on
+many synthetic rooms, DepthNet alone, 1000 steps, Adam lr 1e-3 with cosine decay, validated every 100 steps.
+  cnmnet train configs/learn.yaml --train-windows learn_out/data/train.jsonl \\
+      --val-windows learn_out/data/val.jsonl -o runs/learn""",
 }
 
 
