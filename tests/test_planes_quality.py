@@ -13,28 +13,13 @@ from cnmprep.geometry.planes import (
     segment_planes,
     segmentation_scores,
 )
+from cnmprep.geometry.planes.metrics import crossing_merges
 
 synth = pytest.importorskip("cnmprep.synth")
 normals_module = pytest.importorskip("cnmprep.geometry.normals")
 
 # (width, height, seeds): five small rooms, and two at the 640x480 the thresholds are stated for
 SCENES = [(320, 240, (0, 1, 2, 3, 4)), (640, 480, (5, 6))]
-
-
-def crossing_merges(labels: np.ndarray, gt: np.ndarray, normal_gt: np.ndarray) -> int:
-    """Predicted planes covering > 20 % of two GT planes whose normals differ by more than 60 deg."""
-    ids = [g for g in np.unique(gt) if g > 0]
-    normal = {}
-    for g in ids:
-        mean = normal_gt[gt == g].mean(axis=0)
-        normal[g] = mean / np.linalg.norm(mean)
-    bad = 0
-    for label in range(1, int(labels.max()) + 1):
-        mask = labels == label
-        covered = [g for g in ids if (mask & (gt == g)).sum() > 0.2 * (gt == g).sum()]
-        bad += sum(normal[a] @ normal[b] < np.cos(np.deg2rad(60)) for i, a in enumerate(covered)
-                   for b in covered[i + 1:])
-    return bad
 
 
 @pytest.fixture(scope="module", params=SCENES, ids=lambda scene: f"{scene[0]}x{scene[1]}")
