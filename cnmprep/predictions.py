@@ -71,8 +71,12 @@ def predictions_complete(path: str | Path) -> bool:
         return False
 
 
+def _decode(values: np.ndarray) -> list[str]:
+    return [v.decode() if isinstance(v, bytes) else str(v) for v in values]
+
+
 def _names(values: np.ndarray, path: Path) -> list[str]:
-    names = [v.decode() if isinstance(v, bytes) else str(v) for v in values]
+    names = _decode(values)
     for name in names:
         problem = scan_name_problem(name)
         if problem:
@@ -118,6 +122,6 @@ def prediction_scans(path: str | Path) -> list[str]:
     """Sorted scan names of a predictions file ([] when it cannot be read: :func:`read_predictions` says why)."""
     try:
         with h5py.File(path, "r") as f:
-            return sorted({v.decode() if isinstance(v, bytes) else str(v) for v in f["scan"][:]}) if "scan" in f else []
+            return sorted(set(_decode(f["scan"][:]))) if "scan" in f else []
     except OSError:
         return []

@@ -34,15 +34,17 @@ class Integrator(Protocol):
     """Fuses one frame into a volume's grid.
 
     ``integrate`` gets the frame's blocks (already computed by the volume), its depth in metres with 0 where
-    it is out of range or weighted 0, its (3, 3) intrinsics, the (4, 4) world-to-camera transform and the
+    it is out of range or weighted 0 (as an array and as the Open3D image the blocks came from), its (3, 3)
+    intrinsics, the (4, 4) world-to-camera transform and the
     optional (H, W, 3) uint8 colour and (H, W) weights in [0, 1]; it returns the voxels updated.
     """
 
     name: str
     fractional_weights: bool  # False: only 0/1 masks
 
-    def integrate(self, volume: VoxelStore, blocks: o3c.Tensor, depth: np.ndarray, K: np.ndarray,
-                  world_to_cam: np.ndarray, color: np.ndarray | None, weight: np.ndarray | None) -> int: ...
+    def integrate(self, volume: VoxelStore, blocks: o3c.Tensor, depth: np.ndarray, depth_image: Any,
+                  K: np.ndarray, world_to_cam: np.ndarray, color: np.ndarray | None,
+                  weight: np.ndarray | None) -> int: ...
 
 
 class TorchIntegrator:
@@ -52,8 +54,9 @@ class TorchIntegrator:
     name = "torch"
     fractional_weights = True
 
-    def integrate(self, volume: VoxelStore, blocks: o3c.Tensor, depth: np.ndarray, K: np.ndarray,
-                  world_to_cam: np.ndarray, color: np.ndarray | None, weight: np.ndarray | None) -> int:
+    def integrate(self, volume: VoxelStore, blocks: o3c.Tensor, depth: np.ndarray, depth_image: Any,
+                  K: np.ndarray, world_to_cam: np.ndarray, color: np.ndarray | None,
+                  weight: np.ndarray | None) -> int:
         cfg = volume.config
         threads = torch.get_num_threads()
         if cfg.torch_threads is not None and volume.torch_device.type == "cpu":
@@ -130,8 +133,9 @@ class Open3DIntegrator:
     name = "open3d"
     fractional_weights = False
 
-    def integrate(self, volume: VoxelStore, blocks: o3c.Tensor, depth: np.ndarray, K: np.ndarray,
-                  world_to_cam: np.ndarray, color: np.ndarray | None, weight: np.ndarray | None) -> int:
+    def integrate(self, volume: VoxelStore, blocks: o3c.Tensor, depth: np.ndarray, depth_image: Any,
+                  K: np.ndarray, world_to_cam: np.ndarray, color: np.ndarray | None,
+                  weight: np.ndarray | None) -> int:
         import open3d as o3d
 
         cfg = volume.config
@@ -141,14 +145,13 @@ class Open3DIntegrator:
         # it the fused surface is biased by ~4 mm on the test room (measured).
         K_t = o3c.Tensor(K + np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]]))
         E_t = o3c.Tensor(world_to_cam)
-        depth_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth), device=volume.o3d_device))
         trunc_multiplier = cfg.trunc_m / cfg.voxel_size
         if cfg.with_color:
             rgb = np.ascontiguousarray(color if color is not None else np.zeros((h, w, 3), np.uint8))
             color_img = o3d.t.geometry.Image(o3c.Tensor(rgb.astype(np.float32) / 255.0, device=volume.o3d_device))
-            volume.grid.integrate(blocks, depth_img, color_img, K_t, K_t, E_t, 1.0, cfg.depth_max, trunc_multiplier)
+            volume.grid.integrate(blocks, depth_image, color_img, K_t, K_t, E_t, 1.0, cfg.depth_max, trunc_multiplier)
         else:
-            volume.grid.integrate(blocks, depth_img, K_t, E_t, 1.0, cfg.depth_max, trunc_multiplier)
+            volume.grid.integrate(blocks, depth_image, K_t, E_t, 1.0, cfg.depth_max, trunc_multiplier)
         return int(blocks.shape[0]) * cfg.block_resolution ** 3
 
 

@@ -107,7 +107,7 @@ class TsdfVolume:
         self.frames_integrated += 1
         if blocks.shape[0] == 0:
             return 0
-        return self.integrator.integrate(self, blocks, d, K64, world_to_cam, color, weight)
+        return self.integrator.integrate(self, blocks, d, depth_img, K64, world_to_cam, color, weight)
 
     def extract_mesh(self) -> o3d.geometry.TriangleMesh:
         """Marching-cubes mesh of the zero level set (world frame, metres; vertex colours if fused)."""
