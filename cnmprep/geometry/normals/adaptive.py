@@ -99,11 +99,15 @@ class _Windows:
         """(C, N) sums of windows centred at (v, u) (int64 (N,); centres may lie outside the image)."""
         r = size // 2
         y0, x0 = v + (self.pad - r), u + (self.pad - r)
-        row, f = self.wp, self.flat
+        row, n = self.wp, v.numel()
         a = y0 * row + x0
-        b = a + size
         c = a + size * row
-        return f.index_select(1, c + size) - f.index_select(1, b) - f.index_select(1, c) + f.index_select(1, a)
+        corners = torch.cat([c + size, a + size, c, a])
+        s = self.flat.new_empty((self.c, 4 * n))
+        for channel, out in zip(self.flat, s):  # channel by channel: strided gathers are about twice as slow
+            torch.index_select(channel, 0, corners, out=out)
+        s = s.view(self.c, 4, n)
+        return s[:, 0] - s[:, 1] - s[:, 2] + s[:, 3]
 
 
 class _CellWindows:
@@ -116,16 +120,17 @@ class _CellWindows:
         if start < 0:
             raise ValueError("the pixel integral image is padded less than the cell windows need")
         self.pad, self.hg, self.wg, self.stride = pad_cells, h // stride, w // stride, stride
-        self.table = windows.table[:, start::stride, start::stride][:, :self.hg + 2 * pad_cells + 1,
-                                                                     :self.wg + 2 * pad_cells + 1].contiguous()
+        corners = _array(windows.table)[:, start::stride, start::stride][:, :self.hg + 2 * pad_cells + 1,
+                                                                          :self.wg + 2 * pad_cells + 1]
+        self.table = _tensor(np.ascontiguousarray(corners)) if isinstance(corners, np.ndarray) else corners.contiguous()
 
     def grid(self, size: int) -> Tensor:
         """(C, H / stride, W / stride) sums of the windows of ``size`` (odd multiple of the stride)."""
         m = size // self.stride
         y0 = x0 = self.pad - m // 2
-        y1, x1, h, w, t = y0 + m, x0 + m, self.hg, self.wg, self.table
-        rows = t[:, y1:y1 + h] - t[:, y0:y0 + h]
-        return rows[:, :, x1:x1 + w] - rows[:, :, x0:x0 + w]
+        y1, x1, h, w, t = y0 + m, x0 + m, self.hg, self.wg, _array(self.table)
+        rows = t[:, y1:y1 + h] - t[:, y0:y0 + h]  # numpy on CPU: torch's kernels for slices are slower
+        return _tensor(rows[:, :, x1:x1 + w] - rows[:, :, x0:x0 + w])
 
 
 def _flat_nonzero(mask: Tensor) -> Tensor:
@@ -206,31 +211,57 @@ def adaptive_normals(depth: Tensor, K: Tensor, config: NormalConfig) -> tuple[Te
     outs = [_adaptive_frame(depth[i], K[i], list(config.windows), config.min_depth, config.max_depth,
                             config.noise_sigma0, config.min_points, config.residual_factor, edge, config.target_deg)
             for i in range(depth.shape[0])]
+    if len(outs) == 1:
+        return outs[0][0][None], outs[0][1][None]
     return torch.stack([o[0] for o in outs]), torch.stack([o[1] for o in outs])
 
 
+def _any(mask: Tensor) -> bool:
+    """``bool(mask.any())`` (numpy's is several hundred times faster on CPU: it stops at the first True)."""
+    if _cpu_shortcuts(mask):
+        return bool(mask.numpy().any())
+    return bool(mask.any())
+
+
 def _assign(dst: Tensor, src: Tensor, mask: Tensor) -> None:
-    """``dst[mask] = src[mask]`` in place for tensors of one shape (numpy's copyto on CPU: torch.where and
-    boolean indexing are several times slower there)."""
+    """``dst[mask] = src[mask]`` in place, ``src`` broadcast to the shape of ``dst`` and ``mask`` (numpy's
+    copyto on CPU: torch.where and boolean indexing are several times slower there)."""
     if _cpu_shortcuts(dst):
         np.copyto(dst.numpy(), src.numpy(), where=mask.numpy())
     else:
         dst.copy_(torch.where(mask, src, dst))
 
 
-def _upsample_cells(x: Tensor, stride: int) -> Tensor:
-    """(Hc, Wc) -> (Hc * stride, Wc * stride): every cell's value on its pixels."""
-    if _cpu_shortcuts(x):
-        import cv2
+def _array(x: Tensor) -> Any:
+    """The numpy view of a CPU tensor (when the CPU shortcuts are on), else the tensor itself: code written
+    with operators only then runs on either."""
+    return x.numpy() if _cpu_shortcuts(x) else x
 
-        hc, wc = x.shape
-        arr = x.numpy()
-        if arr.dtype == bool:
-            arr = arr.view(np.uint8)
-            return torch.from_numpy(cv2.resize(arr, (wc * stride, hc * stride), interpolation=cv2.INTER_NEAREST)
-                                    ).view(torch.bool)
-        return torch.from_numpy(cv2.resize(arr, (wc * stride, hc * stride), interpolation=cv2.INTER_NEAREST))
-    return x.repeat_interleave(stride, 0).repeat_interleave(stride, 1)
+
+def _tensor(x: Any) -> Tensor:
+    """The inverse of :func:`_array` (zero-copy)."""
+    return torch.from_numpy(x) if isinstance(x, np.ndarray) else x
+
+
+def _levels(spread: Tensor, bounds: list[float]) -> Tensor:
+    """int8 count of the (increasing) ``bounds`` strictly below each value (``torch.bucketize``; on CPU
+    one comparison per bound in numpy, an order of magnitude faster for these few bounds)."""
+    if _cpu_shortcuts(spread):
+        values = spread.numpy()
+        level = np.zeros(values.shape, dtype=np.int8)
+        for bound in bounds:
+            level += values > np.float32(bound)
+        return torch.from_numpy(level)
+    return torch.bucketize(spread, torch.tensor(bounds, dtype=spread.dtype, device=spread.device)).to(torch.int8)
+
+
+def _inverse_depth(depth: Tensor, valid: Tensor) -> Tensor:
+    """``1 / depth`` where ``valid``, 0 elsewhere (same shape and dtype as ``depth``)."""
+    if _cpu_shortcuts(depth):
+        rho = np.zeros(depth.shape, dtype=depth.numpy().dtype)
+        np.divide(1.0, depth.numpy(), out=rho, where=valid.numpy())
+        return torch.from_numpy(rho)
+    return torch.where(valid, depth, 1.0).reciprocal_().mul_(valid)
 
 
 def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float, max_depth: float,
@@ -245,7 +276,7 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
     h, w = depth.shape
     hg, wg = h // st, w // st
     valid = _valid_depth(depth, min_depth, max_depth)
-    rho = torch.where(valid, depth, 1.0).reciprocal_().mul_(valid)
+    rho = _inverse_depth(depth, valid)
     u = torch.arange(w, dtype=f32, device=dev) - (w - 1) / 2  # centred coordinates: smaller sums
     v = torch.arange(h, dtype=f32, device=dev)[:, None] - (h - 1) / 2
     channels = torch.empty((10, h, w), dtype=f32, device=dev)
@@ -272,53 +303,67 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
     Kd = K.to(f64)
     fx, fy, cx, cy = (float(x) for x in (Kd[0, 0], Kd[1, 1], Kd[0, 2], Kd[1, 2]))
 
-    rho_sq = ch[4]
-    var9 = (rho_sq * rho_sq).mul_(9 * QUANTISATION_VAR).add_(9 * noise_sigma0 ** 2)  # 9 x noise variance of 1/z
+    # The per-pixel state lives in cell-major layout: (stride^2, Hc, Wc), plane q holding the pixels at
+    # offset (q // stride, q % stride) in their cells, so that a cell's value broadcasts over the planes
+    # with contiguous inner loops (torch's and numpy's kernels for (Hc, stride, Wc, stride) views are slow).
+    ncell = hg * wg
+
+    def to_cells(t: Tensor) -> Tensor:
+        return t.view(hg, st, wg, st).permute(1, 3, 0, 2).reshape(st * st, hg, wg)
+
+    def from_cells(t: Tensor) -> Tensor:
+        return t.view(st, st, hg, wg).permute(2, 0, 3, 1).reshape(h, w)
+
+    def pixel_of(index: Tensor) -> tuple[Tensor, Tensor]:  # cell-major flat index -> (row, column)
+        q, c = index // ncell, index % ncell
+        return (c // wg) * st + q // st, (c % wg) * st + q % st
+
+    rho_c, pending = to_cells(rho), to_cells(valid)
+    rho_sq = rho_c * rho_c
+    var9_c = (rho_sq * rho_sq).mul_(9 * QUANTISATION_VAR).add_(9 * noise_sigma0 ** 2)  # 9 x noise variance of 1/z
     # predicted size for target_deg: size^2 = sigma(z) / z * fx sqrt(24) / target (fronto-parallel, full window)
     spread = torch.sqrt(noise_sigma0 ** 2 / rho_sq.clamp_min(1e-12) + QUANTISATION_VAR * rho_sq)  # sigma(z) / z
-    bounds = torch.tensor([s * s / (fx * math.sqrt(24.0) / math.radians(target_deg)) for s in sizes[:-1]],
-                          dtype=f32, device=dev)
-    level = torch.bucketize(spread, bounds).to(torch.int8)
-    pending = valid.clone()
-    gamma = torch.zeros((h, w), dtype=f32, device=dev)
+    level_c = _array(_levels(spread, [s * s / (fx * math.sqrt(24.0) / math.radians(target_deg)) for s in sizes[:-1]]))
+    # the plane each pixel takes, as 1/z = gamma + alpha (u' - u) + beta (v' - v) around the pixel (u, v)
+    gamma = torch.zeros((st * st, hg, wg), dtype=f32, device=dev)
     alpha, beta = torch.zeros_like(gamma), torch.zeros_like(gamma)
-    centre_u = torch.arange(w, dtype=f32, device=dev).expand(h, w).contiguous()
-    centre_v = torch.arange(h, dtype=f32, device=dev)[:, None].expand(h, w).contiguous()
-    off_u = (torch.arange(w, device=dev) % st - st // 2).to(f32).expand(h, w)  # pixel minus its cell centre
-    off_v = (torch.arange(h, device=dev)[:, None] % st - st // 2).to(f32).expand(h, w)
-    cell_cu, cell_cv = centre_u - off_u, centre_v - off_v
-    miss = torch.empty_like(gamma)
+    offsets = torch.arange(st * st, device=dev)
+    off_u = _array((offsets % st - st // 2).to(f32).view(-1, 1, 1))  # a pixel minus its cell's centre
+    off_v = _array((offsets // st - st // 2).to(f32).view(-1, 1, 1))
+    rho_a, var9_a = _array(rho_c), _array(var9_c)
     kept: dict[int, tuple[Any, ...]] = {}  # cell fits of the sizes also tried shifted
     # 1. centred windows, from the predicted size down
     for i in range(len(sizes) - 1, -1, -1):
         size = sizes[i]
-        cand = (level >= i).logical_and_(pending)
+        cand = pending if i == 0 else _tensor(level_c >= i).logical_and_(pending)
         if size in on_cells:
-            if not bool(cand.any()) and size not in shifted:
+            if not _any(cand) and size not in shifted:
                 continue
             fitted = _fit_cells(cells.grid(size).reshape(10, -1), cell_u, cell_v, size, min_points, noise_sigma0,
                                 residual_factor)
             if size in shifted:
                 kept[size] = fitted
-            if not bool(cand.any()):
+            if not _any(cand):
                 continue
-            g, a, b, var9_w = (_upsample_cells(t.to(f32).view(hg, wg), st)
-                               for t in (fitted[0], fitted[1], fitted[2], 9 * fitted[4]))
-            adm = _upsample_cells(fitted[3].view(hg, wg), st)
-            torch.sub(rho, g, out=miss)
-            miss.addcmul_(a, off_u, value=-1).addcmul_(b, off_v, value=-1).square_()
-            take = torch.le(miss, var9_w.add_(var9)).logical_and_(adm).logical_and_(cand)
-            for target, vals in ((gamma, g), (alpha, a), (beta, b), (centre_u, cell_cu), (centre_v, cell_cv)):
+            g, a, b, var9_w, adm = (_array(t.view(hg, wg)) for t in
+                                    (fitted[0].to(f32), fitted[1].to(f32), fitted[2].to(f32),
+                                     (9 * fitted[4]).to(f32), fitted[3]))
+            # the cell's plane at each of its pixels, tested against the pixel's own 1/z (numpy arrays on
+            # CPU, where torch's broadcasting kernels are several times slower, tensors on CUDA)
+            plane = b * off_v + a * off_u + g
+            take = ((rho_a - plane) ** 2 <= var9_w + var9_a) & adm & _array(cand)
+            plane, take = _tensor(plane), _tensor(take)
+            for target, vals in ((gamma, plane), (alpha, _tensor(a)), (beta, _tensor(b))):
                 _assign(target, vals, take)
-            pending &= ~take
+            pending.logical_and_(take.logical_not_())
             continue
         index = _flat_nonzero(cand)
         if index.numel() == 0:
             continue
-        pv, pu = index // w, index % w
+        pv, pu = pixel_of(index)
         g, a, b, adm, var_w, _ = _fit(windows.at(pv, pu, size), u64[pu], v64[pv, 0], size, min_points, noise_sigma0,
                                       residual_factor)
-        adm &= (rho.view(-1)[index] - g) ** 2 <= var9.view(-1)[index] + 9 * var_w
+        adm &= (rho_c.view(-1)[index] - g) ** 2 <= var9_c.view(-1)[index] + 9 * var_w
         sel = index[adm]
         for target, vals in ((gamma, g), (alpha, a), (beta, b)):
             target.view(-1).index_copy_(0, sel, vals[adm].to(f32))
@@ -331,7 +376,7 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
         if n == 0:
             break
         g_c, a_c, b_c, adm_c, var_c, (iuu_c, ivv_c) = kept[size]
-        ppv, ppu = p_idx // w, p_idx % w
+        ppv, ppu = pixel_of(p_idx)
         r = size // 2
         sy = torch.tensor(_CORNERS_Y, device=dev).repeat_interleave(n)
         sx = torch.tensor(_CORNERS_X, device=dev).repeat_interleave(n)
@@ -344,8 +389,9 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
         qc = row.clamp(0, h // st - 1) * wg + col.clamp(0, wg - 1)
         g, a, b, var_w = (t.index_select(0, qc) for t in (g_c, a_c, b_c, var_c))
         wv, wu = (qc // wg) * st + st // 2, (qc % wg) * st + st // 2  # the window's centre
-        miss4 = rho.view(-1)[p_idx].repeat(k).to(f64) - (g + a * (ppu.repeat(k) - wu) + b * (ppv.repeat(k) - wv))
-        adm = adm_c.index_select(0, qc) & inside & (miss4 * miss4 <= var9.view(-1)[p_idx].repeat(k) + 9 * var_w)
+        at_pixel = g + a * (ppu.repeat(k) - wu) + b * (ppv.repeat(k) - wv)  # the window's plane at the pixel
+        miss4 = rho_c.view(-1)[p_idx].repeat(k).to(f64) - at_pixel
+        adm = adm_c.index_select(0, qc) & inside & (miss4 * miss4 <= var9_c.view(-1)[p_idx].repeat(k) + 9 * var_w)
         vx, vy = a * fx, b * fy
         vz = g + a * (cx - wu) + b * (cy - wv)
         variance = var_w * (iuu_c.index_select(0, qc) * fx * fx + ivv_c.index_select(0, qc) * fy * fy)
@@ -355,13 +401,14 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
         found = torch.isfinite(best)
         pick = (which * n + torch.arange(n, device=dev))[found]
         sel = p_idx[found]
-        for target, vals in ((gamma, g), (alpha, a), (beta, b), (centre_u, wu), (centre_v, wv)):
+        for target, vals in ((gamma, at_pixel), (alpha, a), (beta, b)):
             target.view(-1).index_copy_(0, sel, vals.index_select(0, pick).to(f32))
         pending.view(-1).index_fill_(0, sel, False)
     # 3. the rest (curved or tiny structures): the smallest window with the depth-edge gate
     p_idx = _flat_nonzero(pending)
     if p_idx.numel():
-        px = torch.stack([torch.zeros_like(p_idx), p_idx // w, p_idx % w], dim=1)
+        prow, pcol = pixel_of(p_idx)
+        px = torch.stack([torch.zeros_like(p_idx), prow, pcol], dim=1)
         z = torch.where(valid, depth, 0.0)
         pa, pb, pg, pok = _neighbourhood_regression(rho[None], z[None], valid[None], sizes[0], px, edge_threshold,
                                                     noise_sigma0, min_points)
@@ -370,6 +417,9 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
         for target, vals in ((gamma, pg), (alpha, pa), (beta, pb)):
             target.view(-1).index_copy_(0, sel, vals[good].to(f32))
         pending.view(-1).index_fill_(0, sel, False)
-    ok = valid & ~pending
-    normals = _regression_normals(alpha, beta, gamma, fx, fy, cx, cy, centre_u, centre_v, dim=0, ok=ok)
+    gamma, alpha, beta, pending = (from_cells(t) for t in (gamma, alpha, beta, pending))
+    ok = valid.logical_and_(pending.logical_not_())
+    pixel_u = torch.arange(w, dtype=f32, device=dev)[None, :]
+    pixel_v = torch.arange(h, dtype=f32, device=dev)[:, None]
+    normals = _regression_normals(alpha, beta, gamma, fx, fy, cx, cy, pixel_u, pixel_v, dim=0, ok=ok)
     return normals[:, :h0, :w0], ok[:h0, :w0]
