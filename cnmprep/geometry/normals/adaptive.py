@@ -17,11 +17,14 @@ How the work stays small (measured in ``benchmarks/bench_normals.py``):
   ``dv/z``, ``1/z^2``) come from one float64 integral image per channel (OpenCV on CPU, cumulative sums on
   CUDA) with coordinates centred in the image; the moments relative to each window's centre are formed in
   float64, where they are exact, and so is the residual ``sum rho^2 - theta . X^T rho``.
-* The per-pixel bookkeeping (which pixel still looks for a window, which plane it took) runs in float32 on
-  whole images, the shifted windows reuse the cell fits of sizes 9 and 15, and only the few pixels left
+* The per-pixel bookkeeping (which pixel still looks for a window, which plane it took) runs in float32 in
+  cell-major layout (the 9 pixels of every cell on 9 planes, so that a cell's fit broadcasts over them with
+  contiguous loops), the shifted windows reuse the cell fits of sizes 9 and 15, and only the few pixels left
   (curved or tiny structures) get the neighbour-by-neighbour gated fit of the smallest window.
 
-The same code runs on CPU and CUDA tensors (OpenCV and numpy shortcuts on CPU only).
+The same code runs on CPU and CUDA tensors. On CPU the element-wise work runs on numpy views of the same
+memory (OpenCV for the integral images): torch's CPU kernels for these small float64 vectors, masks and
+broadcasts are several times slower. Code written with operators only runs on either (:func:`_array`).
 """
 
 from __future__ import annotations
@@ -148,7 +151,17 @@ def _fit(s: Tensor, uc: Tensor, vc: Tensor, size: int, min_points: int, noise_si
 
     Returns gamma (1/z at the centre), alpha, beta (per pixel), window admissibility without the
     through-centre test, the window's noise variance of 1/z and the variance factor of the normal."""
-    n, sr, sur, svr, srr, su_a, sv_a, suu_a, suv_a, svv_a = s.unbind(0)
+    g, a, b, adm, var_w, (iuu, ivv) = _fit_arrays(_array(s), _array(uc), _array(vc), min_points, noise_sigma0,
+                                                  residual_factor)
+    return _tensor(g), _tensor(a), _tensor(b), _tensor(adm), _tensor(var_w), (_tensor(iuu), _tensor(ivv))
+
+
+def _fit_arrays(s: Any, uc: Any, vc: Any, min_points: int, noise_sigma0: float, residual_factor: float
+                ) -> tuple[Any, ...]:
+    """:func:`_fit` on numpy arrays or tensors alike (operators only: numpy's kernels are about three times
+    faster than torch's on CPU for these float64 vectors)."""
+    xp: Any = np if isinstance(s, np.ndarray) else torch
+    n, sr, sur, svr, srr, su_a, sv_a, suu_a, suv_a, svv_a = tuple(s)
     # moments relative to the window's centre (exact: integer and half-integer values in float64)
     su = su_a - uc * n
     sv = sv_a - vc * n
@@ -160,15 +173,15 @@ def _fit(s: Tensor, uc: Tensor, vc: Tensor, size: int, min_points: int, noise_si
     a00, a01, a02 = suu * svv - suv * suv, sv * suv - su * svv, su * suv - sv * suu
     a11, a12, a22 = n * svv - sv * sv, su * sv - n * suv, n * suu - su * su
     det = n * a00 + su * a01 + sv * a02
-    ok = (n >= min_points) & (det > 1e-6 * (n * suu * svv).clamp_min(1e-30))
-    inv = 1.0 / torch.where(ok, det, torch.ones_like(det))
+    ok = (n >= min_points) & (det > 1e-6 * (n * suu * svv).clip(min=1e-30))
+    inv = 1.0 / xp.where(ok, det, 1.0)
     gamma = (a00 * sr + a01 * sur + a02 * svr) * inv
     alpha = (a01 * sr + a11 * sur + a12 * svr) * inv
     beta = (a02 * sr + a12 * sur + a22 * svr) * inv
     rss = srr - gamma * sr - alpha * sur - beta * svr
-    var_w = noise_sigma0 ** 2 + QUANTISATION_VAR * gamma.clamp_min(0) ** 4
-    safe = n.clamp_min(1)
-    planar = rss <= safe * var_w * (residual_factor + 3 * torch.sqrt(2 / safe))
+    var_w = noise_sigma0 ** 2 + QUANTISATION_VAR * gamma.clip(min=0) ** 4
+    safe = n.clip(min=1)
+    planar = rss <= safe * var_w * (residual_factor + 3 * xp.sqrt(2 / safe))
     return gamma, alpha, beta, ok & planar & (gamma > 0), var_w, (a11 * inv, a22 * inv)
 
 
@@ -176,24 +189,23 @@ def _fit_cells(s: Tensor, uc: Tensor, vc: Tensor, size: int, min_points: int, no
                residual_factor: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, tuple[Tensor, Tensor]]:
     """:func:`_fit` of many windows (10, N), most of them full (every pixel valid): those in closed form
     (their normal equations are diagonal with known entries), the partial ones by :func:`_fit`."""
-    n, sr = s[0], s[1]
-    sur, svr = s[2] - uc * sr, s[3] - vc * sr
+    sa, ua, va = _array(s), _array(uc), _array(vc)
+    n, sr = sa[0], sa[1]
+    sur, svr = sa[2] - ua * sr, sa[3] - va * sr
     r = size // 2
     count, second = float(size * size), size * r * (r + 1) * (2 * r + 1) / 3.0
     gamma, alpha, beta = sr / count, sur / second, svr / second
-    rss = s[4] - gamma * sr - (sur * sur + svr * svr) / second
-    var_w = (gamma * gamma).square_().mul_(QUANTISATION_VAR).add_(noise_sigma0 ** 2)
+    rss = sa[4] - gamma * sr - (sur * sur + svr * svr) / second
+    var_w = (gamma * gamma) ** 2 * QUANTISATION_VAR + noise_sigma0 ** 2
     adm = (rss <= var_w * (count * (residual_factor + 3 * math.sqrt(2 / count)))) & (gamma > 0)
-    inv_second = torch.full_like(gamma, 1.0 / second)
-    iuu, ivv = inv_second, inv_second.clone()
-    partial = _flat_nonzero(n < count - 0.5)
-    if partial.numel():
-        pg, pa, pb, padm, pvar, (piuu, pivv) = _fit(s.index_select(1, partial), uc.index_select(0, partial),
-                                                    vc.index_select(0, partial), size, min_points, noise_sigma0,
-                                                    residual_factor)
+    iuu, ivv = gamma * 0 + 1.0 / second, gamma * 0 + 1.0 / second
+    partial = _array(_flat_nonzero(_tensor(n < count - 0.5)))
+    if len(partial):
+        fitted = _fit_arrays(sa[:, partial], ua[partial], va[partial], min_points, noise_sigma0, residual_factor)
+        pg, pa, pb, padm, pvar, (piuu, pivv) = fitted
         for t, p in ((gamma, pg), (alpha, pa), (beta, pb), (adm, padm), (var_w, pvar), (iuu, piuu), (ivv, pivv)):
-            t.index_copy_(0, partial, p)
-    return gamma, alpha, beta, adm, var_w, (iuu, ivv)
+            t[partial] = p
+    return _tensor(gamma), _tensor(alpha), _tensor(beta), _tensor(adm), _tensor(var_w), (_tensor(iuu), _tensor(ivv))
 
 
 def adaptive_normals(depth: Tensor, K: Tensor, config: NormalConfig) -> tuple[Tensor, Tensor]:
