@@ -23,8 +23,9 @@ import torch
 
 import cnmprep.cnm as cnm_module
 from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
+from cnmprep.datasets.imageio import encode_jpeg
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.normals import normals_unfold_reference
-from cnmprep.shards import ShardWriter, encode_jpeg
 
 
 def write_synthetic_shard(path: Path, num_frames: int, seed: int = 0) -> Path:
@@ -111,7 +112,7 @@ def _run(quick: bool) -> str:
 
 def _unfold_alone(shard: Path) -> tuple[float, float]:
     """(frames per wall second, per CPU second) of the release's normals alone on the shard's frames."""
-    from cnmprep.shards import open_shard
+    from cnmprep.formats.reader import open_shard
 
     with open_shard(shard) as src:
         frames = [(torch.from_numpy(src.read(i, fields=["depth"])["depth"])[None], torch.from_numpy(src.K[i]))

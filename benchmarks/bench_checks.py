@@ -23,10 +23,11 @@ import cv2
 import h5py
 import numpy as np
 
-import cnmprep.shards as shards
-from cnmprep.datasets.imageio import decode_color_bytes, depth_to_mm
+import cnmprep.formats.writer as shard_writer
+from cnmprep.datasets.imageio import decode_color_bytes, depth_to_mm, encode_jpeg
 from cnmprep.datasets.scannet import ScanNetReader, SensHeader, _decode_sens_depth, write_sens
-from cnmprep.shards import ShardWriter, encode_jpeg, shard_value_problems
+from cnmprep.formats.reader import shard_value_problems
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.synth import SynthConfig, generate_sequence
 
 
@@ -104,21 +105,21 @@ def run(quick: bool = False) -> str:
         depth = seq.frames[0].depth
 
         def write(cache_default: bool, name: str):
-            original = shards.h5py.File
+            original = shard_writer.h5py.File
 
             def file(*args, **kwargs):
                 if cache_default:
                     kwargs.pop("rdcc_nbytes", None)
                 return original(*args, **kwargs)
 
-            shards.h5py.File = file
+            shard_writer.h5py.File = file
             try:
                 with ShardWriter(tmp / f"{name}.h5", scan=name, dataset="bench", width=640, height=480,
                                  color_encoding="raw") as writer:
                     for i in range(40):
                         writer.add_frame(frame_id=i, depth=depth, K=seq.K, cam_to_world=np.eye(4), color=colour)
             finally:
-                shards.h5py.File = original
+                shard_writer.h5py.File = original
 
         rows.append(_row("shard writer, 40 frames 640x480 raw colour, no chunk cache (whole shard)",
                          _best(lambda: write(False, "a"), repeat), _best(lambda: write(True, "b"), repeat), "s"))

@@ -2,10 +2,10 @@
 
 Inputs: the 50 real 7-Scenes RedKitchen frames (PNG colour, 640 x 480) of ``../shared/data`` when present,
 else 50 frames of a synthetic room (said in the table). Each storage is written through the real
-:class:`~cnmprep.shards.ShardWriter` path, read back through :class:`~cnmprep.shards.Shard`:
+:class:`~cnmprep.formats.writer.ShardWriter` path, read back through :class:`~cnmprep.formats.reader.Shard`:
 
 * ``jpeg`` at quality 95 (the former default), ``png`` (lossless PNG bytes, zlib level
-  :data:`~cnmprep.shards.PNG_COMPRESSION`) and ``raw`` (uint8 arrays, gzip 1 + shuffle);
+  :data:`~cnmprep.datasets.imageio.PNG_COMPRESSION`) and ``raw`` (uint8 arrays, gzip 1 + shuffle);
 * at the native 640 x 480 (the loader then resizes to the model's 256 x 192) and at 256 x 192 (the size the
   demo converts to).
 
@@ -33,8 +33,9 @@ import numpy as np
 import torch
 
 from cnmnet.model import CNMNet, ModelConfig, normalize_images
+from cnmprep.formats.reader import open_shard
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.camera import scale_intrinsics
-from cnmprep.shards import ShardWriter, open_shard
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "7scenes" / "redkitchen" / "seq-01"

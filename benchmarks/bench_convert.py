@@ -25,8 +25,9 @@ import cv2
 import numpy as np
 
 from cnmprep.convert import ConvertConfig, ScanTask, convert_scan, open_reader
+from cnmprep.datasets.imageio import encode_jpeg
 from cnmprep.datasets.scannet import _FRAME_HEADER, read_sens_header
-from cnmprep.shards import encode_jpeg, quantize_depth
+from cnmprep.formats.schema import quantize_depth
 from cnmprep.synth import SynthConfig, generate_sequence, write_layout
 
 LAYOUTS = ("scannet-sens", "scannet", "7scenes", "sun3d")

@@ -13,7 +13,7 @@ import time
 import tracemalloc
 from pathlib import Path
 
-from cnmprep.datasets.imageio import depth_to_mm
+from cnmprep.datasets.imageio import depth_to_mm, encode_jpeg
 from cnmprep.datasets.scannet import (
     _FRAME_HEADER,
     ScanNetReader,
@@ -22,7 +22,6 @@ from cnmprep.datasets.scannet import (
     read_sens_header,
     write_sens,
 )
-from cnmprep.shards import encode_jpeg
 from cnmprep.synth import SynthConfig, generate_sequence
 
 SIZES = (20, 80)

@@ -42,7 +42,8 @@ def _measure(label: str, source: Path, dataset: str, size: tuple[int, int] | Non
              max_frames: int, every: int, normal_gt: list[np.ndarray] | None = None) -> dict:
     from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard, compute_frame_cnm
     from cnmprep.convert import ConvertConfig, ScanTask, convert_scan
-    from cnmprep.shards import DEPTH_SCALE, cnm_from_planes, open_shard, quantize_depth
+    from cnmprep.formats.reader import open_shard
+    from cnmprep.formats.schema import DEPTH_SCALE, cnm_from_planes, quantize_depth
 
     work = tmp / label.replace(" ", "_").replace("/", "_")
     scan = "scan"

@@ -38,8 +38,9 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from cnmprep.errors import DatasetError, InputError, ShardError
+from cnmprep.formats.manifest import has_manifest, manifest_sha256_problem
+from cnmprep.formats.reader import Shard, open_shard
 from cnmprep.geometry.camera import scale_intrinsics
-from cnmprep.shards import Shard, has_manifest, manifest_sha256_problem, open_shard
 from cnmprep.windows import Window, read_windows
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)

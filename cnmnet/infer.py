@@ -1,6 +1,6 @@
 """Inference: refined depth and occlusion probability for every window of a windows file, in one HDF5 file.
 
-Output: a predictions file (layout and reader: :mod:`cnmprep.predictions`), N windows in file order, maps at
+Output: a predictions file (layout and reader: :mod:`cnmprep.formats.predictions`), N windows in file order, maps at
 the network size. The file is written under a temporary name and renamed when complete. With a checkpoint written by
 ``cnmnet import-official`` (no training config inside), the release's preprocessing is used: 256 x 192,
 RGB resized bilinearly, /255 and ImageNet mean/std, intrinsics scaled by sx, sy (GUIDE 1b).
@@ -22,8 +22,8 @@ from cnmnet.metrics import depth_metrics
 from cnmnet.official import load_checkpoint
 from cnmprep.errors import InputError
 from cnmprep.files import atomic_replace, remove_stale_temporaries, temporary_path
+from cnmprep.formats.predictions import PREDICTIONS_FORMAT, PREDICTIONS_VERSION, predictions_complete
 from cnmprep.names import check_scan_name, path_under
-from cnmprep.predictions import PREDICTIONS_FORMAT, PREDICTIONS_VERSION, predictions_complete
 
 RELEASE_SIZE = (256, 192)
 

@@ -22,6 +22,9 @@ from cnmprep.convert import ConvertConfig, ScanTask, open_reader, prepare_frames
 from cnmprep.convert import expected_frames as convert_expected_frames
 from cnmprep.errors import InputError
 from cnmprep.files import remove_stale_temporaries
+from cnmprep.formats.reader import open_shard
+from cnmprep.formats.schema import DEPTH_SCALE, PLANE_SCOPES, quantize_depth
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.cnm import CNM_MODES, apply_plane_normals, cnm_plane_normals, cnm_statistics
 from cnmprep.geometry.noise import KINECT_SIGMA0
 from cnmprep.geometry.normals import NormalConfig, estimate_normals
@@ -30,7 +33,6 @@ from cnmprep.geometry.planes import PlaneConfig, clean_labels, segment_planes
 from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
 from cnmprep.names import check_scan_name, path_under
 from cnmprep.progress import report_frames
-from cnmprep.shards import DEPTH_SCALE, PLANE_SCOPES, ShardWriter, open_shard, quantize_depth
 
 DEFAULT_PLANE_SCOPE = "scan"
 """The ``plane_scope`` of :class:`CnmConfig` and ``build-cnm`` by default (see the README for the measures)."""

@@ -18,14 +18,15 @@ from typing import Any, cast
 import numpy as np
 
 from cnmprep.datasets.base import Frame, FrameChecks, FrameValidator, ScanReader
+from cnmprep.datasets.imageio import jpeg_size, png_size
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.files import remove_stale_temporaries
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.camera import scale_intrinsics
 from cnmprep.limits import MAX_SIZE_PIXELS, MAX_SIZE_SIDE
 from cnmprep.names import check_scan_name, path_under, scan_name_problem
 from cnmprep.progress import report_frames
 from cnmprep.resize import DEPTH_METHODS, resample_color_to_depth, resize_color, resize_depth
-from cnmprep.shards import ShardWriter, jpeg_size, png_size
 
 __all__ = ["COLOR_ENCODINGS", "DATASET_CHOICES", "convert_scan", "ConvertConfig", "expected_frames", "open_reader",
            "plan_convert_tasks", "plan_sources", "prepare_frames", "read_split_file", "ScanTask"]
@@ -43,7 +44,7 @@ class ConvertConfig:
         every: keep every ``every``-th frame of each source sequence (by position), >= 1.
         color_encoding: ``"auto"`` (default: a JPEG source is stored as JPEG, its own bytes untouched when the
             frame needs no resampling; a lossless source (PNG) losslessly, as
-            :data:`cnmprep.shards.LOSSLESS_DEFAULT`), ``"jpeg"`` (encoded bytes, small; source JPEGs at the
+            :data:`cnmprep.formats.color.LOSSLESS_DEFAULT`), ``"jpeg"`` (encoded bytes, small; source JPEGs at the
             shard size still pass through untouched), ``"png"`` (lossless PNG bytes) or ``"raw"`` ((H, W, 3)
             uint8 arrays, lossless, gzip).
         jpeg_quality: JPEG quality 1-100 of the images that are (re-)encoded as JPEG.

@@ -42,9 +42,9 @@ from cnmprep.datasets.simplerecon import (
 )
 from cnmprep.errors import DatasetError, InputError, ShardError
 from cnmprep.files import atomic_write_text, file_sha256
+from cnmprep.formats.reader import open_shard
 from cnmprep.names import path_under
 from cnmprep.resize import resize_color, resize_depth
-from cnmprep.shards import open_shard
 
 __all__ = ["FORMATS", "MARKER", "PRECACHE", "export_is_done", "export_job", "export_job_overwrite",
            "export_simplerecon_scan", "ExportConfig", "ExportTask", "metadata_text", "TupleSummary",

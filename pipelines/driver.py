@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from cnmprep.formats.manifest import load_manifest, manifest_entry, shard_is_done, write_manifest
 from cnmprep.names import path_under
-from cnmprep.shards import load_manifest, manifest_entry, shard_is_done, write_manifest
 from pipelines.progress import progress_echo
 from pipelines.runner import run_scan_tasks
 

@@ -10,8 +10,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from cnmprep.errors import InputError
-from cnmprep.shards import list_shards
-from cnmprep.splits import Split, all_scans
+from cnmprep.formats.manifest import list_shards
+from cnmprep.formats.splits import Split, all_scans
 from cnmprep.windows import (
     FrameTableTask,
     WindowConfig,

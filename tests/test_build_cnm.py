@@ -13,8 +13,12 @@ from click.testing import CliRunner
 
 from cnmprep.cli.main import cli
 from cnmprep.cnm import STAT_KEYS, CnmConfig, CnmTask, build_cnm_shard, compute_frame_cnm
+from cnmprep.datasets.imageio import encode_jpeg
 from cnmprep.errors import InputError
-from cnmprep.shards import ShardWriter, encode_jpeg, load_manifest, open_shard, verify_shard
+from cnmprep.formats.manifest import load_manifest
+from cnmprep.formats.reader import open_shard
+from cnmprep.formats.verify import verify_shard
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.synth import SynthConfig, generate_sequence, write_layout
 
 W, H = 160, 120

@@ -23,8 +23,10 @@ from cnmprep.cli.main import cli
 from cnmprep.datasets.base import Frame, ScanReader
 from cnmprep.errors import DatasetError
 from cnmprep.files import file_sha256
+from cnmprep.formats.manifest import load_manifest
+from cnmprep.formats.reader import open_shard
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.camera import intrinsics_matrix
-from cnmprep.shards import ShardWriter, load_manifest, open_shard
 
 TESTS = Path(__file__).resolve().parent
 

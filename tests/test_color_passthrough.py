@@ -7,19 +7,14 @@ import pytest
 from click.testing import CliRunner
 
 from cnmprep.cli.main import cli
-from cnmprep.datasets.imageio import read_color
+from cnmprep.datasets.imageio import decode_jpeg, encode_jpeg, encode_png, read_color
 from cnmprep.datasets.scannet import write_sens
 from cnmprep.errors import InputError
+from cnmprep.formats.color import LOSSLESS_DEFAULT
+from cnmprep.formats.reader import open_shard
+from cnmprep.formats.verify import verify_shard
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.camera import intrinsics_matrix
-from cnmprep.shards import (
-    LOSSLESS_DEFAULT,
-    ShardWriter,
-    decode_jpeg,
-    encode_jpeg,
-    encode_png,
-    open_shard,
-    verify_shard,
-)
 
 
 def run(*args):

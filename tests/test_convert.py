@@ -20,9 +20,10 @@ from cnmprep.convert import (
 )
 from cnmprep.datasets.base import Frame, ScanReader
 from cnmprep.errors import DatasetError, InputError
+from cnmprep.formats.reader import open_shard
+from cnmprep.formats.verify import verify_shard
 from cnmprep.geometry.camera import backproject, intrinsics_matrix
 from cnmprep.resize import resample_color_to_depth, resize_color, resize_depth
-from cnmprep.shards import open_shard, verify_shard
 
 
 class ListReader(ScanReader):

@@ -14,8 +14,9 @@ from click.testing import CliRunner
 
 from cnmprep.cli.main import cli
 from cnmprep.datasets.scannet import write_sens
+from cnmprep.formats.manifest import load_manifest
+from cnmprep.formats.reader import open_shard
 from cnmprep.geometry.camera import intrinsics_matrix
-from cnmprep.shards import load_manifest, open_shard
 
 W, H = 64, 48
 K_DEPTH = intrinsics_matrix(57.8, 57.8, 31.5, 23.5)

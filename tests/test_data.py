@@ -24,8 +24,8 @@ from cnmnet.data import (
     scale_intrinsics_release,
 )
 from cnmprep.errors import DatasetError, InputError, ShardError
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.camera import scale_intrinsics
-from cnmprep.shards import ShardWriter
 
 # room planes n . X = d in the world frame (x right, y down, z forward); n points into the room
 ROOM_PLANES = np.array([[1, 0, 0, -2.0], [-1, 0, 0, -2.0], [0, 1, 0, -1.2], [0, -1, 0, -1.5], [0, 0, -1, -4.5]])

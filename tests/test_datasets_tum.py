@@ -11,8 +11,8 @@ from cnmprep.datasets import TumReader, detect_dataset, find_scans
 from cnmprep.datasets.imageio import read_u16_png
 from cnmprep.datasets.tum import TUM_INTRINSICS, associate, sensor_of, tum_pose
 from cnmprep.errors import DatasetError, InputError
+from cnmprep.formats.reader import open_shard
 from cnmprep.geometry.camera import quaternion_to_rotation, rotation_to_quaternion
-from cnmprep.shards import open_shard
 from cnmprep.synth import SynthConfig, generate_sequence, write_layout
 from cnmprep.synth.layouts import tum_config_intrinsics, tum_timestamps
 

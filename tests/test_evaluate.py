@@ -17,7 +17,7 @@ from cnmnet.cli.train import command as train_command
 from cnmnet.evaluate import evaluate, format_table, frame_metrics
 from cnmnet.metrics import depth_metrics
 from cnmprep.errors import InputError
-from cnmprep.shards import open_shard
+from cnmprep.formats.reader import open_shard
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_data import render_toy_frame, write_toy_dataset  # noqa: E402

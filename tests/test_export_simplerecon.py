@@ -12,11 +12,12 @@ from click.testing import CliRunner
 
 from cnmprep.cli.main import cli
 from cnmprep.datasets import SimpleReconReader, detect_dataset, find_scans
-from cnmprep.datasets.imageio import read_u16_png
+from cnmprep.datasets.imageio import decode_jpeg, encode_jpeg, read_u16_png
 from cnmprep.datasets.simplerecon import metadata_cameras, read_metadata, read_tuples, read_valid_frames, tuple_line
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.export import MARKER
-from cnmprep.shards import ShardWriter, decode_jpeg, encode_jpeg, open_shard
+from cnmprep.formats.reader import open_shard
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.synth import SynthConfig, generate_sequence
 
 W, H = 64, 48

@@ -11,6 +11,8 @@ import pytest
 from click.testing import CliRunner
 
 from cnmprep.errors import DatasetError, InputError
+from cnmprep.formats.predictions import PREDICTIONS_FORMAT, PREDICTIONS_VERSION
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.fusion import (
     FusionConfig,
     TsdfVolume,
@@ -23,8 +25,6 @@ from cnmprep.fusion import (
     write_mesh,
 )
 from cnmprep.geometry.camera import backproject, intrinsics_matrix, scale_intrinsics
-from cnmprep.predictions import PREDICTIONS_FORMAT, PREDICTIONS_VERSION
-from cnmprep.shards import ShardWriter
 
 # An analytic room: an axis-aligned box (world y points down, the floor is y = ROOM_MAX[1]) with a ball
 # resting on the floor. Depth, normals and plane ids are exact ray-casting results.
@@ -264,7 +264,7 @@ def test_fuse_shard_skips_invalid_poses_and_colours_the_mesh(tmp_path, backend):
 
 
 def write_predictions(path, frames, scan, probs, K, cam_to_world, depth_scale=1.0):
-    """A complete predictions file (the layout of cnmprep.predictions, as ``cnmnet infer`` writes it)."""
+    """A complete predictions file (the layout of cnmprep.formats.predictions, as ``cnmnet infer`` writes it)."""
     with h5py.File(path, "w") as f:
         f.attrs.update({"format": PREDICTIONS_FORMAT, "format_version": PREDICTIONS_VERSION, "complete": True})
         f["depth"] = np.stack([fr["depth"] * depth_scale for fr in frames]).astype(np.float32)
@@ -385,7 +385,7 @@ def test_open3d_voxel_layout_assumed_by_the_integrator():
 @pytest.mark.real_data
 def test_real_sevenscenes_fusion_checks_poses(sevenscenes_seq, tmp_path):
     from cnmprep.convert import ConvertConfig, ScanTask, convert_scan
-    from cnmprep.shards import open_shard
+    from cnmprep.formats.reader import open_shard
 
     convert_scan(ScanTask(source=str(sevenscenes_seq), dataset="7scenes", scan="rk", out_dir=str(tmp_path),
                           config=ConvertConfig(size=(320, 240), every=5)))

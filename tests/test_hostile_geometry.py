@@ -15,10 +15,12 @@ from hostile_helpers import assert_one_line_error, cnmprep_cli, edit_dataset, go
 from cnmprep.convert import ConvertConfig, prepare_frames
 from cnmprep.datasets import ScanNetReader, SevenScenesReader
 from cnmprep.datasets.base import Frame, FrameChecks, FrameValidator, ScanReader
+from cnmprep.datasets.imageio import encode_jpeg
 from cnmprep.datasets.scannet import write_sens
 from cnmprep.errors import DatasetError, ShardError
+from cnmprep.formats.reader import open_shard
+from cnmprep.formats.verify import verify_shard
 from cnmprep.geometry.camera import intrinsics_matrix
-from cnmprep.shards import encode_jpeg, open_shard, verify_shard
 from cnmprep.synth import SynthConfig, generate_sequence, write_layout
 
 W, H = 64, 48

@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 from hostile_helpers import assert_one_line_error, cnmnet_cli, cnmprep_cli, good_shard, run
 
-from cnmprep.datasets.imageio import decode_color_bytes, read_u16_png
+from cnmprep.datasets.imageio import decode_color_bytes, encode_jpeg, read_u16_png
 from cnmprep.datasets.scannet import iter_sens, write_sens
 from cnmprep.errors import DatasetError, LockError
+from cnmprep.formats.manifest import load_manifest, write_manifest
 from cnmprep.geometry.camera import intrinsics_matrix
 from cnmprep.locking import OutputLock, lock_path_for
-from cnmprep.shards import encode_jpeg, load_manifest, write_manifest
 from cnmprep.synth import SynthConfig, generate_sequence, write_layout
 
 ROOT = Path(__file__).resolve().parents[1]

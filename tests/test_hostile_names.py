@@ -20,9 +20,10 @@ from hostile_helpers import (
 )
 
 from cnmprep.errors import DatasetError, InputError, ShardError
+from cnmprep.formats.reader import open_shard
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.names import check_scan_name, path_under, relative_link
 from cnmprep.qa.html import index_html
-from cnmprep.shards import ShardWriter, open_shard
 from cnmprep.synth import SynthConfig, generate_sequence, write_layout
 
 GOOD_NAMES = ("scene0707_00", "redkitchen_seq-01", "hotel_umd-maryland_hotel3", "rgbd_dataset_freiburg1_desk",

@@ -12,7 +12,7 @@ import pytest
 from hostile_helpers import cnmnet_cli, cnmprep_cli, edit_dataset, good_shard, run, set_attr
 
 from cnmprep.errors import InputError, ShardError
-from cnmprep.shards import open_shard
+from cnmprep.formats.reader import open_shard
 
 
 def _delete(name):

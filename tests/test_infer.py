@@ -17,8 +17,8 @@ from cnmnet.model import CNMNet, ModelConfig
 from cnmnet.official import save_checkpoint
 from cnmnet.train import train
 from cnmprep.errors import InputError
-from cnmprep.predictions import read_predictions
-from cnmprep.shards import open_shard
+from cnmprep.formats.predictions import read_predictions
+from cnmprep.formats.reader import open_shard
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_data import write_toy_dataset  # noqa: E402

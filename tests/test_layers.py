@@ -19,7 +19,7 @@ LAYERS = (
     ("geometry", 1, ("cnmprep.geometry", "cnmprep.resize")),
     ("datasets", 2, ("cnmprep.datasets",)),
     ("synth", 3, ("cnmprep.synth",)),
-    ("formats", 4, ("cnmprep.shards", "cnmprep.splits", "cnmprep.predictions")),
+    ("formats", 4, ("cnmprep.formats",)),
     ("jobs", 5, ("cnmprep.convert", "cnmprep.cnm", "cnmprep.windows", "cnmprep.export", "cnmprep.qa",
                  "cnmprep.fusion")),
     ("pipelines", 6, ("pipelines",)),
@@ -147,9 +147,9 @@ def test_module_imports_have_no_cycle():
 
 
 def test_the_checks_catch_an_upward_edge_and_a_cycle():
-    graph = {"cnmprep.geometry.cnm": {"cnmprep.shards"}, "cnmprep.shards": {"cnmprep.errors"},
+    graph = {"cnmprep.geometry.cnm": {"cnmprep.formats.reader"}, "cnmprep.formats.reader": {"cnmprep.errors"},
              "cnmprep.errors": set(), "pipelines.a": {"pipelines.b"}, "pipelines.b": {"pipelines.a"},
              "cnmnet.train": {"pipelines.a"}}
     assert upward_edges(graph) == ["cnmnet.train (cnmnet) -> pipelines.a (pipelines)",
-                                   "cnmprep.geometry.cnm (geometry) -> cnmprep.shards (formats)"]
+                                   "cnmprep.geometry.cnm (geometry) -> cnmprep.formats.reader (formats)"]
     assert cycles(graph) == [["pipelines.a", "pipelines.b"]]

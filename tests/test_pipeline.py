@@ -15,8 +15,11 @@ import pytest
 import pipelines.cluster
 import pipelines.runner
 from cnmprep.errors import InputError
+from cnmprep.formats.manifest import load_manifest
+from cnmprep.formats.reader import open_shard
+from cnmprep.formats.verify import verify_shard
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.progress import report_frames
-from cnmprep.shards import ShardWriter, load_manifest, open_shard, verify_shard
 from cnmprep.windows import WindowConfig, iter_window_records
 from pipelines.cluster import run_on_dask
 from pipelines.driver import run_shard_jobs

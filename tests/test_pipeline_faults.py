@@ -14,7 +14,8 @@ import dask
 import test_pipeline
 from test_pipeline import TESTS_DIR, SynthShardTask, write_synthetic_shard
 
-from cnmprep.shards import load_manifest, verify_shard
+from cnmprep.formats.manifest import load_manifest
+from cnmprep.formats.verify import verify_shard
 from pipelines.cluster import run_on_dask
 from pipelines.driver import run_shard_jobs
 

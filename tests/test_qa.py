@@ -12,6 +12,8 @@ from click.testing import CliRunner
 from test_fusion import write_room_shard
 
 from cnmprep.errors import InputError
+from cnmprep.formats.reader import open_shard
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.camera import intrinsics_matrix
 from cnmprep.qa.colors import (
     INVALID_GREYS,
@@ -31,7 +33,6 @@ from cnmprep.qa.panels import (
     frame_point_cloud,
 )
 from cnmprep.qa.report import QaConfig, build_report, flag_frames, sample_positions
-from cnmprep.shards import ShardWriter, open_shard
 
 
 def test_normal_colour_mapping_literal_values():

@@ -9,10 +9,12 @@ import numpy as np
 import pytest
 
 from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
+from cnmprep.datasets.imageio import encode_jpeg
 from cnmprep.errors import InputError, ShardError
+from cnmprep.formats.reader import open_shard
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.camera import intrinsics_matrix
 from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes, ScanPlaneTable
-from cnmprep.shards import ShardWriter, encode_jpeg, open_shard
 from cnmprep.synth.sequence import look_at
 
 W, H = 160, 120
@@ -255,7 +257,7 @@ def test_cli_scopes_and_the_summary_counts_fallback_frames(tmp_path):
 def test_verify_flags_ids_beyond_the_plane_table(box_room):
     import shutil
 
-    from cnmprep.shards import verify_shard
+    from cnmprep.formats.verify import verify_shard
 
     _, _, record, tmp = box_room
     assert verify_shard(record["file"]) == []

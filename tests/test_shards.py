@@ -14,22 +14,12 @@ import pytest
 
 from cnmprep.errors import InputError, ShardError
 from cnmprep.files import file_sha256, stale_temporaries, temporary_path
+from cnmprep.formats.manifest import list_shards, load_manifest, manifest_entry, shard_is_done, write_manifest
+from cnmprep.formats.reader import open_shard
+from cnmprep.formats.schema import DEPTH_SCALE, FORMAT_NAME, FORMAT_VERSION, depth_to_metres, quantize_depth
+from cnmprep.formats.verify import verify_shard
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.cnm import combine_normals
-from cnmprep.shards import (
-    DEPTH_SCALE,
-    FORMAT_NAME,
-    FORMAT_VERSION,
-    ShardWriter,
-    depth_to_metres,
-    list_shards,
-    load_manifest,
-    manifest_entry,
-    open_shard,
-    quantize_depth,
-    shard_is_done,
-    verify_shard,
-    write_manifest,
-)
 
 H, W = 16, 24
 
@@ -202,7 +192,7 @@ def test_add_frame_checks_shapes(tmp_path):
 
 
 def test_precoded_jpeg_frames(tmp_path):
-    from cnmprep.shards import decode_jpeg, encode_jpeg, jpeg_size
+    from cnmprep.datasets.imageio import decode_jpeg, encode_jpeg, jpeg_size
 
     f = _frame(0)
     data = encode_jpeg(f["color"], 90)

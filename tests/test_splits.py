@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cnmprep.errors import DatasetError, InputError
-from cnmprep.splits import (
+from cnmprep.formats.splits import (
     SEVEN_SCENES_TEST_SEQUENCES,
     Split,
     load_split,

@@ -14,9 +14,9 @@ from click.testing import CliRunner
 
 from cnmprep.cli.make_windows import command
 from cnmprep.errors import InputError
+from cnmprep.formats.splits import Split, seven_scenes_test_split
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.camera import pose_distance
-from cnmprep.shards import ShardWriter
-from cnmprep.splits import Split, seven_scenes_test_split
 from cnmprep.windows import (
     FrameTable,
     WindowConfig,

@@ -10,9 +10,9 @@ from click.testing import CliRunner
 
 from cnmprep.cli.main import cli
 from cnmprep.errors import InputError
+from cnmprep.formats.splits import all_scans, load_split
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.camera import pose_distance
-from cnmprep.shards import ShardWriter
-from cnmprep.splits import all_scans, load_split
 from cnmprep.windows import FrameTable, WindowConfig, read_windows, select_keyframes, windows_for_table
 
 

@@ -7,8 +7,8 @@ import click
 from cnmprep.cli.fuse import fusion_options, make_config, mesh_output
 from cnmprep.cli.options import CONTEXT_SETTINGS, overwrite
 from cnmprep.errors import CnmprepError
+from cnmprep.formats.predictions import prediction_scans
 from cnmprep.fusion import WEIGHT_MODES, fuse_predictions, write_mesh
-from cnmprep.predictions import prediction_scans
 
 
 @click.command("fuse", context_settings=CONTEXT_SETTINGS)

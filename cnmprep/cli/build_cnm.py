@@ -21,10 +21,12 @@ from cnmprep.cli.options import (
 from cnmprep.cnm import DEFAULT_PLANE_SCOPE, CnmConfig, CnmTask, build_cnm_shard, expected_frames
 from cnmprep.convert import ConvertConfig, plan_sources
 from cnmprep.errors import CnmprepError
+from cnmprep.formats.manifest import MANIFEST_NAME, list_shards, write_manifest
+from cnmprep.formats.reader import open_shard
+from cnmprep.formats.schema import FORMAT_NAME, PLANE_SCOPES
 from cnmprep.geometry.normals import resolve_device
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
 from cnmprep.locking import OutputLock
-from cnmprep.shards import FORMAT_NAME, MANIFEST_NAME, PLANE_SCOPES, list_shards, open_shard, write_manifest
 from pipelines.driver import RunSummary, run_shard_jobs
 
 

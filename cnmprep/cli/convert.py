@@ -20,8 +20,8 @@ from cnmprep.cli.options import (
 )
 from cnmprep.convert import ConvertConfig, convert_scan, expected_frames, plan_sources
 from cnmprep.errors import CnmprepError
+from cnmprep.formats.manifest import load_manifest, shard_is_done, write_manifest
 from cnmprep.locking import OutputLock
-from cnmprep.shards import load_manifest, shard_is_done, write_manifest
 from pipelines.driver import RunSummary, run_shard_jobs
 
 

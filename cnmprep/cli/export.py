@@ -38,7 +38,8 @@ def command(shards, output, fmt, subfolder, windows_file, tuples_name, precache,
     reported and the others are still exported; the exit status is then 1.
     """
     from cnmprep.export import ExportConfig, ExportTask, export_job, export_job_overwrite, write_tuples
-    from cnmprep.shards import list_shards, open_shard
+    from cnmprep.formats.manifest import list_shards
+    from cnmprep.formats.reader import open_shard
     from pipelines.runner import run_scan_tasks
 
     out_dir = Path(output)

@@ -10,7 +10,8 @@ import numpy as np
 
 from cnmprep.cli.options import CONTEXT_SETTINGS
 from cnmprep.errors import ShardError
-from cnmprep.shards import Shard, list_shards, open_shard
+from cnmprep.formats.manifest import list_shards
+from cnmprep.formats.reader import Shard, open_shard
 
 
 def _human_bytes(n: float) -> str:

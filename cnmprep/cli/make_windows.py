@@ -41,7 +41,7 @@ from cnmprep.errors import DatasetError, InputError
 def command(shard_dir, output, interval, views, reference, split_spec, scan_names, stride, min_valid_depth,
             min_motion, max_motion, select, keyframe_distance, overwrite, workers, scheduler) -> None:
     """Write the frame windows of the shards in SHARD_DIR (one JSON object per line)."""
-    from cnmprep.splits import load_split, restrict_split
+    from cnmprep.formats.splits import load_split, restrict_split
     from cnmprep.windows import WindowConfig
     from pipelines.windows import make_windows
 

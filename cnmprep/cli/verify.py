@@ -8,9 +8,11 @@ import click
 
 from cnmprep.cli.options import CONTEXT_SETTINGS
 from cnmprep.errors import ShardError
+from cnmprep.formats.manifest import MANIFEST_NAME, list_shards, load_manifest
+from cnmprep.formats.reader import open_shard
+from cnmprep.formats.verify import verify_shard
 from cnmprep.locking import lock_path_for
 from cnmprep.names import path_under
-from cnmprep.shards import MANIFEST_NAME, list_shards, load_manifest, open_shard, verify_shard
 
 
 def verify_folder(out_dir: Path, deep: bool = True) -> tuple[list[str], list[str], int]:
@@ -19,7 +21,7 @@ def verify_folder(out_dir: Path, deep: bool = True) -> tuple[list[str], list[str
     Returns:
         (problems, warnings, number of shards that passed). Problems: unreadable manifest, a listed shard
         missing, size/frames/sha256 differing from the manifest, any schema problem of
-        :func:`~cnmprep.shards.verify_shard`, a shard file the manifest does not list. Warnings:
+        :func:`~cnmprep.formats.verify.verify_shard`, a shard file the manifest does not list. Warnings:
         failures recorded by the last run, leftover temporary files.
     """
     problems: list[str] = []

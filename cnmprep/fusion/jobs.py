@@ -13,11 +13,11 @@ import open3d as o3d
 
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.files import atomic_replace, atomic_write_text, remove_stale_temporaries, temporary_path
+from cnmprep.formats.predictions import read_predictions
+from cnmprep.formats.reader import open_shard
 from cnmprep.fusion.config import FusionConfig, occlusion_weights
 from cnmprep.fusion.volume import TsdfVolume
 from cnmprep.names import check_scan_name, path_under
-from cnmprep.predictions import read_predictions
-from cnmprep.shards import open_shard
 
 __all__ = ["FusionResult", "fuse_predictions", "fuse_shard", "mesh_is_done", "write_mesh"]
 
@@ -73,7 +73,7 @@ def fuse_predictions(pred_path: str | Path, shard_dir: str | Path, config: Fusio
     """Fuse predicted depth maps of one scan into a mesh, weighted by the occlusion map.
 
     The depth, intrinsics and occlusion come from the predictions file
-    (:func:`cnmprep.predictions.read_predictions`); the poses and colour from ``<shard_dir>/<scan>.h5``.
+    (:func:`cnmprep.formats.predictions.read_predictions`); the poses and colour from ``<shard_dir>/<scan>.h5``.
     ``weights``: ``"prob"`` (1 - P), ``"mask"`` (P <= ``prob_threshold``) or ``"none"``.
     ``scan`` may be omitted when the file holds a single scan.
     """

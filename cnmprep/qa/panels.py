@@ -31,7 +31,7 @@ def angle_between_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def frame_metrics(frame: dict[str, Any]) -> dict[str, float]:
-    """Scalar QA metrics of one shard frame (as :meth:`cnmprep.shards.Shard.read` returns it).
+    """Scalar QA metrics of one shard frame (as :meth:`cnmprep.formats.reader.Shard.read` returns it).
 
     Keys: ``valid_depth_fraction``, ``pose_valid`` (0/1) and, with CNM fields, ``planar_coverage``
     (fraction of pixels on a plane), ``num_planes``, ``plane_residual_m`` (mean |n . X - d| in metres over
@@ -99,7 +99,7 @@ def frame_panel(frame: dict[str, Any], tile_width: int = 320, depth_range: tuple
     """One QA panel: colour | depth + bar (m) | local normals | planes on colour | CNM | angle + bar (deg).
 
     Args:
-        frame: a shard frame (:meth:`cnmprep.shards.Shard.read`); without CNM fields the last four tiles
+        frame: a shard frame (:meth:`cnmprep.formats.reader.Shard.read`); without CNM fields the last four tiles
             show the invalid pattern with the label "no CNM".
         tile_width: width in pixels of each tile (tiles keep the frame's aspect ratio).
         depth_range: (vmin, vmax) metres of the depth colour map; default: rounded 1-99 % of this frame.
@@ -227,7 +227,7 @@ def scan_plane_cloud(shard, max_frames: int = 50, step: int = 4) -> o3d.geometry
     panels and the contact sheet give the id); point normals are the planes'.
 
     Args:
-        shard: an open :class:`~cnmprep.shards.Shard` with ``plane_scope == "scan"``.
+        shard: an open :class:`~cnmprep.formats.reader.Shard` with ``plane_scope == "scan"``.
     """
     if getattr(shard, "planes", None) is None:
         raise InputError(f"{shard.path}: not a scan-scope shard (no plane table)")

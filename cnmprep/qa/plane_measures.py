@@ -18,8 +18,9 @@ import numpy as np
 
 from cnmprep.datasets.imageio import encode_jpeg
 from cnmprep.errors import InputError
+from cnmprep.formats.reader import open_shard
+from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.planes.metrics import PlaneMeasureAccumulator, plane_normal_errors
-from cnmprep.shards import ShardWriter, open_shard
 from cnmprep.synth.sequence import SynthConfig, SynthSequence, generate_sequence
 
 

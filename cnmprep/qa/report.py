@@ -31,6 +31,8 @@ import open3d as o3d
 
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.files import atomic_replace, atomic_write_text, remove_stale_temporaries, temporary_path
+from cnmprep.formats.manifest import list_shards
+from cnmprep.formats.reader import open_shard
 from cnmprep.names import path_under
 from cnmprep.qa.colors import nice_range, normals_to_rgb
 from cnmprep.qa.html import index_html, scan_html
@@ -42,7 +44,6 @@ from cnmprep.qa.panels import (
     scan_plane_cloud,
     write_histograms,
 )
-from cnmprep.shards import list_shards, open_shard
 
 
 @dataclass

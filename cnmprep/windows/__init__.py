@@ -4,7 +4,7 @@ A window is a reference frame id and the ids of its sources. With a middle refer
 this order, ``[ref + interval, ref - interval, ref + 2 interval, ref - 2 interval, ...]`` (the release's
 2-view evaluation: source 1 is the frame ``interval`` after the reference, source 2 the one before); with a
 last reference they are ``[ref - interval, ref - 2 interval, ...]``. Ids are the shard's ``frame_id`` values
-(or list positions for splits with ``units="position"``, see :mod:`cnmprep.splits`).
+(or list positions for splits with ``units="position"``, see :mod:`cnmprep.formats.splits`).
 
 Every candidate window that is dropped is counted under exactly one reason, the first that applies, in
 the order of :data:`FILTERS`: a frame missing from the shard, a frame with an invalid pose, a reference

@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cnmprep.errors import InputError, check_array
+from cnmprep.formats.splits import Split, all_scans
 from cnmprep.geometry.camera import pose_distance
-from cnmprep.splits import Split, all_scans
 from cnmprep.windows.config import FILTERS, WindowConfig
 from cnmprep.windows.tables import FrameTable
 

@@ -14,9 +14,9 @@ import numpy as np
 from cnmprep import __version__
 from cnmprep.errors import DatasetError
 from cnmprep.files import atomic_replace, file_sha256, temporary_path
+from cnmprep.formats.splits import Split
 from cnmprep.limits import MAX_WINDOW_LINE_BYTES
 from cnmprep.names import scan_name_problem
-from cnmprep.splits import Split
 from cnmprep.windows.config import WINDOWS_FORMAT, WINDOWS_FORMAT_VERSION, WindowConfig
 from cnmprep.windows.generate import ScanWindows, WindowsSummary
 

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from cnmprep.errors import InputError, ShardError, check_array
+from cnmprep.formats.reader import open_shard
 from cnmprep.progress import report_frames
-from cnmprep.shards import open_shard
 
 __all__ = ["frame_table_job", "frame_valid_depth_fraction", "FrameTable", "FrameTableTask", "read_frame_table"]
 
