@@ -308,7 +308,7 @@ def test_clean_labels_applies_plane_rcnn_rules():
 
 
 def test_smallest_eigenpair_matches_eigh_and_handles_degenerate_matrices():
-    from cnmprep.geometry.planes.core import smallest_eigenpair
+    from cnmprep.geometry.planes.fitting import smallest_eigenpair
 
     rng = np.random.default_rng(0)
     for _ in range(500):
@@ -350,7 +350,7 @@ def test_preemptive_scoring_finds_the_hypothesis_of_the_dominant_plane():
 
 
 def test_cell_moments_match_float64_statistics():
-    from cnmprep.geometry.planes.core import prepare_frame
+    from cnmprep.geometry.planes.frame import prepare_frame
     from cnmprep.geometry.planes.grow import cell_moments
 
     depth, normals, valid, _ = render([FLOOR, BACK, LEFT])

@@ -8,7 +8,7 @@ of free planar cells compatible with the region's plane (normal within ``grow_an
 within the inlier distance), refitted from the summed moments and grown again. Each region large enough
 and not curved gives a candidate plane; the pixel-level decisions (region boundaries, cells not planar
 as a whole), the merging of adjacent coplanar regions and the cleaning are made by
-:func:`cnmprep.geometry.planes.cleaning.finalize`.
+:func:`cnmprep.geometry.planes.segment.finalize`.
 """
 
 from __future__ import annotations
@@ -17,8 +17,10 @@ import cv2
 import numpy as np
 
 from cnmprep.geometry.noise import depth_sigma
-from cnmprep.geometry.planes.cleaning import is_curved
-from cnmprep.geometry.planes.core import Frame, PlaneConfig, plane_from_moments
+from cnmprep.geometry.planes.config import PlaneConfig
+from cnmprep.geometry.planes.curvature import is_curved
+from cnmprep.geometry.planes.fitting import plane_from_moments
+from cnmprep.geometry.planes.frame import Frame
 
 GROW_ITERATIONS = 3
 
@@ -171,7 +173,7 @@ def smoothness(normal: np.ndarray, mean: np.ndarray, planar: np.ndarray, thresh:
             nb_mean = np.roll(mean, shift, axis=axis)
             nb_planar = np.roll(planar, shift, axis=axis)
             edge = np.ones(planar.shape, dtype=bool)
-            index = [slice(None), slice(None)]
+            index: list[slice | int] = [slice(None), slice(None)]
             index[axis] = 0 if shift == 1 else -1
             edge[tuple(index)] = False
             ok = (planar & nb_planar & edge & (np.einsum("hwi,hwi->hw", normal, nb_normal) >= cos_max)

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cnmprep.errors import InputError, check_array
+from cnmprep.geometry.planes.cleaning import clean_labels
 
 
 @dataclass(frozen=True)
@@ -251,8 +252,6 @@ class PlaneMeasureAccumulator:
         """Add one frame: ``pred``, ``gt`` (H, W) int labels (GT ids global per scene), ``depth_valid`` and
         ``curved_mask`` (H, W) bool, ``normal_gt`` and ``cnm`` (H, W, 3) float unit normals in one frame.
         Returns the frame's :class:`PlaneIouScores` over the evaluated GT planes."""
-        from cnmprep.geometry.planes.cleaning import clean_labels
-
         check_array("depth_valid", depth_valid, shape=tuple(np.shape(pred)), dtype_kind="b")
         evaluated = clean_labels(gt, depth_valid, self.config)
         scores = plane_iou_scores(pred, evaluated)

@@ -5,7 +5,7 @@ on a random subsample of the remaining points (inlier: distance below the depth-
 normal within ``normal_angle_deg``), refines the best one by least squares on its inliers in the sample,
 takes its inliers among all remaining points, splits them into connected components on the grid and
 keeps each large, non-curved component as a candidate plane. The candidates then go through
-:func:`cnmprep.geometry.planes.cleaning.finalize`.
+:func:`cnmprep.geometry.planes.segment.finalize`.
 """
 
 from __future__ import annotations
@@ -13,8 +13,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from cnmprep.geometry.planes.cleaning import is_curved
-from cnmprep.geometry.planes.core import Frame, PlaneConfig, fit_plane
+from cnmprep.geometry.planes.config import PlaneConfig
+from cnmprep.geometry.planes.curvature import is_curved
+from cnmprep.geometry.planes.fitting import fit_plane
+from cnmprep.geometry.planes.frame import Frame
 
 REFINE_ITERATIONS = 2  # least-squares refits of the best hypothesis on the scoring sample
 PREEMPTIVE_BLOCKS = 6  # the scoring sample is split into this many blocks; half the hypotheses survive each

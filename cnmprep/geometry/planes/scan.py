@@ -27,7 +27,9 @@ import numpy as np
 
 from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.noise import KINECT_SIGMA0, depth_sigma
-from cnmprep.geometry.planes.core import REFERENCE_PIXELS, PlaneConfig, smallest_eigenpair
+from cnmprep.geometry.planes.config import REFERENCE_PIXELS, PlaneConfig
+from cnmprep.geometry.planes.curvature import is_curved
+from cnmprep.geometry.planes.fitting import smallest_eigenpair
 
 _NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], dtype=np.int64)
 # the 27 neighbours as offsets of packed codes (fields are biased, so adding a signed offset moves one field)
@@ -55,7 +57,7 @@ class ScanPlaneConfig:
     """Depth noise model ``sigma(z) = noise_coeff z^2`` (metres) of the moment weights and centroid errors."""
     curvature_max_area_m2: float = 1.5
     """Scan planes smaller than this (square metres) get the curvature test of the frames
-    (:func:`~cnmprep.geometry.planes.cleaning.is_curved`) on a sample of the inliers of all their views, and are
+    (:func:`~cnmprep.geometry.planes.curvature.is_curved`) on a sample of the inliers of all their views, and are
     dropped when curved (the top of a ring seen flat in a few frames); larger ones are rooms' planes, whose
     views' pose errors the test must not read as curvature."""
     sample_points: int = 1024
@@ -328,7 +330,7 @@ class ScanPlanes:
                         near = None
                         changed = True
 
-    def _curved(self, plane: _Plane, e1: np.ndarray, e2: np.ndarray, is_curved) -> bool:
+    def _curved(self, plane: _Plane, e1: np.ndarray, e2: np.ndarray) -> bool:
         """The curvature test on the plane's sample as a whole; and, for a ring (no sample point within
         :data:`RING_HOLE_M` of the centroid), patch by patch (squares of two voxels in the plane): curved when the
         patches found curved hold most of the sample (a ring's top is curved across the tube, which a fit of
@@ -357,8 +359,6 @@ class ScanPlanes:
     def finish(self) -> tuple[ScanPlaneTable, np.ndarray]:
         """The scan's plane table and ``remap`` (M,) int64: provisional scan plane -> final id 1..P, or 0 for a
         plane dropped as curved (index with the output of :meth:`observe`: ``remap[x] if x >= 0 else 0``)."""
-        from cnmprep.geometry.planes.cleaning import is_curved
-
         self._merge_touching()
         cfg = self.config
         cell = cfg.voxel_m
@@ -372,7 +372,7 @@ class ScanPlanes:
             e2 = np.cross(plane.normal, e1)
             cells = np.floor(np.stack([centres @ e1, centres @ e2], axis=1) / cell).astype(np.int64) + _BIAS
             areas[r] = len(np.unique((cells[:, 0] << 21) | cells[:, 1])) * cell * cell
-            if areas[r] < cfg.curvature_max_area_m2 and self._curved(plane, e1, e2, is_curved):
+            if areas[r] < cfg.curvature_max_area_m2 and self._curved(plane, e1, e2):
                 continue
             kept.append(r)
         pixels = np.array([self._planes[r].pixels for r in kept], dtype=np.int64)

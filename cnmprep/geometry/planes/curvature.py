@@ -1,0 +1,139 @@
+"""The curvature test: is a region a curved surface rather than a plane (a quadric fit of the points and the
+turn of the local normals), and the sample of a labelled piece it runs on.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from cnmprep.geometry.planes.config import PlaneConfig
+from cnmprep.geometry.planes.fitting import plane_basis
+from cnmprep.geometry.planes.frame import Frame
+
+CURVATURE_SAMPLE = 1000  # points per region used by the quadric test (plenty for its significance)
+
+
+def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, config: PlaneConfig,
+              local_normals: np.ndarray | None = None) -> bool:
+    """True when the region is a curved surface rather than a plane, by either of two tests.
+
+    Normals: when ``local_normals`` are given, their in-plane components are regressed on the in-plane
+    position (:func:`normal_gradient`); curved when the curvature they imply exceeds
+    ``normal_max_curvature`` and they turn by an RMS of more than ``curvature_min_turn_deg`` over the region.
+
+    Points: fits ``r = a u^2 + b uv + c v^2 + e u + f v + g`` by weighted least squares to the signed
+    point-to-plane distances ``r`` over in-plane coordinates ``(u, v)`` (metres). Curved when the
+    largest principal curvature ``max |eig([[2a, b], [b, 2c]])|`` exceeds ``max_curvature`` (1/m), the
+    Wald statistic of ``(a, b, c)`` exceeds ``curvature_wald`` and the bending they describe, RMS over
+    the region in units of the noise ``sigma_eff`` (less its expected value on pure noise), exceeds
+    ``curvature_min_bending``.
+
+    Args:
+        points: (N, 3) float camera-frame metres; weights: (N,) inverse noise variances; normal: (3,) unit
+            plane normal; local_normals: optional (N, 3) unit local normals of the points.
+    """
+    if len(points) < 12:
+        return False
+    if len(points) > CURVATURE_SAMPLE:
+        stride = -(-len(points) // CURVATURE_SAMPLE)
+        points, weights = points[::stride], weights[::stride]
+        local_normals = None if local_normals is None else local_normals[::stride]
+    pts = np.asarray(points, dtype=np.float64)
+    num = len(pts)
+    e1, e2 = plane_basis(normal)
+    uvr = (pts - pts.mean(axis=0)) @ np.stack([e1, e2, np.asarray(normal, dtype=np.float64)], axis=1)
+    u, v = uvr[:, 0], uvr[:, 1]
+    sqrt_w = np.sqrt(weights)
+    design = np.empty((num, 6))
+    np.multiply(u, u, out=design[:, 0])
+    np.multiply(u, v, out=design[:, 1])
+    np.multiply(v, v, out=design[:, 2])
+    design[:, 3:5] = uvr[:, :2]
+    design[:, 5] = 1.0
+    design *= sqrt_w[:, None]
+    target = uvr[:, 2] * sqrt_w
+    normal_matrix = design.T @ design
+    try:
+        inverse = np.linalg.inv(normal_matrix)
+    except np.linalg.LinAlgError:
+        return False
+    beta = inverse @ (design.T @ target)
+    resid = target - design @ beta
+    s2 = float(resid @ resid) / max(num - 6, 1)
+    quad = beta[:3]
+    try:
+        wald = float(quad @ np.linalg.solve(s2 * inverse[:3, :3], quad))
+    except np.linalg.LinAlgError:
+        return False
+    curvature = largest_abs_eigenvalue_2x2(2 * quad[0], quad[1], 2 * quad[2])
+    # the bending the quadric explains, RMS in units of the noise (design rows carry 1 / sigma_eff),
+    # less what fitting 3 terms to pure noise explains on average (3 s^2 / N)
+    bending = design[:, :3] @ quad
+    explained = float(bending.var()) - 3 * s2 / num
+    bending_rms = float(np.sqrt(max(explained, 0.0)))
+    normal_turn, normal_curvature = 0.0, 0.0
+    if local_normals is not None:
+        in_plane = np.asarray(local_normals, dtype=np.float64) @ np.stack([e1, e2], axis=1)
+        normal_curvature, normal_turn = normal_gradient(u, v, in_plane[:, 0], in_plane[:, 1])
+    if normal_curvature > config.normal_max_curvature and normal_turn > np.deg2rad(config.curvature_min_turn_deg):
+        return True
+    return (curvature > config.max_curvature and wald > config.curvature_wald
+            and bending_rms > config.curvature_min_bending)
+
+
+def largest_abs_eigenvalue_2x2(a: float, b: float, c: float) -> float:
+    """``max |eig([[a, b], [b, c]])|`` of a symmetric 2 x 2 matrix (closed form)."""
+    mid = 0.5 * (a + c)
+    radius = float(np.hypot(0.5 * (a - c), b))
+    return abs(float(mid)) + radius
+
+
+def normal_gradient(u: np.ndarray, v: np.ndarray, nu: np.ndarray, nv: np.ndarray) -> tuple[float, float]:
+    """How the local normals turn across a region: least-squares fit of their in-plane components
+    ``(nu, nv) = A (u, v) + c`` over in-plane coordinates (metres), all (N,) float64. Returns ``(largest
+    |eigenvalue| of the symmetric part of A (1/m, the curvature the normals imply), RMS of the fitted turn
+    A (u, v) over the region (radians))``.
+
+    Solved on the centred coordinates (the intercept decouples): with ``X = [u - mean, v - mean]``,
+    ``A^T = (X^T X)^-1 X^T [nu, nv]`` and the RMS turn is ``sqrt(trace(A X^T X A^T) / N)``.
+    """
+    coords = np.stack([u - u.mean(), v - v.mean()], axis=1)
+    gram = coords.T @ coords
+    cross = coords.T @ np.stack([nu, nv], axis=1)
+    try:
+        coef = np.linalg.solve(gram, cross)  # (2, 2) = A^T
+    except np.linalg.LinAlgError:
+        return 0.0, 0.0
+    curvature = largest_abs_eigenvalue_2x2(coef[0, 0], 0.5 * (coef[0, 1] + coef[1, 0]), coef[1, 1])
+    turn_sq = float(np.trace(coef.T @ gram @ coef)) / len(u)
+    return curvature, float(np.sqrt(max(turn_sq, 0.0)))
+
+
+def curvature_sample(dense: Frame, factor: int, labels: np.ndarray, label: int, box: np.ndarray,
+                     normal: np.ndarray, offset: float, config: PlaneConfig
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points for :func:`is_curved` of one piece: the pixels of the ``dense`` grid (``factor`` times
+    denser than the labelling grid) under the piece's labelling-grid pixels, evenly strided to at most
+    ``CURVATURE_SAMPLE``, that are inliers of its plane. Denser than the labelling grid, so that
+    the small pieces of a curved surface keep the points the test's significance needs.
+
+    Args:
+        dense: the dense grid; labels: (Hl, Wl) int labels on the labelling grid; box: the piece's
+            (row0, row1, col0, col1) on that grid; normal (3,), offset: its plane.
+    Returns:
+        ``points (N, 3) float64 metres, weights (N,) float64 inverse noise variances, local normals
+        (N, 3) float64``.
+    """
+    r0, r1, c0, c1 = (int(b) for b in box)
+    crop = (labels[r0:r1, c0:c1] == label).view(np.uint8)
+    mask = cv2.resize(crop, ((c1 - c0) * factor, (r1 - r0) * factor), interpolation=cv2.INTER_NEAREST)
+    hd, wd = dense.shape
+    rows, cols = np.nonzero(mask[: max(0, hd - r0 * factor), : max(0, wd - c0 * factor)])
+    index = (rows + r0 * factor) * wd + (cols + c0 * factor)
+    index = index[:: max(1, -(-len(index) // CURVATURE_SAMPLE))]  # evenly strided, then the inliers
+    xyz, thresh = dense.xyz.reshape(3, -1)[:, index], dense.thresh.ravel()[index]
+    inlier = np.abs(normal.astype(np.float32) @ xyz - np.float32(offset)) <= thresh
+    sigma_eff = np.maximum(thresh[inlier].astype(np.float64) / config.inlier_sigmas, 1e-6)
+    return (xyz[:, inlier].T.astype(np.float64), 1.0 / sigma_eff ** 2,
+            dense.nrm.reshape(3, -1)[:, index[inlier]].T.astype(np.float64))

@@ -1,0 +1,142 @@
+"""Plane fits: total least squares on points or on weighted moment sums (one plane or many at once), the
+smallest eigenpair of a 3 x 3 covariance in closed form, per-label moment sums and an in-plane basis.
+
+Camera-frame rows ``(nx, ny, nz, d)`` with ``n . X = d``, ``n`` unit facing the camera (``d < 0``), metres.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def orient_plane(normal: np.ndarray, d: float) -> tuple[np.ndarray, float]:
+    """Flip ``(n, d)`` so that the normal faces the camera (``d < 0``: the origin is on the side ``n``
+    points to)."""
+    if d > 0:
+        return -normal, -d
+    return normal, d
+
+
+def fit_plane(points: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
+    """Total least squares plane through ``points`` (N, 3) metres, optionally weighted (N,).
+
+    Returns ``(n (3,) float64 unit facing the camera, d, weighted mean squared distance)``.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if weights is None:
+        weights = np.ones(len(pts))
+    wsum = float(weights.sum())
+    centroid = weights @ pts / wsum
+    centred = pts - centroid
+    cov = (centred * weights[:, None]).T @ centred / wsum
+    return plane_from_moments(wsum, centroid * wsum, cov * wsum + np.outer(centroid, centroid) * wsum)
+
+
+def plane_from_moments(wsum: float, first: np.ndarray, second: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Plane from weighted moment sums: ``wsum = sum w``, ``first`` (3,) ``= sum w X``, ``second`` (3, 3)
+    ``= sum w X X^T`` (float64). Returns ``(n, d, weighted mean squared distance)``, n facing the camera."""
+    mean = first / wsum
+    cov = second / wsum
+    cov -= mean[:, None] * mean[None, :]
+    n, smallest = smallest_eigenpair(cov)
+    n, d = orient_plane(n, float(n @ mean))
+    return n, d, max(smallest, 0.0)
+
+
+def smallest_eigenpair(matrix: np.ndarray) -> tuple[np.ndarray, float]:
+    """Unit eigenvector (3,) float64 (sign arbitrary) and eigenvalue of the smallest eigenvalue of a
+    symmetric (3, 3) matrix.
+
+    Closed form (a single small matrix is dominated by the call overhead of ``np.linalg.eigh``): the
+    eigenvalue by the trigonometric solution of the characteristic cubic, the eigenvector as the largest
+    cross product of two rows of ``matrix - lambda I``. Falls back to ``eigh`` when those rows do not span
+    a plane (the smallest eigenvalue is not simple: points on a line, or all the same).
+    """
+    (a00, a01, a02), (_, a11, a12), (_, _, a22) = matrix.tolist()
+    q = (a00 + a11 + a22) / 3.0
+    off = a01 * a01 + a02 * a02 + a12 * a12
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p = math.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * off) / 6.0)
+    if p > 0.0:
+        det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02))
+        r = min(1.0, max(-1.0, det / (2.0 * p * p * p)))
+        smallest = q + 2.0 * p * math.cos(math.acos(r) / 3.0 + 2.0 * math.pi / 3.0)
+        r0 = (a00 - smallest, a01, a02)
+        r1 = (a01, a11 - smallest, a12)
+        r2 = (a02, a12, a22 - smallest)
+        best, best_norm = None, 0.0
+        for x, y in ((r0, r1), (r0, r2), (r1, r2)):
+            c = (x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0])
+            norm = c[0] * c[0] + c[1] * c[1] + c[2] * c[2]
+            if norm > best_norm:
+                best, best_norm = c, norm
+        if best is not None and best_norm > 1e-20 * (p * p) ** 2:
+            scale = 1.0 / math.sqrt(best_norm)
+            return np.array([best[0] * scale, best[1] * scale, best[2] * scale]), smallest
+    evals, evecs = np.linalg.eigh(matrix)
+    return evecs[:, 0].copy(), float(evals[0])
+
+
+def planes_from_moments(wsum: np.ndarray, first: np.ndarray, second: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vectorised :func:`plane_from_moments`: (G,), (G, 3), (G, 3, 3) -> normals (G, 3), d (G,), mse (G,).
+
+    Groups with ``wsum <= 0`` give a zero normal, d = 0 and mse = inf.
+    """
+    ok = wsum > 0
+    safe = np.where(ok, wsum, 1.0)
+    mean = first / safe[:, None]
+    cov = second / safe[:, None, None] - mean[:, :, None] * mean[:, None, :]
+    cov[~ok] = np.eye(3)
+    evals, evecs = np.linalg.eigh(cov)
+    n = evecs[:, :, 0]
+    d = np.einsum("gi,gi->g", n, mean)
+    flip = d > 0
+    n[flip] *= -1
+    d[flip] *= -1
+    mse = np.maximum(evals[:, 0], 0.0)
+    n[~ok] = 0
+    d[~ok] = 0
+    mse[~ok] = np.inf
+    return n, d, mse
+
+
+def label_moments(labels: np.ndarray, points: np.ndarray, weights: np.ndarray, num_labels: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted moment sums of the points of each label.
+
+    Args:
+        labels: (N,) int in 0..num_labels (0 ignored); points: (3, N) metres; weights: (N,).
+    Returns:
+        ``count (L,), wsum (L,), first (L, 3), second (L, 3, 3)`` float64 for labels 1..L.
+    """
+    size = num_labels + 1
+    count = np.bincount(labels, minlength=size)[1:].astype(np.float64)
+    wsum = np.bincount(labels, weights=weights, minlength=size)[1:]
+    first = np.empty((num_labels, 3))
+    second = np.empty((num_labels, 3, 3))
+    pts = np.asarray(points, dtype=np.float64)
+    for i in range(3):
+        wi = weights * pts[i]
+        first[:, i] = np.bincount(labels, weights=wi, minlength=size)[1:]
+        for j in range(i, 3):
+            second[:, i, j] = second[:, j, i] = np.bincount(labels, weights=wi * pts[j], minlength=size)[1:]
+    return count, wsum, first, second
+
+
+def plane_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors (3,) float64 completing the unit ``normal`` (3,) to a right-handed orthonormal
+    basis ``(e1, e2, normal)`` (written out: ``np.cross`` costs more than the rest of a small fit)."""
+    nx, ny, nz = (float(c) for c in normal)
+    ax, ay, az = abs(nx), abs(ny), abs(nz)
+    if ax <= ay and ax <= az:  # e1 = normal x (the axis the normal is least aligned with)
+        e1 = np.array([0.0, nz, -ny])
+    elif ay <= az:
+        e1 = np.array([-nz, 0.0, nx])
+    else:
+        e1 = np.array([ny, -nx, 0.0])
+    e1 /= np.sqrt(e1 @ e1)
+    e2 = np.array([ny * e1[2] - nz * e1[1], nz * e1[0] - nx * e1[2], nx * e1[1] - ny * e1[0]])
+    return e1, e2

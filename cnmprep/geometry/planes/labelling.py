@@ -1,0 +1,245 @@
+"""Labelling: candidate planes to per-pixel labels (guided by the proposers' coarse labels), 8-connected
+components, filling of enclosed holes and the full-resolution labels at region boundaries.
+
+All in the camera frame, metres; plane rows ``(nx, ny, nz, d)`` with ``n . X = d`` and ``d < 0``.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from cnmprep.geometry.planes.frame import Frame
+
+MIXED_CHUNK = 65536
+
+
+def nearest_plane(points: np.ndarray, normals: np.ndarray, thresh: np.ndarray, planes: np.ndarray,
+                  cos_max_angle: float | np.floating) -> np.ndarray:
+    """Label each point with the plane it is an inlier of, the nearest in units of its threshold.
+
+    Args:
+        points: (3, N) float32 metres; normals: (3, N) float32; thresh: (N,) float32 metres (0 = never).
+        planes: (P, 4) plane rows; cos_max_angle: cosine of the largest normal angle of an inlier.
+    Returns:
+        (N,) int32, 0 = inlier of no plane, else 1 + index into ``planes``.
+    """
+    n = planes[:, :3].astype(np.float32)
+    d = planes[:, 3].astype(np.float32)
+    chosen = np.zeros(points.shape[1], dtype=np.int32)
+    for start in range(0, points.shape[1], MIXED_CHUNK):
+        stop = start + MIXED_CHUNK
+        dist = n @ points[:, start:stop]
+        dist -= d[:, None]
+        np.abs(dist, out=dist)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dist /= thresh[start:stop]
+        np.putmask(dist, (n @ normals[:, start:stop]) < cos_max_angle, np.inf)
+        best = dist.min(axis=0)
+        part = chosen[start:stop]
+        for plane in range(len(planes) - 1, -1, -1):
+            np.putmask(part, dist[plane] == best, plane + 1)
+        part[~(best <= 1.0)] = 0
+    return chosen
+
+
+def assign_pixels(frame: Frame, planes: np.ndarray, coarse: np.ndarray, step: int, cos_max_angle: float | np.floating,
+                  spacing: int = 1) -> np.ndarray:
+    """Per-pixel labels from candidate planes, guided by a coarse labelling.
+
+    A pixel is an inlier of a plane when its point-to-plane distance is within its threshold and its
+    normal within the angle; it takes the inlier plane nearest in units of its threshold. Pixels whose
+    3 x 3 coarse neighbourhood holds a single plane are tested against that plane only, pixels whose
+    neighbourhood holds no plane stay 0, the others (region boundaries, unknown) against all planes.
+
+    Args:
+        frame: prepared inputs; planes: (C, 4) plane rows.
+        coarse: (Hc, Wc) int32 coarse labels, cell (i, j) covering pixels [i*step, (i+1)*step) x
+            [j*step, (j+1)*step): 1..C = that candidate, 0 = no plane, -1 = unknown.
+        step: coarse cell size in full-resolution pixels; cos_max_angle: cosine of the normal angle.
+        spacing: pixel (r, c) of ``frame`` is full-resolution pixel (r * spacing, c * spacing).
+    Returns:
+        (H, W) int32 labels, 0 = no plane, else 1 + index into ``planes``.
+    """
+    h, w = frame.shape
+    if len(planes) == 0:
+        return np.zeros((h, w), dtype=np.int32)
+    gh, gw = -(-h * spacing // step), -(-w * spacing // step)
+    padded = np.full((gh, gw), -1, dtype=np.int32)
+    padded[: coarse.shape[0], : coarse.shape[1]] = coarse[:gh, :gw]
+    kernel = np.ones((3, 3), np.uint8)
+    as_float = padded.astype(np.float32)
+    lo = cv2.erode(as_float, kernel, borderType=cv2.BORDER_REPLICATE)
+    hi = cv2.dilate(as_float, kernel, borderType=cv2.BORDER_REPLICATE)
+    uniform = np.where(lo == hi, padded, -1)
+    rows = np.minimum(np.arange(h) * spacing // step, gh - 1)
+    cols = np.minimum(np.arange(w) * spacing // step, gw - 1)
+    fine = uniform[rows[:, None], cols[None, :]].ravel()
+    usable = frame.usable.ravel()
+    xyz = frame.xyz.reshape(3, -1)
+    nrm = frame.nrm.reshape(3, -1)
+    thresh = frame.thresh.ravel()
+    # pixels with a single candidate: elementwise over the image with that plane's parameters
+    table = np.concatenate([np.zeros((1, 4), np.float32), planes.astype(np.float32)]).T.copy()
+    which = np.maximum(fine, 0)
+    nx, ny, nz, offset = (column[which] for column in table)
+    dist = xyz[0] * nx
+    dist += xyz[1] * ny
+    dist += xyz[2] * nz
+    dist -= offset
+    agree = nrm[0] * nx
+    agree += nrm[1] * ny
+    agree += nrm[2] * nz
+    inlier = (np.abs(dist) <= thresh) & (agree >= cos_max_angle) & (fine > 0) & usable
+    labels = np.where(inlier, which, 0).astype(np.int32)
+    mixed = np.flatnonzero((fine < 0) & usable)
+    if len(mixed):
+        labels[mixed] = nearest_plane(xyz[:, mixed], nrm[:, mixed], thresh[mixed], planes, cos_max_angle)
+    return labels.reshape(h, w)
+
+
+def label_bounding_boxes(labels: np.ndarray, num_labels: int) -> np.ndarray:
+    """(num_labels + 1, 4) int64 rows ``(row0, row1, col0, col1)`` (half open) of each label of an
+    (H, W) int label image; labels absent give an empty box (0, 0, 0, 0)."""
+    h, w = labels.shape
+    rows = np.bincount((labels * h + np.arange(h)[:, None]).ravel(), minlength=(num_labels + 1) * h)
+    cols = np.bincount((labels * w + np.arange(w)[None, :]).ravel(), minlength=(num_labels + 1) * w)
+    in_row = rows.reshape(num_labels + 1, h) > 0
+    in_col = cols.reshape(num_labels + 1, w) > 0
+    boxes = np.zeros((num_labels + 1, 4), dtype=np.int64)
+    present = in_row.any(axis=1)
+    boxes[present, 0] = np.argmax(in_row[present], axis=1)
+    boxes[present, 1] = h - np.argmax(in_row[present, ::-1], axis=1)
+    boxes[present, 2] = np.argmax(in_col[present], axis=1)
+    boxes[present, 3] = w - np.argmax(in_col[present, ::-1], axis=1)
+    return boxes
+
+
+def split_components(labels: np.ndarray, num_labels: int, min_pixels: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Split every label of an (H, W) int32 image into its 8-connected components.
+
+    Components under ``min_pixels`` become 0. Components are searched inside each label's bounding box
+    on the every-2nd-pixel grid grown by 2 pixels (a 4x cheaper box; only pixels of a label farther than
+    that from its grid pixels, i.e. tiny specks, can be left out). Returns ``(new labels (H, W) int32
+    numbered 1..M, parent (M,) int64 = the input label each component came from, boxes (M, 4) int64 rows
+    (row0, row1, col0, col1), half open)``.
+    """
+    h, w = labels.shape
+    out = np.zeros_like(labels, dtype=np.int32)
+    parents: list[int] = []
+    comp_boxes: list[np.ndarray] = []
+    boxes = label_bounding_boxes(labels[::2, ::2], num_labels) * 2
+    present = boxes[:, 1] > boxes[:, 0]
+    boxes[:, [0, 2]] = np.maximum(boxes[:, [0, 2]] - 2, 0)
+    boxes[:, 1] = np.minimum(boxes[:, 1] + 2, h)
+    boxes[:, 3] = np.minimum(boxes[:, 3] + 2, w)
+    boxes[~present] = 0
+    next_id = 1
+    for label in range(1, num_labels + 1):
+        r0, r1, c0, c1 = boxes[label]
+        if r1 <= r0:
+            continue
+        crop = labels[r0:r1, c0:c1] == label
+        count, comp, stats, _ = cv2.connectedComponentsWithStats(crop.view(np.uint8), connectivity=8)
+        keep = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= min_pixels) + 1
+        if len(keep) == 0:
+            continue
+        remap = np.zeros(count, dtype=np.int32)
+        remap[keep] = np.arange(next_id, next_id + len(keep), dtype=np.int32)
+        np.copyto(out[r0:r1, c0:c1], remap[comp], where=crop)
+        parents.extend([label] * len(keep))
+        st = stats[keep]
+        top, left = st[:, cv2.CC_STAT_TOP] + r0, st[:, cv2.CC_STAT_LEFT] + c0
+        comp_boxes.append(np.stack([top, top + st[:, cv2.CC_STAT_HEIGHT], left, left + st[:, cv2.CC_STAT_WIDTH]],
+                                   axis=1))
+        next_id += len(keep)
+    boxes_out = np.concatenate(comp_boxes).astype(np.int64) if comp_boxes else np.zeros((0, 4), np.int64)
+    return out, np.asarray(parents, dtype=np.int64), boxes_out
+
+
+def fill_enclosed(labels: np.ndarray, depth_valid: np.ndarray, small: int) -> np.ndarray:
+    """Give each 4-connected region of unlabelled pixels that one plane alone encloses (every labelled
+    4-neighbour of the region has that plane's label, and the region does not touch the image border)
+    that plane's label, when the region is small (at most ``small`` pixels) or mostly invalid depth
+    (sensor holes). Labelled pixels never change.
+
+    Args:
+        labels: (H, W) int32, 0 = unlabelled; depth_valid: (H, W) bool.
+    Returns:
+        (H, W) int32 labels.
+    """
+    unlabelled = labels == 0
+    count, comp, comp_stats, _ = cv2.connectedComponentsWithStats(unlabelled.view(np.uint8), connectivity=4)
+    if count <= 1:
+        return labels
+    h, w = labels.shape
+    base = int(labels.max()) + 1
+    codes = []
+    for a_comp, b_lab in ((comp[:, :-1], labels[:, 1:]), (comp[:, 1:], labels[:, :-1]),
+                          (comp[:-1, :], labels[1:, :]), (comp[1:, :], labels[:-1, :])):
+        touch = (a_comp > 0) & (b_lab > 0)
+        codes.append(a_comp[touch].astype(np.int64) * base + b_lab[touch])
+    touching = np.bincount(np.concatenate(codes), minlength=count * base).reshape(count, base) > 0
+    neighbours = touching.sum(axis=1)
+    enclosing = np.argmax(touching, axis=1).astype(np.int32)
+    left, top = comp_stats[:, cv2.CC_STAT_LEFT], comp_stats[:, cv2.CC_STAT_TOP]
+    right, bottom = left + comp_stats[:, cv2.CC_STAT_WIDTH], top + comp_stats[:, cv2.CC_STAT_HEIGHT]
+    inside = (left > 0) & (top > 0) & (right < w) & (bottom < h)
+    area = comp_stats[:, cv2.CC_STAT_AREA]
+    invalid = np.bincount(comp[~depth_valid], minlength=count)
+    fill = (neighbours == 1) & inside & ((area <= small) | (2 * invalid >= area))
+    fill[0] = False
+    if not fill.any():
+        return labels
+    lut = np.where(fill, enclosing, 0).astype(np.int32)
+    return np.where(unlabelled, lut[comp], labels)
+
+
+def refine_boundaries(frame: Frame, low_labels: np.ndarray, params: np.ndarray, cos_max_angle: float | np.floating,
+                      step: int) -> np.ndarray:
+    """Full-resolution labels from labels on every ``step``-th pixel.
+
+    A pixel whose 3 x 3 neighbourhood on the coarse grid holds one label takes it. Any other pixel with
+    valid depth and normal takes the nearer (in units of its threshold) of the two plane labels of that
+    neighbourhood (smallest and largest) it is an inlier of (distance and ``cos_max_angle``), else 0;
+    unusable boundary pixels keep the coarse label.
+
+    Args:
+        frame: full-resolution inputs; low_labels: (ceil(H/step), ceil(W/step)) int labels 0..P;
+        params: (P, 4) plane rows, P <= ``MAX_PLANES_LIMIT``.
+    Returns:
+        (H, W) uint8 labels.
+    """
+    h, w = frame.shape
+    hl, wl = low_labels.shape
+    low = low_labels.astype(np.uint8)
+    kernel = np.ones((3, 3), np.uint8)
+    hi = cv2.dilate(low, kernel, borderType=cv2.BORDER_REPLICATE)
+    lo_nonzero = cv2.erode(np.where(low > 0, low, np.uint8(255)), kernel, borderType=cv2.BORDER_REPLICATE)
+    mixed = (cv2.erode(low, kernel, borderType=cv2.BORDER_REPLICATE) != hi).view(np.uint8)
+
+    def up(image: np.ndarray) -> np.ndarray:  # nearest-neighbour x step (OpenCV: floor(x / step))
+        return cv2.resize(image, (wl * step, hl * step), interpolation=cv2.INTER_NEAREST)[:h, :w]
+
+    labels = np.ascontiguousarray(up(low))
+    boundary = np.flatnonzero(up(mixed).view(bool).ravel() & frame.usable.ravel())
+    if len(boundary) == 0 or len(params) == 0:
+        return labels
+    low_index = (boundary // w) // step * wl + (boundary % w) // step
+    xyz = frame.xyz.reshape(3, -1)[:, boundary]
+    nrm = frame.nrm.reshape(3, -1)[:, boundary]
+    thresh = frame.thresh.ravel()[boundary]
+    table = np.concatenate([np.zeros((1, 4), np.float32), params.astype(np.float32)]).T.copy()
+    best_cost = np.full(len(boundary), np.inf, dtype=np.float32)
+    best = np.zeros(len(boundary), dtype=np.uint8)
+    for option in (hi.ravel()[low_index], lo_nonzero.ravel()[low_index]):
+        option = np.where(option <= len(params), option, 0).astype(np.intp)
+        nx, ny, nz, offset = (column[option] for column in table)
+        cost = np.abs(xyz[0] * nx + xyz[1] * ny + xyz[2] * nz - offset) / thresh
+        agree = nrm[0] * nx + nrm[1] * ny + nrm[2] * nz
+        ok = (option > 0) & (agree >= cos_max_angle) & (cost <= 1.0) & (cost < best_cost)
+        best_cost = np.where(ok, cost, best_cost)
+        best = np.where(ok, option, best).astype(np.uint8)
+    labels.ravel()[boundary] = best
+    return labels
