@@ -174,19 +174,24 @@ def cnm_statistics(normals: np.ndarray, valid: np.ndarray, labels: np.ndarray, c
         if cnm is not None:
             cos = np.einsum("ij,ij->i", np.asarray(cnm, dtype=np.float32)[planar], b[planar])
         else:  # per-pixel dot product with the plane's normal, by component (planar layout: fast)
-            lut = np.zeros((max(num_planes, plane_normals.shape[0]) + 1, 3), dtype=np.float32)
-            lut[1:plane_normals.shape[0] + 1] = plane_normals
+            table = np.asarray(plane_normals, dtype=np.float32).reshape(-1, 3)
+            lut = np.zeros((max(num_planes, table.shape[0]) + 1, 3), dtype=np.float32)
+            lut[1:table.shape[0] + 1] = table
             undefined = ~np.any(lut != 0, axis=1)
             lut[undefined] = np.nan  # the CNM is the local normal there: angle 0
             ids = np.where(planar, labels, 0)
-            cos = sum(np.take(lut[:, k], ids) * np.ascontiguousarray(b[..., k]) for k in range(3))
-            cos = np.nan_to_num(cos[planar], nan=1.0)
+            per_pixel = np.take(lut[:, 0], ids) * np.ascontiguousarray(b[..., 0])
+            for axis in (1, 2):
+                per_pixel += np.take(lut[:, axis], ids) * np.ascontiguousarray(b[..., axis])
+            cos = np.nan_to_num(per_pixel[planar], nan=1.0)
         angles = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
         stats["cnm_local_angle_deg"] = float(np.sum(angles, dtype=np.float64) / num_planar)
     if depth is not None and K is not None and params is not None and num_planes:
         check_array("depth", depth, shape=(h, w), dtype_kind="fiu")
         check_array("K", K, shape=(3, 3), dtype_kind="fiu")
         params = _check_params(params, num_planes)
+        if params is None:  # for the type checker: params was given
+            raise InputError("params: expected (P, 4) plane parameters")
         k = np.asarray(K, dtype=np.float64)
         z = np.asarray(depth, dtype=np.float32)
         inside = np.isfinite(z) & (z > 0) & (labels > 0)
