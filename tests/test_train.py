@@ -181,3 +181,45 @@ def test_depth_heads_start_at_the_median():
         assert 3.0 * torch.sigmoid(head[0].bias).item() == pytest.approx(0.5)
     with pytest.raises(InputError, match="outside the model's range"):
         init_depth_heads(model, 0.2)
+
+
+def test_trainer_side_effects_are_its_callbacks(toy, tmp_path):
+    """A Trainer with only a recording callback trains and writes nothing; an interruption reaches on_abort."""
+    from cnmnet.model import CNMNet
+    from cnmnet.train.loop import Callback, Interruption, Trainer
+    from cnmnet.train.run import build_datasets
+    from cnmnet.train.runtime import setup_runtime
+
+    class Recorder(Callback):
+        def __init__(self):
+            self.calls = []
+
+        def on_stage_start(self, trainer):
+            self.calls.append(("start", trainer.state.stage_step, trainer.state.total_steps))
+
+        def on_step_end(self, trainer, terms):
+            self.calls.append(("step", trainer.state.stage_step, trainer.state.global_step, "total" in terms))
+
+        def on_stage_end(self, trainer):
+            self.calls.append(("end", trainer.state.stage_step))
+
+        def on_abort(self, trainer):
+            self.calls.append(("abort", trainer.state.stage_step))
+
+    config = small_config(toy, tmp_path / "run", "train.max_steps=2")
+    train_set, _ = build_datasets(config)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    recorder = Recorder()
+    trainer = Trainer(CNMNet(config.model), config, setup_runtime(config), train_set, run_dir, 1.5, [recorder])
+    assert trainer.run_stage("depthnet", 10, None) == 12
+    assert recorder.calls == [("start", 0, 2), ("step", 1, 11, True), ("step", 2, 12, True), ("end", 2)]
+    assert list(run_dir.iterdir()) == []  # no log, no checkpoint: those are callbacks
+    recorder.calls.clear()
+    trainer.callbacks = [recorder, Interruption(stop_after_steps=1)]
+    with pytest.raises(TrainingInterrupted, match="stopped after 1 steps"):
+        trainer.run_stage("refinenet", 0, None)
+    assert recorder.calls == [("start", 0, 2), ("step", 1, 1, True), ("abort", 1)]
+    assert [p.name for p in run_dir.iterdir()] == ["last.pt"]  # the interruption checkpoints first
+    with pytest.raises(RuntimeError, match="outside a stage"):
+        _ = Trainer(CNMNet(config.model), config, setup_runtime(config), train_set, run_dir, 1.5, []).state
