@@ -23,6 +23,7 @@ from cnmprep.convert import expected_frames as convert_expected_frames
 from cnmprep.errors import InputError
 from cnmprep.files import remove_stale_temporaries
 from cnmprep.formats.reader import open_shard
+from cnmprep.formats.record import ShardFrame
 from cnmprep.formats.schema import DEPTH_SCALE, PLANE_SCOPES, quantize_depth
 from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.cnm import CNM_MODES, apply_plane_normals, cnm_plane_normals, cnm_statistics
@@ -193,7 +194,7 @@ def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame
 
 
 def _frames_of(task: CnmTask):
-    """(writer settings, iterator of ShardWriter.add_frame kwargs without the CNM fields)."""
+    """(writer settings, iterator of the frames' ShardFrame records, without the CNM fields)."""
     if task.convert_config is None:
         shard = open_shard(task.source)
         header = {"dataset": shard.dataset, "config": shard.config, "color_encoding": shard.color_encoding,
@@ -206,8 +207,8 @@ def _frames_of(task: CnmTask):
                     colour = ({"color_jpeg": shard.color_jpeg(i)} if shard.color_encoding == "jpeg"
                               else {"color": fr["color"], "color_png": shard.color_bytes(i)}
                               if shard.color_encoding == "png" else {"color": fr["color"]})  # bytes copied
-                    yield {"frame_id": fr["frame_id"], "depth": fr["depth"], "K": fr["K"],
-                           "cam_to_world": fr["pose"], "timestamp": fr["timestamp"], **colour}
+                    yield ShardFrame(frame_id=fr["frame_id"], depth=fr["depth"], K=fr["K"],
+                                     cam_to_world=fr["pose"], timestamp=fr["timestamp"], **colour)
             finally:
                 shard.close()
 
@@ -250,7 +251,7 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
     first = next(frames, None)
     if first is None:
         raise InputError(f"{task.source}: no frames to process (empty sequence)")
-    height, width = first["depth"].shape
+    width, height = first.size
     remove_stale_temporaries(out_path)
 
     scan_scope = task.config.plane_scope == "scan"
@@ -263,21 +264,21 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
     associate = ScanPlanes(task.config.scan_planes, task.config.plane_config) if scan_scope else None
     provisional: list[np.ndarray | None] = []  # per frame: frame plane -> provisional scan plane (None: no pose)
     with writer:
-        for kwargs in _chain(first, frames):
-            stored_depth = quantize_depth(kwargs["depth"]).astype(np.float32) * np.float32(DEPTH_SCALE)
-            out = compute_frame_cnm(stored_depth, kwargs["K"], task.config, task.config.seed + int(kwargs["frame_id"]),
+        for frame in _chain(first, frames):
+            stored_depth = quantize_depth(frame.depth).astype(np.float32) * np.float32(DEPTH_SCALE)
+            out = compute_frame_cnm(stored_depth, frame.K, task.config, task.config.seed + int(frame.frame_id),
                                     cnm_image=False, device=task.device)
-            pose_ok = bool(np.all(np.isfinite(kwargs["cam_to_world"])))
+            pose_ok = frame.pose_valid
             stats = out["stats"]
             if associate is not None:
                 stats = {**stats, "plane_fallback": float(not pose_ok)}  # counted in the run's summary
-                provisional.append(associate.observe(int(kwargs["frame_id"]), out["plane"], out["plane_params"],
-                                                     stored_depth, np.asarray(kwargs["K"], np.float64),
-                                                     np.asarray(kwargs["cam_to_world"], np.float64),
+                provisional.append(associate.observe(int(frame.frame_id), out["plane"], out["plane_params"],
+                                                     stored_depth, np.asarray(frame.K, np.float64),
+                                                     np.asarray(frame.cam_to_world, np.float64),
                                                      out["normal"])
                                    if pose_ok else None)
-            writer.add_frame(**kwargs, normal=out["normal"], plane=out["plane"], plane_normals=out["plane_normals"],
-                             plane_params=out["plane_params"], stats=stats)
+            writer.add(frame, normal=out["normal"], plane=out["plane"], plane_normals=out["plane_normals"],
+                       plane_params=out["plane_params"], stats=stats)
             coverage.append(out["stats"]["planar_coverage"])
             invalid += int(not pose_ok)
             report_frames(1)

@@ -21,6 +21,7 @@ from cnmprep.datasets.base import Frame, FrameChecks, FrameValidator, ScanReader
 from cnmprep.datasets.imageio import jpeg_size, png_size
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.files import remove_stale_temporaries
+from cnmprep.formats.record import ShardFrame
 from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.camera import scale_intrinsics
 from cnmprep.limits import MAX_SIZE_PIXELS, MAX_SIZE_SIDE
@@ -253,15 +254,15 @@ def _size_text(size: tuple[int, int] | None) -> str:
 
 
 def prepare_frames(reader: ScanReader, config: ConvertConfig,
-                   validator: FrameValidator | None = None) -> Iterator[dict[str, Any]]:
-    """The frames of a scan at the shard size, as keyword arguments of :meth:`ShardWriter.add_frame`.
+                   validator: FrameValidator | None = None) -> Iterator[ShardFrame]:
+    """The frames of a scan at the shard size, as the records :meth:`ShardWriter.add` writes.
 
-    Each dict has ``frame_id`` (int), ``color`` (H, W, 3) uint8 RGB in the depth camera, ``depth`` (H, W)
-    float32 metres (0 = invalid), ``K`` (3, 3) float64 depth intrinsics scaled exactly to (W, H),
-    ``cam_to_world`` (4, 4) float64 (all NaN when the source pose is missing or non-finite),
-    ``timestamp`` (float seconds, NaN if unknown) and ``color_lossless`` (bool: the source colour is not
-    JPEG). (W, H) is ``config.size`` or the native depth size. When the source colour is a JPEG that needs no
-    resampling (same camera, already (W, H)) and the colour is stored as JPEG (``auto``, ``jpeg``), the dict
+    Each :class:`~cnmprep.formats.record.ShardFrame` has ``frame_id``, ``color`` (H, W, 3) uint8 RGB in the
+    depth camera, ``depth`` (H, W) float32 metres (0 = invalid), ``K`` (3, 3) float64 depth intrinsics scaled
+    exactly to (W, H), ``cam_to_world`` (4, 4) float64 (all NaN when the source pose is missing or non-finite),
+    ``timestamp`` (float seconds, NaN if unknown) and ``color_lossless`` (True: the source colour is not JPEG).
+    (W, H) is ``config.size`` or the native depth size. When the source colour is a JPEG that needs no
+    resampling (same camera, already (W, H)) and the colour is stored as JPEG (``auto``, ``jpeg``), the record
     also has ``color_jpeg``: the source's bytes, which the shard stores untouched (``color`` is their decoding);
     likewise ``color_png`` for a PNG source stored as PNG (``auto``, ``png``).
 
@@ -274,12 +275,12 @@ def prepare_frames(reader: ScanReader, config: ConvertConfig,
     """
     if not isinstance(config, ConvertConfig):
         raise InputError(f"config: expected a ConvertConfig, got {type(config).__name__}")
-    for kwargs, _native_size in _prepare(reader, config, validator):
-        yield kwargs
+    for frame, _native_size in _prepare(reader, config, validator):
+        yield frame
 
 
 def _prepare(reader: ScanReader, config: ConvertConfig,
-             validator: FrameValidator | None = None) -> Iterator[tuple[dict[str, Any], tuple[int, int]]]:
+             validator: FrameValidator | None = None) -> Iterator[tuple[ShardFrame, tuple[int, int]]]:
     """:func:`prepare_frames` with each frame's native depth size (width, height)."""
     depth_size = color_size = None
     validator = validator or FrameValidator(config.checks())
@@ -322,18 +323,17 @@ def _prepare(reader: ScanReader, config: ConvertConfig,
             color_out = resize_color(color, target)
         else:
             color_out = resample_color_to_depth(color, frame.K_color, K, target, extrinsic)
-        extra = ({"color_jpeg": bytes(cast(bytes, source_jpeg))} if passthrough else
-                 {"color_png": bytes(cast(bytes, source_png))} if png_through else {})
-        yield {
-            "frame_id": int(frame.frame_id),
-            "color": np.ascontiguousarray(color_out),
-            "depth": resize_depth(depth, target, config.depth_resize),
-            "K": K,
-            "cam_to_world": pose if np.all(np.isfinite(pose)) else np.full((4, 4), np.nan),
-            "timestamp": float(frame.timestamp),
-            "color_lossless": source_jpeg is None,
-            **extra,
-        }, depth_size
+        yield ShardFrame(
+            frame_id=int(frame.frame_id),
+            color=np.ascontiguousarray(color_out),
+            depth=resize_depth(depth, target, config.depth_resize),
+            K=K,
+            cam_to_world=pose if np.all(np.isfinite(pose)) else np.full((4, 4), np.nan),
+            timestamp=float(frame.timestamp),
+            color_lossless=source_jpeg is None,
+            color_jpeg=bytes(cast(bytes, source_jpeg)) if passthrough else None,
+            color_png=bytes(cast(bytes, source_png)) if png_through else None,
+        ), depth_size
 
 
 def convert_scan(task: ScanTask) -> dict[str, Any]:
@@ -355,7 +355,7 @@ def convert_scan(task: ScanTask) -> dict[str, Any]:
     first = next(frames, None)
     if first is None:
         raise DatasetError(task.source, "no frames to convert (empty sequence)")
-    height, width = first[0]["depth"].shape
+    width, height = first[0].size
     remove_stale_temporaries(task.shard_path)
     shard_config = config.to_dict() | {"native_size": list(first[1]), "source_frames": len(reader)}
     invalid = 0
@@ -364,10 +364,10 @@ def convert_scan(task: ScanTask) -> dict[str, Any]:
                          jpeg_quality=config.jpeg_quality)
 
     with writer:
-        for kwargs, _native_size in itertools.chain([first], frames):
-            writer.add_frame(**kwargs)
+        for record, _native_size in itertools.chain([first], frames):
+            writer.add(record)
             report_frames(1)
-            invalid += int(not np.all(np.isfinite(kwargs["cam_to_world"])))
+            invalid += int(not record.pose_valid)
     # frames the dataset's association left out (TUM RGB-D) are reported like flagged frames
     note = reader.unmatched_note() if hasattr(reader, "unmatched_note") else ""
     warning = "; ".join(w for w in (validator.summary(), note) if w)

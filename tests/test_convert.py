@@ -144,14 +144,14 @@ def test_intrinsics_scaled_exactly():
     reader = ListReader("/scans/a", [_frame(0)])
     (frame,) = prepare_frames(reader, ConvertConfig(size=(32, 24)))
     # fx' = sx fx, cx' = sx (cx + 0.5) - 0.5 with sx = 0.5
-    np.testing.assert_array_equal(frame["K"], [[29.25, 0, 15.75], [0, 29.25, 11.75], [0, 0, 1]])
+    np.testing.assert_array_equal(frame.K, [[29.25, 0, 15.75], [0, 29.25, 11.75], [0, 0, 1]])
     (frame,) = prepare_frames(reader, ConvertConfig(size=(40, 36)))  # sx = 0.625, sy = 0.75
-    np.testing.assert_array_equal(frame["K"], [[36.5625, 0, 19.8125], [0, 43.875, 17.875], [0, 0, 1]])
-    assert frame["depth"].shape == (36, 40) and frame["color"].shape == (36, 40, 3)
+    np.testing.assert_array_equal(frame.K, [[36.5625, 0, 19.8125], [0, 43.875, 17.875], [0, 0, 1]])
+    assert frame.depth.shape == (36, 40) and frame.color.shape == (36, 40, 3)
     (frame,) = prepare_frames(reader, ConvertConfig())
-    np.testing.assert_array_equal(frame["K"], K_D)
-    np.testing.assert_array_equal(frame["depth"], _frame(0).depth)  # native size: bit-exact
-    np.testing.assert_array_equal(frame["color"], _frame(0).color)
+    np.testing.assert_array_equal(frame.K, K_D)
+    np.testing.assert_array_equal(frame.depth, _frame(0).depth)  # native size: bit-exact
+    np.testing.assert_array_equal(frame.color, _frame(0).color)
 
 
 def _slanted_plane_depth(K, w, h):
@@ -166,12 +166,12 @@ def test_resized_depth_with_scaled_intrinsics_stays_on_the_plane(size):
     depth = _slanted_plane_depth(K, 640, 480)
     reader = ListReader("/p", [Frame(0, np.zeros((480, 640, 3), np.uint8), depth, K, K, np.eye(4))])
     (frame,) = prepare_frames(reader, ConvertConfig(size=size, depth_resize="edge_aware"))
-    points = backproject(frame["depth"], frame["K"])
+    points = backproject(frame.depth, frame.K)
     residual = (points[..., 2] - (2.0 + 0.5 * points[..., 0]))[1:-1, 1:-1]  # border: no data beyond it
     assert np.abs(residual).max() < 2e-4  # metres; bilinear on a smooth surface, exact camera
-    naive = frame["K"].copy()
+    naive = frame.K.copy()
     naive[0, 2] = K[0, 2] * size[0] / 640  # the common off-by-half-a-pixel principal point
-    points = backproject(frame["depth"], naive)
+    points = backproject(frame.depth, naive)
     assert np.abs(points[..., 2] - (2.0 + 0.5 * points[..., 0]))[1:-1, 1:-1].max() > 5 * np.abs(residual).max()
 
 
@@ -240,12 +240,12 @@ def test_colour_of_another_camera_is_resampled_into_the_depth_camera():
     depth = np.ones((120, 160), np.float32)
     reader = ListReader("/scannet/scene", [Frame(0, color, depth, K_c, K_d, np.eye(4))])
     (frame,) = prepare_frames(reader, ConvertConfig())
-    np.testing.assert_array_equal(frame["K"], K_d)
+    np.testing.assert_array_equal(frame.K, K_d)
     expected = _pattern(K_d, 160, 120)
-    err = np.abs(frame["color"].astype(int) - expected)[2:-2, 2:-2]
+    err = np.abs(frame.color.astype(int) - expected)[2:-2, 2:-2]
     assert err.mean() < 1.5 and err.max() <= 8
     (frame,) = prepare_frames(reader, ConvertConfig(size=(80, 64)))
-    err = np.abs(frame["color"].astype(int) - _pattern(frame["K"], 80, 64))[2:-2, 2:-2]
+    err = np.abs(frame.color.astype(int) - _pattern(frame.K, 80, 64))[2:-2, 2:-2]
     assert err.mean() < 2.0
     naive = resize_color(color, (160, 120))  # plain resizing ignores the different camera
     assert np.abs(naive.astype(int) - expected)[2:-2, 2:-2].mean() > 5 * 1.5
@@ -294,9 +294,9 @@ def test_invalid_poses_become_nan_and_every_subsamples():
     lost = np.full((4, 4), -np.inf)
     reader = ListReader("/a", [_frame(0), _frame(1, pose=lost), _frame(2), _frame(3, pose=lost)])
     frames = list(prepare_frames(reader, ConvertConfig()))
-    assert [np.isnan(f["cam_to_world"]).all() for f in frames] == [False, True, False, True]
-    assert [f["frame_id"] for f in prepare_frames(reader, ConvertConfig(every=2))] == [0, 20]
-    assert [f["timestamp"] for f in frames] == [0.0, 0.5, 1.0, 1.5]
+    assert [np.isnan(f.cam_to_world).all() for f in frames] == [False, True, False, True]
+    assert [f.frame_id for f in prepare_frames(reader, ConvertConfig(every=2))] == [0, 20]
+    assert [f.timestamp for f in frames] == [0.0, 0.5, 1.0, 1.5]
 
 
 # --- convert_scan -----------------------------------------------------------------------------------------

@@ -7,7 +7,7 @@ import importlib
 
 import pytest
 
-MODULES = ["cnmprep.errors", "cnmprep.geometry.camera", "cnmprep.geometry.octahedral"]
+MODULES = ["cnmprep.errors", "cnmprep.formats.record", "cnmprep.geometry.camera", "cnmprep.geometry.octahedral"]
 
 
 @pytest.mark.parametrize("name", MODULES)

@@ -152,7 +152,7 @@ def test_colour_smaller_than_depth_is_refused_or_resampled_on_request():
         FrameValidator().check(small)
 
     (frame,) = prepare_frames(_reader_of([small], "/s"), ConvertConfig(small_color="resample"))
-    assert frame["color"].shape == (H, W, 3) and (frame["color"] == 200).mean() > 0.9  # not 75 % black
+    assert frame.color.shape == (H, W, 3) and (frame.color == 200).mean() > 0.9  # not 75 % black
 
 
 def test_colour_images_smaller_than_the_export_intrinsics_say_are_refused(tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pickle
@@ -16,6 +17,7 @@ from cnmprep.errors import InputError, ShardError
 from cnmprep.files import file_sha256, stale_temporaries, temporary_path
 from cnmprep.formats.manifest import list_shards, load_manifest, manifest_entry, shard_is_done, write_manifest
 from cnmprep.formats.reader import open_shard
+from cnmprep.formats.record import ShardFrame
 from cnmprep.formats.schema import DEPTH_SCALE, FORMAT_NAME, FORMAT_VERSION, depth_to_metres, quantize_depth
 from cnmprep.formats.verify import verify_shard
 from cnmprep.formats.writer import ShardWriter
@@ -190,6 +192,35 @@ def test_add_frame_checks_shapes(tmp_path):
         writer.add_frame(**_frame(1))
     assert len(open_shard(tmp_path / "s.h5")) == 2
 
+
+
+def test_frame_record_checks_at_construction_and_the_writer_takes_it(tmp_path):
+    f = _frame(0)
+    record = ShardFrame(**f)
+    assert record.size == (W, H) and record.pose_valid
+    assert not ShardFrame(**(f | {"cam_to_world": np.full((4, 4), np.nan)})).pose_valid
+    with pytest.raises(InputError, match=r"color: expected shape \(H=16, W=24, 3\), got \(16, 23, 3\)"):
+        ShardFrame(**(f | {"color": np.zeros((H, W - 1, 3), np.uint8)}))
+    with pytest.raises(InputError, match=r"depth: expected shape \(H, W\), got \(16, 24, 1\)"):
+        ShardFrame(**(f | {"depth": np.zeros((H, W, 1), np.float32)}))
+    with pytest.raises(InputError, match=r"K: expected shape \(3, 3\), got \(3, 4\)"):
+        ShardFrame(**(f | {"K": np.zeros((3, 4))}))
+    with pytest.raises(InputError, match="frame_id: expected an int, got float"):
+        ShardFrame(**(f | {"frame_id": 1.0}))
+    with pytest.raises(InputError, match="color_png: give the decoded image as color too"):
+        ShardFrame(**(f | {"color": None, "color_jpeg": b"x", "color_png": b"y"}))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        record.frame_id = 2  # type: ignore[misc]
+    with ShardWriter(tmp_path / "s.h5", scan="s", dataset="d", width=W, height=H) as writer:
+        with pytest.raises(InputError, match="frame: expected a ShardFrame, got dict"):
+            writer.add(f)  # type: ignore[arg-type]
+        with pytest.raises(InputError, match=r"depth: expected shape \(16, 24\), got \(16, 12\)"):
+            writer.add(ShardFrame(**(f | {"depth": f["depth"][:, :12].copy(), "color": f["color"][:, :12].copy()})))
+        writer.add(record)
+        writer.add_frame(**_frame(1))  # the keyword form makes the same record
+    with open_shard(tmp_path / "s.h5") as shard:
+        assert list(shard.frame_ids) == [0, 10]
+        np.testing.assert_array_equal(shard[0]["depth"], depth_to_metres(quantize_depth(f["depth"])))
 
 def test_precoded_jpeg_frames(tmp_path):
     from cnmprep.datasets.imageio import decode_jpeg, encode_jpeg, jpeg_size

@@ -15,6 +15,7 @@ from cnmprep import __version__
 from cnmprep.errors import InputError, ShardError, check_array
 from cnmprep.files import atomic_replace, ensure_free_space, temporary_path
 from cnmprep.formats.color import ENCODED_COLOR, LOSSLESS_DEFAULT, WRITER_ENCODINGS, encode_color
+from cnmprep.formats.record import ShardFrame
 from cnmprep.formats.schema import (
     DEPTH_SCALE,
     FORMAT_NAME,
@@ -173,39 +174,34 @@ class ShardWriter:
                   plane_params: np.ndarray | None = None, plane_normals: np.ndarray | None = None,
                   stats: dict[str, float] | None = None, color_lossless: bool | None = None,
                   color_png: bytes | None = None) -> None:
-        """Append one frame.
+        """:meth:`add` of the :class:`~cnmprep.formats.record.ShardFrame` of these fields (documented there)."""
+        check_array("depth", depth, shape=(self.height, self.width))  # the shard's size first, then the record's
+        self.add(ShardFrame(frame_id=frame_id, depth=depth, K=K, cam_to_world=cam_to_world, color=color,
+                            color_jpeg=color_jpeg, color_png=color_png, timestamp=timestamp,
+                            color_lossless=color_lossless),
+                 normal=normal, plane=plane, cnm=cnm, plane_params=plane_params, plane_normals=plane_normals,
+                 stats=stats)
+
+    def add(self, frame: ShardFrame, *, normal: np.ndarray | None = None, plane: np.ndarray | None = None,
+            cnm: np.ndarray | None = None, plane_params: np.ndarray | None = None,
+            plane_normals: np.ndarray | None = None, stats: dict[str, float] | None = None) -> None:
+        """Append one frame: ``frame`` (of the shard's size) and, for a writer made ``with_cnm``, its CNM fields.
 
         Args:
-            frame_id: source frame index.
-            depth: (H, W) float metres, 0 = invalid.
-            K: (3, 3) intrinsics at the shard size.
-            cam_to_world: (4, 4) pose, all NaN if invalid.
-            color: (H, W, 3) uint8 RGB, and/or ``color_jpeg``: already-encoded JPEG bytes of that size. A "jpeg"
-                shard stores ``color_jpeg`` as it is (bit-exact, no decode/encode cycle) when given; "png" and
-                "raw" shards store ``color`` (``color_jpeg`` decoded when only it is given). When both are given
-                they must be the same image (``color`` the decoding of ``color_jpeg``). ``color_png``: likewise
-                the source's PNG bytes of ``color`` (which must be given too), stored as they are by a "png"
-                shard.
+            frame: the frame's depth, intrinsics, pose and colour (:class:`~cnmprep.formats.record.ShardFrame`).
             normal, cnm: (H, W, 3) float unit normals; plane: (H, W) int ids (0-254); plane_params: (P, 4)
                 float (required when the writer was made ``with_cnm``). ``normal`` is stored octahedral
                 (``normal_bits``); ``cnm`` as each plane's normal (:func:`plane_normal_table`), so it must
-                be a CNM of ``normal`` and ``plane`` (:func:`cnmprep.geometry.cnm.combine_normals`).
+                be a CNM of ``normal`` and ``plane`` (:func:`cnmprep.geometry.cnm.combine_normals`); or
+                ``plane_normals`` (P, 3) float: that table itself.
             stats: per-frame scalar statistics; every frame must give the same keys.
-            color_lossless: whether the frame's source colour is lossless (PNG, raw); used by a writer made
-                with ``color_encoding="auto"`` at its first frame (None: lossless unless ``color_jpeg`` is given).
         """
+        if not isinstance(frame, ShardFrame):
+            raise InputError(f"frame: expected a ShardFrame, got {type(frame).__name__}")
         h, w = self.height, self.width
-        check_array("depth", depth, shape=(h, w), dtype_kind="fiu")
-        check_array("K", K, shape=(3, 3), dtype_kind="fiu")
-        check_array("cam_to_world", cam_to_world, shape=(4, 4), dtype_kind="fiu")
-        if color is None and color_jpeg is None:
-            raise InputError("give color (array), color_jpeg (bytes), or both (the same image)")
-        if color_png is not None and color is None:
-            raise InputError("color_png: give the decoded image as color too")
-        if color is not None:
-            check_array("color", color, shape=(h, w, 3), dtype_kind="u")
-            if color.dtype != np.uint8:
-                raise InputError(f"color: expected dtype uint8, got {color.dtype}")
+        check_array("depth", frame.depth, shape=(h, w))
+        frame_id, depth, K, cam_to_world = frame.frame_id, frame.depth, frame.K, frame.cam_to_world
+        color, color_jpeg, color_png = frame.color, frame.color_jpeg, frame.color_png
         if self.with_cnm:
             if normal is None or plane is None or plane_params is None or (cnm is None) == (plane_normals is None):
                 raise InputError("a CNM shard needs normal, plane, plane_params and one of cnm and plane_normals "
@@ -236,7 +232,7 @@ class ShardWriter:
         if self.num_frames > 0 and sorted(stats) != list(self._stats):
             raise InputError(f"frame {frame_id}: stats keys {sorted(stats)} differ from {list(self._stats)}")
         if self.color_encoding == "auto":
-            lossless = color_jpeg is None if color_lossless is None else bool(color_lossless)
+            lossless = color_jpeg is None if frame.color_lossless is None else bool(frame.color_lossless)
             self._create_color(LOSSLESS_DEFAULT if lossless else "jpeg")
         data = encode_color(self.color_encoding, w, h, color=color, color_jpeg=color_jpeg, color_png=color_png,
                             jpeg_quality=self.jpeg_quality)
@@ -247,7 +243,7 @@ class ShardWriter:
         valid = bool(np.all(np.isfinite(pose)))
         # the small per-frame arrays are kept in memory and written by commit(); images go out now
         self._meta["frame_id"].append(int(frame_id))
-        self._meta["timestamp"].append(float(timestamp))
+        self._meta["timestamp"].append(float(frame.timestamp))
         self._meta["K"].append(np.asarray(K, dtype=np.float64))
         self._meta["cam_to_world"].append(pose if valid else np.full((4, 4), np.nan))
         self._meta["pose_valid"].append(valid)
