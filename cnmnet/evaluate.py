@@ -18,7 +18,7 @@ import csv
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -64,7 +64,7 @@ def frame_metrics(pred_depth: torch.Tensor, gt_depth: torch.Tensor, K: torch.Ten
     if pred_depth.ndim != 2 or gt_depth.ndim != 2:
         raise InputError(f"frame_metrics: expected (H, W) depths, got {tuple(pred_depth.shape)} and "
                          f"{tuple(gt_depth.shape)}")
-    pred_full = _resize_to(pred_depth.float(), tuple(gt_depth.shape))
+    pred_full = _resize_to(pred_depth.float(), (int(gt_depth.shape[0]), int(gt_depth.shape[1])))
     out = depth_metrics(pred_full, gt_depth, min_depth, max_depth)
     if not normals:
         return out
@@ -113,6 +113,7 @@ def evaluate(checkpoint: str | Path | None, windows: str | Path, output_dir: str
     if baseline is not None and baseline not in BASELINES:
         raise InputError(f"baseline must be one of {BASELINES}, got {baseline!r}")
     predictor = None
+    constant_depth: float | None = None  # the baseline's depth, metres
     if checkpoint is not None:
         predictor = Predictor(checkpoint, device=device, size=size)
     if baseline == "constant-median":
@@ -123,6 +124,7 @@ def evaluate(checkpoint: str | Path | None, windows: str | Path, output_dir: str
             median = predictor.train_depth_median
         if not median > 0:
             raise InputError(f"constant-median baseline: median must be > 0 m, got {median}")
+        constant_depth = float(median)
     elif predictor is None:
         raise InputError("evaluate: a checkpoint is required unless baseline='constant-median'")
     if predictor is not None:
@@ -135,7 +137,8 @@ def evaluate(checkpoint: str | Path | None, windows: str | Path, output_dir: str
     picks = np.arange(len(dataset))
     if max_windows and max_windows < len(dataset):
         picks = np.unique(np.linspace(0, len(dataset) - 1, max_windows).round().astype(int))
-    subset = torch.utils.data.Subset(dataset, [(int(i), 0) for i in picks])
+    # WindowDataset items are (window, source set) pairs, which Subset's annotation (int indices) does not know
+    subset = torch.utils.data.Subset(dataset, cast(list[int], [(int(i), 0) for i in picks]))
     loader = torch.utils.data.DataLoader(subset, batch_size=1, num_workers=num_workers)
     bar = None
     if progress:
@@ -146,10 +149,10 @@ def evaluate(checkpoint: str | Path | None, windows: str | Path, output_dir: str
     for batch in loader:
         gt = batch["depth_full"][0]
         occlusion = None
-        if baseline is not None:
-            pred = torch.full(batch["depth"].shape[1:], float(median))
+        if constant_depth is not None:
+            pred = torch.full(batch["depth"].shape[1:], constant_depth)
         else:
-            depths, occlusions = predictor.predict(batch)
+            depths, occlusions = cast(Predictor, predictor).predict(batch)  # no baseline: a checkpoint was given
             pred, occlusion = depths[0], None if occlusions is None else occlusions[0]
         cnm = batch["cnm_full"][0] if "cnm_full" in batch else None
         m = frame_metrics(pred, gt, batch["K_full"][0], cnm, min_depth=min_depth, max_depth=max_depth,

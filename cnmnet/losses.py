@@ -176,7 +176,7 @@ def depthnet_loss(outputs: CNMNetOutput, gt_depth: torch.Tensor, gt_normals: tor
         "depth" is the sum of the L1 terms on inverse depth (1/m) and on depth (m).
     """
     _check_map("gt_depth", gt_depth)
-    size = tuple(gt_depth.shape[-2:])
+    size = (int(gt_depth.shape[-2]), int(gt_depth.shape[-1]))
     gt_idepth = _inverse_gt(gt_depth)
     depth_terms, normal_terms = [], []
     for scales in outputs.initial_idepths:

@@ -196,6 +196,9 @@ class RefineNet(nn.Module):
     (0, idepth_scale) and the occlusion probability P in (0, 1) (high = occluded).
     """
 
+    disp_refine: nn.Sequential  # the two heads, set in the branch loop of __init__ (checkpoint key order)
+    prob: nn.Sequential
+
     def __init__(self, config: ModelConfig = ModelConfig()) -> None:
         super().__init__()
         self.config = config
@@ -213,7 +216,9 @@ class RefineNet(nn.Module):
             setattr(self, "disp_refine" if branch == "depth" else "prob", _head(c(64)))
 
     def _decode(self, branch: str, conv1: torch.Tensor, conv2: torch.Tensor, conv3: torch.Tensor) -> torch.Tensor:
-        layer = lambda name: getattr(self, f"{name}_{branch}")  # noqa: E731
+        def layer(name: str) -> nn.Module:
+            return getattr(self, f"{name}_{branch}")
+
         iconv3 = layer("iconv3")(torch.cat([layer("upconv3")(conv3), conv2], dim=1))
         iconv2 = layer("iconv2")(torch.cat([layer("upconv2")(iconv3), conv1], dim=1))
         return layer("iconv1")(layer("upconv1")(iconv2))

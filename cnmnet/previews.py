@@ -80,26 +80,27 @@ def write_panel(path: str | Path, image: np.ndarray, pred_depth: np.ndarray, gt_
     for name, value in (("gt_depth", gt_depth), ("occlusion", occlusion)):
         if value is not None and np.asarray(value).shape != image.shape[:2]:
             raise InputError(f"write_panel: {name} must be {image.shape[:2]}, got {np.asarray(value).shape}")
-    valid = None
+    gt: tuple[np.ndarray, np.ndarray] | None = None  # (depth, valid) when the GT has valid pixels
     if gt_depth is not None:
-        gt_depth = np.asarray(gt_depth, dtype=np.float32)
-        valid = np.isfinite(gt_depth) & (gt_depth > 0)
-        if not valid.any():
-            gt_depth = valid = None
+        depth = np.asarray(gt_depth, dtype=np.float32)
+        valid = np.isfinite(depth) & (depth > 0)
+        if valid.any():
+            gt = depth, valid
     if occlusion is not None and not np.isfinite(occlusion).any():
         occlusion = None
-    values = np.concatenate([pred_depth[np.isfinite(pred_depth)]] + ([gt_depth[valid]] if valid is not None else []))
+    values = np.concatenate([pred_depth[np.isfinite(pred_depth)]] + ([gt[0][gt[1]]] if gt is not None else []))
     if max_depth is None:
         max_depth = float(np.percentile(values, 99)) if values.size else 1.0
     if min_depth is None:
         min_depth = float(np.percentile(values, 1)) if values.size else 0.0
     max_depth = max(max_depth, 1e-3)
     min_depth = min(max(min_depth, 0.0), 0.9 * max_depth)
-    panels: list[tuple[str, np.ndarray | None, str, float, float, str]] = [("reference image", image, "", 0, 0, "")]
+    panels: list[tuple[str, np.ndarray, str, float, float, str]] = [("reference image", image, "", 0, 0, "")]
     panels.append(("predicted depth", pred_depth, "turbo", min_depth, max_depth, "m"))
-    if gt_depth is not None:
-        panels.append(("ground-truth depth", np.where(valid, gt_depth, np.nan), "turbo", min_depth, max_depth, "m"))
-        error = np.where(valid, np.abs(pred_depth - gt_depth) / np.where(valid, gt_depth, 1.0), np.nan)
+    if gt is not None:
+        depth, valid = gt
+        panels.append(("ground-truth depth", np.where(valid, depth, np.nan), "turbo", min_depth, max_depth, "m"))
+        error = np.where(valid, np.abs(pred_depth - depth) / np.where(valid, depth, 1.0), np.nan)
         panels.append(("|pred - gt| / gt", error, "magma", 0.0, ERROR_MAX, ""))
     if occlusion is not None:
         panels.append(("occlusion probability P", np.asarray(occlusion, np.float32), "viridis", 0.0, 1.0, ""))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -63,9 +64,9 @@ def command(checkpoint: str | None, windows: str, output: str | None, split: str
             click.echo(f"{output}: already evaluated (use --overwrite to recompute)")
             click.echo(format_table(results))
             return
-        kwargs = {"split": split, "size": parsed, "device": device, "min_depth": min_depth, "max_depth": max_depth,
-                  "normals": not no_normals, "max_windows": max_windows, "num_workers": workers, "median": median,
-                  "verify": verify}
+        kwargs: dict[str, Any] = {"split": split, "size": parsed, "device": device, "min_depth": min_depth,
+                                  "max_depth": max_depth, "normals": not no_normals, "max_windows": max_windows,
+                                  "num_workers": workers, "median": median, "verify": verify}
         results = {name: evaluate(checkpoint, windows, output, baseline=baseline, progress=True, **kwargs)}
         if median is not None and baseline is None:
             click.echo(f"constant-median baseline depth: {median:.3f} m")

@@ -6,6 +6,7 @@ import json
 import shutil
 import time
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -62,7 +63,7 @@ def command(output: str, layout: str, num_frames: int, size: tuple[int, int], co
     name = scan_name or DEFAULT_SCAN_NAMES[layout]
     try:
         # TUM has no intrinsics file: the sequence is rendered with the camera of the sensor its name tells
-        camera = tum_config_intrinsics(name, size) if layout == "tum" else {}
+        camera: dict[str, Any] = tum_config_intrinsics(name, size) if layout == "tum" else {}
         config = SynthConfig(seed=seed, num_frames=num_frames, width=size[0], height=size[1], noise=not no_noise,
                              color_width=color_size[0], color_height=color_size[1], clutter=clutter, **camera)
         target = scan_path(out_dir, layout, name)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -163,7 +163,7 @@ def contact_sheet(thumbnails: Sequence[np.ndarray], captions: Sequence[str], fla
     return sheet
 
 
-def write_histograms(metrics: dict[str, Sequence[float]], path: str | Path, title: str = "") -> Path:
+def write_histograms(metrics: Mapping[str, Sequence[float]], path: str | Path, title: str = "") -> Path:
     """Small histograms (one per metric, over frames) in one PNG, drawn with matplotlib's Agg backend."""
     import matplotlib
 

@@ -209,14 +209,14 @@ def build_scan_report(shard_path: str | Path, out_dir: str | Path, config: QaCon
         pcd = frame_point_cloud(shard.read(pos), config.ply_color if shard.has_cnm else "color")
         ply = scan_dir / f"points_{fid:06d}.ply"
         tmp = ply.with_name(f".{ply.stem}.{os.getpid()}.tmp.ply")
-        if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
+        if not o3d.io.write_point_cloud(tmp, pcd, write_ascii=False):
             raise DatasetError(ply, "Open3D could not write the point cloud")
         atomic_replace(tmp, ply)
     scan_ply = []
     if ply_positions and getattr(shard, "plane_scope", "frame") == "scan":  # the scan's planes in one cloud
         ply = scan_dir / "scan_planes.ply"
         tmp = ply.with_name(f".{ply.stem}.{os.getpid()}.tmp.ply")
-        if not o3d.io.write_point_cloud(str(tmp), scan_plane_cloud(shard), write_ascii=False):
+        if not o3d.io.write_point_cloud(tmp, scan_plane_cloud(shard), write_ascii=False):
             raise DatasetError(ply, "Open3D could not write the point cloud")
         atomic_replace(tmp, ply)
         scan_ply.append(ply.name)
