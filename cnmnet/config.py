@@ -17,6 +17,12 @@ from cnmnet.losses import LossConfig
 from cnmnet.model import ModelConfig
 from cnmprep.errors import InputError
 
+__all__ = [
+    "apply_overrides", "AUGMENTATIONS", "config_from_dict", "DataConfig", "default_model_config", "load_config",
+    "LR_SCHEDULES", "NORMAL_SUPERVISION", "OptimConfig", "PREPROCESSING", "preset", "PRESETS", "RunConfig",
+    "save_config", "STAGES", "TrainConfig",
+]
+
 STAGES = ("depthnet", "refinenet", "joint")
 PREPROCESSING = ("exact", "release")
 AUGMENTATIONS = ("none", "color_jitter")

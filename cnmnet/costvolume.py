@@ -26,6 +26,11 @@ import torch.nn.functional as F
 
 from cnmprep.errors import InputError, check_shape
 
+__all__ = [
+    "build_cost_volume", "build_cost_volume_loop", "PIXEL_CONVENTIONS", "plane_depths", "PlaneSweepConfig",
+    "PROJECTION_EPS", "relative_poses", "sampling_grid",
+]
+
 PIXEL_CONVENTIONS = ("release", "centred")
 PROJECTION_EPS = 1e-6  # the release's guard against division by zero in the perspective division
 

@@ -37,14 +37,20 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from cnmnet import model as _model
 from cnmprep.errors import DatasetError, InputError, ShardError
 from cnmprep.formats.manifest import has_manifest, manifest_sha256_problem
 from cnmprep.formats.reader import Shard, open_shard
 from cnmprep.geometry.camera import scale_intrinsics
 from cnmprep.windows import Window, read_windows
 
-IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
-IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+__all__ = [
+    "batches_per_epoch", "denormalize_image", "EpochSampler", "IMAGENET_MEAN", "IMAGENET_STD", "make_loader",
+    "normalize_image", "scale_intrinsics_release", "WindowDataset", "worker_context",
+]
+
+IMAGENET_MEAN = np.array(_model.IMAGENET_MEAN, dtype=np.float32)  # the model's normalisation, as numpy arrays
+IMAGENET_STD = np.array(_model.IMAGENET_STD, dtype=np.float32)
 
 
 def scale_intrinsics_release(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple[int, int]) -> np.ndarray:

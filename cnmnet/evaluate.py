@@ -31,6 +31,12 @@ from cnmprep.errors import InputError
 from cnmprep.files import atomic_write_text
 from cnmprep.geometry.normals import normals_from_depth
 
+__all__ = [
+    "BASELINES", "DEPTH_LABELS", "evaluate", "format_table", "frame_metrics", "HISTOGRAM_NAME", "load_results",
+    "METRICS_NAME", "NORMAL_GROUPS", "NORMAL_LABELS", "PER_FRAME_NAME", "WORST_DIR", "write_figures",
+    "write_results",
+]
+
 METRICS_NAME = "metrics.json"
 PER_FRAME_NAME = "per_frame.csv"
 HISTOGRAM_NAME = "abs_rel_histogram.png"

@@ -25,6 +25,8 @@ from cnmprep.files import atomic_replace, remove_stale_temporaries, temporary_pa
 from cnmprep.formats.predictions import PREDICTIONS_FORMAT, PREDICTIONS_VERSION, predictions_complete
 from cnmprep.names import check_scan_name, path_under
 
+__all__ = ["infer", "Predictor", "RELEASE_SIZE", "resolve_device", "write_preview"]
+
 RELEASE_SIZE = (256, 192)
 
 

@@ -26,6 +26,11 @@ from cnmnet.model import CNMNetOutput
 from cnmprep.errors import InputError, check_shape
 from cnmprep.geometry.normals import normals_from_depth
 
+__all__ = [
+    "depth_l1", "depthnet_loss", "LOSS_FORMS", "LossConfig", "masked_mean", "normal_agreement", "normal_loss",
+    "refinement_terms", "refinenet_loss",
+]
+
 LOSS_FORMS = ("paper", "release")
 
 

@@ -24,6 +24,11 @@ import numpy as np
 
 from cnmprep.errors import InputError
 
+__all__ = [
+    "ANGLE_THRESHOLDS", "angular_errors", "DEPTH_KEYS", "depth_metrics", "mean_over_frames", "NORMAL_KEYS",
+    "normal_metrics",
+]
+
 DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "scale_inv", "delta1", "delta2", "delta3", "l1")
 NORMAL_KEYS = ("mean", "median", "rmse", "pct_11_25", "pct_22_5", "pct_30")
 ANGLE_THRESHOLDS = (11.25, 22.5, 30.0)

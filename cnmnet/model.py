@@ -19,6 +19,11 @@ from torch import nn
 from cnmnet.costvolume import PlaneSweepConfig, build_cost_volume, relative_poses
 from cnmprep.errors import InputError
 
+__all__ = [
+    "CNMNet", "CNMNetOutput", "DepthNet", "fuse_pairs", "FUSION_EPS", "IMAGENET_MEAN", "IMAGENET_STD", "ModelConfig",
+    "normalize_images", "RefineNet", "SIZE_MULTIPLE", "SUPPORTED_SOURCES",
+]
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 SIZE_MULTIPLE = 32

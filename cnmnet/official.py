@@ -26,6 +26,13 @@ from cnmnet.model import CNMNet, ModelConfig
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.files import remove_stale_temporaries, temporary_path
 
+__all__ = [
+    "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "CheckpointError", "compare_state_dict", "COMPONENTS",
+    "expected_shapes", "import_official_checkpoint", "ImportReport", "load_checkpoint", "OFFICIAL_KEYS",
+    "official_parameter_table", "PREPROCESSING", "read_official_checkpoint", "RESERVED_KEYS", "save_checkpoint",
+    "strip_module_prefix", "TABLE_MODULE_NAMES",
+]
+
 CHECKPOINT_FORMAT = "cnmnet-checkpoint"
 CHECKPOINT_VERSION = 1
 COMPONENTS = ("depth_net", "refine_net")

@@ -16,6 +16,8 @@ from typing import Any
 
 from cnmprep.errors import InputError
 
+__all__ = ["CURVES_NAME", "PANELS", "plot_runs", "run_curves", "write_run_curves"]
+
 CURVES_NAME = "curves.png"
 PANELS = (("train", "total", "training loss (stage total)"),
           ("train", "depth_term", "training depth L1 term (m)"),

@@ -15,6 +15,8 @@ import numpy as np
 
 from cnmprep.errors import InputError
 
+__all__ = ["ERROR_MAX", "have_matplotlib", "warn_no_matplotlib", "write_histogram", "write_panel"]
+
 ERROR_MAX = 0.5
 """Upper end of the relative-error colour scale."""
 

@@ -12,6 +12,8 @@ from cnmnet.evaluate import BASELINES, METRICS_NAME, evaluate, format_table, loa
 from cnmprep.cli.options import CONTEXT_SETTINGS, overwrite, parse_size
 from cnmprep.errors import CnmprepError
 
+__all__ = ["command"]
+
 
 @click.command("evaluate", context_settings=CONTEXT_SETTINGS)
 @click.option("--checkpoint", type=click.Path(exists=True, dir_okay=False), default=None,

@@ -10,6 +10,8 @@ from cnmprep.errors import CnmprepError
 from cnmprep.formats.predictions import prediction_scans
 from cnmprep.fusion import WEIGHT_MODES, fuse_predictions, write_mesh
 
+__all__ = ["command"]
+
 
 @click.command("fuse", context_settings=CONTEXT_SETTINGS)
 @click.option("--pred", "pred", required=True, type=click.Path(dir_okay=False),

@@ -9,6 +9,8 @@ import click
 from cnmnet.official import CheckpointError, import_official_checkpoint, load_checkpoint
 from cnmprep.cli.options import CONTEXT_SETTINGS, overwrite
 
+__all__ = ["command"]
+
 
 @click.command("import-official", context_settings=CONTEXT_SETTINGS)
 @click.argument("checkpoint", type=click.Path(exists=True, dir_okay=False))

@@ -11,6 +11,8 @@ from cnmprep.cli.options import CONTEXT_SETTINGS, overwrite, parse_size
 from cnmprep.errors import CnmprepError
 from cnmprep.locking import OutputLock
 
+__all__ = ["command"]
+
 
 @click.command("infer", context_settings=CONTEXT_SETTINGS)
 @click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False))

@@ -8,6 +8,8 @@ from cnmnet.plots import plot_runs
 from cnmprep.cli.options import CONTEXT_SETTINGS
 from cnmprep.errors import CnmprepError
 
+__all__ = ["command"]
+
 
 @click.command("plot", context_settings=CONTEXT_SETTINGS)
 @click.argument("runs", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False))

@@ -12,6 +12,8 @@ from cnmprep.cli.options import CONTEXT_SETTINGS, overwrite, parse_size
 from cnmprep.errors import CnmprepError
 from cnmprep.locking import OutputLock
 
+__all__ = ["command", "FLAG_SETTINGS"]
+
 # convenience flags -> the setting they override
 FLAG_SETTINGS = {
     "train_windows": "data.train_windows", "val_windows": "data.val_windows", "stage": "train.stage",

@@ -29,6 +29,8 @@ from cnmprep.geometry.planes import METHODS as PLANE_METHODS
 from cnmprep.locking import OutputLock
 from pipelines.driver import RunSummary, run_shard_jobs
 
+__all__ = ["command", "parse_normal_window", "plan_cnm_tasks"]
+
 
 def parse_normal_window(value: str) -> int | None:
     """``"adaptive"`` -> None; an odd integer >= 3 -> int. Raises click.BadParameter otherwise."""

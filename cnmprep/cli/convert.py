@@ -24,6 +24,8 @@ from cnmprep.formats.manifest import load_manifest, shard_is_done, write_manifes
 from cnmprep.locking import OutputLock
 from pipelines.driver import RunSummary, run_shard_jobs
 
+__all__ = ["command", "default_workers", "report_run", "settings_conflicts"]
+
 
 def default_workers() -> int | None:
     """Default ``--workers`` of the shard-producing commands: None (one dask worker per core) once the dask

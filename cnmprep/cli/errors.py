@@ -19,6 +19,8 @@ import click
 
 from cnmprep.errors import CnmprepError, describe_os_error
 
+__all__ = ["as_click_error", "guarded_invoke", "TRACEBACK_DIR_ENV", "write_traceback"]
+
 TRACEBACK_DIR_ENV = "CNMPREP_TRACEBACK_DIR"
 """Environment variable naming the folder of traceback files (default: the system's temporary folder)."""
 

@@ -9,6 +9,8 @@ import click
 from cnmprep.cli import options
 from cnmprep.errors import CnmprepError
 
+__all__ = ["command"]
+
 
 @click.command("export", context_settings=options.CONTEXT_SETTINGS)
 @click.argument("shards", nargs=-1, required=True, type=click.Path(exists=True))

@@ -10,6 +10,8 @@ from cnmprep.cli.options import CONTEXT_SETTINGS, every, overwrite
 from cnmprep.errors import CnmprepError
 from cnmprep.fusion import BACKENDS, FusionConfig, fuse_shard, mesh_is_done, write_mesh
 
+__all__ = ["command", "fusion_options", "make_config", "mesh_output"]
+
 
 def fusion_options(f):
     """--voxel, --trunc, --depth-max, --backend, --threads: the TSDF settings shared by both fuse commands."""

@@ -13,6 +13,8 @@ from cnmprep.errors import ShardError
 from cnmprep.formats.manifest import list_shards
 from cnmprep.formats.reader import Shard, open_shard
 
+__all__ = ["command", "describe_shard"]
+
 
 def _human_bytes(n: float) -> str:
     for unit in ("B", "KiB", "MiB", "GiB"):

@@ -8,6 +8,8 @@ import click
 
 from cnmprep.cli.errors import guarded_invoke
 
+__all__ = ["LazyGroup"]
+
 
 class LazyGroup(click.Group):
     """``commands`` maps a command name to ``"module.path:attribute"``. Every command runs through

@@ -9,6 +9,8 @@ from cnmprep.cli.lazy import LazyGroup
 from cnmprep.cli.options import CONTEXT_SETTINGS
 from cnmprep.runtime import tune_allocator
 
+__all__ = ["cli", "COMMANDS"]
+
 COMMANDS = {
     "synth": "cnmprep.cli.synth:command",
     "convert": "cnmprep.cli.convert:command",

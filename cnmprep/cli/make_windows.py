@@ -7,6 +7,8 @@ import click
 from cnmprep.cli import options
 from cnmprep.errors import DatasetError, InputError
 
+__all__ = ["command"]
+
 
 @click.command("make-windows", context_settings=options.CONTEXT_SETTINGS)
 @click.argument("shard_dir", type=click.Path(exists=True, file_okay=False))

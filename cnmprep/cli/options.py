@@ -8,6 +8,12 @@ import click
 
 from cnmprep.limits import MAX_SIZE_PIXELS, MAX_SIZE_SIDE
 
+__all__ = [
+    "allow_missing", "check_options", "CONTEXT_SETTINGS", "dataset", "DATASETS", "device", "DEVICES", "every",
+    "max_translation", "output_dir", "overwrite", "parse_intrinsics", "parse_size", "pipeline_options", "quiet",
+    "scheduler", "size", "small_color", "source_options", "split", "workers",
+]
+
 DATASETS = ("auto", "scannet", "7scenes", "sun3d", "tum", "simplerecon")
 CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"]}
 """Context settings of every group and command. Declared on each command too, not only on the groups: click

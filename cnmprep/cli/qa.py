@@ -9,6 +9,8 @@ from cnmprep.errors import CnmprepError
 from cnmprep.locking import OutputLock
 from cnmprep.qa.report import QaConfig, build_report
 
+__all__ = ["command"]
+
 
 def _frame_ids(ctx, param, value: str | None) -> tuple[int, ...]:
     if not value:

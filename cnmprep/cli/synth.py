@@ -24,6 +24,8 @@ from cnmprep.synth import (
 )
 from cnmprep.synth.layouts import tum_config_intrinsics
 
+__all__ = ["command", "marker_path"]
+
 
 def _size(ctx, param, value):
     size = parse_size(value)

@@ -14,6 +14,8 @@ from cnmprep.formats.verify import verify_shard
 from cnmprep.locking import lock_path_for
 from cnmprep.names import path_under
 
+__all__ = ["command", "verify_folder"]
+
 
 def verify_folder(out_dir: Path, deep: bool = True) -> tuple[list[str], list[str], int]:
     """Check every shard the manifest of ``out_dir`` lists, and every shard file it does not.

@@ -12,9 +12,10 @@ import dataclasses
 
 import numpy as np
 
-from cnmprep.errors import InputError, check_shape
+from cnmprep.errors import InputError, check_array, check_shape
+from cnmprep.formats.schema import plane_normal_table
 
-__all__ = ["ShardFrame"]
+__all__ = ["ShardFrame", "cnm_tables"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,3 +88,48 @@ class ShardFrame:
     def pose_valid(self) -> bool:
         """Whether the pose is usable (finite)."""
         return bool(np.all(np.isfinite(self.cam_to_world)))
+
+
+def cnm_tables(height: int, width: int, max_plane_id: int, *, normal: np.ndarray | None, plane: np.ndarray | None,
+               cnm: np.ndarray | None, plane_params: np.ndarray | None, plane_normals: np.ndarray | None
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Check the CNM fields of one frame of a (height, width) CNM shard; return what the shard stores of them:
+    the (P, 3) float32 table of each plane's CNM normal and the (P, 4) float32 plane parameters.
+
+    Args:
+        normal: (H, W, 3) float local unit normals (camera frame, facing the camera; 0 = undefined).
+        plane: (H, W) int plane ids in [0, ``max_plane_id``], 0 = not planar.
+        cnm: (H, W, 3) float CNM of ``normal`` and ``plane`` (:func:`cnmprep.geometry.cnm.combine_normals`):
+            each plane's normal over the local normals; or instead ``plane_normals``: (P, 3) float, that table
+            itself (rows of zeros: the plane's pixels keep their local normals).
+        plane_params: (P, 4) float ``(n_x, n_y, n_z, d)`` per plane id 1..P, ``n . X = d`` in the camera frame.
+    Raises:
+        InputError: naming the field that is missing, of the wrong shape or dtype, or inconsistent.
+    """
+    h, w = height, width
+    if normal is None or plane is None or plane_params is None or (cnm is None) == (plane_normals is None):
+        raise InputError("a CNM shard needs normal, plane, plane_params and one of cnm and plane_normals "
+                         "for every frame")
+    check_array("normal", normal, shape=(h, w, 3), dtype_kind="f")
+    check_array("plane", plane, shape=(h, w), dtype_kind="iu")
+    if plane.size and (int(plane.min()) < 0 or int(plane.max()) > max_plane_id):
+        raise InputError(f"plane: expected ids in [0, {max_plane_id}], got [{plane.min()}, "
+                         f"{plane.max()}]")
+    if cnm is not None:
+        check_array("cnm", cnm, shape=(h, w, 3), dtype_kind="f")
+        rest = plane == 0
+        if not np.array_equal(np.asarray(cnm)[rest], np.asarray(normal)[rest]):
+            raise InputError("cnm: differs from the local normal at non-planar pixels; a shard stores the "
+                             "CNM as its planes' normals over the local normals (combine_normals)")
+        plane_normals = plane_normal_table(cnm, plane)
+    table = np.asarray(plane_normals, dtype=np.float32)
+    num = int(plane.max()) if plane.size else 0
+    if table.ndim != 2 or table.shape[1] != 3 or table.shape[0] < num:
+        raise InputError(f"plane_normals: expected (P, 3) rows for plane ids 1..{num}, got shape {table.shape}")
+    if not np.all(np.isfinite(table)):
+        raise InputError("plane_normals: expected finite values, got NaN or infinite ones")
+    params = np.asarray(plane_params, dtype=np.float32)
+    if params.size % 4:
+        raise InputError(f"plane_params: expected (P, 4) values, got shape {params.shape}")
+    params = params.reshape(-1, 4)
+    return table, params

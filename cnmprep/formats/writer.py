@@ -15,7 +15,7 @@ from cnmprep import __version__
 from cnmprep.errors import InputError, ShardError, check_array
 from cnmprep.files import atomic_replace, ensure_free_space, temporary_path
 from cnmprep.formats.color import ENCODED_COLOR, LOSSLESS_DEFAULT, WRITER_ENCODINGS, encode_color
-from cnmprep.formats.record import ShardFrame
+from cnmprep.formats.record import ShardFrame, cnm_tables
 from cnmprep.formats.schema import (
     DEPTH_SCALE,
     FORMAT_NAME,
@@ -26,7 +26,6 @@ from cnmprep.formats.schema import (
     PLANE_SCOPES,
     POSE_CONVENTION,
     depth_to_metres,
-    plane_normal_table,
     quantize_depth,
 )
 from cnmprep.geometry.octahedral import decode_normals, encode_normals
@@ -203,31 +202,8 @@ class ShardWriter:
         frame_id, depth, K, cam_to_world = frame.frame_id, frame.depth, frame.K, frame.cam_to_world
         color, color_jpeg, color_png = frame.color, frame.color_jpeg, frame.color_png
         if self.with_cnm:
-            if normal is None or plane is None or plane_params is None or (cnm is None) == (plane_normals is None):
-                raise InputError("a CNM shard needs normal, plane, plane_params and one of cnm and plane_normals "
-                                 "for every frame")
-            check_array("normal", normal, shape=(h, w, 3), dtype_kind="f")
-            check_array("plane", plane, shape=(h, w), dtype_kind="iu")
-            if plane.size and (int(plane.min()) < 0 or int(plane.max()) > self._max_plane_id):
-                raise InputError(f"plane: expected ids in [0, {self._max_plane_id}], got [{plane.min()}, "
-                                 f"{plane.max()}]")
-            if cnm is not None:
-                check_array("cnm", cnm, shape=(h, w, 3), dtype_kind="f")
-                rest = plane == 0
-                if not np.array_equal(np.asarray(cnm)[rest], np.asarray(normal)[rest]):
-                    raise InputError("cnm: differs from the local normal at non-planar pixels; a shard stores the "
-                                     "CNM as its planes' normals over the local normals (combine_normals)")
-                plane_normals = plane_normal_table(cnm, plane)
-            table = np.asarray(plane_normals, dtype=np.float32)
-            num = int(plane.max()) if plane.size else 0
-            if table.ndim != 2 or table.shape[1] != 3 or table.shape[0] < num:
-                raise InputError(f"plane_normals: expected (P, 3) rows for plane ids 1..{num}, got shape {table.shape}")
-            if not np.all(np.isfinite(table)):
-                raise InputError("plane_normals: expected finite values, got NaN or infinite ones")
-            params = np.asarray(plane_params, dtype=np.float32)
-            if params.size % 4:
-                raise InputError(f"plane_params: expected (P, 4) values, got shape {params.shape}")
-            params = params.reshape(-1, 4)
+            table, params = cnm_tables(h, w, self._max_plane_id, normal=normal, plane=plane, cnm=cnm,
+                                       plane_params=plane_params, plane_normals=plane_normals)
         stats = stats or {}
         if self.num_frames > 0 and sorted(stats) != list(self._stats):
             raise InputError(f"frame {frame_id}: stats keys {sorted(stats)} differ from {list(self._stats)}")
