@@ -26,6 +26,11 @@ from cnmnet.model import CNMNetOutput
 from cnmprep.errors import InputError, check_shape
 from cnmprep.geometry.normals import normals_from_depth
 
+__all__ = [
+    "depth_l1", "depthnet_loss", "LOSS_FORMS", "LossConfig", "masked_mean", "normal_agreement", "normal_loss",
+    "refinement_terms", "refinenet_loss",
+]
+
 LOSS_FORMS = ("paper", "release")
 
 
@@ -176,7 +181,7 @@ def depthnet_loss(outputs: CNMNetOutput, gt_depth: torch.Tensor, gt_normals: tor
         "depth" is the sum of the L1 terms on inverse depth (1/m) and on depth (m).
     """
     _check_map("gt_depth", gt_depth)
-    size = tuple(gt_depth.shape[-2:])
+    size = (int(gt_depth.shape[-2]), int(gt_depth.shape[-1]))
     gt_idepth = _inverse_gt(gt_depth)
     depth_terms, normal_terms = [], []
     for scales in outputs.initial_idepths:

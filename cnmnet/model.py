@@ -19,6 +19,11 @@ from torch import nn
 from cnmnet.costvolume import PlaneSweepConfig, build_cost_volume, relative_poses
 from cnmprep.errors import InputError
 
+__all__ = [
+    "CNMNet", "CNMNetOutput", "DepthNet", "fuse_pairs", "FUSION_EPS", "IMAGENET_MEAN", "IMAGENET_STD", "ModelConfig",
+    "normalize_images", "RefineNet", "SIZE_MULTIPLE", "SUPPORTED_SOURCES",
+]
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 SIZE_MULTIPLE = 32
@@ -196,6 +201,9 @@ class RefineNet(nn.Module):
     (0, idepth_scale) and the occlusion probability P in (0, 1) (high = occluded).
     """
 
+    disp_refine: nn.Sequential  # the two heads, set in the branch loop of __init__ (checkpoint key order)
+    prob: nn.Sequential
+
     def __init__(self, config: ModelConfig = ModelConfig()) -> None:
         super().__init__()
         self.config = config
@@ -213,7 +221,9 @@ class RefineNet(nn.Module):
             setattr(self, "disp_refine" if branch == "depth" else "prob", _head(c(64)))
 
     def _decode(self, branch: str, conv1: torch.Tensor, conv2: torch.Tensor, conv3: torch.Tensor) -> torch.Tensor:
-        layer = lambda name: getattr(self, f"{name}_{branch}")  # noqa: E731
+        def layer(name: str) -> nn.Module:
+            return getattr(self, f"{name}_{branch}")
+
         iconv3 = layer("iconv3")(torch.cat([layer("upconv3")(conv3), conv2], dim=1))
         iconv2 = layer("iconv2")(torch.cat([layer("upconv2")(iconv3), conv1], dim=1))
         return layer("iconv1")(layer("upconv1")(iconv2))
