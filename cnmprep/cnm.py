@@ -20,17 +20,18 @@ import torch
 
 from cnmprep.convert import ConvertConfig, ScanTask, open_reader, prepare_frames
 from cnmprep.convert import expected_frames as convert_expected_frames
-from cnmprep.errors import InputError
+from cnmprep.errors import DatasetError, InputError
 from cnmprep.files import remove_stale_temporaries
 from cnmprep.geometry.cnm import CNM_MODES, apply_plane_normals, cnm_plane_normals, cnm_statistics
 from cnmprep.geometry.noise import KINECT_SIGMA0
 from cnmprep.geometry.normals import NormalConfig, estimate_normals
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
 from cnmprep.geometry.planes import PlaneConfig, clean_labels, segment_planes
+from cnmprep.geometry.planes.mesh import MESH_SUFFIX, MeshPlaneConfig, MeshPlanes, load_mesh, segment_mesh
 from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
 from cnmprep.names import check_scan_name, path_under
 from cnmprep.progress import report_frames
-from cnmprep.shards import DEPTH_SCALE, PLANE_SCOPES, ShardWriter, open_shard, quantize_depth
+from cnmprep.shards import DEPTH_SCALE, MAX_SCAN_PLANE_ID, PLANE_SCOPES, ShardWriter, open_shard, quantize_depth
 
 DEFAULT_PLANE_SCOPE = "scan"
 """The ``plane_scope`` of :class:`CnmConfig` and ``build-cnm`` by default (see the README for the measures)."""
@@ -62,6 +63,9 @@ class CnmConfig:
             in every frame (ids index the shard's plane table), and planar pixels take the scan plane's normal
             (fitted on all views) rotated into the camera. Frames without a valid pose keep per-frame planes.
         scan_planes: settings of the association (scan scope).
+        mesh_planes: settings of the segmentation of a scan's mesh into planes (:mod:`cnmprep.geometry.planes.mesh`),
+            set when the scan planes come from a mesh (``build-cnm --mesh``: the ``mesh`` of :class:`CnmTask`), None
+            otherwise (then absent from :meth:`to_dict`).
     """
 
     normal_window: int | None = None
@@ -74,8 +78,15 @@ class CnmConfig:
     seed: int = 0
     plane_scope: str = DEFAULT_PLANE_SCOPE
     scan_planes: ScanPlaneConfig = field(default_factory=ScanPlaneConfig)
+    mesh_planes: MeshPlaneConfig | None = None
 
     def __post_init__(self) -> None:
+        if isinstance(self.mesh_planes, dict):
+            self.mesh_planes = MeshPlaneConfig(**self.mesh_planes)
+        if self.mesh_planes is not None and not isinstance(self.mesh_planes, MeshPlaneConfig):
+            raise InputError(f"mesh_planes: expected None or a MeshPlaneConfig, got {type(self.mesh_planes).__name__}")
+        if self.mesh_planes is not None and self.plane_scope != "scan":
+            raise InputError("mesh_planes: planes from a mesh need plane_scope='scan'")
         if self.plane_scope not in PLANE_SCOPES:
             raise InputError(f"plane_scope: expected one of {PLANE_SCOPES}, got {self.plane_scope!r}")
         if isinstance(self.scan_planes, dict):
@@ -103,8 +114,12 @@ class CnmConfig:
             raise InputError(f"seed: expected an integer, got {self.seed!r}")
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable form (the plane settings nested under ``plane_config``)."""
-        return asdict(self)
+        """JSON-serialisable form (the plane settings nested under ``plane_config``; ``mesh_planes`` only when
+        set, so that the settings of builds without a mesh read as before)."""
+        out = asdict(self)
+        if self.mesh_planes is None:
+            out.pop("mesh_planes")
+        return out
 
     def normal_config(self) -> NormalConfig:
         """The :class:`~cnmprep.geometry.normals.NormalConfig` of these settings."""
@@ -129,6 +144,9 @@ class CnmTask:
         device: where the local normals are computed, ``"auto"``, ``"cpu"`` or ``"cuda"`` (resolved in
             the process that runs the job; not a setting of the output: CPU and CUDA agree within the
             tolerance of ``tests/test_gpu.py``).
+        mesh: the scan's mesh (e.g. ScanNet's ``<scan>_vh_clean_2.ply``) its planes are segmented from, in the
+            world frame of the poses (``config.mesh_planes`` then holds the settings; None when unset), or None:
+            the scan planes come from the frames (:mod:`cnmprep.geometry.planes.scan`).
     """
 
     source: str
@@ -138,14 +156,41 @@ class CnmTask:
     convert_config: ConvertConfig | None = None
     dataset: str = ""
     device: str = "cpu"
+    mesh: str | None = None
 
     @property
     def shard_path(self) -> Path:
         return path_under(self.out_dir, f"{check_scan_name(self.scan, self.source)}.h5")
 
 
+MESH_AUTO = "auto"
+"""``build-cnm --mesh auto``: each scan's mesh is ``<scan>_vh_clean_2.ply`` beside its input (:func:`mesh_path`)."""
+
+
+def mesh_path(template: str, scan: str, source: str | Path) -> Path:
+    """The mesh of one scan for ``build-cnm --mesh``.
+
+    Args:
+        template: :data:`MESH_AUTO` (ScanNet's ``<scan>_vh_clean_2.ply`` in the folder of the input file, e.g. the
+            ``.sens``, or inside the input folder), a path with ``{scan}`` (replaced by the scan name), or the path
+            of one mesh (for a single scan).
+        scan: the scan name; checked (:func:`~cnmprep.names.check_scan_name`), so it adds no folder to the path.
+        source: the scan's input (a file or a folder).
+    Returns:
+        The path (not checked for existence: a missing mesh fails that scan's job, naming the file).
+    """
+    name = check_scan_name(scan, source)
+    if not isinstance(template, str) or not template:
+        raise InputError(f"mesh: expected {MESH_AUTO!r} or a path (with {{scan}}), got {template!r}")
+    if template == MESH_AUTO:
+        folder = Path(source) if Path(source).is_dir() else Path(source).parent
+        return path_under(folder, f"{name}{MESH_SUFFIX}")
+    return Path(template.replace("{scan}", name))
+
+
 def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame_seed: int, *,
-                      cnm_image: bool = True, device: str | torch.device = "cpu") -> dict[str, Any]:
+                      cnm_image: bool = True, device: str | torch.device = "cpu", planes: bool = True
+                      ) -> dict[str, Any]:
     """Local normals, planes and CNM of one frame.
 
     Args:
@@ -157,6 +202,8 @@ def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame
             what a shard stores).
         device: where the local normals are computed (``"cpu"``, ``"cuda"``, ``"auto"`` or a torch.device;
             see :func:`~cnmprep.geometry.normals.estimate_normals`).
+        planes: segment the frame's planes (``False``: no planes, for a frame whose planes come from elsewhere,
+            e.g. the scan's mesh).
     Returns:
         ``normal`` (H, W, 3) float32 local normals (camera frame, facing the camera, 0 = undefined),
         ``valid`` (H, W) bool, ``plane`` (H, W) int32 (0 = not planar), ``plane_params`` (P, 4) float64
@@ -173,7 +220,7 @@ def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame
     h, w = depth.shape
     normal, valid = estimate_normals(depth, np.asarray(K, dtype=np.float64), config=config.normal_config(),
                                      device=device)
-    if valid.any():
+    if valid.any() and planes:
         seg = segment_planes(depth, np.asarray(K, dtype=np.float64), normal, valid, method=config.planes,
                              config=config.plane_config, seed=int(frame_seed))
         labels, params = seg.labels.astype(np.int32), np.asarray(seg.params, dtype=np.float64).reshape(-1, 4)
@@ -232,11 +279,12 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
 
     Returns:
         ``{"scan", "status": "ok", "frames", "invalid_poses", "seconds", "file", "planar_coverage"}``; in scan
-        scope also ``scan_planes`` (P) and ``plane_fallback_frames`` (frames without a pose, per-frame planes).
+        scope also ``scan_planes`` (P) and ``plane_fallback_frames`` (frames without a pose, per-frame planes);
+        with a mesh also ``mesh`` (its path).
     Raises:
-        InputError: the output would replace the input shard.
-        ShardError / DatasetError: the input cannot be read; nothing is left under the final name (a
-            previous complete shard there is kept).
+        InputError: the output would replace the input shard; a mesh outside scan scope.
+        ShardError / DatasetError: the input (or the mesh) cannot be read; nothing is left under the final name
+            (a previous complete shard there is kept).
     """
     if not isinstance(task, CnmTask):
         raise InputError(f"task: expected a CnmTask, got {type(task).__name__}")
@@ -244,6 +292,16 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
     out_path = task.shard_path
     if task.convert_config is None and Path(task.source).resolve() == out_path.resolve():
         raise InputError(f"{out_path}: the output shard would replace its input; choose another -o folder")
+    scan_scope = task.config.plane_scope == "scan"
+    mesh = None
+    if task.mesh is not None:
+        if not scan_scope:
+            raise InputError(f"{task.mesh}: planes from a mesh need plane_scope='scan'")
+        vertices, faces = load_mesh(task.mesh)
+        mesh = segment_mesh(vertices, faces, task.config.mesh_planes or MeshPlaneConfig(), task.config.plane_config,
+                            max_planes=MAX_SCAN_PLANE_ID)
+        if len(mesh.table) == 0:
+            raise DatasetError(task.mesh, "no planes in the mesh")
     header, frames = _frames_of(task)
     first = next(frames, None)
     if first is None:
@@ -251,24 +309,25 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
     height, width = first["depth"].shape
     remove_stale_temporaries(out_path)
 
-    scan_scope = task.config.plane_scope == "scan"
     writer = ShardWriter(out_path, scan=task.scan, dataset=header["dataset"], source=str(task.source), width=width,
                          height=height, config=header["config"], color_encoding=header["color_encoding"],
                          jpeg_quality=task.convert_config.jpeg_quality if task.convert_config else 95,
                          with_cnm=True, cnm_config=task.config.to_dict(), plane_scope=task.config.plane_scope)
     invalid = 0
     coverage = []
-    associate = ScanPlanes(task.config.scan_planes, task.config.plane_config) if scan_scope else None
+    associate = ScanPlanes(task.config.scan_planes, task.config.plane_config) if scan_scope and mesh is None else None
+    table = _PlaneTable.of_mesh(mesh) if mesh is not None else None
     provisional: list[np.ndarray | None] = []  # per frame: frame plane -> provisional scan plane (None: no pose)
     with writer:
         for kwargs in _chain(first, frames):
             stored_depth = quantize_depth(kwargs["depth"]).astype(np.float32) * np.float32(DEPTH_SCALE)
-            out = compute_frame_cnm(stored_depth, kwargs["K"], task.config, task.config.seed + int(kwargs["frame_id"]),
-                                    cnm_image=False, device=task.device)
             pose_ok = bool(np.all(np.isfinite(kwargs["cam_to_world"])))
+            out = compute_frame_cnm(stored_depth, kwargs["K"], task.config, task.config.seed + int(kwargs["frame_id"]),
+                                    cnm_image=False, device=task.device, planes=mesh is None or not pose_ok)
             stats = out["stats"]
-            if associate is not None:
+            if scan_scope:
                 stats = {**stats, "plane_fallback": float(not pose_ok)}  # counted in the run's summary
+            if associate is not None:
                 provisional.append(associate.observe(int(kwargs["frame_id"]), out["plane"], out["plane_params"],
                                                      stored_depth, np.asarray(kwargs["K"], np.float64),
                                                      np.asarray(kwargs["cam_to_world"], np.float64),
@@ -276,14 +335,97 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
                                    if pose_ok else None)
             writer.add_frame(**kwargs, normal=out["normal"], plane=out["plane"], plane_normals=out["plane_normals"],
                              plane_params=out["plane_params"], stats=stats)
-            coverage.append(out["stats"]["planar_coverage"])
+            if mesh is not None and table is not None:
+                coverage.append(_mesh_frame_planes(writer, writer.num_frames - 1, mesh, table, pose_ok, task.config))
+            else:
+                coverage.append(out["stats"]["planar_coverage"])
             invalid += int(not pose_ok)
             report_frames(1)
         record = {"scan": task.scan, "status": "ok", "frames": writer.num_frames, "invalid_poses": invalid}
         if associate is not None:
             record |= _apply_scan_planes(writer, associate, provisional, task.config)
+        elif table is not None:
+            table.commit(writer)
+            record |= {"scan_planes": table.num_scan, "plane_fallback_frames": table.fallback,
+                       "mesh": str(task.mesh)}
     return {**record, "seconds": time.perf_counter() - start, "file": str(out_path),
             "planar_coverage": float(np.mean(coverage))}
+
+
+class _PlaneTable:
+    """The plane table of a scan-scope shard being built: the scan planes, then per-frame planes of frames without
+    a pose (NaN rows), and the frames each plane is labelled in."""
+
+    def __init__(self, planes: np.ndarray, areas: np.ndarray) -> None:
+        self.num_scan = len(planes)
+        self.planes: list[np.ndarray] = list(planes)
+        self.areas: list[float] = list(areas)
+        self.seen: list[list[int]] = [[] for _ in range(self.num_scan)]
+        self.fallback = 0
+
+    @classmethod
+    def of_mesh(cls, mesh: MeshPlanes) -> _PlaneTable:
+        return cls(mesh.table.planes, mesh.table.area_m2)
+
+    def add_fallback(self, local: np.ndarray, own: np.ndarray, frame_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """A frame without a pose keeps its own planes (``local`` (H, W) ids 1..p, ``own`` (p', 4) camera-frame
+        rows), appended to the table without a world plane. Returns the frame's ``(labels, params)``."""
+        self.fallback += 1
+        num_local = int(local.max()) if local.size else 0
+        lut = np.zeros(num_local + 1, dtype=np.int64)
+        lut[1:] = np.arange(len(self.planes) + 1, len(self.planes) + num_local + 1)
+        self.planes += [np.full(4, np.nan)] * num_local
+        self.areas += [np.nan] * num_local
+        self.seen += [[int(frame_id)] for _ in range(num_local)]
+        labels = lut[local]
+        params = np.zeros((int(labels.max()) if labels.size else 0, 4))
+        if num_local:
+            params[lut[1:] - 1] = own[:num_local]
+        return labels, params
+
+    def commit(self, writer: ShardWriter) -> None:
+        writer.set_plane_table(np.asarray(self.planes, dtype=np.float64).reshape(-1, 4),
+                               np.asarray(self.areas, dtype=np.float64), [np.asarray(x, dtype=np.int64)
+                                                                           for x in self.seen])
+
+
+def _rewrite_frame(writer: ShardWriter, i: int, back: dict[str, Any], labels: np.ndarray, params: np.ndarray,
+                   config: CnmConfig, coverage: bool = False) -> tuple[np.ndarray, float]:
+    """Frame ``i``'s final planes (``labels`` (H, W), camera-frame ``params`` (P, 4)): CNM normals and statistics
+    from the stored normals (``back``: :meth:`ShardWriter.read_back`), written with ``rewrite_planes`` (with
+    ``coverage`` also the planar coverage). Returns the plane ids present (ascending, with 0) and the coverage."""
+    normal, depth = back["normal"], back["depth"]
+    valid = np.any(normal != 0, axis=-1)
+    table_normals = cnm_plane_normals(normal, valid, labels, params, mode=config.cnm_mode)
+    stats = cnm_statistics(normal, valid, labels, None, depth=depth, K=back["K"], params=params,
+                           plane_normals=table_normals)
+    ids = np.unique(labels)
+    rewritten = {"num_planes": float(np.count_nonzero(ids)), "plane_residual_m": stats["plane_residual_m"],
+                 "cnm_local_angle_deg": stats["cnm_local_angle_deg"]}
+    if coverage:
+        rewritten["planar_coverage"] = stats["planar_coverage"]
+    writer.rewrite_planes(i, plane=labels, plane_params=params, plane_normals=table_normals, stats=rewritten)
+    return ids, float(stats["planar_coverage"])
+
+
+def _mesh_frame_planes(writer: ShardWriter, i: int, mesh: MeshPlanes, table: _PlaneTable, pose_ok: bool,
+                       config: CnmConfig) -> float:
+    """Frame ``i`` (just written) gets the mesh's planes rendered into it and reconciled with its depth
+    (:meth:`~cnmprep.geometry.planes.mesh.MeshPlanes.label_frame`), then PlaneRCNN's cleaning; a frame without a
+    pose keeps its own planes. Returns its planar coverage."""
+    back = writer.read_back(i)
+    if not pose_ok:
+        labels, params = table.add_fallback(back["plane"], back["plane_params"], back["frame_id"])
+        return _rewrite_frame(writer, i, back, labels, params, config, coverage=True)[1]
+    depth = back["depth"]
+    labels = clean_labels(mesh.label_frame(depth, back["K"], back["cam_to_world"], config.plane_config), depth > 0,
+                          config.plane_config)
+    top = int(labels.max()) if labels.size else 0
+    params = mesh.table.in_camera(back["cam_to_world"])[:top] if top else np.zeros((0, 4))
+    ids, coverage = _rewrite_frame(writer, i, back, labels, params, config, coverage=True)
+    for pid in ids[ids > 0]:
+        table.seen[pid - 1].append(int(back["frame_id"]))
+    return coverage
 
 
 def _apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: list[np.ndarray | None],
@@ -293,28 +435,16 @@ def _apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: 
     parameters and CNM normals are the scan planes' (in the camera frame), the statistics follow. Frames without
     a pose keep their own planes, numbered after the scan planes (NaN rows of the table). Returns the record's
     counters."""
-    table, remap = associate.finish()
-    planes, areas = list(table.planes), list(table.area_m2)
-    seen: list[list[int]] = [[] for _ in range(len(table))]  # frames each plane is labelled in, after rendering
-    fallback = 0
+    scan_table, remap = associate.finish()
+    table = _PlaneTable(scan_table.planes, scan_table.area_m2)
     for i, prov in enumerate(provisional):
         back = writer.read_back(i)
         local, normal, depth = back["plane"], back["normal"], back["depth"]
-        valid = np.any(normal != 0, axis=-1)
-        num_local = int(local.max()) if local.size else 0
         if prov is None:  # no pose: the frame's own planes, appended to the table without a world plane
-            fallback += 1
-            lut = np.zeros(num_local + 1, dtype=np.int64)
-            lut[1:] = np.arange(len(planes) + 1, len(planes) + num_local + 1)
-            own = back["plane_params"]
-            planes += [np.full(4, np.nan)] * num_local
-            areas += [np.nan] * num_local
-            seen += [[int(back["frame_id"])] for _ in range(num_local)]
-            labels = lut[local]
-            params = np.zeros((int(labels.max()) if labels.size else 0, 4))
-            if num_local:
-                params[lut[1:] - 1] = own[:num_local]
+            labels, params = table.add_fallback(local, back["plane_params"], back["frame_id"])
         else:
+            valid = np.any(normal != 0, axis=-1)
+            num_local = int(local.max()) if local.size else 0
             lut = np.zeros(num_local + 1, dtype=np.int64)
             lut[1:] = np.where(prov[1:] >= 0, remap[np.maximum(prov[1:], 0)], 0)
             # the scan planes rendered into the frame and reconciled with its depth; pixels without depth or
@@ -323,21 +453,13 @@ def _apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: 
             labels = np.where(rendered > 0, rendered, np.where(valid & (depth > 0), 0, lut[local]))
             labels = clean_labels(labels, depth > 0, config.plane_config)
             top = int(labels.max()) if labels.size else 0
-            params = table.in_camera(back["cam_to_world"])[:top] if top else np.zeros((0, 4))
-        table_normals = cnm_plane_normals(normal, valid, labels, params, mode=config.cnm_mode)
-        stats = cnm_statistics(normal, valid, labels, None, depth=depth, K=back["K"], params=params,
-                               plane_normals=table_normals)
-        ids = np.unique(labels)
+            params = scan_table.in_camera(back["cam_to_world"])[:top] if top else np.zeros((0, 4))
+        ids, _ = _rewrite_frame(writer, i, back, labels, params, config)
         if prov is not None:
             for pid in ids[ids > 0]:
-                seen[pid - 1].append(back["frame_id"])
-        writer.rewrite_planes(i, plane=labels, plane_params=params, plane_normals=table_normals,
-                              stats={"num_planes": float(np.count_nonzero(ids)),
-                                     "plane_residual_m": stats["plane_residual_m"],
-                                     "cnm_local_angle_deg": stats["cnm_local_angle_deg"]})
-    writer.set_plane_table(np.asarray(planes, dtype=np.float64).reshape(-1, 4), np.asarray(areas, dtype=np.float64),
-                           [np.asarray(x, dtype=np.int64) for x in seen])
-    return {"scan_planes": len(table), "plane_fallback_frames": fallback}
+                table.seen[pid - 1].append(back["frame_id"])
+    table.commit(writer)
+    return {"scan_planes": len(scan_table), "plane_fallback_frames": table.fallback}
 
 
 def _chain(first, rest):

@@ -18,11 +18,12 @@ from cnmprep.cli.options import (
     quiet,
     source_options,
 )
-from cnmprep.cnm import DEFAULT_PLANE_SCOPE, CnmConfig, CnmTask, build_cnm_shard, expected_frames
+from cnmprep.cnm import DEFAULT_PLANE_SCOPE, MESH_AUTO, CnmConfig, CnmTask, build_cnm_shard, expected_frames, mesh_path
 from cnmprep.convert import ConvertConfig, plan_sources
 from cnmprep.errors import CnmprepError
 from cnmprep.geometry.normals import resolve_device
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
+from cnmprep.geometry.planes.mesh import MESH_SUFFIX, MeshPlaneConfig
 from cnmprep.locking import OutputLock
 from cnmprep.shards import FORMAT_NAME, MANIFEST_NAME, PLANE_SCOPES, list_shards, open_shard, write_manifest
 from pipelines.driver import RunSummary, run_shard_jobs
@@ -110,13 +111,19 @@ def plan_cnm_tasks(inputs: list[str], out_dir: Path, config: CnmConfig, convert_
               help="'frame': plane ids and normals per frame; 'scan': planes associated across the scan in the world "
                    "frame, one id per physical plane in every frame (a plane table in the shard), planar pixels take "
                    "the scan plane's normal. Frames without a valid pose keep per-frame planes (counted).")
+@click.option("--mesh", "mesh", default=None, metavar="auto|PATH",
+              help=f"Scan scope: segment the planes of each scan's mesh (world frame of the poses) instead of "
+                   f"associating the frames' planes, and render them into every frame. '{MESH_AUTO}': "
+                   f"<scan>{MESH_SUFFIX} beside each input (ScanNet's layout); a path with {{scan}} (replaced by "
+                   f"each scan's name), or one file for a single scan. A scan whose mesh is missing or unreadable "
+                   f"fails; the others go on.")
 @check_options
 @device
 @overwrite
 @pipeline_options
 @quiet
 def command(inputs, output, dataset, size, every, split_file, planes, normal_window, cnm_mode, seed, plane_scope,
-            allow_missing, max_translation, small_color, device, overwrite, workers, scheduler, quiet) -> None:
+            mesh, allow_missing, max_translation, small_color, device, overwrite, workers, scheduler, quiet) -> None:
     """Add local normals, plane ids and the Combined Normal Map to every frame: OUTPUT/<scan>.h5.
 
     Each INPUT is a shard (.h5), a folder of shards, or a raw scan / dataset root (converted on the way
@@ -132,8 +139,11 @@ def command(inputs, output, dataset, size, every, split_file, planes, normal_win
     except click.BadParameter as exc:
         exc.param_hint = "'--normal-window'"
         raise
+    if mesh is not None and plane_scope != "scan":
+        raise click.UsageError("--mesh needs --plane-scope scan")
     try:
-        config = CnmConfig(normal_window=window, planes=planes, cnm_mode=cnm_mode, seed=seed, plane_scope=plane_scope)
+        config = CnmConfig(normal_window=window, planes=planes, cnm_mode=cnm_mode, seed=seed, plane_scope=plane_scope,
+                           mesh_planes=None if mesh is None else MeshPlaneConfig())
         convert_config = ConvertConfig(size=size, every=every, allow_missing=allow_missing,
                                        max_translation=max_translation, small_color=small_color)
         tasks, plan_failures = plan_cnm_tasks(list(inputs), out_dir, config, convert_config, dataset, split_file)
@@ -143,8 +153,16 @@ def command(inputs, output, dataset, size, every, split_file, planes, normal_win
         resolve_device(device)  # "cuda" without a GPU is a usage error before any work
     except CnmprepError as exc:
         raise click.BadParameter(str(exc), param_hint="'--device'") from exc
+    if mesh is not None and mesh != MESH_AUTO and "{scan}" not in mesh and len(tasks) > 1:
+        raise click.UsageError(f"--mesh {mesh}: one file for {len(tasks)} scans; use '{MESH_AUTO}' or a path with "
+                               "{scan}")
     for task in tasks:
         task.device = device
+        if mesh is not None:
+            try:
+                task.mesh = str(mesh_path(mesh, task.scan, task.source))
+            except CnmprepError as exc:
+                raise click.ClickException(str(exc).splitlines()[0]) from exc
     if any(t.convert_config is None for t in tasks) and (size is not None or every != 1):
         raise click.UsageError("--size and --every apply to raw scans; shard inputs keep their frames")
     for src, error in plan_failures.items():

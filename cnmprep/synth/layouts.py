@@ -4,7 +4,7 @@ Each writer produces exactly the real format (see ``cnmprep/datasets/*``), so ev
 data with known answers:
 
 * ``scannet-sens``: ``<out>/<scan>/<scan>.sens`` (v4, JPEG colour from a separate colour camera, zlib depth
-  in mm, float32 poses, lost poses as -inf).
+  in mm, float32 poses, lost poses as -inf) and the scene's exact mesh ``<scan>_vh_clean_2.ply`` beside it.
 * ``scannet``: the SensReader export ``<out>/<scan>/{color/N.jpg, depth/N.png, pose/N.txt, intrinsic/*.txt}``
   (text with ``%f``, lost poses as ``-inf``).
 * ``7scenes``: ``<out>/<scene>/seq-XX/frame-XXXXXX.{color.png,depth.png,pose.txt}`` plus the scene's
@@ -32,6 +32,7 @@ from cnmprep.datasets.imageio import depth_to_mm, encode_jpeg, sun3d_depth_encod
 from cnmprep.datasets.scannet import write_sens
 from cnmprep.errors import InputError
 from cnmprep.geometry.camera import intrinsics_matrix, rotation_to_quaternion, scale_intrinsics
+from cnmprep.geometry.planes.mesh import MESH_SUFFIX, write_mesh
 from cnmprep.names import scan_name_problem
 from cnmprep.synth.sequence import FPS, SEVENSCENES_K, SynthSequence
 
@@ -140,6 +141,9 @@ def _write_scannet_sens(seq: SynthSequence, folder: Path, name: str, jpeg_qualit
 
     write_sens(path, records(), K_color=seq.K_color, K_depth=seq.K, color_size=(cfg.color_width, cfg.color_height),
                depth_size=(cfg.width, cfg.height))
+    # the scene's exact mesh beside the .sens, as ScanNet's <scan>_vh_clean_2.ply (build-cnm --mesh auto)
+    vertices, faces, _ = seq.room.mesh()
+    write_mesh(folder / f"{name}{MESH_SUFFIX}", vertices, faces)
     return path
 
 

@@ -175,6 +175,17 @@ class Room:
         self._uv_offsets = np.stack([s.uv_offset for s in self.surfaces])
         self._albedo = np.stack([s.albedo for s in self.surfaces]).astype(np.float32)
 
+    def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The scene as one triangle mesh, exactly as it is rendered (each planar surface its own quads, curved
+        objects tessellated), in the world frame (metres).
+
+        Returns:
+            ``vertices (V, 3) float64``, ``faces (F, 3) int64`` (counter-clockwise seen from the side a plane's
+            normal points to, for planes), ``face_plane (F,) int32`` the GT plane id of each face (0 = curved).
+        """
+        return (np.concatenate(self._vertices), np.concatenate(self._faces).astype(np.int64),
+                self._plane_ids[self.face_surface])
+
     # ----------------------------------------------------------------------------------------- building
     def _add_mesh(self, vertices: np.ndarray, faces: np.ndarray, surface: Surface) -> None:
         index = len(self.surfaces)

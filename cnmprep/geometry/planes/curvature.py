@@ -12,6 +12,7 @@ from cnmprep.geometry.planes.fitting import plane_basis
 from cnmprep.geometry.planes.frame import Frame
 
 CURVATURE_SAMPLE = 1000  # points per region used by the quadric test (plenty for its significance)
+RING_HOLE_M = 0.03  # a region with no point this close to its centroid (in the plane) is tested as a ring
 
 
 def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, config: PlaneConfig,
@@ -137,3 +138,33 @@ def curvature_sample(dense: Frame, factor: int, labels: np.ndarray, label: int, 
     sigma_eff = np.maximum(thresh[inlier].astype(np.float64) / config.inlier_sigmas, 1e-6)
     return (xyz[:, inlier].T.astype(np.float64), 1.0 / sigma_eff ** 2,
             dense.nrm.reshape(3, -1)[:, index[inlier]].T.astype(np.float64))
+
+
+def is_curved_region(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, config: PlaneConfig,
+                     local_normals: np.ndarray | None, e1: np.ndarray, e2: np.ndarray, patch_m: float) -> bool:
+    """:func:`is_curved` on a region of a scan as a whole; and, for a ring (no point within
+    :data:`RING_HOLE_M` of the centroid, in the plane), patch by patch (squares of ``patch_m`` in the plane):
+    curved when the patches found curved hold most of the points (a ring's top is curved across the tube,
+    which a fit of the normals over the whole annulus averages out).
+
+    Args:
+        points: (N, 3) float metres; weights: (N,) inverse noise variances; normal: (3,) unit plane normal;
+        local_normals: optional (N, 3); e1, e2: (3,) unit in-plane axes; patch_m: patch side (metres).
+    """
+    if len(points) < 12:
+        return False
+    if is_curved(points, weights, normal, config, local_normals):
+        return True
+    uv = np.stack([points @ e1, points @ e2], axis=1)
+    if np.min(np.linalg.norm(uv - uv.mean(axis=0), axis=1)) < RING_HOLE_M:
+        return False  # no hole at the centre: not a ring
+    cells = np.floor(uv / patch_m).astype(np.int64)
+    _, group = np.unique(cells, axis=0, return_inverse=True)
+    group = group.ravel()
+    curved = 0
+    for g in range(int(group.max()) + 1):
+        sel = group == g
+        if sel.sum() >= 30 and is_curved(points[sel], weights[sel], normal, config,
+                                         None if local_normals is None else local_normals[sel]):
+            curved += int(sel.sum())
+    return curved > 0.5 * len(points)

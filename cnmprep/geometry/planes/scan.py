@@ -28,14 +28,13 @@ import numpy as np
 from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.noise import KINECT_SIGMA0, depth_sigma
 from cnmprep.geometry.planes.config import REFERENCE_PIXELS, PlaneConfig
-from cnmprep.geometry.planes.curvature import is_curved
+from cnmprep.geometry.planes.curvature import is_curved_region
 from cnmprep.geometry.planes.fitting import smallest_eigenpair
 
 _NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], dtype=np.int64)
 # the 27 neighbours as offsets of packed codes (fields are biased, so adding a signed offset moves one field)
 _NEIGHBOUR_CODES = (_NEIGHBOURS[:, 0] << 42) + (_NEIGHBOURS[:, 1] << 21) + _NEIGHBOURS[:, 2]
 _BIAS = 1 << 20  # voxel indices are offset by this before packing (21 bits each)
-RING_HOLE_M = 0.03  # a scan plane with no point this close to its centroid (in the plane) is tested as a ring
 
 
 @dataclass(frozen=True)
@@ -331,30 +330,12 @@ class ScanPlanes:
                         changed = True
 
     def _curved(self, plane: _Plane, e1: np.ndarray, e2: np.ndarray) -> bool:
-        """The curvature test on the plane's sample as a whole; and, for a ring (no sample point within
-        :data:`RING_HOLE_M` of the centroid), patch by patch (squares of two voxels in the plane): curved when the
-        patches found curved hold most of the sample (a ring's top is curved across the tube, which a fit of
-        the normals over the whole annulus averages out)."""
+        """:func:`~cnmprep.geometry.planes.curvature.is_curved_region` on the plane's sample (patches of two
+        voxels)."""
         sample = plane.sample
-        if len(sample) < 12:
-            return False
         local = sample[:, 4:] if np.any(sample[:, 4:] != 0) else None
-        if is_curved(sample[:, :3], sample[:, 3], plane.normal, self.plane_config, local):
-            return True
-        uv = np.stack([sample[:, :3] @ e1, sample[:, :3] @ e2], axis=1)
-        if np.min(np.linalg.norm(uv - uv.mean(axis=0), axis=1)) < RING_HOLE_M:
-            return False  # no hole at the centre: not a ring
-        side = 2 * self.config.voxel_m
-        cells = np.floor(uv / side).astype(np.int64)
-        _, group = np.unique(cells, axis=0, return_inverse=True)
-        group = group.ravel()
-        curved = 0
-        for g in range(int(group.max()) + 1):
-            sel = group == g
-            if sel.sum() >= 30 and is_curved(sample[sel, :3], sample[sel, 3], plane.normal, self.plane_config,
-                                             None if local is None else local[sel]):
-                curved += int(sel.sum())
-        return curved > 0.5 * len(sample)
+        return is_curved_region(sample[:, :3], sample[:, 3], plane.normal, self.plane_config, local, e1, e2,
+                                2 * self.config.voxel_m)
 
     def finish(self) -> tuple[ScanPlaneTable, np.ndarray]:
         """The scan's plane table and ``remap`` (M,) int64: provisional scan plane -> final id 1..P, or 0 for a

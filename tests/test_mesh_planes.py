@@ -1,0 +1,161 @@
+"""Scan planes from a mesh (``build-cnm --mesh``): the segmentation of a synthetic room's exact mesh, its planes
+rendered into every frame with the same ids and the exact plane equations, the CLI (auto-detected
+``<scan>_vh_clean_2.ply``, a ``{scan}`` template, usage errors) and a corrupt mesh failing its scan only."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard, mesh_path
+from cnmprep.errors import DatasetError, InputError
+from cnmprep.geometry.planes import clean_labels
+from cnmprep.geometry.planes.mesh import MESH_SUFFIX, MeshPlaneConfig, load_mesh, segment_mesh, write_mesh
+from cnmprep.qa.plane_measures import write_sequence_shard
+from cnmprep.shards import open_shard
+from cnmprep.synth import SynthConfig
+from cnmprep.synth.layouts import write_layout
+from cnmprep.synth.scene import Room
+from cnmprep.synth.sequence import generate_sequence
+
+
+def _gt_row(plane) -> np.ndarray:
+    """A GT plane (n . X = offset) as a world row n . X + d = 0."""
+    return np.array([*plane.normal, -plane.offset])
+
+
+def _same_plane(row: np.ndarray, gt: np.ndarray, tol: float = 1e-9) -> bool:
+    sign = 1.0 if row[:3] @ gt[:3] > 0 else -1.0
+    return bool(np.all(np.abs(sign * row - gt) <= tol))
+
+
+def test_room_mesh_segments_into_its_planes_exactly():
+    room = Room(3)
+    vertices, faces, face_plane = room.mesh()
+    assert vertices.dtype == np.float64 and faces.shape[1] == 3 and len(face_plane) == len(faces)
+    mesh = segment_mesh(vertices, faces)
+    for plane in room.planes:  # every GT plane is one mesh plane, with its equation to 1e-9
+        ids = np.unique(mesh.face_plane[face_plane == plane.id])
+        assert len(ids) == 1 and ids[0] > 0, (plane.id, plane.kind, ids)
+        assert _same_plane(mesh.table.planes[ids[0] - 1], _gt_row(plane))
+    gt_ids = {int(np.unique(mesh.face_plane[face_plane == p.id])[0]) for p in room.planes}
+    assert len(gt_ids) == len(room.planes)  # no two GT planes share a mesh plane
+    # curved objects: the sphere caps are found curved; what is left planar of them are pillar facets (the mesh's
+    # 96-gon pillar is flat facet by facet: slivers under 3 cm wide, which the frames' cleaning drops)
+    curved = (face_plane == 0) & (mesh.face_plane > 0)
+    assert curved.sum() <= 0.001 * (face_plane == 0).sum()
+    kinds = {room.surfaces[s].kind for s in room.face_surface[curved]}
+    assert kinds <= {"cylinder"}
+    assert np.all(np.diff(mesh.table.area_m2) <= 0)  # numbered by decreasing area
+
+
+def test_mesh_round_trip_and_faults(tmp_path):
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=np.float64)
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    path = write_mesh(tmp_path / "quad.ply", vertices, faces)
+    v, f = load_mesh(path)
+    np.testing.assert_array_equal(v, vertices)
+    np.testing.assert_array_equal(f, faces)
+    mesh = segment_mesh(v, f)
+    np.testing.assert_allclose(mesh.table.planes, [[0, 0, 1, 0]], atol=1e-15)
+    np.testing.assert_allclose(mesh.table.area_m2, [1.0])
+    (tmp_path / "bad.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 9\n\x00\x01garbage")
+    for name, problem in (("missing.ply", "not found"), ("bad.ply", "no triangles")):
+        with pytest.raises(DatasetError, match=problem) as info:
+            load_mesh(tmp_path / name)
+        assert name in str(info.value)
+    with pytest.raises(InputError, match="angle_deg"):
+        MeshPlaneConfig(angle_deg=60)
+    with pytest.raises(InputError, match="vertices / faces"):
+        segment_mesh(vertices[:, :2].copy(), faces)
+
+
+def test_mesh_path_templates_take_checked_names(tmp_path):
+    sens = tmp_path / "scene0001_00" / "scene0001_00.sens"
+    assert mesh_path("auto", "scene0001_00", sens) == sens.parent / f"scene0001_00{MESH_SUFFIX}"
+    assert mesh_path("auto", "s1", tmp_path) == tmp_path / f"s1{MESH_SUFFIX}"
+    assert mesh_path("/m/{scan}/x.ply", "s1", sens) == Path("/m/s1/x.ply")
+    with pytest.raises(DatasetError, match="not allowed"):
+        mesh_path("/m/{scan}.ply", "../etc", sens)
+
+
+@pytest.fixture(scope="module")
+def mesh_room(tmp_path_factory):
+    """A plain synthetic room (noisy depth, 320 x 240, a lost pose in frame 3) built with its exact mesh."""
+    tmp = tmp_path_factory.mktemp("mesh_room")
+    config = SynthConfig(seed=3, num_frames=8, width=320, height=240, step_scale=4.0, invalid_pose_frames=(3,))
+    seq = generate_sequence(config)
+    src = write_sequence_shard(seq, tmp / "in" / "room.h5")
+    vertices, faces, _ = seq.room.mesh()
+    mesh_file = write_mesh(tmp / f"room{MESH_SUFFIX}", vertices, faces)
+    record = build_cnm_shard(CnmTask(source=str(src), scan="room", out_dir=str(tmp / "out"), mesh=str(mesh_file),
+                                     config=CnmConfig(plane_scope="scan", mesh_planes=MeshPlaneConfig())))
+    return seq, record
+
+
+def test_mesh_planes_keep_their_ids_and_exact_equations_in_every_frame(mesh_room):
+    seq, record = mesh_room
+    assert record["plane_fallback_frames"] == 1 and record["invalid_poses"] == 1 and record["mesh"]
+    with open_shard(record["file"]) as shard:
+        assert shard.plane_scope == "scan" and shard.cnm_config["mesh_planes"] is not None
+        planes = shard.planes
+        num_mesh = record["scan_planes"]
+        assert np.all(np.isfinite(planes[:num_mesh])) and np.all(np.isnan(planes[num_mesh:]))
+        ids_of: dict[int, set[int]] = {}
+        for i in range(len(shard)):
+            fr = shard.read(i, fields=["plane", "depth"])
+            gt = seq.frames[i]
+            evaluated = clean_labels(gt.plane_id, fr["depth"] > 0)
+            assert shard.stats["plane_fallback"][i] == float(i == 3)
+            for g in np.unique(evaluated[evaluated > 0]):
+                on = evaluated == g
+                pred, count = np.unique(fr["plane"][on], return_counts=True)
+                best = int(pred[np.argmax(count)])
+                if i == 3:  # the frame without a pose keeps its own planes, after the mesh's
+                    assert best == 0 or best > num_mesh
+                    continue
+                iou = np.sum(on & (fr["plane"] == best)) / np.sum(on | (fr["plane"] == best))
+                assert best > 0 and iou >= 0.85, (i, g, best, iou)
+                ids_of.setdefault(int(g), set()).add(best)
+                assert _same_plane(planes[best - 1], _gt_row(seq.plane(int(g))))
+            # curved pixels (spheres, pillar) are not planar
+            curved = gt.curved_mask & (fr["depth"] > 0)
+            if curved.any():
+                assert (fr["plane"][curved] > 0).mean() <= 0.05
+        assert len(ids_of) >= 6 and all(len(ids) == 1 for ids in ids_of.values())  # one id per GT plane, all frames
+        for pid in {next(iter(ids)) for ids in ids_of.values()}:
+            assert len(shard.plane_frames[pid - 1]) >= 1
+
+
+def test_cli_mesh_auto_template_and_a_corrupt_mesh(tmp_path):
+    from click.testing import CliRunner
+
+    from cnmprep.cli.main import cli
+
+    seq = generate_sequence(SynthConfig(seed=3, num_frames=3, width=160, height=120, step_scale=4.0))
+    good = write_layout(seq, tmp_path / "raw", layout="scannet-sens", scan_name="scene0001_00")
+    bad = write_layout(seq, tmp_path / "raw", layout="scannet-sens", scan_name="scene0002_00")
+    assert (good.parent / f"scene0001_00{MESH_SUFFIX}").is_file()
+    broken = bad.parent / f"scene0002_00{MESH_SUFFIX}"
+    broken.write_bytes(broken.read_bytes()[:200])  # truncated
+    run = CliRunner().invoke(cli, ["build-cnm", str(good), str(bad), "-o", str(tmp_path / "out"), "--workers", "1",
+                                   "--dataset", "scannet", "--mesh", "auto"], catch_exceptions=False)
+    assert run.exit_code == 1, run.output
+    errors = [line for line in run.output.splitlines() if line.startswith("error scene0002_00")]
+    assert len(errors) == 1 and str(broken) in errors[0]
+    with open_shard(tmp_path / "out" / "scene0001_00.h5") as shard:
+        assert shard.planes is not None and shard.cnm_config["mesh_planes"]["angle_deg"] == 10.0
+    assert not (tmp_path / "out" / "scene0002_00.h5").exists()
+    # a {scan} template; one file for two scans and --mesh in frame scope are usage errors
+    template = str(tmp_path / "raw" / "{scan}" / ("{scan}" + MESH_SUFFIX))
+    ok = CliRunner().invoke(cli, ["build-cnm", str(good), "-o", str(tmp_path / "out2"), "--workers", "1",
+                                  "--dataset", "scannet", "--mesh", template], catch_exceptions=False)
+    assert ok.exit_code == 0, ok.output
+    one = CliRunner().invoke(cli, ["build-cnm", str(good), str(bad), "-o", str(tmp_path / "out3"), "--dataset",
+                                   "scannet", "--mesh", str(broken)])
+    assert one.exit_code == 2 and "{scan}" in one.output
+    frame = CliRunner().invoke(cli, ["build-cnm", str(good), "-o", str(tmp_path / "out4"), "--dataset", "scannet",
+                                     "--plane-scope", "frame", "--mesh", "auto"])
+    assert frame.exit_code == 2 and "--plane-scope scan" in frame.output
