@@ -35,9 +35,11 @@ def write_sequence_shard(seq: SynthSequence, path: str | Path) -> Path:
     return path
 
 
-def measure_build_cnm(config: SynthConfig, cnm_config, workdir: str | Path) -> dict[str, Any]:
+def measure_build_cnm(config: SynthConfig, cnm_config, workdir: str | Path, mesh: bool = False) -> dict[str, Any]:
     """Run ``build_cnm_shard`` with ``cnm_config`` (a :class:`~cnmprep.cnm.CnmConfig`) on the sequence of
-    ``config`` and measure its planes.
+    ``config`` and measure its planes. With ``mesh`` the scan planes come from the scene's exact mesh
+    (``build-cnm --mesh``; ``cnm_config`` must then be in scan scope with ``mesh_planes`` set); its
+    segmentation is part of the time.
 
     Returns:
         ``asdict`` of :class:`~cnmprep.geometry.planes.metrics.PlaneMeasures` plus ``seconds_per_frame`` of the
@@ -52,9 +54,16 @@ def measure_build_cnm(config: SynthConfig, cnm_config, workdir: str | Path) -> d
     workdir = Path(workdir)
     seq = generate_sequence(config, lazy=True)
     src = write_sequence_shard(seq, workdir / "in" / f"synth{config.seed}.h5")
-    out_dir = workdir / f"out_{cnm_config.plane_scope}"
+    out_dir = workdir / f"out_{cnm_config.plane_scope}{'_mesh' if mesh else ''}"
+    mesh_file = None
+    if mesh:
+        from cnmprep.geometry.planes.mesh import MESH_SUFFIX, write_mesh
+
+        vertices, faces, _ = seq.room.mesh()
+        mesh_file = str(write_mesh(workdir / "in" / f"{src.stem}{MESH_SUFFIX}", vertices, faces))
     start = time.perf_counter()
-    record = build_cnm_shard(CnmTask(source=str(src), scan=src.stem, out_dir=str(out_dir), config=cnm_config))
+    record = build_cnm_shard(CnmTask(source=str(src), scan=src.stem, out_dir=str(out_dir), config=cnm_config,
+                                     mesh=mesh_file))
     seconds = time.perf_counter() - start
     acc = PlaneMeasureAccumulator(cnm_config.plane_config)
     matched_frames: dict[int, int] = {}

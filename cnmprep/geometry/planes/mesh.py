@@ -263,8 +263,10 @@ def segment_mesh(vertices: np.ndarray, faces: np.ndarray, config: MeshPlaneConfi
     pairs = _edge_pairs(faces)
     cos_max = np.cos(np.deg2rad(config.angle_deg))
     offsets = np.einsum("fi,fi->f", normals, first / np.maximum(area, 1e-300)[:, None])
-    # seeds: faces with the most coplanar edge neighbours first, then the largest
-    coplanar = ((np.einsum("ei,ei->e", normals[pairs[:, 0]], normals[pairs[:, 1]]) >= cos_max)
+    # seeds: faces with the most coplanar edge neighbours (normals within a quarter of the angle: the facets of a
+    # tessellated curved surface are not, and seed nothing) first, then the largest
+    cos_seed = np.cos(np.deg2rad(config.angle_deg / 4))
+    coplanar = ((np.einsum("ei,ei->e", normals[pairs[:, 0]], normals[pairs[:, 1]]) >= cos_seed)
                 & (np.abs(np.einsum("ei,ei->e", normals[pairs[:, 0]], first[pairs[:, 1]] / np.maximum(
                     area[pairs[:, 1]], 1e-300)[:, None]) - offsets[pairs[:, 0]]) <= config.distance_m))
     smooth = np.bincount(pairs[coplanar].ravel(), minlength=num_faces)
@@ -275,6 +277,7 @@ def segment_mesh(vertices: np.ndarray, faces: np.ndarray, config: MeshPlaneConfi
     neighbours = _neighbour_table(pairs, num_faces)
     visited = np.full(num_faces, -1, dtype=np.int64)  # the growth (token) that last looked at a face
     token = 0
+    slot = np.zeros(num_faces, dtype=np.int64)
     region_of = np.zeros(num_faces, dtype=np.int64)  # 0 = none, else region index + 1
     regions: list[np.ndarray] = []
     for seed in order:
@@ -285,7 +288,7 @@ def segment_mesh(vertices: np.ndarray, faces: np.ndarray, config: MeshPlaneConfi
             n, d = normals[seed], float(offsets[seed])
             for _ in range(GROW_ITERATIONS):
                 token += 1
-                grown = _grow(seed, n, d, free, neighbours, visited, token, normals, corners, cos_max,
+                grown = _grow(seed, n, d, free, neighbours, visited, token, slot, normals, corners, cos_max,
                               config.distance_m)
                 if np.array_equal(grown, region):
                     break
@@ -337,18 +340,21 @@ def _neighbour_table(pairs: np.ndarray, num: int) -> np.ndarray:
 
 
 def _grow(seed: int, n: np.ndarray, d: float, free: np.ndarray, neighbours: np.ndarray, visited: np.ndarray,
-          token: int, normals: np.ndarray, corners: np.ndarray, cos_max: float, distance: float) -> np.ndarray:
+          token: int, slot: np.ndarray, normals: np.ndarray, corners: np.ndarray, cos_max: float, distance: float
+          ) -> np.ndarray:
     """Ascending faces connected to ``seed`` through shared edges whose normal is within the angle of ``n`` and
     whose corners lie within ``distance`` of the plane ``n . X = d`` (breadth first over the free faces;
-    ``visited`` marks the faces this growth, numbered ``token``, has looked at)."""
+    ``visited`` marks the faces this growth, numbered ``token``, has looked at; ``slot`` is scratch space)."""
     visited[seed] = token
     members = [np.array([seed])]
     frontier = members[0]
     while len(frontier):
         cand = neighbours[frontier].ravel()
-        cand = np.unique(cand[cand >= 0])
+        cand = cand[cand >= 0]
         cand = cand[free[cand] & (visited[cand] != token)]
         visited[cand] = token
+        slot[cand] = np.arange(len(cand))  # duplicates: the last one's slot wins, keep that one
+        cand = cand[slot[cand] == np.arange(len(cand))]
         ok = (normals[cand] @ n >= cos_max) & (np.max(np.abs(corners[cand] @ n - d), axis=1) <= distance)
         frontier = cand[ok]
         members.append(frontier)
