@@ -26,6 +26,7 @@ from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
 from cnmprep.datasets.imageio import encode_jpeg
 from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.normals import normals_unfold_reference
+from cnmprep.geometry.planes.scan import ScanPlanes
 
 
 def write_synthetic_shard(path: Path, num_frames: int, seed: int = 0) -> Path:
@@ -59,6 +60,53 @@ def frames_per_second(shard: Path, out_dir: Path, config: CnmConfig, device: str
     return record["frames"] / wall, record["frames"] / cpu, record["planar_coverage"]
 
 
+STAGES = (("local normals", cnm_module, "estimate_normals"),
+          ("per-frame planes", cnm_module, "segment_planes"),
+          ("scan planes: association", ScanPlanes, "observe"),
+          ("scan planes: rendering back", ScanPlanes, "label_frame"),
+          ("CNM statistics", cnm_module, "cnm_statistics"),
+          ("shard: write frames (encode, compress)", ShardWriter, "add"),
+          ("shard: read back, rewrite planes (scan scope)", ShardWriter, "read_back"),
+          ("shard: read back, rewrite planes (scan scope)", ShardWriter, "rewrite_planes"),
+          ("shard: commit", ShardWriter, "commit"))
+"""Where a ``build-cnm`` job's time goes: (row, owner, attribute) of the real functions timed in place."""
+
+
+def stage_budget(shard: Path, out_dir: Path, config: CnmConfig) -> tuple[dict[str, float], float, int]:
+    """(CPU ms per frame of each :data:`STAGES` row, CPU ms per frame of the whole job, frames) of one job.
+
+    Each listed function is wrapped by a timer (process CPU time) and the job runs unchanged otherwise;
+    what no row names (reading the input shard, the CNM table, PlaneRCNN's cleaning of rendered planes,
+    bookkeeping) is the remainder."""
+    spent: dict[str, float] = {row: 0.0 for row, _, _ in STAGES}
+    depth = [0]  # nested timed calls (e.g. statistics inside a rewrite) count once, in the outer row
+
+    def timed(row: str, fn):
+        def wrapper(*args, **kwargs):
+            depth[0] += 1
+            start = time.process_time()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                depth[0] -= 1
+                if depth[0] == 0:
+                    spent[row] += time.process_time() - start
+        return wrapper
+
+    patches = [mock.patch.object(owner, name, timed(row, getattr(owner, name))) for row, owner, name in STAGES]
+    for p in patches:
+        p.start()
+    try:
+        start = time.process_time()
+        record = build_cnm_shard(CnmTask(source=str(shard), scan=shard.stem, out_dir=str(out_dir), config=config))
+        total = time.process_time() - start
+    finally:
+        for p in patches:
+            p.stop()
+    n = record["frames"]
+    return {row: 1e3 * t / n for row, t in spent.items()}, 1e3 * total / n, n
+
+
 def run(quick: bool = False) -> str:
     from threadpoolctl import threadpool_limits
 
@@ -74,13 +122,16 @@ def _run(quick: bool) -> str:
         tmp = Path(tmp)
         shard = write_synthetic_shard(tmp / "in" / "synthetic_room.h5", frames)
         results = {}
-        for name, config in (("default: adaptive normals + ransac", CnmConfig()),
-                             ("adaptive normals + grow", CnmConfig(planes="grow")),
-                             ("fixed 9x9 normals + ransac", CnmConfig(normal_window=9))):
+        for name, config in (("default: adaptive normals + ransac, scan plane scope", CnmConfig()),
+                             ("adaptive normals + ransac, frame plane scope", CnmConfig(plane_scope="frame")),
+                             ("adaptive normals + grow (scan scope)", CnmConfig(planes="grow")),
+                             ("fixed 9x9 normals + ransac (scan scope)", CnmConfig(normal_window=9))):
             results[name] = frames_per_second(shard, tmp / name.split(":")[0].replace(" ", "_"), config)
         with mock.patch.object(cnm_module, "estimate_normals", _unfold_estimate_normals):
             baseline = frames_per_second(shard, tmp / "baseline", CnmConfig(normal_window=9))
         unfold_alone = _unfold_alone(shard)
+        budgets = {scope: stage_budget(shard, tmp / f"budget_{scope}", CnmConfig(plane_scope=scope))
+                   for scope in ("scan", "frame")}
         gpu = None
         if torch.cuda.is_available():
             frames_per_second(shard, tmp / "gpu_warm", CnmConfig(), device="cuda")
@@ -102,6 +153,16 @@ def _run(quick: bool) -> str:
     for name, (fps, fps_cpu, coverage) in results.items():
         rows.append(f"| {name} | {fps:.2f} | {fps_cpu:.2f} | {fps_cpu / baseline[1]:.1f}x "
                     f"| {fps_cpu / unfold_alone[1]:.1f}x | {coverage:.3f} |")
+    rows += ["", f"### Where the time goes (CPU ms per frame, default settings, {frames} frames)", "",
+             "| stage | scan scope (default) | frame scope |", "| --- | --- | --- |"]
+    for row in dict.fromkeys(r for r, _, _ in STAGES):
+        rows.append(f"| {row} | {budgets['scan'][0][row]:.1f} | {budgets['frame'][0][row]:.1f} |")
+    rest = {scope: b[1] - sum(b[0].values()) for scope, b in budgets.items()}
+    rows += [f"| the rest (input shard reading, CNM tables, cleaning, bookkeeping) | {rest['scan']:.1f} "
+             f"| {rest['frame']:.1f} |",
+             f"| whole job | {budgets['scan'][1]:.1f} | {budgets['frame'][1]:.1f} |",
+             f"| the 25x target: 1/25 of Depth2normal alone | {1e3 / unfold_alone[1] / 25:.1f} "
+             f"| {1e3 / unfold_alone[1] / 25:.1f} |"]
     if gpu is not None:
         rows.append(f"| default on CUDA ({torch.cuda.get_device_name()}; planes on 1 CPU core) | {gpu[0]:.2f} | - "
                     f"| - | - | {gpu[2]:.3f} |")
