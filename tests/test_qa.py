@@ -32,7 +32,7 @@ from cnmprep.qa.panels import (
     frame_panel,
     frame_point_cloud,
 )
-from cnmprep.qa.report import QaConfig, build_report, flag_frames, sample_positions
+from cnmprep.qa.report import QaConfig, build_report, flag_frames, frame_thumbnail, sample_positions
 
 
 def test_normal_colour_mapping_literal_values():
@@ -156,6 +156,26 @@ def test_contact_sheet_frames_flagged_cells_in_red():
     sheet = contact_sheet(thumbs, ["a", "b", "c"], [False, True, False], columns=2)
     assert sheet.shape == (2 * (10 + LABEL_HEIGHT + 8), 2 * 28, 3)
     assert sheet[1, 28 + 1].tolist() == [220, 30, 30] and sheet[1, 1].tolist() == [255, 255, 255]
+
+
+def test_contact_sheet_cell_shows_the_planes_in_their_palette_colours():
+    # two frames of a scan-scope shard seeing scan plane 3 at different places: the same colour in both cells
+    color = np.zeros((48, 64, 3), np.uint8)
+    cells = []
+    for left in (0, 32):
+        plane = np.zeros((48, 64), np.int32)
+        plane[:, left:left + 32] = 3
+        frame = {"color": color, "cnm": np.dstack([np.zeros((48, 64, 2)), -np.ones((48, 64))]).astype(np.float32),
+                 "plane": plane}
+        cells.append(frame_thumbnail(frame, 32))
+    assert cells[0].shape == (24, 96, 3)  # colour | CNM | planes, 32 px each
+    blended = (0.55 * plane_palette(3)[3] + 0.5).astype(int).tolist()
+    assert cells[0][12, 64 + 8].tolist() == blended and cells[1][12, 64 + 24].tolist() == blended
+    assert cells[0][12, 64 + 24].tolist() == [0, 0, 0] and cells[1][12, 64 + 8].tolist() == [0, 0, 0]
+    without = frame_thumbnail({"color": color}, 32)  # a plain shard: colour and an empty CNM tile
+    assert without.shape == (24, 64, 3)
+    with pytest.raises(InputError, match="width"):
+        frame_thumbnail({"color": color}, 4)
 
 
 def test_point_cloud_in_world_frame_coloured_by_plane():

@@ -34,7 +34,7 @@ from cnmprep.files import atomic_replace, atomic_write_text, remove_stale_tempor
 from cnmprep.formats.manifest import list_shards
 from cnmprep.formats.reader import open_shard
 from cnmprep.names import path_under
-from cnmprep.qa.colors import nice_range, normals_to_rgb
+from cnmprep.qa.colors import nice_range, normals_to_rgb, overlay_planes
 from cnmprep.qa.html import index_html, scan_html
 from cnmprep.qa.panels import (
     contact_sheet,
@@ -113,6 +113,35 @@ def flag_frames(metrics: list[dict[str, float]], config: QaConfig) -> list[list[
             reasons.append(f"planar coverage {cov:.0%} vs median {median:.0%}")
         flags.append(reasons)
     return flags
+
+
+def frame_thumbnail(frame: dict[str, Any], width: int) -> np.ndarray:
+    """A frame's contact-sheet cell: colour, CNM (black without one) and, for a CNM shard, the planes in
+    their fixed palette colours (so a scan-scope plane has one colour on the whole sheet), side by side.
+
+    Args:
+        frame: a :meth:`~cnmprep.formats.reader.Shard.read` result (``color`` (H, W, 3) uint8; ``cnm`` and
+            ``plane`` when the shard has them).
+        width: width of each tile in pixels (the height keeps the frame's aspect ratio).
+    Returns:
+        (h, 2 width or 3 width, 3) uint8 RGB.
+    """
+    if isinstance(width, bool) or not isinstance(width, int) or width < 8:
+        raise InputError(f"width: expected an integer >= 8 pixels, got {width!r}")
+    height = int(round(frame["color"].shape[0] * width / frame["color"].shape[1]))
+    color = cv2.resize(frame["color"], (width, height), interpolation=cv2.INTER_AREA)
+    cnm = normals_to_rgb(frame["cnm"]) if "cnm" in frame else np.zeros_like(frame["color"])
+    tiles = [color, cv2.resize(cnm, (width, height), interpolation=cv2.INTER_NEAREST)]
+    if "plane" in frame:
+        tiles.append(overlay_planes(color, _nearest(frame["plane"], height, width)))
+    return np.concatenate(tiles, axis=1)
+
+
+def _nearest(labels: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(H, W) integer ids sampled at the nearest source pixel of each (height, width) thumbnail pixel."""
+    rows = np.minimum((np.arange(height) + 0.5) * labels.shape[0] / height, labels.shape[0] - 1).astype(np.intp)
+    cols = np.minimum((np.arange(width) + 0.5) * labels.shape[1] / width, labels.shape[1] - 1).astype(np.intp)
+    return labels[np.ix_(rows, cols)]
 
 
 def _write_png(path: Path, rgb: np.ndarray, ext: str = ".png") -> None:
@@ -197,11 +226,7 @@ def build_scan_report(shard_path: str | Path, out_dir: str | Path, config: QaCon
         panel = frame_panel(fr, config.tile_width, depth_range, config.angle_max_deg)
         name = f"frame_{fr['frame_id']:06d}.png"
         _write_png(scan_dir / name, panel)
-        thumb_h = int(round(fr["color"].shape[0] * config.thumb_width / fr["color"].shape[1]))
-        color = cv2.resize(fr["color"], (config.thumb_width, thumb_h), interpolation=cv2.INTER_AREA)
-        second = normals_to_rgb(fr["cnm"]) if "cnm" in fr else np.zeros_like(fr["color"])
-        second = cv2.resize(second, (config.thumb_width, thumb_h), interpolation=cv2.INTER_NEAREST)
-        thumbs.append(np.concatenate([color, second], axis=1))
+        thumbs.append(frame_thumbnail(fr, config.thumb_width))
         frames.append({"position": i, "frame_id": fr["frame_id"], "panel": name, "metrics": metrics})
     for f, reasons in zip(frames, flag_frames([f["metrics"] for f in frames], config)):
         f["flags"] = reasons
