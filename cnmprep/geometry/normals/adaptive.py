@@ -235,15 +235,6 @@ def _any(mask: Tensor) -> bool:
     return bool(mask.any())
 
 
-def _assign(dst: Tensor, src: Tensor, mask: Tensor) -> None:
-    """``dst[mask] = src[mask]`` in place, ``src`` broadcast to the shape of ``dst`` and ``mask`` (numpy's
-    copyto on CPU: torch.where and boolean indexing are several times slower there)."""
-    if _cpu_shortcuts(dst):
-        np.copyto(dst.numpy(), src.numpy(), where=mask.numpy())
-    else:
-        dst.copy_(torch.where(mask, src, dst))
-
-
 def _array(x: Tensor) -> Any:
     """The numpy view of a CPU tensor (when the CPU shortcuts are on), else the tensor itself: code written
     with operators only then runs on either."""
@@ -331,11 +322,13 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
         return (c // wg) * st + q // st, (c % wg) * st + q % st
 
     rho_c, pending = to_cells(rho), to_cells(valid)
-    rho_sq = rho_c * rho_c
-    var9_c = (rho_sq * rho_sq).mul_(9 * QUANTISATION_VAR).add_(9 * noise_sigma0 ** 2)  # 9 x noise variance of 1/z
-    # predicted size for target_deg: size^2 = sigma(z) / z * fx sqrt(24) / target (fronto-parallel, full window)
-    spread = torch.sqrt(noise_sigma0 ** 2 / rho_sq.clamp_min(1e-12) + QUANTISATION_VAR * rho_sq)  # sigma(z) / z
-    level_c = _array(_levels(spread, [s * s / (fx * math.sqrt(24.0) / math.radians(target_deg)) for s in sizes[:-1]]))
+    rho_sq = _array(rho_c) ** 2
+    var9_c = _tensor(rho_sq * rho_sq * np.float32(9 * QUANTISATION_VAR) + np.float32(9 * noise_sigma0 ** 2))
+    # predicted size for target_deg: size^2 = sigma(z) / z * fx sqrt(24) / target (fronto-parallel, full window),
+    # compared in squares: (sigma(z) / z)^2 = sigma0^2 / rho^2 + q rho^2
+    spread_sq = np.float32(noise_sigma0 ** 2) / rho_sq.clip(min=1e-12) + np.float32(QUANTISATION_VAR) * rho_sq
+    bounds = [s * s / (fx * math.sqrt(24.0) / math.radians(target_deg)) for s in sizes[:-1]]
+    level_c = _array(_levels(_tensor(spread_sq), [b * b for b in bounds]))
     # the plane each pixel takes, as 1/z = gamma + alpha (u' - u) + beta (v' - v) around the pixel (u, v)
     gamma = torch.zeros((st * st, hg, wg), dtype=f32, device=dev)
     alpha, beta = torch.zeros_like(gamma), torch.zeros_like(gamma)
@@ -343,6 +336,7 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
     off_u = _array((offsets % st - st // 2).to(f32).view(-1, 1, 1))  # a pixel minus its cell's centre
     off_v = _array((offsets // st - st // 2).to(f32).view(-1, 1, 1))
     rho_a, var9_a = _array(rho_c), _array(var9_c)
+    gamma_a, alpha_a, beta_a = _array(gamma), _array(alpha), _array(beta)
     kept: dict[int, tuple[Any, ...]] = {}  # cell fits of the sizes also tried shifted
     # 1. centred windows, from the predicted size down
     for i in range(len(sizes) - 1, -1, -1):
@@ -364,10 +358,11 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
             # CPU, where torch's broadcasting kernels are several times slower, tensors on CUDA)
             plane = b * off_v + a * off_u + g
             take = ((rho_a - plane) ** 2 <= var9_w + var9_a) & adm & _array(cand)
-            plane, take = _tensor(plane), _tensor(take)
-            for target, vals in ((gamma, plane), (alpha, _tensor(a)), (beta, _tensor(b))):
-                _assign(target, vals, take)
-            pending.logical_and_(take.logical_not_())
+            # a pixel takes a plane once, while pending, and its entries are 0 until then: adding the masked
+            # (finite) values is exact, and an order of magnitude faster than masked copies
+            for target, vals in ((gamma_a, plane), (alpha_a, a), (beta_a, b)):
+                target += take * vals
+            pending.logical_and_(_tensor(take).logical_not_())
             continue
         index = _flat_nonzero(cand)
         if index.numel() == 0:
