@@ -191,6 +191,9 @@ def _fit_cells(s: Tensor, uc: Tensor, vc: Tensor, size: int, min_points: int, no
     (their normal equations are diagonal with known entries), the partial ones by :func:`_fit`."""
     sa, ua, va = _array(s), _array(uc), _array(vc)
     n, sr = sa[0], sa[1]
+    partial = _array(_flat_nonzero(_tensor(n < size * size - 0.5)))
+    if len(partial) > 0.4 * len(n):  # mostly partial windows (large ones near holes): the general fit of all
+        return _fit(s, uc, vc, size, min_points, noise_sigma0, residual_factor)
     sur, svr = sa[2] - ua * sr, sa[3] - va * sr
     r = size // 2
     count, second = float(size * size), size * r * (r + 1) * (2 * r + 1) / 3.0
@@ -199,7 +202,6 @@ def _fit_cells(s: Tensor, uc: Tensor, vc: Tensor, size: int, min_points: int, no
     var_w = (gamma * gamma) ** 2 * QUANTISATION_VAR + noise_sigma0 ** 2
     adm = (rss <= var_w * (count * (residual_factor + 3 * math.sqrt(2 / count)))) & (gamma > 0)
     iuu, ivv = gamma * 0 + 1.0 / second, gamma * 0 + 1.0 / second
-    partial = _array(_flat_nonzero(_tensor(n < count - 0.5)))
     if len(partial):
         fitted = _fit_arrays(sa[:, partial], ua[partial], va[partial], min_points, noise_sigma0, residual_factor)
         pg, pa, pb, padm, pvar, (piuu, pivv) = fitted
