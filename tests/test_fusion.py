@@ -110,6 +110,21 @@ def room_color(normal: np.ndarray, plane: np.ndarray) -> np.ndarray:
     return (shade * tint[plane]).astype(np.uint8)
 
 
+def room_plane_params(frame) -> np.ndarray:
+    """(P, 4) rows (n, d), n . X = d in the camera frame, of the room frame's plane ids 1..P (exact normals)."""
+    K, depth, plane, normal = frame["K"], frame["depth"], frame["plane"], frame["normal"]
+    v, u = np.mgrid[:depth.shape[0], :depth.shape[1]]
+    points = np.dstack([(u - K[0, 2]) / K[0, 0] * depth, (v - K[1, 2]) / K[1, 1] * depth, depth])
+    rows = np.zeros((int(plane.max(initial=0)), 4))
+    for pid in range(1, len(rows) + 1):
+        at = (plane == pid) & (depth > 0)
+        if at.any():
+            n = normal[at].mean(axis=0)
+            n /= np.linalg.norm(n)
+            rows[pid - 1] = [*n, float(np.mean(points[at] @ n))]
+    return rows
+
+
 def write_room_shard(path, num_frames=12, width=160, height=120, invalid_pose_at=(), with_cnm=False):
     """A shard of the analytic room; returns the frames written (with exact depth)."""
     frames = room_frames(num_frames, width, height)
@@ -121,7 +136,7 @@ def write_room_shard(path, num_frames=12, width=160, height=120, invalid_pose_at
             if with_cnm:
                 coverage = float((fr["plane"] > 0).mean())
                 extra = {"normal": fr["normal"], "cnm": fr["normal"], "plane": fr["plane"],
-                         "plane_params": np.zeros((0, 4)), "stats": {"planar_coverage": coverage}}
+                         "plane_params": room_plane_params(fr), "stats": {"planar_coverage": coverage}}
             writer.add_frame(frame_id=10 * i, depth=fr["depth"], K=fr["K"], cam_to_world=pose,
                              color=room_color(fr["normal"], fr["plane"]), **extra)
     return frames

@@ -433,3 +433,49 @@ def test_version_1_cnm_shards_are_still_read(tmp_path):
         np.testing.assert_array_equal(got["cnm"], cnm)
         np.testing.assert_array_equal(got["plane"], plane)
     assert verify_shard(path) == []
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda f: f.update(K=np.array([[np.nan, 0, 11.5], [0, 21.0, 7.5], [0, 0, 1]])), "K: expected finite intrinsics"),
+    (lambda f: f.update(K=np.array([[0.0, 0, 11.5], [0, 21.0, 7.5], [0, 0, 1]])), "positive focal lengths"),
+    (lambda f: f["cam_to_world"].__setitem__((0, 3), 1e6), "translation 1e\\+06 m above 1000 m"),
+    (lambda f: f["cam_to_world"].__setitem__((0, 0), 3.0), "not rigid"),
+    (lambda f: f.update(frame_id=0), "frame id already written"),
+])
+def test_the_writer_refuses_what_the_reader_would_reject(tmp_path, change, message):
+    # absurd intrinsics, poses flagged valid that are not usable, duplicate ids: an error at once, not a
+    # committed shard that then fails to open
+    path = tmp_path / "bad.h5"
+    with pytest.raises(InputError, match=message):
+        with ShardWriter(path, scan="bad", dataset="d", width=W, height=H, color_encoding="raw") as writer:
+            writer.add_frame(**_frame(0))
+            frame = _frame(1)
+            change(frame)
+            writer.add_frame(**frame)
+    assert not path.exists() and not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("params, message", [
+    (np.zeros((1, 4)), "plane_params: expected a row for each plane id 1..2, got 1 rows"),
+    (np.array([[0, 0, -1, -2.0], [np.nan, 0, -1, -1.0]]), "plane_params: expected finite parameters"),
+])
+def test_plane_params_must_cover_the_planes_a_frame_uses(tmp_path, params, message):
+    normal = np.zeros((H, W, 3), np.float32)
+    normal[..., 2] = -1.0
+    plane = np.zeros((H, W), np.int32)
+    plane[:4] = 1
+    plane[4:8] = 2
+    with pytest.raises(InputError, match=message):
+        with ShardWriter(tmp_path / "p.h5", scan="p", dataset="d", width=W, height=H, with_cnm=True) as writer:
+            writer.add_frame(**_frame(0), normal=normal, cnm=normal, plane=plane, plane_params=params)
+    # and verify finds the same in a shard edited afterwards
+    path = tmp_path / "q.h5"
+    with ShardWriter(path, scan="q", dataset="d", width=W, height=H, with_cnm=True) as writer:  # no cnm_config
+        writer.add_frame(**_frame(0), normal=normal, cnm=normal, plane=plane,
+                         plane_params=[[0, 0, -1, -2.0], [0, -1, 0, -1.0]])
+    with open_shard(path) as shard:
+        assert shard.has_cnm and shard.cnm_config == {}  # a CNM shard made without settings is still one
+    assert verify_shard(path) == []
+    with h5py.File(path, "r+") as f:
+        f["plane_params"][0] = np.array([0, 0, -1, -2.0], np.float32)
+    assert verify_shard(path) == [f"{path}: frame 0: plane_params: expected a row for each plane id 1..2, got 1 rows"]

@@ -24,11 +24,14 @@ from cnmprep.formats.schema import (
     READABLE_VERSIONS,
     cnm_from_planes,
     depth_to_metres,
+    intrinsics_usable,
+    pose_problems,
+    shard_translation_bound,
 )
 from cnmprep.formats.structure import check_attributes, check_datasets, check_plane_table
 from cnmprep.geometry.octahedral import decode_normals
 
-__all__ = ["Shard", "open_shard", "shard_translation_bound", "shard_value_problems"]
+__all__ = ["Shard", "open_shard", "shard_value_problems"]
 
 
 class Shard:
@@ -239,14 +242,6 @@ def open_shard(path: str | Path, check_values: bool = True) -> Shard:
     return Shard(path, check_values=check_values)
 
 
-def shard_translation_bound(config: dict) -> float:
-    """The pose bound a shard was converted with (``max_translation`` of its config), at least
-    :data:`MAX_TRANSLATION`."""
-    value = config.get("max_translation") if isinstance(config, dict) else None
-    return max(MAX_TRANSLATION, float(value)) if isinstance(value, int | float) and np.isfinite(value) else \
-        MAX_TRANSLATION
-
-
 def shard_value_problems(shard: Shard, max_translation: float = MAX_TRANSLATION) -> list[str]:
     """Problems of an open shard's per-frame metadata ([] if none): intrinsics that are not finite, have a
     focal length <= 0 or a principal point outside the image; poses flagged valid that are not finite, not
@@ -254,30 +249,18 @@ def shard_value_problems(shard: Shard, max_translation: float = MAX_TRANSLATION)
     poses; duplicate frame ids."""
     problems = []
     K, T, valid, n = shard.K, shard.cam_to_world, shard.pose_valid, len(shard)
-    finite_K = np.all(np.isfinite(K), axis=(1, 2))
-    fx, fy, cx, cy = K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]
-    with np.errstate(invalid="ignore"):
-        good_K = (finite_K & (fx > 0) & (fy > 0) & (cx >= -0.5) & (cx <= shard.width - 0.5) & (cy >= -0.5)
-                  & (cy <= shard.height - 0.5))
+    good_K = intrinsics_usable(K, shard.width, shard.height)
     if not good_K.all():
         i = int(np.flatnonzero(~good_K)[0])
+        fx, fy, cx, cy = K[i, 0, 0], K[i, 1, 1], K[i, 0, 2], K[i, 1, 2]
         problems.append(f"dataset /K: {int((~good_K).sum())} of {n} frames have impossible intrinsics, e.g. frame "
-                        f"{i}: fx {fx[i]:g}, fy {fy[i]:g}, cx {cx[i]:g}, cy {cy[i]:g} for {shard.width}x{shard.height}")
-    finite_T = np.all(np.isfinite(T), axis=(1, 2))
-    R = np.where(finite_T[:, None, None], T, np.eye(4))[:, :3, :3]
-    with np.errstate(invalid="ignore", over="ignore"):
-        ortho = np.abs(np.einsum("nij,nkj->nik", R, R) - np.eye(3)).max(axis=(1, 2)) if n else np.zeros(0)
-        rigid = finite_T & (ortho < 1e-2) & (np.abs(np.linalg.det(R) - 1) < 1e-2) if n else np.zeros(0, bool)
-        last_row = np.all(np.abs(np.where(finite_T[:, None], T[:, 3], 0) - [0, 0, 0, 1]) < 1e-2, axis=1)
-        near = np.linalg.norm(np.where(finite_T[:, None], T[:, :3, 3], 0), axis=1) <= max_translation
-    good_T = rigid & last_row & near
-    bad = valid.astype(bool) & ~good_T
+                        f"{i}: fx {fx:g}, fy {fy:g}, cx {cx:g}, cy {cy:g} for {shard.width}x{shard.height}")
+    why_not = pose_problems(T, max_translation)
+    bad = valid.astype(bool) & (why_not != "")
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        why = ("not finite" if not finite_T[i] else "not rigid" if not (rigid[i] and last_row[i])
-               else f"translation {np.linalg.norm(T[i, :3, 3]):.3g} m above {max_translation:g} m")
         problems.append(f"dataset /cam_to_world: {int(bad.sum())} poses flagged valid are unusable, e.g. frame {i}: "
-                        f"{why}")
+                        f"{why_not[i]}")
     if len(np.unique(shard.frame_ids)) != n:
         problems.append("dataset /frame_id: frame ids are not unique")
     return problems

@@ -15,7 +15,7 @@ import numpy as np
 from cnmprep.errors import InputError, check_array, check_shape
 from cnmprep.formats.schema import plane_normal_table
 
-__all__ = ["ShardFrame", "cnm_tables"]
+__all__ = ["ShardFrame", "cnm_tables", "plane_rows"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,8 +122,20 @@ def cnm_tables(height: int, width: int, max_plane_id: int, *, normal: np.ndarray
             raise InputError("cnm: differs from the local normal at non-planar pixels; a shard stores the "
                              "CNM as its planes' normals over the local normals (combine_normals)")
         plane_normals = plane_normal_table(cnm, plane)
-    table = np.asarray(plane_normals, dtype=np.float32)
+    return plane_rows(plane, plane_params, np.asarray(plane_normals))
+
+
+def plane_rows(plane: np.ndarray, plane_params: np.ndarray, plane_normals: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Check a frame's plane tables against its plane ids and return them as stored: (P, 3) float32 plane
+    normals, finite, and (P, 4) float32 plane parameters, finite for every id the frame uses; both with a row
+    for each id up to the largest in ``plane`` ((H, W) int, 0 = not planar).
+
+    Raises:
+        InputError: naming the table, with the expected and the actual.
+    """
     num = int(plane.max()) if plane.size else 0
+    table = np.asarray(plane_normals, dtype=np.float32)
     if table.ndim != 2 or table.shape[1] != 3 or table.shape[0] < num:
         raise InputError(f"plane_normals: expected (P, 3) rows for plane ids 1..{num}, got shape {table.shape}")
     if not np.all(np.isfinite(table)):
@@ -132,4 +144,10 @@ def cnm_tables(height: int, width: int, max_plane_id: int, *, normal: np.ndarray
     if params.size % 4:
         raise InputError(f"plane_params: expected (P, 4) values, got shape {params.shape}")
     params = params.reshape(-1, 4)
+    if params.shape[0] < num:
+        raise InputError(f"plane_params: expected a row for each plane id 1..{num}, got {params.shape[0]} rows")
+    used = np.unique(plane[plane > 0]).astype(np.intp) - 1
+    if not np.all(np.isfinite(params[used])):
+        raise InputError("plane_params: expected finite parameters for the planes the frame's pixels use, got NaN "
+                         "or infinite ones")
     return table, params

@@ -48,7 +48,8 @@ import numpy as np
 __all__ = [
     "CNM_FIELDS", "DEPTH_SCALE", "FIELDS", "FORMAT_NAME", "FORMAT_VERSION", "MAX_PLANE_ID", "MAX_SCAN_PLANE_ID",
     "MAX_TRANSLATION", "NORMAL_BITS", "PLANE_SCOPES", "POSE_CONVENTION", "READABLE_VERSIONS", "cnm_from_planes",
-    "depth_to_metres", "plane_normal_table", "quantize_depth",
+    "depth_to_metres", "intrinsics_usable", "plane_normal_table", "pose_problems", "quantize_depth",
+    "shard_translation_bound",
 ]
 
 FORMAT_NAME = "cnmprep-shard"
@@ -127,3 +128,43 @@ def depth_to_metres(stored: np.ndarray, depth_scale: float = DEPTH_SCALE) -> np.
     if abs(units_per_metre - round(units_per_metre)) < 1e-9:
         units_per_metre = float(round(units_per_metre))
     return np.asarray(stored).astype(np.float32) / np.float32(units_per_metre)
+
+
+def shard_translation_bound(config: dict) -> float:
+    """The pose bound a shard was converted with (``max_translation`` of its config), at least
+    :data:`MAX_TRANSLATION`."""
+    value = config.get("max_translation") if isinstance(config, dict) else None
+    return max(MAX_TRANSLATION, float(value)) if isinstance(value, int | float) and np.isfinite(value) else \
+        MAX_TRANSLATION
+
+
+def intrinsics_usable(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(N,) bool: which of the (N, 3, 3) intrinsics (pixels, at ``width`` x ``height``) a shard can hold:
+    finite, positive focal lengths, the principal point inside the image (pixel centres at integers)."""
+    K = np.asarray(K, dtype=np.float64).reshape(-1, 3, 3)
+    fx, fy, cx, cy = K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]
+    with np.errstate(invalid="ignore"):
+        return (np.all(np.isfinite(K), axis=(1, 2)) & (fx > 0) & (fy > 0) & (cx >= -0.5) & (cx <= width - 0.5)
+                & (cy >= -0.5) & (cy <= height - 0.5))
+
+
+def pose_problems(cam_to_world: np.ndarray, max_translation: float) -> np.ndarray:
+    """(N,) str: why each (N, 4, 4) camera-to-world pose cannot be a valid pose of a shard ("" when it can):
+    "not finite", "not rigid" (rotation not orthonormal within 1e-2, determinant not 1, last row not
+    (0, 0, 0, 1)) or a translation above ``max_translation`` metres from the world origin."""
+    T = np.asarray(cam_to_world, dtype=np.float64).reshape(-1, 4, 4)
+    n = len(T)
+    finite = np.all(np.isfinite(T), axis=(1, 2))
+    R = np.where(finite[:, None, None], T, np.eye(4))[:, :3, :3]
+    with np.errstate(invalid="ignore", over="ignore"):
+        ortho = np.abs(np.einsum("nij,nkj->nik", R, R) - np.eye(3)).max(axis=(1, 2)) if n else np.zeros(0)
+        rigid = finite & (ortho < 1e-2) & (np.abs(np.linalg.det(R) - 1) < 1e-2) if n else np.zeros(0, bool)
+        last_row = np.all(np.abs(np.where(finite[:, None], T[:, 3], 0) - [0, 0, 0, 1]) < 1e-2, axis=1)
+        distance = np.linalg.norm(np.where(finite[:, None], T[:, :3, 3], 0), axis=1)
+    why = np.full(n, "", dtype=object)
+    far = finite & rigid & last_row & (distance > max_translation)
+    for i in np.flatnonzero(far):
+        why[i] = f"translation {distance[i]:.3g} m above {max_translation:g} m"
+    why[finite & ~(rigid & last_row)] = "not rigid"
+    why[~finite] = "not finite"
+    return why

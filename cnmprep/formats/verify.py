@@ -7,10 +7,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from cnmprep.errors import ShardError
+from cnmprep.errors import InputError, ShardError
 from cnmprep.files import file_sha256
 from cnmprep.formats.color import ENCODED_COLOR
-from cnmprep.formats.reader import open_shard, shard_translation_bound, shard_value_problems
+from cnmprep.formats.reader import open_shard, shard_value_problems
+from cnmprep.formats.record import plane_rows
+from cnmprep.formats.schema import shard_translation_bound
 
 __all__ = ["verify_shard"]
 
@@ -61,11 +63,17 @@ def verify_shard(path: str | Path, expected_sha256: str | None = None, deep: boo
                                 f"{len(shard.planes)} rows")
                 break
             if shard.has_cnm:
-                for name in ("normal", "cnm"):
-                    norm = np.linalg.norm(fr[name], axis=-1)
-                    if np.any((norm > 1e-3) & (np.abs(norm - 1) > 1e-2)):
-                        problems.append(f"{path}: frame {i} /{name} has non-unit normals")
-                        break
+                try:
+                    # the parameters against the ids (the CNM's plane normals are checked below)
+                    plane_rows(fr["plane"], fr["plane_params"], np.zeros((int(fr["plane"].max(initial=0)), 3)))
+                except InputError as exc:
+                    problems.append(f"{path}: frame {i}: {exc}")
+                    break
+                non_unit = [name for name in ("normal", "cnm")
+                            if np.any(np.abs((norm := np.linalg.norm(fr[name], axis=-1))[norm > 1e-3] - 1) > 1e-2)]
+                if non_unit:
+                    problems.append(f"{path}: frame {i} /{non_unit[0]} has non-unit normals")
+                    break
     shard.close()
     if expected_sha256 is not None and not problems:
         actual = file_sha256(path)

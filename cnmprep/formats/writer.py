@@ -15,7 +15,7 @@ from cnmprep import __version__
 from cnmprep.errors import InputError, ShardError, check_array
 from cnmprep.files import atomic_replace, ensure_free_space, temporary_path
 from cnmprep.formats.color import ENCODED_COLOR, LOSSLESS_DEFAULT, WRITER_ENCODINGS, encode_color
-from cnmprep.formats.record import ShardFrame, cnm_tables
+from cnmprep.formats.record import ShardFrame, cnm_tables, plane_rows
 from cnmprep.formats.schema import (
     DEPTH_SCALE,
     FORMAT_NAME,
@@ -26,7 +26,10 @@ from cnmprep.formats.schema import (
     PLANE_SCOPES,
     POSE_CONVENTION,
     depth_to_metres,
+    intrinsics_usable,
+    pose_problems,
     quantize_depth,
+    shard_translation_bound,
 )
 from cnmprep.geometry.octahedral import decode_normals, encode_normals
 from cnmprep.names import check_scan_name
@@ -74,6 +77,8 @@ class ShardWriter:
         if plane_scope not in PLANE_SCOPES:
             raise InputError(f"plane_scope must be one of {PLANE_SCOPES}, got {plane_scope!r}")
         self.plane_scope = plane_scope
+        self._max_translation = shard_translation_bound(config or {})
+        self._frame_ids: set[int] = set()
         self._max_plane_id = MAX_PLANE_ID if plane_scope == "frame" else MAX_SCAN_PLANE_ID
         self._plane_table: tuple[np.ndarray, np.ndarray, list[np.ndarray]] | None = None
         if color_encoding not in WRITER_ENCODINGS:
@@ -109,7 +114,7 @@ class ShardWriter:
         a["pose_convention"] = POSE_CONVENTION
         a["normal_convention"] = "unit normals in the camera frame facing the camera; 0 = undefined"
         a["config"] = json.dumps(config or {}, sort_keys=True, default=str)
-        a["cnm_config"] = json.dumps(cnm_config, sort_keys=True, default=str) if with_cnm else ""
+        a["cnm_config"] = json.dumps(cnm_config or {}, sort_keys=True, default=str) if with_cnm else ""
         a["created_by"] = f"cnmprep {__version__}"
         a["complete"] = False
         a["plane_scope"] = plane_scope
@@ -201,6 +206,15 @@ class ShardWriter:
         check_array("depth", frame.depth, shape=(h, w))
         frame_id, depth, K, cam_to_world = frame.frame_id, frame.depth, frame.K, frame.cam_to_world
         color, color_jpeg, color_png = frame.color, frame.color_jpeg, frame.color_png
+        # the reader's rules (shard_value_problems), so that nothing written fails to open
+        if not intrinsics_usable(K, w, h)[0]:
+            raise InputError(f"frame {frame_id}: K: expected finite intrinsics with positive focal lengths and the "
+                             f"principal point inside the {w}x{h} image, got {np.asarray(K).tolist()}")
+        why = pose_problems(cam_to_world, self._max_translation)[0] if frame.pose_valid else ""
+        if why:
+            raise InputError(f"frame {frame_id}: cam_to_world: expected a rigid pose (or all NaN when invalid), {why}")
+        if int(frame_id) in self._frame_ids:
+            raise InputError(f"frame {frame_id}: frame id already written to this shard (ids must be unique)")
         if self.with_cnm:
             table, params = cnm_tables(h, w, self._max_plane_id, normal=normal, plane=plane, cnm=cnm,
                                        plane_params=plane_params, plane_normals=plane_normals)
@@ -219,6 +233,7 @@ class ShardWriter:
         valid = bool(np.all(np.isfinite(pose)))
         # the small per-frame arrays are kept in memory and written by commit(); images go out now
         self._meta["frame_id"].append(int(frame_id))
+        self._frame_ids.add(int(frame_id))
         self._meta["timestamp"].append(float(frame.timestamp))
         self._meta["K"].append(np.asarray(K, dtype=np.float64))
         self._meta["cam_to_world"].append(pose if valid else np.full((4, 4), np.nan))
@@ -264,12 +279,7 @@ class ShardWriter:
         check_array("plane", plane, shape=(self.height, self.width), dtype_kind="iu")
         if plane.size and (int(plane.min()) < 0 or int(plane.max()) > self._max_plane_id):
             raise InputError(f"plane: expected ids in [0, {self._max_plane_id}], got [{plane.min()}, {plane.max()}]")
-        table = np.asarray(plane_normals, dtype=np.float32).reshape(-1, 3)
-        params = np.asarray(plane_params, dtype=np.float32).reshape(-1, 4)
-        num = int(plane.max()) if plane.size else 0
-        if table.shape[0] < num or params.shape[0] < num or not np.all(np.isfinite(table)):
-            raise InputError(f"plane_normals / plane_params: expected finite (P, 3) / (P, 4) rows for plane ids "
-                             f"1..{num}, got {table.shape} / {params.shape}")
+        table, params = plane_rows(plane, plane_params, np.asarray(plane_normals).reshape(-1, 3))
         unknown = sorted(set(stats) - set(self._stats))
         if unknown:
             raise InputError(f"stats: unknown keys {unknown}, the frames have {list(self._stats)}")
