@@ -223,3 +223,38 @@ def test_trainer_side_effects_are_its_callbacks(toy, tmp_path):
     assert [p.name for p in run_dir.iterdir()] == ["last.pt"]  # the interruption checkpoints first
     with pytest.raises(RuntimeError, match="outside a stage"):
         _ = Trainer(CNMNet(config.model), config, setup_runtime(config), train_set, run_dir, 1.5, []).state
+
+
+def test_a_non_finite_loss_stops_training_before_the_weights_change(toy, tmp_path, monkeypatch):
+    """A NaN loss at step 2: TrainingDiverged naming the stage, step and term; the checkpoint written on the way
+    out holds step 1's (finite) weights."""
+    from cnmnet.model import CNMNet
+    from cnmnet.train import loop
+    from cnmnet.train.loop import Checkpointing, Trainer, TrainingDiverged
+    from cnmnet.train.run import build_datasets
+    from cnmnet.train.runtime import setup_runtime
+
+    real = loop.stage_losses
+    calls = []
+
+    def poisoned(stage, out, batch, config):
+        terms = real(stage, out, batch, config)
+        calls.append(1)
+        if len(calls) == 2:
+            terms = {**terms, "depthnet_total": terms["depthnet_total"] * float("nan")}
+            terms["total"] = terms["total"] * float("nan")
+        return terms
+
+    monkeypatch.setattr(loop, "stage_losses", poisoned)
+    config = small_config(toy, tmp_path / "run", "train.max_steps=3", "train.checkpoint_every=1")
+    train_set, _ = build_datasets(config)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    trainer = Trainer(CNMNet(config.model), config, setup_runtime(config), train_set, run_dir, 1.5,
+                      [Checkpointing()])
+    with pytest.raises(TrainingDiverged, match=r"stage depthnet, step 2: the loss is not finite \(terms "
+                                               r"depthnet_total, total\); the weights of step 1 are kept"):
+        trainer.run_stage("depthnet", 0, None)
+    ckpt = torch.load(run_dir / "last.pt", weights_only=True)
+    assert ckpt["global_step"] == 1
+    assert all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())

@@ -10,9 +10,10 @@
 """
 
 from cnmnet.train.checkpoint import CONFIG_NAME, LAST_CHECKPOINT
-from cnmnet.train.loop import TrainingInterrupted
+from cnmnet.train.loop import TrainingDiverged, TrainingInterrupted
 from cnmnet.train.objective import init_depth_heads
 from cnmnet.train.run import train
 from cnmnet.train.validation import VAL_METRICS
 
-__all__ = ["CONFIG_NAME", "LAST_CHECKPOINT", "VAL_METRICS", "TrainingInterrupted", "init_depth_heads", "train"]
+__all__ = ["CONFIG_NAME", "LAST_CHECKPOINT", "VAL_METRICS", "TrainingDiverged", "TrainingInterrupted",
+           "init_depth_heads", "train"]

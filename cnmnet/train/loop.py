@@ -27,10 +27,15 @@ from cnmnet.train.checkpoint import LAST_CHECKPOINT, write_checkpoint
 from cnmnet.train.objective import set_modes, set_trainable, stage_losses, stage_lr
 from cnmnet.train.runtime import Runtime, forward, set_rng_state, to_device
 from cnmnet.train.validation import validate
-from cnmprep.errors import InputError
+from cnmprep.errors import CnmprepError, InputError
 
-__all__ = ["Callback", "Checkpointing", "Interruption", "Progress", "StageState", "Trainer", "TrainingInterrupted",
-           "TrainLogging", "Validation", "default_callbacks"]
+__all__ = ["Callback", "Checkpointing", "Interruption", "Progress", "StageState", "Trainer", "TrainingDiverged",
+           "TrainingInterrupted", "TrainLogging", "Validation", "default_callbacks"]
+
+
+class TrainingDiverged(CnmprepError):
+    """A step's loss is not finite: raised before its backward pass, so the weights (and any checkpoint the
+    callbacks write on the way out) are those of the last good step."""
 
 
 class TrainingInterrupted(Exception):
@@ -180,6 +185,10 @@ class Trainer:
         batch = to_device(batch, self.runtime)
         out = forward(net, batch, state.stage != "depthnet", self.runtime)
         terms = stage_losses(state.stage, out, batch, self.config)
+        if not bool(torch.isfinite(terms["total"]).all()):  # one check per step; the terms only to name them
+            bad = [name for name, value in terms.items() if not bool(torch.isfinite(value).all())]
+            raise TrainingDiverged(f"stage {state.stage}, step {state.stage_step + 1}: the loss is not finite "
+                                   f"(terms {', '.join(bad)}); the weights of step {state.stage_step} are kept")
         optimizer.zero_grad(set_to_none=True)
         if scaler is not None:
             scaler.scale(terms["total"]).backward()
