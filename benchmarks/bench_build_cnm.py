@@ -63,6 +63,7 @@ def frames_per_second(shard: Path, out_dir: Path, config: CnmConfig, device: str
 STAGES = (("local normals", cnm_module, "estimate_normals"),
           ("per-frame planes", cnm_module, "segment_planes"),
           ("scan planes: association", ScanPlanes, "observe"),
+          ("scan planes: association", ScanPlanes, "finish"),
           ("scan planes: rendering back", ScanPlanes, "label_frame"),
           ("CNM statistics", cnm_module, "cnm_statistics"),
           ("shard: write frames (encode, compress)", ShardWriter, "add"),

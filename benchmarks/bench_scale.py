@@ -4,7 +4,9 @@ Per frame, on one core (``torch.set_num_threads(1)``, ``cv2.setNumThreads(1)``, 
 the CPU seconds of ``build-cnm`` straight from a raw ScanNet ``.sens`` scan (decode, resample, normals,
 planes, CNM, write; :func:`cnmprep.cnm.build_cnm_shard` with a convert config, the job ``cnmprep build-cnm
 --dataset scannet`` runs) at the native 640x480 and at 256x192, in both plane scopes; the ``.sens`` file is
-synthetic at ScanNet's sizes (1296x968 JPEG colour, 640x480 depth). The bytes per frame of a CNM shard come
+synthetic at ScanNet's sizes (1296x968 JPEG colour, 640x480 depth), after a warm-up job; the baseline is the
+plain ``convert`` of the same scan (decode, resample, write), so the ratios are the cost of the CNM fields.
+The bytes per frame of a CNM shard come
 from the real 7-Scenes RedKitchen frames of ``../shared/data`` (Kinect depth, like ScanNet's; JPEG colour, as
 ScanNet's resampled colour is stored), through :mod:`benchmarks.bench_storage`'s measure, or from the
 synthetic scan's own shards (marked) when that folder is absent. Frame counts: ScanNet v2 has about 2.5 M
@@ -24,7 +26,7 @@ import torch
 
 from benchmarks.bench_storage import REAL_SEVENSCENES, _measure
 from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
-from cnmprep.convert import ConvertConfig
+from cnmprep.convert import ConvertConfig, ScanTask, convert_scan
 from cnmprep.datasets.imageio import depth_to_mm, encode_jpeg
 from cnmprep.datasets.scannet import write_sens
 from cnmprep.synth import SynthConfig, generate_sequence
@@ -42,6 +44,17 @@ def _write_sens(path: Path, frames: int) -> Path:
                for i, f in enumerate(seq.frames))
     write_sens(path, records, K_color=seq.K_color, K_depth=seq.K, color_size=(1296, 968), depth_size=(640, 480))
     return path
+
+
+def convert_seconds_per_frame(sens: Path, out_dir: Path, size: tuple[int, int] | None) -> float:
+    """CPU seconds per frame of ``convert`` (the plain shard, the baseline) on the raw ``.sens`` scan."""
+    start = time.process_time()
+    record = convert_scan(ScanTask(source=str(sens), dataset="scannet", scan=sens.stem, out_dir=str(out_dir),
+                                   config=ConvertConfig(size=size, color_encoding="jpeg")))
+    cpu = time.process_time() - start
+    if record["status"] != "ok":
+        raise RuntimeError(f"convert failed: {record}")
+    return cpu / record["frames"]
 
 
 def seconds_per_frame(sens: Path, out_dir: Path, scope: str, size: tuple[int, int] | None) -> tuple[float, float]:
@@ -72,6 +85,9 @@ def _run(quick: bool) -> str:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         sens = _write_sens(root / "scene0000_00.sens", frames)
+        seconds_per_frame(_write_sens(root / "scene0001_00.sens", 2), root / "warm", "scan", None)  # warm-up
+        convert = {name: convert_seconds_per_frame(sens, root / f"{name}_convert", size)
+                   for name, size in SIZES.items()}
         for size_name, size in SIZES.items():
             for scope in ("scan", "frame"):
                 cpu, size_bytes = seconds_per_frame(sens, root / f"{size_name}_{scope}", scope, size)
@@ -93,11 +109,15 @@ def _run(quick: bool) -> str:
               ("ScanNet v2 full, every frame", SCANNET_FRAMES)]
     lines = [f"## Scale: build-cnm from raw .sens, {frames} frames, 1 core",
              "",
-             "| plane scope | CPU s per frame, 640x480 | CPU s per frame, 256x192 |",
-             "| --- | --- | --- |"]
+             "| job | CPU s per frame, 640x480 | vs convert | CPU s per frame, 256x192 | vs convert |",
+             "| --- | --- | --- | --- | --- |",
+             f"| convert (plain shard, the baseline) | {convert['640x480']:.3f} | 1.0x | {convert['256x192']:.3f} "
+             f"| 1.0x |"]
     for scope in ("scan", "frame"):
-        label = "scan (default)" if scope == "scan" else "frame"
-        lines.append(f"| {label} | {seconds[('640x480', scope)]:.3f} | {seconds[('256x192', scope)]:.3f} |")
+        label = "build-cnm, scan plane scope (default)" if scope == "scan" else "build-cnm, frame plane scope"
+        big, small = seconds[("640x480", scope)], seconds[("256x192", scope)]
+        lines.append(f"| {label} | {big:.3f} | {big / convert['640x480']:.1f}x | {small:.3f} "
+                     f"| {small / convert['256x192']:.1f}x |")
     lines += ["", f"Bytes per frame from {source}: {real['640x480'] / 1024:.0f} KiB at 640x480, "
                   f"{real['256x192'] / 1024:.0f} KiB at 256x192.", "",
               "| frames prepared | frames | core-hours, 640x480 (scan / frame scope) | core-hours, 256x192 "

@@ -43,9 +43,9 @@ from cnmprep.geometry.normals.inverse_depth import _neighbourhood_regression, _r
 from cnmprep.geometry.normals.primitives import _valid_depth
 
 CPU_SHORTCUTS = True
-"""Use OpenCV and numpy for the integral images, masks and upsampling of CPU tensors (several times faster
-than torch's CPU kernels); False runs the torch code of CUDA on CPU too (``tests/test_gpu.py`` compares
-the two paths on any machine)."""
+"""Use OpenCV and numpy (views of the same memory) for the integral images, the window fits, masks and levels
+of CPU tensors (several times faster than torch's CPU kernels); False runs the torch code of CUDA on CPU too
+(``tests/test_gpu.py`` compares the two paths on any machine)."""
 
 SHIFTED_WINDOWS = (9, 15)
 """Sizes also tried shifted off-centre (for pixels next to edges and creases)."""
@@ -64,7 +64,6 @@ def _integral_images(channels: Tensor, pad: int) -> Tensor:
     """(C, H + 2 pad + 1, W + 2 pad + 1) float64 integral images of zero-padded channels (C, H, W)."""
     if _cpu_shortcuts(channels):
         import cv2
-        import numpy as np
 
         c, h, w = channels.shape
         out = np.empty((c, h + 2 * pad + 1, w + 2 * pad + 1), dtype=np.float64)  # np.zeros: a 30 MB memset
@@ -139,13 +138,11 @@ class _CellWindows:
 def _flat_nonzero(mask: Tensor) -> Tensor:
     """int64 indices of the True entries of ``mask`` flattened (numpy's is several times faster on CPU)."""
     if _cpu_shortcuts(mask):
-        import numpy as np
-
         return torch.from_numpy(np.flatnonzero(mask.numpy()))
     return mask.reshape(-1).nonzero()[:, 0]
 
 
-def _fit(s: Tensor, uc: Tensor, vc: Tensor, size: int, min_points: int, noise_sigma0: float,
+def _fit(s: Tensor, uc: Tensor, vc: Tensor, min_points: int, noise_sigma0: float,
          residual_factor: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, tuple[Tensor, Tensor]]:
     """Inverse-depth regression of windows from absolute-coordinate sums ``s`` (10, ...) centred at (vc, uc).
 
@@ -193,14 +190,14 @@ def _fit_cells(s: Tensor, uc: Tensor, vc: Tensor, size: int, min_points: int, no
     n, sr = sa[0], sa[1]
     partial = _array(_flat_nonzero(_tensor(n < size * size - 0.5)))
     if len(partial) > 0.4 * len(n):  # mostly partial windows (large ones near holes): the general fit of all
-        return _fit(s, uc, vc, size, min_points, noise_sigma0, residual_factor)
+        return _fit(s, uc, vc, min_points, noise_sigma0, residual_factor)
     sur, svr = sa[2] - ua * sr, sa[3] - va * sr
     r = size // 2
     count, second = float(size * size), size * r * (r + 1) * (2 * r + 1) / 3.0
     gamma, alpha, beta = sr / count, sur / second, svr / second
     rss = sa[4] - gamma * sr - (sur * sur + svr * svr) / second
     var_w = (gamma * gamma) ** 2 * QUANTISATION_VAR + noise_sigma0 ** 2
-    adm = (rss <= var_w * (count * (residual_factor + 3 * math.sqrt(2 / count)))) & (gamma > 0)
+    adm = (rss <= var_w * (count * (residual_factor + 3 * math.sqrt(2 / count)))) & (gamma > 0) & (count >= min_points)
     iuu, ivv = gamma * 0 + 1.0 / second, gamma * 0 + 1.0 / second
     if len(partial):
         fitted = _fit_arrays(sa[:, partial], ua[partial], va[partial], min_points, noise_sigma0, residual_factor)
@@ -370,7 +367,7 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
         if index.numel() == 0:
             continue
         pv, pu = pixel_of(index)
-        g, a, b, adm, var_w, _ = _fit(windows.at(pv, pu, size), u64[pu], v64[pv, 0], size, min_points, noise_sigma0,
+        g, a, b, adm, var_w, _ = _fit(windows.at(pv, pu, size), u64[pu], v64[pv, 0], min_points, noise_sigma0,
                                       residual_factor)
         adm &= (rho_c.view(-1)[index] - g) ** 2 <= var9_c.view(-1)[index] + 9 * var_w
         sel = index[adm]
