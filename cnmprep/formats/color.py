@@ -24,9 +24,9 @@ def encode_color(encoding: str, width: int, height: int, *, color: np.ndarray | 
                  color_png: bytes | None, jpeg_quality: int) -> bytes | np.ndarray:
     """What a shard of colour encoding ``encoding`` ("jpeg", "png" or "raw") stores for one frame: JPEG or PNG
     bytes, or the (height, width, 3) uint8 RGB array. ``color_jpeg`` / ``color_png`` (the source's bytes) are
-    stored untouched when the encoding matches and their header gives ``width`` x ``height``; otherwise
-    ``color`` ((H, W, 3) uint8 RGB, or the decoding of ``color_jpeg``) is encoded. Raises InputError naming the
-    input whose size is wrong."""
+    stored untouched when the encoding matches; for another encoding, or without them, ``color`` ((H, W, 3)
+    uint8 RGB, or the decoding of ``color_jpeg``) is encoded. Raises InputError naming the input whose size
+    (from its header, or its shape) is not ``width`` x ``height``."""
     w, h = width, height
     data: bytes | np.ndarray
     if encoding == "jpeg":

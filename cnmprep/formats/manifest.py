@@ -41,7 +41,8 @@ def manifest_sha256_problem(shard_path: str | Path) -> str | None:
         manifest = load_manifest(shard_path.parent)
     except ShardError as exc:
         return str(exc)
-    entries = [e for e in manifest["shards"].values() if e.get("file") == shard_path.name]
+    entry = manifest["shards"].get(shard_path.stem)  # load_manifest checked that entries name <scan>.h5
+    entries = [entry] if isinstance(entry, dict) else []
     if not entries:
         return f"{shard_path}: not listed in the manifest.json beside it, so its checksum cannot be verified"
     actual = file_sha256(shard_path)

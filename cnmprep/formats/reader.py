@@ -245,8 +245,9 @@ def open_shard(path: str | Path, check_values: bool = True) -> Shard:
 def shard_value_problems(shard: Shard, max_translation: float = MAX_TRANSLATION) -> list[str]:
     """Problems of an open shard's per-frame metadata ([] if none): intrinsics that are not finite, have a
     focal length <= 0 or a principal point outside the image; poses flagged valid that are not finite, not
-    rigid or farther than ``max_translation`` metres from the origin; ``pose_valid`` disagreeing with the
-    poses; duplicate frame ids."""
+    rigid or farther than ``max_translation`` metres from the origin; duplicate frame ids. (A finite pose
+    flagged invalid is what a convert with a pose filter writes; :func:`~cnmprep.formats.verify.verify_shard`
+    reports ``pose_valid`` disagreeing with the poses.)"""
     problems = []
     K, T, valid, n = shard.K, shard.cam_to_world, shard.pose_valid, len(shard)
     good_K = intrinsics_usable(K, shard.width, shard.height)
