@@ -258,3 +258,32 @@ def test_a_non_finite_loss_stops_training_before_the_weights_change(toy, tmp_pat
     ckpt = torch.load(run_dir / "last.pt", weights_only=True)
     assert ckpt["global_step"] == 1
     assert all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
+
+
+def test_the_float16_loss_scale_travels_with_the_checkpoint(toy, tmp_path):
+    """Under float16 autocast the GradScaler's state is saved with last.pt and restored on resume (CPU scaler
+    here: the CUDA one has the same state)."""
+    from cnmnet.model import CNMNet
+    from cnmnet.train.loop import Trainer
+    from cnmnet.train.run import build_datasets
+    from cnmnet.train.runtime import setup_runtime
+
+    config = small_config(toy, tmp_path / "run", "train.max_steps=2")
+    train_set, _ = build_datasets(config)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    trainer = Trainer(CNMNet(config.model), config, setup_runtime(config), train_set, run_dir, 1.5, [])
+    trainer.run_stage("depthnet", 0, None)
+    trainer._scaler = torch.amp.GradScaler("cpu", init_scale=512.0)
+    trainer._scaler.scale(torch.ones(()))  # makes the scale a tensor, as after a step
+    trainer.save(run_dir / "last.pt", done=False)
+    ckpt = torch.load(run_dir / "last.pt", weights_only=True)
+    assert ckpt["grad_scaler"]["scale"] == 512.0
+    trainer._scaler = None
+    trainer.save(run_dir / "plain.pt", done=False)
+    assert "grad_scaler" not in torch.load(run_dir / "plain.pt", weights_only=True)
+    runtime = setup_runtime(config)
+    runtime.grad_scaler = lambda: torch.amp.GradScaler("cpu", init_scale=65536.0)  # as under float16
+    resumed = Trainer(CNMNet(config.model), config, runtime, train_set, run_dir, 1.5, [])
+    resumed.run_stage("depthnet", 0, ckpt)  # the stage had no step left
+    assert resumed._scaler is not None and resumed._scaler.get_scale() == 512.0

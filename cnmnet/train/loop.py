@@ -23,7 +23,7 @@ from cnmnet.config import RunConfig
 from cnmnet.data import WindowDataset, batches_per_epoch, make_loader
 from cnmnet.model import CNMNet
 from cnmnet.runlog import RunLog
-from cnmnet.train.checkpoint import LAST_CHECKPOINT, write_checkpoint
+from cnmnet.train.checkpoint import LAST_CHECKPOINT, stage_steps, write_checkpoint
 from cnmnet.train.objective import set_modes, set_trainable, stage_losses, stage_lr
 from cnmnet.train.runtime import Runtime, forward, set_rng_state, to_device
 from cnmnet.train.validation import validate
@@ -100,6 +100,7 @@ class Trainer:
         self.train_set, self.run_dir, self.median = train_set, run_dir, median
         self.callbacks = callbacks
         self._optimizer: torch.optim.Optimizer | None = None
+        self._scaler: torch.amp.GradScaler | None = None  # float16 autocast only
         self._state: StageState | None = None
 
     @property
@@ -118,8 +119,10 @@ class Trainer:
 
     def save(self, path: Path, done: bool, with_optimizer: bool = True) -> None:
         """A checkpoint of the model and the stage's state at ``path`` (the optimiser's too unless told not)."""
-        write_checkpoint(path, self.model, self.config, self.optimizer if with_optimizer else None,
-                         self.state.checkpoint_state(done))
+        state = self.state.checkpoint_state(done)
+        if with_optimizer and self._scaler is not None:
+            state["grad_scaler"] = self._scaler.state_dict()
+        write_checkpoint(path, self.model, self.config, self.optimizer if with_optimizer else None, state)
 
     def run_stage(self, stage: str, global_step: int, resume: dict[str, Any] | None) -> int:
         """Train ``stage`` from ``resume`` (a checkpoint of this stage) or from its start; returns the global step
@@ -142,9 +145,10 @@ class Trainer:
         if per_epoch == 0:
             raise InputError(f"{len(self.train_set)} training windows are fewer than one batch of {t.batch_size} "
                              "per process")
-        state.total_steps = per_epoch * config.epochs(stage)
-        if t.max_steps:
-            state.total_steps = min(state.total_steps, t.max_steps)
+        state.total_steps = stage_steps(config, stage, len(self.train_set), runtime.world_size)
+        if resume is not None and scaler is not None and resume.get("grad_scaler"):
+            scaler.load_state_dict(resume["grad_scaler"])  # float16: the loss scale goes on where it was
+        self._scaler = scaler
         self._state = state
         for callback in self.callbacks:
             callback.on_stage_start(self)

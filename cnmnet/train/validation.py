@@ -26,7 +26,9 @@ def validate(model: CNMNet, val_set: WindowDataset, config: RunConfig, runtime: 
 
     Metrics are those of :func:`cnmnet.evaluate.frame_metrics` at the network size (the protocol's depth range;
     normals of the predicted depth against the normals of the GT depth and against the CNM), averaged over
-    frames: keys ``loss_<term>``, :data:`VAL_METRICS` and ``frames``.
+    frames: keys ``loss_<term>`` (batch means weighted by the batch size: each window counts once),
+    :data:`VAL_METRICS`, ``frames`` (those with a finite abs.rel, i.e. with valid GT depth in the protocol's
+    range) and ``frames_without_valid_depth`` (the others, counted, not silently dropped).
     """
     from cnmnet.evaluate import frame_metrics
 
@@ -36,19 +38,22 @@ def validate(model: CNMNet, val_set: WindowDataset, config: RunConfig, runtime: 
     sums: dict[str, float] = {}
     metric_sums: dict[str, float] = {}
     metric_counts: dict[str, int] = {}
-    count = frames = 0
+    count = frames = skipped = 0
     for b, batch in enumerate(loader):
         if config.train.val_batches and b >= config.train.val_batches:
             break
         batch = to_device(batch, runtime)
         out = forward(model, batch, refine=stage != "depthnet", runtime=runtime)
+        size = len(batch["depth"])
         for k, v in stage_losses(stage, out, batch, config).items():
-            sums[k] = sums.get(k, 0.0) + float(v)
-        count += 1
+            sums[k] = sums.get(k, 0.0) + float(v) * size
+        count += size
         cnms = batch["cnm"].cpu() if "cnm" in batch else [None] * len(batch["depth"])
         for pred, gt, K, cnm in zip(out.depth.float().cpu(), batch["depth"].cpu(), batch["K"].cpu(), cnms):
             m = frame_metrics(pred, gt, K, cnm, normal_window=config.loss.normal_window)
-            if math.isfinite(m["abs_rel"]):
+            if not math.isfinite(m["abs_rel"]):
+                skipped += 1
+            else:
                 frames += 1
                 for k in VAL_METRICS:
                     if k in m and math.isfinite(m[k]):
@@ -57,6 +62,7 @@ def validate(model: CNMNet, val_set: WindowDataset, config: RunConfig, runtime: 
     result = {f"loss_{k}": v / max(count, 1) for k, v in sums.items()}
     result.update({k: v / metric_counts[k] for k, v in metric_sums.items()})
     result["frames"] = frames
+    result["frames_without_valid_depth"] = skipped
     return result
 
 
