@@ -189,8 +189,8 @@ def mesh_path(template: str, scan: str, source: str | Path) -> Path:
 
 
 def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame_seed: int, *,
-                      cnm_image: bool = True, device: str | torch.device = "cpu", planes: bool = True
-                      ) -> dict[str, Any]:
+                      cnm_image: bool = True, device: str | torch.device = "cpu", planes: bool = True,
+                      cnm_table: bool = True) -> dict[str, Any]:
     """Local normals, planes and CNM of one frame.
 
     Args:
@@ -204,6 +204,9 @@ def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame
             see :func:`~cnmprep.geometry.normals.estimate_normals`).
         planes: segment the frame's planes (``False``: no planes, for a frame whose planes come from elsewhere,
             e.g. the scan's mesh).
+        cnm_table: compute the CNM normals and statistics of these planes (``False``: for planes a second pass
+            replaces, as in scan scope: ``plane_normals`` are zeros, ``plane_residual_m`` and
+            ``cnm_local_angle_deg`` NaN; needs ``cnm_image=False``).
     Returns:
         ``normal`` (H, W, 3) float32 local normals (camera frame, facing the camera, 0 = undefined),
         ``valid`` (H, W) bool, ``plane`` (H, W) int32 (0 = not planar), ``plane_params`` (P, 4) float64
@@ -226,13 +229,22 @@ def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame
         labels, params = seg.labels.astype(np.int32), np.asarray(seg.params, dtype=np.float64).reshape(-1, 4)
     else:
         labels, params = np.zeros((h, w), dtype=np.int32), np.zeros((0, 4), dtype=np.float64)
-    table = cnm_plane_normals(normal, valid, labels, params, mode=config.cnm_mode)
-    stats = cnm_statistics(normal, valid, labels, None, depth=depth, K=K, params=params, plane_normals=table)
+    if cnm_table:
+        table = cnm_plane_normals(normal, valid, labels, params, mode=config.cnm_mode)
+        stats = cnm_statistics(normal, valid, labels, None, depth=depth, K=K, params=params, plane_normals=table)
+    else:  # the planes are replaced later (scan scope): only the coverage of these, as cnm_statistics gives it
+        table = np.zeros((len(params), 3), dtype=np.float32)
+        num_valid = int(np.count_nonzero(valid))
+        stats = {"planar_coverage": float(np.count_nonzero(valid & (labels > 0)) / num_valid) if num_valid else 0.0,
+                 "num_planes": float(int(labels.max()) if labels.size else 0), "plane_residual_m": float("nan"),
+                 "cnm_local_angle_deg": float("nan")}
     stats["normal_valid_fraction"] = float(valid.sum() / max(int((depth > 0).sum()), 1))
     stats["plane_fallback"] = 0.0  # one frame on its own: its planes are its own by design
     out = {"normal": normal, "valid": valid, "plane": labels, "plane_params": params, "plane_normals": table,
            "stats": {k: stats[k] for k in STAT_KEYS}}
     if cnm_image:
+        if not cnm_table:
+            raise InputError("compute_frame_cnm: cnm_image needs cnm_table")
         out["cnm"] = apply_plane_normals(normal, valid, labels, table)
     return out
 
@@ -323,7 +335,8 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
             stored_depth = quantize_depth(kwargs["depth"]).astype(np.float32) * np.float32(DEPTH_SCALE)
             pose_ok = bool(np.all(np.isfinite(kwargs["cam_to_world"])))
             out = compute_frame_cnm(stored_depth, kwargs["K"], task.config, task.config.seed + int(kwargs["frame_id"]),
-                                    cnm_image=False, device=task.device, planes=mesh is None or not pose_ok)
+                                    cnm_image=False, device=task.device, planes=mesh is None or not pose_ok,
+                                    cnm_table=not scan_scope)  # scan scope: every frame's planes are rewritten
             stats = out["stats"]
             if scan_scope:
                 stats = {**stats, "plane_fallback": float(not pose_ok)}  # counted in the run's summary

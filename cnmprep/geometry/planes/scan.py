@@ -403,14 +403,14 @@ class ScanPlanes:
         check_array("cam_to_world", cam_to_world, shape=(4, 4), dtype_kind="f")
         codes_all, ids_all, run = self._index
         out = np.zeros((h, w), dtype=np.int32)
-        z = np.asarray(depth, dtype=np.float64).ravel()
-        nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
-        use = np.flatnonzero((z > 0) & np.isfinite(z) & np.any(nrm != 0, axis=1))
+        flat_depth = np.asarray(depth).ravel()
+        flat_normals = np.asarray(normals).reshape(-1, 3)
+        use = np.flatnonzero((flat_depth > 0) & np.isfinite(flat_depth) & np.any(flat_normals != 0, axis=1))
         if len(use) == 0 or run == 0:
             return out
         k = np.asarray(K, dtype=np.float64)
         rows, cols = np.divmod(use, w)
-        zu = z[use]
+        zu = flat_depth[use].astype(np.float64)
         pts_c = np.stack([(cols - k[0, 2]) / k[0, 0] * zu, (rows - k[1, 2]) / k[1, 1] * zu, zu], axis=1)
         rot, t = cam_to_world[:3, :3], cam_to_world[:3, 3]
         pts = pts_c @ rot.T + t
@@ -423,15 +423,17 @@ class ScanPlanes:
         first = np.searchsorted(codes_all, codes)
         best = np.zeros(len(use), dtype=np.int64)
         best_cost = np.full(len(use), np.inf)
-        nrm_u = nrm[use]
-        for offset in range(run):
-            j = first + offset
+        nrm_u = flat_normals[use].astype(np.float64)
+        active = np.arange(len(use))  # pixels whose voxel may hold another plane (codes_all is sorted: the
+        for offset in range(run):    # entries of a voxel are consecutive, a pixel stops at its first mismatch)
+            j = first[active] + offset
             ok = j < len(codes_all)
-            ok[ok] = codes_all[j[ok]] == codes[ok]
+            ok[ok] = codes_all[j[ok]] == codes[active[ok]]
             if not ok.any():
                 break
-            sel = np.flatnonzero(ok)
-            cand = ids_all[j[sel]]
+            sel, j = active[ok], j[ok]
+            active = sel
+            cand = ids_all[j]
             cost = np.abs(np.einsum("ij,ij->i", pts[sel], world[cand - 1, :3]) + world[cand - 1, 3]) / thresh[sel]
             agree = np.einsum("ij,ij->i", nrm_u[sel], cam_planes[cand - 1, :3]) >= cos_max
             better = agree & (cost <= 1.0) & (cost < best_cost[sel])
