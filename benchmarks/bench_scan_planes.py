@@ -4,7 +4,9 @@ Inputs: cluttered synthetic rooms (``SynthConfig(clutter=True)``) at 640x480 wit
 seeds 200-202 (held out: never used while tuning the scan planes, which used seed 1), 24 frames each with
 the camera moving 4x the default speed. Each scan is built in both scopes, one after the other, by the real job
 (:func:`cnmprep.cnm.build_cnm_shard` on a converted shard) and measured against the renderer's ground truth
-(:func:`cnmprep.qa.plane_measures.measure_build_cnm`; the measures of issue 11). ``--quick``: one seed, 12 frames.
+(:func:`cnmprep.qa.plane_measures.measure_build_cnm`; the measures of issue 11). A third build takes the scan
+planes from the scene's exact mesh (``build-cnm --mesh``, its segmentation timed with the job): what the frames'
+depth allows when the geometry is perfect. ``--quick``: one seed, 12 frames.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import tempfile
 import numpy as np
 
 from cnmprep.cnm import CnmConfig
+from cnmprep.geometry.planes.mesh import MeshPlaneConfig
 from cnmprep.qa.plane_measures import measure_build_cnm
 from cnmprep.synth import SynthConfig
 
@@ -42,25 +45,34 @@ def _combine(values: list[float], how: str) -> float:
 def run(quick: bool = False) -> str:
     seeds = HELD_OUT_SEEDS[:1] if quick else HELD_OUT_SEEDS
     frames = 12 if quick else 24
-    results: dict[str, list[dict]] = {"frame": [], "scan": []}
+    results: dict[str, list[dict]] = {"frame": [], "scan": [], "mesh": []}
     with tempfile.TemporaryDirectory() as tmp:
         for seed in seeds:
             config = SynthConfig(seed=seed, num_frames=frames, clutter=True, step_scale=4.0)
             for scope in ("frame", "scan"):  # interleaved: both scopes see the same machine load
                 results[scope].append(measure_build_cnm(config, CnmConfig(plane_scope=scope), f"{tmp}/{seed}"))
+            results["mesh"].append(measure_build_cnm(config, CnmConfig(plane_scope="scan",
+                                                                       mesh_planes=MeshPlaneConfig()),
+                                                     f"{tmp}/{seed}", mesh=True))
     lines = [f"## Scan planes: plane measures on cluttered rooms, held-out seeds {list(seeds)}, {frames} frames "
              "each at 640x480", "",
-             "| measure | target | frame scope (baseline) | scan scope | scan / frame |", "|---|---|---|---|---|"]
+             "| measure | target | frame scope (baseline) | scan scope | scan / frame | scan scope, exact mesh | "
+             "mesh / frame |", "|---|---|---|---|---|---|---|"]
     for key, label, how, target in ROWS:
         f = _combine([r[key] for r in results["frame"]], how)
         s = _combine([r[key] for r in results["scan"]], how)
+        m = _combine([r[key] for r in results["mesh"]], how)
         ratio = s / f if np.isfinite(f) and f != 0 and np.isfinite(s) else float("nan")
-        lines.append(f"| {label} | {target} | {f:.4g} | {s:.4g} | {ratio:.3g} |")
+        mesh_ratio = m / f if np.isfinite(f) and f != 0 and np.isfinite(m) else float("nan")
+        lines.append(f"| {label} | {target} | {f:.4g} | {s:.4g} | {ratio:.3g} | {m:.4g} | {mesh_ratio:.3g} |")
     lines.append("")
     lines.append("per seed (scan scope): " + "; ".join(
         f"seed {seed}: IoU {r['mean_iou']:.3f}, recall {r['recall']:.3f}, curved max {r['curved_planar_max']:.3f}, "
         f"ids {r['id_consistency']:.3f}, {r['scan_planes']} planes" for seed, r in zip(seeds, results["scan"],
                                                                                       strict=True)))
+    lines.append("per seed (exact mesh): " + "; ".join(
+        f"seed {seed}: IoU {r['mean_iou']:.3f}, recall {r['recall']:.3f}, {r['scan_planes']} planes"
+        for seed, r in zip(seeds, results["mesh"], strict=True)))
     return "\n".join(lines) + "\n"
 
 

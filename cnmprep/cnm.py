@@ -294,7 +294,8 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
         scope also ``scan_planes`` (P) and ``plane_fallback_frames`` (frames without a pose, per-frame planes);
         with a mesh also ``mesh`` (its path).
     Raises:
-        InputError: the output would replace the input shard; a mesh outside scan scope.
+        InputError: the output would replace the input shard; a mesh without ``config.mesh_planes`` or the
+            reverse (``mesh_planes`` needs scan scope: :class:`CnmConfig`).
         ShardError / DatasetError: the input (or the mesh) cannot be read; nothing is left under the final name
             (a previous complete shard there is kept).
     """
@@ -306,11 +307,12 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
         raise InputError(f"{out_path}: the output shard would replace its input; choose another -o folder")
     scan_scope = task.config.plane_scope == "scan"
     mesh = None
-    if task.mesh is not None:
-        if not scan_scope:
-            raise InputError(f"{task.mesh}: planes from a mesh need plane_scope='scan'")
+    if (task.mesh is None) != (task.config.mesh_planes is None):
+        raise InputError(f"{task.scan}: a mesh needs config.mesh_planes and config.mesh_planes a mesh, got mesh "
+                         f"{task.mesh!r} and mesh_planes {task.config.mesh_planes!r}")
+    if task.mesh is not None and task.config.mesh_planes is not None:
         vertices, faces = load_mesh(task.mesh)
-        mesh = segment_mesh(vertices, faces, task.config.mesh_planes or MeshPlaneConfig(), task.config.plane_config,
+        mesh = segment_mesh(vertices, faces, task.config.mesh_planes, task.config.plane_config,
                             max_planes=MAX_SCAN_PLANE_ID)
         if len(mesh.table) == 0:
             raise DatasetError(task.mesh, "no planes in the mesh")
@@ -428,7 +430,7 @@ def _mesh_frame_planes(writer: ShardWriter, i: int, mesh: MeshPlanes, table: _Pl
     pose keeps its own planes. Returns its planar coverage."""
     back = writer.read_back(i)
     if not pose_ok:
-        labels, params = table.add_fallback(back["plane"], back["plane_params"], back["frame_id"])
+        labels, params = table.add_fallback(back["plane"], back["plane_params"], int(back["frame_id"]))
         return _rewrite_frame(writer, i, back, labels, params, config, coverage=True)[1]
     depth = back["depth"]
     labels = clean_labels(mesh.label_frame(depth, back["K"], back["cam_to_world"], config.plane_config), depth > 0,
@@ -454,7 +456,7 @@ def _apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: 
         back = writer.read_back(i)
         local, normal, depth = back["plane"], back["normal"], back["depth"]
         if prov is None:  # no pose: the frame's own planes, appended to the table without a world plane
-            labels, params = table.add_fallback(local, back["plane_params"], back["frame_id"])
+            labels, params = table.add_fallback(local, back["plane_params"], int(back["frame_id"]))
         else:
             valid = np.any(normal != 0, axis=-1)
             num_local = int(local.max()) if local.size else 0

@@ -70,6 +70,10 @@ def test_mesh_round_trip_and_faults(tmp_path):
         MeshPlaneConfig(angle_deg=60)
     with pytest.raises(InputError, match="vertices / faces"):
         segment_mesh(vertices[:, :2].copy(), faces)
+    with pytest.raises(InputError, match="mesh_planes"):  # a mesh without its settings (and the reverse)
+        build_cnm_shard(CnmTask(source=str(tmp_path / "in.h5"), scan="x", out_dir=str(tmp_path / "o"), mesh=str(path)))
+    with pytest.raises(InputError, match="plane_scope"):
+        CnmConfig(plane_scope="frame", mesh_planes=MeshPlaneConfig())
 
 
 def test_mesh_path_templates_take_checked_names(tmp_path):

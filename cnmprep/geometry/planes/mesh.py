@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import open3d as o3d
+import open3d
 
 from cnmprep.errors import DatasetError, InputError, check_array
 from cnmprep.geometry.noise import depth_sigma
@@ -36,6 +36,8 @@ from cnmprep.geometry.planes.curvature import is_curved_region
 from cnmprep.geometry.planes.fitting import plane_basis, smallest_eigenpair
 from cnmprep.geometry.planes.merging import UnionFind
 from cnmprep.geometry.planes.scan import ScanPlaneTable
+
+o3d: Any = open3d  # open3d's generated stubs reject its own documented calls (str paths, Tensor from numpy)
 
 MESH_SUFFIX = "_vh_clean_2.ply"
 """ScanNet's name of a scan's cleaned mesh: ``<scan>_vh_clean_2.ply`` beside ``<scan>.sens``."""
