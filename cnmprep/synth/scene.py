@@ -10,12 +10,15 @@ surfaces, not for their tessellation.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
-import open3d as o3d
+import open3d
 
 from cnmprep.errors import InputError, check_array
+
+o3d: Any = open3d  # open3d's generated stubs reject its own documented calls (Tensor from numpy)
 
 PLANE_KINDS = ("wall", "floor", "ceiling", "box", "panel")
 TEXTURE_TEXELS = 1024
@@ -195,7 +198,7 @@ class Room:
         self._face_surface.append(np.full(len(faces), index))
         self._vertex_count += len(vertices)
 
-    def _add_quad(self, corners: np.ndarray, normal: np.ndarray, kind: str, rng: np.random.Generator,
+    def _add_quad(self, corners: np.ndarray, normal: np.ndarray | list[int], kind: str, rng: np.random.Generator,
                   albedo: np.ndarray | None = None) -> None:
         """A planar quad (4 corners in order) as its own plane instance with the given world normal."""
         normal = np.asarray(normal, dtype=np.float64)
@@ -347,9 +350,10 @@ class Room:
                 K_band = np.array(K, dtype=np.float64)
                 K_band[1, 2] -= top
                 parts.append(self.render(cam_to_world, K_band, width, min(rows_per_chunk, height - top), with_color))
-            return RenderResult(**{name: None if getattr(parts[0], name) is None else
-                                   np.concatenate([getattr(p, name) for p in parts])
-                                   for name in RenderResult.__dataclass_fields__})
+            fields: dict[str, Any] = {name: None if getattr(parts[0], name) is None else
+                                      np.concatenate([getattr(p, name) for p in parts])
+                                      for name in RenderResult.__dataclass_fields__}
+            return RenderResult(**fields)
         rot, origin = np.asarray(cam_to_world[:3, :3], np.float64), np.asarray(cam_to_world[:3, 3], np.float64)
         xn, yn, inv_len = self._normalised_grid(K, width, height)
         # Camera-frame ray directions are (xn, yn, 1): the ray parameter t is the z depth.

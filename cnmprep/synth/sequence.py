@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
+from typing import cast
 
 import cv2
 import numpy as np
@@ -83,7 +84,8 @@ class SynthConfig:
         """(3, 3) float64 depth-camera intrinsics at ``width`` x ``height``."""
         if self.fx is None:
             return scale_intrinsics(SEVENSCENES_K, (640, 480), (self.width, self.height))
-        return intrinsics_matrix(self.fx, self.fy, self.cx, self.cy)
+        return intrinsics_matrix(cast(float, self.fx), cast(float, self.fy), cast(float, self.cx),
+                                 cast(float, self.cy))
 
     @property
     def K_color(self) -> np.ndarray:
@@ -168,6 +170,8 @@ class SynthSequence:
         cfg = self.config
         frame = self.frames[index]
         color = self.room.render(frame.true_cam_to_world, cfg.K_color, cfg.color_width, cfg.color_height).color
+        if color is None:
+            raise InputError("render_color_camera: the renderer returned no colour")
         if cfg.noise:
             color = add_color_noise(color, np.random.default_rng([int(cfg.seed), int(frame.frame_id), 9]))
         return color
@@ -234,7 +238,7 @@ def kinect_depth(depth_gt: np.ndarray, cos_incidence: np.ndarray, config: SynthC
     check_array("depth_gt", depth_gt, ndim=2, dtype_kind="f")
     check_array("cos_incidence", cos_incidence, shape=depth_gt.shape, dtype_kind="f")
     h, w = depth_gt.shape
-    sigma = depth_sigma(depth_gt, np.float32(config.depth_noise_coeff))
+    sigma = depth_sigma(depth_gt, config.depth_noise_coeff)  # float32: a Python float is weak
     depth = depth_gt + rng.standard_normal((h, w), dtype=np.float32) * sigma
     blobs = cv2.resize(rng.random((max(2, h // 24), max(2, w // 24))).astype(np.float32), (w, h),
                        interpolation=cv2.INTER_CUBIC)
@@ -259,6 +263,8 @@ def _render_frame(room: Room, config: SynthConfig, K: np.ndarray, frame_id: int,
     view.plane_id[beyond] = 0
     view.curved_mask[beyond] = False
     color = view.color
+    if color is None:
+        raise InputError("the renderer returned no colour")
     depth = depth_gt.copy()
     if config.noise:
         rng = np.random.default_rng([int(config.seed), int(frame_id), 5])
@@ -308,7 +314,7 @@ def generate_sequence(config: SynthConfig, lazy: bool = False) -> SynthSequence:
     room = Room(config.seed, clutter=config.clutter)
     K = config.K
     poses = trajectory(room.size, config.num_frames, config.seed, config.step_scale)
-    frames = LazyFrames(room, config, K, poses)
+    frames: Sequence[SynthFrame] = LazyFrames(room, config, K, poses)
     if not lazy:
         frames = [frames[i] for i in range(config.num_frames)]
     return SynthSequence(config=config, K=K, frames=frames, planes=list(room.planes), room=room)
