@@ -33,7 +33,7 @@ from cnmprep.errors import DatasetError, InputError, check_array
 from cnmprep.geometry.noise import depth_sigma
 from cnmprep.geometry.planes.config import MAX_MERGE_ANGLE_DEG, PlaneConfig
 from cnmprep.geometry.planes.curvature import is_curved_region
-from cnmprep.geometry.planes.fitting import plane_basis, smallest_eigenpair
+from cnmprep.geometry.planes.fitting import plane_basis, planes_from_moments, smallest_eigenpair
 from cnmprep.geometry.planes.merging import UnionFind
 from cnmprep.geometry.planes.scan import ScanPlaneTable
 
@@ -295,6 +295,8 @@ def segment_mesh(vertices: np.ndarray, faces: np.ndarray, config: MeshPlaneConfi
                 if np.array_equal(grown, region):
                     break
                 region = grown
+                if area[region].sum() < config.min_area_m2:
+                    break  # too small to be a plane: a refit would not make it one (facets of curved objects)
                 n, d, _ = _fit(float(area[region].sum()), first[region].sum(axis=0), second[region].sum(axis=0),
                                normals[region].T @ area[region])
         free[region] = False
@@ -366,43 +368,49 @@ def _grow(seed: int, n: np.ndarray, d: float, free: np.ndarray, neighbours: np.n
 def _merge_regions(regions: list[np.ndarray], region_of: np.ndarray, pairs: np.ndarray, area: np.ndarray,
                    first: np.ndarray, second: np.ndarray, normals: np.ndarray, config: MeshPlaneConfig
                    ) -> list[np.ndarray]:
-    """Join adjacent regions of one plane (greedy, best merged fit first); returns the faces of each group."""
-    if len(regions) < 2:
+    """Join adjacent regions of one plane (greedy, best merged fit first); returns the ascending faces of each
+    group, groups in the order of their first region."""
+    num = len(regions)
+    if num < 2:
         return regions
+    member = np.flatnonzero(region_of > 0)
+    rid = region_of[member] - 1
+    g_area = np.bincount(rid, weights=area[member], minlength=num)
+    g_first = np.stack([np.bincount(rid, weights=first[member, k], minlength=num) for k in range(3)], axis=1)
+    g_second = np.stack([np.bincount(rid, weights=second[member, a, b], minlength=num)
+                         for a in range(3) for b in range(3)], axis=1).reshape(num, 3, 3)
+    weighted = normals[member] * area[member, None]
+    g_orient = np.stack([np.bincount(rid, weights=weighted[:, k], minlength=num) for k in range(3)], axis=1)
+    g_normal, _, _ = planes_from_moments(g_area, g_first, g_second)
+    g_normal[np.einsum("gi,gi->g", g_normal, g_orient) < 0] *= -1
     ra, rb = region_of[pairs[:, 0]] - 1, region_of[pairs[:, 1]] - 1
     touch = (ra >= 0) & (rb >= 0) & (ra != rb)
-    codes = np.unique(np.minimum(ra[touch], rb[touch]) * len(regions) + np.maximum(ra[touch], rb[touch]))
-    g_area = np.array([area[r].sum() for r in regions])
-    g_first = np.stack([first[r].sum(axis=0) for r in regions])
-    g_second = np.stack([second[r].sum(axis=0) for r in regions])
-    g_orient = np.stack([normals[r].T @ area[r] for r in regions])
-    fits = [_fit(g_area[i], g_first[i], g_second[i], g_orient[i]) if g_area[i] > 0 else (np.zeros(3), 0.0, np.inf)
-            for i in range(len(regions))]
-    g_normal = np.stack([f[0] for f in fits])
-    candidates = []
-    for code in codes:
-        i, j = divmod(int(code), len(regions))
-        if g_area[i] <= 0 or g_area[j] <= 0:
-            continue
-        _, _, mse = _fit(g_area[i] + g_area[j], g_first[i] + g_first[j], g_second[i] + g_second[j],
-                         g_orient[i] + g_orient[j])
-        candidates.append((mse, i, j))
-    candidates.sort()
+    codes = np.unique(np.minimum(ra[touch], rb[touch]) * num + np.maximum(ra[touch], rb[touch]))
+    ci, cj = codes // num, codes % num
+    keep = (g_area[ci] > 0) & (g_area[cj] > 0)
+    ci, cj = ci[keep], cj[keep]
+    _, _, pair_mse = planes_from_moments(g_area[ci] + g_area[cj], g_first[ci] + g_first[cj],
+                                         g_second[ci] + g_second[cj])
+    order = np.argsort(pair_mse, kind="stable")
     cos_max = np.cos(np.deg2rad(config.angle_deg))
-    groups = UnionFind(len(regions))
-    for _, i, j in candidates:
+    groups = UnionFind(num)
+    for i, j in zip(ci[order].tolist(), cj[order].tolist(), strict=True):
         gi, gj = groups.find(i), groups.find(j)
         if gi == gj or g_normal[gi] @ g_normal[gj] < cos_max:
             continue
-        w, f, s, o = g_area[gi] + g_area[gj], g_first[gi] + g_first[gj], g_second[gi] + g_second[gj], \
+        w, f, sec, o = g_area[gi] + g_area[gj], g_first[gi] + g_first[gj], g_second[gi] + g_second[gj], \
             g_orient[gi] + g_orient[gj]
-        n, _, mse = _fit(w, f, s, o)
+        n, _, mse = _fit(w, f, sec, o)
         if np.sqrt(mse) > config.merge_rms_m:
             continue
         groups.parent[gj] = gi
-        g_area[gi], g_first[gi], g_second[gi], g_orient[gi], g_normal[gi] = w, f, s, o, n
-    roots = np.array([groups.find(i) for i in range(len(regions))])
-    return [np.sort(np.concatenate([regions[i] for i in np.flatnonzero(roots == r)])) for r in np.unique(roots)]
+        g_area[gi], g_first[gi], g_second[gi], g_orient[gi], g_normal[gi] = w, f, sec, o, n
+    roots = np.array([groups.find(i) for i in range(num)])
+    face_root = roots[rid]
+    by_root = np.lexsort((member, face_root))
+    faces_sorted, root_sorted = member[by_root], face_root[by_root]
+    cuts = np.flatnonzero(np.diff(root_sorted)) + 1
+    return np.split(faces_sorted, cuts)
 
 
 def _curved(vertices: np.ndarray, faces: np.ndarray, faces_of: np.ndarray, normals: np.ndarray, area: np.ndarray,
