@@ -414,7 +414,7 @@ def _rewrite_frame(writer: ShardWriter, i: int, back: dict[str, Any], labels: np
     table_normals = cnm_plane_normals(normal, valid, labels, params, mode=config.cnm_mode)
     stats = cnm_statistics(normal, valid, labels, None, depth=depth, K=back["K"], params=params,
                            plane_normals=table_normals)
-    ids = np.unique(labels)
+    ids = np.flatnonzero(np.bincount(labels.ravel()))  # np.unique of non-negative ids, without a sort
     rewritten = {"num_planes": float(np.count_nonzero(ids)), "plane_residual_m": stats["plane_residual_m"],
                  "cnm_local_angle_deg": stats["cnm_local_angle_deg"]}
     if coverage:

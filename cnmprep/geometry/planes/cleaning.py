@@ -92,8 +92,7 @@ def clean_labels(labels: np.ndarray, depth_valid: np.ndarray, config: PlaneConfi
     config = config or PlaneConfig()
     h, w = labels.shape
     area_scale = h * w / REFERENCE_PIXELS
-    ids, inverse = np.unique(np.asarray(labels), return_inverse=True)
-    inverse = inverse.reshape(h, w).astype(np.int32)
+    ids, inverse = _unique_inverse(np.asarray(labels))
     num = len(ids) - 1 if ids[0] == 0 else len(ids)
     if ids[0] != 0:
         inverse += 1
@@ -103,3 +102,15 @@ def clean_labels(labels: np.ndarray, depth_valid: np.ndarray, config: PlaneConfi
     kept_ids = ids[ids != 0] if ids[0] == 0 else ids
     lut = np.concatenate([[0], np.where(keep, kept_ids, 0)]).astype(np.int32)
     return lut[inverse]
+
+
+def _unique_inverse(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(labels, return_inverse=True)`` of an (H, W) int label image, inverse (H, W) int32; by counting
+    when the ids are non-negative and below 2^22 (label images: ids need no sort)."""
+    if labels.size and labels.min() >= 0 and labels.max() < 1 << 22:
+        ids = np.flatnonzero(np.bincount(labels.ravel())).astype(labels.dtype)
+        lut = np.zeros(int(ids[-1]) + 1, dtype=np.int32)
+        lut[ids] = np.arange(len(ids), dtype=np.int32)
+        return ids, lut[labels]
+    ids, inverse = np.unique(labels, return_inverse=True)
+    return ids, inverse.reshape(labels.shape).astype(np.int32)
