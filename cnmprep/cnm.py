@@ -27,7 +27,8 @@ from cnmprep.geometry.noise import KINECT_SIGMA0
 from cnmprep.geometry.normals import NormalConfig, estimate_normals
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
 from cnmprep.geometry.planes import PlaneConfig, clean_labels, segment_planes
-from cnmprep.geometry.planes.mesh import MESH_SUFFIX, MeshPlaneConfig, MeshPlanes, load_mesh, segment_mesh
+from cnmprep.geometry.planes.mesh import MeshPlaneConfig, MeshPlanes, segment_mesh
+from cnmprep.geometry.planes.mesh_io import MESH_SUFFIX, load_mesh
 from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
 from cnmprep.names import check_scan_name, path_under
 from cnmprep.progress import report_frames

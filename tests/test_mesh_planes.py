@@ -12,7 +12,8 @@ import pytest
 from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard, mesh_path
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.planes import clean_labels
-from cnmprep.geometry.planes.mesh import MESH_SUFFIX, MeshPlaneConfig, load_mesh, segment_mesh, write_mesh
+from cnmprep.geometry.planes.mesh import MeshPlaneConfig, segment_mesh
+from cnmprep.geometry.planes.mesh_io import MESH_SUFFIX, load_mesh, write_mesh
 from cnmprep.qa.plane_measures import write_sequence_shard
 from cnmprep.shards import open_shard
 from cnmprep.synth import SynthConfig

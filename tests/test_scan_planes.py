@@ -11,7 +11,8 @@ import pytest
 from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
 from cnmprep.errors import InputError, ShardError
 from cnmprep.geometry.camera import intrinsics_matrix
-from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes, ScanPlaneTable
+from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
+from cnmprep.geometry.planes.table import ScanPlaneTable
 from cnmprep.shards import ShardWriter, encode_jpeg, open_shard
 from cnmprep.synth.sequence import look_at
 

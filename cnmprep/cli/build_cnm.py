@@ -23,7 +23,8 @@ from cnmprep.convert import ConvertConfig, plan_sources
 from cnmprep.errors import CnmprepError
 from cnmprep.geometry.normals import resolve_device
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
-from cnmprep.geometry.planes.mesh import MESH_SUFFIX, MeshPlaneConfig
+from cnmprep.geometry.planes.mesh import MeshPlaneConfig
+from cnmprep.geometry.planes.mesh_io import MESH_SUFFIX
 from cnmprep.locking import OutputLock
 from cnmprep.shards import FORMAT_NAME, MANIFEST_NAME, PLANE_SCOPES, list_shards, open_shard, write_manifest
 from pipelines.driver import RunSummary, run_shard_jobs

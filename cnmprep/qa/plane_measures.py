@@ -57,7 +57,7 @@ def measure_build_cnm(config: SynthConfig, cnm_config, workdir: str | Path, mesh
     out_dir = workdir / f"out_{cnm_config.plane_scope}{'_mesh' if mesh else ''}"
     mesh_file = None
     if mesh:
-        from cnmprep.geometry.planes.mesh import MESH_SUFFIX, write_mesh
+        from cnmprep.geometry.planes.mesh_io import MESH_SUFFIX, write_mesh
 
         vertices, faces, _ = seq.room.mesh()
         mesh_file = str(write_mesh(workdir / "in" / f"{src.stem}{MESH_SUFFIX}", vertices, faces))

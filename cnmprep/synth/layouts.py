@@ -32,7 +32,7 @@ from cnmprep.datasets.imageio import depth_to_mm, encode_jpeg, sun3d_depth_encod
 from cnmprep.datasets.scannet import write_sens
 from cnmprep.errors import InputError
 from cnmprep.geometry.camera import intrinsics_matrix, rotation_to_quaternion, scale_intrinsics
-from cnmprep.geometry.planes.mesh import MESH_SUFFIX, write_mesh
+from cnmprep.geometry.planes.mesh_io import MESH_SUFFIX, write_mesh
 from cnmprep.names import scan_name_problem
 from cnmprep.synth.sequence import FPS, SEVENSCENES_K, SynthSequence
 

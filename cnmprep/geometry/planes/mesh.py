@@ -17,30 +17,27 @@ measured depth agrees with that plane within the frames' noise threshold (``inli
 inlier_floor_m``). PlaneRCNN's per-frame cleaning is left to the caller.
 
 World planes are rows ``(nx, ny, nz, d)`` with ``n . X + d = 0``, n unit on the side the mesh's faces are
-seen from (their winding), as :class:`~cnmprep.geometry.planes.scan.ScanPlaneTable`.
+seen from (their winding), as :class:`~cnmprep.geometry.planes.table.ScanPlaneTable`.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import open3d
 
-from cnmprep.errors import DatasetError, InputError, check_array
+from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.noise import depth_sigma
 from cnmprep.geometry.planes.config import MAX_MERGE_ANGLE_DEG, PlaneConfig
 from cnmprep.geometry.planes.curvature import is_curved_region
 from cnmprep.geometry.planes.fitting import plane_basis, planes_from_moments, smallest_eigenpair
 from cnmprep.geometry.planes.merging import UnionFind
-from cnmprep.geometry.planes.scan import ScanPlaneTable
+from cnmprep.geometry.planes.table import ScanPlaneTable
 
 o3d: Any = open3d  # open3d's generated stubs reject its own documented calls (str paths, Tensor from numpy)
 
-MESH_SUFFIX = "_vh_clean_2.ply"
-"""ScanNet's name of a scan's cleaned mesh: ``<scan>_vh_clean_2.ply`` beside ``<scan>.sens``."""
 GROW_ITERATIONS = 4
 
 
@@ -80,53 +77,6 @@ class MeshPlaneConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-
-def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a triangle mesh (PLY, OBJ, ... as open3d reads them).
-
-    Returns:
-        ``vertices (V, 3) float64`` (metres, the scan's world frame) and ``faces (F, 3) int64`` vertex indices.
-    Raises:
-        DatasetError naming the file: missing, unreadable, without triangles, non-finite vertices or face
-        indices out of range.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(path, "mesh file not found")
-    try:
-        mesh = o3d.io.read_triangle_mesh(str(path))
-    except Exception as exc:  # noqa: BLE001 - open3d raises plain RuntimeErrors on broken files
-        raise DatasetError(path, f"cannot read the mesh ({exc})") from exc
-    vertices = np.asarray(mesh.vertices, dtype=np.float64)
-    faces = np.asarray(mesh.triangles, dtype=np.int64)
-    if len(faces) == 0 or len(vertices) < 3:
-        raise DatasetError(path, "no triangles in the mesh (not a mesh file, or truncated / corrupt)")
-    if not np.all(np.isfinite(vertices)):
-        raise DatasetError(path, "non-finite vertex coordinates in the mesh")
-    if faces.min() < 0 or faces.max() >= len(vertices):
-        raise DatasetError(path, f"face indices outside the {len(vertices)} vertices")
-    return vertices, faces
-
-
-def write_mesh(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> Path:
-    """Write a triangle mesh as a binary PLY (vertices in double precision), atomically. Returns the path."""
-    from cnmprep.files import atomic_replace, temporary_path
-
-    check_array("vertices", vertices, ndim=2, dtype_kind="f")
-    check_array("faces", faces, ndim=2, dtype_kind="iu")
-    if vertices.shape[1] != 3 or faces.shape[1] != 3:
-        raise InputError(f"vertices / faces: expected (V, 3) / (F, 3), got {vertices.shape} / {faces.shape}")
-    path = Path(path)
-    tmp = temporary_path(path, suffix=".ply")
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
-                                     o3d.utility.Vector3iVector(np.asarray(faces, np.int32)))
-    if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False,
-                                      write_vertex_normals=False, write_vertex_colors=False,
-                                      write_triangle_uvs=False):
-        raise DatasetError(path, "open3d could not write the mesh")
-    atomic_replace(tmp, path)
-    return path
 
 
 def _face_geometry(vertices: np.ndarray, faces: np.ndarray

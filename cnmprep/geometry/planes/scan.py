@@ -20,7 +20,7 @@ plane); camera-frame rows follow the segmenters' ``n . X = d`` with ``d < 0``.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -30,6 +30,7 @@ from cnmprep.geometry.noise import KINECT_SIGMA0, depth_sigma
 from cnmprep.geometry.planes.config import REFERENCE_PIXELS, PlaneConfig
 from cnmprep.geometry.planes.curvature import is_curved_region
 from cnmprep.geometry.planes.fitting import smallest_eigenpair
+from cnmprep.geometry.planes.table import ScanPlaneTable
 
 _NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], dtype=np.int64)
 # the 27 neighbours as offsets of packed codes (fields are biased, so adding a signed offset moves one field)
@@ -75,39 +76,6 @@ class ScanPlaneConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-
-@dataclass
-class ScanPlaneTable:
-    """The planes of one scan.
-
-    Attributes:
-        planes: (P, 4) float64 world-frame rows ``(nx, ny, nz, d)``, ``n . X + d = 0``, n unit facing the
-            cameras that saw the plane; row i is plane id i + 1.
-        area_m2: (P,) float64 area the scan saw of each plane (its occupied ``voxel_m`` cells, square metres).
-        pixels: (P,) int64 pixels labelled with it over all frames (the numbering order).
-        frames: per plane, (k,) int64 ascending frame ids it is seen in.
-    """
-
-    planes: np.ndarray
-    area_m2: np.ndarray
-    pixels: np.ndarray
-    frames: list[np.ndarray] = field(default_factory=list)
-
-    def __len__(self) -> int:
-        return int(self.planes.shape[0])
-
-    def in_camera(self, cam_to_world: np.ndarray) -> np.ndarray:
-        """(P, 4) float64 camera-frame rows ``(n, d)``, ``n . X = d``, ``d < 0`` (n facing the camera), of
-        every plane seen from the finite pose ``cam_to_world`` (4, 4)."""
-        check_array("cam_to_world", cam_to_world, shape=(4, 4), dtype_kind="f")
-        rot, t = cam_to_world[:3, :3], cam_to_world[:3, 3]
-        n_cam = self.planes[:, :3] @ rot
-        d_cam = -self.planes[:, 3] - self.planes[:, :3] @ t
-        flip = d_cam > 0
-        n_cam[flip] *= -1
-        d_cam[flip] *= -1
-        return np.concatenate([n_cam, d_cam[:, None]], axis=1)
 
 
 def _pack(ijk: np.ndarray) -> np.ndarray:
