@@ -31,7 +31,8 @@ from cnmprep.geometry.noise import KINECT_SIGMA0
 from cnmprep.geometry.normals import NormalConfig, estimate_normals
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
 from cnmprep.geometry.planes import PlaneConfig, clean_labels, segment_planes
-from cnmprep.geometry.planes.mesh import MESH_SUFFIX, MeshPlaneConfig, MeshPlanes, load_mesh, segment_mesh
+from cnmprep.geometry.planes.mesh import MeshPlaneConfig, MeshPlanes, segment_mesh
+from cnmprep.geometry.planes.mesh_io import MESH_SUFFIX, load_mesh
 from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
 from cnmprep.names import check_scan_name, path_under
 from cnmprep.progress import report_frames
@@ -192,8 +193,8 @@ def mesh_path(template: str, scan: str, source: str | Path) -> Path:
 
 
 def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame_seed: int, *,
-                      cnm_image: bool = True, device: str | torch.device = "cpu", planes: bool = True
-                      ) -> dict[str, Any]:
+                      cnm_image: bool = True, device: str | torch.device = "cpu", planes: bool = True,
+                      cnm_table: bool = True) -> dict[str, Any]:
     """Local normals, planes and CNM of one frame.
 
     Args:
@@ -207,6 +208,9 @@ def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame
             see :func:`~cnmprep.geometry.normals.estimate_normals`).
         planes: segment the frame's planes (``False``: no planes, for a frame whose planes come from elsewhere,
             e.g. the scan's mesh).
+        cnm_table: compute the CNM normals and statistics of these planes (``False``: for planes a second pass
+            replaces, as in scan scope: ``plane_normals`` are zeros, ``plane_residual_m`` and
+            ``cnm_local_angle_deg`` NaN; needs ``cnm_image=False``).
     Returns:
         ``normal`` (H, W, 3) float32 local normals (camera frame, facing the camera, 0 = undefined),
         ``valid`` (H, W) bool, ``plane`` (H, W) int32 (0 = not planar), ``plane_params`` (P, 4) float64
@@ -229,13 +233,22 @@ def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame
         labels, params = seg.labels.astype(np.int32), np.asarray(seg.params, dtype=np.float64).reshape(-1, 4)
     else:
         labels, params = np.zeros((h, w), dtype=np.int32), np.zeros((0, 4), dtype=np.float64)
-    table = cnm_plane_normals(normal, valid, labels, params, mode=config.cnm_mode)
-    stats = cnm_statistics(normal, valid, labels, None, depth=depth, K=K, params=params, plane_normals=table)
+    if cnm_table:
+        table = cnm_plane_normals(normal, valid, labels, params, mode=config.cnm_mode)
+        stats = cnm_statistics(normal, valid, labels, None, depth=depth, K=K, params=params, plane_normals=table)
+    else:  # the planes are replaced later (scan scope): only the coverage of these, as cnm_statistics gives it
+        table = np.zeros((len(params), 3), dtype=np.float32)
+        num_valid = int(np.count_nonzero(valid))
+        stats = {"planar_coverage": float(np.count_nonzero(valid & (labels > 0)) / num_valid) if num_valid else 0.0,
+                 "num_planes": float(int(labels.max()) if labels.size else 0), "plane_residual_m": float("nan"),
+                 "cnm_local_angle_deg": float("nan")}
     stats["normal_valid_fraction"] = float(valid.sum() / max(int((depth > 0).sum()), 1))
     stats["plane_fallback"] = 0.0  # one frame on its own: its planes are its own by design
     out = {"normal": normal, "valid": valid, "plane": labels, "plane_params": params, "plane_normals": table,
            "stats": {k: stats[k] for k in STAT_KEYS}}
     if cnm_image:
+        if not cnm_table:
+            raise InputError("compute_frame_cnm: cnm_image needs cnm_table")
         out["cnm"] = apply_plane_normals(normal, valid, labels, table)
     return out
 
@@ -285,7 +298,8 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
         scope also ``scan_planes`` (P) and ``plane_fallback_frames`` (frames without a pose, per-frame planes);
         with a mesh also ``mesh`` (its path).
     Raises:
-        InputError: the output would replace the input shard; a mesh outside scan scope.
+        InputError: the output would replace the input shard; a mesh without ``config.mesh_planes`` or the
+            reverse (``mesh_planes`` needs scan scope: :class:`CnmConfig`).
         ShardError / DatasetError: the input (or the mesh) cannot be read; nothing is left under the final name
             (a previous complete shard there is kept).
     """
@@ -297,11 +311,12 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
         raise InputError(f"{out_path}: the output shard would replace its input; choose another -o folder")
     scan_scope = task.config.plane_scope == "scan"
     mesh = None
-    if task.mesh is not None:
-        if not scan_scope:
-            raise InputError(f"{task.mesh}: planes from a mesh need plane_scope='scan'")
+    if (task.mesh is None) != (task.config.mesh_planes is None):
+        raise InputError(f"{task.scan}: a mesh needs config.mesh_planes and config.mesh_planes a mesh, got mesh "
+                         f"{task.mesh!r} and mesh_planes {task.config.mesh_planes!r}")
+    if task.mesh is not None and task.config.mesh_planes is not None:
         vertices, faces = load_mesh(task.mesh)
-        mesh = segment_mesh(vertices, faces, task.config.mesh_planes or MeshPlaneConfig(), task.config.plane_config,
+        mesh = segment_mesh(vertices, faces, task.config.mesh_planes, task.config.plane_config,
                             max_planes=MAX_SCAN_PLANE_ID)
         if len(mesh.table) == 0:
             raise DatasetError(task.mesh, "no planes in the mesh")
@@ -326,7 +341,8 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
             stored_depth = quantize_depth(frame.depth).astype(np.float32) * np.float32(DEPTH_SCALE)
             pose_ok = frame.pose_valid
             out = compute_frame_cnm(stored_depth, frame.K, task.config, task.config.seed + int(frame.frame_id),
-                                    cnm_image=False, device=task.device, planes=mesh is None or not pose_ok)
+                                    cnm_image=False, device=task.device, planes=mesh is None or not pose_ok,
+                                    cnm_table=not scan_scope)  # scan scope: every frame's planes are rewritten
             stats = out["stats"]
             if scan_scope:
                 stats = {**stats, "plane_fallback": float(not pose_ok)}  # counted in the run's summary
@@ -402,7 +418,7 @@ def _rewrite_frame(writer: ShardWriter, i: int, back: dict[str, Any], labels: np
     table_normals = cnm_plane_normals(normal, valid, labels, params, mode=config.cnm_mode)
     stats = cnm_statistics(normal, valid, labels, None, depth=depth, K=back["K"], params=params,
                            plane_normals=table_normals)
-    ids = np.unique(labels)
+    ids = np.flatnonzero(np.bincount(labels.ravel()))  # np.unique of non-negative ids, without a sort
     rewritten = {"num_planes": float(np.count_nonzero(ids)), "plane_residual_m": stats["plane_residual_m"],
                  "cnm_local_angle_deg": stats["cnm_local_angle_deg"]}
     if coverage:
@@ -418,7 +434,7 @@ def _mesh_frame_planes(writer: ShardWriter, i: int, mesh: MeshPlanes, table: _Pl
     pose keeps its own planes. Returns its planar coverage."""
     back = writer.read_back(i)
     if not pose_ok:
-        labels, params = table.add_fallback(back["plane"], back["plane_params"], back["frame_id"])
+        labels, params = table.add_fallback(back["plane"], back["plane_params"], int(back["frame_id"]))
         return _rewrite_frame(writer, i, back, labels, params, config, coverage=True)[1]
     depth = back["depth"]
     labels = clean_labels(mesh.label_frame(depth, back["K"], back["cam_to_world"], config.plane_config), depth > 0,
@@ -444,7 +460,7 @@ def _apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: 
         back = writer.read_back(i)
         local, normal, depth = back["plane"], back["normal"], back["depth"]
         if prov is None:  # no pose: the frame's own planes, appended to the table without a world plane
-            labels, params = table.add_fallback(local, back["plane_params"], back["frame_id"])
+            labels, params = table.add_fallback(local, back["plane_params"], int(back["frame_id"]))
         else:
             valid = np.any(normal != 0, axis=-1)
             num_local = int(local.max()) if local.size else 0

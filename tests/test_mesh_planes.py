@@ -13,7 +13,8 @@ from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard, mesh_path
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.formats.reader import open_shard
 from cnmprep.geometry.planes import clean_labels
-from cnmprep.geometry.planes.mesh import MESH_SUFFIX, MeshPlaneConfig, load_mesh, segment_mesh, write_mesh
+from cnmprep.geometry.planes.mesh import MeshPlaneConfig, segment_mesh
+from cnmprep.geometry.planes.mesh_io import MESH_SUFFIX, load_mesh, write_mesh
 from cnmprep.qa.plane_measures import write_sequence_shard
 from cnmprep.synth import SynthConfig
 from cnmprep.synth.layouts import write_layout
@@ -70,6 +71,10 @@ def test_mesh_round_trip_and_faults(tmp_path):
         MeshPlaneConfig(angle_deg=60)
     with pytest.raises(InputError, match="vertices / faces"):
         segment_mesh(vertices[:, :2].copy(), faces)
+    with pytest.raises(InputError, match="mesh_planes"):  # a mesh without its settings (and the reverse)
+        build_cnm_shard(CnmTask(source=str(tmp_path / "in.h5"), scan="x", out_dir=str(tmp_path / "o"), mesh=str(path)))
+    with pytest.raises(InputError, match="plane_scope"):
+        CnmConfig(plane_scope="frame", mesh_planes=MeshPlaneConfig())
 
 
 def test_mesh_path_templates_take_checked_names(tmp_path):

@@ -14,7 +14,8 @@ from cnmprep.errors import InputError, ShardError
 from cnmprep.formats.reader import open_shard
 from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.camera import intrinsics_matrix
-from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes, ScanPlaneTable
+from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
+from cnmprep.geometry.planes.table import ScanPlaneTable
 from cnmprep.synth.sequence import look_at
 
 W, H = 160, 120

@@ -26,7 +26,8 @@ from cnmprep.formats.reader import open_shard
 from cnmprep.formats.schema import FORMAT_NAME, PLANE_SCOPES
 from cnmprep.geometry.normals import resolve_device
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
-from cnmprep.geometry.planes.mesh import MESH_SUFFIX, MeshPlaneConfig
+from cnmprep.geometry.planes.mesh import MeshPlaneConfig
+from cnmprep.geometry.planes.mesh_io import MESH_SUFFIX
 from cnmprep.locking import OutputLock
 from pipelines.driver import RunSummary, run_shard_jobs
 

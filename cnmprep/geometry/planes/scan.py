@@ -20,7 +20,7 @@ plane); camera-frame rows follow the segmenters' ``n . X = d`` with ``d < 0``.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -30,6 +30,7 @@ from cnmprep.geometry.noise import KINECT_SIGMA0, depth_sigma
 from cnmprep.geometry.planes.config import REFERENCE_PIXELS, PlaneConfig
 from cnmprep.geometry.planes.curvature import is_curved_region
 from cnmprep.geometry.planes.fitting import smallest_eigenpair
+from cnmprep.geometry.planes.table import ScanPlaneTable
 
 _NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], dtype=np.int64)
 # the 27 neighbours as offsets of packed codes (fields are biased, so adding a signed offset moves one field)
@@ -75,39 +76,6 @@ class ScanPlaneConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-
-@dataclass
-class ScanPlaneTable:
-    """The planes of one scan.
-
-    Attributes:
-        planes: (P, 4) float64 world-frame rows ``(nx, ny, nz, d)``, ``n . X + d = 0``, n unit facing the
-            cameras that saw the plane; row i is plane id i + 1.
-        area_m2: (P,) float64 area the scan saw of each plane (its occupied ``voxel_m`` cells, square metres).
-        pixels: (P,) int64 pixels labelled with it over all frames (the numbering order).
-        frames: per plane, (k,) int64 ascending frame ids it is seen in.
-    """
-
-    planes: np.ndarray
-    area_m2: np.ndarray
-    pixels: np.ndarray
-    frames: list[np.ndarray] = field(default_factory=list)
-
-    def __len__(self) -> int:
-        return int(self.planes.shape[0])
-
-    def in_camera(self, cam_to_world: np.ndarray) -> np.ndarray:
-        """(P, 4) float64 camera-frame rows ``(n, d)``, ``n . X = d``, ``d < 0`` (n facing the camera), of
-        every plane seen from the finite pose ``cam_to_world`` (4, 4)."""
-        check_array("cam_to_world", cam_to_world, shape=(4, 4), dtype_kind="f")
-        rot, t = cam_to_world[:3, :3], cam_to_world[:3, 3]
-        n_cam = self.planes[:, :3] @ rot
-        d_cam = -self.planes[:, 3] - self.planes[:, :3] @ t
-        flip = d_cam > 0
-        n_cam[flip] *= -1
-        d_cam[flip] *= -1
-        return np.concatenate([n_cam, d_cam[:, None]], axis=1)
 
 
 def _pack(ijk: np.ndarray) -> np.ndarray:
@@ -403,14 +371,14 @@ class ScanPlanes:
         check_array("cam_to_world", cam_to_world, shape=(4, 4), dtype_kind="f")
         codes_all, ids_all, run = self._index
         out = np.zeros((h, w), dtype=np.int32)
-        z = np.asarray(depth, dtype=np.float64).ravel()
-        nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
-        use = np.flatnonzero((z > 0) & np.isfinite(z) & np.any(nrm != 0, axis=1))
+        flat_depth = np.asarray(depth).ravel()
+        flat_normals = np.asarray(normals).reshape(-1, 3)
+        use = np.flatnonzero((flat_depth > 0) & np.isfinite(flat_depth) & np.any(flat_normals != 0, axis=1))
         if len(use) == 0 or run == 0:
             return out
         k = np.asarray(K, dtype=np.float64)
         rows, cols = np.divmod(use, w)
-        zu = z[use]
+        zu = flat_depth[use].astype(np.float64)
         pts_c = np.stack([(cols - k[0, 2]) / k[0, 0] * zu, (rows - k[1, 2]) / k[1, 1] * zu, zu], axis=1)
         rot, t = cam_to_world[:3, :3], cam_to_world[:3, 3]
         pts = pts_c @ rot.T + t
@@ -423,15 +391,17 @@ class ScanPlanes:
         first = np.searchsorted(codes_all, codes)
         best = np.zeros(len(use), dtype=np.int64)
         best_cost = np.full(len(use), np.inf)
-        nrm_u = nrm[use]
-        for offset in range(run):
-            j = first + offset
+        nrm_u = flat_normals[use].astype(np.float64)
+        active = np.arange(len(use))  # pixels whose voxel may hold another plane (codes_all is sorted: the
+        for offset in range(run):    # entries of a voxel are consecutive, a pixel stops at its first mismatch)
+            j = first[active] + offset
             ok = j < len(codes_all)
-            ok[ok] = codes_all[j[ok]] == codes[ok]
+            ok[ok] = codes_all[j[ok]] == codes[active[ok]]
             if not ok.any():
                 break
-            sel = np.flatnonzero(ok)
-            cand = ids_all[j[sel]]
+            sel, j = active[ok], j[ok]
+            active = sel
+            cand = ids_all[j]
             cost = np.abs(np.einsum("ij,ij->i", pts[sel], world[cand - 1, :3]) + world[cand - 1, 3]) / thresh[sel]
             agree = np.einsum("ij,ij->i", nrm_u[sel], cam_planes[cand - 1, :3]) >= cos_max
             better = agree & (cost <= 1.0) & (cost < best_cost[sel])
