@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from cnmprep.geometry.normals import NormalConfig, adaptive, estimate_normals, normals_from_depth
+from cnmprep.geometry.normals import NormalConfig, estimate_normals, normals_from_depth, window_fits
 from cnmprep.synth import SynthConfig, generate_sequence
 
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -45,7 +45,7 @@ def assert_agree(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarr
 def test_cuda_code_path_on_cpu_agrees_with_the_cpu_path(frame, monkeypatch):
     depth, K = frame
     cpu = estimate_normals(depth, K, adaptive=True)
-    monkeypatch.setattr(adaptive, "CPU_SHORTCUTS", False)
+    monkeypatch.setattr(window_fits, "CPU_SHORTCUTS", False)
     torch_path = estimate_normals(depth, K, adaptive=True)
     assert cpu[1].mean() > 0.9
     assert_agree(cpu, torch_path)

@@ -8,7 +8,9 @@ Window sums are never taken from an unfolded copy of the neighbourhoods. The pac
 * :mod:`~cnmprep.geometry.normals.inverse_depth`: the default fit, a regression of ``1/z`` on the pixel
   offsets (maximum likelihood under the noise model of :mod:`cnmprep.geometry.noise`), fixed windows, by
   separable window sums (OpenCV on CPU without gradients, shifted torch slices otherwise);
-* :mod:`~cnmprep.geometry.normals.adaptive`: the per-pixel window choice for sensor depth;
+* :mod:`~cnmprep.geometry.normals.adaptive`: the per-pixel window choice for sensor depth, over the window
+  sums and fits of :mod:`~cnmprep.geometry.normals.window_fits` (integral images, cell windows, numpy views
+  of CPU tensors);
 * :mod:`~cnmprep.geometry.normals.camera_space`: the camera-space fits ``release``, ``ray`` and ``pca``
   from float64 integral images of the point moments;
 * :mod:`~cnmprep.geometry.normals.gate`: the depth-edge gate;
