@@ -11,10 +11,10 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("cnmprep", "cnmnet", "pipelines", "tools")
 MAX_LINES = 400
 LONG_MODULES = {
-    "cnmprep/geometry/planes/cleaning.py": "being split in issue 11",
-    "cnmprep/geometry/planes/core.py": "being split in issue 11",
-    "cnmprep/geometry/planes/scan.py": "being split in issue 11",
-    "cnmprep/synth/scene.py": "being split in issue 11",
+    "cnmprep/geometry/planes/scan.py": "one concern: the association of frame planes across a scan (observe, "
+                                       "finish, label_frame share its voxel and moment state)",
+    "cnmprep/synth/scene.py": "one concern: the procedural room and its exact ray casting (every primitive's "
+                              "intersection beside its placement)",
 }
 """Modules allowed over MAX_LINES, each with a one-line reason."""
 PUBLIC = ("cnmnet", "cnmprep/cli", "cnmprep/formats", "cnmprep/datasets")
