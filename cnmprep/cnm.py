@@ -22,7 +22,7 @@ from cnmprep.cnm_scan import PlaneTableBuilder, apply_scan_planes, mesh_frame_pl
 from cnmprep.convert import ConvertConfig, ScanTask, open_reader, prepare_frames
 from cnmprep.convert import expected_frames as convert_expected_frames
 from cnmprep.errors import DatasetError, InputError
-from cnmprep.files import remove_stale_temporaries
+from cnmprep.files import file_sha256, remove_stale_temporaries
 from cnmprep.formats.reader import open_shard
 from cnmprep.formats.record import ShardFrame
 from cnmprep.formats.schema import DEPTH_SCALE, MAX_SCAN_PLANE_ID, PLANE_SCOPES, quantize_depth
@@ -291,6 +291,15 @@ def expected_frames(task: CnmTask) -> int:
                                             out_dir=task.out_dir, config=task.convert_config))
 
 
+def cnm_settings(task: CnmTask) -> dict[str, Any]:
+    """The settings a shard records as its ``cnm_config``: ``task.config``'s, and with a mesh its file name and
+    sha256 (``{"mesh": {"file", "sha256"}}``), so that a re-run with another mesh is told apart."""
+    settings = task.config.to_dict()
+    if task.mesh is not None:
+        settings["mesh"] = {"file": Path(task.mesh).name, "sha256": file_sha256(task.mesh)}
+    return settings
+
+
 def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
     """Write ``<task.out_dir>/<task.scan>.h5``: the input's frames plus normal, plane, cnm and statistics.
 
@@ -331,7 +340,7 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
     writer = ShardWriter(out_path, scan=task.scan, dataset=header["dataset"], source=str(task.source), width=width,
                          height=height, config=header["config"], color_encoding=header["color_encoding"],
                          jpeg_quality=task.convert_config.jpeg_quality if task.convert_config else 95,
-                         with_cnm=True, cnm_config=task.config.to_dict(), plane_scope=task.config.plane_scope)
+                         with_cnm=True, cnm_config=cnm_settings(task), plane_scope=task.config.plane_scope)
     invalid = 0
     coverage = []
     associate = ScanPlanes(task.config.scan_planes, task.config.plane_config) if scan_scope and mesh is None else None

@@ -164,3 +164,38 @@ def test_cli_mesh_auto_template_and_a_corrupt_mesh(tmp_path):
     frame = CliRunner().invoke(cli, ["build-cnm", str(good), "-o", str(tmp_path / "out4"), "--dataset", "scannet",
                                      "--plane-scope", "frame", "--mesh", "auto"])
     assert frame.exit_code == 2 and "--plane-scope scan" in frame.output
+
+
+def test_a_rerun_with_another_mesh_is_not_taken_for_finished_work(tmp_path):
+    """The shard records its mesh (file name, sha256): the same mesh resumes, another mesh under the same
+    name is a conflict (exit 1, the shard kept) until --overwrite recomputes."""
+    import hashlib
+
+    from click.testing import CliRunner
+
+    from cnmprep.cli.main import cli
+    from cnmprep.geometry.planes.mesh_io import load_mesh, write_mesh
+
+    seq = generate_sequence(SynthConfig(seed=3, num_frames=3, width=160, height=120, step_scale=4.0))
+    sens = write_layout(seq, tmp_path / "raw", layout="scannet-sens", scan_name="scene0001_00")
+    mesh = sens.parent / f"scene0001_00{MESH_SUFFIX}"
+    args = ["build-cnm", str(sens), "-o", str(tmp_path / "out"), "--workers", "1", "--dataset", "scannet",
+            "--mesh", "auto"]
+    first = CliRunner().invoke(cli, args, catch_exceptions=False)
+    assert first.exit_code == 0, first.output
+    shard_path = tmp_path / "out" / "scene0001_00.h5"
+    with open_shard(shard_path) as shard:
+        assert shard.cnm_config["mesh"] == {"file": mesh.name, "sha256": hashlib.sha256(mesh.read_bytes()).hexdigest()}
+    again = CliRunner().invoke(cli, args, catch_exceptions=False)
+    assert again.exit_code == 0 and "1 already complete" in again.output, again.output
+    vertices, faces = load_mesh(mesh)
+    write_mesh(mesh, vertices + np.array([0.0, 0.0, 0.05]), faces)  # the same name, another mesh
+    before = shard_path.read_bytes()
+    moved = CliRunner().invoke(cli, args, catch_exceptions=False)
+    assert moved.exit_code == 1
+    assert f"error scene0001_00: {shard_path}: planes made from mesh {mesh.name}" in moved.output
+    assert shard_path.read_bytes() == before
+    redo = CliRunner().invoke(cli, [*args, "--overwrite"], catch_exceptions=False)
+    assert redo.exit_code == 0, redo.output
+    with open_shard(shard_path) as shard:
+        assert shard.cnm_config["mesh"]["sha256"] == hashlib.sha256(mesh.read_bytes()).hexdigest()

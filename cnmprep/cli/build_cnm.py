@@ -21,7 +21,8 @@ from cnmprep.cli.options import (
 from cnmprep.cnm import DEFAULT_PLANE_SCOPE, MESH_AUTO, CnmConfig, CnmTask, build_cnm_shard, expected_frames, mesh_path
 from cnmprep.convert import ConvertConfig, plan_sources
 from cnmprep.errors import CnmprepError
-from cnmprep.formats.manifest import MANIFEST_NAME, list_shards, write_manifest
+from cnmprep.files import file_sha256
+from cnmprep.formats.manifest import MANIFEST_NAME, list_shards, load_manifest, shard_is_done, write_manifest
 from cnmprep.formats.reader import open_shard
 from cnmprep.formats.schema import FORMAT_NAME, PLANE_SCOPES
 from cnmprep.geometry.normals import resolve_device
@@ -31,7 +32,7 @@ from cnmprep.geometry.planes.mesh_io import MESH_SUFFIX
 from cnmprep.locking import OutputLock
 from pipelines.driver import RunSummary, run_shard_jobs
 
-__all__ = ["command", "parse_normal_window", "plan_cnm_tasks"]
+__all__ = ["command", "mesh_conflicts", "parse_normal_window", "plan_cnm_tasks"]
 
 
 def parse_normal_window(value: str) -> int | None:
@@ -58,6 +59,27 @@ def _is_shard_input(path: Path) -> bool:
         return path.suffix == ".h5"
     return path.is_dir() and ((path / MANIFEST_NAME).is_file() or any(
         not p.name.startswith(".") and _is_cnmprep_shard(p) for p in path.glob("*.h5")))
+
+
+def mesh_conflicts(tasks: list[CnmTask], out_dir: Path) -> dict[str, str]:
+    """``scan -> error`` for finished shards in ``out_dir`` whose planes came from another mesh than the task's
+    (the sha256 the shard recorded, :func:`cnmprep.cnm.cnm_settings`); scans without a mesh, or without a
+    finished shard, are not conflicts."""
+    manifest = load_manifest(out_dir)
+    conflicts = {}
+    for task in tasks:
+        if task.mesh is None or not Path(task.mesh).is_file() or not shard_is_done(out_dir, task.scan, manifest):
+            continue  # no mesh now: the finished shard is kept, as any finished shard of the same settings
+        with open_shard(task.shard_path) as shard:
+            recorded = (shard.cnm_config or {}).get("mesh")
+        mesh = Path(task.mesh)
+        current = file_sha256(mesh)
+        if not isinstance(recorded, dict) or recorded.get("sha256") != current:
+            made = (f"mesh {recorded.get('file')} (sha256 {str(recorded.get('sha256'))[:12]}...)"
+                    if isinstance(recorded, dict) else "no mesh")
+            conflicts[task.scan] = (f"{task.shard_path}: planes made from {made}, not {mesh}; use --overwrite to "
+                                    "recompute or another -o folder")
+    return conflicts
 
 
 def plan_cnm_tasks(inputs: list[str], out_dir: Path, config: CnmConfig, convert_config: ConvertConfig,
@@ -174,12 +196,14 @@ def command(inputs, output, dataset, size, every, split_file, planes, normal_win
         click.echo(f"error {src}: {error}")
     click.get_current_context().with_resource(OutputLock(out_dir, "cnmprep build-cnm"))  # released on exit
     settings_of = {t.scan: {"cnm": config.to_dict(),
-                            "convert": None if t.convert_config is None else t.convert_config.to_dict()}
+                            "convert": None if t.convert_config is None else t.convert_config.to_dict(),
+                            **({"mesh": mesh} if mesh is not None else {})}
                    for t in tasks}
     conflicts: dict[str, str] = {}
     if not overwrite:
         for task in tasks:
             conflicts.update(settings_conflicts([task], out_dir, settings_of[task.scan]))
+        conflicts.update(mesh_conflicts([t for t in tasks if t.scan not in conflicts], out_dir))
     for scan, error in conflicts.items():
         click.echo(f"error {scan}: {error}")
     tasks = [t for t in tasks if t.scan not in conflicts]
