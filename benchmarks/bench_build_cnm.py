@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 import cnmprep.cnm as cnm_module
+import cnmprep.cnm_scan as cnm_scan
 from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
 from cnmprep.datasets.imageio import encode_jpeg
 from cnmprep.formats.writer import ShardWriter
@@ -66,6 +67,7 @@ STAGES = (("local normals", cnm_module, "estimate_normals"),
           ("scan planes: association", ScanPlanes, "finish"),
           ("scan planes: rendering back", ScanPlanes, "label_frame"),
           ("CNM statistics", cnm_module, "cnm_statistics"),
+          ("CNM statistics", cnm_scan, "cnm_statistics"),
           ("shard: write frames (encode, compress)", ShardWriter, "add"),
           ("shard: read back, rewrite planes (scan scope)", ShardWriter, "read_back"),
           ("shard: read back, rewrite planes (scan scope)", ShardWriter, "rewrite_planes"),

@@ -6,7 +6,8 @@ parsed, a windows line from its length.
 
 from __future__ import annotations
 
-__all__ = ["MAX_IMAGE_PIXELS", "MAX_IMAGE_SIDE", "MAX_SIZE_PIXELS", "MAX_SIZE_SIDE", "MAX_WINDOW_LINE_BYTES"]
+__all__ = ["MAX_IMAGE_PIXELS", "MAX_IMAGE_SIDE", "MAX_MESH_BYTES", "MAX_SIZE_PIXELS", "MAX_SIZE_SIDE",
+           "MAX_WINDOW_LINE_BYTES"]
 
 MAX_IMAGE_SIDE = 16384
 """Largest width or height any reader decodes (pixels)."""
@@ -19,3 +20,6 @@ MAX_SIZE_PIXELS = 8192 * 8192 // 2
 frame)."""
 MAX_WINDOW_LINE_BYTES = 1 << 20
 """Longest accepted line of a windows file (bytes); a window's line is about 150."""
+MAX_MESH_BYTES = 1 << 31
+"""Largest mesh file ``build-cnm --mesh`` reads (2 GiB; ScanNet's ``_vh_clean_2.ply`` are a few MB, its full
+``_vh_clean.ply`` up to a few hundred)."""

@@ -199,3 +199,18 @@ def test_a_rerun_with_another_mesh_is_not_taken_for_finished_work(tmp_path):
     assert redo.exit_code == 0, redo.output
     with open_shard(shard_path) as shard:
         assert shard.cnm_config["mesh"]["sha256"] == hashlib.sha256(mesh.read_bytes()).hexdigest()
+
+
+def test_mesh_writer_and_reader_refuse_absurd_input(tmp_path, monkeypatch):
+    from cnmprep.geometry.planes import mesh_io
+
+    vertices = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    with pytest.raises(InputError, match="finite coordinates"):
+        mesh_io.write_mesh(tmp_path / "a.ply", np.array([[np.nan, 0, 0], [1, 0, 0], [0, 1, 0]]), np.array([[0, 1, 2]]))
+    with pytest.raises(InputError, match=r"vertex indices in \[0, 3\), got \[0, 3\]"):
+        mesh_io.write_mesh(tmp_path / "a.ply", vertices, np.array([[0, 1, 3]]))
+    assert list(tmp_path.iterdir()) == []  # nothing written, no temporary left
+    path = mesh_io.write_mesh(tmp_path / "b.ply", vertices, np.array([[0, 1, 2]]))
+    monkeypatch.setattr(mesh_io, "MAX_MESH_BYTES", path.stat().st_size - 1)
+    with pytest.raises(DatasetError, match="above the limit"):
+        mesh_io.load_mesh(path)

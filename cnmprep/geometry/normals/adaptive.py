@@ -234,8 +234,8 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
     if p_idx.numel():
         prow, pcol = pixel_of(p_idx)
         px = torch.stack([torch.zeros_like(p_idx), prow, pcol], dim=1)
-        z = torch.where(valid, depth, 0.0)
-        pa, pb, pg, pok = _neighbourhood_regression(rho[None], z[None], valid[None], sizes[0], px, edge_threshold,
+        # the depth as given: an invalid neighbour's weight is 0 whatever its depth (the gate only thins the valid)
+        pa, pb, pg, pok = _neighbourhood_regression(rho[None], depth[None], valid[None], sizes[0], px, edge_threshold,
                                                     noise_sigma0, min_points)
         good = pok & (pg > 0)
         sel = p_idx[good]

@@ -154,6 +154,8 @@ class MeshPlanes:
         check_array("depth", depth, ndim=2, dtype_kind="f")
         check_array("K", K, shape=(3, 3), dtype_kind="fiu")
         check_array("cam_to_world", cam_to_world, shape=(4, 4), dtype_kind="f")
+        if not np.all(np.isfinite(K)) or not (K[0, 0] > 0 and K[1, 1] > 0):
+            raise InputError(f"K: expected finite intrinsics with positive focal lengths, got {np.asarray(K).tolist()}")
         if not np.all(np.isfinite(cam_to_world)):
             raise InputError("cam_to_world: expected a finite pose, got non-finite values")
         pc = plane_config or PlaneConfig()

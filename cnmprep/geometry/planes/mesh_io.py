@@ -10,6 +10,7 @@ import numpy as np
 import open3d
 
 from cnmprep.errors import DatasetError, InputError, check_array
+from cnmprep.limits import MAX_MESH_BYTES
 
 o3d: Any = open3d  # open3d's generated stubs reject its own documented calls (str paths)
 
@@ -23,12 +24,16 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     Returns:
         ``vertices (V, 3) float64`` (metres, the scan's world frame) and ``faces (F, 3) int64`` vertex indices.
     Raises:
-        DatasetError naming the file: missing, unreadable, without triangles, non-finite vertices or face
-        indices out of range.
+        DatasetError naming the file: missing, larger than :data:`~cnmprep.limits.MAX_MESH_BYTES`, unreadable,
+        without triangles, non-finite vertices or face indices out of range.
     """
     path = Path(path)
     if not path.is_file():
         raise DatasetError(path, "mesh file not found")
+    size = path.stat().st_size
+    if size > MAX_MESH_BYTES:
+        raise DatasetError(path, f"mesh file of {size / 2**30:.1f} GiB, above the limit of "
+                                 f"{MAX_MESH_BYTES / 2**30:.0f} GiB")
     try:
         mesh = o3d.io.read_triangle_mesh(str(path))
     except Exception as exc:  # noqa: BLE001 - open3d raises plain RuntimeErrors on broken files
@@ -52,13 +57,20 @@ def write_mesh(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> Pat
     check_array("faces", faces, ndim=2, dtype_kind="iu")
     if vertices.shape[1] != 3 or faces.shape[1] != 3:
         raise InputError(f"vertices / faces: expected (V, 3) / (F, 3), got {vertices.shape} / {faces.shape}")
+    if not np.all(np.isfinite(vertices)):
+        raise InputError("vertices: expected finite coordinates, got NaN or infinite values")
+    if len(faces) and (int(faces.min()) < 0 or int(faces.max()) >= len(vertices)):
+        raise InputError(f"faces: expected vertex indices in [0, {len(vertices)}), got [{faces.min()}, {faces.max()}]")
     path = Path(path)
     tmp = temporary_path(path, suffix=".ply")
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
                                      o3d.utility.Vector3iVector(np.asarray(faces, np.int32)))
-    if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False,
-                                      write_vertex_normals=False, write_vertex_colors=False,
-                                      write_triangle_uvs=False):
-        raise DatasetError(path, "open3d could not write the mesh")
-    atomic_replace(tmp, path)
+    try:
+        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False,
+                                          write_vertex_normals=False, write_vertex_colors=False,
+                                          write_triangle_uvs=False):
+            raise DatasetError(path, "open3d could not write the mesh")
+        atomic_replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)  # after a failure (after the rename there is nothing left to remove)
     return path
