@@ -45,14 +45,18 @@ from cnmprep.geometry.normals.inverse_depth import _neighbourhood_regression, _r
 from cnmprep.geometry.normals.primitives import _valid_depth
 from cnmprep.geometry.normals.window_fits import (
     _any,
+    _arange,
     _array,
     _CellWindows,
     _fit,
     _fit_cells,
     _flat_nonzero,
+    _float32,
     _inverse_depth,
     _levels,
     _tensor,
+    _tile,
+    _where,
     _Windows,
 )
 
@@ -155,6 +159,7 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
     off_v = _array((offsets // st - st // 2).to(f32).view(-1, 1, 1))
     rho_a, var9_a = _array(rho_c), _array(var9_c)
     gamma_a, alpha_a, beta_a = _array(gamma), _array(alpha), _array(beta)
+    corners_y, corners_x = (_array(torch.tensor(c, device=dev)) for c in (_CORNERS_Y, _CORNERS_X))
     kept: dict[int, tuple[Any, ...]] = {}  # cell fits of the sizes also tried shifted
     # 1. centred windows, from the predicted size down
     for i in range(len(sizes) - 1, -1, -1):
@@ -195,40 +200,43 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
         pending.view(-1).index_fill_(0, sel, False)
     # 2. windows shifted so that the pixel sits near a corner (the cell window centred within a pixel of
     # the pixel plus (+-(r - 1), +-(r - 1))), for pixels next to edges and creases
+    pending_a = _array(pending)
     for size in sorted(kept, reverse=True):
-        p_idx = _flat_nonzero(pending)
-        n = p_idx.numel()
+        # numpy arrays on CPU (these few thousand entries are dominated by torch's per-call cost), tensors on CUDA
+        p_idx = _array(_flat_nonzero(pending))
+        n = len(p_idx)
         if n == 0:
             break
-        g_c, a_c, b_c, adm_c, var_c, (iuu_c, ivv_c) = kept[size]
+        g_c, a_c, b_c, adm_c, var_c, (iuu_c, ivv_c) = (_array(t) if not isinstance(t, tuple) else tuple(map(_array, t))
+                                                       for t in kept[size])
         ppv, ppu = pixel_of(p_idx)
         r = size // 2
-        sy = torch.tensor(_CORNERS_Y, device=dev).repeat_interleave(n)
-        sx = torch.tensor(_CORNERS_X, device=dev).repeat_interleave(n)
         k = len(_CORNERS_Y)
+        sy, sx = corners_y[:, None], corners_x[:, None]  # (k, 1): the four corners, then the pixels
         # the nearest cell centre (3 j + 1) at or beyond p + r (sign +1) or at or before p - r (sign -1): the
         # window then lies wholly on that side of the pixel, which is at its corner or up to 2 pixels off it
-        row = torch.div(ppv.repeat(k) + sy * r - (st // 2) + (sy > 0) * (st - 1), st, rounding_mode="floor")
-        col = torch.div(ppu.repeat(k) + sx * r - (st // 2) + (sx > 0) * (st - 1), st, rounding_mode="floor")
+        row = ((ppv[None, :] + sy * r - (st // 2) + (sy > 0) * (st - 1)) // st).reshape(-1)
+        col = ((ppu[None, :] + sx * r - (st // 2) + (sx > 0) * (st - 1)) // st).reshape(-1)
         inside = (row >= 0) & (row < h // st) & (col >= 0) & (col < wg)
-        qc = row.clamp(0, h // st - 1) * wg + col.clamp(0, wg - 1)
-        g, a, b, var_w = (t.index_select(0, qc) for t in (g_c, a_c, b_c, var_c))
+        qc = row.clip(0, h // st - 1) * wg + col.clip(0, wg - 1)
+        g, a, b, var_w = g_c[qc], a_c[qc], b_c[qc], var_c[qc]
         wv, wu = (qc // wg) * st + st // 2, (qc % wg) * st + st // 2  # the window's centre
-        at_pixel = g + a * (ppu.repeat(k) - wu) + b * (ppv.repeat(k) - wv)  # the window's plane at the pixel
-        miss4 = rho_c.view(-1)[p_idx].repeat(k).to(f64) - at_pixel
-        adm = adm_c.index_select(0, qc) & inside & (miss4 * miss4 <= var9_c.view(-1)[p_idx].repeat(k) + 9 * var_w)
+        pu, pv = _tile(ppu, k), _tile(ppv, k)
+        at_pixel = g + a * (pu - wu) + b * (pv - wv)  # the window's plane at the pixel
+        miss4 = _tile(rho_a.reshape(-1)[p_idx], k) - at_pixel
+        adm = adm_c[qc] & inside & (miss4 * miss4 <= _tile(var9_a.reshape(-1)[p_idx], k) + 9 * var_w)
         vx, vy = a * fx, b * fy
         vz = g + a * (cx - wu) + b * (cy - wv)
-        variance = var_w * (iuu_c.index_select(0, qc) * fx * fx + ivv_c.index_select(0, qc) * fy * fy)
-        variance = variance / (vx * vx + vy * vy + vz * vz).clamp_min(1e-30)
-        variance = torch.where(adm, variance, math.inf).view(k, n)
-        best, which = variance.min(dim=0)
-        found = torch.isfinite(best)
-        pick = (which * n + torch.arange(n, device=dev))[found]
-        sel = p_idx[found]
-        for target, vals in ((gamma, at_pixel), (alpha, a), (beta, b)):
-            target.view(-1).index_copy_(0, sel, vals.index_select(0, pick).to(f32))
-        pending.view(-1).index_fill_(0, sel, False)
+        variance = var_w * (iuu_c[qc] * fx * fx + ivv_c[qc] * fy * fy)
+        variance = variance / (vx * vx + vy * vy + vz * vz).clip(min=1e-30)
+        variance = _where(adm, variance, math.inf).reshape(k, n)
+        which = variance.argmin(0)
+        pick = which * n + _arange(which, n)
+        found = variance.reshape(-1)[pick] < math.inf
+        pick, sel = pick[found], p_idx[found]
+        for target, vals in ((gamma_a, at_pixel), (alpha_a, a), (beta_a, b)):
+            target.reshape(-1)[sel] = _float32(vals[pick])
+        pending_a.reshape(-1)[sel] = False
     # 3. the rest (curved or tiny structures): the smallest window with the depth-edge gate
     p_idx = _flat_nonzero(pending)
     if p_idx.numel():

@@ -218,3 +218,23 @@ def _inverse_depth(depth: Tensor, valid: Tensor) -> Tensor:
         np.divide(1.0, depth.numpy(), out=rho, where=valid.numpy())
         return torch.from_numpy(rho)
     return torch.where(valid, depth, 1.0).reciprocal_().mul_(valid)
+
+
+def _where(mask: Any, a: Any, b: Any) -> Any:
+    """``where`` of numpy arrays or tensors alike."""
+    return np.where(mask, a, b) if isinstance(mask, np.ndarray) else torch.where(mask, a, b)
+
+
+def _tile(x: Any, times: int) -> Any:
+    """``x`` (N,) repeated ``times`` times end to end: (times N,), numpy arrays or tensors alike."""
+    return np.tile(x, times) if isinstance(x, np.ndarray) else x.repeat(times)
+
+
+def _arange(like: Any, n: int) -> Any:
+    """0..n-1 as int64, numpy or a tensor on ``like``'s device."""
+    return np.arange(n) if isinstance(like, np.ndarray) else torch.arange(n, device=like.device)
+
+
+def _float32(x: Any) -> Any:
+    """``x`` as float32, numpy arrays or tensors alike."""
+    return x.astype(np.float32) if isinstance(x, np.ndarray) else x.float()
