@@ -160,6 +160,7 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
     rho_a, var9_a = _array(rho_c), _array(var9_c)
     gamma_a, alpha_a, beta_a = _array(gamma), _array(alpha), _array(beta)
     corners_y, corners_x = (_array(torch.tensor(c, device=dev)) for c in (_CORNERS_Y, _CORNERS_X))
+    pending_a = _array(pending)
     kept: dict[int, tuple[Any, ...]] = {}  # cell fits of the sizes also tried shifted
     # 1. centred windows, from the predicted size down
     for i in range(len(sizes) - 1, -1, -1):
@@ -191,16 +192,16 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
         if index.numel() == 0:
             continue
         pv, pu = pixel_of(index)
-        g, a, b, adm, var_w, _ = _fit(windows.at(pv, pu, size), u64[pu], v64[pv, 0], min_points, noise_sigma0,
-                                      residual_factor)
-        adm &= (rho_c.view(-1)[index] - g) ** 2 <= var9_c.view(-1)[index] + 9 * var_w
+        fitted = _fit(windows.at(pv, pu, size), u64[pu], v64[pv, 0], min_points, noise_sigma0, residual_factor)
+        g, a, b, adm, var_w = (_array(t) for t in fitted[:5])
+        index = _array(index)
+        adm &= (rho_a.reshape(-1)[index] - g) ** 2 <= var9_a.reshape(-1)[index] + 9 * var_w
         sel = index[adm]
-        for target, vals in ((gamma, g), (alpha, a), (beta, b)):
-            target.view(-1).index_copy_(0, sel, vals[adm].to(f32))
-        pending.view(-1).index_fill_(0, sel, False)
+        for target, vals in ((gamma_a, g), (alpha_a, a), (beta_a, b)):
+            target.reshape(-1)[sel] = _float32(vals[adm])
+        pending_a.reshape(-1)[sel] = False
     # 2. windows shifted so that the pixel sits near a corner (the cell window centred within a pixel of
     # the pixel plus (+-(r - 1), +-(r - 1))), for pixels next to edges and creases
-    pending_a = _array(pending)
     for size in sorted(kept, reverse=True):
         # numpy arrays on CPU (these few thousand entries are dominated by torch's per-call cost), tensors on CUDA
         p_idx = _array(_flat_nonzero(pending))
