@@ -26,11 +26,11 @@ def _regression_normals(alpha: Tensor, beta: Tensor, gamma: Tensor, fx: Tensor |
     vx, vy = alpha * fx, beta * fy
     vz = torch.addcmul(torch.addcmul(gamma, alpha, cx - u_c), beta, cy - v_c)
     norm_sq = torch.addcmul(torch.addcmul(vx * vx, vy, vy), vz, vz)
-    # The mask multiplies the finite -1/|v|: |v| = 1/|d| >= 0.1 per metre for every plane within 10 m, so the
-    # clamp (far below) changes no defined value and keeps the gradient of rsqrt finite where v = 0
-    # (torch.where would do the same at several times the cost on CPU).
-    neg_inv = -(torch.rsqrt(norm_sq.clamp_min(1e-20)) * ok)
-    return torch.stack([vx * neg_inv, vy * neg_inv, vz * neg_inv], dim=dim)
+    # the mask is applied to the finite -1/|v| (never 0 * inf in a gradient). Kept in this form: the training
+    # loss differentiates it, and another order of the same products changes its gradients in the last bit
+    # (enough to move a short training run, such as the demo's, to another result).
+    neg_inv = torch.where(ok, torch.rsqrt(torch.where(norm_sq > 0, norm_sq, 1.0)), 0.0).neg_()
+    return torch.stack([vx, vy, vz], dim=dim) * neg_inv.unsqueeze(dim)
 
 
 def _neighbourhood_regression(rho: Tensor, z: Tensor, valid: Tensor, size: int, pixels: Tensor,
