@@ -17,12 +17,12 @@ import time
 from pathlib import Path
 from unittest import mock
 
-import cv2
 import numpy as np
 import torch
 
 import cnmprep.cnm as cnm_module
 import cnmprep.cnm_scan as cnm_scan
+from benchmarks import one_core
 from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
 from cnmprep.datasets.imageio import encode_jpeg
 from cnmprep.formats.writer import ShardWriter
@@ -111,11 +111,7 @@ def stage_budget(shard: Path, out_dir: Path, config: CnmConfig) -> tuple[dict[st
 
 
 def run(quick: bool = False) -> str:
-    from threadpoolctl import threadpool_limits
-
-    torch.set_num_threads(1)
-    cv2.setNumThreads(1)
-    with threadpool_limits(1):
+    with one_core():
         return _run(quick)
 
 

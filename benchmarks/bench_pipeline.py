@@ -124,19 +124,10 @@ def _warm(client) -> None:
 def run(quick: bool = False) -> str:
     """The markdown tables. The in-process run is held to one thread (numpy, OpenCV, torch), like each
     dask worker process (the nanny sets OMP_NUM_THREADS=1), so the ratio compares one core with two."""
-    import cv2
-    import torch
-    from threadpoolctl import threadpool_limits
+    from benchmarks import one_core
 
-    cv_threads, torch_threads = cv2.getNumThreads(), torch.get_num_threads()
-    cv2.setNumThreads(1)
-    torch.set_num_threads(1)
-    try:
-        with threadpool_limits(1):
-            return _run(quick)
-    finally:
-        cv2.setNumThreads(cv_threads)
-        torch.set_num_threads(torch_threads)
+    with one_core():
+        return _run(quick)
 
 
 def _run(quick: bool) -> str:

@@ -21,9 +21,9 @@ import tempfile
 import time
 from pathlib import Path
 
-import cv2
 import torch
 
+from benchmarks import one_core
 from benchmarks.bench_storage import REAL_SEVENSCENES, _measure
 from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
 from cnmprep.convert import ConvertConfig, ScanTask, convert_scan
@@ -70,11 +70,7 @@ def seconds_per_frame(sens: Path, out_dir: Path, scope: str, size: tuple[int, in
 
 
 def run(quick: bool = False) -> str:
-    from threadpoolctl import threadpool_limits
-
-    torch.set_num_threads(1)
-    cv2.setNumThreads(1)
-    with threadpool_limits(1):
+    with one_core():
         return _run(quick)
 
 
