@@ -161,7 +161,7 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
     gamma_a, alpha_a, beta_a = _array(gamma), _array(alpha), _array(beta)
     corners_y, corners_x = (_array(torch.tensor(c, device=dev)) for c in (_CORNERS_Y, _CORNERS_X))
     pending_a = _array(pending)
-    kept: dict[int, tuple[Any, ...]] = {}  # cell fits of the sizes also tried shifted
+    kept: dict[int, tuple[Any, ...]] = {}  # cell fits (g, a, b, adm, var, iuu, ivv) of the sizes also tried shifted
     # 1. centred windows, from the predicted size down
     for i in range(len(sizes) - 1, -1, -1):
         size = sizes[i]
@@ -172,7 +172,7 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
             fitted = _fit_cells(cells.grid(size).reshape(10, -1), cell_u, cell_v, size, min_points, noise_sigma0,
                                 residual_factor)
             if size in shifted:
-                kept[size] = fitted
+                kept[size] = tuple(_array(t) for t in (*fitted[:5], *fitted[5]))
             if not _any(cand):
                 continue
             g, a, b, var9_w, adm = (_array(t.view(hg, wg)) for t in
@@ -186,7 +186,7 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
             # (finite) values is exact, and an order of magnitude faster than masked copies
             for target, vals in ((gamma_a, plane), (alpha_a, a), (beta_a, b)):
                 target += take * vals
-            pending.logical_and_(_tensor(take).logical_not_())
+            pending_a &= ~take
             continue
         index = _flat_nonzero(cand)
         if index.numel() == 0:
@@ -208,8 +208,7 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
         n = len(p_idx)
         if n == 0:
             break
-        g_c, a_c, b_c, adm_c, var_c, (iuu_c, ivv_c) = (_array(t) if not isinstance(t, tuple) else tuple(map(_array, t))
-                                                       for t in kept[size])
+        g_c, a_c, b_c, adm_c, var_c, iuu_c, ivv_c = kept[size]
         ppv, ppu = pixel_of(p_idx)
         r = size // 2
         k = len(_CORNERS_Y)

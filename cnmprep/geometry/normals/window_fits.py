@@ -62,15 +62,6 @@ class _Windows:
         self.c, self.hp, self.wp = self.table.shape
         self.flat = self.table.reshape(self.c, -1)
 
-    def grid(self, size: int, stride: int, h: int, w: int) -> Tensor:
-        """(C, H / stride, W / stride) sums of windows centred at (stride i + stride // 2, stride j + stride // 2)."""
-        r, p = size // 2, self.pad
-        y0, x0 = p - r + stride // 2, p - r + stride // 2
-        y1, x1 = y0 + size, x0 + size
-        t = self.table
-        return (t[:, y1:y1 + h:stride, x1:x1 + w:stride] - t[:, y0:y0 + h:stride, x1:x1 + w:stride]
-                - t[:, y1:y1 + h:stride, x0:x0 + w:stride] + t[:, y0:y0 + h:stride, x0:x0 + w:stride])
-
     def at(self, v: Tensor, u: Tensor, size: int) -> Tensor:
         """(C, N) sums of windows centred at (v, u) (int64 (N,); centres may lie outside the image)."""
         r = size // 2
