@@ -6,8 +6,8 @@ parsed, a windows line from its length.
 
 from __future__ import annotations
 
-__all__ = ["MAX_IMAGE_PIXELS", "MAX_IMAGE_SIDE", "MAX_MESH_BYTES", "MAX_SIZE_PIXELS", "MAX_SIZE_SIDE",
-           "MAX_WINDOW_LINE_BYTES"]
+__all__ = ["MAX_IMAGE_PIXELS", "MAX_IMAGE_SIDE", "MAX_MESH_BYTES", "MAX_MESH_COORDINATE_M", "MAX_SIZE_PIXELS",
+           "MAX_SIZE_SIDE", "MAX_WINDOW_LINE_BYTES"]
 
 MAX_IMAGE_SIDE = 16384
 """Largest width or height any reader decodes (pixels)."""
@@ -23,3 +23,7 @@ MAX_WINDOW_LINE_BYTES = 1 << 20
 MAX_MESH_BYTES = 1 << 31
 """Largest mesh file ``build-cnm --mesh`` reads (2 GiB; ScanNet's ``_vh_clean_2.ply`` are a few MB, its full
 ``_vh_clean.ply`` up to a few hundred)."""
+MAX_MESH_COORDINATE_M = 1e4
+"""Largest distance from the world origin of a mesh vertex ``build-cnm --mesh`` accepts (metres): a scan's mesh
+spans metres to a few hundred; a vertex 10 km out is a corrupt or foreign file (it would also overflow the
+voxel codes of the plane segmentation)."""

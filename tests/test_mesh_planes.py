@@ -214,3 +214,14 @@ def test_mesh_writer_and_reader_refuse_absurd_input(tmp_path, monkeypatch):
     monkeypatch.setattr(mesh_io, "MAX_MESH_BYTES", path.stat().st_size - 1)
     with pytest.raises(DatasetError, match="above the limit"):
         mesh_io.load_mesh(path)
+
+
+def test_mesh_reader_refuses_a_vertex_at_an_absurd_distance(tmp_path):
+    from cnmprep.geometry.planes import mesh_io
+
+    faces = np.array([[0, 1, 2]])
+    near = mesh_io.write_mesh(tmp_path / "near.ply", np.array([[0.0, 0, 0], [9999.0, 0, 0], [0, 1, 0]]), faces)
+    assert mesh_io.load_mesh(near)[0][1, 0] == 9999.0  # within 10 km: a (large) scan
+    far = mesh_io.write_mesh(tmp_path / "far.ply", np.array([[0.0, 0, 0], [1e30, 0, 0], [0, 1, 0]]), faces)
+    with pytest.raises(DatasetError, match=r"far\.ply.*vertex coordinate 1e\+30 m from the origin, beyond the limit"):
+        mesh_io.load_mesh(far)

@@ -10,7 +10,7 @@ import numpy as np
 import open3d
 
 from cnmprep.errors import DatasetError, InputError, check_array
-from cnmprep.limits import MAX_MESH_BYTES
+from cnmprep.limits import MAX_MESH_BYTES, MAX_MESH_COORDINATE_M
 
 o3d: Any = open3d  # open3d's generated stubs reject its own documented calls (str paths)
 
@@ -25,7 +25,8 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         ``vertices (V, 3) float64`` (metres, the scan's world frame) and ``faces (F, 3) int64`` vertex indices.
     Raises:
         DatasetError naming the file: missing, larger than :data:`~cnmprep.limits.MAX_MESH_BYTES`, unreadable,
-        without triangles, non-finite vertices or face indices out of range.
+        without triangles, non-finite vertices or vertices farther than
+        :data:`~cnmprep.limits.MAX_MESH_COORDINATE_M` from the origin, or face indices out of range.
     """
     path = Path(path)
     if not path.is_file():
@@ -44,6 +45,10 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise DatasetError(path, "no triangles in the mesh (not a mesh file, or truncated / corrupt)")
     if not np.all(np.isfinite(vertices)):
         raise DatasetError(path, "non-finite vertex coordinates in the mesh")
+    farthest = float(np.abs(vertices).max())
+    if farthest > MAX_MESH_COORDINATE_M:
+        raise DatasetError(path, f"vertex coordinate {farthest:.3g} m from the origin, beyond the limit of "
+                                 f"{MAX_MESH_COORDINATE_M:g} m (corrupt, or not in metres)")
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise DatasetError(path, f"face indices outside the {len(vertices)} vertices")
     return vertices, faces
