@@ -65,7 +65,7 @@ def rewrite_frame(writer: ShardWriter, i: int, back: dict[str, Any], labels: np.
     from the stored normals (``back``: :meth:`ShardWriter.read_back`), written with ``rewrite_planes`` (with
     ``coverage`` also the planar coverage). Returns the plane ids present (ascending, with 0) and the coverage."""
     normal, depth = back["normal"], back["depth"]
-    valid = np.any(normal != 0, axis=-1)
+    valid = back["valid"] if "valid" in back else np.any(normal != 0, axis=-1)
     table_normals = cnm_plane_normals(normal, valid, labels, params, mode=cnm_mode)
     stats = cnm_statistics(normal, valid, labels, None, depth=depth, K=back["K"], params=params,
                            plane_normals=table_normals)
@@ -113,7 +113,7 @@ def apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: l
         if prov is None:  # no pose: the frame's own planes, appended to the table without a world plane
             labels, params = table.add_fallback(local, back["plane_params"], int(back["frame_id"]))
         else:
-            valid = np.any(normal != 0, axis=-1)
+            valid = back["valid"]
             num_local = int(local.max()) if local.size else 0
             lut = np.zeros(num_local + 1, dtype=np.int64)
             lut[1:] = np.where(prov[1:] >= 0, remap[np.maximum(prov[1:], 0)], 0)

@@ -135,6 +135,8 @@ def plane_rows(plane: np.ndarray, plane_params: np.ndarray, plane_normals: np.nd
         InputError: naming the table, with the expected and the actual.
     """
     num = int(plane.max()) if plane.size else 0
+    if plane.size and plane.dtype.kind == "i" and int(plane.min()) < 0:
+        raise InputError(f"plane: expected ids >= 0, got {int(plane.min())}")
     table = np.asarray(plane_normals, dtype=np.float32)
     if table.ndim != 2 or table.shape[1] != 3 or table.shape[0] < num:
         raise InputError(f"plane_normals: expected (P, 3) rows for plane ids 1..{num}, got shape {table.shape}")
@@ -146,7 +148,7 @@ def plane_rows(plane: np.ndarray, plane_params: np.ndarray, plane_normals: np.nd
     params = params.reshape(-1, 4)
     if params.shape[0] < num:
         raise InputError(f"plane_params: expected a row for each plane id 1..{num}, got {params.shape[0]} rows")
-    used = np.unique(plane[plane > 0]).astype(np.intp) - 1
+    used = np.flatnonzero(np.bincount(plane.ravel(), minlength=num + 1)[1:])  # ids present, without a sort
     if not np.all(np.isfinite(params[used])):
         raise InputError("plane_params: expected finite parameters for the planes the frame's pixels use, got NaN "
                          "or infinite ones")

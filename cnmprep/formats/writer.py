@@ -45,6 +45,10 @@ _NORMAL_COMPRESSION = {"compression": "gzip", "compression_opts": 6, "shuffle": 
 # plane ids (piecewise constant): gzip level 6 finds the long runs level 1 misses; real 7-Scenes scan-scope ids
 # (uint16) measured 26.5 KiB a 640x480 frame at level 1, 16.1 at level 6
 _PLANE_COMPRESSION = {"compression": "gzip", "compression_opts": 6, "shuffle": True}
+SECOND_PASS_MEMORY = 1 << 30
+"""Default memory budget (bytes) of a scan-scope writer for the frames its second pass reads back: the first
+frames' stored depth, normal codes and planes stay in memory (2.4 MB a 640x480 frame: about 440 frames) instead
+of being read back from the file; the others are read back as before."""
 
 
 class ShardWriter:
@@ -68,12 +72,17 @@ class ShardWriter:
             0.25 deg error, 12: 0.06 deg, 16: 0.004 deg).
         plane_scope: ``"frame"`` (plane ids per frame, uint8) or ``"scan"`` (uint16 ids indexing the scan's
             plane table, given by :meth:`set_plane_table` before the commit).
+        second_pass_memory: scan scope: bytes of memory that may hold the frames as stored (depth, normal
+            codes, first-pass planes) for :meth:`read_back`, so that the second pass does not read them back from
+            the file (:data:`SECOND_PASS_MEMORY`; 0: always from the file). What :meth:`read_back` returns is the
+            same either way.
     """
 
     def __init__(self, path: str | Path, *, scan: str, dataset: str, width: int, height: int,
                  source: str = "", config: dict | None = None, color_encoding: str = "jpeg",
                  jpeg_quality: int = 95, with_cnm: bool = False, cnm_config: dict | None = None,
-                 normal_bits: int = NORMAL_BITS, plane_scope: str = "frame") -> None:
+                 normal_bits: int = NORMAL_BITS, plane_scope: str = "frame",
+                 second_pass_memory: int = SECOND_PASS_MEMORY) -> None:
         if plane_scope not in PLANE_SCOPES:
             raise InputError(f"plane_scope must be one of {PLANE_SCOPES}, got {plane_scope!r}")
         self.plane_scope = plane_scope
@@ -95,6 +104,14 @@ class ShardWriter:
         if isinstance(normal_bits, bool) or not isinstance(normal_bits, int) or not 2 <= normal_bits <= 16:
             raise InputError(f"normal_bits: expected an integer in [2, 16], got {normal_bits!r}")
         self.normal_bits = normal_bits
+        if isinstance(second_pass_memory, bool) or not isinstance(second_pass_memory, int) or second_pass_memory < 0:
+            raise InputError(f"second_pass_memory: expected an integer >= 0 (bytes), got {second_pass_memory!r}")
+        # frame -> what the first pass stored of it, kept in memory for read_back (scan scope, within the budget):
+        # "depth" (uint16) and "normal" (codes) until the frame's planes are rewritten, "plane" (uint16),
+        # "plane_params" and "plane_normals" (float32) until the commit
+        self._held: dict[int, dict[str, np.ndarray]] = {}
+        self._held_bytes = 0
+        self._memory_budget = second_pass_memory
         self.num_frames = 0
         self._stats: dict[str, list[float]] = {}
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -248,10 +265,18 @@ class ShardWriter:
         ds["depth"][i] = stored_depth
         if self.with_cnm:
             labels = cast(np.ndarray, plane).astype(ds["plane"].dtype)
-            ds["normal"][i] = encode_normals(cast(np.ndarray, normal), self.normal_bits)
-            ds["plane"][i] = labels
-            ds["plane_params"][i] = params.ravel()
-            ds["plane_normals"][i] = table.ravel()
+            codes = encode_normals(cast(np.ndarray, normal), self.normal_bits)
+            ds["normal"][i] = codes
+            held = {"depth": stored_depth, "normal": codes, "plane": labels, "plane_params": params.ravel().copy(),
+                    "plane_normals": table.ravel().copy()}  # copies: the caller's arrays may change
+            size = sum(v.nbytes for v in held.values())
+            if self._scratch is not None and self._held_bytes + size <= self._memory_budget:
+                self._held[i] = held  # the second pass reads it from here; the scratch file keeps nothing of it
+                self._held_bytes += size
+            else:
+                ds["plane"][i] = labels
+                ds["plane_params"][i] = held["plane_params"]
+                ds["plane_normals"][i] = held["plane_normals"]
         if i == 0:
             self._stats = {k: [] for k in sorted(stats)}
         for k in self._stats:
@@ -261,14 +286,22 @@ class ShardWriter:
     def read_back(self, i: int) -> dict[str, np.ndarray]:
         """Frame ``i`` as written so far (for a second pass before the commit): ``frame_id`` int, ``K`` (3, 3),
         ``cam_to_world`` (4, 4) float64 (NaN when invalid), ``depth`` (H, W) float32 metres, ``normal`` (H, W, 3)
-        float32 (decoded), ``plane`` (H, W) int32, ``plane_params`` (P, 4) float64."""
+        float32 (decoded), ``valid`` (H, W) bool (where that normal is defined, not 0), ``plane`` (H, W) int32,
+        ``plane_params`` (P, 4) float64 (the first pass's planes, also after :meth:`rewrite_planes`)."""
         if not self.with_cnm or not 0 <= i < self.num_frames:
             raise InputError(f"read_back: frame {i} of a CNM writer with {self.num_frames} frames")
+        held = self._held.get(i, {})
         ds = self._first_pass
+
+        def stored(name: str) -> np.ndarray:
+            return held[name] if name in held else ds[name][i]
+
+        codes = stored("normal")
         return {"frame_id": self._meta["frame_id"][i], "K": self._meta["K"][i],
-                "cam_to_world": self._meta["cam_to_world"][i], "depth": depth_to_metres(ds["depth"][i]),
-                "normal": decode_normals(ds["normal"][i], self.normal_bits), "plane": ds["plane"][i].astype(np.int32),
-                "plane_params": ds["plane_params"][i].reshape(-1, 4).astype(np.float64)}
+                "cam_to_world": self._meta["cam_to_world"][i], "depth": depth_to_metres(stored("depth")),
+                "normal": decode_normals(codes, self.normal_bits), "valid": codes[..., 0] != 0,
+                "plane": stored("plane").astype(np.int32),
+                "plane_params": stored("plane_params").reshape(-1, 4).astype(np.float64)}
 
     def rewrite_planes(self, i: int, *, plane: np.ndarray, plane_params: np.ndarray, plane_normals: np.ndarray,
                        stats: dict[str, float]) -> None:
@@ -285,6 +318,9 @@ class ShardWriter:
             raise InputError(f"stats: unknown keys {unknown}, the frames have {list(self._stats)}")
         ds = self._frame_datasets
         self._rewritten.add(i)
+        held = self._held.get(i)
+        if held is not None and "depth" in held:  # the frame's depth and normals are in the shard: read from there
+            self._held_bytes -= held.pop("depth").nbytes + held.pop("normal").nbytes
         ds["plane"][i] = plane.astype(ds["plane"].dtype)
         ds["plane_params"][i] = params.ravel()
         ds["plane_normals"][i] = table.ravel()
@@ -327,9 +363,12 @@ class ShardWriter:
         if self._scratch is not None:  # frames the second pass did not rewrite keep what add_frame gave
             ds = self._frame_datasets
             for i in sorted(set(range(self.num_frames)) - self._rewritten):
+                held = self._held.get(i, {})
                 for name in ("plane", "plane_params", "plane_normals"):
-                    value = self._scratch[name][i]
+                    value = held[name] if name in held else self._scratch[name][i]
                     ds[name][i] = value.astype(ds[name].dtype) if name == "plane" else value
+        self._held.clear()
+        self._held_bytes = 0
         f = self._h5
         meta = self._meta
         f.create_dataset("frame_id", data=np.asarray(meta["frame_id"], dtype=np.int64))
@@ -371,6 +410,7 @@ class ShardWriter:
     def abort(self) -> None:
         """Close and delete the temporary file; the final name is left untouched (also when closing fails,
         e.g. on a full disk)."""
+        self._held.clear()
         try:
             if self._h5.id.valid:
                 self._h5.close()
