@@ -25,7 +25,7 @@ from cnmprep.errors import DatasetError, InputError
 from cnmprep.files import file_sha256, remove_stale_temporaries
 from cnmprep.formats.reader import open_shard
 from cnmprep.formats.record import ShardFrame
-from cnmprep.formats.schema import DEPTH_SCALE, MAX_SCAN_PLANE_ID, PLANE_SCOPES, quantize_depth
+from cnmprep.formats.schema import DEPTH_SCALE, MAX_SCAN_PLANE_ID, PLANE_SCOPES, depth_to_metres, quantize_depth
 from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.cnm import CNM_MODES, apply_plane_normals, cnm_plane_normals, cnm_statistics
 from cnmprep.geometry.noise import KINECT_SIGMA0
@@ -264,12 +264,15 @@ def _frames_of(task: CnmTask):
         def frames():
             try:
                 for i in range(len(shard)):
-                    fr = shard.read(i, fields=["depth"] if shard.color_encoding == "jpeg" else ["depth", "color"])
+                    # depth as stored, so that the output copies its compressed bytes (the same depth)
+                    stored = shard.depth_chunk(i)
+                    fr = shard.read(i, fields=[] if shard.color_encoding == "jpeg" else ["color"])
                     colour = ({"color_jpeg": shard.color_jpeg(i)} if shard.color_encoding == "jpeg"
                               else {"color": fr["color"], "color_png": shard.color_bytes(i)}
                               if shard.color_encoding == "png" else {"color": fr["color"]})  # bytes copied
-                    yield ShardFrame(frame_id=fr["frame_id"], depth=fr["depth"], K=fr["K"],
-                                     cam_to_world=fr["pose"], timestamp=fr["timestamp"], **colour)
+                    yield ShardFrame(frame_id=fr["frame_id"], depth=depth_to_metres(stored.values, shard.depth_scale),
+                                     K=fr["K"], cam_to_world=fr["pose"], timestamp=fr["timestamp"],
+                                     stored_depth=stored, **colour)
             finally:
                 shard.close()
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from cnmprep.datasets.imageio import decode_color
 from cnmprep.errors import InputError, ShardError
+from cnmprep.formats.chunks import StoredChunk
 from cnmprep.formats.color import ENCODED_COLOR
 from cnmprep.formats.schema import (
     CNM_FIELDS,
@@ -132,6 +133,16 @@ class Shard:
         if self.color_encoding not in ENCODED_COLOR:
             raise ShardError(self.path, "colour is stored raw, not as encoded bytes")
         return self._file()["color"][i].tobytes()
+
+    def depth_chunk(self, i: int) -> StoredChunk:
+        """Frame ``i``'s depth as stored: the compressed chunk and its values (uint16, metres / depth_scale), for a
+        writer that stores them as they are (:class:`~cnmprep.formats.record.ShardFrame` ``stored_depth``)."""
+        if isinstance(i, bool) or not isinstance(i, int | np.integer) or not 0 <= i < len(self):
+            raise InputError(f"{self.path}: frame position must be an int in [0, {len(self)}), got {i!r}")
+        try:
+            return StoredChunk.read(self._file()["depth"], int(i))
+        except (OSError, KeyError, ValueError, TypeError, InputError) as exc:
+            raise ShardError(self.path, f"frame {i}: cannot read the depth chunk: {str(exc).splitlines()[0]}") from exc
 
     def read(self, i: int, fields: Sequence[str] | None = None) -> dict[str, Any]:
         """Frame ``i`` (position, not frame id) as a dict.

@@ -13,6 +13,7 @@ import dataclasses
 import numpy as np
 
 from cnmprep.errors import InputError, check_array, check_shape
+from cnmprep.formats.chunks import StoredChunk
 from cnmprep.formats.schema import plane_normal_table
 
 __all__ = ["ShardFrame", "cnm_tables", "plane_rows"]
@@ -41,6 +42,10 @@ class ShardFrame:
         color_lossless: whether the source colour is lossless (PNG, raw): decides the colour encoding of a
             writer made with ``color_encoding="auto"`` at its first frame (None: lossless unless
             ``color_jpeg`` is given).
+        stored_depth: the source shard's compressed depth chunk of this frame
+            (:meth:`~cnmprep.formats.reader.Shard.depth_chunk`), or None. A writer whose depth is stored the same
+            way copies its bytes instead of compressing ``depth`` again, when its values are ``depth`` as the writer
+            stores it (otherwise it is ignored).
 
     >>> import numpy as np
     >>> f = ShardFrame(frame_id=3, depth=np.ones((2, 4), np.float32), K=np.eye(3), cam_to_world=np.eye(4),
@@ -63,6 +68,7 @@ class ShardFrame:
     color_png: bytes | None = None
     timestamp: float = float("nan")
     color_lossless: bool | None = None
+    stored_depth: StoredChunk | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.frame_id, bool) or not isinstance(self.frame_id, int | np.integer):
@@ -74,6 +80,11 @@ class ShardFrame:
             raise InputError("give color (array), color_jpeg (bytes), or both (the same image)")
         if self.color_png is not None and self.color is None:
             raise InputError("color_png: give the decoded image as color too")
+        if self.stored_depth is not None:
+            if not isinstance(self.stored_depth, StoredChunk):
+                raise InputError("stored_depth: expected a StoredChunk or None, got "
+                                 f"{type(self.stored_depth).__name__}")
+            check_shape("stored_depth", self.stored_depth.values, "H W", kind="u", sizes=sizes)
         if self.color is not None:
             check_shape("color", self.color, "H W 3", kind="u", sizes=sizes)
             if self.color.dtype != np.uint8:

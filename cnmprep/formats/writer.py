@@ -14,6 +14,7 @@ import numpy as np
 from cnmprep import __version__
 from cnmprep.errors import InputError, ShardError, check_array
 from cnmprep.files import atomic_replace, ensure_free_space, temporary_path
+from cnmprep.formats.chunks import chunk_layout
 from cnmprep.formats.color import ENCODED_COLOR, LOSSLESS_DEFAULT, WRITER_ENCODINGS, encode_color
 from cnmprep.formats.record import ShardFrame, cnm_tables, plane_rows
 from cnmprep.formats.schema import (
@@ -140,6 +141,7 @@ class ShardWriter:
         self._meta: dict[str, list] = {k: [] for k in ("frame_id", "timestamp", "K", "cam_to_world", "pose_valid")}
         f.create_dataset("depth", (0, h, w), dtype=np.uint16, maxshape=(None, h, w), chunks=(1, h, w),
                          **_COMPRESSION)
+        self._depth_layout = chunk_layout(f["depth"])
         f["depth"].attrs["units"] = "m"
         f["depth"].attrs["scale"] = DEPTH_SCALE
         if with_cnm:
@@ -157,6 +159,7 @@ class ShardWriter:
         # the shard's plane datasets are written once, by rewrite_planes (HDF5 does not reclaim the space of
         # rewritten chunks and heap objects: measured 17 KiB a 640x480 frame of dead space otherwise)
         self._scratch: h5py.File | None = None
+        self._scratch_datasets: dict[str, h5py.Dataset] | None = None
         self._rewritten: set[int] = set()
         if with_cnm and plane_scope == "scan":
             self._scratch = h5py.File(temporary_path(self.path, suffix=".planes"), "w", rdcc_nbytes=0)
@@ -173,7 +176,9 @@ class ShardWriter:
         """Where add_frame writes: the shard's datasets, the planes of a scan scope in the scratch file."""
         if self._scratch is None:
             return self._frame_datasets
-        return {**self._frame_datasets, **{name: self._scratch[name] for name in self._scratch}}
+        if self._scratch_datasets is None:  # looked up once: an h5py lookup by name costs about a millisecond
+            self._scratch_datasets = {name: self._scratch[name] for name in self._scratch}
+        return {**self._frame_datasets, **self._scratch_datasets}
 
     def _create_color(self, encoding: str) -> None:
         """Create ``/color`` for ``encoding`` and record it (at construction, or at the first frame for "auto")."""
@@ -262,7 +267,12 @@ class ShardWriter:
             for name in ("plane", "plane_params", "plane_normals"):
                 ds[name].resize(i + 1, axis=0)
         ds["color"][i] = np.frombuffer(data, dtype=np.uint8) if self.color_encoding in ENCODED_COLOR else data
-        ds["depth"][i] = stored_depth
+        chunk = frame.stored_depth
+        if (chunk is not None and chunk.layout == self._depth_layout and chunk.filter_mask == 0
+                and np.array_equal(chunk.values, stored_depth)):  # the same bytes as compressing it here would give
+            ds["depth"].id.write_direct_chunk((i, 0, 0), chunk.data, 0)
+        else:
+            ds["depth"][i] = stored_depth
         if self.with_cnm:
             labels = cast(np.ndarray, plane).astype(ds["plane"].dtype)
             codes = encode_normals(cast(np.ndarray, normal), self.normal_bits)
@@ -406,6 +416,7 @@ class ShardWriter:
             finally:
                 Path(name).unlink(missing_ok=True)
                 self._scratch = None
+                self._scratch_datasets = None
 
     def abort(self) -> None:
         """Close and delete the temporary file; the final name is left untouched (also when closing fails,

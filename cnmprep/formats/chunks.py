@@ -1,0 +1,56 @@
+"""A frame's depth as a shard stores it, compressed (:class:`StoredChunk`): what ``build-cnm`` hands from its
+input shard to the writer of its output, which stores those bytes as they are (an HDF5 direct chunk write)
+instead of compressing the same depth again, when both shards store depth the same way."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import h5py
+import numpy as np
+
+from cnmprep.errors import InputError
+
+__all__ = ["StoredChunk", "chunk_layout"]
+
+
+def chunk_layout(dataset: h5py.Dataset) -> tuple:
+    """What decides the bytes of a chunk of ``dataset``: dtype, chunk shape and filter pipeline (each filter's
+    id, flags and parameters, in order). Two datasets of the same layout can exchange compressed chunks."""
+    plist = dataset.id.get_create_plist()
+    filters = tuple((code, flags, tuple(int(v) for v in values))
+                    for code, flags, values, _ in (plist.get_filter(k) for k in range(plist.get_nfilters())))
+    return dataset.dtype.str, dataset.chunks, filters
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class StoredChunk:
+    """One frame's chunk of a shard's ``/depth`` (one frame per chunk), compressed, with its decoded values.
+
+    Attributes:
+        layout: :func:`chunk_layout` of the dataset it was read from.
+        filter_mask: HDF5's mask of the filters skipped for this chunk (0: all applied).
+        data: the chunk's bytes as stored.
+        values: (H, W) uint16, the chunk decoded (by HDF5, from the same file), i.e. depth / depth_scale.
+    """
+
+    layout: tuple
+    filter_mask: int
+    data: bytes
+    values: np.ndarray
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.data, bytes) or not isinstance(self.values, np.ndarray) or self.values.ndim != 2 \
+                or self.values.dtype != np.uint16:
+            raise InputError("StoredChunk: expected bytes and an (H, W) uint16 array of their decoded values, got "
+                             f"{type(self.data).__name__} and {getattr(self.values, 'shape', None)} "
+                             f"{getattr(self.values, 'dtype', None)}")
+
+    @classmethod
+    def read(cls, dataset: h5py.Dataset, i: int) -> StoredChunk:
+        """Frame ``i``'s chunk of ``dataset`` ((N, H, W) chunked one frame per chunk)."""
+        if dataset.chunks is None or dataset.chunks[0] != 1 or tuple(dataset.chunks[1:]) != dataset.shape[1:]:
+            raise InputError(f"{dataset.name}: expected one frame per chunk, got chunks {dataset.chunks}")
+        filter_mask, data = dataset.id.read_direct_chunk((int(i),) + (0,) * (dataset.ndim - 1))
+        return cls(layout=chunk_layout(dataset), filter_mask=int(filter_mask), data=bytes(data),
+                   values=dataset[int(i)])
