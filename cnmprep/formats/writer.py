@@ -75,15 +75,15 @@ class ShardWriter:
             plane table, given by :meth:`set_plane_table` before the commit).
         second_pass_memory: scan scope: bytes of memory that may hold the frames as stored (depth, normal
             codes, first-pass planes) for :meth:`read_back`, so that the second pass does not read them back from
-            the file (:data:`SECOND_PASS_MEMORY`; 0: always from the file). What :meth:`read_back` returns is the
-            same either way.
+            the file (None: :data:`SECOND_PASS_MEMORY`; 0: always from the file). What :meth:`read_back` returns
+            is the same either way.
     """
 
     def __init__(self, path: str | Path, *, scan: str, dataset: str, width: int, height: int,
                  source: str = "", config: dict | None = None, color_encoding: str = "jpeg",
                  jpeg_quality: int = 95, with_cnm: bool = False, cnm_config: dict | None = None,
                  normal_bits: int = NORMAL_BITS, plane_scope: str = "frame",
-                 second_pass_memory: int = SECOND_PASS_MEMORY) -> None:
+                 second_pass_memory: int | None = None) -> None:
         if plane_scope not in PLANE_SCOPES:
             raise InputError(f"plane_scope must be one of {PLANE_SCOPES}, got {plane_scope!r}")
         self.plane_scope = plane_scope
@@ -105,6 +105,8 @@ class ShardWriter:
         if isinstance(normal_bits, bool) or not isinstance(normal_bits, int) or not 2 <= normal_bits <= 16:
             raise InputError(f"normal_bits: expected an integer in [2, 16], got {normal_bits!r}")
         self.normal_bits = normal_bits
+        if second_pass_memory is None:
+            second_pass_memory = SECOND_PASS_MEMORY
         if isinstance(second_pass_memory, bool) or not isinstance(second_pass_memory, int) or second_pass_memory < 0:
             raise InputError(f"second_pass_memory: expected an integer >= 0 (bytes), got {second_pass_memory!r}")
         # frame -> what the first pass stored of it, kept in memory for read_back (scan scope, within the budget):
