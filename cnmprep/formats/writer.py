@@ -16,6 +16,7 @@ from cnmprep.errors import InputError, ShardError, check_array
 from cnmprep.files import atomic_replace, ensure_free_space, temporary_path
 from cnmprep.formats.chunks import chunk_layout
 from cnmprep.formats.color import ENCODED_COLOR, LOSSLESS_DEFAULT, WRITER_ENCODINGS, encode_color
+from cnmprep.formats.compress import write_frame
 from cnmprep.formats.record import ShardFrame, cnm_tables, plane_rows
 from cnmprep.formats.schema import (
     DEPTH_SCALE,
@@ -41,10 +42,13 @@ __all__ = ["ShardWriter"]
 _COMPRESSION = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
 # octahedral codes: shuffle + gzip level 6, measured on real 7-Scenes normals at 10 bits (KiB per 640x480
 # frame): 203 at level 1, 176 at level 6 (+9 ms a frame to write), 170 at level 9; the scale-offset filter
-# that suited 12 bits packs 10-bit codes worse (244)
+# that suited 12 bits packs 10-bit codes worse (244). Written through libdeflate (formats/compress.py): 177 KiB
+# at level 6 in 7.9 ms against zlib's 20.6 ms. A row-difference predictor (zigzag) on the codes does not pay:
+# 198 KiB at level 1, 180 at level 6 (the codes repeat exactly, which gzip's matches find better than residuals)
 _NORMAL_COMPRESSION = {"compression": "gzip", "compression_opts": 6, "shuffle": True}
 # plane ids (piecewise constant): gzip level 6 finds the long runs level 1 misses; real 7-Scenes scan-scope ids
-# (uint16) measured 26.5 KiB a 640x480 frame at level 1, 16.1 at level 6
+# (uint16) measured 26.5 KiB a 640x480 frame at level 1, 16.1 at level 6 (libdeflate level 6: 13.5 KiB in 2.6 ms
+# against zlib's 13.9 in 7.3 ms, on 10 frames of 7-Scenes RedKitchen)
 _PLANE_COMPRESSION = {"compression": "gzip", "compression_opts": 6, "shuffle": True}
 SECOND_PASS_MEMORY = 1 << 30
 """Default memory budget (bytes) of a scan-scope writer for the frames its second pass reads back: the first
@@ -278,7 +282,7 @@ class ShardWriter:
         if self.with_cnm:
             labels = cast(np.ndarray, plane).astype(ds["plane"].dtype)
             codes = encode_normals(cast(np.ndarray, normal), self.normal_bits)
-            ds["normal"][i] = codes
+            write_frame(ds["normal"], i, codes)
             held = {"depth": stored_depth, "normal": codes, "plane": labels, "plane_params": params.ravel().copy(),
                     "plane_normals": table.ravel().copy()}  # copies: the caller's arrays may change
             size = sum(v.nbytes for v in held.values())
@@ -286,7 +290,7 @@ class ShardWriter:
                 self._held[i] = held  # the second pass reads it from here; the scratch file keeps nothing of it
                 self._held_bytes += size
             else:
-                ds["plane"][i] = labels
+                write_frame(ds["plane"], i, labels)
                 ds["plane_params"][i] = held["plane_params"]
                 ds["plane_normals"][i] = held["plane_normals"]
         if i == 0:
@@ -333,7 +337,7 @@ class ShardWriter:
         held = self._held.get(i)
         if held is not None and "depth" in held:  # the frame's depth and normals are in the shard: read from there
             self._held_bytes -= held.pop("depth").nbytes + held.pop("normal").nbytes
-        ds["plane"][i] = plane.astype(ds["plane"].dtype)
+        write_frame(ds["plane"], i, plane.astype(ds["plane"].dtype))
         ds["plane_params"][i] = params.ravel()
         ds["plane_normals"][i] = table.ravel()
         for k, v in stats.items():
@@ -378,7 +382,10 @@ class ShardWriter:
                 held = self._held.get(i, {})
                 for name in ("plane", "plane_params", "plane_normals"):
                     value = held[name] if name in held else self._scratch[name][i]
-                    ds[name][i] = value.astype(ds[name].dtype) if name == "plane" else value
+                    if name == "plane":
+                        write_frame(ds[name], i, value.astype(ds[name].dtype))
+                    else:
+                        ds[name][i] = value
         self._held.clear()
         self._held_bytes = 0
         f = self._h5

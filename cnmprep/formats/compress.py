@@ -1,0 +1,74 @@
+"""Writing a frame's chunk through a dataset's shuffle + gzip filters, faster than HDF5 does it.
+
+HDF5's gzip filter compresses with zlib; libdeflate (the ``deflate`` package) writes the same format (a zlib
+stream, which HDF5's filter and every other reader inflate as usual) several times faster at the same size. For a
+dataset chunked one frame per chunk whose filters are exactly shuffle then gzip, :func:`write_frame` shuffles the
+frame's bytes as HDF5's shuffle filter does, compresses them with libdeflate at the dataset's gzip level and
+stores the chunk directly; for any other dataset, or without the ``deflate`` package, it writes through h5py (the
+same values; the compressed bytes differ). Measured on real 7-Scenes octahedral normals (10 frames, 640x480,
+KiB / ms per frame, one core): zlib level 6 176.6 / 20.6, libdeflate level 6 177.0 / 7.9.
+"""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+
+from cnmprep.errors import InputError
+
+try:
+    import deflate as _libdeflate
+except ImportError:  # optional speed-up: HDF5's own filter otherwise
+    _libdeflate = None
+
+__all__ = ["FAST_DEFLATE", "shuffle_bytes", "write_frame"]
+
+FAST_DEFLATE = _libdeflate is not None
+"""Whether libdeflate is there to compress the chunks of :func:`write_frame`."""
+
+
+def _shuffle_deflate_level(dataset: h5py.Dataset) -> int | None:
+    """The gzip level of a dataset whose filter pipeline is exactly shuffle then gzip, else None."""
+    plist = dataset.id.get_create_plist()
+    filters = [plist.get_filter(k)[:3] for k in range(plist.get_nfilters())]
+    if len(filters) != 2 or filters[0][0] != h5py.h5z.FILTER_SHUFFLE or filters[1][0] != h5py.h5z.FILTER_DEFLATE:
+        return None
+    values = filters[1][2]
+    return int(values[0]) if len(values) == 1 else None
+
+
+def shuffle_bytes(array: np.ndarray) -> np.ndarray:
+    """The bytes of ``array`` (C order) as HDF5's shuffle filter orders them: the first byte of every element,
+    then the second, ... (uint8, ``array.nbytes`` long)."""
+    flat = np.ascontiguousarray(array).reshape(-1)
+    size = flat.dtype.itemsize
+    raw = flat.view(np.uint8)
+    if size == 1:
+        return raw
+    out = np.empty(raw.size, dtype=np.uint8)
+    n = flat.size
+    for k in range(size):
+        out[k * n:(k + 1) * n] = raw[k::size]
+    return out
+
+
+def write_frame(dataset: h5py.Dataset, i: int, value: np.ndarray, *, fast: bool | None = None) -> None:
+    """``dataset[i] = value`` for a dataset of shape (N, ...) chunked one frame per chunk; through libdeflate
+    (module docstring) when the dataset's filters are shuffle + gzip and ``fast`` (None: :data:`FAST_DEFLATE`).
+
+    Args:
+        dataset: (N, ...) h5py dataset with chunks (1, ...) = one frame; ``i`` < N.
+        value: the frame, of shape ``dataset.shape[1:]``, cast to the dataset's dtype.
+    """
+    if dataset.chunks is None or dataset.chunks[0] != 1 or tuple(dataset.chunks[1:]) != dataset.shape[1:]:
+        raise InputError(f"{dataset.name}: expected one frame per chunk, got chunks {dataset.chunks}")
+    if value.shape != dataset.shape[1:]:
+        raise InputError(f"{dataset.name}: expected a frame of shape {dataset.shape[1:]}, got {value.shape}")
+    level = _shuffle_deflate_level(dataset) if (FAST_DEFLATE if fast is None else fast) else None
+    if level is None or _libdeflate is None:
+        dataset[i] = value
+        return
+    data = shuffle_bytes(np.ascontiguousarray(value, dtype=dataset.dtype))
+    # libdeflate's levels run 1-12; 1-9 match zlib's in intent (measured above: same size at the same level)
+    dataset.id.write_direct_chunk((int(i),) + (0,) * (dataset.ndim - 1),
+                                  _libdeflate.zlib_compress(data.tobytes(), max(1, level)), 0)
