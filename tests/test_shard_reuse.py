@@ -15,6 +15,7 @@ import cnmprep.formats.writer as writer_module
 from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
 from cnmprep.datasets.imageio import encode_jpeg
 from cnmprep.errors import InputError, ShardError
+from cnmprep.formats import compress
 from cnmprep.formats.chunks import StoredChunk, chunk_layout
 from cnmprep.formats.reader import open_shard
 from cnmprep.formats.record import ShardFrame
@@ -194,3 +195,18 @@ def test_read_back_is_the_first_pass_also_after_a_rewrite(tmp_path):
             assert shard.read(0, fields=["plane"])["plane"].max() == 2
     with pytest.raises(InputError, match="second_pass_memory: expected an integer >= 0"):
         ShardWriter(tmp_path / "x.h5", scan="x", dataset="synthetic", width=8, height=8, second_pass_memory=-1)
+
+
+@pytest.mark.skipif(not compress.FAST_DEFLATE, reason="the deflate package (libdeflate) is not installed")
+@pytest.mark.parametrize("scope", ["scan", "frame"])
+def test_libdeflate_chunks_give_the_same_shard_as_hdf5s_filter(tmp_path, sequence, monkeypatch, scope):
+    src = _input_shard(tmp_path / "in" / "room.h5", sequence)
+    hashes, sizes = [], []
+    for fast in (False, True):
+        monkeypatch.setattr(compress, "FAST_DEFLATE", fast)
+        record = build_cnm_shard(CnmTask(source=str(src), scan="room", out_dir=str(tmp_path / f"out{fast}"),
+                                         config=CnmConfig(plane_scope=scope)))
+        hashes.append(_decoded_hash(record["file"]))
+        sizes.append(Path(record["file"]).stat().st_size)
+    assert hashes[0] == hashes[1]
+    assert abs(sizes[1] - sizes[0]) < 0.02 * sizes[0]  # the same size but for a few per cent
