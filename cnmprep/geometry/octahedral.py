@@ -55,23 +55,33 @@ def encode_normals(normals: np.ndarray, bits: int = 12) -> np.ndarray:
     n = np.ascontiguousarray(normals, dtype=np.float32)
     x, y, z = (np.ascontiguousarray(n[..., k]) for k in range(3))  # planar copies: fast element-wise ops
     ax, ay = np.abs(x), np.abs(y)
-    l1 = ax + ay + np.abs(z)
-    defined = np.isfinite(l1) & (l1 > 1e-6)
+    l1 = ax + ay
+    l1 += np.abs(z)
+    defined = np.isfinite(l1)
+    defined &= l1 > 1e-6
     inv = np.divide(np.float32(1), l1, out=np.zeros_like(l1), where=defined)
     x *= inv
     y *= inv
     ax *= inv
     ay *= inv
     fold = z < 0
-    # folded lower half: ((1 - |y|) sign(x), (1 - |x|) sign(y)), sign(0) = +1
-    px = np.where(fold, np.copysign(1 - ay, np.where(x == 0, np.float32(1), x)), x)
-    py = np.where(fold, np.copysign(1 - ax, np.where(y == 0, np.float32(1), y)), y)
+    # folded lower half: ((1 - |y|) sign(x), (1 - |x|) sign(y)), sign(0) = +1 (adding +0 turns -0 into +0 and
+    # leaves every other value as it is); in place, one temporary per component
+    for p, other, sign in ((x, ay, x), (y, ax, y)):
+        folded = np.subtract(np.float32(1), other)
+        np.copysign(folded, sign + np.float32(0), out=folded)
+        np.copyto(p, folded, where=fold)
     out = np.empty(n.shape[:-1] + (2,), dtype=np.uint16)
     scale = np.float32(levels / 2)
-    for k, p in enumerate((px, py)):
-        code = np.rint((np.clip(p, -1, 1) + 1) * scale) + 1
-        code[~defined] = 0
-        out[..., k] = code
+    undefined = ~defined
+    for k, p in enumerate((x, y)):
+        np.clip(p, -1, 1, out=p)
+        p += 1
+        p *= scale
+        np.rint(p, out=p)
+        p += 1
+        np.copyto(p, 0, where=undefined)  # code 0 (also where a non-finite input made p NaN)
+        out[..., k] = p
     return out
 
 
