@@ -52,6 +52,17 @@ def test_literal_codes_and_undefined_normals():
     assert not back[3:].any()
 
 
+def test_signed_zeros_and_non_finite_normals_have_literal_codes():
+    """-0 folds like +0 (sign +1), non-finite and tiny vectors are undefined (codes of the release before the
+    in-place encoder, 10 bits)."""
+    n = np.array([[-0.0, 0.5, -0.5], [0.5, -0.0, -0.5], [0.0, 0.0, -1.0], [-0.0, -0.0, -1.0], [np.inf, 0, 1],
+                  [np.nan, 0, 0], [1e-7, 0, 0], [-0.6, 0.8, 0.0], [0.3, -0.4, 0.866]], np.float32)
+    with np.errstate(invalid="ignore"):
+        codes = encode_normals(n, 10)
+    assert codes.tolist() == [[767, 1023], [1023, 767], [1023, 1023], [1023, 1023], [0, 0], [0, 0], [0, 0],
+                              [293, 804], [610, 381]]
+
+
 def test_image_shapes_round_trip():
     n = unit_vectors(0, 12 * 16)[: 12 * 16].reshape(12, 16, 3)
     n[0, 0] = 0
