@@ -159,7 +159,7 @@ def test_second_pass_memory_gives_the_same_shard(tmp_path, sequence, monkeypatch
     original = ShardWriter.read_back
 
     def spy(self, i):
-        held.append(i in self._held)
+        held.append(i in self._first.held)
         return original(self, i)
 
     monkeypatch.setattr(ShardWriter, "read_back", spy)

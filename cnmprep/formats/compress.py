@@ -11,15 +11,17 @@ KiB / ms per frame, one core): zlib level 6 176.6 / 20.6, libdeflate level 6 177
 
 from __future__ import annotations
 
+import importlib.util
+from types import ModuleType
+
 import h5py
 import numpy as np
 
 from cnmprep.errors import InputError
 
-try:
-    import deflate as _libdeflate
-except ImportError:  # optional speed-up: HDF5's own filter otherwise
-    _libdeflate = None
+# optional speed-up: HDF5's own filter without it
+_libdeflate: ModuleType | None = (importlib.import_module("deflate") if importlib.util.find_spec("deflate")
+                                  else None)
 
 __all__ = ["FAST_DEFLATE", "shuffle_bytes", "write_frame"]
 

@@ -17,6 +17,7 @@ from cnmprep.files import atomic_replace, ensure_free_space, temporary_path
 from cnmprep.formats.chunks import chunk_layout
 from cnmprep.formats.color import ENCODED_COLOR, LOSSLESS_DEFAULT, WRITER_ENCODINGS, encode_color
 from cnmprep.formats.compress import write_frame
+from cnmprep.formats.first_pass import SECOND_PASS_MEMORY, FirstPass
 from cnmprep.formats.record import ShardFrame, cnm_tables, plane_rows
 from cnmprep.formats.schema import (
     DEPTH_SCALE,
@@ -42,18 +43,11 @@ __all__ = ["ShardWriter"]
 _COMPRESSION = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
 # octahedral codes: shuffle + gzip level 6, measured on real 7-Scenes normals at 10 bits (KiB per 640x480
 # frame): 203 at level 1, 176 at level 6 (+9 ms a frame to write), 170 at level 9; the scale-offset filter
-# that suited 12 bits packs 10-bit codes worse (244). Written through libdeflate (formats/compress.py): 177 KiB
-# at level 6 in 7.9 ms against zlib's 20.6 ms. A row-difference predictor (zigzag) on the codes does not pay:
-# 198 KiB at level 1, 180 at level 6 (the codes repeat exactly, which gzip's matches find better than residuals)
+# that suited 12 bits packs 10-bit codes worse (244); written through libdeflate (formats/compress.py; docs/format.md)
 _NORMAL_COMPRESSION = {"compression": "gzip", "compression_opts": 6, "shuffle": True}
 # plane ids (piecewise constant): gzip level 6 finds the long runs level 1 misses; real 7-Scenes scan-scope ids
-# (uint16) measured 26.5 KiB a 640x480 frame at level 1, 16.1 at level 6 (libdeflate level 6: 13.5 KiB in 2.6 ms
-# against zlib's 13.9 in 7.3 ms, on 10 frames of 7-Scenes RedKitchen)
+# (uint16) measured 26.5 KiB a 640x480 frame at level 1, 16.1 at level 6
 _PLANE_COMPRESSION = {"compression": "gzip", "compression_opts": 6, "shuffle": True}
-SECOND_PASS_MEMORY = 1 << 30
-"""Default memory budget (bytes) of a scan-scope writer for the frames its second pass reads back: the first
-frames' stored depth, normal codes and planes stay in memory (2.4 MB a 640x480 frame: about 440 frames) instead
-of being read back from the file; the others are read back as before."""
 
 
 class ShardWriter:
@@ -113,12 +107,6 @@ class ShardWriter:
             second_pass_memory = SECOND_PASS_MEMORY
         if isinstance(second_pass_memory, bool) or not isinstance(second_pass_memory, int) or second_pass_memory < 0:
             raise InputError(f"second_pass_memory: expected an integer >= 0 (bytes), got {second_pass_memory!r}")
-        # frame -> what the first pass stored of it, kept in memory for read_back (scan scope, within the budget):
-        # "depth" (uint16) and "normal" (codes) until the frame's planes are rewritten, "plane" (uint16),
-        # "plane_params" and "plane_normals" (float32) until the commit
-        self._held: dict[int, dict[str, np.ndarray]] = {}
-        self._held_bytes = 0
-        self._memory_budget = second_pass_memory
         self.num_frames = 0
         self._stats: dict[str, list[float]] = {}
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -161,30 +149,12 @@ class ShardWriter:
                 f.create_dataset(name, (0,), dtype=h5py.vlen_dtype(np.float32), maxshape=(None,), chunks=(64,))
         names = ("depth", *(("normal", "plane", "plane_params", "plane_normals") if with_cnm else ()))
         self._frame_datasets = {name: f[name] for name in names}
-        # scan scope: the first pass's per-frame planes go to a scratch file beside the temporary shard, so that
-        # the shard's plane datasets are written once, by rewrite_planes (HDF5 does not reclaim the space of
-        # rewritten chunks and heap objects: measured 17 KiB a 640x480 frame of dead space otherwise)
-        self._scratch: h5py.File | None = None
-        self._scratch_datasets: dict[str, h5py.Dataset] | None = None
-        self._rewritten: set[int] = set()
-        if with_cnm and plane_scope == "scan":
-            self._scratch = h5py.File(temporary_path(self.path, suffix=".planes"), "w", rdcc_nbytes=0)
-            s = self._scratch
-            s.create_dataset("plane", (0, h, w), dtype=np.uint16, maxshape=(None, h, w), chunks=(1, h, w),
-                             compression="lzf")
-            for name in ("plane_params", "plane_normals"):
-                s.create_dataset(name, (0,), dtype=h5py.vlen_dtype(np.float32), maxshape=(None,), chunks=(64,))
+        # scan scope: the first pass's frames, kept for the second pass (in memory or a scratch file), so that the
+        # shard's plane datasets are written once, by rewrite_planes
+        self._first = (FirstPass(temporary_path(self.path, suffix=".planes"), h, w, second_pass_memory)
+                       if with_cnm and plane_scope == "scan" else None)
         if color_encoding != "auto":
             self._create_color(color_encoding)
-
-    @property
-    def _first_pass(self) -> dict[str, h5py.Dataset]:
-        """Where add_frame writes: the shard's datasets, the planes of a scan scope in the scratch file."""
-        if self._scratch is None:
-            return self._frame_datasets
-        if self._scratch_datasets is None:  # looked up once: an h5py lookup by name costs about a millisecond
-            self._scratch_datasets = {name: self._scratch[name] for name in self._scratch}
-        return {**self._frame_datasets, **self._scratch_datasets}
 
     def _create_color(self, encoding: str) -> None:
         """Create ``/color`` for ``encoding`` and record it (at construction, or at the first frame for "auto")."""
@@ -268,10 +238,7 @@ class ShardWriter:
         self._meta["pose_valid"].append(valid)
         for dataset in self._frame_datasets.values():
             dataset.resize(i + 1, axis=0)
-        ds = self._first_pass  # the shard's datasets, or the scratch file's for the planes of a scan scope
-        if self._scratch is not None:
-            for name in ("plane", "plane_params", "plane_normals"):
-                ds[name].resize(i + 1, axis=0)
+        ds = self._frame_datasets
         ds["color"][i] = np.frombuffer(data, dtype=np.uint8) if self.color_encoding in ENCODED_COLOR else data
         chunk = frame.stored_depth
         if (chunk is not None and chunk.layout == self._depth_layout and chunk.filter_mask == 0
@@ -283,16 +250,13 @@ class ShardWriter:
             labels = cast(np.ndarray, plane).astype(ds["plane"].dtype)
             codes = encode_normals(cast(np.ndarray, normal), self.normal_bits)
             write_frame(ds["normal"], i, codes)
-            held = {"depth": stored_depth, "normal": codes, "plane": labels, "plane_params": params.ravel().copy(),
-                    "plane_normals": table.ravel().copy()}  # copies: the caller's arrays may change
-            size = sum(v.nbytes for v in held.values())
-            if self._scratch is not None and self._held_bytes + size <= self._memory_budget:
-                self._held[i] = held  # the second pass reads it from here; the scratch file keeps nothing of it
-                self._held_bytes += size
+            if self._first is not None:  # scan scope: the planes the second pass replaces stay out of the shard
+                self._first.add(i, {"depth": stored_depth, "normal": codes, "plane": labels,
+                                    "plane_params": params.ravel(), "plane_normals": table.ravel()})
             else:
                 write_frame(ds["plane"], i, labels)
-                ds["plane_params"][i] = held["plane_params"]
-                ds["plane_normals"][i] = held["plane_normals"]
+                ds["plane_params"][i] = params.ravel()
+                ds["plane_normals"][i] = table.ravel()
         if i == 0:
             self._stats = {k: [] for k in sorted(stats)}
         for k in self._stats:
@@ -306,11 +270,10 @@ class ShardWriter:
         ``plane_params`` (P, 4) float64 (the first pass's planes, also after :meth:`rewrite_planes`)."""
         if not self.with_cnm or not 0 <= i < self.num_frames:
             raise InputError(f"read_back: frame {i} of a CNM writer with {self.num_frames} frames")
-        held = self._held.get(i, {})
-        ds = self._first_pass
+        first, ds = self._first, self._frame_datasets
 
         def stored(name: str) -> np.ndarray:
-            return held[name] if name in held else ds[name][i]
+            return ds[name][i] if first is None else first.get(i, name, ds)
 
         codes = stored("normal")
         return {"frame_id": self._meta["frame_id"][i], "K": self._meta["K"][i],
@@ -333,10 +296,8 @@ class ShardWriter:
         if unknown:
             raise InputError(f"stats: unknown keys {unknown}, the frames have {list(self._stats)}")
         ds = self._frame_datasets
-        self._rewritten.add(i)
-        held = self._held.get(i)
-        if held is not None and "depth" in held:  # the frame's depth and normals are in the shard: read from there
-            self._held_bytes -= held.pop("depth").nbytes + held.pop("normal").nbytes
+        if self._first is not None:
+            self._first.mark_rewritten(i)
         write_frame(ds["plane"], i, plane.astype(ds["plane"].dtype))
         ds["plane_params"][i] = params.ravel()
         ds["plane_normals"][i] = table.ravel()
@@ -376,18 +337,12 @@ class ShardWriter:
 
     def _finish(self) -> None:
         ensure_free_space(self.tmp_path.parent, 512 * self.num_frames + 4096, "the shard's index")
-        if self._scratch is not None:  # frames the second pass did not rewrite keep what add_frame gave
+        if self._first is not None:  # frames the second pass did not rewrite keep what add_frame gave
             ds = self._frame_datasets
-            for i in sorted(set(range(self.num_frames)) - self._rewritten):
-                held = self._held.get(i, {})
-                for name in ("plane", "plane_params", "plane_normals"):
-                    value = held[name] if name in held else self._scratch[name][i]
-                    if name == "plane":
-                        write_frame(ds[name], i, value.astype(ds[name].dtype))
-                    else:
-                        ds[name][i] = value
-        self._held.clear()
-        self._held_bytes = 0
+            for i, plane, params, table in self._first.not_rewritten(self.num_frames):
+                write_frame(ds["plane"], i, plane.astype(ds["plane"].dtype))
+                ds["plane_params"][i] = params
+                ds["plane_normals"][i] = table
         f = self._h5
         meta = self._meta
         f.create_dataset("frame_id", data=np.asarray(meta["frame_id"], dtype=np.int64))
@@ -417,20 +372,12 @@ class ShardWriter:
         atomic_replace(self.tmp_path, self.path)
 
     def _close_scratch(self) -> None:
-        if self._scratch is not None:
-            name = self._scratch.filename
-            try:
-                if self._scratch.id.valid:
-                    self._scratch.close()
-            finally:
-                Path(name).unlink(missing_ok=True)
-                self._scratch = None
-                self._scratch_datasets = None
+        if self._first is not None:
+            self._first.close()
 
     def abort(self) -> None:
         """Close and delete the temporary file; the final name is left untouched (also when closing fails,
         e.g. on a full disk)."""
-        self._held.clear()
         try:
             if self._h5.id.valid:
                 self._h5.close()
