@@ -114,3 +114,25 @@ def test_corrupt_normal_or_plane_chunk_is_a_shard_error_naming_the_file(tmp_path
             shard.read(0)  # the other frame still reads
             with pytest.raises(ShardError, match=rf"{scope}_{name}\.h5: frame 1: cannot read"):
                 shard.read(1, fields=[name])
+
+
+@pytest.mark.parametrize("libdeflate", [True, False])
+def test_inflate_frame_decodes_as_hdf5_does(tmp_path, monkeypatch, libdeflate):
+    if libdeflate and not compress.FAST_DEFLATE:
+        pytest.skip("the deflate package (libdeflate) is not installed")
+    if not libdeflate:
+        monkeypatch.setattr(compress, "_libdeflate", None)  # zlib's inflate
+    frames = _frames(np.random.default_rng(5))
+    with h5py.File(tmp_path / "i.h5", "w") as f:
+        for name, value in frames.items():
+            ds = f.create_dataset(name, (1,) + value.shape, dtype=value.dtype, chunks=(1,) + value.shape,
+                                  compression="gzip", compression_opts=1, shuffle=True)
+            ds[0] = value
+            mask, data = ds.id.read_direct_chunk((0,) * ds.ndim)
+            np.testing.assert_array_equal(compress.inflate_frame(ds, data, mask), value)
+            with pytest.raises(ValueError, match=rf"/{name}: the compressed chunk does not inflate"):
+                compress.inflate_frame(ds, data[:2] + b"\x00" * 8 + data[10:], mask)
+            assert compress.inflate_frame(ds, data, 1) is None  # a filter skipped: read through HDF5
+        lzf = f.create_dataset("lzf", (1, 4, 4), dtype=np.uint16, chunks=(1, 4, 4), compression="lzf")
+        lzf[0] = 7
+        assert compress.inflate_frame(lzf, lzf.id.read_direct_chunk((0, 0, 0))[1], 0) is None

@@ -10,6 +10,7 @@ import h5py
 import numpy as np
 
 from cnmprep.errors import InputError
+from cnmprep.formats.compress import inflate_frame
 
 __all__ = ["StoredChunk", "chunk_layout"]
 
@@ -52,5 +53,6 @@ class StoredChunk:
         if dataset.chunks is None or dataset.chunks[0] != 1 or tuple(dataset.chunks[1:]) != dataset.shape[1:]:
             raise InputError(f"{dataset.name}: expected one frame per chunk, got chunks {dataset.chunks}")
         filter_mask, data = dataset.id.read_direct_chunk((int(i),) + (0,) * (dataset.ndim - 1))
+        values = inflate_frame(dataset, data, int(filter_mask))  # decoded from these bytes, not read again
         return cls(layout=chunk_layout(dataset), filter_mask=int(filter_mask), data=bytes(data),
-                   values=dataset[int(i)])
+                   values=dataset[int(i)] if values is None else values)

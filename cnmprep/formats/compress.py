@@ -12,6 +12,7 @@ KiB / ms per frame, one core): zlib level 6 176.6 / 20.6, libdeflate level 6 177
 from __future__ import annotations
 
 import importlib.util
+import zlib
 from types import ModuleType
 
 import h5py
@@ -23,7 +24,7 @@ from cnmprep.errors import InputError
 _libdeflate: ModuleType | None = (importlib.import_module("deflate") if importlib.util.find_spec("deflate")
                                   else None)
 
-__all__ = ["FAST_DEFLATE", "shuffle_bytes", "write_frame"]
+__all__ = ["FAST_DEFLATE", "inflate_frame", "shuffle_bytes", "write_frame"]
 
 FAST_DEFLATE = _libdeflate is not None
 """Whether libdeflate is there to compress the chunks of :func:`write_frame`."""
@@ -52,6 +53,32 @@ def shuffle_bytes(array: np.ndarray) -> np.ndarray:
     for k in range(size):
         out[k * n:(k + 1) * n] = raw[k::size]
     return out
+
+
+def inflate_frame(dataset: h5py.Dataset, data: bytes, filter_mask: int) -> np.ndarray | None:
+    """One frame's chunk of ``dataset`` (chunked one frame per chunk) decoded from its stored bytes ``data``, as
+    HDF5 would (inflate, then undo the shuffle), or None when the dataset's filters are not shuffle + gzip or some
+    were skipped for this chunk (``filter_mask``): then read it through h5py. Raises ValueError for bytes that do
+    not inflate to one frame."""
+    if filter_mask != 0 or _shuffle_deflate_level(dataset) is None:
+        return None
+    shape, dtype = tuple(dataset.shape[1:]), dataset.dtype
+    size = int(np.prod(shape)) * dtype.itemsize
+    try:
+        raw = _libdeflate.zlib_decompress(data, size) if _libdeflate is not None else zlib.decompress(data)
+    except Exception as exc:  # zlib.error or libdeflate's DeflateError: the bytes are corrupt
+        raise ValueError(f"{dataset.name}: the compressed chunk does not inflate ({exc})") from None
+    if len(raw) != size:
+        raise ValueError(f"{dataset.name}: the chunk inflates to {len(raw)} bytes, expected {size}")
+    shuffled = np.frombuffer(raw, dtype=np.uint8)
+    k = dtype.itemsize
+    if k == 1:
+        return shuffled.reshape(shape).copy() if isinstance(raw, bytes) else shuffled.reshape(shape)
+    out = np.empty(size, dtype=np.uint8)
+    n = size // k
+    for j in range(k):
+        out[j::k] = shuffled[j * n:(j + 1) * n]
+    return out.view(dtype).reshape(shape)
 
 
 def write_frame(dataset: h5py.Dataset, i: int, value: np.ndarray, *, fast: bool | None = None) -> None:
