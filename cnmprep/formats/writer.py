@@ -14,7 +14,10 @@ import numpy as np
 from cnmprep import __version__
 from cnmprep.errors import InputError, ShardError, check_array
 from cnmprep.files import atomic_replace, ensure_free_space, temporary_path
+from cnmprep.formats.chunks import chunk_layout
 from cnmprep.formats.color import ENCODED_COLOR, LOSSLESS_DEFAULT, WRITER_ENCODINGS, encode_color
+from cnmprep.formats.compress import write_frame
+from cnmprep.formats.first_pass import SECOND_PASS_MEMORY, FirstPass
 from cnmprep.formats.record import ShardFrame, cnm_tables, plane_rows
 from cnmprep.formats.schema import (
     DEPTH_SCALE,
@@ -40,7 +43,7 @@ __all__ = ["ShardWriter"]
 _COMPRESSION = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
 # octahedral codes: shuffle + gzip level 6, measured on real 7-Scenes normals at 10 bits (KiB per 640x480
 # frame): 203 at level 1, 176 at level 6 (+9 ms a frame to write), 170 at level 9; the scale-offset filter
-# that suited 12 bits packs 10-bit codes worse (244)
+# that suited 12 bits packs 10-bit codes worse (244); written through libdeflate (formats/compress.py; docs/format.md)
 _NORMAL_COMPRESSION = {"compression": "gzip", "compression_opts": 6, "shuffle": True}
 # plane ids (piecewise constant): gzip level 6 finds the long runs level 1 misses; real 7-Scenes scan-scope ids
 # (uint16) measured 26.5 KiB a 640x480 frame at level 1, 16.1 at level 6
@@ -68,12 +71,17 @@ class ShardWriter:
             0.25 deg error, 12: 0.06 deg, 16: 0.004 deg).
         plane_scope: ``"frame"`` (plane ids per frame, uint8) or ``"scan"`` (uint16 ids indexing the scan's
             plane table, given by :meth:`set_plane_table` before the commit).
+        second_pass_memory: scan scope: bytes of memory that may hold the frames as stored (depth, normal
+            codes, first-pass planes) for :meth:`read_back`, so that the second pass does not read them back from
+            the file (None: :data:`SECOND_PASS_MEMORY`; 0: always from the file). What :meth:`read_back` returns
+            is the same either way.
     """
 
     def __init__(self, path: str | Path, *, scan: str, dataset: str, width: int, height: int,
                  source: str = "", config: dict | None = None, color_encoding: str = "jpeg",
                  jpeg_quality: int = 95, with_cnm: bool = False, cnm_config: dict | None = None,
-                 normal_bits: int = NORMAL_BITS, plane_scope: str = "frame") -> None:
+                 normal_bits: int = NORMAL_BITS, plane_scope: str = "frame",
+                 second_pass_memory: int | None = None) -> None:
         if plane_scope not in PLANE_SCOPES:
             raise InputError(f"plane_scope must be one of {PLANE_SCOPES}, got {plane_scope!r}")
         self.plane_scope = plane_scope
@@ -95,6 +103,10 @@ class ShardWriter:
         if isinstance(normal_bits, bool) or not isinstance(normal_bits, int) or not 2 <= normal_bits <= 16:
             raise InputError(f"normal_bits: expected an integer in [2, 16], got {normal_bits!r}")
         self.normal_bits = normal_bits
+        if second_pass_memory is None:
+            second_pass_memory = SECOND_PASS_MEMORY
+        if isinstance(second_pass_memory, bool) or not isinstance(second_pass_memory, int) or second_pass_memory < 0:
+            raise InputError(f"second_pass_memory: expected an integer >= 0 (bytes), got {second_pass_memory!r}")
         self.num_frames = 0
         self._stats: dict[str, list[float]] = {}
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -123,6 +135,7 @@ class ShardWriter:
         self._meta: dict[str, list] = {k: [] for k in ("frame_id", "timestamp", "K", "cam_to_world", "pose_valid")}
         f.create_dataset("depth", (0, h, w), dtype=np.uint16, maxshape=(None, h, w), chunks=(1, h, w),
                          **_COMPRESSION)
+        self._depth_layout = chunk_layout(f["depth"])
         f["depth"].attrs["units"] = "m"
         f["depth"].attrs["scale"] = DEPTH_SCALE
         if with_cnm:
@@ -136,27 +149,12 @@ class ShardWriter:
                 f.create_dataset(name, (0,), dtype=h5py.vlen_dtype(np.float32), maxshape=(None,), chunks=(64,))
         names = ("depth", *(("normal", "plane", "plane_params", "plane_normals") if with_cnm else ()))
         self._frame_datasets = {name: f[name] for name in names}
-        # scan scope: the first pass's per-frame planes go to a scratch file beside the temporary shard, so that
-        # the shard's plane datasets are written once, by rewrite_planes (HDF5 does not reclaim the space of
-        # rewritten chunks and heap objects: measured 17 KiB a 640x480 frame of dead space otherwise)
-        self._scratch: h5py.File | None = None
-        self._rewritten: set[int] = set()
-        if with_cnm and plane_scope == "scan":
-            self._scratch = h5py.File(temporary_path(self.path, suffix=".planes"), "w", rdcc_nbytes=0)
-            s = self._scratch
-            s.create_dataset("plane", (0, h, w), dtype=np.uint16, maxshape=(None, h, w), chunks=(1, h, w),
-                             compression="lzf")
-            for name in ("plane_params", "plane_normals"):
-                s.create_dataset(name, (0,), dtype=h5py.vlen_dtype(np.float32), maxshape=(None,), chunks=(64,))
+        # scan scope: the first pass's frames, kept for the second pass (in memory or a scratch file), so that the
+        # shard's plane datasets are written once, by rewrite_planes
+        self._first = (FirstPass(temporary_path(self.path, suffix=".planes"), h, w, second_pass_memory)
+                       if with_cnm and plane_scope == "scan" else None)
         if color_encoding != "auto":
             self._create_color(color_encoding)
-
-    @property
-    def _first_pass(self) -> dict[str, h5py.Dataset]:
-        """Where add_frame writes: the shard's datasets, the planes of a scan scope in the scratch file."""
-        if self._scratch is None:
-            return self._frame_datasets
-        return {**self._frame_datasets, **{name: self._scratch[name] for name in self._scratch}}
 
     def _create_color(self, encoding: str) -> None:
         """Create ``/color`` for ``encoding`` and record it (at construction, or at the first frame for "auto")."""
@@ -240,18 +238,25 @@ class ShardWriter:
         self._meta["pose_valid"].append(valid)
         for dataset in self._frame_datasets.values():
             dataset.resize(i + 1, axis=0)
-        ds = self._first_pass  # the shard's datasets, or the scratch file's for the planes of a scan scope
-        if self._scratch is not None:
-            for name in ("plane", "plane_params", "plane_normals"):
-                ds[name].resize(i + 1, axis=0)
+        ds = self._frame_datasets
         ds["color"][i] = np.frombuffer(data, dtype=np.uint8) if self.color_encoding in ENCODED_COLOR else data
-        ds["depth"][i] = stored_depth
+        chunk = frame.stored_depth
+        if (chunk is not None and chunk.layout == self._depth_layout and chunk.filter_mask == 0
+                and np.array_equal(chunk.values, stored_depth)):  # the same bytes as compressing it here would give
+            ds["depth"].id.write_direct_chunk((i, 0, 0), chunk.data, 0)
+        else:
+            ds["depth"][i] = stored_depth
         if self.with_cnm:
             labels = cast(np.ndarray, plane).astype(ds["plane"].dtype)
-            ds["normal"][i] = encode_normals(cast(np.ndarray, normal), self.normal_bits)
-            ds["plane"][i] = labels
-            ds["plane_params"][i] = params.ravel()
-            ds["plane_normals"][i] = table.ravel()
+            codes = encode_normals(cast(np.ndarray, normal), self.normal_bits)
+            write_frame(ds["normal"], i, codes)
+            if self._first is not None:  # scan scope: the planes the second pass replaces stay out of the shard
+                self._first.add(i, {"depth": stored_depth, "normal": codes, "plane": labels,
+                                    "plane_params": params.ravel(), "plane_normals": table.ravel()})
+            else:
+                write_frame(ds["plane"], i, labels)
+                ds["plane_params"][i] = params.ravel()
+                ds["plane_normals"][i] = table.ravel()
         if i == 0:
             self._stats = {k: [] for k in sorted(stats)}
         for k in self._stats:
@@ -261,14 +266,21 @@ class ShardWriter:
     def read_back(self, i: int) -> dict[str, np.ndarray]:
         """Frame ``i`` as written so far (for a second pass before the commit): ``frame_id`` int, ``K`` (3, 3),
         ``cam_to_world`` (4, 4) float64 (NaN when invalid), ``depth`` (H, W) float32 metres, ``normal`` (H, W, 3)
-        float32 (decoded), ``plane`` (H, W) int32, ``plane_params`` (P, 4) float64."""
+        float32 (decoded), ``valid`` (H, W) bool (where that normal is defined, not 0), ``plane`` (H, W) int32,
+        ``plane_params`` (P, 4) float64 (the first pass's planes, also after :meth:`rewrite_planes`)."""
         if not self.with_cnm or not 0 <= i < self.num_frames:
             raise InputError(f"read_back: frame {i} of a CNM writer with {self.num_frames} frames")
-        ds = self._first_pass
+        first, ds = self._first, self._frame_datasets
+
+        def stored(name: str) -> np.ndarray:
+            return ds[name][i] if first is None else first.get(i, name, ds)
+
+        codes = stored("normal")
         return {"frame_id": self._meta["frame_id"][i], "K": self._meta["K"][i],
-                "cam_to_world": self._meta["cam_to_world"][i], "depth": depth_to_metres(ds["depth"][i]),
-                "normal": decode_normals(ds["normal"][i], self.normal_bits), "plane": ds["plane"][i].astype(np.int32),
-                "plane_params": ds["plane_params"][i].reshape(-1, 4).astype(np.float64)}
+                "cam_to_world": self._meta["cam_to_world"][i], "depth": depth_to_metres(stored("depth")),
+                "normal": decode_normals(codes, self.normal_bits), "valid": codes[..., 0] != 0,
+                "plane": stored("plane").astype(np.int32),
+                "plane_params": stored("plane_params").reshape(-1, 4).astype(np.float64)}
 
     def rewrite_planes(self, i: int, *, plane: np.ndarray, plane_params: np.ndarray, plane_normals: np.ndarray,
                        stats: dict[str, float]) -> None:
@@ -284,8 +296,9 @@ class ShardWriter:
         if unknown:
             raise InputError(f"stats: unknown keys {unknown}, the frames have {list(self._stats)}")
         ds = self._frame_datasets
-        self._rewritten.add(i)
-        ds["plane"][i] = plane.astype(ds["plane"].dtype)
+        if self._first is not None:
+            self._first.mark_rewritten(i)
+        write_frame(ds["plane"], i, plane.astype(ds["plane"].dtype))
         ds["plane_params"][i] = params.ravel()
         ds["plane_normals"][i] = table.ravel()
         for k, v in stats.items():
@@ -324,12 +337,12 @@ class ShardWriter:
 
     def _finish(self) -> None:
         ensure_free_space(self.tmp_path.parent, 512 * self.num_frames + 4096, "the shard's index")
-        if self._scratch is not None:  # frames the second pass did not rewrite keep what add_frame gave
+        if self._first is not None:  # frames the second pass did not rewrite keep what add_frame gave
             ds = self._frame_datasets
-            for i in sorted(set(range(self.num_frames)) - self._rewritten):
-                for name in ("plane", "plane_params", "plane_normals"):
-                    value = self._scratch[name][i]
-                    ds[name][i] = value.astype(ds[name].dtype) if name == "plane" else value
+            for i, plane, params, table in self._first.not_rewritten(self.num_frames):
+                write_frame(ds["plane"], i, plane.astype(ds["plane"].dtype))
+                ds["plane_params"][i] = params
+                ds["plane_normals"][i] = table
         f = self._h5
         meta = self._meta
         f.create_dataset("frame_id", data=np.asarray(meta["frame_id"], dtype=np.int64))
@@ -359,14 +372,8 @@ class ShardWriter:
         atomic_replace(self.tmp_path, self.path)
 
     def _close_scratch(self) -> None:
-        if self._scratch is not None:
-            name = self._scratch.filename
-            try:
-                if self._scratch.id.valid:
-                    self._scratch.close()
-            finally:
-                Path(name).unlink(missing_ok=True)
-                self._scratch = None
+        if self._first is not None:
+            self._first.close()
 
     def abort(self) -> None:
         """Close and delete the temporary file; the final name is left untouched (also when closing fails,
