@@ -140,3 +140,45 @@ def plane_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     e1 /= np.sqrt(e1 @ e1)
     e2 = np.array([ny * e1[2] - nz * e1[1], nz * e1[0] - nx * e1[2], nx * e1[1] - ny * e1[0]])
     return e1, e2
+
+
+def snap_normal(wsum: float, first: np.ndarray, second: np.ndarray, normal: np.ndarray, references: np.ndarray,
+                max_deg: float, max_chi2_parallel: float, max_chi2_perpendicular: float) -> np.ndarray:
+    """The normal of a plane fitted on weighted moments, constrained to be parallel or perpendicular to one of
+    ``references`` when the data allow it: the constraint is tried only within ``max_deg`` of it, and kept when the
+    weighted squared residual grows by at most ``max_chi2_parallel`` (2 constrained degrees of freedom) or
+    ``max_chi2_perpendicular`` (1), in units of the weights (inverse noise variances: a chi-square increase).
+    Parallel wins over perpendicular, then the smallest increase. A structural prior for the planes the data
+    constrain weakly (a thin strip's tilt about its long axis), which a room's large planes give.
+
+    Args:
+        wsum, first (3,), second (3, 3): weighted moments ``sum w``, ``sum w X``, ``sum w X X^T`` (float64).
+        normal: (3,) unit, the unconstrained fit; references: (R, 3) unit normals.
+    Returns:
+        (3,) float64 unit normal, on the side of ``normal``.
+    """
+    mean = first / wsum
+    cov = second / wsum - np.outer(mean, mean)
+    base = float(normal @ cov @ normal)
+    cos_par = np.cos(np.deg2rad(max_deg))
+    sin_perp = np.sin(np.deg2rad(max_deg))
+    best: tuple[int, float, np.ndarray] | None = None
+    for m in np.asarray(references, np.float64).reshape(-1, 3):
+        c = float(normal @ m)
+        if abs(c) >= cos_par:
+            cand, dof, limit = np.sign(c) * m, 0, max_chi2_parallel
+        elif abs(c) <= sin_perp:
+            e1, e2 = plane_basis(m)  # the smallest-variance direction within the plane perpendicular to m
+            sub = np.array([[e1 @ cov @ e1, e1 @ cov @ e2], [e2 @ cov @ e1, e2 @ cov @ e2]])
+            vals, vecs = np.linalg.eigh(sub)
+            cand = vecs[0, 0] * e1 + vecs[1, 0] * e2
+            cand /= np.linalg.norm(cand)
+            if cand @ normal < 0:
+                cand = -cand
+            dof, limit = 1, max_chi2_perpendicular
+        else:
+            continue
+        increase = wsum * (float(cand @ cov @ cand) - base)
+        if increase <= limit and (best is None or (dof, increase) < (best[0], best[1])):
+            best = (dof, increase, cand)
+    return np.asarray(normal, np.float64) if best is None else best[2]

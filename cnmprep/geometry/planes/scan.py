@@ -29,7 +29,8 @@ from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.noise import KINECT_SIGMA0, depth_sigma
 from cnmprep.geometry.planes.config import REFERENCE_PIXELS, PlaneConfig
 from cnmprep.geometry.planes.curvature import is_curved_region
-from cnmprep.geometry.planes.fitting import smallest_eigenpair
+from cnmprep.geometry.planes.fitting import smallest_eigenpair, snap_normal
+from cnmprep.geometry.planes.scan_search import ResidualStore, search_planes
 from cnmprep.geometry.planes.table import ScanPlaneTable
 
 _NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], dtype=np.int64)
@@ -62,14 +63,47 @@ class ScanPlaneConfig:
     views' pose errors the test must not read as curvature."""
     sample_points: int = 1024
     """Points per scan plane kept (evenly decimated) for the curvature test."""
+    search: bool = True
+    """Search the points the frames' planes leave unexplained, pooled over the views in the world frame, for the
+    planes the frames missed (thin planes: rims, legs, board edges; :mod:`~cnmprep.geometry.planes.scan_search`).
+    Their pixels are labelled by distance alone (their local normals straddle creases)."""
+    search_per_voxel: int = 48
+    """Unexplained points kept per voxel for the search (bounds its memory by the scene)."""
+    search_min_points: int = 40
+    """A plane found by the search has at least this many inlier points (sampled every ``sample_step`` pixels)..."""
+    search_min_frames: int = 2
+    """...seen in at least this many frames..."""
+    search_max_chi2: float = 0.7
+    """...and a mean squared inlier distance of at most this many noise variances (a plane, not a curved patch)..."""
+    snap_deg: float = 10.0
+    """Scan planes smaller than ``snap_reference_m2`` within this angle of parallel or perpendicular to a scan plane
+    at least that large take the constrained normal when their noise-weighted fit allows it
+    (:func:`~cnmprep.geometry.planes.fitting.snap_normal`; 0 = never)."""
+    snap_reference_m2: float = 0.5
+    """See ``snap_deg``: the reference planes' least area (square metres)."""
+    snap_chi2: float = 6.6
+    """See ``snap_deg``: the largest increase of the weighted squared residual (chi-square, 1 degree of freedom, 99 %
+    for perpendicular; the 2-degree value 9.2 scales with it for parallel)."""
+    search_max_normal_deg: float = 18.0
+    """...and a median angle between its points' local normals and its normal of at most this (a strip along a
+    cylinder fits a plane within the noise at a distance, but its normals turn across it; a thin plane's blend
+    toward the neighbouring face by less)."""
 
     def __post_init__(self) -> None:
         if not 0 < self.angle_deg < 60:
             raise InputError(f"ScanPlaneConfig.angle_deg: expected in (0, 60) degrees, got {self.angle_deg}")
-        for name in ("offset_floor_m", "offset_sigmas", "voxel_m", "noise_coeff", "curvature_max_area_m2"):
+        if not 0 <= self.snap_deg < 45:
+            raise InputError(f"ScanPlaneConfig.snap_deg: expected in [0, 45) degrees, got {self.snap_deg}")
+        for name in ("offset_floor_m", "offset_sigmas", "voxel_m", "noise_coeff", "curvature_max_area_m2",
+                     "snap_reference_m2", "snap_chi2"):
             if not getattr(self, name) > 0:
                 raise InputError(f"ScanPlaneConfig.{name}: expected > 0, got {getattr(self, name)}")
-        for name in ("sample_step", "sample_points"):
+        if not self.search_max_chi2 > 0:
+            raise InputError(f"ScanPlaneConfig.search_max_chi2: expected > 0, got {self.search_max_chi2}")
+        if not 0 < self.search_max_normal_deg <= 90:
+            raise InputError("ScanPlaneConfig.search_max_normal_deg: expected in (0, 90], got "
+                             f"{self.search_max_normal_deg}")
+        for name in ("sample_step", "sample_points", "search_per_voxel", "search_min_points", "search_min_frames"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise InputError(f"ScanPlaneConfig.{name}: expected an integer >= 1, got {value!r}")
@@ -90,8 +124,8 @@ def _unpack(codes: np.ndarray) -> np.ndarray:
 class _Plane:
     """One scan plane being accumulated (internal)."""
 
-    __slots__ = ("decimate", "first", "frames", "normal", "offset", "pixels", "sample", "second", "sign", "voxels",
-                 "wsum")
+    __slots__ = ("decimate", "first", "found", "frames", "normal", "offset", "pixels", "sample", "second", "sign",
+                 "voxels", "wsum")
 
     def __init__(self, sign: np.ndarray) -> None:
         self.sample = np.zeros((0, 7))  # rows (X world, weight, local normal world)
@@ -102,6 +136,7 @@ class _Plane:
         self.pixels = 0
         self.sign = sign  # orientation of the first observation (normals are oriented along it)
         self.normal, self.offset = sign.copy(), 0.0
+        self.found = False  # found by the multi-view search: labelled by distance alone
 
     def keep(self, rows: np.ndarray, cap: int) -> None:
         """Add sample rows, decimated evenly: every ``decimate``-th row, halving the sample when it is full."""
@@ -130,6 +165,7 @@ class _Plane:
         self.pixels += other.pixels
         self.sample = np.concatenate([self.sample, other.sample])
         self.decimate = max(self.decimate, other.decimate)
+        self.found = self.found or other.found
         self.refit()
 
     def refit(self) -> None:
@@ -165,8 +201,12 @@ class ScanPlanes:
         self.plane_config = plane_config
         self.table: ScanPlaneTable | None = None
         self._index: tuple[np.ndarray, np.ndarray, int] | None = None
+        self._ungated = np.zeros(0, dtype=bool)  # per final plane: labelled by distance alone (found by the search)
         self._planes: list[_Plane] = []
         self._parent: list[int] = []
+        self._store = ResidualStore(config.voxel_m, config.search_per_voxel) if config.search else None
+        self._centres: dict[int, np.ndarray] = {}  # camera centre per frame id (orients the planes found)
+        self._step = 1
 
     def _root(self, i: int) -> int:
         while self._parent[i] != i:
@@ -199,20 +239,34 @@ class ScanPlanes:
         h, w = labels.shape
         num = int(labels.max()) if labels.size else 0
         out = np.full(num + 1, -1, dtype=np.int64)
-        if num == 0:
-            return out
         step = max(1, round(cfg.sample_step * np.sqrt(h * w / REFERENCE_PIXELS)))
+        self._step = step
         lab = np.asarray(labels[::step, ::step]).ravel()
         z = np.asarray(depth[::step, ::step], dtype=np.float64).ravel()
-        use = (lab > 0) & (z > 0) & np.isfinite(z)
-        rows, cols = np.divmod(np.flatnonzero(use), -(-w // step))
-        z, lab = z[use], lab[use].astype(np.int64)
         k = np.asarray(K, dtype=np.float64)
-        pts_c = np.stack([(cols * step - k[0, 2]) / k[0, 0] * z, (rows * step - k[1, 2]) / k[1, 1] * z, z], axis=1)
         rot, t = cam_to_world[:3, :3], cam_to_world[:3, 3]
-        pts = pts_c @ rot.T + t
+        sw = -(-w // step)
+
+        def world(index: np.ndarray, zi: np.ndarray) -> np.ndarray:
+            rows, cols = np.divmod(index, sw)
+            return np.stack([(cols * step - k[0, 2]) / k[0, 0] * zi, (rows * step - k[1, 2]) / k[1, 1] * zi, zi],
+                            axis=1) @ rot.T + t
+
+        valid_z = (z > 0) & np.isfinite(z)
+        self._centres.setdefault(int(frame_id), np.asarray(t, np.float64).copy())
         if normals is not None:
             check_array("normals", normals, shape=(h, w, 3), dtype_kind="f")
+        if self._store is not None:  # the points no frame plane explains, for the multi-view search
+            rest = np.flatnonzero(valid_z & (lab == 0))
+            rest_n = (np.zeros((len(rest), 3)) if normals is None else
+                      np.asarray(normals[::step, ::step], dtype=np.float64).reshape(-1, 3)[rest] @ rot.T)
+            self._store.add(world(rest, z[rest]), depth_sigma(z[rest], cfg.noise_coeff), rest_n, rest, int(frame_id))
+        if num == 0:
+            return out
+        use = (lab > 0) & valid_z
+        pts = world(np.flatnonzero(use), z[use])
+        z, lab = z[use], lab[use].astype(np.int64)
+        if normals is not None:
             nrm = np.asarray(normals[::step, ::step], dtype=np.float64).reshape(-1, 3)[use] @ rot.T
         else:
             nrm = np.zeros_like(pts)
@@ -266,15 +320,16 @@ class ScanPlanes:
             out[label] = target
         return out
 
-    def _merge_touching(self) -> None:
+    def _merge_touching(self, among: list[int] | None = None) -> None:
         """Join scan planes that grew until they touch (coplanar within the tolerances, voxels adjacent), in a
-        fixed order until none is left (frames see a plane piecewise: the pieces meet only later)."""
+        fixed order until none is left (frames see a plane piecewise: the pieces meet only later); ``among``:
+        only these roots."""
         cfg = self.config
         cos_max = np.cos(np.deg2rad(cfg.angle_deg))
         changed = True
         while changed:
             changed = False
-            roots = [i for i in range(len(self._planes)) if self._parent[i] == i]
+            roots = [i for i in range(len(self._planes)) if self._parent[i] == i and (among is None or i in among)]
             for a in roots:
                 if self._parent[a] != a:
                     continue
@@ -305,30 +360,97 @@ class ScanPlanes:
         return is_curved_region(sample[:, :3], sample[:, 3], plane.normal, self.plane_config, local, e1, e2,
                                 2 * self.config.voxel_m)
 
+    def _area(self, plane: _Plane) -> tuple[float, np.ndarray, np.ndarray]:
+        """The plane's area (its occupied ``voxel_m`` cells in the plane, square metres) and in-plane axes."""
+        cell = self.config.voxel_m
+        centres = (_unpack(plane.voxels) + 0.5) * cell
+        e1 = np.cross(plane.normal, [1.0, 0.0, 0.0] if abs(plane.normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(plane.normal, e1)
+        cells = np.floor(np.stack([centres @ e1, centres @ e2], axis=1) / cell).astype(np.int64) + _BIAS
+        return len(np.unique((cells[:, 0] << 21) | cells[:, 1])) * cell * cell, e1, e2
+
+    def _search(self, store: ResidualStore, kept: list[int]) -> list[int]:
+        """The multi-view search (:func:`~cnmprep.geometry.planes.scan_search.search_planes`) on the stored points
+        that no kept scan plane occupying their voxel explains (by distance); the planes found are appended as scan
+        planes labelled by distance alone. Returns their indices."""
+        cfg, pc = self.config, self.plane_config
+        pts, sigma, frames = store.rows[:, :3], store.rows[:, 3], store.rows[:, 4].astype(np.int64)
+        thresh = pc.inlier_sigmas * sigma + pc.inlier_floor_m
+        explained = np.zeros(len(pts), bool)
+        for r in kept:
+            plane = self._planes[r]
+            inside = np.isin(store.codes, plane.voxels)
+            explained[inside] |= np.abs(pts[inside] @ plane.normal - plane.offset) <= thresh[inside]
+        rest = np.flatnonzero(~explained)
+        found = search_planes(pts[rest], sigma[rest], frames[rest], store.rows[rest, 5:], cfg.voxel_m, pc,
+                              min_points=cfg.search_min_points,
+                              min_frames=cfg.search_min_frames, max_chi2=cfg.search_max_chi2,
+                              max_normal_deg=cfg.search_max_normal_deg)
+        new = []
+        for f in found:
+            members = rest[f.members]
+            seen = np.unique(frames[members])
+            centre = self._centres[int(seen[0])]
+            mean = f.first / f.wsum
+            sign = f.normal if f.normal @ (centre - mean) >= 0 else -f.normal
+            plane = _Plane(sign)
+            plane.wsum, plane.first, plane.second = f.wsum, f.first.copy(), f.second.copy()
+            plane.voxels = np.unique(store.codes[members])
+            plane.frames = [int(x) for x in seen]
+            plane.pixels = len(members) * self._step * self._step
+            plane.found = True
+            plane.refit()
+            plane.keep(np.concatenate([pts[members], (1.0 / (sigma[members] + 1e-3) ** 2)[:, None],
+                                       np.zeros((len(members), 3))], axis=1), cfg.sample_points)
+            self._planes.append(plane)
+            self._parent.append(len(self._parent))
+            new.append(len(self._planes) - 1)
+        return new
+
+    def _snap(self, kept: list[int], areas: dict[int, float]) -> None:
+        """Small scan planes take the normal parallel or perpendicular to a large one where their fit allows it
+        (:func:`~cnmprep.geometry.planes.fitting.snap_normal`)."""
+        cfg = self.config
+        refs = [r for r in kept if areas[r] >= cfg.snap_reference_m2]
+        if not refs:
+            return
+        references = np.array([self._planes[r].normal for r in refs])
+        for r in kept:
+            if areas[r] >= cfg.snap_reference_m2:
+                continue
+            plane = self._planes[r]
+            n = snap_normal(plane.wsum, plane.first, plane.second, plane.normal, references, cfg.snap_deg,
+                            cfg.snap_chi2 * 9.21 / 6.63, cfg.snap_chi2)
+            plane.normal, plane.offset = n, float(n @ plane.first / plane.wsum)
+
     def finish(self) -> tuple[ScanPlaneTable, np.ndarray]:
         """The scan's plane table and ``remap`` (M,) int64: provisional scan plane -> final id 1..P, or 0 for a
         plane dropped as curved (index with the output of :meth:`observe`: ``remap[x] if x >= 0 else 0``)."""
         self._merge_touching()
         cfg = self.config
-        cell = cfg.voxel_m
         roots = sorted({self._root(i) for i in range(len(self._planes))})
         areas, kept = {}, []
         for r in roots:
             plane = self._planes[r]
-            centres = (_unpack(plane.voxels) + 0.5) * cell
-            e1 = np.cross(plane.normal, [1.0, 0.0, 0.0] if abs(plane.normal[0]) < 0.9 else [0.0, 1.0, 0.0])
-            e1 /= np.linalg.norm(e1)
-            e2 = np.cross(plane.normal, e1)
-            cells = np.floor(np.stack([centres @ e1, centres @ e2], axis=1) / cell).astype(np.int64) + _BIAS
-            areas[r] = len(np.unique((cells[:, 0] << 21) | cells[:, 1])) * cell * cell
+            areas[r], e1, e2 = self._area(plane)
             if areas[r] < cfg.curvature_max_area_m2 and self._curved(plane, e1, e2):
                 continue
             kept.append(r)
+        if self._store is not None and len(self._store):
+            new = self._search(self._store, kept)
+            if new:
+                self._merge_touching(kept + new)
+                kept = sorted({self._root(i) for i in kept + new})
+                areas = {r: self._area(self._planes[r])[0] for r in kept}
+        if cfg.snap_deg > 0:
+            self._snap(kept, areas)
         pixels = np.array([self._planes[r].pixels for r in kept], dtype=np.int64)
         order = np.argsort(-pixels, kind="stable")
         final = {kept[o]: rank + 1 for rank, o in enumerate(order)}
         remap = np.array([final.get(self._root(i), 0) for i in range(len(self._planes))], dtype=np.int64)
         planes, frames, codes, ids = [], [], [], []
+        self._ungated = np.array([self._planes[kept[o]].found for o in order], dtype=bool)
         for rank, o in enumerate(order):
             plane = self._planes[kept[o]]
             planes.append([*plane.normal, -plane.offset])
@@ -386,6 +508,7 @@ class ScanPlanes:
         pc = self.plane_config
         thresh = pc.inlier_sigmas * depth_sigma(zu, pc.noise_coeff) + pc.inlier_floor_m
         cos_max = np.cos(np.deg2rad(pc.normal_angle_deg))
+        cos_loose = np.cos(np.deg2rad(pc.assign_angle_deg))  # planes found by the search: their normals smear
         cam_planes = self.table.in_camera(cam_to_world)
         world = self.table.planes
         first = np.searchsorted(codes_all, codes)
@@ -403,7 +526,8 @@ class ScanPlanes:
             active = sel
             cand = ids_all[j]
             cost = np.abs(np.einsum("ij,ij->i", pts[sel], world[cand - 1, :3]) + world[cand - 1, 3]) / thresh[sel]
-            agree = np.einsum("ij,ij->i", nrm_u[sel], cam_planes[cand - 1, :3]) >= cos_max
+            cos = np.einsum("ij,ij->i", nrm_u[sel], cam_planes[cand - 1, :3])
+            agree = cos >= np.where(self._ungated[cand - 1], cos_loose, cos_max)
             better = agree & (cost <= 1.0) & (cost < best_cost[sel])
             best[sel[better]] = cand[better]
             best_cost[sel[better]] = cost[better]

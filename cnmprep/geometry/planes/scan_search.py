@@ -1,0 +1,232 @@
+"""Multi-view search for the planes the frames missed (thin planes: table rims, legs, board edges), on the points
+the frames left unexplained, in the world frame.
+
+Thin planes' local normals are unreliable (their normal windows straddle a crease), so the frames' normal-gated
+plane search does not find them; their points, pooled over the views of a scan, do lie on a plane. The points
+are kept in a :class:`ResidualStore` bounded by the scene (at most ``per_voxel`` points per voxel, chosen by a
+fixed hash of frame and pixel so that the views share the room evenly and the result is deterministic).
+:func:`search_planes` then finds planes on them without any normal: local RANSAC hypotheses around a seed voxel
+(distance thresholds from the depth noise model of each point's own view), grown over adjacent voxels and refitted
+on the noise-weighted inliers; a plane is kept when it is seen in at least ``min_frames`` views, has at least
+``min_points`` inliers, its inliers' mean squared distance in units of their noise is that of a plane
+(``max_chi2``), and the curvature test of the frames finds it flat.
+
+World frame, metres; planes ``n . X = offset``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cnmprep.errors import InputError, check_array
+from cnmprep.geometry.planes.config import PlaneConfig
+from cnmprep.geometry.planes.curvature import is_curved_region
+from cnmprep.geometry.planes.fitting import plane_basis, smallest_eigenpair
+
+_BIAS = 1 << 20
+_OFFSETS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], dtype=np.int64)
+_OFFSET_CODES = (_OFFSETS[:, 0] << 42) + (_OFFSETS[:, 1] << 21) + _OFFSETS[:, 2]
+
+
+def pack_voxels(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """(N,) int64 packed voxel codes of (N, 3) world points (voxel side ``voxel_m``; 21 bits per axis)."""
+    ijk = np.floor(points / voxel_m).astype(np.int64) + _BIAS
+    return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
+
+
+def neighbour_codes(codes: np.ndarray) -> np.ndarray:
+    """Sorted unique codes of the voxels ``codes`` (int64) and their 26 neighbours."""
+    return np.unique((np.asarray(codes, np.int64)[:, None] + _OFFSET_CODES[None, :]).ravel())
+
+
+def _mix(keys: np.ndarray) -> np.ndarray:
+    """A fixed integer hash (splitmix64 finaliser) of uint64 keys: the store's deterministic sampling order."""
+    x = keys.astype(np.uint64)
+    with np.errstate(over="ignore"):
+        x ^= x >> np.uint64(30)
+        x *= np.uint64(0xBF58476D1CE4E5B9)
+        x ^= x >> np.uint64(27)
+        x *= np.uint64(0x94D049BB133111EB)
+        x ^= x >> np.uint64(31)
+    return x
+
+
+class ResidualStore:
+    """World points of a scan that its frames' planes leave unexplained, at most ``per_voxel`` per voxel.
+
+    Rows: ``(x, y, z)`` world metres, ``sigma`` (metres, the depth noise of the view), frame id, local normal
+    (world frame, 0 = undefined). Per voxel the
+    points with the smallest hash of (frame id, pixel index) are kept, so the kept set does not depend on the
+    order of the frames' arrival beyond their ids, and every view of a voxel has the same chance.
+    """
+
+    def __init__(self, voxel_m: float, per_voxel: int) -> None:
+        if not voxel_m > 0 or per_voxel < 1:
+            raise InputError(f"ResidualStore: expected voxel_m > 0 and per_voxel >= 1, got {voxel_m}, {per_voxel}")
+        self.voxel_m = voxel_m
+        self.per_voxel = per_voxel
+        self.codes = np.zeros(0, np.int64)
+        self.keys = np.zeros(0, np.uint64)
+        self.rows = np.zeros((0, 8))
+
+    def add(self, points: np.ndarray, sigma: np.ndarray, normals: np.ndarray, pixel: np.ndarray,
+            frame_id: int) -> None:
+        """Add one view's points: (N, 3) world metres, (N,) noise sigma (metres), (N, 3) world local normals
+        (0 = undefined), (N,) int pixel indices."""
+        check_array("points", points, ndim=2, dtype_kind="f")
+        if len(points) == 0:
+            return
+        codes = pack_voxels(points, self.voxel_m)
+        keys = _mix((np.uint64(frame_id) << np.uint64(24)) ^ pixel.astype(np.uint64))
+        rows = np.concatenate([points, sigma[:, None], np.full((len(points), 1), float(frame_id)), normals], axis=1)
+        codes = np.concatenate([self.codes, codes])
+        keys = np.concatenate([self.keys, keys])
+        rows = np.concatenate([self.rows, rows])
+        order = np.lexsort((keys, codes))
+        codes, keys, rows = codes[order], keys[order], rows[order]
+        start = np.searchsorted(codes, codes, side="left")
+        keep = np.arange(len(codes)) - start < self.per_voxel
+        self.codes, self.keys, self.rows = codes[keep], keys[keep], rows[keep]
+
+    def __len__(self) -> int:
+        return len(self.codes)
+
+
+@dataclass(frozen=True)
+class FoundPlane:
+    """A plane found by :func:`search_planes`: unit ``normal``, ``offset`` (``n . X = offset``), the store rows of
+    its inliers ``members`` (int64 indices) and the moments of their noise weights (``wsum``, ``first`` (3,),
+    ``second`` (3, 3))."""
+
+    normal: np.ndarray
+    offset: float
+    members: np.ndarray
+    wsum: float
+    first: np.ndarray
+    second: np.ndarray
+
+
+def _weighted_fit(points: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, float, float, np.ndarray, np.ndarray]:
+    wsum = float(weights.sum())
+    first = weights @ points
+    second = (points * weights[:, None]).T @ points
+    mean = first / wsum
+    n, _ = smallest_eigenpair(second / wsum - np.outer(mean, mean))
+    return n, float(n @ mean), wsum, first, second
+
+
+def _msac_cost(residual: np.ndarray, scale: np.ndarray, cap: float) -> float:
+    """Sum over points of ``min((residual / scale)^2, cap^2)``: the truncated quadratic cost of a plane."""
+    return float(np.minimum((residual / scale) ** 2, cap * cap).sum())
+
+
+def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, normals: np.ndarray | None,
+                  voxel_m: float,
+                  plane_config: PlaneConfig, *, min_points: int, min_frames: int, max_chi2: float,
+                  max_normal_deg: float, band_sigmas: float = 2.0, hypotheses: int = 96,
+                  seed: int = 0) -> list[FoundPlane]:
+    """Planes on world points without normals (module docstring).
+
+    A thin plane is only a few noise widths wide, so a plane through the crease of two of them (the diagonal of a
+    leg) holds about as many points within the frames' inlier threshold as either face. The hypotheses are
+    therefore scored by a truncated quadratic cost at ``band_sigmas`` noise widths (which prefers the face: its
+    points fit it to their noise, the other face's pay a bounded price) and refitted on the points within that
+    band, not the wider labelling threshold.
+
+    Args:
+        points: (N, 3) float world metres; sigma: (N,) float depth noise of each point's view (metres);
+        frames: (N,) frame ids; normals: optional (N, 3) local normals (the curvature test's turn of the normals);
+        voxel_m: neighbourhood voxel side (metres).
+        plane_config: the curvature test.
+        min_points, min_frames, max_chi2: acceptance (module docstring; chi2 over the band's inliers, whose
+            expected value on a plane is 0.77 at 2 noise widths); band_sigmas: the band;
+        hypotheses: RANSAC samples per seed; seed: of the sampling.
+    Returns:
+        The planes found, in the order found (deterministic for a given ``seed``).
+    """
+    check_array("points", points, ndim=2, dtype_kind="f")
+    n_pts = len(points)
+    if n_pts < min_points:
+        return []
+    pts = np.asarray(points, np.float64)
+    scale = np.asarray(sigma, np.float64) + 5e-4  # quantisation and model error under the noise
+    band = band_sigmas * scale
+    weight = 1.0 / scale ** 2
+    codes = pack_voxels(pts, voxel_m)
+    order = np.argsort(codes, kind="stable")
+    sorted_codes = codes[order]
+    free = np.ones(n_pts, bool)
+    seedable = np.ones(n_pts, bool)
+    rng = np.random.default_rng(seed)
+    found: list[FoundPlane] = []
+
+    def gather(voxels: np.ndarray) -> np.ndarray:
+        lo = np.searchsorted(sorted_codes, voxels, side="left")
+        hi = np.searchsorted(sorted_codes, voxels, side="right")
+        if not np.any(hi > lo):
+            return np.zeros(0, np.int64)
+        idx = np.concatenate([order[a:b] for a, b in zip(lo, hi, strict=True) if b > a])
+        return idx[free[idx]]
+
+    def refit(idx: np.ndarray, n: np.ndarray, d: float, rounds: int) -> tuple[np.ndarray, float]:
+        for _ in range(rounds):
+            inl = idx[np.abs(pts[idx] @ n - d) <= band[idx]]
+            if len(inl) < 3:
+                break
+            n, d, *_ = _weighted_fit(pts[inl], weight[inl])
+        return n, d
+
+    visit = order[rng.permutation(n_pts)]  # seeds in a fixed random order
+    for s in visit:
+        if not seedable[s] or not free[s]:
+            continue
+        local = gather(neighbour_codes(codes[s:s + 1]))
+        seedable[local] = False  # one attempt per neighbourhood
+        if len(local) < min_points // 2:
+            continue
+        lp = pts[local]
+        picks = rng.integers(0, len(local), size=(hypotheses, 2))
+        a = pts[s]
+        hyp = np.cross(lp[picks[:, 0]] - a, lp[picks[:, 1]] - a)
+        norm = np.linalg.norm(hyp, axis=1)
+        good = norm > 1e-6
+        if not good.any():
+            continue
+        hyp = hyp[good] / norm[good, None]
+        ratio = ((lp - a) @ hyp.T) / scale[local, None]
+        cost = np.minimum(ratio * ratio, band_sigmas * band_sigmas).sum(axis=0)
+        best_cost, n, d = np.inf, hyp[0], 0.0
+        for h in np.argsort(cost, kind="stable")[:4]:  # locally optimised: the best few refitted on their band
+            nh, dh = refit(local, hyp[h], float(hyp[h] @ a), 3)
+            c = _msac_cost(pts[local] @ nh - dh, scale[local], band_sigmas)
+            if c < best_cost:
+                best_cost, n, d = c, nh, dh
+        members = local[np.abs(lp @ n - d) <= band[local]]
+        for _ in range(6):  # grow over adjacent voxels and refit until the inliers settle
+            if len(members) < 3:
+                break
+            n, d, *_ = _weighted_fit(pts[members], weight[members])
+            cand = gather(neighbour_codes(np.unique(codes[members])))
+            grown = cand[np.abs(pts[cand] @ n - d) <= band[cand]]
+            if len(grown) == len(members) and np.array_equal(np.sort(grown), np.sort(members)):
+                break
+            members = grown
+        if len(members) < min_points or len(np.unique(frames[members])) < min_frames:
+            continue
+        n, d, wsum, first, second = _weighted_fit(pts[members], weight[members])
+        chi2 = float(np.mean((pts[members] @ n - d) ** 2 * weight[members]))
+        e1, e2 = plane_basis(n)
+        curved = is_curved_region(pts[members], weight[members], n, plane_config, None, e1, e2, 2 * voxel_m)
+        spread = 0.0
+        if normals is not None:
+            local_n = normals[members]
+            defined = np.any(local_n != 0, axis=1)
+            if defined.any():
+                spread = float(np.degrees(np.median(np.arccos(np.clip(np.abs(local_n[defined] @ n), 0.0, 1.0)))))
+        if chi2 > max_chi2 or curved or spread > max_normal_deg:
+            continue
+        free[members] = False
+        found.append(FoundPlane(normal=n, offset=d, members=members, wsum=wsum, first=first, second=second))
+    return found
