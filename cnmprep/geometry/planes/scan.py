@@ -75,7 +75,7 @@ class ScanPlaneConfig:
     """...seen in at least this many frames..."""
     search_max_chi2: float = 0.7
     """...and a mean squared inlier distance of at most this many noise variances (a plane, not a curved patch)..."""
-    snap_deg: float = 10.0
+    snap_deg: float = 3.0
     """Scan planes smaller than ``snap_reference_m2`` within this angle of parallel or perpendicular to a scan plane
     at least that large take the constrained normal when their noise-weighted fit allows it
     (:func:`~cnmprep.geometry.planes.fitting.snap_normal`; 0 = never)."""
@@ -165,7 +165,7 @@ class _Plane:
         self.pixels += other.pixels
         self.sample = np.concatenate([self.sample, other.sample])
         self.decimate = max(self.decimate, other.decimate)
-        self.found = self.found or other.found
+        self.found = self.found and other.found  # a plane the frames found keeps their normal gate
         self.refit()
 
     def refit(self) -> None:
