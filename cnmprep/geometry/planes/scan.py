@@ -73,8 +73,9 @@ class ScanPlaneConfig:
     """A plane found by the search has at least this many inlier points (sampled every ``sample_step`` pixels)..."""
     search_min_frames: int = 2
     """...seen in at least this many frames..."""
-    search_max_chi2: float = 0.7
-    """...and a mean squared inlier distance of at most this many noise variances (a plane, not a curved patch)..."""
+    search_max_chi2: float = 1.25
+    """...and a mean squared inlier distance of at most this many times what the noise model expects of a plane
+    (a plane, not a curved patch)..."""
     snap_deg: float = 3.0
     """Scan planes smaller than ``snap_reference_m2`` within this angle of parallel or perpendicular to a scan plane
     at least that large take the constrained normal when their noise-weighted fit allows it

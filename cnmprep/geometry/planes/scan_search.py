@@ -16,6 +16,7 @@ World frame, metres; planes ``n . X = offset``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +27,7 @@ from cnmprep.geometry.planes.curvature import is_curved_region
 from cnmprep.geometry.planes.fitting import plane_basis, smallest_eigenpair
 
 _BIAS = 1 << 20
+GROW_ROUNDS = 64  # at most this many rings of voxels added to a plane found (a 5 m strip of 8 cm voxels)
 _OFFSETS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], dtype=np.int64)
 _OFFSET_CODES = (_OFFSETS[:, 0] << 42) + (_OFFSETS[:, 1] << 21) + _OFFSETS[:, 2]
 
@@ -140,8 +142,9 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
         frames: (N,) frame ids; normals: optional (N, 3) local normals (the curvature test's turn of the normals);
         voxel_m: neighbourhood voxel side (metres).
         plane_config: the curvature test.
-        min_points, min_frames, max_chi2: acceptance (module docstring; chi2 over the band's inliers, whose
-            expected value on a plane is 0.77 at 2 noise widths); band_sigmas: the band;
+        min_points, min_frames, max_chi2: acceptance (module docstring; the mean squared residual of the band's
+            inliers over its expected value on a plane under the noise model, 0.77 noise variances at 2 noise
+            widths); band_sigmas: the band;
         hypotheses: RANSAC samples per seed; seed: of the sampling.
     Returns:
         The planes found, in the order found (deterministic for a given ``seed``).
@@ -152,6 +155,9 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
         return []
     pts = np.asarray(points, np.float64)
     scale = np.asarray(sigma, np.float64) + 5e-4  # quantisation and model error under the noise
+    # E[z^2 | |z| < b] of a standard normal z: what a plane's inliers give within the band
+    phi = np.exp(-0.5 * band_sigmas ** 2) / np.sqrt(2 * np.pi)
+    truncated = 1.0 - 2.0 * band_sigmas * phi / math.erf(band_sigmas / np.sqrt(2.0))
     band = band_sigmas * scale
     weight = 1.0 / scale ** 2
     codes = pack_voxels(pts, voxel_m)
@@ -204,7 +210,7 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
             if c < best_cost:
                 best_cost, n, d = c, nh, dh
         members = local[np.abs(lp @ n - d) <= band[local]]
-        for _ in range(6):  # grow over adjacent voxels and refit until the inliers settle
+        for _ in range(GROW_ROUNDS):  # grow over adjacent voxels and refit until the inliers settle
             if len(members) < 3:
                 break
             n, d, *_ = _weighted_fit(pts[members], weight[members])
@@ -216,7 +222,9 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
         if len(members) < min_points or len(np.unique(frames[members])) < min_frames:
             continue
         n, d, wsum, first, second = _weighted_fit(pts[members], weight[members])
-        chi2 = float(np.mean((pts[members] @ n - d) ** 2 * weight[members]))
+        # mean squared residual over what the noise model expects of a plane's points within the band
+        chi2 = float(np.mean((pts[members] @ n - d) ** 2 * weight[members])) / (
+            truncated * float(np.mean((sigma[members] / scale[members]) ** 2)))
         e1, e2 = plane_basis(n)
         curved = is_curved_region(pts[members], weight[members], n, plane_config, None, e1, e2, 2 * voxel_m)
         spread = 0.0

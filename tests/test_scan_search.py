@@ -1,0 +1,153 @@
+"""The multi-view search of the scan planes (:mod:`cnmprep.geometry.planes.scan_search`) on analytic scenes: a thin
+board that no frame labelled is found from the pooled views with its exact plane and labelled in the frames, a
+cylinder of a pillar's size is not; the store is bounded and independent of the frames' order; the snap of a weakly
+constrained plane to a large one only where its fit allows it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cnmprep.errors import InputError
+from cnmprep.geometry.camera import intrinsics_matrix
+from cnmprep.geometry.noise import depth_sigma
+from cnmprep.geometry.planes.fitting import snap_normal
+from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
+from cnmprep.geometry.planes.scan_search import ResidualStore
+from cnmprep.synth.sequence import look_at
+
+W, H = 160, 120
+K = intrinsics_matrix(146.25, 146.25, 80.0, 60.0)
+BLEND_DEG = 10.0  # the board's local normals lean this far toward its edge (their windows straddle it)
+
+
+def render(pose: np.ndarray, shape: str, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World z up; a wall y = 3 m (frame plane 1) and either a board 4 cm wide, x in [0, 0.04], y = 2 m, z in
+    [0, 2] m (``"board"``) or a vertical cylinder of radius 8 cm about (0, 2) (``"cylinder"``), which no frame
+    labels. Returns depth (Kinect-like noise), the frame's labels and camera-frame normals."""
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    rays_c = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
+    rays = rays_c @ pose[:3, :3].T
+    o = pose[:3, 3]
+    t = (3.0 - o[1]) / rays[..., 1]
+    normal = np.broadcast_to(np.array([0.0, -1.0, 0.0]), rays.shape).copy()
+    labels = np.ones((H, W), np.int32)
+    if shape == "board":
+        tb = (2.0 - o[1]) / rays[..., 1]
+        p = o + rays * tb[..., None]
+        hit = (tb < t) & (p[..., 0] >= 0.0) & (p[..., 0] <= 0.04) & (p[..., 2] >= 0.0) & (p[..., 2] <= 2.0)
+        normal[hit] = [np.sin(np.radians(BLEND_DEG)), -np.cos(np.radians(BLEND_DEG)), 0.0]
+    else:
+        ox, oy, dx, dy = o[0], o[1] - 2.0, rays[..., 0], rays[..., 1]
+        a, b, c = dx * dx + dy * dy, 2 * (ox * dx + oy * dy), ox * ox + oy * oy - 0.08 ** 2
+        disc = b * b - 4 * a * c
+        tb = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0.0))) / (2 * a), np.inf)
+        hit = (tb > 0) & (tb < t)
+        p = o + rays * np.where(hit, tb, 0.0)[..., None]
+        normal[hit] = np.stack([p[..., 0], p[..., 1] - 2.0, np.zeros_like(tb)], axis=-1)[hit] / 0.08
+    t = np.where(hit, tb, t)
+    labels[hit] = 0
+    depth = t + rng.standard_normal(t.shape) * depth_sigma(t)
+    n_cam = normal @ pose[:3, :3]
+    n_cam *= -np.sign(np.sum(n_cam * rays_c, axis=-1))[..., None]
+    return depth.astype(np.float32), labels, n_cam.astype(np.float32)
+
+
+def poses() -> list[np.ndarray]:
+    return [look_at(np.array([-0.4 + 0.8 * i / 7, 0.0, 1.0 + 0.1 * np.sin(i)]), np.array([0.02, 2.0, 1.0]))
+            for i in range(8)]
+
+
+def associate(shape: str, config: ScanPlaneConfig | None = None):
+    rng = np.random.default_rng(0)
+    planes = ScanPlanes(config or ScanPlaneConfig())
+    frames = []
+    for i, pose in enumerate(poses()):
+        depth, labels, normals = render(pose, shape, rng)
+        planes.observe(i, labels, np.array([[0.0, 0.0, 1.0, -1.0]]), depth, K, pose, normals)
+        frames.append((depth, labels, normals, pose))
+    table, _ = planes.finish()
+    return planes, table, frames
+
+
+def test_search_finds_a_thin_board_no_frame_labelled():
+    planes, table, frames = associate("board")
+    assert len(table) == 2
+    wall, board = table.planes  # the wall (its frames' planes hold more pixels), then the board
+    np.testing.assert_allclose(wall, [0.0, -1.0, 0.0, 3.0], atol=1e-3)
+    # 4 cm wide at 2 m with 6 mm noise: only many views pin its tilt; the snap parallel to the wall makes it exact
+    np.testing.assert_allclose(board, [0.0, -1.0, 0.0, 2.0], atol=2e-3)
+    assert len(table.frames[1]) == 8
+    for depth, labels, normals, pose in frames:
+        out = planes.label_frame(depth, normals, K, pose)
+        on_board = (labels == 0) & (depth > 0)
+        assert np.mean(out[on_board] == 2) >= 0.95
+        assert np.mean(out[labels == 1] == 1) >= 0.95
+    # without the search the board is not a scan plane
+    _, table_off, _ = associate("board", ScanPlaneConfig(search=False))
+    assert len(table_off) == 1
+
+
+def test_search_leaves_a_cylinder_alone():
+    planes, table, frames = associate("cylinder")
+    assert len(table) == 1
+    for depth, labels, normals, pose in frames:
+        out = planes.label_frame(depth, normals, K, pose)
+        assert np.count_nonzero(out[(labels == 0) & (depth > 0)]) == 0
+
+
+def test_store_is_bounded_per_voxel_and_independent_of_frame_order():
+    rng = np.random.default_rng(1)
+    views = [(rng.uniform(0.0, 0.2, (300, 3)), rng.uniform(0.001, 0.01, 300), rng.normal(size=(300, 3)),
+              np.arange(300), i) for i in range(4)]
+    stores = []
+    for order in ((0, 1, 2, 3), (3, 1, 0, 2)):
+        store = ResidualStore(0.1, 20)
+        for k in order:
+            store.add(*views[k])
+        stores.append(store)
+    a, b = stores
+    assert len(a) == 8 * 20  # 1200 points in the 8 voxels of 10 cm, at most 20 kept in each
+    np.testing.assert_array_equal(a.codes, b.codes)
+    np.testing.assert_array_equal(a.rows, b.rows)
+    assert len(np.unique(a.rows[:, 4])) == 4  # every view keeps a share
+    with pytest.raises(InputError, match="per_voxel"):
+        ResidualStore(0.1, 0)
+
+
+def test_snap_normal_only_where_the_fit_allows_it():
+    # a strip 1 m long in x, 2 cm wide in z, with 5 mm of noise along y (weights 1 / sigma^2): tilted 2 deg about x
+    rng = np.random.default_rng(2)
+    tilt = np.radians(2.0)
+    x, s = rng.uniform(0.0, 1.0, 400), rng.uniform(-0.01, 0.01, 400)
+    pts = np.stack([x, 2.0 + s * np.sin(tilt) + rng.normal(0.0, 0.005, 400), s * np.cos(tilt)], axis=1)
+    w = np.full(400, 1.0 / 0.005 ** 2)
+    first, second = w @ pts, (pts * w[:, None]).T @ pts
+    fitted = np.array([0.0, np.cos(tilt), -np.sin(tilt)])
+    wall, floor = np.array([[0.0, 1.0, 0.0]]), np.array([[0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(snap_normal(w.sum(), first, second, fitted, wall, 3.0, 9.21, 6.63), [0, 1, 0],
+                               atol=1e-12)
+    np.testing.assert_allclose(snap_normal(w.sum(), first, second, -fitted, wall, 3.0, 9.21, 6.63), [0, -1, 0],
+                               atol=1e-12)
+    # perpendicular to the floor: the smallest-variance direction in the horizontal plane
+    out = snap_normal(w.sum(), first, second, fitted, floor, 3.0, 9.21, 6.63)
+    assert abs(out[2]) < 1e-12 and out[1] > 0.99999  # horizontal; its yaw fitted on the noisy strip
+    # beyond the angle, or with data that pin the tilt (1 mm noise, 20 cm wide), the fit stays
+    np.testing.assert_array_equal(snap_normal(w.sum(), first, second, fitted, wall, 1.0, 9.21, 6.63), fitted)
+    s = rng.uniform(-0.1, 0.1, 400)
+    pts = np.stack([x, 2.0 + s * np.sin(tilt) + rng.normal(0.0, 0.001, 400), s * np.cos(tilt)], axis=1)
+    w = np.full(400, 1.0 / 0.001 ** 2)
+    first, second = w @ pts, (pts * w[:, None]).T @ pts
+    np.testing.assert_array_equal(snap_normal(w.sum(), first, second, fitted, np.concatenate([wall, floor]), 3.0,
+                                              9.21, 6.63), fitted)
+
+
+def test_search_settings_are_checked():
+    with pytest.raises(InputError, match="search_max_chi2"):
+        ScanPlaneConfig(search_max_chi2=0.0)
+    with pytest.raises(InputError, match="search_min_points"):
+        ScanPlaneConfig(search_min_points=0)
+    with pytest.raises(InputError, match="snap_deg"):
+        ScanPlaneConfig(snap_deg=50.0)
+    with pytest.raises(InputError, match="search_max_normal_deg"):
+        ScanPlaneConfig(search_max_normal_deg=0.0)
