@@ -11,8 +11,16 @@ scan planes joins them into one; one matching none starts a new scan plane. Scan
 from the accumulated weighted moments of their inliers (weights ``1 / sigma(z)^2``), numbered by
 decreasing number of observed pixels.
 
+The points no frame plane explains are pooled in a bounded store and searched, without normals, for the planes
+the frames missed (:mod:`~cnmprep.geometry.planes.scan_search`: thin planes, whose local normals straddle a
+crease); their pixels are labelled with a looser normal gate (``search_assign_angle_deg``). Scan planes under
+``snap_reference_m2`` take the orientation parallel or perpendicular to a larger one when their fit allows it
+(:func:`~cnmprep.geometry.planes.fitting.snap_normal`: a thin strip's tilt about its long axis is barely
+constrained by its points).
+
 Memory is bounded by the scene, not by the number of frames: per scan plane its moments, the set of
-voxels it occupies and the list of frame ids it is seen in.
+voxels it occupies and the list of frame ids it is seen in; the store at most ``search_per_voxel`` points per
+voxel; a camera centre per frame.
 
 World planes are rows ``(nx, ny, nz, d)`` with ``n . X + d = 0`` (n unit, facing the cameras that saw the
 plane); camera-frame rows follow the segmenters' ``n . X = d`` with ``d < 0``.
@@ -85,6 +93,9 @@ class ScanPlaneConfig:
     snap_chi2: float = 6.6
     """See ``snap_deg``: the largest increase of the weighted squared residual (chi-square, 1 degree of freedom, 99 %
     for perpendicular; the 2-degree value 9.2 scales with it for parallel)."""
+    search_assign_angle_deg: float = 30.0
+    """The pixels of a plane found by the search join it when their local normal is within this angle of its normal
+    (the frames' planes: ``PlaneConfig.normal_angle_deg``): a thin plane's normals lean toward its neighbour."""
     search_max_normal_deg: float = 18.0
     """...and a median angle between its points' local normals and its normal of at most this (a strip along a
     cylinder fits a plane within the noise at a distance, but its normals turn across it; a thin plane's blend
@@ -101,6 +112,9 @@ class ScanPlaneConfig:
                 raise InputError(f"ScanPlaneConfig.{name}: expected > 0, got {getattr(self, name)}")
         if not self.search_max_chi2 > 0:
             raise InputError(f"ScanPlaneConfig.search_max_chi2: expected > 0, got {self.search_max_chi2}")
+        if not 0 < self.search_assign_angle_deg < 90:
+            raise InputError("ScanPlaneConfig.search_assign_angle_deg: expected in (0, 90) degrees, got "
+                             f"{self.search_assign_angle_deg}")
         if not 0 < self.search_max_normal_deg <= 90:
             raise InputError("ScanPlaneConfig.search_max_normal_deg: expected in (0, 90], got "
                              f"{self.search_max_normal_deg}")
@@ -509,7 +523,7 @@ class ScanPlanes:
         pc = self.plane_config
         thresh = pc.inlier_sigmas * depth_sigma(zu, pc.noise_coeff) + pc.inlier_floor_m
         cos_max = np.cos(np.deg2rad(pc.normal_angle_deg))
-        cos_loose = np.cos(np.deg2rad(pc.assign_angle_deg))  # planes found by the search: their normals smear
+        cos_loose = np.cos(np.deg2rad(self.config.search_assign_angle_deg))  # planes found by the search
         cam_planes = self.table.in_camera(cam_to_world)
         world = self.table.planes
         first = np.searchsorted(codes_all, codes)

@@ -69,28 +69,58 @@ class ResidualStore:
             raise InputError(f"ResidualStore: expected voxel_m > 0 and per_voxel >= 1, got {voxel_m}, {per_voxel}")
         self.voxel_m = voxel_m
         self.per_voxel = per_voxel
-        self.codes = np.zeros(0, np.int64)
-        self.keys = np.zeros(0, np.uint64)
-        self.rows = np.zeros((0, 8))
+        self._codes = np.zeros(0, np.int64)
+        self._keys = np.zeros(0, np.uint64)
+        self._rows = np.zeros((0, 8))
+        self._pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._pending_rows = 0
 
     def add(self, points: np.ndarray, sigma: np.ndarray, normals: np.ndarray, pixel: np.ndarray,
             frame_id: int) -> None:
         """Add one view's points: (N, 3) world metres, (N,) noise sigma (metres), (N, 3) world local normals
-        (0 = undefined), (N,) int pixel indices."""
+        (0 = undefined), (N,) int pixel indices. Views are buffered and the per-voxel bound applied when the buffer
+        outgrows the store (amortised: a long scan does not re-sort the store for every frame)."""
         check_array("points", points, ndim=2, dtype_kind="f")
         if len(points) == 0:
             return
         codes = pack_voxels(points, self.voxel_m)
         keys = _mix((np.uint64(frame_id) << np.uint64(24)) ^ pixel.astype(np.uint64))
         rows = np.concatenate([points, sigma[:, None], np.full((len(points), 1), float(frame_id)), normals], axis=1)
-        codes = np.concatenate([self.codes, codes])
-        keys = np.concatenate([self.keys, keys])
-        rows = np.concatenate([self.rows, rows])
+        self._pending.append((codes, keys, rows))
+        self._pending_rows += len(codes)
+        if self._pending_rows > max(len(self._codes), 1 << 16):
+            self._compact()
+
+    def _compact(self) -> None:
+        if not self._pending:
+            return
+        codes = np.concatenate([self._codes, *(p[0] for p in self._pending)])
+        keys = np.concatenate([self._keys, *(p[1] for p in self._pending)])
+        rows = np.concatenate([self._rows, *(p[2] for p in self._pending)])
+        self._pending, self._pending_rows = [], 0
         order = np.lexsort((keys, codes))
         codes, keys, rows = codes[order], keys[order], rows[order]
         start = np.searchsorted(codes, codes, side="left")
         keep = np.arange(len(codes)) - start < self.per_voxel
-        self.codes, self.keys, self.rows = codes[keep], keys[keep], rows[keep]
+        self._codes, self._keys, self._rows = codes[keep], keys[keep], rows[keep]
+
+    @property
+    def codes(self) -> np.ndarray:
+        """(M,) int64 packed voxel codes of the kept points, ascending."""
+        self._compact()
+        return self._codes
+
+    @property
+    def keys(self) -> np.ndarray:
+        """(M,) uint64 sampling keys of the kept points (ascending within a voxel)."""
+        self._compact()
+        return self._keys
+
+    @property
+    def rows(self) -> np.ndarray:
+        """(M, 8) float64 rows of the kept points (class docstring)."""
+        self._compact()
+        return self._rows
 
     def __len__(self) -> int:
         return len(self.codes)
@@ -160,6 +190,7 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
     truncated = 1.0 - 2.0 * band_sigmas * phi / math.erf(band_sigmas / np.sqrt(2.0))
     band = band_sigmas * scale
     weight = 1.0 / scale ** 2
+    label_thresh = plane_config.inlier_sigmas * np.asarray(sigma, np.float64) + plane_config.inlier_floor_m
     codes = pack_voxels(pts, voxel_m)
     order = np.argsort(codes, kind="stable")
     sorted_codes = codes[order]
@@ -175,6 +206,12 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
             return np.zeros(0, np.int64)
         idx = np.concatenate([order[a:b] for a, b in zip(lo, hi, strict=True) if b > a])
         return idx[free[idx]]
+
+    def gather_all(voxels: np.ndarray) -> np.ndarray:
+        lo = np.searchsorted(sorted_codes, voxels, side="left")
+        hi = np.searchsorted(sorted_codes, voxels, side="right")
+        parts = [order[a:b] for a, b in zip(lo, hi, strict=True) if b > a]
+        return np.concatenate(parts) if parts else np.zeros(0, np.int64)
 
     def refit(idx: np.ndarray, n: np.ndarray, d: float, rounds: int) -> tuple[np.ndarray, float]:
         for _ in range(rounds):
@@ -226,7 +263,11 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
         chi2 = float(np.mean((pts[members] @ n - d) ** 2 * weight[members])) / (
             truncated * float(np.mean((sigma[members] / scale[members]) ** 2)))
         e1, e2 = plane_basis(n)
-        curved = is_curved_region(pts[members], weight[members], n, plane_config, None, e1, e2, 2 * voxel_m)
+        # the curvature test on what the plane would label (the frames' inlier threshold, wider than the band,
+        # which truncates a bending surface to within the noise): all points near its inliers within it
+        near = gather_all(neighbour_codes(np.unique(codes[members])))
+        wide = near[np.abs(pts[near] @ n - d) <= label_thresh[near]]
+        curved = is_curved_region(pts[wide], weight[wide], n, plane_config, None, e1, e2, 2 * voxel_m)
         spread = 0.0
         if normals is not None:
             local_n = normals[members]
