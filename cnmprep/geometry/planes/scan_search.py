@@ -199,19 +199,19 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
     rng = np.random.default_rng(seed)
     found: list[FoundPlane] = []
 
-    def gather(voxels: np.ndarray) -> np.ndarray:
-        lo = np.searchsorted(sorted_codes, voxels, side="left")
-        hi = np.searchsorted(sorted_codes, voxels, side="right")
-        if not np.any(hi > lo):
-            return np.zeros(0, np.int64)
-        idx = np.concatenate([order[a:b] for a, b in zip(lo, hi, strict=True) if b > a])
-        return idx[free[idx]]
-
     def gather_all(voxels: np.ndarray) -> np.ndarray:
+        """The points in ``voxels``, voxel by voxel in the given order."""
         lo = np.searchsorted(sorted_codes, voxels, side="left")
-        hi = np.searchsorted(sorted_codes, voxels, side="right")
-        parts = [order[a:b] for a, b in zip(lo, hi, strict=True) if b > a]
-        return np.concatenate(parts) if parts else np.zeros(0, np.int64)
+        lengths = np.searchsorted(sorted_codes, voxels, side="right") - lo
+        total = int(lengths.sum())
+        # the concatenated ranges order[lo:hi] in one gather: output j of range k is lo_k + (j - start_k)
+        starts = np.cumsum(lengths) - lengths
+        return order[np.repeat(lo - starts, lengths) + np.arange(total)]
+
+    def gather(voxels: np.ndarray) -> np.ndarray:
+        """The points in ``voxels`` that no plane found so far holds."""
+        idx = gather_all(voxels)
+        return idx[free[idx]]
 
     def refit(idx: np.ndarray, n: np.ndarray, d: float, rounds: int) -> tuple[np.ndarray, float]:
         for _ in range(rounds):
