@@ -71,7 +71,7 @@ def associate(shape: str, config: ScanPlaneConfig | None = None):
 
 
 def test_search_finds_a_thin_board_no_frame_labelled():
-    planes, table, frames = associate("board")
+    planes, table, frames = associate("board", ScanPlaneConfig(snap_deg=3.0))
     assert len(table) == 2
     wall, board = table.planes  # the wall (its frames' planes hold more pixels), then the board
     np.testing.assert_allclose(wall, [0.0, -1.0, 0.0, 3.0], atol=1e-3)
@@ -83,6 +83,12 @@ def test_search_finds_a_thin_board_no_frame_labelled():
         on_board = (labels == 0) & (depth > 0)
         assert np.mean(out[on_board] == 2) >= 0.95
         assert np.mean(out[labels == 1] == 1) >= 0.95
+    # without the snap (the default) the board is found with its own fit: many views pin its tilt to about 0.5 deg
+    _, table_free, _ = associate("board")
+    assert len(table_free) == 2
+    board_free = table_free.planes[1]
+    assert np.degrees(np.arccos(abs(board_free[:3] @ np.array([0.0, -1.0, 0.0])))) < 1.0
+    assert abs(board_free[3] - 2.0) < 5e-3
     # without the search the board is not a scan plane
     _, table_off, _ = associate("board", ScanPlaneConfig(search=False))
     assert len(table_off) == 1

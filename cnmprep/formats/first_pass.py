@@ -15,10 +15,12 @@ from cnmprep.formats.compress import write_frame
 
 __all__ = ["PLANE_FIELDS", "SECOND_PASS_MEMORY", "FirstPass"]
 
-SECOND_PASS_MEMORY = 1 << 30
+SECOND_PASS_MEMORY = 256 << 20
 """Default memory budget (bytes) of a scan-scope writer for the frames its second pass reads back: the first
-frames' stored depth, normal codes and planes stay in memory (2.4 MB a 640x480 frame: about 440 frames) instead
-of being read back from the file; the others are read back as before."""
+frames' stored depth, normal codes and planes stay in memory (2.4 MB a 640x480 frame: about 110 frames) instead
+of being read back from the file; the others are read back as before. Each scan task holds up to this much on
+top of the job's own memory (a 1 GiB budget raised a 500-frame scan's peak by 140 MiB and gained a few ms a
+frame only on the frames it held), so it is kept small for dask workers running several scans."""
 
 PLANE_FIELDS = ("plane", "plane_params", "plane_normals")
 """The per-frame plane fields a second pass replaces."""

@@ -84,10 +84,13 @@ class ScanPlaneConfig:
     search_max_chi2: float = 1.25
     """...and a mean squared inlier distance of at most this many times what the noise model expects of a plane
     (a plane, not a curved patch)..."""
-    snap_deg: float = 3.0
+    snap_deg: float = 0.0
     """Scan planes smaller than ``snap_reference_m2`` within this angle of parallel or perpendicular to a scan plane
     at least that large take the constrained normal when their noise-weighted fit allows it
-    (:func:`~cnmprep.geometry.planes.fitting.snap_normal`; 0 = never)."""
+    (:func:`~cnmprep.geometry.planes.fitting.snap_normal`; 0 = never, the default). Off by default: a snapped plane
+    takes its reference's error (on a 12-frame cluttered room two small planes went from 0.2 to 0.7-1.0 deg,
+    snapped parallel to a wall whose own normal was 1.0 deg off), and real furniture stands a few degrees off the
+    walls. 3 deg lowered the mean normal error on other rooms (README)."""
     snap_reference_m2: float = 0.5
     """See ``snap_deg``: the reference planes' least area (square metres)."""
     snap_chi2: float = 6.6
