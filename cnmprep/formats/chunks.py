@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 
 from cnmprep.errors import InputError
-from cnmprep.formats.compress import inflate_frame
+from cnmprep.formats.compress import filter_pipeline, inflate_frame
 
 __all__ = ["StoredChunk", "chunk_layout"]
 
@@ -18,10 +18,7 @@ __all__ = ["StoredChunk", "chunk_layout"]
 def chunk_layout(dataset: h5py.Dataset) -> tuple:
     """What decides the bytes of a chunk of ``dataset``: dtype, chunk shape and filter pipeline (each filter's
     id, flags and parameters, in order). Two datasets of the same layout can exchange compressed chunks."""
-    plist = dataset.id.get_create_plist()
-    filters = tuple((code, flags, tuple(int(v) for v in values))
-                    for code, flags, values, _ in (plist.get_filter(k) for k in range(plist.get_nfilters())))
-    return dataset.dtype.str, dataset.chunks, filters
+    return dataset.dtype.str, dataset.chunks, filter_pipeline(dataset)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -24,16 +24,22 @@ from cnmprep.errors import InputError
 _libdeflate: ModuleType | None = (importlib.import_module("deflate") if importlib.util.find_spec("deflate")
                                   else None)
 
-__all__ = ["FAST_DEFLATE", "inflate_frame", "shuffle_bytes", "write_frame"]
+__all__ = ["FAST_DEFLATE", "filter_pipeline", "inflate_frame", "shuffle_bytes", "write_frame"]
 
 FAST_DEFLATE = _libdeflate is not None
 """Whether libdeflate is there to compress the chunks of :func:`write_frame`."""
 
 
+def filter_pipeline(dataset: h5py.Dataset) -> tuple[tuple[int, int, tuple[int, ...]], ...]:
+    """The filters of ``dataset`` in order: each filter's id, flags and parameters."""
+    plist = dataset.id.get_create_plist()
+    return tuple((code, flags, tuple(int(v) for v in values))
+                 for code, flags, values, _ in (plist.get_filter(k) for k in range(plist.get_nfilters())))
+
+
 def _shuffle_deflate_level(dataset: h5py.Dataset) -> int | None:
     """The gzip level of a dataset whose filter pipeline is exactly shuffle then gzip, else None."""
-    plist = dataset.id.get_create_plist()
-    filters = [plist.get_filter(k)[:3] for k in range(plist.get_nfilters())]
+    filters = filter_pipeline(dataset)
     if len(filters) != 2 or filters[0][0] != h5py.h5z.FILTER_SHUFFLE or filters[1][0] != h5py.h5z.FILTER_DEFLATE:
         return None
     values = filters[1][2]
