@@ -11,9 +11,10 @@ import pytest
 from cnmprep.errors import InputError
 from cnmprep.geometry.camera import intrinsics_matrix
 from cnmprep.geometry.noise import depth_sigma
+from cnmprep.geometry.planes.config import PlaneConfig
 from cnmprep.geometry.planes.fitting import snap_normal
 from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
-from cnmprep.geometry.planes.scan_search import ResidualStore
+from cnmprep.geometry.planes.scan_search import ResidualStore, search_planes
 from cnmprep.synth.sequence import look_at
 
 W, H = 160, 120
@@ -157,3 +158,18 @@ def test_search_settings_are_checked():
         ScanPlaneConfig(snap_deg=50.0)
     with pytest.raises(InputError, match="search_max_normal_deg"):
         ScanPlaneConfig(search_max_normal_deg=0.0)
+
+
+def test_search_inputs_checked_at_entry():
+    pts = np.zeros((50, 3))
+    with pytest.raises(InputError, match="sigma"):
+        search_planes(pts, np.zeros(49), np.zeros(50, np.int64), None, 0.08, PlaneConfig(), min_points=10,
+                      min_frames=2, max_chi2=1.0, max_normal_deg=18.0)
+    with pytest.raises(InputError, match="normals"):
+        search_planes(pts, np.zeros(50), np.zeros(50, np.int64), np.zeros((50, 2)), 0.08, PlaneConfig(),
+                      min_points=10, min_frames=2, max_chi2=1.0, max_normal_deg=18.0)
+    store = ResidualStore(0.08, 4)
+    with pytest.raises(InputError, match="pixel"):
+        store.add(pts, np.zeros(50), np.zeros((50, 3)), np.zeros(50), 0)
+    with pytest.raises(InputError, match="snap_normal"):
+        snap_normal(0.0, np.zeros(3), np.eye(3), np.array([0.0, 0.0, 1.0]), np.eye(3), 3.0, 9.21, 6.63)

@@ -10,6 +10,8 @@ import math
 
 import numpy as np
 
+from cnmprep.errors import InputError, check_array
+
 
 def orient_plane(normal: np.ndarray, d: float) -> tuple[np.ndarray, float]:
     """Flip ``(n, d)`` so that the normal faces the camera (``d < 0``: the origin is on the side ``n``
@@ -157,6 +159,12 @@ def snap_normal(wsum: float, first: np.ndarray, second: np.ndarray, normal: np.n
     Returns:
         (3,) float64 unit normal, on the side of ``normal``.
     """
+    check_array("first", first, shape=(3,), dtype_kind="f")
+    check_array("second", second, shape=(3, 3), dtype_kind="f")
+    check_array("normal", normal, shape=(3,), dtype_kind="f")
+    check_array("references", references, shape=(None, 3), dtype_kind="f")
+    if not wsum > 0 or not 0 <= max_deg < 45:
+        raise InputError(f"snap_normal: expected wsum > 0 and max_deg in [0, 45), got {wsum}, {max_deg}")
     mean = first / wsum
     cov = second / wsum - np.outer(mean, mean)
     base = float(normal @ cov @ normal)

@@ -80,8 +80,12 @@ class ResidualStore:
         """Add one view's points: (N, 3) world metres, (N,) noise sigma (metres), (N, 3) world local normals
         (0 = undefined), (N,) int pixel indices. Views are buffered and the per-voxel bound applied when the buffer
         outgrows the store (amortised: a long scan does not re-sort the store for every frame)."""
-        check_array("points", points, ndim=2, dtype_kind="f")
-        if len(points) == 0:
+        check_array("points", points, shape=(None, 3), dtype_kind="f")
+        n = len(points)
+        check_array("sigma", sigma, shape=(n,), dtype_kind="f")
+        check_array("normals", normals, shape=(n, 3), dtype_kind="f")
+        check_array("pixel", pixel, shape=(n,), dtype_kind="iu")
+        if n == 0:
             return
         codes = pack_voxels(points, self.voxel_m)
         keys = _mix((np.uint64(frame_id) << np.uint64(24)) ^ pixel.astype(np.uint64))
@@ -179,8 +183,14 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
     Returns:
         The planes found, in the order found (deterministic for a given ``seed``).
     """
-    check_array("points", points, ndim=2, dtype_kind="f")
+    check_array("points", points, shape=(None, 3), dtype_kind="f")
     n_pts = len(points)
+    check_array("sigma", sigma, shape=(n_pts,), dtype_kind="f")
+    check_array("frames", frames, shape=(n_pts,), dtype_kind="iuf")
+    if normals is not None:
+        check_array("normals", normals, shape=(n_pts, 3), dtype_kind="f")
+    if not voxel_m > 0:
+        raise InputError(f"search_planes: expected voxel_m > 0, got {voxel_m}")
     if n_pts < min_points:
         return []
     pts = np.asarray(points, np.float64)
