@@ -513,7 +513,10 @@ class ScanPlanes:
         out = np.zeros((h, w), dtype=np.int32)
         flat_depth = np.asarray(depth).ravel()
         flat_normals = np.asarray(normals).reshape(-1, 3)
-        use = np.flatnonzero((flat_depth > 0) & np.isfinite(flat_depth) & np.any(flat_normals != 0, axis=1))
+        defined = flat_normals[:, 0] != 0  # any component non-zero, column by column (no (N, 3) temporary)
+        defined |= flat_normals[:, 1] != 0
+        defined |= flat_normals[:, 2] != 0
+        use = np.flatnonzero((flat_depth > 0) & np.isfinite(flat_depth) & defined)
         if len(use) == 0 or run == 0:
             return out
         k = np.asarray(K, dtype=np.float64)
@@ -533,6 +536,12 @@ class ScanPlanes:
         best = np.zeros(len(use), dtype=np.int64)
         best_cost = np.full(len(use), np.inf)
         nrm_u = flat_normals[use].astype(np.float64)
+        # per plane, column by column: the loop gathers scalars, not rows
+        wx, wy, wz, wd = (np.ascontiguousarray(world[:, c]) for c in range(4))
+        cx, cy, cz = (np.ascontiguousarray(cam_planes[:, c]) for c in range(3))
+        cos_min = np.where(self._ungated, cos_loose, cos_max)
+        px, py, pz = (np.ascontiguousarray(pts[:, c]) for c in range(3))
+        nx, ny, nz = (np.ascontiguousarray(nrm_u[:, c]) for c in range(3))
         active = np.arange(len(use))  # pixels whose voxel may hold another plane (codes_all is sorted: the
         for offset in range(run):    # entries of a voxel are consecutive, a pixel stops at its first mismatch)
             j = first[active] + offset
@@ -543,9 +552,17 @@ class ScanPlanes:
             sel, j = active[ok], j[ok]
             active = sel
             cand = ids_all[j]
-            cost = np.abs(np.einsum("ij,ij->i", pts[sel], world[cand - 1, :3]) + world[cand - 1, 3]) / thresh[sel]
-            cos = np.einsum("ij,ij->i", nrm_u[sel], cam_planes[cand - 1, :3])
-            agree = cos >= np.where(self._ungated[cand - 1], cos_loose, cos_max)
+            row = cand - 1
+            cost = px[sel] * wx[row]
+            cost += py[sel] * wy[row]
+            cost += pz[sel] * wz[row]
+            cost += wd[row]
+            np.abs(cost, out=cost)
+            cost /= thresh[sel]
+            cos = nx[sel] * cx[row]
+            cos += ny[sel] * cy[row]
+            cos += nz[sel] * cz[row]
+            agree = cos >= cos_min[row]
             better = agree & (cost <= 1.0) & (cost < best_cost[sel])
             best[sel[better]] = cand[better]
             best_cost[sel[better]] = cost[better]
