@@ -38,9 +38,41 @@ def pack_voxels(points: np.ndarray, voxel_m: float) -> np.ndarray:
     return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
 
 
-def neighbour_codes(codes: np.ndarray) -> np.ndarray:
-    """Sorted unique codes of the voxels ``codes`` (int64) and their 26 neighbours."""
-    return np.unique((np.asarray(codes, np.int64)[:, None] + _OFFSET_CODES[None, :]).ravel())
+class _VoxelIndex:
+    """The occupied voxels of a point set, numbered 0..V-1 in ascending code order, with each voxel's points and
+    its occupied neighbours, so that the search's neighbourhood queries are array lookups.
+
+    Attributes:
+        rank: (N,) int64 voxel number of each point; order: (N,) the points sorted by voxel (stable);
+        start, end: (V,) the range of each voxel's points in ``order``; neighbours: (V, 27) the numbers of the
+        voxel and its 26 neighbours, -1 where unoccupied.
+    """
+
+    def __init__(self, codes: np.ndarray) -> None:
+        self.order = np.argsort(codes, kind="stable")
+        voxels, self.rank, counts = np.unique(codes, return_inverse=True, return_counts=True)
+        self.end = np.cumsum(counts)
+        self.start = self.end - counts
+        around = voxels[:, None] + _OFFSET_CODES[None, :]
+        pos = np.minimum(np.searchsorted(voxels, around), len(voxels) - 1)
+        self.neighbours = np.where(voxels[pos] == around, pos, -1)
+
+    def around_points(self, idx: np.ndarray) -> np.ndarray:
+        """Ascending numbers of the occupied voxels of points ``idx`` and of their neighbours."""
+        own = np.zeros(len(self.start), bool)
+        own[self.rank[idx]] = True
+        near = self.neighbours[own].ravel()
+        mask = np.zeros(len(self.start), bool)
+        mask[near[near >= 0]] = True
+        return np.flatnonzero(mask)
+
+    def points(self, voxels: np.ndarray) -> np.ndarray:
+        """The points in ``voxels`` (voxel numbers), voxel by voxel in the given order."""
+        lo = self.start[voxels]
+        lengths = self.end[voxels] - lo
+        # the concatenated ranges order[lo:hi] in one gather: output j of range k is lo_k + (j - offset_k)
+        offsets = np.cumsum(lengths) - lengths
+        return self.order[np.repeat(lo - offsets, lengths) + np.arange(int(lengths.sum()))]
 
 
 def _mix(keys: np.ndarray) -> np.ndarray:
@@ -202,25 +234,16 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
     weight = 1.0 / scale ** 2
     label_thresh = plane_config.inlier_sigmas * np.asarray(sigma, np.float64) + plane_config.inlier_floor_m
     codes = pack_voxels(pts, voxel_m)
-    order = np.argsort(codes, kind="stable")
-    sorted_codes = codes[order]
+    index = _VoxelIndex(codes)
+    order = index.order
     free = np.ones(n_pts, bool)
     seedable = np.ones(n_pts, bool)
     rng = np.random.default_rng(seed)
     found: list[FoundPlane] = []
 
-    def gather_all(voxels: np.ndarray) -> np.ndarray:
-        """The points in ``voxels``, voxel by voxel in the given order."""
-        lo = np.searchsorted(sorted_codes, voxels, side="left")
-        lengths = np.searchsorted(sorted_codes, voxels, side="right") - lo
-        total = int(lengths.sum())
-        # the concatenated ranges order[lo:hi] in one gather: output j of range k is lo_k + (j - start_k)
-        starts = np.cumsum(lengths) - lengths
-        return order[np.repeat(lo - starts, lengths) + np.arange(total)]
-
     def gather(voxels: np.ndarray) -> np.ndarray:
         """The points in ``voxels`` that no plane found so far holds."""
-        idx = gather_all(voxels)
+        idx = index.points(voxels)
         return idx[free[idx]]
 
     def refit(idx: np.ndarray, n: np.ndarray, d: float, rounds: int) -> tuple[np.ndarray, float]:
@@ -235,7 +258,8 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
     for s in visit:
         if not seedable[s] or not free[s]:
             continue
-        local = gather(neighbour_codes(codes[s:s + 1]))
+        around = index.neighbours[index.rank[s]]
+        local = gather(np.sort(around[around >= 0]))
         seedable[local] = False  # one attempt per neighbourhood
         if len(local) < min_points // 2:
             continue
@@ -261,7 +285,7 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
             if len(members) < 3:
                 break
             n, d, *_ = _weighted_fit(pts[members], weight[members])
-            cand = gather(neighbour_codes(np.unique(codes[members])))
+            cand = gather(index.around_points(members))
             grown = cand[np.abs(pts[cand] @ n - d) <= band[cand]]
             if len(grown) == len(members) and np.array_equal(np.sort(grown), np.sort(members)):
                 break
@@ -275,7 +299,7 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
         e1, e2 = plane_basis(n)
         # the curvature test on what the plane would label (the frames' inlier threshold, wider than the band,
         # which truncates a bending surface to within the noise): all points near its inliers within it
-        near = gather_all(neighbour_codes(np.unique(codes[members])))
+        near = index.points(index.around_points(members))
         wide = near[np.abs(pts[near] @ n - d) <= label_thresh[near]]
         curved = is_curved_region(pts[wide], weight[wide], n, plane_config, None, e1, e2, 2 * voxel_m)
         spread = 0.0
