@@ -13,10 +13,10 @@ decreasing number of observed pixels.
 
 The points no frame plane explains are pooled in a bounded store and searched, without normals, for the planes
 the frames missed (:mod:`~cnmprep.geometry.planes.scan_search`: thin planes, whose local normals straddle a
-crease); their pixels are labelled with a looser normal gate (``search_assign_angle_deg``). Scan planes under
-``snap_reference_m2`` take the orientation parallel or perpendicular to a larger one when their fit allows it
-(:func:`~cnmprep.geometry.planes.fitting.snap_normal`: a thin strip's tilt about its long axis is barely
-constrained by its points).
+crease); their pixels are labelled with a looser normal gate (``search_assign_angle_deg``). With ``snap_deg`` > 0
+(off by default), scan planes under ``snap_reference_m2`` take the orientation parallel or perpendicular to a
+larger one when their fit allows it (:func:`~cnmprep.geometry.planes.fitting.snap_normal`: a thin strip's tilt
+about its long axis is barely constrained by its points).
 
 Memory is bounded by the scene, not by the number of frames: per scan plane its moments, the set of
 voxels it occupies and the list of frame ids it is seen in; the store at most ``search_per_voxel`` points per
@@ -74,7 +74,8 @@ class ScanPlaneConfig:
     search: bool = True
     """Search the points the frames' planes leave unexplained, pooled over the views in the world frame, for the
     planes the frames missed (thin planes: rims, legs, board edges; :mod:`~cnmprep.geometry.planes.scan_search`).
-    Their pixels are labelled by distance alone (their local normals straddle creases)."""
+    Their pixels are labelled with the looser ``search_assign_angle_deg`` normal gate (their local normals
+    straddle creases)."""
     search_per_voxel: int = 48
     """Unexplained points kept per voxel for the search (bounds its memory by the scene)."""
     search_min_points: int = 40
@@ -154,7 +155,7 @@ class _Plane:
         self.pixels = 0
         self.sign = sign  # orientation of the first observation (normals are oriented along it)
         self.normal, self.offset = sign.copy(), 0.0
-        self.found = False  # found by the multi-view search: labelled by distance alone
+        self.found = False  # found by the multi-view search: labelled with the looser normal gate
 
     def keep(self, rows: np.ndarray, cap: int) -> None:
         """Add sample rows, decimated evenly: every ``decimate``-th row, halving the sample when it is full."""
@@ -219,7 +220,7 @@ class ScanPlanes:
         self.plane_config = plane_config
         self.table: ScanPlaneTable | None = None
         self._index: tuple[np.ndarray, np.ndarray, int] | None = None
-        self._ungated = np.zeros(0, dtype=bool)  # per final plane: labelled by distance alone (found by the search)
+        self._ungated = np.zeros(0, dtype=bool)  # per final plane: found by the search, the looser normal gate
         self._planes: list[_Plane] = []
         self._parent: list[int] = []
         self._store = ResidualStore(config.voxel_m, config.search_per_voxel) if config.search else None
@@ -391,7 +392,7 @@ class ScanPlanes:
     def _search(self, store: ResidualStore, kept: list[int]) -> list[int]:
         """The multi-view search (:func:`~cnmprep.geometry.planes.scan_search.search_planes`) on the stored points
         that no kept scan plane occupying their voxel explains (by distance); the planes found are appended as scan
-        planes labelled by distance alone. Returns their indices."""
+        planes labelled with the looser normal gate. Returns their indices."""
         cfg, pc = self.config, self.plane_config
         pts, sigma, frames = store.rows[:, :3], store.rows[:, 3], store.rows[:, 4].astype(np.int64)
         thresh = pc.inlier_sigmas * sigma + pc.inlier_floor_m
