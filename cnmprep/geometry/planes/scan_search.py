@@ -205,7 +205,8 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
 
     Args:
         points: (N, 3) float world metres; sigma: (N,) float depth noise of each point's view (metres);
-        frames: (N,) frame ids; normals: optional (N, 3) local normals (0 = undefined; the acceptance's median angle to the plane);
+        frames: (N,) frame ids; normals: optional (N, 3) local normals (0 = undefined; the acceptance's median
+            angle to the plane);
         voxel_m: neighbourhood voxel side (metres).
         plane_config: the curvature test.
         min_points, min_frames, max_chi2: acceptance (module docstring; the mean squared residual of the band's
