@@ -170,20 +170,23 @@ def cnm_statistics(normals: np.ndarray, valid: np.ndarray, labels: np.ndarray, c
         "cnm_local_angle_deg": float("nan"),
     }
     if num_planar:
-        b = np.ascontiguousarray(normals, dtype=np.float32)
+        # on the planar pixels only, gathered once in raster order (the sums' order is the pixels' order;
+        # np.take along axis 0 gathers rows several times faster than fancy indexing)
+        at = np.flatnonzero(planar)
+        ids = np.take(labels.ravel(), at).astype(np.intp)
+        b = np.take(np.asarray(normals, dtype=np.float32).reshape(-1, 3), at, axis=0)
         if cnm is not None:
-            cos = np.einsum("ij,ij->i", np.asarray(cnm, dtype=np.float32)[planar], b[planar])
-        else:  # per-pixel dot product with the plane's normal, by component (planar layout: fast)
+            cos = np.einsum("ij,ij->i", np.take(np.asarray(cnm, dtype=np.float32).reshape(-1, 3), at, axis=0), b)
+        else:  # per-pixel dot product with the plane's normal, by component
             table = np.asarray(plane_normals, dtype=np.float32).reshape(-1, 3)
             lut = np.zeros((max(num_planes, table.shape[0]) + 1, 3), dtype=np.float32)
             lut[1:table.shape[0] + 1] = table
             undefined = ~np.any(lut != 0, axis=1)
             lut[undefined] = np.nan  # the CNM is the local normal there: angle 0
-            ids = np.where(planar, labels, 0)
-            per_pixel = np.take(lut[:, 0], ids) * np.ascontiguousarray(b[..., 0])
+            cos = np.take(lut[:, 0], ids) * b[:, 0]
             for axis in (1, 2):
-                per_pixel += np.take(lut[:, axis], ids) * np.ascontiguousarray(b[..., axis])
-            cos = np.nan_to_num(per_pixel[planar], nan=1.0)
+                cos += np.take(lut[:, axis], ids) * b[:, axis]
+            np.nan_to_num(cos, copy=False, nan=1.0)
         angles = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
         stats["cnm_local_angle_deg"] = float(np.sum(angles, dtype=np.float64) / num_planar)
     if depth is not None and K is not None and params is not None and num_planes:
@@ -193,8 +196,7 @@ def cnm_statistics(normals: np.ndarray, valid: np.ndarray, labels: np.ndarray, c
         if params is None:  # for the type checker: params was given
             raise InputError("params: expected (P, 4) plane parameters")
         k = np.asarray(K, dtype=np.float64)
-        z = np.asarray(depth, dtype=np.float32)
-        inside = np.isfinite(z) & (z > 0) & (labels > 0)
+        z = np.asarray(depth, dtype=np.float32).ravel()
         # n . X - d with X = z (ru, rv, 1): per pixel (a u + b v + c) z - d, plane coefficients folded in
         coef = np.zeros((num_planes + 1, 4), dtype=np.float32)
         coef[1:, 0] = params[:num_planes, 0] / k[0, 0]
@@ -202,14 +204,13 @@ def cnm_statistics(normals: np.ndarray, valid: np.ndarray, labels: np.ndarray, c
         coef[1:, 2] = (params[:num_planes, 2] - params[:num_planes, 0] * k[0, 2] / k[0, 0]
                        - params[:num_planes, 1] * k[1, 2] / k[1, 1])
         coef[1:, 3] = params[:num_planes, 3]
-        h_, w_ = labels.shape
-        u = np.arange(w_, dtype=np.float32)[None, :]
-        v = np.arange(h_, dtype=np.float32)[:, None]
-        ids = np.where(inside, labels, 0).astype(np.intp)
-        c = [np.take(coef[:, j], ids) for j in range(4)]  # per-pixel plane coefficients (0 off the planes)
-        distance = np.abs((c[0] * u + c[1] * v + c[2]) * np.where(inside, z, np.float32(0)) - c[3])
-        totals = np.bincount(ids.ravel(), weights=distance.ravel(), minlength=num_planes + 1)[1:]
-        counts = np.bincount(ids.ravel(), minlength=num_planes + 1)[1:]
+        at = np.flatnonzero(np.isfinite(z) & (z > 0) & (labels.ravel() > 0))
+        ids = np.take(labels.ravel(), at).astype(np.intp)
+        v, u = np.divmod(at, w)
+        c = [np.take(coef[:, j], ids) for j in range(4)]  # per-pixel plane coefficients
+        distance = np.abs((c[0] * u.astype(np.float32) + c[1] * v.astype(np.float32) + c[2]) * np.take(z, at) - c[3])
+        totals = np.bincount(ids, weights=distance, minlength=num_planes + 1)[1:]
+        counts = np.bincount(ids, minlength=num_planes + 1)[1:]
         has = counts > 0
         if has.any():
             stats["plane_residual_m"] = float(np.mean(totals[has] / counts[has]))

@@ -133,11 +133,11 @@ def curvature_sample(dense: Frame, factor: int, labels: np.ndarray, label: int, 
     rows, cols = np.nonzero(mask[: max(0, hd - r0 * factor), : max(0, wd - c0 * factor)])
     index = (rows + r0 * factor) * wd + (cols + c0 * factor)
     index = index[:: max(1, -(-len(index) // CURVATURE_SAMPLE))]  # evenly strided, then the inliers
-    xyz, thresh = dense.xyz.reshape(3, -1)[:, index], dense.thresh.ravel()[index]
+    xyz, thresh = np.take(dense.xyz.reshape(3, -1), index, axis=1), np.take(dense.thresh.ravel(), index)
     inlier = np.abs(normal.astype(np.float32) @ xyz - np.float32(offset)) <= thresh
     sigma_eff = np.maximum(thresh[inlier].astype(np.float64) / config.inlier_sigmas, 1e-6)
     return (xyz[:, inlier].T.astype(np.float64), 1.0 / sigma_eff ** 2,
-            dense.nrm.reshape(3, -1)[:, index[inlier]].T.astype(np.float64))
+            np.take(dense.nrm.reshape(3, -1), index[inlier], axis=1).T.astype(np.float64))
 
 
 def is_curved_region(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, config: PlaneConfig,

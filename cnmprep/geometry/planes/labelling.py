@@ -227,9 +227,9 @@ def refine_boundaries(frame: Frame, low_labels: np.ndarray, params: np.ndarray, 
     if len(boundary) == 0 or len(params) == 0:
         return labels
     low_index = (boundary // w) // step * wl + (boundary % w) // step
-    xyz = frame.xyz.reshape(3, -1)[:, boundary]
-    nrm = frame.nrm.reshape(3, -1)[:, boundary]
-    thresh = frame.thresh.ravel()[boundary]
+    xyz = np.take(frame.xyz.reshape(3, -1), boundary, axis=1)  # np.take: several times faster than [:, index]
+    nrm = np.take(frame.nrm.reshape(3, -1), boundary, axis=1)
+    thresh = np.take(frame.thresh.ravel(), boundary)
     table = np.concatenate([np.zeros((1, 4), np.float32), params.astype(np.float32)]).T.copy()
     best_cost = np.full(len(boundary), np.inf, dtype=np.float32)
     best = np.zeros(len(boundary), dtype=np.uint8)
