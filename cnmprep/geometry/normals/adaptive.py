@@ -54,6 +54,7 @@ from cnmprep.geometry.normals.window_fits import (
     _float32,
     _inverse_depth,
     _levels,
+    _mostly_partial,
     _tensor,
     _tile,
     _where,
@@ -87,6 +88,29 @@ def adaptive_normals(depth: Tensor, K: Tensor, config: NormalConfig) -> tuple[Te
     if len(outs) == 1:
         return outs[0][0][None], outs[0][1][None]
     return torch.stack([o[0] for o in outs]), torch.stack([o[1] for o in outs])
+
+
+PENDING_CELLS_FULL = 0.85
+"""Above this share of cells with a pending pixel, a size is fitted on every cell (no gather and scatter)."""
+
+
+def _fit_pending_cells(sums: Tensor, pending: Any, cell_u: Tensor, cell_v: Tensor, size: int, min_points: int,
+                       noise_sigma0: float, residual_factor: float
+                       ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, tuple[Tensor, Tensor]]:
+    """:func:`_fit_cells` of the cells with a pending pixel (``pending`` (N,) bool), the others inadmissible
+    (0, not admitted): the same values as fitting every cell, on the cells that use them."""
+    index = _flat_nonzero(_tensor(pending))
+    if index.numel() >= PENDING_CELLS_FULL * sums.shape[1]:
+        return _fit_cells(sums, cell_u, cell_v, size, min_points, noise_sigma0, residual_factor)
+    general = _mostly_partial(_array(sums[0]), size)  # decided on every cell, as the full fit would
+    part = _fit_cells(sums[:, index], cell_u[index], cell_v[index], size, min_points, noise_sigma0, residual_factor,
+                      general=general)
+    out = []
+    for values in (*part[:5], *part[5]):
+        full = values.new_zeros(sums.shape[1])
+        full[index] = values
+        out.append(full)
+    return out[0], out[1], out[2], out[3], out[4], (out[5], out[6])
 
 
 def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float, max_depth: float,
@@ -169,8 +193,12 @@ def _adaptive_frame(depth: Tensor, K: Tensor, sizes: list[int], min_depth: float
         if size in on_cells:
             if not _any(cand) and size not in shifted:
                 continue
-            fitted = _fit_cells(cells.grid(size).reshape(10, -1), cell_u, cell_v, size, min_points, noise_sigma0,
-                                residual_factor)
+            sums = cells.grid(size).reshape(10, -1)
+            if size in shifted:  # every cell's fit is kept for the shifted windows
+                fitted = _fit_cells(sums, cell_u, cell_v, size, min_points, noise_sigma0, residual_factor)
+            else:
+                fitted = _fit_pending_cells(sums, _array(cand).any(0).reshape(-1), cell_u, cell_v, size, min_points,
+                                            noise_sigma0, residual_factor)
             if size in shifted:
                 kept[size] = tuple(_array(t) for t in (*fitted[:5], *fitted[5]))
             if not _any(cand):

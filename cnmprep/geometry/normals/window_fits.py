@@ -147,15 +147,24 @@ def _fit_arrays(s: Any, uc: Any, vc: Any, min_points: int, noise_sigma0: float, 
     return gamma, alpha, beta, ok & planar & (gamma > 0), var_w, (a11 * inv, a22 * inv)
 
 
+def _mostly_partial(count: Any, size: int) -> bool:
+    """True when more than 40 % of the windows (``count`` (N,) valid pixels of each) miss a pixel: then the
+    general fit of all is cheaper than the closed form plus the general fit of the partial ones."""
+    return bool((count < size * size - 0.5).sum() > 0.4 * count.shape[0])
+
+
 def _fit_cells(s: Tensor, uc: Tensor, vc: Tensor, size: int, min_points: int, noise_sigma0: float,
-               residual_factor: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, tuple[Tensor, Tensor]]:
+               residual_factor: float, general: bool | None = None
+               ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, tuple[Tensor, Tensor]]:
     """:func:`_fit` of many windows (10, N), most of them full (every pixel valid): those in closed form
-    (their normal equations are diagonal with known entries), the partial ones by :func:`_fit`."""
+    (their normal equations are diagonal with known entries), the partial ones by :func:`_fit`; ``general``:
+    the general fit of all (True) or not (False) as decided for a larger set (None: :func:`_mostly_partial`
+    of these), so that a subset's fits are those of the whole set to the last bit."""
     sa, ua, va = _array(s), _array(uc), _array(vc)
     n, sr = sa[0], sa[1]
-    partial = _array(_flat_nonzero(_tensor(n < size * size - 0.5)))
-    if len(partial) > 0.4 * len(n):  # mostly partial windows (large ones near holes): the general fit of all
+    if _mostly_partial(n, size) if general is None else general:  # large windows near holes
         return _fit(s, uc, vc, min_points, noise_sigma0, residual_factor)
+    partial = _array(_flat_nonzero(_tensor(n < size * size - 0.5)))
     sur, svr = sa[2] - ua * sr, sa[3] - va * sr
     r = size // 2
     count, second = float(size * size), size * r * (r + 1) * (2 * r + 1) / 3.0
