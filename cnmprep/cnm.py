@@ -115,8 +115,8 @@ class CnmConfig:
             raise InputError(f"plane_config: expected a PlaneConfig, got {type(self.plane_config).__name__}")
         if self.cnm_mode not in CNM_MODES:
             raise InputError(f"cnm_mode: expected one of {CNM_MODES}, got {self.cnm_mode!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer):
-            raise InputError(f"seed: expected an integer, got {self.seed!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer) or self.seed < 0:
+            raise InputError(f"seed: expected an integer >= 0, got {self.seed!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable form (the plane settings nested under ``plane_config``; ``mesh_planes`` only when
@@ -265,14 +265,15 @@ def _frames_of(task: CnmTask):
             try:
                 for i in range(len(shard)):
                     # depth as stored, so that the output copies its compressed bytes (the same depth)
-                    stored = shard.depth_chunk(i)
-                    fr = shard.read(i, fields=[] if shard.color_encoding == "jpeg" else ["color"])
+                    stored = shard.depth_chunk(i)  # None: a layout whose chunks are not one frame's
+                    fields = ([] if shard.color_encoding == "jpeg" else ["color"]) + ([] if stored else ["depth"])
+                    fr = shard.read(i, fields=fields)
                     colour = ({"color_jpeg": shard.color_jpeg(i)} if shard.color_encoding == "jpeg"
                               else {"color": fr["color"], "color_png": shard.color_bytes(i)}
                               if shard.color_encoding == "png" else {"color": fr["color"]})  # bytes copied
-                    yield ShardFrame(frame_id=fr["frame_id"], depth=depth_to_metres(stored.values, shard.depth_scale),
-                                     K=fr["K"], cam_to_world=fr["pose"], timestamp=fr["timestamp"],
-                                     stored_depth=stored, **colour)
+                    depth = fr["depth"] if stored is None else depth_to_metres(stored.values, shard.depth_scale)
+                    yield ShardFrame(frame_id=fr["frame_id"], depth=depth, K=fr["K"], cam_to_world=fr["pose"],
+                                     timestamp=fr["timestamp"], stored_depth=stored, **colour)
             finally:
                 shard.close()
 

@@ -167,6 +167,8 @@ def test_config_and_task_checks(tmp_path):
         CnmConfig(planes="hough")
     with pytest.raises(InputError, match="cnm_mode: expected one of"):
         CnmConfig(cnm_mode="median")
+    with pytest.raises(InputError, match="seed: expected an integer >= 0, got -1"):
+        CnmConfig(seed=-1)  # frame i is segmented with seed + frame id, which numpy needs >= 0
     with pytest.raises(InputError, match="task: expected a CnmTask"):
         build_cnm_shard("room.h5")
     assert CnmConfig(**{**asdict(CnmConfig()), "plane_config": asdict(CnmConfig().plane_config)}) == CnmConfig()

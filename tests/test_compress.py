@@ -4,6 +4,7 @@ file. Tests that need the ``deflate`` package skip without it."""
 
 from __future__ import annotations
 
+import tracemalloc
 import zlib
 
 import h5py
@@ -133,6 +134,15 @@ def test_inflate_frame_decodes_as_hdf5_does(tmp_path, monkeypatch, libdeflate):
             with pytest.raises(ValueError, match=rf"/{name}: the compressed chunk does not inflate"):
                 compress.inflate_frame(ds, data[:2] + b"\x00" * 8 + data[10:], mask)
             assert compress.inflate_frame(ds, data, 1) is None  # a filter skipped: read through HDF5
+            bomb = zlib.compress(b"\0" * (32 << 20))  # 32 MiB in 32 KB: refused before it is inflated
+            tracemalloc.start()
+            with pytest.raises(ValueError, match=rf"/{name}: the c"):
+                compress.inflate_frame(ds, bomb, mask)
+            peak = tracemalloc.get_traced_memory()[1]
+            tracemalloc.stop()
+            assert peak < 4 * value.nbytes + (1 << 20), peak
+            with pytest.raises(ValueError, match=rf"/{name}: the compressed chunk does not inflate"):
+                compress.inflate_frame(ds, data[:-6], mask)  # truncated
         lzf = f.create_dataset("lzf", (1, 4, 4), dtype=np.uint16, chunks=(1, 4, 4), compression="lzf")
         lzf[0] = 7
         assert compress.inflate_frame(lzf, lzf.id.read_direct_chunk((0, 0, 0))[1], 0) is None

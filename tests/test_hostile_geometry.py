@@ -203,6 +203,10 @@ def test_value_damage_in_a_shard_is_caught_by_readers_and_verify(tmp_path):
     edit_dataset(third, "cam_to_world", far)
     with pytest.raises(ShardError, match="translation 1.73e\\+30 m above 1000 m"):
         open_shard(third)
+    fourth = good_shard(tmp_path / "room4.h5", frames=3)
+    edit_dataset(fourth, "frame_id", lambda ids: ids - 5)  # another writer's shard with negative frame ids
+    with pytest.raises(ShardError, match="dataset /frame_id: frame ids are indices >= 0, got -5"):
+        open_shard(fourth)
 
 
 def test_frame_checks_refuse_absurd_settings():

@@ -37,8 +37,8 @@ def _input_shard(path: Path, sequence, compression: dict | None = None) -> Path:
     with ShardWriter(path, scan=path.stem, dataset="synthetic", width=W, height=H, config={}) as wr:
         if compression is not None:  # another layout of /depth, as a shard of another writer could have
             del wr._h5["depth"]
-            wr._frame_datasets["depth"] = wr._h5.create_dataset("depth", (0, H, W), dtype=np.uint16,
-                                                                maxshape=(None, H, W), chunks=(1, H, W), **compression)
+            layout = {"dtype": np.uint16, "chunks": (1, H, W), **compression}
+            wr._frame_datasets["depth"] = wr._h5.create_dataset("depth", (0, H, W), maxshape=(None, H, W), **layout)
         for k, f in enumerate(sequence.frames):
             pose = f.cam_to_world if k != 2 else np.full((4, 4), np.nan)
             wr.add_frame(frame_id=f.frame_id, depth=f.depth, K=sequence.K, cam_to_world=pose,
@@ -88,6 +88,26 @@ def test_another_depth_layout_is_compressed_again_to_the_same_output(tmp_path, s
                for k, src in enumerate((usual, other))]
     assert _depth_chunks(Path(outputs[1])) == _depth_chunks(usual)
     assert _decoded_hash(outputs[0]) == _decoded_hash(outputs[1])
+
+
+@pytest.mark.parametrize("layout", [{"chunks": (1, H // 2, W)}, {"chunks": (2, H, W)}, {"dtype": np.uint32}],
+                         ids=["half-frame chunks", "two frames a chunk", "uint32"])
+def test_depth_whose_chunks_are_not_one_frames_is_read_and_compressed_again(tmp_path, sequence, layout):
+    """A valid input shard that stores depth in chunks other than one uint16 frame (it opens and verifies) builds,
+    to the same output as the usual layout, both scopes."""
+    from cnmprep.formats.verify import verify_shard
+
+    usual = _input_shard(tmp_path / "a" / "room.h5", sequence)
+    other = _input_shard(tmp_path / "b" / "room.h5", sequence, {"compression": "gzip", "shuffle": True, **layout})
+    assert verify_shard(other) == []
+    with open_shard(other) as shard:
+        assert shard.depth_chunk(0) is None
+    for scope in ("frame", "scan"):
+        outputs = [build_cnm_shard(CnmTask(source=str(src), scan="room", out_dir=str(tmp_path / f"{scope}_{k}"),
+                                           config=CnmConfig(plane_scope=scope)))["file"]
+                   for k, src in enumerate((usual, other))]
+        assert _decoded_hash(outputs[0]) == _decoded_hash(outputs[1])
+        assert _depth_chunks(Path(outputs[1])) == _depth_chunks(usual)
 
 
 def test_a_chunk_that_is_not_the_frames_depth_is_not_stored(tmp_path, sequence):
@@ -210,3 +230,16 @@ def test_libdeflate_chunks_give_the_same_shard_as_hdf5s_filter(tmp_path, sequenc
         sizes.append(Path(record["file"]).stat().st_size)
     assert hashes[0] == hashes[1]
     assert abs(sizes[1] - sizes[0]) < 0.02 * sizes[0]  # the same size but for a few per cent
+
+
+def test_a_writer_that_cannot_be_set_up_leaves_nothing(tmp_path, monkeypatch):
+    """A failure while the new shard's layout is written (here the scan scope's scratch file, e.g. on a full disk)
+    raises and leaves no temporary file behind."""
+    def no_space(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(writer_module, "FirstPass", no_space)
+    with pytest.raises(OSError, match="No space left"):
+        ShardWriter(tmp_path / "room.h5", scan="room", dataset="synthetic", width=W, height=H, with_cnm=True,
+                    plane_scope="scan")
+    assert list(tmp_path.iterdir()) == []

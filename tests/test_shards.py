@@ -207,6 +207,8 @@ def test_frame_record_checks_at_construction_and_the_writer_takes_it(tmp_path):
         ShardFrame(**(f | {"K": np.zeros((3, 4))}))
     with pytest.raises(InputError, match="frame_id: expected an int, got float"):
         ShardFrame(**(f | {"frame_id": 1.0}))
+    with pytest.raises(InputError, match="frame_id: expected an index >= 0, got -1"):
+        ShardFrame(**(f | {"frame_id": -1}))
     with pytest.raises(InputError, match="color_png: give the decoded image as color too"):
         ShardFrame(**(f | {"color": None, "color_jpeg": b"x", "color_png": b"y"}))
     with pytest.raises(dataclasses.FrozenInstanceError):

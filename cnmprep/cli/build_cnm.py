@@ -133,7 +133,8 @@ def plan_cnm_tasks(inputs: list[str], out_dir: Path, config: CnmConfig, convert_
                    "pixel from the depth noise model).")
 @click.option("--cnm-mode", type=click.Choice(["mean", "fit"]), default="fit", show_default=True,
               help="Planar pixels get the plane's mean local normal or its fitted normal.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Frame i's planes use seed + frame id.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Frame i's planes use seed + frame id.")
 @click.option("--plane-scope", type=click.Choice(PLANE_SCOPES), default=DEFAULT_PLANE_SCOPE, show_default=True,
               help="'frame': plane ids and normals per frame; 'scan': planes associated across the scan in the world "
                    "frame, one id per physical plane in every frame (a plane table in the shard), planar pixels take "

@@ -44,11 +44,20 @@ class StoredChunk:
                              f"{type(self.data).__name__} and {getattr(self.values, 'shape', None)} "
                              f"{getattr(self.values, 'dtype', None)}")
 
+    @staticmethod
+    def reusable(dataset: h5py.Dataset) -> bool:
+        """Whether ``dataset``'s chunks can be handed on: (N, H, W) uint16 chunked one frame per chunk (a shard
+        may store depth otherwise, e.g. uint32 or several frames per chunk; its frames are then read and
+        compressed again)."""
+        return (dataset.ndim == 3 and dataset.dtype == np.uint16 and dataset.chunks is not None
+                and dataset.chunks[0] == 1 and tuple(dataset.chunks[1:]) == dataset.shape[1:])
+
     @classmethod
     def read(cls, dataset: h5py.Dataset, i: int) -> StoredChunk:
-        """Frame ``i``'s chunk of ``dataset`` ((N, H, W) chunked one frame per chunk)."""
-        if dataset.chunks is None or dataset.chunks[0] != 1 or tuple(dataset.chunks[1:]) != dataset.shape[1:]:
-            raise InputError(f"{dataset.name}: expected one frame per chunk, got chunks {dataset.chunks}")
+        """Frame ``i``'s chunk of ``dataset`` (:meth:`reusable`: (N, H, W) uint16, one frame per chunk)."""
+        if not cls.reusable(dataset):
+            raise InputError(f"{dataset.name}: expected (N, H, W) uint16 chunked one frame per chunk, got "
+                             f"{dataset.shape} {dataset.dtype} chunks {dataset.chunks}")
         filter_mask, data = dataset.id.read_direct_chunk((int(i),) + (0,) * (dataset.ndim - 1))
         values = inflate_frame(dataset, data, int(filter_mask))  # decoded from these bytes, not read again
         return cls(layout=chunk_layout(dataset), filter_mask=int(filter_mask), data=bytes(data),

@@ -71,9 +71,17 @@ def inflate_frame(dataset: h5py.Dataset, data: bytes, filter_mask: int) -> np.nd
     shape, dtype = tuple(dataset.shape[1:]), dataset.dtype
     size = int(np.prod(shape)) * dtype.itemsize
     try:
-        raw = _libdeflate.zlib_decompress(data, size) if _libdeflate is not None else zlib.decompress(data)
+        if _libdeflate is not None:
+            raw = _libdeflate.zlib_decompress(data, size)  # fails rather than write past one frame
+        else:  # at most one byte more than a frame, so that corrupt bytes cannot inflate without bound
+            stream = zlib.decompressobj()
+            raw = stream.decompress(data, size + 1)
+            if len(raw) <= size and not stream.eof:
+                raise zlib.error("the stream is truncated")
     except Exception as exc:  # zlib.error or libdeflate's DeflateError: the bytes are corrupt
         raise ValueError(f"{dataset.name}: the compressed chunk does not inflate ({exc})") from None
+    if len(raw) > size:
+        raise ValueError(f"{dataset.name}: the chunk inflates to more than the {size} bytes of a frame")
     if len(raw) != size:
         raise ValueError(f"{dataset.name}: the chunk inflates to {len(raw)} bytes, expected {size}")
     shuffled = np.frombuffer(raw, dtype=np.uint8)

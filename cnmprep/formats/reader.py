@@ -134,13 +134,18 @@ class Shard:
             raise ShardError(self.path, "colour is stored raw, not as encoded bytes")
         return self._file()["color"][i].tobytes()
 
-    def depth_chunk(self, i: int) -> StoredChunk:
+    def depth_chunk(self, i: int) -> StoredChunk | None:
         """Frame ``i``'s depth as stored: the compressed chunk and its values (uint16, metres / depth_scale), for a
-        writer that stores them as they are (:class:`~cnmprep.formats.record.ShardFrame` ``stored_depth``)."""
+        writer that stores them as they are (:class:`~cnmprep.formats.record.ShardFrame` ``stored_depth``); None
+        when this shard stores depth in a layout whose chunks are not one frame's (:meth:`StoredChunk.reusable`):
+        then read the depth with :meth:`read`."""
         if isinstance(i, bool) or not isinstance(i, int | np.integer) or not 0 <= i < len(self):
             raise InputError(f"{self.path}: frame position must be an int in [0, {len(self)}), got {i!r}")
         try:
-            return StoredChunk.read(self._file()["depth"], int(i))
+            dataset = self._file()["depth"]
+            if not StoredChunk.reusable(dataset):
+                return None
+            return StoredChunk.read(dataset, int(i))
         except (OSError, KeyError, ValueError, TypeError, InputError) as exc:
             raise ShardError(self.path, f"frame {i}: cannot read the depth chunk: {str(exc).splitlines()[0]}") from exc
 
@@ -275,5 +280,7 @@ def shard_value_problems(shard: Shard, max_translation: float = MAX_TRANSLATION)
                         f"{why_not[i]}")
     if len(np.unique(shard.frame_ids)) != n:
         problems.append("dataset /frame_id: frame ids are not unique")
+    if n and int(np.min(shard.frame_ids)) < 0:
+        problems.append(f"dataset /frame_id: frame ids are indices >= 0, got {int(np.min(shard.frame_ids))}")
     return problems
 

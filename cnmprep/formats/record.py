@@ -73,6 +73,8 @@ class ShardFrame:
     def __post_init__(self) -> None:
         if isinstance(self.frame_id, bool) or not isinstance(self.frame_id, int | np.integer):
             raise InputError(f"frame_id: expected an int, got {type(self.frame_id).__name__}")
+        if not 0 <= int(self.frame_id) < 2 ** 62:  # an index in the source sequence
+            raise InputError(f"frame_id: expected an index >= 0, got {self.frame_id}")
         sizes = check_shape("depth", self.depth, "H W", kind="fiu")
         check_shape("K", self.K, "3 3", kind="fiu")
         check_shape("cam_to_world", self.cam_to_world, "4 4", kind="fiu")

@@ -113,48 +113,47 @@ class ShardWriter:
         # upper bound of one frame's bytes (uncompressed colour, depth, and the CNM arrays)
         self._frame_bytes = self.height * self.width * (3 + 2 + (2 * 12 + 4 if with_cnm else 0)) + 4096
         ensure_free_space(self.path.parent, self._frame_bytes, "a new shard")
+        self._first: FirstPass | None = None
         # no chunk cache: each frame's chunks (one frame per chunk) reach the disk when written, so that the
         # free-space check before each frame sees what the file really takes
         self._h5 = h5py.File(self.tmp_path, "w", rdcc_nbytes=0)
-        a = self._h5.attrs
-        a["format"] = FORMAT_NAME
-        a["format_version"] = FORMAT_VERSION
-        a["scan"], a["dataset"], a["source"] = scan, dataset, str(source)
-        a["height"], a["width"] = self.height, self.width
-        a["depth_scale"] = DEPTH_SCALE
-        a["depth_units"] = "m"
-        a["pose_convention"] = POSE_CONVENTION
-        a["normal_convention"] = "unit normals in the camera frame facing the camera; 0 = undefined"
-        a["config"] = json.dumps(config or {}, sort_keys=True, default=str)
-        a["cnm_config"] = json.dumps(cnm_config or {}, sort_keys=True, default=str) if with_cnm else ""
-        a["created_by"] = f"cnmprep {__version__}"
-        a["complete"] = False
-        a["plane_scope"] = plane_scope
-        h, w = self.height, self.width
-        f = self._h5
-        self._meta: dict[str, list] = {k: [] for k in ("frame_id", "timestamp", "K", "cam_to_world", "pose_valid")}
-        f.create_dataset("depth", (0, h, w), dtype=np.uint16, maxshape=(None, h, w), chunks=(1, h, w),
-                         **_COMPRESSION)
-        self._depth_layout = chunk_layout(f["depth"])
-        f["depth"].attrs["units"] = "m"
-        f["depth"].attrs["scale"] = DEPTH_SCALE
-        if with_cnm:
-            f.create_dataset("normal", (0, h, w, 2), dtype=np.uint16, maxshape=(None, h, w, 2),
-                             chunks=(1, h, w, 2), **_NORMAL_COMPRESSION)
-            f["normal"].attrs["encoding"] = "octahedral"
-            f["normal"].attrs["bits"] = normal_bits
-            f.create_dataset("plane", (0, h, w), dtype=np.uint8 if plane_scope == "frame" else np.uint16,
-                             maxshape=(None, h, w), chunks=(1, h, w), **_PLANE_COMPRESSION)
-            for name in ("plane_params", "plane_normals"):
-                f.create_dataset(name, (0,), dtype=h5py.vlen_dtype(np.float32), maxshape=(None,), chunks=(64,))
-        names = ("depth", *(("normal", "plane", "plane_params", "plane_normals") if with_cnm else ()))
-        self._frame_datasets = {name: f[name] for name in names}
-        # scan scope: the first pass's frames, kept for the second pass (in memory or a scratch file), so that the
-        # shard's plane datasets are written once, by rewrite_planes
-        self._first = (FirstPass(temporary_path(self.path, suffix=".planes"), h, w, second_pass_memory)
-                       if with_cnm and plane_scope == "scan" else None)
-        if color_encoding != "auto":
-            self._create_color(color_encoding)
+        try:  # nothing left behind if the layout cannot be written (e.g. a full disk)
+            self._h5.attrs.update({
+                "format": FORMAT_NAME, "format_version": FORMAT_VERSION, "scan": scan, "dataset": dataset,
+                "source": str(source), "height": self.height, "width": self.width, "depth_scale": DEPTH_SCALE,
+                "depth_units": "m", "pose_convention": POSE_CONVENTION,
+                "normal_convention": "unit normals in the camera frame facing the camera; 0 = undefined",
+                "config": json.dumps(config or {}, sort_keys=True, default=str),
+                "cnm_config": json.dumps(cnm_config or {}, sort_keys=True, default=str) if with_cnm else "",
+                "created_by": f"cnmprep {__version__}", "complete": False, "plane_scope": plane_scope})
+            h, w = self.height, self.width
+            f = self._h5
+            self._meta: dict[str, list] = {k: [] for k in ("frame_id", "timestamp", "K", "cam_to_world", "pose_valid")}
+            f.create_dataset("depth", (0, h, w), dtype=np.uint16, maxshape=(None, h, w), chunks=(1, h, w),
+                             **_COMPRESSION)
+            self._depth_layout = chunk_layout(f["depth"])
+            f["depth"].attrs["units"] = "m"
+            f["depth"].attrs["scale"] = DEPTH_SCALE
+            if with_cnm:
+                f.create_dataset("normal", (0, h, w, 2), dtype=np.uint16, maxshape=(None, h, w, 2),
+                                 chunks=(1, h, w, 2), **_NORMAL_COMPRESSION)
+                f["normal"].attrs["encoding"] = "octahedral"
+                f["normal"].attrs["bits"] = normal_bits
+                f.create_dataset("plane", (0, h, w), dtype=np.uint8 if plane_scope == "frame" else np.uint16,
+                                 maxshape=(None, h, w), chunks=(1, h, w), **_PLANE_COMPRESSION)
+                for name in ("plane_params", "plane_normals"):
+                    f.create_dataset(name, (0,), dtype=h5py.vlen_dtype(np.float32), maxshape=(None,), chunks=(64,))
+            names = ("depth", *(("normal", "plane", "plane_params", "plane_normals") if with_cnm else ()))
+            self._frame_datasets = {name: f[name] for name in names}
+            # scan scope: the first pass's frames, kept for the second pass (in memory or a scratch file), so
+            # that the shard's plane datasets are written once, by rewrite_planes
+            self._first = (FirstPass(temporary_path(self.path, suffix=".planes"), h, w, second_pass_memory)
+                           if with_cnm and plane_scope == "scan" else None)
+            if color_encoding != "auto":
+                self._create_color(color_encoding)
+        except BaseException:
+            self.abort()
+            raise
 
     def _create_color(self, encoding: str) -> None:
         """Create ``/color`` for ``encoding`` and record it (at construction, or at the first frame for "auto")."""
