@@ -10,6 +10,7 @@ shard stores it (millimetre steps), so a raw scan and its converted shard give i
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -18,15 +19,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from cnmprep.cnm_input import frames_of
 from cnmprep.cnm_scan import PlaneTableBuilder, apply_scan_planes, mesh_frame_planes
-from cnmprep.convert import ConvertConfig, ScanTask, open_reader, prepare_frames
-from cnmprep.convert import expected_frames as convert_expected_frames
+from cnmprep.convert import ConvertConfig
 from cnmprep.errors import DatasetError, InputError
 from cnmprep.files import file_sha256, remove_stale_temporaries
-from cnmprep.formats.reader import open_shard
-from cnmprep.formats.record import ShardFrame
-from cnmprep.formats.schema import DEPTH_SCALE, MAX_SCAN_PLANE_ID, PLANE_SCOPES, depth_to_metres, quantize_depth
+from cnmprep.formats.schema import DEPTH_SCALE, MAX_SCAN_PLANE_ID, PLANE_SCOPES, quantize_depth
 from cnmprep.formats.writer import ShardWriter
+from cnmprep.geometry.camera import camera_motion
 from cnmprep.geometry.cnm import CNM_MODES, apply_plane_normals, cnm_plane_normals, cnm_statistics
 from cnmprep.geometry.noise import KINECT_SIGMA0
 from cnmprep.geometry.normals import NormalConfig, estimate_normals
@@ -68,6 +68,11 @@ class CnmConfig:
             in every frame (ids index the shard's plane table), and planar pixels take the scan plane's normal
             (fitted on all views) rotated into the camera. Frames without a valid pose keep per-frame planes.
         scan_planes: settings of the association (scan scope).
+        keyframe_m, keyframe_deg: scan scope: a frame with a valid pose gets its own planes segmented and
+            associated (a keyframe) when its camera is at least ``keyframe_m`` metres from, or turned at least
+            ``keyframe_deg`` degrees from, the last keyframe's; every frame gets the scan planes rendered. Video
+            at 30 frames/s moves millimetres a frame: its next frames add little to the scan planes. 0 in either:
+            every frame is a keyframe. Frames without a pose always segment their own planes.
         mesh_planes: settings of the segmentation of a scan's mesh into planes (:mod:`cnmprep.geometry.planes.mesh`),
             set when the scan planes come from a mesh (``build-cnm --mesh``: the ``mesh`` of :class:`CnmTask`), None
             otherwise (then absent from :meth:`to_dict`).
@@ -83,6 +88,8 @@ class CnmConfig:
     seed: int = 0
     plane_scope: str = DEFAULT_PLANE_SCOPE
     scan_planes: ScanPlaneConfig = field(default_factory=ScanPlaneConfig)
+    keyframe_m: float = 0.05
+    keyframe_deg: float = 5.0
     mesh_planes: MeshPlaneConfig | None = None
 
     def __post_init__(self) -> None:
@@ -117,6 +124,10 @@ class CnmConfig:
             raise InputError(f"cnm_mode: expected one of {CNM_MODES}, got {self.cnm_mode!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer) or self.seed < 0:
             raise InputError(f"seed: expected an integer >= 0, got {self.seed!r}")
+        for name in ("keyframe_m", "keyframe_deg"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < math.inf:
+                raise InputError(f"{name}: expected a finite number >= 0, got {value!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable form (the plane settings nested under ``plane_config``; ``mesh_planes`` only when
@@ -254,47 +265,6 @@ def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame
     return out
 
 
-def _frames_of(task: CnmTask):
-    """(writer settings, iterator of the frames' ShardFrame records, without the CNM fields)."""
-    if task.convert_config is None:
-        shard = open_shard(task.source)
-        header = {"dataset": shard.dataset, "config": shard.config, "color_encoding": shard.color_encoding,
-                  "width": shard.width, "height": shard.height}
-
-        def frames():
-            try:
-                for i in range(len(shard)):
-                    # depth as stored, so that the output copies its compressed bytes (the same depth)
-                    stored = shard.depth_chunk(i)  # None: a layout whose chunks are not one frame's
-                    fields = ([] if shard.color_encoding == "jpeg" else ["color"]) + ([] if stored else ["depth"])
-                    fr = shard.read(i, fields=fields)
-                    colour = ({"color_jpeg": shard.color_jpeg(i)} if shard.color_encoding == "jpeg"
-                              else {"color": fr["color"], "color_png": shard.color_bytes(i)}
-                              if shard.color_encoding == "png" else {"color": fr["color"]})  # bytes copied
-                    depth = fr["depth"] if stored is None else depth_to_metres(stored.values, shard.depth_scale)
-                    yield ShardFrame(frame_id=fr["frame_id"], depth=depth, K=fr["K"], cam_to_world=fr["pose"],
-                                     timestamp=fr["timestamp"], stored_depth=stored, **colour)
-            finally:
-                shard.close()
-
-        return header, frames()
-    reader = open_reader(ScanTask(source=task.source, dataset=task.dataset, scan=task.scan, out_dir=task.out_dir,
-                                  config=task.convert_config))
-    header = {"dataset": task.dataset or reader.dataset, "config": task.convert_config.to_dict(),
-              "color_encoding": task.convert_config.color_encoding}
-    return header, prepare_frames(reader, task.convert_config)
-
-
-def expected_frames(task: CnmTask) -> int:
-    """Frames ``build_cnm_shard(task)`` will write (the progress total): the input shard's, or the raw scan's
-    every ``convert_config.every``-th."""
-    if task.convert_config is None:
-        with open_shard(task.source) as shard:
-            return len(shard)
-    return convert_expected_frames(ScanTask(source=task.source, dataset=task.dataset, scan=task.scan,
-                                            out_dir=task.out_dir, config=task.convert_config))
-
-
 def cnm_settings(task: CnmTask) -> dict[str, Any]:
     """The settings a shard records as its ``cnm_config``: ``task.config``'s, and with a mesh its file name and
     sha256 (``{"mesh": {"file", "sha256"}}``), so that a re-run with another mesh is told apart."""
@@ -334,7 +304,7 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
                             max_planes=MAX_SCAN_PLANE_ID)
         if len(mesh.table) == 0:
             raise DatasetError(task.mesh, "no planes in the mesh")
-    header, frames = _frames_of(task)
+    header, frames = frames_of(task)
     first = next(frames, None)
     if first is None:
         raise InputError(f"{task.source}: no frames to process (empty sequence)")
@@ -350,22 +320,27 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
     associate = ScanPlanes(task.config.scan_planes, task.config.plane_config) if scan_scope and mesh is None else None
     table = PlaneTableBuilder.of_mesh(mesh) if mesh is not None else None
     provisional: list[np.ndarray | None] = []  # per frame: frame plane -> provisional scan plane (None: no pose)
+    keyframe_pose: np.ndarray | None = None
     with writer:
         for frame in _chain(first, frames):
             stored_depth = quantize_depth(frame.depth).astype(np.float32) * np.float32(DEPTH_SCALE)
             pose_ok = frame.pose_valid
+            key = associate is None or not pose_ok or _is_keyframe(task.config, keyframe_pose, frame.cam_to_world)
             out = compute_frame_cnm(stored_depth, frame.K, task.config, task.config.seed + int(frame.frame_id),
-                                    cnm_image=False, device=task.device, planes=mesh is None or not pose_ok,
+                                    cnm_image=False, device=task.device, planes=(mesh is None and key) or not pose_ok,
                                     cnm_table=not scan_scope)  # scan scope: every frame's planes are rewritten
             stats = out["stats"]
             if scan_scope:
                 stats = {**stats, "plane_fallback": float(not pose_ok)}  # counted in the run's summary
-            if associate is not None:
+            if associate is not None and not pose_ok:
+                provisional.append(None)
+            elif associate is not None and not key:  # no planes of its own: the scan planes only
+                provisional.append(np.full(1, -1, dtype=np.int64))
+            elif associate is not None:
+                keyframe_pose = np.asarray(frame.cam_to_world, np.float64)
                 provisional.append(associate.observe(int(frame.frame_id), out["plane"], out["plane_params"],
-                                                     stored_depth, np.asarray(frame.K, np.float64),
-                                                     np.asarray(frame.cam_to_world, np.float64),
-                                                     out["normal"])
-                                   if pose_ok else None)
+                                                     stored_depth, np.asarray(frame.K, np.float64), keyframe_pose,
+                                                     out["normal"]))
             writer.add(frame, normal=out["normal"], plane=out["plane"], plane_normals=out["plane_normals"],
                        plane_params=out["plane_params"], stats=stats)
             if mesh is not None and table is not None:
@@ -378,12 +353,21 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
         record = {"scan": task.scan, "status": "ok", "frames": writer.num_frames, "invalid_poses": invalid}
         if associate is not None:
             record |= apply_scan_planes(writer, associate, provisional, task.config.cnm_mode, task.config.plane_config)
+            coverage = record.pop("coverage")  # of the planes stored, not the first pass's
         elif table is not None:
             table.commit(writer)
             record |= {"scan_planes": table.num_scan, "plane_fallback_frames": table.fallback,
                        "mesh": str(task.mesh)}
     return {**record, "seconds": time.perf_counter() - start, "file": str(out_path),
             "planar_coverage": float(np.mean(coverage))}
+
+
+def _is_keyframe(config: CnmConfig, last: np.ndarray | None, cam_to_world: np.ndarray) -> bool:
+    """Whether a frame with a valid pose is a keyframe (:class:`CnmConfig` ``keyframe_m``, ``keyframe_deg``)."""
+    if last is None or config.keyframe_m == 0 or config.keyframe_deg == 0:
+        return True
+    metres, degrees = camera_motion(last, np.asarray(cam_to_world, np.float64))
+    return metres >= config.keyframe_m or degrees >= config.keyframe_deg
 
 
 def _chain(first, rest):

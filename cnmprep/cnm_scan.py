@@ -16,6 +16,7 @@ import numpy as np
 from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.cnm import cnm_plane_normals, cnm_statistics
 from cnmprep.geometry.planes import PlaneConfig, clean_labels
+from cnmprep.geometry.planes.labelling import fill_enclosed
 from cnmprep.geometry.planes.mesh import MeshPlanes
 from cnmprep.geometry.planes.scan import ScanPlanes
 
@@ -23,8 +24,10 @@ __all__ = ["PlaneTableBuilder", "apply_scan_planes", "mesh_frame_planes", "rewri
 
 
 class PlaneTableBuilder:
-    """The plane table of a scan-scope shard being built: the scan planes, then per-frame planes of frames without
-    a pose (NaN rows), and the frames each plane is labelled in."""
+    """The plane table of a scan-scope shard being built: the scan planes, then the per-frame planes of frames
+    without a pose (NaN rows: id S + j is the j-th plane of each such frame, S scan planes, no identity across
+    frames, so that the ids stay within S + 254 however many such frames there are), and the frames each plane
+    is labelled in."""
 
     def __init__(self, planes: np.ndarray, areas: np.ndarray) -> None:
         self.num_scan = len(planes)
@@ -39,16 +42,21 @@ class PlaneTableBuilder:
 
     def add_fallback(self, local: np.ndarray, own: np.ndarray, frame_id: int) -> tuple[np.ndarray, np.ndarray]:
         """A frame without a pose keeps its own planes (``local`` (H, W) ids 1..p, ``own`` (p', 4) camera-frame
-        rows), appended to the table without a world plane. Returns the frame's ``(labels, params)``."""
+        rows): its plane j takes id S + j (a NaN row of the table, added when no such frame had j planes yet).
+        Returns the frame's ``(labels, params)``."""
         self.fallback += 1
         num_local = int(local.max()) if local.size else 0
+        missing = self.num_scan + num_local - len(self.planes)
+        if missing > 0:
+            self.planes += [np.full(4, np.nan)] * missing
+            self.areas += [np.nan] * missing
+            self.seen += [[] for _ in range(missing)]
         lut = np.zeros(num_local + 1, dtype=np.int64)
-        lut[1:] = np.arange(len(self.planes) + 1, len(self.planes) + num_local + 1)
-        self.planes += [np.full(4, np.nan)] * num_local
-        self.areas += [np.nan] * num_local
-        self.seen += [[int(frame_id)] for _ in range(num_local)]
+        lut[1:] = np.arange(self.num_scan + 1, self.num_scan + num_local + 1)
+        for pid in np.unique(local[local > 0]):
+            self.seen[self.num_scan + int(pid) - 1].append(int(frame_id))
         labels = lut[local]
-        params = np.zeros((int(labels.max()) if labels.size else 0, 4))
+        params = np.zeros((self.num_scan + num_local, 4))
         if num_local:
             params[lut[1:] - 1] = own[:num_local]
         return labels, params
@@ -104,9 +112,10 @@ def apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: l
     depth (:meth:`~cnmprep.geometry.planes.scan.ScanPlanes.label_frame`), PlaneRCNN's cleaning applies, plane
     parameters and CNM normals are the scan planes' (in the camera frame), the statistics follow. Frames without
     a pose keep their own planes, numbered after the scan planes (NaN rows of the table). Returns the record's
-    counters."""
+    counters and ``coverage``: each frame's planar coverage of the planes stored (also its ``planar_coverage``)."""
     scan_table, remap = associate.finish()
     table = PlaneTableBuilder(scan_table.planes, scan_table.area_m2)
+    coverages = []
     for i, prov in enumerate(provisional):
         back = writer.read_back(i)
         local, normal, depth = back["plane"], back["normal"], back["depth"]
@@ -121,12 +130,15 @@ def apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: l
             # normal that the frame's planes cover (filled sensor holes) keep them; then PlaneRCNN's cleaning
             rendered = associate.label_frame(depth, normal, back["K"], back["cam_to_world"])
             labels = np.where(rendered > 0, rendered, np.where(valid & (depth > 0), 0, lut[local]))
+            if num_local == 0:  # no planes of its own (not a keyframe): sensor holes one scan plane encloses
+                labels = fill_enclosed(labels, depth > 0, small=0)
             labels = clean_labels(labels, depth > 0, plane_config)
             top = int(labels.max()) if labels.size else 0
             params = scan_table.in_camera(back["cam_to_world"])[:top] if top else np.zeros((0, 4))
-        ids, _ = rewrite_frame(writer, i, back, labels, params, cnm_mode)
+        ids, coverage = rewrite_frame(writer, i, back, labels, params, cnm_mode, coverage=True)
+        coverages.append(coverage)
         if prov is not None:
             for pid in ids[ids > 0]:
                 table.seen[pid - 1].append(back["frame_id"])
     table.commit(writer)
-    return {"scan_planes": len(scan_table), "plane_fallback_frames": table.fallback}
+    return {"scan_planes": len(scan_table), "plane_fallback_frames": table.fallback, "coverage": coverages}

@@ -298,3 +298,85 @@ def test_scan_scope_writer_leaves_no_scratch_and_writes_planes_once(tmp_path):
             w.add_frame(**frame(0))
             raise RuntimeError("killed mid-scan")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.h5"]
+
+
+def test_keyframes_segment_a_slow_camera_sparsely_and_every_frame_gets_the_scan_planes(tmp_path, monkeypatch):
+    """A slow camera (a quarter turn over 40 frames, 2.25 deg a frame): only the keyframes (5 cm or 5 deg from the
+    last one) segment and associate their own planes, a frame without a pose falls back to its own, and every
+    frame still carries the six walls' ids, with the statistics of the planes it stores."""
+    from cnmprep.geometry.camera import camera_motion
+
+    poses = box_room_poses(160)[:40]
+    src = write_box_room(tmp_path / "in" / "slow.h5", poses, invalid=(10,))
+    observed: list[int] = []
+    observe = ScanPlanes.observe
+
+    def spy(self, frame_id, *args, **kwargs):
+        observed.append(int(frame_id))
+        return observe(self, frame_id, *args, **kwargs)
+
+    monkeypatch.setattr(ScanPlanes, "observe", spy)
+    config = CnmConfig(plane_scope="scan")
+    record = build_cnm_shard(CnmTask(source=str(src), scan="slow", out_dir=str(tmp_path / "kf"), config=config))
+    expected, last = [], None
+    for i, pose in enumerate(poses):
+        if i == 10:
+            continue
+        moved = (np.inf, np.inf) if last is None else camera_motion(last, pose)
+        if moved[0] >= config.keyframe_m or moved[1] >= config.keyframe_deg:
+            expected.append(i)
+            last = pose
+    assert observed == expected and 8 <= len(expected) <= 20, observed
+    assert record["plane_fallback_frames"] == 1
+    with open_shard(record["file"]) as shard:
+        for i in range(len(shard)):
+            frame = shard.read(i, fields=["plane", "normal"])
+            labels, valid = frame["plane"], np.any(frame["normal"] != 0, axis=-1)
+            coverage = float((valid & (labels > 0)).sum() / valid.sum())
+            assert frame["stats"]["planar_coverage"] == pytest.approx(coverage, abs=1e-12)  # of what is stored
+            assert coverage > 0.9, (i, coverage)
+    observed.clear()
+    every = build_cnm_shard(CnmTask(source=str(src), scan="slow", out_dir=str(tmp_path / "every"),
+                                    config=CnmConfig(plane_scope="scan", keyframe_m=0.0)))
+    assert observed == [i for i in range(40) if i != 10]
+    with open_shard(every["file"]) as a, open_shard(record["file"]) as b:  # the same walls, exact equations
+        walls = []
+        for table in (a.planes[:every["scan_planes"]], b.planes[:record["scan_planes"]]):
+            found = []
+            for row in table:
+                k = int(np.argmax(ROOM_PLANES[:, :3] @ row[:3]))
+                assert np.degrees(np.arccos(min(1.0, ROOM_PLANES[k, :3] @ row[:3]))) < 0.2  # a quarter turn: the
+                assert abs(row[3] - ROOM_PLANES[k, 3]) < 5e-3  # ceiling is seen at grazing angles only
+                found.append(k)
+            walls.append(sorted(found))
+        assert walls[0] == walls[1] and len(walls[0]) >= 3
+
+
+def test_keyframe_settings_are_checked():
+    for bad in (-0.01, float("nan"), float("inf"), True):
+        with pytest.raises(InputError, match="keyframe_m: expected a finite number >= 0"):
+            CnmConfig(keyframe_m=bad)
+    with pytest.raises(InputError, match="keyframe_deg: expected a finite number >= 0"):
+        CnmConfig(keyframe_deg=-1.0)
+
+
+def test_frames_without_pose_share_the_per_frame_rows_so_ids_stay_bounded(tmp_path):
+    """Every frame but two without a pose: their planes take ids S + 1.. (S scan planes) in each frame, so the
+    table and each frame's parameters grow with the most planes of one frame, not with the number of frames."""
+    poses = box_room_poses(12)
+    src = write_box_room(tmp_path / "in" / "lost.h5", poses, invalid=tuple(range(2, 12)))
+    record = build_cnm_shard(CnmTask(source=str(src), scan="lost", out_dir=str(tmp_path / "out"),
+                                     config=CnmConfig(plane_scope="scan")))
+    assert record["plane_fallback_frames"] == 10
+    scan = record["scan_planes"]
+    with open_shard(record["file"]) as shard:
+        most = 0
+        for i in range(2, 12):
+            frame = shard.read(i, fields=["plane", "plane_params"])
+            own = np.unique(frame["plane"][frame["plane"] > 0])
+            assert len(own) >= 1 and own.min() == scan + 1 and own.max() == scan + len(own)
+            assert len(frame["plane_params"]) == scan + len(own)  # not one row per earlier frame's plane
+            most = max(most, len(own))
+            for pid in own:
+                assert i in shard.plane_frames[pid - 1].tolist()
+        assert len(shard.planes) == scan + most and np.all(np.isnan(shard.planes[scan:]))

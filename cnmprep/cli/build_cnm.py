@@ -18,7 +18,8 @@ from cnmprep.cli.options import (
     quiet,
     source_options,
 )
-from cnmprep.cnm import DEFAULT_PLANE_SCOPE, MESH_AUTO, CnmConfig, CnmTask, build_cnm_shard, expected_frames, mesh_path
+from cnmprep.cnm import DEFAULT_PLANE_SCOPE, MESH_AUTO, CnmConfig, CnmTask, build_cnm_shard, mesh_path
+from cnmprep.cnm_input import expected_frames
 from cnmprep.convert import ConvertConfig, plan_sources
 from cnmprep.errors import CnmprepError
 from cnmprep.files import file_sha256
@@ -139,6 +140,11 @@ def plan_cnm_tasks(inputs: list[str], out_dir: Path, config: CnmConfig, convert_
               help="'frame': plane ids and normals per frame; 'scan': planes associated across the scan in the world "
                    "frame, one id per physical plane in every frame (a plane table in the shard), planar pixels take "
                    "the scan plane's normal. Frames without a valid pose keep per-frame planes (counted).")
+@click.option("--keyframe-m", type=click.FloatRange(min=0, max=1e3), default=CnmConfig.keyframe_m, show_default=True,
+              help="Scan scope: a frame segments its own planes only when its camera moved this far (metres) or "
+                   "--keyframe-deg since the last that did; every frame gets the scan planes. 0: every frame.")
+@click.option("--keyframe-deg", type=click.FloatRange(min=0, max=360), default=CnmConfig.keyframe_deg,
+              show_default=True, help="Scan scope: see --keyframe-m (degrees).")
 @click.option("--mesh", "mesh", default=None, metavar="auto|PATH",
               help=f"Scan scope: segment the planes of each scan's mesh (world frame of the poses) instead of "
                    f"associating the frames' planes, and render them into every frame. '{MESH_AUTO}': "
@@ -151,7 +157,8 @@ def plan_cnm_tasks(inputs: list[str], out_dir: Path, config: CnmConfig, convert_
 @pipeline_options
 @quiet
 def command(inputs, output, dataset, size, every, split_file, planes, normal_window, cnm_mode, seed, plane_scope,
-            mesh, allow_missing, max_translation, small_color, device, overwrite, workers, scheduler, quiet) -> None:
+            keyframe_m, keyframe_deg, mesh, allow_missing, max_translation, small_color, device, overwrite, workers,
+            scheduler, quiet) -> None:
     """Add local normals, plane ids and the Combined Normal Map to every frame: OUTPUT/<scan>.h5.
 
     Each INPUT is a shard (.h5), a folder of shards, or a raw scan / dataset root (converted on the way
@@ -171,6 +178,7 @@ def command(inputs, output, dataset, size, every, split_file, planes, normal_win
         raise click.UsageError("--mesh needs --plane-scope scan")
     try:
         config = CnmConfig(normal_window=window, planes=planes, cnm_mode=cnm_mode, seed=seed, plane_scope=plane_scope,
+                           keyframe_m=keyframe_m, keyframe_deg=keyframe_deg,
                            mesh_planes=None if mesh is None else MeshPlaneConfig())
         convert_config = ConvertConfig(size=size, every=every, allow_missing=allow_missing,
                                        max_translation=max_translation, small_color=small_color)

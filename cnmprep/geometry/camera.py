@@ -17,7 +17,7 @@ import numpy as np
 
 from cnmprep.errors import InputError, check_array
 
-__all__ = ["backproject", "intrinsics_matrix", "invalid_pose", "pose_distance", "pose_is_valid",
+__all__ = ["backproject", "camera_motion", "intrinsics_matrix", "invalid_pose", "pose_distance", "pose_is_valid",
            "quaternion_to_rotation", "relative_pose", "rotation_to_quaternion", "scale_intrinsics"]
 
 
@@ -143,6 +143,23 @@ def pose_distance(a_cam_to_world: np.ndarray, b_cam_to_world: np.ndarray) -> flo
     if not finite.all():
         dist = np.where(finite, dist, np.nan)
     return float(dist) if dist.ndim == 0 else dist
+
+
+def camera_motion(a_cam_to_world: np.ndarray, b_cam_to_world: np.ndarray) -> tuple[float, float]:
+    """How far camera b is from camera a: ``(distance between the centres (metres), rotation angle (degrees)
+    of the relative rotation)``, both non-negative; NaN, NaN when either (4, 4) pose is not finite.
+
+    >>> b = np.eye(4); b[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]; b[:3, 3] = [0.3, 0, 0.4]
+    >>> camera_motion(np.eye(4), b)  # 0.5 m apart, turned 90 deg about z
+    (0.5, 90.0)
+    """
+    check_array("a_cam_to_world", a_cam_to_world, shape=(4, 4), dtype_kind="fiu")
+    check_array("b_cam_to_world", b_cam_to_world, shape=(4, 4), dtype_kind="fiu")
+    a, b = np.asarray(a_cam_to_world, np.float64), np.asarray(b_cam_to_world, np.float64)
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return float("nan"), float("nan")
+    cos = np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.linalg.norm(b[:3, 3] - a[:3, 3])), float(np.degrees(np.arccos(cos)))
 
 
 def quaternion_to_rotation(q_xyzw: np.ndarray) -> np.ndarray:
