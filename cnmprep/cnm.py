@@ -71,8 +71,9 @@ class CnmConfig:
         keyframe_m, keyframe_deg: scan scope: a frame with a valid pose gets its own planes segmented and
             associated (a keyframe) when its camera is at least ``keyframe_m`` metres from, or turned at least
             ``keyframe_deg`` degrees from, the last keyframe's; every frame gets the scan planes rendered. Video
-            at 30 frames/s moves millimetres a frame: its next frames add little to the scan planes. 0 in either:
-            every frame is a keyframe. Frames without a pose always segment their own planes.
+            at 30 frames/s moves millimetres a frame, so 0.05 and 5 skip most frames' segmentation (faster), at the
+            cost of small planes seen well only between keyframes (README). 0 in either (the default): every frame
+            is a keyframe. Frames without a pose always segment their own planes.
         mesh_planes: settings of the segmentation of a scan's mesh into planes (:mod:`cnmprep.geometry.planes.mesh`),
             set when the scan planes come from a mesh (``build-cnm --mesh``: the ``mesh`` of :class:`CnmTask`), None
             otherwise (then absent from :meth:`to_dict`).
@@ -88,8 +89,8 @@ class CnmConfig:
     seed: int = 0
     plane_scope: str = DEFAULT_PLANE_SCOPE
     scan_planes: ScanPlaneConfig = field(default_factory=ScanPlaneConfig)
-    keyframe_m: float = 0.05
-    keyframe_deg: float = 5.0
+    keyframe_m: float = 0.0
+    keyframe_deg: float = 0.0
     mesh_planes: MeshPlaneConfig | None = None
 
     def __post_init__(self) -> None:

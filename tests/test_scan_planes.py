@@ -316,7 +316,8 @@ def test_keyframes_segment_a_slow_camera_sparsely_and_every_frame_gets_the_scan_
         return observe(self, frame_id, *args, **kwargs)
 
     monkeypatch.setattr(ScanPlanes, "observe", spy)
-    config = CnmConfig(plane_scope="scan")
+    assert CnmConfig().keyframe_m == 0  # every frame by default
+    config = CnmConfig(plane_scope="scan", keyframe_m=0.05, keyframe_deg=5.0)
     record = build_cnm_shard(CnmTask(source=str(src), scan="slow", out_dir=str(tmp_path / "kf"), config=config))
     expected, last = [], None
     for i, pose in enumerate(poses):

@@ -142,7 +142,8 @@ def plan_cnm_tasks(inputs: list[str], out_dir: Path, config: CnmConfig, convert_
                    "the scan plane's normal. Frames without a valid pose keep per-frame planes (counted).")
 @click.option("--keyframe-m", type=click.FloatRange(min=0, max=1e3), default=CnmConfig.keyframe_m, show_default=True,
               help="Scan scope: a frame segments its own planes only when its camera moved this far (metres) or "
-                   "--keyframe-deg since the last that did; every frame gets the scan planes. 0: every frame.")
+                   "--keyframe-deg since the last that did (e.g. 0.05 and 5 for 30 frames/s video: faster, fewer "
+                   "small planes); every frame gets the scan planes. 0: every frame.")
 @click.option("--keyframe-deg", type=click.FloatRange(min=0, max=360), default=CnmConfig.keyframe_deg,
               show_default=True, help="Scan scope: see --keyframe-m (degrees).")
 @click.option("--mesh", "mesh", default=None, metavar="auto|PATH",
