@@ -14,6 +14,7 @@ from cnmprep.errors import InputError, ShardError
 from cnmprep.formats.reader import open_shard
 from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.camera import intrinsics_matrix
+from cnmprep.geometry.noise import depth_sigma
 from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
 from cnmprep.geometry.planes.table import ScanPlaneTable
 from cnmprep.synth.sequence import look_at
@@ -298,3 +299,69 @@ def test_scan_scope_writer_leaves_no_scratch_and_writes_planes_once(tmp_path):
             w.add_frame(**frame(0))
             raise RuntimeError("killed mid-scan")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.h5"]
+
+
+def _label_frame_reference(planes: ScanPlanes, depth, normals, k, pose) -> np.ndarray:
+    """label_frame by its definition, plane by plane: among the planes occupying a pixel's voxel, those whose
+    distance is within the threshold and local normal within the gate; the nearest in units of the threshold, the
+    smaller id on a tie."""
+    from cnmprep.geometry.planes.scan import _pack
+
+    pc, table = planes.plane_config, planes.table
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w]
+    z = depth.astype(np.float64)
+    ok = (z > 0) & np.isfinite(z) & np.any(normals != 0, axis=-1)
+    z = np.where(ok, z, 0.0)
+    cam = np.stack([(u - k[0, 2]) / k[0, 0] * z, (v - k[1, 2]) / k[1, 1] * z, z], axis=-1)
+    pts = (cam.reshape(-1, 3) @ pose[:3, :3].T + pose[:3, 3]).reshape(h, w, 3)
+    codes = _pack(np.floor(pts / planes.config.voxel_m).astype(np.int64))
+    thresh = pc.inlier_sigmas * depth_sigma(z, pc.noise_coeff) + pc.inlier_floor_m
+    cam_planes = table.in_camera(pose)
+    codes_all, ids_all, _ = planes._index
+    best, best_cost = np.zeros((h, w), np.int32), np.full((h, w), np.inf)
+    for pid in range(1, len(table) + 1):
+        occupied = np.isin(codes, codes_all[ids_all == pid])
+        cost = np.abs(pts @ table.planes[pid - 1, :3] + table.planes[pid - 1, 3]) / thresh
+        gate = planes.config.search_assign_angle_deg if planes._ungated[pid - 1] else pc.normal_angle_deg
+        agree = normals.astype(np.float64) @ cam_planes[pid - 1, :3] >= np.cos(np.deg2rad(gate))
+        better = ok & occupied & agree & (cost <= 1.0) & (cost < best_cost)
+        best[better], best_cost[better] = pid, cost[better]
+    return best
+
+
+def test_label_frame_follows_its_definition_on_every_lookup_path(monkeypatch):
+    """The rendering of the scan planes into a frame (dense voxel table of the scan's box, of the frame's box, or a
+    binary search when both are too large) gives the labels of its definition, pixel for pixel, on noisy frames
+    with invalid depth, undefined normals and points outside every plane's voxels."""
+    import cnmprep.geometry.planes.scan as scan_mod
+
+    rng = np.random.default_rng(3)
+    poses = box_room_poses(12)
+    planes = ScanPlanes(ScanPlaneConfig())
+    frames = []
+    for i, pose in enumerate(poses):
+        depth, wall = box_room_depth(pose)
+        depth = depth * (1 + 0.004 * rng.standard_normal(depth.shape)).astype(np.float32)
+        normals = (ROOM_PLANES[wall, :3] @ pose[:3, :3]).astype(np.float32)  # camera frame, into the room
+        normals += (0.15 * rng.standard_normal(normals.shape)).astype(np.float32)  # some beyond the 20 deg gate
+        normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+        depth[rng.random(depth.shape) < 0.03] = 0.0
+        depth[0, :5] = np.nan
+        depth[1, :5] = 40.0  # far outside the room and the scan's voxels
+        normals[rng.random(depth.shape) < 0.03] = 0.0
+        planes.observe(i, (wall + 1).astype(np.int32), np.zeros((6, 4)), depth, K, pose, normals)
+        frames.append((depth, normals, pose))
+    table, _ = planes.finish()
+    assert len(table) == 6
+    for depth, normals, pose in frames[::3]:
+        expected = _label_frame_reference(planes, depth, normals, K, pose)
+        assert 0.5 < np.mean(expected > 0) < 0.99  # the gates reject some pixels, most are labelled
+        np.testing.assert_array_equal(planes.label_frame(depth, normals, K, pose), expected)
+        with monkeypatch.context() as m:  # the frame's box: the scan's is too large for a table
+            m.setattr(planes, "_voxels", planes._voxels[:4] + (None,))
+            np.testing.assert_array_equal(planes.label_frame(depth, normals, K, pose), expected)
+            m.setattr(scan_mod, "LOOKUP_MAX_CELLS", 0)  # the binary search: both are
+            np.testing.assert_array_equal(planes.label_frame(depth, normals, K, pose), expected)
+    small = np.zeros((H // 2, W // 2, 3), np.float32)
+    assert not planes.label_frame(np.zeros((H // 2, W // 2), np.float32), small, K, poses[0]).any()  # new size

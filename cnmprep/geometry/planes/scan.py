@@ -20,7 +20,9 @@ about its long axis is barely constrained by its points).
 
 Memory is bounded by the scene, not by the number of frames: per scan plane its moments, the set of
 voxels it occupies and the list of frame ids it is seen in; the store at most ``search_per_voxel`` points per
-voxel; a camera centre per frame.
+voxel; a camera centre per frame. The rendering into the frames (:meth:`ScanPlanes.label_frame`) looks the pixels'
+voxels up in a dense table of the occupied voxels' box (at most ``LOOKUP_MAX_CELLS`` cells; else the frame's box,
+else a binary search) and keeps its per-pixel buffers between frames (74 bytes a pixel).
 
 World planes are rows ``(nx, ny, nz, d)`` with ``n . X + d = 0`` (n unit, facing the cameras that saw the
 plane); camera-frame rows follow the segmenters' ``n . X = d`` with ``d < 0``.
@@ -45,6 +47,9 @@ _NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c 
 # the 27 neighbours as offsets of packed codes (fields are biased, so adding a signed offset moves one field)
 _NEIGHBOUR_CODES = (_NEIGHBOURS[:, 0] << 42) + (_NEIGHBOURS[:, 1] << 21) + _NEIGHBOURS[:, 2]
 _BIAS = 1 << 20  # voxel indices are offset by this before packing (21 bits each)
+LOOKUP_MAX_CELLS = 1 << 22
+"""Largest voxel box (cells) that :meth:`ScanPlanes.label_frame` looks the pixels' voxels up in through a dense table
+(4-5 bytes a cell: 21 MB at most); the scan's box when it fits, else the frame's, else a binary search."""
 
 
 @dataclass(frozen=True)
@@ -140,6 +145,25 @@ def _unpack(codes: np.ndarray) -> np.ndarray:
     return np.stack([(codes >> 42) & 0x1FFFFF, (codes >> 21) & 0x1FFFFF, codes & 0x1FFFFF], axis=1) - _BIAS
 
 
+def _box_lookup(ijk: np.ndarray, starts: np.ndarray, counts: np.ndarray, lo: np.ndarray, hi: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Dense tables of the voxels ``ijk`` (V, 3) int64 that lie in the box ``lo..hi`` (inclusive voxel indices),
+    with an empty border cell on every side (where points outside the box are clipped to). Returns ``(origin (3,)
+    int64, dims (3,) int64, start (cells,) int, count (cells,) uint)``, cell ``((i - origin_0) dims_1 + j -
+    origin_1) dims_2 + k - origin_2``."""
+    origin = lo - 1
+    dims = hi - lo + 3
+    inside = np.all((ijk >= lo) & (ijk <= hi), axis=1)
+    rel = ijk[inside] - origin
+    lin = (rel[:, 0] * dims[1] + rel[:, 1]) * dims[2] + rel[:, 2]
+    cells = int(np.prod(dims))
+    start = np.zeros(cells, np.int32 if len(starts) == 0 or starts.max() < 2 ** 31 else np.int64)
+    count = np.zeros(cells, np.min_scalar_type(int(counts.max()) if len(counts) else 0))
+    start[lin] = starts[inside]
+    count[lin] = counts[inside]
+    return origin, dims, start, count
+
+
 class _Plane:
     """One scan plane being accumulated (internal)."""
 
@@ -220,6 +244,10 @@ class ScanPlanes:
         self.plane_config = plane_config
         self.table: ScanPlaneTable | None = None
         self._index: tuple[np.ndarray, np.ndarray, int] | None = None
+        # the index's occupied voxels: codes (ascending), first entry, number of entries, (V, 3) indices, and the
+        # dense table of the scan's voxel box (None when larger than LOOKUP_MAX_CELLS)
+        self._voxels: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple | None] | None = None
+        self._buffers: dict[str, np.ndarray] = {}  # label_frame's workspace
         self._ungated = np.zeros(0, dtype=bool)  # per final plane: found by the search, the looser normal gate
         self._planes: list[_Plane] = []
         self._parent: list[int] = []
@@ -485,8 +513,22 @@ class ScanPlanes:
         codes_all, ids_all = codes_all[by_code], ids_all[by_code]
         run = int(np.max(np.unique(codes_all, return_counts=True)[1])) if len(codes_all) else 0
         self._index = (codes_all, ids_all, run)
+        self._voxels = self._voxel_lookup(codes_all)
         self.table = table
         return table, remap
+
+    @staticmethod
+    def _voxel_lookup(codes_all: np.ndarray) -> tuple:
+        """The occupied voxels of the sorted index ``codes_all`` and, when their box is small enough, its dense
+        table (``_voxels``)."""
+        voxels, starts, counts = np.unique(codes_all, return_index=True, return_counts=True)
+        ijk = _unpack(voxels)
+        lookup = None
+        if len(voxels):
+            lo, hi = ijk.min(axis=0), ijk.max(axis=0)
+            if np.prod((hi - lo + 3).astype(np.float64)) <= LOOKUP_MAX_CELLS:
+                lookup = _box_lookup(ijk, starts, counts, lo, hi)
+        return voxels, starts, counts, ijk, lookup
 
     def label_frame(self, depth: np.ndarray, normals: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray
                     ) -> np.ndarray:
@@ -512,60 +554,154 @@ class ScanPlanes:
         check_array("cam_to_world", cam_to_world, shape=(4, 4), dtype_kind="f")
         codes_all, ids_all, run = self._index
         out = np.zeros((h, w), dtype=np.int32)
+        n = h * w
+        ws = self._workspace(n)
         flat_depth = np.asarray(depth).ravel()
         flat_normals = np.asarray(normals).reshape(-1, 3)
-        defined = flat_normals[:, 0] != 0  # any component non-zero, column by column (no (N, 3) temporary)
-        defined |= flat_normals[:, 1] != 0
-        defined |= flat_normals[:, 2] != 0
-        use = np.flatnonzero((flat_depth > 0) & np.isfinite(flat_depth) & defined)
-        if len(use) == 0 or run == 0:
+        nx, ny, nz = flat_normals[:, 0], flat_normals[:, 1], flat_normals[:, 2]
+        valid, flag = ws["valid"], ws["flag"]
+        np.not_equal(nx, 0, out=valid)  # any component of the normal non-zero, column by column
+        valid |= np.not_equal(ny, 0, out=flag)
+        valid |= np.not_equal(nz, 0, out=flag)
+        valid &= np.greater(flat_depth, 0, out=flag)
+        valid &= np.isfinite(flat_depth, out=flag)
+        if run == 0 or not valid.any():
             return out
+        # every pixel in float64, as rows of (3, H*W) (pixels without depth or normal at z = 0, masked below)
         k = np.asarray(K, dtype=np.float64)
-        rows, cols = np.divmod(use, w)
-        zu = flat_depth[use].astype(np.float64)
-        pts_c = np.stack([(cols - k[0, 2]) / k[0, 0] * zu, (rows - k[1, 2]) / k[1, 1] * zu, zu], axis=1)
-        rot, t = cam_to_world[:3, :3], cam_to_world[:3, 3]
-        pts = pts_c @ rot.T + t
-        codes = _pack(np.floor(pts / self.config.voxel_m).astype(np.int64))
+        z = ws["z"]
+        z.fill(0.0)
+        np.copyto(z, flat_depth, where=valid)
+        cam, pts = ws["cam"], ws["pts"]
+        image = cam.reshape(3, h, w)
+        np.multiply((np.arange(w) - k[0, 2]) / k[0, 0], z.reshape(h, w), out=image[0])
+        np.multiply(((np.arange(h) - k[1, 2]) / k[1, 1])[:, None], z.reshape(h, w), out=image[1])
+        image[2] = z.reshape(h, w)
+        np.matmul(cam_to_world[:3, :3], cam, out=pts)  # (3, 3) @ (3, N): rows x, y, z of the world points
+        pts += cam_to_world[:3, 3, None]
+        cell = np.divide(pts, self.config.voxel_m, out=cam)
+        np.floor(cell, out=cell)
+        start, count = self._occupied(cell, valid, ws)
         pc = self.plane_config
-        thresh = pc.inlier_sigmas * depth_sigma(zu, pc.noise_coeff) + pc.inlier_floor_m
+        thresh = np.multiply(z, z, out=z)  # inlier_sigmas sigma(z) + inlier_floor_m, in place
+        thresh *= pc.noise_coeff
+        thresh *= pc.inlier_sigmas
+        thresh += pc.inlier_floor_m
         cos_max = np.cos(np.deg2rad(pc.normal_angle_deg))
         cos_loose = np.cos(np.deg2rad(self.config.search_assign_angle_deg))  # planes found by the search
-        cam_planes = self.table.in_camera(cam_to_world)
-        world = self.table.planes
-        first = np.searchsorted(codes_all, codes)
-        best = np.zeros(len(use), dtype=np.int64)
-        best_cost = np.full(len(use), np.inf)
-        nrm_u = flat_normals[use].astype(np.float64)
-        # per plane, column by column: the loop gathers scalars, not rows
+        # per entry of the index (voxel, plane), column by column: the loop gathers scalars, not rows
+        rows = ids_all - 1
+        world = self.table.planes[rows]
         wx, wy, wz, wd = (np.ascontiguousarray(world[:, c]) for c in range(4))
+        cam_planes = self.table.in_camera(cam_to_world)[rows]
         cx, cy, cz = (np.ascontiguousarray(cam_planes[:, c]) for c in range(3))
-        cos_min = np.where(self._ungated, cos_loose, cos_max)
-        px, py, pz = (np.ascontiguousarray(pts[:, c]) for c in range(3))
-        nx, ny, nz = (np.ascontiguousarray(nrm_u[:, c]) for c in range(3))
-        active = np.arange(len(use))  # pixels whose voxel may hold another plane (codes_all is sorted: the
-        for offset in range(run):    # entries of a voxel are consecutive, a pixel stops at its first mismatch)
-            j = first[active] + offset
-            ok = j < len(codes_all)
-            ok[ok] = codes_all[j[ok]] == codes[active[ok]]
-            if not ok.any():
+        cos_min = np.where(self._ungated, cos_loose, cos_max)[rows]
+        px, py, pz = pts
+        flat_out = out.ravel()
+        # the entries of a voxel are consecutive in codes_all (ids ascending): offset o tries every pixel's o-th
+        # candidate; a pixel takes a candidate that passes both gates and is nearer than its best so far (ties:
+        # the smaller id). Offset 0 on every pixel, dense (most have a candidate), into the workspace's buffers;
+        # the others on the pixels with more candidates.
+        cost, part, cos = cam  # the voxel indices are spent: their rows are the buffers of offset 0
+        take = ws["flag"]
+        np.multiply(px, np.take(wx, start, out=part, mode="clip"), out=cost)
+        cost += np.multiply(py, np.take(wy, start, out=part, mode="clip"), out=part)
+        cost += np.multiply(pz, np.take(wz, start, out=part, mode="clip"), out=part)
+        cost += np.take(wd, start, out=part, mode="clip")
+        np.abs(cost, out=cost)
+        cost /= thresh
+        np.multiply(nx, np.take(cx, start, out=part, mode="clip"), out=cos)
+        cos += np.multiply(ny, np.take(cy, start, out=part, mode="clip"), out=part)
+        cos += np.multiply(nz, np.take(cz, start, out=part, mode="clip"), out=part)
+        np.greater_equal(cos, np.take(cos_min, start, out=part, mode="clip"), out=take)
+        take &= np.less_equal(cost, 1.0, out=valid)
+        take &= np.greater(count, 0, out=valid)
+        np.copyto(flat_out, np.take(ids_all, start, out=ws["index"], mode="clip"), where=take, casting="unsafe")
+        best_cost = cost  # meaningful where a plane was taken (the later offsets compare only there)
+        taken = take
+        active = None
+        for offset in range(1, run):
+            active = np.flatnonzero(count > offset) if active is None else active[count[active] > offset]
+            if len(active) == 0:
                 break
-            sel, j = active[ok], j[ok]
-            active = sel
-            cand = ids_all[j]
-            row = cand - 1
-            cost = px[sel] * wx[row]
-            cost += py[sel] * wy[row]
-            cost += pz[sel] * wz[row]
-            cost += wd[row]
+            entry = start[active] + offset
+            cost = px[active] * wx[entry]
+            cost += py[active] * wy[entry]
+            cost += pz[active] * wz[entry]
+            cost += wd[entry]
             np.abs(cost, out=cost)
-            cost /= thresh[sel]
-            cos = nx[sel] * cx[row]
-            cos += ny[sel] * cy[row]
-            cos += nz[sel] * cz[row]
-            agree = cos >= cos_min[row]
-            better = agree & (cost <= 1.0) & (cost < best_cost[sel])
-            best[sel[better]] = cand[better]
-            best_cost[sel[better]] = cost[better]
-        out.ravel()[use] = best
+            cost /= thresh[active]
+            near = cost <= 1.0
+            near &= ~taken[active] | (cost < best_cost[active])
+            hit = np.flatnonzero(near)  # the normal gate only where the distance passes
+            pix, entry = active[hit], entry[hit]
+            cos = nx[pix] * cx[entry]
+            cos += ny[pix] * cy[entry]
+            cos += nz[pix] * cz[entry]
+            agree = cos >= cos_min[entry]
+            pix = pix[agree]
+            flat_out[pix] = ids_all[entry[agree]]
+            best_cost[pix] = cost[hit[agree]]
+            taken[pix] = True
         return out
+
+    def _workspace(self, n: int) -> dict[str, np.ndarray]:
+        """The buffers of :meth:`label_frame` for frames of ``n`` pixels, kept between frames (74 bytes a pixel:
+        23 MB at 640x480): fresh large arrays cost their page faults on every frame."""
+        ws = self._buffers
+        if "z" not in ws or len(ws["z"]) != n:
+            ws.clear()
+            ws.update(cam=np.empty((3, n)), pts=np.empty((3, n)), z=np.empty(n), index=np.empty(n, np.intp),
+                      start=np.empty(n, np.intp), valid=np.empty(n, bool), flag=np.empty(n, bool))
+        return ws
+
+    def _occupied(self, cell: np.ndarray, valid: np.ndarray, ws: dict[str, np.ndarray]
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """Where the pixels' voxels are in the index: ``cell`` (3, N) float voxel indices of the pixels' points
+        (overwritten), ``valid`` (N,) bool, ``ws`` the workspace. Returns per pixel the position of its voxel's
+        first entry in codes_all and the voxel's number of entries (0: no scan plane occupies it, or the pixel is
+        not valid)."""
+        voxels, starts, counts, _, lookup = self._voxels
+        if lookup is None:  # the scan's voxels span a box too large for a table: the frame's box, if small
+            lookup = self._frame_lookup(cell, valid)
+        start = ws["start"]
+        if lookup is not None:
+            origin, dims, start_lut, count_lut = lookup
+            for c in range(3):
+                cell[c] -= origin[c]
+                np.clip(cell[c], 0, dims[c] - 1, out=cell[c])  # outside the box: its empty border
+            lin = cell[0]  # the table's cell, in place
+            lin *= float(dims[1])
+            lin += cell[1]
+            lin *= float(dims[2])
+            lin += cell[2]
+            index = ws["index"]
+            index[...] = lin
+            count = count_lut[index]
+            count[~valid] = 0
+            start[...] = np.take(start_lut, index, mode="clip")
+            return start, count
+        use = np.flatnonzero(valid)
+        ijk = cell[:, use].astype(np.int64)
+        ijk += _BIAS
+        codes = ijk[0] << 42
+        codes |= ijk[1] << 21
+        codes |= ijk[2]
+        pos = np.minimum(np.searchsorted(voxels, codes), len(voxels) - 1)
+        hit = voxels[pos] == codes
+        start.fill(0)
+        count = np.zeros(len(valid), counts.dtype)
+        start[use[hit]] = starts[pos[hit]]
+        count[use[hit]] = counts[pos[hit]]
+        return start, count
+
+    def _frame_lookup(self, cell: np.ndarray, valid: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """A dense table over the voxel box of one frame's valid points (None where it exceeds
+        ``LOOKUP_MAX_CELLS``)."""
+        _, starts, counts, ijk, _ = self._voxels
+        inside = cell[:, valid]
+        lo, hi = inside.min(axis=1).astype(np.int64), inside.max(axis=1).astype(np.int64)
+        if np.prod((hi - lo + 3).astype(np.float64)) > LOOKUP_MAX_CELLS:
+            return None
+        return _box_lookup(ijk, starts, counts, lo, hi)
