@@ -1,7 +1,7 @@
 """The multi-view search of the scan planes (:mod:`cnmprep.geometry.planes.scan_search`) on analytic scenes: a thin
 board that no frame labelled is found from the pooled views with its exact plane and labelled in the frames, a
 cylinder of a pillar's size is not; the store is bounded and independent of the frames' order; the snap of a weakly
-constrained plane to a large one only where its fit allows it."""
+constrained plane to a large one only where its fit allows it (the search's planes by default)."""
 
 from __future__ import annotations
 
@@ -72,24 +72,27 @@ def associate(shape: str, config: ScanPlaneConfig | None = None):
 
 
 def test_search_finds_a_thin_board_no_frame_labelled():
-    planes, table, frames = associate("board", ScanPlaneConfig(snap_deg=3.0))
+    planes, table, frames = associate("board")
     assert len(table) == 2
     wall, board = table.planes  # the wall (its frames' planes hold more pixels), then the board
     np.testing.assert_allclose(wall, [0.0, -1.0, 0.0, 3.0], atol=1e-3)
-    # 4 cm wide at 2 m with 6 mm noise: only many views pin its tilt; the snap parallel to the wall makes it exact
+    # 4 cm wide at 2 m with 6 mm noise: only many views pin its tilt; the snap of the search's planes (on by
+    # default) parallel to the wall makes it exact, as the snap of every small plane does
     np.testing.assert_allclose(board, [0.0, -1.0, 0.0, 2.0], atol=2e-3)
+    np.testing.assert_allclose(associate("board", ScanPlaneConfig(snap_deg=3.0))[1].planes[1], board, atol=1e-9)
     assert len(table.frames[1]) == 8
     for depth, labels, normals, pose in frames:
         out = planes.label_frame(depth, normals, K, pose)
         on_board = (labels == 0) & (depth > 0)
         assert np.mean(out[on_board] == 2) >= 0.95
         assert np.mean(out[labels == 1] == 1) >= 0.95
-    # without the snap (the default) the board is found with its own fit: many views pin its tilt to about 0.5 deg
-    _, table_free, _ = associate("board")
-    assert len(table_free) == 2
-    board_free = table_free.planes[1]
-    assert np.degrees(np.arccos(abs(board_free[:3] @ np.array([0.0, -1.0, 0.0])))) < 1.0
-    assert abs(board_free[3] - 2.0) < 5e-3
+    # without the snap the board is found with its own fit: many views pin its tilt to about 0.5 deg
+    for config in (ScanPlaneConfig(search_snap_deg=0.0), ScanPlaneConfig(search_snap_chi2=1e-6)):
+        _, table_free, _ = associate("board", config)
+        assert len(table_free) == 2
+        board_free = table_free.planes[1]
+        assert 0.2 < np.degrees(np.arccos(abs(board_free[:3] @ np.array([0.0, -1.0, 0.0])))) < 1.0
+        assert abs(board_free[3] - 2.0) < 5e-3
     # without the search the board is not a scan plane
     _, table_off, _ = associate("board", ScanPlaneConfig(search=False))
     assert len(table_off) == 1
@@ -156,6 +159,10 @@ def test_search_settings_are_checked():
         ScanPlaneConfig(search_min_points=0)
     with pytest.raises(InputError, match="snap_deg"):
         ScanPlaneConfig(snap_deg=50.0)
+    with pytest.raises(InputError, match="search_snap_deg"):
+        ScanPlaneConfig(search_snap_deg=-1.0)
+    with pytest.raises(InputError, match="search_snap_chi2"):
+        ScanPlaneConfig(search_snap_chi2=0.0)
     with pytest.raises(InputError, match="search_max_normal_deg"):
         ScanPlaneConfig(search_max_normal_deg=0.0)
 

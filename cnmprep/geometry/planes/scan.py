@@ -13,10 +13,11 @@ decreasing number of observed pixels.
 
 The points no frame plane explains are pooled in a bounded store and searched, without normals, for the planes
 the frames missed (:mod:`~cnmprep.geometry.planes.scan_search`: thin planes, whose local normals straddle a
-crease); their pixels are labelled with a looser normal gate (``search_assign_angle_deg``). With ``snap_deg`` > 0
-(off by default), scan planes under ``snap_reference_m2`` take the orientation parallel or perpendicular to a
-larger one when their fit allows it (:func:`~cnmprep.geometry.planes.fitting.snap_normal`: a thin strip's tilt
-about its long axis is barely constrained by its points).
+crease); their pixels are labelled with a looser normal gate (``search_assign_angle_deg``). The planes the search
+finds, and with ``snap_deg`` > 0 (off by default) every scan plane under ``snap_reference_m2``, take the orientation
+parallel or perpendicular to a larger one when their fit allows it
+(:func:`~cnmprep.geometry.planes.fitting.snap_normal`: a thin strip's tilt about its long axis is barely
+constrained by its points; ``search_snap_deg``, ``search_snap_chi2``).
 
 Memory is bounded by the scene, not by the number of frames: per scan plane its moments, the set of
 voxels it occupies and the list of frame ids it is seen in; the store at most ``search_per_voxel`` points per
@@ -97,6 +98,16 @@ class ScanPlaneConfig:
     takes its reference's error (on a 12-frame cluttered room two small planes went from 0.2 to 0.7-1.0 deg,
     snapped parallel to a wall whose own normal was 1.0 deg off), and real furniture stands a few degrees off the
     walls. 3 deg lowered the mean normal error on other rooms (README)."""
+    search_snap_deg: float = 12.0
+    """The planes found by the search (smaller than ``snap_reference_m2``) take the snap of ``snap_deg`` within this
+    angle instead, with the limit ``search_snap_chi2`` (0 = as ``snap_deg``). Most are strips a few centimetres
+    wide whose tilt about their long axis the points barely fix and whose band takes in a few points of the
+    neighbouring face across the crease: on the tuning rooms (seeds 1-3) one strip stood 10 deg off vertical and
+    went to 0.04 deg, the mean scan plane normal error 0.51 -> 0.32 deg."""
+    search_snap_chi2: float = 15.0
+    """See ``search_snap_deg``: the largest increase of the weighted squared residual for 1 constrained degree of
+    freedom (scaled as ``snap_chi2`` for 2). Above the 99 % value 6.6: the crease's points are not noise (the
+    10 deg strip needed 14.4); 100 snapped a plane the wrong way on a tuning room."""
     snap_reference_m2: float = 0.5
     """See ``snap_deg``: the reference planes' least area (square metres)."""
     snap_chi2: float = 6.6
@@ -113,10 +124,11 @@ class ScanPlaneConfig:
     def __post_init__(self) -> None:
         if not 0 < self.angle_deg < 60:
             raise InputError(f"ScanPlaneConfig.angle_deg: expected in (0, 60) degrees, got {self.angle_deg}")
-        if not 0 <= self.snap_deg < 45:
-            raise InputError(f"ScanPlaneConfig.snap_deg: expected in [0, 45) degrees, got {self.snap_deg}")
+        for name in ("snap_deg", "search_snap_deg"):
+            if not 0 <= getattr(self, name) < 45:
+                raise InputError(f"ScanPlaneConfig.{name}: expected in [0, 45) degrees, got {getattr(self, name)}")
         for name in ("offset_floor_m", "offset_sigmas", "voxel_m", "noise_coeff", "curvature_max_area_m2",
-                     "snap_reference_m2", "snap_chi2"):
+                     "snap_reference_m2", "snap_chi2", "search_snap_chi2"):
             if not getattr(self, name) > 0:
                 raise InputError(f"ScanPlaneConfig.{name}: expected > 0, got {getattr(self, name)}")
         if not self.search_max_chi2 > 0:
@@ -457,7 +469,8 @@ class ScanPlanes:
 
     def _snap(self, kept: list[int], areas: dict[int, float]) -> None:
         """Small scan planes take the normal parallel or perpendicular to a large one where their fit allows it
-        (:func:`~cnmprep.geometry.planes.fitting.snap_normal`)."""
+        (:func:`~cnmprep.geometry.planes.fitting.snap_normal`): the search's within ``search_snap_deg``, the
+        others within ``snap_deg``."""
         cfg = self.config
         refs = [r for r in kept if areas[r] >= cfg.snap_reference_m2]
         if not refs:
@@ -467,8 +480,12 @@ class ScanPlanes:
             if areas[r] >= cfg.snap_reference_m2:
                 continue
             plane = self._planes[r]
-            n = snap_normal(plane.wsum, plane.first, plane.second, plane.normal, references, cfg.snap_deg,
-                            cfg.snap_chi2 * 9.21 / 6.63, cfg.snap_chi2)
+            deg, chi2 = ((cfg.search_snap_deg, cfg.search_snap_chi2) if plane.found and cfg.search_snap_deg > 0
+                         else (cfg.snap_deg, cfg.snap_chi2))
+            if deg <= 0:
+                continue
+            n = snap_normal(plane.wsum, plane.first, plane.second, plane.normal, references, deg,
+                            chi2 * 9.21 / 6.63, chi2)
             plane.normal, plane.offset = n, float(n @ plane.first / plane.wsum)
 
     def finish(self) -> tuple[ScanPlaneTable, np.ndarray]:
@@ -490,7 +507,7 @@ class ScanPlanes:
                 self._merge_touching(kept + new)
                 kept = sorted({self._root(i) for i in kept + new})
                 areas = {r: self._area(self._planes[r])[0] for r in kept}
-        if cfg.snap_deg > 0:
+        if cfg.snap_deg > 0 or cfg.search_snap_deg > 0:
             self._snap(kept, areas)
         pixels = np.array([self._planes[r].pixels for r in kept], dtype=np.int64)
         order = np.argsort(-pixels, kind="stable")
