@@ -308,8 +308,13 @@ class ScanPlanes:
 
         def world(index: np.ndarray, zi: np.ndarray) -> np.ndarray:
             rows, cols = np.divmod(index, sw)
-            return np.stack([(cols * step - k[0, 2]) / k[0, 0] * zi, (rows * step - k[1, 2]) / k[1, 1] * zi, zi],
-                            axis=1) @ rot.T + t
+            cam = np.empty((3, len(zi)))
+            np.multiply((cols * step - k[0, 2]) / k[0, 0], zi, out=cam[0])
+            np.multiply((rows * step - k[1, 2]) / k[1, 1], zi, out=cam[1])
+            cam[2] = zi
+            out = rot @ cam  # (3, 3) @ (3, N), as label_frame
+            out += t[:, None]
+            return out.T
 
         valid_z = (z > 0) & np.isfinite(z)
         self._centres.setdefault(int(frame_id), np.asarray(t, np.float64).copy())
@@ -350,7 +355,7 @@ class ScanPlanes:
             centroid_err = float(np.sqrt(1.0 / wsum))
             tol = max(cfg.offset_floor_m, cfg.offset_sigmas * centroid_err)
             voxels = np.unique(_pack(np.floor(p / cfg.voxel_m).astype(np.int64)))
-            near = np.unique((voxels[:, None] + _NEIGHBOUR_CODES[None, :]).ravel())
+            near = None  # the voxels and their neighbours, once a plane passes the cheaper tests
             matches: list[tuple[float, int]] = []
             for j in range(len(self._planes)):
                 if self._parent[j] != j:
@@ -361,6 +366,8 @@ class ScanPlanes:
                 distance = abs(float(plane.normal @ mean) - plane.offset)
                 if distance > tol:
                     continue
+                if near is None:
+                    near = np.unique((voxels[:, None] + _NEIGHBOUR_CODES[None, :]).ravel())
                 if not np.isin(near, plane.voxels, assume_unique=True).any():
                     continue
                 matches.append((distance, j))
