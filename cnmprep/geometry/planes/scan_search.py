@@ -242,6 +242,9 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
     rng = np.random.default_rng(seed)
     found: list[FoundPlane] = []
 
+    def rows(idx: np.ndarray) -> np.ndarray:  # np.take: several times faster than pts[idx] for (N, 3) rows
+        return np.take(pts, idx, axis=0)
+
     def gather(voxels: np.ndarray) -> np.ndarray:
         """The points in ``voxels`` that no plane found so far holds."""
         idx = index.points(voxels)
@@ -249,10 +252,10 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
 
     def refit(idx: np.ndarray, n: np.ndarray, d: float, rounds: int) -> tuple[np.ndarray, float]:
         for _ in range(rounds):
-            inl = idx[np.abs(pts[idx] @ n - d) <= band[idx]]
+            inl = idx[np.abs(rows(idx) @ n - d) <= band[idx]]
             if len(inl) < 3:
                 break
-            n, d, *_ = _weighted_fit(pts[inl], weight[inl])
+            n, d, *_ = _weighted_fit(rows(inl), weight[inl])
         return n, d
 
     visit = order[rng.permutation(n_pts)]  # seeds in a fixed random order
@@ -264,7 +267,7 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
         seedable[local] = False  # one attempt per neighbourhood
         if len(local) < min_points // 2:
             continue
-        lp = pts[local]
+        lp = rows(local)
         picks = rng.integers(0, len(local), size=(hypotheses, 2))
         a = pts[s]
         hyp = np.cross(lp[picks[:, 0]] - a, lp[picks[:, 1]] - a)
@@ -278,34 +281,35 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
         best_cost, n, d = np.inf, hyp[0], 0.0
         for h in np.argsort(cost, kind="stable")[:4]:  # locally optimised: the best few refitted on their band
             nh, dh = refit(local, hyp[h], float(hyp[h] @ a), 3)
-            c = _msac_cost(pts[local] @ nh - dh, scale[local], band_sigmas)
+            c = _msac_cost(lp @ nh - dh, scale[local], band_sigmas)
             if c < best_cost:
                 best_cost, n, d = c, nh, dh
         members = local[np.abs(lp @ n - d) <= band[local]]
         for _ in range(GROW_ROUNDS):  # grow over adjacent voxels and refit until the inliers settle
             if len(members) < 3:
                 break
-            n, d, *_ = _weighted_fit(pts[members], weight[members])
+            n, d, *_ = _weighted_fit(rows(members), weight[members])
             cand = gather(index.around_points(members))
-            grown = cand[np.abs(pts[cand] @ n - d) <= band[cand]]
+            grown = cand[np.abs(rows(cand) @ n - d) <= band[cand]]
             if len(grown) == len(members) and np.array_equal(np.sort(grown), np.sort(members)):
                 break
             members = grown
         if len(members) < min_points or len(np.unique(frames[members])) < min_frames:
             continue
-        n, d, wsum, first, second = _weighted_fit(pts[members], weight[members])
+        member_pts = rows(members)
+        n, d, wsum, first, second = _weighted_fit(member_pts, weight[members])
         # mean squared residual over what the noise model expects of a plane's points within the band
-        chi2 = float(np.mean((pts[members] @ n - d) ** 2 * weight[members])) / (
+        chi2 = float(np.mean((member_pts @ n - d) ** 2 * weight[members])) / (
             truncated * float(np.mean((sigma[members] / scale[members]) ** 2)))
         e1, e2 = plane_basis(n)
         # the curvature test on what the plane would label (the frames' inlier threshold, wider than the band,
         # which truncates a bending surface to within the noise): all points near its inliers within it
         near = index.points(index.around_points(members))
-        wide = near[np.abs(pts[near] @ n - d) <= label_thresh[near]]
-        curved = is_curved_region(pts[wide], weight[wide], n, plane_config, None, e1, e2, 2 * voxel_m)
+        wide = near[np.abs(rows(near) @ n - d) <= label_thresh[near]]
+        curved = is_curved_region(rows(wide), weight[wide], n, plane_config, None, e1, e2, 2 * voxel_m)
         spread = 0.0
         if normals is not None:
-            local_n = normals[members]
+            local_n = np.take(normals, members, axis=0)
             defined = np.any(local_n != 0, axis=1)
             if defined.any():
                 spread = float(np.degrees(np.median(np.arccos(np.clip(np.abs(local_n[defined] @ n), 0.0, 1.0)))))
