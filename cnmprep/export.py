@@ -32,6 +32,8 @@ import numpy as np
 
 from cnmprep.datasets.imageio import depth_to_mm, write_color, write_u16_png
 from cnmprep.datasets.simplerecon import (
+    INTRINSIC_DIR,
+    INTRINSIC_FILES,
     SENSOR_DIR,
     SUBFOLDERS,
     TUPLES_DIR,
@@ -47,7 +49,7 @@ from cnmprep.names import path_under
 from cnmprep.resize import resize_color, resize_depth
 
 __all__ = ["FORMATS", "MARKER", "PRECACHE", "export_is_done", "export_job", "export_job_overwrite",
-           "export_simplerecon_scan", "ExportConfig", "ExportTask", "metadata_text", "TupleSummary",
+           "export_simplerecon_scan", "ExportConfig", "ExportTask", "intrinsic_text", "metadata_text", "TupleSummary",
            "valid_frames_text", "write_tuples"]
 
 FORMATS = ("simplerecon",)
@@ -119,6 +121,14 @@ def metadata_text(scan: str, K: np.ndarray, size: tuple[int, int], num_frames: i
              "my_color": _number(K[1, 2]), "my_depth": _number(K[1, 2]), "numColorFrames": num_frames,
              "numDepthFrames": num_frames, "sceneType": "cnmprep export"}
     return "".join(f"{k} = {v}\n" for k, v in lines.items())
+
+
+def intrinsic_text(K: np.ndarray) -> str:
+    """``intrinsic/intrinsic_depth.txt`` (and ``intrinsic_color.txt``: the same camera) of an exported scan: the
+    4x4 homogeneous intrinsics as ``%.17g`` text, as ScanNet's export writes them and SimpleRecon reads them."""
+    full = np.eye(4)
+    full[:3, :3] = np.asarray(K, dtype=np.float64)
+    return "".join(" ".join(f"{v:.17g}" for v in row) + "\n" for row in full)
 
 
 def valid_frames_text(scan: str, frame_ids: np.ndarray, pose_valid: np.ndarray) -> str:
@@ -203,6 +213,9 @@ def export_simplerecon_scan(task: ExportTask, overwrite: bool = False) -> dict[s
                         write_u16_png(f"{stem}.{suffix}", depth_to_mm(resize_depth(fr["depth"], size, "nearest")))
         id_range = int(shard.frame_ids.max()) + 1 if len(shard) else 0
         (tmp / f"{scan}.txt").write_text(metadata_text(scan, K[0], (shard.width, shard.height), id_range))
+        (tmp / INTRINSIC_DIR).mkdir()
+        for name in INTRINSIC_FILES:  # SimpleRecon reads the depth camera's from here, not from <scan>.txt
+            (tmp / INTRINSIC_DIR / name).write_text(intrinsic_text(K[0]))
         (tmp / VALID_FRAMES).write_text(valid_frames_text(scan, shard.frame_ids, shard.pose_valid))
         record = {"settings": _marker_settings(task, sha256), "scan": scan, "shard": str(task.source),
                   "frames": len(shard), "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}

@@ -60,6 +60,12 @@ def test_export_layout_round_trip_exact(seq, tmp_path):
     np.testing.assert_array_equal(K_color, seq.K)
     np.testing.assert_array_equal(K_depth, seq.K)
     assert color_size == depth_size == (W, H)
+    for name in ("intrinsic_depth.txt", "intrinsic_color.txt"):  # where SimpleRecon's loader reads the camera
+        full = np.genfromtxt(scan_dir / "intrinsic" / name)  # as its loader does: a 4x4 matrix it inverts
+        assert full.shape == (4, 4)
+        np.testing.assert_array_equal(full[:3, :3], seq.K)
+        np.testing.assert_array_equal(full[3], [0, 0, 0, 1])
+        np.linalg.inv(full)
     # valid frames: 0, 2, 6 (4 has no... 3 is the lost pose, not exported); distance in ids to the previous one
     assert read_valid_frames(scan_dir / "valid_frames.txt") == [("scene0001_00", 0, 0), ("scene0001_00", 2, 1),
                                                                ("scene0001_00", 4, 1), ("scene0001_00", 6, 1)]

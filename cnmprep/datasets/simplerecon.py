@@ -5,8 +5,10 @@ millimetres, 0 = invalid), ``frame-%06d.pose.txt`` (4x4 camera-to-world text; ``
 tracking), optional precached ``frame-%06d.color.512.png``, ``.color.640.png``, ``.depth.256.png`` (not read:
 the full-resolution files are the data), ``<scan>.txt`` with ``key = value`` lines (``colorWidth``,
 ``colorHeight``, ``depthWidth``, ``depthHeight``, ``fx_color``, ``fy_color``, ``mx_color``, ``my_color``,
-``fx_depth``, ``fy_depth``, ``mx_depth``, ``my_depth``, ``numColorFrames``, ``numDepthFrames``, ...) and
-``valid_frames.txt`` (lines ``scan frame_id dist_to_last_valid``). Tuple files ``<root>/tuples/<name>.txt``
+``fx_depth``, ``fy_depth``, ``mx_depth``, ``my_depth``, ``numColorFrames``, ``numDepthFrames``, ...),
+``intrinsic/intrinsic_depth.txt`` and ``intrinsic_color.txt`` (4x4 homogeneous intrinsics as text; SimpleRecon's
+loader reads the depth camera from the first) and ``valid_frames.txt`` (lines ``scan frame_id
+dist_to_last_valid``). Tuple files ``<root>/tuples/<name>.txt``
 hold one tuple per line: the scan, then the frame ids (``%06d``), reference first, sources ordered by pose
 distance to the reference.
 
@@ -30,10 +32,13 @@ from cnmprep.errors import DatasetError, InputError
 from cnmprep.geometry.camera import intrinsics_matrix, scale_intrinsics
 from cnmprep.names import scan_name_problem
 
-__all__ = ["SENSOR_DIR", "SUBFOLDERS", "TUPLES_DIR", "VALID_FRAMES", "check_name", "frame_stem", "metadata_cameras",
-           "read_metadata", "read_tuples", "read_valid_frames", "SimpleReconReader", "tuple_line"]
+__all__ = ["INTRINSIC_DIR", "INTRINSIC_FILES", "SENSOR_DIR", "SUBFOLDERS", "TUPLES_DIR", "VALID_FRAMES",
+           "check_name", "frame_stem", "metadata_cameras", "read_metadata", "read_tuples", "read_valid_frames",
+           "SimpleReconReader", "tuple_line"]
 
 SUBFOLDERS = ("scans", "scans_test")
+INTRINSIC_DIR = "intrinsic"
+INTRINSIC_FILES = ("intrinsic_depth.txt", "intrinsic_color.txt")
 SENSOR_DIR = "sensor_data"
 VALID_FRAMES = "valid_frames.txt"
 TUPLES_DIR = "tuples"
