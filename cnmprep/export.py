@@ -48,7 +48,7 @@ from cnmprep.formats.reader import open_shard
 from cnmprep.names import path_under
 from cnmprep.resize import resize_color, resize_depth
 
-__all__ = ["FORMATS", "MARKER", "PRECACHE", "export_is_done", "export_job", "export_job_overwrite",
+__all__ = ["FORMATS", "LAYOUT_VERSION", "MARKER", "PRECACHE", "export_is_done", "export_job", "export_job_overwrite",
            "export_simplerecon_scan", "ExportConfig", "ExportTask", "intrinsic_text", "metadata_text", "TupleSummary",
            "valid_frames_text", "write_tuples"]
 
@@ -141,8 +141,12 @@ def valid_frames_text(scan: str, frame_ids: np.ndarray, pose_valid: np.ndarray) 
     return "".join(out)
 
 
+LAYOUT_VERSION = 2
+"""Version of what an export writes (2: with ``intrinsic/``); an export of another version is redone on a re-run."""
+
+
 def _marker_settings(task: ExportTask, sha256: str) -> dict[str, Any]:
-    return {"config": asdict(task.config), "shard_sha256": sha256}
+    return {"config": asdict(task.config), "shard_sha256": sha256, "layout_version": LAYOUT_VERSION}
 
 
 def export_is_done(task: ExportTask, sha256: str | None = None) -> bool:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import cv2
 import h5py
@@ -66,6 +67,13 @@ def test_export_layout_round_trip_exact(seq, tmp_path):
         np.testing.assert_array_equal(full[:3, :3], seq.K)
         np.testing.assert_array_equal(full[3], [0, 0, 0, 1])
         np.linalg.inv(full)
+    marker = scan_dir / ".cnmprep-export.json"  # an export of the previous layout (no intrinsic/) is redone
+    record = json.loads(marker.read_text())
+    record["settings"].pop("layout_version")
+    marker.write_text(json.dumps(record))
+    shutil.rmtree(scan_dir / "intrinsic")
+    assert run("export", tmp_path / "shards", "-o", out, "--precache").exit_code == 0
+    assert (scan_dir / "intrinsic" / "intrinsic_depth.txt").is_file()
     # valid frames: 0, 2, 6 (4 has no... 3 is the lost pose, not exported); distance in ids to the previous one
     assert read_valid_frames(scan_dir / "valid_frames.txt") == [("scene0001_00", 0, 0), ("scene0001_00", 2, 1),
                                                                ("scene0001_00", 4, 1), ("scene0001_00", 6, 1)]
