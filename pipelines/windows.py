@@ -20,6 +20,7 @@ from cnmprep.windows import (
     generate_windows,
     run_settings,
     settings_path,
+    shard_fingerprints,
     windows_output_state,
     write_windows,
 )
@@ -41,23 +42,25 @@ def make_windows(shard_dir: str | Path, output: str | Path, config: WindowConfig
     split = split or all_scans()
     output = Path(output)
     settings = run_settings(config, split, shard_dir)
-    state = windows_output_state(output, settings)
+    shards = list_shards([shard_dir])
+    if not shards:
+        raise InputError(f"{shard_dir}: expected a folder of shards (*.h5), found none")
+    included = [p for p in shards if split.includes(p.stem)]
+    inputs = shard_fingerprints(included)
+    state = windows_output_state(output, settings, inputs)
     if state == "done" and not overwrite:
         if echo:
-            echo(f"skip {output}: complete with the same settings")
+            echo(f"skip {output}: complete with the same settings and shards")
         return None
     if state == "different" and not overwrite:
         raise InputError(f"{output}: already holds windows made with other settings (see "
                          f"{settings_path(output).name}); pass --overwrite to replace them")
-    shards = list_shards([shard_dir])
-    if not shards:
-        raise InputError(f"{shard_dir}: expected a folder of shards (*.h5), found none")
-    tasks = [FrameTableTask(scan=p.stem, source=str(p)) for p in shards if split.includes(p.stem)]
+    tasks = [FrameTableTask(scan=p.stem, source=str(p)) for p in included]
     records = run_scan_tasks(frame_table_job, tasks, workers=workers, scheduler=scheduler, desc="shards")
     tables = [r["table"] for r in records if r["status"] == "ok"]
     failed = {r["scan"]: r.get("error", "unknown error") for r in records if r["status"] != "ok"}
     windows, summary = generate_windows(tables, config, split, shard_scans=failed)
     summary.scans_not_in_split = len(shards) - len(tasks)
     summary.failed = failed
-    write_windows(output, windows, summary, settings, split.name)
+    write_windows(output, windows, summary, settings, split.name, inputs)
     return summary

@@ -372,3 +372,25 @@ def test_cli_seven_scenes_protocol_and_scan_list(tmp_path):
     assert res.exit_code == 0, res.output
     assert [(w.scan, w.ref, w.split) for w in read_windows(tmp_path / "one.jsonl")] == [
         ("chess_seq-03", r, "scans") for r in (10, 20)]
+
+
+def test_cli_make_windows_recomputes_when_the_shards_changed(tmp_path):
+    """A re-run skips only an output made from the same shard files: a shard added, or one written again (here
+    with frame 10's pose lost), makes it recompute, so the windows never name a frame that is no longer usable."""
+    shards = tmp_path / "shards"
+    write_tiny_shard(shards / "scanA.h5", "scanA", range(30))
+    out = tmp_path / "w.jsonl"
+    args = [str(shards), "-o", str(out), "--workers", "1", "--interval", "2"]
+    runner = CliRunner()
+    assert runner.invoke(command, args).exit_code == 0
+    assert "skip" in runner.invoke(command, args).output
+    write_tiny_shard(shards / "scanB.h5", "scanB", range(30))
+    res = runner.invoke(command, args)
+    assert res.exit_code == 0 and "skip" not in res.output, res.output
+    assert sorted({w.scan for w in read_windows(out)}) == ["scanA", "scanB"]
+    (shards / "scanA.h5").unlink()
+    write_tiny_shard(shards / "scanA.h5", "scanA", range(30), invalid=(10,))
+    res = runner.invoke(command, args)
+    assert res.exit_code == 0 and "skip" not in res.output, res.output
+    assert all(10 not in (w.ref, *w.sources) for w in read_windows(out) if w.scan == "scanA")
+    assert "skip" in runner.invoke(command, args).output

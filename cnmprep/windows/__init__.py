@@ -43,6 +43,7 @@ from cnmprep.windows.io import (
     read_windows,
     run_settings,
     settings_path,
+    shard_fingerprints,
     window_lines,
     window_records,
     windows_output_state,
@@ -59,6 +60,6 @@ from cnmprep.windows.tables import (
 __all__ = ["FILTERS", "KEYFRAME_DISTANCE", "REFERENCES", "SELECTIONS", "WINDOW_KEYS", "WINDOWS_FORMAT",
            "WINDOWS_FORMAT_VERSION", "empty_counters", "frame_table_job", "frame_valid_depth_fraction", "FrameTable",
            "FrameTableTask", "generate_windows", "iter_window_records", "pose_distances", "read_frame_table",
-           "read_windows", "run_settings", "ScanWindows", "select_keyframes", "settings_path", "Window", "window_lines",
-           "window_records", "WindowConfig", "windows_for_table", "windows_output_state", "WindowsSummary",
-           "write_windows"]
+           "read_windows", "run_settings", "ScanWindows", "select_keyframes", "settings_path", "shard_fingerprints",
+           "Window", "window_lines", "window_records", "WindowConfig", "windows_for_table", "windows_output_state",
+           "WindowsSummary", "write_windows"]

@@ -21,7 +21,7 @@ from cnmprep.windows.config import WINDOWS_FORMAT, WINDOWS_FORMAT_VERSION, Windo
 from cnmprep.windows.generate import ScanWindows, WindowsSummary
 
 __all__ = ["WINDOW_KEYS", "iter_window_records", "read_windows", "run_settings", "settings_path", "Window",
-           "window_lines", "window_records", "windows_output_state", "write_windows"]
+           "shard_fingerprints", "window_lines", "window_records", "windows_output_state", "write_windows"]
 
 
 def window_lines(windows: ScanWindows, shard_field: str, split_name: str) -> Iterator[str]:
@@ -57,8 +57,18 @@ def run_settings(config: WindowConfig, split: Split, shard_dir: str | Path) -> d
             "source_offsets": list(config.source_offsets()), "selection": config.rule()}
 
 
+def shard_fingerprints(shards: list[Path]) -> dict[str, list[int]]:
+    """``{file name: [size in bytes, mtime in ns]}`` of the input shards: a windows output made from other
+    files (a shard added, removed or written again) is stale."""
+    out = {}
+    for path in sorted(Path(p) for p in shards):
+        stat = path.stat()
+        out[path.name] = [int(stat.st_size), int(stat.st_mtime_ns)]
+    return out
+
+
 def write_windows(output: str | Path, windows: list[ScanWindows], summary: WindowsSummary, settings: dict,
-                  split_name: str) -> Path:
+                  split_name: str, inputs: dict[str, list[int]] | None = None) -> Path:
     """Write the JSON Lines file and then its settings side file, each atomically.
 
     The first line of the JSON Lines file is a header object (``format``, ``format_version``, ``split`` and
@@ -67,8 +77,8 @@ def write_windows(output: str | Path, windows: list[ScanWindows], summary: Windo
 
     ``shard`` fields are written relative to the output's folder (POSIX separators). The side file holds
     ``format``, ``format_version``, ``settings``, ``counters``, ``per_scan``, the scan counts, ``failed``,
-    ``windows`` (line count), ``sha256`` of the JSON Lines file and ``complete`` (True when no scan failed).
-    Returns the side file's path.
+    ``windows`` (line count), ``sha256`` of the JSON Lines file, ``complete`` (True when no scan failed) and
+    ``inputs`` (:func:`shard_fingerprints` of the shards read, when given). Returns the side file's path.
     """
     output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
@@ -92,7 +102,7 @@ def write_windows(output: str | Path, windows: list[ScanWindows], summary: Windo
         "scans_not_in_split": summary.scans_not_in_split,
         "split_scans_without_shard": summary.split_scans_without_shard, "failed": summary.failed,
         "per_scan": summary.per_scan, "windows": count, "sha256": file_sha256(output),
-        "complete": not summary.failed, "created_by": f"cnmprep {__version__}",
+        "complete": not summary.failed, "created_by": f"cnmprep {__version__}", "inputs": inputs,
         "written": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
     path = settings_path(output)
@@ -102,14 +112,15 @@ def write_windows(output: str | Path, windows: list[ScanWindows], summary: Windo
     return path
 
 
-def windows_output_state(output: str | Path, settings: dict) -> str:
+def windows_output_state(output: str | Path, settings: dict, inputs: dict[str, list[int]] | None = None) -> str:
     """What is already at ``output``.
 
     Returns:
-        ``"absent"``; ``"done"`` (complete, same settings, checksum matches: a re-run skips it);
-        ``"different"`` (complete but made with other settings: only ``--overwrite`` replaces it);
-        ``"incomplete"`` (a run that had failed scans, a file without its side file, a checksum mismatch,
-        or an unreadable side file: a re-run recomputes it).
+        ``"absent"``; ``"done"`` (complete, same settings, checksum matches, and made from the same ``inputs``
+        (:func:`shard_fingerprints`) when given: a re-run skips it); ``"different"`` (complete but made with
+        other settings: only ``--overwrite`` replaces it); ``"incomplete"`` (a run that had failed scans, a
+        file without its side file, a checksum mismatch, an unreadable side file, or windows made from other
+        shard files than ``inputs``: a re-run recomputes it).
     """
     output = Path(output)
     side = settings_path(output)
@@ -122,7 +133,9 @@ def windows_output_state(output: str | Path, settings: dict) -> str:
     if (data.get("format") != WINDOWS_FORMAT or not data.get("complete") or not output.exists()
             or file_sha256(output) != data.get("sha256")):
         return "incomplete"
-    return "done" if data.get("settings") == settings else "different"
+    if data.get("settings") != settings:
+        return "different"
+    return "incomplete" if inputs is not None and data.get("inputs") != inputs else "done"
 
 
 WINDOW_KEYS = ("scan", "shard", "ref", "sources")  # the keys every reader of a windows file needs
