@@ -19,6 +19,7 @@ a valid pose, each with its distance in ids to the previous listed one minus one
 
 from __future__ import annotations
 
+import glob
 import json
 import os
 import shutil
@@ -45,6 +46,7 @@ from cnmprep.datasets.simplerecon import (
 from cnmprep.errors import DatasetError, InputError, ShardError
 from cnmprep.files import atomic_write_text, file_sha256
 from cnmprep.formats.reader import open_shard
+from cnmprep.locking import process_alive
 from cnmprep.names import path_under
 from cnmprep.resize import resize_color, resize_depth
 
@@ -160,6 +162,18 @@ def export_is_done(task: ExportTask, sha256: str | None = None) -> bool:
     return data.get("settings") == _marker_settings(task, sha256)
 
 
+def _remove_stale_folders(final: Path) -> None:
+    """The temporary and set-aside folders (``.<scan>.<host>.<pid>.tmp`` / ``.old``) of exports of this scan
+    killed on this host: their processes are gone, so nothing will rename or remove them."""
+    host = socket.gethostname()
+    for path in final.parent.glob(f".{glob.escape(final.name)}.{glob.escape(host)}.*"):
+        stem, _, kind = path.name.rpartition(".")
+        pid = stem.rpartition(".")[2]
+        if (kind in ("tmp", "old") and path.is_dir() and pid.isdigit() and int(pid) != os.getpid()
+                and not process_alive(int(pid))):
+            shutil.rmtree(path, ignore_errors=True)
+
+
 def _write_bytes(path: Path, data: bytes) -> None:
     with open(path, "wb") as fh:
         fh.write(data)
@@ -178,24 +192,30 @@ def export_simplerecon_scan(task: ExportTask, overwrite: bool = False) -> dict[s
         raise InputError(f"task: expected an ExportTask, got {type(task).__name__}")
     start = time.perf_counter()
     shard = open_shard(task.source)
-    scan = check_name(shard.scan, "scan name", task.source)
-    if scan != task.scan:
-        raise ShardError(task.source, f"holds scan {scan!r}, the task says {task.scan!r}")
-    sha256 = file_sha256(task.source)
-    final = task.scan_dir
-    if not overwrite and export_is_done(task, sha256):
+    try:  # the checks before the export proper close the shard when they refuse it
+        scan = check_name(shard.scan, "scan name", task.source)
+        if scan != task.scan:
+            raise ShardError(task.source, f"holds scan {scan!r}, the task says {task.scan!r}")
+        sha256 = file_sha256(task.source)
+        final = task.scan_dir
+        if not overwrite and export_is_done(task, sha256):
+            shard.close()
+            return {"scan": scan, "status": "skipped", "frames": len(shard), "seconds": time.perf_counter() - start,
+                    "file": str(final)}
+        K = shard.K
+        if len(K) and not np.allclose(K, K[0], rtol=0, atol=1e-9):
+            raise ShardError(task.source, "frames have different intrinsics; SimpleRecon's layout has one camera "
+                                          "per scan")
+        final.parent.mkdir(parents=True, exist_ok=True)
+        _remove_stale_folders(final)
+        tmp = final.with_name(f".{scan}.{socket.gethostname()}.{os.getpid()}.tmp")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        sensor = tmp / SENSOR_DIR
+        sensor.mkdir(parents=True)
+    except BaseException:
         shard.close()
-        return {"scan": scan, "status": "skipped", "frames": len(shard), "seconds": time.perf_counter() - start,
-                "file": str(final)}
-    K = shard.K
-    if len(K) and not np.allclose(K, K[0], rtol=0, atol=1e-9):
-        raise ShardError(task.source, "frames have different intrinsics; SimpleRecon's layout has one camera per scan")
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.with_name(f".{scan}.{socket.gethostname()}.{os.getpid()}.tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    sensor = tmp / SENSOR_DIR
-    sensor.mkdir(parents=True)
+        raise
     cfg = task.config
     try:
         for i in range(len(shard)):

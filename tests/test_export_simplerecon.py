@@ -225,3 +225,22 @@ def test_export_on_two_dask_workers(seq, tmp_path):
     assert "dashboard http://127.0.0.1:" in result.output
     for scan in ("scene0003_00", "scene0004_00"):
         assert len(list((tmp_path / "sr" / "scans" / scan / "sensor_data").glob("*.color.jpg"))) == 4
+
+
+def test_export_removes_the_folders_of_killed_exports(seq, tmp_path):
+    """The temporary and set-aside folders of an export killed on this host are removed by the next export of
+    that scan; those of a running export (this process's) are left alone."""
+    import os
+    import socket
+
+    _shard(seq, tmp_path / "shards" / "scene0001_00.h5")
+    scans = tmp_path / "sr" / "scans"
+    host = socket.gethostname()
+    dead = 2 ** 22 + 12345  # above any pid a Linux kernel hands out by default
+    stale = [scans / f".scene0001_00.{host}.{dead}.tmp", scans / f".scene0001_00.{host}.{dead}.old"]
+    alive = scans / f".scene0001_00.{host}.{os.getppid()}.tmp"
+    for folder in (*stale, alive):
+        (folder / "sensor_data").mkdir(parents=True)
+    assert run("export", tmp_path / "shards", "-o", tmp_path / "sr").exit_code == 0
+    assert not any(p.exists() for p in stale) and alive.is_dir()
+    assert (scans / "scene0001_00" / "valid_frames.txt").is_file()
