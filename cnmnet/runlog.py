@@ -23,7 +23,11 @@ LOG_NAME = "log.jsonl"
 class RunLog:
     """JSON-lines log of the run (main process only) and a TensorBoard log when tensorboard is importable."""
 
-    def __init__(self, run_dir: Path, enabled: bool, resume_step: int | None) -> None:
+    def __init__(self, run_dir: Path, enabled: bool, resume_step: int | None, drop_val_of: str | None = None
+                 ) -> None:
+        """``resume_step``: the step of the checkpoint a resumed run continues from (None: a new run, the log
+        starts empty); ``drop_val_of``: a stage whose validation at ``resume_step`` will be redone (a stage
+        resumed with no step left runs its end again), so its record there is dropped too."""
         self.path = run_dir / LOG_NAME
         self.enabled = enabled
         self.tensorboard = None
@@ -32,8 +36,13 @@ class RunLog:
         if resume_step is not None and self.path.exists():
             # drop records written after the checkpoint we resume from (they will be recomputed) and a line
             # torn by a kill in the middle of a write
-            kept = [line for line, record in _log_lines(self.path)
-                    if record is not None and record.get("step", 0) <= resume_step]
+            def keep(record: dict) -> bool:
+                step = record.get("step", 0)
+                redone = (drop_val_of is not None and record.get("kind") == "val" and step == resume_step
+                          and record.get("stage") == drop_val_of)
+                return step <= resume_step and not redone
+
+            kept = [line for line, record in _log_lines(self.path) if record is not None and keep(record)]
             atomic_write_text(self.path, "".join(line + "\n" for line in kept))
         elif resume_step is None:
             self.path.write_text("")

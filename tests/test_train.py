@@ -287,3 +287,54 @@ def test_the_float16_loss_scale_travels_with_the_checkpoint(toy, tmp_path):
     resumed = Trainer(CNMNet(config.model), config, runtime, train_set, run_dir, 1.5, [])
     resumed.run_stage("depthnet", 0, ckpt)  # the stage had no step left
     assert resumed._scaler is not None and resumed._scaler.get_scale() == 512.0
+
+
+def test_a_kill_at_the_end_of_a_stage_resumes_into_its_final_validation(toy, tmp_path, monkeypatch):
+    """last.pt says a stage is done only after its final validation and <stage>.pt: a run killed during that
+    validation (or just after it) resumes to <stage>.pt and exactly one final validation record."""
+    from cnmnet.train import loop
+
+    real_validate = loop.validate
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt("killed during the stage's final validation")
+
+    config = small_config(toy, tmp_path / "run", "train.max_steps=2", "train.stage=depthnet")
+    run_dir = Path(config.train.run_dir)
+    monkeypatch.setattr(loop, "validate", killed)
+    with pytest.raises(KeyboardInterrupt):
+        train(config)
+    last = torch.load(run_dir / "last.pt", weights_only=True)
+    assert last["stage_step"] == 2 and not last["stage_done"]
+    assert (run_dir / "depthnet.pt").exists()
+    monkeypatch.setattr(loop, "validate", real_validate)
+    train(config, resume=True)
+    assert [(v["stage"], v["step"]) for v in read_log(run_dir, "val")] == [("depthnet", 2)]
+    assert torch.load(run_dir / "last.pt", weights_only=True)["stage_done"]
+    stage = torch.load(run_dir / "depthnet.pt", weights_only=True)
+    assert all(torch.equal(v, last["model"][k]) for k, v in stage["model"].items())
+
+    # killed after the final validation's record, before last.pt says done: the record is not doubled
+    other = small_config(toy, tmp_path / "other", "train.max_steps=2", "train.stage=depthnet")
+    real_save = loop.Trainer.save
+
+    def save(self, path, done, with_optimizer=True):
+        if done and path.name == "last.pt":
+            raise KeyboardInterrupt("killed before last.pt says done")
+        real_save(self, path, done, with_optimizer)
+
+    monkeypatch.setattr(loop.Trainer, "save", save)
+    with pytest.raises(KeyboardInterrupt):
+        train(other)
+    assert len(read_log(other.train.run_dir, "val")) == 1
+    monkeypatch.setattr(loop.Trainer, "save", real_save)
+    train(other, resume=True)
+    assert [(v["stage"], v["step"]) for v in read_log(other.train.run_dir, "val")] == [("depthnet", 2)]
+
+    # a run left by the older order (last.pt done, no <stage>.pt, no final validation) is completed on resume
+    (run_dir / "depthnet.pt").unlink()
+    (run_dir / "log.jsonl").write_text("".join(
+        line + "\n" for line in (run_dir / "log.jsonl").read_text().splitlines() if '"kind": "val"' not in line))
+    train(config, resume=True)
+    assert (run_dir / "depthnet.pt").exists()
+    assert [(v["stage"], v["step"]) for v in read_log(run_dir, "val")] == [("depthnet", 2)]

@@ -287,18 +287,35 @@ class Validation(Callback):
 
 class Checkpointing(Callback):
     """``last.pt`` (with the optimiser) every ``train.checkpoint_every`` steps and at the stage's last step,
-    ``<stage>.pt`` (without) when the stage ends; written by the main process while the others wait."""
+    ``<stage>.pt`` (without) after the stage's last step; written by the main process while the others wait.
+
+    A stage is recorded as done (``last.pt``'s ``stage_done``) only in :meth:`on_stage_end`, after every
+    callback before this one (the stage's final validation) has run and ``<stage>.pt`` is written: a run
+    killed in between resumes the stage with no step left, which runs the end of the stage again."""
+
+    def __init__(self) -> None:
+        self._stage_saved = False  # <stage>.pt written by this process for the stage being trained
+
+    def on_stage_start(self, trainer: Trainer) -> None:
+        self._stage_saved = False
 
     def on_step_end(self, trainer: Trainer, terms: dict[str, torch.Tensor]) -> None:
         state = trainer.state
-        if trainer.runtime.is_main and (state.stage_step % trainer.config.train.checkpoint_every == 0 or state.done):
-            trainer.save(trainer.run_dir / LAST_CHECKPOINT, state.done)
+        if trainer.runtime.is_main:
+            if state.done:  # the stage's weights, before its final validation
+                trainer.save(trainer.run_dir / f"{state.stage}.pt", True, with_optimizer=False)
+                self._stage_saved = True
+            if state.stage_step % trainer.config.train.checkpoint_every == 0 or state.done:
+                trainer.save(trainer.run_dir / LAST_CHECKPOINT, False)
         trainer.runtime.barrier()
 
     def on_stage_end(self, trainer: Trainer) -> None:
         state = trainer.state
         if trainer.runtime.is_main:
-            trainer.save(trainer.run_dir / f"{state.stage}.pt", True, with_optimizer=False)
+            if not self._stage_saved:  # a stage resumed with no step left
+                trainer.save(trainer.run_dir / f"{state.stage}.pt", True, with_optimizer=False)
+            trainer.save(trainer.run_dir / LAST_CHECKPOINT, True)
+        trainer.runtime.barrier()
 
 
 class Interruption(Callback):

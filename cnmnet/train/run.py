@@ -25,7 +25,7 @@ from cnmnet.data import WindowDataset
 from cnmnet.model import CNMNet
 from cnmnet.official import load_checkpoint
 from cnmnet.runlog import RunLog
-from cnmnet.train.checkpoint import CONFIG_NAME, LAST_CHECKPOINT, prepare_run_dir, reconcile_resume
+from cnmnet.train.checkpoint import CONFIG_NAME, LAST_CHECKPOINT, prepare_run_dir, reconcile_resume, stage_steps
 from cnmnet.train.loop import Trainer, TrainingInterrupted, default_callbacks
 from cnmnet.train.objective import init_depth_heads
 from cnmnet.train.runtime import seed_everything, setup_runtime
@@ -97,12 +97,22 @@ def train(config: RunConfig, *, resume: bool = False, overwrite: bool = False,
     if checkpoint is not None:
         checkpoint = reconcile_resume(run_dir / LAST_CHECKPOINT, config, checkpoint, len(train_set),
                                       runtime.world_size)
+        if checkpoint["stage_done"] and not (run_dir / f"{checkpoint['stage']}.pt").exists():
+            # an older run killed at the end of a stage (last.pt said done before <stage>.pt was written):
+            # the end of the stage (final validation, <stage>.pt) runs again
+            checkpoint = {**checkpoint, "stage_done": False}
     if runtime.is_main:
         save_config(config, run_dir / CONFIG_NAME)
     median = float(checkpoint["train_depth_median"]) if checkpoint else train_set.depth_median()
     if checkpoint is None and not config.train.init_checkpoint and config.train.init_depth_bias == "median":
         init_depth_heads(model, median)
-    log = RunLog(run_dir, runtime.is_main, None if checkpoint is None else int(checkpoint["global_step"]))
+    redo_end = None  # a stage resumed with no step left runs its end again: its final validation is redone
+    if checkpoint is not None and not checkpoint["stage_done"] and checkpoint["stage"] in config.stages() and \
+            int(checkpoint["stage_step"]) == stage_steps(config, checkpoint["stage"], len(train_set),
+                                                         runtime.world_size):
+        redo_end = str(checkpoint["stage"])
+    log = RunLog(run_dir, runtime.is_main, None if checkpoint is None else int(checkpoint["global_step"]),
+                 drop_val_of=redo_end)
     global_step = int(checkpoint["global_step"]) if checkpoint else 0
     stages = config.stages()
     if checkpoint is not None and checkpoint["stage"] not in stages:
