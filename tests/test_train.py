@@ -338,3 +338,22 @@ def test_a_kill_at_the_end_of_a_stage_resumes_into_its_final_validation(toy, tmp
     train(config, resume=True)
     assert (run_dir / "depthnet.pt").exists()
     assert [(v["stage"], v["step"]) for v in read_log(run_dir, "val")] == [("depthnet", 2)]
+
+
+def test_a_validation_set_without_cnm_is_refused_up_front_under_normal_supervision(toy, tmp_path):
+    """normal_supervision cnm / normal: a validation shard without CNM is an InputError naming the windows file
+    and the shard before any step (it used to be a bare KeyError('cnm') at the end of the first stage); depth-only
+    supervision validates on it."""
+    from cnmnet.train.run import build_datasets
+
+    val = write_toy_dataset(tmp_path / "val", scans=2, frames=6, with_cnm=False)
+    for target in ("cnm", "normal"):
+        config = small_config(toy, tmp_path / "run", "train.max_steps=1", "train.stage=depthnet",
+                              f"data.val_windows={val}", f"train.normal_supervision={target}")
+        with pytest.raises(InputError, match=r"validation shard .*toy_\d\.h5 has no CNM fields") as info:
+            train(config)
+        assert str(val) in str(info.value) and f"normal_supervision={target!r}" in str(info.value)
+        assert not (tmp_path / "run" / "log.jsonl").exists()
+    _, val_set = build_datasets(small_config(toy, tmp_path / "run", f"data.val_windows={val}",
+                                             "train.normal_supervision=none"))
+    assert val_set is not None and not val_set.load_cnm

@@ -35,7 +35,12 @@ __all__ = ["build_datasets", "main_torchrun", "train"]
 
 
 def build_datasets(config: RunConfig) -> tuple[WindowDataset, WindowDataset | None]:
-    """Training and (optional) validation datasets of ``config.data``."""
+    """Training and (optional) validation datasets of ``config.data``.
+
+    With normal supervision (``train.normal_supervision`` "cnm" or "normal") every shard, the validation ones
+    too, must have CNM fields: the validation losses are the training objective's terms. A validation shard
+    without them is refused here (InputError naming the windows file and the shard), before any step, not at
+    the end of the first stage."""
     d = config.data
     if not d.train_windows:
         raise InputError("data.train_windows is empty: give the windows file to train on")
@@ -51,10 +56,15 @@ def build_datasets(config: RunConfig) -> tuple[WindowDataset, WindowDataset | No
         val_set = WindowDataset(d.val_windows, size=size, num_sources=d.num_sources, preprocessing=d.preprocessing,
                                 depth_range=depth_range, load_cnm="auto", augment="none",
                                 split=d.val_split or None, verify=d.verify)
+        without = sorted(str(p) for p, s in val_set.shards.items() if not s.has_cnm)
+        if load_cnm and without:
+            raise InputError(f"{d.val_windows}: validation shard {without[0]} has no CNM fields, and "
+                             f"train.normal_supervision={config.train.normal_supervision!r} validates the normal "
+                             "loss terms against them: run `cnmprep build-cnm` on the validation scans, validate "
+                             "on other windows, or set data.val_windows='' (no validation)")
     if len(train_set) == 0:
         raise InputError(f"{d.train_windows}: no training windows (split {d.train_split!r})")
     return train_set, val_set
-
 
 
 def train(config: RunConfig, *, resume: bool = False, overwrite: bool = False,
