@@ -309,7 +309,7 @@ class EpochSampler(Sampler):
         per_rank = -(-self.length // self.world_size) if self.length else 0
         total = per_rank * self.world_size
         if total > self.length and self.length:
-            perm = np.concatenate([perm, perm[: total - self.length]])
+            perm = np.resize(perm, total)  # wraps as often as needed (world_size may exceed 2 * length)
         return perm[self.rank:total:self.world_size]
 
     def __iter__(self) -> Iterator[tuple[int, int]]:

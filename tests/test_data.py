@@ -261,6 +261,20 @@ def test_epoch_sampler_is_deterministic_shuffles_and_resumes():
     assert batches_per_epoch(10, 2, world_size=3) == 2
 
 
+@pytest.mark.parametrize("shuffle", [True, False])
+def test_epoch_sampler_gives_every_rank_its_share_with_more_ranks_than_windows(shuffle):
+    """Padding wraps as often as needed: every rank gets ceil(n / w) windows, also when w > 2 n (it used to
+    pad by one wrap only, leaving ranks empty), and every window is seen; the count is batches_per_epoch's."""
+    for n in range(1, 6):
+        for w in range(1, 13):
+            ranks = [EpochSampler(n, seed=3, rank=r, world_size=w, shuffle=shuffle) for r in range(w)]
+            orders = [[i for i, _ in s] for s in ranks]
+            assert [len(o) for o in orders] == [-(-n // w)] * w, (n, w)
+            assert [len(s) for s in ranks] == [-(-n // w)] * w
+            assert set(sum(orders, [])) == set(range(n))
+            assert batches_per_epoch(n, 1, world_size=w) == -(-n // w)
+
+
 def _loader_keys(toy: Path, workers: int, context: str | None) -> list[tuple[str, int]]:
     ds = WindowDataset(toy, size=(64, 32), load_cnm=False)
     loader = make_loader(ds, batch_size=4, seed=7, num_workers=workers, multiprocessing_context=context)
