@@ -357,3 +357,69 @@ def test_a_validation_set_without_cnm_is_refused_up_front_under_normal_supervisi
     _, val_set = build_datasets(small_config(toy, tmp_path / "run", f"data.val_windows={val}",
                                              "train.normal_supervision=none"))
     assert val_set is not None and not val_set.load_cnm
+
+
+def _diverge_worker(rank: int, windows: str, run_dir: str, port: int, out: str) -> None:
+    """One of 2 gloo processes of test_a_non_finite_loss_on_one_process_stops_every_process: rank 1's loss is
+    NaN at its second step."""
+    import json
+    import os
+
+    os.environ.update(WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    import torch.distributed as dist
+
+    from cnmnet.train import loop
+
+    real, calls = loop.stage_losses, []
+
+    def poisoned(stage, out, batch, config):
+        terms = real(stage, out, batch, config)
+        calls.append(1)
+        if rank == 1 and len(calls) == 2:
+            terms = {**terms, "total": terms["total"] * float("nan")}
+        return terms
+
+    loop.stage_losses = poisoned
+    config = small_config(Path(windows), Path(run_dir), "train.max_steps=3", "train.stage=depthnet",
+                          "train.device=cpu", "train.batch_size=1", "data.val_windows=''")
+    try:
+        train(config)
+        result = {"error": None}
+    except Exception as exc:
+        result = {"error": type(exc).__name__, "message": str(exc)}
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+    Path(out, f"rank{rank}.json").write_text(json.dumps(result))
+
+
+def test_a_non_finite_loss_on_one_process_stops_every_process(toy, tmp_path):
+    """Under DistributedDataParallel (2 CPU processes, gloo) a NaN loss on rank 1 alone stops both ranks with
+    TrainingDiverged at the same step (before, rank 0 went on into backward's all-reduce alone)."""
+    import json
+    import socket
+
+    import torch.multiprocessing as mp
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ctx = mp.get_context("spawn")
+    procs = [ctx.Process(target=_diverge_worker, args=(r, str(toy), str(tmp_path / "run"), port, str(tmp_path)))
+             for r in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(timeout=120)
+    for p in procs:
+        if p.is_alive():
+            p.kill()
+            p.join()
+    results = [json.loads((tmp_path / f"rank{r}.json").read_text()) if (tmp_path / f"rank{r}.json").exists()
+               else None for r in range(2)]
+    assert results[0] == {"error": "TrainingDiverged", "message": "stage depthnet, step 2: the loss is not finite "
+                          "on process 1 of 2; the weights of step 1 are kept"}
+    assert results[1] == {"error": "TrainingDiverged", "message": "stage depthnet, step 2: the loss is not finite "
+                          "(terms total; on process 1 of 2); the weights of step 1 are kept"}

@@ -189,10 +189,21 @@ class Trainer:
         batch = to_device(batch, self.runtime)
         out = forward(net, batch, state.stage != "depthnet", self.runtime)
         terms = stage_losses(state.stage, out, batch, self.config)
-        if not bool(torch.isfinite(terms["total"]).all()):  # one check per step; the terms only to name them
-            bad = [name for name, value in terms.items() if not bool(torch.isfinite(value).all())]
+        finite = bool(torch.isfinite(terms["total"]).all())  # one check per step; the terms only to name them
+        # every process stops together: one that went on alone would wait in backward's all-reduce for ever
+        diverged = self.runtime.ranks_where(not finite)
+        if diverged:
+            where = ""
+            if self.runtime.distributed:
+                where = (f"on process{'es' if len(diverged) > 1 else ''} {', '.join(map(str, diverged))} of "
+                         f"{self.runtime.world_size}")
+            if finite:
+                what = where
+            else:
+                bad = [name for name, value in terms.items() if not bool(torch.isfinite(value).all())]
+                what = f"(terms {', '.join(bad)}{'; ' + where if where else ''})"
             raise TrainingDiverged(f"stage {state.stage}, step {state.stage_step + 1}: the loss is not finite "
-                                   f"(terms {', '.join(bad)}); the weights of step {state.stage_step} are kept")
+                                   f"{what}; the weights of step {state.stage_step} are kept")
         optimizer.zero_grad(set_to_none=True)
         if scaler is not None:
             scaler.scale(terms["total"]).backward()

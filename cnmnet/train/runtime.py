@@ -51,6 +51,16 @@ class Runtime:
         """A gradient scaler for float16 autocast (bfloat16 and float32 need none)."""
         return torch.amp.GradScaler("cuda") if self.amp_dtype == torch.float16 else None
 
+    def ranks_where(self, flag: bool) -> list[int]:
+        """The ranks whose ``flag`` is true, the same list on every process (one all-reduce when distributed):
+        a decision every process must take together, such as stopping."""
+        if not self.distributed:
+            return [self.rank] if flag else []
+        flags = torch.zeros(self.world_size, dtype=torch.int32, device=self.device)
+        flags[self.rank] = int(flag)
+        dist.all_reduce(flags, op=dist.ReduceOp.SUM)
+        return [int(r) for r in torch.nonzero(flags).flatten().tolist()]
+
     def barrier(self) -> None:
         """Wait for every process (a no-op in a single process)."""
         if self.distributed:
