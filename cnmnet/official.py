@@ -16,7 +16,6 @@ Our checkpoint (``torch.save`` of a dict, written atomically)::
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,7 +23,7 @@ import torch
 
 from cnmnet.model import CNMNet, ModelConfig
 from cnmprep.errors import DatasetError, InputError
-from cnmprep.files import remove_stale_temporaries, temporary_path
+from cnmprep.files import atomic_replace, remove_stale_temporaries, temporary_path
 
 __all__ = [
     "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "CheckpointError", "compare_state_dict", "COMPONENTS",
@@ -210,7 +209,8 @@ def import_official_checkpoint(source: str | Path, output: str | Path, trust_pic
 def save_checkpoint(path: str | Path, model: CNMNet, model_config: ModelConfig | dict, *,
                     components: tuple[str, ...] = COMPONENTS, preprocessing: str = "release",
                     **extra) -> Path:
-    """Write our checkpoint layout (module docstring) atomically: temp file in the same folder + os.replace.
+    """Write our checkpoint layout (module docstring) atomically: temp file in the same folder, fsynced, renamed
+    over ``path`` and the folder fsynced (:func:`cnmprep.files.atomic_replace`): whole or absent after a crash.
 
     Args:
         path: output file (parent folders are created).
@@ -249,7 +249,7 @@ def save_checkpoint(path: str | Path, model: CNMNet, model_config: ModelConfig |
     try:
         with open(tmp, "wb") as f:
             torch.save(payload, f)
-        os.replace(tmp, path)
+        atomic_replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

@@ -172,6 +172,24 @@ def test_save_and_load_our_checkpoint(tmp_path):
         load_checkpoint(tmp_path / "future.pt")
 
 
+def test_a_checkpoint_is_fsynced_before_and_after_its_rename(tmp_path, monkeypatch):
+    """save_checkpoint goes through cnmprep.files.atomic_replace: the temporary file is fsynced before it is
+    renamed (so a crash cannot leave a renamed but empty checkpoint), then the folder."""
+    import os
+    import stat
+
+    real, seen = os.fsync, []
+
+    def fsync(fd):
+        seen.append((path.exists(), stat.S_ISDIR(os.fstat(fd).st_mode)))
+        real(fd)
+
+    path = tmp_path / "model.pt"
+    monkeypatch.setattr(os, "fsync", fsync)
+    save_checkpoint(path, CNMNet(SMALL), SMALL)
+    assert seen == [(False, False), (True, True)]  # the file before the rename, the folder after
+
+
 def test_pickled_extras_need_trust_pickle(tmp_path, release_refine_state):
     from pathlib import PurePosixPath
 
