@@ -6,6 +6,8 @@ overridable by ``section.field=value`` strings (the ``--set`` flag). A run saves
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -188,10 +190,17 @@ class RunConfig:
         if t.max_steps < 0 or t.log_every < 1 or t.checkpoint_every < 1 or t.val_every < 0:
             raise InputError("train.max_steps and train.val_every must be >= 0, log_every and checkpoint_every >= 1; "
                              f"got {t.max_steps}, {t.val_every}, {t.log_every}, {t.checkpoint_every}")
-        _choice("optim.lr_schedule", self.optim.lr_schedule, LR_SCHEDULES)
-        if self.optim.lr <= 0 or len(self.optim.betas) != 2:
-            raise InputError(f"optim.lr must be > 0 and optim.betas two numbers, got {self.optim.lr}, "
-                             f"{self.optim.betas}")
+        o = self.optim
+        _choice("optim.lr_schedule", o.lr_schedule, LR_SCHEDULES)
+        _number("optim.lr", o.lr, "> 0")
+        _number("optim.weight_decay", o.weight_decay, ">= 0")
+        _number("optim.grad_clip", o.grad_clip, ">= 0 (0 = no clipping)")
+        if not isinstance(o.betas, (list, tuple)) or len(o.betas) != 2:
+            raise InputError(f"optim.betas: expected two numbers in [0, 1), got {o.betas!r}")
+        for i, beta in enumerate(o.betas):
+            _number(f"optim.betas[{i}]", beta, "in [0, 1)")
+        _number("data.jitter_brightness", d.jitter_brightness, "in [0, 1)")
+        _number("data.jitter_contrast", d.jitter_contrast, "in [0, 1)")
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -201,6 +210,18 @@ class RunConfig:
     def to_yaml(self) -> str:
         """The config as YAML text (the ``config.yaml`` of a run)."""
         return yaml.safe_dump(self.to_dict(), sort_keys=False)
+
+
+_RANGES = {"> 0": lambda v: v > 0, ">= 0": lambda v: v >= 0, ">= 0 (0 = no clipping)": lambda v: v >= 0,
+           "in [0, 1)": lambda v: 0 <= v < 1}
+
+
+def _number(name: str, value: Any, expected: str) -> None:
+    """Raise :class:`InputError` unless ``value`` is a finite number ``expected`` (a key of ``_RANGES``)."""
+    ok = not isinstance(value, bool) and isinstance(value, numbers.Real) and math.isfinite(value) \
+        and _RANGES[expected](value)
+    if not ok:
+        raise InputError(f"{name}: expected a finite number {expected}, got {value!r}")
 
 
 def _choice(name: str, value: str, allowed: tuple[str, ...]) -> None:

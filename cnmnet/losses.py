@@ -17,6 +17,8 @@ All maps are (B, H, W) float, depth in metres with 0 = invalid GT; normals (B, 3
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import asdict, dataclass
 
 import torch
@@ -61,8 +63,10 @@ class LossConfig:
         if self.form not in LOSS_FORMS:
             raise InputError(f"form: expected one of {LOSS_FORMS}, got {self.form!r}")
         for name in ("normal_weight", "refine_normal_weight", "occlusion_weight", "probability_weight"):
-            if getattr(self, name) < 0:
-                raise InputError(f"{name}: expected >= 0, got {getattr(self, name)!r}")
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) \
+                    or value < 0:
+                raise InputError(f"{name}: expected a finite number >= 0, got {value!r}")
         if self.normal_window < 3 or self.normal_window % 2 == 0:
             raise InputError(f"normal_window: expected an odd integer >= 3, got {self.normal_window!r}")
         if self.depth_scales not in (1, 2, 3, 4):

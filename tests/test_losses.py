@@ -177,6 +177,9 @@ def test_loss_config_checks():
         LossConfig(form="other")
     with pytest.raises(InputError, match="occlusion_weight"):
         LossConfig(occlusion_weight=-1)
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(InputError, match=r"normal_weight: expected a finite number >= 0, got (nan|inf)"):
+            LossConfig(normal_weight=bad)
     with pytest.raises(InputError, match="depth_scales"):
         LossConfig(depth_scales=5)
     assert LossConfig().to_dict()["form"] == "paper"

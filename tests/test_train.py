@@ -84,6 +84,45 @@ def test_bad_overrides_and_values():
         apply_overrides(RunConfig(), ["data.num_sources=3"]).validate()
 
 
+@pytest.mark.parametrize("override, expected", [
+    ("optim.lr=nan", "optim.lr: expected a finite number > 0, got nan"),
+    ("optim.lr=inf", "optim.lr: expected a finite number > 0, got inf"),
+    ("optim.lr=0", "optim.lr: expected a finite number > 0, got 0.0"),
+    ("optim.weight_decay=nan", "optim.weight_decay: expected a finite number >= 0, got nan"),
+    ("optim.weight_decay=-1", "optim.weight_decay: expected a finite number >= 0, got -1.0"),
+    ("optim.grad_clip=nan", "optim.grad_clip: expected a finite number >= 0 (0 = no clipping), got nan"),
+    ("optim.grad_clip=-1", "optim.grad_clip: expected a finite number >= 0 (0 = no clipping), got -1.0"),
+    ("optim.betas=[1.5,0.999]", "optim.betas[0]: expected a finite number in [0, 1), got 1.5"),
+    ("optim.betas=[0.9,1.0]", "optim.betas[1]: expected a finite number in [0, 1), got 1.0"),
+    ("optim.betas=[-0.1,0.999]", "optim.betas[0]: expected a finite number in [0, 1), got -0.1"),
+    ("optim.betas=[0.9,.nan]", "optim.betas[1]: expected a finite number in [0, 1), got nan"),
+    ("optim.betas=[0.9]", "optim.betas: expected two numbers in [0, 1), got [0.9]"),
+    ("data.jitter_brightness=nan", "data.jitter_brightness: expected a finite number in [0, 1), got nan"),
+    ("data.jitter_brightness=1", "data.jitter_brightness: expected a finite number in [0, 1), got 1.0"),
+    ("data.jitter_brightness=3", "data.jitter_brightness: expected a finite number in [0, 1), got 3.0"),
+    ("data.jitter_contrast=-2", "data.jitter_contrast: expected a finite number in [0, 1), got -2.0"),
+    ("data.jitter_contrast=inf", "data.jitter_contrast: expected a finite number in [0, 1), got inf"),
+    ("loss.normal_weight=nan", "loss.normal_weight: expected a finite number >= 0, got nan"),
+    ("loss.refine_normal_weight=inf", "loss.refine_normal_weight: expected a finite number >= 0, got inf"),
+    ("loss.occlusion_weight=inf", "loss.occlusion_weight: expected a finite number >= 0, got inf"),
+    ("loss.probability_weight=-1", "loss.probability_weight: expected a finite number >= 0, got -1.0"),
+])
+def test_non_finite_and_out_of_range_numbers_are_refused(override, expected):
+    """Each numeric setting must be finite and in its range: an InputError naming the setting, the expected
+    range and the value (nan, inf and absurd values used to be accepted, and trained to a NaN or nothing)."""
+    with pytest.raises(InputError) as info:
+        apply_overrides(RunConfig(), [override]).validate()
+    assert str(info.value).removeprefix("overrides: ") == expected
+
+
+def test_numbers_at_the_edges_of_their_ranges_are_accepted():
+    apply_overrides(RunConfig(), ["optim.weight_decay=0", "optim.grad_clip=0", "optim.betas=[0, 0.5]",
+                                  "data.jitter_brightness=0", "data.jitter_contrast=0.99",
+                                  "loss.normal_weight=0"]).validate()
+    for name in ("demo", "learn", "paper", "release"):
+        load_config(Path(__file__).parents[1] / "configs" / f"{name}.yaml").validate()
+
+
 def test_stages_freeze_depthnet_and_save_everything(toy, tmp_path):
     config = small_config(toy, tmp_path / "run", "train.max_steps=2", "train.val_every=1")
     run_dir = train(config)
