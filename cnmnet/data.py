@@ -13,8 +13,10 @@ Each sample is a dict of tensors at the network size (W, H):
   ``sx``/``sy`` scaling when ``preprocessing == "release"``);
 * ``src_from_ref`` (S, 4, 4) float32: takes reference-camera points into each source camera;
   ``ref_cam_to_world`` (4, 4) and ``src_cam_to_world`` (S, 4, 4) float64: the poses themselves;
-* ``depth`` (H, W) float32 metres (nearest-neighbour resized, 0 = invalid, optionally zeroed outside a
-  training range) and ``depth_valid`` (H, W) bool;
+* ``depth`` (H, W) float32 metres (nearest-neighbour resized under the pixel-centre convention of ``K``, or
+  ``cv2.INTER_NEAREST`` with ``preprocessing == "release"``: :func:`resize_nearest`; 0 = invalid, optionally
+  zeroed outside a training range) and ``depth_valid`` (H, W) bool; ``cnm`` and ``normal`` below are resized
+  with the same pixels;
 * with CNM shards (and ``load_cnm``): ``cnm`` and ``normal`` (3, H, W) float32 unit normals (camera
   frame, facing the camera) with ``cnm_valid`` / ``normal_valid`` (H, W) bool;
 * with ``full_res=True``: ``depth_full`` (H0, W0) float32 and ``K_full`` (3, 3) float32 at the shard's size
@@ -42,11 +44,13 @@ from cnmprep.errors import DatasetError, InputError, ShardError
 from cnmprep.formats.manifest import has_manifest, manifest_sha256_problem
 from cnmprep.formats.reader import Shard, open_shard
 from cnmprep.geometry.camera import scale_intrinsics
+from cnmprep.resize import source_coordinates
 from cnmprep.windows import Window, read_windows
 
 __all__ = [
     "batches_per_epoch", "denormalize_image", "EpochSampler", "IMAGENET_MEAN", "IMAGENET_STD", "make_loader",
-    "normalize_image", "scale_intrinsics_release", "WindowDataset", "worker_context",
+    "nearest_indices", "normalize_image", "resize_nearest", "scale_intrinsics_release", "WindowDataset",
+    "worker_context",
 ]
 
 IMAGENET_MEAN = np.array(_model.IMAGENET_MEAN, dtype=np.float32)  # the model's normalisation, as numpy arrays
@@ -84,9 +88,37 @@ def denormalize_image(image: torch.Tensor | np.ndarray) -> np.ndarray:
     return np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)
 
 
-def _resize_normals(normals: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    resized = cv2.resize(normals, size, interpolation=cv2.INTER_NEAREST) if normals.shape[1::-1] != size \
-        else normals
+def nearest_indices(src_size: tuple[int, int], dst_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of the source pixel under each resized pixel centre, sizes (width, height): the pixel-centre
+    convention of :func:`cnmprep.geometry.camera.scale_intrinsics` and the mapping of
+    :func:`cnmprep.resize.resize_depth` ``"nearest"`` (the source coordinate of pixel ``u'`` is
+    ``(u' + 0.5) W / W' - 0.5``, rounded to the pixel whose area contains it)."""
+    (sw, sh), (dw, dh) = src_size, dst_size
+    cols = np.clip(np.floor(source_coordinates(dw, sw) + 0.5), 0, sw - 1).astype(np.intp)
+    rows = np.clip(np.floor(source_coordinates(dh, sh) + 0.5), 0, sh - 1).astype(np.intp)
+    return rows, cols
+
+
+def resize_nearest(values: np.ndarray, size: tuple[int, int], preprocessing: str = "exact") -> np.ndarray:
+    """An (H, W) or (H, W, C) map (GT depth, normals, CNM) resized to ``size`` = (width, height) by nearest
+    neighbour, without mixing values.
+
+    ``"exact"``: :func:`nearest_indices` (the pixel-centre convention the intrinsics are scaled with, so the
+    targets line up with the images and ``K``); ``"release"``: ``cv2.INTER_NEAREST`` (source index
+    ``floor(u' W / W')``), as the public code resized its depth and normals, matching its ``sx``/``sy``
+    intrinsics scaling. The input itself when it already has that size."""
+    h, w = values.shape[:2]
+    if (w, h) == tuple(size):
+        return values
+    if preprocessing == "release":
+        return cv2.resize(values, size, interpolation=cv2.INTER_NEAREST)
+    rows, cols = nearest_indices((w, h), size)
+    return values[rows[:, None], cols[None, :]]
+
+
+def _resize_normals(normals: np.ndarray, size: tuple[int, int], preprocessing: str
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    resized = resize_nearest(normals, size, preprocessing)
     valid = np.linalg.norm(resized, axis=-1) > 0.5
     return np.ascontiguousarray(resized.transpose(2, 0, 1), dtype=np.float32), valid
 
@@ -234,8 +266,7 @@ class WindowDataset(Dataset):
         ref_pose = ref["pose"]
         src_from_ref = np.stack([np.linalg.inv(shard.cam_to_world[p]) @ ref_pose for p in src_pos])
         depth_full = ref["depth"]
-        depth = depth_full if depth_full.shape[::-1] == self.size else \
-            cv2.resize(depth_full, self.size, interpolation=cv2.INTER_NEAREST)
+        depth = resize_nearest(depth_full, self.size, self.preprocessing)
         if self.depth_range is not None:
             lo, hi = self.depth_range
             depth = np.where((depth > lo) & (depth < hi), depth, 0.0).astype(np.float32)
@@ -254,7 +285,7 @@ class WindowDataset(Dataset):
         }
         if self.load_cnm:
             for name in ("cnm", "normal"):
-                normals, valid = _resize_normals(ref[name], self.size)
+                normals, valid = _resize_normals(ref[name], self.size, self.preprocessing)
                 sample[name] = torch.from_numpy(normals)
                 sample[f"{name}_valid"] = torch.from_numpy(valid)
         if self.full_res:

@@ -208,6 +208,75 @@ def test_release_intrinsics_scaling_and_depth_range(toy):
     assert (d[~s["depth_valid"].numpy()] == 0).all()
 
 
+def test_nearest_resize_picks_the_pixel_under_each_resized_pixel_centre():
+    """A depth map holding its own column (row) index, resized 640 x 480 -> 256 x 192, holds the source
+    coordinates of the resized pixel centres rounded to the nearest pixel, the convention K is scaled with and
+    the images are resized with (cv2.INTER_NEAREST, floor(u' W / W'), sits ~0.3 network pixel up-left); the
+    same as cnmprep.resize.resize_depth "nearest"; the release preprocessing keeps cv2's, as the public code."""
+    import cv2
+
+    from cnmnet.data import resize_nearest
+    from cnmprep.resize import resize_depth, source_coordinates
+
+    cols = np.tile(np.arange(640, dtype=np.float32), (480, 1))
+    rows = np.tile(np.arange(480, dtype=np.float32)[:, None], (1, 640))
+    got_cols, got_rows = resize_nearest(cols, (256, 192)), resize_nearest(rows, (256, 192))
+    assert got_cols.shape == (192, 256)
+    np.testing.assert_array_equal(got_cols[0], np.round(source_coordinates(256, 640)))
+    np.testing.assert_array_equal(got_rows[:, 0], np.round(source_coordinates(192, 480)))
+    np.testing.assert_array_equal(got_cols[0, :4], [1, 3, 6, 8])  # centres at 0.75, 3.25, 5.75, 8.25
+    np.testing.assert_array_equal(resize_nearest(cols + 1, (256, 192)), resize_depth(cols + 1, (256, 192)))
+    normals = np.stack([cols, rows, np.ones_like(cols)], axis=-1)  # a 3-channel map: the same pixels
+    np.testing.assert_array_equal(resize_nearest(normals, (256, 192)), np.stack(
+        [got_cols, got_rows, np.ones_like(got_cols)], axis=-1))
+    release = resize_nearest(cols, (256, 192), "release")
+    np.testing.assert_array_equal(release, cv2.resize(cols, (256, 192), interpolation=cv2.INTER_NEAREST))
+    assert resize_nearest(cols, (640, 480)) is cols
+
+
+def test_dataset_targets_use_the_pixel_centre_nearest_pixels(toy, tmp_path):
+    """The dataset's depth, CNM and normals at the network size are the shard's pixels under the resized pixel
+    centres (the convention of its K): a 640 x 480 shard whose depth is its column (row) index + 1 (cm) gives, at
+    256 x 192, the rounded source coordinates; with preprocessing "release" cv2.INTER_NEAREST's pixels."""
+    import cv2
+
+    from cnmprep.resize import source_coordinates
+
+    K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
+    lines = []
+    for scan, index in (("cols", np.tile(np.arange(640.0), (480, 1))),
+                        ("rows", np.tile(np.arange(480.0)[:, None], (1, 640)))):
+        with ShardWriter(tmp_path / f"{scan}.h5", scan=scan, dataset="toy", width=640, height=480) as writer:
+            for i in range(3):
+                pose = np.eye(4)
+                pose[0, 3] = 0.1 * i
+                writer.add_frame(frame_id=i, depth=((index + 1) / 100).astype(np.float32), K=K, cam_to_world=pose,
+                                 color=np.zeros((480, 640, 3), np.uint8))
+        lines.append(json.dumps({"scan": scan, "shard": f"{scan}.h5", "ref": 1, "sources": [2, 0]}))
+    (tmp_path / "w.jsonl").write_text("\n".join(lines) + "\n")
+    ds = WindowDataset(tmp_path / "w.jsonl", size=(256, 192))
+    cols, rows = (np.round(ds[i]["depth"].numpy() * 100) - 1 for i in (0, 1))  # depth in cm: 0.01 .. 6.4 m
+    np.testing.assert_array_equal(cols, np.tile(np.round(source_coordinates(256, 640)), (192, 1)))
+    np.testing.assert_array_equal(rows, np.tile(np.round(source_coordinates(192, 480))[:, None], (1, 256)))
+    release = WindowDataset(tmp_path / "w.jsonl", size=(256, 192), preprocessing="release")
+    np.testing.assert_array_equal(np.round(release[0]["depth"].numpy() * 100) - 1, cv2.resize(
+        np.tile(np.arange(640, dtype=np.float32), (480, 1)), (256, 192), interpolation=cv2.INTER_NEAREST))
+    # normals and CNM: the same pixels as the depth
+    r = np.floor(source_coordinates(32, 64) + 0.5).astype(int)  # halves up: [i - 0.5, i + 0.5) is pixel i
+    c = np.floor(source_coordinates(64, 96) + 0.5).astype(int)
+    for preprocessing in ("exact", "release"):
+        ds = WindowDataset(toy, size=(64, 32), preprocessing=preprocessing)
+        s = ds[2]
+        full = ds.shards[ds.windows[2].shard].read(ds._positions[2][1], fields=["depth", "cnm", "normal"])
+        for name in ("depth", "cnm", "normal"):
+            if preprocessing == "exact":
+                expected = full[name][r[:, None], c[None, :]]
+            else:
+                expected = cv2.resize(full[name], (64, 32), interpolation=cv2.INTER_NEAREST)
+            got = s[name].numpy() if name == "depth" else s[name].numpy().transpose(1, 2, 0)
+            np.testing.assert_array_equal(got, expected, err_msg=f"{preprocessing} {name}")
+
+
 def test_color_jitter_is_deterministic_and_shared_across_views(toy):
     ds = WindowDataset(toy, size=(64, 32), augment="color_jitter", seed=3, load_cnm=False)
     a, b = ds[(2, 0)], ds[(2, 0)]
