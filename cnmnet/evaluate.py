@@ -25,16 +25,16 @@ import torch
 import torch.nn.functional as F
 
 from cnmnet.data import WindowDataset, denormalize_image
-from cnmnet.infer import RELEASE_SIZE, Predictor
+from cnmnet.infer import RELEASE_SIZE, Predictor, settings_changes
 from cnmnet.metrics import DEPTH_KEYS, NORMAL_KEYS, depth_metrics, mean_over_frames, normal_metrics
 from cnmprep.errors import InputError
 from cnmprep.files import atomic_write_text
 from cnmprep.geometry.normals import normals_from_depth
 
 __all__ = [
-    "BASELINES", "DEPTH_LABELS", "evaluate", "format_table", "frame_metrics", "HISTOGRAM_NAME", "load_results",
-    "METRICS_NAME", "NORMAL_GROUPS", "NORMAL_LABELS", "PER_FRAME_NAME", "WORST_DIR", "write_figures",
-    "write_results",
+    "BASELINES", "DEPTH_LABELS", "evaluate", "evaluation_changes", "evaluation_request", "format_table",
+    "frame_metrics", "HISTOGRAM_NAME", "load_results", "METRICS_NAME", "NORMAL_GROUPS", "NORMAL_LABELS",
+    "PER_FRAME_NAME", "WORST_DIR", "write_figures", "write_results",
 ]
 
 METRICS_NAME = "metrics.json"
@@ -90,6 +90,42 @@ def frame_metrics(pred_depth: torch.Tensor, gt_depth: torch.Tensor, K: torch.Ten
     return out
 
 
+def evaluation_request(checkpoint: str | Path | None, windows: str | Path, *, baseline: str | None = None,
+                       median: float | None = None, split: str | None = None, size: tuple[int, int] | None = None,
+                       min_depth: float = 0.3, max_depth: float = 8.0, normals: bool = True,
+                       max_windows: int = 0) -> dict[str, Any]:
+    """The settings that decide an evaluation's numbers, as asked (paths resolved; ``size`` None = the
+    checkpoint's; ``median`` only for the baseline): ``metrics.json``'s ``settings["request"]``, compared when
+    ``cnmnet evaluate`` finds an earlier evaluation in its output folder."""
+    return {"checkpoint": None if checkpoint is None else str(Path(checkpoint).resolve()),
+            "windows": str(Path(windows).resolve()), "split": split, "baseline": baseline,
+            "median": None if baseline is None or median is None else float(median),
+            "size": None if size is None else [int(size[0]), int(size[1])], "min_depth": float(min_depth),
+            "max_depth": float(max_depth), "normals": bool(normals), "max_windows": int(max_windows)}
+
+
+def evaluation_changes(settings: dict[str, Any], request: dict[str, Any]) -> list[str]:
+    """``"name recorded -> requested"`` for each setting of ``request`` (:func:`evaluation_request`) that differs
+    from those an earlier evaluation recorded (``metrics.json``'s ``settings``). A ``metrics.json`` written
+    before requests were recorded is compared on what its settings hold: checkpoint, windows, split, baseline,
+    depth range, and the median when the request names it. A size asked for is compared with the network size
+    the evaluation ran at (the checkpoint's default included)."""
+    recorded = settings.get("request")
+    if isinstance(recorded, dict):
+        recorded = dict(recorded)
+    else:
+        def resolved(path: Any) -> str | None:
+            return None if path is None else str(Path(path).resolve())
+
+        recorded = {"checkpoint": resolved(settings.get("checkpoint")), "windows": resolved(settings.get("windows")),
+                    **{k: settings.get(k) for k in ("split", "baseline", "min_depth", "max_depth")}}
+        if request["median"] is not None:
+            recorded["median"] = settings.get("median")
+    if request["size"] is not None:
+        recorded["size"] = settings.get("network_size")
+    return settings_changes(recorded, request)
+
+
 def evaluate(checkpoint: str | Path | None, windows: str | Path, output_dir: str | Path | None = None, *,
              baseline: str | None = None, median: float | None = None, split: str | None = None,
              size: tuple[int, int] | None = None, device: str = "auto", min_depth: float = 0.3,
@@ -118,6 +154,7 @@ def evaluate(checkpoint: str | Path | None, windows: str | Path, output_dir: str
     """
     if baseline is not None and baseline not in BASELINES:
         raise InputError(f"baseline must be one of {BASELINES}, got {baseline!r}")
+    requested_median = median
     predictor = None
     constant_depth: float | None = None  # the baseline's depth, metres
     if checkpoint is not None:
@@ -192,6 +229,9 @@ def evaluate(checkpoint: str | Path | None, windows: str | Path, output_dir: str
                       f"verified against manifests, {len(dataset.unverified)} shards without one"),
         "protocol": "pred resized bilinearly to GT size, clipped [min, max], valid min < gt < max, per-frame mean, "
                     "no median scaling",
+        "request": evaluation_request(checkpoint, windows, baseline=baseline, median=requested_median, split=split,
+                                      size=size, min_depth=min_depth, max_depth=max_depth, normals=normals,
+                                      max_windows=max_windows),
     }
     result["per_frame"] = per_frame
     if output_dir is not None:

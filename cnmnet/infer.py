@@ -1,13 +1,15 @@
 """Inference: refined depth and occlusion probability for every window of a windows file, in one HDF5 file.
 
 Output: a predictions file (layout and reader: :mod:`cnmprep.formats.predictions`), N windows in file order, maps at
-the network size. The file is written under a temporary name and renamed when complete. With a checkpoint written by
-``cnmnet import-official`` (no training config inside), the release's preprocessing is used: 256 x 192,
-RGB resized bilinearly, /255 and ImageNet mean/std, intrinsics scaled by sx, sy (GUIDE 1b).
+the network size, plus a ``request`` attribute (JSON: the checkpoint, windows, split and size asked for, compared
+when a re-run finds the file). The file is written under a temporary name and renamed when complete. With a
+checkpoint written by ``cnmnet import-official`` (no training config inside), the release's preprocessing is used:
+256 x 192, RGB resized bilinearly, /255 and ImageNet mean/std, intrinsics scaled by sx, sy (GUIDE 1b).
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -25,9 +27,44 @@ from cnmprep.files import atomic_replace, remove_stale_temporaries, temporary_pa
 from cnmprep.formats.predictions import PREDICTIONS_FORMAT, PREDICTIONS_VERSION, predictions_complete
 from cnmprep.names import check_scan_name, path_under
 
-__all__ = ["infer", "Predictor", "RELEASE_SIZE", "resolve_device", "write_preview"]
+__all__ = ["infer", "prediction_request", "Predictor", "RELEASE_SIZE", "resolve_device", "settings_changes",
+           "write_preview"]
 
 RELEASE_SIZE = (256, 192)
+
+
+def _resolved(path: str | Path | None) -> str | None:
+    return None if path is None else str(Path(path).resolve())
+
+
+def prediction_request(checkpoint: str | Path, windows: str | Path, *, split: str | None = None,
+                       size: tuple[int, int] | None = None) -> dict[str, Any]:
+    """The settings that decide a predictions file's content, as asked (paths resolved; ``size`` None = the
+    checkpoint's): stored in the file's ``request`` attribute (JSON) and compared when a re-run finds it."""
+    return {"checkpoint": _resolved(checkpoint), "windows": _resolved(windows), "split": split,
+            "size": None if size is None else [int(size[0]), int(size[1])]}
+
+
+def settings_changes(recorded: dict[str, Any], request: dict[str, Any]) -> list[str]:
+    """``"name recorded -> requested"`` for each setting of ``request`` that ``recorded`` holds with another value
+    (settings ``recorded`` does not hold are not compared)."""
+    return [f"{k} {recorded[k]!r} -> {v!r}" for k, v in request.items() if k in recorded and recorded[k] != v]
+
+
+def _recorded_prediction_request(path: Path, request: dict[str, Any]) -> dict[str, Any]:
+    """The request recorded in a predictions file, to compare with ``request``: a size asked for is compared
+    with the size the file has (the checkpoint's default included). For a file written before requests were
+    recorded, the settings its attributes hold (checkpoint, windows, and the size)."""
+    with h5py.File(path, "r") as f:
+        attrs = dict(f.attrs)
+    if "request" in attrs:
+        recorded = json.loads(str(attrs["request"]))
+    else:
+        recorded = {"checkpoint": _resolved(str(attrs.get("checkpoint"))),
+                    "windows": _resolved(str(attrs.get("windows")))}
+    if request["size"] is not None:
+        recorded["size"] = [int(attrs.get("width", 0)), int(attrs.get("height", 0))]
+    return recorded
 
 
 def resolve_device(device: str) -> torch.device:
@@ -133,7 +170,9 @@ def infer(checkpoint: str | Path, windows: str | Path, output: str | Path, *, si
         size: network (width, height); default the checkpoint's.
         previews: folder for PNG previews (one per window, ``<scan>_<ref>.png``), or None.
         split: only windows of this split.
-        overwrite: replace an existing output (otherwise an existing complete output is kept and returned).
+        overwrite: replace an existing output. Otherwise an existing complete output predicted with the same
+            settings (:func:`prediction_request`: checkpoint, windows, split, size) is kept and returned, and one
+            predicted with other settings is refused (InputError naming the file and the differences).
         verify: check each shard's sha256 against its folder's manifest first.
     Returns:
         The output path.
@@ -141,7 +180,12 @@ def infer(checkpoint: str | Path, windows: str | Path, output: str | Path, *, si
     output = Path(output)
     if output.suffix != ".h5":
         raise InputError(f"{output}: the predictions file must end in .h5")
+    request = prediction_request(checkpoint, windows, split=split, size=size)
     if output.exists() and not overwrite and predictions_complete(output):
+        changes = settings_changes(_recorded_prediction_request(output, request), request)
+        if changes:
+            raise InputError(f"{output}: predicted with other settings ({'; '.join(changes)}); recompute with "
+                             "--overwrite, or write to another output")
         return output
     predictor = Predictor(checkpoint, device=device, size=size)
     dataset = predictor.dataset(windows, split=split, verify=verify)
@@ -161,7 +205,7 @@ def infer(checkpoint: str | Path, windows: str | Path, output: str | Path, *, si
             f.attrs.update({"format": PREDICTIONS_FORMAT, "format_version": PREDICTIONS_VERSION,
                             "checkpoint": str(checkpoint), "windows": str(windows), "width": w, "height": h,
                             "preprocessing": predictor.preprocessing, "refined": predictor.refined,
-                            "depth_units": "m", "complete": False})
+                            "depth_units": "m", "request": json.dumps(request), "complete": False})
             chunk = {"chunks": (1, h, w), "compression": "gzip", "compression_opts": 4, "shuffle": True}
             depth_ds = f.create_dataset("depth", (n, h, w), dtype=np.float32, **chunk)
             occ_ds = f.create_dataset("occlusion", (n, h, w), dtype=np.float32, **chunk)

@@ -129,3 +129,40 @@ def test_train_cli_resumes_and_refuses_bad_settings(toy, tmp_path):
     assert bad.exit_code == 1 and "unknown setting" in bad.output
     usage = runner.invoke(train_command, ["--stage", "everything"])
     assert usage.exit_code == 2
+
+
+def test_evaluate_cli_keeps_the_same_settings_and_refuses_others(toy, tmp_path):
+    """A re-run into the same folder with the same settings shows the kept result; with other settings it is
+    refused (exit 1, one line naming metrics.json and the differences) unless --overwrite, which recomputes.
+    It used to print the old number whatever the new settings."""
+    runner = CliRunner()
+    out = tmp_path / "eval"
+
+    def run(*extra):
+        return runner.invoke(evaluate_command, ["--baseline", "constant-median", "--windows", str(toy), "-o",
+                                                str(out), "--no-verify", "--no-normals", "--split", "val", *extra])
+
+    first = run("--median", "1.0")
+    assert first.exit_code == 0, first.output
+    abs_rel = json.loads((out / "metrics.json").read_text())["depth"]["abs_rel"]
+    kept = run("--median", "1.0")
+    assert kept.exit_code == 0 and "already evaluated" in kept.output and f"{abs_rel:.4f}" in kept.output
+    for extra, change in ((["--median", "3.0"], "median 1.0 -> 3.0"),
+                          (["--median", "1.0", "--max-depth", "4"], "max_depth 8.0 -> 4.0"),
+                          (["--median", "1.0", "--split", "train"], "split 'val' -> 'train'")):
+        refused = run(*extra)
+        assert refused.exit_code == 1, refused.output
+        (line,) = refused.output.strip().splitlines()
+        assert line.startswith(f"Error: {out / 'metrics.json'}: evaluated with other settings (") and change in line
+        assert "--overwrite" in line
+    assert json.loads((out / "metrics.json").read_text())["depth"]["abs_rel"] == abs_rel
+    redone = run("--median", "3.0", "--overwrite")
+    assert redone.exit_code == 0, redone.output
+    assert json.loads((out / "metrics.json").read_text())["settings"]["median"] == 3.0
+    assert run("--median", "3.0").exit_code == 0
+    # a metrics.json written before requests were recorded is compared on the settings it holds
+    saved = json.loads((out / "metrics.json").read_text())
+    del saved["settings"]["request"]
+    (out / "metrics.json").write_text(json.dumps(saved))
+    assert run("--median", "3.0").exit_code == 0
+    assert "median 3.0 -> 1.0" in run("--median", "1.0").output

@@ -79,3 +79,28 @@ def test_imported_checkpoint_uses_release_preprocessing(toy, tmp_path):
         Predictor(path, device="cpu", size=(100, 32))
     with pytest.raises(InputError, match=r"\.h5"):
         infer(path, toy, tmp_path / "out.npz")
+
+
+def test_infer_keeps_the_same_settings_and_refuses_others(checkpoint, toy, tmp_path):
+    """An existing complete predictions file is kept for the same checkpoint, windows, split and size; other
+    settings are refused (exit 1, naming the file and the differences) unless --overwrite. It used to be
+    returned whatever settings produced it."""
+    runner = CliRunner()
+    out = tmp_path / "pred.h5"
+    args = ["--checkpoint", str(checkpoint), "--windows", str(toy), "-o", str(out)]
+    assert runner.invoke(infer_command, [*args, "--split", "val"]).exit_code == 0
+    assert len(read_predictions(out)) == 3
+    mtime = out.stat().st_mtime_ns
+    kept = runner.invoke(infer_command, [*args, "--split", "val", "--size", "64x32"])  # the checkpoint's size
+    assert kept.exit_code == 0 and "already complete" in kept.output and out.stat().st_mtime_ns == mtime
+    for extra, change in ((["--split", "train"], "split 'val' -> 'train'"), ([], "split 'val' -> None"),
+                          (["--split", "val", "--size", "128x64"], "size [64, 32] -> [128, 64]")):
+        refused = runner.invoke(infer_command, [*args, *extra])
+        assert refused.exit_code == 1, refused.output
+        (line,) = refused.output.strip().splitlines()
+        assert line.startswith(f"Error: {out}: predicted with other settings (") and change in line
+        assert out.stat().st_mtime_ns == mtime
+    with pytest.raises(InputError, match="predicted with other settings"):
+        infer(checkpoint, toy, out)
+    redone = runner.invoke(infer_command, [*args, "--overwrite"])
+    assert redone.exit_code == 0 and len(read_predictions(out)) == 6

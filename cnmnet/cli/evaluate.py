@@ -8,9 +8,17 @@ from typing import Any
 import click
 
 from cnmnet.data import WindowDataset
-from cnmnet.evaluate import BASELINES, METRICS_NAME, evaluate, format_table, load_results
+from cnmnet.evaluate import (
+    BASELINES,
+    METRICS_NAME,
+    evaluate,
+    evaluation_changes,
+    evaluation_request,
+    format_table,
+    load_results,
+)
 from cnmprep.cli.options import CONTEXT_SETTINGS, overwrite, parse_size
-from cnmprep.errors import CnmprepError
+from cnmprep.errors import CnmprepError, InputError
 
 __all__ = ["command"]
 
@@ -56,28 +64,47 @@ def command(checkpoint: str | None, windows: str, output: str | None, split: str
             raise click.BadParameter("expected WxH", param_hint="--size")
     name = baseline or "model"
     with_baseline = with_baseline or baseline_windows is not None
+    computed = False
     try:
         if baseline_windows is not None and median is None:
             median = WindowDataset(baseline_windows, load_cnm=False).depth_median()
-        if output is not None and (Path(output) / METRICS_NAME).exists() and not overwrite:
-            results = {name: load_results(output)}
-            if with_baseline and (Path(output) / "baseline" / METRICS_NAME).exists():
-                results["constant median"] = load_results(Path(output) / "baseline")
+        asked: dict[str, Any] = {"split": split, "size": parsed, "min_depth": min_depth, "max_depth": max_depth,
+                                 "normals": not no_normals, "max_windows": max_windows, "median": median}
+        kwargs: dict[str, Any] = {**asked, "device": device, "num_workers": workers, "verify": verify}
+        results = {}
+        kept = _earlier(output, evaluation_request(checkpoint, windows, baseline=baseline, **asked), overwrite)
+        if kept is not None:
+            results[name] = kept
             click.echo(f"{output}: already evaluated (use --overwrite to recompute)")
-            click.echo(format_table(results))
-            return
-        kwargs: dict[str, Any] = {"split": split, "size": parsed, "device": device, "min_depth": min_depth,
-                                  "max_depth": max_depth, "normals": not no_normals, "max_windows": max_windows,
-                                  "num_workers": workers, "median": median, "verify": verify}
-        results = {name: evaluate(checkpoint, windows, output, baseline=baseline, progress=True, **kwargs)}
-        if median is not None and baseline is None:
-            click.echo(f"constant-median baseline depth: {median:.3f} m")
+        else:
+            results[name] = evaluate(checkpoint, windows, output, baseline=baseline, progress=True, **kwargs)
+            computed = True
+            if median is not None and baseline is None:
+                click.echo(f"constant-median baseline depth: {median:.3f} m")
         if with_baseline and baseline is None:
-            results["constant median"] = evaluate(
-                checkpoint, windows, None if output is None else Path(output) / "baseline",
-                baseline="constant-median", **kwargs)
+            folder = None if output is None else Path(output) / "baseline"
+            kept = _earlier(folder, evaluation_request(checkpoint, windows, baseline="constant-median", **asked),
+                            overwrite)
+            if kept is None:
+                kept = evaluate(checkpoint, windows, folder, baseline="constant-median", **kwargs)
+                computed = True
+            results["constant median"] = kept
     except CnmprepError as exc:
         raise click.ClickException(str(exc)) from exc
     click.echo(format_table(results))
-    if output is not None:
+    if output is not None and computed:
         click.echo(f"wrote {Path(output) / METRICS_NAME} and per_frame.csv")
+
+
+def _earlier(folder: str | Path | None, request: dict[str, Any], overwrite: bool) -> dict[str, Any] | None:
+    """The results of an earlier evaluation in ``folder`` asked with the same settings (None: none there, or
+    ``overwrite``); one asked with other settings is refused, naming the file and the differences: a re-run
+    into the same folder resumes, --overwrite recomputes, nothing else replaces finished work."""
+    if folder is None or overwrite or not (Path(folder) / METRICS_NAME).exists():
+        return None
+    results = load_results(folder)
+    changes = evaluation_changes(results.get("settings") or {}, request)
+    if changes:
+        raise InputError(f"{Path(folder) / METRICS_NAME}: evaluated with other settings ({'; '.join(changes)}); "
+                         "use --overwrite to recompute, or another -o folder")
+    return results
