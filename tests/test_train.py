@@ -84,6 +84,45 @@ def test_bad_overrides_and_values():
         apply_overrides(RunConfig(), ["data.num_sources=3"]).validate()
 
 
+@pytest.mark.parametrize("override, expected", [
+    ("optim.lr=nan", "optim.lr: expected a finite number > 0, got nan"),
+    ("optim.lr=inf", "optim.lr: expected a finite number > 0, got inf"),
+    ("optim.lr=0", "optim.lr: expected a finite number > 0, got 0.0"),
+    ("optim.weight_decay=nan", "optim.weight_decay: expected a finite number >= 0, got nan"),
+    ("optim.weight_decay=-1", "optim.weight_decay: expected a finite number >= 0, got -1.0"),
+    ("optim.grad_clip=nan", "optim.grad_clip: expected a finite number >= 0 (0 = no clipping), got nan"),
+    ("optim.grad_clip=-1", "optim.grad_clip: expected a finite number >= 0 (0 = no clipping), got -1.0"),
+    ("optim.betas=[1.5,0.999]", "optim.betas[0]: expected a finite number in [0, 1), got 1.5"),
+    ("optim.betas=[0.9,1.0]", "optim.betas[1]: expected a finite number in [0, 1), got 1.0"),
+    ("optim.betas=[-0.1,0.999]", "optim.betas[0]: expected a finite number in [0, 1), got -0.1"),
+    ("optim.betas=[0.9,.nan]", "optim.betas[1]: expected a finite number in [0, 1), got nan"),
+    ("optim.betas=[0.9]", "optim.betas: expected two numbers in [0, 1), got [0.9]"),
+    ("data.jitter_brightness=nan", "data.jitter_brightness: expected a finite number in [0, 1), got nan"),
+    ("data.jitter_brightness=1", "data.jitter_brightness: expected a finite number in [0, 1), got 1.0"),
+    ("data.jitter_brightness=3", "data.jitter_brightness: expected a finite number in [0, 1), got 3.0"),
+    ("data.jitter_contrast=-2", "data.jitter_contrast: expected a finite number in [0, 1), got -2.0"),
+    ("data.jitter_contrast=inf", "data.jitter_contrast: expected a finite number in [0, 1), got inf"),
+    ("loss.normal_weight=nan", "loss.normal_weight: expected a finite number >= 0, got nan"),
+    ("loss.refine_normal_weight=inf", "loss.refine_normal_weight: expected a finite number >= 0, got inf"),
+    ("loss.occlusion_weight=inf", "loss.occlusion_weight: expected a finite number >= 0, got inf"),
+    ("loss.probability_weight=-1", "loss.probability_weight: expected a finite number >= 0, got -1.0"),
+])
+def test_non_finite_and_out_of_range_numbers_are_refused(override, expected):
+    """Each numeric setting must be finite and in its range: an InputError naming the setting, the expected
+    range and the value (nan, inf and absurd values used to be accepted, and trained to a NaN or nothing)."""
+    with pytest.raises(InputError) as info:
+        apply_overrides(RunConfig(), [override]).validate()
+    assert str(info.value).removeprefix("overrides: ") == expected
+
+
+def test_numbers_at_the_edges_of_their_ranges_are_accepted():
+    apply_overrides(RunConfig(), ["optim.weight_decay=0", "optim.grad_clip=0", "optim.betas=[0, 0.5]",
+                                  "data.jitter_brightness=0", "data.jitter_contrast=0.99",
+                                  "loss.normal_weight=0"]).validate()
+    for name in ("demo", "learn", "paper", "release"):
+        load_config(Path(__file__).parents[1] / "configs" / f"{name}.yaml").validate()
+
+
 def test_stages_freeze_depthnet_and_save_everything(toy, tmp_path):
     config = small_config(toy, tmp_path / "run", "train.max_steps=2", "train.val_every=1")
     run_dir = train(config)
@@ -287,3 +326,139 @@ def test_the_float16_loss_scale_travels_with_the_checkpoint(toy, tmp_path):
     resumed = Trainer(CNMNet(config.model), config, runtime, train_set, run_dir, 1.5, [])
     resumed.run_stage("depthnet", 0, ckpt)  # the stage had no step left
     assert resumed._scaler is not None and resumed._scaler.get_scale() == 512.0
+
+
+def test_a_kill_at_the_end_of_a_stage_resumes_into_its_final_validation(toy, tmp_path, monkeypatch):
+    """last.pt says a stage is done only after its final validation and <stage>.pt: a run killed during that
+    validation (or just after it) resumes to <stage>.pt and exactly one final validation record."""
+    from cnmnet.train import loop
+
+    real_validate = loop.validate
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt("killed during the stage's final validation")
+
+    config = small_config(toy, tmp_path / "run", "train.max_steps=2", "train.stage=depthnet")
+    run_dir = Path(config.train.run_dir)
+    monkeypatch.setattr(loop, "validate", killed)
+    with pytest.raises(KeyboardInterrupt):
+        train(config)
+    last = torch.load(run_dir / "last.pt", weights_only=True)
+    assert last["stage_step"] == 2 and not last["stage_done"]
+    assert (run_dir / "depthnet.pt").exists()
+    monkeypatch.setattr(loop, "validate", real_validate)
+    train(config, resume=True)
+    assert [(v["stage"], v["step"]) for v in read_log(run_dir, "val")] == [("depthnet", 2)]
+    assert torch.load(run_dir / "last.pt", weights_only=True)["stage_done"]
+    stage = torch.load(run_dir / "depthnet.pt", weights_only=True)
+    assert all(torch.equal(v, last["model"][k]) for k, v in stage["model"].items())
+
+    # killed after the final validation's record, before last.pt says done: the record is not doubled
+    other = small_config(toy, tmp_path / "other", "train.max_steps=2", "train.stage=depthnet")
+    real_save = loop.Trainer.save
+
+    def save(self, path, done, with_optimizer=True):
+        if done and path.name == "last.pt":
+            raise KeyboardInterrupt("killed before last.pt says done")
+        real_save(self, path, done, with_optimizer)
+
+    monkeypatch.setattr(loop.Trainer, "save", save)
+    with pytest.raises(KeyboardInterrupt):
+        train(other)
+    assert len(read_log(other.train.run_dir, "val")) == 1
+    monkeypatch.setattr(loop.Trainer, "save", real_save)
+    train(other, resume=True)
+    assert [(v["stage"], v["step"]) for v in read_log(other.train.run_dir, "val")] == [("depthnet", 2)]
+
+    # a run left by the older order (last.pt done, no <stage>.pt, no final validation) is completed on resume
+    (run_dir / "depthnet.pt").unlink()
+    (run_dir / "log.jsonl").write_text("".join(
+        line + "\n" for line in (run_dir / "log.jsonl").read_text().splitlines() if '"kind": "val"' not in line))
+    train(config, resume=True)
+    assert (run_dir / "depthnet.pt").exists()
+    assert [(v["stage"], v["step"]) for v in read_log(run_dir, "val")] == [("depthnet", 2)]
+
+
+def test_a_validation_set_without_cnm_is_refused_up_front_under_normal_supervision(toy, tmp_path):
+    """normal_supervision cnm / normal: a validation shard without CNM is an InputError naming the windows file
+    and the shard before any step (it used to be a bare KeyError('cnm') at the end of the first stage); depth-only
+    supervision validates on it."""
+    from cnmnet.train.run import build_datasets
+
+    val = write_toy_dataset(tmp_path / "val", scans=2, frames=6, with_cnm=False)
+    for target in ("cnm", "normal"):
+        config = small_config(toy, tmp_path / "run", "train.max_steps=1", "train.stage=depthnet",
+                              f"data.val_windows={val}", f"train.normal_supervision={target}")
+        with pytest.raises(InputError, match=r"validation shard .*toy_\d\.h5 has no CNM fields") as info:
+            train(config)
+        assert str(val) in str(info.value) and f"normal_supervision={target!r}" in str(info.value)
+        assert not (tmp_path / "run" / "log.jsonl").exists()
+    _, val_set = build_datasets(small_config(toy, tmp_path / "run", f"data.val_windows={val}",
+                                             "train.normal_supervision=none"))
+    assert val_set is not None and not val_set.load_cnm
+
+
+def _diverge_worker(rank: int, windows: str, run_dir: str, port: int, out: str) -> None:
+    """One of 2 gloo processes of test_a_non_finite_loss_on_one_process_stops_every_process: rank 1's loss is
+    NaN at its second step."""
+    import json
+    import os
+
+    os.environ.update(WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    import torch.distributed as dist
+
+    from cnmnet.train import loop
+
+    real, calls = loop.stage_losses, []
+
+    def poisoned(stage, out, batch, config):
+        terms = real(stage, out, batch, config)
+        calls.append(1)
+        if rank == 1 and len(calls) == 2:
+            terms = {**terms, "total": terms["total"] * float("nan")}
+        return terms
+
+    loop.stage_losses = poisoned
+    config = small_config(Path(windows), Path(run_dir), "train.max_steps=3", "train.stage=depthnet",
+                          "train.device=cpu", "train.batch_size=1", "data.val_windows=''")
+    try:
+        train(config)
+        result = {"error": None}
+    except Exception as exc:
+        result = {"error": type(exc).__name__, "message": str(exc)}
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+    Path(out, f"rank{rank}.json").write_text(json.dumps(result))
+
+
+def test_a_non_finite_loss_on_one_process_stops_every_process(toy, tmp_path):
+    """Under DistributedDataParallel (2 CPU processes, gloo) a NaN loss on rank 1 alone stops both ranks with
+    TrainingDiverged at the same step (before, rank 0 went on into backward's all-reduce alone)."""
+    import json
+    import socket
+
+    import torch.multiprocessing as mp
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ctx = mp.get_context("spawn")
+    procs = [ctx.Process(target=_diverge_worker, args=(r, str(toy), str(tmp_path / "run"), port, str(tmp_path)))
+             for r in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(timeout=120)
+    for p in procs:
+        if p.is_alive():
+            p.kill()
+            p.join()
+    results = [json.loads((tmp_path / f"rank{r}.json").read_text()) if (tmp_path / f"rank{r}.json").exists()
+               else None for r in range(2)]
+    assert results[0] == {"error": "TrainingDiverged", "message": "stage depthnet, step 2: the loss is not finite "
+                          "on process 1 of 2; the weights of step 1 are kept"}
+    assert results[1] == {"error": "TrainingDiverged", "message": "stage depthnet, step 2: the loss is not finite "
+                          "(terms total; on process 1 of 2); the weights of step 1 are kept"}

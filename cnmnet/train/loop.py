@@ -189,10 +189,21 @@ class Trainer:
         batch = to_device(batch, self.runtime)
         out = forward(net, batch, state.stage != "depthnet", self.runtime)
         terms = stage_losses(state.stage, out, batch, self.config)
-        if not bool(torch.isfinite(terms["total"]).all()):  # one check per step; the terms only to name them
-            bad = [name for name, value in terms.items() if not bool(torch.isfinite(value).all())]
+        finite = bool(torch.isfinite(terms["total"]).all())  # one check per step; the terms only to name them
+        # every process stops together: one that went on alone would wait in backward's all-reduce for ever
+        diverged = self.runtime.ranks_where(not finite)
+        if diverged:
+            where = ""
+            if self.runtime.distributed:
+                where = (f"on process{'es' if len(diverged) > 1 else ''} {', '.join(map(str, diverged))} of "
+                         f"{self.runtime.world_size}")
+            if finite:
+                what = where
+            else:
+                bad = [name for name, value in terms.items() if not bool(torch.isfinite(value).all())]
+                what = f"(terms {', '.join(bad)}{'; ' + where if where else ''})"
             raise TrainingDiverged(f"stage {state.stage}, step {state.stage_step + 1}: the loss is not finite "
-                                   f"(terms {', '.join(bad)}); the weights of step {state.stage_step} are kept")
+                                   f"{what}; the weights of step {state.stage_step} are kept")
         optimizer.zero_grad(set_to_none=True)
         if scaler is not None:
             scaler.scale(terms["total"]).backward()
@@ -287,18 +298,35 @@ class Validation(Callback):
 
 class Checkpointing(Callback):
     """``last.pt`` (with the optimiser) every ``train.checkpoint_every`` steps and at the stage's last step,
-    ``<stage>.pt`` (without) when the stage ends; written by the main process while the others wait."""
+    ``<stage>.pt`` (without) after the stage's last step; written by the main process while the others wait.
+
+    A stage is recorded as done (``last.pt``'s ``stage_done``) only in :meth:`on_stage_end`, after every
+    callback before this one (the stage's final validation) has run and ``<stage>.pt`` is written: a run
+    killed in between resumes the stage with no step left, which runs the end of the stage again."""
+
+    def __init__(self) -> None:
+        self._stage_saved = False  # <stage>.pt written by this process for the stage being trained
+
+    def on_stage_start(self, trainer: Trainer) -> None:
+        self._stage_saved = False
 
     def on_step_end(self, trainer: Trainer, terms: dict[str, torch.Tensor]) -> None:
         state = trainer.state
-        if trainer.runtime.is_main and (state.stage_step % trainer.config.train.checkpoint_every == 0 or state.done):
-            trainer.save(trainer.run_dir / LAST_CHECKPOINT, state.done)
+        if trainer.runtime.is_main:
+            if state.done:  # the stage's weights, before its final validation
+                trainer.save(trainer.run_dir / f"{state.stage}.pt", True, with_optimizer=False)
+                self._stage_saved = True
+            if state.stage_step % trainer.config.train.checkpoint_every == 0 or state.done:
+                trainer.save(trainer.run_dir / LAST_CHECKPOINT, False)
         trainer.runtime.barrier()
 
     def on_stage_end(self, trainer: Trainer) -> None:
         state = trainer.state
         if trainer.runtime.is_main:
-            trainer.save(trainer.run_dir / f"{state.stage}.pt", True, with_optimizer=False)
+            if not self._stage_saved:  # a stage resumed with no step left
+                trainer.save(trainer.run_dir / f"{state.stage}.pt", True, with_optimizer=False)
+            trainer.save(trainer.run_dir / LAST_CHECKPOINT, True)
+        trainer.runtime.barrier()
 
 
 class Interruption(Callback):

@@ -25,7 +25,7 @@ from cnmnet.data import WindowDataset
 from cnmnet.model import CNMNet
 from cnmnet.official import load_checkpoint
 from cnmnet.runlog import RunLog
-from cnmnet.train.checkpoint import CONFIG_NAME, LAST_CHECKPOINT, prepare_run_dir, reconcile_resume
+from cnmnet.train.checkpoint import CONFIG_NAME, LAST_CHECKPOINT, prepare_run_dir, reconcile_resume, stage_steps
 from cnmnet.train.loop import Trainer, TrainingInterrupted, default_callbacks
 from cnmnet.train.objective import init_depth_heads
 from cnmnet.train.runtime import seed_everything, setup_runtime
@@ -35,7 +35,12 @@ __all__ = ["build_datasets", "main_torchrun", "train"]
 
 
 def build_datasets(config: RunConfig) -> tuple[WindowDataset, WindowDataset | None]:
-    """Training and (optional) validation datasets of ``config.data``."""
+    """Training and (optional) validation datasets of ``config.data``.
+
+    With normal supervision (``train.normal_supervision`` "cnm" or "normal") every shard, the validation ones
+    too, must have CNM fields: the validation losses are the training objective's terms. A validation shard
+    without them is refused here (InputError naming the windows file and the shard), before any step, not at
+    the end of the first stage."""
     d = config.data
     if not d.train_windows:
         raise InputError("data.train_windows is empty: give the windows file to train on")
@@ -51,10 +56,15 @@ def build_datasets(config: RunConfig) -> tuple[WindowDataset, WindowDataset | No
         val_set = WindowDataset(d.val_windows, size=size, num_sources=d.num_sources, preprocessing=d.preprocessing,
                                 depth_range=depth_range, load_cnm="auto", augment="none",
                                 split=d.val_split or None, verify=d.verify)
+        without = sorted(str(p) for p, s in val_set.shards.items() if not s.has_cnm)
+        if load_cnm and without:
+            raise InputError(f"{d.val_windows}: validation shard {without[0]} has no CNM fields, and "
+                             f"train.normal_supervision={config.train.normal_supervision!r} validates the normal "
+                             "loss terms against them: run `cnmprep build-cnm` on the validation scans, validate "
+                             "on other windows, or set data.val_windows='' (no validation)")
     if len(train_set) == 0:
         raise InputError(f"{d.train_windows}: no training windows (split {d.train_split!r})")
     return train_set, val_set
-
 
 
 def train(config: RunConfig, *, resume: bool = False, overwrite: bool = False,
@@ -97,12 +107,22 @@ def train(config: RunConfig, *, resume: bool = False, overwrite: bool = False,
     if checkpoint is not None:
         checkpoint = reconcile_resume(run_dir / LAST_CHECKPOINT, config, checkpoint, len(train_set),
                                       runtime.world_size)
+        if checkpoint["stage_done"] and not (run_dir / f"{checkpoint['stage']}.pt").exists():
+            # an older run killed at the end of a stage (last.pt said done before <stage>.pt was written):
+            # the end of the stage (final validation, <stage>.pt) runs again
+            checkpoint = {**checkpoint, "stage_done": False}
     if runtime.is_main:
         save_config(config, run_dir / CONFIG_NAME)
     median = float(checkpoint["train_depth_median"]) if checkpoint else train_set.depth_median()
     if checkpoint is None and not config.train.init_checkpoint and config.train.init_depth_bias == "median":
         init_depth_heads(model, median)
-    log = RunLog(run_dir, runtime.is_main, None if checkpoint is None else int(checkpoint["global_step"]))
+    redo_end = None  # a stage resumed with no step left runs its end again: its final validation is redone
+    if checkpoint is not None and not checkpoint["stage_done"] and checkpoint["stage"] in config.stages() and \
+            int(checkpoint["stage_step"]) == stage_steps(config, checkpoint["stage"], len(train_set),
+                                                         runtime.world_size):
+        redo_end = str(checkpoint["stage"])
+    log = RunLog(run_dir, runtime.is_main, None if checkpoint is None else int(checkpoint["global_step"]),
+                 drop_val_of=redo_end)
     global_step = int(checkpoint["global_step"]) if checkpoint else 0
     stages = config.stages()
     if checkpoint is not None and checkpoint["stage"] not in stages:
