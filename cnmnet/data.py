@@ -28,6 +28,7 @@ Shards are opened lazily in each process (h5py handles are never shared across f
 
 from __future__ import annotations
 
+import functools
 import multiprocessing
 import multiprocessing.context
 from collections.abc import Iterator, Sequence
@@ -112,8 +113,24 @@ def resize_nearest(values: np.ndarray, size: tuple[int, int], preprocessing: str
         return values
     if preprocessing == "release":
         return cv2.resize(values, size, interpolation=cv2.INTER_NEAREST)
+    remappable = values.dtype in (np.uint8, np.uint16, np.int16, np.float32, np.float64)
+    if remappable and (values.ndim == 2 or values.shape[2] <= 4):  # remap at integer coordinates: those pixels
+        map_x, map_y = _nearest_maps((w, h), tuple(size))
+        return cv2.remap(np.ascontiguousarray(values), map_x, map_y, cv2.INTER_NEAREST)
     rows, cols = nearest_indices((w, h), size)
-    return values[rows[:, None], cols[None, :]]
+    return np.take(np.take(values, rows, axis=0), cols, axis=1)
+
+
+@functools.lru_cache(maxsize=16)
+def _nearest_maps(src_size: tuple[int, int], dst_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """float32 (H', W') source columns and rows of :func:`nearest_indices` for ``cv2.remap``."""
+    rows, cols = nearest_indices(src_size, dst_size)
+    (dw, dh) = dst_size
+    map_x = np.ascontiguousarray(np.broadcast_to(cols[None, :].astype(np.float32), (dh, dw)))
+    map_y = np.ascontiguousarray(np.broadcast_to(rows[:, None].astype(np.float32), (dh, dw)))
+    map_x.setflags(write=False)
+    map_y.setflags(write=False)
+    return map_x, map_y
 
 
 def _resize_normals(normals: np.ndarray, size: tuple[int, int], preprocessing: str

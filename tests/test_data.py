@@ -410,3 +410,18 @@ def test_real_sevenscenes_windows(sevenscenes_seq, tmp_path):
     # the release's protocol on real ground truth: a constant 2 m prediction, 30 frames averaged
     result = evaluate(None, windows, baseline="constant-median", median=2.0, normals=False)
     assert result["frames"] == 30 and 0.05 < result["depth"]["abs_rel"] < 1.0
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.uint8, np.int32, bool])
+@pytest.mark.parametrize("channels", [None, 3, 6])
+def test_resize_nearest_takes_the_nearest_indices_pixels_for_any_dtype_and_channels(dtype, channels):
+    """The fast path (OpenCV's remap at integer coordinates) and the other (two gathers) both give exactly the
+    source pixels nearest_indices names."""
+    from cnmnet.data import nearest_indices, resize_nearest
+
+    shape = (48, 64) if channels is None else (48, 64, channels)
+    values = (np.random.default_rng(3).random(shape) * 100).astype(dtype)
+    rows, cols = nearest_indices((64, 48), (26, 19))
+    out = resize_nearest(values, (26, 19))
+    assert out.dtype == values.dtype and out.shape[:2] == (19, 26)
+    np.testing.assert_array_equal(out, values[rows[:, None], cols[None, :]])
