@@ -351,10 +351,11 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
                 coverage.append(out["stats"]["planar_coverage"])
             invalid += int(not pose_ok)
             report_frames(1)
-        record = {"scan": task.scan, "status": "ok", "frames": writer.num_frames, "invalid_poses": invalid}
+        record: dict[str, Any] = {"scan": task.scan, "status": "ok", "frames": writer.num_frames,
+                                  "invalid_poses": invalid}
         if associate is not None:
             record |= apply_scan_planes(writer, associate, provisional, task.config.cnm_mode, task.config.plane_config)
-            coverage = record.pop("coverage")  # of the planes stored, not the first pass's
+            coverage = list(record.pop("coverage"))  # of the planes stored, not the first pass's
         elif table is not None:
             table.commit(writer)
             record |= {"scan_planes": table.num_scan, "plane_fallback_frames": table.fallback,

@@ -107,7 +107,7 @@ def mesh_frame_planes(writer: ShardWriter, i: int, mesh: MeshPlanes, table: Plan
 
 
 def apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: list[np.ndarray | None],
-                      cnm_mode: str, plane_config: PlaneConfig) -> dict[str, int]:
+                      cnm_mode: str, plane_config: PlaneConfig) -> dict[str, Any]:
     """Second pass over the frames written: the scan planes are rendered into each frame and reconciled with its
     depth (:meth:`~cnmprep.geometry.planes.scan.ScanPlanes.label_frame`), PlaneRCNN's cleaning applies, plane
     parameters and CNM normals are the scan planes' (in the camera frame), the statistics follow. Frames without

@@ -685,6 +685,8 @@ class ScanPlanes:
         (overwritten), ``valid`` (N,) bool, ``ws`` the workspace. Returns per pixel the position of its voxel's
         first entry in codes_all and the voxel's number of entries (0: no scan plane occupies it, or the pixel is
         not valid)."""
+        if self._voxels is None:
+            raise InputError("label_frame: call finish() first")
         voxels, starts, counts, _, lookup = self._voxels
         if lookup is None:  # the scan's voxels span a box too large for a table: the frame's box, if small
             lookup = self._frame_lookup(cell, valid)
@@ -723,6 +725,8 @@ class ScanPlanes:
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
         """A dense table over the voxel box of one frame's valid points (None where it exceeds
         ``LOOKUP_MAX_CELLS``)."""
+        if self._voxels is None:
+            raise InputError("label_frame: call finish() first")
         _, starts, counts, ijk, _ = self._voxels
         inside = cell[:, valid]
         lo, hi = inside.min(axis=1).astype(np.int64), inside.max(axis=1).astype(np.int64)
