@@ -19,7 +19,6 @@ a valid pose, each with its distance in ids to the previous listed one minus one
 
 from __future__ import annotations
 
-import glob
 import json
 import os
 import shutil
@@ -44,9 +43,8 @@ from cnmprep.datasets.simplerecon import (
     tuple_line,
 )
 from cnmprep.errors import DatasetError, InputError, ShardError
-from cnmprep.files import atomic_write_text, file_sha256
+from cnmprep.files import atomic_write_text, file_sha256, stale_temporaries
 from cnmprep.formats.reader import open_shard
-from cnmprep.locking import process_alive
 from cnmprep.names import path_under
 from cnmprep.resize import resize_color, resize_depth
 
@@ -104,11 +102,15 @@ def _number(value: float) -> str:
     return repr(float(value))
 
 
+def _matrix_text(matrix: np.ndarray) -> str:
+    """A matrix as ``%.17g`` text, one row a line (exact)."""
+    return "".join(" ".join(f"{v:.17g}" for v in row) + "\n" for row in matrix)
+
+
 def _pose_text(pose: np.ndarray) -> str:
     """4x4 camera-to-world as ``%.17g`` text (exact); an invalid pose as ``-inf`` everywhere (ScanNet's lost
     tracking)."""
-    rows = pose if np.all(np.isfinite(pose)) else np.full((4, 4), -np.inf)
-    return "".join(" ".join(f"{v:.17g}" for v in row) + "\n" for row in rows)
+    return _matrix_text(pose if np.all(np.isfinite(pose)) else np.full((4, 4), -np.inf))
 
 
 def metadata_text(scan: str, K: np.ndarray, size: tuple[int, int], num_frames: int) -> str:
@@ -130,7 +132,7 @@ def intrinsic_text(K: np.ndarray) -> str:
     4x4 homogeneous intrinsics as ``%.17g`` text, as ScanNet's export writes them and SimpleRecon reads them."""
     full = np.eye(4)
     full[:3, :3] = np.asarray(K, dtype=np.float64)
-    return "".join(" ".join(f"{v:.17g}" for v in row) + "\n" for row in full)
+    return _matrix_text(full)
 
 
 def valid_frames_text(scan: str, frame_ids: np.ndarray, pose_valid: np.ndarray) -> str:
@@ -165,13 +167,10 @@ def export_is_done(task: ExportTask, sha256: str | None = None) -> bool:
 def _remove_stale_folders(final: Path) -> None:
     """The temporary and set-aside folders (``.<scan>.<host>.<pid>.tmp`` / ``.old``) of exports of this scan
     killed on this host: their processes are gone, so nothing will rename or remove them."""
-    host = socket.gethostname()
-    for path in final.parent.glob(f".{glob.escape(final.name)}.{glob.escape(host)}.*"):
-        stem, _, kind = path.name.rpartition(".")
-        pid = stem.rpartition(".")[2]
-        if (kind in ("tmp", "old") and path.is_dir() and pid.isdigit() and int(pid) != os.getpid()
-                and not process_alive(int(pid))):
-            shutil.rmtree(path, ignore_errors=True)
+    for marker in (".tmp", ".old"):
+        for path in stale_temporaries(final, marker):
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
 
 
 def _write_bytes(path: Path, data: bytes) -> None:

@@ -49,13 +49,14 @@ def temporary_path(final: Path, suffix: str = "") -> Path:
     return final.with_name(f".{final.name}.{socket.gethostname()}.{os.getpid()}.tmp{suffix}")
 
 
-def stale_temporaries(final: str | Path) -> list[Path]:
-    """Temporary files of ``final`` left by writers on this host that are no longer running (killed runs)."""
+def stale_temporaries(final: str | Path, marker: str = ".tmp") -> list[Path]:
+    """Temporary files (or folders) of ``final`` left by writers on this host that are no longer running (killed
+    runs): ``.<name>.<host>.<pid><marker>[suffix]``, :func:`temporary_path`'s names for the default ``marker``."""
     final = Path(final)
     host = socket.gethostname()
     stale = []
-    for tmp in final.parent.glob(f".{glob.escape(final.name)}.*.tmp*"):
-        middle, tag, _suffix = tmp.name[len(final.name) + 2:].rpartition(".tmp")
+    for tmp in final.parent.glob(f".{glob.escape(final.name)}.*{glob.escape(marker)}*"):
+        middle, tag, _suffix = tmp.name[len(final.name) + 2:].rpartition(marker)
         if not tag:
             continue
         parts = middle.rsplit(".", 1)
