@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from typing import TypeVar
 
+import numpy as np
+
 __all__ = ["KINECT_SIGMA0", "QUANTISATION_VAR", "depth_sigma", "inverse_depth_variance"]
 
 KINECT_SIGMA0 = 1.425e-3
@@ -23,8 +25,13 @@ QUANTISATION_VAR = 1e-3 ** 2 / 12
 ArrayT = TypeVar("ArrayT")
 
 
-def depth_sigma(z: ArrayT, sigma0: float = KINECT_SIGMA0) -> ArrayT:
-    """Axial noise sigma (metres) of depth ``z`` (metres; numpy array, torch tensor or float): ``sigma0 z^2``."""
+def depth_sigma(z: ArrayT, sigma0: float = KINECT_SIGMA0, out: np.ndarray | None = None) -> ArrayT:
+    """Axial noise sigma (metres) of depth ``z`` (metres; numpy array, torch tensor or float): ``sigma0 z^2``;
+    ``out``: a float numpy array of z's shape to write it into (it may be ``z`` itself)."""
+    if out is not None:
+        np.multiply(z, z, out=out)
+        out *= sigma0
+        return out  # type: ignore[return-value]  # the numpy array the caller gave
     return z * z * sigma0  # type: ignore[operator]  # any array type with arithmetic
 
 

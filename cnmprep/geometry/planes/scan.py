@@ -607,8 +607,7 @@ class ScanPlanes:
         np.floor(cell, out=cell)
         start, count = self._occupied(cell, valid, ws)
         pc = self.plane_config
-        thresh = np.multiply(z, z, out=z)  # inlier_sigmas sigma(z) + inlier_floor_m, in place
-        thresh *= pc.noise_coeff
+        thresh = depth_sigma(z, pc.noise_coeff, out=z)  # inlier_sigmas sigma(z) + inlier_floor_m, in place
         thresh *= pc.inlier_sigmas
         thresh += pc.inlier_floor_m
         cos_max = np.cos(np.deg2rad(pc.normal_angle_deg))
