@@ -10,7 +10,7 @@ maximum-likelihood fit under this model.
 
 from __future__ import annotations
 
-from typing import TypeVar
+from typing import TypeVar, cast
 
 import numpy as np
 
@@ -29,7 +29,8 @@ def depth_sigma(z: ArrayT, sigma0: float = KINECT_SIGMA0, out: np.ndarray | None
     """Axial noise sigma (metres) of depth ``z`` (metres; numpy array, torch tensor or float): ``sigma0 z^2``;
     ``out``: a float numpy array of z's shape to write it into (it may be ``z`` itself)."""
     if out is not None:
-        np.multiply(z, z, out=out)
+        values = cast(np.ndarray, z)
+        np.multiply(values, values, out=out)
         out *= sigma0
         return out  # type: ignore[return-value]  # the numpy array the caller gave
     return z * z * sigma0  # type: ignore[operator]  # any array type with arithmetic
