@@ -6,8 +6,6 @@ overridable by ``section.field=value`` strings (the ``--set`` flag). A run saves
 from __future__ import annotations
 
 import dataclasses
-import math
-import numbers
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +15,7 @@ import yaml
 
 from cnmnet.losses import LossConfig
 from cnmnet.model import ModelConfig
-from cnmprep.errors import InputError
+from cnmprep.errors import InputError, check_number
 
 __all__ = [
     "apply_overrides", "AUGMENTATIONS", "config_from_dict", "DataConfig", "default_model_config", "load_config",
@@ -192,15 +190,15 @@ class RunConfig:
                              f"got {t.max_steps}, {t.val_every}, {t.log_every}, {t.checkpoint_every}")
         o = self.optim
         _choice("optim.lr_schedule", o.lr_schedule, LR_SCHEDULES)
-        _number("optim.lr", o.lr, "> 0")
-        _number("optim.weight_decay", o.weight_decay, ">= 0")
-        _number("optim.grad_clip", o.grad_clip, ">= 0 (0 = no clipping)")
+        check_number("optim.lr", o.lr, "> 0", lambda v: v > 0)
+        check_number("optim.weight_decay", o.weight_decay, ">= 0", lambda v: v >= 0)
+        check_number("optim.grad_clip", o.grad_clip, ">= 0 (0 = no clipping)", lambda v: v >= 0)
         if not isinstance(o.betas, (list, tuple)) or len(o.betas) != 2:
             raise InputError(f"optim.betas: expected two numbers in [0, 1), got {o.betas!r}")
         for i, beta in enumerate(o.betas):
-            _number(f"optim.betas[{i}]", beta, "in [0, 1)")
-        _number("data.jitter_brightness", d.jitter_brightness, "in [0, 1)")
-        _number("data.jitter_contrast", d.jitter_contrast, "in [0, 1)")
+            check_number(f"optim.betas[{i}]", beta, "in [0, 1)", lambda v: 0 <= v < 1)
+        check_number("data.jitter_brightness", d.jitter_brightness, "in [0, 1)", lambda v: 0 <= v < 1)
+        check_number("data.jitter_contrast", d.jitter_contrast, "in [0, 1)", lambda v: 0 <= v < 1)
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -212,16 +210,6 @@ class RunConfig:
         return yaml.safe_dump(self.to_dict(), sort_keys=False)
 
 
-_RANGES = {"> 0": lambda v: v > 0, ">= 0": lambda v: v >= 0, ">= 0 (0 = no clipping)": lambda v: v >= 0,
-           "in [0, 1)": lambda v: 0 <= v < 1}
-
-
-def _number(name: str, value: Any, expected: str) -> None:
-    """Raise :class:`InputError` unless ``value`` is a finite number ``expected`` (a key of ``_RANGES``)."""
-    ok = not isinstance(value, bool) and isinstance(value, numbers.Real) and math.isfinite(value) \
-        and _RANGES[expected](value)
-    if not ok:
-        raise InputError(f"{name}: expected a finite number {expected}, got {value!r}")
 
 
 def _choice(name: str, value: str, allowed: tuple[str, ...]) -> None:

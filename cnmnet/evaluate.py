@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 
 from cnmnet.data import WindowDataset, denormalize_image
-from cnmnet.infer import RELEASE_SIZE, Predictor, settings_changes
+from cnmnet.infer import RELEASE_SIZE, Predictor, resolved_path, settings_changes
 from cnmnet.metrics import DEPTH_KEYS, NORMAL_KEYS, depth_metrics, mean_over_frames, normal_metrics
 from cnmprep.errors import InputError
 from cnmprep.files import atomic_write_text
@@ -97,8 +97,8 @@ def evaluation_request(checkpoint: str | Path | None, windows: str | Path, *, ba
     """The settings that decide an evaluation's numbers, as asked (paths resolved; ``size`` None = the
     checkpoint's; ``median`` only for the baseline): ``metrics.json``'s ``settings["request"]``, compared when
     ``cnmnet evaluate`` finds an earlier evaluation in its output folder."""
-    return {"checkpoint": None if checkpoint is None else str(Path(checkpoint).resolve()),
-            "windows": str(Path(windows).resolve()), "split": split, "baseline": baseline,
+    return {"checkpoint": resolved_path(checkpoint), "windows": resolved_path(windows), "split": split,
+            "baseline": baseline,
             "median": None if baseline is None or median is None else float(median),
             "size": None if size is None else [int(size[0]), int(size[1])], "min_depth": float(min_depth),
             "max_depth": float(max_depth), "normals": bool(normals), "max_windows": int(max_windows)}
@@ -114,10 +114,8 @@ def evaluation_changes(settings: dict[str, Any], request: dict[str, Any]) -> lis
     if isinstance(recorded, dict):
         recorded = dict(recorded)
     else:
-        def resolved(path: Any) -> str | None:
-            return None if path is None else str(Path(path).resolve())
-
-        recorded = {"checkpoint": resolved(settings.get("checkpoint")), "windows": resolved(settings.get("windows")),
+        recorded = {"checkpoint": resolved_path(settings.get("checkpoint")),
+                    "windows": resolved_path(settings.get("windows")),
                     **{k: settings.get(k) for k in ("split", "baseline", "min_depth", "max_depth")}}
         if request["median"] is not None:
             recorded["median"] = settings.get("median")

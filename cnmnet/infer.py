@@ -27,13 +27,14 @@ from cnmprep.files import atomic_replace, remove_stale_temporaries, temporary_pa
 from cnmprep.formats.predictions import PREDICTIONS_FORMAT, PREDICTIONS_VERSION, predictions_complete
 from cnmprep.names import check_scan_name, path_under
 
-__all__ = ["infer", "prediction_request", "Predictor", "RELEASE_SIZE", "resolve_device", "settings_changes",
-           "write_preview"]
+__all__ = ["infer", "prediction_request", "Predictor", "RELEASE_SIZE", "resolve_device", "resolved_path",
+           "settings_changes", "write_preview"]
 
 RELEASE_SIZE = (256, 192)
 
 
-def _resolved(path: str | Path | None) -> str | None:
+def resolved_path(path: str | Path | None) -> str | None:
+    """``path`` made absolute as a string (None stays None): how requests record their files."""
     return None if path is None else str(Path(path).resolve())
 
 
@@ -41,7 +42,7 @@ def prediction_request(checkpoint: str | Path, windows: str | Path, *, split: st
                        size: tuple[int, int] | None = None) -> dict[str, Any]:
     """The settings that decide a predictions file's content, as asked (paths resolved; ``size`` None = the
     checkpoint's): stored in the file's ``request`` attribute (JSON) and compared when a re-run finds it."""
-    return {"checkpoint": _resolved(checkpoint), "windows": _resolved(windows), "split": split,
+    return {"checkpoint": resolved_path(checkpoint), "windows": resolved_path(windows), "split": split,
             "size": None if size is None else [int(size[0]), int(size[1])]}
 
 
@@ -60,8 +61,8 @@ def _recorded_prediction_request(path: Path, request: dict[str, Any]) -> dict[st
     if "request" in attrs:
         recorded = json.loads(str(attrs["request"]))
     else:
-        recorded = {"checkpoint": _resolved(str(attrs.get("checkpoint"))),
-                    "windows": _resolved(str(attrs.get("windows")))}
+        recorded = {"checkpoint": resolved_path(str(attrs.get("checkpoint"))),
+                    "windows": resolved_path(str(attrs.get("windows")))}
     if request["size"] is not None:
         recorded["size"] = [int(attrs.get("width", 0)), int(attrs.get("height", 0))]
     return recorded

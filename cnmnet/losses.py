@@ -17,15 +17,13 @@ All maps are (B, H, W) float, depth in metres with 0 = invalid GT; normals (B, 3
 
 from __future__ import annotations
 
-import math
-import numbers
 from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn.functional as F
 
 from cnmnet.model import CNMNetOutput
-from cnmprep.errors import InputError, check_shape
+from cnmprep.errors import InputError, check_number, check_shape
 from cnmprep.geometry.normals import normals_from_depth
 
 __all__ = [
@@ -63,10 +61,7 @@ class LossConfig:
         if self.form not in LOSS_FORMS:
             raise InputError(f"form: expected one of {LOSS_FORMS}, got {self.form!r}")
         for name in ("normal_weight", "refine_normal_weight", "occlusion_weight", "probability_weight"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) \
-                    or value < 0:
-                raise InputError(f"{name}: expected a finite number >= 0, got {value!r}")
+            check_number(name, getattr(self, name), ">= 0", lambda v: v >= 0)
         if self.normal_window < 3 or self.normal_window % 2 == 0:
             raise InputError(f"normal_window: expected an odd integer >= 3, got {self.normal_window!r}")
         if self.depth_scales not in (1, 2, 3, 4):

@@ -10,7 +10,6 @@ shard stores it (millimetre steps), so a raw scan and its converted shard give i
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -22,7 +21,7 @@ import torch
 from cnmprep.cnm_input import frames_of
 from cnmprep.cnm_scan import PlaneTableBuilder, apply_scan_planes, mesh_frame_planes
 from cnmprep.convert import ConvertConfig
-from cnmprep.errors import DatasetError, InputError
+from cnmprep.errors import DatasetError, InputError, check_number
 from cnmprep.files import file_sha256, remove_stale_temporaries
 from cnmprep.formats.schema import DEPTH_SCALE, MAX_SCAN_PLANE_ID, PLANE_SCOPES, quantize_depth
 from cnmprep.formats.writer import ShardWriter
@@ -126,9 +125,7 @@ class CnmConfig:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer) or self.seed < 0:
             raise InputError(f"seed: expected an integer >= 0, got {self.seed!r}")
         for name in ("keyframe_m", "keyframe_deg"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < math.inf:
-                raise InputError(f"{name}: expected a finite number >= 0, got {value!r}")
+            check_number(name, getattr(self, name), ">= 0", lambda v: v >= 0)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable form (the plane settings nested under ``plane_config``; ``mesh_planes`` only when

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import errno
+import math
+import numbers
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["check_array", "check_shape", "CnmprepError", "DatasetError", "describe_os_error", "InputError",
-           "LockError", "ShardError"]
+__all__ = ["check_array", "check_number", "check_shape", "CnmprepError", "DatasetError", "describe_os_error",
+           "InputError", "LockError", "ShardError"]
 
 
 class CnmprepError(Exception):
@@ -122,6 +125,15 @@ def check_array(name: str, value: Any, *, ndim: int | None = None, shape: tuple 
     else:
         dims = " ".join(["*"] * len(getattr(value, "shape", ()) or ()))
     check_shape(name, value, dims, kind=dtype_kind)
+
+
+def check_number(name: str, value: Any, expected: str, valid: Callable[[float], bool]) -> None:
+    """Raise :class:`InputError` ("``name``: expected a finite number ``expected``, got ``value``") unless
+    ``value`` is a real number (not a bool), finite and ``valid(value)``; e.g.
+    ``check_number("lr", lr, "> 0", lambda v: v > 0)``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(float(value)) \
+            or not valid(float(value)):
+        raise InputError(f"{name}: expected a finite number {expected}, got {value!r}")
 
 
 class LockError(CnmprepError):
