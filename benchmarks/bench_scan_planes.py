@@ -1,7 +1,8 @@
 """Plane measures and ``build-cnm`` time per frame, frame scope (the baseline) against scan scope, side by side.
 
 Inputs: cluttered synthetic rooms (``SynthConfig(clutter=True)``) at 640x480 with Kinect-like noise and holes,
-seeds 200-202 (held out: never used while tuning the scan planes, which used seed 1), 24 frames each with
+seeds 200-209 (held out: never used while tuning the scan planes, which used seeds 1-3; seeds 4-10 checked their
+changes), 24 frames each with
 the camera moving 4x the default speed. Each scan is built in both scopes, one after the other, by the real job
 (:func:`cnmprep.cnm.build_cnm_shard` on a converted shard) and measured against the renderer's ground truth
 (:func:`cnmprep.qa.plane_measures.measure_build_cnm`; the measures of issue 11). A third build takes the scan
@@ -20,7 +21,7 @@ from cnmprep.geometry.planes.mesh import MeshPlaneConfig
 from cnmprep.qa.plane_measures import measure_build_cnm
 from cnmprep.synth import SynthConfig
 
-HELD_OUT_SEEDS = (200, 201, 202)
+HELD_OUT_SEEDS = tuple(range(200, 210))
 ROWS = [  # (key, label, how seeds combine, target)
     ("mean_iou", "per-frame mean best IoU", "mean", ">= 0.92"),
     ("recall", "recall at IoU 0.5", "mean", ">= 0.95"),

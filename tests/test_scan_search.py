@@ -1,6 +1,7 @@
 """The multi-view search of the scan planes (:mod:`cnmprep.geometry.planes.scan_search`) on analytic scenes: a thin
 board that no frame labelled is found from the pooled views with its exact plane and labelled in the frames, a
-cylinder of a pillar's size is not; the store is bounded and independent of the frames' order; the snap of a weakly
+cylinder of a pillar's size is not, nor is a strip along it that one frame took for a plane kept (the curvature test
+takes the other views' points); the store is bounded and independent of the frames' order; the snap of a weakly
 constrained plane to a large one only where its fit allows it (the search's planes by default)."""
 
 from __future__ import annotations
@@ -180,3 +181,36 @@ def test_search_inputs_checked_at_entry():
         store.add(pts, np.zeros(50), np.zeros((50, 3)), np.zeros(50), 0)
     with pytest.raises(InputError, match="snap_normal"):
         snap_normal(0.0, np.zeros(3), np.eye(3), np.array([0.0, 0.0, 1.0]), np.eye(3), 3.0, 9.21, 6.63)
+
+
+def test_a_strip_along_a_large_cylinder_one_frame_took_for_a_plane_is_dropped():
+    """Frame 0's segmenter takes the strip of a pillar (radius 8 cm, 2 m away) that faces it for a plane: flat
+    within the noise in that frame, its local normals smoothed flat. The points the other views leave unexplained
+    span the arc; the curvature test that also takes them (``curvature_store``, off by default) drops the plane, the
+    test on frame 0's points alone does not."""
+    rng = np.random.default_rng(3)
+    frames = []
+    for i, pose in enumerate(poses()):
+        depth, labels, normals = render(pose, "cylinder", rng)
+        if i == 0:  # the facing strip: world points within 6 mm of the tangent plane y = 1.92 m
+            u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+            rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
+            world = (rays * depth[..., None]) @ pose[:3, :3].T + pose[:3, 3]
+            strip = (labels == 0) & (np.abs(world[..., 1] - 1.92) < 0.006)
+            labels[strip] = 2
+            normals[strip] = np.array([0.0, -1.0, 0.0]) @ pose[:3, :3]  # its windows smoothed them flat
+            normals[strip] *= -np.sign(np.sum(normals[strip] * rays[strip], axis=-1))[:, None]
+        frames.append((depth, labels, normals, pose))
+    tables = {}
+    assert not ScanPlaneConfig().curvature_store
+    for store in (True, False):
+        planes = ScanPlanes(ScanPlaneConfig(curvature_store=store))
+        for i, (depth, labels, normals, pose) in enumerate(frames):
+            params = np.array([[0.0, 0.0, 1.0, -1.0], [0.0, 0.0, 1.0, -1.0]])[:int(labels.max())]
+            planes.observe(i, labels, params, depth, K, pose, normals)
+        tables[store], _ = planes.finish()
+    assert np.count_nonzero(frames[0][1] == 2) > 150
+    kept_alone = [row for row in tables[False].planes if abs(row[3] - 3.0) > 0.05]
+    assert len(kept_alone) == 1 and abs(abs(kept_alone[0][1]) - 1.0) < 0.05  # the strip, as a plane facing y
+    assert len(tables[True]) == 1
+    np.testing.assert_allclose(tables[True].planes[0], [0.0, -1.0, 0.0, 3.0], atol=1e-3)  # the wall only

@@ -42,6 +42,7 @@ from cnmprep.geometry.planes.config import REFERENCE_PIXELS, PlaneConfig
 from cnmprep.geometry.planes.curvature import is_curved_region
 from cnmprep.geometry.planes.fitting import smallest_eigenpair, snap_normal
 from cnmprep.geometry.planes.scan_search import ResidualStore, search_planes
+from cnmprep.geometry.planes.scan_split import split_parallel_step
 from cnmprep.geometry.planes.table import ScanPlaneTable
 
 _NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], dtype=np.int64)
@@ -75,6 +76,12 @@ class ScanPlaneConfig:
     (:func:`~cnmprep.geometry.planes.curvature.is_curved`) on a sample of the inliers of all their views, and are
     dropped when curved (the top of a ring seen flat in a few frames); larger ones are rooms' planes, whose
     views' pose errors the test must not read as curvature."""
+    curvature_store: bool = False
+    """The curvature test also takes the points of the other views that the plane's rendering would label (from the
+    store of unexplained points, so only with ``search``): a strip along a large cylinder, flat within the noise in
+    the one frame whose segmenter took it for a plane, is tested on the arc all the views show. Off by default: on
+    seeds 1-10 it also dropped real small planes whose band takes in a neighbour's points (mean IoU 0.842 -> 0.845,
+    recall 0.898 -> 0.896, scan plane normal error mean 0.56 -> 0.78 deg; README)."""
     sample_points: int = 1024
     """Points per scan plane kept (evenly decimated) for the curvature test."""
     search: bool = True
@@ -120,6 +127,22 @@ class ScanPlaneConfig:
     """...and a median angle between its points' local normals and its normal of at most this (a strip along a
     cylinder fits a plane within the noise at a distance, but its normals turn across it; a thin plane's blend
     toward the neighbouring face by less)."""
+    split_steps: bool = True
+    """Split a scan plane under ``split_max_area_m2`` seen in >= 2 frames that holds two parallel surfaces side by
+    side a step apart (two box tops a few millimetres apart in height: each frame sees them within its noise, and the
+    one plane through both tilts; :func:`~cnmprep.geometry.planes.scan_split.split_parallel_step` on its sample)."""
+    split_max_area_m2: float = 1.5
+    """See ``split_steps``: the largest plane (square metres) tested."""
+    split_gain: float = 0.25
+    """See ``split_steps``: two planes must leave at most this share of one plane's weighted squared residual (the
+    best cut of Gaussian noise about one plane leaves 0.36)."""
+    split_min_points: int = 24
+    """See ``split_steps``: the least sample points of each part."""
+    split_max_shared: float = 0.5
+    """See ``split_steps``: the largest share of the smaller part's in-plane cells (``voxel_m / 4``) that the other
+    part also occupies (side by side, not noise split into two layers)."""
+    split_max_gap_m: float = 0.02
+    """See ``split_steps``: the largest step (metres) between the parts."""
 
     def __post_init__(self) -> None:
         if not 0 < self.angle_deg < 60:
@@ -128,7 +151,7 @@ class ScanPlaneConfig:
             if not 0 <= getattr(self, name) < 45:
                 raise InputError(f"ScanPlaneConfig.{name}: expected in [0, 45) degrees, got {getattr(self, name)}")
         for name in ("offset_floor_m", "offset_sigmas", "voxel_m", "noise_coeff", "curvature_max_area_m2",
-                     "snap_reference_m2", "snap_chi2", "search_snap_chi2"):
+                     "snap_reference_m2", "snap_chi2", "search_snap_chi2", "split_max_area_m2", "split_max_gap_m"):
             if not getattr(self, name) > 0:
                 raise InputError(f"ScanPlaneConfig.{name}: expected > 0, got {getattr(self, name)}")
         if not self.search_max_chi2 > 0:
@@ -139,6 +162,13 @@ class ScanPlaneConfig:
         if not 0 < self.search_max_normal_deg <= 90:
             raise InputError("ScanPlaneConfig.search_max_normal_deg: expected in (0, 90], got "
                              f"{self.search_max_normal_deg}")
+        if not (0 < self.split_gain < 1 and 0 <= self.split_max_shared <= 1):
+            raise InputError("ScanPlaneConfig.split_gain, split_max_shared: expected in (0, 1) and [0, 1], got "
+                             f"{self.split_gain}, {self.split_max_shared}")
+        if isinstance(self.split_min_points, bool) or not isinstance(self.split_min_points, int) \
+                or self.split_min_points < 3:
+            raise InputError("ScanPlaneConfig.split_min_points: expected an integer >= 3, got "
+                             f"{self.split_min_points!r}")
         for name in ("sample_step", "sample_points", "search_per_voxel", "search_min_points", "search_min_frames"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -418,10 +448,25 @@ class ScanPlanes:
                         near = None
                         changed = True
 
-    def _curved(self, plane: _Plane, e1: np.ndarray, e2: np.ndarray) -> bool:
+    def _curved(self, plane: _Plane, e1: np.ndarray, e2: np.ndarray, store: tuple | None = None) -> bool:
         """:func:`~cnmprep.geometry.planes.curvature.is_curved_region` on the plane's sample (patches of two
-        voxels)."""
+        voxels) together with the stored unexplained points (``store``: codes, rows) that its rendering would label
+        (in its voxels, within the noise threshold, local normal within ``normal_angle_deg``): a strip along a
+        large cylinder that one frame's segmenter took for a plane is flat within the noise in that frame, but the
+        other views' points it would take in span the arc."""
         sample = plane.sample
+        if store is not None:
+            codes, rows = store  # codes ascending: each voxel's points are one run
+            lo, hi = np.searchsorted(codes, plane.voxels, "left"), np.searchsorted(codes, plane.voxels, "right")
+            runs = hi - lo
+            inside = np.repeat(lo - np.cumsum(runs) + runs, runs) + np.arange(int(runs.sum()))
+            pts, sigma, local = rows[inside, :3], rows[inside, 3], rows[inside, 5:8]
+            pc = self.plane_config
+            near = ((np.abs(pts @ plane.normal - plane.offset) <= pc.inlier_sigmas * sigma + pc.inlier_floor_m)
+                    & (np.abs(local @ plane.normal) >= np.cos(np.deg2rad(pc.normal_angle_deg))))
+            if near.any():
+                sample = np.concatenate([sample, np.concatenate(
+                    [pts[near], (1.0 / (sigma[near] + 1e-3) ** 2)[:, None], local[near]], axis=1)])
         local = sample[:, 4:] if np.any(sample[:, 4:] != 0) else None
         return is_curved_region(sample[:, :3], sample[:, 3], plane.normal, self.plane_config, local, e1, e2,
                                 2 * self.config.voxel_m)
@@ -474,6 +519,43 @@ class ScanPlanes:
             new.append(len(self._planes) - 1)
         return new
 
+    def _split_step(self, r: int) -> int | None:
+        """Split scan plane ``r`` in two (``split_steps``): each part takes the moments of its sample points (scaled to
+        the plane's total weight), the voxels its points occupy plus those without a sample point (both parts),
+        and its share of the pixels. Returns the new part's index, or None."""
+        cfg = self.config
+        plane = self._planes[r]
+        if len(plane.frames) < 2:
+            return None
+        sample = plane.sample
+        x, w = sample[:, :3], sample[:, 3]
+        local = sample[:, 4:] if np.any(sample[:, 4:] != 0) else None
+        split = split_parallel_step(x, w, local, min_points=cfg.split_min_points, gain=cfg.split_gain,
+                                    max_angle_deg=cfg.angle_deg, cell_m=cfg.voxel_m / 4,
+                                    max_shared=cfg.split_max_shared, max_gap_m=cfg.split_max_gap_m)
+        if split is None:
+            return None
+        side = split.side
+        voxels_a = np.unique(_pack(np.floor(x[~side] / cfg.voxel_m).astype(np.int64)))
+        voxels_b = np.unique(_pack(np.floor(x[side] / cfg.voxel_m).astype(np.int64)))
+        rest = np.setdiff1d(plane.voxels, np.union1d(voxels_a, voxels_b), assume_unique=True)
+        other = _Plane(plane.sign)
+        other.frames, other.found, other.decimate = list(plane.frames), plane.found, plane.decimate
+        scale = plane.wsum / w.sum()
+        for target, part, voxels in ((other, side, voxels_b), (plane, ~side, voxels_a)):
+            weights, points = w[part] * scale, x[part]
+            target.wsum, target.first = float(weights.sum()), weights @ points
+            target.second = (points * weights[:, None]).T @ points
+            target.voxels = np.union1d(voxels, rest)
+        other.pixels = int(round(plane.pixels * side.mean()))
+        plane.pixels -= other.pixels
+        other.sample, plane.sample = sample[side], sample[~side]
+        plane.refit()
+        other.refit()
+        self._planes.append(other)
+        self._parent.append(len(self._parent))
+        return len(self._planes) - 1
+
     def _snap(self, kept: list[int], areas: dict[int, float]) -> None:
         """Small scan planes take the normal parallel or perpendicular to a large one where their fit allows it
         (:func:`~cnmprep.geometry.planes.fitting.snap_normal`): the search's within ``search_snap_deg``, the
@@ -501,11 +583,12 @@ class ScanPlanes:
         self._merge_touching()
         cfg = self.config
         roots = sorted({self._root(i) for i in range(len(self._planes))})
+        store = (self._store.codes, self._store.rows) if cfg.curvature_store and self._store is not None else None
         areas, kept = {}, []
         for r in roots:
             plane = self._planes[r]
             areas[r], e1, e2 = self._area(plane)
-            if areas[r] < cfg.curvature_max_area_m2 and self._curved(plane, e1, e2):
+            if areas[r] < cfg.curvature_max_area_m2 and self._curved(plane, e1, e2, store):
                 continue
             kept.append(r)
         if self._store is not None and len(self._store):
@@ -514,6 +597,14 @@ class ScanPlanes:
                 self._merge_touching(kept + new)
                 kept = sorted({self._root(i) for i in kept + new})
                 areas = {r: self._area(self._planes[r])[0] for r in kept}
+        if cfg.split_steps:
+            for r in list(kept):
+                if areas[r] < cfg.split_max_area_m2:
+                    part = self._split_step(r)
+                    if part is not None:
+                        kept.append(part)
+                        areas[r], areas[part] = self._area(self._planes[r])[0], self._area(self._planes[part])[0]
+            kept.sort()
         if cfg.snap_deg > 0 or cfg.search_snap_deg > 0:
             self._snap(kept, areas)
         pixels = np.array([self._planes[r].pixels for r in kept], dtype=np.int64)

@@ -1,0 +1,164 @@
+"""Splitting a scan plane that holds two parallel surfaces a step apart (two box tops a few millimetres apart in
+height, side by side): the association joins them because each frame sees them within its noise, and the one
+plane fitted through both tilts by the step over their short base (3.7 deg for a 7.7 mm step on a tuning room).
+
+A pure function on the plane's sample of world points (:func:`split_parallel_step`); the scan planes apply it
+(:meth:`~cnmprep.geometry.planes.scan.ScanPlanes.finish`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cnmprep.errors import InputError, check_array
+from cnmprep.geometry.planes.fitting import smallest_eigenpair
+
+__all__ = ["StepSplit", "split_parallel_step"]
+
+
+@dataclass(frozen=True)
+class StepSplit:
+    """The two parts of a split plane: ``side`` (N,) bool (True: the second part) over the sample, and each part's
+    unit normal (3,) and offset (``n . X = offset``, world frame)."""
+
+    side: np.ndarray
+    normal_a: np.ndarray
+    offset_a: float
+    normal_b: np.ndarray
+    offset_b: float
+
+
+def _fit(points: np.ndarray, weights: np.ndarray) -> tuple[float, np.ndarray, float]:
+    """Weighted squared residual sum, unit normal and offset of the weighted least-squares plane."""
+    mean = weights @ points / weights.sum()
+    centred = points - mean
+    scatter = (centred * weights[:, None]).T @ centred
+    normal, _ = smallest_eigenpair(scatter / weights.sum())
+    return float(normal @ scatter @ normal), normal, float(normal @ mean)
+
+
+def _two_planes(points: np.ndarray, weights: np.ndarray, direction: np.ndarray, min_points: int
+                ) -> np.ndarray | None:
+    """The best weighted two-cluster cut of the points' heights along ``direction``, refined by assigning each point
+    to the nearer of the two planes fitted (4 rounds). None when a part falls under ``min_points``."""
+    height = points @ direction
+    order = np.argsort(height, kind="stable")
+    h, w = height[order], weights[order]
+    cw, c1, c2 = np.cumsum(w), np.cumsum(w * h), np.cumsum(w * h * h)
+    k = np.arange(min_points, len(h) - min_points + 1)
+    wl, sl, ql = cw[k - 1], c1[k - 1], c2[k - 1]
+    wr, sr, qr = cw[-1] - wl, c1[-1] - sl, c2[-1] - ql
+    cut = int(k[np.argmin(ql - sl ** 2 / wl + qr - sr ** 2 / wr)])
+    side = np.zeros(len(points), bool)
+    side[order[cut:]] = True
+    for _ in range(4):
+        _, na, da = _fit(points[~side], weights[~side])
+        _, nb, db = _fit(points[side], weights[side])
+        new_side = np.abs(points @ nb - db) < np.abs(points @ na - da)
+        if new_side.sum() < min_points or (~new_side).sum() < min_points:
+            return None
+        if np.array_equal(new_side, side):
+            break
+        side = new_side
+    return side
+
+
+def _patch_normals(points: np.ndarray, weights: np.ndarray, n0: np.ndarray, e1: np.ndarray, e2: np.ndarray,
+                   patch_m: float) -> np.ndarray:
+    """(k, 3) unit normals (oriented along ``n0``) fitted to the in-plane patches of ``patch_m`` (axes ``e1``,
+    ``e2``) that hold at least 12 points."""
+    cells = np.floor(np.stack([points @ e1, points @ e2], axis=1) / patch_m).astype(np.int64)
+    _, patch, counts = np.unique(cells[:, 0] * (1 << 32) + cells[:, 1], return_inverse=True, return_counts=True)
+    normals = []
+    for c in np.flatnonzero(counts >= 12):
+        members = np.flatnonzero(patch == c)
+        _, n, _ = _fit(points[members], weights[members])
+        normals.append(n if n @ n0 >= 0 else -n)
+    return np.asarray(normals).reshape(-1, 3)
+
+
+def split_parallel_step(points: np.ndarray, weights: np.ndarray, local_normals: np.ndarray | None, *,
+                        min_points: int = 24, gain: float = 0.25, max_angle_deg: float = 5.0, cell_m: float = 0.02,
+                        max_shared: float = 0.5, max_gap_m: float = 0.02) -> StepSplit | None:
+    """Two parallel planes side by side that explain a plane's points much better than one, or None.
+
+    A split is taken only when all hold: (1) two planes (the best cut of the heights along the fitted normal, the median
+    normal of ``4 cell_m`` patches or the mean local normal, refined by nearest-plane assignment) leave at most ``gain``
+    of the single plane's weighted squared residual (noise about one plane leaves 0.36 for the best cut of a Gaussian,
+    so a step, not noise; at 1.4 mm noise that takes a step of about 7 noise widths); (2) their normals are within
+    ``max_angle_deg``; (3) they lie side by side, not one over the other: of the in-plane ``cell_m`` cells the smaller
+    part occupies, at most ``max_shared`` are also the other's (noise split into two layers shares nearly all); (4) the
+    second part's centroid is within ``max_gap_m`` of the first plane (a step, not two surfaces the association should
+    not have joined); (5) each part is flat: the median angle between its normal and those of its ``4 cell_m`` patches
+    is at most ``max_angle_deg / 2`` (a crease is not cut into two tilted parallel bands).
+
+    Args:
+        points: (N, 3) float world points (metres) of one plane; weights: (N,) float > 0 (``1 / sigma^2``);
+            local_normals: (N, 3) float world unit normals of the points, or None (zeros count as None).
+        min_points: the least points of each part (N must be at least twice this).
+    Returns:
+        :class:`StepSplit`, or None when no split passes.
+    """
+    check_array("points", points, ndim=2, dtype_kind="f")
+    if points.shape[1] != 3:
+        raise InputError(f"points: expected (N, 3), got {points.shape}")
+    check_array("weights", weights, shape=(len(points),), dtype_kind="f")
+    if local_normals is not None:
+        check_array("local_normals", local_normals, shape=(len(points), 3), dtype_kind="f")
+    if isinstance(min_points, bool) or not isinstance(min_points, int) or min_points < 3:
+        raise InputError(f"min_points: expected an integer >= 3, got {min_points!r}")
+    if not (0 < gain < 1 and 0 < max_angle_deg < 90 and cell_m > 0 and 0 <= max_shared <= 1 and max_gap_m > 0):
+        raise InputError(f"split_parallel_step: expected 0 < gain < 1, 0 < max_angle_deg < 90, cell_m > 0, "
+                         f"0 <= max_shared <= 1, max_gap_m > 0; got {gain}, {max_angle_deg}, {cell_m}, {max_shared}, "
+                         f"{max_gap_m}")
+    if len(points) < 2 * min_points or not np.all(weights > 0):
+        return None
+    total, n0, _ = _fit(points, weights)
+    if total <= 0:
+        return None
+    e1 = np.cross(n0, [1.0, 0.0, 0.0] if abs(n0[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n0, e1)
+    patch_m = 4 * cell_m
+    directions = [n0]
+    patches = _patch_normals(points, weights, n0, e1, e2, patch_m)
+    if len(patches) >= 3:  # most patches lie on one surface: their median is not tilted by a step, unlike n0
+        median = np.median(patches, axis=0)
+        directions.append(median / np.linalg.norm(median))
+    if local_normals is not None and np.any(local_normals != 0):
+        mean_local = weights @ (local_normals * np.sign(local_normals @ n0)[:, None])
+        if np.linalg.norm(mean_local) > 0:
+            directions.append(mean_local / np.linalg.norm(mean_local))
+    best, best_cost = None, np.inf
+    for direction in directions:
+        side = _two_planes(points, weights, direction, min_points)
+        if side is None:
+            continue
+        cost = _fit(points[~side], weights[~side])[0] + _fit(points[side], weights[side])[0]
+        if cost < best_cost:
+            best, best_cost = side, cost
+    if best is None or best_cost > gain * total:
+        return None
+    side = best
+    _, na, da = _fit(points[~side], weights[~side])
+    _, nb, db = _fit(points[side], weights[side])
+    if abs(float(na @ nb)) < np.cos(np.deg2rad(max_angle_deg)):
+        return None
+    cells = np.floor(np.stack([points @ e1, points @ e2], axis=1) / cell_m).astype(np.int64)
+    codes = cells[:, 0] * (1 << 32) + cells[:, 1]
+    cells_a, cells_b = np.unique(codes[~side]), np.unique(codes[side])
+    shared = len(np.intersect1d(cells_a, cells_b, assume_unique=True))
+    if shared > max_shared * min(len(cells_a), len(cells_b)):
+        return None
+    if abs(float(points[side].mean(axis=0) @ na) - da) > max_gap_m:
+        return None
+    cos_patch = np.cos(np.deg2rad(max_angle_deg / 2))
+    for part, normal in ((~side, na), (side, nb)):
+        agree = np.abs(_patch_normals(points[part], weights[part], normal, e1, e2, patch_m) @ normal)
+        if len(agree) == 0 or np.median(agree) < cos_patch:
+            return None
+    if nb @ na < 0:
+        nb, db = -nb, -db
+    return StepSplit(side=side, normal_a=na, offset_a=da, normal_b=nb, offset_b=db)
