@@ -29,6 +29,9 @@ from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.normals import normals_unfold_reference
 from cnmprep.geometry.planes.scan import ScanPlanes
 
+LONG_FRAMES = 48
+"""Frames of the longer scan whose throughput is also reported (the once-per-scan work spread as in real scans)."""
+
 
 def write_synthetic_shard(path: Path, num_frames: int, seed: int = 0) -> Path:
     """A converted-scan shard of ``num_frames`` noisy 640x480 synthetic frames."""
@@ -131,6 +134,12 @@ def _run(quick: bool) -> str:
         unfold_alone = _unfold_alone(shard)
         budgets = {scope: stage_budget(shard, tmp / f"budget_{scope}", CnmConfig(plane_scope=scope))
                    for scope in ("scan", "frame")}
+        # a scan's once-per-scan work (the scan planes' search, curvature tests, table) over more frames, as in a
+        # real scan of thousands; Depth2normal's cost per frame does not depend on the scan's length
+        long_frames = 3 * frames if quick else LONG_FRAMES
+        long_shard = write_synthetic_shard(tmp / "in" / "synthetic_room_long.h5", long_frames)
+        long_results = {name: frames_per_second(long_shard, tmp / f"long_{scope}", CnmConfig(plane_scope=scope))
+                        for name, scope in (("default (scan scope)", "scan"), ("frame plane scope", "frame"))}
         gpu = None
         if torch.cuda.is_available():
             frames_per_second(shard, tmp / "gpu_warm", CnmConfig(), device="cuda")
@@ -152,6 +161,10 @@ def _run(quick: bool) -> str:
     for name, (fps, fps_cpu, coverage) in results.items():
         rows.append(f"| {name} | {fps:.2f} | {fps_cpu:.2f} | {fps_cpu / baseline[1]:.1f}x "
                     f"| {fps_cpu / unfold_alone[1]:.1f}x | {coverage:.3f} |")
+    for name, (fps, fps_cpu, coverage) in long_results.items():
+        rows.append(f"| {name}, {long_frames}-frame scan | {fps:.2f} | {fps_cpu:.2f} | {fps_cpu / baseline[1]:.1f}x "
+                    f"| {fps_cpu / unfold_alone[1]:.1f}x (Depth2normal per frame from the {frames} frames) "
+                    f"| {coverage:.3f} |")
     rows += ["", f"### Where the time goes (CPU ms per frame, default settings, {frames} frames)", "",
              "| stage | scan scope (default) | frame scope |", "| --- | --- | --- |"]
     for row in dict.fromkeys(r for r, _, _ in STAGES):
