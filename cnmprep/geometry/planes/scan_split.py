@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cnmprep.errors import InputError, check_array
-from cnmprep.geometry.planes.fitting import smallest_eigenpair
+from cnmprep.geometry.planes.fitting import fit_plane, plane_basis
 
 __all__ = ["StepSplit", "split_parallel_step"]
 
@@ -32,11 +32,8 @@ class StepSplit:
 
 def _fit(points: np.ndarray, weights: np.ndarray) -> tuple[float, np.ndarray, float]:
     """Weighted squared residual sum, unit normal and offset of the weighted least-squares plane."""
-    mean = weights @ points / weights.sum()
-    centred = points - mean
-    scatter = (centred * weights[:, None]).T @ centred
-    normal, _ = smallest_eigenpair(scatter / weights.sum())
-    return float(normal @ scatter @ normal), normal, float(normal @ mean)
+    normal, offset, mean_squared = fit_plane(points, weights)
+    return mean_squared * float(weights.sum()), normal, offset
 
 
 def _two_planes(points: np.ndarray, weights: np.ndarray, direction: np.ndarray, min_points: int
@@ -118,9 +115,7 @@ def split_parallel_step(points: np.ndarray, weights: np.ndarray, local_normals: 
     total, n0, _ = _fit(points, weights)
     if total <= 0:
         return None
-    e1 = np.cross(n0, [1.0, 0.0, 0.0] if abs(n0[0]) < 0.9 else [0.0, 1.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(n0, e1)
+    e1, e2 = plane_basis(n0)
     patch_m = 4 * cell_m
     directions = [n0]
     patches = _patch_normals(points, weights, n0, e1, e2, patch_m)
