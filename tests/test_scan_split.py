@@ -1,7 +1,8 @@
 """The split of a scan plane holding two parallel surfaces a step apart
 (:mod:`cnmprep.geometry.planes.scan_split`): taken for two box tops side by side 8 mm apart, refused for noise about
 one plane, for two layers over one another, for surfaces too far apart and for a crease; and in the scan planes,
-two box tops that every frame labels as one plane become two scan planes with their exact equations."""
+two box tops that every frame labels as one plane become two scan planes with their exact equations. A staircase
+(tops 6 cm apart) that two frames fitted one tilted plane through is dropped, and the search finds its two tops."""
 
 from __future__ import annotations
 
@@ -83,9 +84,10 @@ K = intrinsics_matrix(146.25, 146.25, 80.0, 60.0)
 TOP_Z = 0.8
 
 
-def render_tops(pose: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """World z up: a top x in [-0.3, 0], y in [-0.3, 0.3] at z = 0.8 m and one x in [0, 0.3] at 0.8 m + 8 mm; the
-    floor elsewhere (not labelled). Returns depth (Kinect-like noise), the frame's labels (both tops one plane, 1),
+def render_tops(pose: np.ndarray, rng: np.random.Generator, step: float = STEP_M
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """World z up: a top x in [-0.3, 0], y in [-0.3, 0.3] at z = 0.8 m and one x in [0, 0.3] at 0.8 m + ``step``;
+    the floor elsewhere (not labelled). Returns depth (Kinect-like noise), the frame's labels (both tops one plane, 1),
     camera-frame normals and the GT top index (0 / 1, -1 off the tops)."""
     u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
     rays_c = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
@@ -93,7 +95,7 @@ def render_tops(pose: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray,
     o = pose[:3, 3]
     t = -o[2] / rays[..., 2]
     which = np.full((H, W), -1)
-    for index, (x0, x1, z) in enumerate(((-0.3, 0.0, TOP_Z), (0.0, 0.3, TOP_Z + STEP_M))):
+    for index, (x0, x1, z) in enumerate(((-0.3, 0.0, TOP_Z), (0.0, 0.3, TOP_Z + step))):
         tt = (z - o[2]) / rays[..., 2]
         p = o + rays * tt[..., None]
         hit = (tt > 0) & (tt < t) & (p[..., 0] >= x0) & (p[..., 0] < x1) & (np.abs(p[..., 1]) <= 0.3)
@@ -138,3 +140,30 @@ def test_scan_planes_split_two_tops_that_every_frame_joins():
     _, joined = results[False]
     assert len(joined) == 1
     assert np.degrees(np.arccos(abs(joined.planes[0, 2]))) > 0.5
+
+
+def test_a_staircase_two_frames_fitted_one_plane_through_is_dropped_and_its_tops_found():
+    rng = np.random.default_rng(1)
+    step = 0.06
+    poses = [look_at(np.array([-0.2 + 0.4 * i / 9, -0.35, 1.35]), np.array([0.0, 0.0, TOP_Z])) for i in range(10)]
+    frames = []
+    for i, pose in enumerate(poses):
+        depth, labels, normals, which = render_tops(pose, rng, step)
+        if i >= 2:  # only frames 0 and 1 took the two tops for one plane; the others left them unlabelled
+            labels[:] = 0
+        frames.append((pose, depth, labels, normals, which))
+    tables = {}
+    for bias in (8.0, 0.0):
+        planes = ScanPlanes(ScanPlaneConfig(max_normal_bias_deg=bias))
+        for i, (pose, depth, labels, normals, _) in enumerate(frames):
+            planes.observe(i, labels, np.array([[0.0, 0.0, 1.0, -1.0]]), depth, K, pose, normals)
+        tables[bias], _ = planes.finish()
+    tilt = [np.degrees(np.arccos(abs(row[2]))) for row in tables[0.0].planes]
+    assert len(tilt) >= 1 and max(tilt) > 8.0  # without the test: the plane through the staircase, tilted
+    rows = [row for row in tables[8.0].planes if abs(row[3]) > 0.1]  # the floor (z = 0), unlabelled, is found too
+    assert len(rows) == 2
+    for row in rows:
+        assert np.degrees(np.arccos(abs(row[2]))) < 1.0  # the two tops, level
+    np.testing.assert_allclose(sorted(-row[3] / row[2] for row in rows), [TOP_Z, TOP_Z + step], atol=3e-3)
+    with pytest.raises(InputError, match="max_normal_bias_deg"):
+        ScanPlaneConfig(max_normal_bias_deg=-1.0)

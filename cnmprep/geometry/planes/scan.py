@@ -82,6 +82,11 @@ class ScanPlaneConfig:
     the one frame whose segmenter took it for a plane, is tested on the arc all the views show. Off by default: on
     seeds 1-10 it also dropped real small planes whose band takes in a neighbour's points (mean IoU 0.842 -> 0.845,
     recall 0.898 -> 0.896, scan plane normal error mean 0.56 -> 0.78 deg; README)."""
+    max_normal_bias_deg: float = 8.0
+    """A scan plane whose sample's local normals lean on average more than this from its normal is dropped (0 =
+    off): a staircase the frames' segmenters fitted one plane through (box tops a few centimetres apart in height
+    at a grazing angle: one plane tilted 9 deg), or a plane across a crease. Its points in the other frames are then
+    left to the multi-view search."""
     sample_points: int = 1024
     """Points per scan plane kept (evenly decimated) for the curvature test."""
     search: bool = True
@@ -147,7 +152,7 @@ class ScanPlaneConfig:
     def __post_init__(self) -> None:
         if not 0 < self.angle_deg < 60:
             raise InputError(f"ScanPlaneConfig.angle_deg: expected in (0, 60) degrees, got {self.angle_deg}")
-        for name in ("snap_deg", "search_snap_deg"):
+        for name in ("snap_deg", "search_snap_deg", "max_normal_bias_deg"):
             if not 0 <= getattr(self, name) < 45:
                 raise InputError(f"ScanPlaneConfig.{name}: expected in [0, 45) degrees, got {getattr(self, name)}")
         for name in ("offset_floor_m", "offset_sigmas", "voxel_m", "noise_coeff", "curvature_max_area_m2",
@@ -471,6 +476,19 @@ class ScanPlanes:
         return is_curved_region(sample[:, :3], sample[:, 3], plane.normal, self.plane_config, local, e1, e2,
                                 2 * self.config.voxel_m)
 
+    @staticmethod
+    def _normal_bias_deg(plane: _Plane) -> float:
+        """Angle (degrees) between the plane's normal and the weighted mean of its sample's local normals (0 without
+        local normals)."""
+        local, weight = plane.sample[:, 4:], plane.sample[:, 3]
+        has = np.any(local != 0, axis=1)
+        if not has.any():
+            return 0.0
+        oriented = local[has] * np.sign(local[has] @ plane.normal)[:, None]
+        mean = weight[has] @ oriented
+        norm = float(np.linalg.norm(mean))
+        return float(np.degrees(np.arccos(min(1.0, abs(float(mean @ plane.normal)) / norm)))) if norm > 0 else 0.0
+
     def _area(self, plane: _Plane) -> tuple[float, np.ndarray, np.ndarray]:
         """The plane's area (its occupied ``voxel_m`` cells in the plane, square metres) and in-plane axes."""
         cell = self.config.voxel_m
@@ -589,6 +607,8 @@ class ScanPlanes:
             plane = self._planes[r]
             areas[r], e1, e2 = self._area(plane)
             if areas[r] < cfg.curvature_max_area_m2 and self._curved(plane, e1, e2, store):
+                continue
+            if cfg.max_normal_bias_deg > 0 and self._normal_bias_deg(plane) > cfg.max_normal_bias_deg:
                 continue
             kept.append(r)
         if self._store is not None and len(self._store):
