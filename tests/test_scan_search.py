@@ -214,3 +214,19 @@ def test_a_strip_along_a_large_cylinder_one_frame_took_for_a_plane_is_dropped():
     assert len(kept_alone) == 1 and abs(abs(kept_alone[0][1]) - 1.0) < 0.05  # the strip, as a plane facing y
     assert len(tables[True]) == 1
     np.testing.assert_allclose(tables[True].planes[0], [0.0, -1.0, 0.0, 3.0], atol=1e-3)  # the wall only
+
+
+def test_a_room_plane_is_kept_whatever_its_local_normals_lean():
+    """The staircase drop (``max_normal_bias_deg``) is for small planes: a wall seen from 3 m (several square metres)
+    whose local normals all lean 10 deg (a sensor's distortion) keeps its scan plane."""
+    rng = np.random.default_rng(4)
+    lean = np.radians(10.0)
+    tilt = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(lean), -np.sin(lean)], [0.0, np.sin(lean), np.cos(lean)]])
+    planes = ScanPlanes(ScanPlaneConfig(search=False))
+    for i, pose in enumerate(poses()):
+        depth, labels, normals = render(pose, "cylinder", rng)
+        planes.observe(i, labels, np.array([[0.0, 0.0, 1.0, -1.0]]), depth, K, pose,
+                       (normals @ tilt.T).astype(np.float32))
+    table, _ = planes.finish()
+    assert len(table) == 1 and table.area_m2[0] > ScanPlaneConfig().curvature_max_area_m2
+    np.testing.assert_allclose(table.planes[0], [0.0, -1.0, 0.0, 3.0], atol=1e-3)

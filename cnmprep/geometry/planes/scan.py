@@ -83,10 +83,11 @@ class ScanPlaneConfig:
     seeds 1-10 it also dropped real small planes whose band takes in a neighbour's points (mean IoU 0.842 -> 0.845,
     recall 0.898 -> 0.896, scan plane normal error mean 0.56 -> 0.78 deg; README)."""
     max_normal_bias_deg: float = 8.0
-    """A scan plane whose sample's local normals lean on average more than this from its normal is dropped (0 =
-    off): a staircase the frames' segmenters fitted one plane through (box tops a few centimetres apart in height
-    at a grazing angle: one plane tilted 9 deg), or a plane across a crease. Its points in the other frames are then
-    left to the multi-view search."""
+    """A scan plane smaller than ``curvature_max_area_m2`` whose sample's local normals lean on average more than this
+    from its normal is dropped (0 = off): a staircase the frames' segmenters fitted one plane through (box tops a
+    few centimetres apart in height at a grazing angle: one plane tilted 9 deg), a strip along a large cylinder, or a
+    plane across a crease. Its points in the other frames are then left to the multi-view search. Rooms' planes are
+    never dropped (a sensor's distortion must not remove a wall). Seeds 1-10: mean IoU 0.842 -> 0.852 (README)."""
     sample_points: int = 1024
     """Points per scan plane kept (evenly decimated) for the curvature test."""
     search: bool = True
@@ -608,7 +609,8 @@ class ScanPlanes:
             areas[r], e1, e2 = self._area(plane)
             if areas[r] < cfg.curvature_max_area_m2 and self._curved(plane, e1, e2, store):
                 continue
-            if cfg.max_normal_bias_deg > 0 and self._normal_bias_deg(plane) > cfg.max_normal_bias_deg:
+            if (cfg.max_normal_bias_deg > 0 and areas[r] < cfg.curvature_max_area_m2
+                    and self._normal_bias_deg(plane) > cfg.max_normal_bias_deg):
                 continue
             kept.append(r)
         if self._store is not None and len(self._store):
