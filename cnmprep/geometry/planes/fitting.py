@@ -128,6 +128,14 @@ def label_moments(labels: np.ndarray, points: np.ndarray, weights: np.ndarray, n
     return count, wsum, first, second
 
 
+def mean_oriented_normal(normals: np.ndarray, weights: np.ndarray, reference: np.ndarray) -> np.ndarray | None:
+    """Unit weighted mean (3,) float64 of ``normals`` (N, 3) each flipped to the side of ``reference`` (3,), with
+    ``weights`` (N,); zero rows (undefined normals) count for nothing. None when the mean is zero."""
+    total = weights @ (normals * np.sign(normals @ reference)[:, None])
+    norm = float(np.linalg.norm(total))
+    return total / norm if norm > 0 else None
+
+
 def plane_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors (3,) float64 completing the unit ``normal`` (3,) to a right-handed orthonormal
     basis ``(e1, e2, normal)`` (written out: ``np.cross`` costs more than the rest of a small fit)."""

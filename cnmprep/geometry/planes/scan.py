@@ -40,7 +40,7 @@ from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.noise import KINECT_SIGMA0, depth_sigma
 from cnmprep.geometry.planes.config import REFERENCE_PIXELS, PlaneConfig
 from cnmprep.geometry.planes.curvature import is_curved_region
-from cnmprep.geometry.planes.fitting import smallest_eigenpair, snap_normal
+from cnmprep.geometry.planes.fitting import mean_oriented_normal, smallest_eigenpair, snap_normal
 from cnmprep.geometry.planes.scan_search import ResidualStore, search_planes
 from cnmprep.geometry.planes.scan_split import split_parallel_step
 from cnmprep.geometry.planes.table import ScanPlaneTable
@@ -481,14 +481,8 @@ class ScanPlanes:
     def _normal_bias_deg(plane: _Plane) -> float:
         """Angle (degrees) between the plane's normal and the weighted mean of its sample's local normals (0 without
         local normals)."""
-        local, weight = plane.sample[:, 4:], plane.sample[:, 3]
-        has = np.any(local != 0, axis=1)
-        if not has.any():
-            return 0.0
-        oriented = local[has] * np.sign(local[has] @ plane.normal)[:, None]
-        mean = weight[has] @ oriented
-        norm = float(np.linalg.norm(mean))
-        return float(np.degrees(np.arccos(min(1.0, abs(float(mean @ plane.normal)) / norm)))) if norm > 0 else 0.0
+        mean = mean_oriented_normal(plane.sample[:, 4:], plane.sample[:, 3], plane.normal)
+        return 0.0 if mean is None else float(np.degrees(np.arccos(min(1.0, abs(float(mean @ plane.normal))))))
 
     def _area(self, plane: _Plane) -> tuple[float, np.ndarray, np.ndarray]:
         """The plane's area (its occupied ``voxel_m`` cells in the plane, square metres) and in-plane axes."""
@@ -607,10 +601,9 @@ class ScanPlanes:
         for r in roots:
             plane = self._planes[r]
             areas[r], e1, e2 = self._area(plane)
-            if areas[r] < cfg.curvature_max_area_m2 and self._curved(plane, e1, e2, store):
-                continue
-            if (cfg.max_normal_bias_deg > 0 and areas[r] < cfg.curvature_max_area_m2
-                    and self._normal_bias_deg(plane) > cfg.max_normal_bias_deg):
+            if areas[r] < cfg.curvature_max_area_m2 and (
+                    self._curved(plane, e1, e2, store)
+                    or 0 < cfg.max_normal_bias_deg < self._normal_bias_deg(plane)):  # a staircase, not a plane
                 continue
             kept.append(r)
         if self._store is not None and len(self._store):

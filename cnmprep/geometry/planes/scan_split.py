@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cnmprep.errors import InputError, check_array
-from cnmprep.geometry.planes.fitting import fit_plane, plane_basis
+from cnmprep.geometry.planes.fitting import fit_plane, mean_oriented_normal, plane_basis
 
 __all__ = ["StepSplit", "split_parallel_step"]
 
@@ -122,10 +122,10 @@ def split_parallel_step(points: np.ndarray, weights: np.ndarray, local_normals: 
     if len(patches) >= 3:  # most patches lie on one surface: their median is not tilted by a step, unlike n0
         median = np.median(patches, axis=0)
         directions.append(median / np.linalg.norm(median))
-    if local_normals is not None and np.any(local_normals != 0):
-        mean_local = weights @ (local_normals * np.sign(local_normals @ n0)[:, None])
-        if np.linalg.norm(mean_local) > 0:
-            directions.append(mean_local / np.linalg.norm(mean_local))
+    if local_normals is not None:
+        mean_local = mean_oriented_normal(local_normals, weights, n0)
+        if mean_local is not None:
+            directions.append(mean_local)
     best, best_cost = None, np.inf
     for direction in directions:
         side = _two_planes(points, weights, direction, min_points)
