@@ -388,7 +388,7 @@ def _label_frame_reference(planes: ScanPlanes, depth, normals, k, pose) -> np.nd
     """label_frame by its definition, plane by plane: among the planes occupying a pixel's voxel, those whose
     distance is within the threshold and local normal within the gate; the nearest in units of the threshold, the
     smaller id on a tie."""
-    from cnmprep.geometry.planes.scan import _pack
+    from cnmprep.geometry.planes.scan_search import pack_voxels
 
     pc, table = planes.plane_config, planes.table
     h, w = depth.shape
@@ -398,7 +398,7 @@ def _label_frame_reference(planes: ScanPlanes, depth, normals, k, pose) -> np.nd
     z = np.where(ok, z, 0.0)
     cam = np.stack([(u - k[0, 2]) / k[0, 0] * z, (v - k[1, 2]) / k[1, 1] * z, z], axis=-1)
     pts = (cam.reshape(-1, 3) @ pose[:3, :3].T + pose[:3, 3]).reshape(h, w, 3)
-    codes = _pack(np.floor(pts / planes.config.voxel_m).astype(np.int64))
+    codes = pack_voxels(pts, planes.config.voxel_m)
     thresh = pc.inlier_sigmas * depth_sigma(z, pc.noise_coeff) + pc.inlier_floor_m
     cam_planes = table.in_camera(pose)
     codes_all, ids_all, _ = planes._index

@@ -36,6 +36,19 @@ def fit_plane(points: np.ndarray, weights: np.ndarray | None = None) -> tuple[np
     return plane_from_moments(wsum, centroid * wsum, cov * wsum + np.outer(centroid, centroid) * wsum)
 
 
+def point_moments(points: np.ndarray, weights: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Weighted moment sums of ``points`` (N, 3) float64 with ``weights`` (N,): ``(sum w, (3,) sum w X,
+    (3, 3) sum w X X^T)``, as :func:`plane_from_moments` takes them."""
+    return float(weights.sum()), weights @ points, (points * weights[:, None]).T @ points
+
+
+def in_plane_cells(points: np.ndarray, e1: np.ndarray, e2: np.ndarray, size_m: float) -> np.ndarray:
+    """(N,) int64 code of the square in-plane cell of side ``size_m`` (metres) that holds each of ``points``
+    (N, 3), on the plane axes ``e1``, ``e2`` (3,) unit: equal codes, equal cells."""
+    cells = np.floor(np.stack([points @ e1, points @ e2], axis=1) / size_m).astype(np.int64)
+    return cells[:, 0] * (1 << 32) + cells[:, 1]
+
+
 def plane_from_moments(wsum: float, first: np.ndarray, second: np.ndarray) -> tuple[np.ndarray, float, float]:
     """Plane from weighted moment sums: ``wsum = sum w``, ``first`` (3,) ``= sum w X``, ``second`` (3, 3)
     ``= sum w X X^T`` (float64). Returns ``(n, d, weighted mean squared distance)``, n facing the camera."""

@@ -40,15 +40,24 @@ from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.noise import KINECT_SIGMA0, depth_sigma
 from cnmprep.geometry.planes.config import REFERENCE_PIXELS, PlaneConfig
 from cnmprep.geometry.planes.curvature import is_curved_region
-from cnmprep.geometry.planes.fitting import mean_oriented_normal, smallest_eigenpair, snap_normal
-from cnmprep.geometry.planes.scan_search import ResidualStore, search_planes
+from cnmprep.geometry.planes.fitting import (
+    in_plane_cells,
+    mean_oriented_normal,
+    point_moments,
+    smallest_eigenpair,
+    snap_normal,
+)
+from cnmprep.geometry.planes.scan_search import (
+    NEIGHBOUR_CODES,
+    VOXEL_BIAS,
+    ResidualStore,
+    pack_voxels,
+    search_planes,
+    unpack_voxels,
+)
 from cnmprep.geometry.planes.scan_split import split_parallel_step
 from cnmprep.geometry.planes.table import ScanPlaneTable
 
-_NEIGHBOURS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], dtype=np.int64)
-# the 27 neighbours as offsets of packed codes (fields are biased, so adding a signed offset moves one field)
-_NEIGHBOUR_CODES = (_NEIGHBOURS[:, 0] << 42) + (_NEIGHBOURS[:, 1] << 21) + _NEIGHBOURS[:, 2]
-_BIAS = 1 << 20  # voxel indices are offset by this before packing (21 bits each)
 LOOKUP_MAX_CELLS = 1 << 22
 """Largest voxel box (cells) that :meth:`ScanPlanes.label_frame` looks the pixels' voxels up in through a dense table
 (4-5 bytes a cell: 21 MB at most); the scan's box when it fits, else the frame's, else a binary search."""
@@ -182,15 +191,6 @@ class ScanPlaneConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-
-def _pack(ijk: np.ndarray) -> np.ndarray:
-    ijk = ijk + _BIAS
-    return (ijk[..., 0] << 42) | (ijk[..., 1] << 21) | ijk[..., 2]
-
-
-def _unpack(codes: np.ndarray) -> np.ndarray:
-    return np.stack([(codes >> 42) & 0x1FFFFF, (codes >> 21) & 0x1FFFFF, codes & 0x1FFFFF], axis=1) - _BIAS
 
 
 def _box_lookup(ijk: np.ndarray, starts: np.ndarray, counts: np.ndarray, lo: np.ndarray, hi: np.ndarray
@@ -380,9 +380,7 @@ class ScanPlanes:
             if len(idx) < 3:
                 continue
             p, wt = pts[idx], weight[idx]
-            wsum = float(wt.sum())
-            first = wt @ p
-            second = (p * wt[:, None]).T @ p
+            wsum, first, second = point_moments(p, wt)
             mean = first / wsum
             n, _ = smallest_eigenpair(second / wsum - np.outer(mean, mean))
             if n @ (t - mean) < 0:
@@ -390,7 +388,7 @@ class ScanPlanes:
             # standard error of the centroid along the normal under the noise model (axial noise ~ normal)
             centroid_err = float(np.sqrt(1.0 / wsum))
             tol = max(cfg.offset_floor_m, cfg.offset_sigmas * centroid_err)
-            voxels = np.unique(_pack(np.floor(p / cfg.voxel_m).astype(np.int64)))
+            voxels = np.unique(pack_voxels(p, cfg.voxel_m))
             near = None  # the voxels and their neighbours, once a plane passes the cheaper tests
             matches: list[tuple[float, int]] = []
             for j in range(len(self._planes)):
@@ -403,7 +401,7 @@ class ScanPlanes:
                 if distance > tol:
                     continue
                 if near is None:
-                    near = np.unique((voxels[:, None] + _NEIGHBOUR_CODES[None, :]).ravel())
+                    near = np.unique((voxels[:, None] + NEIGHBOUR_CODES[None, :]).ravel())
                 if not np.isin(near, plane.voxels, assume_unique=True).any():
                     continue
                 matches.append((distance, j))
@@ -447,7 +445,7 @@ class ScanPlanes:
                     if abs(float(pa.normal @ centroid) - pa.offset) > cfg.offset_floor_m:
                         continue
                     if near is None:
-                        near = np.unique((pa.voxels[:, None] + _NEIGHBOUR_CODES[None, :]).ravel())
+                        near = np.unique((pa.voxels[:, None] + NEIGHBOUR_CODES[None, :]).ravel())
                     if np.isin(pb.voxels, near).any():
                         pa.absorb(pb)
                         self._parent[b] = a
@@ -487,12 +485,11 @@ class ScanPlanes:
     def _area(self, plane: _Plane) -> tuple[float, np.ndarray, np.ndarray]:
         """The plane's area (its occupied ``voxel_m`` cells in the plane, square metres) and in-plane axes."""
         cell = self.config.voxel_m
-        centres = (_unpack(plane.voxels) + 0.5) * cell
+        centres = (unpack_voxels(plane.voxels) + 0.5) * cell
         e1 = np.cross(plane.normal, [1.0, 0.0, 0.0] if abs(plane.normal[0]) < 0.9 else [0.0, 1.0, 0.0])
         e1 /= np.linalg.norm(e1)
         e2 = np.cross(plane.normal, e1)
-        cells = np.floor(np.stack([centres @ e1, centres @ e2], axis=1) / cell).astype(np.int64) + _BIAS
-        return len(np.unique((cells[:, 0] << 21) | cells[:, 1])) * cell * cell, e1, e2
+        return len(np.unique(in_plane_cells(centres, e1, e2, cell))) * cell * cell, e1, e2
 
     def _search(self, store: ResidualStore, kept: list[int]) -> list[int]:
         """The multi-view search (:func:`~cnmprep.geometry.planes.scan_search.search_planes`) on the stored points
@@ -549,16 +546,15 @@ class ScanPlanes:
         if split is None:
             return None
         side = split.side
-        voxels_a = np.unique(_pack(np.floor(x[~side] / cfg.voxel_m).astype(np.int64)))
-        voxels_b = np.unique(_pack(np.floor(x[side] / cfg.voxel_m).astype(np.int64)))
+        voxels_a = np.unique(pack_voxels(x[~side], cfg.voxel_m))
+        voxels_b = np.unique(pack_voxels(x[side], cfg.voxel_m))
         rest = np.setdiff1d(plane.voxels, np.union1d(voxels_a, voxels_b), assume_unique=True)
         other = _Plane(plane.sign)
         other.frames, other.found, other.decimate = list(plane.frames), plane.found, plane.decimate
         scale = plane.wsum / w.sum()
         for target, part, voxels in ((other, side, voxels_b), (plane, ~side, voxels_a)):
             weights, points = w[part] * scale, x[part]
-            target.wsum, target.first = float(weights.sum()), weights @ points
-            target.second = (points * weights[:, None]).T @ points
+            target.wsum, target.first, target.second = point_moments(points, weights)
             target.voxels = np.union1d(voxels, rest)
         other.pixels = int(round(plane.pixels * side.mean()))
         plane.pixels -= other.pixels
@@ -652,7 +648,7 @@ class ScanPlanes:
         """The occupied voxels of the sorted index ``codes_all`` and, when their box is small enough, its dense
         table (``_voxels``)."""
         voxels, starts, counts = np.unique(codes_all, return_index=True, return_counts=True)
-        ijk = _unpack(voxels)
+        ijk = unpack_voxels(voxels)
         lookup = None
         if len(voxels):
             lo, hi = ijk.min(axis=0), ijk.max(axis=0)
@@ -814,7 +810,7 @@ class ScanPlanes:
             return start, count
         use = np.flatnonzero(valid)
         ijk = cell[:, use].astype(np.int64)
-        ijk += _BIAS
+        ijk += VOXEL_BIAS
         codes = ijk[0] << 42
         codes |= ijk[1] << 21
         codes |= ijk[2]

@@ -24,18 +24,27 @@ import numpy as np
 from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.planes.config import PlaneConfig
 from cnmprep.geometry.planes.curvature import is_curved_region
-from cnmprep.geometry.planes.fitting import plane_basis, smallest_eigenpair
+from cnmprep.geometry.planes.fitting import plane_basis, point_moments, smallest_eigenpair
 
-_BIAS = 1 << 20
+VOXEL_BIAS = 1 << 20
+"""Voxel indices are offset by this before packing (21 bits per axis): indices within +-2^20 voxels."""
 GROW_ROUNDS = 64  # at most this many rings of voxels added to a plane found (a 5 m strip of 8 cm voxels)
 _OFFSETS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], dtype=np.int64)
-_OFFSET_CODES = (_OFFSETS[:, 0] << 42) + (_OFFSETS[:, 1] << 21) + _OFFSETS[:, 2]
+NEIGHBOUR_CODES = (_OFFSETS[:, 0] << 42) + (_OFFSETS[:, 1] << 21) + _OFFSETS[:, 2]
+"""(27,) int64: a packed voxel code plus one of these is the code of one of its 27 neighbours (itself included;
+the fields are biased, so a signed offset moves one field)."""
 
 
 def pack_voxels(points: np.ndarray, voxel_m: float) -> np.ndarray:
-    """(N,) int64 packed voxel codes of (N, 3) world points (voxel side ``voxel_m``; 21 bits per axis)."""
-    ijk = np.floor(points / voxel_m).astype(np.int64) + _BIAS
-    return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
+    """(...) int64 packed voxel codes of (..., 3) world points (voxel side ``voxel_m``; 21 bits per axis)."""
+    ijk = np.floor(points / voxel_m).astype(np.int64) + VOXEL_BIAS
+    return (ijk[..., 0] << 42) | (ijk[..., 1] << 21) | ijk[..., 2]
+
+
+def unpack_voxels(codes: np.ndarray) -> np.ndarray:
+    """(N, 3) int64 voxel indices of (N,) codes of :func:`pack_voxels`."""
+    return (np.stack([(codes >> 42) & 0x1FFFFF, (codes >> 21) & 0x1FFFFF, codes & 0x1FFFFF], axis=1)
+            - VOXEL_BIAS)
 
 
 class _VoxelIndex:
@@ -53,7 +62,7 @@ class _VoxelIndex:
         voxels, self.rank, counts = np.unique(codes, return_inverse=True, return_counts=True)
         self.end = np.cumsum(counts)
         self.start = self.end - counts
-        around = voxels[:, None] + _OFFSET_CODES[None, :]
+        around = voxels[:, None] + NEIGHBOUR_CODES[None, :]
         pos = np.minimum(np.searchsorted(voxels, around), len(voxels) - 1)
         self.neighbours = np.where(voxels[pos] == around, pos, -1)
 
@@ -177,9 +186,7 @@ class FoundPlane:
 
 
 def _weighted_fit(points: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, float, float, np.ndarray, np.ndarray]:
-    wsum = float(weights.sum())
-    first = weights @ points
-    second = (points * weights[:, None]).T @ points
+    wsum, first, second = point_moments(points, weights)
     mean = first / wsum
     n, _ = smallest_eigenpair(second / wsum - np.outer(mean, mean))
     return n, float(n @ mean), wsum, first, second

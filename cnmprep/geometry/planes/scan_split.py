@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cnmprep.errors import InputError, check_array
-from cnmprep.geometry.planes.fitting import fit_plane, mean_oriented_normal, plane_basis
+from cnmprep.geometry.planes.fitting import fit_plane, in_plane_cells, mean_oriented_normal, plane_basis
 
 __all__ = ["StepSplit", "split_parallel_step"]
 
@@ -62,17 +62,11 @@ def _two_planes(points: np.ndarray, weights: np.ndarray, direction: np.ndarray, 
     return side
 
 
-def _cell_codes(points: np.ndarray, e1: np.ndarray, e2: np.ndarray, size_m: float) -> np.ndarray:
-    """(N,) int64 code of each point's in-plane square cell of ``size_m`` (axes ``e1``, ``e2``)."""
-    cells = np.floor(np.stack([points @ e1, points @ e2], axis=1) / size_m).astype(np.int64)
-    return cells[:, 0] * (1 << 32) + cells[:, 1]
-
-
 def _patch_normals(points: np.ndarray, weights: np.ndarray, n0: np.ndarray, e1: np.ndarray, e2: np.ndarray,
                    patch_m: float) -> np.ndarray:
     """(k, 3) unit normals (oriented along ``n0``) fitted to the in-plane patches of ``patch_m`` (axes ``e1``,
     ``e2``) that hold at least 12 points."""
-    _, patch, counts = np.unique(_cell_codes(points, e1, e2, patch_m), return_inverse=True, return_counts=True)
+    _, patch, counts = np.unique(in_plane_cells(points, e1, e2, patch_m), return_inverse=True, return_counts=True)
     normals = []
     for c in np.flatnonzero(counts >= 12):
         members = np.flatnonzero(patch == c)
@@ -144,7 +138,7 @@ def split_parallel_step(points: np.ndarray, weights: np.ndarray, local_normals: 
     side, (_, na, da), (_, nb, db) = best
     if abs(float(na @ nb)) < np.cos(np.deg2rad(max_angle_deg)):
         return None
-    codes = _cell_codes(points, e1, e2, cell_m)
+    codes = in_plane_cells(points, e1, e2, cell_m)
     cells_a, cells_b = np.unique(codes[~side]), np.unique(codes[side])
     shared = len(np.intersect1d(cells_a, cells_b, assume_unique=True))
     if shared > max_shared * min(len(cells_a), len(cells_b)):
