@@ -16,9 +16,10 @@ import numpy as np
 from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.cnm import cnm_plane_normals, cnm_statistics
 from cnmprep.geometry.planes import PlaneConfig, clean_labels
-from cnmprep.geometry.planes.labelling import fill_enclosed
+from cnmprep.geometry.planes.config import REFERENCE_PIXELS
+from cnmprep.geometry.planes.labelling import fill_enclosed, grow_into_boundaries
 from cnmprep.geometry.planes.mesh import MeshPlanes
-from cnmprep.geometry.planes.scan import ScanPlanes
+from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
 
 __all__ = ["PlaneTableBuilder", "apply_scan_planes", "mesh_frame_planes", "rewrite_frame"]
 
@@ -106,6 +107,16 @@ def mesh_frame_planes(writer: ShardWriter, i: int, mesh: MeshPlanes, table: Plan
     return coverage
 
 
+def _grow(labels: np.ndarray, depth: np.ndarray, normals: np.ndarray, K: np.ndarray, params: np.ndarray,
+          config: ScanPlaneConfig, plane_config: PlaneConfig) -> np.ndarray:
+    """The rendered planes grown into their boundary bands (``config.grow_px``, scaled with the image)."""
+    if config.grow_px == 0:
+        return labels
+    reach = max(1, round(config.grow_px * np.sqrt(depth.size / REFERENCE_PIXELS)))
+    front = None if config.grow_front_sigmas < 0 else config.grow_front_sigmas
+    return grow_into_boundaries(labels, depth, K, params, plane_config, reach, normals, config.grow_angle_deg, front)
+
+
 def apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: list[np.ndarray | None],
                       cnm_mode: str, plane_config: PlaneConfig) -> dict[str, Any]:
     """Second pass over the frames written: the scan planes are rendered into each frame and reconciled with its
@@ -130,11 +141,13 @@ def apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: l
             # normal that the frame's planes cover (filled sensor holes) keep them; then PlaneRCNN's cleaning
             rendered = associate.label_frame(depth, normal, back["K"], back["cam_to_world"])
             labels = np.where(rendered > 0, rendered, np.where(valid & (depth > 0), 0, lut[local]))
+            params = scan_table.in_camera(back["cam_to_world"])
+            labels = _grow(labels, depth, normal, back["K"], params, associate.config, plane_config)
             if num_local == 0:  # no planes of its own (not a keyframe): sensor holes one scan plane encloses
                 labels = fill_enclosed(labels, depth > 0, small=0)
             labels = clean_labels(labels, depth > 0, plane_config)
             top = int(labels.max()) if labels.size else 0
-            params = scan_table.in_camera(back["cam_to_world"])[:top] if top else np.zeros((0, 4))
+            params = params[:top] if top else np.zeros((0, 4))
         ids, coverage = rewrite_frame(writer, i, back, labels, params, cnm_mode, coverage=True)
         coverages.append(coverage)
         if prov is not None:

@@ -377,3 +377,86 @@ def test_max_planes_is_limited_to_the_uint8_label_range():
     assert PlaneConfig(max_planes=254).max_planes == 254
     with pytest.raises(InputError, match="max_planes"):
         PlaneConfig(max_planes=255)
+
+
+def _eroded(surface: np.ndarray, ids: list[int], px: int) -> np.ndarray:
+    """The labels of ``surface``'s ``ids`` (1..), each region eroded by ``px`` pixels (as a normal gate leaves)."""
+    import cv2
+
+    out = np.zeros_like(surface)
+    for i in ids:
+        out[cv2.erode((surface == i).astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)) > 0] = i
+    return out
+
+
+def test_boundary_growth_takes_back_the_band_of_a_box_corner_exactly():
+    from cnmprep.geometry.planes.labelling import grow_into_boundaries
+
+    depth, _, valid, surface = render([FLOOR, BACK, LEFT])
+    params = np.array([[*FLOOR[0], FLOOR[1]], [*BACK[0], BACK[1]], [*LEFT[0], LEFT[1]]])
+    # the floor's band 3 pixels wide, the walls' 1: along the creases the walls' regions come nearer
+    labels = np.maximum(_eroded(surface, [1], 3), _eroded(surface, [2, 3], 1))
+    assert (labels != surface).sum() > 700  # the band is there to take back
+    grown = grow_into_boundaries(labels, depth, K, params, PlaneConfig(), 3)
+    # exact depth: every pixel of the band is nearest to its own plane, even along the creases; only the tip of the
+    # floor's wedge that the image's corner cuts (its region eroded away there) goes to its neighbour
+    inner = valid.copy()
+    inner[-12:, :40] = False
+    np.testing.assert_array_equal(grown[inner], surface[inner])
+    assert (grown[valid] != surface[valid]).sum() <= 10
+    assert grown.dtype == labels.dtype
+    np.testing.assert_array_equal(labels, np.maximum(_eroded(surface, [1], 3), _eroded(surface, [2, 3], 1)))
+
+
+def test_boundary_growth_stops_at_depth_edges_holes_and_its_reach():
+    from cnmprep.geometry.planes.labelling import grow_into_boundaries
+
+    depth, _, valid, surface = render([BACK], spheres=[(np.array([0.0, 0.0, 2.0]), 0.3)])
+    depth[:, 100:104] = 0  # a strip without depth through the wall
+    params = np.array([[*BACK[0], BACK[1]]])
+    labels = _eroded(surface, [1], 4)
+    labels[depth == 0] = 0
+    one = grow_into_boundaries(labels, depth, K, params, PlaneConfig(), 1)
+    many = grow_into_boundaries(labels, depth, K, params, PlaneConfig(), 10)
+    assert not np.any(many[surface == 2])  # the sphere, 0.7-1 m in front of the wall, never takes it
+    assert not np.any(many[depth == 0])  # nor the strip without depth
+    np.testing.assert_array_equal(many[(surface == 1) & (depth > 0)], 1)  # the wall's band is taken back
+    import cv2
+
+    reach = cv2.dilate((labels > 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    assert np.all(reach[one > 0]) and (one > 0).sum() > (labels > 0).sum()  # a reach of 1: one pixel further
+    np.testing.assert_array_equal(grow_into_boundaries(labels, depth, K, params, PlaneConfig(), 0), labels)
+
+
+def test_boundary_growth_checks_its_inputs():
+    from cnmprep.geometry.planes.labelling import grow_into_boundaries
+
+    depth, _, _, surface = render([BACK])
+    params = np.array([[*BACK[0], BACK[1]]])
+    thresh = PlaneConfig()
+    for bad in (-1, 1.5, True):
+        with pytest.raises(InputError, match="reach_px"):
+            grow_into_boundaries(surface, depth, K, params, thresh, bad)
+    with pytest.raises(InputError, match="labels: expected ids 0..1"):
+        grow_into_boundaries(surface * 2, depth, K, params, thresh, 1)
+    with pytest.raises(InputError, match="depth"):
+        grow_into_boundaries(surface, depth[:-1], K, params, thresh, 1)
+    with pytest.raises(InputError, match="max_angle_deg"):
+        grow_into_boundaries(surface, depth, K, params, thresh, 1, max_angle_deg=0)
+
+
+def test_boundary_growth_with_a_front_bound_stops_at_a_ball_sunk_into_a_wall():
+    from cnmprep.geometry.planes.labelling import grow_into_boundaries
+
+    wall, radius = (np.array([0.0, 0.0, -1.0]), -1.5), 0.2  # a wall 1.5 m ahead facing the camera
+    ball = (np.array([0.0, 0.0, 1.5 + 0.85 * radius]), radius)  # sunk into it: a 3 cm cap, 32 deg at its rim
+    depth, normals, _, surface = render([wall], spheres=[ball])
+    params = np.array([[*wall[0], wall[1]]])
+    labels = (surface == 1).astype(np.int32)
+    free = grow_into_boundaries(labels, depth, K, params, PlaneConfig(), 4, normals, 45.0)
+    bounded = grow_into_boundaries(labels, depth, K, params, PlaneConfig(), 4, normals, 45.0, front_sigmas=1.0)
+    taken_free, taken_bounded = (free[surface == 2] > 0).sum(), (bounded[surface == 2] > 0).sum()
+    # without the bound the growth climbs the cap while it is within the wall's inlier distance (15 mm); with it,
+    # only where the cap is within 1 sigma (3.2 mm) of the wall: its rim
+    assert taken_free >= 20 and taken_bounded <= taken_free / 4
+    np.testing.assert_array_equal(bounded[surface == 1], 1)

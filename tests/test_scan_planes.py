@@ -120,6 +120,48 @@ def test_box_room_keeps_six_plane_ids_with_exact_equations(box_room):
         assert np.all(shard.plane_area > 0.5) and np.all(shard.plane_area <= 14.0 * 1.2)
 
 
+def test_boundary_growth_labels_the_corners_band_with_the_right_walls(box_room):
+    """The rendering's normal gate leaves the pixels along the room's edges unlabelled (their normals' windows
+    straddle the corner); the growth (``grow_px``, on by default) gives them to their own wall."""
+    poses, src, record, tmp = box_room
+    off = build_cnm_shard(CnmTask(source=str(src), scan="boxroom", out_dir=str(tmp / "no_growth"),
+                                  config=CnmConfig(plane_scope="scan", scan_planes=ScanPlaneConfig(grow_px=0))))
+    assert ScanPlaneConfig().grow_px > 0
+    with open_shard(record["file"]) as grown, open_shard(off["file"]) as plain:
+        planes = grown.planes
+        gained = elsewhere = 0
+        for i in range(len(grown)):
+            frame = grown.read(i, fields=["plane", "depth"])
+            labels, before = frame["plane"], plain.read(i, fields=["plane"])["plane"]
+            np.testing.assert_array_equal(labels[before > 0], before[before > 0])  # only unlabelled pixels change
+            new = (labels > 0) & (before == 0)
+            _, wall = box_room_depth(poses[i])
+            own = np.full(int(labels.max()) + 1, -1)
+            for pid in np.unique(labels[labels > 0]):
+                own[pid] = np.argmax(np.bincount(wall[labels == pid]))
+            # a grown pixel is on its plane's wall, or within the noise threshold of that plane (a corner's pixels
+            # lie within it of both walls; one-pixel wedges along the image's border)
+            other = new & (own[labels] != wall)
+            v, u = np.nonzero(other)
+            z = frame["depth"][other].astype(np.float64)
+            world = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1) @ poses[i][:3, :3].T
+            world += poses[i][:3, 3]
+            rows = planes[labels[other] - 1]
+            assert np.all(np.abs(np.sum(world * rows[:, :3], axis=1) + rows[:, 3]) <= 3 * 1.425e-3 * z**2 + 0.005)
+            gained += int(new.sum())
+            elsewhere += int(other.sum())
+            assert (labels > 0).mean() >= 0.99
+        assert gained > 0.002 * len(grown) * W * H and elsewhere <= 0.05 * gained
+
+
+def test_boundary_growth_settings_are_checked():
+    for field, value in (("grow_px", -1), ("grow_px", True), ("grow_px", 1.5), ("grow_angle_deg", 0.0),
+                         ("grow_angle_deg", 95.0), ("grow_front_sigmas", float("nan"))):
+        with pytest.raises(InputError, match=field):
+            ScanPlaneConfig(**{field: value})
+    assert ScanPlaneConfig(grow_px=0, grow_front_sigmas=-1.0).grow_px == 0  # off, and no front bound
+
+
 def test_scan_scope_is_deterministic_and_cnm_uses_scan_normals(box_room):
     poses, src, record, tmp = box_room
     again = build_cnm_shard(CnmTask(source=str(src), scan="boxroom", out_dir=str(tmp / "again"),

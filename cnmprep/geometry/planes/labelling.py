@@ -9,6 +9,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from cnmprep.errors import InputError, check_array
+from cnmprep.geometry.noise import depth_sigma
+from cnmprep.geometry.planes.config import PlaneConfig
 from cnmprep.geometry.planes.frame import Frame
 
 MIXED_CHUNK = 65536
@@ -243,3 +246,101 @@ def refine_boundaries(frame: Frame, low_labels: np.ndarray, params: np.ndarray, 
         best = np.where(ok, option, best).astype(np.uint8)
     labels.ravel()[boundary] = best
     return labels
+
+
+def grow_into_boundaries(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, params: np.ndarray,
+                         config: PlaneConfig, reach_px: int, normals: np.ndarray | None = None,
+                         max_angle_deg: float = 90.0, front_sigmas: float | None = None) -> np.ndarray:
+    """Unlabelled pixels near a plane's region take that plane where their point is its inlier by distance.
+
+    A rendering or a labelling that gates on the local normal leaves a band of a few pixels unlabelled along every
+    plane's boundary, where the normal windows straddle the edge; thin planes (a table's front edge, a shelf board)
+    lose much of their width to it, and PlaneRCNN's width rule then drops them. A pixel with valid depth and no
+    label within ``reach_px`` pixels (Chebyshev) of a pixel of plane ``l`` takes ``l`` when its point-to-plane
+    distance is within ``config``'s inlier threshold (``inlier_sigmas * sigma(z) + inlier_floor_m``) and (with
+    ``normals``) its local normal within the loose ``max_angle_deg`` of the plane's; of the largest and the smallest
+    id within its reach (the two faces of a crease), the nearer in units of the threshold (the smaller id on a
+    tie), so that a pixel of one face is not given to the other because that one's region came closer. With
+    ``front_sigmas`` a pixel's point may lie at most that many noise widths in front of the plane (toward the
+    camera): a surface standing or lying on the plane rises from it in front of it, so the growth stops where it
+    leaves the noise, while the plane's own pixels scatter on both sides. Pixels without depth, or with ``normals``
+    an undefined (zero) one, stay unlabelled.
+
+    Args:
+        labels: (H, W) int plane ids, 0 = none, 1..P indexing ``params``.
+        depth: (H, W) float metres, 0 (or non-finite) = invalid.
+        K: (3, 3) intrinsics in pixels.
+        params: (P', 4) float camera-frame rows ``(n, d)`` with ``n . X = d`` (P' >= the largest id).
+        config: the noise model and inlier threshold.
+        reach_px: how far (pixels) from a plane's region its pixels are taken (0: none).
+        normals: optional (H, W, 3) float camera-frame unit local normals (0 = undefined).
+        max_angle_deg: with ``normals``, the largest angle (degrees, in (0, 90]) between a pixel's normal and the
+            plane's, either orientation.
+        front_sigmas: optional bound (>= 0) on the signed distance toward the camera, in noise widths ``sigma(z)``.
+    Returns:
+        (H, W) labels of ``labels``' dtype (a new array).
+    Raises:
+        InputError: shapes or values out of range.
+    """
+    check_array("labels", labels, ndim=2, dtype_kind="iu")
+    h, w = labels.shape
+    check_array("depth", depth, shape=(h, w), dtype_kind="f")
+    check_array("K", K, shape=(3, 3), dtype_kind="fiu")
+    params = np.asarray(params, dtype=np.float64).reshape(-1, 4)
+    top = int(labels.max()) if labels.size else 0
+    if top >= 1 << 16 or top > len(params) or (labels.size and int(labels.min()) < 0):
+        raise InputError(f"labels: expected ids 0..{min(len(params), (1 << 16) - 1)}, got {int(labels.min())}..{top}")
+    if isinstance(reach_px, bool) or not isinstance(reach_px, int | np.integer) or reach_px < 0:
+        raise InputError(f"reach_px: expected an integer >= 0, got {reach_px!r}")
+    if normals is not None:
+        check_array("normals", normals, shape=(h, w, 3), dtype_kind="f")
+    if not 0 < max_angle_deg <= 90:
+        raise InputError(f"max_angle_deg: expected in (0, 90] degrees, got {max_angle_deg!r}")
+    if front_sigmas is not None and not front_sigmas >= 0:
+        raise InputError(f"front_sigmas: expected >= 0 or None, got {front_sigmas!r}")
+    out = np.array(labels, copy=True)
+    if reach_px == 0 or top == 0:
+        return out
+    ids = out.astype(np.uint16)
+    labelled = ids > 0
+    window = np.ones((2 * reach_px + 1, 2 * reach_px + 1), np.uint8)
+    largest = cv2.dilate(ids, window)
+    at = np.flatnonzero((largest > 0) & ~labelled & np.greater(depth, 0))  # False for NaN depth
+    if len(at) == 0:
+        return out
+    ids[~labelled] = 0xFFFF
+    smallest = np.take(cv2.erode(ids, window).ravel(), at).astype(np.intp)
+    largest = np.take(largest.ravel(), at).astype(np.intp)
+    z = np.take(np.asarray(depth).ravel(), at).astype(np.float64)
+    keep = np.isfinite(z)
+    if normals is not None:
+        nrm = np.take(np.asarray(normals).reshape(-1, 3), at, axis=0).astype(np.float64)
+        keep &= np.any(nrm != 0, axis=1)
+        nrm = nrm[keep]
+    at, z, smallest, largest = at[keep], z[keep], smallest[keep], largest[keep]
+    sigma = depth_sigma(z, config.noise_coeff)
+    thresh = config.inlier_sigmas * sigma + config.inlier_floor_m
+    v, u = np.divmod(at, w)
+    k = np.asarray(K, dtype=np.float64)
+    # per id: n . X - d as a function of the pixel, (a u + b v + c) z - d
+    coef = np.zeros((top + 1, 4))
+    coef[1:, 0] = params[:top, 0] / k[0, 0]
+    coef[1:, 1] = params[:top, 1] / k[1, 1]
+    coef[1:, 2] = params[:top, 2] - params[:top, 0] * k[0, 2] / k[0, 0] - params[:top, 1] * k[1, 2] / k[1, 1]
+    coef[1:, 3] = params[:top, 3]
+    cos_min = np.cos(np.deg2rad(max_angle_deg))
+    best = np.zeros(len(at), np.intp)
+    best_cost = np.full(len(at), np.inf)
+    for candidate in (smallest, largest):
+        c = coef[candidate]
+        signed = (c[:, 0] * u + c[:, 1] * v + c[:, 2]) * z - c[:, 3]  # > 0: in front of the plane
+        cost = np.abs(signed) / thresh
+        take = (cost <= 1.0) & (cost < best_cost)
+        if front_sigmas is not None:
+            take &= signed <= front_sigmas * sigma
+        if normals is not None:
+            take &= np.abs(np.einsum("ij,ij->i", nrm, params[candidate - 1, :3])) >= cos_min
+        best[take], best_cost[take] = candidate[take], cost[take]
+    won = best > 0
+    out.ravel()[at[won]] = best[won]
+    return out

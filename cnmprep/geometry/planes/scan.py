@@ -158,6 +158,15 @@ class ScanPlaneConfig:
     part also occupies (side by side, not noise split into two layers)."""
     split_max_gap_m: float = 0.02
     """See ``split_steps``: the largest step (metres) between the parts."""
+    grow_px: int = 2
+    """How far (pixels at 640x480, scaled with the image) from each rendered plane's region unlabelled pixels take the
+    plane by distance (:func:`~cnmprep.geometry.planes.labelling.grow_into_boundaries`): the normal gate leaves a
+    band along the boundaries unlabelled where the local normals' windows straddle the edge. 0: none."""
+    grow_angle_deg: float = 30.0
+    """See ``grow_px``: the largest angle between a grown pixel's local normal and the plane's (degrees)."""
+    grow_front_sigmas: float = 1.0
+    """See ``grow_px``: a grown pixel's point lies at most this many noise widths in front of the plane (toward the
+    camera), so that the growth stops at objects lying on it; < 0: no bound."""
 
     def __post_init__(self) -> None:
         if not 0 < self.angle_deg < 60:
@@ -184,6 +193,13 @@ class ScanPlaneConfig:
                 or self.split_min_points < 3:
             raise InputError("ScanPlaneConfig.split_min_points: expected an integer >= 3, got "
                              f"{self.split_min_points!r}")
+        if not np.isfinite(self.grow_front_sigmas):
+            raise InputError("ScanPlaneConfig.grow_front_sigmas: expected a finite number, got "
+                             f"{self.grow_front_sigmas}")
+        if not 0 < self.grow_angle_deg <= 90:
+            raise InputError(f"ScanPlaneConfig.grow_angle_deg: expected in (0, 90] degrees, got {self.grow_angle_deg}")
+        if isinstance(self.grow_px, bool) or not isinstance(self.grow_px, int) or self.grow_px < 0:
+            raise InputError(f"ScanPlaneConfig.grow_px: expected an integer >= 0, got {self.grow_px!r}")
         for name in ("sample_step", "sample_points", "search_per_voxel", "search_min_points", "search_min_frames"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
