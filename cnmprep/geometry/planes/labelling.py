@@ -1,5 +1,6 @@
 """Labelling: candidate planes to per-pixel labels (guided by the proposers' coarse labels), 8-connected
-components, filling of enclosed holes and the full-resolution labels at region boundaries.
+components, filling of enclosed holes, the full-resolution labels at region boundaries, and the growth of rendered
+planes into the boundary bands a normal gate leaves unlabelled.
 
 All in the camera frame, metres; plane rows ``(nx, ny, nz, d)`` with ``n . X = d`` and ``d < 0``.
 """
