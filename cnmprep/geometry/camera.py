@@ -84,6 +84,31 @@ def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([x, y, z], axis=-1)
 
 
+def plane_pixel_coefficients(params: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera-frame planes as functions of the pixel: row ``1 + i`` holds ``(a, b, c, d)`` with
+    ``n . X - d = (a u + b v + c) z - d`` for the point ``X`` that pixel (u, v) back-projects to at depth z
+    (:func:`backproject`), plane ``i`` being ``params[i] = (n, d)``, ``n . X = d``; row 0 is zeros (id 0: none).
+
+    Args:
+        params: (P, 4) float camera-frame plane rows.
+        K: (3, 3) intrinsics in pixels.
+    Returns:
+        (P + 1, 4) float64.
+
+    >>> plane_pixel_coefficients(np.array([[0.0, 0.0, -1.0, -2.0]]), intrinsics_matrix(100, 100, 50, 40))[1].tolist()
+    [0.0, 0.0, -1.0, -2.0]
+    """
+    check_array("K", K, shape=(3, 3), dtype_kind="fiu")
+    params = np.asarray(params, dtype=np.float64).reshape(-1, 4)
+    k = np.asarray(K, dtype=np.float64)
+    coef = np.zeros((len(params) + 1, 4))
+    coef[1:, 0] = params[:, 0] / k[0, 0]
+    coef[1:, 1] = params[:, 1] / k[1, 1]
+    coef[1:, 2] = params[:, 2] - params[:, 0] * k[0, 2] / k[0, 0] - params[:, 1] * k[1, 2] / k[1, 1]
+    coef[1:, 3] = params[:, 3]
+    return coef
+
+
 def pose_is_valid(cam_to_world: np.ndarray, atol: float = 1e-3) -> bool:
     """True if the (4, 4) pose is finite, its rotation orthonormal with det +1 and last row (0, 0, 0, 1)."""
     pose = np.asarray(cam_to_world, dtype=np.float64)

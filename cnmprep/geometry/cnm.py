@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from cnmprep.errors import InputError, check_array
+from cnmprep.geometry.camera import plane_pixel_coefficients
 
 CNM_MODES = ("mean", "fit")
 
@@ -195,15 +196,9 @@ def cnm_statistics(normals: np.ndarray, valid: np.ndarray, labels: np.ndarray, c
         params = _check_params(params, num_planes)
         if params is None:  # for the type checker: params was given
             raise InputError("params: expected (P, 4) plane parameters")
-        k = np.asarray(K, dtype=np.float64)
         z = np.asarray(depth, dtype=np.float32).ravel()
-        # n . X - d with X = z (ru, rv, 1): per pixel (a u + b v + c) z - d, plane coefficients folded in
-        coef = np.zeros((num_planes + 1, 4), dtype=np.float32)
-        coef[1:, 0] = params[:num_planes, 0] / k[0, 0]
-        coef[1:, 1] = params[:num_planes, 1] / k[1, 1]
-        coef[1:, 2] = (params[:num_planes, 2] - params[:num_planes, 0] * k[0, 2] / k[0, 0]
-                       - params[:num_planes, 1] * k[1, 2] / k[1, 1])
-        coef[1:, 3] = params[:num_planes, 3]
+        # n . X - d per pixel as (a u + b v + c) z - d
+        coef = plane_pixel_coefficients(params[:num_planes], K).astype(np.float32)
         at = np.flatnonzero(np.isfinite(z) & (z > 0) & (labels.ravel() > 0))
         ids = np.take(labels.ravel(), at).astype(np.intp)
         v, u = np.divmod(at, w)

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from cnmprep.errors import InputError, check_array
+from cnmprep.geometry.camera import plane_pixel_coefficients
 from cnmprep.geometry.noise import depth_sigma
 from cnmprep.geometry.planes.config import PlaneConfig
 from cnmprep.geometry.planes.frame import Frame
@@ -322,13 +323,7 @@ def grow_into_boundaries(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, p
     sigma = depth_sigma(z, config.noise_coeff)
     thresh = config.inlier_sigmas * sigma + config.inlier_floor_m
     v, u = np.divmod(at, w)
-    k = np.asarray(K, dtype=np.float64)
-    # per id: n . X - d as a function of the pixel, (a u + b v + c) z - d
-    coef = np.zeros((top + 1, 4))
-    coef[1:, 0] = params[:top, 0] / k[0, 0]
-    coef[1:, 1] = params[:top, 1] / k[1, 1]
-    coef[1:, 2] = params[:top, 2] - params[:top, 0] * k[0, 2] / k[0, 0] - params[:top, 1] * k[1, 2] / k[1, 1]
-    coef[1:, 3] = params[:top, 3]
+    coef = plane_pixel_coefficients(params[:top], K)  # per id: n . X - d = (a u + b v + c) z - d
     cos_min = np.cos(np.deg2rad(max_angle_deg))
     best = np.zeros(len(at), np.intp)
     best_cost = np.full(len(at), np.inf)
