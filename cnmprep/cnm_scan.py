@@ -16,7 +16,7 @@ import numpy as np
 from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.cnm import cnm_plane_normals, cnm_statistics
 from cnmprep.geometry.planes import PlaneConfig, clean_labels
-from cnmprep.geometry.planes.config import REFERENCE_PIXELS
+from cnmprep.geometry.planes.config import scaled_length_px
 from cnmprep.geometry.planes.labelling import fill_enclosed, grow_into_boundaries
 from cnmprep.geometry.planes.mesh import MeshPlanes
 from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
@@ -112,7 +112,7 @@ def _grow(labels: np.ndarray, depth: np.ndarray, normals: np.ndarray, K: np.ndar
     """The rendered planes grown into their boundary bands (``config.grow_px``, scaled with the image)."""
     if config.grow_px == 0:
         return labels
-    reach = max(1, round(config.grow_px * np.sqrt(depth.size / REFERENCE_PIXELS)))
+    reach = scaled_length_px(config.grow_px, depth.size)
     front = None if config.grow_front_sigmas < 0 else config.grow_front_sigmas
     return grow_into_boundaries(labels, depth, K, params, plane_config, reach, normals, config.grow_angle_deg, front)
 

@@ -17,8 +17,15 @@ from cnmprep.errors import InputError
 from cnmprep.geometry.noise import KINECT_SIGMA0
 
 REFERENCE_PIXELS = 640 * 480
+
 MAX_MERGE_ANGLE_DEG = 60.0  # PlaneRCNN's guard: segments more than 60 deg apart never merge
 MAX_PLANES_LIMIT = 254  # full-resolution labels are processed as uint8 (0 = none, 255 a sentinel)
+
+
+def scaled_length_px(length_px: int, pixels: int) -> int:
+    """A length (pixels) set at 640x480 on an image of ``pixels`` pixels: scaled with the square root of the
+    pixel count and rounded, at least 1 pixel."""
+    return max(1, round(length_px * np.sqrt(pixels / REFERENCE_PIXELS)))
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,7 @@ import numpy as np
 
 from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.noise import KINECT_SIGMA0, depth_sigma
-from cnmprep.geometry.planes.config import REFERENCE_PIXELS, PlaneConfig
+from cnmprep.geometry.planes.config import PlaneConfig, scaled_length_px
 from cnmprep.geometry.planes.curvature import is_curved_region
 from cnmprep.geometry.planes.fitting import (
     in_plane_cells,
@@ -350,7 +350,7 @@ class ScanPlanes:
         h, w = labels.shape
         num = int(labels.max()) if labels.size else 0
         out = np.full(num + 1, -1, dtype=np.int64)
-        step = max(1, round(cfg.sample_step * np.sqrt(h * w / REFERENCE_PIXELS)))
+        step = scaled_length_px(cfg.sample_step, h * w)
         self._step = step
         lab = np.asarray(labels[::step, ::step]).ravel()
         z = np.asarray(depth[::step, ::step], dtype=np.float64).ravel()
