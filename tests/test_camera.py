@@ -12,7 +12,9 @@ from cnmprep.geometry.camera import (
     pose_is_valid,
     relative_pose,
     scale_intrinsics,
+    upright_axis,
 )
+from cnmprep.synth.sequence import look_at
 
 
 def test_scale_intrinsics_pixel_centre_convention():
@@ -61,3 +63,19 @@ def test_pose_distance_rotation_term():
     rot[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
     # tr(R) = 1 -> r = sqrt(2 (1 - 1/3)) = sqrt(4/3)
     assert pose_distance(np.eye(4), rot) == pytest.approx(np.sqrt(4 / 3))
+
+
+def test_upright_axis_from_level_cameras():
+    # cameras at eye height looking around the room (world z up), slightly down, with a small roll
+    poses = [look_at(np.zeros(3), np.array([np.cos(a), np.sin(a), -0.3]), roll=0.03 * np.sin(5 * a))
+             for a in np.linspace(0.0, 1.5, 12)]
+    right = np.array([p[:3, 0] for p in poses])
+    up = upright_axis(right.T @ right)
+    assert abs(up[2]) > 0.999  # within 2.6 deg of z; the pitch does not tilt it
+    # cameras that never turned do not fix the vertical: any direction perpendicular to their x axis would do
+    same = np.array([poses[0][:3, 0]] * 5)
+    assert upright_axis(same.T @ same) is None
+    with pytest.raises(InputError, match="right_axes_moment"):
+        upright_axis(np.eye(2))
+    with pytest.raises(InputError, match="upright_axis"):
+        upright_axis(np.full((3, 3), np.nan))

@@ -99,6 +99,72 @@ def test_search_finds_a_thin_board_no_frame_labelled():
     assert len(table_off) == 1
 
 
+def render_turned(pose: np.ndarray, yaw_deg: float, rng: np.random.Generator
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World z up; the wall y = 3 m (frame plane 1), the floor z = 0 (frame plane 2) and a board 4 cm wide and 2 m
+    high about (0.02, 2) turned ``yaw_deg`` about the vertical from the wall's orientation, which no frame labels
+    (as :func:`render`)."""
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    rays_c = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
+    rays = rays_c @ pose[:3, :3].T
+    o = pose[:3, 3]
+    a = np.radians(yaw_deg)
+    n_board, along, centre = np.array([np.sin(a), -np.cos(a), 0.0]), np.array([np.cos(a), np.sin(a), 0.0]), \
+        np.array([0.02, 2.0, 1.0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_wall = (3.0 - o[1]) / rays[..., 1]
+        t_floor = np.where(rays[..., 2] < 0, -o[2] / rays[..., 2], np.inf)
+        t_board = ((centre - o) @ n_board) / (rays @ n_board)
+    p = o + rays * t_board[..., None]
+    on_board = (t_board > 0) & (np.abs((p - centre) @ along) <= 0.02) & (p[..., 2] >= 0.0) & (p[..., 2] <= 2.0)
+    t_board = np.where(on_board, t_board, np.inf)
+    t = np.minimum(np.minimum(t_wall, t_floor), t_board)
+    labels = np.where(t == t_board, 0, np.where(t == t_floor, 2, 1)).astype(np.int32)
+    normal = np.array([n_board, [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]])[labels]
+    depth = t + rng.standard_normal(t.shape) * depth_sigma(t)
+    n_cam = normal @ pose[:3, :3]
+    n_cam *= -np.sign(np.sum(n_cam * rays_c, axis=-1))[..., None]
+    return depth.astype(np.float32), labels, n_cam.astype(np.float32)
+
+
+def turned_board(yaw_deg: float, config: ScanPlaneConfig) -> np.ndarray:
+    """The board's (4,) world row from :func:`render_turned`'s 8 views (the wall and the floor are rows 0 and 1)."""
+    rng = np.random.default_rng(3)
+    planes = ScanPlanes(config)
+    for i, pose in enumerate(poses()):
+        depth, labels, normals = render_turned(pose, yaw_deg, rng)
+        planes.observe(i, labels, np.array([[0.0, 0.0, 1.0, -1.0]] * 2), depth, K, pose, normals)
+    table, _ = planes.finish()
+    assert len(table) == 3
+    np.testing.assert_allclose(np.abs(table.planes[:2, :3]), [[0, 1, 0], [0, 0, 1]], atol=2e-3)
+    return table.planes[2]
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(min(abs(float(a[:3] @ b[:3])), 1.0))))
+
+
+def test_a_thin_board_fitted_without_the_noise_bias():
+    """A board 4 cm wide at 2 m turned 6 deg from the wall: the plain fit of its points leans away from the viewing
+    directions (the depth noise spreads them along the rays, as wide as the board is thin) and comes out turned
+    further; the fit less the noise's moment does not."""
+    truth = np.array([np.sin(np.radians(6.0)), -np.cos(np.radians(6.0)), 0.0])
+    assert angle_deg(turned_board(6.0, ScanPlaneConfig()), truth) < 1.0
+    assert angle_deg(turned_board(6.0, ScanPlaneConfig(noise_debias=False)), truth) > 2.0
+
+
+def test_snaps_take_the_vertical_alone_when_the_cameras_fix_it():
+    """The level cameras fix the vertical, so the floor is the snaps' only reference: a board parallel to the wall
+    is snapped perpendicular to the floor (vertical) and keeps its own fitted yaw, as a turned one would; with every
+    large plane a reference it is snapped onto the wall's normal exactly."""
+    wall = np.array([0.0, -1.0, 0.0])
+    upright = turned_board(0.0, ScanPlaneConfig())
+    assert abs(upright[2]) < 2e-3  # the floor's fitted normal is within 1e-3 of z
+    assert 0.1 < angle_deg(upright, wall) < 1.0
+    every = turned_board(0.0, ScanPlaneConfig(snap_upright_deg=0.0))
+    assert angle_deg(every, wall) < 0.05
+
+
 def test_search_leaves_a_cylinder_alone():
     planes, table, frames = associate("cylinder")
     assert len(table) == 1
@@ -166,6 +232,8 @@ def test_search_settings_are_checked():
         ScanPlaneConfig(search_snap_chi2=0.0)
     with pytest.raises(InputError, match="search_max_normal_deg"):
         ScanPlaneConfig(search_max_normal_deg=0.0)
+    with pytest.raises(InputError, match="snap_upright_deg"):
+        ScanPlaneConfig(snap_upright_deg=-1.0)
 
 
 def test_search_inputs_checked_at_entry():

@@ -18,7 +18,7 @@ import numpy as np
 from cnmprep.errors import InputError, check_array
 
 __all__ = ["backproject", "camera_motion", "intrinsics_matrix", "invalid_pose", "pose_distance", "pose_is_valid",
-           "quaternion_to_rotation", "relative_pose", "rotation_to_quaternion", "scale_intrinsics"]
+           "quaternion_to_rotation", "relative_pose", "rotation_to_quaternion", "scale_intrinsics", "upright_axis"]
 
 
 def scale_intrinsics(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple[int, int]) -> np.ndarray:
@@ -185,6 +185,31 @@ def camera_motion(a_cam_to_world: np.ndarray, b_cam_to_world: np.ndarray) -> tup
         return float("nan"), float("nan")
     cos = np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
     return float(np.linalg.norm(b[:3, 3] - a[:3, 3])), float(np.degrees(np.arccos(cos)))
+
+
+def upright_axis(right_axes_moment: np.ndarray, max_ratio: float = 0.25) -> np.ndarray | None:
+    """The world's vertical as seen by cameras held upright: the unit direction (3,) float64 most perpendicular to
+    the cameras' x axes (right, which handheld and robot cameras keep level: little roll; its sign is not fixed),
+    or None when the cameras do not fix it (they never turned, so every direction perpendicular to their common x
+    axis is as good).
+
+    Args:
+        right_axes_moment: (3, 3) float ``sum_i x_i x_i^T`` over the cameras' unit x axes in the world frame
+            (``cam_to_world[:3, 0]``).
+        max_ratio: the smallest eigenvalue must be at most this share of the middle one (else None).
+
+    >>> right = np.array([[1.0, 0, 0], [0, 1.0, 0]])  # two level cameras, turned 90 deg apart
+    >>> np.abs(upright_axis(right.T @ right)).round(6).tolist()
+    [0.0, 0.0, 1.0]
+    """
+    check_array("right_axes_moment", right_axes_moment, shape=(3, 3), dtype_kind="f")
+    m = np.asarray(right_axes_moment, np.float64)
+    if not np.all(np.isfinite(m)) or not 0 < max_ratio < 1:
+        raise InputError(f"upright_axis: expected a finite moment and max_ratio in (0, 1), got {max_ratio}")
+    values, vectors = np.linalg.eigh(0.5 * (m + m.T))
+    if not values[1] > 0 or values[0] > max_ratio * values[1]:
+        return None
+    return vectors[:, 0].copy()
 
 
 def quaternion_to_rotation(q_xyzw: np.ndarray) -> np.ndarray:

@@ -42,6 +42,24 @@ def point_moments(points: np.ndarray, weights: np.ndarray) -> tuple[float, np.nd
     return float(weights.sum()), weights @ points, (points * weights[:, None]).T @ points
 
 
+def axial_noise_moment(rays: np.ndarray, weights: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """(3, 3) float64 ``sum w sigma^2 r r^T``: what axial depth noise adds in expectation to the second moment of
+    :func:`point_moments`. A point ``X = z r`` seen along the ray ``r`` (its camera z component 1, so ``|r| >= 1``)
+    moves along it by ``dz ~ N(0, sigma^2)``. Subtracted from the second moment, it removes the bias of the
+    fitted normal away from the viewing directions (errors in variables), which planes not much wider than their
+    noise suffer: a board 4 cm wide at 2 m, seen from 8 views, tilts 2-3 deg.
+
+    Args:
+        rays: (N, 3) float, the points' rays in the frame of the points (``(X - camera centre) / z``);
+        weights: (N,) the moments' weights; sigma: (N,) axial noise standard deviation (metres).
+    """
+    check_array("rays", rays, shape=(None, 3), dtype_kind="f")
+    check_array("weights", weights, shape=(len(rays),), dtype_kind="f")
+    check_array("sigma", sigma, shape=(len(rays),), dtype_kind="f")
+    scaled = rays * (weights * sigma * sigma)[:, None]
+    return scaled.T @ rays
+
+
 def in_plane_cells(points: np.ndarray, e1: np.ndarray, e2: np.ndarray, size_m: float) -> np.ndarray:
     """(N,) int64 code of the square in-plane cell of side ``size_m`` (metres) that holds each of ``points``
     (N, 3), on the plane axes ``e1``, ``e2`` (3,) unit: equal codes, equal cells."""

@@ -37,10 +37,12 @@ from typing import Any
 import numpy as np
 
 from cnmprep.errors import InputError, check_array
+from cnmprep.geometry.camera import upright_axis
 from cnmprep.geometry.noise import KINECT_SIGMA0, depth_sigma
 from cnmprep.geometry.planes.config import PlaneConfig, scaled_length_px
 from cnmprep.geometry.planes.curvature import is_curved_region
 from cnmprep.geometry.planes.fitting import (
+    axial_noise_moment,
     in_plane_cells,
     mean_oriented_normal,
     point_moments,
@@ -130,6 +132,18 @@ class ScanPlaneConfig:
     """See ``search_snap_deg``: the largest increase of the weighted squared residual for 1 constrained degree of
     freedom (scaled as ``snap_chi2`` for 2). Above the 99 % value 6.6: the crease's points are not noise (the
     10 deg strip needed 14.4); 100 snapped a plane the wrong way on a tuning room."""
+    noise_debias: bool = True
+    """Fit the scan planes on their points' moments less what the axial depth noise adds to them
+    (:func:`~cnmprep.geometry.planes.fitting.axial_noise_moment`, under ``noise_coeff``): the plain fit of a plane
+    not much wider than its noise leans away from the viewing directions (a turned box's thin side seen head on
+    from the middle of the room comes out turned further)."""
+    snap_upright_deg: float = 15.0
+    """The snaps take one reference, the scan's vertical, when a large plane's normal lies within this angle of the
+    direction perpendicular to the cameras' x axes (:func:`~cnmprep.geometry.camera.upright_axis`: cameras held
+    without roll; the plane is then the floor or the ceiling): horizontal faces and vertical faces at any yaw, as
+    furniture stands at any angle to the walls. A snap parallel to a wall gives a turned box's thin side the wall's
+    yaw (on seed 8, two sides 7 deg off). 0, cameras that never turned, or no such plane: every large plane is a
+    reference."""
     snap_reference_m2: float = 0.5
     """See ``snap_deg``: the reference planes' least area (square metres)."""
     snap_chi2: float = 6.6
@@ -171,7 +185,7 @@ class ScanPlaneConfig:
     def __post_init__(self) -> None:
         if not 0 < self.angle_deg < 60:
             raise InputError(f"ScanPlaneConfig.angle_deg: expected in (0, 60) degrees, got {self.angle_deg}")
-        for name in ("snap_deg", "search_snap_deg", "max_normal_bias_deg"):
+        for name in ("snap_deg", "search_snap_deg", "max_normal_bias_deg", "snap_upright_deg"):
             if not 0 <= getattr(self, name) < 45:
                 raise InputError(f"ScanPlaneConfig.{name}: expected in [0, 45) degrees, got {getattr(self, name)}")
         for name in ("offset_floor_m", "offset_sigmas", "voxel_m", "noise_coeff", "curvature_max_area_m2",
@@ -231,13 +245,14 @@ def _box_lookup(ijk: np.ndarray, starts: np.ndarray, counts: np.ndarray, lo: np.
 class _Plane:
     """One scan plane being accumulated (internal)."""
 
-    __slots__ = ("decimate", "first", "found", "frames", "normal", "offset", "pixels", "sample", "second", "sign",
-                 "voxels", "wsum")
+    __slots__ = ("decimate", "first", "found", "frames", "noise", "normal", "offset", "pixels", "sample", "second",
+                 "sign", "voxels", "wsum")
 
     def __init__(self, sign: np.ndarray) -> None:
         self.sample = np.zeros((0, 7))  # rows (X world, weight, local normal world)
         self.decimate = 1
         self.wsum, self.first, self.second = 0.0, np.zeros(3), np.zeros((3, 3))
+        self.noise = np.zeros((3, 3))  # the axial noise's share of ``second`` (fitting.axial_noise_moment)
         self.voxels = np.zeros(0, dtype=np.int64)
         self.frames: list[int] = []
         self.pixels = 0
@@ -252,11 +267,12 @@ class _Plane:
             self.sample = self.sample[::2]
             self.decimate *= 2
 
-    def add(self, wsum: float, first: np.ndarray, second: np.ndarray, voxels: np.ndarray, frame_id: int,
-            pixels: int) -> None:
+    def add(self, wsum: float, first: np.ndarray, second: np.ndarray, noise: np.ndarray, voxels: np.ndarray,
+            frame_id: int, pixels: int) -> None:
         self.wsum += wsum
         self.first += first
         self.second += second
+        self.noise += noise
         self.voxels = np.union1d(self.voxels, voxels)
         if not self.frames or self.frames[-1] != frame_id:
             self.frames.append(frame_id)
@@ -267,6 +283,7 @@ class _Plane:
         self.wsum += other.wsum
         self.first += other.first
         self.second += other.second
+        self.noise += other.noise
         self.voxels = np.union1d(self.voxels, other.voxels)
         self.frames = sorted(set(self.frames) | set(other.frames))
         self.pixels += other.pixels
@@ -275,10 +292,13 @@ class _Plane:
         self.found = self.found and other.found  # a plane the frames found keeps their normal gate
         self.refit()
 
+    def structure(self) -> np.ndarray:
+        """The second moment less the noise's (3, 3): the moments' covariance of the surface itself."""
+        return self.second - self.noise
+
     def refit(self) -> None:
         mean = self.first / self.wsum
-        cov = self.second / self.wsum - np.outer(mean, mean)
-        n, _ = smallest_eigenpair(cov)
+        n, _ = smallest_eigenpair(self.structure() / self.wsum - np.outer(mean, mean))
         if n @ self.sign < 0:
             n = -n
         self.normal, self.offset = n, float(n @ mean)
@@ -317,6 +337,7 @@ class ScanPlanes:
         self._parent: list[int] = []
         self._store = ResidualStore(config.voxel_m, config.search_per_voxel) if config.search else None
         self._centres: dict[int, np.ndarray] = {}  # camera centre per frame id (orients the planes found)
+        self._right_moment = np.zeros((3, 3))  # sum of the observed cameras' x x^T (world), for the vertical
         self._step = 1
 
     def _root(self, i: int) -> int:
@@ -370,6 +391,7 @@ class ScanPlanes:
 
         valid_z = (z > 0) & np.isfinite(z)
         self._centres.setdefault(int(frame_id), np.asarray(t, np.float64).copy())
+        self._right_moment += np.outer(rot[:, 0], rot[:, 0])
         if normals is not None:
             check_array("normals", normals, shape=(h, w, 3), dtype_kind="f")
         if self._store is not None:  # the points no frame plane explains, for the multi-view search
@@ -397,6 +419,8 @@ class ScanPlanes:
                 continue
             p, wt = pts[idx], weight[idx]
             wsum, first, second = point_moments(p, wt)
+            noise = (axial_noise_moment((p - t) / z[idx, None], wt, sigma[idx] - 1e-3) if cfg.noise_debias
+                     else np.zeros((3, 3)))
             mean = first / wsum
             n, _ = smallest_eigenpair(second / wsum - np.outer(mean, mean))
             if n @ (t - mean) < 0:
@@ -431,7 +455,7 @@ class ScanPlanes:
                 for _, j in matches[1:]:
                     self._planes[target].absorb(self._planes[j])
                     self._parent[j] = target
-            self._planes[target].add(wsum, first, second, voxels, int(frame_id), len(idx) * step * step)
+            self._planes[target].add(wsum, first, second, noise, voxels, int(frame_id), len(idx) * step * step)
             self._planes[target].keep(np.concatenate([p, wt[:, None], nrm[idx]], axis=1), cfg.sample_points)
             out[label] = target
         return out
@@ -533,6 +557,11 @@ class ScanPlanes:
             sign = f.normal if f.normal @ (centre - mean) >= 0 else -f.normal
             plane = _Plane(sign)
             plane.wsum, plane.first, plane.second = f.wsum, f.first.copy(), f.second.copy()
+            if cfg.noise_debias:  # the rays from the views' centres; z from sigma = noise_coeff z^2
+                centres = np.array([self._centres[int(i)] for i in frames[members]])
+                z = np.sqrt(sigma[members] / cfg.noise_coeff)
+                plane.noise = axial_noise_moment((pts[members] - centres) / z[:, None],
+                                                 1.0 / (sigma[members] + 1e-3) ** 2, sigma[members])
             plane.voxels = np.unique(store.codes[members])
             plane.frames = [int(x) for x in seen]
             plane.pixels = len(members) * self._step * self._step
@@ -568,9 +597,11 @@ class ScanPlanes:
         other = _Plane(plane.sign)
         other.frames, other.found, other.decimate = list(plane.frames), plane.found, plane.decimate
         scale = plane.wsum / w.sum()
+        noise_per_weight = plane.noise / plane.wsum
         for target, part, voxels in ((other, side, voxels_b), (plane, ~side, voxels_a)):
             weights, points = w[part] * scale, x[part]
             target.wsum, target.first, target.second = point_moments(points, weights)
+            target.noise = noise_per_weight * target.wsum
             target.voxels = np.union1d(voxels, rest)
         other.pixels = int(round(plane.pixels * side.mean()))
         plane.pixels -= other.pixels
@@ -590,6 +621,11 @@ class ScanPlanes:
         if not refs:
             return
         references = np.array([self._planes[r].normal for r in refs])
+        up = upright_axis(self._right_moment) if cfg.snap_upright_deg > 0 else None
+        if up is not None:  # the vertical's plane alone: horizontal faces and vertical ones at any yaw
+            cos = np.abs(references @ up)
+            if cos.max() >= np.cos(np.deg2rad(cfg.snap_upright_deg)):
+                references = references[[int(np.argmax(cos))]]
         for r in kept:
             if areas[r] >= cfg.snap_reference_m2:
                 continue
@@ -598,7 +634,7 @@ class ScanPlanes:
                          else (cfg.snap_deg, cfg.snap_chi2))
             if deg <= 0:
                 continue
-            n = snap_normal(plane.wsum, plane.first, plane.second, plane.normal, references, deg,
+            n = snap_normal(plane.wsum, plane.first, plane.structure(), plane.normal, references, deg,
                             chi2 * 9.21 / 6.63, chi2)
             plane.normal, plane.offset = n, float(n @ plane.first / plane.wsum)
 
