@@ -31,6 +31,7 @@ plane); camera-frame rows follow the segmenters' ``n . X = d`` with ``d < 0``.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -295,6 +296,14 @@ class _Plane:
     def structure(self) -> np.ndarray:
         """The second moment less the noise's (3, 3): the moments' covariance of the surface itself."""
         return self.second - self.noise
+
+    def plain(self) -> _Plane:
+        """A copy fitted without the noise correction (the drop tests' verdicts: the corrected fit of a strip
+        along a cylinder, seen head on, leans toward its local normals)."""
+        out = copy.copy(self)
+        out.noise = np.zeros((3, 3))
+        out.refit()
+        return out
 
     def refit(self) -> None:
         mean = self.first / self.wsum
@@ -648,11 +657,13 @@ class ScanPlanes:
         areas, kept = {}, []
         for r in roots:
             plane = self._planes[r]
-            areas[r], e1, e2 = self._area(plane)
-            if areas[r] < cfg.curvature_max_area_m2 and (
-                    self._curved(plane, e1, e2, store)
-                    or 0 < cfg.max_normal_bias_deg < self._normal_bias_deg(plane)):  # a staircase, not a plane
+            tested = plane.plain() if plane.noise.any() else plane
+            area, e1, e2 = self._area(tested)
+            if area < cfg.curvature_max_area_m2 and (
+                    self._curved(tested, e1, e2, store)
+                    or 0 < cfg.max_normal_bias_deg < self._normal_bias_deg(tested)):  # a staircase, not a plane
                 continue
+            areas[r] = area if tested is plane else self._area(plane)[0]
             kept.append(r)
         if self._store is not None and len(self._store):
             new = self._search(self._store, kept)
