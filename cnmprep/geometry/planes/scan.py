@@ -417,8 +417,8 @@ class ScanPlanes:
             nrm = np.asarray(normals[::step, ::step], dtype=np.float64).reshape(-1, 3)[use] @ rot.T
         else:
             nrm = np.zeros_like(pts)
-        sigma = depth_sigma(z, cfg.noise_coeff) + 1e-3
-        weight = 1.0 / sigma ** 2
+        noise_sd = depth_sigma(z, cfg.noise_coeff)
+        weight = 1.0 / (noise_sd + 1e-3) ** 2
         order = np.argsort(lab, kind="stable")
         bounds = np.searchsorted(lab[order], np.arange(1, num + 2))
         cos_max = np.cos(np.deg2rad(cfg.angle_deg))
@@ -428,7 +428,7 @@ class ScanPlanes:
                 continue
             p, wt = pts[idx], weight[idx]
             wsum, first, second = point_moments(p, wt)
-            noise = (axial_noise_moment((p - t) / z[idx, None], wt, sigma[idx] - 1e-3) if cfg.noise_debias
+            noise = (axial_noise_moment((p - t) / z[idx, None], wt, noise_sd[idx]) if cfg.noise_debias
                      else np.zeros((3, 3)))
             mean = first / wsum
             n, _ = smallest_eigenpair(second / wsum - np.outer(mean, mean))
@@ -566,18 +566,18 @@ class ScanPlanes:
             sign = f.normal if f.normal @ (centre - mean) >= 0 else -f.normal
             plane = _Plane(sign)
             plane.wsum, plane.first, plane.second = f.wsum, f.first.copy(), f.second.copy()
+            weights = 1.0 / (sigma[members] + 1e-3) ** 2
             if cfg.noise_debias:  # the rays from the views' centres; z from sigma = noise_coeff z^2
                 centres = np.array([self._centres[int(i)] for i in frames[members]])
                 z = np.sqrt(sigma[members] / cfg.noise_coeff)
-                plane.noise = axial_noise_moment((pts[members] - centres) / z[:, None],
-                                                 1.0 / (sigma[members] + 1e-3) ** 2, sigma[members])
+                plane.noise = axial_noise_moment((pts[members] - centres) / z[:, None], weights, sigma[members])
             plane.voxels = np.unique(store.codes[members])
             plane.frames = [int(x) for x in seen]
             plane.pixels = len(members) * self._step * self._step
             plane.found = True
             plane.refit()
-            plane.keep(np.concatenate([pts[members], (1.0 / (sigma[members] + 1e-3) ** 2)[:, None],
-                                       np.zeros((len(members), 3))], axis=1), cfg.sample_points)
+            plane.keep(np.concatenate([pts[members], weights[:, None], np.zeros((len(members), 3))], axis=1),
+                       cfg.sample_points)
             self._planes.append(plane)
             self._parent.append(len(self._parent))
             new.append(len(self._planes) - 1)
