@@ -560,17 +560,18 @@ class ScanPlanes:
         new = []
         for f in found:
             members = rest[f.members]
-            seen = np.unique(frames[members])
-            centre = self._centres[int(seen[0])]
+            seen, view = np.unique(frames[members], return_inverse=True)
+            centres = np.array([self._centres[int(i)] for i in seen])  # per frame seen
+            centre = centres[0]
             mean = f.first / f.wsum
             sign = f.normal if f.normal @ (centre - mean) >= 0 else -f.normal
             plane = _Plane(sign)
             plane.wsum, plane.first, plane.second = f.wsum, f.first.copy(), f.second.copy()
             weights = 1.0 / (sigma[members] + 1e-3) ** 2
             if cfg.noise_debias:  # the rays from the views' centres; z from sigma = noise_coeff z^2
-                centres = np.array([self._centres[int(i)] for i in frames[members]])
                 z = np.sqrt(sigma[members] / cfg.noise_coeff)
-                plane.noise = axial_noise_moment((pts[members] - centres) / z[:, None], weights, sigma[members])
+                plane.noise = axial_noise_moment((pts[members] - centres[view]) / z[:, None], weights,
+                                                 sigma[members])
             plane.voxels = np.unique(store.codes[members])
             plane.frames = [int(x) for x in seen]
             plane.pixels = len(members) * self._step * self._step
