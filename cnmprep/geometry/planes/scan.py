@@ -7,7 +7,10 @@ frame's ``cam_to_world``. A frame plane joins a scan plane when (1) their normal
 ``offset_sigmas`` standard errors of the centroid under the depth noise model) of the scan plane, and (3)
 its inlier points come within one voxel (``voxel_m``) of the points the scan plane already holds, so
 coplanar but separate surfaces (two box tops of one height) stay apart. A frame plane that matches several
-scan planes joins them into one; one matching none starts a new scan plane. Scan planes are refitted
+scan planes joins the nearest, and joins the others into it only where they pass the touching merge's test with it
+(normals within ``angle_deg``, centroid within ``offset_floor_m``): a frame plane whose fit lies between two faces
+side by side a few degrees apart (turned boxes in a row: a noisy fit of one face, or a frame plane across both)
+no longer makes them one. One matching none starts a new scan plane. Scan planes are refitted
 from the accumulated weighted moments of their inliers (weights ``1 / sigma(z)^2``), numbered by
 decreasing number of observed pixels.
 
@@ -461,13 +464,21 @@ class ScanPlanes:
             else:
                 matches.sort()
                 target = matches[0][1]
-                for _, j in matches[1:]:
-                    self._planes[target].absorb(self._planes[j])
-                    self._parent[j] = target
+                for _, j in matches[1:]:  # the frame plane bridges them: joined only if they are coplanar themselves
+                    if self._coplanar(self._planes[target], self._planes[j], cos_max):
+                        self._planes[target].absorb(self._planes[j])
+                        self._parent[j] = target
             self._planes[target].add(wsum, first, second, noise, voxels, int(frame_id), len(idx) * step * step)
             self._planes[target].keep(np.concatenate([p, wt[:, None], nrm[idx]], axis=1), cfg.sample_points)
             out[label] = target
         return out
+
+    def _coplanar(self, a: _Plane, b: _Plane, cos_max: float) -> bool:
+        """Whether scan planes ``a`` and ``b`` may be joined: normals within ``angle_deg`` (``cos_max``, its cosine)
+        and ``b``'s centroid within ``offset_floor_m`` of ``a``."""
+        if a.normal @ b.normal < cos_max:
+            return False
+        return abs(float(a.normal @ (b.first / b.wsum)) - a.offset) <= self.config.offset_floor_m
 
     def _merge_touching(self, among: list[int] | None = None) -> None:
         """Join scan planes that grew until they touch (coplanar within the tolerances, voxels adjacent), in a
@@ -488,10 +499,7 @@ class ScanPlanes:
                     if b <= a or self._parent[b] != b:
                         continue
                     pb = self._planes[b]
-                    if pa.normal @ pb.normal < cos_max:
-                        continue
-                    centroid = pb.first / pb.wsum
-                    if abs(float(pa.normal @ centroid) - pa.offset) > cfg.offset_floor_m:
+                    if not self._coplanar(pa, pb, cos_max):
                         continue
                     if near is None:
                         near = np.unique((pa.voxels[:, None] + NEIGHBOUR_CODES[None, :]).ravel())
