@@ -88,7 +88,7 @@ def test_search_finds_a_thin_board_no_frame_labelled():
         assert np.mean(out[on_board] == 2) >= 0.95
         assert np.mean(out[labels == 1] == 1) >= 0.95
     # without the snap the board is found with its own fit: many views pin its tilt to about 0.5 deg
-    for config in (ScanPlaneConfig(search_snap_deg=0.0), ScanPlaneConfig(search_snap_chi2=1e-6)):
+    for config in (ScanPlaneConfig(search_snap_deg=0.0, snap_deg=0.0), ScanPlaneConfig(search_snap_chi2=1e-6)):
         _, table_free, _ = associate("board", config)
         assert len(table_free) == 2
         board_free = table_free.planes[1]

@@ -17,7 +17,7 @@ decreasing number of observed pixels.
 The points no frame plane explains are pooled in a bounded store and searched, without normals, for the planes
 the frames missed (:mod:`~cnmprep.geometry.planes.scan_search`: thin planes, whose local normals straddle a
 crease); their pixels are labelled with a looser normal gate (``search_assign_angle_deg``). The planes the search
-finds, and with ``snap_deg`` > 0 (off by default) every scan plane under ``snap_reference_m2``, take the orientation
+finds, and within ``snap_deg`` (3 deg by default) every scan plane under ``snap_reference_m2``, take the orientation
 parallel or perpendicular to a larger one when their fit allows it
 (:func:`~cnmprep.geometry.planes.fitting.snap_normal`: a thin strip's tilt about its long axis is barely
 constrained by its points; ``search_snap_deg``, ``search_snap_chi2``).
@@ -119,13 +119,15 @@ class ScanPlaneConfig:
     search_max_chi2: float = 1.25
     """...and a mean squared inlier distance of at most this many times what the noise model expects of a plane
     (a plane, not a curved patch)..."""
-    snap_deg: float = 0.0
+    snap_deg: float = 3.0
     """Scan planes smaller than ``snap_reference_m2`` within this angle of parallel or perpendicular to a scan plane
     at least that large take the constrained normal when their noise-weighted fit allows it
-    (:func:`~cnmprep.geometry.planes.fitting.snap_normal`; 0 = never, the default). Off by default: a snapped plane
-    takes its reference's error (on a 12-frame cluttered room two small planes went from 0.2 to 0.7-1.0 deg,
-    snapped parallel to a wall whose own normal was 1.0 deg off), and real furniture stands a few degrees off the
-    walls. 3 deg lowered the mean normal error on other rooms (README)."""
+    (:func:`~cnmprep.geometry.planes.fitting.snap_normal`; 0 = never). With the upright snap (``snap_upright_deg``)
+    the reference is the scan's vertical alone: horizontal and vertical faces at their own yaw. Every large plane as
+    the reference (no vertical found) gives a snapped plane its reference's error (on a 12-frame cluttered room two
+    small planes went from 0.2 to 0.7-1.0 deg, snapped parallel to a wall whose own normal was 1.0 deg off), so it
+    was off by default before the upright snap; with it, on seeds 1-10 the mean scan plane normal error went from
+    0.47 to 0.42 deg and the median from 0.11 to 0.06, IoU unchanged (README)."""
     search_snap_deg: float = 12.0
     """The planes found by the search (smaller than ``snap_reference_m2``) take the snap of ``snap_deg`` within this
     angle instead, with the limit ``search_snap_chi2`` (0 = as ``snap_deg``). Most are strips a few centimetres
