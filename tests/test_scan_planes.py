@@ -254,10 +254,10 @@ def test_association_keeps_coplanar_separate_surfaces_apart():
         ScanPlaneConfig(angle_deg=75.0)
 
 
-def crease_depth(pose: np.ndarray, yaw_deg: float) -> tuple[np.ndarray, np.ndarray]:
+def crease_depth(pose: np.ndarray, yaw_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact depth (160 x 120, :data:`K`) of a shallow vertical V: two boards 30 cm wide meeting at x = 0, y = 2 m,
-    turned +-``yaw_deg`` about the vertical (world z up), in front of a wall y = 3 m; and (H, W) int 1 / 2 on the
-    left / right board, 0 on the wall."""
+    turned +-``yaw_deg`` about the vertical (world z up), in front of a wall y = 3 m; (H, W) int 1 / 2 on the
+    left / right board, 0 on the wall; and (H, W) the world x of each pixel's point."""
     u, v = np.meshgrid(np.arange(160, dtype=np.float64), np.arange(120, dtype=np.float64))
     rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1) @ pose[:3, :3].T
     o, a = pose[:3, 3], np.radians(yaw_deg)
@@ -268,7 +268,7 @@ def crease_depth(pose: np.ndarray, yaw_deg: float) -> tuple[np.ndarray, np.ndarr
         x = o[0] + t * rays[..., 0]
         hit = (t > 0) & (t < depth) & (sign * x <= 0) & (np.abs(x) <= 0.3)
         depth, side = np.where(hit, t, depth), np.where(hit, label, side)
-    return depth.astype(np.float32), side
+    return depth.astype(np.float32), side, o[0] + depth * rays[..., 0]
 
 
 def test_a_frame_plane_bridging_two_scan_planes_joins_them_only_if_they_are_coplanar():
@@ -279,11 +279,8 @@ def test_a_frame_plane_bridging_two_scan_planes_joins_them_only_if_they_are_copl
     truth = [np.array([sign * np.sin(np.radians(3.0)), -np.cos(np.radians(3.0)), 0.0]) for sign in (1.0, -1.0)]
     for i, x in enumerate((-0.1, 0.1)):
         pose = look_at(np.array([x, 0.0, 0.0]), np.array([0.0, 2.0, 0.0]))
-        depth, side = crease_depth(pose, 3.0)
+        depth, side, point_x = crease_depth(pose, 3.0)
         if i == 1:  # one plane over a strip 16 cm wide across the crease
-            u, v = np.meshgrid(np.arange(160.0), np.arange(120.0))
-            rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
-            point_x = pose[0, 3] + depth * (rays @ pose[0, :3])
             side = ((side > 0) & (np.abs(point_x) < 0.08)).astype(np.int32)
         prov = planes.observe(i, side, np.zeros((2, 4)), depth, K, pose)
     table, remap = planes.finish()
