@@ -248,6 +248,13 @@ def _box_lookup(ijk: np.ndarray, starts: np.ndarray, counts: np.ndarray, lo: np.
     return origin, dims, start, count
 
 
+def _moment_weights(sigma: np.ndarray) -> np.ndarray:
+    """(N,) float64 weights ``1 / (sigma + 1 mm)^2`` of the scan planes' moments and samples, from the points'
+    axial noise standard deviation ``sigma`` (N,) in metres (the millimetre keeps the nearest points from
+    dominating)."""
+    return 1.0 / (sigma + 1e-3) ** 2
+
+
 class _Plane:
     """One scan plane being accumulated (internal)."""
 
@@ -423,7 +430,7 @@ class ScanPlanes:
         else:
             nrm = np.zeros_like(pts)
         noise_sd = depth_sigma(z, cfg.noise_coeff)
-        weight = 1.0 / (noise_sd + 1e-3) ** 2
+        weight = _moment_weights(noise_sd)
         order = np.argsort(lab, kind="stable")
         bounds = np.searchsorted(lab[order], np.arange(1, num + 2))
         cos_max = np.cos(np.deg2rad(cfg.angle_deg))
@@ -529,7 +536,7 @@ class ScanPlanes:
                     & (np.abs(local @ plane.normal) >= np.cos(np.deg2rad(pc.normal_angle_deg))))
             if near.any():
                 sample = np.concatenate([sample, np.concatenate(
-                    [pts[near], (1.0 / (sigma[near] + 1e-3) ** 2)[:, None], local[near]], axis=1)])
+                    [pts[near], _moment_weights(sigma[near])[:, None], local[near]], axis=1)])
         local = sample[:, 4:] if np.any(sample[:, 4:] != 0) else None
         return is_curved_region(sample[:, :3], sample[:, 3], plane.normal, self.plane_config, local, e1, e2,
                                 2 * self.config.voxel_m)
@@ -577,7 +584,7 @@ class ScanPlanes:
             sign = f.normal if f.normal @ (centre - mean) >= 0 else -f.normal
             plane = _Plane(sign)
             plane.wsum, plane.first, plane.second = f.wsum, f.first.copy(), f.second.copy()
-            weights = 1.0 / (sigma[members] + 1e-3) ** 2
+            weights = _moment_weights(sigma[members])
             if cfg.noise_debias:  # the rays from the views' centres; z from sigma = noise_coeff z^2
                 z = np.sqrt(sigma[members] / cfg.noise_coeff)
                 plane.noise = axial_noise_moment((pts[members] - centres[view]) / z[:, None], weights,
