@@ -291,6 +291,47 @@ def test_a_frame_plane_bridging_two_scan_planes_joins_them_only_if_they_are_copl
         assert np.degrees(np.arccos(min(1.0, float(row @ normal)))) < 1.0  # the strip's points tilt the one it joins
 
 
+def strip_frame(pose: np.ndarray, bend_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact depth (160 x 120, :data:`K`) of a vertical board 6 cm wide (x in [-0.03, 0.03]) at y = 1.5 m in front of a
+    wall y = 3 m (world z up); labels 1 on the board, 2 on the wall; camera-frame local normals, exact except on the
+    board's outermost pixel columns, which lean ``bend_deg`` outwards as a window reaching across its edges bends
+    them (the pattern of a cylinder's normals, on a flat board)."""
+    u, v = np.meshgrid(np.arange(160, dtype=np.float64), np.arange(120, dtype=np.float64))
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1) @ pose[:3, :3].T
+    o = pose[:3, 3]
+    t_wall, t_board = (3.0 - o[1]) / rays[..., 1], (1.5 - o[1]) / rays[..., 1]
+    board = np.abs(o[0] + t_board * rays[..., 0]) <= 0.03
+    depth = np.where(board, t_board, t_wall)  # camera z = t: the rays' camera z is 1
+    labels = np.where(board, 1, 2).astype(np.int32)
+    world_normals = np.broadcast_to(np.array([0.0, -1.0, 0.0]), (120, 160, 3)).copy()
+    edge = board & ~(np.roll(board, 1, axis=1) & np.roll(board, -1, axis=1))
+    side = np.where(np.roll(board, 1, axis=1), 1.0, -1.0)  # +1 on the right edge (world +x)
+    a = np.radians(bend_deg)
+    world_normals[edge] = np.stack([side[edge] * np.sin(a), -np.full(edge.sum(), np.cos(a)), np.zeros(edge.sum())],
+                                   axis=1)
+    return depth.astype(np.float32), labels, (world_normals @ pose[:3, :3]).astype(np.float32)
+
+
+def test_a_thin_board_whose_edge_normals_bend_stays_a_plane():
+    """The curvature test's normal test reads a board's edge normals, bent by windows reaching across its edges, as
+    a cylinder's turn; only the normals one sample inside a frame plane's border count
+    (``PlaneConfig.curvature_normal_margin``), so the board stays a scan plane with its exact equation."""
+    from cnmprep.geometry.planes import PlaneConfig
+
+    kept = {}
+    for margin in (1, 0):
+        planes = ScanPlanes(ScanPlaneConfig(search=False, split_steps=False, snap_deg=0.0),
+                            PlaneConfig(curvature_normal_margin=margin))
+        pose = look_at(np.array([0.02, 0.0, 0.0]), np.array([0.0, 2.0, 0.0]))
+        depth, labels, normals = strip_frame(pose, 30.0)
+        prov = planes.observe(0, labels, np.zeros((2, 4)), depth, K, pose, normals)
+        table, remap = planes.finish()
+        kept[margin] = table.planes[remap[prov[1]] - 1] if remap[prov[1]] > 0 else None
+    assert kept[0] is None  # without the margin the board is dropped as curved
+    board = kept[1] * np.sign(-kept[1][1])
+    np.testing.assert_allclose(board, [0.0, -1.0, 0.0, 1.5], atol=2e-3)
+
+
 def test_qa_writes_the_scan_planes_cloud_in_the_panels_colours(box_room):
     import open3d as o3d
 

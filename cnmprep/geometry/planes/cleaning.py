@@ -55,9 +55,10 @@ def clean_and_fit(labels: np.ndarray, pieces: Pieces, frame: Frame, dense: Frame
     stats["num_cleaned"] = int(num - keep.sum())
     curved = 0
     for label in np.flatnonzero(keep) + 1:
-        points, weights, local_normals = curvature_sample(dense, factor, pieces.labels, int(label), boxes[label - 1],
-                                                          normals[label - 1], offsets[label - 1], config)
-        if is_curved(points, weights, normals[label - 1], config, local_normals):
+        points, weights, local_normals, interior = curvature_sample(dense, factor, pieces.labels, int(label),
+                                                                    boxes[label - 1], normals[label - 1],
+                                                                    offsets[label - 1], config)
+        if is_curved(points, weights, normals[label - 1], config, local_normals, interior):
             keep[label - 1] = False
             curved += 1
     stats["num_curved"] = curved

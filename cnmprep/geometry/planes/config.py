@@ -72,6 +72,13 @@ class PlaneConfig:
     bend near the edges of thin planar strips) and by more than ``curvature_min_turn_deg``."""
     curvature_min_turn_deg: float = 2.5
     """RMS turn of the local normals over the region (degrees) above which the normal test counts."""
+    curvature_normal_margin: int = 1
+    """Normal test of a frame's pieces and of the scan planes: the gradient of the local normals is fitted on the
+    points at least this many labelling-grid cells (4 pixels at 640x480; for the scan planes, samples of their
+    frame planes) inside their frame region's border (when 12 or more are left), and its turn taken over the
+    whole region: the normals' windows reach across the border into the neighbouring surfaces and bend a thin flat
+    strip's normals like a cylinder's (a table leg's front face 14 px wide: 8.5 deg RMS with its border, 1.3 deg
+    without). 0 uses them all. Seeds 1-10: mean IoU 0.880 -> 0.885, recall 0.928 -> 0.936 (README)."""
     min_area_px: float = 500.0
     """PlaneRCNN cleaning: planes with fewer pixels (at 640x480) are dropped."""
     min_valid_fraction: float = 0.5
@@ -119,6 +126,10 @@ class PlaneConfig:
         for name in ("min_valid_fraction", "grow_min_fill"):
             if not 0 <= getattr(self, name) <= 1:
                 raise InputError(f"PlaneConfig.{name}: expected in [0, 1], got {getattr(self, name)}")
+        if not isinstance(self.curvature_normal_margin, int) or isinstance(self.curvature_normal_margin, bool) \
+                or self.curvature_normal_margin < 0:
+            raise InputError(f"PlaneConfig.curvature_normal_margin: expected an integer >= 0, got "
+                             f"{self.curvature_normal_margin!r}")
         for name in ("max_planes", "ransac_hypotheses", "ransac_score_points", "ransac_max_failures"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:

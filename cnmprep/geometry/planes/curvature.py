@@ -16,7 +16,7 @@ RING_HOLE_M = 0.03  # a region with no point this close to its centroid (in the 
 
 
 def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, config: PlaneConfig,
-              local_normals: np.ndarray | None = None) -> bool:
+              local_normals: np.ndarray | None = None, normals_from: np.ndarray | None = None) -> bool:
     """True when the region is a curved surface rather than a plane, by either of two tests.
 
     Normals: when ``local_normals`` are given, their in-plane components are regressed on the in-plane
@@ -33,6 +33,9 @@ def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, confi
     Args:
         points: (N, 3) float camera-frame metres; weights: (N,) inverse noise variances; normal: (3,) unit
             plane normal; local_normals: optional (N, 3) unit local normals of the points.
+        normals_from: optional (N,) bool, the points whose local normals the normal test uses (e.g. away from
+            the region's border, where the normals' windows reach into the neighbouring surfaces); all when
+            fewer than 12 are set.
     """
     if len(points) < 12:
         return False
@@ -40,6 +43,7 @@ def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, confi
         stride = -(-len(points) // CURVATURE_SAMPLE)
         points, weights = points[::stride], weights[::stride]
         local_normals = None if local_normals is None else local_normals[::stride]
+        normals_from = None if normals_from is None else normals_from[::stride]
     pts = np.asarray(points, dtype=np.float64)
     num = len(pts)
     e1, e2 = plane_basis(normal)
@@ -75,12 +79,27 @@ def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, confi
     bending_rms = float(np.sqrt(max(explained, 0.0)))
     normal_turn, normal_curvature = 0.0, 0.0
     if local_normals is not None:
-        in_plane = np.asarray(local_normals, dtype=np.float64) @ np.stack([e1, e2], axis=1)
-        normal_curvature, normal_turn = normal_gradient(u, v, in_plane[:, 0], in_plane[:, 1])
+        use = slice(None) if normals_from is None or np.count_nonzero(normals_from) < 12 else normals_from
+        in_plane = np.asarray(local_normals[use], dtype=np.float64) @ np.stack([e1, e2], axis=1)
+        normal_curvature, normal_turn = normal_gradient(u[use], v[use], in_plane[:, 0], in_plane[:, 1], (u, v))
     if normal_curvature > config.normal_max_curvature and normal_turn > np.deg2rad(config.curvature_min_turn_deg):
         return True
     return (curvature > config.max_curvature and wald > config.curvature_wald
             and bending_rms > config.curvature_min_bending)
+
+
+def label_interior(labels: np.ndarray, margin: int) -> np.ndarray:
+    """(H, W) bool: the pixels of an (H, W) int label image at least ``margin`` pixels (chessboard distance) inside
+    their label's region, i.e. every pixel within that distance carries the same label (beyond the image edge
+    counts as the same). The local normals of the others may come from windows reaching into a neighbouring
+    surface, which the normal test (:func:`is_curved` ``normals_from``) must not read as a turn. ``margin`` 0: all."""
+    labels = np.asarray(labels)
+    if margin <= 0 or labels.size == 0:
+        return np.ones(labels.shape, dtype=bool)
+    as_float = labels.astype(np.float32)  # exact for the ids of a label image (< 2^24)
+    kernel = np.ones((2 * margin + 1, 2 * margin + 1), np.uint8)
+    low = cv2.erode(as_float, kernel, borderType=cv2.BORDER_REPLICATE)
+    return low == cv2.dilate(as_float, kernel, borderType=cv2.BORDER_REPLICATE)
 
 
 def largest_abs_eigenvalue_2x2(a: float, b: float, c: float) -> float:
@@ -90,11 +109,13 @@ def largest_abs_eigenvalue_2x2(a: float, b: float, c: float) -> float:
     return abs(float(mid)) + radius
 
 
-def normal_gradient(u: np.ndarray, v: np.ndarray, nu: np.ndarray, nv: np.ndarray) -> tuple[float, float]:
+def normal_gradient(u: np.ndarray, v: np.ndarray, nu: np.ndarray, nv: np.ndarray,
+                    over: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[float, float]:
     """How the local normals turn across a region: least-squares fit of their in-plane components
     ``(nu, nv) = A (u, v) + c`` over in-plane coordinates (metres), all (N,) float64. Returns ``(largest
     |eigenvalue| of the symmetric part of A (1/m, the curvature the normals imply), RMS of the fitted turn
-    A (u, v) over the region (radians))``.
+    A (u, v) over the region (radians))``; ``over``: the (M,) coordinates ``(u, v)`` of the whole region when the
+    normals are those of a part of it (its inner points), for the RMS turn over the region's extent.
 
     Solved on the centred coordinates (the intercept decouples): with ``X = [u - mean, v - mean]``,
     ``A^T = (X^T X)^-1 X^T [nu, nv]`` and the RMS turn is ``sqrt(trace(A X^T X A^T) / N)``.
@@ -107,13 +128,16 @@ def normal_gradient(u: np.ndarray, v: np.ndarray, nu: np.ndarray, nv: np.ndarray
     except np.linalg.LinAlgError:
         return 0.0, 0.0
     curvature = largest_abs_eigenvalue_2x2(coef[0, 0], 0.5 * (coef[0, 1] + coef[1, 0]), coef[1, 1])
-    turn_sq = float(np.trace(coef.T @ gram @ coef)) / len(u)
+    if over is not None:
+        coords = np.stack([over[0] - over[0].mean(), over[1] - over[1].mean()], axis=1)
+        gram = coords.T @ coords
+    turn_sq = float(np.trace(coef.T @ gram @ coef)) / len(coords)
     return curvature, float(np.sqrt(max(turn_sq, 0.0)))
 
 
 def curvature_sample(dense: Frame, factor: int, labels: np.ndarray, label: int, box: np.ndarray,
                      normal: np.ndarray, offset: float, config: PlaneConfig
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Points for :func:`is_curved` of one piece: the pixels of the ``dense`` grid (``factor`` times
     denser than the labelling grid) under the piece's labelling-grid pixels, evenly strided to at most
     ``CURVATURE_SAMPLE``, that are inliers of its plane. Denser than the labelling grid, so that
@@ -124,24 +148,36 @@ def curvature_sample(dense: Frame, factor: int, labels: np.ndarray, label: int, 
             (row0, row1, col0, col1) on that grid; normal (3,), offset: its plane.
     Returns:
         ``points (N, 3) float64 metres, weights (N,) float64 inverse noise variances, local normals
-        (N, 3) float64``.
+        (N, 3) float64, interior (N,) bool``: the points at least ``config.curvature_normal_margin`` labelling
+        cells inside the piece's border (the normal test's, :func:`is_curved` ``normals_from``).
     """
     r0, r1, c0, c1 = (int(b) for b in box)
     crop = (labels[r0:r1, c0:c1] == label).view(np.uint8)
-    mask = cv2.resize(crop, ((c1 - c0) * factor, (r1 - r0) * factor), interpolation=cv2.INTER_NEAREST)
+    size = ((c1 - c0) * factor, (r1 - r0) * factor)
+    mask = cv2.resize(crop, size, interpolation=cv2.INTER_NEAREST)
     hd, wd = dense.shape
     rows, cols = np.nonzero(mask[: max(0, hd - r0 * factor), : max(0, wd - c0 * factor)])
+    pick = slice(None, None, max(1, -(-len(rows) // CURVATURE_SAMPLE)))  # evenly strided, then the inliers
+    rows, cols = rows[pick], cols[pick]
     index = (rows + r0 * factor) * wd + (cols + c0 * factor)
-    index = index[:: max(1, -(-len(index) // CURVATURE_SAMPLE))]  # evenly strided, then the inliers
     xyz, thresh = np.take(dense.xyz.reshape(3, -1), index, axis=1), np.take(dense.thresh.ravel(), index)
     inlier = np.abs(normal.astype(np.float32) @ xyz - np.float32(offset)) <= thresh
     sigma_eff = np.maximum(thresh[inlier].astype(np.float64) / config.inlier_sigmas, 1e-6)
+    margin = config.curvature_normal_margin
+    if margin > 0:  # the box and a margin around it, so that the neighbours beyond the box count
+        hl, wl = labels.shape
+        a0, a1, b0, b1 = max(r0 - margin, 0), min(r1 + margin, hl), max(c0 - margin, 0), min(c1 + margin, wl)
+        inner = label_interior(labels[a0:a1, b0:b1], margin)[r0 - a0:r1 - a0, c0 - b0:c1 - b0].view(np.uint8)
+        interior = cv2.resize(inner, size, interpolation=cv2.INTER_NEAREST)[rows, cols].astype(bool)
+    else:
+        interior = np.ones(len(rows), dtype=bool)
     return (xyz[:, inlier].T.astype(np.float64), 1.0 / sigma_eff ** 2,
-            np.take(dense.nrm.reshape(3, -1), index[inlier], axis=1).T.astype(np.float64))
+            np.take(dense.nrm.reshape(3, -1), index[inlier], axis=1).T.astype(np.float64), interior[inlier])
 
 
 def is_curved_region(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, config: PlaneConfig,
-                     local_normals: np.ndarray | None, e1: np.ndarray, e2: np.ndarray, patch_m: float) -> bool:
+                     local_normals: np.ndarray | None, e1: np.ndarray, e2: np.ndarray, patch_m: float,
+                     normals_from: np.ndarray | None = None) -> bool:
     """:func:`is_curved` on a region of a scan as a whole; and, for a ring (no point within
     :data:`RING_HOLE_M` of the centroid, in the plane), patch by patch (squares of ``patch_m`` in the plane):
     curved when the patches found curved hold most of the points (a ring's top is curved across the tube,
@@ -149,11 +185,12 @@ def is_curved_region(points: np.ndarray, weights: np.ndarray, normal: np.ndarray
 
     Args:
         points: (N, 3) float metres; weights: (N,) inverse noise variances; normal: (3,) unit plane normal;
-        local_normals: optional (N, 3); e1, e2: (3,) unit in-plane axes; patch_m: patch side (metres).
+        local_normals: optional (N, 3); e1, e2: (3,) unit in-plane axes; patch_m: patch side (metres);
+        normals_from: optional (N,) bool, as :func:`is_curved`'s.
     """
     if len(points) < 12:
         return False
-    if is_curved(points, weights, normal, config, local_normals):
+    if is_curved(points, weights, normal, config, local_normals, normals_from):
         return True
     uv = np.stack([points @ e1, points @ e2], axis=1)
     if np.min(np.linalg.norm(uv - uv.mean(axis=0), axis=1)) < RING_HOLE_M:
@@ -165,6 +202,7 @@ def is_curved_region(points: np.ndarray, weights: np.ndarray, normal: np.ndarray
     for g in range(int(group.max()) + 1):
         sel = group == g
         if sel.sum() >= 30 and is_curved(points[sel], weights[sel], normal, config,
-                                         None if local_normals is None else local_normals[sel]):
+                                         None if local_normals is None else local_normals[sel],
+                                         None if normals_from is None else normals_from[sel]):
             curved += int(sel.sum())
     return curved > 0.5 * len(points)

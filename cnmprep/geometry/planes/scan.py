@@ -44,7 +44,7 @@ from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.camera import upright_axis
 from cnmprep.geometry.noise import KINECT_SIGMA0, depth_sigma
 from cnmprep.geometry.planes.config import PlaneConfig, scaled_length_px
-from cnmprep.geometry.planes.curvature import is_curved_region
+from cnmprep.geometry.planes.curvature import is_curved_region, label_interior
 from cnmprep.geometry.planes.fitting import (
     axial_noise_moment,
     in_plane_cells,
@@ -262,7 +262,7 @@ class _Plane:
                  "sign", "voxels", "wsum")
 
     def __init__(self, sign: np.ndarray) -> None:
-        self.sample = np.zeros((0, 7))  # rows (X world, weight, local normal world)
+        self.sample = np.zeros((0, 8))  # rows (X world, weight, local normal world, inner: 1 inside its frame plane)
         self.decimate = 1
         self.wsum, self.first, self.second = 0.0, np.zeros(3), np.zeros((3, 3))
         self.noise = np.zeros((3, 3))  # the axial noise's share of ``second`` (fitting.axial_noise_moment)
@@ -429,6 +429,9 @@ class ScanPlanes:
             nrm = np.asarray(normals[::step, ::step], dtype=np.float64).reshape(-1, 3)[use] @ rot.T
         else:
             nrm = np.zeros_like(pts)
+        # which points lie inside their frame plane (PlaneConfig.curvature_normal_margin): the curvature test's
+        # normal test must not read a thin strip's borders, bent by windows reaching across them, as a turn
+        inner = label_interior(labels[::step, ::step], self.plane_config.curvature_normal_margin).ravel()[use]
         noise_sd = depth_sigma(z, cfg.noise_coeff)
         weight = _moment_weights(noise_sd)
         order = np.argsort(lab, kind="stable")
@@ -478,7 +481,8 @@ class ScanPlanes:
                         self._planes[target].absorb(self._planes[j])
                         self._parent[j] = target
             self._planes[target].add(wsum, first, second, noise, voxels, int(frame_id), len(idx) * step * step)
-            self._planes[target].keep(np.concatenate([p, wt[:, None], nrm[idx]], axis=1), cfg.sample_points)
+            self._planes[target].keep(np.concatenate([p, wt[:, None], nrm[idx], inner[idx, None]], axis=1),
+                                      cfg.sample_points)
             out[label] = target
         return out
 
@@ -536,16 +540,17 @@ class ScanPlanes:
                     & (np.abs(local @ plane.normal) >= np.cos(np.deg2rad(pc.normal_angle_deg))))
             if near.any():
                 sample = np.concatenate([sample, np.concatenate(
-                    [pts[near], _moment_weights(sigma[near])[:, None], local[near]], axis=1)])
-        local = sample[:, 4:] if np.any(sample[:, 4:] != 0) else None
+                    [pts[near], _moment_weights(sigma[near])[:, None], local[near], np.ones((near.sum(), 1))],
+                    axis=1)])
+        local = sample[:, 4:7] if np.any(sample[:, 4:7] != 0) else None
         return is_curved_region(sample[:, :3], sample[:, 3], plane.normal, self.plane_config, local, e1, e2,
-                                2 * self.config.voxel_m)
+                                2 * self.config.voxel_m, sample[:, 7] > 0)
 
     @staticmethod
     def _normal_bias_deg(plane: _Plane) -> float:
         """Angle (degrees) between the plane's normal and the weighted mean of its sample's local normals (0 without
         local normals)."""
-        mean = mean_oriented_normal(plane.sample[:, 4:], plane.sample[:, 3], plane.normal)
+        mean = mean_oriented_normal(plane.sample[:, 4:7], plane.sample[:, 3], plane.normal)
         return 0.0 if mean is None else float(np.degrees(np.arccos(min(1.0, abs(float(mean @ plane.normal))))))
 
     def _area(self, plane: _Plane) -> tuple[float, np.ndarray, np.ndarray]:
@@ -594,8 +599,8 @@ class ScanPlanes:
             plane.pixels = len(members) * self._step * self._step
             plane.found = True
             plane.refit()
-            plane.keep(np.concatenate([pts[members], weights[:, None], np.zeros((len(members), 3))], axis=1),
-                       cfg.sample_points)
+            plane.keep(np.concatenate([pts[members], weights[:, None], np.zeros((len(members), 3)),
+                                       np.ones((len(members), 1))], axis=1), cfg.sample_points)
             self._planes.append(plane)
             self._parent.append(len(self._parent))
             new.append(len(self._planes) - 1)
@@ -611,7 +616,7 @@ class ScanPlanes:
             return None
         sample = plane.sample
         x, w = sample[:, :3], sample[:, 3]
-        local = sample[:, 4:] if np.any(sample[:, 4:] != 0) else None
+        local = sample[:, 4:7] if np.any(sample[:, 4:7] != 0) else None
         split = split_parallel_step(x, w, local, min_points=cfg.split_min_points, gain=cfg.split_gain,
                                     max_angle_deg=cfg.angle_deg, cell_m=cfg.voxel_m / 4,
                                     max_shared=cfg.split_max_shared, max_gap_m=cfg.split_max_gap_m)
