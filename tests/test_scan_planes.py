@@ -332,6 +332,61 @@ def test_a_thin_board_whose_edge_normals_bend_stays_a_plane():
     np.testing.assert_allclose(board, [0.0, -1.0, 0.0, 1.5], atol=2e-3)
 
 
+def split_floor_frame(pose: np.ndarray, tops_z: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Exact depth (160 x 120, :data:`K`) and labels of a floor z = 0 seen from above, cut in two along y by a long
+    box (x in [-0.3, 0.3], top z = 0.5 m; labels 1 / 2 the floor left / right of it, 3 its top, 0 its sides); or,
+    with ``tops_z``, two boards at that height left and right of the middle (labels 1 / 2) with the floor between
+    them (label 3)."""
+    u, v = np.meshgrid(np.arange(160, dtype=np.float64), np.arange(120, dtype=np.float64))
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1) @ pose[:3, :3].T
+    o = pose[:3, 3]
+    t_floor = -o[2] / rays[..., 2]
+    x_floor = o[0] + t_floor * rays[..., 0]
+    if tops_z is not None:
+        t_top = (tops_z - o[2]) / rays[..., 2]
+        x_top = o[0] + t_top * rays[..., 0]
+        on_top = np.abs(x_top) > 0.3
+        depth = np.where(on_top, t_top, t_floor)
+        labels = np.where(on_top, np.where(x_top < 0, 1, 2), 3)
+        return depth.astype(np.float32), labels.astype(np.int32)
+    t_top = (0.5 - o[2]) / rays[..., 2]
+    on_top = np.abs(o[0] + t_top * rays[..., 0]) <= 0.3
+    depth = np.where(on_top, t_top, t_floor)
+    labels = np.where(on_top, 3, np.where(x_floor < -0.3, 1, np.where(x_floor > 0.3, 2, 0)))
+    for side in (-0.3, 0.3):  # the box's sides, where a ray reaches them before the floor
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_side = (side - o[0]) / rays[..., 0]
+        z_side = o[2] + t_side * rays[..., 2]
+        hit = (t_side > 0) & (z_side >= 0) & (z_side <= 0.5) & (t_side < depth)
+        depth, labels = np.where(hit, t_side, depth), np.where(hit, 0, labels)
+    return depth.astype(np.float32), labels.astype(np.int32)
+
+
+def test_a_floor_cut_in_two_by_a_box_is_one_plane_but_two_table_tops_stay_two():
+    """Nothing is seen behind the floor, so its two pieces, which a box standing on it keeps from ever touching,
+    are one scan plane (``ScanPlaneConfig.bounding_min_m2``); two coplanar boards with the floor seen between them
+    are two."""
+    pose = look_at(np.array([0.0, 0.0, 2.5]), np.array([0.0, 1.0, 0.0]))
+    depth, labels = split_floor_frame(pose, None)
+    assert (labels == 1).sum() > 2000 and (labels == 2).sum() > 2000
+    for bounding, pieces in ((0.5, 1), (0.0, 2)):
+        planes = ScanPlanes(ScanPlaneConfig(bounding_min_m2=bounding))
+        prov = planes.observe(0, labels, np.zeros((3, 4)), depth, K, pose)
+        table, remap = planes.finish()
+        assert len({int(remap[prov[1]]), int(remap[prov[2]])}) == pieces and remap[prov[3]] not in remap[prov[1:3]]
+        floor = table.planes[remap[prov[1]] - 1]
+        np.testing.assert_allclose(floor * np.sign(floor[2]), [0.0, 0.0, 1.0, 0.0], atol=1e-3)
+    depth, labels = split_floor_frame(pose, 0.7)
+    for behind, boards in ((0.002, 2), (1.0, 1)):  # the floor's points behind the boards keep them apart
+        planes = ScanPlanes(ScanPlaneConfig(bounding_min_m2=0.5, bounding_max_behind=behind))
+        prov = planes.observe(0, labels, np.zeros((3, 4)), depth, K, pose)
+        table, remap = planes.finish()
+        assert np.all(table.area_m2 > 1.5) and len({int(remap[prov[1]]), int(remap[prov[2]])}) == boards
+    for field, value in (("bounding_min_m2", -1.0), ("bounding_max_behind", 1.5), ("bounding_max_behind", np.nan)):
+        with pytest.raises(InputError, match=field):
+            ScanPlaneConfig(**{field: value})
+
+
 def test_qa_writes_the_scan_planes_cloud_in_the_panels_colours(box_room):
     import open3d as o3d
 

@@ -10,7 +10,9 @@ coplanar but separate surfaces (two box tops of one height) stay apart. A frame 
 scan planes joins the nearest, and joins the others into it only where they pass the touching merge's test with it
 (normals within ``angle_deg``, centroid within ``offset_floor_m``): a frame plane whose fit lies between two faces
 side by side a few degrees apart (turned boxes in a row: a noisy fit of one face, or a frame plane across both)
-no longer makes them one. One matching none starts a new scan plane. Scan planes are refitted
+no longer makes them one. One matching none starts a new scan plane. A large scan plane with no point of the scan
+seen behind it (a floor, a wall: ``bounding_min_m2``) absorbs the planes coplanar with it even where they never touch
+(the floor's pieces between furniture); a table top, with the floor seen behind it, does not. Scan planes are refitted
 from the accumulated weighted moments of their inliers (weights ``1 / sigma(z)^2``), numbered by
 decreasing number of observed pixels.
 
@@ -158,6 +160,15 @@ class ScanPlaneConfig:
     search_assign_angle_deg: float = 30.0
     """The pixels of a plane found by the search join it when their local normal is within this angle of its normal
     (the frames' planes: ``PlaneConfig.normal_angle_deg``): a thin plane's normals lean toward its neighbour."""
+    bounding_min_m2: float = 0.25
+    """A scan plane at least this large (square metres) with no more than ``bounding_max_behind`` of the scan's points
+    behind it beyond the noise (a floor, a wall, a ceiling) absorbs the planes coplanar with it (the touching merge's
+    test), touching or not (0 = off): furniture standing on the floor cuts its views into pieces that may never
+    meet. Coplanar boards with the floor seen between them stay apart. Seeds 1-10: mean IoU 0.885 -> 0.890, no seed
+    worse (seed 3 0.912 -> 0.931, seed 10 0.901 -> 0.917; 0.5 m^2 gave 0.889, seed 10 0.905; README)."""
+    bounding_max_behind: float = 0.002
+    """See ``bounding_min_m2``: the largest share of the scan's points (the planes' samples and the search's store)
+    behind a bounding plane by more than their inlier threshold (1 % gave the same figures on seeds 1-10)."""
     search_max_normal_deg: float = 18.0
     """...and a median angle between its points' local normals and its normal of at most this (a strip along a
     cylinder fits a plane within the noise at a distance, but its normals turn across it; a thin plane's blend
@@ -216,6 +227,9 @@ class ScanPlaneConfig:
         if not np.isfinite(self.grow_front_sigmas):
             raise InputError("ScanPlaneConfig.grow_front_sigmas: expected a finite number, got "
                              f"{self.grow_front_sigmas}")
+        if not (self.bounding_min_m2 >= 0 and 0 <= self.bounding_max_behind <= 1):
+            raise InputError(f"ScanPlaneConfig: expected bounding_min_m2 >= 0 and bounding_max_behind in [0, 1], got "
+                             f"{self.bounding_min_m2} and {self.bounding_max_behind}")
         if not 0 < self.grow_angle_deg <= 90:
             raise InputError(f"ScanPlaneConfig.grow_angle_deg: expected in (0, 90] degrees, got {self.grow_angle_deg}")
         if isinstance(self.grow_px, bool) or not isinstance(self.grow_px, int) or self.grow_px < 0:
@@ -522,6 +536,37 @@ class ScanPlanes:
                         near = None
                         changed = True
 
+    def _merge_bounding(self) -> None:
+        """Join the scan planes coplanar with a large plane that bounds the scan's points (the touching merge's test,
+        touching or not): no point observed behind it beyond the noise (a floor, a wall, a ceiling). An object standing
+        on the floor or in front of a wall cuts its views into pieces that may never meet, yet with nothing seen
+        through it they are one surface; coplanar box tops of two tables are not (the floor lies behind them)."""
+        cfg, pc = self.config, self.plane_config
+        if cfg.bounding_min_m2 <= 0:
+            return
+        roots = [i for i in range(len(self._planes)) if self._parent[i] == i]
+        parts = [self._planes[r].sample for r in roots if len(self._planes[r].sample)]
+        if not parts:
+            return
+        sample = np.concatenate(parts)
+        pts, sigma = sample[:, :3], 1.0 / np.sqrt(sample[:, 3]) - 1e-3  # _moment_weights inverted
+        if self._store is not None and len(self._store):
+            pts = np.concatenate([pts, self._store.rows[:, :3]])
+            sigma = np.concatenate([sigma, self._store.rows[:, 3]])
+        tol = pc.inlier_sigmas * sigma + pc.inlier_floor_m
+        cos_max = np.cos(np.deg2rad(cfg.angle_deg))
+        large = [(area, r) for r in roots if (area := self._area(self._planes[r])[0]) >= cfg.bounding_min_m2]
+        for _, a in sorted(large, key=lambda x: (-x[0], x[1])):
+            if self._parent[a] != a:
+                continue
+            plane = self._planes[a]
+            if np.count_nonzero(pts @ plane.normal - plane.offset < -tol) > cfg.bounding_max_behind * len(pts):
+                continue
+            for b in roots:
+                if b != a and self._parent[b] == b and self._coplanar(plane, self._planes[b], cos_max):
+                    plane.absorb(self._planes[b])
+                    self._parent[b] = a
+
     def _curved(self, plane: _Plane, e1: np.ndarray, e2: np.ndarray, store: tuple | None = None) -> bool:
         """:func:`~cnmprep.geometry.planes.curvature.is_curved_region` on the plane's sample (patches of two
         voxels) together with the stored unexplained points (``store``: codes, rows) that its rendering would label
@@ -674,6 +719,7 @@ class ScanPlanes:
         """The scan's plane table and ``remap`` (M,) int64: provisional scan plane -> final id 1..P, or 0 for a
         plane dropped as curved (index with the output of :meth:`observe`: ``remap[x] if x >= 0 else 0``)."""
         self._merge_touching()
+        self._merge_bounding()
         cfg = self.config
         roots = sorted({self._root(i) for i in range(len(self._planes))})
         store = (self._store.codes, self._store.rows) if cfg.curvature_store and self._store is not None else None
