@@ -169,10 +169,12 @@ class ScanPlaneConfig:
     bounding_max_behind: float = 0.002
     """See ``bounding_min_m2``: the largest share of the scan's points (the planes' samples and the search's store)
     behind a bounding plane by more than their inlier threshold (1 % gave the same figures on seeds 1-10)."""
-    search_max_normal_deg: float = 18.0
+    search_max_normal_deg: float = 12.0
     """...and a median angle between its points' local normals and its normal of at most this (a strip along a
     cylinder fits a plane within the noise at a distance, but its normals turn across it; a thin plane's blend
-    toward the neighbouring face by less)."""
+    toward the neighbouring face by less). 18 deg let through a plane across two parallel box faces 2 cm apart,
+    tilted 11.5 deg (validation seed 6); 12 deg on seeds 1-10: normal error mean 0.33 -> 0.30 deg, mean IoU 0.890 ->
+    0.889 (README)."""
     split_steps: bool = True
     """Split a scan plane under ``split_max_area_m2`` seen in >= 2 frames that holds two parallel surfaces side by
     side a step apart (two box tops a few millimetres apart in height: each frame sees them within its noise, and the
