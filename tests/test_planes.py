@@ -291,6 +291,9 @@ def test_config_rejects_out_of_range_values():
         PlaneConfig(max_planes=0)
     with pytest.raises(InputError, match="noise_coeff"):
         PlaneConfig(noise_coeff=-1.0)
+    for margin in (-1, 1.5, True):
+        with pytest.raises(InputError, match="curvature_normal_margin"):
+            PlaneConfig(curvature_normal_margin=margin)
     assert PlaneConfig().to_dict()["noise_coeff"] == 1.425e-3
 
 

@@ -264,11 +264,18 @@ def _box_lookup(ijk: np.ndarray, starts: np.ndarray, counts: np.ndarray, lo: np.
     return origin, dims, start, count
 
 
+WEIGHT_FLOOR_M = 1e-3  # added to the noise sigma of the moments' weights: keeps the nearest points from dominating
+
+
 def _moment_weights(sigma: np.ndarray) -> np.ndarray:
     """(N,) float64 weights ``1 / (sigma + 1 mm)^2`` of the scan planes' moments and samples, from the points'
-    axial noise standard deviation ``sigma`` (N,) in metres (the millimetre keeps the nearest points from
-    dominating)."""
-    return 1.0 / (sigma + 1e-3) ** 2
+    axial noise standard deviation ``sigma`` (N,) in metres."""
+    return 1.0 / (sigma + WEIGHT_FLOOR_M) ** 2
+
+
+def _moment_sigma(weights: np.ndarray) -> np.ndarray:
+    """(N,) float64 noise standard deviations (metres) of the points whose :func:`_moment_weights` are ``weights``."""
+    return 1.0 / np.sqrt(weights) - WEIGHT_FLOOR_M
 
 
 class _Plane:
@@ -551,7 +558,7 @@ class ScanPlanes:
         if not parts:
             return
         sample = np.concatenate(parts)
-        pts, sigma = sample[:, :3], 1.0 / np.sqrt(sample[:, 3]) - 1e-3  # _moment_weights inverted
+        pts, sigma = sample[:, :3], _moment_sigma(sample[:, 3])
         if self._store is not None and len(self._store):
             pts = np.concatenate([pts, self._store.rows[:, :3]])
             sigma = np.concatenate([sigma, self._store.rows[:, 3]])
