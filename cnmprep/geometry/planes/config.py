@@ -107,6 +107,11 @@ class PlaneConfig:
     grow_angle_deg: float = 20.0
     """``grow``: a cell joins a region when its normal is within this angle of the region's plane."""
 
+    def inlier_threshold(self, sigma: np.ndarray) -> np.ndarray:
+        """(N,) inlier distance thresholds (metres) ``inlier_sigmas * sigma + inlier_floor_m`` of points whose axial
+        noise standard deviation is ``sigma`` (N,) metres (see ``inlier_sigmas``)."""
+        return self.inlier_sigmas * sigma + self.inlier_floor_m
+
     def __post_init__(self) -> None:
         positive = ("noise_coeff", "inlier_sigmas", "merge_rms_sigmas", "max_curvature", "curvature_wald",
                     "curvature_min_bending", "curvature_min_turn_deg", "normal_max_curvature",

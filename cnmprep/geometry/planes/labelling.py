@@ -321,7 +321,7 @@ def grow_into_boundaries(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, p
         nrm = nrm[keep]
     at, z, smallest, largest = at[keep], z[keep], smallest[keep], largest[keep]
     sigma = depth_sigma(z, config.noise_coeff)
-    thresh = config.inlier_sigmas * sigma + config.inlier_floor_m
+    thresh = config.inlier_threshold(sigma)
     v, u = np.divmod(at, w)
     coef = plane_pixel_coefficients(params[:top], K)  # per id: n . X - d = (a u + b v + c) z - d
     cos_min = np.cos(np.deg2rad(max_angle_deg))

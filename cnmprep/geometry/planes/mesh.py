@@ -185,7 +185,7 @@ class MeshPlanes:
         points = origin.astype(np.float64) + rays[use][:, 3:].astype(np.float64) * zu[:, None]
         plane = self.table.planes[label[use] - 1]
         dist = np.abs(np.einsum("ij,ij->i", points, plane[:, :3]) + plane[:, 3])
-        thresh = pc.inlier_sigmas * depth_sigma(zu, pc.noise_coeff) + pc.inlier_floor_m
+        thresh = pc.inlier_threshold(depth_sigma(zu, pc.noise_coeff))
         out = np.zeros((h, w), dtype=np.int32)
         out[use] = np.where(dist <= thresh, label[use], 0)
         return out

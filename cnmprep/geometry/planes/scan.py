@@ -278,6 +278,13 @@ def _moment_sigma(weights: np.ndarray) -> np.ndarray:
     return 1.0 / np.sqrt(weights) - WEIGHT_FLOOR_M
 
 
+def _sample_normals(sample: np.ndarray) -> np.ndarray | None:
+    """The (N, 3) world local normals of a scan plane's sample rows (:class:`_Plane` ``sample``), or None when it has
+    none (all zero: no normals given, or a plane the search found)."""
+    local = sample[:, 4:7]
+    return local if np.any(local != 0) else None
+
+
 class _Plane:
     """One scan plane being accumulated (internal)."""
 
@@ -562,7 +569,7 @@ class ScanPlanes:
         if self._store is not None and len(self._store):
             pts = np.concatenate([pts, self._store.rows[:, :3]])
             sigma = np.concatenate([sigma, self._store.rows[:, 3]])
-        tol = pc.inlier_sigmas * sigma + pc.inlier_floor_m
+        tol = pc.inlier_threshold(sigma)
         cos_max = np.cos(np.deg2rad(cfg.angle_deg))
         large = [(area, r) for r in roots if (area := self._area(self._planes[r])[0]) >= cfg.bounding_min_m2]
         for _, a in sorted(large, key=lambda x: (-x[0], x[1])):
@@ -590,13 +597,13 @@ class ScanPlanes:
             inside = np.repeat(lo - np.cumsum(runs) + runs, runs) + np.arange(int(runs.sum()))
             pts, sigma, local = rows[inside, :3], rows[inside, 3], rows[inside, 5:8]
             pc = self.plane_config
-            near = ((np.abs(pts @ plane.normal - plane.offset) <= pc.inlier_sigmas * sigma + pc.inlier_floor_m)
+            near = ((np.abs(pts @ plane.normal - plane.offset) <= pc.inlier_threshold(sigma))
                     & (np.abs(local @ plane.normal) >= np.cos(np.deg2rad(pc.normal_angle_deg))))
             if near.any():
                 sample = np.concatenate([sample, np.concatenate(
                     [pts[near], _moment_weights(sigma[near])[:, None], local[near], np.ones((near.sum(), 1))],
                     axis=1)])
-        local = sample[:, 4:7] if np.any(sample[:, 4:7] != 0) else None
+        local = _sample_normals(sample)
         return is_curved_region(sample[:, :3], sample[:, 3], plane.normal, self.plane_config, local, e1, e2,
                                 2 * self.config.voxel_m, sample[:, 7] > 0)
 
@@ -622,7 +629,7 @@ class ScanPlanes:
         planes labelled with the looser normal gate. Returns their indices."""
         cfg, pc = self.config, self.plane_config
         pts, sigma, frames = store.rows[:, :3], store.rows[:, 3], store.rows[:, 4].astype(np.int64)
-        thresh = pc.inlier_sigmas * sigma + pc.inlier_floor_m
+        thresh = pc.inlier_threshold(sigma)
         explained = np.zeros(len(pts), bool)
         for r in kept:
             plane = self._planes[r]
@@ -670,7 +677,7 @@ class ScanPlanes:
             return None
         sample = plane.sample
         x, w = sample[:, :3], sample[:, 3]
-        local = sample[:, 4:7] if np.any(sample[:, 4:7] != 0) else None
+        local = _sample_normals(sample)
         split = split_parallel_step(x, w, local, min_points=cfg.split_min_points, gain=cfg.split_gain,
                                     max_angle_deg=cfg.angle_deg, cell_m=cfg.voxel_m / 4,
                                     max_shared=cfg.split_max_shared, max_gap_m=cfg.split_max_gap_m)
