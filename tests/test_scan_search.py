@@ -298,3 +298,30 @@ def test_a_room_plane_is_kept_whatever_its_local_normals_lean():
     table, _ = planes.finish()
     assert len(table) == 1 and table.area_m2[0] > ScanPlaneConfig().curvature_max_area_m2
     np.testing.assert_allclose(table.planes[0], [0.0, -1.0, 0.0, 3.0], atol=1e-3)
+
+
+def test_a_thin_strip_whose_fit_tilts_is_found_again_constrained_to_the_vertical():
+    """A rim 2.5 cm tall and 1 m long with 4 mm of noise across it, whose points lean 8 deg about its long axis
+    (the tilt its points barely fix) while its local normals face straight out: the unconstrained fit contradicts
+    the normals and is rejected; with the scan's vertical as the reference the retry finds the vertical face."""
+    rng = np.random.default_rng(3)
+    num = 480
+    y, z = rng.uniform(0.0, 1.0, num), rng.uniform(0.73, 0.755, num)
+    x = 0.78 + (z - 0.7425) * np.tan(np.radians(8.0)) + rng.normal(0.0, 0.004, num)
+    points, sigma = np.stack([x, y, z], axis=1), np.full(num, 0.004)
+    frames, normals = np.arange(num) % 3, np.tile([-1.0, 0.0, 0.0], (num, 1))
+    settings = dict(min_points=40, min_frames=2, max_chi2=1.25, max_normal_deg=5.0)
+    up = np.array([[0.0, 0.0, 1.0]])
+    assert search_planes(points, sigma, frames, normals, 0.08, PlaneConfig(), **settings) == []
+    assert search_planes(points, sigma, frames, normals, 0.08, PlaneConfig(), **settings, references=up) == []
+    found = search_planes(points, sigma, frames, normals, 0.08, PlaneConfig(), **settings, references=up,
+                          retry_deg=20.0)
+    assert len(found) == 1
+    assert abs(found[0].normal[2]) < 1e-12 and abs(found[0].normal[0]) > np.cos(np.radians(0.5))
+    assert abs(abs(found[0].offset) - 0.78) < 0.002 and len(found[0].members) > 0.9 * num
+    # a retry only where the reference is near: a strip leaning 30 deg is not forced upright
+    x = 0.78 + (z - 0.7425) * np.tan(np.radians(30.0)) + rng.normal(0.0, 0.004, num)
+    points = np.stack([x, y, z], axis=1)
+    found = search_planes(points, sigma, frames, normals, 0.08, PlaneConfig(), **settings, references=up,
+                          retry_deg=20.0)
+    assert all(abs(f.normal[2]) > np.sin(np.radians(20.0)) for f in found)

@@ -136,6 +136,15 @@ class ScanPlaneConfig:
     wide whose tilt about their long axis the points barely fix and whose band takes in a few points of the
     neighbouring face across the crease: on the tuning rooms (seeds 1-3) one strip stood 10 deg off vertical and
     went to 0.04 deg, the mean scan plane normal error 0.51 -> 0.32 deg."""
+    search_retry_deg: float = 20.0
+    """A plane the search found whose local normals contradict it (their median angle to it over
+    ``search_max_normal_deg``) is tried once more constrained parallel or perpendicular to the snaps' references (the
+    scan's vertical) when within this angle of one (0 = never; ``search_planes`` ``retry_deg``). A table's rim 2.5 cm
+    tall seen from 2-3 m fits 13.6 deg off vertical on its pooled points while its normals face out; constrained, its
+    points fit within the noise and its normals agree (6.7 deg). Seeds 1-10: mean IoU 0.8888 -> 0.8896 (seed 6 0.846
+    -> 0.855, the others unchanged), scan plane normal error 0.299 -> 0.298 deg. Retrying every rejected plane
+    instead (also those the curvature test or the chi-square dropped) admitted a face 5 deg off (seed 1: normal error
+    0.32 -> 0.71 deg)."""
     search_snap_chi2: float = 15.0
     """See ``search_snap_deg``: the largest increase of the weighted squared residual for 1 constrained degree of
     freedom (scaled as ``snap_chi2`` for 2). Above the 99 % value 6.6: the crease's points are not noise (the
@@ -204,7 +213,7 @@ class ScanPlaneConfig:
     def __post_init__(self) -> None:
         if not 0 < self.angle_deg < 60:
             raise InputError(f"ScanPlaneConfig.angle_deg: expected in (0, 60) degrees, got {self.angle_deg}")
-        for name in ("snap_deg", "search_snap_deg", "max_normal_bias_deg", "snap_upright_deg"):
+        for name in ("snap_deg", "search_snap_deg", "max_normal_bias_deg", "snap_upright_deg", "search_retry_deg"):
             if not 0 <= getattr(self, name) < 45:
                 raise InputError(f"ScanPlaneConfig.{name}: expected in [0, 45) degrees, got {getattr(self, name)}")
         for name in ("offset_floor_m", "offset_sigmas", "voxel_m", "noise_coeff", "curvature_max_area_m2",
@@ -623,7 +632,7 @@ class ScanPlanes:
         e2 = np.cross(plane.normal, e1)
         return len(np.unique(in_plane_cells(centres, e1, e2, cell))) * cell * cell, e1, e2
 
-    def _search(self, store: ResidualStore, kept: list[int]) -> list[int]:
+    def _search(self, store: ResidualStore, kept: list[int], areas: dict[int, float]) -> list[int]:
         """The multi-view search (:func:`~cnmprep.geometry.planes.scan_search.search_planes`) on the stored points
         that no kept scan plane occupying their voxel explains (by distance); the planes found are appended as scan
         planes labelled with the looser normal gate. Returns their indices."""
@@ -639,7 +648,8 @@ class ScanPlanes:
         found = search_planes(pts[rest], sigma[rest], frames[rest], store.rows[rest, 5:], cfg.voxel_m, pc,
                               min_points=cfg.search_min_points,
                               min_frames=cfg.search_min_frames, max_chi2=cfg.search_max_chi2,
-                              max_normal_deg=cfg.search_max_normal_deg)
+                              max_normal_deg=cfg.search_max_normal_deg,
+                              references=self._snap_references(kept, areas), retry_deg=cfg.search_retry_deg)
         new = []
         for f in found:
             members = rest[f.members]
@@ -705,20 +715,29 @@ class ScanPlanes:
         self._parent.append(len(self._parent))
         return len(self._planes) - 1
 
-    def _snap(self, kept: list[int], areas: dict[int, float]) -> None:
-        """Small scan planes take the normal parallel or perpendicular to a large one where their fit allows it
-        (:func:`~cnmprep.geometry.planes.fitting.snap_normal`): the search's within ``search_snap_deg``, the
-        others within ``snap_deg``."""
+    def _snap_references(self, kept: list[int], areas: dict[int, float]) -> np.ndarray | None:
+        """(R, 3) the normals the snaps constrain to: the large planes' (``snap_reference_m2``), or only the one of
+        them along the scan's vertical (``snap_upright_deg``); None without a large plane."""
         cfg = self.config
         refs = [r for r in kept if areas[r] >= cfg.snap_reference_m2]
         if not refs:
-            return
+            return None
         references = np.array([self._planes[r].normal for r in refs])
         up = upright_axis(self._right_moment) if cfg.snap_upright_deg > 0 else None
         if up is not None:  # the vertical's plane alone: horizontal faces and vertical ones at any yaw
             cos = np.abs(references @ up)
             if cos.max() >= np.cos(np.deg2rad(cfg.snap_upright_deg)):
                 references = references[[int(np.argmax(cos))]]
+        return references
+
+    def _snap(self, kept: list[int], areas: dict[int, float]) -> None:
+        """Small scan planes take the normal parallel or perpendicular to a large one where their fit allows it
+        (:func:`~cnmprep.geometry.planes.fitting.snap_normal`): the search's within ``search_snap_deg``, the
+        others within ``snap_deg``."""
+        cfg = self.config
+        references = self._snap_references(kept, areas)
+        if references is None:
+            return
         for r in kept:
             if areas[r] >= cfg.snap_reference_m2:
                 continue
@@ -751,7 +770,7 @@ class ScanPlanes:
             areas[r] = area if tested is plane else self._area(plane)[0]
             kept.append(r)
         if self._store is not None and len(self._store):
-            new = self._search(self._store, kept)
+            new = self._search(self._store, kept, areas)
             if new:
                 self._merge_touching(kept + new)
                 kept = sorted({self._root(i) for i in kept + new})

@@ -24,7 +24,7 @@ import numpy as np
 from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.planes.config import PlaneConfig
 from cnmprep.geometry.planes.curvature import is_curved_region
-from cnmprep.geometry.planes.fitting import plane_basis, point_moments, smallest_eigenpair
+from cnmprep.geometry.planes.fitting import plane_basis, point_moments, smallest_eigenpair, snap_normal
 
 VOXEL_BIAS = 1 << 20
 """Voxel indices are offset by this before packing (21 bits per axis): indices within +-2^20 voxels."""
@@ -201,7 +201,7 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
                   voxel_m: float,
                   plane_config: PlaneConfig, *, min_points: int, min_frames: int, max_chi2: float,
                   max_normal_deg: float, band_sigmas: float = 2.0, hypotheses: int = 96,
-                  seed: int = 0) -> list[FoundPlane]:
+                  references: np.ndarray | None = None, retry_deg: float = 0.0, seed: int = 0) -> list[FoundPlane]:
     """Planes on world points without normals (module docstring).
 
     A thin plane is only a few noise widths wide, so a plane through the crease of two of them (the diagonal of a
@@ -219,7 +219,14 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
         min_points, min_frames, max_chi2: acceptance (module docstring; the mean squared residual of the band's
             inliers over its expected value on a plane under the noise model, 0.77 noise variances at 2 noise
             widths); band_sigmas: the band;
-        hypotheses: RANSAC samples per seed; seed: of the sampling.
+        hypotheses: RANSAC samples per seed.
+        references: optional (R, 3) unit normals (the scan's vertical, or its large planes). With ``retry_deg`` > 0,
+            a plane whose local normals contradict it (it fails ``max_normal_deg`` alone) is tried once more,
+            constrained parallel or perpendicular to the reference within ``retry_deg``
+            (:func:`~cnmprep.geometry.planes.fitting.snap_normal`), grown and tested again: a strip a few noise widths
+            wide (a table's rim seen from across the room) fixes its tilt about its long axis so weakly that the
+            band's truncation can settle on a tilt its local normals then contradict.
+        seed: of the sampling.
     Returns:
         The planes found, in the order found (deterministic for a given ``seed``).
     """
@@ -265,6 +272,53 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
             n, d, *_ = _weighted_fit(rows(inl), weight[inl])
         return n, d
 
+    def constrained_fit(idx: np.ndarray, normal: np.ndarray, refs: np.ndarray | None
+                        ) -> tuple[np.ndarray, float, float, np.ndarray, np.ndarray]:
+        """The weighted fit of points ``idx``; with ``refs``, constrained as ``normal`` is (parallel or perpendicular
+        to the reference within ``retry_deg``)."""
+        n, d, wsum, first, second = _weighted_fit(rows(idx), weight[idx])
+        if refs is None:
+            return n, d, wsum, first, second
+        n = snap_normal(wsum, first, second, normal if n @ normal >= 0 else -normal, refs, retry_deg, np.inf, np.inf)
+        return n, float(n @ first / wsum), wsum, first, second
+
+    def grow_and_test(members: np.ndarray, n: np.ndarray, d: float, refs: np.ndarray | None
+                      ) -> tuple[FoundPlane | None, str]:
+        """Grow a plane over adjacent voxels and refit until its inliers settle, then the acceptance. Returns the
+        plane (or None) and the test it failed (``""``, ``"size"``, ``"chi2"``, ``"normals"`` or ``"curved"``)."""
+        for _ in range(GROW_ROUNDS):
+            if len(members) < 3:
+                break
+            n, d, *_ = constrained_fit(members, n, refs)
+            cand = gather(index.around_points(members))
+            grown = cand[np.abs(rows(cand) @ n - d) <= band[cand]]
+            if len(grown) == len(members) and np.array_equal(np.sort(grown), np.sort(members)):
+                break
+            members = grown
+        if len(members) < min_points or len(np.unique(frames[members])) < min_frames:
+            return None, "size"
+        member_pts = rows(members)
+        n, d, wsum, first, second = constrained_fit(members, n, refs)
+        # mean squared residual over what the noise model expects of a plane's points within the band
+        chi2 = float(np.mean((member_pts @ n - d) ** 2 * weight[members])) / (
+            truncated * float(np.mean((sigma[members] / scale[members]) ** 2)))
+        if chi2 > max_chi2:
+            return None, "chi2"
+        if normals is not None:
+            local_n = np.take(normals, members, axis=0)
+            defined = np.any(local_n != 0, axis=1)
+            if defined.any() and np.degrees(np.median(np.arccos(np.clip(np.abs(local_n[defined] @ n), 0.0, 1.0)))
+                                            ) > max_normal_deg:
+                return None, "normals"
+        e1, e2 = plane_basis(n)
+        # the curvature test on what the plane would label (the frames' inlier threshold, wider than the band,
+        # which truncates a bending surface to within the noise): all points near its inliers within it
+        near = index.points(index.around_points(members))
+        wide = near[np.abs(rows(near) @ n - d) <= label_thresh[near]]
+        if is_curved_region(rows(wide), weight[wide], n, plane_config, None, e1, e2, 2 * voxel_m):
+            return None, "curved"
+        return FoundPlane(normal=n, offset=d, members=members, wsum=wsum, first=first, second=second), ""
+
     visit = order[rng.permutation(n_pts)]  # seeds in a fixed random order
     for s in visit:
         if not seedable[s] or not free[s]:
@@ -292,36 +346,13 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
             if c < best_cost:
                 best_cost, n, d = c, nh, dh
         members = local[np.abs(lp @ n - d) <= band[local]]
-        for _ in range(GROW_ROUNDS):  # grow over adjacent voxels and refit until the inliers settle
-            if len(members) < 3:
-                break
-            n, d, *_ = _weighted_fit(rows(members), weight[members])
-            cand = gather(index.around_points(members))
-            grown = cand[np.abs(rows(cand) @ n - d) <= band[cand]]
-            if len(grown) == len(members) and np.array_equal(np.sort(grown), np.sort(members)):
-                break
-            members = grown
-        if len(members) < min_points or len(np.unique(frames[members])) < min_frames:
-            continue
-        member_pts = rows(members)
-        n, d, wsum, first, second = _weighted_fit(member_pts, weight[members])
-        # mean squared residual over what the noise model expects of a plane's points within the band
-        chi2 = float(np.mean((member_pts @ n - d) ** 2 * weight[members])) / (
-            truncated * float(np.mean((sigma[members] / scale[members]) ** 2)))
-        e1, e2 = plane_basis(n)
-        # the curvature test on what the plane would label (the frames' inlier threshold, wider than the band,
-        # which truncates a bending surface to within the noise): all points near its inliers within it
-        near = index.points(index.around_points(members))
-        wide = near[np.abs(rows(near) @ n - d) <= label_thresh[near]]
-        curved = is_curved_region(rows(wide), weight[wide], n, plane_config, None, e1, e2, 2 * voxel_m)
-        spread = 0.0
-        if normals is not None:
-            local_n = np.take(normals, members, axis=0)
-            defined = np.any(local_n != 0, axis=1)
-            if defined.any():
-                spread = float(np.degrees(np.median(np.arccos(np.clip(np.abs(local_n[defined] @ n), 0.0, 1.0)))))
-        if chi2 > max_chi2 or curved or spread > max_normal_deg:
-            continue
-        free[members] = False
-        found.append(FoundPlane(normal=n, offset=d, members=members, wsum=wsum, first=first, second=second))
+        accepted, failed = grow_and_test(members, n, d, None)
+        if failed == "normals" and references is not None and retry_deg > 0:
+            n, d, wsum, first, second = _weighted_fit(rows(members), weight[members])
+            constrained = snap_normal(wsum, first, second, n, references, retry_deg, np.inf, np.inf)
+            if not np.array_equal(constrained, n):
+                accepted, _ = grow_and_test(members, constrained, float(constrained @ first / wsum), references)
+        if accepted is not None:
+            free[accepted.members] = False
+            found.append(accepted)
     return found
