@@ -2,7 +2,8 @@
 (:mod:`cnmprep.geometry.planes.scan_split`): taken for two box tops side by side 8 mm apart, refused for noise about
 one plane, for two layers over one another, for surfaces too far apart and for a crease; and in the scan planes,
 two box tops that every frame labels as one plane become two scan planes with their exact equations. A staircase
-(tops 6 cm apart) that two frames fitted one tilted plane through is dropped, and the search finds its two tops."""
+(tops 6 cm apart) that two frames fitted one tilted plane through is dropped, and the search finds its two tops; without
+the drop, the split makes the same two tops, each joined with what the search found beside it."""
 
 from __future__ import annotations
 
@@ -44,21 +45,39 @@ def test_two_tops_a_step_apart_are_split_with_their_own_planes():
 def test_noise_layers_far_surfaces_and_creases_are_not_split():
     rng = np.random.default_rng(1)
     flat = np.c_[rng.uniform(0, 0.4, 600), rng.uniform(0, 0.2, 600), rng.normal(0, 0.001, 600)]
-    weights = np.ones(600)
+    weights = np.full(600, 1.0 / 0.001 ** 2)  # inverse noise variances (the flatness test's noise allowance)
     assert split_parallel_step(flat, weights, None) is None
     # two layers over one another (bimodal noise): two planes fit, but they are not side by side
     layers = flat.copy()
     layers[::2, 2] += STEP_M
     assert split_parallel_step(layers, weights, None) is None
-    # a 5 cm step is two surfaces that the association should not have joined
-    assert split_parallel_step(tops(rng, 0.001, step=0.05), weights, None) is None
+    # a 12 cm step is two surfaces that the association should not have joined
+    assert split_parallel_step(tops(rng, 0.001, step=0.12), weights, None) is None
     # a crease of 20 deg: two planes, not parallel
     crease = tops(rng, 0.0005, step=0.0)
     right = crease[:, 0] > 0.2
     crease[right, 2] = (crease[right, 0] - 0.2) * np.tan(np.radians(20.0))
-    assert split_parallel_step(crease, weights, None) is None
+    assert split_parallel_step(crease, np.full(600, 1.0 / 0.0005 ** 2), None) is None
     # too few points for two parts
     assert split_parallel_step(tops(rng, 0.001, n=20), np.ones(40), None) is None
+
+
+def test_a_far_step_is_split_though_its_small_patches_tilt_by_their_noise():
+    """A flat box 5.5 cm high beside the floor 2.5 m away (8 mm of noise): each part's 8 cm patches tilt about 3.5 deg
+    from their noise alone, over the flatness test's 2.5 deg; allowing each patch 3 standard deviations of its noise
+    tilt, the two parts are found level."""
+    rng = np.random.default_rng(4)
+    points = tops(rng, 0.008, step=0.055)
+    weights = np.full(len(points), 1.0 / 0.008 ** 2)
+    assert split_parallel_step(points, weights, None, noise_sigmas=0.0) is None
+    split = split_parallel_step(points, weights, None)
+    assert split is not None
+    truth = np.r_[np.zeros(300, bool), np.ones(300, bool)]
+    assert max(np.mean(split.side == truth), np.mean(split.side != truth)) >= 0.98
+    for normal in (split.normal_a, split.normal_b):
+        assert np.degrees(np.arccos(abs(normal[2]))) < 2.0
+    with pytest.raises(InputError, match="noise_sigmas"):
+        split_parallel_step(points, weights, None, noise_sigmas=-1.0)
 
 
 def test_split_inputs_are_checked():
@@ -74,7 +93,7 @@ def test_split_inputs_are_checked():
     with pytest.raises(InputError, match="gain"):
         split_parallel_step(points, np.ones(600), None, gain=1.5)
     for field, value in (("split_gain", 0.0), ("split_max_shared", 2.0), ("split_min_points", 1),
-                         ("split_max_gap_m", 0.0), ("split_max_area_m2", -1.0)):
+                         ("split_max_gap_m", 0.0), ("split_max_area_m2", -1.0), ("split_noise_sigmas", -1.0)):
         with pytest.raises(InputError, match=field):
             ScanPlaneConfig(**{field: value})
 
@@ -153,17 +172,21 @@ def test_a_staircase_two_frames_fitted_one_plane_through_is_dropped_and_its_tops
             labels[:] = 0
         frames.append((pose, depth, labels, normals, which))
     tables = {}
-    for bias in (8.0, 0.0):
-        planes = ScanPlanes(ScanPlaneConfig(max_normal_bias_deg=bias))
+    for name, config in (("drop", ScanPlaneConfig()),  # the drop comes first (the split follows the search)
+                         ("neither", ScanPlaneConfig(split_max_gap_m=0.02, max_normal_bias_deg=0.0)),
+                         ("split", ScanPlaneConfig(max_normal_bias_deg=0.0))):
+        planes = ScanPlanes(config)
         for i, (pose, depth, labels, normals, _) in enumerate(frames):
             planes.observe(i, labels, np.array([[0.0, 0.0, 1.0, -1.0]]), depth, K, pose, normals)
-        tables[bias], _ = planes.finish()
-    tilt = [np.degrees(np.arccos(abs(row[2]))) for row in tables[0.0].planes]
+        tables[name], _ = planes.finish()
+    tilt = [np.degrees(np.arccos(abs(row[2]))) for row in tables["neither"].planes]
     assert len(tilt) >= 1 and max(tilt) > 8.0  # without the test: the plane through the staircase, tilted
-    rows = [row for row in tables[8.0].planes if abs(row[3]) > 0.1]  # the floor (z = 0), unlabelled, is found too
-    assert len(rows) == 2
-    for row in rows:
-        assert np.degrees(np.arccos(abs(row[2]))) < 1.0  # the two tops, level
-    np.testing.assert_allclose(sorted(-row[3] / row[2] for row in rows), [TOP_Z, TOP_Z + step], atol=3e-3)
+    for name in ("drop", "split"):  # dropped and the search finds the tops, or split into them (each part joined
+        # with the plane the search found beside it on the points the tilted plane left: one plane per top)
+        rows = [row for row in tables[name].planes if abs(row[3]) > 0.1]  # the floor (z = 0), unlabelled, is found too
+        assert len(rows) == 2
+        for row in rows:
+            assert np.degrees(np.arccos(abs(row[2]))) < 1.0  # the two tops, level
+        np.testing.assert_allclose(sorted(-row[3] / row[2] for row in rows), [TOP_Z, TOP_Z + step], atol=3e-3)
     with pytest.raises(InputError, match="max_normal_bias_deg"):
         ScanPlaneConfig(max_normal_bias_deg=-1.0)

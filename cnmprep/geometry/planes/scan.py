@@ -198,8 +198,18 @@ class ScanPlaneConfig:
     split_max_shared: float = 0.5
     """See ``split_steps``: the largest share of the smaller part's in-plane cells (``voxel_m / 4``) that the other
     part also occupies (side by side, not noise split into two layers)."""
-    split_max_gap_m: float = 0.02
-    """See ``split_steps``: the largest step (metres) between the parts."""
+    split_max_gap_m: float = 0.08
+    """See ``split_steps``: the largest step (metres) between the parts. A frame's segmenter can fit one plane across a
+    flat box 5.5 cm high and the floor beside it, seen at a grazing angle (validation seed 10: tilted 6.9 deg, the
+    largest term of that seed's normal error); 2 cm (before) left it whole."""
+    split_noise_sigmas: float = 3.0
+    """See ``split_steps``: each part's flatness test (the median angle between its normal and those of its patches at
+    most ``angle_deg / 2``) allows each patch this many standard deviations of the tilt its points' noise alone gives
+    (0: none). The patches of 8 cm of a plane 2.5 m away (noise 8 mm) tilt 4-6 deg from noise alone: the floor part of
+    seed 10's step failed at 6.2 deg. With the 8 cm gap and the parts joining the planes they touch
+    (:meth:`ScanPlanes._merge_split_parts`), seeds 1-10: seed 10's IoU 0.917 -> 0.937, ids 0.958 -> 0.968, normal
+    error mean 0.52 -> 0.03 deg, the other nine unchanged (all seeds: IoU 0.8896 -> 0.8915, normal error 0.298 ->
+    0.249 deg)."""
     grow_px: int = 2
     """How far (pixels at 640x480, scaled with the image) from each rendered plane's region unlabelled pixels take the
     plane by distance (:func:`~cnmprep.geometry.planes.labelling.grow_into_boundaries`): the normal gate leaves a
@@ -228,6 +238,8 @@ class ScanPlaneConfig:
         if not 0 < self.search_max_normal_deg <= 90:
             raise InputError("ScanPlaneConfig.search_max_normal_deg: expected in (0, 90], got "
                              f"{self.search_max_normal_deg}")
+        if not self.split_noise_sigmas >= 0:
+            raise InputError(f"ScanPlaneConfig.split_noise_sigmas: expected >= 0, got {self.split_noise_sigmas}")
         if not (0 < self.split_gain < 1 and 0 <= self.split_max_shared <= 1):
             raise InputError("ScanPlaneConfig.split_gain, split_max_shared: expected in (0, 1) and [0, 1], got "
                              f"{self.split_gain}, {self.split_max_shared}")
@@ -690,7 +702,8 @@ class ScanPlanes:
         local = _sample_normals(sample)
         split = split_parallel_step(x, w, local, min_points=cfg.split_min_points, gain=cfg.split_gain,
                                     max_angle_deg=cfg.angle_deg, cell_m=cfg.voxel_m / 4,
-                                    max_shared=cfg.split_max_shared, max_gap_m=cfg.split_max_gap_m)
+                                    max_shared=cfg.split_max_shared, max_gap_m=cfg.split_max_gap_m,
+                                    noise_sigmas=cfg.split_noise_sigmas)
         if split is None:
             return None
         side = split.side
@@ -714,6 +727,17 @@ class ScanPlanes:
         self._planes.append(other)
         self._parent.append(len(self._parent))
         return len(self._planes) - 1
+
+    def _merge_split_parts(self, kept: list[int], split: list[tuple[int, int]]) -> list[int]:
+        """After the step splits (``split``: (plane, new part) pairs), each part joins the kept planes it touches and is
+        coplanar with (the touching merge), never its sibling nor another split's part: the floor beside a flat box
+        that a frame's plane took in with the box's top is the floor plane. Returns the kept roots, ascending."""
+        members = {i for pair in split for i in pair}
+        others = [r for r in kept if r not in members]
+        for part in sorted(members):
+            if self._parent[part] == part:
+                self._merge_touching([part] + [r for r in others if self._parent[r] == r])
+        return sorted({self._root(i) for i in kept + [part for _, part in split]})
 
     def _snap_references(self, kept: list[int], areas: dict[int, float]) -> np.ndarray | None:
         """(R, 3) the normals the snaps constrain to: the large planes' (``snap_reference_m2``), or only the one of
@@ -776,13 +800,11 @@ class ScanPlanes:
                 kept = sorted({self._root(i) for i in kept + new})
                 areas = {r: self._area(self._planes[r])[0] for r in kept}
         if cfg.split_steps:
-            for r in list(kept):
-                if areas[r] < cfg.split_max_area_m2:
-                    part = self._split_step(r)
-                    if part is not None:
-                        kept.append(part)
-                        areas[r], areas[part] = self._area(self._planes[r])[0], self._area(self._planes[part])[0]
-            kept.sort()
+            split = [(r, part) for r in list(kept) if areas[r] < cfg.split_max_area_m2
+                     for part in [self._split_step(r)] if part is not None]
+            if split:
+                kept = self._merge_split_parts(kept, split)
+                areas = {r: self._area(self._planes[r])[0] for r in kept}
         if cfg.snap_deg > 0 or cfg.search_snap_deg > 0:
             self._snap(kept, areas)
         pixels = np.array([self._planes[r].pixels for r in kept], dtype=np.int64)

@@ -63,21 +63,28 @@ def _two_planes(points: np.ndarray, weights: np.ndarray, direction: np.ndarray, 
 
 
 def _patch_normals(points: np.ndarray, weights: np.ndarray, n0: np.ndarray, e1: np.ndarray, e2: np.ndarray,
-                   patch_m: float) -> np.ndarray:
+                   patch_m: float) -> tuple[np.ndarray, np.ndarray]:
     """(k, 3) unit normals (oriented along ``n0``) fitted to the in-plane patches of ``patch_m`` (axes ``e1``,
-    ``e2``) that hold at least 12 points."""
+    ``e2``) that hold at least 12 points, and (k,) the standard deviation (radians) of each one's tilt that the
+    noise alone gives (``sqrt(1 / s1 + 1 / s2)``, ``s`` the eigenvalues of the patch's weighted in-plane scatter)."""
     _, patch, counts = np.unique(in_plane_cells(points, e1, e2, patch_m), return_inverse=True, return_counts=True)
-    normals = []
+    normals, spread = [], []
     for c in np.flatnonzero(counts >= 12):
         members = np.flatnonzero(patch == c)
         _, n, _ = _fit(points[members], weights[members])
         normals.append(n if n @ n0 >= 0 else -n)
-    return np.asarray(normals).reshape(-1, 3)
+        w = weights[members]
+        uv = points[members] @ np.stack([e1, e2], axis=1)
+        uv -= (w @ uv) / w.sum()
+        scatter = np.linalg.eigvalsh((uv * w[:, None]).T @ uv)
+        spread.append(float(np.sqrt(np.sum(1.0 / np.maximum(scatter, 1e-12)))))
+    return np.asarray(normals).reshape(-1, 3), np.asarray(spread)
 
 
 def split_parallel_step(points: np.ndarray, weights: np.ndarray, local_normals: np.ndarray | None, *,
                         min_points: int = 24, gain: float = 0.25, max_angle_deg: float = 5.0, cell_m: float = 0.02,
-                        max_shared: float = 0.5, max_gap_m: float = 0.02) -> StepSplit | None:
+                        max_shared: float = 0.5, max_gap_m: float = 0.08, noise_sigmas: float = 3.0
+                        ) -> StepSplit | None:
     """Two parallel planes side by side that explain a plane's points much better than one, or None.
 
     A split is taken only when all hold: (1) two planes (the best cut of the heights along the fitted normal, the median
@@ -87,8 +94,10 @@ def split_parallel_step(points: np.ndarray, weights: np.ndarray, local_normals: 
     ``max_angle_deg``; (3) they lie side by side, not one over the other: of the in-plane ``cell_m`` cells the smaller
     part occupies, at most ``max_shared`` are also the other's (noise split into two layers shares nearly all); (4) the
     second part's centroid is within ``max_gap_m`` of the first plane (a step, not two surfaces the association should
-    not have joined); (5) each part is flat: the median angle between its normal and those of its ``4 cell_m`` patches
-    is at most ``max_angle_deg / 2`` (a crease is not cut into two tilted parallel bands).
+    not have joined); (5) each part is flat: the median over its ``4 cell_m`` patches of the angle between its normal
+    and theirs, less ``noise_sigmas`` standard deviations of the tilt each patch's noise alone gives, is at most
+    ``max_angle_deg / 2`` (a crease is not cut into two tilted parallel bands; a far plane's small patches tilt by
+    their noise).
 
     Args:
         points: (N, 3) float world points (metres) of one plane; weights: (N,) float > 0 (``1 / sigma^2``);
@@ -105,10 +114,11 @@ def split_parallel_step(points: np.ndarray, weights: np.ndarray, local_normals: 
         check_array("local_normals", local_normals, shape=(len(points), 3), dtype_kind="f")
     if isinstance(min_points, bool) or not isinstance(min_points, int) or min_points < 3:
         raise InputError(f"min_points: expected an integer >= 3, got {min_points!r}")
-    if not (0 < gain < 1 and 0 < max_angle_deg < 90 and cell_m > 0 and 0 <= max_shared <= 1 and max_gap_m > 0):
+    if not (0 < gain < 1 and 0 < max_angle_deg < 90 and cell_m > 0 and 0 <= max_shared <= 1 and max_gap_m > 0
+            and noise_sigmas >= 0):
         raise InputError(f"split_parallel_step: expected 0 < gain < 1, 0 < max_angle_deg < 90, cell_m > 0, "
-                         f"0 <= max_shared <= 1, max_gap_m > 0; got {gain}, {max_angle_deg}, {cell_m}, {max_shared}, "
-                         f"{max_gap_m}")
+                         f"0 <= max_shared <= 1, max_gap_m > 0, noise_sigmas >= 0; got {gain}, {max_angle_deg}, "
+                         f"{cell_m}, {max_shared}, {max_gap_m}, {noise_sigmas}")
     if len(points) < 2 * min_points or not np.all(weights > 0):
         return None
     total, n0, _ = _fit(points, weights)
@@ -117,7 +127,7 @@ def split_parallel_step(points: np.ndarray, weights: np.ndarray, local_normals: 
     e1, e2 = plane_basis(n0)
     patch_m = 4 * cell_m
     directions = [n0]
-    patches = _patch_normals(points, weights, n0, e1, e2, patch_m)
+    patches, _ = _patch_normals(points, weights, n0, e1, e2, patch_m)
     if len(patches) >= 3:  # most patches lie on one surface: their median is not tilted by a step, unlike n0
         median = np.median(patches, axis=0)
         directions.append(median / np.linalg.norm(median))
@@ -145,10 +155,12 @@ def split_parallel_step(points: np.ndarray, weights: np.ndarray, local_normals: 
         return None
     if abs(float(points[side].mean(axis=0) @ na) - da) > max_gap_m:
         return None
-    cos_patch = np.cos(np.deg2rad(max_angle_deg / 2))
     for part, normal in ((~side, na), (side, nb)):
-        agree = np.abs(_patch_normals(points[part], weights[part], normal, e1, e2, patch_m) @ normal)
-        if len(agree) == 0 or np.median(agree) < cos_patch:
+        normals, spread = _patch_normals(points[part], weights[part], normal, e1, e2, patch_m)
+        if len(normals) == 0:
+            return None
+        angle = np.arccos(np.clip(np.abs(normals @ normal), 0.0, 1.0))
+        if np.median(angle - noise_sigmas * spread) > np.deg2rad(max_angle_deg / 2):
             return None
     if nb @ na < 0:
         nb, db = -nb, -db
