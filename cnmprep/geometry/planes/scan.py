@@ -735,8 +735,9 @@ class ScanPlanes:
         members = {i for pair in split for i in pair}
         others = [r for r in kept if r not in members]
         for part in sorted(members):
-            if self._parent[part] == part:
-                self._merge_touching([part] + [r for r in others if self._parent[r] == r])
+            self._merge_touching([part] + [r for r in others if self._parent[r] == r])
+            root = self._root(part)  # a plane that took a part is closed to the others (its sibling among them)
+            others = [r for r in others if r != root]
         return sorted({self._root(i) for i in kept + [part for _, part in split]})
 
     def _snap_references(self, kept: list[int], areas: dict[int, float]) -> np.ndarray | None:
