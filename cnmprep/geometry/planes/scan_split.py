@@ -66,7 +66,8 @@ def _patch_normals(points: np.ndarray, weights: np.ndarray, n0: np.ndarray, e1: 
                    patch_m: float) -> tuple[np.ndarray, np.ndarray]:
     """(k, 3) unit normals (oriented along ``n0``) fitted to the in-plane patches of ``patch_m`` (axes ``e1``,
     ``e2``) that hold at least 12 points, and (k,) the standard deviation (radians) of each one's tilt that the
-    noise alone gives (``sqrt(1 / s1 + 1 / s2)``, ``s`` the eigenvalues of the patch's weighted in-plane scatter)."""
+    noise alone gives (``sqrt(1 / s1 + 1 / s2)``, ``s`` the eigenvalues of the patch's weighted in-plane scatter ``S``:
+    ``sqrt(trace S / det S)``)."""
     _, patch, counts = np.unique(in_plane_cells(points, e1, e2, patch_m), return_inverse=True, return_counts=True)
     normals, spread = [], []
     for c in np.flatnonzero(counts >= 12):
@@ -76,8 +77,8 @@ def _patch_normals(points: np.ndarray, weights: np.ndarray, n0: np.ndarray, e1: 
         w = weights[members]
         uv = points[members] @ np.stack([e1, e2], axis=1)
         uv -= (w @ uv) / w.sum()
-        scatter = np.linalg.eigvalsh((uv * w[:, None]).T @ uv)
-        spread.append(float(np.sqrt(np.sum(1.0 / np.maximum(scatter, 1e-12)))))
+        (suu, suv), (_, svv) = (uv * w[:, None]).T @ uv
+        spread.append(float(np.sqrt((suu + svv) / max(suu * svv - suv * suv, 1e-24))))
     return np.asarray(normals).reshape(-1, 3), np.asarray(spread)
 
 
