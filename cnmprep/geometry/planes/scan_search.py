@@ -348,10 +348,10 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
         members = local[np.abs(lp @ n - d) <= band[local]]
         accepted, failed = grow_and_test(members, n, d, None)
         if failed == "normals" and references is not None and retry_deg > 0:
-            n, d, wsum, first, second = _weighted_fit(rows(members), weight[members])
-            constrained = snap_normal(wsum, first, second, n, references, retry_deg, np.inf, np.inf)
-            if not np.array_equal(constrained, n):
-                accepted, _ = grow_and_test(members, constrained, float(constrained @ first / wsum), references)
+            plain = _weighted_fit(rows(members), weight[members])[0]
+            constrained, offset, *_ = constrained_fit(members, plain, references)
+            if not np.array_equal(constrained, plain):
+                accepted, _ = grow_and_test(members, constrained, offset, references)
         if accepted is not None:
             free[accepted.members] = False
             found.append(accepted)

@@ -63,17 +63,19 @@ def _two_planes(points: np.ndarray, weights: np.ndarray, direction: np.ndarray, 
 
 
 def _patch_normals(points: np.ndarray, weights: np.ndarray, n0: np.ndarray, e1: np.ndarray, e2: np.ndarray,
-                   patch_m: float) -> tuple[np.ndarray, np.ndarray]:
+                   patch_m: float, noise: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """(k, 3) unit normals (oriented along ``n0``) fitted to the in-plane patches of ``patch_m`` (axes ``e1``,
-    ``e2``) that hold at least 12 points, and (k,) the standard deviation (radians) of each one's tilt that the
-    noise alone gives (``sqrt(1 / s1 + 1 / s2)``, ``s`` the eigenvalues of the patch's weighted in-plane scatter ``S``:
-    ``sqrt(trace S / det S)``)."""
+    ``e2``) that hold at least 12 points, and with ``noise`` (else an empty array) (k,) the standard deviation
+    (radians) of each one's tilt that the noise alone gives (``sqrt(1 / s1 + 1 / s2)``, ``s`` the eigenvalues of the
+    patch's weighted in-plane scatter ``S``: ``sqrt(trace S / det S)``)."""
     _, patch, counts = np.unique(in_plane_cells(points, e1, e2, patch_m), return_inverse=True, return_counts=True)
     normals, spread = [], []
     for c in np.flatnonzero(counts >= 12):
         members = np.flatnonzero(patch == c)
         _, n, _ = _fit(points[members], weights[members])
         normals.append(n if n @ n0 >= 0 else -n)
+        if not noise:
+            continue
         w = weights[members]
         uv = points[members] @ np.stack([e1, e2], axis=1)
         uv -= (w @ uv) / w.sum()
@@ -157,7 +159,7 @@ def split_parallel_step(points: np.ndarray, weights: np.ndarray, local_normals: 
     if abs(float(points[side].mean(axis=0) @ na) - da) > max_gap_m:
         return None
     for part, normal in ((~side, na), (side, nb)):
-        normals, spread = _patch_normals(points[part], weights[part], normal, e1, e2, patch_m)
+        normals, spread = _patch_normals(points[part], weights[part], normal, e1, e2, patch_m, noise=True)
         if len(normals) == 0:
             return None
         angle = np.arccos(np.clip(np.abs(normals @ normal), 0.0, 1.0))
