@@ -7,7 +7,9 @@ the camera moving 4x the default speed. Each scan is built in both scopes, one a
 (:func:`cnmprep.cnm.build_cnm_shard` on a converted shard) and measured against the renderer's ground truth
 (:func:`cnmprep.qa.plane_measures.measure_build_cnm`; the measures of issue 11). A third build takes the scan
 planes from the scene's exact mesh (``build-cnm --mesh``, its segmentation timed with the job): what the frames'
-depth allows when the geometry is perfect. ``--quick``: one seed, 12 frames.
+depth allows when the geometry is perfect. The last two columns build the same rooms in both scopes with the depth
+noise of real Kinect frames (:data:`cnmprep.synth.sequence.CORRELATED_KINECT_NOISE`: spatially correlated and
+1.8x stronger than the model the planes assume; the holes are the same). ``--quick``: one seed, 12 frames.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from cnmprep.cnm import CnmConfig
 from cnmprep.geometry.planes.mesh import MeshPlaneConfig
 from cnmprep.qa.plane_measures import measure_build_cnm
 from cnmprep.synth import SynthConfig
+from cnmprep.synth.sequence import CORRELATED_KINECT_NOISE
 
 HELD_OUT_SEEDS = tuple(range(200, 210))
 ROWS = [  # (key, label, how seeds combine, target)
@@ -46,7 +49,8 @@ def _combine(values: list[float], how: str) -> float:
 def run(quick: bool = False) -> str:
     seeds = HELD_OUT_SEEDS[:1] if quick else HELD_OUT_SEEDS
     frames = 12 if quick else 24
-    results: dict[str, list[dict]] = {"frame": [], "scan": [], "mesh": []}
+    results: dict[str, list[dict]] = {"frame": [], "scan": [], "mesh": [], "frame real noise": [],
+                                      "scan real noise": []}
     with tempfile.TemporaryDirectory() as tmp:
         for seed in seeds:
             config = SynthConfig(seed=seed, num_frames=frames, clutter=True, step_scale=4.0)
@@ -55,17 +59,26 @@ def run(quick: bool = False) -> str:
             results["mesh"].append(measure_build_cnm(config, CnmConfig(plane_scope="scan",
                                                                        mesh_planes=MeshPlaneConfig()),
                                                      f"{tmp}/{seed}", mesh=True))
+            correlated = SynthConfig(seed=seed, num_frames=frames, clutter=True, step_scale=4.0,
+                                     **CORRELATED_KINECT_NOISE)
+            for scope in ("frame", "scan"):
+                results[f"{scope} real noise"].append(measure_build_cnm(correlated, CnmConfig(plane_scope=scope),
+                                                                        f"{tmp}/{seed}"))
     lines = [f"## Scan planes: plane measures on cluttered rooms, held-out seeds {list(seeds)}, {frames} frames "
              "each at 640x480", "",
              "| measure | target | frame scope (baseline) | scan scope | scan / frame | scan scope, exact mesh | "
-             "mesh / frame |", "|---|---|---|---|---|---|---|"]
+             "mesh / frame | frame scope, real noise | scan scope, real noise |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for key, label, how, target in ROWS:
         f = _combine([r[key] for r in results["frame"]], how)
         s = _combine([r[key] for r in results["scan"]], how)
         m = _combine([r[key] for r in results["mesh"]], how)
         ratio = s / f if np.isfinite(f) and f != 0 and np.isfinite(s) else float("nan")
         mesh_ratio = m / f if np.isfinite(f) and f != 0 and np.isfinite(m) else float("nan")
-        lines.append(f"| {label} | {target} | {f:.4g} | {s:.4g} | {ratio:.3g} | {m:.4g} | {mesh_ratio:.3g} |")
+        fn = _combine([r[key] for r in results["frame real noise"]], how)
+        sn = _combine([r[key] for r in results["scan real noise"]], how)
+        lines.append(f"| {label} | {target} | {f:.4g} | {s:.4g} | {ratio:.3g} | {m:.4g} | {mesh_ratio:.3g} | "
+                     f"{fn:.4g} | {sn:.4g} |")
     lines.append("")
     lines.append("per seed (scan scope): " + "; ".join(
         f"seed {seed}: IoU {r['mean_iou']:.3f}, recall {r['recall']:.3f}, curved max {r['curved_planar_max']:.3f}, "
@@ -74,6 +87,9 @@ def run(quick: bool = False) -> str:
     lines.append("per seed (exact mesh): " + "; ".join(
         f"seed {seed}: IoU {r['mean_iou']:.3f}, recall {r['recall']:.3f}, {r['scan_planes']} planes"
         for seed, r in zip(seeds, results["mesh"], strict=True)))
+    lines.append("per seed (scan scope, real noise): " + "; ".join(
+        f"seed {seed}: IoU {r['mean_iou']:.3f}, recall {r['recall']:.3f}, curved max {r['curved_planar_max']:.3f}"
+        for seed, r in zip(seeds, results["scan real noise"], strict=True)))
     return "\n".join(lines) + "\n"
 
 

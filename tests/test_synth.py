@@ -17,7 +17,7 @@ from cnmprep.resize import resample_color_to_depth
 from cnmprep.synth import DEFAULT_SCAN_NAMES, LAYOUTS, SynthConfig, generate_sequence, scan_path, write_layout
 from cnmprep.synth.layouts import tum_config_intrinsics
 from cnmprep.synth.scene import PLANE_KINDS
-from cnmprep.synth.sequence import trajectory
+from cnmprep.synth.sequence import CORRELATED_KINECT_NOISE, kinect_depth, smooth_unit_noise, trajectory
 
 SMALL = dict(width=160, height=120, color_width=324, color_height=242)
 
@@ -157,6 +157,66 @@ def test_depth_noise_sigma_grows_with_z_squared():
     assert abs(np.mean(err[far])) < 0.1 * np.std(err[far])
 
 
+def _wall_noise(config: SynthConfig, seed: int, z: float = 2.0) -> np.ndarray:
+    """(480, 640) float64 depth noise in units of the model's sigma on a wall facing the camera at ``z``."""
+    depth_gt = np.full((480, 640), z, dtype=np.float32)
+    noisy = kinect_depth(depth_gt, np.ones_like(depth_gt), config, np.random.default_rng(seed))
+    return (noisy.astype(np.float64) - z) / (config.depth_noise_coeff * z * z)
+
+
+def _autocorrelation(noise: np.ndarray, lag: int) -> float:
+    a, b = noise[:, :-lag].ravel(), noise[:, lag:].ravel()
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+def test_default_depth_noise_is_independent_per_pixel():
+    noise = _wall_noise(SynthConfig(hole_fraction=0.0), seed=1)
+    assert np.std(noise) == pytest.approx(1.0, abs=0.01)
+    for lag in (1, 2, 8):
+        assert abs(_autocorrelation(noise, lag)) < 0.01
+
+
+def test_correlated_depth_noise_has_the_configured_scale_and_autocorrelation():
+    config = SynthConfig(hole_fraction=0.0, depth_noise_scale=2.0, depth_noise_fields=((0.5, 3.0),))
+    noise = _wall_noise(config, seed=2)
+    assert np.std(noise) == pytest.approx(2.0, rel=0.03)
+    # half the variance smoothed by a Gaussian of 3 px: autocorrelation 0.5 exp(-lag^2 / 36)
+    for lag, expected in ((1, 0.5 * np.exp(-1 / 36)), (3, 0.5 * np.exp(-9 / 36)), (6, 0.5 * np.exp(-1.0)),
+                          (15, 0.0)):
+        assert _autocorrelation(noise, lag) == pytest.approx(expected, abs=0.03)
+
+
+def test_smooth_unit_noise_has_unit_variance_everywhere_including_the_borders():
+    rng = np.random.default_rng(3)
+    fields = np.stack([smooth_unit_noise(rng, (60, 80), 4.0) for _ in range(200)])
+    assert fields.dtype == np.float32 and fields.shape == (200, 60, 80)
+    per_pixel = fields.std(axis=0)
+    assert per_pixel.mean() == pytest.approx(1.0, abs=0.02)
+    assert per_pixel[0].mean() == pytest.approx(1.0, abs=0.06)  # the top row, as the middle: no border effect
+    assert per_pixel[:, -1].mean() == pytest.approx(1.0, abs=0.06)
+
+
+def test_the_real_kinect_preset_is_stronger_and_correlated_over_tens_of_pixels():
+    noise = np.stack([_wall_noise(SynthConfig(hole_fraction=0.0, **CORRELATED_KINECT_NOISE), seed=s)
+                      for s in range(3)])
+    assert np.std(noise) == pytest.approx(1.8, rel=0.15)
+    near = np.mean([_autocorrelation(n, 1) for n in noise])
+    far = np.mean([_autocorrelation(n, 32) for n in noise])
+    assert near == pytest.approx(0.3 * np.exp(-1 / 25) + 0.55 * np.exp(-1 / 4900), abs=0.05)
+    assert far == pytest.approx(0.55 * np.exp(-1024 / 4900), abs=0.15)
+
+
+def test_noise_structure_keeps_the_holes_and_the_default_draws():
+    base = SynthConfig(seed=4, num_frames=2, width=160, height=120)
+    plain = generate_sequence(base)
+    correlated = generate_sequence(SynthConfig(**{**base.to_dict(), **CORRELATED_KINECT_NOISE}))
+    for a, b in zip(plain.frames, correlated.frames, strict=True):
+        np.testing.assert_array_equal(a.depth > 0, b.depth > 0)
+        assert not np.array_equal(a.depth, b.depth)
+    again = generate_sequence(SynthConfig(**{**base.to_dict(), "depth_noise_scale": 1.0, "depth_noise_fields": []}))
+    np.testing.assert_array_equal(again.frames[1].depth, plain.frames[1].depth)
+
+
 def test_holes_and_range_limit(seq):
     frame = seq.frames[0]
     hit = frame.depth_gt > 0
@@ -210,6 +270,12 @@ def test_config_rejects_bad_values():
         SynthConfig(width=4)
     with pytest.raises(InputError, match=r"invalid_pose_frames must be frame ids in 0..4, got \[5\]"):
         SynthConfig(num_frames=5, invalid_pose_frames=(2, 5))
+    for bad in ({"depth_noise_scale": 0.0}, {"depth_noise_scale": float("nan")},
+                {"depth_noise_fields": ((0.0, 2.0),)}, {"depth_noise_fields": ((0.5, 0.0),)},
+                {"depth_noise_fields": ((0.6, 2.0), (0.5, 9.0))}, {"depth_noise_fields": ((1.5, 2.0),)},
+                {"depth_noise_fields": ((0.5, float("inf")),)}):
+        with pytest.raises(InputError, match="depth_noise_scale > 0 and depth_noise_fields"):
+            SynthConfig(**bad)
 
 
 def test_write_layout_rejects_bad_arguments(exact_seq, tmp_path):
@@ -266,6 +332,21 @@ def test_cli_writes_layout_ground_truth_and_resumes(tmp_path):
     redo = runner.invoke(synth_command, ["-o", str(out), "--layout", "sun3d", *ARGS, "--no-noise", "--overwrite"])
     assert redo.exit_code == 0, redo.output
     assert json.loads((out / "synthroom_sun3d.synth.json").read_text())["settings"]["config"]["noise"] is False
+
+
+def test_cli_correlated_noise_structure_is_saved_and_resumes(tmp_path):
+    runner = CliRunner()
+    out = tmp_path / "out"
+    args = ["-o", str(out), "--layout", "sun3d", *ARGS, "--noise-structure", "correlated"]
+    result = runner.invoke(synth_command, args)
+    assert result.exit_code == 0, result.output
+    config = json.loads((out / "synthroom_sun3d.synth.json").read_text())["settings"]["config"]
+    assert config["depth_noise_scale"] == 1.8 and config["depth_noise_fields"] == [[0.3, 2.5], [0.55, 35.0]]
+    again = runner.invoke(synth_command, args)
+    assert again.exit_code == 0 and "already complete" in again.output
+    plain = runner.invoke(synth_command, ["-o", str(out), "--layout", "sun3d", *ARGS])
+    assert plain.exit_code == 1 and "different settings" in plain.output
+    assert runner.invoke(synth_command, [*args[:-1], "pink"]).exit_code == 2
 
 
 def test_cli_redoes_a_partial_scan(tmp_path):

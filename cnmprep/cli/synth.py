@@ -23,6 +23,7 @@ from cnmprep.synth import (
     write_layout,
 )
 from cnmprep.synth.layouts import tum_config_intrinsics
+from cnmprep.synth.sequence import CORRELATED_KINECT_NOISE
 
 __all__ = ["command", "marker_path"]
 
@@ -53,12 +54,17 @@ def marker_path(out_dir: Path, scan_name: str) -> Path:
               help="Scan name (7-Scenes: <scene>_seq-XX; TUM: must name the sensor, e.g. rgbd_dataset_freiburg1_x). "
                    "Default per layout.")
 @click.option("--no-noise", is_flag=True, help="Exact depth (no sensor noise, holes or colour noise).")
+@click.option("--noise-structure", type=click.Choice(["independent", "correlated"]), default="independent",
+              show_default=True,
+              help="Depth noise independent per pixel (the model build-cnm assumes), or spatially correlated and "
+                   "1.8x stronger, as measured on real Kinect frames (CORRELATED_KINECT_NOISE).")
 @click.option("--clutter", is_flag=True,
               help="Furnish the room: a table on thin legs, shelves, stacked boxes, chairs, a sphere sunk into a box "
                    "top, a pillar in front of a wall, tori, flat boxes and many small planes.")
 @overwrite
 def command(output: str, layout: str, num_frames: int, size: tuple[int, int], color_size: tuple[int, int],
-            seed: int, scan_name: str | None, no_noise: bool, clutter: bool, overwrite: bool) -> None:
+            seed: int, scan_name: str | None, no_noise: bool, noise_structure: str, clutter: bool,
+            overwrite: bool) -> None:
     """Render a synthetic room sequence and write it in a raw layout under -o, with
     <scan>.ground_truth.h5 (exact depth, normals, plane ids, curved mask) and <scan>.synth.json beside it."""
     out_dir = Path(output)
@@ -66,8 +72,10 @@ def command(output: str, layout: str, num_frames: int, size: tuple[int, int], co
     try:
         # TUM has no intrinsics file: the sequence is rendered with the camera of the sensor its name tells
         camera: dict[str, Any] = tum_config_intrinsics(name, size) if layout == "tum" else {}
+        noise: dict[str, Any] = CORRELATED_KINECT_NOISE if noise_structure == "correlated" else {}
         config = SynthConfig(seed=seed, num_frames=num_frames, width=size[0], height=size[1], noise=not no_noise,
-                             color_width=color_size[0], color_height=color_size[1], clutter=clutter, **camera)
+                             color_width=color_size[0], color_height=color_size[1], clutter=clutter, **camera,
+                             **noise)
         target = scan_path(out_dir, layout, name)
     except CnmprepError as exc:
         raise click.UsageError(str(exc)) from None

@@ -17,6 +17,15 @@ from cnmprep.synth.scene import GTPlane, RenderResult, Room
 SEVENSCENES_K = intrinsics_matrix(585.0, 585.0, 320.0, 240.0)  # at 640 x 480
 SCANNET_K_COLOR = intrinsics_matrix(1170.187988, 1170.187988, 647.75, 483.75)  # at 1296 x 968
 FPS = 30.0
+CORRELATED_KINECT_NOISE = {"depth_noise_scale": 1.8, "depth_noise_fields": ((0.3, 2.5), (0.55, 35.0))}
+"""The depth noise structure measured on real Kinect v1 frames (7-Scenes RedKitchen seq-01, every 5th of frames
+150-199, residuals of the planes ``build-cnm`` labels against each plane refitted in the frame, in units of
+``depth_sigma``): standard deviation 1.6 and autocorrelation 0.80, 0.72, 0.59, 0.46, 0.38, 0.27 at 1, 2, 4, 8,
+16, 32 px. These settings (sigma x 1.8: 15 % of the variance independent per pixel, 30 % smoothed over 2.5 px,
+55 % over 35 px, :class:`SynthConfig` ``depth_noise_fields``) give, measured the same way on synthetic clutter
+(seeds 5 and 8), 1.53 and 0.77-0.79, 0.72-0.74, 0.59-0.62, 0.42-0.45, 0.35-0.39, 0.26-0.30: the refit in the
+frame absorbs part of the widest part, in both. An upper bound of the sensor's own noise: the real residuals
+also hold the surfaces' departures from planes and the labels' errors at their borders."""
 
 
 @dataclass(frozen=True)
@@ -33,6 +42,13 @@ class SynthConfig:
         color_width, color_height: size of the separate colour camera of the ScanNet layouts.
         max_range: metres; depth (and ground-truth depth) beyond it is 0, like a sensor's range limit.
         depth_noise_coeff: axial noise sigma = coeff * z^2 (metres), Kinect v1's 1.425e-3.
+        depth_noise_scale: multiplies that sigma (the standard deviation of the noise actually added).
+        depth_noise_fields: spatially correlated parts of the noise, ``(share, smoothing_px)`` each: that share of
+            its variance is white noise smoothed by a Gaussian of ``smoothing_px`` pixels (standard deviation;
+            autocorrelation ``exp(-lag^2 / (4 smoothing_px^2))``), scaled to unit variance; the rest
+            (1 - the shares' sum) is independent per pixel. Empty (the default): independent per pixel, as
+            the noise model ``build-cnm`` assumes. :data:`CORRELATED_KINECT_NOISE` is the structure measured
+            on real Kinect frames.
         hole_fraction: fraction of pixels dropped in random blobs (before grazing-angle dropouts).
         grazing_cos: pixels whose |cos(incidence)| is below this get no depth.
         invalid_pose_frames: frame ids whose pose is lost (all NaN in the sequence and in written layouts).
@@ -56,6 +72,8 @@ class SynthConfig:
     color_height: int = 968
     max_range: float = 4.5
     depth_noise_coeff: float = KINECT_SIGMA0
+    depth_noise_scale: float = 1.0
+    depth_noise_fields: tuple[tuple[float, float], ...] = ()
     hole_fraction: float = 0.03
     grazing_cos: float = 0.08
     invalid_pose_frames: tuple[int, ...] = ()
@@ -71,6 +89,15 @@ class SynthConfig:
         if self.max_range <= 0 or self.depth_noise_coeff < 0 or not 0 <= self.hole_fraction < 1:
             raise InputError(f"expected max_range > 0, depth_noise_coeff >= 0, 0 <= hole_fraction < 1, got "
                              f"{self.max_range}, {self.depth_noise_coeff}, {self.hole_fraction}")
+        fields = tuple((float(share), float(px)) for share, px in self.depth_noise_fields)
+        object.__setattr__(self, "depth_noise_fields", fields)
+        shares = [share for share, _ in fields]
+        if (not np.isfinite(self.depth_noise_scale) or self.depth_noise_scale <= 0
+                or not all(0 < share <= 1 and np.isfinite(px) and px > 0 for share, px in fields)
+                or sum(shares) > 1 + 1e-9):
+            raise InputError(f"expected depth_noise_scale > 0 and depth_noise_fields of (share in (0, 1], "
+                             f"smoothing_px > 0) with shares summing to at most 1, got {self.depth_noise_scale}, "
+                             f"{self.depth_noise_fields}")
         intrinsics = (self.fx, self.fy, self.cx, self.cy)
         if any(v is None for v in intrinsics) and not all(v is None for v in intrinsics):
             raise InputError(f"give all of fx, fy, cx, cy or none, got {intrinsics}")
@@ -95,6 +122,7 @@ class SynthConfig:
     def to_dict(self) -> dict:
         out = asdict(self)
         out["invalid_pose_frames"] = list(self.invalid_pose_frames)
+        out["depth_noise_fields"] = [list(part) for part in self.depth_noise_fields]
         return out
 
 
@@ -233,19 +261,40 @@ def trajectory(room_size: np.ndarray, num_frames: int, seed: int, step_scale: fl
 def kinect_depth(depth_gt: np.ndarray, cos_incidence: np.ndarray, config: SynthConfig,
                  rng: np.random.Generator) -> np.ndarray:
     """(H, W) float32 noisy sensor depth from exact depth: Gaussian axial noise of sigma
-    ``coeff * z^2``, blob holes covering ``hole_fraction`` of the image, grazing-angle dropouts, 0 = invalid.
+    ``depth_noise_scale * coeff * z^2`` (independent per pixel, or with the correlated parts of
+    ``depth_noise_fields``), blob holes covering ``hole_fraction`` of the image, grazing-angle dropouts,
+    0 = invalid. The holes are the same whatever the noise's structure (drawn before its correlated parts).
     """
     check_array("depth_gt", depth_gt, ndim=2, dtype_kind="f")
     check_array("cos_incidence", cos_incidence, shape=depth_gt.shape, dtype_kind="f")
     h, w = depth_gt.shape
     sigma = depth_sigma(depth_gt, config.depth_noise_coeff)  # float32: a Python float is weak
-    depth = depth_gt + rng.standard_normal((h, w), dtype=np.float32) * sigma
+    if config.depth_noise_scale != 1.0:
+        sigma = sigma * np.float32(config.depth_noise_scale)
+    noise = rng.standard_normal((h, w), dtype=np.float32)
     blobs = cv2.resize(rng.random((max(2, h // 24), max(2, w // 24))).astype(np.float32), (w, h),
                        interpolation=cv2.INTER_CUBIC)
+    if config.depth_noise_fields:
+        noise *= np.float32(np.sqrt(max(1.0 - sum(share for share, _ in config.depth_noise_fields), 0.0)))
+        for share, smoothing_px in config.depth_noise_fields:
+            noise += np.float32(np.sqrt(share)) * smooth_unit_noise(rng, (h, w), smoothing_px)
+    depth = depth_gt + noise * sigma
     holes = blobs < np.quantile(blobs, config.hole_fraction) if config.hole_fraction > 0 else np.zeros((h, w), bool)
     holes |= cos_incidence < config.grazing_cos
     depth[holes | (depth_gt <= 0)] = 0.0
     return np.clip(depth, 0.0, None).astype(np.float32)
+
+
+def smooth_unit_noise(rng: np.random.Generator, shape: tuple[int, int], smoothing_px: float) -> np.ndarray:
+    """(H, W) float32 white noise smoothed by a Gaussian of ``smoothing_px`` pixels (standard deviation) and scaled
+    to unit variance by the kernel's norm; drawn with a margin of 3 ``smoothing_px`` cropped off, so that the
+    borders are like the rest."""
+    radius = int(np.ceil(3 * smoothing_px))
+    kernel = cv2.getGaussianKernel(2 * radius + 1, smoothing_px).astype(np.float64)
+    norm = float(np.sum(kernel ** 2))  # the separable 2-D kernel's sum of squares is norm ** 2
+    white = rng.standard_normal((shape[0] + 2 * radius, shape[1] + 2 * radius), dtype=np.float32)
+    smooth = cv2.sepFilter2D(white, -1, kernel, kernel, borderType=cv2.BORDER_REFLECT)
+    return (smooth[radius:-radius, radius:-radius] / np.float32(norm)).astype(np.float32)
 
 
 def add_color_noise(color: np.ndarray, rng: np.random.Generator, sigma: float = 2.0) -> np.ndarray:
