@@ -16,8 +16,9 @@ import numpy as np
 from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.cnm import cnm_plane_normals, cnm_statistics
 from cnmprep.geometry.planes import PlaneConfig, clean_labels
-from cnmprep.geometry.planes.config import scaled_length_px
-from cnmprep.geometry.planes.labelling import fill_enclosed, grow_into_boundaries
+from cnmprep.geometry.planes.config import REFERENCE_PIXELS, scaled_length_px
+from cnmprep.geometry.planes.filling import fill_enclosed, fill_enclosed_inliers
+from cnmprep.geometry.planes.labelling import grow_into_boundaries
 from cnmprep.geometry.planes.mesh import MeshPlanes
 from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
 
@@ -143,6 +144,9 @@ def apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: l
             labels = np.where(rendered > 0, rendered, np.where(valid & (depth > 0), 0, lut[local]))
             params = scan_table.in_camera(back["cam_to_world"])
             labels = _grow(labels, depth, normal, back["K"], params, associate.config, plane_config)
+            if associate.config.fill_specks_px:
+                small = int(round(associate.config.fill_specks_px * depth.size / REFERENCE_PIXELS))
+                labels = fill_enclosed_inliers(labels, depth, back["K"], params, plane_config, small)
             if num_local == 0:  # no planes of its own (not a keyframe): sensor holes one scan plane encloses
                 labels = fill_enclosed(labels, depth > 0, small=0)
             labels = clean_labels(labels, depth > 0, plane_config)

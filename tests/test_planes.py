@@ -463,3 +463,65 @@ def test_boundary_growth_with_a_front_bound_stops_at_a_ball_sunk_into_a_wall():
     # only where the cap is within 1 sigma (3.2 mm) of the wall: its rim
     assert taken_free >= 20 and taken_bounded <= taken_free / 4
     np.testing.assert_array_equal(bounded[surface == 1], 1)
+
+
+def test_speck_fill_takes_back_a_walls_specks_by_distance_alone():
+    from cnmprep.geometry.planes.filling import fill_enclosed_inliers
+
+    wall = (np.array([0.0, 0.0, -1.0]), -1.5)
+    depth, _, _, surface = render([wall])
+    rng = np.random.default_rng(0)
+    depth = depth + rng.normal(0.0, 1.425e-3 * 1.5 ** 2, depth.shape).astype(np.float32)  # the model's noise
+    params = np.array([[*wall[0], wall[1]]])
+    labels = surface.copy()
+    labels[30:33, 40:43] = 0  # specks a normal gate leaves: 9, 4 and 1 pixels
+    labels[60:62, 100:102] = 0
+    labels[90, 20] = 0
+    labels[20:60, 120:150] = 0  # a hole larger than ``small``
+    labels[0:3, 70:73] = 0  # a speck on the image border: not enclosed
+    filled = fill_enclosed_inliers(labels, depth, K, params, PlaneConfig(), small=16)
+    speck = np.zeros_like(labels, dtype=bool)
+    speck[30:33, 40:43] = speck[60:62, 100:102] = speck[90, 20] = True
+    np.testing.assert_array_equal(filled[speck], 1)
+    assert not filled[20:60, 120:150].any() and not filled[0:3, 70:73].any()
+    np.testing.assert_array_equal(filled[~speck], labels[~speck])
+    depth[30:33, 40:43] = 0  # pixels without depth are never filled
+    assert not fill_enclosed_inliers(labels, depth, K, params, PlaneConfig(), small=16)[30:33, 40:43].any()
+    np.testing.assert_array_equal(fill_enclosed_inliers(labels, depth, K, params, PlaneConfig(), small=0), labels)
+
+
+def test_speck_fill_leaves_a_ball_sunk_into_a_wall_and_a_region_two_planes_touch():
+    from cnmprep.geometry.planes.filling import fill_enclosed_inliers
+
+    wall, radius = (np.array([0.0, 0.0, -1.0]), -1.5), 0.2
+    ball = (np.array([0.0, 0.0, 1.5 + 0.85 * radius]), radius)  # a 3 cm cap: under half of it within 15 mm
+    depth, _, _, surface = render([wall], spheres=[ball])
+    params = np.array([[*wall[0], wall[1]]])
+    labels = (surface == 1).astype(np.int32)
+    cap = surface == 2
+    assert 200 < cap.sum() < 1000
+    filled = fill_enclosed_inliers(labels, depth, K, params, PlaneConfig(), small=2000)
+    assert not filled[cap].any()  # the cap's rim is within the wall's noise, its top is not: the region stays
+    floor = (np.array([0.0, -1.0, 0.0]), -0.5)
+    depth, _, _, surface = render([wall, floor])
+    labels = surface.copy()
+    labels[(np.abs(np.arange(H)[:, None] - np.argmax(surface == 2, axis=0)[None, :]) <= 1)] = 0  # the crease
+    labels[:, :2], labels[:, -2:] = surface[:, :2], surface[:, -2:]  # off the image border: wall above, floor below
+    assert (labels == 0).sum() == 3 * (W - 4)
+    params = np.array([[*wall[0], wall[1]], [*floor[0], floor[1]]])
+    filled = fill_enclosed_inliers(labels, depth, K, params, PlaneConfig(), small=10_000)
+    np.testing.assert_array_equal(filled, labels)  # two planes touch it: not enclosed by one
+
+
+def test_speck_fill_checks_its_inputs():
+    from cnmprep.geometry.planes.filling import fill_enclosed_inliers
+
+    depth, _, _, surface = render([BACK])
+    params = np.array([[*BACK[0], BACK[1]]])
+    for bad in (-1, 1.5, True):
+        with pytest.raises(InputError, match="small"):
+            fill_enclosed_inliers(surface, depth, K, params, PlaneConfig(), bad)
+    with pytest.raises(InputError, match="labels: expected ids 0..1"):
+        fill_enclosed_inliers(surface * 2, depth, K, params, PlaneConfig(), 4)
+    with pytest.raises(InputError, match="depth"):
+        fill_enclosed_inliers(surface, depth[:-1], K, params, PlaneConfig(), 4)

@@ -154,9 +154,41 @@ def test_boundary_growth_labels_the_corners_band_with_the_right_walls(box_room):
         assert gained > 0.002 * len(grown) * W * H and elsewhere <= 0.05 * gained
 
 
+def test_speck_fill_takes_back_the_specks_correlated_noise_leaves_in_the_walls(tmp_path):
+    """With a real sensor's noise (correlated over pixels, :data:`CORRELATED_KINECT_NOISE`) the local normals of a
+    wall tilt past the rendering's normal gate in specks; the fill (``fill_specks_px``, on by default) gives the
+    specks one plane encloses back to it where their points are its inliers, and nothing else changes."""
+    from cnmprep.qa.plane_measures import write_sequence_shard
+    from cnmprep.synth.sequence import CORRELATED_KINECT_NOISE, SynthConfig, generate_sequence
+
+    seq = generate_sequence(SynthConfig(seed=3, num_frames=8, width=320, height=240, step_scale=4.0,
+                                        **CORRELATED_KINECT_NOISE))
+    src = write_sequence_shard(seq, tmp_path / "in" / "room.h5")
+    assert ScanPlaneConfig().fill_specks_px > 0
+    records = {fill: build_cnm_shard(CnmTask(source=str(src), scan="room", out_dir=str(tmp_path / f"fill{fill}"),
+                                             config=CnmConfig(plane_scope="scan",
+                                                              scan_planes=ScanPlaneConfig(fill_specks_px=fill))))
+               for fill in (0, 400)}
+    with open_shard(records[400]["file"]) as filled, open_shard(records[0]["file"]) as plain:
+        np.testing.assert_array_equal(filled.planes, plain.planes)
+        gained = wrong = 0
+        for i in range(len(filled)):
+            labels, before = filled.read(i, fields=["plane"])["plane"], plain.read(i, fields=["plane"])["plane"]
+            np.testing.assert_array_equal(labels[before > 0], before[before > 0])
+            new = (labels > 0) & (before == 0)
+            truth = seq.frames[i].plane_id
+            own = np.zeros(int(labels.max()) + 1, dtype=np.int64)  # the GT plane each scan plane mostly covers
+            for pid in np.unique(labels[labels > 0]):
+                own[pid] = np.argmax(np.bincount(truth[labels == pid]))
+            gained += int(new.sum())
+            wrong += int((new & (own[labels] != truth)).sum())
+        assert gained > 0.001 * len(filled) * 320 * 240 and wrong <= 0.01 * gained, (gained, wrong)
+
+
 def test_boundary_growth_settings_are_checked():
     for field, value in (("grow_px", -1), ("grow_px", True), ("grow_px", 1.5), ("grow_angle_deg", 0.0),
-                         ("grow_angle_deg", 95.0), ("grow_front_sigmas", float("nan"))):
+                         ("grow_angle_deg", 95.0), ("grow_front_sigmas", float("nan")), ("fill_specks_px", -2),
+                         ("fill_specks_px", 3.0)):
         with pytest.raises(InputError, match=field):
             ScanPlaneConfig(**{field: value})
     assert ScanPlaneConfig(grow_px=0, grow_front_sigmas=-1.0).grow_px == 0  # off, and no front bound

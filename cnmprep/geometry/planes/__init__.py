@@ -19,7 +19,8 @@ The modules, by stage (each reads from the ones above it):
 * :mod:`.frame`: frame preparation (input checks, back-projection, noise thresholds, grids);
 * :mod:`.curvature`: the curvature test;
 * :mod:`.ransac`, :mod:`.grow`: the proposers of candidate planes;
-* :mod:`.labelling`: per-pixel labels, connected components, hole filling, full-resolution boundaries;
+* :mod:`.labelling`: per-pixel labels, connected components, full-resolution boundaries;
+* :mod:`.filling`: the holes one plane encloses (sensor holes, outliers, a rendering's specks);
 * :mod:`.merging`: adjacent coplanar pieces under the 60 deg guard;
 * :mod:`.cleaning`: PlaneRCNN's per-frame cleaning (one copy of its rules), curved regions, final fits;
 * :mod:`.segment`: the pipeline of one frame, :func:`segment_planes`;

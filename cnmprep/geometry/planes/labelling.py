@@ -1,6 +1,6 @@
 """Labelling: candidate planes to per-pixel labels (guided by the proposers' coarse labels), 8-connected
-components, filling of enclosed holes, the full-resolution labels at region boundaries, and the growth of rendered
-planes into the boundary bands a normal gate leaves unlabelled.
+components, the full-resolution labels at region boundaries, and the growth of rendered planes into the boundary
+bands a normal gate leaves unlabelled (the filling of enclosed holes: :mod:`cnmprep.geometry.planes.filling`).
 
 All in the camera frame, metres; plane rows ``(nx, ny, nz, d)`` with ``n . X = d`` and ``d < 0``.
 """
@@ -161,44 +161,6 @@ def split_components(labels: np.ndarray, num_labels: int, min_pixels: int
         next_id += len(keep)
     boxes_out = np.concatenate(comp_boxes).astype(np.int64) if comp_boxes else np.zeros((0, 4), np.int64)
     return out, np.asarray(parents, dtype=np.int64), boxes_out
-
-
-def fill_enclosed(labels: np.ndarray, depth_valid: np.ndarray, small: int) -> np.ndarray:
-    """Give each 4-connected region of unlabelled pixels that one plane alone encloses (every labelled
-    4-neighbour of the region has that plane's label, and the region does not touch the image border)
-    that plane's label, when the region is small (at most ``small`` pixels) or mostly invalid depth
-    (sensor holes). Labelled pixels never change.
-
-    Args:
-        labels: (H, W) int32, 0 = unlabelled; depth_valid: (H, W) bool.
-    Returns:
-        (H, W) int32 labels.
-    """
-    unlabelled = labels == 0
-    count, comp, comp_stats, _ = cv2.connectedComponentsWithStats(unlabelled.view(np.uint8), connectivity=4)
-    if count <= 1:
-        return labels
-    h, w = labels.shape
-    base = int(labels.max()) + 1
-    codes = []
-    for a_comp, b_lab in ((comp[:, :-1], labels[:, 1:]), (comp[:, 1:], labels[:, :-1]),
-                          (comp[:-1, :], labels[1:, :]), (comp[1:, :], labels[:-1, :])):
-        touch = (a_comp > 0) & (b_lab > 0)
-        codes.append(a_comp[touch].astype(np.int64) * base + b_lab[touch])
-    touching = np.bincount(np.concatenate(codes), minlength=count * base).reshape(count, base) > 0
-    neighbours = touching.sum(axis=1)
-    enclosing = np.argmax(touching, axis=1).astype(np.int32)
-    left, top = comp_stats[:, cv2.CC_STAT_LEFT], comp_stats[:, cv2.CC_STAT_TOP]
-    right, bottom = left + comp_stats[:, cv2.CC_STAT_WIDTH], top + comp_stats[:, cv2.CC_STAT_HEIGHT]
-    inside = (left > 0) & (top > 0) & (right < w) & (bottom < h)
-    area = comp_stats[:, cv2.CC_STAT_AREA]
-    invalid = np.bincount(comp[~depth_valid], minlength=count)
-    fill = (neighbours == 1) & inside & ((area <= small) | (2 * invalid >= area))
-    fill[0] = False
-    if not fill.any():
-        return labels
-    lut = np.where(fill, enclosing, 0).astype(np.int32)
-    return np.where(unlabelled, lut[comp], labels)
 
 
 def refine_boundaries(frame: Frame, low_labels: np.ndarray, params: np.ndarray, cos_max_angle: float | np.floating,

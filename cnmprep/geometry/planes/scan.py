@@ -219,6 +219,15 @@ class ScanPlaneConfig:
     grow_front_sigmas: float = 1.0
     """See ``grow_px``: a grown pixel's point lies at most this many noise widths in front of the plane (toward the
     camera), so that the growth stops at objects lying on it; < 0: no bound."""
+    fill_specks_px: int = 400
+    """Regions of unlabelled pixels one rendered plane encloses, of at most this many pixels (at 640x480, scaled with
+    the image), take the plane where their points are its inliers by distance, when 90 % of them are
+    (:func:`~cnmprep.geometry.planes.filling.fill_enclosed_inliers`); 0: none. The specks the normal gate leaves
+    inside a plane where noise tilts the local normals: real sensors' noise is correlated over pixels, and tilts
+    them far more than the per-pixel noise model implies. Seeds 1-10: IoU 0.8915 -> 0.8948, recall 0.9405 -> 0.9419,
+    every seed the same or better (CNM 0.336 -> 0.340 deg, seed 3's curved worst frame 11.2 -> 11.5 %); with the
+    real sensor's noise (:data:`~cnmprep.synth.sequence.CORRELATED_KINECT_NOISE`), seeds 4, 5, 8, 9: IoU +0.010 to
+    +0.020; the real 7-Scenes frames: coverage 0.713 -> 0.722, the same planes and ids. About 4 ms a 640x480 frame."""
 
     def __post_init__(self) -> None:
         if not 0 < self.angle_deg < 60:
@@ -255,8 +264,10 @@ class ScanPlaneConfig:
                              f"{self.bounding_min_m2} and {self.bounding_max_behind}")
         if not 0 < self.grow_angle_deg <= 90:
             raise InputError(f"ScanPlaneConfig.grow_angle_deg: expected in (0, 90] degrees, got {self.grow_angle_deg}")
-        if isinstance(self.grow_px, bool) or not isinstance(self.grow_px, int) or self.grow_px < 0:
-            raise InputError(f"ScanPlaneConfig.grow_px: expected an integer >= 0, got {self.grow_px!r}")
+        for name in ("grow_px", "fill_specks_px"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise InputError(f"ScanPlaneConfig.{name}: expected an integer >= 0, got {value!r}")
         for name in ("sample_step", "sample_points", "search_per_voxel", "search_min_points", "search_min_frames"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:

@@ -15,8 +15,9 @@ from cnmprep.errors import InputError
 from cnmprep.geometry.planes import grow, ransac
 from cnmprep.geometry.planes.cleaning import clean_and_fit
 from cnmprep.geometry.planes.config import PlaneConfig, PlaneSegmentation
+from cnmprep.geometry.planes.filling import fill_enclosed
 from cnmprep.geometry.planes.frame import FitSample, Frame, check_inputs, label_step, prepare_frame
-from cnmprep.geometry.planes.labelling import assign_pixels, fill_enclosed, refine_boundaries, split_components
+from cnmprep.geometry.planes.labelling import assign_pixels, refine_boundaries, split_components
 from cnmprep.geometry.planes.merging import Pieces, merge_coplanar
 
 METHODS = ("ransac", "grow")

@@ -1,0 +1,140 @@
+"""Filling of the holes one plane encloses in a label image: sensor holes and outliers of a segmentation
+(:func:`fill_enclosed`), and the specks a normal gate leaves inside a rendered plane (:func:`fill_enclosed_inliers`).
+
+All in the camera frame, metres; plane rows ``(nx, ny, nz, d)`` with ``n . X = d``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from cnmprep.errors import InputError, check_array
+from cnmprep.geometry.camera import plane_pixel_coefficients
+from cnmprep.geometry.noise import depth_sigma
+from cnmprep.geometry.planes.config import PlaneConfig
+
+SPECK_INLIER_SHARE = 0.9  # fill_enclosed_inliers fills a region when this share of its pixels with depth are inliers
+
+
+class _Regions(NamedTuple):
+    """The 4-connected regions of unlabelled pixels of a label image (:func:`_enclosed_regions`)."""
+
+    components: np.ndarray  # (H, W) int32 region of each pixel, 0 = labelled
+    enclosed: np.ndarray  # per region, bool: one plane alone touches it (4-neighbours), off the image border
+    enclosing: np.ndarray  # per region, int32: that plane's label (0 where not enclosed)
+    area: np.ndarray  # per region, int: pixels
+    pixels: np.ndarray  # (N,) flat indices of the pixels of the regions tested for enclosure
+    region: np.ndarray  # (N,) their regions
+
+
+def _enclosed_regions(labels: np.ndarray, max_area: int | None = None) -> _Regions | None:
+    """The regions of unlabelled pixels of an (H, W) int label image and which of them one plane encloses (only
+    regions of at most ``max_area`` pixels are tested, all without it); None when no pixel is unlabelled."""
+    unlabelled = labels == 0
+    count, comp, comp_stats, _ = cv2.connectedComponentsWithStats(unlabelled.view(np.uint8), connectivity=4)
+    if count <= 1:
+        return None
+    h, w = labels.shape
+    left, top = comp_stats[:, cv2.CC_STAT_LEFT], comp_stats[:, cv2.CC_STAT_TOP]
+    right, bottom = left + comp_stats[:, cv2.CC_STAT_WIDTH], top + comp_stats[:, cv2.CC_STAT_HEIGHT]
+    area = comp_stats[:, cv2.CC_STAT_AREA]
+    candidate = (left > 0) & (top > 0) & (right < w) & (bottom < h)
+    if max_area is not None:
+        candidate &= area <= max_area
+    candidate[0] = False
+    enclosing = np.zeros(count, dtype=np.int32)
+    if not candidate.any():
+        empty = np.zeros(0, dtype=np.intp)
+        return _Regions(comp, candidate, enclosing, area, empty, empty)
+    # the largest and the smallest label among each candidate pixel's labelled 4-neighbours, reduced per region:
+    # one plane alone touches the region when they agree (float32 holds the ids of a label image exactly)
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    as_float = labels.astype(np.float32)
+    pixels = np.flatnonzero(candidate[comp.ravel()])
+    region = comp.ravel()[pixels]
+    largest = np.zeros(count, dtype=np.float32)
+    np.maximum.at(largest, region, cv2.dilate(as_float, cross).ravel()[pixels])
+    as_float[unlabelled] = np.inf
+    smallest = np.full(count, np.inf, dtype=np.float32)
+    np.minimum.at(smallest, region, cv2.erode(as_float, cross).ravel()[pixels])
+    enclosed = candidate & (largest > 0) & (largest == smallest)
+    enclosing[enclosed] = largest[enclosed].astype(np.int32)
+    return _Regions(comp, enclosed, enclosing, area, pixels, region)
+
+
+def fill_enclosed(labels: np.ndarray, depth_valid: np.ndarray, small: int) -> np.ndarray:
+    """Give each 4-connected region of unlabelled pixels that one plane alone encloses (every labelled
+    4-neighbour of the region has that plane's label, and the region does not touch the image border)
+    that plane's label, when the region is small (at most ``small`` pixels) or mostly invalid depth
+    (sensor holes). Labelled pixels never change.
+
+    Args:
+        labels: (H, W) int32, 0 = unlabelled; depth_valid: (H, W) bool.
+    Returns:
+        (H, W) int32 labels.
+    """
+    regions = _enclosed_regions(labels)
+    if regions is None:
+        return labels
+    area = regions.area
+    invalid = np.bincount(regions.components[~depth_valid], minlength=len(area))
+    fill = regions.enclosed & ((area <= small) | (2 * invalid >= area))
+    if not fill.any():
+        return labels
+    lut = np.where(fill, regions.enclosing, 0).astype(np.int32)
+    return np.where(labels == 0, lut[regions.components], labels)
+
+
+def fill_enclosed_inliers(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, params: np.ndarray,
+                          config: PlaneConfig, small: int) -> np.ndarray:
+    """In each region of unlabelled pixels that one plane alone encloses (as :func:`fill_enclosed`) of at most
+    ``small`` pixels, the pixels whose point is an inlier of that plane by distance alone (within ``config``'s
+    ``inlier_sigmas * sigma(z) + inlier_floor_m``) take its label; the others (and pixels without depth) stay
+    unlabelled. The specks a normal gate leaves inside a plane where the noise tilts the local normals (real
+    sensors' noise is correlated over several pixels, so their normals scatter far more than the noise model's
+    per-pixel sigma implies), while a small object standing on the plane, out of its noise, keeps its pixels.
+
+    Args:
+        labels: (H, W) int plane ids, 0 = none, 1..P indexing ``params``.
+        depth: (H, W) float metres, 0 (or non-finite) = invalid.
+        K: (3, 3) intrinsics in pixels.
+        params: (P', 4) float camera-frame rows ``(n, d)`` with ``n . X = d`` (P' >= the largest id).
+        config: the noise model and inlier threshold.
+        small: the largest region (pixels) filled.
+    Returns:
+        (H, W) labels of ``labels``' dtype (a new array).
+    Raises:
+        InputError: shapes or values out of range.
+    """
+    check_array("labels", labels, ndim=2, dtype_kind="iu")
+    h, w = labels.shape
+    check_array("depth", depth, shape=(h, w), dtype_kind="f")
+    check_array("K", K, shape=(3, 3), dtype_kind="fiu")
+    params = np.asarray(params, dtype=np.float64).reshape(-1, 4)
+    top = int(labels.max()) if labels.size else 0
+    if top > len(params) or (labels.size and int(labels.min()) < 0):
+        raise InputError(f"labels: expected ids 0..{len(params)}, got {int(labels.min())}..{top}")
+    if isinstance(small, bool) or not isinstance(small, int | np.integer) or small < 0:
+        raise InputError(f"small: expected an integer >= 0, got {small!r}")
+    out = np.array(labels, copy=True)
+    regions = _enclosed_regions(out, small) if top and small else None
+    if regions is None:
+        return out
+    keep = regions.enclosed[regions.region]
+    at, region = regions.pixels[keep], regions.region[keep]
+    z = np.take(np.asarray(depth).ravel(), at).astype(np.float64)
+    keep = np.greater(z, 0) & np.isfinite(z)
+    at, z, region = at[keep], z[keep], region[keep]
+    plane = regions.enclosing[region]
+    v, u = np.divmod(at, w)
+    c = plane_pixel_coefficients(params[:top], K)[plane]
+    distance = np.abs((c[:, 0] * u + c[:, 1] * v + c[:, 2]) * z - c[:, 3])
+    inlier = distance <= config.inlier_threshold(depth_sigma(z, config.noise_coeff))
+    count = len(regions.area)
+    share = np.bincount(region[inlier], minlength=count) / np.maximum(np.bincount(region, minlength=count), 1)
+    inlier &= share[region] >= SPECK_INLIER_SHARE
+    out.ravel()[at[inlier]] = plane[inlier]
+    return out
