@@ -43,3 +43,24 @@ def test_scan_scope_beats_frame_scope(measures):
     assert frame["crossing_merges"] == 0
     # the issue's targets are 0.92 and 0.95; this is the level reached today
     assert scan["mean_iou"] >= 0.8 and scan["recall"] >= 0.85
+
+
+@pytest.fixture(scope="module")
+def real_noise_measures(tmp_path_factory):
+    from cnmprep.synth.sequence import CORRELATED_KINECT_NOISE
+
+    config = SynthConfig(seed=SEED, num_frames=12, clutter=True, step_scale=4.0, **CORRELATED_KINECT_NOISE)
+    tmp = tmp_path_factory.mktemp("clutter_real_noise")
+    return {scope: measure_build_cnm(config, CnmConfig(plane_scope=scope), tmp) for scope in ("frame", "scan")}
+
+
+def test_scan_scope_keeps_its_lead_under_a_real_sensors_noise(real_noise_measures):
+    """The same room with the noise of real Kinect frames (correlated over pixels, 1.8x stronger): the scan scope
+    still beats the frame scope on every measure (this seed today: IoU 0.887 against 0.835, recall 0.985 against
+    0.838, ids 1.0 against 0.64, CNM 0.49 against 0.91 deg)."""
+    frame, scan = real_noise_measures["frame"], real_noise_measures["scan"]
+    assert scan["mean_iou"] >= frame["mean_iou"] + 0.02 and scan["recall"] >= frame["recall"] + 0.05
+    assert scan["id_consistency"] >= 0.97 and scan["id_consistency"] > frame["id_consistency"] + 0.2
+    assert scan["cnm_deg"] <= 0.75 * frame["cnm_deg"]
+    assert scan["crossing_merges"] == 0 and scan["curved_planar_max"] <= 0.05
+    assert scan["mean_iou"] >= 0.85 and scan["recall"] >= 0.95  # the level reached today
