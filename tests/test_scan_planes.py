@@ -188,7 +188,8 @@ def test_speck_fill_takes_back_the_specks_correlated_noise_leaves_in_the_walls(t
 def test_boundary_growth_settings_are_checked():
     for field, value in (("grow_px", -1), ("grow_px", True), ("grow_px", 1.5), ("grow_angle_deg", 0.0),
                          ("grow_angle_deg", 95.0), ("grow_front_sigmas", float("nan")), ("fill_specks_px", -2),
-                         ("fill_specks_px", 3.0)):
+                         ("fill_specks_px", 3.0), ("curved_patch_agreement", 1.5),
+                         ("curved_patch_agreement", float("nan"))):
         with pytest.raises(InputError, match=field):
             ScanPlaneConfig(**{field: value})
     assert ScanPlaneConfig(grow_px=0, grow_front_sigmas=-1.0).grow_px == 0  # off, and no front bound

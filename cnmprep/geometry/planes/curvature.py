@@ -1,18 +1,24 @@
 """The curvature test: is a region a curved surface rather than a plane (a quadric fit of the points and the
-turn of the local normals), and the sample of a labelled piece it runs on.
+turn of the local normals), the sample of a labelled piece it runs on, and the patches of a scan plane that are
+curved alike in all views.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import cv2
 import numpy as np
 
+from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.planes.config import PlaneConfig
 from cnmprep.geometry.planes.fitting import plane_basis
 from cnmprep.geometry.planes.frame import Frame
 
 CURVATURE_SAMPLE = 1000  # points per region used by the quadric test (plenty for its significance)
 RING_HOLE_M = 0.03  # a region with no point this close to its centroid (in the plane) is tested as a ring
+PATCH_MIN_POINTS = 40  # consistent_curved_patches: the least points of a patch tested
+PATCH_MIN_HALF = 20  # ... and of each of its halves (earlier and later views)
 
 
 def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, config: PlaneConfig,
@@ -45,9 +51,50 @@ def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, confi
         local_normals = None if local_normals is None else local_normals[::stride]
         normals_from = None if normals_from is None else normals_from[::stride]
     pts = np.asarray(points, dtype=np.float64)
-    num = len(pts)
     e1, e2 = plane_basis(normal)
     uvr = (pts - pts.mean(axis=0)) @ np.stack([e1, e2, np.asarray(normal, dtype=np.float64)], axis=1)
+    u, v = uvr[:, 0], uvr[:, 1]
+    fit = _quadric(uvr, weights)
+    if fit is None:
+        return False
+    normal_turn, normal_curvature = 0.0, 0.0
+    if local_normals is not None:
+        use = slice(None) if normals_from is None or np.count_nonzero(normals_from) < 12 else normals_from
+        in_plane = np.asarray(local_normals[use], dtype=np.float64) @ np.stack([e1, e2], axis=1)
+        normal_curvature, normal_turn = normal_gradient(u[use], v[use], in_plane[:, 0], in_plane[:, 1], (u, v))
+    if normal_curvature > config.normal_max_curvature and normal_turn > np.deg2rad(config.curvature_min_turn_deg):
+        return True
+    return fit.curved(config)
+
+
+class QuadricFit(NamedTuple):
+    """The quadric fit of :func:`quadric_fit`."""
+
+    quad: np.ndarray  # (3,) float64 (a, b, c) of r = a u^2 + b uv + c v^2 + ... (1/m)
+    curvature: float  # largest principal curvature max |eig([[2a, b], [b, 2c]])| (1/m)
+    wald: float  # Wald statistic of (a, b, c)
+    bending_rms: float  # RMS of the bending (a, b, c) describe, in noise units, less its expected value on noise
+
+    def curved(self, config: PlaneConfig) -> bool:
+        """The points test of :func:`is_curved`: curvature, significance and bending all over ``config``'s."""
+        return (self.curvature > config.max_curvature and self.wald > config.curvature_wald
+                and self.bending_rms > config.curvature_min_bending)
+
+
+def quadric_fit(points: np.ndarray, weights: np.ndarray, normal: np.ndarray) -> QuadricFit | None:
+    """The weighted least-squares quadric of :func:`is_curved` (its points test) on ``points`` (N, 3) float metres
+    with ``weights`` (N,) inverse noise variances, about the plane of unit ``normal`` (3,) through their mean, in
+    the in-plane axes of :func:`~cnmprep.geometry.planes.fitting.plane_basis` (so that two fits about the same
+    normal have comparable ``quad``). None when the system is singular (fewer than 6 points in general position)."""
+    pts = np.asarray(points, dtype=np.float64)
+    e1, e2 = plane_basis(normal)
+    uvr = (pts - pts.mean(axis=0)) @ np.stack([e1, e2, np.asarray(normal, dtype=np.float64)], axis=1)
+    return _quadric(uvr, weights)
+
+
+def _quadric(uvr: np.ndarray, weights: np.ndarray) -> QuadricFit | None:
+    """:func:`quadric_fit` on the (N, 3) in-plane coordinates and signed distances ``uvr`` (metres)."""
+    num = len(uvr)
     u, v = uvr[:, 0], uvr[:, 1]
     sqrt_w = np.sqrt(weights)
     design = np.empty((num, 6))
@@ -62,7 +109,7 @@ def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, confi
     try:
         inverse = np.linalg.inv(normal_matrix)
     except np.linalg.LinAlgError:
-        return False
+        return None
     beta = inverse @ (design.T @ target)
     resid = target - design @ beta
     s2 = float(resid @ resid) / max(num - 6, 1)
@@ -70,22 +117,66 @@ def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, confi
     try:
         wald = float(quad @ np.linalg.solve(s2 * inverse[:3, :3], quad))
     except np.linalg.LinAlgError:
-        return False
+        return None
     curvature = largest_abs_eigenvalue_2x2(2 * quad[0], quad[1], 2 * quad[2])
     # the bending the quadric explains, RMS in units of the noise (design rows carry 1 / sigma_eff),
     # less what fitting 3 terms to pure noise explains on average (3 s^2 / N)
     bending = design[:, :3] @ quad
     explained = float(bending.var()) - 3 * s2 / num
-    bending_rms = float(np.sqrt(max(explained, 0.0)))
-    normal_turn, normal_curvature = 0.0, 0.0
-    if local_normals is not None:
-        use = slice(None) if normals_from is None or np.count_nonzero(normals_from) < 12 else normals_from
-        in_plane = np.asarray(local_normals[use], dtype=np.float64) @ np.stack([e1, e2], axis=1)
-        normal_curvature, normal_turn = normal_gradient(u[use], v[use], in_plane[:, 0], in_plane[:, 1], (u, v))
-    if normal_curvature > config.normal_max_curvature and normal_turn > np.deg2rad(config.curvature_min_turn_deg):
-        return True
-    return (curvature > config.max_curvature and wald > config.curvature_wald
-            and bending_rms > config.curvature_min_bending)
+    return QuadricFit(quad, curvature, wald, float(np.sqrt(max(explained, 0.0))))
+
+
+def consistent_curved_patches(points: np.ndarray, weights: np.ndarray, frames: np.ndarray, normal: np.ndarray,
+                              e1: np.ndarray, e2: np.ndarray, patch_m: float, config: PlaneConfig,
+                              agreement: float) -> np.ndarray:
+    """Which points of a scan plane's multi-view sample lie in patches that are curved the same way in every view:
+    a curved surface lying within the plane's noise along a tangent band (a torus touching a box face's plane).
+    The points are grouped in squares of ``patch_m`` in the plane (axes ``e1``, ``e2``); a patch of at least
+    :data:`PATCH_MIN_POINTS` points seen in at least two frames is curved when the quadric of all its points passes
+    the points test of :func:`is_curved` and the quadrics of its earlier and its later views (split at the median
+    frame id, each of at least :data:`PATCH_MIN_HALF` points) bend the same way: the cosine of their (a, b, c) over
+    ``agreement``. A sensor's noise, correlated over pixels but not across views (the camera moves), bends each
+    view's points its own way; a surface bends all of them alike.
+
+    Args:
+        points: (N, 3) float world metres; weights: (N,) inverse noise variances; frames: (N,) frame ids;
+        normal: (3,) the plane's unit normal; e1, e2: (3,) unit in-plane axes; patch_m: patch side (metres, > 0);
+        config: the points test's thresholds; agreement: in [-1, 1].
+    Returns:
+        (N,) bool.
+    """
+    check_array("points", points, shape=(None, 3), dtype_kind="f")
+    n = len(points)
+    check_array("weights", weights, shape=(n,), dtype_kind="f")
+    check_array("frames", frames, shape=(n,), dtype_kind="fiu")
+    if not patch_m > 0 or not -1 <= agreement <= 1:
+        raise InputError(f"expected patch_m > 0 and agreement in [-1, 1], got {patch_m}, {agreement}")
+    out = np.zeros(n, dtype=bool)
+    if n < PATCH_MIN_POINTS:
+        return out
+    cells = np.floor(np.stack([points @ e1, points @ e2], axis=1) / patch_m).astype(np.int64)
+    _, group, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+    group = group.ravel()
+    for g in np.flatnonzero(counts >= PATCH_MIN_POINTS):
+        sel = np.flatnonzero(group == g)
+        views = np.unique(frames[sel])
+        if len(views) < 2:
+            continue
+        later = frames[sel] >= views[len(views) // 2]
+        halves = [sel[~later], sel[later]]
+        if min(len(h) for h in halves) < PATCH_MIN_HALF:
+            continue
+        whole = quadric_fit(points[sel], weights[sel], normal)
+        if whole is None or not whole.curved(config):
+            continue
+        fits = [quadric_fit(points[h], weights[h], normal) for h in halves]
+        if fits[0] is None or fits[1] is None:
+            continue
+        q1, q2 = fits[0].quad, fits[1].quad
+        cosine = float(q1 @ q2) / max(float(np.linalg.norm(q1) * np.linalg.norm(q2)), 1e-300)
+        if cosine > agreement:
+            out[sel] = True
+    return out
 
 
 def label_interior(labels: np.ndarray, margin: int) -> np.ndarray:

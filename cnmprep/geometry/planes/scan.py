@@ -46,7 +46,7 @@ from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.camera import upright_axis
 from cnmprep.geometry.noise import KINECT_SIGMA0, depth_sigma
 from cnmprep.geometry.planes.config import PlaneConfig, scaled_length_px
-from cnmprep.geometry.planes.curvature import is_curved_region, label_interior
+from cnmprep.geometry.planes.curvature import consistent_curved_patches, is_curved_region, label_interior
 from cnmprep.geometry.planes.fitting import (
     axial_noise_moment,
     in_plane_cells,
@@ -219,6 +219,17 @@ class ScanPlaneConfig:
     grow_front_sigmas: float = 1.0
     """See ``grow_px``: a grown pixel's point lies at most this many noise widths in front of the plane (toward the
     camera), so that the growth stops at objects lying on it; < 0: no bound."""
+    curved_patch_agreement: float = 0.8
+    """A kept scan plane loses the voxels whose sample points all lie in patches (two voxels square, in the plane)
+    that are curved alike in its earlier and its later views, the cosine of the two halves' quadrics over this
+    (:func:`~cnmprep.geometry.planes.curvature.consistent_curved_patches`); 1: off. A curved surface touching the
+    plane's extension (a torus beside a box, its outer wall flush with the box's face) lies within the plane's noise
+    along a band, with normals within the gate: the frames join the band to the face and the rendering labels it in
+    every view. Seeds 1-10: the curved worst frame of seed 3 11.5 -> 0.9 %, the largest over the ten 11.5 -> 4.0 %,
+    IoU 0.8948 -> 0.8941; with the real sensor's noise (seeds 4, 5, 8, 9) IoU -0.001 to -0.004 and seed 4's recall
+    0.751 -> 0.718; the real 7-Scenes frames: coverage 0.722 -> 0.718 (bent pages and leaflets), the same planes and
+    ids. The agreement is what a sensor's noise lacks: correlated over pixels, it bends each view its own way (the
+    whole patch's quadric alone also took flat patches on 26 of the real scan's planes, coverage 0.722 -> 0.711)."""
     fill_specks_px: int = 400
     """Regions of unlabelled pixels one rendered plane encloses, of at most this many pixels (at 640x480, scaled with
     the image), take the plane where their points are its inliers by distance, when 90 % of them are
@@ -264,6 +275,9 @@ class ScanPlaneConfig:
                              f"{self.bounding_min_m2} and {self.bounding_max_behind}")
         if not 0 < self.grow_angle_deg <= 90:
             raise InputError(f"ScanPlaneConfig.grow_angle_deg: expected in (0, 90] degrees, got {self.grow_angle_deg}")
+        if not -1 <= self.curved_patch_agreement <= 1:
+            raise InputError(f"ScanPlaneConfig.curved_patch_agreement: expected in [-1, 1], got "
+                             f"{self.curved_patch_agreement!r}")
         for name in ("grow_px", "fill_specks_px"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
@@ -324,7 +338,8 @@ class _Plane:
                  "sign", "voxels", "wsum")
 
     def __init__(self, sign: np.ndarray) -> None:
-        self.sample = np.zeros((0, 8))  # rows (X world, weight, local normal world, inner: 1 inside its frame plane)
+        self.sample = np.zeros((0, 9))  # rows (X world, weight, local normal world, inner: 1 inside its frame plane,
+        # frame id)
         self.decimate = 1
         self.wsum, self.first, self.second = 0.0, np.zeros(3), np.zeros((3, 3))
         self.noise = np.zeros((3, 3))  # the axial noise's share of ``second`` (fitting.axial_noise_moment)
@@ -543,7 +558,8 @@ class ScanPlanes:
                         self._planes[target].absorb(self._planes[j])
                         self._parent[j] = target
             self._planes[target].add(wsum, first, second, noise, voxels, int(frame_id), len(idx) * step * step)
-            self._planes[target].keep(np.concatenate([p, wt[:, None], nrm[idx], inner[idx, None]], axis=1),
+            self._planes[target].keep(np.concatenate([p, wt[:, None], nrm[idx], inner[idx, None],
+                                                      np.full((len(idx), 1), float(frame_id))], axis=1),
                                       cfg.sample_points)
             out[label] = target
         return out
@@ -633,11 +649,23 @@ class ScanPlanes:
                     & (np.abs(local @ plane.normal) >= np.cos(np.deg2rad(pc.normal_angle_deg))))
             if near.any():
                 sample = np.concatenate([sample, np.concatenate(
-                    [pts[near], _moment_weights(sigma[near])[:, None], local[near], np.ones((near.sum(), 1))],
-                    axis=1)])
+                    [pts[near], _moment_weights(sigma[near])[:, None], local[near], np.ones((near.sum(), 1)),
+                     rows[inside, 4][near, None]], axis=1)])
         local = _sample_normals(sample)
         return is_curved_region(sample[:, :3], sample[:, 3], plane.normal, self.plane_config, local, e1, e2,
                                 2 * self.config.voxel_m, sample[:, 7] > 0)
+
+    def _prune_curved_patches(self, plane: _Plane) -> None:
+        """Drop from the plane's voxels those whose sample points all lie in patches curved alike in all views
+        (:func:`~cnmprep.geometry.planes.curvature.consistent_curved_patches`, ``curved_patch_agreement``)."""
+        sample = plane.sample
+        _, e1, e2 = self._area(plane)
+        curved = consistent_curved_patches(sample[:, :3], sample[:, 3], sample[:, 8], plane.normal, e1, e2,
+                                           2 * self.config.voxel_m, self.plane_config,
+                                           self.config.curved_patch_agreement)
+        if curved.any():
+            codes = pack_voxels(sample[:, :3], self.config.voxel_m)
+            plane.voxels = np.setdiff1d(plane.voxels, np.setdiff1d(codes[curved], codes[~curved]))
 
     @staticmethod
     def _normal_bias_deg(plane: _Plane) -> float:
@@ -694,7 +722,8 @@ class ScanPlanes:
             plane.found = True
             plane.refit()
             plane.keep(np.concatenate([pts[members], weights[:, None], np.zeros((len(members), 3)),
-                                       np.ones((len(members), 1))], axis=1), cfg.sample_points)
+                                       np.ones((len(members), 1)), frames[members, None].astype(np.float64)],
+                                      axis=1), cfg.sample_points)
             self._planes.append(plane)
             self._parent.append(len(self._parent))
             new.append(len(self._planes) - 1)
@@ -819,6 +848,9 @@ class ScanPlanes:
                 areas = {r: self._area(self._planes[r])[0] for r in kept}
         if cfg.snap_deg > 0 or cfg.search_snap_deg > 0:
             self._snap(kept, areas)
+        if cfg.curved_patch_agreement < 1:
+            for r in kept:
+                self._prune_curved_patches(self._planes[r])
         pixels = np.array([self._planes[r].pixels for r in kept], dtype=np.int64)
         order = np.argsort(-pixels, kind="stable")
         final = {kept[o]: rank + 1 for rank, o in enumerate(order)}
