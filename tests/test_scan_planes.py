@@ -656,3 +656,58 @@ def test_label_frame_follows_its_definition_on_every_lookup_path(monkeypatch):
             np.testing.assert_array_equal(planes.label_frame(depth, normals, K, pose), expected)
     small = np.zeros((H // 2, W // 2, 3), np.float32)
     assert not planes.label_frame(np.zeros((H // 2, W // 2), np.float32), small, K, poses[0]).any()  # new size
+
+
+def tangent_band_frame(pose: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Noisy depth (160 x 120, :data:`K`, the model's noise) of a box's face y = 2 m (world z up, x in [0, 0.3], z in
+    [-0.15, 0.15]) and, beyond its edge, a vertical cylinder of radius 0.2 m (z in [0, 0.15]) standing behind the
+    face's plane and touching it along x = 0.56 (a torus beside a box, flush with its face), a far wall y = 4
+    elsewhere. Labels: 1 on the face and on the cylinder's band within the face's noise threshold (as a frame's
+    segmenter joins them), else 0; and the band's mask."""
+    u, v = np.meshgrid(np.arange(160, dtype=np.float64), np.arange(120, dtype=np.float64))
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1) @ pose[:3, :3].T
+    o = pose[:3, 3]
+    t = (2.0 - o[1]) / rays[..., 1]
+    x, z = o[0] + t * rays[..., 0], o[2] + t * rays[..., 2]
+    wall = (x >= 0.0) & (x <= 0.3) & (np.abs(z) <= 0.15)
+    # the cylinder (x - 0.56)^2 + (y - 2.2)^2 = 0.04: the nearer root along each ray
+    dx, dy = rays[..., 0], rays[..., 1]
+    px, py = o[0] - 0.56, o[1] - 2.2
+    a, b, c = dx * dx + dy * dy, px * dx + py * dy, px * px + py * py - 0.04
+    disc = b * b - a * c
+    t_cyl = np.where(disc >= 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
+    z_cyl = o[2] + np.where(np.isfinite(t_cyl), t_cyl, 0) * rays[..., 2]
+    cyl = ~wall & np.isfinite(t_cyl) & (z_cyl >= 0.0) & (z_cyl <= 0.15)
+    depth = np.where(wall, t, np.where(cyl, t_cyl, (4.0 - o[1]) / rays[..., 1]))  # camera z = t
+    depth = depth + rng.normal(0.0, 1.0, depth.shape) * depth_sigma(depth)
+    world_y = o[1] + depth * dy
+    band = cyl & (np.abs(world_y - 2.0) <= 3 * depth_sigma(depth) + 0.005)
+    return depth.astype(np.float32), (wall | band).astype(np.int32), band
+
+
+def test_a_curved_band_flush_with_a_plane_loses_its_voxels_to_the_patch_test():
+    """A frame's segmenter joins the band of a curved surface that touches a face's plane to the face; the scan
+    plane then holds the band's voxels and renders it in every view. The band curves alike in the earlier and the
+    later views, so the patch test (``curved_patch_agreement``, 0.8 by default; 1 turns it off) takes the voxels
+    where it is out of the noise (about half of it here: near the tangent line it is flat within the noise), and
+    leaves the face alone."""
+    assert ScanPlaneConfig().curved_patch_agreement == 0.8
+    labelled = {}
+    for agreement in (0.8, 1.0):
+        rng = np.random.default_rng(0)
+        planes = ScanPlanes(ScanPlaneConfig(search=False, curved_patch_agreement=agreement))
+        frames = []
+        for i, x in enumerate(np.linspace(-0.15, 0.15, 8)):
+            pose = look_at(np.array([0.3 + x, 0.0, 0.0]), np.array([0.3 + x, 2.0, 0.0]))
+            depth, labels, band = tangent_band_frame(pose, rng)
+            planes.observe(i, labels, np.zeros((1, 4)), depth, K, pose)
+            frames.append((depth, labels, band, pose))
+        table, _ = planes.finish()
+        assert len(table) == 1 and abs(abs(table.planes[0, 1]) - 1.0) < 1e-3
+        depth, labels, band, pose = frames[3]
+        normals = np.broadcast_to(np.array([0.0, 0.0, -1.0], np.float32), (*depth.shape, 3)).copy()  # all pass
+        labelled[agreement] = planes.label_frame(depth, normals, K, pose)
+    face = (labels == 1) & ~band
+    assert band.sum() > 100 and face.sum() > 400
+    np.testing.assert_array_equal(labelled[0.8][face], labelled[1.0][face])
+    assert (labelled[1.0][band] > 0).mean() > 0.9 and (labelled[0.8][band] > 0).mean() < 0.6
