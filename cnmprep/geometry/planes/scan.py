@@ -655,17 +655,21 @@ class ScanPlanes:
         return is_curved_region(sample[:, :3], sample[:, 3], plane.normal, self.plane_config, local, e1, e2,
                                 2 * self.config.voxel_m, sample[:, 7] > 0)
 
-    def _prune_curved_patches(self, plane: _Plane) -> None:
+    def _prune_curved_patches(self, plane: _Plane) -> bool:
         """Drop from the plane's voxels those whose sample points all lie in patches curved alike in all views
-        (:func:`~cnmprep.geometry.planes.curvature.consistent_curved_patches`, ``curved_patch_agreement``)."""
+        (:func:`~cnmprep.geometry.planes.curvature.consistent_curved_patches`, ``curved_patch_agreement``). Returns
+        whether any was dropped."""
         sample = plane.sample
         _, e1, e2 = self._area(plane)
         curved = consistent_curved_patches(sample[:, :3], sample[:, 3], sample[:, 8], plane.normal, e1, e2,
                                            2 * self.config.voxel_m, self.plane_config,
                                            self.config.curved_patch_agreement)
-        if curved.any():
-            codes = pack_voxels(sample[:, :3], self.config.voxel_m)
-            plane.voxels = np.setdiff1d(plane.voxels, np.setdiff1d(codes[curved], codes[~curved]))
+        if not curved.any():
+            return False
+        codes = pack_voxels(sample[:, :3], self.config.voxel_m)
+        before = len(plane.voxels)
+        plane.voxels = np.setdiff1d(plane.voxels, np.setdiff1d(codes[curved], codes[~curved]))
+        return len(plane.voxels) < before
 
     @staticmethod
     def _normal_bias_deg(plane: _Plane) -> float:
@@ -850,7 +854,8 @@ class ScanPlanes:
             self._snap(kept, areas)
         if cfg.curved_patch_agreement < 1:
             for r in kept:
-                self._prune_curved_patches(self._planes[r])
+                if self._prune_curved_patches(self._planes[r]):
+                    areas[r] = self._area(self._planes[r])[0]
         pixels = np.array([self._planes[r].pixels for r in kept], dtype=np.int64)
         order = np.argsort(-pixels, kind="stable")
         final = {kept[o]: rank + 1 for rank, o in enumerate(order)}
