@@ -23,7 +23,7 @@ CORRELATED_KINECT_NOISE = {"depth_noise_scale": 1.8, "depth_noise_fields": ((0.3
 ``depth_sigma``): standard deviation 1.6 and autocorrelation 0.80, 0.72, 0.59, 0.46, 0.38, 0.27 at 1, 2, 4, 8,
 16, 32 px. These settings (sigma x 1.8: 15 % of the variance independent per pixel, 30 % smoothed over 2.5 px,
 55 % over 35 px, :class:`SynthConfig` ``depth_noise_fields``) give, measured the same way on synthetic clutter
-(seeds 5 and 8), 1.53 and 0.77-0.79, 0.72-0.74, 0.59-0.62, 0.42-0.45, 0.35-0.39, 0.26-0.30: the refit in the
+(seeds 5 and 8), 1.52-1.58 and 0.77-0.79, 0.72-0.74, 0.59-0.62, 0.42-0.44, 0.35-0.38, 0.26-0.29: the refit in the
 frame absorbs part of the widest part, in both. An upper bound of the sensor's own noise: the real residuals
 also hold the surfaces' departures from planes and the labels' errors at their borders."""
 
