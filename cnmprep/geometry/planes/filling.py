@@ -11,10 +11,10 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.camera import plane_pixel_coefficients
 from cnmprep.geometry.noise import depth_sigma
 from cnmprep.geometry.planes.config import PlaneConfig
+from cnmprep.geometry.planes.labelling import check_count, check_rendered_labels
 
 SPECK_INLIER_SHARE = 0.9  # fill_enclosed_inliers fills a region when this share of its pixels with depth are inliers
 
@@ -109,16 +109,9 @@ def fill_enclosed_inliers(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, 
     Raises:
         InputError: shapes or values out of range.
     """
-    check_array("labels", labels, ndim=2, dtype_kind="iu")
-    h, w = labels.shape
-    check_array("depth", depth, shape=(h, w), dtype_kind="f")
-    check_array("K", K, shape=(3, 3), dtype_kind="fiu")
-    params = np.asarray(params, dtype=np.float64).reshape(-1, 4)
-    top = int(labels.max()) if labels.size else 0
-    if top > len(params) or (labels.size and int(labels.min()) < 0):
-        raise InputError(f"labels: expected ids 0..{len(params)}, got {int(labels.min())}..{top}")
-    if isinstance(small, bool) or not isinstance(small, int | np.integer) or small < 0:
-        raise InputError(f"small: expected an integer >= 0, got {small!r}")
+    params, top = check_rendered_labels(labels, depth, K, params)
+    w = labels.shape[1]
+    check_count("small", small)
     out = np.array(labels, copy=True)
     regions = _enclosed_regions(out, small) if top and small else None
     if regions is None:

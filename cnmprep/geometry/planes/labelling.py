@@ -212,6 +212,29 @@ def refine_boundaries(frame: Frame, low_labels: np.ndarray, params: np.ndarray, 
     return labels
 
 
+def check_rendered_labels(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, params: np.ndarray,
+                          max_id: int | None = None) -> tuple[np.ndarray, int]:
+    """The input checks of a label image over its frame (:func:`grow_into_boundaries`,
+    :func:`~cnmprep.geometry.planes.filling.fill_enclosed_inliers`): ``labels`` (H, W) int ids 0..P' (and at most
+    ``max_id``), ``depth`` (H, W) float, ``K`` (3, 3), ``params`` (P', 4) camera-frame rows. Returns ``(params``
+    as (P', 4) float64, the largest id``)``; raises InputError."""
+    check_array("labels", labels, ndim=2, dtype_kind="iu")
+    check_array("depth", depth, shape=tuple(labels.shape), dtype_kind="f")
+    check_array("K", K, shape=(3, 3), dtype_kind="fiu")
+    params = np.asarray(params, dtype=np.float64).reshape(-1, 4)
+    top = int(labels.max()) if labels.size else 0
+    limit = len(params) if max_id is None else min(len(params), max_id)
+    if top > limit or (labels.size and int(labels.min()) < 0):
+        raise InputError(f"labels: expected ids 0..{limit}, got {int(labels.min())}..{top}")
+    return params, top
+
+
+def check_count(name: str, value: object) -> None:
+    """Raise InputError unless ``value`` is an integer >= 0 (not a bool)."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
+        raise InputError(f"{name}: expected an integer >= 0, got {value!r}")
+
+
 def grow_into_boundaries(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, params: np.ndarray,
                          config: PlaneConfig, reach_px: int, normals: np.ndarray | None = None,
                          max_angle_deg: float = 90.0, front_sigmas: float | None = None) -> np.ndarray:
@@ -246,16 +269,9 @@ def grow_into_boundaries(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, p
     Raises:
         InputError: shapes or values out of range.
     """
-    check_array("labels", labels, ndim=2, dtype_kind="iu")
+    params, top = check_rendered_labels(labels, depth, K, params, (1 << 16) - 1)
     h, w = labels.shape
-    check_array("depth", depth, shape=(h, w), dtype_kind="f")
-    check_array("K", K, shape=(3, 3), dtype_kind="fiu")
-    params = np.asarray(params, dtype=np.float64).reshape(-1, 4)
-    top = int(labels.max()) if labels.size else 0
-    if top >= 1 << 16 or top > len(params) or (labels.size and int(labels.min()) < 0):
-        raise InputError(f"labels: expected ids 0..{min(len(params), (1 << 16) - 1)}, got {int(labels.min())}..{top}")
-    if isinstance(reach_px, bool) or not isinstance(reach_px, int | np.integer) or reach_px < 0:
-        raise InputError(f"reach_px: expected an integer >= 0, got {reach_px!r}")
+    check_count("reach_px", reach_px)
     if normals is not None:
         check_array("normals", normals, shape=(h, w, 3), dtype_kind="f")
     if not 0 < max_angle_deg <= 90:
