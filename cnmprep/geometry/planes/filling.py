@@ -49,19 +49,19 @@ def _enclosed_regions(labels: np.ndarray, max_area: int | None = None) -> _Regio
     if not candidate.any():
         empty = np.zeros(0, dtype=np.intp)
         return _Regions(comp, candidate, enclosing, area, empty, empty)
-    # the largest and the smallest label among each candidate pixel's labelled 4-neighbours, reduced per region:
-    # one plane alone touches the region when they agree (float32 holds the ids of a label image exactly)
-    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
-    as_float = labels.astype(np.float32)
+    # the largest and the smallest label among the candidate pixels' labelled 4-neighbours, reduced per region: one
+    # plane alone touches the region when they agree (a candidate region is off the border: all 4 neighbours exist)
     pixels = np.flatnonzero(candidate[comp.ravel()])
     region = comp.ravel()[pixels]
-    largest = np.zeros(count, dtype=np.float32)
-    np.maximum.at(largest, region, cv2.dilate(as_float, cross).ravel()[pixels])
-    as_float[unlabelled] = np.inf
-    smallest = np.full(count, np.inf, dtype=np.float32)
-    np.minimum.at(smallest, region, cv2.erode(as_float, cross).ravel()[pixels])
+    flat = labels.ravel()
+    largest = np.zeros(count, dtype=np.int64)
+    smallest = np.full(count, np.iinfo(np.int64).max, dtype=np.int64)
+    for step in (-1, 1, -w, w):
+        neighbour = flat[pixels + step].astype(np.int64)
+        np.maximum.at(largest, region, neighbour)
+        np.minimum.at(smallest, region, np.where(neighbour > 0, neighbour, np.iinfo(np.int64).max))
     enclosed = candidate & (largest > 0) & (largest == smallest)
-    enclosing[enclosed] = largest[enclosed].astype(np.int32)
+    enclosing[enclosed] = largest[enclosed]
     return _Regions(comp, enclosed, enclosing, area, pixels, region)
 
 

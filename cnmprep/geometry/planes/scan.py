@@ -238,7 +238,7 @@ class ScanPlaneConfig:
     them far more than the per-pixel noise model implies. Seeds 1-10: IoU 0.8915 -> 0.8948, recall 0.9405 -> 0.9419,
     every seed the same or better (CNM 0.336 -> 0.340 deg, seed 3's curved worst frame 11.2 -> 11.5 %); with the
     real sensor's noise (:data:`~cnmprep.synth.sequence.CORRELATED_KINECT_NOISE`), seeds 4, 5, 8, 9: IoU +0.011 to
-    +0.020; the real 7-Scenes frames: coverage 0.713 -> 0.722, the same planes and ids. About 4 ms a 640x480 frame."""
+    +0.020; the real 7-Scenes frames: coverage 0.713 -> 0.722, the same planes and ids. About 3.3 ms a 640x480 frame."""
 
     def __post_init__(self) -> None:
         if not 0 < self.angle_deg < 60:
