@@ -660,7 +660,7 @@ class ScanPlanes:
         (:func:`~cnmprep.geometry.planes.curvature.consistent_curved_patches`, ``curved_patch_agreement``). Returns
         whether any was dropped."""
         sample = plane.sample
-        _, e1, e2 = self._area(plane)
+        e1, e2 = self._in_plane_axes(plane.normal)
         curved = consistent_curved_patches(sample[:, :3], sample[:, 3], sample[:, 8], plane.normal, e1, e2,
                                            2 * self.config.voxel_m, self.plane_config,
                                            self.config.curved_patch_agreement)
@@ -678,13 +678,19 @@ class ScanPlanes:
         mean = mean_oriented_normal(plane.sample[:, 4:7], plane.sample[:, 3], plane.normal)
         return 0.0 if mean is None else float(np.degrees(np.arccos(min(1.0, abs(float(mean @ plane.normal))))))
 
+    @staticmethod
+    def _in_plane_axes(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Two unit in-plane axes (3,) of a plane of unit ``normal`` (3,): the cells of :meth:`_area` and the
+        patches of :meth:`_prune_curved_patches`."""
+        e1 = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        return e1, np.cross(normal, e1)
+
     def _area(self, plane: _Plane) -> tuple[float, np.ndarray, np.ndarray]:
         """The plane's area (its occupied ``voxel_m`` cells in the plane, square metres) and in-plane axes."""
         cell = self.config.voxel_m
         centres = (unpack_voxels(plane.voxels) + 0.5) * cell
-        e1 = np.cross(plane.normal, [1.0, 0.0, 0.0] if abs(plane.normal[0]) < 0.9 else [0.0, 1.0, 0.0])
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(plane.normal, e1)
+        e1, e2 = self._in_plane_axes(plane.normal)
         return len(np.unique(in_plane_cells(centres, e1, e2, cell))) * cell * cell, e1, e2
 
     def _search(self, store: ResidualStore, kept: list[int], areas: dict[int, float]) -> list[int]:
