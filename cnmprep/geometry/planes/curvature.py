@@ -50,9 +50,7 @@ def is_curved(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, confi
         points, weights = points[::stride], weights[::stride]
         local_normals = None if local_normals is None else local_normals[::stride]
         normals_from = None if normals_from is None else normals_from[::stride]
-    pts = np.asarray(points, dtype=np.float64)
-    e1, e2 = plane_basis(normal)
-    uvr = (pts - pts.mean(axis=0)) @ np.stack([e1, e2, np.asarray(normal, dtype=np.float64)], axis=1)
+    uvr, e1, e2 = _plane_coordinates(points, normal)
     u, v = uvr[:, 0], uvr[:, 1]
     fit = _quadric(uvr, weights)
     if fit is None:
@@ -86,10 +84,15 @@ def quadric_fit(points: np.ndarray, weights: np.ndarray, normal: np.ndarray) -> 
     with ``weights`` (N,) inverse noise variances, about the plane of unit ``normal`` (3,) through their mean, in
     the in-plane axes of :func:`~cnmprep.geometry.planes.fitting.plane_basis` (so that two fits about the same
     normal have comparable ``quad``). None when the system is singular (fewer than 6 points in general position)."""
+    return _quadric(_plane_coordinates(points, normal)[0], weights)
+
+
+def _plane_coordinates(points: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(uvr (N, 3) float64: the points' in-plane coordinates and signed distances about their mean (metres),
+    e1, e2)``: the axes of :func:`~cnmprep.geometry.planes.fitting.plane_basis` of unit ``normal`` (3,)."""
     pts = np.asarray(points, dtype=np.float64)
     e1, e2 = plane_basis(normal)
-    uvr = (pts - pts.mean(axis=0)) @ np.stack([e1, e2, np.asarray(normal, dtype=np.float64)], axis=1)
-    return _quadric(uvr, weights)
+    return (pts - pts.mean(axis=0)) @ np.stack([e1, e2, np.asarray(normal, dtype=np.float64)], axis=1), e1, e2
 
 
 def _quadric(uvr: np.ndarray, weights: np.ndarray) -> QuadricFit | None:
