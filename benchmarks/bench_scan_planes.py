@@ -2,14 +2,15 @@
 
 Inputs: cluttered synthetic rooms (``SynthConfig(clutter=True)``) at 640x480 with Kinect-like noise and holes,
 seeds 200-209 (held out: never used while tuning the scan planes, which used seeds 1-3; seeds 4-10 checked their
-changes), 24 frames each with
-the camera moving 4x the default speed. Each scan is built in both scopes, one after the other, by the real job
-(:func:`cnmprep.cnm.build_cnm_shard` on a converted shard) and measured against the renderer's ground truth
-(:func:`cnmprep.qa.plane_measures.measure_build_cnm`; the measures of issue 11). A third build takes the scan
-planes from the scene's exact mesh (``build-cnm --mesh``, its segmentation timed with the job): what the frames'
-depth allows when the geometry is perfect. The last two columns build the same rooms in both scopes with the depth
-noise of real Kinect frames (:data:`cnmprep.synth.sequence.CORRELATED_KINECT_NOISE`: spatially correlated and
-1.8x stronger than the model the planes assume; the holes are the same). ``--quick``: one seed, 12 frames.
+changes), 24 frames each with the camera moving 4x the default speed. Each scan is built in both scopes, one after
+the other, by the real job (:func:`cnmprep.cnm.build_cnm_shard` on a converted shard) and measured against the
+renderer's ground truth (:func:`cnmprep.qa.plane_measures.measure_build_cnm`; the measures of issue 11, and the
+best IoU by the GT planes' width class, :func:`cnmprep.geometry.planes.metrics.plane_widths`, to show where the IoU
+is lost). A third build takes the scan planes from the scene's exact mesh (``build-cnm --mesh``, its segmentation
+timed with the job): what the frames' depth allows when the geometry is perfect. The last two columns build the
+same rooms in both scopes with the depth noise of real Kinect frames
+(:data:`cnmprep.synth.sequence.CORRELATED_KINECT_NOISE`: spatially correlated and 1.8x stronger than the model the
+planes assume; the holes are the same). ``--quick``: one seed, 12 frames.
 """
 
 from __future__ import annotations
@@ -28,6 +29,10 @@ HELD_OUT_SEEDS = tuple(range(200, 210))
 ROWS = [  # (key, label, how seeds combine, target)
     ("mean_iou", "per-frame mean best IoU", "mean", ">= 0.92"),
     ("recall", "recall at IoU 0.5", "mean", ">= 0.95"),
+    ("iou_thin", "best IoU of thin GT planes (width 10-20 px: legs, rims, board edges), pooled", "mean", ""),
+    ("iou_medium", "... of medium ones (width 20-40 px)", "mean", ""),
+    ("iou_wide", "... of wide ones (width >= 40 px)", "mean", ""),
+    ("deficit_thin_share", "thin planes' share of the IoU deficit", "mean", ""),
     ("curved_planar_max", "curved labelled planar, worst frame", "max", "<= 0.05"),
     ("crossing_merges", "merges across 60 deg", "sum", "0"),
     ("id_consistency", "id consistency", "mean", ">= 0.97 (scan)"),

@@ -1,6 +1,6 @@
 """The plane measures of issue 11 on a cluttered synthetic room at 640x480 with Kinect-like noise and holes, in
 both plane scopes, on a held-out seed (203: never used while tuning the scan planes, which used seed 1;
-the README's figures come from seeds 200-202 with ``benchmarks/bench_scan_planes.py``).
+the README's figures come from seeds 200-209 with ``benchmarks/bench_scan_planes.py``).
 
 Pinned here: what the scan scope reaches (no curved frame over 5 %, no merge across 60 deg, ids consistent,
 CNM within 0.5 deg) and that it beats the frame scope; the IoU and recall targets of the issue (0.92, 0.95)
@@ -43,6 +43,16 @@ def test_scan_scope_beats_frame_scope(measures):
     assert frame["crossing_merges"] == 0
     # the issue's targets are 0.92 and 0.95; this is the level reached today
     assert scan["mean_iou"] >= 0.8 and scan["recall"] >= 0.85
+
+
+def test_thin_planes_are_where_the_iou_is_lost(measures):
+    """By the GT planes' width (area / bounding-box diagonal at 640x480): the thin ones (10-20 px: legs, rims, board
+    edges) are labelled worst in both scopes, and the scan scope labels them better (this seed today: 0.75 against
+    0.68, wide planes 0.92 and 0.93)."""
+    frame, scan = measures["frame"], measures["scan"]
+    for m in (frame, scan):
+        assert 0 <= m["iou_thin"] < m["iou_wide"] <= 1 and 0 < m["deficit_thin_share"] < 1
+    assert scan["iou_thin"] >= frame["iou_thin"] + 0.03
 
 
 @pytest.fixture(scope="module")

@@ -101,3 +101,43 @@ def test_metrics_reject_bad_input():
         curved_as_planar(PRED, np.ones((1, 4), np.uint8))
     with pytest.raises(InputError, match="min_area"):
         plane_iou_scores(PRED, GT, min_area=-1)
+
+
+def test_plane_widths_of_strips_and_squares_at_640x480():
+    from cnmprep.geometry.planes.metrics import plane_widths
+
+    labels = np.zeros((480, 640), dtype=np.int32)
+    labels[10:110, 10:22] = 3  # a 12 x 100 strip: 1200 px over a diagonal of hypot(100, 12)
+    labels[200:300, 200:300] = 7  # a 100 px square: 10000 / (100 sqrt 2)
+    widths = plane_widths(labels, np.array([3, 7, 5]))
+    np.testing.assert_allclose(widths, [1200 / math.hypot(100, 12), 100 / math.sqrt(2), 0.0])
+    # the same planes at half the resolution: widths are given at 640x480
+    half = labels[::2, ::2]
+    np.testing.assert_allclose(plane_widths(half, np.array([3, 7])), [300 / math.hypot(50, 6) * 2, 100 / math.sqrt(2)])
+    with pytest.raises(InputError, match="non-negative"):
+        plane_widths(labels - 1, np.array([3]))
+
+
+def test_accumulator_reports_iou_by_width_class():
+    from cnmprep.geometry.planes.metrics import PlaneMeasureAccumulator
+
+    gt = np.zeros((480, 640), dtype=np.int32)
+    gt[10:110, 10:22] = 1  # thin: width 11.9 px (1200 px: the cleaning keeps it)
+    gt[200:300, 200:300] = 2  # wide: 70.7 px
+    gt[350:450, 400:430] = 3  # medium: 3000 / hypot(100, 30) = 28.7 px
+    pred = np.zeros_like(gt)
+    pred[10:60, 10:22] = 5  # half the strip: IoU 0.5
+    pred[200:300, 200:300] = 6  # IoU 1
+    pred[350:450, 400:415] = 7  # half: IoU 0.5
+    valid = np.ones(gt.shape, dtype=bool)
+    acc = PlaneMeasureAccumulator()
+    acc.add(pred, gt, valid, np.zeros(gt.shape, dtype=bool), np.dstack([np.zeros_like(gt), np.zeros_like(gt),
+                                                                          -np.ones_like(gt)]).astype(np.float32))
+    result = acc.result()
+    assert result.iou_thin == pytest.approx(0.5)
+    assert result.iou_medium == pytest.approx(0.5)
+    assert result.iou_wide == pytest.approx(1.0)
+    assert result.deficit_thin_share == pytest.approx(0.5)  # 0.5 of the deficit 0.5 + 0.5 + 0
+    assert result.mean_iou == pytest.approx(2 / 3)
+    empty = PlaneMeasureAccumulator().result()
+    assert math.isnan(empty.iou_thin) and math.isnan(empty.deficit_thin_share)

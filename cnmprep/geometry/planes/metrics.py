@@ -4,6 +4,8 @@ Label images are (H, W) integer arrays, 0 = not planar, planes > 0 (ids need not
 
 * :func:`plane_iou_scores`: for every GT plane the best IoU with any predicted plane, and their mean.
 * :func:`curved_as_planar`: fraction of curved-surface pixels labelled planar.
+* :func:`plane_widths`: each plane's width (area over bounding-box diagonal), the measure PlaneRCNN's cleaning
+  bounds and :class:`PlaneMeasureAccumulator` classes the GT planes by.
 * :func:`rand_index`, :func:`variation_of_information`, :func:`segmentation_covering`: the segmentation
   metrics PlaneNet / PlaneRCNN report. They compare two partitions of the evaluated pixels, in which the
   label 0 is one segment like any other. PlaneRCNN evaluates them on the pixels of GT planes
@@ -18,6 +20,13 @@ import numpy as np
 
 from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.planes.cleaning import clean_labels
+from cnmprep.geometry.planes.config import REFERENCE_PIXELS
+from cnmprep.geometry.planes.labelling import label_bounding_boxes
+
+WIDTH_CLASSES_PX = (20.0, 40.0)
+"""Bounds of the width classes of the evaluated GT planes (:func:`plane_widths`, pixels at 640x480): thin below 20
+(the cleaning keeps 10 and over: legs, rims, board edges, faces at grazing angles), medium 20-40, wide 40 and over."""
+WIDTH_CLASS_NAMES = ("thin", "medium", "wide")
 
 
 @dataclass(frozen=True)
@@ -100,6 +109,25 @@ def curved_as_planar(pred: np.ndarray, curved_mask: np.ndarray, mask: np.ndarray
         curved = curved & mask
     total = int(curved.sum())
     return float((pred[curved] > 0).sum() / total) if total else 0.0
+
+
+def plane_widths(labels: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """(K,) float64 width of each plane ``ids`` (K,) of ``labels`` (H, W) int (non-negative ids): its area over its
+    bounding-box diagonal, in pixels scaled to 640x480 (PlaneRCNN's cleaning keeps planes of width 10 and over). A
+    straight strip of width w and length L >> w has width about w; a square of side a, a / sqrt(2). 0 for an id
+    absent from the image."""
+    check_array("labels", labels, ndim=2, dtype_kind="iu")
+    check_array("ids", ids, ndim=1, dtype_kind="iu")
+    if labels.size and int(labels.min()) < 0:
+        raise InputError(f"labels: expected non-negative ids, got {int(labels.min())}")
+    if len(ids) and int(np.min(ids)) < 0:
+        raise InputError(f"ids: expected non-negative ids, got {int(np.min(ids))}")
+    top = max(int(labels.max()) if labels.size else 0, int(np.max(ids)) if len(ids) else 0)
+    boxes = label_bounding_boxes(np.asarray(labels, dtype=np.int64), top)[ids]
+    area = np.bincount(labels.ravel(), minlength=top + 1)[ids].astype(np.float64)
+    diagonal = np.hypot(boxes[:, 1] - boxes[:, 0], boxes[:, 3] - boxes[:, 2])
+    scale = np.sqrt(labels.size / REFERENCE_PIXELS)
+    return np.divide(area, diagonal * scale, out=np.zeros(len(ids)), where=diagonal > 0)
 
 
 def rand_index(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> float:
@@ -212,6 +240,9 @@ class PlaneMeasures:
         cnm_deg: mean angle (degrees) of the CNM against the GT normal over valid pixels that are GT planar and
             labelled planar (NaN when no CNM was given).
         frames: frames measured; gt_planes: evaluated GT plane occurrences.
+        iou_thin, iou_medium, iou_wide: mean best IoU of the evaluated GT plane occurrences of each width class
+            (:data:`WIDTH_CLASSES_PX`, :func:`plane_widths`), pooled over frames (NaN for a class without any);
+            deficit_thin_share: the thin ones' share of the summed deficit ``1 - best IoU`` of all occurrences.
         dominant_id: per GT plane id, its most frequent predicted id among its matched occurrences.
     """
 
@@ -225,6 +256,10 @@ class PlaneMeasures:
     cnm_deg: float
     frames: int
     gt_planes: int
+    iou_thin: float
+    iou_medium: float
+    iou_wide: float
+    deficit_thin_share: float
     dominant_id: dict
 
 
@@ -246,6 +281,8 @@ class PlaneMeasureAccumulator:
         self._merges = 0
         self._ids: dict[int, dict[int, int]] = {}
         self._cnm_sum, self._cnm_count = 0.0, 0
+        self._width_iou = np.zeros(len(WIDTH_CLASS_NAMES))  # per width class: summed best IoU, occurrences
+        self._width_count = np.zeros(len(WIDTH_CLASS_NAMES), dtype=np.int64)
 
     def add(self, pred: np.ndarray, gt: np.ndarray, depth_valid: np.ndarray, curved_mask: np.ndarray,
             normal_gt: np.ndarray, cnm: np.ndarray | None = None) -> PlaneIouScores:
@@ -260,6 +297,9 @@ class PlaneMeasureAccumulator:
         matched = scores.best_iou >= 0.5
         self._hits += int(matched.sum())
         self._occurrences += len(scores.gt_ids)
+        width_class = np.searchsorted(WIDTH_CLASSES_PX, plane_widths(evaluated, scores.gt_ids), side="right")
+        self._width_iou += np.bincount(width_class, weights=scores.best_iou, minlength=len(WIDTH_CLASS_NAMES))
+        self._width_count += np.bincount(width_class, minlength=len(WIDTH_CLASS_NAMES))
         for g, p in zip(scores.gt_ids[matched], scores.best_match[matched], strict=True):
             hist = self._ids.setdefault(int(g), {})
             hist[int(p)] = hist.get(int(p), 0) + 1
@@ -286,6 +326,8 @@ class PlaneMeasureAccumulator:
             if total >= 2:
                 shares.append(best / total)
         nan = float("nan")
+        width_iou = [float(s / c) if c else nan for s, c in zip(self._width_iou, self._width_count, strict=True)]
+        deficit = self._width_count - self._width_iou
         return PlaneMeasures(
             mean_iou=float(np.mean(self._ious)) if self._ious else nan,
             recall=self._hits / self._occurrences if self._occurrences else nan,
@@ -295,7 +337,9 @@ class PlaneMeasureAccumulator:
             id_consistency=float(np.mean(shares)) if shares else nan,
             id_consistency_pooled=top_total / all_total if all_total else nan,
             cnm_deg=self._cnm_sum / self._cnm_count if self._cnm_count else nan,
-            frames=len(self._ious), gt_planes=self._occurrences, dominant_id=dominant)
+            frames=len(self._ious), gt_planes=self._occurrences, iou_thin=width_iou[0], iou_medium=width_iou[1],
+            iou_wide=width_iou[2], deficit_thin_share=float(deficit[0] / deficit.sum()) if deficit.sum() > 0 else nan,
+            dominant_id=dominant)
 
 
 def plane_normal_errors(planes: np.ndarray, gt_normals: dict[int, np.ndarray], dominant_id: dict[int, int]
