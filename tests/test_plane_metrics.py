@@ -114,6 +114,9 @@ def test_plane_widths_of_strips_and_squares_at_640x480():
     # the same planes at half the resolution: widths are given at 640x480
     half = labels[::2, ::2]
     np.testing.assert_allclose(plane_widths(half, np.array([3, 7])), [300 / math.hypot(50, 6) * 2, 100 / math.sqrt(2)])
+    # ids far apart (global ids of a scene) cost nothing more
+    sparse = np.where(labels == 7, 10**9, labels).astype(np.int64)
+    np.testing.assert_allclose(plane_widths(sparse, np.array([10**9, 3])), [100 / math.sqrt(2), widths[0]])
     with pytest.raises(InputError, match="non-negative"):
         plane_widths(labels - 1, np.array([3]))
 

@@ -122,12 +122,16 @@ def plane_widths(labels: np.ndarray, ids: np.ndarray) -> np.ndarray:
         raise InputError(f"labels: expected non-negative ids, got {int(labels.min())}")
     if len(ids) and int(np.min(ids)) < 0:
         raise InputError(f"ids: expected non-negative ids, got {int(np.min(ids))}")
-    top = max(int(labels.max()) if labels.size else 0, int(np.max(ids)) if len(ids) else 0)
-    boxes = label_bounding_boxes(np.asarray(labels, dtype=np.int64), top)[ids]
-    area = np.bincount(labels.ravel(), minlength=top + 1)[ids].astype(np.float64)
-    diagonal = np.hypot(boxes[:, 1] - boxes[:, 0], boxes[:, 3] - boxes[:, 2])
+    if labels.size == 0:
+        return np.zeros(len(ids))
+    present, inverse = np.unique(labels, return_inverse=True)  # compact ids: the boxes' table is (ids, H + W)
+    boxes = label_bounding_boxes(inverse.reshape(labels.shape).astype(np.int64), len(present) - 1)
+    area = np.bincount(inverse.ravel(), minlength=len(present)).astype(np.float64)
+    at = np.minimum(np.searchsorted(present, ids), len(present) - 1)
+    found = present[at] == ids
+    diagonal = np.where(found, np.hypot(boxes[at, 1] - boxes[at, 0], boxes[at, 3] - boxes[at, 2]), 0.0)
     scale = np.sqrt(labels.size / REFERENCE_PIXELS)
-    return np.divide(area, diagonal * scale, out=np.zeros(len(ids)), where=diagonal > 0)
+    return np.divide(area[at], diagonal * scale, out=np.zeros(len(ids)), where=diagonal > 0)
 
 
 def rand_index(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> float:
