@@ -16,6 +16,13 @@ from cnmprep.geometry.planes.labelling import label_bounding_boxes
 from cnmprep.geometry.planes.merging import Pieces
 
 
+def box_diagonals(boxes: np.ndarray) -> np.ndarray:
+    """(L,) float64 diagonal lengths (pixels) of (L, 4) int bounding boxes ``(row0, row1, col0, col1)`` (half
+    open, :func:`~cnmprep.geometry.planes.labelling.label_bounding_boxes`): what PlaneRCNN's width rule divides the
+    area by."""
+    return np.hypot(boxes[:, 1] - boxes[:, 0], boxes[:, 3] - boxes[:, 2])
+
+
 def planercnn_keep(area: np.ndarray, valid_area: np.ndarray, boxes: np.ndarray, area_scale: float,
                    config: PlaneConfig) -> np.ndarray:
     """PlaneRCNN's per-frame cleaning rules (the only copy): which planes to keep.
@@ -32,7 +39,7 @@ def planercnn_keep(area: np.ndarray, valid_area: np.ndarray, boxes: np.ndarray, 
     Returns:
         (L,) bool.
     """
-    diagonal = np.hypot(boxes[:, 1] - boxes[:, 0], boxes[:, 3] - boxes[:, 2])
+    diagonal = box_diagonals(boxes)
     return ((area >= config.min_area_px * area_scale)
             & (valid_area >= config.min_valid_fraction * np.maximum(area, 1))
             & (area >= config.min_width_px * float(np.sqrt(area_scale)) * np.maximum(diagonal, 1e-9)))

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cnmprep.errors import InputError, check_array
-from cnmprep.geometry.planes.cleaning import clean_labels
+from cnmprep.geometry.planes.cleaning import box_diagonals, clean_labels
 from cnmprep.geometry.planes.config import REFERENCE_PIXELS
 from cnmprep.geometry.planes.labelling import label_bounding_boxes
 
@@ -129,7 +129,7 @@ def plane_widths(labels: np.ndarray, ids: np.ndarray) -> np.ndarray:
     area = np.bincount(inverse.ravel(), minlength=len(present)).astype(np.float64)
     at = np.minimum(np.searchsorted(present, ids), len(present) - 1)
     found = present[at] == ids
-    diagonal = np.where(found, np.hypot(boxes[at, 1] - boxes[at, 0], boxes[at, 3] - boxes[at, 2]), 0.0)
+    diagonal = np.where(found, box_diagonals(boxes[at]), 0.0)
     scale = np.sqrt(labels.size / REFERENCE_PIXELS)
     return np.divide(area[at], diagonal * scale, out=np.zeros(len(ids)), where=diagonal > 0)
 
