@@ -100,7 +100,7 @@ def clean_labels(labels: np.ndarray, depth_valid: np.ndarray, config: PlaneConfi
     config = config or PlaneConfig()
     h, w = labels.shape
     area_scale = h * w / REFERENCE_PIXELS
-    ids, inverse = _unique_inverse(np.asarray(labels))
+    ids, inverse = unique_labels(np.asarray(labels))
     num = len(ids) - 1 if ids[0] == 0 else len(ids)
     if ids[0] != 0:
         inverse += 1
@@ -112,9 +112,10 @@ def clean_labels(labels: np.ndarray, depth_valid: np.ndarray, config: PlaneConfi
     return lut[inverse]
 
 
-def _unique_inverse(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``np.unique(labels, return_inverse=True)`` of an (H, W) int label image, inverse (H, W) int32; by counting
-    when the ids are non-negative and below 2^22 (label images: ids need no sort)."""
+def unique_labels(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(labels, return_inverse=True)`` of an (H, W) int label image: the ids present (ascending) and the
+    inverse (H, W) int32; by counting when the ids are non-negative and below 2^22 (label images: ids need no
+    sort)."""
     if labels.size and labels.min() >= 0 and labels.max() < 1 << 22:
         ids = np.flatnonzero(np.bincount(labels.ravel())).astype(labels.dtype)
         lut = np.zeros(int(ids[-1]) + 1, dtype=np.int32)

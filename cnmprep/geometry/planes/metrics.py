@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cnmprep.errors import InputError, check_array
-from cnmprep.geometry.planes.cleaning import box_diagonals, clean_labels
+from cnmprep.geometry.planes.cleaning import box_diagonals, clean_labels, unique_labels
 from cnmprep.geometry.planes.config import REFERENCE_PIXELS
 from cnmprep.geometry.planes.labelling import label_bounding_boxes
 
@@ -124,8 +124,8 @@ def plane_widths(labels: np.ndarray, ids: np.ndarray) -> np.ndarray:
         raise InputError(f"ids: expected non-negative ids, got {int(np.min(ids))}")
     if labels.size == 0:
         return np.zeros(len(ids))
-    present, inverse = np.unique(labels, return_inverse=True)  # compact ids: the boxes' table is (ids, H + W)
-    boxes = label_bounding_boxes(inverse.reshape(labels.shape).astype(np.int64), len(present) - 1)
+    present, inverse = unique_labels(np.asarray(labels))  # compact ids: the boxes' table is (ids, H + W)
+    boxes = label_bounding_boxes(inverse, len(present) - 1)
     area = np.bincount(inverse.ravel(), minlength=len(present)).astype(np.float64)
     at = np.minimum(np.searchsorted(present, ids), len(present) - 1)
     found = present[at] == ids
