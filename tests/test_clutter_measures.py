@@ -74,3 +74,20 @@ def test_scan_scope_keeps_its_lead_under_a_real_sensors_noise(real_noise_measure
     assert scan["cnm_deg"] <= 0.75 * frame["cnm_deg"]
     assert scan["crossing_merges"] == 0 and scan["curved_planar_max"] <= 0.05
     assert scan["mean_iou"] >= 0.85 and scan["recall"] >= 0.95  # the level reached today
+
+
+def test_one_face_left_as_two_scan_planes_is_joined(tmp_path):
+    """Validation seed 12: a box face that the search and the association leave as two touching scan planes, 0.4 and
+    7.9 deg off its normal, each rendering under the cleaning's 500 px (best IoU 0.002 over its 10 frames). The
+    consistent merge (``ScanPlaneConfig.merge_consistent_deg``) joins them: the seed's mean IoU 0.849 -> 0.878, the
+    normal error unchanged (0.208 -> 0.213 deg)."""
+    from cnmprep.geometry.planes.scan import ScanPlaneConfig
+
+    config = SynthConfig(seed=12, num_frames=24, clutter=True, step_scale=4.0)
+    on, off = (measure_build_cnm(config, CnmConfig(plane_scope="scan", scan_planes=ScanPlaneConfig(
+        merge_consistent_deg=deg)), tmp_path / str(deg)) for deg in (20.0, 0.0))
+    assert on["mean_iou"] >= off["mean_iou"] + 0.02
+    assert on["recall"] >= off["recall"] + 0.02
+    assert on["normal_err_mean_deg"] <= off["normal_err_mean_deg"] + 0.02
+    assert on["scan_planes"] < off["scan_planes"]
+    assert on["curved_planar_max"] <= off["curved_planar_max"] + 0.005

@@ -1,5 +1,6 @@
-"""Plane fits: total least squares on points or on weighted moment sums (one plane or many at once), the
-smallest eigenpair of a 3 x 3 covariance in closed form, per-label moment sums and an in-plane basis.
+"""Plane fits: total least squares on points or on weighted moment sums (one plane or many at once), a test of
+whether two point sets lie on one plane, the smallest eigenpair of a 3 x 3 covariance in closed form, per-label
+moment sums and an in-plane basis.
 
 Camera-frame rows ``(nx, ny, nz, d)`` with ``n . X = d``, ``n`` unit facing the camera (``d < 0``), metres.
 """
@@ -40,6 +41,57 @@ def point_moments(points: np.ndarray, weights: np.ndarray) -> tuple[float, np.nd
     """Weighted moment sums of ``points`` (N, 3) float64 with ``weights`` (N,): ``(sum w, (3,) sum w X,
     (3, 3) sum w X X^T)``, as :func:`plane_from_moments` takes them."""
     return float(weights.sum()), weights @ points, (points * weights[:, None]).T @ points
+
+
+_EXACT_M = 1e-7  # distances (metres) that count as zero in coplanarity_f
+
+
+def coplanarity_f(points_a: np.ndarray, weights_a: np.ndarray, points_b: np.ndarray, weights_b: np.ndarray
+                  ) -> float:
+    """F statistic of the hypothesis that two weighted point sets lie on one plane.
+
+    With ``RSS`` the weighted sum of squared distances to a total least squares plane (:func:`fit_plane`) of
+    ``a``, of ``b`` and of both together: ``F = ((RSS_ab - RSS_a - RSS_b) / 3) / ((RSS_a + RSS_b) / (Na + Nb - 6))``,
+    the rise of the residual when one plane replaces two, per the 3 parameters given up, over the two planes'
+    residual per degree of freedom. For independent noise about one plane (weights proportional to the inverse noise
+    variances) it follows about F(3, Na + Nb - 6), whose 99th percentile is 3.8 for large N. It is free of the noise's
+    scale: noise stronger than the weights say does not make one plane look like two. Two faces a few degrees or a few
+    noise standard deviations apart give F in the hundreds or more.
+
+    Args:
+        points_a: (Na, 3) float points, metres, any frame (the same for both); weights_a: (Na,) positive finite.
+        points_b: (Nb, 3), weights_b: (Nb,) likewise; Na, Nb >= 3 and Na + Nb > 6.
+
+    Returns:
+        F (float, >= 0); 0 when both sets lie exactly on one plane (residuals under 0.1 um), ``inf`` when each is
+        exactly planar and they are not one plane.
+    """
+    check_array("points_a", points_a, shape=(None, 3), dtype_kind="f")
+    check_array("points_b", points_b, shape=(None, 3), dtype_kind="f")
+    check_array("weights_a", weights_a, shape=(len(points_a),), dtype_kind="f")
+    check_array("weights_b", weights_b, shape=(len(points_b),), dtype_kind="f")
+    na, nb = len(points_a), len(points_b)
+    if na < 3 or nb < 3 or na + nb <= 6:
+        raise InputError(f"coplanarity_f: expected at least 3 points in each set and more than 6 in all, got {na} "
+                         f"and {nb}")
+    for name, w in (("weights_a", weights_a), ("weights_b", weights_b)):
+        if not (np.all(np.isfinite(w)) and np.all(w > 0)):
+            raise InputError(f"coplanarity_f: {name}: expected positive finite weights")
+
+    def rss(wsum: float, first: np.ndarray, second: np.ndarray) -> float:
+        return plane_from_moments(wsum, first, second)[2] * wsum
+
+    centre = np.asarray(points_a, np.float64).mean(axis=0)  # the moments' round-off grows with the distance
+    ma = point_moments(np.asarray(points_a, np.float64) - centre, np.asarray(weights_a, np.float64))
+    mb = point_moments(np.asarray(points_b, np.float64) - centre, np.asarray(weights_b, np.float64))
+    separate = rss(*ma) + rss(*mb)
+    joint = rss(ma[0] + mb[0], ma[1] + mb[1], ma[2] + mb[2])
+    exact = _EXACT_M ** 2 * (ma[0] + mb[0])  # residuals below this are the round-off of exact points
+    if joint <= exact:
+        return 0.0
+    if separate <= exact:
+        return math.inf
+    return max(joint - separate, 0.0) / 3.0 / (separate / (na + nb - 6))
 
 
 def axial_noise_moment(rays: np.ndarray, weights: np.ndarray, sigma: np.ndarray) -> np.ndarray:

@@ -49,6 +49,7 @@ from cnmprep.geometry.planes.config import PlaneConfig, scaled_length_px
 from cnmprep.geometry.planes.curvature import consistent_curved_patches, is_curved_region, label_interior
 from cnmprep.geometry.planes.fitting import (
     axial_noise_moment,
+    coplanarity_f,
     in_plane_cells,
     mean_oriented_normal,
     point_moments,
@@ -136,6 +137,19 @@ class ScanPlaneConfig:
     wide whose tilt about their long axis the points barely fix and whose band takes in a few points of the
     neighbouring face across the crease: on the tuning rooms (seeds 1-3) one strip stood 10 deg off vertical and
     went to 0.04 deg, the mean scan plane normal error 0.51 -> 0.32 deg."""
+    merge_consistent_deg: float = 20.0
+    """Kept scan planes that touch, their normals within this angle (degrees) though beyond ``angle_deg``, are joined
+    when their samples lie on one plane within their noise (``merge_consistent_f``); 0 = off. The search and the
+    association can leave one face as two scan planes a few degrees apart, the smaller one's normal poorly fixed by
+    its few points; each may then render under the cleaning's 500 px, and both are lost (seed 12: a box face as two
+    planes 0.4 and 7.9 deg off its normal, IoU 0.002 over its 10 frames). On seeds 1-30 (README): mean IoU 0.8807 ->
+    0.8835, recall 0.9301 -> 0.9329, no seed worse; scan plane normal error 0.337 -> 0.340 deg. A test on the
+    samples' mean squared residual under the joint fit (at most 1.5 noise variances) instead joined faces 6-15 deg
+    apart whose small samples fit anything: IoU 0.8772, normal error 0.42 deg."""
+    merge_consistent_f: float = 4.0
+    """See ``merge_consistent_deg``: the largest :func:`~cnmprep.geometry.planes.fitting.coplanarity_f` of the two
+    planes' samples (F(3, N)'s 99th percentile is 3.8; the duplicates joined on seeds 1-30 gave 1-3, distinct touching
+    faces 45 and more)."""
     search_retry_deg: float = 20.0
     """A plane the search found whose local normals contradict it (their median angle to it over
     ``search_max_normal_deg``) is tried once more constrained parallel or perpendicular to the snaps' references (the
@@ -243,6 +257,9 @@ class ScanPlaneConfig:
     def __post_init__(self) -> None:
         if not 0 < self.angle_deg < 60:
             raise InputError(f"ScanPlaneConfig.angle_deg: expected in (0, 60) degrees, got {self.angle_deg}")
+        if not (0 <= self.merge_consistent_deg < 90 and self.merge_consistent_f > 0):
+            raise InputError("ScanPlaneConfig: expected merge_consistent_deg in [0, 90) degrees and merge_consistent_f "
+                             f"> 0, got {self.merge_consistent_deg} and {self.merge_consistent_f}")
         for name in ("snap_deg", "search_snap_deg", "max_normal_bias_deg", "snap_upright_deg", "search_retry_deg"):
             if not 0 <= getattr(self, name) < 45:
                 raise InputError(f"ScanPlaneConfig.{name}: expected in [0, 45) degrees, got {getattr(self, name)}")
@@ -312,6 +329,8 @@ def _box_lookup(ijk: np.ndarray, starts: np.ndarray, counts: np.ndarray, lo: np.
 
 WEIGHT_FLOOR_M = 1e-3  # added to the noise sigma of the moments' weights: keeps the nearest points from dominating
 
+
+_CONSISTENT_MIN_SAMPLE = 12  # sample points each plane needs for the consistent merge's test
 
 def _moment_weights(sigma: np.ndarray) -> np.ndarray:
     """(N,) float64 weights ``1 / (sigma + 1 mm)^2`` of the scan planes' moments and samples, from the points'
@@ -600,6 +619,38 @@ class ScanPlanes:
                         near = None
                         changed = True
 
+    def _merge_consistent(self, kept: list[int]) -> list[int]:
+        """Join kept scan planes that touch, their normals within ``merge_consistent_deg``, whose samples lie on one
+        plane (:func:`~cnmprep.geometry.planes.fitting.coplanarity_f` at most ``merge_consistent_f``), in a fixed order
+        until none is left. Returns the kept roots after the joins, sorted."""
+        cfg = self.config
+        cos_max = np.cos(np.deg2rad(cfg.merge_consistent_deg))
+        changed = True
+        while changed:
+            changed = False
+            roots = sorted({self._root(r) for r in kept})
+            for a in roots:
+                pa = self._planes[a]
+                if self._parent[a] != a or len(pa.sample) < _CONSISTENT_MIN_SAMPLE:
+                    continue
+                near = None
+                for b in roots:
+                    pb = self._planes[b]
+                    if b == a or self._parent[b] != b or len(pb.sample) < _CONSISTENT_MIN_SAMPLE \
+                            or pa.normal @ pb.normal < cos_max:
+                        continue
+                    if near is None:
+                        near = np.unique((pa.voxels[:, None] + NEIGHBOUR_CODES[None, :]).ravel())
+                    if not np.isin(pb.voxels, near).any():
+                        continue
+                    if coplanarity_f(pa.sample[:, :3], pa.sample[:, 3], pb.sample[:, :3], pb.sample[:, 3]) \
+                            <= cfg.merge_consistent_f:
+                        pa.absorb(pb)
+                        self._parent[b] = a
+                        near = None
+                        changed = True
+        return sorted({self._root(r) for r in kept})
+
     def _merge_bounding(self) -> None:
         """Join the scan planes coplanar with a large plane that bounds the scan's points (the touching merge's test,
         touching or not): no point observed behind it beyond the noise (a floor, a wall, a ceiling). An object standing
@@ -850,6 +901,9 @@ class ScanPlanes:
                 self._merge_touching(kept + new)
                 kept = sorted({self._root(i) for i in kept + new})
                 areas = {r: self._area(self._planes[r])[0] for r in kept}
+        if cfg.merge_consistent_deg > 0:
+            kept = self._merge_consistent(kept)
+            areas = {r: self._area(self._planes[r])[0] for r in kept}
         if cfg.split_steps:
             split = [(r, part) for r in list(kept) if areas[r] < cfg.split_max_area_m2
                      for part in [self._split_step(r)] if part is not None]
