@@ -137,6 +137,17 @@ class ScanPlaneConfig:
     wide whose tilt about their long axis the points barely fix and whose band takes in a few points of the
     neighbouring face across the crease: on the tuning rooms (seeds 1-3) one strip stood 10 deg off vertical and
     went to 0.04 deg, the mean scan plane normal error 0.51 -> 0.32 deg."""
+    snap_neighbour_deg: float = 12.0
+    """After the snaps, a small vertical scan plane (under ``snap_reference_m2``, within 1 deg of perpendicular to the
+    upright snap's reference) whose normal is within this angle (degrees) of perpendicular to a vertical scan plane it
+    touches takes that yaw when its fit allows it (``snap_neighbour_chi2``); 0 = off. The upright snap fixes a thin
+    vertical face's tilt but not its yaw, which a strip a few noise widths wide fixes poorly; the face beside it on
+    the same box or shelf is most often at a right angle. Seeds 1-30 (README): scan plane normal error mean 0.340 ->
+    0.326 deg, mean IoU 0.8835 -> 0.8833; held-out seeds 200-209: 0.379 -> 0.352 deg, IoU 0.886 unchanged. Taking
+    the yaw only from a larger neighbour gave 0.329 deg on seeds 1-30."""
+    snap_neighbour_chi2: float = 3.84
+    """See ``snap_neighbour_deg``: the largest rise of the plane's weighted squared residual (chi-square, 1 degree
+    of freedom: 3.84 is its 95th percentile); 9.21 gave 0.336 deg on seeds 1-30."""
     merge_consistent_deg: float = 20.0
     """Kept scan planes that touch, their normals within this angle (degrees) though beyond ``angle_deg``, are joined
     when their samples lie on one plane within their noise (``merge_consistent_f``); 0 = off. The search and the
@@ -257,6 +268,9 @@ class ScanPlaneConfig:
     def __post_init__(self) -> None:
         if not 0 < self.angle_deg < 60:
             raise InputError(f"ScanPlaneConfig.angle_deg: expected in (0, 60) degrees, got {self.angle_deg}")
+        if not (0 <= self.snap_neighbour_deg < 45 and self.snap_neighbour_chi2 > 0):
+            raise InputError("ScanPlaneConfig: expected snap_neighbour_deg in [0, 45) degrees and snap_neighbour_chi2 "
+                             f"> 0, got {self.snap_neighbour_deg} and {self.snap_neighbour_chi2}")
         if not (0 <= self.merge_consistent_deg < 90 and self.merge_consistent_f > 0):
             raise InputError("ScanPlaneConfig: expected merge_consistent_deg in [0, 90) degrees and merge_consistent_f "
                              f"> 0, got {self.merge_consistent_deg} and {self.merge_consistent_f}")
@@ -330,6 +344,7 @@ def _box_lookup(ijk: np.ndarray, starts: np.ndarray, counts: np.ndarray, lo: np.
 WEIGHT_FLOOR_M = 1e-3  # added to the noise sigma of the moments' weights: keeps the nearest points from dominating
 
 
+_SIN_1_DEG = float(np.sin(np.deg2rad(1.0)))
 _CONSISTENT_MIN_SAMPLE = 12  # sample points each plane needs for the consistent merge's test
 
 def _moment_weights(sigma: np.ndarray) -> np.ndarray:
@@ -875,6 +890,36 @@ class ScanPlanes:
             n = snap_normal(plane.wsum, plane.first, plane.structure(), plane.normal, references, deg,
                             chi2 * 9.21 / 6.63, chi2)
             plane.normal, plane.offset = n, float(n @ plane.first / plane.wsum)
+        if cfg.snap_neighbour_deg > 0:
+            self._snap_neighbours(kept, areas)
+
+    def _snap_neighbours(self, kept: list[int], areas: dict[int, float]) -> None:
+        """Small vertical scan planes (within 1 deg of perpendicular to the upright snap's reference) take the yaw
+        perpendicular to a vertical scan plane they touch, more than 45 deg from them, when their normal is within
+        ``snap_neighbour_deg`` of it and their fit allows it (``snap_neighbour_chi2``;
+        :func:`~cnmprep.geometry.planes.fitting.snap_normal`, the parallel case on ``up x m``)."""
+        cfg = self.config
+        references = self._snap_references(kept, areas)
+        if references is None or len(references) != 1:  # no upright reference: the vertical is not known
+            return
+        up = references[0]
+        vertical = [r for r in kept if abs(self._planes[r].normal @ up) < _SIN_1_DEG]
+        cos_apart = np.cos(np.deg2rad(45.0))
+        for r in vertical:
+            if areas[r] >= cfg.snap_reference_m2:
+                continue
+            plane = self._planes[r]
+            near = np.unique((plane.voxels[:, None] + NEIGHBOUR_CODES[None, :]).ravel())
+            sides = []
+            for q in vertical:
+                m = self._planes[q].normal
+                if q != r and abs(m @ plane.normal) <= cos_apart and np.isin(self._planes[q].voxels, near).any():
+                    side = np.cross(up, m)
+                    sides.append(side / np.linalg.norm(side))
+            if sides:  # the perpendicular case (limit -1) never: it would undo the upright snap
+                n = snap_normal(plane.wsum, plane.first, plane.structure(), plane.normal, np.array(sides),
+                                cfg.snap_neighbour_deg, cfg.snap_neighbour_chi2, -1.0)
+                plane.normal, plane.offset = n, float(n @ plane.first / plane.wsum)
 
     def finish(self) -> tuple[ScanPlaneTable, np.ndarray]:
         """The scan's plane table and ``remap`` (M,) int64: provisional scan plane -> final id 1..P, or 0 for a
