@@ -347,6 +347,12 @@ WEIGHT_FLOOR_M = 1e-3  # added to the noise sigma of the moments' weights: keeps
 _SIN_1_DEG = float(np.sin(np.deg2rad(1.0)))
 _CONSISTENT_MIN_SAMPLE = 12  # sample points each plane needs for the consistent merge's test
 
+
+def _with_neighbours(voxels: np.ndarray) -> np.ndarray:
+    """(K,) int64 sorted codes of ``voxels`` (V,) int64 packed codes and of their 26 neighbours: what touches them."""
+    return np.unique((voxels[:, None] + NEIGHBOUR_CODES[None, :]).ravel())
+
+
 def _moment_weights(sigma: np.ndarray) -> np.ndarray:
     """(N,) float64 weights ``1 / (sigma + 1 mm)^2`` of the scan planes' moments and samples, from the points'
     axial noise standard deviation ``sigma`` (N,) in metres."""
@@ -576,7 +582,7 @@ class ScanPlanes:
                 if distance > tol:
                     continue
                 if near is None:
-                    near = np.unique((voxels[:, None] + NEIGHBOUR_CODES[None, :]).ravel())
+                    near = _with_neighbours(voxels)
                 if not np.isin(near, plane.voxels, assume_unique=True).any():
                     continue
                 matches.append((distance, j))
@@ -627,7 +633,7 @@ class ScanPlanes:
                     if not self._coplanar(pa, pb, cos_max):
                         continue
                     if near is None:
-                        near = np.unique((pa.voxels[:, None] + NEIGHBOUR_CODES[None, :]).ravel())
+                        near = _with_neighbours(pa.voxels)
                     if np.isin(pb.voxels, near).any():
                         pa.absorb(pb)
                         self._parent[b] = a
@@ -655,7 +661,7 @@ class ScanPlanes:
                             or pa.normal @ pb.normal < cos_max:
                         continue
                     if near is None:
-                        near = np.unique((pa.voxels[:, None] + NEIGHBOUR_CODES[None, :]).ravel())
+                        near = _with_neighbours(pa.voxels)
                     if not np.isin(pb.voxels, near).any():
                         continue
                     if coplanarity_f(pa.sample[:, :3], pa.sample[:, 3], pb.sample[:, :3], pb.sample[:, 3]) \
@@ -909,7 +915,7 @@ class ScanPlanes:
             if areas[r] >= cfg.snap_reference_m2:
                 continue
             plane = self._planes[r]
-            near = np.unique((plane.voxels[:, None] + NEIGHBOUR_CODES[None, :]).ravel())
+            near = _with_neighbours(plane.voxels)
             sides = []
             for q in vertical:
                 m = self._planes[q].normal
