@@ -896,19 +896,16 @@ class ScanPlanes:
             n = snap_normal(plane.wsum, plane.first, plane.structure(), plane.normal, references, deg,
                             chi2 * 9.21 / 6.63, chi2)
             plane.normal, plane.offset = n, float(n @ plane.first / plane.wsum)
-        if cfg.snap_neighbour_deg > 0:
-            self._snap_neighbours(kept, areas)
+        if cfg.snap_neighbour_deg > 0 and len(references) == 1:  # the upright reference (or the one large plane)
+            self._snap_neighbours(kept, areas, references[0])
 
-    def _snap_neighbours(self, kept: list[int], areas: dict[int, float]) -> None:
+    def _snap_neighbours(self, kept: list[int], areas: dict[int, float], up: np.ndarray) -> None:
         """Small vertical scan planes (within 1 deg of perpendicular to the upright snap's reference) take the yaw
         perpendicular to a vertical scan plane they touch, more than 45 deg from them, when their normal is within
         ``snap_neighbour_deg`` of it and their fit allows it (``snap_neighbour_chi2``;
-        :func:`~cnmprep.geometry.planes.fitting.snap_normal`, the parallel case on ``up x m``)."""
+        :func:`~cnmprep.geometry.planes.fitting.snap_normal`, the parallel case on ``up x m``); ``up`` (3,) unit, the
+        upright snap's reference."""
         cfg = self.config
-        references = self._snap_references(kept, areas)
-        if references is None or len(references) != 1:  # no upright reference: the vertical is not known
-            return
-        up = references[0]
         vertical = [r for r in kept if abs(self._planes[r].normal @ up) < _SIN_1_DEG]
         cos_apart = np.cos(np.deg2rad(45.0))
         for r in vertical:
