@@ -91,3 +91,19 @@ def test_one_face_left_as_two_scan_planes_is_joined(tmp_path):
     assert on["normal_err_mean_deg"] <= off["normal_err_mean_deg"] + 0.02
     assert on["scan_planes"] < off["scan_planes"]
     assert on["curved_planar_max"] <= off["curved_planar_max"] + 0.005
+
+
+def test_two_strips_a_step_apart_are_cut_into_two_scan_planes(tmp_path):
+    """Validation seed 27: a shelf board's front edge and a side panel's front 2 cm behind it, found by the search
+    as one plane through both, turned 4.6 deg by the step. The cut across the plane (``ScanPlaneConfig.split_step_f``)
+    makes them two planes: the seed's scan plane normal error 0.418 -> 0.230 deg, its mean IoU 0.840 -> 0.861."""
+    from cnmprep.geometry.planes.scan import ScanPlaneConfig
+
+    config = SynthConfig(seed=27, num_frames=24, clutter=True, step_scale=4.0)
+    on, off = (measure_build_cnm(config, CnmConfig(plane_scope="scan", scan_planes=ScanPlaneConfig(
+        split_step_f=f)), tmp_path / str(f)) for f in (ScanPlaneConfig().split_step_f, 0.0))
+    assert ScanPlaneConfig().split_step_f > 0
+    assert on["normal_err_mean_deg"] <= off["normal_err_mean_deg"] - 0.1
+    assert on["mean_iou"] >= off["mean_iou"] + 0.01
+    assert on["scan_planes"] > off["scan_planes"]
+    assert on["curved_planar_max"] <= off["curved_planar_max"] + 0.005

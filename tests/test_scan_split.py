@@ -3,7 +3,8 @@
 one plane, for two layers over one another, for surfaces too far apart and for a crease; and in the scan planes,
 two box tops that every frame labels as one plane become two scan planes with their exact equations. A staircase
 (tops 6 cm apart) that two frames fitted one tilted plane through is dropped, and the search finds its two tops; without
-the drop, the split makes the same two tops, each joined with what the search found beside it."""
+the drop, the split makes the same two tops, each joined with what the search found beside it. Two strips side by side
+a step apart (an L) that one plane through both turns are cut across the plane; without a step, they are not."""
 
 from __future__ import annotations
 
@@ -190,3 +191,46 @@ def test_a_staircase_two_frames_fitted_one_plane_through_is_dropped_and_its_tops
         np.testing.assert_allclose(sorted(-row[3] / row[2] for row in rows), [TOP_Z, TOP_Z + step], atol=3e-3)
     with pytest.raises(InputError, match="max_normal_bias_deg"):
         ScanPlaneConfig(max_normal_bias_deg=-1.0)
+
+
+def ell(rng: np.random.Generator, step: float, sigma: float = 0.005) -> tuple[np.ndarray, np.ndarray]:
+    """A shelf's front seen from about 3 m, as one plane's sample: a board's front edge (a 2 cm x 35 cm strip at y = 0)
+    and, a ``step`` behind it, a side panel's front (4.5 cm x 31 cm, upright), noise ``sigma`` along their normal y.
+    Returns the points and which are the panel's."""
+    a = np.c_[rng.uniform(1.94, 2.29, 60), np.zeros(60), rng.uniform(0.42, 0.44, 60)]
+    b = np.c_[rng.uniform(2.29, 2.335, 250), np.full(250, -step), rng.uniform(0.09, 0.40, 250)]
+    points = np.r_[a, b]
+    points[:, 1] += rng.normal(0, sigma, len(points))
+    return points, np.r_[np.zeros(60, bool), np.ones(250, bool)]
+
+
+def test_an_l_of_two_strips_a_step_apart_is_cut_across_the_plane():
+    """Seen as one plane, the two strips 2 cm apart give one fit turned by the step (about 5 deg at validation seed
+    27); the heights along that fit do not separate them, a cut along the plane under two parallel planes does."""
+    for seed in range(10):
+        points, panel = ell(np.random.default_rng(seed), 0.02)
+        weights = np.full(len(points), 1.0 / 0.005 ** 2)
+        assert split_parallel_step(points, weights, None) is None  # the cut of heights only
+        split = split_parallel_step(points, weights, None, step_f=25.0)
+        assert split is not None and split.parallel
+        assert max(np.mean(split.side == panel), np.mean(split.side != panel)) >= 0.98
+        assert 0.015 < abs(split.offset_b - split.offset_a) < 0.025
+        assert np.array_equal(split.normal_a, split.normal_b)
+        assert np.degrees(np.arccos(abs(split.normal_a[1]))) < 1.5
+
+
+def test_an_l_without_a_step_or_with_one_under_the_least_is_not_cut_and_bad_settings_raise():
+    for seed in range(10):
+        for step, least in ((0.0, 0.01), (0.005, 0.01), (0.02, 0.03), (0.12, 0.01)):
+            points, _ = ell(np.random.default_rng(seed), step)
+            weights = np.full(len(points), 1.0 / 0.005 ** 2)
+            assert split_parallel_step(points, weights, None, step_f=25.0, min_step_m=least) is None, (seed, step)
+    points, _ = ell(np.random.default_rng(0), 0.02)
+    with pytest.raises(InputError, match="step_f"):
+        split_parallel_step(points, np.ones(len(points)), None, step_f=-1.0)
+    with pytest.raises(InputError, match="min_step_m"):
+        split_parallel_step(points, np.ones(len(points)), None, step_f=25.0, min_step_m=0.2)
+    with pytest.raises(InputError, match="split_step_f"):
+        ScanPlaneConfig(split_step_f=-1.0)
+    with pytest.raises(InputError, match="split_min_step_m"):
+        ScanPlaneConfig(split_min_step_m=0.5)

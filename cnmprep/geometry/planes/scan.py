@@ -37,6 +37,7 @@ plane); camera-frame rows follow the segmenters' ``n . X = d`` with ``d < 0``.
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -235,6 +236,15 @@ class ScanPlaneConfig:
     (:meth:`ScanPlanes._merge_split_parts`), seeds 1-10: seed 10's IoU 0.917 -> 0.937, ids 0.958 -> 0.968, normal
     error mean 0.52 -> 0.03 deg, the other nine unchanged (all seeds: IoU 0.8896 -> 0.8915, normal error 0.298 ->
     0.249 deg)."""
+    split_step_f: float = 50.0
+    """See ``split_steps``: where no split of the heights passes, a cut across the plane into two parallel planes one
+    step apart is taken when its F statistic against one plane (one offset more) is at least this (0: none tried;
+    :func:`~cnmprep.geometry.planes.scan_split.split_parallel_step` ``step_f``). Two strips side by side a step apart
+    (a shelf board's front edge and a side panel's front 2 cm behind it: an L) fit one plane turned by the step that
+    the heights along it do not separate. Seeds 1-30 (README): scan plane normal error mean 0.326 -> 0.29 deg, mean
+    IoU and recall unchanged or better (seed 27: 0.418 -> 0.230 deg); F 15 and 25 cost seed 17 0.018 of IoU."""
+    split_min_step_m: float = 0.01
+    """See ``split_step_f``: the least step (metres) between the two planes of a cut across the plane."""
     grow_px: int = 2
     """How far (pixels at 640x480, scaled with the image) from each rendered plane's region unlabelled pixels take the
     plane by distance (:func:`~cnmprep.geometry.planes.labelling.grow_into_boundaries`): the normal gate leaves a
@@ -283,6 +293,9 @@ class ScanPlaneConfig:
                 raise InputError(f"ScanPlaneConfig.{name}: expected > 0, got {getattr(self, name)}")
         if not self.search_max_chi2 > 0:
             raise InputError(f"ScanPlaneConfig.search_max_chi2: expected > 0, got {self.search_max_chi2}")
+        if not (self.split_step_f >= 0 and 0 <= self.split_min_step_m <= self.split_max_gap_m):
+            raise InputError(f"ScanPlaneConfig.split_step_f, split_min_step_m: expected >= 0 and in [0, "
+                             f"split_max_gap_m], got {self.split_step_f} and {self.split_min_step_m}")
         if not 0 < self.search_assign_angle_deg < 90:
             raise InputError("ScanPlaneConfig.search_assign_angle_deg: expected in (0, 90) degrees, got "
                              f"{self.search_assign_angle_deg}")
@@ -611,16 +624,16 @@ class ScanPlanes:
             return False
         return abs(float(a.normal @ (b.first / b.wsum)) - a.offset) <= self.config.offset_floor_m
 
-    def _merge_touching(self, among: list[int] | None = None) -> None:
-        """Join scan planes that grew until they touch (coplanar within the tolerances, voxels adjacent), in a
-        fixed order until none is left (frames see a plane piecewise: the pieces meet only later); ``among``:
-        only these roots."""
-        cfg = self.config
-        cos_max = np.cos(np.deg2rad(cfg.angle_deg))
+    def _join_touching(self, candidates: list[int] | None, joinable: Callable[[_Plane, _Plane], bool],
+                       confirm: Callable[[_Plane, _Plane], bool] | None = None) -> None:
+        """Join the scan planes among ``candidates`` (None: all) that pass ``joinable`` and touch (voxels adjacent),
+        then ``confirm`` (a costlier test, after the touching one), each root with the later ones, in a fixed order
+        until none is left (frames see a plane piecewise: the pieces meet only later)."""
         changed = True
         while changed:
             changed = False
-            roots = [i for i in range(len(self._planes)) if self._parent[i] == i and (among is None or i in among)]
+            pool = range(len(self._planes)) if candidates is None else sorted(set(candidates))
+            roots = [i for i in pool if self._parent[i] == i]
             for a in roots:
                 if self._parent[a] != a:
                     continue
@@ -630,46 +643,38 @@ class ScanPlanes:
                     if b <= a or self._parent[b] != b:
                         continue
                     pb = self._planes[b]
-                    if not self._coplanar(pa, pb, cos_max):
+                    if not joinable(pa, pb):
                         continue
                     if near is None:
                         near = _with_neighbours(pa.voxels)
-                    if np.isin(pb.voxels, near).any():
+                    if np.isin(pb.voxels, near).any() and (confirm is None or confirm(pa, pb)):
                         pa.absorb(pb)
                         self._parent[b] = a
                         near = None
                         changed = True
 
+    def _merge_touching(self, among: list[int] | None = None) -> None:
+        """Join scan planes that grew until they touch, coplanar within the tolerances (:meth:`_coplanar`); ``among``:
+        only these roots."""
+        cos_max = np.cos(np.deg2rad(self.config.angle_deg))
+        self._join_touching(among, lambda a, b: self._coplanar(a, b, cos_max))
+
     def _merge_consistent(self, kept: list[int]) -> list[int]:
         """Join kept scan planes that touch, their normals within ``merge_consistent_deg``, whose samples lie on one
-        plane (:func:`~cnmprep.geometry.planes.fitting.coplanarity_f` at most ``merge_consistent_f``), in a fixed order
-        until none is left. Returns the kept roots after the joins, sorted."""
+        plane (:func:`~cnmprep.geometry.planes.fitting.coplanarity_f` at most ``merge_consistent_f``). Returns the
+        kept roots after the joins, sorted."""
         cfg = self.config
         cos_max = np.cos(np.deg2rad(cfg.merge_consistent_deg))
-        changed = True
-        while changed:
-            changed = False
-            roots = sorted({self._root(r) for r in kept})
-            for a in roots:
-                pa = self._planes[a]
-                if self._parent[a] != a or len(pa.sample) < _CONSISTENT_MIN_SAMPLE:
-                    continue
-                near = None
-                for b in roots:
-                    pb = self._planes[b]
-                    if b == a or self._parent[b] != b or len(pb.sample) < _CONSISTENT_MIN_SAMPLE \
-                            or pa.normal @ pb.normal < cos_max:
-                        continue
-                    if near is None:
-                        near = _with_neighbours(pa.voxels)
-                    if not np.isin(pb.voxels, near).any():
-                        continue
-                    if coplanarity_f(pa.sample[:, :3], pa.sample[:, 3], pb.sample[:, :3], pb.sample[:, 3]) \
-                            <= cfg.merge_consistent_f:
-                        pa.absorb(pb)
-                        self._parent[b] = a
-                        near = None
-                        changed = True
+
+        def joinable(a: _Plane, b: _Plane) -> bool:
+            return (len(a.sample) >= _CONSISTENT_MIN_SAMPLE and len(b.sample) >= _CONSISTENT_MIN_SAMPLE
+                    and a.normal @ b.normal >= cos_max)
+
+        def consistent(a: _Plane, b: _Plane) -> bool:
+            return coplanarity_f(a.sample[:, :3], a.sample[:, 3], b.sample[:, :3], b.sample[:, 3]) \
+                <= cfg.merge_consistent_f
+
+        self._join_touching(kept, joinable, consistent)
         return sorted({self._root(r) for r in kept})
 
     def _merge_bounding(self) -> None:
@@ -825,7 +830,8 @@ class ScanPlanes:
         split = split_parallel_step(x, w, local, min_points=cfg.split_min_points, gain=cfg.split_gain,
                                     max_angle_deg=cfg.angle_deg, cell_m=cfg.voxel_m / 4,
                                     max_shared=cfg.split_max_shared, max_gap_m=cfg.split_max_gap_m,
-                                    noise_sigmas=cfg.split_noise_sigmas)
+                                    noise_sigmas=cfg.split_noise_sigmas, step_f=cfg.split_step_f,
+                                    min_step_m=cfg.split_min_step_m)
         if split is None:
             return None
         side = split.side
