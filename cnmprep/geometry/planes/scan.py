@@ -241,8 +241,8 @@ class ScanPlaneConfig:
     step apart is taken when its F statistic against one plane (one offset more) is at least this (0: none tried;
     :func:`~cnmprep.geometry.planes.scan_split.split_parallel_step` ``step_f``). Two strips side by side a step apart
     (a shelf board's front edge and a side panel's front 2 cm behind it: an L) fit one plane turned by the step that
-    the heights along it do not separate. Seeds 1-30 (README): scan plane normal error mean 0.326 -> 0.29 deg, mean
-    IoU and recall unchanged or better (seed 27: 0.418 -> 0.230 deg); F 15 and 25 cost seed 17 0.018 of IoU."""
+    the heights along it do not separate. Seeds 1-30 (README): scan plane normal error mean 0.326 -> 0.287 deg (seed
+    27: 0.418 -> 0.230), mean IoU 0.8833 -> 0.8843, recall 0.9327 -> 0.9344; F 15 and 25 cost seed 17 0.018 of IoU."""
     split_min_step_m: float = 0.01
     """See ``split_step_f``: the least step (metres) between the two planes of a cut across the plane."""
     grow_px: int = 2
