@@ -118,20 +118,20 @@ def split_parallel_step(points: np.ndarray, weights: np.ndarray, local_normals: 
     normal, the median normal of ``4 cell_m`` patches or the mean local normal, refined by nearest-plane assignment)
     leave at most ``gain`` of the single plane's weighted squared residual (noise about one plane leaves 0.36 for the
     best cut of a Gaussian, so a step, not noise; at 1.4 mm noise that takes a step of about 7 noise widths); (2)
-    their normals are within
-    ``max_angle_deg``; (3) they lie side by side, not one over the other: of the in-plane ``cell_m`` cells the smaller
-    part occupies, at most ``max_shared`` are also the other's (noise split into two layers shares nearly all); (4) the
-    second part's centroid is within ``max_gap_m`` of the first plane (a step, not two surfaces the association should
-    not have joined); (5) each part is flat: the median over its ``4 cell_m`` patches of the angle between its normal
-    and theirs, less ``noise_sigmas`` standard deviations of the tilt each patch's noise alone gives, is at most
-    ``max_angle_deg / 2`` (a crease is not cut into two tilted parallel bands; a far plane's small patches tilt by
-    their noise). Where none is (and ``step_f`` > 0), a cut across the plane is tried: the best cut of the points
-    along four in-plane directions (the plane's axes and their diagonals) into two parts on two parallel planes, one
-    normal and two offsets. It is taken when its F statistic against one plane (the residual given up per parameter,
-    one offset, over the two planes' residual per degree of freedom) is at least ``step_f``, the offsets lie
-    ``min_step_m`` to ``max_gap_m`` apart and the parts side by side as in (3). Two strips a step apart, an L (a shelf
-    board's front edge and a side panel's front 2 cm behind it), fit one plane turned by the step that the heights
-    along it do not separate (validation seed 27: 4.6 deg); both parts of such a cut share the normal.
+    their normals are within ``max_angle_deg``; (3) they lie side by side, not one over the other: of the in-plane
+    ``cell_m`` cells the smaller part occupies, at most ``max_shared`` are also the other's (noise split into two
+    layers shares nearly all); (4) the second part's centroid is within ``max_gap_m`` of the first plane (a step, not
+    two surfaces the association should not have joined); (5) each part is flat: the median over its ``4 cell_m``
+    patches of the angle between its normal and theirs, less ``noise_sigmas`` standard deviations of the tilt each
+    patch's noise alone gives, is at most ``max_angle_deg / 2`` (a crease is not cut into two tilted parallel bands;
+    a far plane's small patches tilt by their noise). Where none is (and ``step_f`` > 0), a cut across the plane is
+    tried: the best cut of the points along four in-plane directions (the plane's axes and their diagonals) into two
+    parts on two parallel planes, one normal and two offsets. It is taken when its F statistic against one plane (the
+    residual given up per parameter, one offset, over the two planes' residual per degree of freedom) is at least
+    ``step_f``, the offsets lie ``min_step_m`` to ``max_gap_m`` apart and the parts side by side as in (3). Two strips
+    a step apart, an L (a shelf board's front edge and a side panel's front 2 cm behind it), fit one plane turned by
+    the step that the heights along it do not separate (validation seed 27: 4.6 deg); both parts of such a cut share
+    the normal.
 
     Args:
         points: (N, 3) float world points (metres) of one plane; weights: (N,) float > 0 (``1 / sigma^2``);
@@ -157,21 +157,33 @@ def split_parallel_step(points: np.ndarray, weights: np.ndarray, local_normals: 
                          f"{max_gap_m}, {noise_sigmas}, {step_f}, {min_step_m}")
     if len(points) < 2 * min_points or not np.all(weights > 0):
         return None
-    split = _height_split(points, weights, local_normals, min_points=min_points, gain=gain,
-                          max_angle_deg=max_angle_deg, cell_m=cell_m, max_shared=max_shared, max_gap_m=max_gap_m,
-                          noise_sigmas=noise_sigmas)
-    if split is not None or step_f <= 0:
-        return split
-    return _cross_split(points, weights, min_points, cell_m, max_shared, max_gap_m, step_f, min_step_m)
-
-
-def _cross_split(points: np.ndarray, weights: np.ndarray, min_points: int, cell_m: float, max_shared: float,
-                 max_gap_m: float, step_f: float, min_step_m: float) -> StepSplit | None:
-    """The cut across the plane of :func:`split_parallel_step`, or None."""
     total, n0, _ = _fit(points, weights)
     if total <= 0:
         return None
     e1, e2 = plane_basis(n0)
+    split = _height_split(points, weights, local_normals, total, n0, e1, e2, min_points=min_points, gain=gain,
+                          max_angle_deg=max_angle_deg, cell_m=cell_m, max_shared=max_shared, max_gap_m=max_gap_m,
+                          noise_sigmas=noise_sigmas)
+    if split is not None or step_f <= 0:
+        return split
+    return _cross_split(points, weights, total, n0, e1, e2, min_points, cell_m, max_shared, max_gap_m, step_f,
+                        min_step_m)
+
+
+def _side_by_side(points: np.ndarray, side: np.ndarray, e1: np.ndarray, e2: np.ndarray, cell_m: float,
+                  max_shared: float) -> bool:
+    """Whether the two parts (``side``) lie side by side: of the in-plane ``cell_m`` cells (axes ``e1``, ``e2``) the
+    smaller part occupies, at most ``max_shared`` are also the other's."""
+    codes = in_plane_cells(points, e1, e2, cell_m)
+    cells_a, cells_b = np.unique(codes[~side]), np.unique(codes[side])
+    return len(np.intersect1d(cells_a, cells_b, assume_unique=True)) <= max_shared * min(len(cells_a), len(cells_b))
+
+
+def _cross_split(points: np.ndarray, weights: np.ndarray, total: float, n0: np.ndarray, e1: np.ndarray,
+                 e2: np.ndarray, min_points: int, cell_m: float, max_shared: float, max_gap_m: float, step_f: float,
+                 min_step_m: float) -> StepSplit | None:
+    """The cut across the plane of :func:`split_parallel_step` (``total``: the one plane's weighted squared residual,
+    ``n0`` its normal, ``e1``, ``e2`` its in-plane axes), or None."""
     axes = (e1, e2, (e1 + e2) / np.sqrt(2), (e1 - e2) / np.sqrt(2))
     cost, side, normal = min((_parallel_cut(points, weights, a, min_points) for a in axes), key=lambda c: c[0])
     if cost <= 0 or (total - cost) / (cost / (len(points) - 4)) < step_f:
@@ -179,24 +191,17 @@ def _cross_split(points: np.ndarray, weights: np.ndarray, min_points: int, cell_
     normal = normal if normal @ n0 >= 0 else -normal
     da = float(weights[~side] @ points[~side] @ normal / weights[~side].sum())
     db = float(weights[side] @ points[side] @ normal / weights[side].sum())
-    if not min_step_m <= abs(db - da) <= max_gap_m:
-        return None
-    codes = in_plane_cells(points, e1, e2, cell_m)
-    cells_a, cells_b = np.unique(codes[~side]), np.unique(codes[side])
-    if len(np.intersect1d(cells_a, cells_b, assume_unique=True)) > max_shared * min(len(cells_a), len(cells_b)):
+    if not min_step_m <= abs(db - da) <= max_gap_m or not _side_by_side(points, side, e1, e2, cell_m, max_shared):
         return None
     return StepSplit(side=side, normal_a=normal, offset_a=da, normal_b=normal, offset_b=db, parallel=True)
 
 
-def _height_split(points: np.ndarray, weights: np.ndarray, local_normals: np.ndarray | None, *,
-                  min_points: int = 24, gain: float = 0.25, max_angle_deg: float = 5.0, cell_m: float = 0.02,
-                  max_shared: float = 0.5, max_gap_m: float = 0.08, noise_sigmas: float = 3.0
+def _height_split(points: np.ndarray, weights: np.ndarray, local_normals: np.ndarray | None, total: float,
+                  n0: np.ndarray, e1: np.ndarray, e2: np.ndarray, *, min_points: int, gain: float,
+                  max_angle_deg: float, cell_m: float, max_shared: float, max_gap_m: float, noise_sigmas: float
                   ) -> StepSplit | None:
-    """The split of the heights along a direction (:func:`split_parallel_step`, (1)-(5)); the inputs are checked."""
-    total, n0, _ = _fit(points, weights)
-    if total <= 0:
-        return None
-    e1, e2 = plane_basis(n0)
+    """The split of the heights along a direction (:func:`split_parallel_step`, (1)-(5); ``total``, ``n0``, ``e1``,
+    ``e2`` as in :func:`_cross_split`)."""
     patch_m = 4 * cell_m
     directions = [n0]
     patches, _ = _patch_normals(points, weights, n0, e1, e2, patch_m)
@@ -220,10 +225,7 @@ def _height_split(points: np.ndarray, weights: np.ndarray, local_normals: np.nda
     side, (_, na, da), (_, nb, db) = best
     if abs(float(na @ nb)) < np.cos(np.deg2rad(max_angle_deg)):
         return None
-    codes = in_plane_cells(points, e1, e2, cell_m)
-    cells_a, cells_b = np.unique(codes[~side]), np.unique(codes[side])
-    shared = len(np.intersect1d(cells_a, cells_b, assume_unique=True))
-    if shared > max_shared * min(len(cells_a), len(cells_b)):
+    if not _side_by_side(points, side, e1, e2, cell_m, max_shared):
         return None
     if abs(float(points[side].mean(axis=0) @ na) - da) > max_gap_m:
         return None
