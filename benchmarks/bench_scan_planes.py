@@ -10,7 +10,10 @@ is lost). A third build takes the scan planes from the scene's exact mesh (``bui
 timed with the job): what the frames' depth allows when the geometry is perfect. The last two columns build the
 same rooms in both scopes with the depth noise of real Kinect frames
 (:data:`cnmprep.synth.sequence.CORRELATED_KINECT_NOISE`: spatially correlated and 1.8x stronger than the model the
-planes assume; the holes are the same). ``--quick``: one seed, 12 frames.
+planes assume; the holes are the same). The last column builds the same rooms in scan scope with the small tilted
+pieces added (``SynthConfig(tilted=True)``: boards leaning 3-10 deg from upright, slabs propped 3-10 deg from level;
+the rest of each room unchanged), against which the snaps to the scan's vertical are measured. ``--quick``: one
+seed, 12 frames.
 """
 
 from __future__ import annotations
@@ -39,6 +42,8 @@ ROWS = [  # (key, label, how seeds combine, target)
     ("normal_err_mean_deg", "scan plane normal error, mean (deg)", "mean", "<= 0.3"),
     ("normal_err_median_deg", "scan plane normal error, median (deg)", "mean", ""),
     ("normal_err_mean_deg_5views", "... planes matched in >= 5 frames (deg)", "mean", ""),
+    ("normal_err_tilted_mean_deg", "... planes 1-45 deg off upright and level (deg)", "mean", ""),
+    ("normal_err_tilted_max_deg", "... the worst of them (deg)", "max", ""),
     ("cnm_deg", "CNM on planar pixels (deg)", "mean", "<= 0.5"),
     ("seconds_per_frame", "build-cnm seconds per frame", "mean", "scan <= frame"),
 ]
@@ -55,7 +60,7 @@ def run(quick: bool = False) -> str:
     seeds = HELD_OUT_SEEDS[:1] if quick else HELD_OUT_SEEDS
     frames = 12 if quick else 24
     results: dict[str, list[dict]] = {"frame": [], "scan": [], "mesh": [], "frame real noise": [],
-                                      "scan real noise": []}
+                                      "scan real noise": [], "scan tilted": []}
     with tempfile.TemporaryDirectory() as tmp:
         for seed in seeds:
             config = SynthConfig(seed=seed, num_frames=frames, clutter=True, step_scale=4.0)
@@ -69,11 +74,13 @@ def run(quick: bool = False) -> str:
             for scope in ("frame", "scan"):
                 results[f"{scope} real noise"].append(measure_build_cnm(correlated, CnmConfig(plane_scope=scope),
                                                                         f"{tmp}/{seed}"))
+            tilted = SynthConfig(seed=seed, num_frames=frames, clutter=True, step_scale=4.0, tilted=True)
+            results["scan tilted"].append(measure_build_cnm(tilted, CnmConfig(plane_scope="scan"), f"{tmp}/{seed}"))
     lines = [f"## Scan planes: plane measures on cluttered rooms, held-out seeds {list(seeds)}, {frames} frames "
              "each at 640x480", "",
              "| measure | target | frame scope (baseline) | scan scope | scan / frame | scan scope, exact mesh | "
-             "mesh / frame | frame scope, real noise | scan scope, real noise |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "mesh / frame | frame scope, real noise | scan scope, real noise | scan scope, tilted pieces |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for key, label, how, target in ROWS:
         f = _combine([r[key] for r in results["frame"]], how)
         s = _combine([r[key] for r in results["scan"]], how)
@@ -82,8 +89,9 @@ def run(quick: bool = False) -> str:
         mesh_ratio = m / f if np.isfinite(f) and f != 0 and np.isfinite(m) else float("nan")
         fn = _combine([r[key] for r in results["frame real noise"]], how)
         sn = _combine([r[key] for r in results["scan real noise"]], how)
+        st = _combine([r[key] for r in results["scan tilted"]], how)
         lines.append(f"| {label} | {target} | {f:.4g} | {s:.4g} | {ratio:.3g} | {m:.4g} | {mesh_ratio:.3g} | "
-                     f"{fn:.4g} | {sn:.4g} |")
+                     f"{fn:.4g} | {sn:.4g} | {st:.4g} |")
     lines.append("")
     lines.append("per seed (scan scope): " + "; ".join(
         f"seed {seed}: IoU {r['mean_iou']:.3f}, recall {r['recall']:.3f}, curved max {r['curved_planar_max']:.3f}, "
@@ -95,6 +103,10 @@ def run(quick: bool = False) -> str:
     lines.append("per seed (scan scope, real noise): " + "; ".join(
         f"seed {seed}: IoU {r['mean_iou']:.3f}, recall {r['recall']:.3f}, curved max {r['curved_planar_max']:.3f}"
         for seed, r in zip(seeds, results["scan real noise"], strict=True)))
+    lines.append("per seed (scan scope, tilted pieces): " + "; ".join(
+        f"seed {seed}: IoU {r['mean_iou']:.3f}, {r['tilted_planes']} tilted planes matched, their normal error mean "
+        f"{r['normal_err_tilted_mean_deg']:.2f} / max {r['normal_err_tilted_max_deg']:.2f} deg"
+        for seed, r in zip(seeds, results["scan tilted"], strict=True)))
     return "\n".join(lines) + "\n"
 
 

@@ -13,6 +13,7 @@ import cnmprep.synth.scene as scene_module
 from cnmprep.cli.synth import command as synth_command
 from cnmprep.errors import InputError
 from cnmprep.geometry.camera import backproject
+from cnmprep.qa.plane_measures import upright_tilt_deg
 from cnmprep.resize import resample_color_to_depth
 from cnmprep.synth import DEFAULT_SCAN_NAMES, LAYOUTS, SynthConfig, generate_sequence, scan_path, write_layout
 from cnmprep.synth.layouts import tum_config_intrinsics
@@ -278,6 +279,35 @@ def test_config_rejects_bad_values():
             SynthConfig(**bad)
 
 
+def test_tilted_pieces_are_3_to_10_deg_off_upright_and_leave_the_rest_of_the_room_as_it_was():
+    for seed in (1, 2):
+        plain = scene_module.Room(seed, clutter=True)
+        tilted = scene_module.Room(seed, clutter=True, tilted=True)
+        for a, b in zip(plain.planes, tilted.planes[:len(plain.planes)], strict=True):
+            assert a.id == b.id and a.kind == b.kind and a.offset == b.offset
+            np.testing.assert_array_equal(a.normal, b.normal)
+        new = tilted.planes[len(plain.planes):]
+        assert len(new) == 20  # two leaning boards, two propped slabs: five faces each (no bottom)
+        tilts = np.array([upright_tilt_deg(p.normal) for p in new])
+        # the faces turned about the wall-parallel axis are tilted, the two ends stay upright
+        assert np.sum(tilts > 1) == 12 and np.all((tilts[tilts > 1] >= 3) & (tilts[tilts > 1] <= 10))
+        assert np.all(tilts[tilts <= 1] < 1e-6)
+        vertices = np.concatenate([np.asarray(v) for v in tilted._vertices[len(plain.surfaces):]])
+        assert vertices[:, 2].min() > -0.005 and np.all(vertices[:, :2] >= 0)
+        assert np.all(vertices[:, :2] <= tilted.size[:2])
+    with pytest.raises(InputError, match="tilted: expected clutter=True"):
+        SynthConfig(tilted=True)
+
+
+def test_upright_tilt_is_the_angle_to_the_nearest_of_upright_and_level():
+    assert upright_tilt_deg(np.array([1.0, 0.0, 0.0])) == 0.0
+    assert upright_tilt_deg(np.array([0.0, 0.0, -1.0])) == 0.0
+    assert upright_tilt_deg(np.array([np.cos(np.deg2rad(5.0)), 0.0, np.sin(np.deg2rad(5.0))])) == pytest.approx(5.0)
+    assert upright_tilt_deg(np.array([0.0, np.sin(np.deg2rad(7.0)), np.cos(np.deg2rad(7.0))])) == pytest.approx(7.0)
+    with pytest.raises(InputError, match="normal"):
+        upright_tilt_deg(np.zeros(2))
+
+
 def test_write_layout_rejects_bad_arguments(exact_seq, tmp_path):
     with pytest.raises(InputError, match="layout must be one of"):
         write_layout(exact_seq, tmp_path, layout="nyu")
@@ -368,6 +398,8 @@ def test_cli_usage_errors_exit_2(tmp_path):
                                          *ARGS]).exit_code == 2  # the name must tell the sensor
     assert runner.invoke(synth_command, ["-o", str(tmp_path), "--scan-name", "a b", *ARGS]).exit_code == 2
     assert runner.invoke(synth_command, ["--frames", "2"]).exit_code == 2
+    tilted_alone = runner.invoke(synth_command, ["-o", str(tmp_path / "t"), "--tilted", *ARGS])
+    assert tilted_alone.exit_code == 2 and "expected clutter=True" in tilted_alone.output
 
 
 def test_colour_camera_sees_the_same_scene_as_the_depth_camera(exact_seq):

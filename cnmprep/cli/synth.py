@@ -61,10 +61,13 @@ def marker_path(out_dir: Path, scan_name: str) -> Path:
 @click.option("--clutter", is_flag=True,
               help="Furnish the room: a table on thin legs, shelves, stacked boxes, chairs, a sphere sunk into a box "
                    "top, a pillar in front of a wall, tori, flat boxes and many small planes.")
+@click.option("--tilted", is_flag=True,
+              help="With --clutter: also boards leaning 3-10 deg from upright and slabs propped 3-10 deg from level "
+                   "(the rest of the room unchanged).")
 @overwrite
 def command(output: str, layout: str, num_frames: int, size: tuple[int, int], color_size: tuple[int, int],
             seed: int, scan_name: str | None, no_noise: bool, noise_structure: str, clutter: bool,
-            overwrite: bool) -> None:
+            tilted: bool, overwrite: bool) -> None:
     """Render a synthetic room sequence and write it in a raw layout under -o, with
     <scan>.ground_truth.h5 (exact depth, normals, plane ids, curved mask) and <scan>.synth.json beside it."""
     out_dir = Path(output)
@@ -74,8 +77,8 @@ def command(output: str, layout: str, num_frames: int, size: tuple[int, int], co
         camera: dict[str, Any] = tum_config_intrinsics(name, size) if layout == "tum" else {}
         noise: dict[str, Any] = CORRELATED_KINECT_NOISE if noise_structure == "correlated" else {}
         config = SynthConfig(seed=seed, num_frames=num_frames, width=size[0], height=size[1], noise=not no_noise,
-                             color_width=color_size[0], color_height=color_size[1], clutter=clutter, **camera,
-                             **noise)
+                             color_width=color_size[0], color_height=color_size[1], clutter=clutter, tilted=tilted,
+                             **camera, **noise)
         target = scan_path(out_dir, layout, name)
     except CnmprepError as exc:
         raise click.UsageError(str(exc)) from None

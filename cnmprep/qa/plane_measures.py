@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from cnmprep.datasets.imageio import encode_jpeg
-from cnmprep.errors import InputError
+from cnmprep.errors import InputError, check_array
 from cnmprep.formats.reader import open_shard
 from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.planes.metrics import PlaneMeasureAccumulator, plane_normal_errors
@@ -36,6 +36,14 @@ def write_sequence_shard(seq: SynthSequence, path: str | Path) -> Path:
     return path
 
 
+def upright_tilt_deg(normal: np.ndarray) -> float:
+    """Degrees (0-45) of a world unit ``normal`` (3,) from the nearest of upright (horizontal normal) and level
+    (vertical normal), the synthetic world's z being up."""
+    check_array("normal", normal, shape=(3,), dtype_kind="f")
+    tilt = float(np.degrees(np.arccos(min(1.0, abs(float(normal[2]))))))
+    return min(tilt, 90.0 - tilt)
+
+
 def measure_build_cnm(config: SynthConfig, cnm_config, workdir: str | Path, mesh: bool = False) -> dict[str, Any]:
     """Run ``build_cnm_shard`` with ``cnm_config`` (a :class:`~cnmprep.cnm.CnmConfig`) on the sequence of
     ``config`` and measure its planes. With ``mesh`` the scan planes come from the scene's exact mesh
@@ -46,7 +54,10 @@ def measure_build_cnm(config: SynthConfig, cnm_config, workdir: str | Path, mesh
         ``asdict`` of :class:`~cnmprep.geometry.planes.metrics.PlaneMeasures` plus ``seconds_per_frame`` of the
         build, ``scan_planes`` (P, scan scope), ``normal_err_mean_deg`` / ``_median_deg`` / ``_max_deg`` (scan
         plane normals against the GT planes they are matched with most often; NaN in frame scope),
-        ``normal_err_mean_deg_5views`` (the same over GT planes matched in at least 5 frames) and ``record``.
+        ``normal_err_mean_deg_5views`` (the same over GT planes matched in at least 5 frames),
+        ``normal_err_tilted_mean_deg`` / ``_max_deg`` and ``tilted_planes`` (the same over the matched GT planes
+        more than 1 deg from both upright and level: what the snap to the vertical must leave alone) and
+        ``record``.
     """
     from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
 
@@ -81,6 +92,7 @@ def measure_build_cnm(config: SynthConfig, cnm_config, workdir: str | Path, mesh
     out.pop("dominant_id")
     out.update(seconds_per_frame=seconds / record["frames"], record=record, scan_planes=record.get("scan_planes", 0))
     errors = {}
+    gt_tilt = {p.id: upright_tilt_deg(p.normal) for p in seq.planes}
     if planes is not None:
         gt_normals = {p.id: p.normal for p in seq.planes}
         errors = plane_normal_errors(planes, gt_normals, result.dominant_id)
@@ -92,4 +104,8 @@ def measure_build_cnm(config: SynthConfig, cnm_config, workdir: str | Path, mesh
     # GT planes matched in at least 5 frames: fitted on many views
     many = [e for g, e in errors.items() if matched_frames.get(g, 0) >= 5]
     out["normal_err_mean_deg_5views"] = float(np.mean(many)) if many else nan
+    tilted = [e for g, e in errors.items() if g in gt_tilt and gt_tilt[g] > 1.0]
+    out["tilted_planes"] = len(tilted)
+    out["normal_err_tilted_mean_deg"] = float(np.mean(tilted)) if tilted else nan
+    out["normal_err_tilted_max_deg"] = float(np.max(tilted)) if tilted else nan
     return out

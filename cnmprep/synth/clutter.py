@@ -99,10 +99,12 @@ class _Frame:
 
 def cuboid(room, frame: _Frame, x: tuple[float, float], y: tuple[float, float], z: tuple[float, float],
            rng: np.random.Generator, *, skip: tuple[str, ...] = ("bottom",), yaw: float = 0.0,
-           albedo: np.ndarray | None = None) -> np.ndarray:
+           albedo: np.ndarray | None = None, tilt: tuple[float, float, float] | None = None) -> np.ndarray:
     """Add a box spanning local ``x`` x ``y`` (metres, in ``frame``, turned by ``yaw`` about its own centre)
     and world heights ``z``: each face one plane with its outward normal, the faces in ``skip`` left out
-    (a face resting on another surface). Returns the world (x, y, z) centre of its top face."""
+    (a face resting on another surface). ``tilt = (radians, y, z)`` turns the whole box about the wall-parallel
+    axis through local ``(y, z)`` (positive: the part above the axis leans toward the wall). Returns the world
+    (x, y, z) centre of its top face."""
     (x0, x1), (y0, y1) = x, y
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
     c, s = np.cos(yaw), np.sin(yaw)
@@ -113,6 +115,8 @@ def cuboid(room, frame: _Frame, x: tuple[float, float], y: tuple[float, float], 
         local.append([cx + c * dx - s * dy, cy + s * dx + c * dy])
     xy = frame.xy(np.array(local))
     corners = np.array([[*xy[k & 3], z[1] if k & 4 else z[0]] for k in range(8)], dtype=np.float64)
+    if tilt is not None:
+        corners = _tilted(corners, frame, *tilt)
     centre = corners.mean(axis=0)
     albedo = rng.uniform(0.3, 0.9, 3) if albedo is None else albedo
     for name, order in _BOX_FACES.items():
@@ -124,7 +128,23 @@ def cuboid(room, frame: _Frame, x: tuple[float, float], y: tuple[float, float], 
             normal = -normal
         tint = 1.05 if name == "top" else rng.uniform(0.85, 1.0)
         room._add_quad(quad, normal, "box", rng, np.clip(albedo * tint, 0, 1))
+    if tilt is not None:
+        return corners[4:].mean(axis=0)
     return np.array([*frame.xy(np.array([cx, cy]))[0], z[1]])
+
+
+def _tilted(points: np.ndarray, frame: _Frame, angle: float, y: float, z: float) -> np.ndarray:
+    """(N, 3) world ``points`` turned by ``angle`` radians about the axis along ``frame``'s wall through its local
+    ``(y, z)``: a point above the axis moves toward the wall (local -y) for a positive angle."""
+    along = np.array([*frame.along, 0.0])
+    inward = np.array([*frame.inward, 0.0])
+    pivot = np.array([*frame.xy(np.array([0.0, y]))[0], z])
+    rel = points - pivot
+    height, depth = rel[:, 2].copy(), rel @ inward
+    c, s = np.cos(angle), np.sin(angle)
+    new_depth, new_height = c * depth - s * height, s * depth + c * height
+    return pivot + (rel @ along)[:, None] * along + new_depth[:, None] * inward + new_height[:, None] * np.array(
+        [0.0, 0.0, 1.0])
 
 
 def _table(room, placer: _Placer, rng: np.random.Generator) -> None:
@@ -241,13 +261,38 @@ def _flat_box(room, placer: _Placer, rng: np.random.Generator) -> None:
         cuboid(room, frame, (0, sx), (0, sy), (0.0, rng.uniform(0.03, 0.08)), rng)
 
 
-def add_clutter(room, rng: np.random.Generator) -> None:
+def _leaning_board(room, placer: _Placer, rng: np.random.Generator) -> None:
+    """A board standing on the floor and leaning back toward the wall, 3-10 deg from upright."""
+    width, height, thick = rng.uniform(0.2, 0.45), rng.uniform(0.3, 0.7), rng.uniform(0.015, 0.025)
+    angle = np.deg2rad(rng.uniform(3.0, 10.0))
+    lean = height * np.sin(angle) + thick
+    frame = placer.place(rng, width, lean + 0.02, (0.0, 0.03))
+    if frame is not None:
+        cuboid(room, frame, (0, width), (lean + 0.02 - thick, lean + 0.02), (0.0, height), rng,
+               tilt=(angle, lean + 0.02, 0.0))
+
+
+def _propped_slab(room, placer: _Placer, rng: np.random.Generator) -> None:
+    """A flat slab on the floor with its far edge propped up, its top 3-10 deg from level (a lid, a book)."""
+    width, depth, thick = rng.uniform(0.2, 0.4), rng.uniform(0.15, 0.3), rng.uniform(0.02, 0.04)
+    angle = np.deg2rad(rng.uniform(3.0, 10.0))
+    frame = placer.place(rng, width, depth, (0.1, 0.6), yaw_range=0.5)
+    if frame is not None:
+        cuboid(room, frame, (0, width), (0, depth), (0.0, thick), rng, tilt=(-angle, depth, 0.0))
+
+
+def add_clutter(room, rng: np.random.Generator, tilted_rng: np.random.Generator | None = None) -> None:
     """Furnish ``room`` (a :class:`~cnmprep.synth.scene.Room` being built) from ``rng``: one table, one or two
     shelves, one or two stacks of boxes, one or two chairs, a pillar in front of a wall, a torus on the floor
-    and two or three flat boxes (each left out when no free place along the walls is found)."""
+    and two or three flat boxes (each left out when no free place along the walls is found). With
+    ``tilted_rng``, then also two boards leaning 3-10 deg from upright and two slabs propped 3-10 deg from level,
+    drawn from it alone (the other pieces stay the same)."""
     placer = _Placer(room)
     builders = [_table, _shelf, _stack, _chair, _pillar, _floor_torus]
     builders += [_shelf] * int(rng.integers(0, 2)) + [_stack] * int(rng.integers(0, 2))
     builders += [_chair] * int(rng.integers(0, 2)) + [_flat_box] * int(rng.integers(2, 4))
     for build in builders:
         build(room, placer, rng)
+    if tilted_rng is not None:
+        for build in (_leaning_board, _propped_slab, _leaning_board, _propped_slab):
+            build(room, placer, tilted_rng)

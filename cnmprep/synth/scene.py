@@ -139,9 +139,11 @@ class Room:
             of thin boards, stacked and rotated boxes, chairs, a sphere sunk into a box top, a pillar in front
             of a wall, tori lying on planes, flat boxes seen at grazing angles and many small boxes. The room
             without clutter is the same as with ``clutter=False`` (clutter draws from its own random stream).
+        tilted: with ``clutter``, also small tilted planes: boards leaning 3-10 deg from upright and slabs propped
+            3-10 deg from level (their own random stream: the rest of the room is the same as without them).
     """
 
-    def __init__(self, seed: int, clutter: bool = False) -> None:
+    def __init__(self, seed: int, clutter: bool = False, tilted: bool = False) -> None:
         rng = np.random.default_rng([int(seed), 7231])
         self.size = np.array([rng.uniform(4.2, 5.0), rng.uniform(3.8, 4.5), rng.uniform(2.5, 2.8)])
         self.surfaces: list[Surface] = []
@@ -158,7 +160,8 @@ class Room:
         if clutter:
             from cnmprep.synth.clutter import add_clutter
 
-            add_clutter(self, np.random.default_rng([int(seed), 7231, 11]))
+            add_clutter(self, np.random.default_rng([int(seed), 7231, 11]),
+                        np.random.default_rng([int(seed), 7231, 13]) if tilted else None)
         self.vertices = np.concatenate(self._vertices).astype(np.float32)
         self.faces = np.concatenate(self._faces).astype(np.uint32)
         self.face_surface = np.concatenate(self._face_surface).astype(np.int32)

@@ -57,6 +57,9 @@ class SynthConfig:
             chairs, a sphere sunk into a box top, a pillar in front of a wall, tori, flat boxes, many small
             planes); False gives the plain room (walls, floor, ceiling, three boxes, two panels, four curved
             objects).
+        tilted: with ``clutter``, also small planes tilted 3-10 deg from upright or level (leaning boards,
+            propped slabs), against which the scan planes' snap to the vertical is measured; the rest of the room
+            is the same as without them.
     """
 
     seed: int = 0
@@ -79,10 +82,14 @@ class SynthConfig:
     invalid_pose_frames: tuple[int, ...] = ()
     step_scale: float = 1.0
     clutter: bool = False
+    tilted: bool = False
 
     def __post_init__(self) -> None:
         if self.num_frames < 1:
             raise InputError(f"num_frames must be >= 1, got {self.num_frames}")
+        if self.tilted and not self.clutter:
+            raise InputError("SynthConfig.tilted: expected clutter=True (the tilted pieces are clutter), got "
+                             "clutter=False")
         if min(self.width, self.height, self.color_width, self.color_height) < 8:
             raise InputError(f"image sizes must be at least 8 px, got depth {self.width}x{self.height}, "
                              f"colour {self.color_width}x{self.color_height}")
@@ -360,7 +367,7 @@ def generate_sequence(config: SynthConfig, lazy: bool = False) -> SynthSequence:
     """
     if not isinstance(config, SynthConfig):
         raise InputError(f"config: expected SynthConfig, got {type(config).__name__}")
-    room = Room(config.seed, clutter=config.clutter)
+    room = Room(config.seed, clutter=config.clutter, tilted=config.tilted)
     K = config.K
     poses = trajectory(room.size, config.num_frames, config.seed, config.step_scale)
     frames: Sequence[SynthFrame] = LazyFrames(room, config, K, poses)
