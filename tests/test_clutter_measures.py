@@ -107,3 +107,21 @@ def test_two_strips_a_step_apart_are_cut_into_two_scan_planes(tmp_path):
     assert on["mean_iou"] >= off["mean_iou"] + 0.01
     assert on["scan_planes"] > off["scan_planes"]
     assert on["curved_planar_max"] <= off["curved_planar_max"] + 0.005
+
+
+def test_tilted_pieces_are_measured_and_the_search_snap_takes_a_propped_slab_level(tmp_path):
+    """Validation seed 22 with the tilted pieces (``SynthConfig(tilted=True)``): three GT planes 1-45 deg off upright
+    and level are matched, a slanted panel (17 deg), a leaning board (5.6 deg) and a slab propped 4.7 deg. The panel
+    and the board keep their tilt (0.01 and 1.0 deg off); the slab, found by the multi-view search, fits 1.5 deg off
+    and its snap (``search_snap_deg`` 12 within ``search_snap_chi2`` 15) takes it level, 4.4 deg off: the level reached
+    today. With the search's limit at the others' 6.6 it keeps its tilt (1.5 deg), which costs the upright rooms more
+    than it gives (README)."""
+    from cnmprep.geometry.planes.scan import ScanPlaneConfig
+
+    config = SynthConfig(seed=22, num_frames=24, clutter=True, step_scale=4.0, tilted=True)
+    wide, narrow = (measure_build_cnm(config, CnmConfig(plane_scope="scan", scan_planes=ScanPlaneConfig(
+        search_snap_chi2=chi2)), tmp_path / str(chi2)) for chi2 in (ScanPlaneConfig().search_snap_chi2, 6.6))
+    assert wide["tilted_planes"] >= 3 and narrow["tilted_planes"] == wide["tilted_planes"]
+    assert 3.0 <= wide["normal_err_tilted_max_deg"] <= 5.0 and wide["normal_err_tilted_mean_deg"] <= 2.0
+    assert narrow["normal_err_tilted_max_deg"] <= 2.0
+    assert narrow["mean_iou"] == pytest.approx(wide["mean_iou"], abs=0.002)
