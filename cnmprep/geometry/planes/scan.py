@@ -116,8 +116,11 @@ class ScanPlaneConfig:
     straddle creases)."""
     search_per_voxel: int = 48
     """Unexplained points kept per voxel for the search (bounds its memory by the scene)."""
-    search_min_points: int = 40
-    """A plane found by the search has at least this many inlier points (sampled every ``sample_step`` pixels)..."""
+    search_min_points: int = 24
+    """A plane found by the search has at least this many inlier points (sampled every ``sample_step`` pixels: 24 are
+    about 380 pixels at 640x480 over all its views; 40 until the round of the tilted pieces: on seeds 4-30 mean IoU
+    0.8822 -> 0.8831, thin planes' IoU 0.678 -> 0.687, recall 0.9341 -> 0.9354, normal error 0.2905 -> 0.2913 deg;
+    README)..."""
     search_min_frames: int = 2
     """...seen in at least this many frames..."""
     search_max_chi2: float = 1.25
