@@ -115,7 +115,7 @@ def test_tilted_pieces_are_measured_and_the_search_snap_takes_a_propped_slab_lev
     and the board keep their tilt (0.01 and 1.0 deg off); the slab, found by the multi-view search, fits 1.5 deg off
     and its snap (``search_snap_deg`` 12 within ``search_snap_chi2`` 15) takes it level, 4.4 deg off: the level reached
     today. With the search's limit at the others' 6.6 it keeps its tilt (1.5 deg), which costs the upright rooms more
-    than it gives (README)."""
+    than it gives (docs/scan_planes.md)."""
     from cnmprep.geometry.planes.scan import ScanPlaneConfig
 
     config = SynthConfig(seed=22, num_frames=24, clutter=True, step_scale=4.0, tilted=True)

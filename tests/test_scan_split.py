@@ -130,7 +130,8 @@ def render_tops(pose: np.ndarray, rng: np.random.Generator, step: float = STEP_M
 
 def test_scan_planes_split_two_tops_that_every_frame_joins():
     rng = np.random.default_rng(0)
-    # 0.6-0.8 m away (noise 0.5-0.9 mm): a step of 8 mm is clear of the noise; far more and it is not (README)
+    # 0.6-0.8 m away (noise 0.5-0.9 mm): a step of 8 mm is clear of the noise; far more and it is not
+    # (docs/scan_planes.md)
     poses = [look_at(np.array([-0.2 + 0.4 * i / 9, -0.35, 1.35]), np.array([0.0, 0.0, TOP_Z])) for i in range(10)]
     frames = [(pose, *render_tops(pose, rng)) for pose in poses]
     results = {}

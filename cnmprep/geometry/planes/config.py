@@ -78,7 +78,7 @@ class PlaneConfig:
     frame planes) inside their frame region's border (when 12 or more are left), and its turn taken over the
     whole region: the normals' windows reach across the border into the neighbouring surfaces and bend a thin flat
     strip's normals like a cylinder's (a table leg's front face 14 px wide: 8.5 deg RMS with its border, 1.3 deg
-    without). 0 uses them all. Seeds 1-10: mean IoU 0.880 -> 0.885, recall 0.928 -> 0.936 (README)."""
+    without). 0 uses them all. Seeds 1-10: mean IoU 0.880 -> 0.885, recall 0.928 -> 0.936 (docs/scan_planes.md)."""
     min_area_px: float = 500.0
     """PlaneRCNN cleaning: planes with fewer pixels (at 640x480) are dropped."""
     min_valid_fraction: float = 0.5

@@ -100,13 +100,14 @@ class ScanPlaneConfig:
     store of unexplained points, so only with ``search``): a strip along a large cylinder, flat within the noise in
     the one frame whose segmenter took it for a plane, is tested on the arc all the views show. Off by default: on
     seeds 1-10 it also dropped real small planes whose band takes in a neighbour's points (mean IoU 0.842 -> 0.845,
-    recall 0.898 -> 0.896, scan plane normal error mean 0.56 -> 0.78 deg; README)."""
+    recall 0.898 -> 0.896, scan plane normal error mean 0.56 -> 0.78 deg; docs/scan_planes.md)."""
     max_normal_bias_deg: float = 8.0
     """A scan plane smaller than ``curvature_max_area_m2`` whose sample's local normals lean on average more than this
     from its normal is dropped (0 = off): a staircase the frames' segmenters fitted one plane through (box tops a
     few centimetres apart in height at a grazing angle: one plane tilted 9 deg), a strip along a large cylinder, or a
     plane across a crease. Its points in the other frames are then left to the multi-view search. Rooms' planes are
-    never dropped (a sensor's distortion must not remove a wall). Seeds 1-10: mean IoU 0.842 -> 0.852 (README)."""
+    never dropped (a sensor's distortion must not remove a wall). Seeds 1-10: mean IoU 0.842 -> 0.852
+    (docs/scan_planes.md)."""
     sample_points: int = 1024
     """Points per scan plane kept (evenly decimated) for the curvature test."""
     search: bool = True
@@ -120,7 +121,7 @@ class ScanPlaneConfig:
     """A plane found by the search has at least this many inlier points (sampled every ``sample_step`` pixels: 24 are
     about 380 pixels at 640x480 over all its views; 40 until the round of the tilted pieces: on seeds 4-30 mean IoU
     0.8822 -> 0.8831, thin planes' IoU 0.678 -> 0.687, recall 0.9341 -> 0.9354, normal error 0.2905 -> 0.2913 deg;
-    README)..."""
+    docs/scan_planes.md)..."""
     search_min_frames: int = 2
     """...seen in at least this many frames..."""
     search_max_chi2: float = 1.25
@@ -134,7 +135,7 @@ class ScanPlaneConfig:
     the reference (no vertical found) gives a snapped plane its reference's error (on a 12-frame cluttered room two
     small planes went from 0.2 to 0.7-1.0 deg, snapped parallel to a wall whose own normal was 1.0 deg off), so it
     was off by default before the upright snap; with it, on seeds 1-10 the mean scan plane normal error went from
-    0.47 to 0.42 deg and the median from 0.11 to 0.06, IoU unchanged (README)."""
+    0.47 to 0.42 deg and the median from 0.11 to 0.06, IoU unchanged (docs/scan_planes.md)."""
     search_snap_deg: float = 12.0
     """The planes found by the search (smaller than ``snap_reference_m2``) take the snap of ``snap_deg`` within this
     angle instead, with the limit ``search_snap_chi2`` (0 = as ``snap_deg``). Most are strips a few centimetres
@@ -146,9 +147,9 @@ class ScanPlaneConfig:
     upright snap's reference) whose normal is within this angle (degrees) of perpendicular to a vertical scan plane it
     touches takes that yaw when its fit allows it (``snap_neighbour_chi2``); 0 = off. The upright snap fixes a thin
     vertical face's tilt but not its yaw, which a strip a few noise widths wide fixes poorly; the face beside it on
-    the same box or shelf is most often at a right angle. Seeds 1-30 (README): scan plane normal error mean 0.340 ->
-    0.326 deg, mean IoU 0.8835 -> 0.8833; held-out seeds 200-209: 0.379 -> 0.352 deg, IoU 0.886 unchanged. Taking
-    the yaw only from a larger neighbour gave 0.329 deg on seeds 1-30."""
+    the same box or shelf is most often at a right angle. Seeds 1-30 (docs/scan_planes.md): scan plane normal error
+    mean 0.340 -> 0.326 deg, mean IoU 0.8835 -> 0.8833; held-out seeds 200-209: 0.379 -> 0.352 deg, IoU 0.886
+    unchanged. Taking the yaw only from a larger neighbour gave 0.329 deg on seeds 1-30."""
     snap_neighbour_chi2: float = 3.84
     """See ``snap_neighbour_deg``: the largest rise of the plane's weighted squared residual (chi-square, 1 degree
     of freedom: 3.84 is its 95th percentile); 9.21 gave 0.336 deg on seeds 1-30."""
@@ -157,8 +158,8 @@ class ScanPlaneConfig:
     when their samples lie on one plane within their noise (``merge_consistent_f``); 0 = off. The search and the
     association can leave one face as two scan planes a few degrees apart, the smaller one's normal poorly fixed by
     its few points; each may then render under the cleaning's 500 px, and both are lost (seed 12: a box face as two
-    planes 0.4 and 7.9 deg off its normal, IoU 0.002 over its 10 frames). On seeds 1-30 (README): mean IoU 0.8807 ->
-    0.8835, recall 0.9301 -> 0.9329, no seed worse; scan plane normal error 0.337 -> 0.340 deg. A test on the
+    planes 0.4 and 7.9 deg off its normal, IoU 0.002 over its 10 frames). On seeds 1-30 (docs/scan_planes.md): mean IoU
+    0.8807 -> 0.8835, recall 0.9301 -> 0.9329, no seed worse; scan plane normal error 0.337 -> 0.340 deg. A test on the
     samples' mean squared residual under the joint fit (at most 1.5 noise variances) instead joined faces 6-15 deg
     apart whose small samples fit anything: IoU 0.8772, normal error 0.42 deg."""
     merge_consistent_f: float = 4.0
@@ -203,7 +204,7 @@ class ScanPlaneConfig:
     behind it beyond the noise (a floor, a wall, a ceiling) absorbs the planes coplanar with it (the touching merge's
     test), touching or not (0 = off): furniture standing on the floor cuts its views into pieces that may never
     meet. Coplanar boards with the floor seen between them stay apart. Seeds 1-10: mean IoU 0.885 -> 0.890, no seed
-    worse (seed 3 0.912 -> 0.931, seed 10 0.901 -> 0.917; 0.5 m^2 gave 0.889, seed 10 0.905; README)."""
+    worse (seed 3 0.912 -> 0.931, seed 10 0.901 -> 0.917; 0.5 m^2 gave 0.889, seed 10 0.905; docs/scan_planes.md)."""
     bounding_max_behind: float = 0.002
     """See ``bounding_min_m2``: the largest share of the scan's points (the planes' samples and the search's store)
     behind a bounding plane by more than their inlier threshold (1 % gave the same figures on seeds 1-10)."""
@@ -212,7 +213,7 @@ class ScanPlaneConfig:
     cylinder fits a plane within the noise at a distance, but its normals turn across it; a thin plane's blend
     toward the neighbouring face by less). 18 deg let through a plane across two parallel box faces 2 cm apart,
     tilted 11.5 deg (validation seed 6); 12 deg on seeds 1-10: normal error mean 0.33 -> 0.30 deg, mean IoU 0.890 ->
-    0.889 (README)."""
+    0.889 (docs/scan_planes.md)."""
     split_steps: bool = True
     """Split a scan plane under ``split_max_area_m2`` seen in >= 2 frames that holds two parallel surfaces side by
     side a step apart (two box tops a few millimetres apart in height: each frame sees them within its noise, and the
@@ -244,8 +245,9 @@ class ScanPlaneConfig:
     step apart is taken when its F statistic against one plane (one offset more) is at least this (0: none tried;
     :func:`~cnmprep.geometry.planes.scan_split.split_parallel_step` ``step_f``). Two strips side by side a step apart
     (a shelf board's front edge and a side panel's front 2 cm behind it: an L) fit one plane turned by the step that
-    the heights along it do not separate. Seeds 1-30 (README): scan plane normal error mean 0.326 -> 0.287 deg (seed
-    27: 0.418 -> 0.230), mean IoU 0.8833 -> 0.8843, recall 0.9327 -> 0.9344; F 15 and 25 cost seed 17 0.018 of IoU."""
+    the heights along it do not separate. Seeds 1-30 (docs/scan_planes.md): scan plane normal error mean 0.326 -> 0.287
+    deg (seed 27: 0.418 -> 0.230), mean IoU 0.8833 -> 0.8843, recall 0.9327 -> 0.9344; F 15 and 25 cost seed 17
+    0.018 of IoU."""
     split_min_step_m: float = 0.01
     """See ``split_step_f``: the least step (metres) between the two planes of a cut across the plane."""
     grow_px: int = 2
