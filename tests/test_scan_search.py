@@ -23,10 +23,13 @@ K = intrinsics_matrix(146.25, 146.25, 80.0, 60.0)
 BLEND_DEG = 10.0  # the board's local normals lean this far toward its edge (their windows straddle it)
 
 
-def render(pose: np.ndarray, shape: str, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def render(pose: np.ndarray, shape: str, rng: np.random.Generator, edge_deg: float | None = None
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """World z up; a wall y = 3 m (frame plane 1) and either a board 4 cm wide, x in [0, 0.04], y = 2 m, z in
     [0, 2] m (``"board"``) or a vertical cylinder of radius 8 cm about (0, 2) (``"cylinder"``), which no frame
-    labels. Returns depth (Kinect-like noise), the frame's labels and camera-frame normals."""
+    labels. The board's local normals lean ``BLEND_DEG`` toward its edge, or ``edge_deg`` (when given) on its last
+    centimetre (x > 0.03 m: a third of its pixels at this resolution), where the windows straddle the crease.
+    Returns depth (Kinect-like noise), the frame's labels and camera-frame normals."""
     u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
     rays_c = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
     rays = rays_c @ pose[:3, :3].T
@@ -39,6 +42,9 @@ def render(pose: np.ndarray, shape: str, rng: np.random.Generator) -> tuple[np.n
         p = o + rays * tb[..., None]
         hit = (tb < t) & (p[..., 0] >= 0.0) & (p[..., 0] <= 0.04) & (p[..., 2] >= 0.0) & (p[..., 2] <= 2.0)
         normal[hit] = [np.sin(np.radians(BLEND_DEG)), -np.cos(np.radians(BLEND_DEG)), 0.0]
+        if edge_deg is not None:
+            edge = hit & (p[..., 0] > 0.03)
+            normal[edge] = [np.sin(np.radians(edge_deg)), -np.cos(np.radians(edge_deg)), 0.0]
     else:
         ox, oy, dx, dy = o[0], o[1] - 2.0, rays[..., 0], rays[..., 1]
         a, b, c = dx * dx + dy * dy, 2 * (ox * dx + oy * dy), ox * ox + oy * oy - 0.08 ** 2
@@ -60,12 +66,12 @@ def poses() -> list[np.ndarray]:
             for i in range(8)]
 
 
-def associate(shape: str, config: ScanPlaneConfig | None = None):
+def associate(shape: str, config: ScanPlaneConfig | None = None, edge_deg: float | None = None):
     rng = np.random.default_rng(0)
     planes = ScanPlanes(config or ScanPlaneConfig())
     frames = []
     for i, pose in enumerate(poses()):
-        depth, labels, normals = render(pose, shape, rng)
+        depth, labels, normals = render(pose, shape, rng, edge_deg)
         planes.observe(i, labels, np.array([[0.0, 0.0, 1.0, -1.0]]), depth, K, pose, normals)
         frames.append((depth, labels, normals, pose))
     table, _ = planes.finish()
@@ -97,6 +103,28 @@ def test_search_finds_a_thin_board_no_frame_labelled():
     # without the search the board is not a scan plane
     _, table_off, _ = associate("board", ScanPlaneConfig(search=False))
     assert len(table_off) == 1
+
+
+def test_search_planes_take_the_pixels_whose_normals_straddle_their_edges():
+    """A third of the board's pixels (its last centimetre) have local normals 40 deg off, as a thin plane's windows
+    give across its crease: the search still finds it (the median of its normals is within 12 deg) and its pixels
+    take it with the search planes' normal gate (``search_assign_angle_deg``, 50 deg by default); the 30 deg of
+    earlier rounds leaves that side unlabelled."""
+    shares = {}
+    for gate in (50.0, 30.0):
+        planes, table, frames = associate("board", ScanPlaneConfig(search_assign_angle_deg=gate), edge_deg=40.0)
+        assert len(table) == 2
+        np.testing.assert_allclose(table.planes[1], [0.0, -1.0, 0.0, 2.0], atol=2e-3)
+        labelled = total = 0
+        for depth, labels, normals, pose in frames:
+            out = planes.label_frame(depth, normals, K, pose)
+            on_board = (labels == 0) & (depth > 0)
+            labelled += int(np.count_nonzero(out[on_board] == 2))
+            total += int(np.count_nonzero(on_board))
+        shares[gate] = labelled / total
+    assert ScanPlaneConfig().search_assign_angle_deg == 50.0
+    assert shares[50.0] >= 0.95
+    assert shares[30.0] <= 0.75
 
 
 def render_turned(pose: np.ndarray, yaw_deg: float, rng: np.random.Generator

@@ -196,9 +196,12 @@ class ScanPlaneConfig:
     snap_chi2: float = 6.6
     """See ``snap_deg``: the largest increase of the weighted squared residual (chi-square, 1 degree of freedom, 99 %
     for perpendicular; the 2-degree value 9.2 scales with it for parallel)."""
-    search_assign_angle_deg: float = 30.0
+    search_assign_angle_deg: float = 50.0
     """The pixels of a plane found by the search join it when their local normal is within this angle of its normal
-    (the frames' planes: ``PlaneConfig.normal_angle_deg``): a thin plane's normals lean toward its neighbour."""
+    (the frames' planes: ``PlaneConfig.normal_angle_deg``): a thin plane's normals lean toward its neighbour. 30 deg
+    until the round of the tilted pieces; 50 on seeds 4-30: mean IoU 0.8831 -> 0.8845, thin planes' IoU 0.687 ->
+    0.693, recall 0.9354 -> 0.9369, CNM 0.366 -> 0.368 deg, normal error and curved pixels unchanged (40: +0.0008 IoU;
+    60: +0.0019 IoU, CNM +0.005 deg, normal error +0.002 deg; docs/scan_planes.md)."""
     bounding_min_m2: float = 0.25
     """A scan plane at least this large (square metres) with no more than ``bounding_max_behind`` of the scan's points
     behind it beyond the noise (a floor, a wall, a ceiling) absorbs the planes coplanar with it (the touching merge's
