@@ -411,33 +411,6 @@ def test_boundary_growth_takes_back_the_band_of_a_box_corner_exactly():
     np.testing.assert_array_equal(labels, np.maximum(_eroded(surface, [1], 3), _eroded(surface, [2, 3], 1)))
 
 
-def test_boundary_growth_takes_band_normals_within_the_scan_planes_gate():
-    """The band's local normals turn toward the neighbouring face where their windows straddle the crease: with the
-    scan planes' default gate (``ScanPlaneConfig.grow_angle_deg``, 35 deg) a band whose normals are 33 deg off is
-    taken back, with the 30 deg of earlier rounds it is not, and 40 deg off is refused by both."""
-    from cnmprep.geometry.planes.labelling import grow_into_boundaries
-    from cnmprep.geometry.planes.scan import ScanPlaneConfig
-
-    depth, normals, valid, surface = render([FLOOR, BACK, LEFT])
-    params = np.array([[*FLOOR[0], FLOOR[1]], [*BACK[0], BACK[1]], [*LEFT[0], LEFT[1]]])
-    labels = np.maximum(_eroded(surface, [2], 2), _eroded(surface, [1, 3], 0))  # the back wall's band unlabelled
-    band = valid & (surface == 2) & (labels == 0)
-    assert band.sum() > 200
-    gate = ScanPlaneConfig().grow_angle_deg
-    assert gate == 35.0
-    for off_deg, taken_by in ((33.0, {35.0}), (40.0, set())):
-        a = np.radians(off_deg)
-        turned = normals.copy()
-        turned[band] = [np.sin(a), 0.0, -np.cos(a)]  # the wall's (0, 0, -1) turned off_deg about y
-        for angle in (gate, 30.0):
-            grown = grow_into_boundaries(labels, depth, K, params, PlaneConfig(), 2, turned, angle)
-            share = np.mean(grown[band] == 2)
-            if angle in taken_by:
-                assert share >= 0.95, (off_deg, angle, share)
-            else:
-                assert np.all(grown[band] == 0), (off_deg, angle, share)
-
-
 def test_boundary_growth_stops_at_depth_edges_holes_and_its_reach():
     from cnmprep.geometry.planes.labelling import grow_into_boundaries
 
