@@ -257,12 +257,8 @@ class ScanPlaneConfig:
     """How far (pixels at 640x480, scaled with the image) from each rendered plane's region unlabelled pixels take the
     plane by distance (:func:`~cnmprep.geometry.planes.labelling.grow_into_boundaries`): the normal gate leaves a
     band along the boundaries unlabelled where the local normals' windows straddle the edge. 0: none."""
-    grow_angle_deg: float = 35.0
-    """See ``grow_px``: the largest angle between a grown pixel's local normal and the plane's (degrees). 30 until the
-    round of the tilted pieces; 35 on seeds 4-30: mean IoU 0.8845 -> 0.8875 (26 of the 27 rooms gain), thin planes'
-    IoU 0.693 -> 0.700, recall 0.9369 -> 0.9386, at a cost: CNM on planar pixels 0.368 -> 0.405 deg (the boundary
-    band takes the plane's normal where the local one turns toward the neighbour) and the curved worst frame
-    22.7 -> 25.1 % (seed 21); 45 cost 1.5x the CNM error (docs/scan_planes.md)."""
+    grow_angle_deg: float = 30.0
+    """See ``grow_px``: the largest angle between a grown pixel's local normal and the plane's (degrees)."""
     grow_front_sigmas: float = 1.0
     """See ``grow_px``: a grown pixel's point lies at most this many noise widths in front of the plane (toward the
     camera), so that the growth stops at objects lying on it; < 0: no bound."""
