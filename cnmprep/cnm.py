@@ -71,7 +71,7 @@ class CnmConfig:
             associated (a keyframe) when its camera is at least ``keyframe_m`` metres from, or turned at least
             ``keyframe_deg`` degrees from, the last keyframe's; every frame gets the scan planes rendered. Video
             at 30 frames/s moves millimetres a frame, so 0.05 and 5 skip most frames' segmentation (faster), at the
-            cost of small planes seen well only between keyframes (README, scan-level planes). 0 in either (the
+            cost of small planes seen well only between keyframes (docs/scan_planes.md). 0 in either (the
             default): every frame is a keyframe. Frames without a pose always segment their own planes.
         mesh_planes: settings of the segmentation of a scan's mesh into planes (:mod:`cnmprep.geometry.planes.mesh`),
             set when the scan planes come from a mesh (``build-cnm --mesh``: the ``mesh`` of :class:`CnmTask`), None
