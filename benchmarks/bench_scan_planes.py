@@ -1,14 +1,14 @@
 """Plane measures and ``build-cnm`` time per frame, frame scope (the baseline) against scan scope, side by side.
 
 Inputs: cluttered synthetic rooms (``SynthConfig(clutter=True)``) at 640x480 with Kinect-like noise and holes,
-seeds 200-209 (held out: never used while tuning the scan planes, which used seeds 1-3; seeds 4-10 checked their
+seeds 200-209 (held out: never used while tuning the scan planes, which used seeds 1-3; seeds 4-30 checked their
 changes), 24 frames each with the camera moving 4x the default speed. Each scan is built in both scopes, one after
 the other, by the real job (:func:`cnmprep.cnm.build_cnm_shard` on a converted shard) and measured against the
 renderer's ground truth (:func:`cnmprep.qa.plane_measures.measure_build_cnm`; the measures of issue 11, and the
 best IoU by the GT planes' width class, :func:`cnmprep.geometry.planes.metrics.plane_widths`, to show where the IoU
 is lost). A third build takes the scan planes from the scene's exact mesh (``build-cnm --mesh``, its segmentation
-timed with the job): what the frames' depth allows when the geometry is perfect. The last two columns build the
-same rooms in both scopes with the depth noise of real Kinect frames
+timed with the job): what the frames' depth allows when the geometry is perfect. The two columns after it build
+the same rooms in both scopes with the depth noise of real Kinect frames
 (:data:`cnmprep.synth.sequence.CORRELATED_KINECT_NOISE`: spatially correlated and 1.8x stronger than the model the
 planes assume; the holes are the same). The last column builds the same rooms in scan scope with the small tilted
 pieces added (``SynthConfig(tilted=True)``: boards leaning 3-10 deg from upright, slabs propped 3-10 deg from level;
