@@ -353,3 +353,41 @@ def test_a_thin_strip_whose_fit_tilts_is_found_again_constrained_to_the_vertical
     found = search_planes(points, sigma, frames, normals, 0.08, PlaneConfig(), **settings, references=up,
                           retry_deg=20.0)
     assert all(abs(f.normal[2]) > np.sin(np.radians(20.0)) for f in found)
+
+
+def stepped_strip(rng: np.random.Generator, normal_noise_deg: float = 3.0
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A box face 4 cm tall and 45 cm long at x = 1.7 m (normal -x, toward the cameras), 4 mm of noise, and just
+    above its top edge a parallel face set back 1.5 cm (a second box stacked a step behind), within the labelling
+    threshold of the first but outside its band; local normals face -x with ``normal_noise_deg`` of scatter."""
+    strip, step = 240, 40
+    y = rng.uniform(0.0, 0.45, strip + step)
+    z = np.concatenate([rng.uniform(0.70, 0.74, strip), rng.uniform(0.74, 0.75, step)])
+    x = np.concatenate([np.full(strip, 1.70), np.full(step, 1.715)]) + rng.normal(0.0, 0.004, strip + step)
+    tilt = np.radians(rng.normal(0.0, normal_noise_deg, (strip + step, 2)))
+    normals = np.stack([-np.ones(strip + step), np.tan(tilt[:, 0]), np.tan(tilt[:, 1])], axis=1)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    return np.stack([x, y, z], axis=1), np.full(strip + step, 0.004), np.arange(strip + step) % 4, normals
+
+
+def test_a_thin_face_beside_a_parallel_step_is_found_with_the_band_recheck():
+    """The curvature test on what a plane would label fits the step behind the strip's edge as a bend and drops the
+    face; with the recheck on the band's members alone (its normals face its fit) the face is found, at its plane.
+    A strip whose normals turn by more than the recheck's angle is still dropped."""
+    settings = dict(min_points=24, min_frames=2, max_chi2=1.25, max_normal_deg=12.0)
+    points, sigma, frames, normals = stepped_strip(np.random.default_rng(5))
+    face = np.flatnonzero(points[:, 2] < 0.74)
+    assert not any(abs(f.normal[0]) > np.cos(np.radians(5.0))
+                   for f in search_planes(points, sigma, frames, normals, 0.08, PlaneConfig(), **settings))
+    found = search_planes(points, sigma, frames, normals, 0.08, PlaneConfig(), **settings, band_recheck_deg=6.0)
+    assert len(found) == 1
+    centre = np.array([1.70, 0.225, 0.72])
+    assert abs(found[0].normal[0]) > np.cos(np.radians(1.0)) and abs(found[0].normal @ centre - found[0].offset) < 0.002
+    assert np.isin(face, found[0].members).mean() > 0.9
+    # the same face with local normals scattered by 6 deg a component (median angle about 7 deg, within the search's
+    # 12 deg normal test but over the recheck's 6): dropped as curved
+    points, sigma, frames, normals = stepped_strip(np.random.default_rng(5), normal_noise_deg=6.0)
+    assert not any(abs(f.normal[0]) > np.cos(np.radians(5.0))
+                   for f in search_planes(points, sigma, frames, normals, 0.08, PlaneConfig(), **settings,
+                                          band_recheck_deg=6.0))
+    assert search_planes(points, sigma, frames, normals, 0.08, PlaneConfig(), **settings, band_recheck_deg=8.0)

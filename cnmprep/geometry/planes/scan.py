@@ -175,6 +175,16 @@ class ScanPlaneConfig:
     -> 0.855, the others unchanged), scan plane normal error 0.299 -> 0.298 deg. Retrying every rejected plane
     instead (also those the curvature test or the chi-square dropped) admitted a face 5 deg off (seed 1: normal error
     0.32 -> 0.71 deg)."""
+    search_band_recheck_deg: float = 6.0
+    """A plane the search found that the curvature test calls curved on what it would label (its points within the
+    frames' inlier threshold) is tested again on its band's members alone, and kept when flat there and its points'
+    local normals lie within this angle of its normal (median; 0 = never; ``search_planes`` ``band_recheck_deg``). A
+    box face 4 cm wide with a parallel face set back 1.5 cm beyond its edge (stacked boxes) takes that face's points
+    into its labelling threshold, which the quadric fits as a bend across the strip; its own normals face its fit, a
+    cylinder's strip's turn across it. Seeds 4-30: mean IoU 0.8845 -> 0.8858, recall 0.9369 -> 0.9384, thin planes
+    0.693 -> 0.697, normal error mean 0.291 -> 0.295 deg (a face it finds on seed 27 whose scan plane is 5.3 deg
+    off), curved pixels unchanged; 4 deg keeps one of the three rooms' gains, 8 deg raises the normal error to 0.307
+    (docs/scan_planes.md)."""
     search_snap_chi2: float = 15.0
     """See ``search_snap_deg``: the largest increase of the weighted squared residual for 1 constrained degree of
     freedom (scaled as ``snap_chi2`` for 2). Above the 99 % value 6.6: the crease's points are not noise (the
@@ -292,7 +302,8 @@ class ScanPlaneConfig:
         if not (0 <= self.merge_consistent_deg < 90 and self.merge_consistent_f > 0):
             raise InputError("ScanPlaneConfig: expected merge_consistent_deg in [0, 90) degrees and merge_consistent_f "
                              f"> 0, got {self.merge_consistent_deg} and {self.merge_consistent_f}")
-        for name in ("snap_deg", "search_snap_deg", "max_normal_bias_deg", "snap_upright_deg", "search_retry_deg"):
+        for name in ("snap_deg", "search_snap_deg", "max_normal_bias_deg", "snap_upright_deg", "search_retry_deg",
+                     "search_band_recheck_deg"):
             if not 0 <= getattr(self, name) < 45:
                 raise InputError(f"ScanPlaneConfig.{name}: expected in [0, 45) degrees, got {getattr(self, name)}")
         for name in ("offset_floor_m", "offset_sigmas", "voxel_m", "noise_coeff", "curvature_max_area_m2",
@@ -795,7 +806,8 @@ class ScanPlanes:
                               min_points=cfg.search_min_points,
                               min_frames=cfg.search_min_frames, max_chi2=cfg.search_max_chi2,
                               max_normal_deg=cfg.search_max_normal_deg,
-                              references=self._snap_references(kept, areas), retry_deg=cfg.search_retry_deg)
+                              references=self._snap_references(kept, areas), retry_deg=cfg.search_retry_deg,
+                              band_recheck_deg=cfg.search_band_recheck_deg)
         new = []
         for f in found:
             members = rest[f.members]

@@ -201,7 +201,8 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
                   voxel_m: float,
                   plane_config: PlaneConfig, *, min_points: int, min_frames: int, max_chi2: float,
                   max_normal_deg: float, band_sigmas: float = 2.0, hypotheses: int = 96,
-                  references: np.ndarray | None = None, retry_deg: float = 0.0, seed: int = 0) -> list[FoundPlane]:
+                  references: np.ndarray | None = None, retry_deg: float = 0.0, band_recheck_deg: float = 0.0,
+                  seed: int = 0) -> list[FoundPlane]:
     """Planes on world points without normals (module docstring).
 
     A thin plane is only a few noise widths wide, so a plane through the crease of two of them (the diagonal of a
@@ -226,6 +227,10 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
             (:func:`~cnmprep.geometry.planes.fitting.snap_normal`), grown and tested again: a strip a few noise widths
             wide (a table's rim seen from across the room) fixes its tilt about its long axis so weakly that the
             band's truncation can settle on a tilt its local normals then contradict.
+        band_recheck_deg: with > 0, a plane the curvature test calls curved on what it would label is tested again
+            on the band's members alone and kept when flat there and its local normals' median angle to it is at
+            most this (a parallel face a step behind the strip's edge, within the labelling threshold, bends the
+            wider region; a cylinder's strip's normals turn across it).
         seed: of the sampling.
     Returns:
         The planes found, in the order found (deterministic for a given ``seed``).
@@ -304,11 +309,13 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
             truncated * float(np.mean((sigma[members] / scale[members]) ** 2)))
         if chi2 > max_chi2:
             return None, "chi2"
+        median_deg = 90.0
         if normals is not None:
             local_n = np.take(normals, members, axis=0)
             defined = np.any(local_n != 0, axis=1)
-            if defined.any() and np.degrees(np.median(np.arccos(np.clip(np.abs(local_n[defined] @ n), 0.0, 1.0)))
-                                            ) > max_normal_deg:
+            median_deg = (float(np.degrees(np.median(np.arccos(np.clip(np.abs(local_n[defined] @ n), 0.0, 1.0)))))
+                          if defined.any() else 90.0)
+            if defined.any() and median_deg > max_normal_deg:
                 return None, "normals"
         e1, e2 = plane_basis(n)
         # the curvature test on what the plane would label (the frames' inlier threshold, wider than the band,
@@ -316,7 +323,12 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
         near = index.points(index.around_points(members))
         wide = near[np.abs(rows(near) @ n - d) <= label_thresh[near]]
         if is_curved_region(rows(wide), weight[wide], n, plane_config, None, e1, e2, 2 * voxel_m):
-            return None, "curved"
+            # a parallel face set back by less than the labelling threshold (a second box face a step behind)
+            # bends a flat strip's region; a strip whose local normals face its fit gets the test on its band alone
+            if not (0 < band_recheck_deg and median_deg <= band_recheck_deg
+                    and not is_curved_region(rows(members), weight[members], n, plane_config, None, e1, e2,
+                                             2 * voxel_m)):
+                return None, "curved"
         return FoundPlane(normal=n, offset=d, members=members, wsum=wsum, first=first, second=second), ""
 
     visit = order[rng.permutation(n_pts)]  # seeds in a fixed random order
