@@ -390,4 +390,8 @@ def test_a_thin_face_beside_a_parallel_step_is_found_with_the_band_recheck():
     assert not any(abs(f.normal[0]) > np.cos(np.radians(5.0))
                    for f in search_planes(points, sigma, frames, normals, 0.08, PlaneConfig(), **settings,
                                           band_recheck_deg=6.0))
-    assert search_planes(points, sigma, frames, normals, 0.08, PlaneConfig(), **settings, band_recheck_deg=8.0)
+    assert any(abs(f.normal[0]) > np.cos(np.radians(5.0))
+               for f in search_planes(points, sigma, frames, normals, 0.08, PlaneConfig(), **settings,
+                                      band_recheck_deg=8.0))
+    with pytest.raises(InputError, match="band_recheck_deg"):
+        search_planes(points, sigma, frames, normals, 0.08, PlaneConfig(), **settings, band_recheck_deg=90.0)

@@ -243,6 +243,8 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
         check_array("normals", normals, shape=(n_pts, 3), dtype_kind="f")
     if not voxel_m > 0:
         raise InputError(f"search_planes: expected voxel_m > 0, got {voxel_m}")
+    if not 0 <= band_recheck_deg < 90:
+        raise InputError(f"search_planes: expected band_recheck_deg in [0, 90) degrees, got {band_recheck_deg}")
     if n_pts < min_points:
         return []
     pts = np.asarray(points, np.float64)
@@ -309,14 +311,14 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
             truncated * float(np.mean((sigma[members] / scale[members]) ** 2)))
         if chi2 > max_chi2:
             return None, "chi2"
-        median_deg = 90.0
+        median_deg = 90.0  # without local normals the band recheck does not apply
         if normals is not None:
             local_n = np.take(normals, members, axis=0)
             defined = np.any(local_n != 0, axis=1)
-            median_deg = (float(np.degrees(np.median(np.arccos(np.clip(np.abs(local_n[defined] @ n), 0.0, 1.0)))))
-                          if defined.any() else 90.0)
-            if defined.any() and median_deg > max_normal_deg:
-                return None, "normals"
+            if defined.any():
+                median_deg = float(np.degrees(np.median(np.arccos(np.clip(np.abs(local_n[defined] @ n), 0.0, 1.0)))))
+                if median_deg > max_normal_deg:
+                    return None, "normals"
         e1, e2 = plane_basis(n)
         # the curvature test on what the plane would label (the frames' inlier threshold, wider than the band,
         # which truncates a bending surface to within the noise): all points near its inliers within it
