@@ -31,6 +31,7 @@ from cnmprep.geometry.noise import KINECT_SIGMA0
 from cnmprep.geometry.normals import NormalConfig, estimate_normals
 from cnmprep.geometry.planes import METHODS as PLANE_METHODS
 from cnmprep.geometry.planes import PlaneConfig, segment_planes
+from cnmprep.geometry.planes.config import REFERENCE_PIXELS
 from cnmprep.geometry.planes.mesh import MeshPlaneConfig, segment_mesh
 from cnmprep.geometry.planes.mesh_io import MESH_SUFFIX, load_mesh
 from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
@@ -73,6 +74,15 @@ class CnmConfig:
             at 30 frames/s moves millimetres a frame, so 0.05 and 5 skip most frames' segmentation (faster), at the
             cost of small planes seen well only between keyframes (docs/scan_planes.md). 0 in either (the
             default): every frame is a keyframe. Frames without a pose always segment their own planes.
+        scan_segment_stride: scan scope: a frame with a valid pose has its own planes (which only seed the scan planes
+            and the multi-view search's points; the scan planes rendered into the frame are its output) segmented
+            on every n-th pixel in both directions (:func:`~cnmprep.geometry.planes.segment_planes` ``stride``),
+            n given at 640x480 and scaled with the image's side, rounded down (:func:`segment_stride`). At 2 the
+            proposers, the labelling grid and the curvature sample see the pixels they see at full size; only the
+            boundary refinement runs at half size: on the validation rooms the same planes within 0.0001 IoU,
+            7 ms a frame less (docs/scan_planes.md); at 4 it is skipped and the scan planes' normals are worse.
+            1: full resolution. Frame scope and frames without a pose (whose own planes are their output) always
+            segment at full resolution.
         mesh_planes: settings of the segmentation of a scan's mesh into planes (:mod:`cnmprep.geometry.planes.mesh`),
             set when the scan planes come from a mesh (``build-cnm --mesh``: the ``mesh`` of :class:`CnmTask`), None
             otherwise (then absent from :meth:`to_dict`).
@@ -90,6 +100,7 @@ class CnmConfig:
     scan_planes: ScanPlaneConfig = field(default_factory=ScanPlaneConfig)
     keyframe_m: float = 0.0
     keyframe_deg: float = 0.0
+    scan_segment_stride: int = 2
     mesh_planes: MeshPlaneConfig | None = None
 
     def __post_init__(self) -> None:
@@ -126,6 +137,9 @@ class CnmConfig:
             raise InputError(f"seed: expected an integer >= 0, got {self.seed!r}")
         for name in ("keyframe_m", "keyframe_deg"):
             check_number(name, getattr(self, name), ">= 0", lambda v: v >= 0)
+        s = self.scan_segment_stride
+        if isinstance(s, bool) or not isinstance(s, int | np.integer) or not 1 <= s <= 8:
+            raise InputError(f"scan_segment_stride: expected an integer in [1, 8], got {s!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable form (the plane settings nested under ``plane_config``; ``mesh_planes`` only when
@@ -204,7 +218,7 @@ def mesh_path(template: str, scan: str, source: str | Path) -> Path:
 
 def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame_seed: int, *,
                       cnm_image: bool = True, device: str | torch.device = "cpu", planes: bool = True,
-                      cnm_table: bool = True) -> dict[str, Any]:
+                      cnm_table: bool = True, plane_stride: int = 1) -> dict[str, Any]:
     """Local normals, planes and CNM of one frame.
 
     Args:
@@ -221,6 +235,8 @@ def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame
         cnm_table: compute the CNM normals and statistics of these planes (``False``: for planes a second pass
             replaces, as in scan scope: ``plane_normals`` are zeros, ``plane_residual_m`` and
             ``cnm_local_angle_deg`` NaN; needs ``cnm_image=False``).
+        plane_stride: the planes are segmented on every ``plane_stride``-th pixel and returned at full size
+            (:func:`~cnmprep.geometry.planes.segment_planes` ``stride``; scan scope's ``scan_segment_stride``).
     Returns:
         ``normal`` (H, W, 3) float32 local normals (camera frame, facing the camera, 0 = undefined),
         ``valid`` (H, W) bool, ``plane`` (H, W) int32 (0 = not planar), ``plane_params`` (P, 4) float64
@@ -239,7 +255,7 @@ def compute_frame_cnm(depth: np.ndarray, K: np.ndarray, config: CnmConfig, frame
                                      device=device)
     if valid.any() and planes:
         seg = segment_planes(depth, np.asarray(K, dtype=np.float64), normal, valid, method=config.planes,
-                             config=config.plane_config, seed=int(frame_seed))
+                             config=config.plane_config, seed=int(frame_seed), stride=plane_stride)
         labels, params = seg.labels.astype(np.int32), np.asarray(seg.params, dtype=np.float64).reshape(-1, 4)
     else:
         labels, params = np.zeros((h, w), dtype=np.int32), np.zeros((0, 4), dtype=np.float64)
@@ -324,9 +340,10 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
             stored_depth = quantize_depth(frame.depth).astype(np.float32) * np.float32(DEPTH_SCALE)
             pose_ok = frame.pose_valid
             key = associate is None or not pose_ok or _is_keyframe(task.config, keyframe_pose, frame.cam_to_world)
+            stride = segment_stride(task.config.scan_segment_stride, frame.depth.shape) if scan_scope and pose_ok else 1
             out = compute_frame_cnm(stored_depth, frame.K, task.config, task.config.seed + int(frame.frame_id),
                                     cnm_image=False, device=task.device, planes=(mesh is None and key) or not pose_ok,
-                                    cnm_table=not scan_scope)  # scan scope: every frame's planes are rewritten
+                                    cnm_table=not scan_scope, plane_stride=stride)  # scan scope: planes rewritten
             stats = out["stats"]
             if scan_scope:
                 stats = {**stats, "plane_fallback": float(not pose_ok)}  # counted in the run's summary
@@ -359,6 +376,14 @@ def build_cnm_shard(task: CnmTask) -> dict[str, Any]:
                        "mesh": str(task.mesh)}
     return {**record, "seconds": time.perf_counter() - start, "file": str(out_path),
             "planar_coverage": float(np.mean(coverage))}
+
+
+def segment_stride(stride: int, shape: tuple[int, int]) -> int:
+    """The stride of a frame's own plane segmentation in scan scope (:class:`CnmConfig` ``scan_segment_stride``):
+    ``stride`` (given at 640x480) times the image side's ratio to 640x480, rounded down, at least 1; ``shape`` is
+    the frame's (H, W)."""
+    h, w = int(shape[0]), int(shape[1])
+    return max(1, int(stride * np.sqrt(h * w / REFERENCE_PIXELS) + 1e-9))
 
 
 def _is_keyframe(config: CnmConfig, last: np.ndarray | None, cam_to_world: np.ndarray) -> bool:

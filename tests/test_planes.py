@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -525,3 +526,46 @@ def test_speck_fill_checks_its_inputs():
         fill_enclosed_inliers(surface * 2, depth, K, params, PlaneConfig(), 4)
     with pytest.raises(InputError, match="depth"):
         fill_enclosed_inliers(surface, depth[:-1], K, params, PlaneConfig(), 4)
+
+
+def test_strided_segmentation_keeps_the_planes_and_returns_full_size_labels():
+    depth, normals, valid, surface = render([FLOOR, BACK, LEFT])
+    full = segment_planes(depth, K, normals, valid)
+    seg = segment_planes(depth, K, normals, valid, stride=2)
+    assert seg.labels.shape == (H, W) and seg.labels.dtype == np.int32
+    # each subsampled pixel's label over its 2 x 2 block
+    blocks = seg.labels.reshape(H // 2, 2, W // 2, 2)
+    assert np.all(blocks == blocks[:, :1, :, :1])
+    assert seg.num_planes == full.num_planes == 3
+    for sid, (n, d) in enumerate([FLOOR, BACK, LEFT], start=1):
+        scores = plane_iou_scores(seg.labels, (surface == sid).astype(np.int32))
+        assert scores.mean_iou > 0.9  # the floor's 1485 px: 0.90, the blocks along its edges
+        # the intrinsics of the subsampled image are K with its first two rows halved (pixel (r, c) there is
+        # (2r, 2c) here): with any other principal point the left wall would not come out at x = -1 m
+        np.testing.assert_allclose(seg.params[scores.best_match[0] - 1], [*n, d], atol=1e-4)
+    # the same planes as at full resolution, the labels differing only in the pixel beside a boundary
+    same_id = {int(np.argmin(np.abs(full.params - row).sum(axis=1))) + 1: i + 1 for i, row in enumerate(seg.params)}
+    mapped = np.vectorize(lambda v: same_id.get(int(v), 0))(full.labels)
+    edges = cv2.dilate(cv2.Canny(full.labels.astype(np.uint8) * 60, 1, 1), np.ones((3, 3), np.uint8)) > 0
+    assert np.count_nonzero(mapped != seg.labels) > 0
+    assert not np.any((mapped != seg.labels) & ~edges)
+    half_k = K.copy()
+    half_k[:2] /= 2
+    sub = segment_planes(np.ascontiguousarray(depth[::2, ::2]), half_k, np.ascontiguousarray(normals[::2, ::2]),
+                         np.ascontiguousarray(valid[::2, ::2]))
+    np.testing.assert_array_equal(seg.labels[::2, ::2], sub.labels)
+    np.testing.assert_allclose(seg.params, sub.params)
+
+
+def test_a_stride_that_does_not_divide_the_image_is_cropped_back_to_its_size():
+    depth, normals, valid, _ = render([FLOOR, BACK])
+    seg = segment_planes(depth[:, :157], K, np.ascontiguousarray(normals[:, :157]), valid[:, :157], stride=3)
+    assert seg.labels.shape == (H, 157)
+    assert seg.num_planes == 2
+
+
+@pytest.mark.parametrize("stride", [0, -1, True, 2.0, 61])
+def test_strided_segmentation_rejects_a_bad_stride(stride):
+    depth, normals, valid, _ = render([BACK])
+    with pytest.raises(InputError, match="stride"):
+        segment_planes(depth, K, normals, valid, stride=stride)

@@ -570,6 +570,44 @@ def test_keyframe_settings_are_checked():
         CnmConfig(keyframe_deg=-1.0)
 
 
+def test_scan_scope_segments_the_frames_own_planes_on_a_strided_grid_and_keeps_the_walls(tmp_path, monkeypatch):
+    """``scan_segment_stride`` is given at 640x480 and scales with the image: 2 there, 1 at 320x240 and 160x120 (8
+    at 160x120 is 2). Frames with a pose segment on that grid; a frame without one keeps its own planes, so it
+    segments at full size, as frame scope always does; the walls come out with their exact equations."""
+    import cnmprep.cnm as cnm_module
+    from cnmprep.cnm import segment_stride
+
+    assert CnmConfig().scan_segment_stride == 2
+    assert [segment_stride(2, s) for s in ((480, 640), (240, 320), (120, 160), (192, 256), (968, 1296))] == \
+        [2, 1, 1, 1, 4]
+    assert segment_stride(8, (120, 160)) == 2
+    for bad in (0, 9, True, 2.0):
+        with pytest.raises(InputError, match="scan_segment_stride: expected an integer in"):
+            CnmConfig(scan_segment_stride=bad)
+    poses = box_room_poses(12)
+    src = write_box_room(tmp_path / "in" / "room.h5", poses, invalid=(3,))
+    strides: list[int] = []
+    segment = cnm_module.segment_planes
+
+    def spy(*args, stride=1, **kwargs):
+        strides.append(stride)
+        return segment(*args, stride=stride, **kwargs)
+
+    monkeypatch.setattr(cnm_module, "segment_planes", spy)
+    record = build_cnm_shard(CnmTask(source=str(src), scan="room", out_dir=str(tmp_path / "scan"),
+                                     config=CnmConfig(plane_scope="scan", scan_segment_stride=8)))
+    assert strides == [1 if i == 3 else 2 for i in range(12)]
+    with open_shard(record["file"]) as shard:
+        for row in shard.planes[:record["scan_planes"]]:
+            k = int(np.argmax(ROOM_PLANES[:, :3] @ row[:3]))
+            assert np.degrees(np.arccos(min(1.0, ROOM_PLANES[k, :3] @ row[:3]))) < 0.05
+            assert abs(row[3] - ROOM_PLANES[k, 3]) < 2e-3
+    strides.clear()
+    build_cnm_shard(CnmTask(source=str(src), scan="room", out_dir=str(tmp_path / "frame"),
+                            config=CnmConfig(plane_scope="frame", scan_segment_stride=8)))
+    assert strides == [1] * 12
+
+
 def test_frames_without_pose_share_the_per_frame_rows_so_ids_stay_bounded(tmp_path):
     """Every frame but two without a pose: their planes take ids S + 1.. (S scan planes) in each frame, so the
     table and each frame's parameters grow with the most planes of one frame, not with the number of frames."""

@@ -24,7 +24,7 @@ METHODS = ("ransac", "grow")
 
 
 def segment_planes(depth: np.ndarray, K: np.ndarray, normals: np.ndarray, valid: np.ndarray,
-                   method: str = "ransac", config: PlaneConfig | None = None, seed: int = 0
+                   method: str = "ransac", config: PlaneConfig | None = None, seed: int = 0, stride: int = 1
                    ) -> PlaneSegmentation:
     """Segment the planes of one depth frame.
 
@@ -37,6 +37,13 @@ def segment_planes(depth: np.ndarray, K: np.ndarray, normals: np.ndarray, valid:
         method: ``"ransac"`` or ``"grow"``.
         config: settings (defaults: :class:`PlaneConfig()`).
         seed: seeds the random sampling; the same inputs and seed give identical outputs.
+        stride: segment every ``stride``-th pixel in both directions (pixel ``(r, c)`` of the subsampled image
+            is pixel ``(stride r, stride c)``, so the intrinsics become ``K`` with its first two rows divided by
+            ``stride``; sizes in pixels scale with the subsampled image as with any resolution) and return
+            full-size labels, each subsampled pixel's label over its ``stride`` x ``stride`` block. At 640x480
+            and 4 the proposers and the labelling see the grid they use at full size (every 4th pixel) and only
+            the full-resolution boundary refinement is skipped: for planes that only seed a scan's planes
+            (``build-cnm`` in scan scope, where the scan planes rendered into the frame are the output).
     Returns:
         :class:`PlaneSegmentation`: ``labels`` (H, W) int32 (0 = not planar, planes 1..P by decreasing
         area), ``params`` (P, 4) float64 ``(nx, ny, nz, d)`` with ``n . X = d`` (camera frame, metres, n
@@ -57,6 +64,15 @@ def segment_planes(depth: np.ndarray, K: np.ndarray, normals: np.ndarray, valid:
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
         raise InputError(f"seed: expected an integer, got {seed!r}")
     check_inputs(depth, K, normals, valid)
+    most = min(depth.shape) // 2
+    if isinstance(stride, bool) or not isinstance(stride, int | np.integer) or not 1 <= stride <= most:
+        raise InputError(f"stride: expected an integer in [1, {most}] for a {depth.shape} image, "
+                         f"got {stride!r}")
+    full_shape = depth.shape
+    if stride > 1:
+        K = np.asarray(K, dtype=np.float64).copy()
+        K[:2] /= stride
+        depth, normals, valid = (np.ascontiguousarray(a[::stride, ::stride]) for a in (depth, normals, valid))
     rng = np.random.default_rng(int(seed))
     frame = prepare_frame(depth, K, normals, valid, config)
     stats: dict = {}
@@ -67,6 +83,8 @@ def segment_planes(depth: np.ndarray, K: np.ndarray, normals: np.ndarray, valid:
     num_valid = int(frame.depth_valid.sum())
     stats["num_planes"] = int(len(params))
     stats["planar_coverage"] = float((labels[frame.depth_valid] > 0).sum() / num_valid) if num_valid else 0.0
+    if stride > 1:
+        labels = np.repeat(np.repeat(labels, stride, axis=0), stride, axis=1)[:full_shape[0], :full_shape[1]]
     stats["ms"] = (time.perf_counter() - start) * 1e3
     return PlaneSegmentation(labels=labels, params=params, residuals=residuals, stats=stats, method=method,
                              config=config)
