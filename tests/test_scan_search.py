@@ -279,37 +279,71 @@ def test_search_inputs_checked_at_entry():
         snap_normal(0.0, np.zeros(3), np.eye(3), np.array([0.0, 0.0, 1.0]), np.eye(3), 3.0, 9.21, 6.63)
 
 
-def test_a_strip_along_a_large_cylinder_one_frame_took_for_a_plane_is_dropped():
-    """Frame 0's segmenter takes the strip of a pillar (radius 8 cm, 2 m away) that faces it for a plane: flat
-    within the noise in that frame, its local normals smoothed flat. The points the other views leave unexplained
-    span the arc; the curvature test that also takes them (``curvature_store``, off by default) drops the plane, the
-    test on frame 0's points alone does not."""
+def strip_frames(scatter_rad: float) -> list:
+    """Frames of a pillar (radius 8 cm, 2 m away) in which frame 0's segmenter takes the strip that faces it for a
+    plane (label 2): world points within 6 mm of the tangent plane y = 1.92 m, flat within the noise in that frame.
+    Its local normals are the tangent plane's, each tilted at random by ``scatter_rad`` radians per axis (a far
+    strip's noisy windows: about 1.18x that, median)."""
     rng = np.random.default_rng(3)
     frames = []
     for i, pose in enumerate(poses()):
         depth, labels, normals = render(pose, "cylinder", rng)
-        if i == 0:  # the facing strip: world points within 6 mm of the tangent plane y = 1.92 m
+        if i == 0:
             u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
             rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
             world = (rays * depth[..., None]) @ pose[:3, :3].T + pose[:3, 3]
             strip = (labels == 0) & (np.abs(world[..., 1] - 1.92) < 0.006)
             labels[strip] = 2
-            normals[strip] = np.array([0.0, -1.0, 0.0]) @ pose[:3, :3]  # its windows smoothed them flat
+            tilted = np.zeros((int(strip.sum()), 3))
+            tilted[:, [0, 2]] = rng.normal(0.0, scatter_rad, (len(tilted), 2))
+            tilted[:, 1] = -1.0
+            tilted /= np.linalg.norm(tilted, axis=1, keepdims=True)
+            normals[strip] = tilted @ pose[:3, :3]  # world -> camera
             normals[strip] *= -np.sign(np.sum(normals[strip] * rays[strip], axis=-1))[:, None]
         frames.append((depth, labels, normals, pose))
-    tables = {}
-    assert not ScanPlaneConfig().curvature_store
-    for store in (True, False):
-        planes = ScanPlanes(ScanPlaneConfig(curvature_store=store))
-        for i, (depth, labels, normals, pose) in enumerate(frames):
-            params = np.array([[0.0, 0.0, 1.0, -1.0], [0.0, 0.0, 1.0, -1.0]])[:int(labels.max())]
-            planes.observe(i, labels, params, depth, K, pose, normals)
-        tables[store], _ = planes.finish()
     assert np.count_nonzero(frames[0][1] == 2) > 150
-    kept_alone = [row for row in tables[False].planes if abs(row[3] - 3.0) > 0.05]
-    assert len(kept_alone) == 1 and abs(abs(kept_alone[0][1]) - 1.0) < 0.05  # the strip, as a plane facing y
-    assert len(tables[True]) == 1
-    np.testing.assert_allclose(tables[True].planes[0], [0.0, -1.0, 0.0, 3.0], atol=1e-3)  # the wall only
+    return frames
+
+
+def strip_table(frames: list, config: ScanPlaneConfig) -> np.ndarray:
+    planes = ScanPlanes(config)
+    for i, (depth, labels, normals, pose) in enumerate(frames):
+        params = np.array([[0.0, 0.0, 1.0, -1.0], [0.0, 0.0, 1.0, -1.0]])[:int(labels.max())]
+        planes.observe(i, labels, params, depth, K, pose, normals)
+    return planes.finish()[0].planes
+
+
+def test_a_strip_along_a_large_cylinder_one_frame_took_for_a_plane_is_dropped():
+    """The points the other views leave unexplained span the pillar's arc; the curvature test that also takes them
+    (``curvature_store``) drops the strip that one frame took for a plane, the test on that frame's points alone does
+    not. By default it takes them for planes seen in at most 2 frames whose local normals spread a median of at
+    least 4 deg (this strip's: about 6 deg); with normals smoothed flat (under 1 deg) it takes them only with that
+    gate off."""
+    wall = [0.0, -1.0, 0.0, 3.0]
+    assert ScanPlaneConfig().curvature_store and ScanPlaneConfig().curvature_store_max_frames == 2
+    assert ScanPlaneConfig().curvature_store_spread_deg == 4.0
+    scattered = strip_frames(0.09)
+    alone = strip_table(scattered, ScanPlaneConfig(curvature_store=False))
+    strip = [row for row in alone if abs(row[3] - 3.0) > 0.05]
+    assert len(strip) == 1 and abs(abs(strip[0][1]) - 1.0) < 0.05  # the strip, as a plane facing y
+    default = strip_table(scattered, ScanPlaneConfig())
+    assert len(default) == 1
+    np.testing.assert_allclose(default[0], wall, atol=1e-3)  # the wall only
+    flat = strip_frames(0.0)
+    assert len(strip_table(flat, ScanPlaneConfig())) == 2  # the gate: normals do not spread
+    every = strip_table(flat, ScanPlaneConfig(curvature_store_spread_deg=0.0))
+    assert len(every) == 1
+    np.testing.assert_allclose(every[0], wall, atol=1e-3)
+    assert len(strip_table(scattered, ScanPlaneConfig(curvature_store_max_frames=0))) == 1  # any number of frames
+
+
+def test_the_store_curvature_gate_settings_are_checked():
+    for bad in (-1, True, 2.5):
+        with pytest.raises(InputError, match="curvature_store_max_frames"):
+            ScanPlaneConfig(curvature_store_max_frames=bad)
+    for bad in (-1.0, 45.0):
+        with pytest.raises(InputError, match="curvature_store_spread_deg"):
+            ScanPlaneConfig(curvature_store_spread_deg=bad)
 
 
 def test_a_room_plane_is_kept_whatever_its_local_normals_lean():

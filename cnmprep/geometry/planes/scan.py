@@ -95,12 +95,24 @@ class ScanPlaneConfig:
     (:func:`~cnmprep.geometry.planes.curvature.is_curved`) on a sample of the inliers of all their views, and are
     dropped when curved (the top of a ring seen flat in a few frames); larger ones are rooms' planes, whose
     views' pose errors the test must not read as curvature."""
-    curvature_store: bool = False
-    """The curvature test also takes the points of the other views that the plane's rendering would label (from the
-    store of unexplained points, so only with ``search``): a strip along a large cylinder, flat within the noise in
-    the one frame whose segmenter took it for a plane, is tested on the arc all the views show. Off by default: on
-    seeds 1-10 it also dropped real small planes whose band takes in a neighbour's points (mean IoU 0.842 -> 0.845,
-    recall 0.898 -> 0.896, scan plane normal error mean 0.56 -> 0.78 deg; docs/scan_planes.md)."""
+    curvature_store: bool = True
+    """The curvature test of a small scan plane seen in few frames whose local normals spread (below) also takes the
+    points of the other views that the plane's rendering would label (from the store of unexplained points, so only
+    with ``search``): a strip along a large cylinder, flat within the noise in the one frame whose segmenter took it
+    for a plane, is tested on the arc all the views show. For every small plane (``curvature_store_max_frames`` and
+    ``curvature_store_spread_deg`` 0) it also drops real small planes whose band takes in a neighbour's points: on
+    validation seeds 4-30 mean IoU 0.8859 -> 0.8843, recall 0.9386 -> 0.9353, normal error 0.295 -> 0.305 deg
+    (docs/scan_planes.md)."""
+    curvature_store_max_frames: int = 2
+    """See ``curvature_store``: only planes associated in at most this many frames (0 = any number). A strip the
+    segmenters take for a plane in one view is missed in the others, whose own planes follow the arc; at 2 alone
+    (every spread): IoU 0.8857, thin planes 0.6967 -> 0.6864, normal error 0.301 deg."""
+    curvature_store_spread_deg: float = 4.0
+    """See ``curvature_store``: only planes whose sample's local normals lie a median of at least this many degrees
+    from the plane's normal (0 = any spread; a strip of a pillar 7.5 deg, rooms' and boxes' planes 0.3-1.6 deg).
+    With 2 frames and 4 deg, on seeds 4-30: IoU 0.8859 either way, thin planes 0.6967 -> 0.6878, normal error 0.2953
+    -> 0.2918 deg, the pillar strip of seed 19 no longer labelled (its worst frame 11.9 % -> 0.6 % of the curved
+    pixels planar)."""
     max_normal_bias_deg: float = 8.0
     """A scan plane smaller than ``curvature_max_area_m2`` whose sample's local normals lean on average more than this
     from its normal is dropped (0 = off): a staircase the frames' segmenters fitted one plane through (box tops a
@@ -303,13 +315,16 @@ class ScanPlaneConfig:
             raise InputError("ScanPlaneConfig: expected merge_consistent_deg in [0, 90) degrees and merge_consistent_f "
                              f"> 0, got {self.merge_consistent_deg} and {self.merge_consistent_f}")
         for name in ("snap_deg", "search_snap_deg", "max_normal_bias_deg", "snap_upright_deg", "search_retry_deg",
-                     "search_band_recheck_deg"):
+                     "search_band_recheck_deg", "curvature_store_spread_deg"):
             if not 0 <= getattr(self, name) < 45:
                 raise InputError(f"ScanPlaneConfig.{name}: expected in [0, 45) degrees, got {getattr(self, name)}")
         for name in ("offset_floor_m", "offset_sigmas", "voxel_m", "noise_coeff", "curvature_max_area_m2",
                      "snap_reference_m2", "snap_chi2", "search_snap_chi2", "split_max_area_m2", "split_max_gap_m"):
             if not getattr(self, name) > 0:
                 raise InputError(f"ScanPlaneConfig.{name}: expected > 0, got {getattr(self, name)}")
+        m = self.curvature_store_max_frames
+        if isinstance(m, bool) or not isinstance(m, int) or m < 0:
+            raise InputError(f"ScanPlaneConfig.curvature_store_max_frames: expected an integer >= 0, got {m!r}")
         if not self.search_max_chi2 > 0:
             raise InputError(f"ScanPlaneConfig.search_max_chi2: expected > 0, got {self.search_max_chi2}")
         if not (self.split_step_f >= 0 and 0 <= self.split_min_step_m <= self.split_max_gap_m):
@@ -774,6 +789,21 @@ class ScanPlanes:
         mean = mean_oriented_normal(plane.sample[:, 4:7], plane.sample[:, 3], plane.normal)
         return 0.0 if mean is None else float(np.degrees(np.arccos(min(1.0, abs(float(mean @ plane.normal))))))
 
+    def _store_tests(self, plane: _Plane) -> bool:
+        """Whether the curvature test of ``plane`` takes the store's points (``curvature_store_max_frames``,
+        ``curvature_store_spread_deg``): seen in few frames, and its sample's local normals spread from its normal."""
+        cfg = self.config
+        if 0 < cfg.curvature_store_max_frames < len(plane.frames):
+            return False
+        if cfg.curvature_store_spread_deg <= 0:
+            return True
+        local = plane.sample[:, 4:7]
+        local = local[np.any(local != 0, axis=1)]
+        if not len(local):
+            return False
+        spread = np.degrees(np.median(np.arccos(np.clip(np.abs(local @ plane.normal), 0.0, 1.0))))
+        return bool(spread >= cfg.curvature_store_spread_deg)
+
     @staticmethod
     def _in_plane_axes(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Two unit in-plane axes (3,) of a plane of unit ``normal`` (3,): the cells of :meth:`_area` and the
@@ -963,8 +993,10 @@ class ScanPlanes:
             plane = self._planes[r]
             tested = plane.plain() if plane.noise.any() else plane
             area, e1, e2 = self._area(tested)
-            if area < cfg.curvature_max_area_m2 and (
-                    self._curved(tested, e1, e2, store)
+            small = area < cfg.curvature_max_area_m2
+            use_store = store if store is not None and small and self._store_tests(plane) else None
+            if small and (
+                    self._curved(tested, e1, e2, use_store)
                     or 0 < cfg.max_normal_bias_deg < self._normal_bias_deg(tested)):  # a staircase, not a plane
                 continue
             areas[r] = area if tested is plane else self._area(plane)[0]
