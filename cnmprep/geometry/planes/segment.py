@@ -41,8 +41,9 @@ def segment_planes(depth: np.ndarray, K: np.ndarray, normals: np.ndarray, valid:
             is pixel ``(stride r, stride c)``, so the intrinsics become ``K`` with its first two rows divided by
             ``stride``; sizes in pixels scale with the subsampled image as with any resolution) and return
             full-size labels, each subsampled pixel's label over its ``stride`` x ``stride`` block. At 640x480
-            and 4 the proposers and the labelling see the grid they use at full size (every 4th pixel) and only
-            the full-resolution boundary refinement is skipped: for planes that only seed a scan's planes
+            and 2 the proposers' grid, the labelling grid (every 4th pixel) and the curvature sample (every 2nd)
+            fall on the pixels they use at full size and only the boundary refinement runs at half size; at 4
+            the refinement is skipped and the curvature sample thinned. For planes that only seed a scan's planes
             (``build-cnm`` in scan scope, where the scan planes rendered into the frame are the output).
     Returns:
         :class:`PlaneSegmentation`: ``labels`` (H, W) int32 (0 = not planar, planes 1..P by decreasing
