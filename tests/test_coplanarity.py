@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cnmprep.errors import InputError
-from cnmprep.geometry.planes.fitting import coplanarity_f
+from cnmprep.geometry.planes.fitting import coplanarity_f, median_normal_angle_deg
 from cnmprep.geometry.planes.scan import ScanPlaneConfig
 
 SIGMA = 0.002
@@ -81,3 +81,11 @@ def test_inputs_are_checked():
         ScanPlaneConfig(merge_consistent_f=0.0)
     with pytest.raises(InputError, match="merge_consistent"):
         ScanPlaneConfig(merge_consistent_deg=-1.0)
+
+
+def test_median_normal_angle_ignores_undefined_rows_and_the_sign():
+    s10, c10 = np.sin(np.radians(10.0)), np.cos(np.radians(10.0))
+    s20, c20 = np.sin(np.radians(20.0)), np.cos(np.radians(20.0))
+    normals = np.array([[0.0, 0.0, -1.0], [s10, 0.0, c10], [0.0, -s20, -c20], [0.0, 0.0, 0.0]])
+    assert median_normal_angle_deg(normals, np.array([0.0, 0.0, 1.0])) == pytest.approx(10.0)
+    assert median_normal_angle_deg(np.zeros((3, 3)), np.array([0.0, 0.0, 1.0])) is None

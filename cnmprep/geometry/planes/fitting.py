@@ -219,6 +219,15 @@ def mean_oriented_normal(normals: np.ndarray, weights: np.ndarray, reference: np
     return total / norm if norm > 0 else None
 
 
+def median_normal_angle_deg(normals: np.ndarray, normal: np.ndarray) -> float | None:
+    """Median angle (degrees, the sign ignored) between the defined rows of ``normals`` (N, 3) unit (zero rows:
+    undefined) and the unit ``normal`` (3,); None when no row is defined."""
+    defined = normals[np.any(normals != 0, axis=1)]
+    if not len(defined):
+        return None
+    return float(np.degrees(np.median(np.arccos(np.clip(np.abs(defined @ normal), 0.0, 1.0)))))
+
+
 def plane_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors (3,) float64 completing the unit ``normal`` (3,) to a right-handed orthonormal
     basis ``(e1, e2, normal)`` (written out: ``np.cross`` costs more than the rest of a small fit)."""

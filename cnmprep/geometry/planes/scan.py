@@ -53,6 +53,7 @@ from cnmprep.geometry.planes.fitting import (
     coplanarity_f,
     in_plane_cells,
     mean_oriented_normal,
+    median_normal_angle_deg,
     point_moments,
     smallest_eigenpair,
     snap_normal,
@@ -797,12 +798,8 @@ class ScanPlanes:
             return False
         if cfg.curvature_store_spread_deg <= 0:
             return True
-        local = plane.sample[:, 4:7]
-        local = local[np.any(local != 0, axis=1)]
-        if not len(local):
-            return False
-        spread = np.degrees(np.median(np.arccos(np.clip(np.abs(local @ plane.normal), 0.0, 1.0))))
-        return bool(spread >= cfg.curvature_store_spread_deg)
+        spread = median_normal_angle_deg(plane.sample[:, 4:7], plane.normal)
+        return spread is not None and spread >= cfg.curvature_store_spread_deg
 
     @staticmethod
     def _in_plane_axes(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -24,7 +24,13 @@ import numpy as np
 from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.planes.config import PlaneConfig
 from cnmprep.geometry.planes.curvature import is_curved_region
-from cnmprep.geometry.planes.fitting import plane_basis, point_moments, smallest_eigenpair, snap_normal
+from cnmprep.geometry.planes.fitting import (
+    median_normal_angle_deg,
+    plane_basis,
+    point_moments,
+    smallest_eigenpair,
+    snap_normal,
+)
 
 VOXEL_BIAS = 1 << 20
 """Voxel indices are offset by this before packing (21 bits per axis): indices within +-2^20 voxels."""
@@ -313,10 +319,9 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
             return None, "chi2"
         median_deg = 90.0  # without local normals the band recheck does not apply
         if normals is not None:
-            local_n = np.take(normals, members, axis=0)
-            defined = np.any(local_n != 0, axis=1)
-            if defined.any():
-                median_deg = float(np.degrees(np.median(np.arccos(np.clip(np.abs(local_n[defined] @ n), 0.0, 1.0)))))
+            median = median_normal_angle_deg(np.take(normals, members, axis=0), n)
+            if median is not None:
+                median_deg = median
                 if median_deg > max_normal_deg:
                     return None, "normals"
         e1, e2 = plane_basis(n)
