@@ -91,6 +91,8 @@ def test_killed_driver_resumes_keeping_complete_shards(tmp_path):
             os.killpg(proc.pid, signal.SIGKILL)  # the driver and its cluster, all at once
         proc.wait(timeout=30)
     assert done, f"no shard finished before the deadline: {proc.stderr.read().decode()[-2000:]}"
+    # the manifest as the kill left it: the second worker may have finished its scan after the read above
+    done = json.loads((out / "manifest.json").read_text())["shards"]
     assert len(done) < 6, "the driver finished before it was killed"
     kept = {scan: (out / f"{scan}.h5").stat().st_mtime_ns for scan in done}
 
