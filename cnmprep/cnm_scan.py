@@ -17,7 +17,7 @@ from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.cnm import cnm_plane_normals, cnm_statistics
 from cnmprep.geometry.planes import PlaneConfig, clean_labels
 from cnmprep.geometry.planes.config import REFERENCE_PIXELS, scaled_length_px
-from cnmprep.geometry.planes.filling import fill_enclosed, fill_enclosed_inliers
+from cnmprep.geometry.planes.filling import fill_enclosed, fill_enclosed_inliers, fill_holes_along_rays
 from cnmprep.geometry.planes.labelling import grow_into_boundaries
 from cnmprep.geometry.planes.mesh import MeshPlanes
 from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
@@ -118,6 +118,18 @@ def _grow(labels: np.ndarray, depth: np.ndarray, normals: np.ndarray, K: np.ndar
     return grow_into_boundaries(labels, depth, K, params, plane_config, reach, normals, config.grow_angle_deg, front)
 
 
+def _fill_holes(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray,
+                params: np.ndarray, associate: ScanPlanes) -> np.ndarray:
+    """The sensor holes along the rendered planes, by ray casting (``ScanPlaneConfig.hole_reach_px``)."""
+    pose = np.asarray(cam_to_world, dtype=np.float64)
+
+    def covers(points: np.ndarray, ids: np.ndarray) -> np.ndarray:
+        return associate.covers(points @ pose[:3, :3].T + pose[:3, 3], ids)
+
+    reach = scaled_length_px(associate.config.hole_reach_px, depth.size)
+    return fill_holes_along_rays(labels, depth, K, params, covers, reach)
+
+
 def apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: list[np.ndarray | None],
                       cnm_mode: str, plane_config: PlaneConfig) -> dict[str, Any]:
     """Second pass over the frames written: the scan planes are rendered into each frame and reconciled with its
@@ -147,6 +159,8 @@ def apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: l
             if associate.config.fill_specks_px:
                 small = int(round(associate.config.fill_specks_px * depth.size / REFERENCE_PIXELS))
                 labels = fill_enclosed_inliers(labels, depth, back["K"], params, plane_config, small)
+            if associate.config.hole_reach_px:
+                labels = _fill_holes(labels, depth, back["K"], back["cam_to_world"], params, associate)
             if num_local == 0:  # no planes of its own (not a keyframe): sensor holes one scan plane encloses
                 labels = fill_enclosed(labels, depth > 0, small=0)
             labels = clean_labels(labels, depth > 0, plane_config)

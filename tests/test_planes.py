@@ -514,6 +514,76 @@ def test_speck_fill_leaves_a_ball_sunk_into_a_wall_and_a_region_two_planes_touch
     np.testing.assert_array_equal(filled, labels)  # two planes touch it: not enclosed by one
 
 
+def test_hole_fill_casts_the_rays_of_holes_onto_the_plane_their_nearest_measured_pixel_shows():
+    from cnmprep.geometry.planes.filling import fill_holes_along_rays
+
+    wall, floor = (np.array([0.0, 0.0, -1.0]), -3.0), (np.array([0.0, -1.0, 0.0]), -1.0)  # z = 3, y = 1 (below)
+    depth, _, _, surface = render([wall, floor])
+    params = np.array([[*wall[0], wall[1]], [*floor[0], floor[1]]])
+    labels = surface.astype(np.int32)
+    labels[:, 100:] = np.where(surface[:, 100:] == 1, 0, labels[:, 100:])  # the wall's right part: not a plane here
+    hole = np.zeros_like(labels, dtype=bool)
+    hole[20:30, 40:50] = True  # inside the wall: nearest measured pixels 1-5 px away
+    hole[10:16, 96:106] = True  # straddling the wall's labelled edge: each pixel takes its nearest pixel's side
+    hole[112:120, 75:85] = True  # on the floor (rows 109 on), on the image border
+    depth[hole] = 0.0
+    labels[hole] = 0
+    seen = []
+
+    def everywhere(points, ids):
+        seen.append((points.copy(), ids.copy()))
+        return np.ones(len(ids), dtype=bool)
+
+    filled = fill_holes_along_rays(labels, depth, K, params, everywhere, reach_px=8)
+    np.testing.assert_array_equal(filled[20:30, 40:50], 1)
+    np.testing.assert_array_equal(filled[10:16, 96:100], 1)  # nearer the labelled wall (column 99 and left)
+    np.testing.assert_array_equal(filled[10:16, 101:106], 0)  # nearer the unlabelled part
+    np.testing.assert_array_equal(filled[112:120, 75:85], 2)
+    np.testing.assert_array_equal(filled[~hole], labels[~hole])  # pixels with depth never change
+    points, ids = np.concatenate([p for p, _ in seen]), np.concatenate([i for _, i in seen])
+    np.testing.assert_allclose(points[ids == 1, 2], 3.0)  # the rays' points lie on their planes, camera frame
+    np.testing.assert_allclose(points[ids == 2, 1], 1.0)
+    # the plane must cover the point: here only the floor's part left of x = 0 (columns up to 79)
+    left = fill_holes_along_rays(labels, depth, K, params, lambda p, i: (i == 2) & (p[:, 0] < 0), reach_px=8)
+    assert not left[20:30, 40:50].any() and not left[10:16, 96:106].any()
+    np.testing.assert_array_equal(left[112:120, 75:80], 2)
+    np.testing.assert_array_equal(left[112:120, 80:85], 0)
+    # reach: the inner pixels of the 10 x 10 hole are 5 px from the nearest measured one
+    short = fill_holes_along_rays(labels, depth, K, params, everywhere, reach_px=3)
+    assert short[20, 40] == 1 and short[25, 45] == 0
+    np.testing.assert_array_equal(fill_holes_along_rays(labels, depth, K, params, everywhere, reach_px=0), labels)
+    behind = np.array([[0.0, 0.0, 1.0, -3.0], [*floor[0], floor[1]]])  # z = -3: behind the camera
+    assert not fill_holes_along_rays(labels, depth, K, behind, everywhere, reach_px=8)[20:30, 40:50].any()
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(InputError, match="reach_px"):
+            fill_holes_along_rays(labels, depth, K, params, everywhere, reach_px=bad)
+
+
+def test_hole_fill_does_not_depend_on_how_opencv_numbers_the_nearest_pixels(monkeypatch):
+    import cv2
+
+    from cnmprep.geometry.planes import filling
+
+    wall, floor = (np.array([0.0, 0.0, -1.0]), -3.0), (np.array([0.0, -1.0, 0.0]), -1.0)
+    depth, _, _, surface = render([wall, floor])
+    params = np.array([[*wall[0], wall[1]], [*floor[0], floor[1]]])
+    rng = np.random.default_rng(1)
+    hole = cv2.resize(rng.random((6, 8)), (W, H)) < 0.2
+    depth[hole] = 0.0
+    labels = np.where(hole, 0, surface).astype(np.int32)
+    everywhere = lambda p, i: np.ones(len(i), dtype=bool)  # noqa: E731
+    expected = filling.fill_holes_along_rays(labels, depth, K, params, everywhere, reach_px=6)
+    assert (expected[hole] > 0).mean() > 0.5
+    original = cv2.distanceTransformWithLabels
+
+    def reversed_numbers(*args, **kwargs):
+        distance, nearest = original(*args, **kwargs)
+        return distance, (nearest.max() + 1 - nearest).astype(nearest.dtype)
+
+    monkeypatch.setattr(filling.cv2, "distanceTransformWithLabels", reversed_numbers)
+    np.testing.assert_array_equal(filling.fill_holes_along_rays(labels, depth, K, params, everywhere, 6), expected)
+
+
 def test_speck_fill_checks_its_inputs():
     from cnmprep.geometry.planes.filling import fill_enclosed_inliers
 

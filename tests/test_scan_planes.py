@@ -185,10 +185,55 @@ def test_speck_fill_takes_back_the_specks_correlated_noise_leaves_in_the_walls(t
         assert gained > 0.001 * len(filled) * 320 * 240 and wrong <= 0.01 * gained, (gained, wrong)
 
 
+def test_sensor_holes_take_the_wall_their_rays_meet(tmp_path):
+    """Holes in the depth that no single plane encloses (here on the image border, where the frames' own hole
+    filling stops) take the scan plane their nearest measured pixel shows, where the pixel's ray meets it
+    (``hole_reach_px``, on by default): the wall the camera sees there; with the fill off they stay unlabelled."""
+    poses = box_room_poses(12)
+    rng = np.random.default_rng(4)
+    holes = []
+    with ShardWriter(tmp_path / "in" / "holes.h5", scan="holes", dataset="synthetic", width=W, height=H) as writer:
+        for i, pose in enumerate(poses):
+            depth, _ = box_room_depth(pose)
+            hole = np.zeros((H, W), dtype=bool)
+            for row in rng.integers(8, H - 14, size=3):  # 6 x 4 px holes on the left and the right border
+                hole[row:row + 6, :4] = hole[row + 3:row + 9, -4:] = True
+            depth[hole] = 0.0
+            holes.append(hole)
+            writer.add_frame(frame_id=i, depth=depth, K=K, cam_to_world=pose,
+                             color_jpeg=encode_jpeg(np.full((H, W, 3), 128, np.uint8)), timestamp=i / 30)
+    assert ScanPlaneConfig().hole_reach_px == 16  # 4 px at 160 x 120
+    labelled = {}
+    for reach in (16, 0):
+        record = build_cnm_shard(CnmTask(source=str(tmp_path / "in" / "holes.h5"), scan="holes",
+                                         out_dir=str(tmp_path / f"reach{reach}"),
+                                         config=CnmConfig(plane_scope="scan",
+                                                          scan_planes=ScanPlaneConfig(hole_reach_px=reach))))
+        with open_shard(record["file"]) as shard:
+            planes = shard.planes
+            wall_of = np.array([int(np.argmax(ROOM_PLANES[:, :3] @ row[:3])) for row in planes])
+            right = total = filled = 0
+            for i in range(len(shard)):
+                fr = shard.read(i, fields=["plane", "cnm"])
+                _, wall = box_room_depth(poses[i])
+                on = holes[i] & (fr["plane"] > 0)
+                filled += int(on.sum())
+                total += int(holes[i].sum())
+                right += int((wall_of[fr["plane"][on] - 1] == wall[on]).sum())
+                # the CNM of a filled hole is its plane's normal, in the camera frame, facing the camera
+                expected = (poses[i][:3, :3].T @ planes[fr["plane"][on] - 1, :3].T).T  # n into the room
+                np.testing.assert_allclose(fr["cnm"][on], expected, atol=2e-3)
+        labelled[reach] = (filled, right, total)
+    filled, right, total = labelled[16]
+    assert filled >= 0.9 * total and right >= 0.97 * filled, labelled
+    assert labelled[0][0] <= 0.02 * total, labelled
+
+
 def test_boundary_growth_settings_are_checked():
     for field, value in (("grow_px", -1), ("grow_px", True), ("grow_px", 1.5), ("grow_angle_deg", 0.0),
                          ("grow_angle_deg", 95.0), ("grow_front_sigmas", float("nan")), ("fill_specks_px", -2),
-                         ("fill_specks_px", 3.0), ("curved_patch_agreement", 1.5),
+                         ("fill_specks_px", 3.0), ("hole_reach_px", -1), ("hole_reach_px", 2.5),
+                         ("curved_patch_agreement", 1.5),
                          ("curved_patch_agreement", float("nan"))):
         with pytest.raises(InputError, match=field):
             ScanPlaneConfig(**{field: value})
@@ -694,6 +739,26 @@ def test_label_frame_follows_its_definition_on_every_lookup_path(monkeypatch):
             np.testing.assert_array_equal(planes.label_frame(depth, normals, K, pose), expected)
     small = np.zeros((H // 2, W // 2, 3), np.float32)
     assert not planes.label_frame(np.zeros((H // 2, W // 2), np.float32), small, K, poses[0]).any()  # new size
+    # covers: a plane occupies the voxels of its own points (8 cm voxels), not its plane's extension beyond the
+    # room, nor another plane's voxels away from it
+    ids = {int(np.argmax(ROOM_PLANES[:, :3] @ row[:3])): pid for pid, row in enumerate(table.planes, start=1)}
+    floor, wall_x0 = ids[4], ids[0]
+    pose = max(poses, key=lambda p: int((box_room_depth(p)[1] == 4).sum()))  # the frame seeing most floor
+    depth, wall = box_room_depth(pose)
+    v, u = np.nonzero(wall == 4)
+    z = depth[v, u].astype(np.float64)
+    seen = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1) @ pose[:3, :3].T + pose[:3, 3]
+    assert len(seen) > 500 and planes.covers(seen, np.full(len(seen), floor)).mean() > 0.99
+    assert not planes.covers(seen + [5.0, 0.0, 0.0], np.full(len(seen), floor)).any()  # x = 5-9 m
+    far_from_wall = seen[:, 0] > 0.2
+    assert not planes.covers(seen[far_from_wall], np.full(int(far_from_wall.sum()), wall_x0)).any()
+    inside = seen[:3]
+    with pytest.raises(InputError, match="points"):
+        planes.covers(inside[:, :2], np.full(3, floor))
+    with pytest.raises(InputError, match="ids"):
+        planes.covers(inside, np.full(2, floor))
+    with pytest.raises(InputError, match="finish"):
+        ScanPlanes().covers(inside, np.full(3, floor))
 
 
 def tangent_band_frame(pose: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,16 +1,19 @@
 """Filling of the holes one plane encloses in a label image: sensor holes and outliers of a segmentation
-(:func:`fill_enclosed`), and the specks a normal gate leaves inside a rendered plane (:func:`fill_enclosed_inliers`).
+(:func:`fill_enclosed`), the specks a normal gate leaves inside a rendered plane (:func:`fill_enclosed_inliers`),
+and sensor holes along a rendered plane, by ray casting (:func:`fill_holes_along_rays`).
 
 All in the camera frame, metres; plane rows ``(nx, ny, nz, d)`` with ``n . X = d``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import cv2
 import numpy as np
 
+from cnmprep.errors import InputError
 from cnmprep.geometry.camera import plane_pixel_coefficients
 from cnmprep.geometry.noise import depth_sigma
 from cnmprep.geometry.planes.config import PlaneConfig
@@ -130,4 +133,65 @@ def fill_enclosed_inliers(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, 
     share = np.bincount(region[inlier], minlength=count) / np.maximum(np.bincount(region, minlength=count), 1)
     inlier &= share[region] >= SPECK_INLIER_SHARE
     out.ravel()[at[inlier]] = plane[inlier]
+    return out
+
+
+def fill_holes_along_rays(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, params: np.ndarray,
+                          supported: Callable[[np.ndarray, np.ndarray], np.ndarray], reach_px: float) -> np.ndarray:
+    """Sensor holes rendered by ray casting: an unlabelled pixel without depth, at most ``reach_px`` pixels from
+    its nearest pixel with depth, takes that pixel's plane when its ray meets the plane in front of the camera
+    at a point the plane covers (``supported``). Pixels with depth never change. A hole is a surface the sensor
+    missed, most likely the one it borders; the plane must also be there, so a hole beside a curved object,
+    or beyond a plane's edge, stays unlabelled.
+
+    Args:
+        labels: (H, W) int plane ids, 0 = none, 1..P indexing ``params``.
+        depth: (H, W) float metres, 0 (or non-finite) = invalid.
+        K: (3, 3) intrinsics in pixels.
+        params: (P', 4) float camera-frame rows ``(n, d)`` with ``n . X = d`` (P' >= the largest id).
+        supported: ``(points (M, 3) float64 camera-frame metres, ids (M,) int) -> (M,) bool``: whether plane
+            ``ids[i]`` covers ``points[i]``.
+        reach_px: the largest distance (pixels) from a hole pixel to its nearest pixel with depth; 0 fills nothing.
+    Returns:
+        (H, W) labels of ``labels``' dtype (a new array).
+    Raises:
+        InputError: shapes or values out of range.
+    """
+    params, top = check_rendered_labels(labels, depth, K, params)
+    if not np.isfinite(reach_px) or reach_px < 0:
+        raise InputError(f"reach_px: expected a finite number >= 0, got {reach_px}")
+    out = np.array(labels, copy=True)
+    depth = np.asarray(depth)
+    measured = np.isfinite(depth) & (depth > 0)
+    hole = ~measured
+    if not top or reach_px == 0 or not hole.any() or not measured.any():
+        return out
+    h, w = labels.shape
+    # each hole pixel's nearest pixel with depth: the labels of the zero (measured) pixels, one per pixel
+    distance, nearest = cv2.distanceTransformWithLabels(hole.view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5,
+                                                        labelType=cv2.DIST_LABEL_PIXEL)
+    at = np.flatnonzero(hole.ravel() & (out.ravel() == 0) & (distance.ravel() <= reach_px))
+    label = nearest.ravel()[at]
+    measured_at = np.flatnonzero(measured)
+    source = measured_at[np.clip(label - 1, 0, len(measured_at) - 1)]  # OpenCV numbers them in raster order
+    if not np.array_equal(nearest.ravel()[source], label):  # not so in this build: map every label
+        lut = np.zeros(int(nearest.max()) + 1, dtype=np.intp)
+        lut[nearest.ravel()[measured_at]] = measured_at
+        source = lut[label]
+    plane = out.ravel()[source].astype(np.int64)
+    keep = plane > 0
+    at, plane = at[keep], plane[keep]
+    if len(at) == 0:
+        return out
+    v, u = np.divmod(at, w)
+    c = plane_pixel_coefficients(params[:top], K)[plane]
+    slope = c[:, 0] * u + c[:, 1] * v + c[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = c[:, 3] / slope
+    ahead = np.isfinite(z) & (z > 0)
+    at, plane, u, v, z = at[ahead], plane[ahead], u[ahead], v[ahead], z[ahead]
+    k = np.asarray(K, dtype=np.float64)
+    points = np.stack([(u - k[0, 2]) / k[0, 0] * z, (v - k[1, 2]) / k[1, 1] * z, z], axis=1)
+    covered = np.asarray(supported(points, plane), dtype=bool)
+    out.ravel()[at[covered]] = plane[covered]
     return out

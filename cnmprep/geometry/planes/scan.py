@@ -305,6 +305,11 @@ class ScanPlaneConfig:
     every seed the same or better (CNM 0.336 -> 0.340 deg, seed 3's curved worst frame 11.2 -> 11.5 %); with the
     real sensor's noise (:data:`~cnmprep.synth.sequence.CORRELATED_KINECT_NOISE`), seeds 4, 5, 8, 9: IoU +0.011 to
     +0.020; the real 7-Scenes frames: coverage 0.713 -> 0.722, the same planes and ids. About 3.3 ms a 640x480 frame."""
+    hole_reach_px: int = 16
+    """Sensor holes along the rendered planes, by ray casting: an unlabelled pixel without depth at most this far
+    (pixels at 640x480, scaled with the image) from its nearest pixel with depth takes that pixel's plane where its
+    ray meets the plane in a voxel the plane occupies
+    (:func:`~cnmprep.geometry.planes.filling.fill_holes_along_rays`); 0: none."""
 
     def __post_init__(self) -> None:
         if not 0 < self.angle_deg < 60:
@@ -357,7 +362,7 @@ class ScanPlaneConfig:
         if not -1 <= self.curved_patch_agreement <= 1:
             raise InputError(f"ScanPlaneConfig.curved_patch_agreement: expected in [-1, 1], got "
                              f"{self.curved_patch_agreement!r}")
-        for name in ("grow_px", "fill_specks_px"):
+        for name in ("grow_px", "fill_specks_px", "hole_reach_px"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise InputError(f"ScanPlaneConfig.{name}: expected an integer >= 0, got {value!r}")
@@ -1169,6 +1174,27 @@ class ScanPlanes:
             flat_out[pix] = ids_all[entry[agree]]
             best_cost[pix] = cost[hit[agree]]
             taken[pix] = True
+        return out
+
+    def covers(self, points: np.ndarray, ids: np.ndarray) -> np.ndarray:
+        """Whether scan plane ``ids[i]`` occupies the voxel of world point ``points[i]`` (after :meth:`finish`):
+        where :meth:`label_frame` would try it. ``points`` (M, 3) float world metres, ``ids`` (M,) int table ids
+        (1..P); returns (M,) bool."""
+        if self._index is None:
+            raise InputError("covers: call finish() first")
+        check_array("points", points, ndim=2, dtype_kind="f")
+        if points.shape[1] != 3:
+            raise InputError(f"points: expected shape (M, 3), got {points.shape}")
+        check_array("ids", ids, shape=(len(points),), dtype_kind="iu")
+        codes_all, ids_all, run = self._index
+        out = np.zeros(len(points), dtype=bool)
+        if run == 0 or len(points) == 0:
+            return out
+        codes = pack_voxels(np.asarray(points, np.float64), self.config.voxel_m)
+        first = np.searchsorted(codes_all, codes)
+        for offset in range(run):  # the entries of a voxel are consecutive in codes_all
+            entry = np.minimum(first + offset, len(codes_all) - 1)
+            out |= (codes_all[entry] == codes) & (ids_all[entry] == ids)
         return out
 
     def _workspace(self, n: int) -> dict[str, np.ndarray]:
