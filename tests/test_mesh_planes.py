@@ -77,6 +77,28 @@ def test_mesh_round_trip_and_faults(tmp_path):
         CnmConfig(plane_scope="frame", mesh_planes=MeshPlaneConfig())
 
 
+def test_mesh_rendering_labels_sensor_holes_where_the_ray_hits_a_plane():
+    from cnmprep.geometry.camera import intrinsics_matrix
+
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=np.float64)  # the floor z = 0, 1 x 1 m
+    mesh = segment_mesh(vertices, np.array([[0, 1, 2], [0, 2, 3]]))
+    K = intrinsics_matrix(100.0, 100.0, 39.5, 29.5)
+    pose = np.diag([1.0, -1.0, -1.0, 1.0])  # 2 m above the floor's centre, looking straight down (camera y = -world y)
+    pose[:3, 3] = [0.5, 0.5, 2.0]
+    depth = np.full((60, 80), 2.0, dtype=np.float32)  # every pixel's ray meets z = 0 at z depth 2
+    inside = np.zeros((60, 80), dtype=bool)
+    inside[5:55, 15:65] = True  # the quad spans 50 x 50 px
+    depth[~inside] = 0.0  # the sensor sees only the quad
+    depth[20:30, 30:40] = 0.0  # a hole in the quad
+    depth[0:5, 0:5] = 0.0
+    labels = mesh.label_frame(depth, K, pose)
+    np.testing.assert_array_equal(labels[inside], 1)  # the hole's rays hit the quad: labelled
+    np.testing.assert_array_equal(labels[~inside], 0)  # rays that miss the mesh: not
+    plain = mesh.label_frame(depth, K, pose, holes=False)
+    np.testing.assert_array_equal(plain[20:30, 30:40], 0)
+    np.testing.assert_array_equal(plain[inside & (depth > 0)], 1)
+
+
 def test_mesh_path_templates_take_checked_names(tmp_path):
     sens = tmp_path / "scene0001_00" / "scene0001_00.sens"
     assert mesh_path("auto", "scene0001_00", sens) == sens.parent / f"scene0001_00{MESH_SUFFIX}"
@@ -109,6 +131,7 @@ def test_mesh_planes_keep_their_ids_and_exact_equations_in_every_frame(mesh_room
         num_mesh = record["scan_planes"]
         assert np.all(np.isfinite(planes[:num_mesh])) and np.all(np.isnan(planes[num_mesh:]))
         ids_of: dict[int, set[int]] = {}
+        holes = [0, 0]
         for i in range(len(shard)):
             fr = shard.read(i, fields=["plane", "depth"])
             gt = seq.frames[i]
@@ -123,6 +146,9 @@ def test_mesh_planes_keep_their_ids_and_exact_equations_in_every_frame(mesh_room
                     continue
                 iou = np.sum(on & (fr["plane"] == best)) / np.sum(on | (fr["plane"] == best))
                 assert best > 0 and iou >= 0.85, (i, g, best, iou)
+                hole = on & (fr["depth"] == 0)  # sensor holes: the mesh's rendering labels them too
+                holes[0] += int(hole.sum())
+                holes[1] += int((fr["plane"][hole] == best).sum())
                 ids_of.setdefault(int(g), set()).add(best)
                 assert _same_plane(planes[best - 1], _gt_row(seq.plane(int(g))))
             # curved pixels (spheres, pillar) are not planar
@@ -130,6 +156,7 @@ def test_mesh_planes_keep_their_ids_and_exact_equations_in_every_frame(mesh_room
             if curved.any():
                 assert (fr["plane"][curved] > 0).mean() <= 0.05
         assert len(ids_of) >= 6 and all(len(ids) == 1 for ids in ids_of.values())  # one id per GT plane, all frames
+        assert holes[0] > 500 and holes[1] >= 0.98 * holes[0], holes
         for pid in {next(iter(ids)) for ids in ids_of.values()}:
             assert len(shard.plane_frames[pid - 1]) >= 1
 

@@ -138,11 +138,13 @@ class MeshPlanes:
         self._scene: Any = None
 
     def label_frame(self, depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray,
-                    plane_config: PlaneConfig | None = None) -> np.ndarray:
+                    plane_config: PlaneConfig | None = None, holes: bool = True) -> np.ndarray:
         """The mesh planes rendered into one frame and reconciled with its measured depth.
 
         A pixel takes the plane of the first face its ray hits when its depth is valid and its back-projected
-        point lies within ``inlier_sigmas * sigma(z) + inlier_floor_m`` of that plane.
+        point lies within ``inlier_sigmas * sigma(z) + inlier_floor_m`` of that plane; with ``holes``, a pixel
+        without valid depth (a sensor hole: nothing to reconcile) takes it too, as PlaneRCNN's rendering of the
+        mesh planes does.
 
         Args:
             depth: (H, W) float metres, 0 = invalid; K: (3, 3) intrinsics in pixels; cam_to_world: (4, 4) finite
@@ -178,15 +180,16 @@ class MeshPlanes:
         label = np.zeros((h, w), dtype=np.int32)
         label[hit] = self.face_plane[prim[hit]]
         z = np.asarray(depth, dtype=np.float64)
-        use = (label > 0) & np.isfinite(z) & (z > 0)
+        measured = np.isfinite(z) & (z > 0)
+        use = (label > 0) & measured
+        out = np.where(measured, 0, label).astype(np.int32) if holes else np.zeros((h, w), dtype=np.int32)
         if not use.any():
-            return np.zeros((h, w), dtype=np.int32)
+            return out
         zu = z[use]
         points = origin.astype(np.float64) + rays[use][:, 3:].astype(np.float64) * zu[:, None]
         plane = self.table.planes[label[use] - 1]
         dist = np.abs(np.einsum("ij,ij->i", points, plane[:, :3]) + plane[:, 3])
         thresh = pc.inlier_threshold(depth_sigma(zu, pc.noise_coeff))
-        out = np.zeros((h, w), dtype=np.int32)
         out[use] = np.where(dist <= thresh, label[use], 0)
         return out
 
