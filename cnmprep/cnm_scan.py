@@ -18,7 +18,7 @@ from cnmprep.geometry.cnm import cnm_plane_normals, cnm_statistics
 from cnmprep.geometry.planes import PlaneConfig, clean_labels
 from cnmprep.geometry.planes.config import REFERENCE_PIXELS, scaled_length_px
 from cnmprep.geometry.planes.filling import fill_enclosed, fill_enclosed_inliers, fill_holes_along_rays
-from cnmprep.geometry.planes.labelling import grow_into_boundaries
+from cnmprep.geometry.planes.labelling import drop_specks, grow_into_boundaries
 from cnmprep.geometry.planes.mesh import MeshPlanes
 from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
 
@@ -151,7 +151,8 @@ def apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: l
             lut = np.zeros(num_local + 1, dtype=np.int64)
             lut[1:] = np.where(prov[1:] >= 0, remap[np.maximum(prov[1:], 0)], 0)
             # the scan planes rendered into the frame and reconciled with its depth; pixels without depth or
-            # normal that the frame's planes cover (filled sensor holes) keep them; then PlaneRCNN's cleaning
+            # normal that the frame's planes cover (filled sensor holes) keep them; the boundary bands, specks and
+            # sensor holes filled, each plane's small pieces dropped; then PlaneRCNN's cleaning
             rendered = associate.label_frame(depth, normal, back["K"], back["cam_to_world"])
             labels = np.where(rendered > 0, rendered, np.where(valid & (depth > 0), 0, lut[local]))
             params = scan_table.in_camera(back["cam_to_world"])
@@ -163,6 +164,9 @@ def apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: l
                 labels = _fill_holes(labels, depth, back["K"], back["cam_to_world"], params, associate)
             if num_local == 0:  # no planes of its own (not a keyframe): sensor holes one scan plane encloses
                 labels = fill_enclosed(labels, depth > 0, small=0)
+            if associate.config.speck_min_px:
+                least = max(1, round(associate.config.speck_min_px * depth.size / REFERENCE_PIXELS))
+                labels = drop_specks(labels, least)
             labels = clean_labels(labels, depth > 0, plane_config)
             top = int(labels.max()) if labels.size else 0
             params = params[:top] if top else np.zeros((0, 4))

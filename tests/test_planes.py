@@ -584,6 +584,46 @@ def test_hole_fill_does_not_depend_on_how_opencv_numbers_the_nearest_pixels(monk
     np.testing.assert_array_equal(filling.fill_holes_along_rays(labels, depth, K, params, everywhere, 6), expected)
 
 
+def test_drop_specks_removes_each_planes_small_pieces_and_keeps_the_rest():
+    import cv2
+
+    from cnmprep.geometry.planes.labelling import drop_specks
+
+    labels = np.zeros((12, 16), dtype=np.int32)
+    labels[:, :8] = 1
+    labels[:, 8:] = 2
+    labels[2:4, 10:12] = 1  # a 4 px piece of plane 1 inside plane 2: touching 2 does not join it to anything
+    labels[6, 3] = 2  # a 1 px piece of plane 2 inside plane 1
+    labels[8:10, 12:14] = 3  # two pieces of plane 3 meeting only at a corner: 4-connected, two pieces
+    labels[10:12, 14:16] = 3
+    labels[11, 13] = 3
+    out = drop_specks(labels, 5)
+    expected = labels.copy()
+    expected[2:4, 10:12] = 0
+    expected[6, 3] = 0
+    expected[8:10, 12:14] = 0  # 4 px
+    np.testing.assert_array_equal(out, expected)  # the other piece of 3: 4 + 1 px joined by an edge, 5 px
+    assert out.dtype == labels.dtype
+    np.testing.assert_array_equal(drop_specks(labels, 1), labels)
+    # against each label's own 4-connected components, on random labels
+    rng = np.random.default_rng(2)
+    noisy = rng.integers(0, 4, (40, 50)).astype(np.uint16)
+    noisy[5:30, 5:40] = 1
+    noisy[rng.random(noisy.shape) < 0.05] = 2
+    expected = np.zeros_like(noisy)
+    for label in range(1, 4):
+        count, comp, stats, _ = cv2.connectedComponentsWithStats((noisy == label).astype(np.uint8), connectivity=4)
+        big = stats[:, cv2.CC_STAT_AREA] >= 6
+        big[0] = False
+        expected[big[comp]] = label
+    np.testing.assert_array_equal(drop_specks(noisy, 6), expected)
+    for bad in (-1, 2.5, True):
+        with pytest.raises(InputError, match="min_pixels"):
+            drop_specks(labels, bad)
+    with pytest.raises(InputError, match="labels"):
+        drop_specks(labels.astype(np.float32), 5)
+
+
 def test_speck_fill_checks_its_inputs():
     from cnmprep.geometry.planes.filling import fill_enclosed_inliers
 

@@ -232,7 +232,7 @@ def test_sensor_holes_take_the_wall_their_rays_meet(tmp_path):
 def test_boundary_growth_settings_are_checked():
     for field, value in (("grow_px", -1), ("grow_px", True), ("grow_px", 1.5), ("grow_angle_deg", 0.0),
                          ("grow_angle_deg", 95.0), ("grow_front_sigmas", float("nan")), ("fill_specks_px", -2),
-                         ("fill_specks_px", 3.0), ("hole_reach_px", -1), ("hole_reach_px", 2.5),
+                         ("fill_specks_px", 3.0), ("hole_reach_px", -1), ("hole_reach_px", 2.5), ("speck_min_px", -3),
                          ("curved_patch_agreement", 1.5),
                          ("curved_patch_agreement", float("nan"))):
         with pytest.raises(InputError, match=field):

@@ -318,3 +318,37 @@ def grow_into_boundaries(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, p
     won = best > 0
     out.ravel()[at[won]] = best[won]
     return out
+
+
+def drop_specks(labels: np.ndarray, min_pixels: int) -> np.ndarray:
+    """Labels with each plane's specks removed: the 4-connected pieces of one label (pixels joined only through
+    pixels of the same label) under ``min_pixels`` become 0; larger pieces keep their label.
+
+    One pass over the whole image: the labels on a twice-as-fine grid whose in-between cells join two 4-neighbours
+    of the same label, so that the components of one binary image are the pieces of every label at once.
+
+    Args:
+        labels: (H, W) int plane ids, 0 = none.
+        min_pixels: the least piece kept (pixels); 0 or 1 keeps everything.
+    Returns:
+        (H, W) labels of ``labels``' dtype (a new array).
+    Raises:
+        InputError: a label image that is not 2-D integer, or a negative or non-integer ``min_pixels``.
+    """
+    check_array("labels", labels, ndim=2, dtype_kind="iu")
+    check_count("min_pixels", min_pixels)
+    labels = np.asarray(labels)
+    h, w = labels.shape
+    if min_pixels <= 1 or labels.size == 0:
+        return labels.copy()
+    labelled = labels > 0
+    fine = np.zeros((2 * h - 1, 2 * w - 1), dtype=np.uint8)
+    fine[::2, ::2] = labelled
+    np.logical_and(labels[:, :-1] == labels[:, 1:], labelled[:, 1:], out=fine[::2, 1::2].view(bool))
+    np.logical_and(labels[:-1, :] == labels[1:, :], labelled[1:, :], out=fine[1::2, ::2].view(bool))
+    count, components = cv2.connectedComponents(fine, connectivity=4, ltype=cv2.CV_32S)
+    piece = components[::2, ::2]
+    size = np.bincount(piece.ravel(), minlength=count)
+    keep = size >= min_pixels
+    keep[0] = False
+    return np.where(keep[piece], labels, 0).astype(labels.dtype, copy=False)

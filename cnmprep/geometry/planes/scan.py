@@ -309,7 +309,13 @@ class ScanPlaneConfig:
     """Sensor holes along the rendered planes, by ray casting: an unlabelled pixel without depth at most this far
     (pixels at 640x480, scaled with the image) from its nearest pixel with depth takes that pixel's plane where its
     ray meets the plane in a voxel the plane occupies
-    (:func:`~cnmprep.geometry.planes.filling.fill_holes_along_rays`); 0: none."""
+    (:func:`~cnmprep.geometry.planes.filling.fill_holes_along_rays`); 0: none. Validation seeds 4-30: mean IoU
+    0.8859 -> 0.9059, recall 0.9384 -> 0.9475 (docs/scan_planes.md)."""
+    speck_min_px: int = 30
+    """A rendered plane's 4-connected pieces in a frame under this many pixels (at 640x480, scaled with the image's
+    area) are dropped before PlaneRCNN's cleaning (:func:`~cnmprep.geometry.planes.labelling.drop_specks`): specks of
+    a plane on its neighbours or on clutter, which carry its normal into the CNM where it does not belong and stretch
+    its bounding box, so that the width rule drops a thin plane; 0: none."""
 
     def __post_init__(self) -> None:
         if not 0 < self.angle_deg < 60:
@@ -362,7 +368,7 @@ class ScanPlaneConfig:
         if not -1 <= self.curved_patch_agreement <= 1:
             raise InputError(f"ScanPlaneConfig.curved_patch_agreement: expected in [-1, 1], got "
                              f"{self.curved_patch_agreement!r}")
-        for name in ("grow_px", "fill_specks_px", "hole_reach_px"):
+        for name in ("grow_px", "fill_specks_px", "hole_reach_px", "speck_min_px"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise InputError(f"ScanPlaneConfig.{name}: expected an integer >= 0, got {value!r}")
