@@ -753,6 +753,9 @@ def test_label_frame_follows_its_definition_on_every_lookup_path(monkeypatch):
     far_from_wall = seen[:, 0] > 0.2
     assert not planes.covers(seen[far_from_wall], np.full(int(far_from_wall.sum()), wall_x0)).any()
     inside = seen[:3]
+    # beyond the voxel codes' range: 2^21 voxels along y would carry into x, the floor's next voxel; not covered
+    far = seen[:3] + [0.0, (1 << 21) * ScanPlaneConfig().voxel_m, 0.0]
+    assert not planes.covers(far, np.full(3, floor)).any() and not planes.covers(inside + 1e30, np.full(3, floor)).any()
     with pytest.raises(InputError, match="points"):
         planes.covers(inside[:, :2], np.full(3, floor))
     with pytest.raises(InputError, match="ids"):

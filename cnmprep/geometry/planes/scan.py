@@ -1196,12 +1196,14 @@ class ScanPlanes:
         out = np.zeros(len(points), dtype=bool)
         if run == 0 or len(points) == 0:
             return out
-        codes = pack_voxels(np.asarray(points, np.float64), self.config.voxel_m)
+        points = np.asarray(points, np.float64)
+        codable = np.all(np.abs(points) < (VOXEL_BIAS - 1) * self.config.voxel_m, axis=1)  # else the codes wrap
+        codes = pack_voxels(np.where(codable[:, None], points, 0.0), self.config.voxel_m)
         first = np.searchsorted(codes_all, codes)
         for offset in range(run):  # the entries of a voxel are consecutive in codes_all
             entry = np.minimum(first + offset, len(codes_all) - 1)
             out |= (codes_all[entry] == codes) & (ids_all[entry] == ids)
-        return out
+        return out & codable
 
     def _workspace(self, n: int) -> dict[str, np.ndarray]:
         """The buffers of :meth:`label_frame` for frames of ``n`` pixels, kept between frames (74 bytes a pixel:
