@@ -315,7 +315,8 @@ class ScanPlaneConfig:
     """A rendered plane's 4-connected pieces in a frame under this many pixels (at 640x480, scaled with the image's
     area) are dropped before PlaneRCNN's cleaning (:func:`~cnmprep.geometry.planes.labelling.drop_specks`): specks of
     a plane on its neighbours or on clutter, which carry its normal into the CNM where it does not belong and stretch
-    its bounding box, so that the width rule drops a thin plane; 0: none."""
+    its bounding box, so that the width rule drops a thin plane; 0: none. Validation seeds 4-30: IoU 0.9059 ->
+    0.9085, CNM 0.370 -> 0.317 deg; with a real sensor's correlated noise recall -0.006 (docs/scan_planes.md)."""
 
     def __post_init__(self) -> None:
         if not 0 < self.angle_deg < 60:
