@@ -347,7 +347,7 @@ def drop_specks(labels: np.ndarray, min_pixels: int) -> np.ndarray:
     np.logical_and(labels[:, :-1] == labels[:, 1:], labelled[:, 1:], out=fine[::2, 1::2].view(bool))
     np.logical_and(labels[:-1, :] == labels[1:, :], labelled[1:, :], out=fine[1::2, ::2].view(bool))
     count, components = cv2.connectedComponents(fine, connectivity=4, ltype=cv2.CV_32S)
-    piece = components[::2, ::2]
+    piece = np.asarray(components[::2, ::2], dtype=np.int32)
     size = np.bincount(piece.ravel(), minlength=count)
     keep = size >= min_pixels
     keep[0] = False
