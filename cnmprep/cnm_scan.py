@@ -16,7 +16,7 @@ import numpy as np
 from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.cnm import cnm_plane_normals, cnm_statistics
 from cnmprep.geometry.planes import PlaneConfig, clean_labels
-from cnmprep.geometry.planes.config import REFERENCE_PIXELS, scaled_length_px
+from cnmprep.geometry.planes.config import scaled_area_px, scaled_length_px
 from cnmprep.geometry.planes.filling import fill_enclosed, fill_enclosed_inliers, fill_holes_along_rays
 from cnmprep.geometry.planes.labelling import drop_specks, grow_into_boundaries
 from cnmprep.geometry.planes.mesh import MeshPlanes
@@ -158,15 +158,14 @@ def apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: l
             params = scan_table.in_camera(back["cam_to_world"])
             labels = _grow(labels, depth, normal, back["K"], params, associate.config, plane_config)
             if associate.config.fill_specks_px:
-                small = int(round(associate.config.fill_specks_px * depth.size / REFERENCE_PIXELS))
+                small = scaled_area_px(associate.config.fill_specks_px, depth.size)
                 labels = fill_enclosed_inliers(labels, depth, back["K"], params, plane_config, small)
             if associate.config.hole_reach_px:
                 labels = _fill_holes(labels, depth, back["K"], back["cam_to_world"], params, associate)
             if num_local == 0:  # no planes of its own (not a keyframe): sensor holes one scan plane encloses
                 labels = fill_enclosed(labels, depth > 0, small=0)
             if associate.config.speck_min_px:
-                least = max(1, round(associate.config.speck_min_px * depth.size / REFERENCE_PIXELS))
-                labels = drop_specks(labels, least)
+                labels = drop_specks(labels, scaled_area_px(associate.config.speck_min_px, depth.size))
             labels = clean_labels(labels, depth > 0, plane_config)
             top = int(labels.max()) if labels.size else 0
             params = params[:top] if top else np.zeros((0, 4))

@@ -28,6 +28,12 @@ def scaled_length_px(length_px: int, pixels: int) -> int:
     return max(1, round(length_px * np.sqrt(pixels / REFERENCE_PIXELS)))
 
 
+def scaled_area_px(area_px: int, pixels: int) -> int:
+    """An area (pixels) set at 640x480 on an image of ``pixels`` pixels: scaled with the pixel count and rounded
+    (may be 0)."""
+    return int(round(area_px * pixels / REFERENCE_PIXELS))
+
+
 @dataclass(frozen=True)
 class PlaneConfig:
     """Settings of :func:`cnmprep.geometry.planes.segment_planes` (saved with the outputs they produce).
