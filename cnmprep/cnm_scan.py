@@ -11,8 +11,10 @@ from __future__ import annotations
 
 from typing import Any
 
+import cv2
 import numpy as np
 
+from cnmprep.errors import check_array
 from cnmprep.formats.writer import ShardWriter
 from cnmprep.geometry.cnm import cnm_plane_normals, cnm_statistics
 from cnmprep.geometry.planes import PlaneConfig, clean_labels
@@ -22,7 +24,7 @@ from cnmprep.geometry.planes.labelling import drop_specks, grow_into_boundaries
 from cnmprep.geometry.planes.mesh import MeshPlanes
 from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
 
-__all__ = ["PlaneTableBuilder", "apply_scan_planes", "mesh_frame_planes", "rewrite_frame"]
+__all__ = ["PlaneTableBuilder", "apply_scan_planes", "mesh_frame_planes", "render_scan_planes", "rewrite_frame"]
 
 
 class PlaneTableBuilder:
@@ -118,6 +120,25 @@ def _grow(labels: np.ndarray, depth: np.ndarray, normals: np.ndarray, K: np.ndar
     return grow_into_boundaries(labels, depth, K, params, plane_config, reach, normals, config.grow_angle_deg, front)
 
 
+def _clean(labels: np.ndarray, depth: np.ndarray, normals: np.ndarray, K: np.ndarray, params: np.ndarray,
+           config: ScanPlaneConfig, plane_config: PlaneConfig) -> np.ndarray:
+    """PlaneRCNN's cleaning of the rendered labels; a plane it drops is judged again on its extent
+    (``config.clean_extent_px``: its labels and its inliers in the band the normal gate trimmed), and kept if that
+    passes."""
+    valid = depth > 0
+    cleaned = clean_labels(labels, valid, plane_config)
+    dropped = (labels > 0) & (cleaned == 0)
+    if config.clean_extent_px == 0 or not dropped.any():
+        return cleaned
+    reach = scaled_length_px(config.clean_extent_px, depth.size)
+    near = cv2.dilate(dropped.view(np.uint8), np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)) > 0
+    front = None if config.grow_front_sigmas < 0 else config.grow_front_sigmas
+    extent = grow_into_boundaries(labels, depth, K, params, plane_config, reach, normals,
+                                  config.clean_extent_angle_deg, front, only=near)
+    rescued = clean_labels(np.where(dropped, labels, 0), valid, plane_config, extent)
+    return np.where(cleaned > 0, cleaned, rescued)
+
+
 def _fill_holes(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray,
                 params: np.ndarray, associate: ScanPlanes) -> np.ndarray:
     """The sensor holes along the rendered planes, by ray casting (``ScanPlaneConfig.hole_reach_px``)."""
@@ -128,6 +149,44 @@ def _fill_holes(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_to_wor
 
     reach = scaled_length_px(associate.config.hole_reach_px, depth.size)
     return fill_holes_along_rays(labels, depth, K, params, covers, reach)
+
+
+def render_scan_planes(associate: ScanPlanes, depth: np.ndarray, normals: np.ndarray, K: np.ndarray,
+                       cam_to_world: np.ndarray, params: np.ndarray, kept: np.ndarray, segmented: bool,
+                       plane_config: PlaneConfig) -> np.ndarray:
+    """One frame's scan plane labels: the scan planes rendered into it and reconciled with its depth
+    (:meth:`~cnmprep.geometry.planes.scan.ScanPlanes.label_frame`, after ``finish``); where none is rendered,
+    ``kept``'s labels (the frame's own planes' filled sensor holes); the boundary bands, specks and sensor holes
+    filled, each plane's small pieces dropped; then PlaneRCNN's cleaning, which judges a plane it would drop again
+    on its extent (its labels and its inliers in the band the normal gate trimmed, ``ScanPlaneConfig.clean_extent_px``).
+
+    Args:
+        associate: the scan's finished :class:`~cnmprep.geometry.planes.scan.ScanPlanes`.
+        depth: (H, W) float metres (0 = invalid); normals: (H, W, 3) float camera-frame unit local normals facing
+            the camera (0 = undefined); K: (3, 3) intrinsics in pixels; cam_to_world: (4, 4) finite pose.
+        params: (P, 4) float64 the scan planes in the camera frame, rows ``(n, d)`` with ``n . X = d``.
+        kept: (H, W) int scan plane ids (0 = none) the pixels keep where no plane is rendered.
+        segmented: whether the frame had planes of its own; if not (not a keyframe), sensor holes one scan plane
+            encloses take it too.
+        plane_config: the frames' noise model, inlier threshold and cleaning rules.
+    Returns:
+        (H, W) int scan plane ids, 0 = none.
+    """
+    config = associate.config
+    rendered = associate.label_frame(depth, normals, K, cam_to_world)
+    check_array("kept", kept, shape=tuple(rendered.shape), dtype_kind="iu")
+    labels = np.where(rendered > 0, rendered, kept)
+    labels = _grow(labels, depth, normals, K, params, config, plane_config)
+    if config.fill_specks_px:
+        small = scaled_area_px(config.fill_specks_px, depth.size)
+        labels = fill_enclosed_inliers(labels, depth, K, params, plane_config, small)
+    if config.hole_reach_px:
+        labels = _fill_holes(labels, depth, K, cam_to_world, params, associate)
+    if not segmented:
+        labels = fill_enclosed(labels, depth > 0, small=0)
+    if config.speck_min_px:
+        labels = drop_specks(labels, scaled_area_px(config.speck_min_px, depth.size))
+    return _clean(labels, depth, normals, K, params, config, plane_config)
 
 
 def apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: list[np.ndarray | None],
@@ -150,23 +209,9 @@ def apply_scan_planes(writer: ShardWriter, associate: ScanPlanes, provisional: l
             num_local = int(local.max()) if local.size else 0
             lut = np.zeros(num_local + 1, dtype=np.int64)
             lut[1:] = np.where(prov[1:] >= 0, remap[np.maximum(prov[1:], 0)], 0)
-            # the scan planes rendered into the frame and reconciled with its depth; pixels without depth or
-            # normal that the frame's planes cover (filled sensor holes) keep them; the boundary bands, specks and
-            # sensor holes filled, each plane's small pieces dropped; then PlaneRCNN's cleaning
-            rendered = associate.label_frame(depth, normal, back["K"], back["cam_to_world"])
-            labels = np.where(rendered > 0, rendered, np.where(valid & (depth > 0), 0, lut[local]))
             params = scan_table.in_camera(back["cam_to_world"])
-            labels = _grow(labels, depth, normal, back["K"], params, associate.config, plane_config)
-            if associate.config.fill_specks_px:
-                small = scaled_area_px(associate.config.fill_specks_px, depth.size)
-                labels = fill_enclosed_inliers(labels, depth, back["K"], params, plane_config, small)
-            if associate.config.hole_reach_px:
-                labels = _fill_holes(labels, depth, back["K"], back["cam_to_world"], params, associate)
-            if num_local == 0:  # no planes of its own (not a keyframe): sensor holes one scan plane encloses
-                labels = fill_enclosed(labels, depth > 0, small=0)
-            if associate.config.speck_min_px:
-                labels = drop_specks(labels, scaled_area_px(associate.config.speck_min_px, depth.size))
-            labels = clean_labels(labels, depth > 0, plane_config)
+            labels = render_scan_planes(associate, depth, normal, back["K"], back["cam_to_world"], params,
+                                        np.where(valid & (depth > 0), 0, lut[local]), num_local > 0, plane_config)
             top = int(labels.max()) if labels.size else 0
             params = params[:top] if top else np.zeros((0, 4))
         ids, coverage = rewrite_frame(writer, i, back, labels, params, cnm_mode, coverage=True)

@@ -311,6 +311,27 @@ def test_clean_labels_applies_plane_rcnn_rules():
     assert (cleaned[0:40, 0:40] == 7).all()
 
 
+def test_clean_labels_judges_each_plane_on_its_extent_and_returns_its_labels():
+    labels = np.zeros((H, W), np.int32)
+    labels[10:12, 0:100] = 5           # 200 px over a 100 px diagonal: 2 < 2.5, dropped on its labels
+    labels[40, 0:100] = 6              # 1 px wide; its extent reaches over plane 7's pixels
+    labels[41:60, 0:100] = 7
+    extent = labels.copy()
+    extent[9:13, 0:100] = 5            # 4 px wide: 400 / 100.1 >= 2.5, kept
+    extent[39:60, 0:100] = 6           # only row 39 is unlabelled: 2 px wide, still dropped
+    extent[80:120, 0:60] = 8           # an id absent from the labels: ignored
+    depth_valid = np.ones((H, W), bool)
+    assert set(np.unique(clean_labels(labels, depth_valid))) == {0, 7}
+    cleaned = clean_labels(labels, depth_valid, extent=extent)
+    assert set(np.unique(cleaned)) == {0, 5, 7}
+    np.testing.assert_array_equal(cleaned == 5, labels == 5)  # the labels, not the extent
+    np.testing.assert_array_equal(clean_labels(labels, depth_valid, extent=labels), clean_labels(labels, depth_valid))
+    full = np.full((H, W), 3, np.int32)  # no unlabelled pixel: the extent changes nothing
+    np.testing.assert_array_equal(clean_labels(full, depth_valid, extent=extent), full)
+    with pytest.raises(InputError, match="extent"):
+        clean_labels(labels, depth_valid, extent=extent[:-1])
+
+
 def test_smallest_eigenpair_matches_eigh_and_handles_degenerate_matrices():
     from cnmprep.geometry.planes.fitting import smallest_eigenpair
 
@@ -410,6 +431,13 @@ def test_boundary_growth_takes_back_the_band_of_a_box_corner_exactly():
     assert (grown[valid] != surface[valid]).sum() <= 10
     assert grown.dtype == labels.dtype
     np.testing.assert_array_equal(labels, np.maximum(_eroded(surface, [1], 3), _eroded(surface, [2, 3], 1)))
+    only = np.zeros((H, W), bool)  # only the left half may be taken: the same outcome there, nothing elsewhere
+    only[:, : W // 2] = True
+    partial = grow_into_boundaries(labels, depth, K, params, PlaneConfig(), 3, only=only)
+    np.testing.assert_array_equal(partial[only], grown[only])
+    np.testing.assert_array_equal(partial[~only], labels[~only])
+    with pytest.raises(InputError, match="only"):
+        grow_into_boundaries(labels, depth, K, params, PlaneConfig(), 3, only=only[:, :-1])
 
 
 def test_boundary_growth_stops_at_depth_edges_holes_and_its_reach():

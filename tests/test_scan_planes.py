@@ -369,16 +369,17 @@ def test_a_frame_plane_bridging_two_scan_planes_joins_them_only_if_they_are_copl
         assert np.degrees(np.arccos(min(1.0, float(row @ normal)))) < 1.0  # the strip's points tilt the one it joins
 
 
-def strip_frame(pose: np.ndarray, bend_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Exact depth (160 x 120, :data:`K`) of a vertical board 6 cm wide (x in [-0.03, 0.03]) at y = 1.5 m in front of a
-    wall y = 3 m (world z up); labels 1 on the board, 2 on the wall; camera-frame local normals, exact except on the
-    board's outermost pixel columns, which lean ``bend_deg`` outwards as a window reaching across its edges bends
-    them (the pattern of a cylinder's normals, on a flat board)."""
+def strip_frame(pose: np.ndarray, bend_deg: float, half_width: float = 0.03
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact depth (160 x 120, :data:`K`) of a vertical board 6 cm wide (x in [-half_width, half_width]) at y = 1.5 m
+    in front of a wall y = 3 m (world z up); labels 1 on the board, 2 on the wall; camera-frame local normals, exact
+    except on the board's outermost pixel columns, which lean ``bend_deg`` outwards as a window reaching across its
+    edges bends them (the pattern of a cylinder's normals, on a flat board)."""
     u, v = np.meshgrid(np.arange(160, dtype=np.float64), np.arange(120, dtype=np.float64))
     rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1) @ pose[:3, :3].T
     o = pose[:3, 3]
     t_wall, t_board = (3.0 - o[1]) / rays[..., 1], (1.5 - o[1]) / rays[..., 1]
-    board = np.abs(o[0] + t_board * rays[..., 0]) <= 0.03
+    board = np.abs(o[0] + t_board * rays[..., 0]) <= half_width
     depth = np.where(board, t_board, t_wall)  # camera z = t: the rays' camera z is 1
     labels = np.where(board, 1, 2).astype(np.int32)
     world_normals = np.broadcast_to(np.array([0.0, -1.0, 0.0]), (120, 160, 3)).copy()
@@ -408,6 +409,44 @@ def test_a_thin_board_whose_edge_normals_bend_stays_a_plane():
     assert kept[0] is None  # without the margin the board is dropped as curved
     board = kept[1] * np.sign(-kept[1][1])
     np.testing.assert_allclose(board, [0.0, -1.0, 0.0, 1.5], atol=2e-3)
+
+
+def test_the_cleaning_judges_a_thin_board_on_its_extent_and_keeps_its_rendered_pixels():
+    """A board 3 px wide whose edge columns' local normals lean 38 deg (past the rendering's 20 deg gate and the
+    boundary growth's 30) renders 1 px wide, under PlaneRCNN's width rule (2.5 px at 160 x 120), which the GT's
+    rendering of the whole board passes. The cleaning judges each plane on its extent (``clean_extent_px``, on by
+    default: the edge pixels are the board's inliers by distance, within 45 deg), so the board stays, with its
+    rendered pixels alone; judged on its labels (``clean_extent_px=0``) it is dropped."""
+    from cnmprep.cnm_scan import render_scan_planes
+    from cnmprep.geometry.planes import PlaneConfig
+
+    near = look_at(np.array([0.0, 0.9, 0.0]), np.array([0.0, 2.0, 0.0]))  # the board 8 px wide, seen once
+    planes = ScanPlanes(ScanPlaneConfig(search=False, split_steps=False, snap_deg=0.0))
+    near_depth, near_truth, near_normals = strip_frame(near, 0.0, half_width=0.016)
+    prov = planes.observe(0, near_truth, np.zeros((2, 4)), near_depth, K, near, near_normals)
+    table, remap = planes.finish()
+    board = remap[prov[1]]
+    assert board > 0
+    pose = look_at(np.array([0.0, 0.0, 0.0]), np.array([0.0, 2.0, 0.0]))  # from further back: 3 px wide
+    depth, truth, exact = strip_frame(pose, 0.0, half_width=0.016)
+    assert (truth == 1).sum(axis=1).max() == 3
+    _, _, bent = strip_frame(pose, 38.0, half_width=0.016)
+    params = table.in_camera(pose)
+    labelled = {}
+    for reach in (4, 0):
+        planes.config = ScanPlaneConfig(search=False, split_steps=False, snap_deg=0.0, clean_extent_px=reach)
+        labels = render_scan_planes(planes, depth, bent, K, pose, params, np.zeros((H, W), np.int32), True,
+                                    PlaneConfig())
+        labelled[reach] = labels == board
+    inner = (truth == 1) & np.all(bent == exact, axis=2)  # the middle column
+    rendered = planes.label_frame(depth, bent, K, pose) == board  # the rows the near view saw
+    assert rendered.sum() >= 40 and not (rendered & ~inner).any()
+    assert not (rendered & ~labelled[4]).any() and not (labelled[4] & ~inner).any()
+    assert not labelled[0].any()
+    with pytest.raises(InputError, match="clean_extent_angle_deg"):
+        ScanPlaneConfig(clean_extent_angle_deg=0.0)
+    with pytest.raises(InputError, match="clean_extent_px"):
+        ScanPlaneConfig(clean_extent_px=-1)
 
 
 def split_floor_frame(pose: np.ndarray, tops_z: float | None) -> tuple[np.ndarray, np.ndarray]:

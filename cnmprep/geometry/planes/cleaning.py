@@ -84,19 +84,29 @@ def clean_and_fit(labels: np.ndarray, pieces: Pieces, frame: Frame, dense: Frame
     return lut[labels], params, residuals
 
 
-def clean_labels(labels: np.ndarray, depth_valid: np.ndarray, config: PlaneConfig | None = None) -> np.ndarray:
+def clean_labels(labels: np.ndarray, depth_valid: np.ndarray, config: PlaneConfig | None = None,
+                 extent: np.ndarray | None = None) -> np.ndarray:
     """PlaneRCNN's per-frame cleaning applied to any label image (e.g. ground truth, to evaluate on the
     planes a segmenter is allowed to return): labels with fewer than ``min_area_px`` pixels, under
     ``min_valid_fraction`` valid depth, or area / bounding-box diagonal under ``min_width_px`` (all
     scaled from 640x480) become 0; the others keep their ids.
 
+    With ``extent`` the rules judge each plane on its extent: its pixels in ``labels`` and the pixels that
+    ``labels`` leaves unlabelled (0) and ``extent`` gives to it (ids absent from ``labels`` are ignored). The
+    rendering of a plane that a normal gate trims along its boundaries is judged on the whole plane, as PlaneRCNN
+    judged its mesh's rendering; only the labels are returned.
+
     Args:
         labels: (H, W) int label image, 0 = not planar; depth_valid: (H, W) bool.
+        config: the thresholds (default :class:`PlaneConfig`).
+        extent: optional (H, W) int label image (0 = none), e.g. ``labels`` grown into its boundary bands.
     Returns:
         (H, W) int32 labels.
     """
     check_array("labels", labels, ndim=2, dtype_kind="iu")
     check_array("depth_valid", depth_valid, shape=tuple(labels.shape), dtype_kind="b")
+    if extent is not None:
+        check_array("extent", extent, shape=tuple(labels.shape), dtype_kind="iu")
     config = config or PlaneConfig()
     h, w = labels.shape
     area_scale = h * w / REFERENCE_PIXELS
@@ -104,12 +114,22 @@ def clean_labels(labels: np.ndarray, depth_valid: np.ndarray, config: PlaneConfi
     num = len(ids) - 1 if ids[0] == 0 else len(ids)
     if ids[0] != 0:
         inverse += 1
-    area = np.bincount(inverse.ravel(), minlength=num + 1)[1:]
-    valid_area = np.bincount(inverse[depth_valid], minlength=num + 1)[1:]
-    keep = planercnn_keep(area, valid_area, label_bounding_boxes(inverse, num)[1:], area_scale, config)
+    judged = inverse if extent is None else _with_extent(inverse, ids, np.asarray(extent))
+    area = np.bincount(judged.ravel(), minlength=num + 1)[1:]
+    valid_area = np.bincount(judged[depth_valid], minlength=num + 1)[1:]
+    keep = planercnn_keep(area, valid_area, label_bounding_boxes(judged, num)[1:], area_scale, config)
     kept_ids = ids[ids != 0] if ids[0] == 0 else ids
     lut = np.concatenate([[0], np.where(keep, kept_ids, 0)]).astype(np.int32)
     return lut[inverse]
+
+
+def _with_extent(inverse: np.ndarray, ids: np.ndarray, extent: np.ndarray) -> np.ndarray:
+    """``inverse`` (H, W) int32 positions of the labels among ``[0] + ids``, its zeros taking the position of
+    ``extent``'s id where that id is one of ``ids`` (:func:`clean_labels`)."""
+    listed = ids if ids[0] == 0 else np.concatenate([[0], ids])
+    position = np.minimum(np.searchsorted(listed, extent), len(listed) - 1)
+    known = listed[position] == extent
+    return np.where(inverse > 0, inverse, np.where(known, position, 0)).astype(np.int32)
 
 
 def unique_labels(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

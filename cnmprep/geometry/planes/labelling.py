@@ -237,7 +237,8 @@ def check_count(name: str, value: object) -> None:
 
 def grow_into_boundaries(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, params: np.ndarray,
                          config: PlaneConfig, reach_px: int, normals: np.ndarray | None = None,
-                         max_angle_deg: float = 90.0, front_sigmas: float | None = None) -> np.ndarray:
+                         max_angle_deg: float = 90.0, front_sigmas: float | None = None,
+                         only: np.ndarray | None = None) -> np.ndarray:
     """Unlabelled pixels near a plane's region take that plane where their point is its inlier by distance.
 
     A rendering or a labelling that gates on the local normal leaves a band of a few pixels unlabelled along every
@@ -264,6 +265,7 @@ def grow_into_boundaries(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, p
         max_angle_deg: with ``normals``, the largest angle (degrees, in (0, 90]) between a pixel's normal and the
             plane's, either orientation.
         front_sigmas: optional bound (>= 0) on the signed distance toward the camera, in noise widths ``sigma(z)``.
+        only: optional (H, W) bool: only these pixels may be taken (the others' outcome is not computed).
     Returns:
         (H, W) labels of ``labels``' dtype (a new array).
     Raises:
@@ -278,6 +280,8 @@ def grow_into_boundaries(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, p
         raise InputError(f"max_angle_deg: expected in (0, 90] degrees, got {max_angle_deg!r}")
     if front_sigmas is not None and not front_sigmas >= 0:
         raise InputError(f"front_sigmas: expected >= 0 or None, got {front_sigmas!r}")
+    if only is not None:
+        check_array("only", only, shape=(h, w), dtype_kind="b")
     out = np.array(labels, copy=True)
     if reach_px == 0 or top == 0:
         return out
@@ -285,7 +289,10 @@ def grow_into_boundaries(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, p
     labelled = ids > 0
     window = np.ones((2 * reach_px + 1, 2 * reach_px + 1), np.uint8)
     largest = cv2.dilate(ids, window)
-    at = np.flatnonzero((largest > 0) & ~labelled & np.greater(depth, 0))  # False for NaN depth
+    candidates = (largest > 0) & ~labelled & np.greater(depth, 0)  # False for NaN depth
+    if only is not None:
+        candidates &= only
+    at = np.flatnonzero(candidates)
     if len(at) == 0:
         return out
     ids[~labelled] = 0xFFFF

@@ -318,6 +318,21 @@ class ScanPlaneConfig:
     its bounding box, so that the width rule drops a thin plane; 0: none. Validation seeds 4-30: IoU 0.9059 ->
     0.9085, CNM 0.370 -> 0.317 deg; with a real sensor's correlated noise recall -0.006 (docs/scan_planes.md)."""
 
+    clean_extent_px: int = 4
+    """A rendered plane that PlaneRCNN's cleaning drops on its labels is judged again on its extent
+    (:func:`~cnmprep.geometry.planes.cleaning.clean_labels` ``extent``), and kept with its labels if that passes: its
+    labels and the unlabelled pixels with depth within this reach (pixels at 640x480, scaled with the image) that
+    are its inliers by distance, with local normals within ``clean_extent_angle_deg`` and at most
+    ``grow_front_sigmas`` in front of it (0: its labels alone). The normal gate trims a band along every plane's
+    boundaries; PlaneRCNN judged the mesh's rendering, which has none, and a thin plane (a board's front, a box's
+    side) that the band takes under the width rule's 10 px is otherwise dropped where the GT keeps it. Tuning seeds
+    1-3, mean IoU: none 0.9276; reach 2 / 4 / 6 / 8 at 45 deg 0.9328 / 0.9337 / 0.9337 / 0.9335; 6 at 30 deg 0.9285.
+    Validation seeds 4-30: IoU 0.9085 -> 0.9121, recall 0.9483 -> 0.9536, thin planes 0.726 -> 0.740, CNM 0.317 ->
+    0.320 deg, normal error 0.303 -> 0.313 deg (a box face of seed 25 newly matched, 8.2 deg off; the other rooms
+    the same or better); about 12 ms a 640x480 frame (docs/scan_planes.md)."""
+    clean_extent_angle_deg: float = 45.0
+    """See ``clean_extent_px``: the largest angle (degrees) between an extent pixel's local normal and the plane's."""
+
     def __post_init__(self) -> None:
         if not 0 < self.angle_deg < 60:
             raise InputError(f"ScanPlaneConfig.angle_deg: expected in (0, 60) degrees, got {self.angle_deg}")
@@ -369,7 +384,10 @@ class ScanPlaneConfig:
         if not -1 <= self.curved_patch_agreement <= 1:
             raise InputError(f"ScanPlaneConfig.curved_patch_agreement: expected in [-1, 1], got "
                              f"{self.curved_patch_agreement!r}")
-        for name in ("grow_px", "fill_specks_px", "hole_reach_px", "speck_min_px"):
+        if not 0 < self.clean_extent_angle_deg <= 90:
+            raise InputError("ScanPlaneConfig.clean_extent_angle_deg: expected in (0, 90] degrees, got "
+                             f"{self.clean_extent_angle_deg!r}")
+        for name in ("grow_px", "fill_specks_px", "hole_reach_px", "speck_min_px", "clean_extent_px"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise InputError(f"ScanPlaneConfig.{name}: expected an integer >= 0, got {value!r}")
