@@ -116,8 +116,8 @@ def _grow(labels: np.ndarray, depth: np.ndarray, normals: np.ndarray, K: np.ndar
     if config.grow_px == 0:
         return labels
     reach = scaled_length_px(config.grow_px, depth.size)
-    front = None if config.grow_front_sigmas < 0 else config.grow_front_sigmas
-    return grow_into_boundaries(labels, depth, K, params, plane_config, reach, normals, config.grow_angle_deg, front)
+    return grow_into_boundaries(labels, depth, K, params, plane_config, reach, normals, config.grow_angle_deg,
+                                _front_sigmas(config))
 
 
 def _clean(labels: np.ndarray, depth: np.ndarray, normals: np.ndarray, K: np.ndarray, params: np.ndarray,
@@ -131,12 +131,27 @@ def _clean(labels: np.ndarray, depth: np.ndarray, normals: np.ndarray, K: np.nda
     if config.clean_extent_px == 0 or not dropped.any():
         return cleaned
     reach = scaled_length_px(config.clean_extent_px, depth.size)
-    near = cv2.dilate(dropped.view(np.uint8), np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)) > 0
-    front = None if config.grow_front_sigmas < 0 else config.grow_front_sigmas
-    extent = grow_into_boundaries(labels, depth, K, params, plane_config, reach, normals,
-                                  config.clean_extent_angle_deg, front, only=near)
-    rescued = clean_labels(np.where(dropped, labels, 0), valid, plane_config, extent)
-    return np.where(cleaned > 0, cleaned, rescued)
+    # the dropped planes, their extents and the windows that decide them lie in the dropped pixels' box grown by
+    # twice the reach: the growth and the second cleaning run there, K's principal point moved with it
+    h, w = labels.shape
+    rows, cols = np.flatnonzero(dropped.any(axis=1)), np.flatnonzero(dropped.any(axis=0))
+    r0, r1 = max(int(rows[0]) - 2 * reach, 0), min(int(rows[-1]) + 1 + 2 * reach, h)
+    c0, c1 = max(int(cols[0]) - 2 * reach, 0), min(int(cols[-1]) + 1 + 2 * reach, w)
+    box = (slice(r0, r1), slice(c0, c1))
+    k = np.array(K, dtype=np.float64)
+    k[0, 2] -= c0
+    k[1, 2] -= r0
+    near = cv2.dilate(dropped[box].view(np.uint8), np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)) > 0
+    extent = grow_into_boundaries(labels[box], depth[box], k, params, plane_config, reach, normals[box],
+                                  config.clean_extent_angle_deg, _front_sigmas(config), only=near)
+    rescued = clean_labels(np.where(dropped[box], labels[box], 0), valid[box], plane_config, extent, labels.size)
+    cleaned[box] = np.where(cleaned[box] > 0, cleaned[box], rescued)
+    return cleaned
+
+
+def _front_sigmas(config: ScanPlaneConfig) -> float | None:
+    """The growths' bound on a grown pixel's height in front of its plane (``config.grow_front_sigmas``)."""
+    return None if config.grow_front_sigmas < 0 else config.grow_front_sigmas
 
 
 def _fill_holes(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray,

@@ -330,6 +330,15 @@ def test_clean_labels_judges_each_plane_on_its_extent_and_returns_its_labels():
     np.testing.assert_array_equal(clean_labels(full, depth_valid, extent=extent), full)
     with pytest.raises(InputError, match="extent"):
         clean_labels(labels, depth_valid, extent=extent[:-1])
+    # a box cut from the image is cleaned with the whole image's thresholds: plane 5's 200 px pass 31.25 but not
+    # the 500 px of a 640x480 image
+    box = (slice(0, 40), slice(0, 120))
+    np.testing.assert_array_equal(clean_labels(labels[box], depth_valid[box], extent=extent[box], image_pixels=H * W),
+                                  cleaned[box])
+    assert not (clean_labels(labels[box], depth_valid[box], extent=extent[box], image_pixels=640 * 480) == 5).any()
+    for bad in (H * W - 1, 1.5 * H * W, True):
+        with pytest.raises(InputError, match="image_pixels"):
+            clean_labels(labels, depth_valid, image_pixels=bad)
 
 
 def test_smallest_eigenpair_matches_eigh_and_handles_degenerate_matrices():

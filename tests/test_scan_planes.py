@@ -449,6 +449,39 @@ def test_the_cleaning_judges_a_thin_board_on_its_extent_and_keeps_its_rendered_p
         ScanPlaneConfig(clean_extent_px=-1)
 
 
+def test_the_extent_is_judged_in_the_dropped_planes_box_as_on_the_whole_image():
+    """The second look runs in the box around the dropped planes with K's principal point moved (walls at an angle
+    to the image, so the distances depend on the pixel): the outcome equals the growth and cleaning of the whole
+    image, a strip of one wall rescued, a single pixel of another not."""
+    from cnmprep.cnm_scan import _clean
+    from cnmprep.geometry.planes import PlaneConfig, clean_labels
+    from cnmprep.geometry.planes.labelling import grow_into_boundaries
+
+    pose = box_room_poses(12)[1]
+    depth, wall = box_room_depth(pose)
+    truth = wall + 1
+    rot, t = pose[:3, :3], pose[:3, 3]
+    normals = (ROOM_PLANES[:, :3] @ rot)[wall].astype(np.float32)  # world normals into the room, in the camera
+    params = np.concatenate([ROOM_PLANES[:, :3] @ rot, -(ROOM_PLANES[:, :3] @ t + ROOM_PLANES[:, 3])[:, None]], 1)
+    strip_wall, dot_wall = int(truth[60, 90]), int(truth[100, 20])
+    kept_wall = next(int(i) for i in np.argsort(-np.bincount(truth.ravel())) if i not in (strip_wall, dot_wall))
+    assert len({strip_wall, dot_wall, kept_wall}) == 3
+    labels = np.where(truth == kept_wall, kept_wall, 0).astype(np.int32)
+    strip = np.zeros((H, W), bool)
+    strip[40:80, 90:92] = True
+    labels[strip & (truth == strip_wall)] = strip_wall
+    labels[100, 20] = dot_wall
+    config, pc = ScanPlaneConfig(), PlaneConfig()
+    out = _clean(labels, depth, normals, K, params, config, pc)
+    full = grow_into_boundaries(labels, depth, K, params, pc, 2, normals, config.clean_extent_angle_deg,
+                                config.grow_front_sigmas)
+    cleaned = clean_labels(labels, depth > 0, pc)
+    expected = np.where(cleaned > 0, cleaned, clean_labels(np.where(cleaned == 0, labels, 0), depth > 0, pc, full))
+    np.testing.assert_array_equal(out, expected)
+    assert (out == strip_wall).sum() == (labels == strip_wall).sum() >= 60 and not (out == dot_wall).any()
+    assert not (clean_labels(labels, depth > 0, pc) == strip_wall).any()  # dropped on its labels alone
+
+
 def split_floor_frame(pose: np.ndarray, tops_z: float | None) -> tuple[np.ndarray, np.ndarray]:
     """Exact depth (160 x 120, :data:`K`) and labels of a floor z = 0 seen from above, cut in two along y by a long
     box (x in [-0.3, 0.3], top z = 0.5 m; labels 1 / 2 the floor left / right of it, 3 its top, 0 its sides); or,

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cnmprep.errors import check_array
+from cnmprep.errors import InputError, check_array
 from cnmprep.geometry.planes.config import REFERENCE_PIXELS, PlaneConfig
 from cnmprep.geometry.planes.curvature import curvature_sample, is_curved
 from cnmprep.geometry.planes.fitting import planes_from_moments
@@ -85,7 +85,7 @@ def clean_and_fit(labels: np.ndarray, pieces: Pieces, frame: Frame, dense: Frame
 
 
 def clean_labels(labels: np.ndarray, depth_valid: np.ndarray, config: PlaneConfig | None = None,
-                 extent: np.ndarray | None = None) -> np.ndarray:
+                 extent: np.ndarray | None = None, image_pixels: int | None = None) -> np.ndarray:
     """PlaneRCNN's per-frame cleaning applied to any label image (e.g. ground truth, to evaluate on the
     planes a segmenter is allowed to return): labels with fewer than ``min_area_px`` pixels, under
     ``min_valid_fraction`` valid depth, or area / bounding-box diagonal under ``min_width_px`` (all
@@ -100,6 +100,8 @@ def clean_labels(labels: np.ndarray, depth_valid: np.ndarray, config: PlaneConfi
         labels: (H, W) int label image, 0 = not planar; depth_valid: (H, W) bool.
         config: the thresholds (default :class:`PlaneConfig`).
         extent: optional (H, W) int label image (0 = none), e.g. ``labels`` grown into its boundary bands.
+        image_pixels: the pixels of the image ``labels`` is cut from, which the thresholds scale with (default
+            H * W: the whole image).
     Returns:
         (H, W) int32 labels.
     """
@@ -107,9 +109,13 @@ def clean_labels(labels: np.ndarray, depth_valid: np.ndarray, config: PlaneConfi
     check_array("depth_valid", depth_valid, shape=tuple(labels.shape), dtype_kind="b")
     if extent is not None:
         check_array("extent", extent, shape=tuple(labels.shape), dtype_kind="iu")
-    config = config or PlaneConfig()
     h, w = labels.shape
-    area_scale = h * w / REFERENCE_PIXELS
+    if image_pixels is None:
+        image_pixels = h * w
+    if isinstance(image_pixels, bool) or not isinstance(image_pixels, (int, np.integer)) or image_pixels < h * w:
+        raise InputError(f"image_pixels: expected an integer >= the labels' {h * w} pixels, got {image_pixels!r}")
+    config = config or PlaneConfig()
+    area_scale = image_pixels / REFERENCE_PIXELS
     ids, inverse = unique_labels(np.asarray(labels))
     num = len(ids) - 1 if ids[0] == 0 else len(ids)
     if ids[0] != 0:

@@ -317,7 +317,6 @@ class ScanPlaneConfig:
     a plane on its neighbours or on clutter, which carry its normal into the CNM where it does not belong and stretch
     its bounding box, so that the width rule drops a thin plane; 0: none. Validation seeds 4-30: IoU 0.9059 ->
     0.9085, CNM 0.370 -> 0.317 deg; with a real sensor's correlated noise recall -0.006 (docs/scan_planes.md)."""
-
     clean_extent_px: int = 4
     """A rendered plane that PlaneRCNN's cleaning drops on its labels is judged again on its extent
     (:func:`~cnmprep.geometry.planes.cleaning.clean_labels` ``extent``), and kept with its labels if that passes: its
@@ -329,7 +328,8 @@ class ScanPlaneConfig:
     1-3, mean IoU: none 0.9276; reach 2 / 4 / 6 / 8 at 45 deg 0.9328 / 0.9337 / 0.9337 / 0.9335; 6 at 30 deg 0.9285.
     Validation seeds 4-30: IoU 0.9085 -> 0.9121, recall 0.9483 -> 0.9536, thin planes 0.726 -> 0.740, CNM 0.317 ->
     0.320 deg, normal error 0.303 -> 0.313 deg (a box face of seed 25 newly matched, 8.2 deg off; the other rooms
-    the same or better); about 12 ms a 640x480 frame (docs/scan_planes.md)."""
+    the same or better); about 6 ms a 640x480 frame, the growth and the second cleaning run in the box of the
+    dropped planes (docs/scan_planes.md)."""
     clean_extent_angle_deg: float = 45.0
     """See ``clean_extent_px``: the largest angle (degrees) between an extent pixel's local normal and the plane's."""
 
