@@ -6,6 +6,8 @@ constrained plane to a large one only where its fit allows it (the search's plan
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -262,6 +264,8 @@ def test_search_settings_are_checked():
         ScanPlaneConfig(search_max_normal_deg=0.0)
     with pytest.raises(InputError, match="snap_upright_deg"):
         ScanPlaneConfig(snap_upright_deg=-1.0)
+    with pytest.raises(InputError, match="search_prefer_constrained_deg"):
+        ScanPlaneConfig(search_prefer_constrained_deg=-1.0)
 
 
 def test_search_inputs_checked_at_entry():
@@ -429,3 +433,65 @@ def test_a_thin_face_beside_a_parallel_step_is_found_with_the_band_recheck():
                                       band_recheck_deg=8.0))
     with pytest.raises(InputError, match="band_recheck_deg"):
         search_planes(points, sigma, frames, normals, 0.08, PlaneConfig(), **settings, band_recheck_deg=90.0)
+
+
+def test_a_face_whose_points_lean_is_not_forced_upright_by_the_preference():
+    """A face 5 cm tall whose points lean 8 deg about its long axis, within the search's default normal test
+    (12 deg) whatever its normals: with ``prefer_constrained_deg`` the plane constrained to the scan's vertical is
+    tried, but its points do not fit it within the noise, so the tilted plane stays, with normals facing straight out
+    (which contradict it) as with normals leaning with it."""
+    rng = np.random.default_rng(3)
+    num = 480
+    y, z = rng.uniform(0.0, 1.0, num), rng.uniform(0.7175, 0.7675, num)
+    x = 0.78 + (z - 0.7425) * np.tan(np.radians(8.0)) + rng.normal(0.0, 0.004, num)
+    points, sigma, frames = np.stack([x, y, z], axis=1), np.full(num, 0.004), np.arange(num) % 3
+    tilt = np.radians(rng.normal(0.0, 3.0, (num, 2)))
+    straight = np.stack([-np.ones(num), np.tan(tilt[:, 0]), np.tan(tilt[:, 1])], axis=1)
+    straight /= np.linalg.norm(straight, axis=1, keepdims=True)
+    c, s = np.cos(np.radians(8.0)), np.sin(np.radians(8.0))
+    leaning = straight @ np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])  # rows turned 8 deg with the points
+    settings = dict(min_points=40, min_frames=2, max_chi2=1.25, max_normal_deg=12.0,
+                    references=np.array([[0.0, 0.0, 1.0]]), retry_deg=20.0, prefer_constrained_deg=2.0)
+    for normals in (straight, leaning):
+        found = search_planes(points, sigma, frames, normals, 0.08, PlaneConfig(), **settings)
+        assert len(found) == 1 and len(found[0].members) > 0.9 * num
+        assert 6.0 < np.degrees(np.arcsin(abs(found[0].normal[2]))) < 11.0
+    with pytest.raises(InputError, match="prefer_constrained_deg"):
+        search_planes(points, sigma, frames, straight, 0.08, PlaneConfig(),
+                      **{**settings, "prefer_constrained_deg": -1.0})
+
+
+def test_a_box_face_fitted_across_a_step_takes_the_vertical_its_normals_face(tmp_path):
+    """A cluttered room's box face (synthetic seed 25, frames 19-23: a vertical face 10-15 px tall under a box top,
+    a parallel face 5 cm behind it): the search's plain fit across the face, the crease points of the faces beside
+    it and the face behind tilts 8.2 deg off vertical while the face's local normals face out; by default the plane
+    constrained to the vertical, at the face's offset, is taken, and labels the face."""
+    from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
+    from cnmprep.formats.reader import open_shard
+    from cnmprep.qa.plane_measures import write_sequence_shard
+    from cnmprep.synth import SynthConfig, generate_sequence
+
+    seq = generate_sequence(SynthConfig(seed=25, num_frames=24, clutter=True, step_scale=4.0), lazy=True)
+    views = dataclasses.replace(seq, frames=[seq.frames[i] for i in range(19, 24)])
+    face = next(p for p in seq.planes if p.id == 23)
+    source = write_sequence_shard(views, tmp_path / "in" / "s.h5")
+
+    def face_planes(prefer: float) -> dict[int, float]:
+        """The scan planes labelling the face's pixels in the frames: id -> angle to the face (deg)."""
+        config = CnmConfig(plane_scope="scan", scan_planes=ScanPlaneConfig(search_prefer_constrained_deg=prefer))
+        record = build_cnm_shard(CnmTask(source=str(source), scan=f"p{prefer:g}", out_dir=str(tmp_path / "out"),
+                                         config=config))
+        out = {}
+        with open_shard(record["file"]) as shard:
+            table = np.asarray(shard.planes)
+            for i in range(len(shard)):
+                labels = shard.read(i, fields=["plane"])["plane"][views.frames[i].plane_id == face.id]
+                for pid in np.unique(labels[labels > 0]):
+                    if (labels == pid).mean() > 0.5:
+                        out[int(pid)] = float(np.degrees(np.arccos(min(1.0, abs(table[pid - 1, :3] @ face.normal)))))
+        return out
+
+    tilted = face_planes(0.0)
+    assert tilted and all(7.0 < deg < 9.5 for deg in tilted.values())
+    upright = face_planes(2.0)
+    assert upright and all(deg < 0.2 for deg in upright.values())

@@ -198,6 +198,16 @@ class ScanPlaneConfig:
     0.693 -> 0.697, normal error mean 0.291 -> 0.295 deg (a face it finds on seed 27 whose scan plane is 5.3 deg
     off), curved pixels unchanged; 4 deg keeps one of the three rooms' gains, 8 deg raises the normal error to 0.307
     (docs/scan_planes.md)."""
+    search_prefer_constrained_deg: float = 2.0
+    """A plane the search accepts within ``search_retry_deg`` of a snap reference whose points' local normals lean
+    from it by a median of more than this (degrees) is tried constrained to the reference too, at the offset that
+    holds most of its points within the band, and the constrained plane is taken when the search accepts it and its
+    local normals lie at least this much closer (0 = never; ``search_planes`` ``prefer_constrained_deg``). A fit
+    across a box face, the crease points of the faces beside it and a parallel face 5 cm behind tilted 8.2 deg off
+    vertical (seed 25; local normals 10.9 deg from it, 5.0 from the constrained face, which fits at 0.05 deg); the
+    snap cannot take it, as the other faces' points raise the constrained fit's residual. Seeds 4-30: normal error
+    mean 0.2899 -> 0.2749 deg (23 rooms measured; seed 25 alone -0.34, seed 6's CNM -0.002 deg), mean IoU 0.9147 ->
+    0.9149 (docs/scan_planes.md)."""
     search_snap_chi2: float = 15.0
     """See ``search_snap_deg``: the largest increase of the weighted squared residual for 1 constrained degree of
     freedom (scaled as ``snap_chi2`` for 2). Above the 99 % value 6.6: the crease's points are not noise (the
@@ -343,7 +353,7 @@ class ScanPlaneConfig:
             raise InputError("ScanPlaneConfig: expected merge_consistent_deg in [0, 90) degrees and merge_consistent_f "
                              f"> 0, got {self.merge_consistent_deg} and {self.merge_consistent_f}")
         for name in ("snap_deg", "search_snap_deg", "max_normal_bias_deg", "snap_upright_deg", "search_retry_deg",
-                     "search_band_recheck_deg", "curvature_store_spread_deg"):
+                     "search_band_recheck_deg", "curvature_store_spread_deg", "search_prefer_constrained_deg"):
             if not 0 <= getattr(self, name) < 45:
                 raise InputError(f"ScanPlaneConfig.{name}: expected in [0, 45) degrees, got {getattr(self, name)}")
         for name in ("offset_floor_m", "offset_sigmas", "voxel_m", "noise_coeff", "curvature_max_area_m2",
@@ -864,7 +874,8 @@ class ScanPlanes:
                               min_frames=cfg.search_min_frames, max_chi2=cfg.search_max_chi2,
                               max_normal_deg=cfg.search_max_normal_deg,
                               references=self._snap_references(kept, areas), retry_deg=cfg.search_retry_deg,
-                              band_recheck_deg=cfg.search_band_recheck_deg)
+                              band_recheck_deg=cfg.search_band_recheck_deg,
+                              prefer_constrained_deg=cfg.search_prefer_constrained_deg)
         new = []
         for f in found:
             members = rest[f.members]

@@ -208,7 +208,7 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
                   plane_config: PlaneConfig, *, min_points: int, min_frames: int, max_chi2: float,
                   max_normal_deg: float, band_sigmas: float = 2.0, hypotheses: int = 96,
                   references: np.ndarray | None = None, retry_deg: float = 0.0, band_recheck_deg: float = 0.0,
-                  seed: int = 0) -> list[FoundPlane]:
+                  prefer_constrained_deg: float = 0.0, seed: int = 0) -> list[FoundPlane]:
     """Planes on world points without normals (module docstring).
 
     A thin plane is only a few noise widths wide, so a plane through the crease of two of them (the diagonal of a
@@ -237,6 +237,12 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
             on the band's members alone and kept when flat there and its local normals' median angle to it is at
             most this (a parallel face a step behind the strip's edge, within the labelling threshold, bends the
             wider region; a cylinder's strip's normals turn across it).
+        prefer_constrained_deg: with > 0 (and ``references``, ``retry_deg`` and ``normals``), a plane accepted within
+            ``retry_deg`` of a reference whose local normals lean from it by a median of more than this is tried
+            constrained too (as the retry, from its members within the band of the constrained plane at the offset
+            of least truncated cost), and the constrained plane is taken when accepted with local normals at least
+            this much closer (median angle): a fit across a box face, the crease points of its neighbours and a
+            parallel face a step behind tilts while the face's normals face out.
         seed: of the sampling.
     Returns:
         The planes found, in the order found (deterministic for a given ``seed``).
@@ -251,6 +257,9 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
         raise InputError(f"search_planes: expected voxel_m > 0, got {voxel_m}")
     if not 0 <= band_recheck_deg < 90:
         raise InputError(f"search_planes: expected band_recheck_deg in [0, 90) degrees, got {band_recheck_deg}")
+    if not 0 <= prefer_constrained_deg < 90:
+        raise InputError("search_planes: expected prefer_constrained_deg in [0, 90) degrees, got "
+                         f"{prefer_constrained_deg}")
     if n_pts < min_points:
         return []
     pts = np.asarray(points, np.float64)
@@ -338,6 +347,36 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
                 return None, "curved"
         return FoundPlane(normal=n, offset=d, members=members, wsum=wsum, first=first, second=second), ""
 
+    def constrained_alternative(plane: FoundPlane) -> FoundPlane | None:
+        """``plane`` constrained to the references (``prefer_constrained_deg``) from its members within the band at
+        the offset of least truncated cost among theirs (the face, not the mean of it and a parallel face behind),
+        refitted, grown and tested; None unless accepted with local normals at least ``prefer_constrained_deg``
+        closer."""
+        if normals is None or references is None:
+            return None
+        median_deg = median_normal_angle_deg(np.take(normals, plane.members, axis=0), plane.normal)
+        cos = np.abs(references @ plane.normal)
+        if (median_deg is None or median_deg <= prefer_constrained_deg
+                or np.sin(np.deg2rad(retry_deg)) < cos.min() <= cos.max() < np.cos(np.deg2rad(retry_deg))):
+            return None
+        n, *_ = constrained_fit(plane.members, plane.normal, references)
+        if np.array_equal(n, plane.normal):
+            return None
+        heights = rows(plane.members) @ n
+        offsets = np.sort(heights)[::max(1, len(heights) // 256)]
+        cost = np.minimum(((heights[:, None] - offsets[None, :]) / scale[plane.members, None]) ** 2,
+                          band_sigmas * band_sigmas).sum(axis=0)
+        inliers = plane.members[np.abs(heights - offsets[int(np.argmin(cost))]) <= band[plane.members]]
+        if len(inliers) < 3:
+            return None
+        n, d, *_ = constrained_fit(inliers, n, references)
+        alt, _ = grow_and_test(inliers, n, d, references)
+        if alt is None:
+            return None
+        alt_deg = median_normal_angle_deg(np.take(normals, alt.members, axis=0), alt.normal)
+        return alt if alt_deg is not None and alt_deg + prefer_constrained_deg <= median_deg else None
+
+    prefer = prefer_constrained_deg > 0 and retry_deg > 0
     visit = order[rng.permutation(n_pts)]  # seeds in a fixed random order
     for s in visit:
         if not seedable[s] or not free[s]:
@@ -371,6 +410,8 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
             constrained, offset, *_ = constrained_fit(members, plain, references)
             if not np.array_equal(constrained, plain):
                 accepted, _ = grow_and_test(members, constrained, offset, references)
+        if accepted is not None and prefer:
+            accepted = constrained_alternative(accepted) or accepted
         if accepted is not None:
             free[accepted.members] = False
             found.append(accepted)
