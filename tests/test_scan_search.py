@@ -321,11 +321,11 @@ def test_a_strip_along_a_large_cylinder_one_frame_took_for_a_plane_is_dropped():
     """The points the other views leave unexplained span the pillar's arc; the curvature test that also takes them
     (``curvature_store``) drops the strip that one frame took for a plane, the test on that frame's points alone does
     not. By default it takes them for planes seen in at most 2 frames whose local normals spread a median of at
-    least 4 deg (this strip's: about 6 deg); with normals smoothed flat (under 1 deg) it takes them only with that
-    gate off."""
+    least 1.5 deg (this strip's: about 6 deg, or about 2 deg with a third of the scatter; 4 deg, the gate of earlier
+    rounds, leaves the latter); with normals smoothed flat (under 1 deg) it takes them only with that gate off."""
     wall = [0.0, -1.0, 0.0, 3.0]
     assert ScanPlaneConfig().curvature_store and ScanPlaneConfig().curvature_store_max_frames == 2
-    assert ScanPlaneConfig().curvature_store_spread_deg == 4.0
+    assert ScanPlaneConfig().curvature_store_spread_deg == 1.5
     scattered = strip_frames(0.09)
     alone = strip_table(scattered, ScanPlaneConfig(curvature_store=False))
     strip = [row for row in alone if abs(row[3] - 3.0) > 0.05]
@@ -333,6 +333,9 @@ def test_a_strip_along_a_large_cylinder_one_frame_took_for_a_plane_is_dropped():
     default = strip_table(scattered, ScanPlaneConfig())
     assert len(default) == 1
     np.testing.assert_allclose(default[0], wall, atol=1e-3)  # the wall only
+    mild = strip_frames(0.03)
+    np.testing.assert_allclose(strip_table(mild, ScanPlaneConfig()), [wall], atol=1e-3)
+    assert len(strip_table(mild, ScanPlaneConfig(curvature_store_spread_deg=4.0))) == 2
     flat = strip_frames(0.0)
     assert len(strip_table(flat, ScanPlaneConfig())) == 2  # the gate: normals do not spread
     every = strip_table(flat, ScanPlaneConfig(curvature_store_spread_deg=0.0))

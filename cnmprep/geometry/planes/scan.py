@@ -108,12 +108,15 @@ class ScanPlaneConfig:
     """See ``curvature_store``: only planes associated in at most this many frames (0 = any number). A strip the
     segmenters take for a plane in one view is missed in the others, whose own planes follow the arc; at 2 alone
     (every spread): IoU 0.8857, thin planes 0.6967 -> 0.6864, normal error 0.301 deg."""
-    curvature_store_spread_deg: float = 4.0
+    curvature_store_spread_deg: float = 1.5
     """See ``curvature_store``: only planes whose sample's local normals lie a median of at least this many degrees
     from the plane's normal (0 = any spread; a strip of a pillar 7.5 deg, rooms' and boxes' planes 0.3-1.6 deg).
     With 2 frames and 4 deg, on seeds 4-30: IoU 0.8859 either way, thin planes 0.6967 -> 0.6878, normal error 0.2953
     -> 0.2918 deg, the pillar strip of seed 19 no longer labelled (its worst frame 11.9 % -> 0.6 % of the curved
-    pixels planar)."""
+    pixels planar). 4 until a strip along a cylinder 13 cm in radius, 1.3 m away, seen in one frame with a spread
+    of 1.9 deg, was rendered into 12 frames (validation seed 36: 12.6 % of a frame's curved pixels planar); at 1.5,
+    seeds 4-30: IoU 0.9126 either way, normal error 0.3003 -> 0.2969 deg, curved pixels unchanged; seeds 31-44: IoU
+    0.9277 -> 0.9296, seed 36's worst frame 0.5 % (docs/scan_planes.md)."""
     max_normal_bias_deg: float = 8.0
     """A scan plane smaller than ``curvature_max_area_m2`` whose sample's local normals lean on average more than this
     from its normal is dropped (0 = off): a staircase the frames' segmenters fitted one plane through (box tops a
