@@ -751,7 +751,7 @@ def _label_frame_reference(planes: ScanPlanes, depth, normals, k, pose) -> np.nd
     """label_frame by its definition, plane by plane: among the planes occupying a pixel's voxel, those whose
     distance is within the threshold and local normal within the gate; the nearest in units of the threshold, the
     smaller id on a tie."""
-    from cnmprep.geometry.planes.scan_search import pack_voxels
+    from cnmprep.geometry.planes.scan_store import pack_voxels
 
     pc, table = planes.plane_config, planes.table
     h, w = depth.shape

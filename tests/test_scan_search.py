@@ -17,7 +17,8 @@ from cnmprep.geometry.noise import depth_sigma
 from cnmprep.geometry.planes.config import PlaneConfig
 from cnmprep.geometry.planes.fitting import snap_normal
 from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
-from cnmprep.geometry.planes.scan_search import ResidualStore, search_planes
+from cnmprep.geometry.planes.scan_search import search_planes
+from cnmprep.geometry.planes.scan_store import ResidualStore
 from cnmprep.synth.sequence import look_at
 
 W, H = 160, 120

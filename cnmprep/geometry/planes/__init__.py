@@ -24,8 +24,9 @@ The modules, by stage (each reads from the ones above it):
 * :mod:`.merging`: adjacent coplanar pieces under the 60 deg guard;
 * :mod:`.cleaning`: PlaneRCNN's per-frame cleaning (one copy of its rules), curved regions, final fits;
 * :mod:`.segment`: the pipeline of one frame, :func:`segment_planes`;
-* :mod:`.scan`: scan-level planes from the frames' planes; :mod:`.mesh`: from a mesh (files: :mod:`.mesh_io`);
-  :mod:`.table`: the scan's plane table;
+* :mod:`.scan`: scan-level planes from the frames' planes (its voxels and store of unexplained points:
+  :mod:`.scan_store`; the multi-view search on them: :mod:`.scan_search`; the split of a step: :mod:`.scan_split`);
+  :mod:`.mesh`: from a mesh (files: :mod:`.mesh_io`); :mod:`.table`: the scan's plane table;
 * :mod:`.metrics`: evaluation.
 """
 

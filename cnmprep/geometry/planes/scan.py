@@ -58,15 +58,9 @@ from cnmprep.geometry.planes.fitting import (
     smallest_eigenpair,
     snap_normal,
 )
-from cnmprep.geometry.planes.scan_search import (
-    NEIGHBOUR_CODES,
-    VOXEL_BIAS,
-    ResidualStore,
-    pack_voxels,
-    search_planes,
-    unpack_voxels,
-)
+from cnmprep.geometry.planes.scan_search import search_planes
 from cnmprep.geometry.planes.scan_split import split_parallel_step
+from cnmprep.geometry.planes.scan_store import NEIGHBOUR_CODES, VOXEL_BIAS, ResidualStore, pack_voxels, unpack_voxels
 from cnmprep.geometry.planes.table import ScanPlaneTable
 
 LOOKUP_MAX_CELLS = 1 << 22
