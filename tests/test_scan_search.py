@@ -2,7 +2,9 @@
 board that no frame labelled is found from the pooled views with its exact plane and labelled in the frames, a
 cylinder of a pillar's size is not, nor is a strip along it that one frame took for a plane kept (the curvature test
 takes the other views' points); the store is bounded and independent of the frames' order; the snap of a weakly
-constrained plane to a large one only where its fit allows it (the search's planes by default)."""
+constrained plane to a large one only where its fit allows it (the search's planes by default); the preference for
+the plane constrained to the vertical where the local normals face it (a cluttered room's box face fitted across a
+step), never for a face whose points lean."""
 
 from __future__ import annotations
 
@@ -11,7 +13,9 @@ import dataclasses
 import numpy as np
 import pytest
 
+from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
 from cnmprep.errors import InputError
+from cnmprep.formats.reader import open_shard
 from cnmprep.geometry.camera import intrinsics_matrix
 from cnmprep.geometry.noise import depth_sigma
 from cnmprep.geometry.planes.config import PlaneConfig
@@ -19,6 +23,8 @@ from cnmprep.geometry.planes.fitting import snap_normal
 from cnmprep.geometry.planes.scan import ScanPlaneConfig, ScanPlanes
 from cnmprep.geometry.planes.scan_search import search_planes
 from cnmprep.geometry.planes.scan_store import ResidualStore
+from cnmprep.qa.plane_measures import write_sequence_shard
+from cnmprep.synth import SynthConfig, generate_sequence
 from cnmprep.synth.sequence import look_at
 
 W, H = 160, 120
@@ -470,11 +476,6 @@ def test_a_box_face_fitted_across_a_step_takes_the_vertical_its_normals_face(tmp
     a parallel face 5 cm behind it): the search's plain fit across the face, the crease points of the faces beside
     it and the face behind tilts 8.2 deg off vertical while the face's local normals face out; by default the plane
     constrained to the vertical, at the face's offset, is taken, and labels the face."""
-    from cnmprep.cnm import CnmConfig, CnmTask, build_cnm_shard
-    from cnmprep.formats.reader import open_shard
-    from cnmprep.qa.plane_measures import write_sequence_shard
-    from cnmprep.synth import SynthConfig, generate_sequence
-
     seq = generate_sequence(SynthConfig(seed=25, num_frames=24, clutter=True, step_scale=4.0), lazy=True)
     views = dataclasses.replace(seq, frames=[seq.frames[i] for i in range(19, 24)])
     face = next(p for p in seq.planes if p.id == 23)

@@ -95,9 +95,10 @@ def _weighted_fit(points: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, 
     return n, float(n @ mean), wsum, first, second
 
 
-def _msac_cost(residual: np.ndarray, scale: np.ndarray, cap: float) -> float:
-    """Sum over points of ``min((residual / scale)^2, cap^2)``: the truncated quadratic cost of a plane."""
-    return float(np.minimum((residual / scale) ** 2, cap * cap).sum())
+def _msac_cost(residual: np.ndarray, scale: np.ndarray, cap: float) -> np.ndarray:
+    """Sum over points (axis 0) of ``min((residual / scale)^2, cap^2)``: the truncated quadratic cost of a plane
+    ((N,) residuals: a 0-d array) or of several ((N, K) residuals: (K,))."""
+    return np.minimum((residual / scale) ** 2, cap * cap).sum(axis=0)
 
 
 def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, normals: np.ndarray | None,
@@ -252,17 +253,14 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
         if normals is None or references is None:
             return None
         median_deg = median_normal_angle_deg(np.take(normals, plane.members, axis=0), plane.normal)
-        cos = np.abs(references @ plane.normal)
-        if (median_deg is None or median_deg <= prefer_constrained_deg
-                or np.sin(np.deg2rad(retry_deg)) < cos.min() <= cos.max() < np.cos(np.deg2rad(retry_deg))):
+        if median_deg is None or median_deg <= prefer_constrained_deg:
             return None
         n, *_ = constrained_fit(plane.members, plane.normal, references)
-        if np.array_equal(n, plane.normal):
+        if np.array_equal(n, plane.normal) or np.array_equal(n, -plane.normal):  # no reference within retry_deg
             return None
         heights = rows(plane.members) @ n
         offsets = np.sort(heights)[::max(1, len(heights) // 256)]
-        cost = np.minimum(((heights[:, None] - offsets[None, :]) / scale[plane.members, None]) ** 2,
-                          band_sigmas * band_sigmas).sum(axis=0)
+        cost = _msac_cost(heights[:, None] - offsets[None, :], scale[plane.members, None], band_sigmas)
         inliers = plane.members[np.abs(heights - offsets[int(np.argmin(cost))]) <= band[plane.members]]
         if len(inliers) < 3:
             return None
@@ -292,12 +290,11 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
         if not good.any():
             continue
         hyp = hyp[good] / norm[good, None]
-        ratio = ((lp - a) @ hyp.T) / scale[local, None]
-        cost = np.minimum(ratio * ratio, band_sigmas * band_sigmas).sum(axis=0)
+        cost = _msac_cost((lp - a) @ hyp.T, scale[local, None], band_sigmas)
         best_cost, n, d = np.inf, hyp[0], 0.0
         for h in np.argsort(cost, kind="stable")[:4]:  # locally optimised: the best few refitted on their band
             nh, dh = refit(local, hyp[h], float(hyp[h] @ a), 3)
-            c = _msac_cost(lp @ nh - dh, scale[local], band_sigmas)
+            c = float(_msac_cost(lp @ nh - dh, scale[local], band_sigmas))
             if c < best_cost:
                 best_cost, n, d = c, nh, dh
         members = local[np.abs(lp @ n - d) <= band[local]]
