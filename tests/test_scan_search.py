@@ -471,32 +471,52 @@ def test_a_face_whose_points_lean_is_not_forced_upright_by_the_preference():
                       **{**settings, "prefer_constrained_deg": -1.0})
 
 
+def room_scan_planes(tmp_path, seed: int, frames: range, config: ScanPlaneConfig, name: str):
+    """``build-cnm`` in scan scope on frames ``frames`` of the cluttered synthetic room ``seed`` (24-frame
+    trajectory, 640x480). Returns the views, their scan plane labels (H, W) and the plane table (P, 4)."""
+    seq = generate_sequence(SynthConfig(seed=seed, num_frames=24, clutter=True, step_scale=4.0), lazy=True)
+    views = dataclasses.replace(seq, frames=[seq.frames[i] for i in frames])
+    source = tmp_path / "in" / f"s{seed}.h5"
+    if not source.exists():
+        write_sequence_shard(views, source)
+    record = build_cnm_shard(CnmTask(source=str(source), scan=name, out_dir=str(tmp_path / "out"),
+                                     config=CnmConfig(plane_scope="scan", scan_planes=config)))
+    with open_shard(record["file"]) as shard:
+        labels = [shard.read(i, fields=["plane"])["plane"] for i in range(len(shard))]
+        return views, labels, np.asarray(shard.planes)
+
+
 def test_a_box_face_fitted_across_a_step_takes_the_vertical_its_normals_face(tmp_path):
     """A cluttered room's box face (synthetic seed 25, frames 19-23: a vertical face 10-15 px tall under a box top,
     a parallel face 5 cm behind it): the search's plain fit across the face, the crease points of the faces beside
     it and the face behind tilts 8.2 deg off vertical while the face's local normals face out; by default the plane
     constrained to the vertical, at the face's offset, is taken, and labels the face."""
-    seq = generate_sequence(SynthConfig(seed=25, num_frames=24, clutter=True, step_scale=4.0), lazy=True)
-    views = dataclasses.replace(seq, frames=[seq.frames[i] for i in range(19, 24)])
-    face = next(p for p in seq.planes if p.id == 23)
-    source = write_sequence_shard(views, tmp_path / "in" / "s.h5")
 
     def face_planes(prefer: float) -> dict[int, float]:
-        """The scan planes labelling the face's pixels in the frames: id -> angle to the face (deg)."""
-        config = CnmConfig(plane_scope="scan", scan_planes=ScanPlaneConfig(search_prefer_constrained_deg=prefer))
-        record = build_cnm_shard(CnmTask(source=str(source), scan=f"p{prefer:g}", out_dir=str(tmp_path / "out"),
-                                         config=config))
+        """The scan planes labelling most of the face's pixels in a frame: id -> angle to the face (deg)."""
+        views, labels, table = room_scan_planes(tmp_path, 25, range(19, 24),
+                                                ScanPlaneConfig(search_prefer_constrained_deg=prefer), f"p{prefer:g}")
+        face = next(p for p in views.planes if p.id == 23)
         out = {}
-        with open_shard(record["file"]) as shard:
-            table = np.asarray(shard.planes)
-            for i in range(len(shard)):
-                labels = shard.read(i, fields=["plane"])["plane"][views.frames[i].plane_id == face.id]
-                for pid in np.unique(labels[labels > 0]):
-                    if (labels == pid).mean() > 0.5:
-                        out[int(pid)] = float(np.degrees(np.arccos(min(1.0, abs(table[pid - 1, :3] @ face.normal)))))
+        for frame, frame_labels in zip(views.frames, labels):
+            on_face = frame_labels[frame.plane_id == face.id]
+            for pid in np.unique(on_face[on_face > 0]):
+                if (on_face == pid).mean() > 0.5:
+                    out[int(pid)] = float(np.degrees(np.arccos(min(1.0, abs(table[pid - 1, :3] @ face.normal)))))
         return out
 
     tilted = face_planes(0.0)
     assert tilted and all(7.0 < deg < 9.5 for deg in tilted.values())
     upright = face_planes(2.0)
     assert upright and all(deg < 0.2 for deg in upright.values())
+
+
+def test_the_store_curvature_test_keeps_a_flat_face_one_view_fitted_a_degree_off(tmp_path):
+    """A cluttered room's box face (synthetic seed 26, frames 0-10; seen in frames 4-8, associated in one of them,
+    whose fit is a degree off): the other views' unexplained points chosen within the noise of that fit are cut at
+    a slant, which the curvature test read as a bend, and the face was dropped; chosen again around the plane
+    refitted on them too, they lie flat, and the face is labelled in the frames that see it."""
+    views, labels, _ = room_scan_planes(tmp_path, 26, range(11), ScanPlaneConfig(), "default")
+    covered = [float((frame_labels[frame.plane_id == 27] > 0).mean())
+               for frame, frame_labels in zip(views.frames, labels) if 4 <= frame.frame_id <= 8]
+    assert len(covered) == 5 and min(covered) > 0.5

@@ -783,9 +783,10 @@ class ScanPlanes:
     def _curved(self, plane: _Plane, e1: np.ndarray, e2: np.ndarray, store: tuple | None = None) -> bool:
         """:func:`~cnmprep.geometry.planes.curvature.is_curved_region` on the plane's sample (patches of two
         voxels) together with the stored unexplained points (``store``: codes, rows) that its rendering would label
-        (in its voxels, within the noise threshold, local normal within ``normal_angle_deg``): a strip along a
-        large cylinder that one frame's segmenter took for a plane is flat within the noise in that frame, but the
-        other views' points it would take in span the arc."""
+        (in its voxels, within the noise threshold, local normal within ``normal_angle_deg``; chosen again around
+        the plane refitted on the sample and them): a strip along a large cylinder that one frame's segmenter took
+        for a plane is flat within the noise in that frame, but the other views' points it would take in span the
+        arc."""
         sample = plane.sample
         if store is not None:
             codes, rows = store  # codes ascending: each voxel's points are one run
@@ -796,6 +797,14 @@ class ScanPlanes:
             pc = self.plane_config
             near = ((np.abs(pts @ plane.normal - plane.offset) <= pc.inlier_threshold(sigma))
                     & (np.abs(local @ plane.normal) >= np.cos(np.deg2rad(pc.normal_angle_deg))))
+            if near.any():  # chosen again around the plane refitted on them too: a fit from one view a degree off
+                # cuts a flat face's other views at a slant, and the cut reads as a bend
+                wsum, first, second = point_moments(np.concatenate([sample[:, :3], pts[near]]),
+                                                    np.concatenate([sample[:, 3], _moment_weights(sigma[near])]))
+                mean = first / wsum
+                refit, _ = smallest_eigenpair(second / wsum - np.outer(mean, mean))
+                near = ((np.abs(pts @ refit - float(refit @ mean)) <= pc.inlier_threshold(sigma))
+                        & (np.abs(local @ refit) >= np.cos(np.deg2rad(pc.normal_angle_deg))))
             if near.any():
                 sample = np.concatenate([sample, np.concatenate(
                     [pts[near], _moment_weights(sigma[near])[:, None], local[near], np.ones((near.sum(), 1)),
