@@ -795,16 +795,19 @@ class ScanPlanes:
             inside = np.repeat(lo - np.cumsum(runs) + runs, runs) + np.arange(int(runs.sum()))
             pts, sigma, local = rows[inside, :3], rows[inside, 3], rows[inside, 5:8]
             pc = self.plane_config
-            near = ((np.abs(pts @ plane.normal - plane.offset) <= pc.inlier_threshold(sigma))
-                    & (np.abs(local @ plane.normal) >= np.cos(np.deg2rad(pc.normal_angle_deg))))
+
+            def labelled(normal: np.ndarray, offset: float) -> np.ndarray:
+                return ((np.abs(pts @ normal - offset) <= pc.inlier_threshold(sigma))
+                        & (np.abs(local @ normal) >= np.cos(np.deg2rad(pc.normal_angle_deg))))
+
+            near = labelled(plane.normal, plane.offset)
             if near.any():  # chosen again around the plane refitted on them too: a fit from one view a degree off
                 # cuts a flat face's other views at a slant, and the cut reads as a bend
                 wsum, first, second = point_moments(np.concatenate([sample[:, :3], pts[near]]),
                                                     np.concatenate([sample[:, 3], _moment_weights(sigma[near])]))
                 mean = first / wsum
                 refit, _ = smallest_eigenpair(second / wsum - np.outer(mean, mean))
-                near = ((np.abs(pts @ refit - float(refit @ mean)) <= pc.inlier_threshold(sigma))
-                        & (np.abs(local @ refit) >= np.cos(np.deg2rad(pc.normal_angle_deg))))
+                near = labelled(refit, float(refit @ mean))
             if near.any():
                 sample = np.concatenate([sample, np.concatenate(
                     [pts[near], _moment_weights(sigma[near])[:, None], local[near], np.ones((near.sum(), 1)),
