@@ -54,6 +54,7 @@ from cnmprep.geometry.planes.fitting import (
     in_plane_cells,
     mean_oriented_normal,
     median_normal_angle_deg,
+    plane_from_moments,
     point_moments,
     smallest_eigenpair,
     snap_normal,
@@ -803,11 +804,10 @@ class ScanPlanes:
             near = labelled(plane.normal, plane.offset)
             if near.any():  # chosen again around the plane refitted on them too: a fit from one view a degree off
                 # cuts a flat face's other views at a slant, and the cut reads as a bend
-                wsum, first, second = point_moments(np.concatenate([sample[:, :3], pts[near]]),
-                                                    np.concatenate([sample[:, 3], _moment_weights(sigma[near])]))
-                mean = first / wsum
-                refit, _ = smallest_eigenpair(second / wsum - np.outer(mean, mean))
-                near = labelled(refit, float(refit @ mean))
+                refit, offset, _ = plane_from_moments(*point_moments(
+                    np.concatenate([sample[:, :3], pts[near]]),
+                    np.concatenate([sample[:, 3], _moment_weights(sigma[near])])))
+                near = labelled(refit, offset)
             if near.any():
                 sample = np.concatenate([sample, np.concatenate(
                     [pts[near], _moment_weights(sigma[near])[:, None], local[near], np.ones((near.sum(), 1)),
