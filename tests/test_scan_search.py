@@ -4,7 +4,7 @@ cylinder of a pillar's size is not, nor is a strip along it that one frame took 
 takes the other views' points); the store is bounded and independent of the frames' order; the snap of a weakly
 constrained plane to a large one only where its fit allows it (the search's planes by default); the preference for
 the plane constrained to the vertical where the local normals face it (a cluttered room's box face fitted across a
-step), never for a face whose points lean."""
+step), never for a face whose points lean; parallel faces a step apart (a seat front, its legs behind) face by face."""
 
 from __future__ import annotations
 
@@ -520,3 +520,41 @@ def test_the_store_curvature_test_keeps_a_flat_face_one_view_fitted_a_degree_off
     covered = [float((frame_labels[frame.plane_id == 27] > 0).mean())
                for frame, frame_labels in zip(views.frames, labels) if 4 <= frame.frame_id <= 8]
     assert len(covered) == 5 and min(covered) > 0.5
+
+
+def test_a_seat_front_with_its_legs_a_step_behind_is_found_face_by_face(tmp_path):
+    """A cluttered room's chair (synthetic seed 14, all 24 frames): its seat's front, 4 cm tall and 46 cm wide at
+    1.3-2 m, with the legs' fronts 2 cm behind it. The search's plain fit across the seat front and the legs tilts
+    5 deg and fails the chi-square test, and no frame labels the face; with the faces tried in turn, constrained to
+    the vertical (``search_step_faces``), the seat front is found within 1 deg and labelled in the frames that see
+    it."""
+
+    def seat_front(faces: int) -> list[tuple[float, float]]:
+        """(share of the face's pixels labelled, angle of their main scan plane to the face in deg) per frame that
+        sees over 300 px of it."""
+        views, labels, table = room_scan_planes(tmp_path, 14, range(24), ScanPlaneConfig(search_step_faces=faces),
+                                                f"f{faces}")
+        face = next(p for p in views.planes if p.id == 159)
+        out = []
+        for frame, frame_labels in zip(views.frames, labels):
+            on_face = frame_labels[frame.plane_id == face.id]
+            if len(on_face) > 300:
+                ids, counts = np.unique(on_face[on_face > 0], return_counts=True)
+                angle = 90.0 if not len(ids) else float(np.degrees(np.arccos(min(1.0, abs(
+                    table[ids[np.argmax(counts)] - 1, :3] @ face.normal)))))
+                out.append((float((on_face > 0).mean()), angle))
+        return out
+
+    assert all(share < 0.1 for share, _ in seat_front(0))
+    found = [(share, angle) for share, angle in seat_front(3) if share > 0.7]
+    assert len(found) >= 8 and all(angle < 1.0 for _, angle in found)
+
+
+def test_the_step_faces_setting_is_checked():
+    points, sigma, frames, normals = stepped_strip(np.random.default_rng(5))
+    for bad in (-1, True, 1.5):
+        with pytest.raises(InputError, match="step_faces"):
+            search_planes(points, sigma, frames, normals, 0.08, PlaneConfig(), min_points=24, min_frames=2,
+                          max_chi2=1.25, max_normal_deg=12.0, step_faces=bad)
+        with pytest.raises(InputError, match="search_step_faces"):
+            ScanPlaneConfig(search_step_faces=bad)

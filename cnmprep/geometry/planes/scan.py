@@ -206,6 +206,18 @@ class ScanPlaneConfig:
     snap cannot take it, as the other faces' points raise the constrained fit's residual. Seeds 4-30: normal error
     mean 0.2899 -> 0.2749 deg (23 rooms measured; seed 25 alone -0.34, seed 6's CNM -0.002 deg), mean IoU 0.9147 ->
     0.9149 (docs/scan_planes.md)."""
+    search_step_faces: int = 3
+    """A plane the search grows that fails its chi-square test is taken for parallel faces a step apart: up to this
+    many faces are tried in turn on its points, each constrained to the snap references (within
+    ``search_retry_deg``) from the band at the offset that holds most of them (their connected piece holding the
+    most points: two legs' fronts are two planes), grown and tested (0 = never; ``search_planes`` ``step_faces``). A
+    chair's seat front 4 cm tall, 1.3-2 m away, with its legs' fronts 2 cm behind it fitted 5 deg tilted across
+    both and failed, and no frame labelled it (seed 14: 12 frames). Seeds 4-30: mean IoU 0.9129 -> 0.9152, recall
+    0.9544 -> 0.9573, thin planes 0.743 -> 0.761, CNM 0.3196 -> 0.3190 deg, normal error mean 0.2989 -> 0.3111 deg
+    (seed 11 +0.22: stacked boxes' faces 2.4 deg apart in yaw, one of them taken 8 deg off; seed 14 +0.12); seeds
+    31-44: IoU 0.9296 -> 0.9306, normal error 0.2499 -> 0.2491 deg. One face (no piece rule): the same IoU, seed 27
+    -0.012 (its legs' fronts as one plane). A gate on the faces' local normals (median within 6 or 9 deg) undid the
+    gains with the losses (docs/scan_planes.md)."""
     search_snap_chi2: float = 15.0
     """See ``search_snap_deg``: the largest increase of the weighted squared residual for 1 constrained degree of
     freedom (scaled as ``snap_chi2`` for 2). Above the 99 % value 6.6: the crease's points are not noise (the
@@ -395,7 +407,8 @@ class ScanPlaneConfig:
         if not 0 < self.clean_extent_angle_deg <= 90:
             raise InputError("ScanPlaneConfig.clean_extent_angle_deg: expected in (0, 90] degrees, got "
                              f"{self.clean_extent_angle_deg!r}")
-        for name in ("grow_px", "fill_specks_px", "hole_reach_px", "speck_min_px", "clean_extent_px"):
+        for name in ("grow_px", "fill_specks_px", "hole_reach_px", "speck_min_px", "clean_extent_px",
+                     "search_step_faces"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise InputError(f"ScanPlaneConfig.{name}: expected an integer >= 0, got {value!r}")
@@ -884,7 +897,8 @@ class ScanPlanes:
                               max_normal_deg=cfg.search_max_normal_deg,
                               references=self._snap_references(kept, areas), retry_deg=cfg.search_retry_deg,
                               band_recheck_deg=cfg.search_band_recheck_deg,
-                              prefer_constrained_deg=cfg.search_prefer_constrained_deg)
+                              prefer_constrained_deg=cfg.search_prefer_constrained_deg,
+                              step_faces=cfg.search_step_faces)
         new = []
         for f in found:
             members = rest[f.members]

@@ -65,6 +65,32 @@ class _VoxelIndex:
         mask[near[near >= 0]] = True
         return np.flatnonzero(mask)
 
+    def largest_piece(self, idx: np.ndarray) -> np.ndarray:
+        """The points ``idx`` whose voxels form the connected piece (voxels adjacent, 26-neighbourhood) holding the
+        most of them; ``idx`` itself when they form one piece."""
+        voxels, counts = np.unique(self.rank[idx], return_counts=True)
+        if len(voxels) < 2:
+            return idx
+        inside = np.full(len(self.start), -1, np.int64)
+        inside[voxels] = np.arange(len(voxels))
+        piece = np.full(len(voxels), -1, np.int64)
+        for first in range(len(voxels)):
+            if piece[first] >= 0:
+                continue
+            piece[first] = first
+            stack = [first]
+            while stack:
+                v = stack.pop()
+                near = self.neighbours[voxels[v]]
+                for w in inside[near[near >= 0]]:
+                    if w >= 0 and piece[w] < 0:
+                        piece[w] = first
+                        stack.append(w)
+        if np.all(piece == 0):
+            return idx
+        best = int(np.argmax(np.bincount(piece, weights=counts)))
+        return idx[piece[np.searchsorted(voxels, self.rank[idx])] == best]
+
     def points(self, voxels: np.ndarray) -> np.ndarray:
         """The points in ``voxels`` (voxel numbers), voxel by voxel in the given order."""
         lo = self.start[voxels]
@@ -106,7 +132,7 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
                   plane_config: PlaneConfig, *, min_points: int, min_frames: int, max_chi2: float,
                   max_normal_deg: float, band_sigmas: float = 2.0, hypotheses: int = 96,
                   references: np.ndarray | None = None, retry_deg: float = 0.0, band_recheck_deg: float = 0.0,
-                  prefer_constrained_deg: float = 0.0, seed: int = 0) -> list[FoundPlane]:
+                  prefer_constrained_deg: float = 0.0, step_faces: int = 0, seed: int = 0) -> list[FoundPlane]:
     """Planes on world points without normals (module docstring).
 
     A thin plane is only a few noise widths wide, so a plane through the crease of two of them (the diagonal of a
@@ -141,6 +167,11 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
             of least truncated cost), and the constrained plane is taken when accepted with local normals at least
             this much closer (median angle): a fit across a box face, the crease points of its neighbours and a
             parallel face a step behind tilts while the face's normals face out.
+        step_faces: with > 0 (and ``references``, ``retry_deg``), a grown plane that fails the chi-square test is
+            taken for parallel faces a step apart: up to this many faces are tried in turn on its members no plane
+            holds yet, each constrained to the references as the preference's plane (from the band at the offset of
+            least truncated cost, only its connected piece holding the most points), grown and tested; a box's front
+            4 cm tall, with its legs' fronts 2 cm behind, otherwise fits tilted across both and fails.
         seed: of the sampling.
     Returns:
         The planes found, in the order found (deterministic for a given ``seed``).
@@ -158,6 +189,8 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
     if not 0 <= prefer_constrained_deg < 90:
         raise InputError("search_planes: expected prefer_constrained_deg in [0, 90) degrees, got "
                          f"{prefer_constrained_deg}")
+    if isinstance(step_faces, bool) or not isinstance(step_faces, int) or step_faces < 0:
+        raise InputError(f"search_planes: expected step_faces an integer >= 0, got {step_faces!r}")
     if n_pts < min_points:
         return []
     pts = np.asarray(points, np.float64)
@@ -203,9 +236,10 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
         return n, float(n @ first / wsum), wsum, first, second
 
     def grow_and_test(members: np.ndarray, n: np.ndarray, d: float, refs: np.ndarray | None
-                      ) -> tuple[FoundPlane | None, str]:
+                      ) -> tuple[FoundPlane | None, str, np.ndarray, np.ndarray]:
         """Grow a plane over adjacent voxels and refit until its inliers settle, then the acceptance. Returns the
-        plane (or None) and the test it failed (``""``, ``"size"``, ``"chi2"``, ``"normals"`` or ``"curved"``)."""
+        plane (or None), the test it failed (``""``, ``"size"``, ``"chi2"``, ``"normals"`` or ``"curved"``), and the
+        grown members and normal that were tested."""
         for _ in range(GROW_ROUNDS):
             if len(members) < 3:
                 break
@@ -216,21 +250,21 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
                 break
             members = grown
         if len(members) < min_points or len(np.unique(frames[members])) < min_frames:
-            return None, "size"
+            return None, "size", members, n
         member_pts = rows(members)
         n, d, wsum, first, second = constrained_fit(members, n, refs)
         # mean squared residual over what the noise model expects of a plane's points within the band
         chi2 = float(np.mean((member_pts @ n - d) ** 2 * weight[members])) / (
             truncated * float(np.mean((sigma[members] / scale[members]) ** 2)))
         if chi2 > max_chi2:
-            return None, "chi2"
+            return None, "chi2", members, n
         median_deg = 90.0  # without local normals the band recheck does not apply
         if normals is not None:
             median = median_normal_angle_deg(np.take(normals, members, axis=0), n)
             if median is not None:
                 median_deg = median
                 if median_deg > max_normal_deg:
-                    return None, "normals"
+                    return None, "normals", members, n
         e1, e2 = plane_basis(n)
         # the curvature test on what the plane would label (the frames' inlier threshold, wider than the band,
         # which truncates a bending surface to within the noise): all points near its inliers within it
@@ -242,30 +276,39 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
             if not (0 < band_recheck_deg and median_deg <= band_recheck_deg
                     and not is_curved_region(rows(members), weight[members], n, plane_config, None, e1, e2,
                                              2 * voxel_m)):
-                return None, "curved"
-        return FoundPlane(normal=n, offset=d, members=members, wsum=wsum, first=first, second=second), ""
+                return None, "curved", members, n
+        return FoundPlane(normal=n, offset=d, members=members, wsum=wsum, first=first, second=second), "", members, n
+
+    def constrained_from_band(members: np.ndarray, normal: np.ndarray, one_piece: bool = False
+                              ) -> FoundPlane | None:
+        """A plane through ``members`` constrained to the references (parallel or perpendicular within ``retry_deg``
+        of ``normal``; None if none is) from the members within the band at the offset of least truncated cost
+        among theirs (the face, not the mean of it and a parallel face a step behind; with ``one_piece`` only their
+        connected piece holding the most of them: two legs' fronts are two planes), refitted, grown and tested (None
+        unless accepted)."""
+        n, *_ = constrained_fit(members, normal, references)
+        if np.array_equal(n, normal) or np.array_equal(n, -normal):  # no reference within retry_deg
+            return None
+        heights = rows(members) @ n
+        offsets = np.sort(heights)[::max(1, len(heights) // 256)]
+        cost = _msac_cost(heights[:, None] - offsets[None, :], scale[members, None], band_sigmas)
+        inliers = members[np.abs(heights - offsets[int(np.argmin(cost))]) <= band[members]]
+        if one_piece:
+            inliers = index.largest_piece(inliers)
+        if len(inliers) < 3:
+            return None
+        n, d, *_ = constrained_fit(inliers, n, references)
+        return grow_and_test(inliers, n, d, references)[0]
 
     def constrained_alternative(plane: FoundPlane) -> FoundPlane | None:
-        """``plane`` constrained to the references (``prefer_constrained_deg``) from its members within the band at
-        the offset of least truncated cost among theirs (the face, not the mean of it and a parallel face behind),
-        refitted, grown and tested; None unless accepted with local normals at least ``prefer_constrained_deg``
-        closer."""
+        """``plane`` constrained to the references (``prefer_constrained_deg``, :func:`constrained_from_band`); None
+        unless accepted with local normals at least ``prefer_constrained_deg`` closer."""
         if normals is None or references is None:
             return None
         median_deg = median_normal_angle_deg(np.take(normals, plane.members, axis=0), plane.normal)
         if median_deg is None or median_deg <= prefer_constrained_deg:
             return None
-        n, *_ = constrained_fit(plane.members, plane.normal, references)
-        if np.array_equal(n, plane.normal) or np.array_equal(n, -plane.normal):  # no reference within retry_deg
-            return None
-        heights = rows(plane.members) @ n
-        offsets = np.sort(heights)[::max(1, len(heights) // 256)]
-        cost = _msac_cost(heights[:, None] - offsets[None, :], scale[plane.members, None], band_sigmas)
-        inliers = plane.members[np.abs(heights - offsets[int(np.argmin(cost))]) <= band[plane.members]]
-        if len(inliers) < 3:
-            return None
-        n, d, *_ = constrained_fit(inliers, n, references)
-        alt, _ = grow_and_test(inliers, n, d, references)
+        alt = constrained_from_band(plane.members, plane.normal)
         if alt is None:
             return None
         alt_deg = median_normal_angle_deg(np.take(normals, alt.members, axis=0), alt.normal)
@@ -298,12 +341,23 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
             if c < best_cost:
                 best_cost, n, d = c, nh, dh
         members = local[np.abs(lp @ n - d) <= band[local]]
-        accepted, failed = grow_and_test(members, n, d, None)
+        accepted, failed, grown, grown_normal = grow_and_test(members, n, d, None)
         if failed == "normals" and references is not None and retry_deg > 0:
             plain = _weighted_fit(rows(members), weight[members])[0]
             constrained, offset, *_ = constrained_fit(members, plain, references)
             if not np.array_equal(constrained, plain):
-                accepted, _ = grow_and_test(members, constrained, offset, references)
+                accepted = grow_and_test(members, constrained, offset, references)[0]
+        if failed == "chi2" and references is not None and retry_deg > 0 and step_faces > 0:
+            # the grown plane holds parallel faces a step apart (a seat's front and the legs 2 cm behind it): each face
+            # in turn, constrained to the references, from the densest offset
+            for _ in range(step_faces):
+                rest = grown[free[grown]]
+                face = constrained_from_band(rest, grown_normal, one_piece=True) if len(rest) >= min_points else None
+                if face is None:
+                    break
+                free[face.members] = False
+                found.append(face)
+            continue
         if accepted is not None and prefer:
             accepted = constrained_alternative(accepted) or accepted
         if accepted is not None:
