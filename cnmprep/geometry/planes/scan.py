@@ -215,9 +215,10 @@ class ScanPlaneConfig:
     both and failed, and no frame labelled it (seed 14: 12 frames). Seeds 4-30: mean IoU 0.9129 -> 0.9152, recall
     0.9544 -> 0.9573, thin planes 0.743 -> 0.761, CNM 0.3196 -> 0.3190 deg, normal error mean 0.2989 -> 0.3111 deg
     (seed 11 +0.22: stacked boxes' faces 2.4 deg apart in yaw, one of them taken 8 deg off; seed 14 +0.12); seeds
-    31-44: IoU 0.9296 -> 0.9306, normal error 0.2499 -> 0.2491 deg. One face (no piece rule): the same IoU, seed 27
-    -0.012 (its legs' fronts as one plane). A gate on the faces' local normals (median within 6 or 9 deg) undid the
-    gains with the losses (docs/scan_planes.md)."""
+    31-44: IoU 0.9296 -> 0.9306, normal error 0.2499 -> 0.2491 deg. One face: IoU 0.9135 (seed 27 -0.047, the legs'
+    face taken and the seat front lost); two faces without the piece rule: 0.9152 (seed 27 -0.012, its two legs'
+    fronts as one plane). A gate on the faces' local normals (median within 6 or 9 deg) undid the gains with the
+    losses (docs/scan_planes.md)."""
     search_snap_chi2: float = 15.0
     """See ``search_snap_deg``: the largest increase of the weighted squared residual for 1 constrained degree of
     freedom (scaled as ``snap_chi2`` for 2). Above the 99 % value 6.6: the crease's points are not noise (the
