@@ -210,15 +210,16 @@ class ScanPlaneConfig:
     """A plane the search grows that fails its chi-square test is taken for parallel faces a step apart: up to this
     many faces are tried in turn on its points, each constrained to the snap references (within
     ``search_retry_deg``) from the band at the offset that holds most of them (their connected piece holding the
-    most points: two legs' fronts are two planes), grown and tested (0 = never; ``search_planes`` ``step_faces``). A
-    chair's seat front 4 cm tall, 1.3-2 m away, with its legs' fronts 2 cm behind it fitted 5 deg tilted across
-    both and failed, and no frame labelled it (seed 14: 12 frames). Seeds 4-30: mean IoU 0.9129 -> 0.9152, recall
-    0.9544 -> 0.9573, thin planes 0.743 -> 0.761, CNM 0.3196 -> 0.3190 deg, normal error mean 0.2989 -> 0.3111 deg
-    (seed 11 +0.22: stacked boxes' faces 2.4 deg apart in yaw, one of them taken 8 deg off; seed 14 +0.12); seeds
-    31-44: IoU 0.9296 -> 0.9306, normal error 0.2499 -> 0.2491 deg. One face: IoU 0.9135 (seed 27 -0.047, the legs'
-    face taken and the seat front lost); two faces without the piece rule: 0.9152 (seed 27 -0.012, its two legs'
-    fronts as one plane). A gate on the faces' local normals (median within 6 or 9 deg) undid the gains with the
-    losses (docs/scan_planes.md)."""
+    most points: two legs' fronts are two planes), grown and tested; a face found takes the points near it within
+    the labelling threshold out of the search (0 = never; ``search_planes`` ``step_faces``). A chair's seat front
+    4 cm tall, 1.3-2 m away, with its legs' fronts 2 cm behind it fitted 5 deg tilted across both and failed, and no
+    frame labelled it (seed 14: 12 frames). Seeds 4-30: mean IoU 0.9129 -> 0.9156, recall 0.9544 -> 0.9577, thin
+    planes 0.743 -> 0.765, CNM 0.3196 -> 0.3189 deg, normal error mean 0.2989 -> 0.3015 deg; seeds 31-44: IoU 0.9296
+    -> 0.9304, normal error 0.2499 -> 0.2531 deg. Without the points near a face taken out, normal error 0.3111 deg
+    on seeds 4-30 (seed 11's stacked boxes, faces 2.4 deg apart in yaw: a copy of a face found 8 deg off took its
+    labels). One face: IoU 0.9135 (seed 27 -0.047, the legs' face taken and the seat front lost); two faces without
+    the piece rule: 0.9152 (seed 27 -0.012, its two legs' fronts as one plane). A gate on the faces' local normals
+    (median within 6 or 9 deg) undid the gains with the losses (docs/scan_planes.md)."""
     search_snap_chi2: float = 15.0
     """See ``search_snap_deg``: the largest increase of the weighted squared residual for 1 constrained degree of
     freedom (scaled as ``snap_chi2`` for 2). Above the 99 % value 6.6: the crease's points are not noise (the

@@ -170,8 +170,9 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
         step_faces: with > 0 (and ``references``, ``retry_deg``), a grown plane that fails the chi-square test is
             taken for parallel faces a step apart: up to this many faces are tried in turn on its members no plane
             holds yet, each constrained to the references as the preference's plane (from the band at the offset of
-            least truncated cost, only its connected piece holding the most points), grown and tested; a box's front
-            4 cm tall, with its legs' fronts 2 cm behind, otherwise fits tilted across both and fails.
+            least truncated cost, only its connected piece holding the most points), grown and tested; a face found
+            also takes the points near it within the labelling threshold out of the search. A chair's seat front 4 cm
+            tall, with its legs' fronts 2 cm behind, otherwise fits tilted across both and fails.
         seed: of the sampling.
     Returns:
         The planes found, in the order found (deterministic for a given ``seed``).
@@ -357,6 +358,10 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
                     break
                 free[face.members] = False
                 found.append(face)
+                # the points near the face within the labelling threshold go with it too: from its band's edge, the
+                # next try would fit a copy of it a few degrees off (stacked boxes' faces, 2.4 deg apart in yaw)
+                near = index.points(index.around_points(face.members))
+                free[near[np.abs(rows(near) @ face.normal - face.offset) <= label_thresh[near]]] = False
             continue
         if accepted is not None and prefer:
             accepted = constrained_alternative(accepted) or accepted
