@@ -68,7 +68,7 @@ class _VoxelIndex:
     def largest_piece(self, idx: np.ndarray) -> np.ndarray:
         """The points ``idx`` whose voxels form the connected piece (voxels adjacent, 26-neighbourhood) holding the
         most of them; ``idx`` itself when they form one piece."""
-        voxels, counts = np.unique(self.rank[idx], return_counts=True)
+        voxels, inverse, counts = np.unique(self.rank[idx], return_inverse=True, return_counts=True)
         if len(voxels) < 2:
             return idx
         inside = np.full(len(self.start), -1, np.int64)
@@ -89,7 +89,7 @@ class _VoxelIndex:
         if np.all(piece == 0):
             return idx
         best = int(np.argmax(np.bincount(piece, weights=counts)))
-        return idx[piece[np.searchsorted(voxels, self.rank[idx])] == best]
+        return idx[piece[inverse] == best]
 
     def points(self, voxels: np.ndarray) -> np.ndarray:
         """The points in ``voxels`` (voxel numbers), voxel by voxel in the given order."""
