@@ -236,6 +236,12 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
         n = snap_normal(wsum, first, second, normal if n @ normal >= 0 else -normal, refs, retry_deg, np.inf, np.inf)
         return n, float(n @ first / wsum), wsum, first, second
 
+    def labelled_near(members: np.ndarray, n: np.ndarray, d: float) -> np.ndarray:
+        """The points in the voxels of ``members`` and their neighbours within the frames' labelling threshold of the
+        plane ``n . X = d``: what the plane would label around its members."""
+        near = index.points(index.around_points(members))
+        return near[np.abs(rows(near) @ n - d) <= label_thresh[near]]
+
     def grow_and_test(members: np.ndarray, n: np.ndarray, d: float, refs: np.ndarray | None
                       ) -> tuple[FoundPlane | None, str, np.ndarray, np.ndarray]:
         """Grow a plane over adjacent voxels and refit until its inliers settle, then the acceptance. Returns the
@@ -269,8 +275,7 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
         e1, e2 = plane_basis(n)
         # the curvature test on what the plane would label (the frames' inlier threshold, wider than the band,
         # which truncates a bending surface to within the noise): all points near its inliers within it
-        near = index.points(index.around_points(members))
-        wide = near[np.abs(rows(near) @ n - d) <= label_thresh[near]]
+        wide = labelled_near(members, n, d)
         if is_curved_region(rows(wide), weight[wide], n, plane_config, None, e1, e2, 2 * voxel_m):
             # a parallel face set back by less than the labelling threshold (a second box face a step behind)
             # bends a flat strip's region; a strip whose local normals face its fit gets the test on its band alone
@@ -360,8 +365,7 @@ def search_planes(points: np.ndarray, sigma: np.ndarray, frames: np.ndarray, nor
                 found.append(face)
                 # the points near the face within the labelling threshold go with it too: from its band's edge, the
                 # next try would fit a copy of it a few degrees off (stacked boxes' faces, 2.4 deg apart in yaw)
-                near = index.points(index.around_points(face.members))
-                free[near[np.abs(rows(near) @ face.normal - face.offset) <= label_thresh[near]]] = False
+                free[labelled_near(face.members, face.normal, face.offset)] = False
             continue
         if accepted is not None and prefer:
             accepted = constrained_alternative(accepted) or accepted
